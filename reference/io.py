@@ -1,0 +1,461 @@
+"""Model files: a versioned npz format with a schema, validation, and mesh export.
+
+The format
+----------
+A model file is a NumPy ``.npz`` archive (no pickles).  ``format`` names the kind of model and
+``format_version`` its version; every other entry is described by :data:`SURFACE_SCHEMA`
+(name, shape with symbolic sizes, dtype kind, units, meaning).  Symbolic sizes are bound by the
+first field that has them, so ``V`` is the number of rows of ``neutral`` and every other field
+sized ``V`` must agree.  Ragged lists (curves, vertex groups) are stored CSR style: names
+``(C,)``, offsets ``(C + 1,)`` and the concatenated vertex indices; curve ``c`` is
+``vertices[offsets[c]:offsets[c + 1]]``.
+
+Units: lengths in centimetres (``units = "cm"``), angles in radians, colours and weights in
+[0, 1].  Axes: +x the subject's left, +y up, +z out of the face.
+
+Files are written atomically (a temporary file, then a rename) and byte-identically for the same
+content (fixed zip timestamps), so a generator's output can be compared with the committed file.
+
+Export: surfaces to OBJ (with UVs) and PLY (with vertex colours) through trimesh, which Blender
+and MeshLab open; tetrahedral meshes to VTU through pyvista, which ParaView opens.
+"""
+
+from __future__ import annotations
+
+import io as _io
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from .rig import Rig
+
+__all__ = [
+    "ModelFormatError",
+    "Field",
+    "SURFACE_SCHEMA",
+    "FaceModel",
+    "save",
+    "load",
+    "validate",
+    "default_model_path",
+    "load_default",
+    "from_ict",
+    "export_surface",
+    "export_tets",
+]
+
+FORMAT = "reference-face-surface"
+FORMAT_VERSION = 1
+DEFAULT_MODELS = ("tiny", "small")
+
+
+class ModelFormatError(ValueError):
+    """A model file is missing a field or has a malformed one; the message names which."""
+
+
+@dataclass(frozen=True)
+class Field:
+    """One entry of the schema.
+
+    ``shape`` holds ints, symbolic sizes (``"V"``) or ``"C+1"`` (one more than ``C``);
+    ``kind`` is a NumPy dtype kind: ``"f"`` float, ``"i"`` integer, ``"U"`` string.
+    """
+
+    name: str
+    shape: tuple
+    kind: str
+    units: str
+    doc: str
+    required: bool = True
+
+
+SURFACE_SCHEMA = (
+    Field("format", (), "U", "-", f"always {FORMAT!r}"),
+    Field("format_version", (), "i", "-", f"format version, {FORMAT_VERSION}"),
+    Field("units", (), "U", "-", "length unit of every position, 'cm'"),
+    Field("description", (), "U", "-", "free text: where the model comes from", required=False),
+    Field("neutral", ("V", 3), "f", "cm", "neutral surface n (Eq. 1)"),
+    Field("triangles", ("F", 3), "i", "index", "triangles, counter-clockwise seen from outside"),
+    Field("uv", ("V", 2), "f", "-", "texture coordinates in [0, 1]"),
+    Field("albedo", ("V", 3), "f", "-", "per-vertex RGB reflectance in [0, 1]"),
+    Field("blendshape_names", ("K",), "U", "-", "blendshape names (FACS-like)"),
+    Field("blendshape_descriptions", ("K",), "U", "-", "what each blendshape does", required=False),
+    Field("blendshape_deltas", ("K", "V", 3), "f", "cm", "blendshape deltas B (Eq. 1)"),
+    Field("jaw_pivot", (3,), "f", "cm", "pivot p of the jaw joint T(j) (Eq. 2)"),
+    Field("jaw_weights", ("V",), "f", "-", "jaw skinning weight per vertex in [0, 1]"),
+    Field("landmark_names", ("L",), "U", "-", "landmark names"),
+    Field("landmark_vertices", ("L",), "i", "index", "vertex of each landmark"),
+    Field("curve_names", ("C",), "U", "-", "contour names (lips, eyes), for rotoscoping"),
+    Field("curve_offsets", ("C+1",), "i", "index", "curve c is curve_vertices[o[c]:o[c+1]]"),
+    Field("curve_vertices", ("NC",), "i", "index", "vertex sequences of all curves"),
+    Field("group_names", ("G",), "U", "-", "vertex group names (e.g. the two lips)", required=False),
+    Field("group_offsets", ("G+1",), "i", "index", "group g is group_vertices[o[g]:o[g+1]]", required=False),
+    Field("group_vertices", ("NG",), "i", "index", "vertex indices of all groups", required=False),
+)
+
+
+# ----------------------------------------------------------------------------- writing
+def save(path, arrays: dict) -> Path:
+    """Validate ``arrays`` and write them as an npz model file, atomically and reproducibly.
+
+    Parameters
+    ----------
+    path : str or Path
+    arrays : dict of str -> array-like
+
+    Returns
+    -------
+    Path of the written file.  Nothing is written when validation fails, and an existing file
+    at ``path`` is only replaced once the new one is complete.
+    """
+    path = Path(path)
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    validate(arrays, source=str(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED) as zf:
+            for key in sorted(arrays):
+                buf = _io.BytesIO()
+                np.lib.format.write_array(buf, np.require(arrays[key], requirements='C'), allow_pickle=False)
+                info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                info.external_attr = 0o644 << 16
+                zf.writestr(info, buf.getvalue())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+# ----------------------------------------------------------------------------- reading
+def load(path) -> "FaceModel":
+    """Read and validate a model file.
+
+    Parameters
+    ----------
+    path : str or Path
+        An npz model file, or the name of an embedded model (``"tiny"``, ``"small"``).
+
+    Raises
+    ------
+    ModelFormatError
+        The file cannot be read, or a field is missing or malformed (the message names it).
+    """
+    if str(path) in DEFAULT_MODELS:
+        path = default_model_path(str(path))
+    path = Path(path)
+    if not path.exists():
+        raise ModelFormatError(f"model file {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as err:
+        raise ModelFormatError(f"{path}: not a readable npz model file ({err})") from err
+    validate(arrays, source=str(path))
+    return FaceModel(_normalise(arrays), source=str(path))
+
+
+def validate(arrays: dict, source: str = "model") -> dict:
+    """Check ``arrays`` against :data:`SURFACE_SCHEMA`; return the bound sizes.
+
+    Checks, in order: the format name and version; that every required field is present; each
+    field's dtype kind, number of dimensions and sizes (symbolic sizes must agree across
+    fields); that floats are finite; that indices are in range; that weights, colours and UVs
+    lie in [0, 1]; that ragged offsets start at 0, never decrease and end at the list length.
+
+    Raises
+    ------
+    ModelFormatError
+        Naming the source, the field and what is wrong with it.
+    """
+    def fail(msg):
+        raise ModelFormatError(f"{source}: {msg}")
+
+    fmt = arrays.get("format")
+    if fmt is None:
+        fail("field 'format' is missing (is this a model file of this project?)")
+    if str(np.asarray(fmt)) != FORMAT:
+        fail(f"field 'format' is {str(np.asarray(fmt))!r}, expected {FORMAT!r}")
+    missing = [f.name for f in SURFACE_SCHEMA if f.required and f.name not in arrays]
+    if missing:
+        fail("missing required field(s) " + ", ".join(repr(m) for m in missing))
+    version = np.asarray(arrays["format_version"])
+    if version.dtype.kind not in "iu" or version.shape != () or int(version) != FORMAT_VERSION:
+        fail(f"field 'format_version' is {version!r}, this code reads version {FORMAT_VERSION}")
+
+    sizes: dict[str, int] = {}
+    bound_by: dict[str, str] = {}
+    for f in SURFACE_SCHEMA:
+        if f.name not in arrays:
+            continue
+        a = np.asarray(arrays[f.name])
+        kinds = {"f": "fiu", "i": "iu", "U": "U"}[f.kind]  # ints are accepted where floats are
+        if a.dtype.kind not in kinds:
+            want = {"f": "float", "i": "integer", "U": "string"}[f.kind]
+            fail(f"field {f.name!r} has dtype {a.dtype}, expected {want}")
+        if a.ndim != len(f.shape):
+            fail(f"field {f.name!r} has shape {a.shape}, expected {_spec(f.shape)}")
+        for axis, (dim, n) in enumerate(zip(f.shape, a.shape)):
+            if isinstance(dim, int):
+                expected = dim
+            elif dim.endswith("+1"):
+                expected = sizes[dim[:-2]] + 1 if dim[:-2] in sizes else None
+            elif dim in sizes:
+                expected = sizes[dim]
+            else:
+                sizes[dim], bound_by[dim] = n, f.name
+                continue
+            if expected is not None and n != expected:
+                sym = dim if isinstance(dim, str) else ""
+                origin = f" ({sym.split('+')[0]} = {sizes[sym.split('+')[0]]} from {bound_by[sym.split('+')[0]]!r})" if sym else ""
+                fail(f"field {f.name!r} has shape {a.shape}, expected {_spec(f.shape)}{origin}")
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            bad = np.argwhere(~np.isfinite(a))[0]
+            fail(f"field {f.name!r} has a non-finite value (NaN or inf) at index {tuple(bad)}")
+
+    V = sizes["V"]
+    for name in ("triangles", "landmark_vertices", "curve_vertices", "group_vertices"):
+        if name in arrays:
+            a = np.asarray(arrays[name])
+            if a.size and (a.min() < 0 or a.max() >= V):
+                fail(f"field {name!r} has vertex indices outside [0, {V}): min {a.min()}, max {a.max()}")
+    for name in ("jaw_weights", "albedo", "uv"):
+        a = np.asarray(arrays[name], dtype=float)
+        if a.size and (a.min() < 0 or a.max() > 1):
+            fail(f"field {name!r} must lie in [0, 1], has range [{a.min():g}, {a.max():g}]")
+    for prefix in ("curve", "group"):
+        if f"{prefix}_offsets" not in arrays:
+            continue
+        o = np.asarray(arrays[f"{prefix}_offsets"])
+        n = len(np.asarray(arrays[f"{prefix}_vertices"]))
+        if o[0] != 0 or np.any(np.diff(o) < 0) or o[-1] != n:
+            fail(f"field '{prefix}_offsets' must start at 0, never decrease and end at "
+                 f"len({prefix}_vertices) = {n}; got {o.tolist()}")
+    tri = np.asarray(arrays["triangles"])
+    if np.any((tri[:, 0] == tri[:, 1]) | (tri[:, 1] == tri[:, 2]) | (tri[:, 0] == tri[:, 2])):
+        fail("field 'triangles' has a triangle that repeats a vertex")
+    return sizes
+
+
+def _spec(shape) -> str:
+    return "(" + ", ".join(str(d) for d in shape) + ("," if len(shape) == 1 else "") + ")"
+
+
+def _normalise(arrays: dict) -> dict:
+    """Cast validated arrays to the working dtypes (float64, int64)."""
+    out = {}
+    kinds = {f.name: f.kind for f in SURFACE_SCHEMA}
+    for k, a in arrays.items():
+        kind = kinds.get(k)
+        if kind == "f":
+            a = np.asarray(a, dtype=np.float64)
+        elif kind == "i":
+            a = np.asarray(a, dtype=np.int64)
+        out[k] = a
+    return out
+
+
+class FaceModel:
+    """A validated surface rig: named access to the arrays of a model file.
+
+    Attributes follow the schema (``neutral``, ``triangles``, ``uv``, ``albedo``,
+    ``blendshape_names``, ``blendshape_deltas``, ``jaw_pivot``, ``jaw_weights``); ``landmarks``,
+    ``curves`` and ``groups`` are dicts of name -> vertex indices; :meth:`rig` builds the
+    :class:`reference.rig.Rig`.
+    """
+
+    def __init__(self, arrays: dict, source: str = "model"):
+        self.arrays = arrays
+        self.source = source
+
+    def __getattr__(self, name):
+        arrays = self.__dict__.get("arrays", {})
+        if name in arrays:
+            return arrays[name]
+        raise AttributeError(f"{type(self).__name__} has no field {name!r}")
+
+    def __repr__(self) -> str:
+        return (f"FaceModel({self.source!r}: {len(self.neutral)} vertices, "
+                f"{len(self.triangles)} triangles, {len(self.blendshape_names)} blendshapes)")
+
+    @cached_property
+    def landmarks(self) -> dict[str, int]:
+        return {str(n): int(v) for n, v in zip(self.landmark_names, self.landmark_vertices)}
+
+    @cached_property
+    def curves(self) -> dict[str, np.ndarray]:
+        return _unpack(self.arrays, "curve")
+
+    @cached_property
+    def groups(self) -> dict[str, np.ndarray]:
+        return _unpack(self.arrays, "group") if "group_names" in self.arrays else {}
+
+    def rig(self) -> Rig:
+        """The hybrid blendshape rig x(b, j) of this model (Eq. 1-2)."""
+        return Rig(self.neutral, self.blendshape_deltas, self.jaw_pivot, self.jaw_weights,
+                   tuple(str(n) for n in self.blendshape_names))
+
+
+def _unpack(arrays: dict, prefix: str) -> dict[str, np.ndarray]:
+    o = arrays[f"{prefix}_offsets"]
+    flat = arrays[f"{prefix}_vertices"]
+    return {str(n): flat[o[i]:o[i + 1]] for i, n in enumerate(arrays[f"{prefix}_names"])}
+
+
+def default_model_path(name: str = "small") -> Path:
+    """Path of an embedded default model (``"tiny"`` or ``"small"``) in ``data_small/``."""
+    if name not in DEFAULT_MODELS:
+        raise ValueError(f"unknown default model {name!r}; choose one of {DEFAULT_MODELS}")
+    from importlib.resources import files
+
+    return Path(str(files("data_small") / f"face_{name}.npz"))
+
+
+def load_default(name: str = "small") -> FaceModel:
+    """Load an embedded default model (``"tiny"`` or ``"small"``)."""
+    return load(default_model_path(name))
+
+
+# ----------------------------------------------------------------------------- ICT face model
+# Multi-PIE 68-point landmark indices -> the names this project uses (image left = subject right).
+MP68_NAMES = {
+    8: "chin", 17: "brow_outer_R", 21: "brow_inner_R", 22: "brow_inner_L", 26: "brow_outer_L",
+    27: "nasion", 30: "nose_tip", 33: "subnasale", 36: "eye_outer_R", 39: "eye_inner_R",
+    42: "eye_inner_L", 45: "eye_outer_L", 48: "mouth_corner_R", 51: "upper_lip_top",
+    54: "mouth_corner_L", 57: "lower_lip_bottom", 62: "upper_lip_mid", 66: "lower_lip_mid",
+}
+MP68_CURVES = {
+    "lip_upper_outer": range(48, 55), "lip_lower_outer": [54, 55, 56, 57, 58, 59, 48],
+    "lip_upper_inner": [48, 60, 61, 62, 63, 64, 54], "lip_lower_inner": [54, 64, 65, 66, 67, 60, 48],
+    "eye_upper_R": [36, 37, 38, 39], "eye_lower_R": [39, 40, 41, 36],
+    "eye_upper_L": [42, 43, 44, 45], "eye_lower_L": [45, 46, 47, 42],
+}
+SKIN_ALBEDO = (0.80, 0.60, 0.50)
+
+
+def from_ict(path) -> FaceModel:
+    """Convert the ICT Face Model Light (``../shared/ict_face/ict_face.npz``) to a surface rig.
+
+    The ICT rig has no jaw joint (the jaw moves through blendshapes), so this uses a simple rule
+    that a later step refines: the pivot is the least-squares centre of the ``jawOpen``
+    displacements seen as a small rotation about an axis parallel to x (each displacement is
+    perpendicular to the lever arm: ``d_y (y - p_y) + d_z (z - p_z) = 0``), and the jaw weight
+    of a vertex is its ``jawOpen`` displacement over the 98th percentile, clipped to [0, 1].
+    The albedo is a uniform skin colour.  The jaw blendshapes stay in the blendshape basis.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ModelFormatError(f"ICT model file {path} does not exist")
+    with np.load(path, allow_pickle=False) as d:
+        src = {k: d[k] for k in d.files}
+    for key in ("neutral", "triangles", "uv", "expression_names", "deltas", "landmarks_multipie68"):
+        if key not in src:
+            raise ModelFormatError(f"{path}: ICT field {key!r} is missing")
+    neutral = src["neutral"].astype(float)
+    names = [str(n) for n in src["expression_names"]]
+    deltas = src["deltas"].astype(float)
+    if "jawOpen" not in names:
+        raise ModelFormatError(f"{path}: ICT rig has no 'jawOpen' shape to estimate the jaw from")
+    d = deltas[names.index("jawOpen")]
+    mag = np.linalg.norm(d, axis=1)
+    moving = mag > 0.2 * mag.max()
+    A = d[moving][:, 1:]  # (n, 2): [d_y, d_z]
+    rhs = np.einsum("nd,nd->n", d[moving][:, 1:], neutral[moving][:, 1:])
+    p_yz = np.linalg.lstsq(A, rhs, rcond=None)[0]
+    weights = np.clip(mag / np.percentile(mag, 98), 0.0, 1.0)
+    lm68 = src["landmarks_multipie68"].astype(np.int64)
+    landmarks = {f"mp68_{i:02d}": int(v) for i, v in enumerate(lm68)}
+    landmarks.update({name: int(lm68[i]) for i, name in MP68_NAMES.items()})
+    curves = {k: [int(lm68[i]) for i in idx] for k, idx in MP68_CURVES.items()}
+    lengths = [len(v) for v in curves.values()]
+    arrays = {
+        "format": np.array(FORMAT), "format_version": np.array(FORMAT_VERSION),
+        "units": np.array("cm"),
+        "description": np.array(f"ICT Face Model Light (face area), converted from {path.name}"),
+        "neutral": neutral, "triangles": src["triangles"].astype(np.int64),
+        "uv": np.clip(src["uv"].astype(float), 0.0, 1.0),
+        "albedo": np.tile(SKIN_ALBEDO, (len(neutral), 1)),
+        "blendshape_names": np.array(names), "blendshape_deltas": deltas,
+        "jaw_pivot": np.array([0.0, p_yz[0], p_yz[1]]), "jaw_weights": weights,
+        "landmark_names": np.array(list(landmarks)),
+        "landmark_vertices": np.array(list(landmarks.values()), dtype=np.int64),
+        "curve_names": np.array(list(curves)),
+        "curve_offsets": np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+        "curve_vertices": np.concatenate([np.asarray(v, np.int64) for v in curves.values()]),
+    }
+    validate(arrays, source=str(path))
+    return FaceModel(_normalise(arrays), source=str(path))
+
+
+# ----------------------------------------------------------------------------- export
+def export_surface(path, vertices: np.ndarray, triangles: np.ndarray, uv: np.ndarray | None = None,
+                   colors: np.ndarray | None = None) -> Path:
+    """Write a triangle surface for Blender, MeshLab or ParaView (format from the suffix).
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.obj`` (keeps ``uv`` as texture coordinates), ``.ply`` (keeps ``colors`` per vertex),
+        or any other suffix trimesh writes (``.stl``, ``.off``, ``.glb``).
+    vertices : ndarray, shape (V, 3)
+    triangles : ndarray, shape (F, 3)
+    uv : ndarray, shape (V, 2), optional
+    colors : ndarray, shape (V, 3), optional
+        RGB in [0, 1].
+    """
+    import trimesh
+
+    path = Path(path)
+    vertices = np.asarray(vertices, dtype=float)
+    triangles = np.asarray(triangles, dtype=np.int64)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ValueError(f"export_surface: vertices must have shape (V, 3), got {vertices.shape}")
+    if triangles.ndim != 2 or triangles.shape[1] != 3 or (triangles.size and triangles.max() >= len(vertices)):
+        raise ValueError("export_surface: triangles must have shape (F, 3) with indices < V")
+    visual = None
+    if uv is not None and path.suffix.lower() == ".obj":
+        visual = trimesh.visual.TextureVisuals(uv=np.asarray(uv, dtype=float))
+    elif colors is not None:
+        rgba = np.concatenate([np.clip(np.asarray(colors, float), 0, 1), np.ones((len(vertices), 1))], axis=1)
+        visual = trimesh.visual.ColorVisuals(vertex_colors=np.round(255 * rgba).astype(np.uint8))
+    mesh = trimesh.Trimesh(vertices, triangles, visual=visual, process=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mesh.export(path)
+    return path
+
+
+def export_tets(path, points: np.ndarray, tets: np.ndarray, point_data: dict | None = None,
+                cell_data: dict | None = None) -> Path:
+    """Write a tetrahedral mesh as a VTK ``.vtu`` file for ParaView.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 3)
+    tets : ndarray, shape (T, 4)
+    point_data, cell_data : dict of name -> ndarray with N (or T) rows, optional
+    """
+    import pyvista as pv
+
+    points = np.asarray(points, dtype=float)
+    tets = np.asarray(tets, dtype=np.int64)
+    if tets.ndim != 2 or tets.shape[1] != 4:
+        raise ValueError(f"export_tets: tets must have shape (T, 4), got {tets.shape}")
+    cells = np.concatenate([np.full((len(tets), 1), 4), tets], axis=1).reshape(-1)
+    grid = pv.UnstructuredGrid(cells, np.full(len(tets), pv.CellType.TETRA, dtype=np.uint8), points)
+    for name, values in (point_data or {}).items():
+        grid.point_data[name] = np.asarray(values)
+    for name, values in (cell_data or {}).items():
+        grid.cell_data[name] = np.asarray(values)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    grid.save(path)
+    return path
