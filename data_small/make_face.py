@@ -11,7 +11,7 @@ model's axes and scale, so that the two rigs are interchangeable in the tutorial
 
 1. A structured grid over parameters ``(u, y)``, ``u`` in [-1, 1] across the face and ``y`` from
    the chin to the forehead; ``x = u * halfwidth(y)`` gives an egg-shaped outline.  Rows are
-   packed towards the mouth line so that the lips are resolved even on the tiny grid.
+   graded towards the mouth line so that the lips are resolved even on the tiny grid.
 2. The mouth is a slit: along the mouth row, the vertices strictly between the two corners are
    duplicated, the originals belong to the upper lip and the copies to the lower lip, so the
    lips are separate surfaces that meet only at the corners.  At rest they are 0.6 mm apart at
@@ -164,7 +164,8 @@ class Face:
         """Jaw skinning weight: 1 on chin and lower lip, 0 on upper lip and above."""
         rise = 1.1 * np.clip(np.abs(x) - self.wm, 0.0, None)
         a = 0.5 + (Y_MOUTH + rise - y) / 3.0
-        a = a - 0.8 * side * self.mouth_mask(x) * np.exp(-np.abs(y - Y_MOUTH) / 1.2)
+        # mask**0.6: the lips part sharply right up to the corners, where the term still vanishes
+        a = a - 0.8 * side * self.mouth_mask(x) ** 0.6 * np.exp(-np.abs(y - Y_MOUTH) / 1.2)
         return smoothstep(a)
 
     def albedo(self, x, y, side):
@@ -265,7 +266,7 @@ def blendshape_fields(face: Face, x, y, side):
     D["AU24"] = vec(0.0, -(2.0 * up - 1.0) * press * face.gap(x) * np.exp(-np.abs(y - Y_MOUTH) / 0.8)
                     - 0.05 * (2.0 * up - 1.0) * lips, -0.1 * lips)
     D["AU25"] = vec(0.0, 0.3 * (2.0 * up - 1.0) * at_slit, 0.0)
-    g = gauss(ax, y, 3.5, -2.5, 1.3, 1.5)
+    g = gauss(ax, y, 3.5, -2.5, 1.1, 1.2)
     low = (1.0 - up) * lips
     D["AU26"] = vec(-0.15 * sx * g, -0.2 * g - 0.1 * low, -0.3 * g + 0.1 * low)
     assert list(D) == list(BLENDSHAPES)
@@ -274,9 +275,12 @@ def blendshape_fields(face: Face, x, y, side):
 
 # ----------------------------------------------------------------------------- mesh
 def _rows(n_below: int, n_above: int) -> np.ndarray:
-    """Row heights, packed towards the mouth line (power 1.5 from it)."""
-    s_below = np.linspace(1.0, 0.0, n_below + 1) ** 1.5
-    s_above = np.linspace(0.0, 1.0, n_above + 1)[1:] ** 1.5
+    """Row heights, graded so that rows near the mouth line are 0.4 times the mean spacing."""
+    def graded(s):
+        return 0.4 * s + 0.6 * s * s  # slope 0.4 at the mouth, 1.6 at the far end
+
+    s_below = graded(np.linspace(1.0, 0.0, n_below + 1))
+    s_above = graded(np.linspace(0.0, 1.0, n_above + 1)[1:])
     return np.concatenate([Y_MOUTH + (Y_BOTTOM - Y_MOUTH) * s_below,
                            Y_MOUTH + (Y_TOP - Y_MOUTH) * s_above])
 
@@ -325,8 +329,9 @@ def make_face(columns: int = RESOLUTIONS["small"]) -> dict:
     on_slit[copies] = True
     side[grid[r_m]] = 1.0
     side[copies] = -1.0
-    # open the slit by the rest gap
-    y = y + np.where(on_slit, 0.5 * side * face.gap(x), 0.0)
+    # open the slit by the rest gap: a displacement that decays away from the mouth line with
+    # slope below 1, so rows keep their order and no triangle flips
+    y = y + 0.5 * side * face.gap(x) * np.exp(-np.abs(y - Y_MOUTH) / 0.3)
 
     # triangles: two per quad, diagonals mirrored about x = 0 so the mesh is symmetric
     tris = []
