@@ -219,8 +219,8 @@ def validate(arrays: dict, source: str = "model") -> dict:
                 origin = f" ({sym.split('+')[0]} = {sizes[sym.split('+')[0]]} from {bound_by[sym.split('+')[0]]!r})" if sym else ""
                 fail(f"field {f.name!r} has shape {a.shape}, expected {_spec(f.shape)}{origin}")
         if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
-            bad = np.argwhere(~np.isfinite(a))[0]
-            fail(f"field {f.name!r} has a non-finite value (NaN or inf) at index {tuple(bad)}")
+            bad = tuple(int(i) for i in np.argwhere(~np.isfinite(a))[0])
+            fail(f"field {f.name!r} has a non-finite value (NaN or inf) at index {bad}")
 
     V = sizes["V"]
     for name in ("triangles", "landmark_vertices", "curve_vertices", "group_vertices"):

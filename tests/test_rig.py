@@ -158,3 +158,27 @@ def test_weights_by_name_and_errors():
         rig.Rig(r.neutral, r.deltas, r.jaw_pivot, r.jaw_weights + 1)
     with pytest.raises(ValueError, match="deltas must have shape"):
         rig.Rig(r.neutral, r.deltas[:, :3], r.jaw_pivot, r.jaw_weights)
+
+
+@pytest.mark.parametrize("state", STATES)
+def test_face_rig_jacobian_fd(tiny, state):
+    """The same checks on the embedded face (K = 20 shapes, the jaw about the TMJ pivot)."""
+    r = tiny.rig()
+    K = r.n_shapes
+    rng = np.random.default_rng(11)
+    b = {"rest": np.zeros(K), "thirty_degrees": rng.uniform(0, 1, K), "random": rng.uniform(-1, 1, K)}[state]
+    j = STATES[state][1]
+    res = gc.check_jacobian(lambda w: r.evaluate(w[:K], w[K:]), r.jacobian(b, j),
+                            np.concatenate([b, j]), tol=1e-7)
+    assert res.ok, str(res)
+
+
+def test_ict_rig_jacobian_directional(ict):
+    """On the real ICT rig (9409 vertices, 45 shapes): J v against central differences."""
+    r = ict.rig()
+    K = r.n_shapes
+    rng = np.random.default_rng(2)
+    w = np.concatenate([rng.uniform(0, 0.5, K), [0.25, 0.05, -0.05, 0.1, 0.0, 0.2]])
+    res = gc.check_jacobian(lambda v: r.evaluate(v[:K], v[K:]), r.jacobian(w[:K], w[K:]), w,
+                            tol=1e-7, directions=rng.standard_normal((4, K + 6)))
+    assert res.ok, str(res)
