@@ -1,0 +1,1 @@
+"""The embedded default model: generator (make_face.py) and the generated files."""

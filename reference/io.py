@@ -315,9 +315,9 @@ def default_model_path(name: str = "small") -> Path:
     """Path of an embedded default model (``"tiny"`` or ``"small"``) in ``data_small/``."""
     if name not in DEFAULT_MODELS:
         raise ValueError(f"unknown default model {name!r}; choose one of {DEFAULT_MODELS}")
-    from importlib.resources import files
+    import data_small  # the generator package, installed beside this one
 
-    return Path(str(files("data_small") / f"face_{name}.npz"))
+    return Path(data_small.__file__).resolve().parent / f"face_{name}.npz"
 
 
 def load_default(name: str = "small") -> FaceModel:

@@ -1,0 +1,33 @@
+"""The README's main job: `python -m reference demo` writes pictures and meshes."""
+
+import subprocess
+import sys
+
+import numpy as np
+import trimesh
+
+from reference.__main__ import main
+from test_tutorials import non_background_fraction
+
+
+def test_demo_writes_pictures_and_meshes(tmp_path, tiny):
+    proc = subprocess.run([sys.executable, "-m", "reference", "demo", "--model", "tiny", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "[5/5" in proc.stdout  # progress lines
+    for name in ("face_neutral", "face_blendshapes", "blendshape_regions", "face_jaw", "jaw_weights"):
+        png = tmp_path / f"{name}.png"
+        assert png.exists() and non_background_fraction(png) > 0.05, name
+    mesh = trimesh.load(tmp_path / "face_neutral.ply", process=False)
+    np.testing.assert_allclose(mesh.vertices, tiny.neutral, atol=1e-5)
+    opened = trimesh.load(tmp_path / "face_jaw_open.ply", process=False)
+    assert opened.vertices[:, 1].min() < tiny.neutral[:, 1].min() - 0.5  # the chin went down
+
+
+def test_info_and_bad_file(tmp_path, capsys):
+    assert main(["info", "tiny"]) == 0
+    assert "20 blendshapes" in capsys.readouterr().out
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, format=np.array("reference-face-surface"), format_version=np.array(1))
+    assert main(["info", str(bad)]) == 2
+    assert "missing required field" in capsys.readouterr().err
