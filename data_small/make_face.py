@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from reference import io
+
 HERE = Path(__file__).resolve().parent
 RESOLUTIONS = {"tiny": 21, "small": 61}  # columns across the face
 
@@ -427,18 +429,8 @@ def make_face(columns: int = RESOLUTIONS["small"]) -> dict:
         "jaw_weights": _round(face.jaw_weight(x, y, side)),
         "landmark_names": np.array(list(landmarks)),
         "landmark_vertices": np.array(list(landmarks.values()), dtype=np.int64),
-        **_ragged("curve", curves),
-        **_ragged("group", groups),
-    }
-
-
-def _ragged(prefix: str, d: dict) -> dict:
-    """A dict of name -> index list as (names, offsets, flat indices), CSR style."""
-    lengths = [len(v) for v in d.values()]
-    return {
-        f"{prefix}_names": np.array(list(d)),
-        f"{prefix}_offsets": np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
-        f"{prefix}_vertices": np.concatenate([np.asarray(v, np.int64) for v in d.values()]),
+        **io.pack_ragged("curve", curves),
+        **io.pack_ragged("group", groups),
     }
 
 
@@ -451,8 +443,6 @@ def main(argv=None) -> None:
     parser.add_argument("--columns", type=int, help="odd number of grid columns (a custom size)")
     parser.add_argument("--out", type=Path, help="output file for --columns")
     args = parser.parse_args(argv)
-    from reference import io
-
     if args.columns:
         out = args.out or HERE / f"face_{args.columns}.npz"
         io.save(out, make_face(args.columns))

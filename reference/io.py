@@ -44,6 +44,7 @@ __all__ = [
     "validate",
     "default_model_path",
     "load_default",
+    "pack_ragged",
     "from_ict",
     "export_surface",
     "export_tets",
@@ -305,6 +306,16 @@ class FaceModel:
                    tuple(str(n) for n in self.blendshape_names))
 
 
+def pack_ragged(prefix: str, lists: dict) -> dict:
+    """Name -> index list, as the three CSR-style fields ``{prefix}_names``, ``_offsets``, ``_vertices``."""
+    lengths = [len(v) for v in lists.values()]
+    return {
+        f"{prefix}_names": np.array(list(lists)),
+        f"{prefix}_offsets": np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+        f"{prefix}_vertices": np.concatenate([np.asarray(v, np.int64) for v in lists.values()]),
+    }
+
+
 def _unpack(arrays: dict, prefix: str) -> dict[str, np.ndarray]:
     o = arrays[f"{prefix}_offsets"]
     flat = arrays[f"{prefix}_vertices"]
@@ -376,7 +387,6 @@ def from_ict(path) -> FaceModel:
     landmarks = {f"mp68_{i:02d}": int(v) for i, v in enumerate(lm68)}
     landmarks.update({name: int(lm68[i]) for i, name in MP68_NAMES.items()})
     curves = {k: [int(lm68[i]) for i in idx] for k, idx in MP68_CURVES.items()}
-    lengths = [len(v) for v in curves.values()]
     arrays = {
         "format": np.array(FORMAT), "format_version": np.array(FORMAT_VERSION),
         "units": np.array("cm"),
@@ -388,9 +398,7 @@ def from_ict(path) -> FaceModel:
         "jaw_pivot": np.array([0.0, p_yz[0], p_yz[1]]), "jaw_weights": weights,
         "landmark_names": np.array(list(landmarks)),
         "landmark_vertices": np.array(list(landmarks.values()), dtype=np.int64),
-        "curve_names": np.array(list(curves)),
-        "curve_offsets": np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
-        "curve_vertices": np.concatenate([np.asarray(v, np.int64) for v in curves.values()]),
+        **pack_ragged("curve", curves),
     }
     validate(arrays, source=str(path))
     return FaceModel(_normalise(arrays), source=str(path))
