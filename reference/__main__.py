@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from . import io
+from .rig import Rig
 
 
 def _load(spec: str) -> io.FaceModel:
@@ -44,7 +45,7 @@ def demo(args) -> int:
     progress = _Progress(5)
     progress(f"loading model {args.model!r}")
     model = _load(args.model)
-    rig = model.rig()
+    rig = Rig.from_model(model)
     print(f"    {model}")
     print(f"    blendshapes: {', '.join(rig.names)}")
     colors = model.albedo

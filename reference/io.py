@@ -32,8 +32,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .rig import Rig
-
 __all__ = [
     "ModelFormatError",
     "Field",
@@ -50,7 +48,7 @@ __all__ = [
     "export_tets",
 ]
 
-FORMAT = "reference-face-surface"
+FORMAT = "reference-face-model"
 FORMAT_VERSION = 1
 DEFAULT_MODELS = ("tiny", "small")
 
@@ -270,8 +268,8 @@ class FaceModel:
 
     Attributes follow the schema (``neutral``, ``triangles``, ``uv``, ``albedo``,
     ``blendshape_names``, ``blendshape_deltas``, ``jaw_pivot``, ``jaw_weights``); ``landmarks``,
-    ``curves`` and ``groups`` are dicts of name -> vertex indices; :meth:`rig` builds the
-    :class:`reference.rig.Rig`.
+    ``curves`` and ``groups`` are dicts of name -> vertex indices.  The rig is
+    ``reference.rig.Rig.from_model(model)``.
     """
 
     def __init__(self, arrays: dict, source: str = "model"):
@@ -299,11 +297,6 @@ class FaceModel:
     @cached_property
     def groups(self) -> dict[str, np.ndarray]:
         return _unpack(self.arrays, "group") if "group_names" in self.arrays else {}
-
-    def rig(self) -> Rig:
-        """The hybrid blendshape rig x(b, j) of this model (Eq. 1-2)."""
-        return Rig(self.neutral, self.blendshape_deltas, self.jaw_pivot, self.jaw_weights,
-                   tuple(str(n) for n in self.blendshape_names))
 
 
 def pack_ragged(prefix: str, lists: dict) -> dict:

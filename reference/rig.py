@@ -241,6 +241,12 @@ class Rig:
         object.__setattr__(self, "jaw_pivot", p)
         object.__setattr__(self, "names", names)
 
+    @classmethod
+    def from_model(cls, model) -> "Rig":
+        """The rig of a loaded model file (:class:`reference.io.FaceModel`)."""
+        return cls(model.neutral, model.blendshape_deltas, model.jaw_pivot, model.jaw_weights,
+                   tuple(str(n) for n in model.blendshape_names))
+
     @property
     def n_vertices(self) -> int:
         return self.neutral.shape[0]

@@ -6,6 +6,7 @@ import sys
 import numpy as np
 import trimesh
 
+from reference import io
 from reference.__main__ import main
 from test_tutorials import non_background_fraction
 
@@ -28,6 +29,6 @@ def test_info_and_bad_file(tmp_path, capsys):
     assert main(["info", "tiny"]) == 0
     assert "20 blendshapes" in capsys.readouterr().out
     bad = tmp_path / "bad.npz"
-    np.savez(bad, format=np.array("reference-face-surface"), format_version=np.array(1))
+    np.savez(bad, format=np.array(io.FORMAT), format_version=np.array(1))
     assert main(["info", str(bad)]) == 2
     assert "missing required field" in capsys.readouterr().err

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from data_small import make_face as mf
-from reference import io
+from reference import io, rig
 
 
 def mesh_edges(tri):
@@ -31,8 +31,8 @@ def boundary_loops(tri):
 
 
 def test_generator_is_deterministic(tmp_path):
-    a = io.save(tmp_path / "a.npz", mf.make_face(21))
-    b = io.save(tmp_path / "b.npz", mf.make_face(21))
+    a = io.save(tmp_path / "a.npz", mf.make_face(17))
+    b = io.save(tmp_path / "b.npz", mf.make_face(17))
     assert a.read_bytes() == b.read_bytes()
 
 
@@ -48,8 +48,8 @@ def test_shipped_files_equal_fresh_generation(tmp_path, name):
 
 
 def test_resolution_parameter():
-    big = mf.make_face(31)
-    assert len(big["neutral"]) > len(mf.make_face(21)["neutral"])
+    big = mf.make_face(25)
+    assert len(big["neutral"]) > len(mf.make_face(17)["neutral"])
     with pytest.raises(ValueError, match="odd number"):
         mf.make_face(20)
 
@@ -108,7 +108,7 @@ def test_lips_are_separate_surfaces(name, request):
 
 
 def test_jaw_opens_the_mouth_and_pressor_closes_it(small):
-    r = small.rig()
+    r = rig.Rig.from_model(small)
     c = small.curves
     up, lo = c["lip_upper_inner"][1:-1], c["lip_lower_inner"][1:-1]
     opened = r.evaluate(r.weights(), np.array([0.3, 0, 0, 0, 0, 0]))
@@ -158,18 +158,20 @@ def test_landmarks_and_albedo_look_like_a_face(small):
         assert len(small.curves[name]) >= 3
 
 
-def test_jaw_weights_are_smooth_away_from_the_slit(small):
-    w, tri = small.jaw_weights, small.triangles
+@pytest.mark.parametrize("name", ["tiny", "small"])
+def test_jaw_weights_are_smooth_away_from_the_slit(name, request):
+    m = request.getfixturevalue(name)
+    w, tri, X = m.jaw_weights, m.triangles, m.neutral
     e = np.unique(np.sort(mesh_edges(tri), axis=1), axis=0)
-    jump = np.abs(w[e[:, 0]] - w[e[:, 1]])
-    # no edge crosses the slit, so jumps are small, except next to the mouth corners: there the
-    # weight goes from 0 (upper lip) to 1 (lower lip) around a single point
-    X = small.neutral
-    corners = X[[small.landmarks["mouth_corner_L"], small.landmarks["mouth_corner_R"]]]
+    # no edge crosses the slit, so the weights change gently along every edge: at most 0.8 per
+    # cm (a transition spread over more than a centimetre) except next to the mouth corners,
+    # where the weight goes from 0 (upper lip) to 1 (lower lip) around a single point
+    slope = np.abs(w[e[:, 0]] - w[e[:, 1]]) / np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1)
+    corners = X[[m.landmarks["mouth_corner_L"], m.landmarks["mouth_corner_R"]]]
     near = np.linalg.norm(X[e[:, 0]][:, None] - corners[None], axis=2).min(axis=1) < 0.6
-    assert near.sum() < 0.03 * len(e)
-    assert jump[~near].max() < 0.25
-    assert jump.max() < 0.5
-    assert w[small.landmarks["chin"]] == pytest.approx(1.0)
-    assert w[small.landmarks["forehead"]] == pytest.approx(0.0)
-    assert 0.2 < w[small.landmarks["mouth_corner_L"]] < 0.8
+    assert near.mean() < 0.03
+    assert slope[~near].max() < 0.8
+    assert slope.max() < 1.5
+    assert w[m.landmarks["chin"]] == pytest.approx(1.0)
+    assert w[m.landmarks["forehead"]] == pytest.approx(0.0)
+    assert 0.2 < w[m.landmarks["mouth_corner_L"]] < 0.8

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from reference import io
+from reference import io, rig
 
 
 @pytest.fixture
@@ -25,7 +25,7 @@ def test_load_by_name_and_accessors(tiny):
     assert str(tiny.units) == "cm"
     assert tiny.curves["lip_upper_inner"].dtype == np.int64
     assert set(tiny.groups) == {"lip_upper", "lip_lower"}
-    r = tiny.rig()
+    r = rig.Rig.from_model(tiny)
     assert r.n_shapes == len(tiny.blendshape_names) and r.names[0] == "AU1"
     with pytest.raises(AttributeError, match="no field 'nonsense'"):
         tiny.nonsense
@@ -118,7 +118,7 @@ def test_ict_rig_fits_the_format(tmp_path, ict):
     assert len(ict.neutral) == 9409 and len(ict.blendshape_names) == 45
     path = io.save(tmp_path / "ict.npz", ict.arrays)
     back = io.load(path)
-    r = back.rig()
+    r = rig.Rig.from_model(back)
     x = r.evaluate(r.weights(mouthSmile_L=1.0), np.array([0.2, 0, 0, 0, 0, 0]))
     assert np.all(np.isfinite(x))
     # the estimated pivot sits behind the face, between the mouth and the eyes in height

@@ -163,7 +163,7 @@ def test_weights_by_name_and_errors():
 @pytest.mark.parametrize("state", STATES)
 def test_face_rig_jacobian_fd(tiny, state):
     """The same checks on the embedded face (K = 20 shapes, the jaw about the TMJ pivot)."""
-    r = tiny.rig()
+    r = rig.Rig.from_model(tiny)
     K = r.n_shapes
     rng = np.random.default_rng(11)
     b = {"rest": np.zeros(K), "thirty_degrees": rng.uniform(0, 1, K), "random": rng.uniform(-1, 1, K)}[state]
@@ -175,7 +175,7 @@ def test_face_rig_jacobian_fd(tiny, state):
 
 def test_ict_rig_jacobian_directional(ict):
     """On the real ICT rig (9409 vertices, 45 shapes): J v against central differences."""
-    r = ict.rig()
+    r = rig.Rig.from_model(ict)
     K = r.n_shapes
     rng = np.random.default_rng(2)
     w = np.concatenate([rng.uniform(0, 0.5, K), [0.25, 0.05, -0.05, 0.1, 0.0, 0.2]])

@@ -87,7 +87,7 @@ print("the pivot only moves by t:", np.allclose(R @ model.jaw_pivot + t, model.j
 # upper lip and above.
 
 # %%
-face = model.rig()
+face = rig.Rig.from_model(model)
 x = face.evaluate(b, j)  # (V, 3)
 lip_up, lip_lo = model.curves["lip_upper_inner"], model.curves["lip_lower_inner"]
 opening = (x[lip_up, 1] - x[lip_lo, 1]).max()
