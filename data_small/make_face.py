@@ -2,7 +2,9 @@
 
 Run ``python -m data_small.make_face`` from the repository root to rewrite ``face_tiny.npz`` and
 ``face_small.npz`` beside this file (byte-identical to the committed ones), or
-``python -m data_small.make_face --columns 121 --out face_large.npz`` for a finer face.
+``python -m data_small.make_face --columns 121 --out face_large.npz`` for a finer face.  Each file
+holds the surface rig and its volumetric model (flesh tets, constraints, muscles), made by
+:func:`reference.anatomy.build` from the surface alone.
 
 How the face is made
 --------------------
@@ -257,16 +259,17 @@ def blendshape_fields(face: Face, x, y, side):
     for name, sign in (("AU15_L", 1), ("AU15_R", -1)):
         g = corner(sign, 1.2, 1.2, Y_MOUTH - 0.3)
         D[name] = vec(sign * 0.1 * g, -0.45 * g, -0.05 * g)
-    g = (1.0 - up) * gauss(x, y, 0.0, -5.6, 2.0, 1.8)
-    D["AU17"] = vec(0.0, 0.35 * g, 0.25 * g)
+    g = (1.0 - up) * gauss(x, y, 0.0, -6.6, 2.0, 1.3)  # the chin boss rises most
+    D["AU17"] = vec(0.0, 0.4 * g, 0.2 * g)
     D["AU18"] = vec(-0.35 * x * lips, 0.0, 0.5 * lips)
     g = gauss(ax, y, wm, Y_MOUTH, 1.4, 1.0)
     D["AU20"] = vec(0.45 * sx * g, -0.1 * g, -0.1 * g)
-    D["AU22"] = vec(-0.2 * x / wm * lips, 0.25 * (2.0 * up - 1.0) * lips * m, 0.45 * lips)
+    D["AU22"] = vec(-0.3 * x / wm * lips, 0.25 * (2.0 * up - 1.0) * lips * m, 0.45 * lips)
     # AU24 closes the rest gap and presses the lips 0.2 mm into each other at the middle
     press = (0.5 * LIP_GAP + 0.01) / LIP_GAP
     D["AU24"] = vec(0.0, -(2.0 * up - 1.0) * press * face.gap(x) * np.exp(-np.abs(y - Y_MOUTH) / 0.8)
                     - 0.05 * (2.0 * up - 1.0) * lips, -0.1 * lips)
+    D["AU24"][:, 0] -= 0.08 * x * lips  # and tightens the lips sideways
     D["AU25"] = vec(0.0, 0.3 * (2.0 * up - 1.0) * at_slit, 0.0)
     g = gauss(ax, y, 3.5, -2.5, 1.1, 1.2)
     low = (1.0 - up) * lips
@@ -438,22 +441,48 @@ def _round(a):
     return np.round(np.asarray(a, dtype=float), 9) + 0.0  # + 0.0 turns -0.0 into 0.0
 
 
+def with_anatomy(arrays: dict, layers: int = 2) -> dict:
+    """The surface rig plus its volumetric part (:func:`reference.anatomy.build`), rounded.
+
+    Floats are rounded like the surface's, and the rest lengths are measured again on the
+    rounded curve, so that a loaded model is at rest exactly where it was written.
+    """
+    from reference import anatomy, muscles
+
+    anat = anatomy.build(io.FaceModel(arrays, source="make_face"), layers=layers)
+    vol = anat.to_arrays()
+    X = _round(vol["flesh_vertices"])
+    X[: len(arrays["neutral"])] = arrays["neutral"]
+    bary = _round(vol["muscle_curve_bary"])
+    bary /= bary.sum(axis=1, keepdims=True)
+    C = np.einsum("pa,pad->pd", bary, X[vol["flesh_tets"][vol["muscle_curve_tets"]]])
+    rest = muscles.curve_lengths(C, vol["muscle_curve_offsets"])
+    ratio = vol["muscle_full_length"] / vol["muscle_rest_length"]
+    fibres = _round(vol["muscle_fibres"])
+    vol.update(flesh_vertices=X, flesh_jaw_weights=_round(vol["flesh_jaw_weights"]), muscle_curve_bary=bary,
+               muscle_fibres=fibres / np.linalg.norm(fibres, axis=1, keepdims=True),
+               muscle_rest_length=rest, muscle_full_length=rest * ratio)
+    return {**arrays, **vol}
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--columns", type=int, help="odd number of grid columns (a custom size)")
+    parser.add_argument("--layers", type=int, default=2, help="prism layers through the flesh (default 2)")
+    parser.add_argument("--surface-only", action="store_true", help="skip the volumetric part")
     parser.add_argument("--out", type=Path, help="output file for --columns")
     args = parser.parse_args(argv)
-    if args.columns:
-        out = args.out or HERE / f"face_{args.columns}.npz"
-        io.save(out, make_face(args.columns))
-        print(f"wrote {out}")
-        return
-    for name, columns in RESOLUTIONS.items():
-        out = HERE / f"face_{name}.npz"
+    jobs = {f"face_{args.columns}": args.columns} if args.columns else {f"face_{k}": c for k, c in RESOLUTIONS.items()}
+    for name, columns in jobs.items():
+        out = args.out if (args.columns and args.out) else HERE / f"{name}.npz"
         model = make_face(columns)
+        if not args.surface_only:
+            model = with_anatomy(model, args.layers)
         io.save(out, model)
+        extra = (f", {len(model['flesh_tets'])} tets, {len(model['muscle_names'])} muscles"
+                 if "flesh_tets" in model else "")
         print(f"wrote {out}: {len(model['neutral'])} vertices, {len(model['triangles'])} triangles, "
-              f"{len(model['blendshape_names'])} blendshapes")
+              f"{len(model['blendshape_names'])} blendshapes{extra}")
 
 
 if __name__ == "__main__":

@@ -36,6 +36,7 @@ __all__ = [
     "ModelFormatError",
     "Field",
     "SURFACE_SCHEMA",
+    "VOLUME_SCHEMA",
     "FaceModel",
     "save",
     "load",
@@ -97,6 +98,26 @@ SURFACE_SCHEMA = (
     Field("group_vertices", ("NG",), "i", "index", "vertex indices of all groups", required=False),
 )
 
+# The volumetric part (reference.anatomy): all of it or none.  Flesh vertex v < V is skin vertex v.
+VOLUME_SCHEMA = (
+    Field("flesh_vertices", ("N", 3), "f", "cm", "rest flesh vertices X; the first V are the skin"),
+    Field("flesh_tets", ("T", 4), "i", "index", "positively oriented tets"),
+    Field("flesh_layers", (), "i", "-", "prism layers through the flesh"),
+    Field("flesh_constrained", ("NX",), "i", "index", "constrained vertices X_C"),
+    Field("flesh_constrained_bone", ("NX",), "i", "-", "0: cranium, 1: jaw"),
+    Field("flesh_jaw_weights", ("N",), "f", "-", "volume skinning weights of the jaw (Sec. 8.1)"),
+    Field("muscle_names", ("M",), "U", "-", "anatomical muscle names"),
+    Field("muscle_tet_offsets", ("M+1",), "i", "index", "muscle m is muscle_tets[o[m]:o[m+1]]"),
+    Field("muscle_tets", ("NMT",), "i", "index", "tets of every muscle (muscles may overlap)"),
+    Field("muscle_fibres", ("NMT", 3), "f", "-", "unit fibre direction per (muscle, tet)"),
+    Field("muscle_vertex_offsets", ("M+1",), "i", "index", "muscle m is muscle_vertices[o[m]:o[m+1]]"),
+    Field("muscle_vertices", ("NMV",), "i", "index", "free flesh vertices I_m inside each muscle"),
+    Field("muscle_curve_offsets", ("M+1",), "i", "index", "curve points of muscle m"),
+    Field("muscle_curve_tets", ("NCP",), "i", "index", "tet holding each centre-line point"),
+    Field("muscle_curve_bary", ("NCP", 4), "f", "-", "barycentric coordinates of each point in its tet"),
+    Field("muscle_rest_length", ("M",), "f", "cm", "rest length L0 of the centre line"),
+    Field("muscle_full_length", ("M",), "f", "cm", "centre-line length L1 < L0 at full activation"),
+)
 
 # ----------------------------------------------------------------------------- writing
 def save(path, arrays: dict) -> Path:
@@ -185,15 +206,19 @@ def validate(arrays: dict, source: str = "model") -> dict:
     if str(np.asarray(fmt)) != FORMAT:
         fail(f"field 'format' is {str(np.asarray(fmt))!r}, expected {FORMAT!r}")
     missing = [f.name for f in SURFACE_SCHEMA if f.required and f.name not in arrays]
+    has_volume = any(f.name in arrays for f in VOLUME_SCHEMA)
+    if has_volume:
+        missing += [f.name for f in VOLUME_SCHEMA if f.name not in arrays]
     if missing:
-        fail("missing required field(s) " + ", ".join(repr(m) for m in missing))
+        part = " (a volumetric part is all or nothing)" if has_volume else ""
+        fail("missing required field(s) " + ", ".join(repr(m) for m in missing) + part)
     version = np.asarray(arrays["format_version"])
     if version.dtype.kind not in "iu" or version.shape != () or int(version) != FORMAT_VERSION:
         fail(f"field 'format_version' is {version!r}, this code reads version {FORMAT_VERSION}")
 
     sizes: dict[str, int] = {}
     bound_by: dict[str, str] = {}
-    for f in SURFACE_SCHEMA:
+    for f in SURFACE_SCHEMA + VOLUME_SCHEMA:
         if f.name not in arrays:
             continue
         a = np.asarray(arrays[f.name])
@@ -242,7 +267,49 @@ def validate(arrays: dict, source: str = "model") -> dict:
     tri = np.asarray(arrays["triangles"])
     if np.any((tri[:, 0] == tri[:, 1]) | (tri[:, 1] == tri[:, 2]) | (tri[:, 0] == tri[:, 2])):
         fail("field 'triangles' has a triangle that repeats a vertex")
+    if has_volume:
+        _validate_volume(arrays, sizes, fail)
     return sizes
+
+
+def _validate_volume(a: dict, sizes: dict, fail) -> None:
+    """Semantic checks of the volumetric part (shapes are already checked)."""
+    V, N, T = sizes["V"], sizes["N"], sizes["T"]
+    X = np.asarray(a["flesh_vertices"], dtype=float)
+    if N < V or not np.array_equal(X[:V], np.asarray(a["neutral"], dtype=float)):
+        fail("field 'flesh_vertices' must start with the V skin vertices ('neutral'), in order")
+    for name, n in (("flesh_tets", N), ("flesh_constrained", N), ("muscle_vertices", N),
+                    ("muscle_tets", T), ("muscle_curve_tets", T)):
+        idx = np.asarray(a[name])
+        if idx.size and (idx.min() < 0 or idx.max() >= n):
+            fail(f"field {name!r} has indices outside [0, {n}): min {idx.min()}, max {idx.max()}")
+    tets = np.asarray(a["flesh_tets"])
+    D = X[tets[:, 1:]] - X[tets[:, :1]]
+    vol = np.linalg.det(D) / 6.0
+    if np.any(vol <= 0):
+        bad = np.flatnonzero(vol <= 0)
+        fail(f"field 'flesh_tets' has {bad.size} inverted or degenerate tet(s), first {bad[:5].tolist()}")
+    if not np.all(np.isin(a["flesh_constrained_bone"], (0, 1))):
+        fail("field 'flesh_constrained_bone' must hold 0 (cranium) or 1 (jaw)")
+    w = np.asarray(a["flesh_jaw_weights"], dtype=float)
+    if w.min() < 0 or w.max() > 1:
+        fail(f"field 'flesh_jaw_weights' must lie in [0, 1], has range [{w.min():g}, {w.max():g}]")
+    for part, flat in (("tet", "muscle_tets"), ("vertex", "muscle_vertices"), ("curve", "muscle_curve_tets")):
+        o = np.asarray(a[f"muscle_{part}_offsets"])
+        if o[0] != 0 or np.any(np.diff(o) <= 0) or o[-1] != len(a[flat]):
+            fail(f"field 'muscle_{part}_offsets' must start at 0, increase strictly (no empty muscle) "
+                 f"and end at len({flat}) = {len(a[flat])}")
+    if np.any(np.diff(np.asarray(a["muscle_curve_offsets"])) < 2):
+        fail("field 'muscle_curve_offsets': every muscle curve needs at least two points")
+    fib = np.linalg.norm(np.asarray(a["muscle_fibres"], dtype=float), axis=1)
+    if np.any(np.abs(fib - 1) > 1e-6):
+        fail("field 'muscle_fibres' must hold unit vectors")
+    bary = np.asarray(a["muscle_curve_bary"], dtype=float)
+    if bary.min() < -1e-9 or np.any(np.abs(bary.sum(axis=1) - 1) > 1e-6):
+        fail("field 'muscle_curve_bary' must hold barycentric coordinates (>= 0, summing to 1)")
+    L0, L1 = np.asarray(a["muscle_rest_length"], float), np.asarray(a["muscle_full_length"], float)
+    if np.any(L1 <= 0) or np.any(L1 >= L0):
+        fail("fields 'muscle_full_length' must satisfy 0 < L1 < L0 = 'muscle_rest_length'")
 
 
 def _spec(shape) -> str:
@@ -252,7 +319,7 @@ def _spec(shape) -> str:
 def _normalise(arrays: dict) -> dict:
     """Cast validated arrays to the working dtypes (float64, int64)."""
     out = {}
-    kinds = {f.name: f.kind for f in SURFACE_SCHEMA}
+    kinds = {f.name: f.kind for f in SURFACE_SCHEMA + VOLUME_SCHEMA}
     for k, a in arrays.items():
         kind = kinds.get(k)
         if kind == "f":
@@ -285,6 +352,11 @@ class FaceModel:
     def __repr__(self) -> str:
         return (f"FaceModel({self.source!r}: {len(self.neutral)} vertices, "
                 f"{len(self.triangles)} triangles, {len(self.blendshape_names)} blendshapes)")
+
+    @property
+    def has_volume(self) -> bool:
+        """Whether the file holds the volumetric part (``reference.anatomy.Anatomy.from_model``)."""
+        return "flesh_vertices" in self.arrays
 
     @cached_property
     def landmarks(self) -> dict[str, int]:

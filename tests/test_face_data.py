@@ -31,14 +31,14 @@ def boundary_loops(tri):
 
 
 def test_generator_is_deterministic(tmp_path):
-    a = io.save(tmp_path / "a.npz", mf.make_face(17))
-    b = io.save(tmp_path / "b.npz", mf.make_face(17))
+    a = io.save(tmp_path / "a.npz", mf.with_anatomy(mf.make_face(17)))
+    b = io.save(tmp_path / "b.npz", mf.with_anatomy(mf.make_face(17)))
     assert a.read_bytes() == b.read_bytes()
 
 
 @pytest.mark.parametrize("name", list(mf.RESOLUTIONS))
 def test_shipped_files_equal_fresh_generation(tmp_path, name):
-    fresh = io.save(tmp_path / f"face_{name}.npz", mf.make_face(mf.RESOLUTIONS[name]))
+    fresh = io.save(tmp_path / f"face_{name}.npz", mf.with_anatomy(mf.make_face(mf.RESOLUTIONS[name])))
     shipped = io.default_model_path(name)
     if fresh.read_bytes() != shipped.read_bytes():
         old, new = io.load(shipped).arrays, io.load(fresh).arrays

@@ -1,0 +1,579 @@
+"""The volumetric face: flesh tets, bone constraints, muscles, volume skinning (Sec. 4, 8.1).
+
+The paper morphs a template anatomy (skull, jaw, flesh, muscles) onto the subject [13]; this
+module is the stand-in.  From a surface rig alone (neutral, triangles, jaw weights, named
+landmarks and lip contours) :func:`build` makes:
+
+* **the flesh**: ``layers`` layers of prisms extruded inward from the skin along heavily smoothed
+  normals, each prism cut into three tets.  The cut follows a vertex-index rule: a side quad
+  with surface vertices ``u < w`` is split along the diagonal from ``u`` on the inner layer to
+  ``w`` on the outer one, so the two prisms sharing the quad agree and the mesh is conforming.
+  The thickness is ``thickness * (0.8 + 0.4 w_jaw)`` (thicker over the jaw), clamped to
+  ``0.4 / kappa`` where the extrusion directions converge at rate ``kappa`` (so layers cannot
+  fold on the nose or the lips), smoothed, and shrunk further wherever a tet would still come out
+  inverted.  The first ``V`` flesh vertices *are* the skin vertices, in order: the surface is the
+  linear embedding ``x = E X`` with ``E = [I_V 0]``;
+* **the constrained vertices** ``X_C``: the innermost layer, except under the lips (within
+  ``lip_free_radius`` of the mouth's inner contours, where no bone is), each attached to the jaw
+  when its skin vertex has jaw weight >= 0.5 and to the cranium otherwise, so that
+  ``X_C(j) = T_bone(j) X_C^0``;
+* **the volume skinning weights** of the jaw: a Laplace solve with the surface jaw weights as
+  Dirichlet values on the skin and natural conditions elsewhere (Sec. 8.1);
+* **the muscles** (:data:`MUSCLES`): each a centre-line curve from its origin (deep, near bone)
+  to its insertion (near the skin), placed from landmarks: anchor points are affine combinations
+  of landmarks, the polyline between them is projected onto the skin and pushed into the flesh
+  to a depth fraction that goes from ``depth[0]`` at the origin to ``depth[1]`` at the insertion;
+  the curve points are embedded barycentrically in the tets (``C_m^0``).  A muscle's tets are
+  those whose centroid lies within ``radius`` of its curve, with the fibre direction of the
+  nearest curve segment; its vertices ``I_m`` are the free flesh vertices within ``radius``.
+  Muscles may overlap.
+
+Shapes: flesh vertices ``X (N, 3)``, tets ``(T, 4)``; ragged per-muscle lists are stored CSR
+style (``*_offsets (M + 1,)``), as in :mod:`reference.io`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from . import io
+from .muscles import MuscleModel
+from .poisson import DirichletSolver, blendshape_volume_basis, laplacian, tet_gradients
+from .rig import jaw_transform, jaw_transform_derivative
+
+__all__ = ["MuscleSpec", "MUSCLES", "Anatomy", "TetQuality", "build", "tet_quality", "locate_points"]
+
+
+# ----------------------------------------------------------------------------- muscle specs
+@dataclass(frozen=True)
+class MuscleSpec:
+    """Where a muscle lies, in terms of landmarks.
+
+    Attributes
+    ----------
+    name : str
+        Anatomical name, ``_L`` / ``_R`` for the subject's left / right.
+    anchors : tuple of dict
+        Two or more points, origin first, insertion last; each an affine combination of
+        landmarks ``{name: weight}`` (weights summing to 1; negative weights extrapolate).
+    depth : (float, float)
+        Depth fraction in the flesh (0 skin, 1 bone) at the origin and at the insertion.
+    radius : float
+        Muscle radius around the curve (cm).
+    contraction : float
+        Shortening of the curve, as a fraction of its rest length, at full activation.
+    samples : int
+        Number of curve points.
+    """
+
+    name: str
+    anchors: tuple
+    depth: tuple = (0.8, 0.35)
+    radius: float = 0.6
+    contraction: float = 0.25
+    samples: int = 9
+
+
+def _sided(side: str) -> list[MuscleSpec]:
+    s = side
+    bi, bo, ei, eo, mc = f"brow_inner_{s}", f"brow_outer_{s}", f"eye_inner_{s}", f"eye_outer_{s}", f"mouth_corner_{s}"
+    return [
+        # forehead: from the galea above the brow down to the brow skin
+        MuscleSpec(f"frontalis_{s}", ({bi: 1.25, bo: 1.25, ei: -0.75, eo: -0.75}, {bi: 0.5, bo: 0.5}),
+                   depth=(0.7, 0.3), radius=0.8),
+        MuscleSpec(f"corrugator_supercilii_{s}", ({"nasion": 0.5, bi: 0.5}, {bi: 0.75, bo: 0.25}),
+                   depth=(0.85, 0.35), radius=0.5),
+        # from the zygomatic bone (below and beyond the outer eye corner) to the mouth corner
+        MuscleSpec(f"zygomaticus_major_{s}", ({eo: 1.05, mc: 0.45, ei: -0.5}, {mc: 1.1, "upper_lip_mid": -0.1}),
+                   depth=(0.85, 0.4), radius=0.6),
+        MuscleSpec(f"levator_labii_superioris_{s}", ({ei: 0.425, eo: 0.425, mc: 0.15}, {"upper_lip_top": 0.5, mc: 0.5}),
+                   depth=(0.85, 0.4), radius=0.5),
+        MuscleSpec(f"risorius_{s}", ({mc: 2.0, "upper_lip_mid": -1.0}, {mc: 1.0}), depth=(0.6, 0.35), radius=0.5),
+        MuscleSpec(f"depressor_anguli_oris_{s}", ({mc: 1.25, "chin": 1.0, "lower_lip_mid": -1.25}, {mc: 1.0}),
+                   depth=(0.85, 0.35), radius=0.55),
+        MuscleSpec(f"depressor_labii_inferioris_{s}", ({mc: 0.35, "chin": 0.65}, {"lower_lip_bottom": 0.6, mc: 0.4}),
+                   depth=(0.85, 0.4), radius=0.45),
+    ]
+
+
+MUSCLES: dict[str, MuscleSpec] = {m.name: m for m in _sided("L") + _sided("R") + [
+    # the lip sphincter, corner to corner through the middle of each lip (no bony origin)
+    MuscleSpec("orbicularis_oris_upper", ({"mouth_corner_R": 1.0}, {"upper_lip_top": 0.5, "upper_lip_mid": 0.5},
+                                          {"mouth_corner_L": 1.0}), depth=(0.45, 0.45), radius=0.5, contraction=0.2),
+    MuscleSpec("orbicularis_oris_lower", ({"mouth_corner_R": 1.0}, {"lower_lip_bottom": 0.5, "lower_lip_mid": 0.5},
+                                          {"mouth_corner_L": 1.0}), depth=(0.45, 0.45), radius=0.5, contraction=0.2),
+    MuscleSpec("mentalis", ({"lower_lip_bottom": 0.5, "chin": 0.5}, {"chin": 1.0}), depth=(0.9, 0.3), radius=0.6),
+]}
+
+
+# ----------------------------------------------------------------------------- quality
+@dataclass
+class TetQuality:
+    """Shape measures of a tet mesh (volumes in cm^3, angles in degrees).
+
+    ``aspect`` is the radius ratio ``longest edge / (2 sqrt(6) inradius)``: 1 for a regular tet,
+    large for slivers and needles.
+    """
+
+    n_tets: int
+    min_volume: float
+    max_volume: float
+    min_dihedral: float
+    max_dihedral: float
+    max_aspect: float
+    mean_aspect: float
+
+    def __str__(self) -> str:
+        return (f"{self.n_tets} tets: volume {self.min_volume:.3g} .. {self.max_volume:.3g} cm^3, "
+                f"dihedral angles {self.min_dihedral:.1f} .. {self.max_dihedral:.1f} deg, "
+                f"aspect (radius ratio) mean {self.mean_aspect:.2f}, max {self.max_aspect:.2f}")
+
+
+def tet_quality(X: np.ndarray, tets: np.ndarray) -> TetQuality:
+    """Volumes, dihedral angles and radius ratios of all tets (raises on inverted tets)."""
+    G, vol = tet_gradients(X, tets)
+    g = G / np.linalg.norm(G, axis=2, keepdims=True)  # inward unit normals of the opposite faces
+    pairs = np.array([(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)])
+    cos = -np.einsum("tpd,tpd->tp", g[:, pairs[:, 0]], g[:, pairs[:, 1]])  # (T, 6)
+    dihedral = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    P = X[tets]  # (T, 4, 3)
+    edges = np.linalg.norm(P[:, pairs[:, 0]] - P[:, pairs[:, 1]], axis=2)  # (T, 6)
+    # face opposite vertex a has area 1 / (2 |grad phi_a| ... ): area_a = 3 vol |grad phi_a|
+    area = 3.0 * vol[:, None] * np.linalg.norm(G, axis=2)  # (T, 4)
+    inradius = 3.0 * vol / area.sum(axis=1)
+    aspect = edges.max(axis=1) / (2.0 * np.sqrt(6.0) * inradius)
+    return TetQuality(len(tets), float(vol.min()), float(vol.max()), float(dihedral.min()),
+                      float(dihedral.max()), float(aspect.max()), float(aspect.mean()))
+
+
+def locate_points(X: np.ndarray, tets: np.ndarray, points: np.ndarray, candidates: np.ndarray | None = None,
+                  k: int = 24, tol: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """The tet holding each point and its barycentric coordinates.
+
+    Candidates are the given tets per point, or the ``k`` tets with the nearest centroids; the
+    one whose smallest barycentric coordinate is largest wins.  Coordinates slightly outside
+    (above ``-tol``) are clamped and renormalised, so the returned embedding is always a convex
+    combination of the tet's vertices.
+
+    Parameters
+    ----------
+    points : ndarray, shape (P, 3)
+    candidates : ndarray of int, shape (P, c), optional
+
+    Returns
+    -------
+    tet : ndarray of int, shape (P,)
+    bary : ndarray, shape (P, 4)
+    """
+    points = np.asarray(points, dtype=float)
+    if candidates is None:
+        k = min(k, len(tets))
+        _, candidates = cKDTree(X[tets].mean(axis=1)).query(points, k=k)
+    cand = np.asarray(candidates).reshape(len(points), -1)
+    x0 = X[tets[cand, 0]]  # (P, c, 3)
+    D = X[tets[cand, 1:]] - x0[:, :, None, :]  # (P, c, 3, 3): rows are edges from vertex 0
+    lam = np.linalg.solve(np.swapaxes(D, -1, -2), (points[:, None, :] - x0)[..., None])[..., 0]
+    bary = np.concatenate([1.0 - lam.sum(axis=2, keepdims=True), lam], axis=2)  # (P, c, 4)
+    best = np.argmax(bary.min(axis=2), axis=1)
+    rows = np.arange(len(points))
+    b = bary[rows, best]
+    if np.any(b.min(axis=1) < -tol):
+        bad = np.flatnonzero(b.min(axis=1) < -tol)
+        raise ValueError(f"{bad.size} point(s) lie outside the tet mesh, first at {points[bad[0]].tolist()}")
+    b = np.clip(b, 0.0, None)
+    return cand[rows, best], b / b.sum(axis=1, keepdims=True)
+
+
+def _distance_to_polyline(P: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance from points ``P (n, 3)`` to the polyline ``C (p, 3)``, and the nearest segment."""
+    A, B = C[:-1], C[1:]  # (s, 3)
+    AB = B - A
+    t = np.clip(np.einsum("nsd,sd->ns", P[:, None] - A[None], AB) / np.einsum("sd,sd->s", AB, AB), 0, 1)
+    d = np.linalg.norm(P[:, None] - (A[None] + t[..., None] * AB[None]), axis=2)  # (n, s)
+    seg = np.argmin(d, axis=1)
+    return d[np.arange(len(P)), seg], seg
+
+
+# ----------------------------------------------------------------------------- the anatomy
+@dataclass
+class Anatomy:
+    """The volumetric model: flesh tets, constraints, volume skinning weights, muscles.
+
+    Attributes
+    ----------
+    X : ndarray, shape (N, 3)
+        Rest (neutral) flesh vertices; ``X[:n_skin]`` are the skin vertices in surface order.
+    tets : ndarray, shape (T, 4)
+        Positively oriented tets.
+    n_skin : int
+        ``V``, the number of surface vertices.
+    constrained : ndarray of int, shape (NX,)
+        Indices of ``X_C``.
+    bone : ndarray of int, shape (NX,)
+        0: attached to the cranium, 1: to the jaw.
+    jaw_weights : ndarray, shape (N,)
+        Volume skinning weights of the jaw (Sec. 8.1).
+    jaw_pivot : ndarray, shape (3,)
+    muscles : dict of str -> ndarray
+        The ragged muscle fields, keys as in the model file (``muscle_names``,
+        ``muscle_tet_offsets``, ``muscle_tets``, ``muscle_fibres``, ...).
+    layers : int
+    """
+
+    X: np.ndarray
+    tets: np.ndarray
+    n_skin: int
+    constrained: np.ndarray
+    bone: np.ndarray
+    jaw_weights: np.ndarray
+    jaw_pivot: np.ndarray
+    muscles: dict = field(repr=False)
+    layers: int = 2
+
+    # ------------------------------------------------------------ conversions
+    FIELDS = ("flesh_vertices", "flesh_tets", "flesh_layers", "flesh_constrained",
+              "flesh_constrained_bone", "flesh_jaw_weights", "muscle_names", "muscle_tet_offsets",
+              "muscle_tets", "muscle_fibres", "muscle_vertex_offsets", "muscle_vertices",
+              "muscle_curve_offsets", "muscle_curve_tets", "muscle_curve_bary",
+              "muscle_rest_length", "muscle_full_length")
+
+    def to_arrays(self) -> dict:
+        """The volume fields of the model file (see ``reference.io.VOLUME_SCHEMA``)."""
+        return {
+            "flesh_vertices": self.X, "flesh_tets": self.tets,
+            "flesh_layers": np.array(self.layers, dtype=np.int64),
+            "flesh_constrained": self.constrained, "flesh_constrained_bone": self.bone,
+            "flesh_jaw_weights": self.jaw_weights, **self.muscles,
+        }
+
+    @classmethod
+    def from_model(cls, model: io.FaceModel) -> "Anatomy":
+        """The anatomy stored in a model file (raises if the file has no volume part)."""
+        a = model.arrays
+        if "flesh_vertices" not in a:
+            raise io.ModelFormatError(f"{model.source}: the model has no volumetric part; "
+                                      "make one with reference.anatomy.build(model)")
+        return cls(a["flesh_vertices"], a["flesh_tets"], len(a["neutral"]), a["flesh_constrained"],
+                   a["flesh_constrained_bone"], a["flesh_jaw_weights"], a["jaw_pivot"],
+                   {k: a[k] for k in cls.FIELDS if k.startswith("muscle_")}, int(a["flesh_layers"]))
+
+    # ------------------------------------------------------------ derived quantities
+    @property
+    def n_vertices(self) -> int:
+        return len(self.X)
+
+    @cached_property
+    def free(self) -> np.ndarray:
+        """Indices of the unconstrained vertices ``X_U``."""
+        mask = np.ones(len(self.X), bool)
+        mask[self.constrained] = False
+        return np.flatnonzero(mask)
+
+    @property
+    def muscle_names(self) -> list[str]:
+        return [str(n) for n in self.muscles["muscle_names"]]
+
+    def muscle(self, name: str) -> dict:
+        """One muscle's tets, fibres, vertices ``I_m``, curve tets and barycentric coordinates."""
+        names = self.muscle_names
+        if name not in names:
+            raise KeyError(f"unknown muscle {name!r}; the model has {', '.join(names)}")
+        m, d = names.index(name), self.muscles
+        t0, t1 = d["muscle_tet_offsets"][m:m + 2]
+        v0, v1 = d["muscle_vertex_offsets"][m:m + 2]
+        c0, c1 = d["muscle_curve_offsets"][m:m + 2]
+        return {"tets": d["muscle_tets"][t0:t1], "fibres": d["muscle_fibres"][t0:t1],
+                "vertices": d["muscle_vertices"][v0:v1], "curve_tets": d["muscle_curve_tets"][c0:c1],
+                "curve_bary": d["muscle_curve_bary"][c0:c1],
+                "rest_length": float(d["muscle_rest_length"][m]), "full_length": float(d["muscle_full_length"][m])}
+
+    def curve_points(self, X: np.ndarray | None = None) -> np.ndarray:
+        """All muscles' curve points ``C = sum_a bary_a X[tet_a]``, shape (P, 3), for flesh ``X``."""
+        X = self.X if X is None else X
+        d = self.muscles
+        return np.einsum("pa,pad->pd", d["muscle_curve_bary"], X[self.tets[d["muscle_curve_tets"]]])
+
+    def curve_embedding(self) -> sp.csr_matrix:
+        """The sparse map ``C = W X`` of :meth:`curve_points`, shape (P, N)."""
+        d = self.muscles
+        P = len(d["muscle_curve_tets"])
+        rows = np.repeat(np.arange(P), 4)
+        return sp.csr_matrix((d["muscle_curve_bary"].reshape(-1), (rows, self.tets[d["muscle_curve_tets"]].reshape(-1))),
+                             shape=(P, len(self.X)))
+
+    def surface_embedding(self) -> sp.csr_matrix:
+        """``E = [I_V 0]``, shape (V, N): the skin is the first ``V`` flesh vertices."""
+        V = self.n_skin
+        return sp.csr_matrix((np.ones(V), (np.arange(V), np.arange(V))), shape=(V, len(self.X)))
+
+    def quality(self) -> TetQuality:
+        return tet_quality(self.X, self.tets)
+
+    def constrained_positions(self, j: np.ndarray) -> np.ndarray:
+        """``X_C(j)``, shape (NX, 3): each constrained vertex moved rigidly with its bone."""
+        R, t = jaw_transform(j, self.jaw_pivot)
+        X0 = self.X[self.constrained]
+        return np.where(self.bone[:, None] == 1, X0 @ R.T + t, X0)
+
+    def constrained_jacobian(self, j: np.ndarray) -> np.ndarray:
+        """``dX_C/dj``, shape (3 NX, 6), rows ``3 c + axis``."""
+        dR, dt = jaw_transform_derivative(j, self.jaw_pivot)
+        X0 = self.X[self.constrained]
+        J = np.einsum("kab,cb->cak", dR, X0) + dt.T[None]  # (NX, 3, 6)
+        return (J * (self.bone[:, None, None] == 1)).reshape(-1, 6)
+
+    @cached_property
+    def laplacian(self) -> sp.csr_matrix:
+        return laplacian(self.X, self.tets)
+
+    @cached_property
+    def poisson_solver(self) -> DirichletSolver:
+        """Harmonic extension from the skin (Eq. 10-11), factorised once and kept."""
+        return DirichletSolver(self.laplacian, np.arange(self.n_skin))
+
+    def volume_basis(self, deltas: np.ndarray) -> np.ndarray:
+        """``dX_k`` for the surface blendshapes ``deltas (K, V, 3)``: shape (K, N, 3)."""
+        return blendshape_volume_basis(self.poisson_solver, deltas)
+
+    def muscle_model(self, rig) -> MuscleModel:
+        """Eq. 7-9 for this anatomy and rig: the muscle and curve blendshapes from ``dX_k``."""
+        dX = self.volume_basis(rig.deltas)  # (K, N, 3)
+        d = self.muscles
+        W = self.curve_embedding()  # (P, N)
+        curve_basis = np.stack([W @ dX_k for dX_k in dX]) if len(dX) else np.zeros((0, W.shape[0], 3))
+        verts = d["muscle_vertices"]
+        return MuscleModel(
+            names=self.muscle_names, pivot=self.jaw_pivot,
+            vertex_offsets=d["muscle_vertex_offsets"], vertex_rest=self.X[verts],
+            vertex_basis=dX[:, verts], vertex_weights=self.jaw_weights[verts],
+            curve_offsets=d["muscle_curve_offsets"], curve_rest=W @ self.X,
+            curve_basis=curve_basis, curve_weights=W @ self.jaw_weights,
+            rest_length=d["muscle_rest_length"], full_length=d["muscle_full_length"])
+
+
+# ----------------------------------------------------------------------------- building
+def _check_surface(model: io.FaceModel) -> None:
+    io.validate(model.arrays, source=model.source)
+    tri = model.triangles
+    e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    uniq, counts = np.unique(e, axis=0, return_counts=True)
+    if np.any(counts > 1):
+        a, b = uniq[np.argmax(counts > 1)]
+        raise ValueError(f"{model.source}: inconsistent winding: the directed edge ({a}, {b}) is used by "
+                         "two triangles (a neighbour is flipped); fix the triangle orientation first")
+
+
+def _vertex_adjacency(tri: np.ndarray, V: int) -> sp.csr_matrix:
+    e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    A = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(V, V))
+    A = ((A + A.T) > 0).astype(float)
+    return A.tocsr()
+
+
+def _smoothed_normals(X, tri, A, iterations):
+    n = np.cross(X[tri[:, 1]] - X[tri[:, 0]], X[tri[:, 2]] - X[tri[:, 0]])  # area-weighted
+    vn = np.zeros_like(X)
+    for k in range(3):
+        np.add.at(vn, tri[:, k], n)
+    vn /= np.linalg.norm(vn, axis=1, keepdims=True)
+    S = A + sp.eye(A.shape[0])
+    for _ in range(iterations):
+        vn = S @ vn
+        vn /= np.linalg.norm(vn, axis=1, keepdims=True)
+    return vn
+
+
+def _prism_tets(tri: np.ndarray, V: int, layers: int) -> np.ndarray:
+    """Three tets per prism, split by the vertex-index rule (see the module docstring)."""
+    order = np.argsort(tri, axis=1)
+    s = np.take_along_axis(tri, order, axis=1)  # sorted a < b < c
+    # parity of the sorting permutation: odd flips the orientation of the tets below
+    odd = ((order[:, 0] > order[:, 1]).astype(int) + (order[:, 0] > order[:, 2]) + (order[:, 1] > order[:, 2])) % 2 == 1
+    out = []
+    for layer in range(layers):
+        a, b, c = (s[:, i] + layer * V for i in range(3))
+        a2, b2, c2 = a + V, b + V, c + V  # one layer deeper
+        t = np.stack([np.stack([a, b, c, a2], 1), np.stack([b, c, a2, b2], 1), np.stack([c, a2, b2, c2], 1)], 1)
+        out.append(t)  # (F, 3, 4)
+    tets = np.stack(out, 0)  # (layers, F, 3, 4)
+    # outward-facing surface triangles + inward extrusion: even permutations give negative volume
+    flip = ~odd
+    tets[:, flip] = tets[:, flip][..., [0, 2, 1, 3]]
+    return tets.reshape(-1, 4)
+
+
+def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=None,
+          lip_free_radius: float = 1.0, normal_smoothing: int = 10, progress=None) -> Anatomy:
+    """Build the volumetric model of a surface rig (see the module docstring).
+
+    Parameters
+    ----------
+    model : reference.io.FaceModel
+        The surface rig (validated again here).
+    layers : int
+        Prism layers through the flesh.
+    thickness : float
+        Nominal flesh thickness (cm), before the clamps.
+    muscles : sequence of str or MuscleSpec, optional
+        Default: all of :data:`MUSCLES`.
+    lip_free_radius : float
+        Inner-layer vertices whose skin vertex is within this distance (cm) of the mouth's inner
+        contours stay free (the lips have no bone behind them).
+    progress : callable(str), optional
+        Called with a message at each step.
+
+    Raises
+    ------
+    ValueError, KeyError, reference.io.ModelFormatError
+        Inconsistent winding, NaN, out-of-range indices (via the model validation), an unknown
+        muscle or landmark, a flesh layer that cannot be made without inverted tets.
+    """
+    say = progress or (lambda msg: None)
+    _check_surface(model)
+    specs = _muscle_specs(muscles, model)
+    x, tri, V = model.neutral, model.triangles, len(model.neutral)
+    A = _vertex_adjacency(tri, V)
+
+    say("extruding the flesh layers")
+    d = _smoothed_normals(x, tri, A, normal_smoothing)  # outward unit directions
+    rows, cols = A.nonzero()
+    rate = np.linalg.norm(d[rows] - d[cols], axis=1) / np.linalg.norm(x[rows] - x[cols], axis=1)
+    kappa = np.zeros(V)
+    np.maximum.at(kappa, rows, rate)
+    h = thickness * (0.8 + 0.4 * model.jaw_weights)
+    h = np.minimum(h, 0.4 / np.maximum(kappa, 1e-12))
+    deg = np.asarray(A.sum(axis=1)).ravel()
+    for _ in range(3):  # smooth, then keep the clamp
+        h = np.minimum(h, (h + A @ h) / (1.0 + deg))
+    tets = _prism_tets(tri, V, layers)
+    for attempt in range(30):
+        X = np.concatenate([x - (layer / layers) * h[:, None] * d for layer in range(layers + 1)])
+        D = X[tets[:, 1:]] - X[tets[:, :1]]
+        vol = np.linalg.det(D) / 6.0
+        bad = vol <= 1e-3 * np.median(np.abs(vol))
+        if not bad.any():
+            break
+        h[np.unique(tets[bad] % V)] *= 0.7
+    else:
+        raise ValueError(f"could not extrude the flesh without inverted tets ({bad.sum()} left); "
+                         "try a smaller thickness or fewer layers")
+    X[:V] = x  # exactly the skin
+
+    say("constraining the inner layer to cranium and jaw")
+    inner = np.arange(layers * V, (layers + 1) * V)
+    mouth = np.concatenate([model.curves[c] for c in ("lip_upper_inner", "lip_lower_inner") if c in model.curves])
+    if mouth.size:
+        near_mouth = cKDTree(x[mouth]).query(x, k=1)[0] < lip_free_radius
+    else:
+        near_mouth = np.zeros(V, bool)
+    constrained = inner[~near_mouth]
+    bone = (model.jaw_weights[constrained - layers * V] >= 0.5).astype(np.int64)
+
+    anatomy = Anatomy(X, tets, V, constrained, bone, np.zeros(len(X)), np.asarray(model.jaw_pivot, float),
+                      {}, layers)
+    say("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")
+    anatomy.jaw_weights = np.clip(anatomy.poisson_solver.solve(model.jaw_weights), 0.0, 1.0)
+
+    say(f"placing {len(specs)} muscles from landmarks")
+    anatomy.muscles = _place_muscles(specs, model, anatomy, h, d)
+    return anatomy
+
+
+def _muscle_specs(muscles, model) -> list[MuscleSpec]:
+    if muscles is None:
+        muscles = list(MUSCLES)
+    specs = []
+    for m in muscles:
+        if isinstance(m, MuscleSpec):
+            specs.append(m)
+        elif m in MUSCLES:
+            specs.append(MUSCLES[m])
+        else:
+            raise KeyError(f"unknown muscle {m!r}; known muscles: {', '.join(MUSCLES)}")
+    lm = model.landmarks
+    for s in specs:
+        for anchor in s.anchors:
+            missing = [k for k in anchor if k not in lm]
+            if missing:
+                raise KeyError(f"muscle {s.name!r} needs landmark(s) {missing} that the model lacks")
+            if abs(sum(anchor.values()) - 1.0) > 1e-9:
+                raise ValueError(f"muscle {s.name!r}: anchor weights must sum to 1, got {anchor}")
+        if len(s.anchors) < 2 or s.samples < 2:
+            raise ValueError(f"muscle {s.name!r} needs at least two anchors and two samples")
+    return specs
+
+
+def _place_muscles(specs, model, anatomy: Anatomy, h, d) -> dict:
+    import trimesh
+
+    x, tri = model.neutral, model.triangles
+    surface = trimesh.Trimesh(x, tri, process=False)
+    X, tets = anatomy.X, anatomy.tets
+    lm = model.landmarks
+    free = np.ones(len(X), bool)
+    free[anatomy.constrained] = False
+    centroids = X[tets].mean(axis=1)
+    out = {k: [] for k in ("tets", "fibres", "vertices", "curve_tets", "curve_bary")}
+    names, L0, L1 = [], [], []
+    for s in specs:
+        anchors = np.array([sum(w * x[lm[k]] for k, w in a.items()) for a in s.anchors])  # (A, 3)
+        # sample the polyline through the anchors evenly by arc length
+        seg = np.linalg.norm(np.diff(anchors, axis=0), axis=1)
+        arc = np.concatenate([[0.0], np.cumsum(seg)])
+        u = np.linspace(0.0, arc[-1], s.samples)
+        pts = np.stack([np.interp(u, arc, anchors[:, k]) for k in range(3)], axis=1)
+        # onto the skin, then into the flesh along the extrusion direction
+        closest, _, tid = trimesh.proximity.closest_point(surface, pts)
+        beta = trimesh.triangles.points_to_barycentric(surface.triangles[tid], closest)  # (S, 3)
+        depth = np.interp(u, [0.0, arc[-1]], s.depth)
+        ext = (h[:, None] * d)[tri[tid]]  # (S, 3, 3) full-depth extrusion at the triangle corners
+        inside = closest - depth[:, None] * np.einsum("sa,sad->sd", beta, ext)
+        # the point lies in the prism column of its triangle: look in that prism's three tets
+        # (index (layer F + triangle) 3 + k, see _prism_tets); a point a little outside them,
+        # where the prism's side quads are warped, moves onto the nearest of them
+        layer = np.minimum((depth * anatomy.layers).astype(int), anatomy.layers - 1)
+        prism = (layer * len(tri) + tid) * 3
+        ct, cb = locate_points(X, tets, inside, candidates=prism[:, None] + np.arange(3), tol=np.inf)
+        C = np.einsum("pa,pad->pd", cb, X[tets[ct]])  # the embedded curve C_m^0
+        dist, nearest = _distance_to_polyline(centroids, C)
+        mt = np.union1d(np.flatnonzero(dist <= s.radius), ct)
+        _, nearest_seg = _distance_to_polyline(centroids[mt], C)
+        tangent = C[1:] - C[:-1]
+        tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+        vd, _ = _distance_to_polyline(X, C)
+        mv = np.flatnonzero(free & (vd <= s.radius))
+        if mv.size == 0:  # a coarse mesh: take the free vertices of the muscle's tets
+            mv = np.intersect1d(np.unique(tets[mt]), np.flatnonzero(free))
+        if mv.size == 0:
+            raise ValueError(f"muscle {s.name!r} has no free flesh vertex; increase its radius")
+        length = float(np.linalg.norm(np.diff(C, axis=0), axis=1).sum())
+        out["tets"].append(mt)
+        out["fibres"].append(tangent[nearest_seg])
+        out["vertices"].append(mv)
+        out["curve_tets"].append(ct)
+        out["curve_bary"].append(cb)
+        names.append(s.name)
+        L0.append(length)
+        L1.append((1.0 - s.contraction) * length)
+
+    def offsets(parts):
+        return np.concatenate([[0], np.cumsum([len(p) for p in parts])]).astype(np.int64)
+
+    return {
+        "muscle_names": np.array(names),
+        "muscle_tet_offsets": offsets(out["tets"]),
+        "muscle_tets": np.concatenate(out["tets"]).astype(np.int64),
+        "muscle_fibres": np.concatenate(out["fibres"]),
+        "muscle_vertex_offsets": offsets(out["vertices"]),
+        "muscle_vertices": np.concatenate(out["vertices"]).astype(np.int64),
+        "muscle_curve_offsets": offsets(out["curve_tets"]),
+        "muscle_curve_tets": np.concatenate(out["curve_tets"]).astype(np.int64),
+        "muscle_curve_bary": np.concatenate(out["curve_bary"]),
+        "muscle_rest_length": np.array(L0),
+        "muscle_full_length": np.array(L1),
+    }
