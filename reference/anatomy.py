@@ -234,6 +234,7 @@ class Anatomy:
     jaw_pivot: np.ndarray
     muscles: dict = field(repr=False)
     layers: int = 2
+    dropped_tets: int = 0  # tets left out at creases of the skin when it was built
 
     # ------------------------------------------------------------ conversions
     FIELDS = ("flesh_vertices", "flesh_tets", "flesh_layers", "flesh_constrained",
@@ -357,6 +358,7 @@ class Anatomy:
 
 
 # ----------------------------------------------------------------------------- building
+SLIVER = 1e-4  # smallest accepted volume / (longest edge)^3 of a flesh tet
 def _check_surface(model: io.FaceModel) -> None:
     io.validate(model.arrays, source=model.source)
     tri = model.triangles
@@ -386,6 +388,31 @@ def _smoothed_normals(X, tri, A, iterations):
         vn = S @ vn
         vn /= np.linalg.norm(vn, axis=1, keepdims=True)
     return vn
+
+
+def _extrusion_directions(x, tri, A, iterations, min_cos=0.3):
+    """Smoothed vertex normals, pushed until they make an angle below ~73 degrees with the
+    normal of every triangle around the vertex (``d . n_f >= min_cos``).
+
+    Smoothing keeps neighbouring extrusion directions nearly parallel (so thick layers do not
+    fold), but at sharp features (a rolled lip, an eye corner) it can point a direction out of
+    the skin; there each offending face normal is added until the direction is under every
+    face, which is what a prism needs to have positive volume at any thickness.
+    """
+    d = _smoothed_normals(x, tri, A, iterations)
+    n = np.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    corner = tri.reshape(-1)  # (3F,): vertex of each (face, corner)
+    nf = np.repeat(n, 3, axis=0)  # (3F, 3)
+    for _ in range(100):
+        low = np.einsum("cd,cd->c", d[corner], nf) < min_cos
+        if not low.any():
+            break
+        push = np.zeros_like(d)
+        np.add.at(push, corner[low], nf[low])
+        d = d + 0.5 * push
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return d
 
 
 def _prism_tets(tri: np.ndarray, V: int, layers: int) -> np.ndarray:
@@ -440,7 +467,7 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
     A = _vertex_adjacency(tri, V)
 
     say("extruding the flesh layers")
-    d = _smoothed_normals(x, tri, A, normal_smoothing)  # outward unit directions
+    d = _extrusion_directions(x, tri, A, normal_smoothing)  # outward unit directions
     rows, cols = A.nonzero()
     rate = np.linalg.norm(d[rows] - d[cols], axis=1) / np.linalg.norm(x[rows] - x[cols], axis=1)
     kappa = np.zeros(V)
@@ -450,29 +477,58 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
     deg = np.asarray(A.sum(axis=1)).ravel()
     for _ in range(3):  # smooth, then keep the clamp
         h = np.minimum(h, (h + A @ h) / (1.0 + deg))
-    tets = _prism_tets(tri, V, layers)
-    for attempt in range(30):
+    prisms = _prism_tets(tri, V, layers)  # (layers F 3, 4), vertex ids layer V + v
+    # A tet is acceptable when its volume is at least 5% of its share of a nominal prism
+    # (triangle area times the smallest layer thickness at its corners / 3): a test of
+    # orientation and shape that does not depend on the thickness.  Where the layer folds, the
+    # thickness shrinks, down to 5% of its first value.  What is still bad after that sits at a
+    # crease of the skin (a lip rolled into the mouth, an eye corner) where no direction lies
+    # under every face; those few tets are left out.  Leaving tets out of a conforming mesh
+    # keeps it conforming: their faces become boundary.
+    area = 0.5 * np.linalg.norm(np.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]]), axis=1)
+    nominal = np.tile(np.repeat(area, 3), layers) / (3.0 * layers)
+    h_floor = 0.05 * h
+    for attempt in range(60):
         X = np.concatenate([x - (layer / layers) * h[:, None] * d for layer in range(layers + 1)])
-        D = X[tets[:, 1:]] - X[tets[:, :1]]
-        vol = np.linalg.det(D) / 6.0
-        bad = vol <= 1e-3 * np.median(np.abs(vol))
-        if not bad.any():
+        vol = np.linalg.det(X[prisms[:, 1:]] - X[prisms[:, :1]]) / 6.0
+        bad = vol <= 0.05 * nominal * np.tile(np.repeat(h[tri].min(axis=1), 3), layers)
+        shrink = np.unique(prisms[bad] % V)
+        shrink = shrink[h[shrink] > h_floor[shrink]]
+        if shrink.size == 0:
             break
-        h[np.unique(tets[bad] % V)] *= 0.7
-    else:
-        raise ValueError(f"could not extrude the flesh without inverted tets ({bad.sum()} left); "
-                         "try a smaller thickness or fewer layers")
+        h[shrink] = np.maximum(0.8 * h[shrink], h_floor[shrink])
+        h = np.maximum(np.minimum(h, (h + A @ h) / (1.0 + deg)), h_floor)  # vary gently
+    # and, once the thickness is settled, slivers: volume below 1e-4 of the longest edge cubed
+    # (a regular tet has 0.118), which would make the elastic stiffness needlessly ill-conditioned
+    P = X[prisms]
+    longest = np.linalg.norm(P[:, [0, 0, 0, 1, 1, 2]] - P[:, [1, 2, 3, 2, 3, 3]], axis=2).max(axis=1)
+    bad |= vol < SLIVER * longest ** 3
+    if bad.mean() > 0.005:
+        raise ValueError(f"could not extrude the flesh: {bad.sum()} tets stay inverted or flat "
+                         f"({100 * bad.mean():.1f}%); try a smaller thickness or fewer layers")
+    keep = ~bad
+    used = np.zeros((layers + 1) * V, bool)
+    used[prisms[keep].reshape(-1)] = True
+    if not used[:V].all():
+        orphan = np.flatnonzero(~used[:V])
+        raise ValueError(f"{orphan.size} skin vertices lie under no valid flesh tet, first {orphan[:5].tolist()}")
+    new_id = np.cumsum(used) - 1
+    tets = new_id[prisms[keep]]  # skin vertices keep their ids 0..V-1
+    prism_tets = np.where(keep, np.cumsum(keep) - 1, -1).reshape(layers * len(tri), 3)
+    X = X[used]
     X[:V] = x  # exactly the skin
+    dropped = int(bad.sum())
 
     say("constraining the inner layer to cranium and jaw")
-    inner = np.arange(layers * V, (layers + 1) * V)
+    column = np.flatnonzero(used) % V  # skin vertex above each flesh vertex
+    layer_of = np.flatnonzero(used) // V
     mouth = np.concatenate([model.curves[c] for c in ("lip_upper_inner", "lip_lower_inner") if c in model.curves])
     if mouth.size:
         near_mouth = cKDTree(x[mouth]).query(x, k=1)[0] < lip_free_radius
     else:
         near_mouth = np.zeros(V, bool)
-    constrained = inner[~near_mouth]
-    bone = (model.jaw_weights[constrained - layers * V] >= 0.5).astype(np.int64)
+    constrained = np.flatnonzero((layer_of == layers) & ~near_mouth[column])
+    bone = (model.jaw_weights[column[constrained]] >= 0.5).astype(np.int64)
 
     anatomy = Anatomy(X, tets, V, constrained, bone, np.zeros(len(X)), np.asarray(model.jaw_pivot, float),
                       {}, layers)
@@ -480,7 +536,8 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
     anatomy.jaw_weights = np.clip(anatomy.poisson_solver.solve(model.jaw_weights), 0.0, 1.0)
 
     say(f"placing {len(specs)} muscles from landmarks")
-    anatomy.muscles = _place_muscles(specs, model, anatomy, h, d)
+    anatomy.dropped_tets = dropped
+    anatomy.muscles = _place_muscles(specs, model, anatomy, h, d, prism_tets)
     return anatomy
 
 
@@ -508,7 +565,7 @@ def _muscle_specs(muscles, model) -> list[MuscleSpec]:
     return specs
 
 
-def _place_muscles(specs, model, anatomy: Anatomy, h, d) -> dict:
+def _place_muscles(specs, model, anatomy: Anatomy, h, d, prism_tets) -> dict:
     import trimesh
 
     x, tri = model.neutral, model.triangles
@@ -533,12 +590,15 @@ def _place_muscles(specs, model, anatomy: Anatomy, h, d) -> dict:
         depth = np.interp(u, [0.0, arc[-1]], s.depth)
         ext = (h[:, None] * d)[tri[tid]]  # (S, 3, 3) full-depth extrusion at the triangle corners
         inside = closest - depth[:, None] * np.einsum("sa,sad->sd", beta, ext)
-        # the point lies in the prism column of its triangle: look in that prism's three tets
-        # (index (layer F + triangle) 3 + k, see _prism_tets); a point a little outside them,
-        # where the prism's side quads are warped, moves onto the nearest of them
+        # the point lies in the prism column of its triangle: look in that prism's tets (row
+        # layer F + triangle of prism_tets); a point a little outside them, where the prism's
+        # side quads are warped, moves onto the nearest of them
         layer = np.minimum((depth * anatomy.layers).astype(int), anatomy.layers - 1)
-        prism = (layer * len(tri) + tid) * 3
-        ct, cb = locate_points(X, tets, inside, candidates=prism[:, None] + np.arange(3), tol=np.inf)
+        cand = prism_tets[layer * len(tri) + tid]  # (S, 3), -1 where a tet collapsed
+        if np.any(cand.max(axis=1) < 0):
+            raise ValueError(f"muscle {s.name!r} runs under a part of the skin with no flesh")
+        cand = np.where(cand < 0, cand.max(axis=1, keepdims=True), cand)
+        ct, cb = locate_points(X, tets, inside, candidates=cand, tol=np.inf)
         C = np.einsum("pa,pad->pd", cb, X[tets[ct]])  # the embedded curve C_m^0
         dist, nearest = _distance_to_polyline(centroids, C)
         mt = np.union1d(np.flatnonzero(dist <= s.radius), ct)

@@ -3,7 +3,11 @@
 Every linear solve of the project goes through :class:`SPDSolver`, so that a faster backend can be
 swapped in at one place.  The plain path is SciPy's SuperLU (``splu``) with the
 ``MMD_AT_PLUS_A`` ordering (minimum degree on ``A + A^T``, the right ordering for a symmetric
-pattern: 1.4-2.3x faster than SuperLU's default on the elasticity systems measured here).
+pattern) *and* SuperLU's symmetric mode with diagonal pivots (``SymmetricMode=True``,
+``diag_pivot_thresh=0``), which is safe for SPD matrices because their diagonal pivots never
+vanish.  The symmetric mode matters more than the ordering: without it, partial pivoting
+reorders rows away from the fill-reducing order; on the 18816-unknown Laplacian of the ICT
+flesh it took 20 s instead of 0.14 s here (2.0 and 1.9 million factor entries).
 Right-hand sides are solved as one block.
 """
 
@@ -40,7 +44,8 @@ class SPDSolver:
             raise ValueError("SPDSolver: matrix has non-finite entries")
         self.n = A.shape[0]
         self.backend = "splu"
-        self._lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A")
+        self._lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                             options={"SymmetricMode": True})
 
     def solve(self, B: np.ndarray) -> np.ndarray:
         """Solve ``A X = B``.
