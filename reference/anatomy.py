@@ -624,16 +624,19 @@ def _place_muscles(specs, model, anatomy: Anatomy, h, d, prism_tets) -> dict:
     def offsets(parts):
         return np.concatenate([[0], np.cumsum([len(p) for p in parts])]).astype(np.int64)
 
+    def stack(parts, shape, dtype=float):
+        return np.concatenate(parts).astype(dtype) if parts else np.zeros((0,) + shape, dtype)
+
     return {
-        "muscle_names": np.array(names),
+        "muscle_names": np.array(names, dtype=str),
         "muscle_tet_offsets": offsets(out["tets"]),
-        "muscle_tets": np.concatenate(out["tets"]).astype(np.int64),
-        "muscle_fibres": np.concatenate(out["fibres"]),
+        "muscle_tets": stack(out["tets"], (), np.int64),
+        "muscle_fibres": stack(out["fibres"], (3,)),
         "muscle_vertex_offsets": offsets(out["vertices"]),
-        "muscle_vertices": np.concatenate(out["vertices"]).astype(np.int64),
+        "muscle_vertices": stack(out["vertices"], (), np.int64),
         "muscle_curve_offsets": offsets(out["curve_tets"]),
-        "muscle_curve_tets": np.concatenate(out["curve_tets"]).astype(np.int64),
-        "muscle_curve_bary": np.concatenate(out["curve_bary"]),
-        "muscle_rest_length": np.array(L0),
-        "muscle_full_length": np.array(L1),
+        "muscle_curve_tets": stack(out["curve_tets"], (), np.int64),
+        "muscle_curve_bary": stack(out["curve_bary"], (4,)),
+        "muscle_rest_length": np.array(L0, dtype=float),
+        "muscle_full_length": np.array(L1, dtype=float),
     }

@@ -32,3 +32,10 @@ def ict_path():
 @pytest.fixture(scope="session")
 def ict(ict_path):
     return io.from_ict(ict_path)
+
+
+@pytest.fixture(scope="session")
+def ict_anatomy(ict):
+    from reference import anatomy
+
+    return anatomy.build(ict)
