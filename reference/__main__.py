@@ -1,7 +1,9 @@
 """Command line: ``python -m reference demo | info | build``.
 
 ``demo``  loads the embedded default model (or any model file, or the ICT rig), evaluates the
-          hybrid rig and writes pictures and meshes to ``--out`` (default ``out/``).
+          hybrid rig, builds or loads its anatomy, precomputes the muscle blendshapes and writes
+          pictures and meshes to ``--out`` (default ``out/``); also for the ICT rig when
+          ``../shared`` has it.
 ``info``  validates a model file and prints what it holds.
 ``build`` regenerates the stylised face (``data_small/make_face.py``) at a chosen resolution.
 """
@@ -22,8 +24,7 @@ from .rig import Rig
 def _load(spec: str) -> io.FaceModel:
     """A model from a name (``tiny``, ``small``), ``ict[:path]``, or a path to a model file."""
     if spec == "ict" or spec.startswith("ict:"):
-        path = spec[4:] or str(Path(__file__).resolve().parents[1].parent / "shared" / "ict_face" / "ict_face.npz")
-        return io.from_ict(path)
+        return io.from_ict(spec[4:] or ICT_DEFAULT)
     return io.load(spec)
 
 
@@ -38,27 +39,34 @@ class _Progress:
         print(f"[{self.step}/{self.total} {time.perf_counter() - self.t0:6.1f} s] {message}", flush=True)
 
 
-def demo(args) -> int:
+EXPRESSIONS = (  # the paper's Fig. 4 poses, by the names each rig uses
+    {"smile": {"AU12_L": 1.0, "AU12_R": 1.0, "AU6": 0.5}, "pucker": {"AU18": 1.0}, "funneler": {"AU22": 1.0}},
+    {"smile": {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0}, "frown": {"mouthFrown_L": 1.0, "mouthFrown_R": 1.0},
+     "press": {"mouthPress_L": 1.0, "mouthPress_R": 1.0}},
+)
+ICT_DEFAULT = Path(__file__).resolve().parents[1].parent / "shared" / "ict_face" / "ict_face.npz"
+
+
+def _expressions(rig: Rig) -> dict:
+    for table in EXPRESSIONS:
+        if all(name in rig.names for pose in table.values() for name in pose):
+            return table
+    return {name: {name: 1.0} for name in rig.names[:3]}
+
+
+def surface_pictures(model, out: Path, progress) -> list:
+    """Neutral, blendshapes, where they act, the jaw and its weights; meshes for Blender."""
     from . import viz
 
-    out = Path(args.out)
-    progress = _Progress(5)
-    progress(f"loading model {args.model!r}")
-    model = _load(args.model)
     rig = Rig.from_model(model)
-    print(f"    {model}")
-    print(f"    blendshapes: {', '.join(rig.names)}")
-    colors = model.albedo
-
+    colors, n = model.albedo, model.neutral
     progress("rendering the neutral face (front, three-quarter, side)")
-    n = model.neutral
     paths = [viz.render_faces(out / "face_neutral.png", [n, n, n], model.triangles, colors,
                               titles=["front", "three-quarter", "side"],
                               view=["front", "three_quarter", "side"])]
-
     progress("rendering blendshapes")
     wanted = [s for s in ("AU1", "AU4", "AU12_L", "AU12_R", "AU18", "AU22", "AU24", "AU10",
-                          "mouthSmile_L", "mouthPucker", "browInnerUp_L", "mouthFunnel")
+                          "mouthSmile_L", "browInnerUp_L", "mouthFrown_L", "mouthPress_L")
               if s in rig.names][:8] or list(rig.names[:8])
     zero_j = np.zeros(6)
     shapes = [rig.evaluate(rig.weights(**{s: 1.0}), zero_j) for s in wanted]
@@ -68,7 +76,6 @@ def demo(args) -> int:
     paths.append(viz.render_faces(out / "blendshape_regions.png", [n] * len(wanted), model.triangles,
                                   scalars=magnitudes, titles=[f"{s}: |delta| (cm)" for s in wanted],
                                   columns=4, tile=(300, 340), cmap="magma"))
-
     progress("opening the jaw (axis-angle about x at the pivot, linear blend skinning)")
     angles = (0.0, 0.15, 0.3)
     correct = {"AU26": 1.0} if "AU26" in rig.names else {}
@@ -77,11 +84,82 @@ def demo(args) -> int:
                                   titles=[f"jaw {a:.2f} rad" for a in angles], view="three_quarter"))
     paths.append(viz.render_faces(out / "jaw_weights.png", [n], model.triangles,
                                   scalars=[model.jaw_weights], titles=["jaw skinning weights"]))
-
     progress("exporting meshes (OBJ with UVs for Blender, PLY with colours)")
     paths.append(io.export_surface(out / "face_neutral.obj", n, model.triangles, uv=model.uv))
     paths.append(io.export_surface(out / "face_neutral.ply", n, model.triangles, colors=colors))
     paths.append(io.export_surface(out / "face_jaw_open.ply", jaw[-1], model.triangles, colors=colors))
+    return paths
+
+
+def anatomy_pictures(model, out: Path, prefix: str, progress) -> list:
+    """The muscles at rest and with the jaw open (Fig. 2) and under expressions (Fig. 4)."""
+    from . import anatomy, viz
+
+    rig = Rig.from_model(model)
+    if model.has_volume:
+        progress(f"{prefix}: loading the anatomy stored in the model file")
+        anat = anatomy.Anatomy.from_model(model)
+    else:
+        progress(f"{prefix}: building the anatomy from the surface (flesh tets, bones, muscles)")
+        anat = anatomy.build(model, progress=lambda m: print(f"    {m}", flush=True))
+    print(f"    {anat.quality()}; {len(anat.constrained)} constrained vertices, "
+          f"{len(anat.muscle_names)} muscles")
+    progress(f"{prefix}: the per-blendshape Poisson solves (Eq. 10-11) and the muscle blendshapes (Eq. 7-9)")
+    dX = anat.volume_basis(rig.deltas)
+    flesh = anat.volume_rig(rig, dX)
+    muscles = anat.muscle_model(rig)
+    d = anat.muscles
+    o = d["muscle_tet_offsets"]
+    mtets = [d["muscle_tets"][o[m]:o[m + 1]] for m in range(len(o) - 1)]
+
+    def draw(path, poses, titles, view, **kw):
+        X = [flesh.evaluate(b, j) for b, j in poses]
+        return viz.render_anatomy(path, [x[:anat.n_skin] for x in X], model.triangles, X, anat.tets, mtets,
+                                  anat.muscle_names, curves=[muscles.curves(b, j) for b, j in poses],
+                                  curve_offsets=muscles.curve_offsets, titles=titles, view=view, **kw)
+
+    progress(f"{prefix}: muscles at rest and with the jaw open (Fig. 2), and under expressions (Fig. 4)")
+    zero_b, zero_j, open_j = rig.weights(), np.zeros(6), np.array([0.3, 0, 0, 0, 0, 0])
+    corrective = rig.weights(**({"AU26": 1.0} if "AU26" in rig.names else {}))
+    paths = [draw(out / f"{prefix}_muscles_jaw.png", [(zero_b, zero_j), (corrective, open_j)],
+                  ["muscles, neutral", "jaw open 0.3 rad"], ["front", "three_quarter"])]
+    table = _expressions(rig)
+    poses = [(rig.weights(**w), zero_j) for w in table.values()]
+    mouth = np.mean([model.neutral[model.landmarks[k]] for k in ("mouth_corner_L", "mouth_corner_R")], axis=0)
+    paths.append(draw(out / f"{prefix}_muscles_expressions.png", [(zero_b, zero_j)] + poses,
+                      ["neutral"] + list(table), "front", zoom=1.8, focus=mouth))
+    print(f"    activations a_m(L(C_m(b, j))) (Eq. 9), the three largest per expression:")
+    for name, (b, j) in zip(table, poses):
+        a = muscles.activations(b, j)
+        top = np.argsort(-a)[:3]
+        print(f"      {name:9s} " + ", ".join(f"{muscles.names[k]} {a[k]:.2f}" for k in top))
+    cell_muscle = np.full(len(anat.tets), -1)
+    for m, mt in enumerate(mtets):
+        cell_muscle[mt] = m
+    bone = np.full(len(anat.X), -1)
+    bone[anat.constrained] = anat.bone
+    paths.append(io.export_tets(out / f"{prefix}_flesh.vtu", anat.X, anat.tets,
+                                point_data={"jaw_weight": anat.jaw_weights, "bone": bone},
+                                cell_data={"muscle": cell_muscle}))
+    return paths
+
+
+def demo(args) -> int:
+    out = Path(args.out)
+    ict = None if args.no_ict else Path(args.ict) if args.ict else ICT_DEFAULT
+    use_ict = ict is not None and ict.exists() and not args.model.startswith("ict")
+    progress = _Progress(8 + (3 if use_ict else 0))  # load, 4 surface steps, 3 per anatomy
+    progress(f"loading model {args.model!r}")
+    model = _load(args.model)
+    rig = Rig.from_model(model)
+    print(f"    {model}")
+    print(f"    blendshapes: {', '.join(rig.names)}")
+    paths = surface_pictures(model, out, progress)
+    paths += anatomy_pictures(model, out, "face", progress)
+    if use_ict:
+        paths += anatomy_pictures(io.from_ict(ict), out, "ict", progress)
+    elif ict is not None and not ict.exists():
+        print(f"    (the ICT face rig is not at {ict}; pass --ict PATH for its muscle pictures)")
     print("wrote:")
     for p in paths:
         print(f"    {p}")
@@ -120,6 +198,8 @@ def main(argv=None) -> int:
     p = sub.add_parser("demo", help="load the default model, write pictures and meshes")
     p.add_argument("--model", default="small", help="tiny, small, ict[:path] or a model file (default small)")
     p.add_argument("--out", default="out", help="output folder (default out/)")
+    p.add_argument("--ict", help="the ICT face rig (default ../shared/ict_face/ict_face.npz, if present)")
+    p.add_argument("--no-ict", action="store_true", help="skip the ICT pictures")
     p.set_defaults(func=demo)
     p = sub.add_parser("info", help="validate a model file and print what it holds")
     p.add_argument("model", help="tiny, small, ict[:path] or a model file")

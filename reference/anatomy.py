@@ -44,7 +44,7 @@ from scipy.spatial import cKDTree
 from . import io
 from .muscles import MuscleModel
 from .poisson import DirichletSolver, blendshape_volume_basis, laplacian, tet_gradients
-from .rig import jaw_transform, jaw_transform_derivative
+from .rig import Rig, jaw_transform, jaw_transform_derivative
 
 __all__ = ["MuscleSpec", "MUSCLES", "Anatomy", "TetQuality", "build", "tet_quality", "locate_points"]
 
@@ -340,6 +340,15 @@ class Anatomy:
     def volume_basis(self, deltas: np.ndarray) -> np.ndarray:
         """``dX_k`` for the surface blendshapes ``deltas (K, V, 3)``: shape (K, N, 3)."""
         return blendshape_volume_basis(self.poisson_solver, deltas)
+
+    def volume_rig(self, rig, dX: np.ndarray | None = None) -> Rig:
+        """Eq. 7 for every flesh vertex: ``X(b, j) = T^vol(j)(X^0 + sum_k dX_k b_k)``.
+
+        The muscles' targets ``M_m`` are this map restricted to ``I_m``; on the skin it equals the
+        surface rig.  Used for pictures and as a warm start of the simulation.
+        """
+        dX = self.volume_basis(rig.deltas) if dX is None else dX
+        return Rig(self.X, dX, self.jaw_pivot, self.jaw_weights, rig.names)
 
     def muscle_model(self, rig) -> MuscleModel:
         """Eq. 7-9 for this anatomy and rig: the muscle and curve blendshapes from ``dX_k``."""

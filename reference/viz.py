@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["render_faces", "VIEWS"]
+__all__ = ["render_faces", "render_anatomy", "muscle_colours", "VIEWS"]
 
 # camera (position, focal point, up) relative to the face centre, in model units (cm)
 VIEWS = {
@@ -31,7 +31,7 @@ def _pyvista():
 
 def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
                  columns: int | None = None, tile=(360, 420), zoom: float = 1.0,
-                 scalars=None, cmap="viridis", clim=None) -> Path:
+                 scalars=None, cmap="viridis", clim=None, focus=None) -> Path:
     """Render one or more surfaces side by side into a PNG.
 
     Parameters
@@ -50,6 +50,8 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
         Tiles per row (default: all in one row up to 5).
     scalars : list of ndarray (V,), optional
         Colour each tile by a scalar field (e.g. jaw weights) instead of ``colors``.
+    focus : ndarray (3,), optional
+        Point the cameras look at (default: the centre of the first surface).
 
     Returns
     -------
@@ -62,7 +64,7 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
     views = [view] * n if isinstance(view, str) else list(view)
     tri = np.asarray(triangles, dtype=np.int64)
     cells = np.concatenate([np.full((len(tri), 1), 3), tri], axis=1).reshape(-1)
-    centre = np.asarray(faces[0]).mean(axis=0)
+    centre = np.asarray(faces[0]).mean(axis=0) if focus is None else np.asarray(focus, dtype=float)
     plotter = pv.Plotter(off_screen=True, shape=(rows, columns),
                          window_size=(tile[0] * columns, tile[1] * rows), border=False)
     for i, X in enumerate(faces):
@@ -78,6 +80,74 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
             plotter.add_mesh(mesh, scalars="rgb", rgb=True, smooth_shading=True)
         else:
             plotter.add_mesh(mesh, color="lightgrey", smooth_shading=True)
+        if titles:
+            plotter.add_text(titles[i], position="upper_edge", font_size=10, color="black")
+        pos, focal, up = VIEWS[views[i]]
+        plotter.camera_position = [tuple(centre + pos), tuple(centre + focal), up]
+        plotter.camera.view_angle = 22.0
+        plotter.camera.zoom(zoom)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    plotter.screenshot(str(path))
+    plotter.close()
+    return path
+
+
+def muscle_colours(names) -> list[tuple]:
+    """One colour per muscle, the same for a left/right pair (``_L`` / ``_R``)."""
+    import matplotlib
+
+    bases = list(dict.fromkeys(n.removesuffix("_L").removesuffix("_R") for n in names))
+    cmap = matplotlib.colormaps["tab10"]
+    return [cmap(bases.index(n.removesuffix("_L").removesuffix("_R")) % 10)[:3] for n in names]
+
+
+def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_names, curves=None,
+                   curve_offsets=None, titles=None, view="three_quarter", columns: int | None = None,
+                   tile=(420, 460), skin_opacity: float = 0.22, zoom: float = 1.0, focus=None) -> Path:
+    """Muscles inside a translucent skin, one tile per pose.
+
+    Parameters
+    ----------
+    skins : list of ndarray (V, 3)
+        Skin positions per tile.
+    triangles : ndarray (F, 3)
+    fleshes : list of ndarray (N, 3)
+        Flesh vertex positions per tile (the muscles' tets are drawn from these).
+    tets : ndarray (T, 4)
+    muscle_tets : list of ndarray of int
+        The tets of each muscle.
+    muscle_names : list of str
+        Their names (a left/right pair shares a colour, see :func:`muscle_colours`).
+    curves : list of ndarray (P, 3), optional
+        Muscle centre-line points per tile, split by ``curve_offsets`` (M + 1,).
+    """
+    pv = _pyvista()
+    n = len(skins)
+    columns = columns or min(n, 4)
+    rows = (n + columns - 1) // columns
+    views = [view] * n if isinstance(view, str) else list(view)
+    tri = np.asarray(triangles, dtype=np.int64)
+    tri_cells = np.concatenate([np.full((len(tri), 1), 3), tri], axis=1).reshape(-1)
+    colours = muscle_colours(muscle_names)
+    centre = np.asarray(skins[0]).mean(axis=0) if focus is None else np.asarray(focus, dtype=float)
+    plotter = pv.Plotter(off_screen=True, shape=(rows, columns),
+                         window_size=(tile[0] * columns, tile[1] * rows), border=False)
+    for i in range(n):
+        plotter.subplot(i // columns, i % columns)
+        plotter.set_background("white")
+        for m, mt in enumerate(muscle_tets):
+            cells = np.concatenate([np.full((len(mt), 1), 4), np.asarray(tets)[mt]], axis=1).reshape(-1)
+            grid = pv.UnstructuredGrid(cells, np.full(len(mt), pv.CellType.TETRA, dtype=np.uint8),
+                                       np.asarray(fleshes[i], dtype=float))
+            surface = grid.extract_surface(algorithm="dataset_surface").clean().smooth_taubin(n_iter=20)
+            plotter.add_mesh(surface, color=colours[m], smooth_shading=True)
+        if curves is not None:
+            for m in range(len(curve_offsets) - 1):
+                pts = np.asarray(curves[i])[curve_offsets[m]:curve_offsets[m + 1]]
+                plotter.add_mesh(pv.lines_from_points(pts), color="black", line_width=3)
+        skin = pv.PolyData(np.asarray(skins[i], dtype=float), tri_cells)
+        plotter.add_mesh(skin, color=(0.85, 0.7, 0.6), opacity=skin_opacity, smooth_shading=True)
         if titles:
             plotter.add_text(titles[i], position="upper_edge", font_size=10, color="black")
         pos, focal, up = VIEWS[views[i]]

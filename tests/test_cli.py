@@ -12,13 +12,25 @@ from test_tutorials import non_background_fraction
 
 
 def test_demo_writes_pictures_and_meshes(tmp_path, tiny):
+    from conftest import ICT_PATH
+
     proc = subprocess.run([sys.executable, "-m", "reference", "demo", "--model", "tiny", "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "[5/5" in proc.stdout  # progress lines
-    for name in ("face_neutral", "face_blendshapes", "blendshape_regions", "face_jaw", "jaw_weights"):
+    total = 11 if ICT_PATH.exists() else 8
+    assert f"[{total}/{total}" in proc.stdout  # progress lines
+    names = ["face_neutral", "face_blendshapes", "blendshape_regions", "face_jaw", "jaw_weights",
+             "face_muscles_jaw", "face_muscles_expressions"]
+    if ICT_PATH.exists():
+        names += ["ict_muscles_jaw", "ict_muscles_expressions"]
+    for name in names:
         png = tmp_path / f"{name}.png"
         assert png.exists() and non_background_fraction(png) > 0.05, name
+    assert "pucker    orbicularis_oris" in proc.stdout  # the pucker activates the lip sphincter
+    import pyvista as pv
+
+    flesh = pv.read(tmp_path / "face_flesh.vtu")
+    assert flesh.n_cells == len(tiny.flesh_tets) and "muscle" in flesh.cell_data
     mesh = trimesh.load(tmp_path / "face_neutral.ply", process=False)
     np.testing.assert_allclose(mesh.vertices, tiny.neutral, atol=1e-5)
     opened = trimesh.load(tmp_path / "face_jaw_open.ply", process=False)
