@@ -1,0 +1,309 @@
+"""The muscle constitutive model: Mooney-Rivlin, quasi-incompressibility, fibres (Sec. 4, Eq. 4).
+
+After Teran et al. 2003 and Sifakis et al. 2005, as Bao et al. use it, the strain energy density
+of a tet with deformation gradient ``F``, fibre direction ``d`` (unit, or 0 where no muscle
+runs) and activation ``a`` is
+
+    Psi(F) = mu10 (I1~ - 3) + mu01 (I2~ - 3)                  isotropic Mooney-Rivlin
+           + kappa / 2 (J - 1)^2                              quasi-incompressibility
+           + sigma_max Psi_p(lambda) + a sigma_max Psi_a(lambda)    fibre: passive + a * active
+
+with ``J = det F``, ``I1 = tr C``, ``I2 = (I1^2 - tr C^2) / 2`` (``C = F^T F``), the deviatoric
+invariants ``I1~ = J^(-2/3) I1``, ``I2~ = J^(-4/3) I2``, and the fibre stretch ``lambda = |F d|``.
+The fibre stress along the fibre is ``sigma_max (f_p(lambda) + a f_a(lambda))`` with the
+force-length curves of Blemker and Delp 2005 (optimal fibre length 1):
+
+    f_p(l) = 0                                  l <= 1
+           = P1 (exp(P2 (l - 1)) - 1)           1 < l <= l*
+           = P3 l + P4                          l > l*     (P3, P4: C1 continuation)
+    f_a(l) = 9 (l - 0.4)^2 on [0.4, 0.6],  1 - 4 (1 - l)^2 on [0.6, 1.4],
+             9 (l - 1.6)^2 on [1.4, 1.6],  0 elsewhere,
+
+``P1 = 0.05``, ``P2 = 6.6``, ``l* = 1.4``; ``Psi_p`` and ``Psi_a`` are their antiderivatives from
+``l = 1`` (so the energy is 0 at rest).  The active part is linear in ``a`` (Eq. 4:
+``f = f_p + a f_a``).  ``f_a`` has kinks at 0.6 and 1.4 and ``f_p`` at 1, where ``dP/dF`` jumps.
+
+Units: lengths in cm, stresses in kPa (so energies in kPa cm^3 = mJ).  The defaults give a soft
+tissue with shear modulus ``mu = 2 (mu10 + mu01) = 5 kPa`` and bulk modulus 50 kPa (Poisson
+ratio about 0.45); ``sigma_max`` is 30 kPa, a tenth of Blemker and Delp's 300 kPa for limb
+muscle, so that an active facial muscle moves flesh of that stiffness by millimetres to
+centimetres.  The small-strain limit is linear elasticity with Lame parameters ``mu`` and
+``lambda = kappa - 2 mu / 3``.
+
+How the derivatives are built
+-----------------------------
+Each term is a scalar function ``g`` of a few invariants ``x`` (``(I1, I2, J)``, ``(J,)`` or
+``(lambda,)``), so
+
+    P      = sum_a g_a dx_a/dF
+    dP/dF  = sum_a g_a d2x_a/dF2 + sum_ab g_ab dx_a/dF (x) dx_b/dF
+
+with the invariants' first and second derivatives in closed form (:func:`invariant_derivatives`).
+Shapes: ``F (T, 3, 3)``, ``d (T, 3)``, ``a (T,)``; ``P (T, 3, 3)``; ``dP (T, 3, 3, 3, 3)`` with
+``dP[t, i, j, k, l] = dP_ij / dF_kl``.
+
+Inverted elements (``J <= 0``) raise :class:`InvertedElementError` naming them: the deviatoric
+invariants are undefined there.  The Newton solver catches it in its line search and treats
+the trial step as infinitely expensive.
+
+References
+----------
+Teran, Blemker, Ng Thow Hing, Fedkiw. Finite volume methods for the simulation of skeletal
+muscle. SCA 2003.  Sifakis, Neverov, Fedkiw. Automatic determination of facial muscle
+activations from sparse motion capture marker data. SIGGRAPH 2005.  Blemker, Delp.
+Three-dimensional representation of complex muscle architectures and geometries. Ann. Biomed.
+Eng. 33, 2005.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "Material", "InvertedElementError", "invariant_derivatives", "TERMS",
+    "term_energy", "term_first_piola", "term_first_piola_derivative",
+    "energy_density", "first_piola", "first_piola_derivative", "project_psd",
+    "fibre_passive_curve", "fibre_active_curve",
+]
+
+
+@dataclass(frozen=True)
+class Material:
+    """Constitutive constants (kPa; the fibre curve constants are dimensionless)."""
+
+    mu10: float = 2.0
+    mu01: float = 0.5
+    kappa: float = 50.0
+    sigma_max: float = 30.0
+    P1: float = 0.05
+    P2: float = 6.6
+    lambda_star: float = 1.4
+
+    @property
+    def shear_modulus(self) -> float:
+        return 2.0 * (self.mu10 + self.mu01)
+
+    @property
+    def lame_lambda(self) -> float:
+        return self.kappa - 2.0 * self.shear_modulus / 3.0
+
+
+class InvertedElementError(ValueError):
+    """Some elements have ``J = det F <= 0``; ``elements`` holds their indices."""
+
+    def __init__(self, elements: np.ndarray, J: np.ndarray):
+        self.elements = elements
+        super().__init__(f"{elements.size} inverted element(s) (det F <= 0), first {elements[:5].tolist()} "
+                         f"with det F = {J[:5].tolist()}")
+
+
+# ----------------------------------------------------------------------------- invariants
+def _eye():
+    return np.eye(3)
+
+
+def invariant_derivatives(F: np.ndarray, d: np.ndarray | None = None, second: bool = True) -> dict:
+    """The invariants and their first (and second) derivatives with respect to ``F``.
+
+    Returns a dict with, for ``x`` in ``I1, I2, J`` (and ``lam`` when ``d`` is given): ``x`` of
+    shape (T,), ``d_x`` (T, 3, 3) and, when ``second``, ``dd_x`` (T, 3, 3, 3, 3).
+
+    Notes
+    -----
+    ``dI1 = 2 F``; ``dI2 = 2 (I1 F - F C)``; ``dJ = J F^-T``; ``dlam = (F d) d^T / lam``;
+    ``d2I1_ijkl = 2 d_ik d_jl``;
+    ``d2I2_ijkl = 4 F_ij F_kl + 2 I1 d_ik d_jl - 2 (d_ik C_lj + F_il F_kj + B_ik d_jl)``, ``B = F F^T``;
+    ``d2J_ijkl = J (Finv_ji Finv_lk - Finv_li Finv_jk)``;
+    ``d2lam_ijkl = d_ik d_j d_l / lam - (Fd)_i d_j (Fd)_k d_l / lam^3``.
+    """
+    I = _eye()
+    C = np.einsum("tki,tkj->tij", F, F)  # F^T F, (T, 3, 3)
+    B = np.einsum("tik,tjk->tij", F, F)  # F F^T
+    I1 = np.einsum("tii->t", C)
+    I2 = 0.5 * (I1 ** 2 - np.einsum("tij,tji->t", C, C))
+    J = np.linalg.det(F)
+    bad = np.flatnonzero(J <= 0)
+    if bad.size:
+        raise InvertedElementError(bad, J[bad])
+    Finv = np.linalg.inv(F)
+    FinvT = np.transpose(Finv, (0, 2, 1))
+    out = {"I1": I1, "I2": I2, "J": J,
+           "d_I1": 2.0 * F,
+           "d_I2": 2.0 * (I1[:, None, None] * F - np.einsum("tik,tkj->tij", F, C)),
+           "d_J": J[:, None, None] * FinvT}
+    if second:
+        II = np.einsum("ik,jl->ijkl", I, I)[None]  # d_ik d_jl
+        out["dd_I1"] = np.broadcast_to(2.0 * II, (len(F), 3, 3, 3, 3))
+        out["dd_I2"] = (4.0 * np.einsum("tij,tkl->tijkl", F, F) + 2.0 * I1[:, None, None, None, None] * II
+                        - 2.0 * (np.einsum("ik,tlj->tijkl", I, C) + np.einsum("til,tkj->tijkl", F, F)
+                                 + np.einsum("tik,jl->tijkl", B, I)))
+        out["dd_J"] = J[:, None, None, None, None] * (np.einsum("tij,tkl->tijkl", FinvT, FinvT)
+                                                      - np.einsum("til,tkj->tijkl", FinvT, FinvT))
+    if d is not None:
+        a = np.einsum("tij,tj->ti", F, d)  # F d, (T, 3)
+        lam = np.linalg.norm(a, axis=1)
+        has = lam > 0
+        safe = np.where(has, lam, 1.0)
+        out["lam"] = lam
+        out["d_lam"] = np.where(has[:, None, None], np.einsum("ti,tj->tij", a, d) / safe[:, None, None], 0.0)
+        if second:
+            dd = (np.einsum("ik,tj,tl->tijkl", I, d, d) / safe[:, None, None, None, None]
+                  - np.einsum("ti,tj,tk,tl->tijkl", a, d, a, d) / safe[:, None, None, None, None] ** 3)
+            out["dd_lam"] = np.where(has[:, None, None, None, None], dd, 0.0)
+    return out
+
+
+# ----------------------------------------------------------------------------- fibre curves
+def _passive_constants(m: Material):
+    P3 = m.P1 * m.P2 * np.exp(m.P2 * (m.lambda_star - 1.0))
+    P4 = m.P1 * (np.exp(m.P2 * (m.lambda_star - 1.0)) - 1.0) - P3 * m.lambda_star
+    return P3, P4
+
+
+def fibre_passive_curve(lam: np.ndarray, m: Material) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(Psi_p, f_p, f_p')`` at stretch ``lam``: the passive antiderivative, force and slope."""
+    lam = np.asarray(lam, dtype=float)
+    P3, P4 = _passive_constants(m)
+    ls = m.lambda_star
+    e = np.exp(m.P2 * (np.minimum(lam, ls) - 1.0))
+    psi_exp = m.P1 * ((e - 1.0) / m.P2 - (np.minimum(lam, ls) - 1.0))
+    psi_star = m.P1 * ((np.exp(m.P2 * (ls - 1.0)) - 1.0) / m.P2 - (ls - 1.0))
+    psi_lin = psi_star + 0.5 * P3 * (lam ** 2 - ls ** 2) + P4 * (lam - ls)
+    below, exp_part = lam <= 1.0, (lam > 1.0) & (lam <= ls)
+    psi = np.where(below, 0.0, np.where(exp_part, psi_exp, psi_lin))
+    f = np.where(below, 0.0, np.where(exp_part, m.P1 * (e - 1.0), P3 * lam + P4))
+    df = np.where(below, 0.0, np.where(exp_part, m.P1 * m.P2 * e, P3))
+    return psi, f, df
+
+
+_A06 = 3.0 * 0.2 ** 3  # antiderivative of f_a from 0.4 up to 0.6
+_A14 = _A06 + 0.8 + (4.0 / 3.0) * (-(0.4 ** 3) - 0.4 ** 3)  # ... up to 1.4
+
+
+def _active_antiderivative(l):
+    return np.where(l < 0.4, 0.0, np.where(
+        l <= 0.6, 3.0 * (l - 0.4) ** 3, np.where(
+            l <= 1.4, _A06 + (l - 0.6) + (4.0 / 3.0) * ((1.0 - l) ** 3 - 0.4 ** 3), np.where(
+                l <= 1.6, _A14 + 3.0 * (l - 1.6) ** 3 + 3.0 * 0.2 ** 3, _A14 + 3.0 * 0.2 ** 3))))
+
+
+def fibre_active_curve(lam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(Psi_a, f_a, f_a')`` at stretch ``lam`` (Blemker and Delp's active force-length curve)."""
+    l = np.asarray(lam, dtype=float)
+    psi = _active_antiderivative(l) - _active_antiderivative(np.array(1.0))
+    f = np.where((l >= 0.4) & (l <= 0.6), 9.0 * (l - 0.4) ** 2, np.where(
+        (l > 0.6) & (l <= 1.4), 1.0 - 4.0 * (1.0 - l) ** 2, np.where((l > 1.4) & (l <= 1.6), 9.0 * (l - 1.6) ** 2, 0.0)))
+    df = np.where((l >= 0.4) & (l <= 0.6), 18.0 * (l - 0.4), np.where(
+        (l > 0.6) & (l <= 1.4), 8.0 * (1.0 - l), np.where((l > 1.4) & (l <= 1.6), 18.0 * (l - 1.6), 0.0)))
+    return psi, f, df
+
+
+# ----------------------------------------------------------------------------- the terms
+def _mooney_rivlin(inv, m, d=None, a=None):
+    """g(I1, I2, J) = mu10 (J^-2/3 I1 - 3) + mu01 (J^-4/3 I2 - 3) and its derivatives."""
+    I1, I2, J = inv["I1"], inv["I2"], inv["J"]
+    j23, j43 = J ** (-2.0 / 3.0), J ** (-4.0 / 3.0)
+    g = m.mu10 * (j23 * I1 - 3.0) + m.mu01 * (j43 * I2 - 3.0)
+    gx = np.stack([m.mu10 * j23, m.mu01 * j43,
+                   -(2.0 / 3.0) * m.mu10 * j23 / J * I1 - (4.0 / 3.0) * m.mu01 * j43 / J * I2], axis=1)
+    gxx = np.zeros((len(J), 3, 3))
+    gxx[:, 0, 2] = gxx[:, 2, 0] = -(2.0 / 3.0) * m.mu10 * j23 / J
+    gxx[:, 1, 2] = gxx[:, 2, 1] = -(4.0 / 3.0) * m.mu01 * j43 / J
+    gxx[:, 2, 2] = (10.0 / 9.0) * m.mu10 * j23 / J ** 2 * I1 + (28.0 / 9.0) * m.mu01 * j43 / J ** 2 * I2
+    return ("I1", "I2", "J"), g, gx, gxx
+
+
+def _volume(inv, m, d=None, a=None):
+    """g(J) = kappa / 2 (J - 1)^2."""
+    J = inv["J"]
+    return ("J",), 0.5 * m.kappa * (J - 1.0) ** 2, (m.kappa * (J - 1.0))[:, None], np.full((len(J), 1, 1), m.kappa)
+
+
+def _fibre_passive(inv, m, d=None, a=None):
+    """g(lambda) = sigma_max Psi_p(lambda)."""
+    psi, f, df = fibre_passive_curve(inv["lam"], m)
+    return ("lam",), m.sigma_max * psi, (m.sigma_max * f)[:, None], (m.sigma_max * df)[:, None, None]
+
+
+def _fibre_active(inv, m, d=None, a=None):
+    """g(lambda) = a sigma_max Psi_a(lambda): linear in the activation a."""
+    psi, f, df = fibre_active_curve(inv["lam"])
+    s = m.sigma_max * np.asarray(a, dtype=float)
+    return ("lam",), s * psi, (s * f)[:, None], (s * df)[:, None, None]
+
+
+TERMS = {"mooney_rivlin": _mooney_rivlin, "volume": _volume,
+         "fibre_passive": _fibre_passive, "fibre_active": _fibre_active}
+_FIBRE_TERMS = ("fibre_passive", "fibre_active")
+
+
+def _evaluate(term, F, d, a, m, order):
+    F = np.asarray(F, dtype=float)
+    fibre = term in _FIBRE_TERMS
+    if fibre and d is None:
+        raise ValueError(f"term {term!r} needs fibre directions d")
+    inv = invariant_derivatives(F, np.asarray(d, dtype=float) if fibre else None, second=order >= 2)
+    names, g, gx, gxx = TERMS[term](inv, m, d, np.zeros(len(F)) if a is None else a)
+    if order == 0:
+        return g
+    dx = np.stack([inv[f"d_{n}"] for n in names], axis=1)  # (T, n, 3, 3)
+    P = np.einsum("ta,taij->tij", gx, dx)
+    if order == 1:
+        return P
+    ddx = np.stack([inv[f"dd_{n}"] for n in names], axis=1)  # (T, n, 3, 3, 3, 3)
+    return (np.einsum("ta,taijkl->tijkl", gx, ddx)
+            + np.einsum("tab,taij,tbkl->tijkl", gxx, dx, dx))
+
+
+def term_energy(term: str, F, d=None, a=None, material: Material = Material()) -> np.ndarray:
+    """Energy density of one term (a key of :data:`TERMS`), shape (T,)."""
+    return _evaluate(term, F, d, a, material, 0)
+
+
+def term_first_piola(term: str, F, d=None, a=None, material: Material = Material()) -> np.ndarray:
+    """``P = dPsi/dF`` of one term, shape (T, 3, 3)."""
+    return _evaluate(term, F, d, a, material, 1)
+
+
+def term_first_piola_derivative(term: str, F, d=None, a=None, material: Material = Material()) -> np.ndarray:
+    """``dP/dF`` of one term, shape (T, 3, 3, 3, 3), ``[t, i, j, k, l] = dP_ij / dF_kl``."""
+    return _evaluate(term, F, d, a, material, 2)
+
+
+def _total(order, F, d, a, material):
+    out = sum(_evaluate(t, F, d, a, material, order) for t in ("mooney_rivlin", "volume"))
+    if d is not None:
+        out = out + _evaluate("fibre_passive", F, d, a, material, order)
+        if a is not None:
+            out = out + _evaluate("fibre_active", F, d, a, material, order)
+    return out
+
+
+def energy_density(F, d=None, a=None, material: Material = Material()) -> np.ndarray:
+    """``Psi(F)`` of all terms, shape (T,); ``d`` (T, 3) with zero rows where no fibre runs."""
+    return _total(0, F, d, a, material)
+
+
+def first_piola(F, d=None, a=None, material: Material = Material()) -> np.ndarray:
+    """``P = dPsi/dF``, shape (T, 3, 3)."""
+    return _total(1, F, d, a, material)
+
+
+def first_piola_derivative(F, d=None, a=None, material: Material = Material()) -> np.ndarray:
+    """``dP/dF``, shape (T, 3, 3, 3, 3), ``[t, i, j, k, l] = dP_ij / dF_kl`` (exact, unprojected)."""
+    return _total(2, F, d, a, material)
+
+
+def project_psd(dP: np.ndarray) -> np.ndarray:
+    """Clamp the negative eigenvalues of each ``dP/dF`` (as a symmetric 9 x 9 matrix) to zero.
+
+    For robust Newton steps: the element stiffness ``vol G^T dP G`` is then positive
+    semi-definite too.  Not for derivatives, which need the exact ``dP/dF``.
+    """
+    T = len(dP)
+    A = dP.reshape(T, 9, 9)
+    A = 0.5 * (A + np.transpose(A, (0, 2, 1)))
+    w, Q = np.linalg.eigh(A)
+    return np.einsum("tak,tk,tbk->tab", Q, np.maximum(w, 0.0), Q).reshape(T, 3, 3, 3, 3)

@@ -1,0 +1,170 @@
+"""The constitutive model: the derivative ladder of every term, and the closed forms."""
+
+import numpy as np
+import pytest
+
+from reference import constitutive as cm
+from reference import gradcheck as gc
+from reference.rig import rotation_from_axis_angle
+
+MAT = cm.Material()
+
+
+def stretch_along(d, lam, lateral=1.0):
+    """F stretching by lam along the unit vector d and by `lateral` across it."""
+    d = d / np.linalg.norm(d)
+    return lateral * np.eye(3) + (lam - lateral) * np.outer(d, d)
+
+
+def states():
+    """Deformation gradients with a fibre direction and the fibre stretch each one gives."""
+    rng = np.random.default_rng(0)
+    d = np.array([0.3, -0.5, 0.81])
+    d /= np.linalg.norm(d)
+    R = rotation_from_axis_angle([0.9, -1.4, 0.6])  # a large rotation, about 100 degrees
+    S = np.eye(3) + 0.1 * rng.standard_normal((3, 3))
+    return {
+        "compression": (R @ stretch_along(d, 0.8, 1.08) @ (np.eye(3) + 0.03 * rng.standard_normal((3, 3))), d),
+        "stretch_exp": (stretch_along(d, 1.2, 0.93) @ (np.eye(3) + 0.03 * rng.standard_normal((3, 3))), d),
+        "stretch_linear": (R @ stretch_along(d, 1.55, 0.85), d),
+        "random": (R @ (S @ S.T), d),
+    }
+
+
+def fibre_stretch(F, d):
+    return np.linalg.norm(F @ d)
+
+
+TERM_NAMES = list(cm.TERMS)
+
+
+@pytest.mark.parametrize("term", TERM_NAMES)
+@pytest.mark.parametrize("state", list(states()))
+def test_derivative_ladder_per_element(term, state):
+    F, d = states()[state]
+    lam = fibre_stretch(F, d)
+    for kink in (0.6, 1.0, 1.4, MAT.lambda_star):  # keep the FD steps off the curves' kinks
+        assert abs(lam - kink) > 0.01, (state, lam)
+    a = np.array([0.7])
+
+    def psi(f):
+        return cm.term_energy(term, f.reshape(1, 3, 3), d[None], a, MAT)
+
+    def P(f):
+        return cm.term_first_piola(term, f.reshape(1, 3, 3), d[None], a, MAT)
+
+    x = F.reshape(-1)
+    res1 = gc.check_jacobian(psi, P(x).reshape(1, 9), x, tol=1e-7)
+    assert res1.ok, f"P of {term}: {res1}"
+    dP = cm.term_first_piola_derivative(term, F[None], d[None], a, MAT).reshape(9, 9)
+    res2 = gc.check_jacobian(P, dP, x, tol=1e-6)
+    assert res2.ok, f"dP/dF of {term}: {res2}"
+    assert np.abs(dP).max() > 1e-3 or term.startswith("fibre"), "a vacuous check"
+
+
+def test_fibre_terms_are_active_in_the_ladder():
+    # the ladder above must not pass on zero fibre stress
+    for state, (F, d) in states().items():
+        P = cm.term_first_piola("fibre_active", F[None], d[None], np.array([1.0]), MAT)
+        assert np.abs(P).max() > 0.1, state
+    F, d = states()["stretch_exp"]
+    assert np.abs(cm.term_first_piola("fibre_passive", F[None], d[None], None, MAT)).max() > 0.1
+
+
+def test_totals_are_the_sum_of_the_terms_and_batched():
+    Fs, ds = zip(*states().values())
+    F, d, a = np.array(Fs), np.array(ds), np.array([0.0, 0.3, 1.0, 0.5])
+    total = cm.first_piola_derivative(F, d, a, MAT)
+    parts = sum(cm.term_first_piola_derivative(t, F, d, a, MAT) for t in cm.TERMS)
+    np.testing.assert_allclose(total, parts, rtol=1e-12, atol=1e-12)
+    for t in range(len(F)):  # each row is independent of the others
+        np.testing.assert_allclose(cm.first_piola(F[t:t + 1], d[t:t + 1], a[t:t + 1], MAT)[0],
+                                   cm.first_piola(F, d, a, MAT)[t], rtol=1e-13)
+
+
+def test_active_part_is_linear_in_a():
+    F, d = states()["compression"]
+    P = [cm.first_piola(F[None], d[None], np.array([a]), MAT) for a in (0.0, 1.0, 2.5)]
+    np.testing.assert_allclose(P[2] - P[0], 2.5 * (P[1] - P[0]), rtol=1e-12, atol=1e-12)
+
+
+def test_frame_indifference_and_isotropy():
+    rng = np.random.default_rng(4)
+    F = np.array([s[0] for s in states().values()])
+    d = np.array([s[1] for s in states().values()])
+    a = np.full(len(F), 0.6)
+    Q = rotation_from_axis_angle(rng.standard_normal(3))
+    QF = np.einsum("ij,tjk->tik", Q, F)
+    np.testing.assert_allclose(cm.energy_density(QF, d, a), cm.energy_density(F, d, a), rtol=1e-12)
+    np.testing.assert_allclose(cm.first_piola(QF, d, a), np.einsum("ij,tjk->tik", Q, cm.first_piola(F, d, a)),
+                               rtol=1e-10, atol=1e-10)
+    # the isotropic terms do not care about a rotation of the material (F Q), the fibre term does
+    FQ = np.einsum("tij,jk->tik", F, Q)
+    for term in ("mooney_rivlin", "volume"):
+        np.testing.assert_allclose(cm.term_energy(term, FQ), cm.term_energy(term, F), rtol=1e-12)
+    assert not np.allclose(cm.term_energy("fibre_passive", FQ, d), cm.term_energy("fibre_passive", F, d))
+
+
+def test_zero_stress_at_rest_and_active_stress_along_the_fibre():
+    d = np.array([[0.0, 0.6, 0.8], [0, 0, 0]])
+    I = np.tile(np.eye(3), (2, 1, 1))
+    np.testing.assert_allclose(cm.first_piola(I, d, np.zeros(2)), 0.0, atol=1e-14)
+    np.testing.assert_allclose(cm.energy_density(I, d, np.zeros(2)), 0.0, atol=1e-14)
+    P = cm.first_piola(I, d, np.ones(2))
+    np.testing.assert_allclose(P[0], MAT.sigma_max * np.outer(d[0], d[0]), atol=1e-12)  # f_a(1) = 1
+    np.testing.assert_allclose(P[1], 0.0, atol=1e-14)  # no fibre, no fibre stress
+
+
+def test_uniaxial_closed_form():
+    """Isochoric uniaxial stretch: sigma_11 - sigma_22 = 2 (l^2 - 1/l)(mu10 + mu01 / l)."""
+    for lam in (0.7, 1.0, 1.3, 2.0):
+        F = np.diag([lam, lam ** -0.5, lam ** -0.5])[None]
+        P = cm.term_first_piola("mooney_rivlin", F) + cm.term_first_piola("volume", F)
+        sigma = P[0] @ F[0].T / np.linalg.det(F[0])
+        expected = 2 * (lam ** 2 - 1 / lam) * (MAT.mu10 + MAT.mu01 / lam)
+        assert sigma[0, 0] - sigma[1, 1] == pytest.approx(expected, rel=1e-12, abs=1e-12)
+        assert sigma[1, 1] == pytest.approx(sigma[2, 2], rel=1e-12, abs=1e-12)
+
+
+def test_small_strain_limit_is_linear_elasticity():
+    dP = cm.first_piola_derivative(np.eye(3)[None])[0]
+    mu, lam = MAT.shear_modulus, MAT.lame_lambda
+    I = np.eye(3)
+    C = mu * (np.einsum("ik,jl->ijkl", I, I) + np.einsum("il,jk->ijkl", I, I)) + lam * np.einsum("ij,kl->ijkl", I, I)
+    np.testing.assert_allclose(dP, C, atol=1e-12)
+
+
+def test_psd_projection():
+    F, d = states()["compression"]
+    dP = cm.first_piola_derivative(F[None], d[None], np.array([1.0]))
+    assert np.linalg.eigvalsh(dP.reshape(9, 9)).min() < 0  # compression + activation: indefinite
+    proj = cm.project_psd(dP)
+    assert np.linalg.eigvalsh(proj.reshape(9, 9)).min() > -1e-10
+    at_rest = cm.first_piola_derivative(np.eye(3)[None])
+    np.testing.assert_allclose(cm.project_psd(at_rest), at_rest, atol=1e-10)
+
+
+def test_inverted_element_raises_with_indices():
+    F = np.tile(np.eye(3), (4, 1, 1))
+    F[2, 0, 0] = -0.5
+    with pytest.raises(cm.InvertedElementError, match=r"1 inverted element\(s\).*first \[2\]") as err:
+        cm.energy_density(F)
+    assert err.value.elements.tolist() == [2]
+
+
+def test_blemker_delp_curves():
+    # passive: zero up to 1, C1 at lambda*; active: 1 at the optimal length, zero outside [0.4, 1.6]
+    ls = MAT.lambda_star
+    _, f, df = cm.fibre_passive_curve(np.array([0.9, 1.0, ls - 1e-9, ls + 1e-9]), MAT)
+    assert f[0] == f[1] == 0 and f[2] == pytest.approx(f[3]) and df[2] == pytest.approx(df[3])
+    psi, f, _ = cm.fibre_active_curve(np.array([0.3, 0.6, 1.0, 1.4, 1.7]))
+    np.testing.assert_allclose(f, [0, 0.36, 1, 0.36, 0])
+    assert psi[2] == 0 and psi[0] < 0 < psi[4]
+    for curve, points in ((lambda l: cm.fibre_passive_curve(l, MAT), [1.2, 1.6]),
+                          (cm.fibre_active_curve, [0.5, 0.9, 1.2, 1.5])):
+        for l in points:
+            x = np.array([l])
+            res = gc.check_jacobian(lambda v: curve(v)[0], curve(x)[1][None], x, tol=1e-8)
+            assert res.ok, str(res)
+            res = gc.check_jacobian(lambda v: curve(v)[1], curve(x)[2][None], x, tol=1e-8)
+            assert res.ok, str(res)
