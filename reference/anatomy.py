@@ -14,8 +14,9 @@ landmarks and lip contours) :func:`build` makes:
   inverted.  The first ``V`` flesh vertices *are* the skin vertices, in order: the surface is the
   linear embedding ``x = E X`` with ``E = [I_V 0]``;
 * **the constrained vertices** ``X_C``: the innermost layer, except under the lips (within
-  ``lip_free_radius`` of the mouth's inner contours, where no bone is), each attached to the jaw
-  when its skin vertex has jaw weight >= 0.5 and to the cranium otherwise, so that
+  ``lip_free_radius`` of the mouth's inner contours, where no bone is) and where the skin's jaw
+  weight is between ``0.2`` and ``0.8`` (the cheek between the two bones), each attached to the
+  jaw when its skin vertex has jaw weight >= 0.8 and to the cranium when it is <= 0.2, so that
   ``X_C(j) = T_bone(j) X_C^0``;
 * **the volume skinning weights** of the jaw: a Laplace solve with the surface jaw weights as
   Dirichlet values on the skin and natural conditions elsewhere (Sec. 8.1);
@@ -444,7 +445,8 @@ def _prism_tets(tri: np.ndarray, V: int, layers: int) -> np.ndarray:
 
 
 def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=None,
-          lip_free_radius: float = 1.0, normal_smoothing: int = 10, progress=None) -> Anatomy:
+          lip_free_radius: float = 1.0, bone_margin: float = 0.3, normal_smoothing: int = 10,
+          progress=None) -> Anatomy:
     """Build the volumetric model of a surface rig (see the module docstring).
 
     Parameters
@@ -460,6 +462,9 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
     lip_free_radius : float
         Inner-layer vertices whose skin vertex is within this distance (cm) of the mouth's inner
         contours stay free (the lips have no bone behind them).
+    bone_margin : float
+        Inner-layer vertices are bone only where the skin's jaw weight is at most
+        ``0.5 - bone_margin`` (cranium) or at least ``0.5 + bone_margin`` (jaw).
     progress : callable(str), optional
         Called with a message at each step.
 
@@ -536,8 +541,13 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
         near_mouth = cKDTree(x[mouth]).query(x, k=1)[0] < lip_free_radius
     else:
         near_mouth = np.zeros(V, bool)
-    constrained = np.flatnonzero((layer_of == layers) & ~near_mouth[column])
-    bone = (model.jaw_weights[column[constrained]] >= 0.5).astype(np.int64)
+    # bone where the skin clearly follows one of them; where the jaw weight is in between (the
+    # cheek between maxilla and mandible) the flesh stays free, or opening the jaw would tear
+    # the tets that span a cranium-bound and a jaw-bound vertex
+    w_col = model.jaw_weights[column]
+    on_bone = (w_col <= 0.5 - bone_margin) | (w_col >= 0.5 + bone_margin)
+    constrained = np.flatnonzero((layer_of == layers) & ~near_mouth[column] & on_bone)
+    bone = (w_col[constrained] >= 0.5).astype(np.int64)
 
     anatomy = Anatomy(X, tets, V, constrained, bone, np.zeros(len(X)), np.asarray(model.jaw_pivot, float),
                       {}, layers)

@@ -1,0 +1,190 @@
+"""Finite-volume forces of the flesh and their sparse Jacobian (Eq. 3-4).
+
+Teran et al. 2003: in a linear tet the deformation gradient is constant, ``F = D_s D_m^-1``
+(``D_s``, ``D_m``: the current and rest edge matrices), and the force that the tet puts on its
+vertex ``a`` is the first Piola-Kirchhoff traction on the vertex's share of the surrounding
+faces, in terms of the rest area-weighted normals,
+
+    f_a = P b_a,     b_a = A_a N_a / 3,                                          (Eq. 3)
+
+where ``A_a`` and ``N_a`` are the rest area and outward unit normal of the face opposite ``a``.
+(This equals ``-dE/dx_a`` of the energy ``E = sum_t vol_t Psi(F_t)``: the FVM and FEM views
+agree on linear tets, which a test checks.)  The paper splits the force into the passive part
+and the active part of each muscle, linear in its activation,
+
+    f(X; a) = f_p(X) + sum_m a_m f_a,m(X),                                       (Eq. 4)
+
+so ``df/da_m = f_a,m``.  The stiffness ``H = d^2 E / dX^2 = -df/dX`` has the element blocks
+``H_ab = vol sum_jl dP_ijkl G_aj G_bl`` (``G_a = grad phi_a`` at rest), assembled into a CSR
+matrix whose pattern is computed once: each Newton step only refills its ``data`` array.
+
+Fibres: a tet may lie in several muscles; each (muscle, tet) pair adds its own fibre term with
+that muscle's direction and activation.  Shapes: ``X (N, 3)``, forces ``(N, 3)``, ``H (3N, 3N)``
+with rows ``3 v + axis``; activations ``a (M,)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import constitutive as cm
+from .poisson import tet_gradients
+
+__all__ = ["FVMMesh"]
+
+
+class FVMMesh:
+    """Elastic energy, FVM forces and stiffness of a tet mesh with muscle fibres.
+
+    Parameters
+    ----------
+    X_rest : ndarray, shape (N, 3)
+    tets : ndarray, shape (T, 4)
+    fibre_tets, fibre_dirs, fibre_muscle : ndarrays, shapes (P,), (P, 3), (P,), optional
+        The (muscle, tet) pairs: tet index, unit fibre direction, muscle index.
+    n_muscles : int
+    material : constitutive.Material
+    """
+
+    def __init__(self, X_rest, tets, fibre_tets=None, fibre_dirs=None, fibre_muscle=None,
+                 n_muscles: int = 0, material: cm.Material = cm.Material()):
+        self.X_rest = np.asarray(X_rest, dtype=float)
+        self.tets = np.asarray(tets, dtype=np.int64)
+        self.material = material
+        self.G, self.vol = tet_gradients(self.X_rest, self.tets)  # (T, 4, 3), (T,)
+        self.b = self._area_weighted_normals()  # (T, 4, 3)
+        P = 0 if fibre_tets is None else len(fibre_tets)
+        self.fibre_tets = np.zeros(0, np.int64) if fibre_tets is None else np.asarray(fibre_tets, np.int64)
+        self.fibre_dirs = np.zeros((0, 3)) if fibre_dirs is None else np.asarray(fibre_dirs, float)
+        self.fibre_muscle = np.zeros(0, np.int64) if fibre_muscle is None else np.asarray(fibre_muscle, np.int64)
+        self.n_muscles = int(n_muscles)
+        if P and (self.fibre_dirs.shape != (P, 3) or self.fibre_muscle.shape != (P,)):
+            raise ValueError("fibre_tets, fibre_dirs and fibre_muscle must have P, (P, 3) and P rows")
+        self.N = len(self.X_rest)
+        self._build_pattern()
+
+    @classmethod
+    def from_anatomy(cls, anatomy, material: cm.Material = cm.Material()) -> "FVMMesh":
+        d = anatomy.muscles
+        counts = np.diff(d["muscle_tet_offsets"])
+        return cls(anatomy.X, anatomy.tets, d["muscle_tets"], d["muscle_fibres"],
+                   np.repeat(np.arange(len(counts)), counts), len(counts), material)
+
+    # ------------------------------------------------------------ set-up
+    def _area_weighted_normals(self) -> np.ndarray:
+        """``b_a = A_a N_a / 3`` at rest: area times outward normal of the face opposite ``a``."""
+        P = self.X_rest[self.tets]  # (T, 4, 3)
+        opposite = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])  # outward windings
+        b = np.empty_like(P)
+        for a, (i, j, k) in enumerate(opposite):
+            b[:, a] = 0.5 * np.cross(P[:, j] - P[:, i], P[:, k] - P[:, i]) / 3.0
+        return b
+
+    def _build_pattern(self) -> None:
+        """CSR structure of the stiffness and, per element entry, its slot in ``data``."""
+        dof = (3 * self.tets[:, :, None] + np.arange(3)).reshape(-1, 12)  # (T, 12)
+        rows = np.repeat(dof, 12, axis=1).reshape(-1)
+        cols = np.tile(dof, (1, 12)).reshape(-1)
+        n = 3 * self.N
+        pattern = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
+        pattern.sum_duplicates()
+        pattern.sort_indices()
+        self._indptr, self._indices = pattern.indptr, pattern.indices
+        keys = np.repeat(np.arange(n), np.diff(pattern.indptr)) * n + pattern.indices  # sorted
+        self._slot = np.searchsorted(keys, rows * n + cols)  # (T * 144,)
+        self.nnz = len(keys)
+
+    # ------------------------------------------------------------ kinematics
+    def deformation_gradients(self, X: np.ndarray) -> np.ndarray:
+        """``F_t = sum_a x_a (x) G_a``, shape (T, 3, 3)."""
+        return np.einsum("tai,taj->tij", np.asarray(X, dtype=float)[self.tets], self.G)
+
+    def _fibre_activation(self, a):
+        if self.n_muscles == 0:
+            return np.zeros(0)
+        a = np.zeros(self.n_muscles) if a is None else np.asarray(a, dtype=float)
+        if a.shape != (self.n_muscles,):
+            raise ValueError(f"activations must have shape ({self.n_muscles},), got {a.shape}")
+        return a[self.fibre_muscle]
+
+    # ------------------------------------------------------------ energy, forces, stiffness
+    def energy(self, X, a=None) -> float:
+        """``E = sum_t vol_t Psi(F_t)`` with every (muscle, tet) fibre term (kPa cm^3)."""
+        F = self.deformation_gradients(X)
+        e = self.vol * (cm.term_energy("mooney_rivlin", F, material=self.material)
+                        + cm.term_energy("volume", F, material=self.material))
+        total = e.sum()
+        if len(self.fibre_tets):
+            Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
+            ef = (cm.term_energy("fibre_passive", Ff, d, material=self.material)
+                  + cm.term_energy("fibre_active", Ff, d, af, material=self.material))
+            total += (self.vol[self.fibre_tets] * ef).sum()
+        return float(total)
+
+    def element_stress(self, X, a=None, active_only=False) -> np.ndarray:
+        """Per-tet first Piola-Kirchhoff stress ``P_t`` (all terms), shape (T, 3, 3)."""
+        F = self.deformation_gradients(X)
+        if active_only:
+            P = np.zeros_like(F)
+        else:
+            P = (cm.term_first_piola("mooney_rivlin", F, material=self.material)
+                 + cm.term_first_piola("volume", F, material=self.material))
+        if len(self.fibre_tets):
+            Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
+            Pf = cm.term_first_piola("fibre_active", Ff, d, af, material=self.material)
+            if not active_only:
+                Pf = Pf + cm.term_first_piola("fibre_passive", Ff, d, material=self.material)
+            np.add.at(P, self.fibre_tets, Pf)
+        return P
+
+    def _scatter_forces(self, P: np.ndarray) -> np.ndarray:
+        f_elem = np.einsum("tij,taj->tai", P, self.b)  # (T, 4, 3): f_a = P b_a  (Eq. 3)
+        f = np.zeros((self.N, 3))
+        np.add.at(f, self.tets, f_elem)
+        return f
+
+    def forces(self, X, a=None) -> np.ndarray:
+        """FVM nodal forces ``f = f_p + sum_m a_m f_a,m`` (Eq. 3-4), shape (N, 3)."""
+        return self._scatter_forces(self.element_stress(X, a))
+
+    def active_forces(self, X) -> np.ndarray:
+        """``df/da``: column ``m`` is ``f_a,m`` flattened, shape (3N, M)."""
+        F = self.deformation_gradients(X)
+        out = np.zeros((3 * self.N, self.n_muscles))
+        if not len(self.fibre_tets):
+            return out
+        Pf = cm.term_first_piola("fibre_active", F[self.fibre_tets], self.fibre_dirs,
+                                 np.ones(len(self.fibre_tets)), material=self.material)
+        f_pair = np.einsum("pij,paj->pai", Pf, self.b[self.fibre_tets])  # (P, 4, 3)
+        dof = (3 * self.tets[self.fibre_tets][:, :, None] + np.arange(3)).reshape(len(Pf), 12)
+        np.add.at(out, (dof, np.repeat(self.fibre_muscle[:, None], 12, axis=1)), f_pair.reshape(-1, 12))
+        return out
+
+    def element_stress_derivative(self, X, a=None, psd: bool = False) -> np.ndarray:
+        """Per-tet ``dP/dF`` (all terms), shape (T, 3, 3, 3, 3); ``psd`` clamps each term's
+        sum per tet to positive semi-definite."""
+        F = self.deformation_gradients(X)
+        dP = (cm.term_first_piola_derivative("mooney_rivlin", F, material=self.material)
+              + cm.term_first_piola_derivative("volume", F, material=self.material))
+        if len(self.fibre_tets):
+            Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
+            dPf = (cm.term_first_piola_derivative("fibre_passive", Ff, d, material=self.material)
+                   + cm.term_first_piola_derivative("fibre_active", Ff, d, af, material=self.material))
+            np.add.at(dP, self.fibre_tets, dPf)
+        return cm.project_psd(dP) if psd else dP
+
+    def hessian(self, X, a=None, psd: bool = False) -> sp.csr_matrix:
+        """``H = d^2 E / dX^2 = -df/dX``, shape (3N, 3N), on the fixed pattern.
+
+        ``psd=True`` projects each tet's ``dP/dF`` to positive semi-definite first (for Newton
+        steps); the default is the exact Hessian, the one derivatives need.
+        """
+        dP = self.element_stress_derivative(X, a, psd)
+        Ke = np.einsum("t,tijkl,taj,tbl->taibk", self.vol, dP, self.G, self.G, optimize=True)  # (T, 4, 3, 4, 3)
+        data = np.bincount(self._slot, weights=Ke.reshape(-1), minlength=self.nnz)
+        return sp.csr_matrix((data, self._indices, self._indptr), shape=(3 * self.N, 3 * self.N))
+
+    def force_jacobian(self, X, a=None) -> sp.csr_matrix:
+        """``df/dX = -H`` (exact)."""
+        return -self.hessian(X, a)

@@ -1,0 +1,294 @@
+"""The quasistatic solve: flesh forces, tracks (and contact) in balance (Eq. 6).
+
+The paper finds the flesh positions by solving, for the unconstrained vertices ``X_U`` with the
+constrained ones set by the bones, ``X_C = X_C(j)``,
+
+    f_fvm(X; a) + f_collisions(X) + f_tracks(X; M) = 0.                         (Eq. 6)
+
+All three forces are minus the gradient of one energy ``E = E_elastic + E_collisions +
+E_tracks``, so this is the minimisation of ``E`` over ``X_U``; we use Newton-Raphson with a
+backtracking (Armijo) line search on ``E``.  The Newton matrix is ``H_UU`` (the Hessian rows and
+columns of the free degrees of freedom), with each tet's ``dP/dF`` projected to positive
+semi-definite by default, so that every step is a descent direction; a trial step that inverts
+a tet has infinite energy and is shortened.  The activations ``a`` and targets ``M`` are inputs:
+in the paper they are functions of the rig controls only, ``a = a(L(C(b, j)))``, ``M = M(b, j)``,
+independent of ``X`` (see :class:`MuscleSimulation`).
+
+Convergence: the largest free nodal force ``max |f_U|`` (kPa cm^2; 1 kPa cm^2 = 0.1 N) falls
+below ``tol``.  A solve that does not get there raises :class:`NotConvergedError` (or, with
+``raise_on_failure=False``, returns a result with ``converged=False`` that refuses to be
+differentiated: :meth:`QuasistaticResult.require_converged`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .constitutive import InvertedElementError, Material
+from .fvm import FVMMesh
+from .linalg import SPDSolver
+from .tracks import Tracks
+
+__all__ = ["QuasistaticResult", "NotConvergedError", "QuasistaticProblem", "MuscleSimulation"]
+
+
+class NotConvergedError(RuntimeError):
+    """A quasistatic solve did not converge; ``result`` holds its history."""
+
+    def __init__(self, result: "QuasistaticResult"):
+        self.result = result
+        super().__init__(f"quasistatic solve did not converge: {result.message} after {result.iterations} "
+                         f"iterations, max |f_U| = {result.residual:.3e} (tol {result.tol:.1e})")
+
+
+@dataclass
+class QuasistaticResult:
+    """What a solve did.
+
+    Attributes
+    ----------
+    X : ndarray, shape (N, 3)
+        Flesh positions (the last iterate).
+    converged : bool
+    iterations : int
+        Newton steps taken.
+    residuals : list of float
+        ``max |f_U|`` before each step and at the end.
+    energies : list of float
+    message : str
+    tol : float
+    """
+
+    X: np.ndarray
+    converged: bool
+    iterations: int
+    residuals: list = field(default_factory=list)
+    energies: list = field(default_factory=list)
+    message: str = ""
+    tol: float = 0.0
+
+    @property
+    def residual(self) -> float:
+        return self.residuals[-1] if self.residuals else np.inf
+
+    def require_converged(self) -> "QuasistaticResult":
+        """Return self, or raise :class:`NotConvergedError` (before taking derivatives)."""
+        if not self.converged:
+            raise NotConvergedError(self)
+        return self
+
+
+class QuasistaticProblem:
+    """Eq. 6 on a flesh mesh: elastic forces, tracks, optional contact, constrained vertices.
+
+    Parameters
+    ----------
+    fvm : reference.fvm.FVMMesh
+    tracks : reference.tracks.Tracks
+    constrained : ndarray of int, shape (NX,)
+    collisions : object with ``energy(X)``, ``forces(X)``, ``hessian(X)``, optional
+    """
+
+    def __init__(self, fvm: FVMMesh, tracks: Tracks, constrained, collisions=None):
+        self.fvm, self.tracks, self.collisions = fvm, tracks, collisions
+        self.N = fvm.N
+        self.constrained = np.asarray(constrained, dtype=np.int64)
+        is_free = np.ones(self.N, bool)
+        is_free[self.constrained] = False
+        self.free = np.flatnonzero(is_free)
+        self.free_dofs = (3 * self.free[:, None] + np.arange(3)).reshape(-1)
+
+    def energy(self, X, a, M) -> float:
+        e = self.fvm.energy(X, a) + self.tracks.energy(X, M)
+        if self.collisions is not None:
+            e += self.collisions.energy(X)
+        return e
+
+    def forces(self, X, a, M) -> np.ndarray:
+        """Total force ``f = -dE/dX``, shape (N, 3) (nonzero at constrained vertices too)."""
+        f = self.fvm.forces(X, a) + self.tracks.forces(X, M)
+        if self.collisions is not None:
+            f = f + self.collisions.forces(X)
+        return f
+
+    def hessian(self, X, a, psd: bool = False):
+        """``d^2 E/dX^2 = -df/dX``, shape (3N, 3N); exact unless ``psd``."""
+        H = self.fvm.hessian(X, a, psd) + self.tracks.hessian()
+        if self.collisions is not None:
+            H = H + self.collisions.hessian(X)
+        return H.tocsr()
+
+    def _newton_direction(self, X, a, g, project: bool):
+        """``p = -H_UU^-1 g``, or None when the matrix cannot be factorised or ``p`` is uphill."""
+        H = self.hessian(X, a, project)[self.free_dofs][:, self.free_dofs]
+        try:
+            p = -SPDSolver(H).solve(g)
+        except (RuntimeError, np.linalg.LinAlgError):
+            return None
+        return p if float(g @ p) < 0 else None
+
+    def _safe_energy(self, X, a, M) -> float:
+        try:
+            return self.energy(X, a, M)
+        except InvertedElementError:
+            return np.inf
+
+    def solve(self, X_C, a, M, X0=None, tol: float = 1e-7, max_iter: int = 50, psd="auto",
+              raise_on_failure: bool = True, verbose: bool = False) -> QuasistaticResult:
+        """Newton-Raphson with backtracking on the total energy.
+
+        Parameters
+        ----------
+        X_C : ndarray, shape (NX, 3)
+            Positions of the constrained vertices.
+        a : ndarray, shape (M,)
+            Muscle activations.
+        M : ndarray, shape (n, 3)
+            Track targets of all muscles, stacked.
+        X0 : ndarray, shape (N, 3), optional
+            Warm start (its constrained rows are replaced by ``X_C``); default the rest shape.
+        tol : float
+            Converged when ``max |f_U| <= tol`` (kPa cm^2).
+        psd : bool or "auto"
+            Project each tet's ``dP/dF`` for the Newton matrix (the line search keeps the exact
+            energy, so the answer does not depend on it).  ``"auto"`` projects while the force is
+            above 1e-3 of its first value and uses the exact Hessian after that (quadratic
+            convergence), falling back to the projection for a step whose exact matrix cannot be
+            factorised or does not point downhill.
+        """
+        X = (self.fvm.X_rest if X0 is None else np.asarray(X0, dtype=float)).copy()
+        X[self.constrained] = X_C
+        E = self._safe_energy(X, a, M)
+        if not np.isfinite(E):
+            raise ValueError("the starting positions (X0 with the constrained rows set to X_C) invert "
+                             "some tets; start closer to the answer (e.g. MuscleSimulation's rig warm start)")
+        residuals, energies = [], [E]
+        message = "max_iter reached"
+        it = 0
+        for it in range(max_iter + 1):
+            g = -self.forces(X, a, M).reshape(-1)[self.free_dofs]  # dE/dX_U
+            r = float(np.abs(g).max()) if g.size else 0.0
+            residuals.append(r)
+            if verbose:
+                print(f"  newton {it:2d}: max|f_U| {r:.3e}  E {E:.6e}")
+            if r <= tol:
+                message = "converged"
+                break
+            if it == max_iter:
+                break
+            project = (r > 1e-3 * residuals[0]) if psd == "auto" else bool(psd)
+            p = self._newton_direction(X, a, g, project)
+            if p is None and not project:
+                p = self._newton_direction(X, a, g, True)
+            if p is None:
+                message = "Newton matrix is singular"
+                break
+            slope = float(g @ p)
+            if slope >= 0:  # not a descent direction: go downhill
+                p, slope = -g, -float(g @ g)
+            alpha, accepted = 1.0, False
+            for _ in range(40):
+                Xt = X.copy()
+                Xt.reshape(-1)[self.free_dofs] += alpha * p
+                Et = self._safe_energy(Xt, a, M)
+                if Et <= E + 1e-4 * alpha * slope:
+                    accepted = True
+                elif np.isfinite(Et) and abs(Et - E) <= 1e-12 * max(abs(E), 1.0):
+                    # the energy change is at round-off: judge the step by the force instead
+                    rt = np.abs(self.forces(Xt, a, M).reshape(-1)[self.free_dofs]).max()
+                    accepted = rt < r
+                if accepted:
+                    break
+                alpha *= 0.5
+            if not accepted:
+                message = "line search failed"
+                break
+            X, E = Xt, Et
+            energies.append(E)
+        converged = message == "converged"
+        result = QuasistaticResult(X, converged, it, residuals, energies, message, tol)
+        if not converged and raise_on_failure:
+            raise NotConvergedError(result)
+        return result
+
+
+class MuscleSimulation:
+    """The simulated face of the paper: rig controls ``(b, j)`` to flesh positions ``X``.
+
+    ``M = M(b, j)`` and ``a = a(L(C(b, j)))`` come from the muscle blendshapes (Eq. 7-9),
+    ``X_C = X_C(j)`` from the bones, and :meth:`solve` balances Eq. 6.
+
+    Parameters
+    ----------
+    anatomy : reference.anatomy.Anatomy
+    rig : reference.rig.Rig
+    material : Material
+    track_stiffness : float or ndarray (M,)
+        ``K_m`` (kPa cm).
+    activation_kind : {"smooth", "linear"}
+    collisions : optional contact model (see :class:`QuasistaticProblem`)
+    """
+
+    def __init__(self, anatomy, rig, material: Material = Material(), track_stiffness=20.0,
+                 activation_kind: str = "smooth", collisions=None):
+        self.anatomy, self.rig = anatomy, rig
+        self.dX = anatomy.volume_basis(rig.deltas)
+        self.muscles = anatomy.muscle_model(rig)
+        self.volume_rig = anatomy.volume_rig(rig, self.dX)
+        self.fvm = FVMMesh.from_anatomy(anatomy, material)
+        d = anatomy.muscles
+        self.tracks = Tracks(d["muscle_vertex_offsets"], d["muscle_vertices"], track_stiffness, len(anatomy.X))
+        self.problem = QuasistaticProblem(self.fvm, self.tracks, anatomy.constrained, collisions)
+        self.activation_kind = activation_kind
+        self.last = None
+        self._interpolator = None
+
+    def warm_start(self, b, j) -> np.ndarray:
+        """A starting guess that honours both the rig's skin and the bones: the displacement of
+        Eq. 7 on the skin and of ``X_C(j)`` on the constrained vertices, extended harmonically
+        (Laplace, one factorisation kept) to the rest of the flesh."""
+        from .poisson import DirichletSolver
+
+        a = self.anatomy
+        fixed = np.concatenate([np.arange(a.n_skin), a.constrained])
+        if self._interpolator is None:
+            self._interpolator = DirichletSolver(a.laplacian, fixed)
+        skin = self.rig.evaluate(b, j) - a.X[:a.n_skin]
+        bone = a.constrained_positions(j) - a.X[a.constrained]
+        return a.X + self._interpolator.solve(np.concatenate([skin, bone]))
+
+    def inputs(self, b, j) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(X_C(j), a(b, j), M(b, j))``: everything Eq. 6 needs from the rig."""
+        return (self.anatomy.constrained_positions(j), self.muscles.activations(b, j, self.activation_kind),
+                self.muscles.targets(b, j))
+
+    def solve(self, b, j, X0=None, warm: str = "rig", **kw) -> QuasistaticResult:
+        """Solve Eq. 6 at ``(b, j)``.
+
+        ``warm``: ``"rig"`` starts from :meth:`warm_start` (the rig's skin and the bones, filled in
+        harmonically), ``"last"`` from the previous solution (falling back to ``"rig"``),
+        ``"rest"`` from the rest shape; ``X0`` overrides.  If the start inverts a tet, the solve
+        walks there instead: ``(s b, s j)`` for ``s = 1/4, 1/2, 3/4, 1``.
+        """
+        b, j = np.asarray(b, dtype=float), np.asarray(j, dtype=float)
+        X_C, a, M = self.inputs(b, j)
+        if X0 is None:
+            if warm == "last" and self.last is not None and self.last.converged:
+                X0 = self.last.X
+            elif warm in ("rig", "last"):
+                X0 = self.warm_start(b, j)
+        try:
+            result = self.problem.solve(X_C, a, M, X0=X0, **kw)
+        except ValueError:
+            # the warm start inverts a tet (coarse tets, large shapes): walk there instead, solving
+            # at (s b, s j) for s = 1/4, 1/2, 3/4, 1, each step warm-started from the last
+            X, W = self.fvm.X_rest, self.fvm.X_rest
+            for s in (0.25, 0.5, 0.75, 1.0):
+                X_C, a, M = self.inputs(s * b, s * j)
+                W_next = self.warm_start(s * b, s * j)
+                result = self.problem.solve(X_C, a, M, X0=X + (W_next - W), **kw)  # move by the increment
+                X, W = result.X, W_next
+        self.last = result
+        return result

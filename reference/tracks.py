@@ -1,0 +1,68 @@
+"""Muscle tracks: zero-length springs from the muscles' vertices to their targets (Eq. 5).
+
+Each muscle ``m`` pulls its free vertices ``I_m X`` towards the targets ``M_m(b, j)`` (Eq. 7):
+
+    E_tracks = sum_m K_m / 2 |M_m - I_m X|^2,
+    f_tracks,m = K_m (M_m - I_m X),                                             (Eq. 5)
+
+so ``df/dX = -sum_m K_m I_m^T I_m`` (a diagonal matrix) and ``df/dM = K`` at the matching rows.
+A vertex in several muscles feels each of their springs.  Shapes: ``X (N, 3)``; the targets of
+all muscles stacked ``M (n, 3)``, muscle ``m`` being rows ``offsets[m]:offsets[m+1]`` (as in
+:class:`reference.muscles.MuscleModel`), with ``vertices (n,)`` their flesh vertices.
+Units: ``K_m`` in kPa cm (force per length), so energies are in kPa cm^3 like the flesh's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = ["Tracks"]
+
+
+class Tracks:
+    """Zero-length springs of all muscles.
+
+    Parameters
+    ----------
+    offsets : ndarray of int, shape (M + 1,)
+    vertices : ndarray of int, shape (n,)
+        ``I_m`` of all muscles, stacked.
+    stiffness : float or ndarray, shape (M,)
+        ``K_m``.
+    n_vertices : int
+        ``N``, the number of flesh vertices.
+    """
+
+    def __init__(self, offsets, vertices, stiffness, n_vertices: int):
+        self.offsets = np.asarray(offsets, dtype=np.int64)
+        self.vertices = np.asarray(vertices, dtype=np.int64)
+        M = len(self.offsets) - 1
+        k = np.broadcast_to(np.asarray(stiffness, dtype=float), (M,))
+        if np.any(k < 0):
+            raise ValueError("track stiffness must be non-negative")
+        self.stiffness = k.copy()
+        self.k_point = np.repeat(self.stiffness, np.diff(self.offsets))  # (n,)
+        self.N = int(n_vertices)
+
+    def energy(self, X, M) -> float:
+        r = np.asarray(M) - np.asarray(X)[self.vertices]  # (n, 3)
+        return float(0.5 * np.sum(self.k_point * np.einsum("nd,nd->n", r, r)))
+
+    def forces(self, X, M) -> np.ndarray:
+        """``f_tracks``, shape (N, 3)."""
+        f = np.zeros((self.N, 3))
+        np.add.at(f, self.vertices, self.k_point[:, None] * (np.asarray(M) - np.asarray(X)[self.vertices]))
+        return f
+
+    def hessian(self) -> sp.csr_matrix:
+        """``d^2 E/dX^2 = -df/dX``: diagonal, ``sum_m K_m`` on the three rows of each vertex."""
+        k = np.bincount(self.vertices, weights=self.k_point, minlength=self.N)
+        return sp.diags(np.repeat(k, 3)).tocsr()
+
+    def force_target_jacobian(self) -> sp.csr_matrix:
+        """``df/dM``, shape (3N, 3n): ``K_m`` from target row ``3 q + d`` to vertex row ``3 v + d``."""
+        n = len(self.vertices)
+        rows = (3 * self.vertices[:, None] + np.arange(3)).reshape(-1)
+        cols = np.arange(3 * n)
+        return sp.csr_matrix((np.repeat(self.k_point, 3), (rows, cols)), shape=(3 * self.N, 3 * n))
