@@ -1,0 +1,97 @@
+"""Eq. 6: the quasistatic Newton solve."""
+
+import numpy as np
+import pytest
+
+from helpers import regular_tet
+from reference import anatomy, constitutive as cm, fvm, quasistatics as qs, rig
+from reference.tracks import Tracks
+
+
+@pytest.fixture(scope="module")
+def sim(tiny):
+    return qs.MuscleSimulation(anatomy.Anatomy.from_model(tiny), rig.Rig.from_model(tiny))
+
+
+def free_residual(sim, res, b, j):
+    X_C, a, M = sim.inputs(b, j)
+    f = sim.problem.forces(res.X, a, M).reshape(-1)[sim.problem.free_dofs]
+    return np.abs(f).max()
+
+
+def test_rest_state_is_returned_at_once(sim):
+    r = sim.rig
+    res = sim.solve(r.weights(), np.zeros(6))
+    assert res.converged and res.iterations == 0
+    np.testing.assert_allclose(res.X, sim.anatomy.X, atol=1e-12)
+
+
+@pytest.mark.parametrize("pose", ["smile", "pucker", "jaw_open"])
+def test_solutions_balance_the_forces(sim, pose):
+    r = sim.rig
+    b, j = {"smile": (r.weights(AU12_L=1.0, AU12_R=1.0), np.zeros(6)),
+            "pucker": (r.weights(AU18=1.0), np.zeros(6)),
+            "jaw_open": (r.weights(AU26=1.0), np.array([0.3, 0, 0, 0, 0, 0]))}[pose]
+    res = sim.solve(b, j, tol=1e-8)
+    assert res.converged and res.residual <= 1e-8
+    assert free_residual(sim, res, b, j) <= 1e-8  # checked independently of the solver
+    np.testing.assert_allclose(res.X[sim.anatomy.constrained], sim.anatomy.constrained_positions(j), atol=1e-12)
+    assert res.residuals[0] > 1e3 * res.residuals[-1]  # it did real work
+    # the last steps converge quadratically (the exact Hessian near the answer)
+    r_ = np.array(res.residuals)
+    assert r_[-1] < 1e-3 * r_[-2] or r_[-2] < 1e-6
+    # the skin follows the rig closely but not exactly: the physics has its say
+    gap = np.abs(res.X[:sim.anatomy.n_skin] - r.evaluate(b, j)).max()
+    assert 1e-3 < gap < 1.0
+
+
+def test_activation_alone_shortens_the_muscle(sim):
+    """With the targets at rest, activating the zygomaticus pulls its curve shorter."""
+    a_m = sim.muscles
+    m = a_m.index("zygomaticus_major_L")
+    X_C = sim.anatomy.constrained_positions(np.zeros(6))
+    act = np.zeros(a_m.n_muscles)
+    act[m] = 1.0
+    res = sim.problem.solve(X_C, act, a_m.targets(sim.rig.weights(), np.zeros(6)))
+    C = sim.anatomy.curve_points(res.X)
+    o = a_m.curve_offsets
+    length = np.linalg.norm(np.diff(C[o[m]:o[m + 1]], axis=0), axis=1).sum()
+    assert length < 0.995 * a_m.rest_length[m]
+
+
+def test_warm_start_from_last_is_faster(sim):
+    r = sim.rig
+    b = r.weights(AU12_L=0.8)
+    first = sim.solve(b, np.zeros(6))
+    again = sim.solve(b * 1.02, np.zeros(6), warm="last")
+    assert again.converged and again.iterations < first.iterations
+
+
+def test_forced_failure_is_reported(sim):
+    r = sim.rig
+    b = r.weights(AU18=1.0)
+    with pytest.raises(qs.NotConvergedError, match="did not converge: max_iter reached after 1 iterations"):
+        sim.solve(b, np.zeros(6), max_iter=1)
+    res = sim.solve(b, np.zeros(6), max_iter=1, raise_on_failure=False)
+    assert not res.converged and res.residual > res.tol
+    with pytest.raises(qs.NotConvergedError):
+        res.require_converged()
+
+
+def test_spring_closed_form_with_a_massless_material():
+    """No elastic stiffness: the free vertex goes exactly to its track target."""
+    X0, tets = regular_tet(1.0)
+    soft = cm.Material(mu10=0.0, mu01=0.0, kappa=0.0, sigma_max=0.0)
+    problem = qs.QuasistaticProblem(fvm.FVMMesh(X0, tets, material=soft), Tracks([0, 1], [3], 5.0, 4), [0, 1, 2])
+    M = X0[3:] + [[0.1, -0.05, 0.2]]
+    res = problem.solve(X0[:3], np.zeros(0), M)
+    np.testing.assert_allclose(res.X[3], M[0], atol=1e-12)
+    assert res.iterations == 1  # a quadratic energy: one Newton step
+
+
+def test_bad_start_is_reported(sim):
+    X = sim.anatomy.X.copy()
+    X[sim.problem.free[:50]] *= -1.0
+    X_C, a, M = sim.inputs(sim.rig.weights(), np.zeros(6))
+    with pytest.raises(ValueError, match="invert some tets"):
+        sim.problem.solve(X_C, a, M, X0=X)
