@@ -31,7 +31,8 @@ from .fvm import FVMMesh
 from .linalg import SPDSolver
 from .tracks import Tracks
 
-__all__ = ["QuasistaticResult", "NotConvergedError", "QuasistaticProblem", "MuscleSimulation"]
+__all__ = ["QuasistaticResult", "NotConvergedError", "QuasistaticProblem", "MuscleSimulation",
+           "default_contacts"]
 
 
 class NotConvergedError(RuntimeError):
@@ -136,7 +137,7 @@ class QuasistaticProblem:
             return np.inf
 
     def solve(self, X_C, a, M, X0=None, tol: float = 1e-7, max_iter: int = 50, psd="auto",
-              raise_on_failure: bool = True, verbose: bool = False) -> QuasistaticResult:
+              raise_on_failure: bool = True, verbose: bool = False, contact_updates: int = 10) -> QuasistaticResult:
         """Newton-Raphson with backtracking on the total energy.
 
         Parameters
@@ -157,6 +158,10 @@ class QuasistaticProblem:
             above 1e-3 of its first value and uses the exact Hessian after that (quadratic
             convergence), falling back to the projection for a step whose exact matrix cannot be
             factorised or does not point downhill.
+        contact_updates : int
+            The contact planes (see :mod:`reference.collisions`) are refreshed at the first
+            this many Newton iterations and then frozen, so that a vertex cannot cycle between
+            planes and Newton ends quadratically on one smooth problem.
         """
         X = (self.fvm.X_rest if X0 is None else np.asarray(X0, dtype=float)).copy()
         X[self.constrained] = X_C
@@ -168,6 +173,9 @@ class QuasistaticProblem:
         message = "max_iter reached"
         it = 0
         for it in range(max_iter + 1):
+            if self.collisions is not None and hasattr(self.collisions, "update") and it < contact_updates:
+                self.collisions.update(X)  # contact planes, fixed during the line search
+                E = self._safe_energy(X, a, M)
             g = -self.forces(X, a, M).reshape(-1)[self.free_dofs]  # dE/dX_U
             r = float(np.abs(g).max()) if g.size else 0.0
             residuals.append(r)
@@ -228,16 +236,19 @@ class MuscleSimulation:
     track_stiffness : float or ndarray (M,)
         ``K_m`` (kPa cm).
     activation_kind : {"smooth", "linear"}
-    collisions : optional contact model (see :class:`QuasistaticProblem`)
+    collisions : optional contact model (see :class:`QuasistaticProblem`), or ``"default"``
+        for :func:`default_contacts` (lips and teeth, when the model names its lip groups)
     """
 
     def __init__(self, anatomy, rig, material: Material = Material(), track_stiffness=20.0,
-                 activation_kind: str = "smooth", collisions=None):
+                 activation_kind: str = "smooth", collisions=None, lip_groups=None):
         self.anatomy, self.rig = anatomy, rig
         self.dX = anatomy.volume_basis(rig.deltas)
         self.muscles = anatomy.muscle_model(rig)
         self.volume_rig = anatomy.volume_rig(rig, self.dX)
         self.fvm = FVMMesh.from_anatomy(anatomy, material)
+        if isinstance(collisions, str) and collisions == "default":
+            collisions = default_contacts(anatomy, rig, lip_groups)
         d = anatomy.muscles
         self.tracks = Tracks(d["muscle_vertex_offsets"], d["muscle_vertices"], track_stiffness, len(anatomy.X))
         self.problem = QuasistaticProblem(self.fvm, self.tracks, anatomy.constrained, collisions)
@@ -260,7 +271,10 @@ class MuscleSimulation:
         return a.X + self._interpolator.solve(np.concatenate([skin, bone]))
 
     def inputs(self, b, j) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(X_C(j), a(b, j), M(b, j))``: everything Eq. 6 needs from the rig."""
+        """``(X_C(j), a(b, j), M(b, j))``: everything Eq. 6 needs from the rig (and the teeth
+        proxies of the contacts follow the jaw)."""
+        if self.problem.collisions is not None and hasattr(self.problem.collisions, "set_jaw"):
+            self.problem.collisions.set_jaw(j)
         return (self.anatomy.constrained_positions(j), self.muscles.activations(b, j, self.activation_kind),
                 self.muscles.targets(b, j))
 
@@ -292,3 +306,44 @@ class MuscleSimulation:
                 X, W = result.X, W_next
         self.last = result
         return result
+
+
+def default_contacts(anatomy, rig, lip_groups, triangles=None, stiffness: float = 200.0):
+    """Lip-lip contact between the skin triangles of the two lips, and two teeth proxies.
+
+    Parameters
+    ----------
+    lip_groups : (ndarray, ndarray)
+        Skin vertices of the upper and of the lower lip (the model's ``groups["lip_upper"]``,
+        ``groups["lip_lower"]``).
+    triangles : ndarray (F, 3)
+        The skin triangles.
+
+    The teeth are ellipsoids behind the lips (upper: cranium, lower: jaw), across the mouth's
+    width, pushed back until no flesh vertex is inside them at rest; the free flesh vertices
+    within 2.5 cm of the mouth are tested against them.
+    """
+    from .collisions import Contacts, LipContact, TeethProxy, lip_triangles
+
+    if lip_groups is None or triangles is None:
+        raise ValueError("default contacts need the lip vertex groups and the skin triangles")
+    up, lo = (np.asarray(g, np.int64) for g in lip_groups)
+    lips = LipContact(lip_triangles(triangles, up), lip_triangles(triangles, lo), stiffness)
+    X = anatomy.X
+    mouth = np.concatenate([up, lo])
+    centre = X[mouth].mean(axis=0)
+    width = np.ptp(X[mouth, 0])
+    is_free = np.ones(len(X), bool)
+    is_free[anatomy.constrained] = False
+    near = np.flatnonzero(is_free & (np.linalg.norm(X - centre, axis=1) < 2.5))
+    terms = [lips]
+    for bone, dy in ((0, 0.45), (1, -0.45)):
+        radii = np.array([0.55 * width, 0.45, 1.2])
+        c = centre + [0.0, dy, -1.2]
+        proxy = TeethProxy(c, radii, near, bone, anatomy.jaw_pivot, stiffness)
+        for _ in range(100):  # back it off until nothing is inside at rest
+            if proxy.level(X)[0].max() < -0.02:
+                break
+            proxy.c = proxy.c - [0.0, 0.0, 0.1]
+        terms.append(proxy)
+    return Contacts(*terms)
