@@ -1,0 +1,111 @@
+"""Contact: lips against each other, flesh against the teeth proxies."""
+
+import numpy as np
+import pytest
+
+from reference import anatomy, collisions as col, gradcheck as gc, quasistatics as qs, rig
+
+
+@pytest.fixture(scope="module")
+def setup(tiny):
+    r = rig.Rig.from_model(tiny)
+    a = anatomy.Anatomy.from_model(tiny)
+    contacts = qs.default_contacts(a, r, (tiny.groups["lip_upper"], tiny.groups["lip_lower"]), tiny.triangles)
+    return r, a, contacts
+
+
+def pressed(r, a, j=np.array([-0.04, 0, 0, 0, 0, 0])):
+    """Flesh with the skin where the rig puts it when the jaw clenches: the lips overlap."""
+    X = a.X.copy()
+    X[:a.n_skin] = r.evaluate(r.weights(), j)
+    return X
+
+
+def test_signed_distance_and_barycentrics():
+    x0, x1, x2 = np.array([[0, 0, 0.0]]), np.array([[1, 0, 0.0]]), np.array([[0, 1, 0.0]])
+    s, bary, n = col.signed_distance(np.array([[0.25, 0.5, -0.3]]), x0, x1, x2)
+    assert s[0] == pytest.approx(-0.3)
+    np.testing.assert_allclose(bary[0], [0.25, 0.25, 0.5])
+    np.testing.assert_allclose(n[0], [0, 0, 1])
+
+
+def test_lip_contact_derivatives_with_contacts_active(setup):
+    r, a, contacts = setup
+    lips = contacts.terms[0]
+    X = pressed(r, a)
+    lips.update(X)
+    pairs, s = lips.active_pairs(X)
+    assert len(pairs) >= 3 and s.min() < -0.05  # contacts are active (and deep) before checking
+    x = X.reshape(-1)
+    dirs = np.random.default_rng(0).standard_normal((3, x.size)) * 1e-3
+    res = gc.check_jacobian(lambda y: lips.energy(y.reshape(-1, 3)), -lips.forces(X).reshape(1, -1), x,
+                            tol=1e-6, directions=dirs, steps=(1e-2, 1e-3, 1e-4))
+    assert res.ok, str(res)
+    res = gc.check_jacobian(lambda y: lips.forces(y.reshape(-1, 3)), -lips.hessian(X), x, tol=1e-6,
+                            directions=dirs, steps=(1e-2, 1e-3, 1e-4))
+    assert res.ok, str(res)
+    f = lips.forces(X)
+    np.testing.assert_allclose(f.sum(axis=0), 0.0, atol=1e-10)  # action = reaction
+    # upper-lip vertices are pushed up, lower-lip vertices down
+    up, lo = lips.verts
+    assert f[up, 1].sum() > 0 > f[lo, 1].sum()
+
+
+def test_teeth_proxy_derivatives_and_motion(setup):
+    r, a, contacts = setup
+    teeth = contacts.terms[2]  # lower teeth, on the jaw
+    X = a.X.copy()
+    assert teeth.energy(X) == 0.0  # nothing inside at rest
+    inside = teeth.vertices[:5]
+    X[inside] = teeth.c + 0.1 * np.random.default_rng(3).standard_normal((5, 3))  # five vertices in the teeth
+    phi, _, _ = teeth.level(X)
+    assert np.sum(phi > 0) == 5
+    x = X.reshape(-1)
+    res = gc.check_jacobian(lambda y: teeth.energy(y.reshape(-1, 3)), -teeth.forces(X).reshape(1, -1), x, tol=1e-6,
+                            directions=np.random.default_rng(1).standard_normal((3, x.size)))
+    assert res.ok, str(res)
+    res = gc.check_jacobian(lambda y: teeth.forces(y.reshape(-1, 3)), -teeth.hessian(X), x, tol=1e-6,
+                            directions=np.random.default_rng(2).standard_normal((3, x.size)))
+    assert res.ok, str(res)
+    # the jaw's teeth follow the jaw: a point fixed to the jaw keeps its level value
+    j = np.array([0.2, 0, 0, 0, 0.1, 0])
+    Rj, tj = rig.jaw_transform(j, teeth.pivot)
+    teeth.set_jaw(j)
+    moved = X.copy()
+    moved[teeth.vertices] = X[teeth.vertices] @ Rj.T + tj
+    np.testing.assert_allclose(teeth.level(moved)[0], phi, atol=1e-12)
+    teeth.set_jaw(np.zeros(6))
+
+
+@pytest.fixture(scope="module")
+def sim(tiny):
+    r = rig.Rig.from_model(tiny)
+    a = anatomy.Anatomy.from_model(tiny)
+    contacts = qs.default_contacts(a, r, (tiny.groups["lip_upper"], tiny.groups["lip_lower"]), tiny.triangles)
+    return qs.MuscleSimulation(a, r, collisions=contacts)
+
+
+@pytest.mark.parametrize("pose", ["press", "clench"])
+def test_solve_keeps_the_lips_apart(sim, pose):
+    r = sim.rig
+    b, j = {"press": (r.weights(AU24=1.0), np.zeros(6)),
+            "clench": (r.weights(), np.array([-0.04, 0, 0, 0, 0, 0]))}[pose]
+    lips = sim.problem.collisions.terms[0]
+    rig_skin = sim.anatomy.X.copy()
+    rig_skin[:sim.anatomy.n_skin] = r.evaluate(b, j)
+    lips.update(rig_skin)
+    rig_depth = -lips.active_pairs(rig_skin)[1].min()
+    res = sim.solve(b, j, tol=1e-8)
+    assert res.converged
+    lips.update(res.X)
+    pairs, s = lips.active_pairs(res.X)
+    assert len(pairs) >= 3  # the lips are in contact ...
+    assert -s.min() < 0.03 and -s.min() < 0.5 * rig_depth  # ... and do not pass through each other
+
+
+def test_jaw_open_with_contacts_converges(sim):
+    r = sim.rig
+    res = sim.solve(r.weights(AU26=1.0), np.array([0.3, 0, 0, 0, 0, 0]))
+    assert res.converged
+    up, lo = sim.problem.collisions.terms[0].verts  # the mouth is open: the lips far apart
+    assert res.X[up, 1].mean() > res.X[lo, 1].mean() + 1.0
