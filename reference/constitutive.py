@@ -63,7 +63,7 @@ import numpy as np
 
 __all__ = [
     "Material", "InvertedElementError", "invariant_derivatives", "TERMS",
-    "term_energy", "term_first_piola", "term_first_piola_derivative",
+    "term_energy", "term_first_piola", "term_first_piola_derivative", "ISOTROPIC", "FIBRE",
     "energy_density", "first_piola", "first_piola_derivative", "project_psd",
     "fibre_passive_curve", "fibre_active_curve",
 ]
@@ -136,11 +136,12 @@ def invariant_derivatives(F: np.ndarray, d: np.ndarray | None = None, second: bo
     if second:
         II = np.einsum("ik,jl->ijkl", I, I)[None]  # d_ik d_jl
         out["dd_I1"] = np.broadcast_to(2.0 * II, (len(F), 3, 3, 3, 3))
-        out["dd_I2"] = (4.0 * np.einsum("tij,tkl->tijkl", F, F) + 2.0 * I1[:, None, None, None, None] * II
-                        - 2.0 * (np.einsum("ik,tlj->tijkl", I, C) + np.einsum("til,tkj->tijkl", F, F)
+        FF = F[:, :, :, None, None] * F[:, None, None, :, :]  # F_ij F_kl
+        out["dd_I2"] = (4.0 * FF + 2.0 * I1[:, None, None, None, None] * II
+                        - 2.0 * (np.einsum("ik,tlj->tijkl", I, C) + np.transpose(FF, (0, 1, 4, 3, 2))
                                  + np.einsum("tik,jl->tijkl", B, I)))
-        out["dd_J"] = J[:, None, None, None, None] * (np.einsum("tij,tkl->tijkl", FinvT, FinvT)
-                                                      - np.einsum("til,tkj->tijkl", FinvT, FinvT))
+        GG = FinvT[:, :, :, None, None] * FinvT[:, None, None, :, :]  # Finv_ji Finv_lk
+        out["dd_J"] = J[:, None, None, None, None] * (GG - np.transpose(GG, (0, 1, 4, 3, 2)))
     if d is not None:
         a = np.einsum("tij,tj->ti", F, d)  # F d, (T, 3)
         lam = np.linalg.norm(a, axis=1)
@@ -237,48 +238,56 @@ def _fibre_active(inv, m, d=None, a=None):
 TERMS = {"mooney_rivlin": _mooney_rivlin, "volume": _volume,
          "fibre_passive": _fibre_passive, "fibre_active": _fibre_active}
 _FIBRE_TERMS = ("fibre_passive", "fibre_active")
+ISOTROPIC = ("mooney_rivlin", "volume")  # the terms every tet has
+FIBRE = _FIBRE_TERMS  # the terms of each (muscle, tet) pair
 
 
-def _evaluate(term, F, d, a, m, order):
+def _evaluate(terms, F, d, a, m, order):
+    """The sum of several terms at one order (0: energy, 1: P, 2: dP/dF), sharing the
+    invariants (the fibre terms of a call must share ``d``)."""
+    terms = (terms,) if isinstance(terms, str) else tuple(terms)
     F = np.asarray(F, dtype=float)
-    fibre = term in _FIBRE_TERMS
+    fibre = any(t in _FIBRE_TERMS for t in terms)
     if fibre and d is None:
-        raise ValueError(f"term {term!r} needs fibre directions d")
+        raise ValueError(f"terms {terms} need fibre directions d")
     inv = invariant_derivatives(F, np.asarray(d, dtype=float) if fibre else None, second=order >= 2)
-    names, g, gx, gxx = TERMS[term](inv, m, d, np.zeros(len(F)) if a is None else a)
-    if order == 0:
-        return g
-    dx = np.stack([inv[f"d_{n}"] for n in names], axis=1)  # (T, n, 3, 3)
-    P = np.einsum("ta,taij->tij", gx, dx)
-    if order == 1:
-        return P
-    ddx = np.stack([inv[f"dd_{n}"] for n in names], axis=1)  # (T, n, 3, 3, 3, 3)
-    return (np.einsum("ta,taijkl->tijkl", gx, ddx)
-            + np.einsum("tab,taij,tbkl->tijkl", gxx, dx, dx))
+    a = np.zeros(len(F)) if a is None else a
+    out = 0.0
+    for term in terms:
+        names, g, gx, gxx = TERMS[term](inv, m, d, a)
+        if order == 0:
+            out = out + g
+            continue
+        dx = np.stack([inv[f"d_{n}"] for n in names], axis=1)  # (T, n, 3, 3)
+        if order == 1:
+            out = out + np.einsum("ta,taij->tij", gx, dx)
+            continue
+        ddx = np.stack([inv[f"dd_{n}"] for n in names], axis=1)  # (T, n, 3, 3, 3, 3)
+        out = out + (np.einsum("ta,taijkl->tijkl", gx, ddx, optimize=True)
+                     + np.einsum("tab,taij,tbkl->tijkl", gxx, dx, dx, optimize=True))
+    return out
 
 
-def term_energy(term: str, F, d=None, a=None, material: Material = Material()) -> np.ndarray:
-    """Energy density of one term (a key of :data:`TERMS`), shape (T,)."""
+def term_energy(term, F, d=None, a=None, material: Material = Material()) -> np.ndarray:
+    """Energy density of one term (a key of :data:`TERMS`) or the sum of a tuple of them, (T,)."""
     return _evaluate(term, F, d, a, material, 0)
 
 
-def term_first_piola(term: str, F, d=None, a=None, material: Material = Material()) -> np.ndarray:
+def term_first_piola(term, F, d=None, a=None, material: Material = Material()) -> np.ndarray:
     """``P = dPsi/dF`` of one term, shape (T, 3, 3)."""
     return _evaluate(term, F, d, a, material, 1)
 
 
-def term_first_piola_derivative(term: str, F, d=None, a=None, material: Material = Material()) -> np.ndarray:
+def term_first_piola_derivative(term, F, d=None, a=None, material: Material = Material()) -> np.ndarray:
     """``dP/dF`` of one term, shape (T, 3, 3, 3, 3), ``[t, i, j, k, l] = dP_ij / dF_kl``."""
     return _evaluate(term, F, d, a, material, 2)
 
 
 def _total(order, F, d, a, material):
-    out = sum(_evaluate(t, F, d, a, material, order) for t in ("mooney_rivlin", "volume"))
+    terms = ("mooney_rivlin", "volume")
     if d is not None:
-        out = out + _evaluate("fibre_passive", F, d, a, material, order)
-        if a is not None:
-            out = out + _evaluate("fibre_active", F, d, a, material, order)
-    return out
+        terms += ("fibre_passive",) + (("fibre_active",) if a is not None else ())
+    return _evaluate(terms, F, d, a, material, order)
 
 
 def energy_density(F, d=None, a=None, material: Material = Material()) -> np.ndarray:

@@ -112,30 +112,20 @@ class FVMMesh:
     def energy(self, X, a=None) -> float:
         """``E = sum_t vol_t Psi(F_t)`` with every (muscle, tet) fibre term (kPa cm^3)."""
         F = self.deformation_gradients(X)
-        e = self.vol * (cm.term_energy("mooney_rivlin", F, material=self.material)
-                        + cm.term_energy("volume", F, material=self.material))
-        total = e.sum()
+        total = (self.vol * cm.term_energy(cm.ISOTROPIC, F, material=self.material)).sum()
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
-            ef = (cm.term_energy("fibre_passive", Ff, d, material=self.material)
-                  + cm.term_energy("fibre_active", Ff, d, af, material=self.material))
-            total += (self.vol[self.fibre_tets] * ef).sum()
+            total += (self.vol[self.fibre_tets] * cm.term_energy(cm.FIBRE, Ff, d, af, material=self.material)).sum()
         return float(total)
 
     def element_stress(self, X, a=None, active_only=False) -> np.ndarray:
         """Per-tet first Piola-Kirchhoff stress ``P_t`` (all terms), shape (T, 3, 3)."""
         F = self.deformation_gradients(X)
-        if active_only:
-            P = np.zeros_like(F)
-        else:
-            P = (cm.term_first_piola("mooney_rivlin", F, material=self.material)
-                 + cm.term_first_piola("volume", F, material=self.material))
+        P = np.zeros_like(F) if active_only else cm.term_first_piola(cm.ISOTROPIC, F, material=self.material)
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
-            Pf = cm.term_first_piola("fibre_active", Ff, d, af, material=self.material)
-            if not active_only:
-                Pf = Pf + cm.term_first_piola("fibre_passive", Ff, d, material=self.material)
-            np.add.at(P, self.fibre_tets, Pf)
+            terms = ("fibre_active",) if active_only else cm.FIBRE
+            np.add.at(P, self.fibre_tets, cm.term_first_piola(terms, Ff, d, af, material=self.material))
         return P
 
     def _scatter_forces(self, P: np.ndarray) -> np.ndarray:
@@ -165,13 +155,10 @@ class FVMMesh:
         """Per-tet ``dP/dF`` (all terms), shape (T, 3, 3, 3, 3); ``psd`` clamps each term's
         sum per tet to positive semi-definite."""
         F = self.deformation_gradients(X)
-        dP = (cm.term_first_piola_derivative("mooney_rivlin", F, material=self.material)
-              + cm.term_first_piola_derivative("volume", F, material=self.material))
+        dP = cm.term_first_piola_derivative(cm.ISOTROPIC, F, material=self.material)
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
-            dPf = (cm.term_first_piola_derivative("fibre_passive", Ff, d, material=self.material)
-                   + cm.term_first_piola_derivative("fibre_active", Ff, d, af, material=self.material))
-            np.add.at(dP, self.fibre_tets, dPf)
+            np.add.at(dP, self.fibre_tets, cm.term_first_piola_derivative(cm.FIBRE, Ff, d, af, material=self.material))
         return cm.project_psd(dP) if psd else dP
 
     def hessian(self, X, a=None, psd: bool = False) -> sp.csr_matrix:
