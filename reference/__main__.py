@@ -144,11 +144,65 @@ def anatomy_pictures(model, out: Path, prefix: str, progress) -> list:
     return paths
 
 
+SIMULATED = (  # poses the demo simulates, by the names each rig uses
+    {"smile": ({"AU12_L": 1.0, "AU12_R": 1.0}, 0.0), "pucker": ({"AU18": 1.0}, 0.0),
+     "lips pressed": ({"AU24": 1.0}, -0.03), "jaw open": ({"AU26": 1.0}, 0.3)},
+)
+
+
+def simulation_pictures(model, out: Path, progress) -> list:
+    """Simulate expressions (Eq. 6) and show the faces and the muscles coloured by activation."""
+    import time as _time
+
+    from . import anatomy, quasistatics, viz
+
+    rig = Rig.from_model(model)
+    anat = anatomy.Anatomy.from_model(model)
+    table = next((t for t in SIMULATED if all(n in rig.names for w, _ in t.values() for n in w)), None)
+    if table is None:
+        print("    (no simulated poses for this rig's blendshape names)")
+        return []
+    progress("simulating expressions: muscle tracks, activations, lip and teeth contact (Eq. 3-6)")
+    contacts = None
+    if {"lip_upper", "lip_lower"} <= set(model.groups):
+        contacts = quasistatics.default_contacts(anat, rig, (model.groups["lip_upper"], model.groups["lip_lower"]),
+                                                 model.triangles)
+    sim = quasistatics.MuscleSimulation(anat, rig, collisions=contacts)
+    print(f"    {'pose':13s} {'Newton':>6s} {'max |f_U|':>10s} {'time':>7s} {'|x - x_rig|':>11s} {'contacts':>8s}  most active")
+    skins, fleshes, acts, titles = [], [], [], []
+    for name, (w, jaw) in table.items():
+        b, j = rig.weights(**w), np.array([jaw, 0, 0, 0, 0, 0])
+        t = _time.perf_counter()
+        res = sim.solve(b, j)
+        a = sim.muscles.activations(b, j)
+        n_contacts = 0
+        if contacts is not None:
+            contacts.terms[0].update(res.X)
+            n_contacts = len(contacts.terms[0].active_pairs(res.X)[0])
+        gap = np.abs(res.X[:anat.n_skin] - rig.evaluate(b, j)).max()
+        top = np.argsort(-a)[:2]
+        print(f"    {name:13s} {res.iterations:6d} {res.residual:10.1e} {_time.perf_counter() - t:6.1f}s {gap:9.3f}cm "
+              f"{n_contacts:8d}  " + ", ".join(f"{sim.muscles.names[k]} {a[k]:.2f}" for k in top), flush=True)
+        skins.append(res.X[:anat.n_skin])
+        fleshes.append(res.X)
+        acts.append(a)
+        titles.append(name)
+    paths = [viz.render_faces(out / "face_simulated.png", skins, model.triangles, model.albedo,
+                              titles=[f"simulated: {t}" for t in titles], columns=4, view="front", zoom=1.3)]
+    d = anat.muscles
+    o = d["muscle_tet_offsets"]
+    mtets = [d["muscle_tets"][o[m]:o[m + 1]] for m in range(len(o) - 1)]
+    paths.append(viz.render_anatomy(out / "face_simulated_activations.png", skins, model.triangles, fleshes,
+                                    anat.tets, mtets, anat.muscle_names, titles=[f"{t}: activation" for t in titles],
+                                    view="front", activations=acts, columns=4))
+    return paths
+
+
 def demo(args) -> int:
     out = Path(args.out)
     ict = None if args.no_ict else Path(args.ict) if args.ict else ICT_DEFAULT
     use_ict = ict is not None and ict.exists() and not args.model.startswith("ict")
-    progress = _Progress(8 + (3 if use_ict else 0))  # load, 4 surface steps, 3 per anatomy
+    progress = _Progress(9 + (3 if use_ict else 0))  # load, 4 surface steps, 3 per anatomy, simulation
     progress(f"loading model {args.model!r}")
     model = _load(args.model)
     rig = Rig.from_model(model)
@@ -156,6 +210,10 @@ def demo(args) -> int:
     print(f"    blendshapes: {', '.join(rig.names)}")
     paths = surface_pictures(model, out, progress)
     paths += anatomy_pictures(model, out, "face", progress)
+    if model.has_volume:
+        paths += simulation_pictures(model, out, progress)
+    else:
+        progress("(no stored anatomy: the simulation is shown for models with a volumetric part)")
     if use_ict:
         paths += anatomy_pictures(io.from_ict(ict), out, "ict", progress)
     elif ict is not None and not ict.exists():

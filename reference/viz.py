@@ -104,7 +104,8 @@ def muscle_colours(names) -> list[tuple]:
 
 def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_names, curves=None,
                    curve_offsets=None, titles=None, view="three_quarter", columns: int | None = None,
-                   tile=(420, 460), skin_opacity: float = 0.22, zoom: float = 1.0, focus=None) -> Path:
+                   tile=(420, 460), skin_opacity: float = 0.22, zoom: float = 1.0, focus=None,
+                   activations=None) -> Path:
     """Muscles inside a translucent skin, one tile per pose.
 
     Parameters
@@ -121,6 +122,8 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
         Their names (a left/right pair shares a colour, see :func:`muscle_colours`).
     curves : list of ndarray (P, 3), optional
         Muscle centre-line points per tile, split by ``curve_offsets`` (M + 1,).
+    activations : list of ndarray (M,), optional
+        Colour the muscles of each tile by activation (0 white, 1 dark red) instead of by name.
     """
     pv = _pyvista()
     n = len(skins)
@@ -129,7 +132,10 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
     views = [view] * n if isinstance(view, str) else list(view)
     tri = np.asarray(triangles, dtype=np.int64)
     tri_cells = np.concatenate([np.full((len(tri), 1), 3), tri], axis=1).reshape(-1)
+    import matplotlib
+
     colours = muscle_colours(muscle_names)
+    heat = matplotlib.colormaps["Reds"]
     centre = np.asarray(skins[0]).mean(axis=0) if focus is None else np.asarray(focus, dtype=float)
     plotter = pv.Plotter(off_screen=True, shape=(rows, columns),
                          window_size=(tile[0] * columns, tile[1] * rows), border=False)
@@ -141,7 +147,8 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
             grid = pv.UnstructuredGrid(cells, np.full(len(mt), pv.CellType.TETRA, dtype=np.uint8),
                                        np.asarray(fleshes[i], dtype=float))
             surface = grid.extract_surface(algorithm="dataset_surface").clean().smooth_taubin(n_iter=20)
-            plotter.add_mesh(surface, color=colours[m], smooth_shading=True)
+            colour = colours[m] if activations is None else heat(0.15 + 0.85 * float(activations[i][m]))[:3]
+            plotter.add_mesh(surface, color=colour, smooth_shading=True)
         if curves is not None:
             for m in range(len(curve_offsets) - 1):
                 pts = np.asarray(curves[i])[curve_offsets[m]:curve_offsets[m + 1]]
