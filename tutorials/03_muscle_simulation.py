@@ -1,0 +1,129 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+# ---
+
+# %% [markdown]
+# # Lesson 3: the muscle simulation (Eq. 3-6)
+#
+# The flesh is a hyperelastic solid with muscle fibres.  The paper balances three forces on its
+# free vertices,
+#
+# $$f_{fvm}(X; a) + f_{collisions}(X) + f_{tracks}(X; M) = 0,\qquad X_C = X_C(j),$$
+#
+# with the activations $a$ and the track targets $M$ coming from the rig (lesson 2).  Here we
+# build each force, check it against finite differences, and solve.
+# `REFERENCE_SMOKE=1` uses the tiny face; `REFERENCE_OUT` says where the pictures go.
+
+# %%
+import os
+from pathlib import Path
+
+import numpy as np
+
+from reference import anatomy, constitutive as cm, fvm, gradcheck, io, quasistatics as qs, viz
+from reference.rig import Rig
+
+SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
+OUT = Path(os.environ.get("REFERENCE_OUT", Path(__file__).resolve().parent / "out"))
+model = io.load_default("tiny" if SMOKE else "small")
+rig, anat = Rig.from_model(model), anatomy.Anatomy.from_model(model)
+
+# %% [markdown]
+# ## Step 1: the material
+#
+# $\Psi = \mu_{10}(\tilde I_1 - 3) + \mu_{01}(\tilde I_2 - 3) + \frac{\kappa}{2}(J-1)^2
+#   + \sigma_{max}\,[\Psi_p(\lambda) + a\,\Psi_a(\lambda)]$, with $\lambda = |F d|$ and the
+# force-length curves of Blemker and Delp.  Two closed forms: at small strain it is linear
+# elasticity with shear modulus $\mu = 2(\mu_{10} + \mu_{01})$; at rest an active fibre pulls with
+# $\sigma_{max}$ along itself.
+
+# %%
+mat = cm.Material()
+dP = cm.first_piola_derivative(np.eye(3)[None])[0]
+print(f"shear modulus {mat.shear_modulus} kPa: dP_0101 + dP_0110 = {dP[0, 1, 0, 1] + dP[0, 1, 1, 0]:.3f} "
+      f"(2 mu = {2 * mat.shear_modulus})")
+d = np.array([[0.0, 0.6, 0.8]])
+print("active stress at rest along d = (0, .6, .8):\n", np.round(cm.first_piola(np.eye(3)[None], d, np.ones(1))[0], 3))
+
+# %% [markdown]
+# ## Step 2: the derivative ladder on one element
+#
+# Energy, then $P = \partial\Psi/\partial F$, then $\partial P/\partial F$, each against central
+# differences of the one before.
+
+# %%
+F = np.array([[1.1, 0.05, -0.02], [0.03, 0.92, 0.04], [-0.01, 0.06, 1.04]])
+a = np.array([0.6])
+r1 = gradcheck.check_jacobian(lambda f: cm.energy_density(f.reshape(1, 3, 3), d, a),
+                              cm.first_piola(F[None], d, a).reshape(1, 9), F.reshape(-1), tol=1e-7)
+r2 = gradcheck.check_jacobian(lambda f: cm.first_piola(f.reshape(1, 3, 3), d, a),
+                              cm.first_piola_derivative(F[None], d, a).reshape(9, 9), F.reshape(-1), tol=1e-6)
+print(f"P: {r1.error:.1e}   dP/dF: {r2.error:.1e}")
+assert r1.ok and r2.ok
+
+# %% [markdown]
+# ## Step 3: finite-volume forces and the stiffness
+#
+# Teran et al.'s FVM: the force on vertex $a$ of a tet is $P\,b_a$, with $b_a$ one third of the
+# area-weighted outward normal of the face opposite $a$.  On linear tets this is exactly
+# $-\partial E/\partial x_a$ of $E = \sum_t \mathrm{vol}_t \Psi(F_t)$.  The stiffness
+# $-\partial f/\partial X$ is assembled into a CSR pattern built once.
+
+# %%
+mesh = fvm.FVMMesh.from_anatomy(anat)
+rng = np.random.default_rng(0)
+X = anat.X + 0.02 * np.sin(anat.X @ rng.standard_normal((3, 3)))
+act = np.linspace(0.0, 0.8, mesh.n_muscles)
+dirs = rng.standard_normal((2, X.size))
+r3 = gradcheck.check_jacobian(lambda x: mesh.energy(x.reshape(-1, 3), act), -mesh.forces(X, act).reshape(1, -1),
+                              X.reshape(-1), directions=dirs, tol=1e-6, steps=(1e-5, 1e-6, 1e-7))
+r4 = gradcheck.check_jacobian(lambda x: mesh.forces(x.reshape(-1, 3), act), mesh.force_jacobian(X, act),
+                              X.reshape(-1), directions=dirs, tol=1e-6, steps=(1e-5, 1e-6, 1e-7))
+print(f"forces = -dE/dX: {r3.error:.1e};  df/dX: {r4.error:.1e};  stiffness nnz {mesh.nnz}")
+assert r3.ok and r4.ok
+
+# %% [markdown]
+# ## Step 4: solving Eq. 6
+#
+# Newton-Raphson on the total energy with a backtracking line search.  Far from the answer each
+# tet's $\partial P/\partial F$ is projected to positive semi-definite (every step goes
+# downhill), near it the exact Hessian takes over and the force falls quadratically.  Lip-lip
+# and lip-teeth contact are penalties; the lips' groups in the model file say which skin is
+# which lip.
+
+# %%
+contacts = qs.default_contacts(anat, rig, (model.groups["lip_upper"], model.groups["lip_lower"]), model.triangles)
+sim = qs.MuscleSimulation(anat, rig, collisions=contacts)
+poses = {"smile": (rig.weights(AU12_L=1.0, AU12_R=1.0), np.zeros(6)),
+         "lips pressed": (rig.weights(AU24=1.0), np.array([-0.03, 0, 0, 0, 0, 0]))}
+results = {}
+for name, (b, j) in poses.items():
+    res = sim.solve(b, j)
+    results[name] = res
+    print(f"{name}: {res.iterations} Newton steps, max|f_U| " + " -> ".join(f"{r:.0e}" for r in res.residuals))
+    assert res.converged
+lips = contacts.terms[0]
+lips.update(results["lips pressed"].X)
+pairs, s = lips.active_pairs(results["lips pressed"].X)
+print(f"lips pressed: {len(pairs)} contacts, deepest {-s.min() * 10:.2f} mm (the penalty's give)")
+assert len(pairs) > 0
+
+# %% [markdown]
+# ## Step 5: a picture
+#
+# The simulated smile and pressed lips, and their muscles coloured by activation.
+
+# %%
+skins = [results[n].X[:anat.n_skin] for n in poses]
+path = viz.render_faces(OUT / "03_simulated.png", skins, model.triangles, model.albedo, titles=list(poses))
+o = anat.muscles["muscle_tet_offsets"]
+mtets = [anat.muscles["muscle_tets"][o[m]:o[m + 1]] for m in range(len(o) - 1)]
+path2 = viz.render_anatomy(OUT / "03_activations.png", skins, model.triangles, [results[n].X for n in poses],
+                           anat.tets, mtets, anat.muscle_names, titles=list(poses), view="front",
+                           activations=[sim.muscles.activations(*p) for p in poses.values()])
+print("wrote", path, path2)
