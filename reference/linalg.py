@@ -1,7 +1,9 @@
 """One sparse symmetric positive-definite solver: factor once, solve many right-hand sides.
 
 Every linear solve of the project goes through :class:`SPDSolver`, so that a faster backend can be
-swapped in at one place.  The plain path is SciPy's SuperLU (``splu``) with the
+swapped in at one place.  The fast path is Intel MKL's PARDISO through ``pypardiso`` (installed
+with the project on x86-64 Linux and Windows), as a symmetric positive-definite matrix
+(``mtype=2``, upper triangle), multi-threaded.  The plain path is SciPy's SuperLU (``splu``) with the
 ``MMD_AT_PLUS_A`` ordering (minimum degree on ``A + A^T``, the right ordering for a symmetric
 pattern) *and* SuperLU's symmetric mode with diagonal pivots (``SymmetricMode=True``,
 ``diag_pivot_thresh=0``), which is safe for SPD matrices because their diagonal pivots never
@@ -17,7 +19,17 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["SPDSolver"]
+try:  # the fast path, when it is installed
+    import pypardiso
+except ImportError:  # pragma: no cover - depends on the platform
+    pypardiso = None
+
+__all__ = ["SPDSolver", "BACKENDS"]
+
+BACKENDS = ("pardiso", "splu") if pypardiso is not None else ("splu",)
+# Below this many unknowns SuperLU in symmetric mode factorises faster here than PARDISO (whose
+# threads cost more than they save on a 2-core machine): measured by benchmarks/bench_physics.py.
+PARDISO_MIN_SIZE = 40_000
 
 
 class SPDSolver:
@@ -27,23 +39,49 @@ class SPDSolver:
     ----------
     A : sparse matrix, shape (n, n)
         Symmetric positive definite (only checked for shape and finiteness here; an indefinite
-        matrix fails in the factorisation or gives a solution that :meth:`solve` reports).
+        matrix fails in the factorisation, raising ``numpy.linalg.LinAlgError``, or gives a
+        solution that :meth:`solve` reports).
+    backend : {"auto", "pardiso", "splu"}
+        ``"auto"``: PARDISO when importable and ``n >= PARDISO_MIN_SIZE``, else SuperLU.
 
     Attributes
     ----------
     backend : str
-        Which factorisation is in use (``"splu"``).
+        Which factorisation is in use.
     n : int
     """
 
-    def __init__(self, A):
-        A = sp.csc_matrix(A, dtype=float)
+    def __init__(self, A, backend: str = "auto"):
         if A.shape[0] != A.shape[1]:
             raise ValueError(f"SPDSolver: matrix must be square, got {A.shape}")
+        if backend == "auto":
+            backend = "pardiso" if "pardiso" in BACKENDS and A.shape[0] >= PARDISO_MIN_SIZE else "splu"
+        if backend not in BACKENDS:
+            raise ValueError(f"SPDSolver: backend {backend!r} is not available; choose one of {BACKENDS}")
+        self.n = A.shape[0]
+        self.backend = backend
+        if backend == "pardiso":
+            self._A = sp.triu(sp.csr_matrix(A, dtype=float), format="csr")
+            self._A.sort_indices()
+            if not np.all(np.isfinite(self._A.data)):
+                raise ValueError("SPDSolver: matrix has non-finite entries")
+            # SPD (mtype 2) first; a matrix that is only semi-definite to round-off (a Newton
+            # matrix after eigenvalue clamping) makes it fail with a zero pivot, and then the
+            # symmetric indefinite factorisation with Bunch-Kaufman pivoting (mtype -2) takes it
+            for mtype in (2, -2):
+                self._pardiso = pypardiso.PyPardisoSolver(mtype=mtype)  # defaults: METIS ordering
+                try:
+                    self._pardiso.factorize(self._A)
+                    break
+                except pypardiso.pardiso_wrapper.PyPardisoError as err:
+                    error = err
+            else:
+                raise np.linalg.LinAlgError(f"SPDSolver: PARDISO could not factorise ({error})")
+            self.mtype = mtype
+            return
+        A = sp.csc_matrix(A, dtype=float)
         if not np.all(np.isfinite(A.data)):
             raise ValueError("SPDSolver: matrix has non-finite entries")
-        self.n = A.shape[0]
-        self.backend = "splu"
         self._lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                              options={"SymmetricMode": True})
 
@@ -61,7 +99,10 @@ class SPDSolver:
         B = np.asarray(B, dtype=float)
         if B.shape[0] != self.n:
             raise ValueError(f"SPDSolver.solve: right-hand side has {B.shape[0]} rows, expected {self.n}")
-        X = self._lu.solve(B)
+        if self.backend == "pardiso":
+            X = self._pardiso.solve(self._A, B)
+        else:
+            X = self._lu.solve(B)
         if not np.all(np.isfinite(X)):
             raise np.linalg.LinAlgError("SPDSolver: solution is not finite (singular matrix?)")
         return X

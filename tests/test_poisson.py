@@ -6,7 +6,7 @@ import scipy.sparse as sp
 
 from helpers import box_tets, boundary_vertices, regular_tet
 from reference import poisson
-from reference.linalg import SPDSolver
+from reference.linalg import BACKENDS, SPDSolver
 
 
 def test_regular_tet_closed_form():
@@ -91,13 +91,37 @@ def test_linearity_of_the_precompute():
     np.testing.assert_allclose(shift, np.tile([1.0, -2.0, 0.5], (len(X), 1)), atol=1e-12)
 
 
-def test_spd_solver_many_right_hand_sides():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_spd_solver_many_right_hand_sides(backend):
     rng = np.random.default_rng(0)
     A = sp.random(60, 60, density=0.1, random_state=0)
     A = (A @ A.T + 5 * sp.eye(60)).tocsr()
-    s = SPDSolver(A)
+    s = SPDSolver(A, backend)
+    assert s.backend == backend
     B = rng.standard_normal((60, 7))
     np.testing.assert_allclose(A @ s.solve(B), B, atol=1e-10)
     np.testing.assert_allclose(A @ s.solve(B[:, 0]), B[:, 0], atol=1e-10)
+    np.testing.assert_allclose(s.solve(B), SPDSolver(A, "splu").solve(B), atol=1e-12)  # the oracle agrees
     with pytest.raises(ValueError, match="expected 60"):
         s.solve(B[:5])
+
+
+@pytest.mark.skipif("pardiso" not in BACKENDS, reason="pypardiso is not installed")
+def test_pardiso_takes_a_semi_definite_matrix():
+    # a 1D Laplacian with one Dirichlet end, plus a zero row/column pair kept by a tiny diagonal
+    n = 50
+    A = sp.diags([-np.ones(n - 1), 2 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1]).tolil()
+    A[n - 1, n - 1] = 1.0  # Neumann end: still positive definite
+    s = SPDSolver(A.tocsr(), "pardiso")
+    b = np.random.default_rng(0).standard_normal(n)
+    np.testing.assert_allclose(A @ s.solve(b), b, atol=1e-9)
+
+
+def test_spd_solver_backend_choice():
+    from reference import linalg
+
+    assert SPDSolver(sp.eye(3).tocsr()).backend == "splu"  # small: SuperLU
+    big = SPDSolver(sp.eye(linalg.PARDISO_MIN_SIZE).tocsr())
+    assert big.backend == BACKENDS[0]
+    with pytest.raises(ValueError, match="backend 'cholmod' is not available"):
+        SPDSolver(sp.eye(3).tocsr(), "cholmod")
