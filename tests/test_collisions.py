@@ -85,11 +85,13 @@ def sim(tiny):
     return qs.MuscleSimulation(a, r, collisions=contacts)
 
 
-@pytest.mark.parametrize("pose", ["press", "clench"])
+@pytest.mark.parametrize("pose", ["press", "clench", "jaw_open_pressed"])
 def test_solve_keeps_the_lips_apart(sim, pose):
     r = sim.rig
     b, j = {"press": (r.weights(AU24=1.0), np.zeros(6)),
-            "clench": (r.weights(), np.array([-0.04, 0, 0, 0, 0, 0]))}[pose]
+            "clench": (r.weights(), np.array([-0.04, 0, 0, 0, 0, 0])),
+            # the jaw opened a little while the lips press and the chin pushes the lower lip up
+            "jaw_open_pressed": (r.weights(AU24=2.0, AU17=1.0), np.array([0.02, 0, 0, 0, 0, 0]))}[pose]
     lips = sim.problem.collisions.terms[0]
     rig_skin = sim.anatomy.X.copy()
     rig_skin[:sim.anatomy.n_skin] = r.evaluate(b, j)
