@@ -39,7 +39,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from .rig import jaw_transform
+from .rig import jaw_transform, jaw_transform_derivative
 
 __all__ = ["LipContact", "TeethProxy", "Contacts", "lip_triangles"]
 
@@ -161,7 +161,8 @@ class LipContact:
         np.add.at(f, self.pairs, push[:, None, None] * self._grad())  # -dE/dz = k (delta - s) ds/dz
         return f
 
-    def hessian(self, X) -> sp.csr_matrix:
+    def hessian(self, X, psd: bool = False) -> sp.csr_matrix:
+        """``d^2 E/dX^2``; positive semi-definite already (``psd`` changes nothing)."""
         n = 3 * len(X)
         on = self.distances(X) < self.delta
         if not on.any():
@@ -225,8 +226,39 @@ class TeethProxy:
         f[self.vertices] = -self.k * np.maximum(phi, 0.0)[:, None] * grad
         return f
 
-    def hessian(self, X) -> sp.csr_matrix:
+    def jaw_force_derivative(self, X) -> np.ndarray:
+        """``df/dj`` at fixed ``X``, shape (3N, 6): the teeth move with the jaw (zero on the cranium).
+
+        With ``y = R^T (x - t)``, ``dy/dj_k = dR_k^T (x - t) - R^T dt_k``; ``phi = 1 - |A (y - c)|^2``
+        and ``grad phi = -2 R A^T A (y - c)`` give
+        ``df/dj_k = -k (dphi/dj_k grad phi + phi d(grad phi)/dj_k)`` inside.
+        """
+        out = np.zeros((3 * len(X), 6))
+        if self.bone == 0:
+            return out
+        R, t = self._frame()
+        dR, dt = jaw_transform_derivative(self.j, self.pivot)
+        x = X[self.vertices]
+        y = (x - t) @ R
+        phi, grad, _ = self.level(X)
+        inside = phi > 0
+        AtA = self.A.T @ self.A
+        dy = np.einsum("kba,nb->nka", dR, x - t) - np.einsum("ba,kb->ka", R, dt)[None]  # (n, 6, 3)
+        dphi = -2.0 * np.einsum("na,ab,nkb->nk", y - self.c, AtA, dy)  # (n, 6)
+        dgrad = -2.0 * (np.einsum("kab,bc,nc->nka", dR, AtA, y - self.c)
+                        + np.einsum("ab,bc,nkc->nka", R, AtA, dy))  # (n, 6, 3)
+        df = -self.k * (dphi[:, :, None] * grad[:, None, :] + phi[:, None, None] * dgrad)  # (n, 6, 3)
+        df[~inside] = 0.0
+        rows = 3 * self.vertices[:, None] + np.arange(3)  # (n, 3)
+        out[rows.reshape(-1)] = np.transpose(df, (0, 2, 1)).reshape(-1, 6)
+        return out
+
+    def hessian(self, X, psd: bool = False) -> sp.csr_matrix:
+        """``d^2 E/dX^2 = k (grad phi grad phi^T + phi d^2 phi)`` inside; the second part is
+        negative (the ellipsoid is convex), so ``psd`` drops it (Gauss-Newton) for Newton steps."""
         phi, grad, H = self.level(X)
+        if psd:
+            H = np.zeros_like(H)
         inside = phi > 0
         n = 3 * len(X)
         v, g, ph = self.vertices[inside], grad[inside], phi[inside]
@@ -259,5 +291,13 @@ class Contacts:
     def forces(self, X) -> np.ndarray:
         return sum(t.forces(X) for t in self.terms)
 
-    def hessian(self, X):
-        return sum(t.hessian(X) for t in self.terms)
+    def hessian(self, X, psd: bool = False):
+        return sum(t.hessian(X, psd) for t in self.terms)
+
+    def jaw_force_derivative(self, X) -> np.ndarray:
+        """``df/dj`` at fixed ``X`` of the terms that move with the jaw, shape (3N, 6)."""
+        out = np.zeros((3 * len(X), 6))
+        for t in self.terms:
+            if hasattr(t, "jaw_force_derivative"):
+                out += t.jaw_force_derivative(X)
+        return out

@@ -89,7 +89,8 @@ class QuasistaticProblem:
     fvm : reference.fvm.FVMMesh
     tracks : reference.tracks.Tracks
     constrained : ndarray of int, shape (NX,)
-    collisions : object with ``energy(X)``, ``forces(X)``, ``hessian(X)``, optional
+    collisions : object with ``energy(X)``, ``forces(X)``, ``hessian(X, psd)``, optional
+        (and ``update(X)``, ``set_jaw(j)``, ``jaw_force_derivative(X)`` when it has them)
     """
 
     def __init__(self, fvm: FVMMesh, tracks: Tracks, constrained, collisions=None):
@@ -118,7 +119,7 @@ class QuasistaticProblem:
         """``d^2 E/dX^2 = -df/dX``, shape (3N, 3N); exact unless ``psd``."""
         H = self.fvm.hessian(X, a, psd) + self.tracks.hessian()
         if self.collisions is not None:
-            H = H + self.collisions.hessian(X)
+            H = H + self.collisions.hessian(X, psd)
         return H.tocsr()
 
     def _newton_direction(self, X, a, g, project: bool):

@@ -1,0 +1,114 @@
+"""The simulated face as a differentiable function of the rig controls (Sec. 7).
+
+At a converged quasistatic state the total force on the free vertices vanishes,
+``f_U(X_U, X_C(p); a(p), M(p)) = 0``, for the controls ``p = (b, j)`` (K blendshape weights,
+6 jaw parameters).  Differentiating,
+
+    (df_T/dX_U) dX_U/dp = -(df_fvm/da)(da/dL)(dL/dC)(dC/dp) - (df_tracks/dM)(dM/dp)
+                          - (df/dX_C)(dX_C/dp) - (df_teeth/dj)(dj/dp),
+
+with ``df_T/dX_U = -H_UU`` (the exact Hessian of the total energy on the free degrees of
+freedom, tracks and contact included: Sec. 7's quasistatic Jacobian), so
+
+    dX_U/dp = H_UU^-1 g_p,    g_p = (df/da)(da/dp) + (df/dM)(dM/dp) - H_UC (dX_C/dp) + (df_teeth/dj)(dj/dp),
+
+one factorisation of ``H_UU`` and all ``K + 6`` right-hand sides in one block (:meth:`Sensitivity.dX_dp`).
+For a scalar ``phi(X)`` the adjoint needs one solve instead, ``H_UU lambda = dphi/dX_U``, and
+``dphi/dp = lambda^T g_p + dphi/dX_C dX_C/dp`` (:meth:`Sensitivity.adjoint`) (``H_UU`` is
+symmetric).  The lip contact planes are those frozen at the end of the solve (see
+:mod:`reference.collisions`): the derivative is that of the frozen-plane model, which is the
+exact one while the same pairs stay in contact.
+
+Shapes: ``dX/dp (3N, K + 6)``, rows ``3 v + axis``; controls ``p = (b, j)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .linalg import SPDSolver
+from .quasistatics import MuscleSimulation, QuasistaticResult
+
+__all__ = ["Sensitivity"]
+
+
+class Sensitivity:
+    """Derivatives of a converged simulation with respect to ``p = (b, j)``.
+
+    Parameters
+    ----------
+    sim : reference.quasistatics.MuscleSimulation
+    result : QuasistaticResult
+        A converged solve of ``sim`` at ``(b, j)`` (anything else is refused).
+    b, j : ndarray, shapes (K,), (6,)
+    """
+
+    def __init__(self, sim: MuscleSimulation, result: QuasistaticResult, b, j):
+        result.require_converged()
+        self.sim, self.result = sim, result
+        self.b, self.j = np.asarray(b, dtype=float), np.asarray(j, dtype=float)
+        prob = sim.problem
+        X_C, self.a, self.M = sim.inputs(self.b, self.j)
+        X = result.X
+        H = prob.hessian(X, self.a, psd=False)  # exact: derivatives need the true Jacobian
+        U = prob.free_dofs
+        C = (3 * prob.constrained[:, None] + np.arange(3)).reshape(-1)
+        self.H_UC = H[U][:, C]
+        self.solver = SPDSolver(H[U][:, U])
+        self.U, self.C = U, C
+        self._g = None
+
+    @property
+    def n_controls(self) -> int:
+        return self.sim.rig.n_controls
+
+    def force_derivative(self) -> np.ndarray:
+        """``g_p = df_U/dp`` at fixed ``X_U``, shape (3 n_U, K + 6) (see the module docstring)."""
+        if self._g is not None:
+            return self._g
+        sim, U = self.sim, self.U
+        X = self.result.X
+        dfda = sim.fvm.active_forces(X)[U]  # (3nU, M)
+        dadp = sim.muscles.activations_jacobian(self.b, self.j, sim.activation_kind)  # (M, K+6)
+        dfdM = sim.tracks.force_target_jacobian()[U]  # (3nU, 3n)
+        dMdp = sim.muscles.targets_jacobian(self.b, self.j)  # (3n, K+6)
+        g = dfda @ dadp + dfdM @ dMdp
+        dXC = self.dXC_dp()  # (3NX, K+6)
+        g = g - self.H_UC @ dXC
+        col = sim.problem.collisions
+        if col is not None and hasattr(col, "jaw_force_derivative"):
+            g[:, -6:] += col.jaw_force_derivative(X)[U]
+        self._g = np.asarray(g)
+        return self._g
+
+    def dXC_dp(self) -> np.ndarray:
+        """``dX_C/dp``, shape (3 NX, K + 6): zero for the blendshapes, the bones' motion for j."""
+        K = self.sim.rig.n_shapes
+        J = np.zeros((len(self.C), K + 6))
+        J[:, K:] = self.sim.anatomy.constrained_jacobian(self.j)
+        return J
+
+    def dX_dp(self) -> np.ndarray:
+        """``dX/dp`` for all controls, shape (3N, K + 6): one factorisation, one block solve."""
+        out = np.zeros((3 * self.sim.problem.N, self.n_controls))
+        out[self.U] = self.solver.solve(self.force_derivative())
+        out[self.C] = self.dXC_dp()
+        return out
+
+    def jvp(self, dp: np.ndarray) -> np.ndarray:
+        """``(dX/dp) dp``, shape (3N,), with one solve."""
+        dp = np.asarray(dp, dtype=float)
+        out = np.zeros(3 * self.sim.problem.N)
+        out[self.U] = self.solver.solve(self.force_derivative() @ dp)
+        out[self.C] = self.dXC_dp() @ dp
+        return out
+
+    def adjoint(self, dphi_dX: np.ndarray) -> np.ndarray:
+        """``dphi/dp`` for a scalar ``phi(X)`` from its gradient ``dphi/dX`` (3N,), one solve."""
+        dphi_dX = np.asarray(dphi_dX, dtype=float).reshape(-1)
+        lam = self.solver.solve(dphi_dX[self.U])
+        return lam @ self.force_derivative() + dphi_dX[self.C] @ self.dXC_dp()
+
+    def adjoint_state(self, dphi_dX: np.ndarray) -> np.ndarray:
+        """``lambda = H_UU^-1 dphi/dX_U`` (for the forward-adjoint dot-product test)."""
+        return self.solver.solve(np.asarray(dphi_dX, dtype=float).reshape(-1)[self.U])
