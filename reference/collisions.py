@@ -1,22 +1,26 @@
 """Penalty contact: the lips against each other, the mouth's flesh against the teeth (Eq. 3).
 
 Lips.  Every skin vertex ``p`` of one lip is tested against the skin of the other.  At
-:meth:`LipContact.update` each vertex gets a *contact plane*: among the other lip's triangles
-within ``reach`` whose plane it projects into, the nearest one (``|s|`` smallest, ``s > -depth``),
-with that triangle's outward unit normal ``n`` (the skin is wound counter-clockwise seen from
-outside) and the barycentric coordinates ``beta`` of the projection.  Until the next update the
-plane is held fixed (lagged contact normals) and moves with the triangle's vertices through
-``beta``:
+:meth:`LipContact.update` each vertex is paired with one triangle ``(x0, x1, x2)`` of the other
+lip: among those within ``reach`` whose plane it projects into, the nearest (``|s|`` smallest,
+``s > -depth``); a vertex keeps its previous triangle while it projects nearly into it, so that
+it does not flip between two triangles at an edge.  Between updates the pairs are fixed and the
+distance is the exact signed distance to the triangle's current plane,
 
-    s = n . (p - sum_i beta_i x_i),     E = k / 2 (delta - s)^2  where s < delta,
+    s = (p - x0) . n^,   n = (x1 - x0) x (x2 - x0),   E = k / 2 (delta - s)^2  where s < delta,
 
-negative ``s`` meaning ``p`` has gone through the other lip's skin; ``delta`` is a small contact
-thickness.  ``s`` is linear in the 12 coordinates (``ds/dp = n``, ``ds/dx_i = -beta_i n``), so the
-energy is C1 and piecewise quadratic, its Hessian ``k (ds)(ds)^T`` on the active pairs; the
-forces on ``p`` and on the triangle's vertices balance (Newton's third law).  At a converged
-state the planes are those of the current geometry (they are refreshed every Newton
-iteration), so the contact there is the true vertex-triangle one; derivatives are those of the
-frozen planes, a stated approximation.
+negative ``s`` meaning ``p`` has gone through the other lip's skin (outward normals: the skin is
+wound counter-clockwise seen from outside); ``delta`` is a small contact thickness.  The
+gradient and the exact Hessian of ``s`` in the 12 coordinates come from ``s = f(u, n)``,
+``u = p - x0``:
+
+    f_u = n^,   f_n = P u / |n|,   f_un = P / |n|,
+    f_nn = -(s P + n^ (P u)^T + (P u) n^T) / |n|^2,     P = I - n^ n^T,
+
+chained through ``u`` (linear in the coordinates) and ``n`` (bilinear in the edges, which adds
+``sum_c f_n,c d^2 n_c``).  With the pairs fixed the energy is one C1, piecewise smooth function
+of the positions, and its Hessian is exact, so the quasistatic derivatives of
+:mod:`reference.sensitivities` are exact while the same pairs stay in contact.
 
 Teeth.  Each set of teeth is a smooth proxy, an ellipsoid carried by its bone (upper teeth:
 cranium, lower teeth: jaw).  In the bone's rest frame ``y = R^T (x - t)`` (``(R, t)`` the bone's
@@ -25,9 +29,9 @@ transform), ``phi(x) = 1 - |A (y - c)|^2`` is positive inside; a flesh vertex in
 
 When pairs are found.  Candidate triangles come from a k-d tree of triangle centroids, queried
 at :meth:`LipContact.update` (within ``reach`` of each vertex).  The quasistatic solver calls
-``update`` once per Newton iteration, before the residual, and keeps the planes fixed during the
-line search, so that the energy it backtracks on is one smooth function; which pairs are
-*active* (``s < delta``) is decided at every evaluation.  The teeth need no pairs.
+``update`` at the start of each of its first Newton iterations and keeps the pairs fixed during
+the line search and after that, so that the energy it minimises is one smooth function; which
+pairs are *active* (``s < delta``) is decided at every evaluation.  The teeth need no pairs.
 
 Shapes: ``X (N, 3)`` flesh positions (skin vertices first); forces ``(N, 3)``; Hessians
 ``(3N, 3N)`` sparse.
@@ -39,9 +43,22 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from .rig import jaw_transform, jaw_transform_derivative
+from .rig import hat, jaw_transform, jaw_transform_derivative
 
-__all__ = ["LipContact", "TeethProxy", "Contacts", "lip_triangles"]
+__all__ = ["LipContact", "TeethProxy", "Contacts", "lip_triangles", "signed_distance"]
+
+_I3 = np.eye(3)
+_Z3 = np.zeros((3, 3))
+# d(u, e1, e2)/dz for z = (p, x0, x1, x2): each (3, 12)
+_DU = np.concatenate([_I3, -_I3, _Z3, _Z3], axis=1)
+_DE1 = np.concatenate([_Z3, -_I3, _I3, _Z3], axis=1)
+_DE2 = np.concatenate([_Z3, -_I3, _Z3, _I3], axis=1)
+_EPS = np.zeros((3, 3, 3))  # Levi-Civita symbol
+_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
+_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
+# d^2 n_c / dz_i dz_j = eps_cab (E1_ai E2_bj + E1_aj E2_bi): constant, (3, 12, 12)
+_DDN = np.einsum("cab,ai,bj->cij", _EPS, _DE1, _DE2)
+_DDN = _DDN + np.transpose(_DDN, (0, 2, 1))
 
 def lip_triangles(triangles: np.ndarray, group: np.ndarray) -> np.ndarray:
     """The triangles whose three vertices all belong to ``group`` (indices of a lip's vertices)."""
@@ -50,12 +67,13 @@ def lip_triangles(triangles: np.ndarray, group: np.ndarray) -> np.ndarray:
     return triangles[inside[triangles].all(axis=1)]
 
 
-def signed_distance(p, x0, x1, x2):
-    """Signed distances of points to triangle planes.
+def signed_distance(p, x0, x1, x2, derivatives: int = 0):
+    """Signed distances of points to triangle planes, with gradient and Hessian on request.
 
     Parameters
     ----------
     p, x0, x1, x2 : ndarray, shape (P, 3)
+    derivatives : {0, 1, 2}
 
     Returns
     -------
@@ -63,18 +81,36 @@ def signed_distance(p, x0, x1, x2):
         ``(p - x0) . n^`` with ``n = (x1 - x0) x (x2 - x0)``.
     bary : (P, 3)
         Barycentric coordinates of the projection of ``p`` onto the plane.
-    n_hat : (P, 3)
-        Unit normals.
+    grad : (P, 12), with ``derivatives >= 1``
+        ``ds/dz`` for ``z = (p, x0, x1, x2)``.
+    hess : (P, 12, 12), with ``derivatives == 2``
     """
     u, e1, e2 = p - x0, x1 - x0, x2 - x0
     n = np.cross(e1, e2)
     nn = np.einsum("pd,pd->p", n, n)
-    nh = n / np.sqrt(nn)[:, None]
+    nu = np.sqrt(nn)
+    nh = n / nu[:, None]
     s = np.einsum("pd,pd->p", u, nh)
     # (u x e2) . n = b1 |n|^2 and (e1 x u) . n = b2 |n|^2: the normal part of u drops out
     b1 = np.einsum("pd,pd->p", np.cross(u, e2), n) / nn
     b2 = np.einsum("pd,pd->p", np.cross(e1, u), n) / nn
-    return s, np.stack([1.0 - b1 - b2, b1, b2], axis=1), nh
+    bary = np.stack([1.0 - b1 - b2, b1, b2], axis=1)
+    if derivatives == 0:
+        return s, bary
+    Pm = _I3[None] - np.einsum("pi,pj->pij", nh, nh)  # (P, 3, 3)
+    Pu = np.einsum("pij,pj->pi", Pm, u)
+    f_n = Pu / nu[:, None]
+    # dn/dz = -[e2]x dE1 + [e1]x dE2, (P, 3, 12)
+    N = np.einsum("pab,bi->pai", -hat(e2), _DE1) + np.einsum("pab,bi->pai", hat(e1), _DE2)
+    grad = nh @ _DU + np.einsum("pa,pai->pi", f_n, N)
+    if derivatives == 1:
+        return s, bary, grad
+    f_un = Pm / nu[:, None, None]
+    f_nn = -(s[:, None, None] * Pm + np.einsum("pi,pj->pij", nh, Pu) + np.einsum("pi,pj->pij", Pu, nh)) / nn[:, None, None]
+    UN = np.einsum("ai,pab,pbj->pij", _DU, f_un, N)
+    hess = (UN + np.transpose(UN, (0, 2, 1)) + np.einsum("pai,pab,pbj->pij", N, f_nn, N)
+            + np.einsum("pc,cij->pij", f_n, _DDN))
+    return s, bary, grad, hess
 
 
 class LipContact:
@@ -100,11 +136,9 @@ class LipContact:
         self.verts = (np.unique(self.tri[0]), np.unique(self.tri[1]))
         self.k, self.delta, self.depth, self.reach = float(stiffness), float(delta), float(depth), float(reach)
         self.pairs = np.zeros((0, 4), np.int64)  # rows (p, x0, x1, x2)
-        self.beta = np.zeros((0, 3))
-        self.normal = np.zeros((0, 3))
 
     def update(self, X: np.ndarray) -> None:
-        """Choose each lip vertex's contact plane at ``X`` (see the module docstring)."""
+        """Pair each lip vertex with a triangle of the other lip at ``X`` (module docstring)."""
         pairs = []
         for side in (0, 1):
             verts, tri = self.verts[side], self.tri[1 - side]
@@ -114,36 +148,24 @@ class LipContact:
             pairs += [(v, *tri[t]) for v, ts in zip(verts, found) for t in ts]
         P = np.array(pairs, dtype=np.int64).reshape(-1, 4)
         if not len(P):
-            self.pairs, self.beta, self.normal = P, np.zeros((0, 3)), np.zeros((0, 3))
+            self.pairs = P
             return
-        s, bary, n = signed_distance(*(X[P[:, i]] for i in range(4)))
-        ok = np.all(bary >= -1e-9, axis=1) & (s > -self.depth)
-        # hysteresis: a vertex keeps its previous triangle while it still projects (nearly) into
-        # it, so that a vertex over a shared edge does not flip between two planes from one
-        # Newton iteration to the next
+        s, bary = signed_distance(*(X[P[:, i]] for i in range(4)))
+        valid = (s > -self.depth)
         old = {tuple(r) for r in self.pairs.tolist()}
-        kept = np.array([tuple(r) in old for r in P.tolist()], bool) & np.all(bary >= -0.05, axis=1) & (s > -self.depth)
-        ok |= kept
-        # per vertex, a kept plane first, else the valid plane nearest to it
-        order = np.lexsort((np.abs(s), ~kept, P[:, 0]))
+        kept = np.array([tuple(r) in old for r in P.tolist()], bool) & np.all(bary >= -0.05, axis=1) & valid
+        ok = (np.all(bary >= -1e-9, axis=1) & valid) | kept
+        order = np.lexsort((np.abs(s), ~kept, P[:, 0]))  # per vertex: a kept pair, else the nearest
         order = order[ok[order]]
         first = np.unique(P[order, 0], return_index=True)[1]
-        keep = order[first]
-        self.pairs = P[keep]
-        self.beta = np.clip(bary[keep], 0.0, None) / np.clip(bary[keep], 0.0, None).sum(axis=1, keepdims=True)
-        # (a kept plane slightly outside its triangle is pinned to the triangle's edge)
-        self.normal = n[keep]
+        self.pairs = P[order[first]]
+
+    def _evaluate(self, X, derivatives):
+        return signed_distance(*(X[self.pairs[:, i]] for i in range(4)), derivatives=derivatives)
 
     def distances(self, X) -> np.ndarray:
-        """``s = n . (p - sum_i beta_i x_i)`` for every pair, shape (P,)."""
-        p = X[self.pairs[:, 0]]
-        foot = np.einsum("pi,pid->pd", self.beta, X[self.pairs[:, 1:]])
-        return np.einsum("pd,pd->p", self.normal, p - foot)
-
-    def _grad(self):
-        """``ds/dz`` for ``z = (p, x0, x1, x2)``: shape (P, 4, 3), constant between updates."""
-        w = np.concatenate([np.ones((len(self.pairs), 1)), -self.beta], axis=1)  # (P, 4)
-        return w[:, :, None] * self.normal[:, None, :]
+        """Signed distance of every paired vertex to its triangle's plane, shape (P,)."""
+        return self._evaluate(X, 0)[0] if len(self.pairs) else np.zeros(0)
 
     def active_pairs(self, X) -> tuple[np.ndarray, np.ndarray]:
         """Pairs in contact at ``X`` and their distances: ``(pairs (A, 4), s (A,))``."""
@@ -157,18 +179,27 @@ class LipContact:
 
     def forces(self, X) -> np.ndarray:
         f = np.zeros_like(X)
-        push = self.k * np.maximum(self.delta - self.distances(X), 0.0)  # (P,)
-        np.add.at(f, self.pairs, push[:, None, None] * self._grad())  # -dE/dz = k (delta - s) ds/dz
+        if not len(self.pairs):
+            return f
+        s, _, grad = self._evaluate(X, 1)
+        push = self.k * np.maximum(self.delta - s, 0.0)  # -dE/ds
+        np.add.at(f, self.pairs, (push[:, None] * grad).reshape(-1, 4, 3))
         return f
 
     def hessian(self, X, psd: bool = False) -> sp.csr_matrix:
-        """``d^2 E/dX^2``; positive semi-definite already (``psd`` changes nothing)."""
+        """``k (ds ds^T - (delta - s) d^2 s)`` on the active pairs; ``psd`` keeps the first
+        (Gauss-Newton) part only."""
         n = 3 * len(X)
-        on = self.distances(X) < self.delta
+        if not len(self.pairs):
+            return sp.csr_matrix((n, n))
+        s, _, grad, hess = self._evaluate(X, 2)
+        on = s < self.delta
         if not on.any():
             return sp.csr_matrix((n, n))
-        g = self._grad()[on].reshape(-1, 12)
+        g = grad[on]
         Ke = self.k * np.einsum("pi,pj->pij", g, g)  # (A, 12, 12)
+        if not psd:
+            Ke = Ke - self.k * (self.delta - s[on])[:, None, None] * hess[on]
         dof = (3 * self.pairs[on][:, :, None] + np.arange(3)).reshape(-1, 12)
         rows = np.repeat(dof, 12, axis=1).reshape(-1)
         cols = np.tile(dof, (1, 12)).reshape(-1)

@@ -23,10 +23,26 @@ def pressed(r, a, j=np.array([-0.04, 0, 0, 0, 0, 0])):
 
 def test_signed_distance_and_barycentrics():
     x0, x1, x2 = np.array([[0, 0, 0.0]]), np.array([[1, 0, 0.0]]), np.array([[0, 1, 0.0]])
-    s, bary, n = col.signed_distance(np.array([[0.25, 0.5, -0.3]]), x0, x1, x2)
+    s, bary, grad = col.signed_distance(np.array([[0.25, 0.5, -0.3]]), x0, x1, x2, derivatives=1)
     assert s[0] == pytest.approx(-0.3)
     np.testing.assert_allclose(bary[0], [0.25, 0.25, 0.5])
-    np.testing.assert_allclose(n[0], [0, 0, 1])
+    np.testing.assert_allclose(grad[0, :3], [0, 0, 1])  # ds/dp is the unit normal
+
+
+def test_signed_distance_gradient_and_hessian_fd():
+    z = np.random.default_rng(0).standard_normal(12)
+
+    def s(v):
+        return col.signed_distance(*v.reshape(4, 1, 3))[0]
+
+    def grad(v):
+        return col.signed_distance(*v.reshape(4, 1, 3), derivatives=1)[2][0]
+
+    _, _, g, H = col.signed_distance(*z.reshape(4, 1, 3), derivatives=2)
+    assert gc.check_jacobian(s, g, z, tol=1e-8).ok
+    res = gc.check_jacobian(grad, H[0], z, tol=1e-7)
+    assert res.ok, str(res)
+    np.testing.assert_allclose(H[0], H[0].T, atol=1e-12)
 
 
 def test_lip_contact_derivatives_with_contacts_active(setup):
@@ -39,10 +55,10 @@ def test_lip_contact_derivatives_with_contacts_active(setup):
     x = X.reshape(-1)
     dirs = np.random.default_rng(0).standard_normal((3, x.size)) * 1e-3
     res = gc.check_jacobian(lambda y: lips.energy(y.reshape(-1, 3)), -lips.forces(X).reshape(1, -1), x,
-                            tol=1e-6, directions=dirs, steps=(1e-2, 1e-3, 1e-4))
+                            tol=1e-6, directions=dirs, steps=(1e-3, 1e-4, 1e-5, 1e-6))
     assert res.ok, str(res)
     res = gc.check_jacobian(lambda y: lips.forces(y.reshape(-1, 3)), -lips.hessian(X), x, tol=1e-6,
-                            directions=dirs, steps=(1e-2, 1e-3, 1e-4))
+                            directions=dirs, steps=(1e-3, 1e-4, 1e-5, 1e-6))
     assert res.ok, str(res)
     f = lips.forces(X)
     np.testing.assert_allclose(f.sum(axis=0), 0.0, atol=1e-10)  # action = reaction
