@@ -153,10 +153,12 @@ def test_inverted_element_raises_with_indices():
 
 
 def test_blemker_delp_curves():
-    # passive: zero up to 1, C1 at lambda*; active: 1 at the optimal length, zero outside [0.4, 1.6]
+    # passive: zero up to 1 and flat there (C1 at rest), C1 at lambda*; active: 1 at the
+    # optimal length, zero outside [0.4, 1.6]
     ls = MAT.lambda_star
-    _, f, df = cm.fibre_passive_curve(np.array([0.9, 1.0, ls - 1e-9, ls + 1e-9]), MAT)
+    _, f, df = cm.fibre_passive_curve(np.array([0.9, 1.0, ls - 1e-9, ls + 1e-9, 1.0 + 1e-9]), MAT)
     assert f[0] == f[1] == 0 and f[2] == pytest.approx(f[3]) and df[2] == pytest.approx(df[3])
+    assert df[4] < 1e-8  # no stiffness jump at the rest length
     psi, f, _ = cm.fibre_active_curve(np.array([0.3, 0.6, 1.0, 1.4, 1.7]))
     np.testing.assert_allclose(f, [0, 0.36, 1, 0.36, 0])
     assert psi[2] == 0 and psi[0] < 0 < psi[4]

@@ -1,0 +1,71 @@
+"""The face interface: both models' Jacobians, activations, and the rigid head motion."""
+
+import numpy as np
+import pytest
+
+from reference import anatomy, face, gradcheck as gc, quasistatics as qs, rig
+
+
+@pytest.fixture(scope="module")
+def faces(tiny):
+    r = rig.Rig.from_model(tiny)
+    sim = qs.MuscleSimulation(anatomy.Anatomy.from_model(tiny), r)
+    return face.BlendshapeFace(r), face.MuscleFace(sim)
+
+
+def controls(r):
+    w = np.zeros(r.n_controls)
+    w[[r.names.index("AU12_L"), r.names.index("AU18"), r.names.index("AU1")]] = [0.7, 0.4, 0.5]
+    w[r.n_shapes:] = [0.05, 0.02, -0.01, 0.01, 0.0, 0.02]
+    return w
+
+
+def test_blendshape_face_jacobian(faces):
+    bf, _ = faces
+    w = controls(bf.rig)
+    res = gc.check_jacobian(lambda v: bf.evaluate(v), bf.jacobian(w), w, tol=1e-7)
+    assert res.ok, str(res)
+    assert len(bf.names) == bf.n_controls
+    with pytest.raises(ValueError, match="controls w must have shape"):
+        bf.evaluate(w[:3])
+
+
+def test_muscle_face_jacobian_and_reuse(faces):
+    _, mf = faces
+    w = controls(mf.rig)
+    J = mf.jacobian(w)
+    assert J.shape == (3 * mf.sim.anatomy.n_skin, mf.n_controls)
+    S = mf._sens
+    assert mf.jacobian(w) is not None and mf._sens is S  # same w: same factorisation
+    dirs = np.random.default_rng(0).standard_normal((3, mf.n_controls)) * 0.5
+    res = gc.check_jacobian(lambda v: mf.evaluate(v), J, w, tol=1e-6, directions=dirs, steps=(1e-4, 1e-5))
+    assert res.ok, str(res)
+    # the simulation differs from the rig, but not wildly
+    gap = np.abs(mf.evaluate(w) - faces[0].evaluate(w)).max()
+    assert 1e-3 < gap < 1.0
+
+
+def test_muscle_face_activations(faces):
+    _, mf = faces
+    w = controls(mf.rig)
+    a = mf.activations(w)
+    assert a.max() > 0.05  # not a vacuous check
+    res = gc.check_jacobian(lambda v: mf.activations(v), mf.activations_jacobian(w), w, tol=1e-6)
+    assert res.ok, str(res)
+
+
+def test_rigid_transform_and_derivatives():
+    rng = np.random.default_rng(2)
+    x = rng.standard_normal((20, 3)) * 5
+    theta, t = np.array([0.3, -0.7, 1.2]), np.array([1.0, -2.0, 0.5])
+    R = face.euler_rotation(theta)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-14)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(face.euler_rotation([0, 0, np.pi / 2]) @ [1, 0, 0], [0, 1, 0], atol=1e-15)
+    J, R2 = face.rigid_jacobian(x, theta)
+    q = np.concatenate([theta, t])
+    res = gc.check_jacobian(lambda p: face.rigid_transform(x, p[:3], p[3:]), J, q, tol=1e-8)
+    assert res.ok, str(res)
+    res = gc.check_jacobian(lambda y: face.rigid_transform(y.reshape(-1, 3), theta, t),
+                            np.kron(np.eye(len(x)), R2), x.reshape(-1), tol=1e-8)
+    assert res.ok, str(res)

@@ -1,0 +1,78 @@
+"""Sec. 7: dX/dp of the converged simulation, forward and adjoint, against full Newton solves."""
+
+import numpy as np
+import pytest
+
+from reference import anatomy, gradcheck as gc, quasistatics as qs, rig, sensitivities as sens
+
+
+@pytest.fixture(scope="module")
+def state(tiny):
+    r = rig.Rig.from_model(tiny)
+    a = anatomy.Anatomy.from_model(tiny)
+    contacts = qs.default_contacts(a, r, (tiny.groups["lip_upper"], tiny.groups["lip_lower"]), tiny.triangles)
+    sim = qs.MuscleSimulation(a, r, collisions=contacts)
+    # a non-trivial state: smiling, puckering, lips pressed (in contact), jaw a little off rest
+    b = r.weights(AU12_L=0.6, AU24=2.0, AU17=1.0, AU18=0.3)
+    j = np.array([0.02, 0.01, -0.01, 0.02, -0.01, 0.01])
+    res = sim.solve(b, j, tol=1e-11)
+    return sim, b, j, res, sens.Sensitivity(sim, res, b, j)
+
+
+def solve_X(sim, b, j, X0):
+    return sim.solve(b, j, X0=X0, tol=1e-11).X.reshape(-1)
+
+
+def test_the_state_is_not_trivial(state):
+    sim, b, j, res, S = state
+    lips = sim.problem.collisions.terms[0]
+    assert len(lips.active_pairs(res.X)[0]) >= 3  # lips in contact
+    a = sim.muscles.activations(b, j)
+    assert np.sum(a > 0.05) >= 4  # muscles active
+    _, _, M = sim.inputs(b, j)
+    assert np.abs(sim.tracks.forces(res.X, M)).max() > 0.1  # tracks pulling
+
+
+def test_dX_dp_against_full_solves(state):
+    sim, b, j, res, S = state
+    K = sim.rig.n_shapes
+    D = S.dX_dp()
+    assert D.shape == (3 * len(res.X), K + 6)
+    h = 1e-5
+    names = sim.rig.names
+    for k in [names.index("AU12_L"), names.index("AU24"), names.index("AU18")] + list(range(K, K + 6)):
+        dp = np.zeros(K + 6)
+        dp[k] = h
+        fd = (solve_X(sim, b + dp[:K], j + dp[K:], res.X) - solve_X(sim, b - dp[:K], j - dp[K:], res.X)) / (2 * h)
+        err = np.abs(fd - D[:, k]).max() / np.abs(D[:, k]).max()
+        assert err < 1e-6, f"control {k}: relative error {err:.2e}"
+
+
+def test_taylor_order_two(state):
+    sim, b, j, res, S = state
+    K = sim.rig.n_shapes
+    p = np.concatenate([b, j])
+    dp = np.random.default_rng(0).uniform(-1, 1, K + 6) * np.concatenate([np.full(K, 0.5), [0.05] * 3, [0.05] * 3])
+    out = gc.taylor_test(lambda q: solve_X(sim, q[:K], q[K:], res.X), None, p, dx=dp, eps0=2e-2, n=5,
+                         jvp=lambda q, d: S.jvp(d))
+    assert abs(out.order - 2) < 0.1, str(out)
+
+
+def test_forward_and_adjoint_agree(state):
+    sim, b, j, res, S = state
+    rng = np.random.default_rng(1)
+    c = rng.standard_normal(res.X.size)  # phi(X) = c . X
+    v = rng.standard_normal(S.n_controls)
+    lam = S.adjoint_state(c)
+    lhs = lam @ (S.force_derivative() @ v) + c[S.C] @ (S.dXC_dp() @ v)
+    rhs = c @ (S.dX_dp() @ v)
+    assert lhs == pytest.approx(rhs, rel=1e-10)
+    np.testing.assert_allclose(S.adjoint(c), S.dX_dp().T @ c, rtol=1e-9, atol=1e-9)
+
+
+def test_unconverged_state_is_refused(state):
+    sim, b, j, _, _ = state
+    bad = sim.solve(b * 1.5, j, max_iter=1, raise_on_failure=False)
+    assert not bad.converged
+    with pytest.raises(qs.NotConvergedError):
+        sens.Sensitivity(sim, bad, b * 1.5, j)
