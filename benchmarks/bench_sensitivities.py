@@ -1,0 +1,77 @@
+"""Benchmark of the differentiable simulation (Sec. 7) on the small face.
+
+One quasistatic solve (from the rig's warm start), the full Jacobian dX/dp for all K + 6
+controls (one factorisation of the exact quasistatic Jacobian, all right-hand sides in a block),
+the adjoint gradient of a scalar (one more solve with the same matrix, and on its own, counting
+its own factorisation), and central finite differences of the same Jacobian (two warm-started
+solves per control), side by side in one run.
+
+    python benchmarks/bench_sensitivities.py            # all K + 6 columns by finite differences
+    python benchmarks/bench_sensitivities.py --fd 6     # only 6 columns, the time scaled up
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from reference import anatomy, io, quasistatics as qs, sensitivities as sens
+from reference.rig import Rig
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--fd", type=int, default=0, help="columns to difference (0: all)")
+    p.add_argument("--model", default="small")
+    args = p.parse_args(argv)
+    model = io.load_default(args.model)
+    r, a = Rig.from_model(model), anatomy.Anatomy.from_model(model)
+    contacts = qs.default_contacts(a, r, (model.groups["lip_upper"], model.groups["lip_lower"]), model.triangles)
+    sim = qs.MuscleSimulation(a, r, collisions=contacts)
+    b = r.weights(AU12_L=0.8, AU12_R=0.8, AU24=1.0, AU18=0.2)
+    j = np.array([0.03, 0.0, 0.0, 0.0, 0.0, 0.0])
+    K = r.n_shapes
+    t = time.perf_counter()
+    res = sim.solve(b, j, tol=1e-9)
+    t_solve = time.perf_counter() - t
+    t = time.perf_counter()
+    S = sens.Sensitivity(sim, res, b, j)
+    D = S.dX_dp()
+    t_jac = time.perf_counter() - t
+    c = np.zeros(res.X.size)
+    c[1::3][: a.n_skin] = 1.0  # phi = sum of the skin's heights
+    t = time.perf_counter()
+    g = S.adjoint(c)
+    t_adj_reuse = time.perf_counter() - t
+    t = time.perf_counter()
+    g2 = sens.Sensitivity(sim, res, b, j).adjoint(c)
+    t_adj = time.perf_counter() - t
+    cols = list(range(K + 6)) if args.fd <= 0 else list(np.linspace(0, K + 5, args.fd).astype(int))
+    h = 1e-5
+    t = time.perf_counter()
+    err = 0.0
+    for k in cols:
+        dp = np.zeros(K + 6)
+        dp[k] = h
+        Xp = sim.solve(b + dp[:K], j + dp[K:], X0=res.X, tol=1e-10).X.reshape(-1)
+        Xm = sim.solve(b - dp[:K], j - dp[K:], X0=res.X, tol=1e-10).X.reshape(-1)
+        fd = (Xp - Xm) / (2 * h)
+        err = max(err, np.abs(fd - D[:, k]).max() / max(np.abs(D[:, k]).max(), 1e-12))
+    t_fd = (time.perf_counter() - t) * (K + 6) / len(cols)
+    print(f"small face: {len(a.tets)} tets, {len(sim.problem.free_dofs)} free dofs, {K + 6} controls, "
+          f"{len(contacts.terms[0].active_pairs(res.X)[0])} lip contacts, {res.iterations} Newton steps")
+    print(f"{'one quasistatic solve':38s} {t_solve:8.2f} s   1.00")
+    print(f"{'full Jacobian dX/dp (K + 6 columns)':38s} {t_jac:8.2f} s   {t_jac / t_solve:.3f} x solve")
+    print(f"{'adjoint gradient (own factorisation)':38s} {t_adj:8.2f} s   {t_adj / t_solve:.3f} x solve")
+    print(f"{'adjoint gradient (factorisation kept)':38s} {t_adj_reuse:8.3f} s   {t_adj_reuse / t_solve:.4f} x solve")
+    print(f"{'finite differences of dX/dp':38s} {t_fd:8.2f} s   {t_fd / t_solve:.2f} x solve "
+          f"({'all' if args.fd <= 0 else len(cols)} columns{'' if args.fd <= 0 else ', scaled'})")
+    print(f"Jacobian speed-up over finite differences: {t_fd / t_jac:.0f}x; "
+          f"largest relative difference {err:.1e}; adjoint = forward: {np.abs(g - D.T @ c).max():.1e}, "
+          f"{np.abs(g2 - g).max():.1e}")
+
+
+if __name__ == "__main__":
+    main()

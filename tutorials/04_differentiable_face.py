@@ -1,0 +1,113 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+# ---
+
+# %% [markdown]
+# # Lesson 4: the differentiable face (Sec. 7)
+#
+# The paper's contribution: because the track targets $M(b, j)$ and the activations
+# $a(L(C(b, j)))$ are functions of the rig controls, the simulated face is a differentiable
+# function of them.  At a converged state $f_U(X_U, p) = 0$, so
+#
+# $$H_{UU}\,\frac{dX_U}{dp} = \frac{\partial f}{\partial a}\frac{da}{dp}
+#   + \frac{\partial f}{\partial M}\frac{dM}{dp} - H_{UC}\frac{dX_C}{dp},$$
+#
+# one factorisation of the quasistatic Jacobian and $K + 6$ right-hand sides.  We check this
+# against finite differences of full Newton solves, run the adjoint, and use the one face
+# interface that the fits will use.  `REFERENCE_SMOKE=1` uses the tiny face.
+
+# %%
+import os
+from pathlib import Path
+
+import numpy as np
+
+from reference import anatomy, face, gradcheck, io, quasistatics as qs, sensitivities, viz
+from reference.rig import Rig
+
+SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
+OUT = Path(os.environ.get("REFERENCE_OUT", Path(__file__).resolve().parent / "out"))
+model = io.load_default("tiny" if SMOKE else "small")
+rig, anat = Rig.from_model(model), anatomy.Anatomy.from_model(model)
+contacts = qs.default_contacts(anat, rig, (model.groups["lip_upper"], model.groups["lip_lower"]), model.triangles)
+sim = qs.MuscleSimulation(anat, rig, collisions=contacts)
+K = rig.n_shapes
+
+# %% [markdown]
+# ## Step 1: a state worth differentiating
+#
+# Smiling, lips pressed together (in contact), the jaw slightly off its rest pose.
+
+# %%
+b = rig.weights(AU12_L=0.8, AU12_R=0.8, AU24=1.5)
+j = np.array([0.02, 0.0, 0.0, 0.0, 0.0, 0.0])
+res = sim.solve(b, j, tol=1e-10)
+print(f"converged in {res.iterations} Newton steps; {len(contacts.terms[0].active_pairs(res.X)[0])} lip contacts; "
+      f"activations up to {sim.muscles.activations(b, j).max():.2f}")
+
+# %% [markdown]
+# ## Step 2: dX/dp, against finite differences of full solves
+
+# %%
+S = sensitivities.Sensitivity(sim, res, b, j)
+D = S.dX_dp()  # (3N, K + 6)
+h = 1e-5
+for k in (rig.names.index("AU12_L"), K + 0, K + 4):  # a blendshape, the jaw opening, a jaw slide
+    dp = np.zeros(K + 6)
+    dp[k] = h
+    Xp = sim.solve(b + dp[:K], j + dp[K:], X0=res.X, tol=1e-11).X.reshape(-1)
+    Xm = sim.solve(b - dp[:K], j - dp[K:], X0=res.X, tol=1e-11).X.reshape(-1)
+    err = np.abs((Xp - Xm) / (2 * h) - D[:, k]).max() / np.abs(D[:, k]).max()
+    name = rig.names[k] if k < K else f"jaw parameter {k - K}"
+    print(f"{name:16s}: relative difference {err:.1e}")
+    assert err < 1e-6
+
+# %% [markdown]
+# ## Step 3: the adjoint
+#
+# For a scalar $\phi(X)$ (here the mean height of the mouth's skin), one solve with the same
+# matrix gives $d\phi/dp$ for every control at once.
+
+# %%
+mouth = np.concatenate([model.groups["lip_upper"], model.groups["lip_lower"]])
+c = np.zeros(res.X.size)
+c[3 * mouth + 1] = 1.0 / len(mouth)
+grad = S.adjoint(c)
+names = face.BlendshapeFace(rig).names
+print("d(mean mouth height)/dp, the largest:",
+      ", ".join(f"{names[k]} {grad[k]:+.3f}" for k in np.argsort(-np.abs(grad))[:3]))
+assert np.allclose(grad, D.T @ c)
+
+# %% [markdown]
+# ## Step 4: one interface for both face models
+#
+# `BlendshapeFace` (Eq. 1) and `MuscleFace` (the simulation, skin = first $V$ flesh vertices)
+# both give `evaluate(w)` and `jacobian(w)` over the same controls $w = (b, j)$.
+
+# %%
+w = np.concatenate([b, j])
+bf, mf = face.BlendshapeFace(rig), face.MuscleFace(sim)
+for f in (bf, mf):
+    J = f.jacobian(w)
+    res_ = gradcheck.check_jacobian(f.evaluate, J, w, directions=np.random.default_rng(0).standard_normal((2, len(w))),
+                                    steps=(1e-4, 1e-5), tol=1e-6)
+    print(f"{type(f).__name__:15s}: jacobian {J.shape}, directional check {res_.error:.1e}")
+    assert res_.ok
+print(f"the simulated skin differs from the rig's by up to {np.abs(mf.evaluate(w) - bf.evaluate(w)).max():.2f} cm")
+
+# %% [markdown]
+# ## Step 5: a picture
+#
+# How the simulated skin moves when the smile strengthens: $|dx/db_{AU12\_L}|$ on the skin.
+
+# %%
+V = anat.n_skin
+move = np.linalg.norm(D[: 3 * V, rig.names.index("AU12_L")].reshape(V, 3), axis=1)
+path = viz.render_faces(OUT / "04_sensitivity.png", [mf.evaluate(w)], model.triangles,
+                        scalars=[move], titles=["|dx / db_AU12_L| on the simulated skin (cm)"], cmap="magma")
+print("wrote", path)
