@@ -37,13 +37,16 @@ def main(argv=None):
     res = sim.solve(b, j, tol=1e-9)
     t_solve = time.perf_counter() - t
     t = time.perf_counter()
+    kept = sim.solve(b, j, X0=res.X, tol=1e-9, keep_factorisation=True)  # at the answer: the final factorisation only
+    t_keep = time.perf_counter() - t
+    t = time.perf_counter()
     S = sens.Sensitivity(sim, res, b, j)
     D = S.dX_dp()
     t_jac = time.perf_counter() - t
     c = np.zeros(res.X.size)
     c[1::3][: a.n_skin] = 1.0  # phi = sum of the skin's heights
     t = time.perf_counter()
-    g = S.adjoint(c)
+    g = sens.Sensitivity(sim, kept, b, j).adjoint(c)
     t_adj_reuse = time.perf_counter() - t
     t = time.perf_counter()
     g2 = sens.Sensitivity(sim, res, b, j).adjoint(c)
@@ -65,7 +68,8 @@ def main(argv=None):
     print(f"{'one quasistatic solve':38s} {t_solve:8.2f} s   1.00")
     print(f"{'full Jacobian dX/dp (K + 6 columns)':38s} {t_jac:8.2f} s   {t_jac / t_solve:.3f} x solve")
     print(f"{'adjoint gradient (own factorisation)':38s} {t_adj:8.2f} s   {t_adj / t_solve:.3f} x solve")
-    print(f"{'adjoint gradient (factorisation kept)':38s} {t_adj_reuse:8.3f} s   {t_adj_reuse / t_solve:.4f} x solve")
+    print(f"{'adjoint gradient (the solve kept its':38s} {t_adj_reuse:8.3f} s   {t_adj_reuse / t_solve:.4f} x solve")
+    print(f"{'  factorisation, which cost it':38s} {t_keep:8.2f} s   {t_keep / t_solve:.3f} x solve)")
     print(f"{'finite differences of dX/dp':38s} {t_fd:8.2f} s   {t_fd / t_solve:.2f} x solve "
           f"({'all' if args.fd <= 0 else len(cols)} columns{'' if args.fd <= 0 else ', scaled'})")
     print(f"Jacobian speed-up over finite differences: {t_fd / t_jac:.0f}x; "

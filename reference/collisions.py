@@ -32,6 +32,9 @@ at :meth:`LipContact.update` (within ``reach`` of each vertex).  The quasistatic
 ``update`` at the start of each of its first Newton iterations and keeps the pairs fixed during
 the line search and after that, so that the energy it minimises is one smooth function; which
 pairs are *active* (``s < delta``) is decided at every evaluation.  The teeth need no pairs.
+A ``LipContact`` keeps its pairs from one solve to the next (that is what the hysteresis
+compares against), so near a triangle edge the answer of a solve can depend on the previous
+solve's pairing; finite differences and warm starts from one state see the same pairs.
 
 Shapes: ``X (N, 3)`` flesh positions (skin vertices first); forces ``(N, 3)``; Hessians
 ``(3N, 3N)`` sparse.

@@ -76,7 +76,7 @@ class MuscleFace(BlendshapeFace):
     def __init__(self, simulation, **solve_options):
         super().__init__(simulation.rig)
         self.sim = simulation
-        self.options = {"tol": 1e-9, **solve_options}
+        self.options = {"tol": 1e-9, "keep_factorisation": True, **solve_options}
         self._w = None
         self._result = None
         self._sens = None

@@ -69,6 +69,8 @@ class QuasistaticResult:
     energies: list = field(default_factory=list)
     message: str = ""
     tol: float = 0.0
+    factorisation: object = field(default=None, repr=False)  # of the exact H_UU at X, on request
+    hessian: object = field(default=None, repr=False)  # the exact Hessian at X, on request
 
     @property
     def residual(self) -> float:
@@ -138,7 +140,8 @@ class QuasistaticProblem:
             return np.inf
 
     def solve(self, X_C, a, M, X0=None, tol: float = 1e-7, max_iter: int = 50, psd="auto",
-              raise_on_failure: bool = True, verbose: bool = False, contact_updates: int = 10) -> QuasistaticResult:
+              raise_on_failure: bool = True, verbose: bool = False, contact_updates: int = 10,
+              keep_factorisation: bool = False) -> QuasistaticResult:
         """Newton-Raphson with backtracking on the total energy.
 
         Parameters
@@ -159,6 +162,9 @@ class QuasistaticProblem:
             above 1e-3 of its first value and uses the exact Hessian after that (quadratic
             convergence), falling back to the projection for a step whose exact matrix cannot be
             factorised or does not point downhill.
+        keep_factorisation : bool
+            At convergence, also factorise the exact ``H_UU`` at the answer and keep it (and the
+            Hessian) in the result, for derivatives (:mod:`reference.sensitivities`).
         contact_updates : int
             The contact planes (see :mod:`reference.collisions`) are refreshed at the first
             this many Newton iterations and then frozen, so that a vertex cannot cycle between
@@ -218,6 +224,9 @@ class QuasistaticProblem:
             energies.append(E)
         converged = message == "converged"
         result = QuasistaticResult(X, converged, it, residuals, energies, message, tol)
+        if converged and keep_factorisation:
+            result.hessian = self.hessian(X, a, psd=False)
+            result.factorisation = SPDSolver(result.hessian[self.free_dofs][:, self.free_dofs])
         if not converged and raise_on_failure:
             raise NotConvergedError(result)
         return result

@@ -39,7 +39,8 @@ class Sensitivity:
     ----------
     sim : reference.quasistatics.MuscleSimulation
     result : QuasistaticResult
-        A converged solve of ``sim`` at ``(b, j)`` (anything else is refused).
+        A converged solve of ``sim`` at ``(b, j)`` (anything else is refused); when it kept its
+        factorisation (``keep_factorisation=True``), that one is used.
     b, j : ndarray, shapes (K,), (6,)
     """
 
@@ -50,11 +51,14 @@ class Sensitivity:
         prob = sim.problem
         X_C, self.a, self.M = sim.inputs(self.b, self.j)
         X = result.X
-        H = prob.hessian(X, self.a, psd=False)  # exact: derivatives need the true Jacobian
         U = prob.free_dofs
         C = (3 * prob.constrained[:, None] + np.arange(3)).reshape(-1)
+        if result.factorisation is not None:  # kept by the solve: no new factorisation
+            H, self.solver = result.hessian, result.factorisation
+        else:
+            H = prob.hessian(X, self.a, psd=False)  # exact: derivatives need the true Jacobian
+            self.solver = SPDSolver(H[U][:, U])
         self.H_UC = H[U][:, C]
-        self.solver = SPDSolver(H[U][:, U])
         self.U, self.C = U, C
         self._g = None
 

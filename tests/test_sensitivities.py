@@ -1,5 +1,7 @@
 """Sec. 7: dX/dp of the converged simulation, forward and adjoint, against full Newton solves."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -76,3 +78,14 @@ def test_unconverged_state_is_refused(state):
     assert not bad.converged
     with pytest.raises(qs.NotConvergedError):
         sens.Sensitivity(sim, bad, b * 1.5, j)
+
+
+def test_kept_factorisation_gives_the_same_derivatives(state):
+    sim, b, j, res, S = state
+    kept = sim.solve(b, j, X0=res.X, tol=1e-11, keep_factorisation=True)
+    assert kept.factorisation is not None
+    S2 = sens.Sensitivity(sim, kept, b, j)
+    assert S2.solver is kept.factorisation
+    fresh = sens.Sensitivity(sim, dataclasses.replace(kept, factorisation=None, hessian=None), b, j)
+    assert fresh.solver is not kept.factorisation
+    np.testing.assert_allclose(S2.dX_dp(), fresh.dX_dp(), rtol=1e-9, atol=1e-12)
