@@ -7,10 +7,14 @@ lip: among those within ``reach`` whose plane it projects into, the nearest (``|
 it does not flip between two triangles at an edge.  Between updates the pairs are fixed and the
 distance is the exact signed distance to the triangle's current plane,
 
-    s = (p - x0) . n^,   n = (x1 - x0) x (x2 - x0),   E = k / 2 (delta - s)^2  where s < delta,
+    s = (p - x0) . n^,   n = (x1 - x0) x (x2 - x0),   g = delta - s,
+    E(g) = 0 for g <= 0,   k g^3 / (6 delta) for 0 < g < delta,   k (g^2/2 - delta g/2 + delta^2/6) beyond,
 
 negative ``s`` meaning ``p`` has gone through the other lip's skin (outward normals: the skin is
-wound counter-clockwise seen from outside); ``delta`` is a small contact thickness.  The
+wound counter-clockwise seen from outside); ``delta`` is a small contact thickness.  The cubic
+onset makes the penalty C2, so that contacts switching on and off near ``s = delta`` do not
+make Newton chatter (with a plain ``k/2 g^2`` it crawled on the pressed lips of the small face);
+past ``delta`` it is the usual quadratic penalty.  The
 gradient and the exact Hessian of ``s`` in the 12 coordinates come from ``s = f(u, n)``,
 ``u = p - x0``:
 
@@ -124,7 +128,7 @@ class LipContact:
     triangles_upper, triangles_lower : ndarray (F_u, 3), (F_l, 3)
         Skin triangles of each lip (vertex indices = flesh indices of the skin).
     stiffness : float
-        ``k`` (kPa cm, like the tracks; the energy is ``k/2 (delta - s)^2``).
+        ``k`` (kPa cm, like the tracks; past the onset the energy is about ``k/2 (delta - s)^2``).
     delta : float
         Contact thickness (cm): lips are pushed apart to at least about this distance.
     depth : float
@@ -133,7 +137,7 @@ class LipContact:
         Radius (cm) of the candidate search around each vertex.
     """
 
-    def __init__(self, triangles_upper, triangles_lower, stiffness: float = 200.0, delta: float = 0.01,
+    def __init__(self, triangles_upper, triangles_lower, stiffness: float = 200.0, delta: float = 0.03,
                  depth: float = 0.4, reach: float = 1.0):
         self.tri = (np.asarray(triangles_upper, np.int64), np.asarray(triangles_lower, np.int64))
         self.verts = (np.unique(self.tri[0]), np.unique(self.tri[1]))
@@ -176,21 +180,30 @@ class LipContact:
         on = s < self.delta
         return self.pairs[on], s[on]
 
+    def _penalty(self, s):
+        """``E(g)``, ``E'(g)``, ``E''(g)`` of the C2 penalty at ``g = delta - s`` (module docstring)."""
+        g = np.maximum(self.delta - s, 0.0)
+        e = self.delta
+        cubic = g < e
+        E = np.where(cubic, g ** 3 / (6 * e), g * g / 2 - e * g / 2 + e * e / 6)
+        dE = np.where(cubic, g * g / (2 * e), g - e / 2)
+        ddE = np.where(cubic, g / e, 1.0)
+        return self.k * E, self.k * dE, self.k * ddE
+
     def energy(self, X) -> float:
-        s = self.distances(X)
-        return float(0.5 * self.k * np.sum(np.maximum(self.delta - s, 0.0) ** 2))
+        return float(self._penalty(self.distances(X))[0].sum())
 
     def forces(self, X) -> np.ndarray:
         f = np.zeros_like(X)
         if not len(self.pairs):
             return f
         s, _, grad = self._evaluate(X, 1)
-        push = self.k * np.maximum(self.delta - s, 0.0)  # -dE/ds
+        push = self._penalty(s)[1]  # -dE/ds = E'(g)
         np.add.at(f, self.pairs, (push[:, None] * grad).reshape(-1, 4, 3))
         return f
 
     def hessian(self, X, psd: bool = False) -> sp.csr_matrix:
-        """``k (ds ds^T - (delta - s) d^2 s)`` on the active pairs; ``psd`` keeps the first
+        """``E''(g) ds ds^T - E'(g) d^2 s`` on the active pairs; ``psd`` keeps the first
         (Gauss-Newton) part only."""
         n = 3 * len(X)
         if not len(self.pairs):
@@ -199,10 +212,11 @@ class LipContact:
         on = s < self.delta
         if not on.any():
             return sp.csr_matrix((n, n))
+        _, dE, ddE = self._penalty(s[on])
         g = grad[on]
-        Ke = self.k * np.einsum("pi,pj->pij", g, g)  # (A, 12, 12)
+        Ke = ddE[:, None, None] * np.einsum("pi,pj->pij", g, g)  # (A, 12, 12)
         if not psd:
-            Ke = Ke - self.k * (self.delta - s[on])[:, None, None] * hess[on]
+            Ke = Ke - dE[:, None, None] * hess[on]
         dof = (3 * self.pairs[on][:, :, None] + np.arange(3)).reshape(-1, 12)
         rows = np.repeat(dof, 12, axis=1).reshape(-1)
         cols = np.tile(dof, (1, 12)).reshape(-1)

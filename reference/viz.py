@@ -29,6 +29,32 @@ def _pyvista():
     return pv
 
 
+def _plotter(pv, n: int, columns: int, tile):
+    """An off-screen plotter with ``n`` tiles, ``columns`` per row."""
+    rows = (n + columns - 1) // columns
+    plotter = pv.Plotter(off_screen=True, shape=(rows, columns),
+                         window_size=(tile[0] * columns, tile[1] * rows), border=False)
+    return plotter, columns
+
+
+def _frame_tile(plotter, title, view: str, centre, zoom: float) -> None:
+    """Title and camera of the current tile (a view of :data:`VIEWS` about ``centre``)."""
+    if title:
+        plotter.add_text(title, position="upper_edge", font_size=10, color="black")
+    pos, focal, up = VIEWS[view]
+    plotter.camera_position = [tuple(centre + pos), tuple(centre + focal), up]
+    plotter.camera.view_angle = 22.0
+    plotter.camera.zoom(zoom)
+
+
+def _save(plotter, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    plotter.screenshot(str(path))
+    plotter.close()
+    return path
+
+
 def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
                  columns: int | None = None, tile=(360, 420), zoom: float = 1.0,
                  scalars=None, cmap="viridis", clim=None, focus=None) -> Path:
@@ -59,14 +85,11 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
     """
     pv = _pyvista()
     n = len(faces)
-    columns = columns or min(n, 5)
-    rows = (n + columns - 1) // columns
+    plotter, columns = _plotter(pv, n, columns or min(n, 5), tile)
     views = [view] * n if isinstance(view, str) else list(view)
     tri = np.asarray(triangles, dtype=np.int64)
     cells = np.concatenate([np.full((len(tri), 1), 3), tri], axis=1).reshape(-1)
     centre = np.asarray(faces[0]).mean(axis=0) if focus is None else np.asarray(focus, dtype=float)
-    plotter = pv.Plotter(off_screen=True, shape=(rows, columns),
-                         window_size=(tile[0] * columns, tile[1] * rows), border=False)
     for i, X in enumerate(faces):
         plotter.subplot(i // columns, i % columns)
         plotter.set_background("white")
@@ -80,17 +103,8 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
             plotter.add_mesh(mesh, scalars="rgb", rgb=True, smooth_shading=True)
         else:
             plotter.add_mesh(mesh, color="lightgrey", smooth_shading=True)
-        if titles:
-            plotter.add_text(titles[i], position="upper_edge", font_size=10, color="black")
-        pos, focal, up = VIEWS[views[i]]
-        plotter.camera_position = [tuple(centre + pos), tuple(centre + focal), up]
-        plotter.camera.view_angle = 22.0
-        plotter.camera.zoom(zoom)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    plotter.screenshot(str(path))
-    plotter.close()
-    return path
+        _frame_tile(plotter, titles[i] if titles else None, views[i], centre, zoom)
+    return _save(plotter, path)
 
 
 def muscle_colours(names) -> list[tuple]:
@@ -127,8 +141,7 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
     """
     pv = _pyvista()
     n = len(skins)
-    columns = columns or min(n, 4)
-    rows = (n + columns - 1) // columns
+    plotter, columns = _plotter(pv, n, columns or min(n, 4), tile)
     views = [view] * n if isinstance(view, str) else list(view)
     tri = np.asarray(triangles, dtype=np.int64)
     tri_cells = np.concatenate([np.full((len(tri), 1), 3), tri], axis=1).reshape(-1)
@@ -137,8 +150,6 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
     colours = muscle_colours(muscle_names)
     heat = matplotlib.colormaps["Reds"]
     centre = np.asarray(skins[0]).mean(axis=0) if focus is None else np.asarray(focus, dtype=float)
-    plotter = pv.Plotter(off_screen=True, shape=(rows, columns),
-                         window_size=(tile[0] * columns, tile[1] * rows), border=False)
     for i in range(n):
         plotter.subplot(i // columns, i % columns)
         plotter.set_background("white")
@@ -155,14 +166,5 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
                 plotter.add_mesh(pv.lines_from_points(pts), color="black", line_width=3)
         skin = pv.PolyData(np.asarray(skins[i], dtype=float), tri_cells)
         plotter.add_mesh(skin, color=(0.85, 0.7, 0.6), opacity=skin_opacity, smooth_shading=True)
-        if titles:
-            plotter.add_text(titles[i], position="upper_edge", font_size=10, color="black")
-        pos, focal, up = VIEWS[views[i]]
-        plotter.camera_position = [tuple(centre + pos), tuple(centre + focal), up]
-        plotter.camera.view_angle = 22.0
-        plotter.camera.zoom(zoom)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    plotter.screenshot(str(path))
-    plotter.close()
-    return path
+        _frame_tile(plotter, titles[i] if titles else None, views[i], centre, zoom)
+    return _save(plotter, path)

@@ -40,7 +40,7 @@ def test_dX_dp_against_full_solves(state):
     K = sim.rig.n_shapes
     D = S.dX_dp()
     assert D.shape == (3 * len(res.X), K + 6)
-    h = 1e-5
+    h = 5e-6  # the penalty's cubic onset is curved on a 0.3 mm scale: keep differences well inside it
     names = sim.rig.names
     for k in [names.index("AU12_L"), names.index("AU24"), names.index("AU18")] + list(range(K, K + 6)):
         dp = np.zeros(K + 6)
@@ -55,7 +55,7 @@ def test_taylor_order_two(state):
     K = sim.rig.n_shapes
     p = np.concatenate([b, j])
     dp = np.random.default_rng(0).uniform(-1, 1, K + 6) * np.concatenate([np.full(K, 0.5), [0.05] * 3, [0.05] * 3])
-    out = gc.taylor_test(lambda q: solve_X(sim, q[:K], q[K:], res.X), None, p, dx=dp, eps0=2e-2, n=5,
+    out = gc.taylor_test(lambda q: solve_X(sim, q[:K], q[K:], res.X), None, p, dx=dp, eps0=2e-3, n=5,
                          jvp=lambda q, d: S.jvp(d))
     assert abs(out.order - 2) < 0.1, str(out)
 

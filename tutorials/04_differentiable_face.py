@@ -56,7 +56,7 @@ print(f"converged in {res.iterations} Newton steps; {len(contacts.terms[0].activ
 # %%
 S = sensitivities.Sensitivity(sim, res, b, j)
 D = S.dX_dp()  # (3N, K + 6)
-h = 1e-5
+h = 5e-6  # small: the contact penalty's onset is curved on a 0.3 mm scale
 for k in (rig.names.index("AU12_L"), K + 0, K + 4):  # a blendshape, the jaw opening, a jaw slide
     dp = np.zeros(K + 6)
     dp[k] = h
@@ -95,7 +95,7 @@ bf, mf = face.BlendshapeFace(rig), face.MuscleFace(sim)
 for f in (bf, mf):
     J = f.jacobian(w)
     res_ = gradcheck.check_jacobian(f.evaluate, J, w, directions=np.random.default_rng(0).standard_normal((2, len(w))),
-                                    steps=(1e-4, 1e-5), tol=1e-6)
+                                    steps=(5e-6, 2e-6, 1e-6), tol=1e-6)
     print(f"{type(f).__name__:15s}: jacobian {J.shape}, directional check {res_.error:.1e}")
     assert res_.ok
 print(f"the simulated skin differs from the rig's by up to {np.abs(mf.evaluate(w) - bf.evaluate(w)).max():.2f} cm")
