@@ -146,7 +146,7 @@ def anatomy_pictures(model, out: Path, prefix: str, progress) -> list:
 
 SIMULATED = (  # poses the demo simulates, by the names each rig uses
     {"smile": ({"AU12_L": 1.0, "AU12_R": 1.0}, 0.0), "pucker": ({"AU18": 1.0}, 0.0),
-     "lips pressed": ({"AU24": 1.0}, -0.03), "jaw open": ({"AU26": 1.0}, 0.3)},
+     "lips pressed": ({"AU24": 1.0}, 0.0), "jaw open": ({"AU26": 1.0}, 0.3)},
 )
 
 
@@ -173,7 +173,7 @@ def simulation_pictures(model, out: Path, progress) -> list:
     for name, (w, jaw) in table.items():
         b, j = rig.weights(**w), np.array([jaw, 0, 0, 0, 0, 0])
         t = _time.perf_counter()
-        res = sim.solve(b, j)
+        res = sim.solve(b, j, max_iter=100)
         a = sim.muscles.activations(b, j)
         n_contacts = 0
         if contacts is not None:
