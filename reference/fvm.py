@@ -118,14 +118,13 @@ class FVMMesh:
             total += (self.vol[self.fibre_tets] * cm.term_energy(cm.FIBRE, Ff, d, af, material=self.material)).sum()
         return float(total)
 
-    def element_stress(self, X, a=None, active_only=False) -> np.ndarray:
+    def element_stress(self, X, a=None) -> np.ndarray:
         """Per-tet first Piola-Kirchhoff stress ``P_t`` (all terms), shape (T, 3, 3)."""
         F = self.deformation_gradients(X)
-        P = np.zeros_like(F) if active_only else cm.term_first_piola(cm.ISOTROPIC, F, material=self.material)
+        P = cm.term_first_piola(cm.ISOTROPIC, F, material=self.material)
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
-            terms = ("fibre_active",) if active_only else cm.FIBRE
-            np.add.at(P, self.fibre_tets, cm.term_first_piola(terms, Ff, d, af, material=self.material))
+            np.add.at(P, self.fibre_tets, cm.term_first_piola(cm.FIBRE, Ff, d, af, material=self.material))
         return P
 
     def _scatter_forces(self, P: np.ndarray) -> np.ndarray:

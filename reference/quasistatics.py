@@ -255,7 +255,6 @@ class MuscleSimulation:
         self.anatomy, self.rig = anatomy, rig
         self.dX = anatomy.volume_basis(rig.deltas)
         self.muscles = anatomy.muscle_model(rig)
-        self.volume_rig = anatomy.volume_rig(rig, self.dX)
         self.fvm = FVMMesh.from_anatomy(anatomy, material)
         if isinstance(collisions, str) and collisions == "default":
             collisions = default_contacts(anatomy, rig, lip_groups)

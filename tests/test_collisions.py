@@ -93,6 +93,29 @@ def test_teeth_proxy_derivatives_and_motion(setup):
     teeth.set_jaw(np.zeros(6))
 
 
+def test_teeth_jaw_force_derivative(setup):
+    """df/dj of the jaw's teeth at fixed flesh, against central differences, with vertices inside."""
+    r, a, contacts = setup
+    teeth = contacts.terms[2]
+    j0 = np.array([0.1, 0.02, -0.01, 0.05, 0.0, 0.03])
+    R, t = rig.jaw_transform(j0, teeth.pivot)
+    X = a.X.copy()
+    X[teeth.vertices[:6]] = (teeth.c + 0.1 * np.random.default_rng(0).standard_normal((6, 3))) @ R.T + t
+    teeth.set_jaw(j0)
+    assert np.sum(teeth.level(X)[0] > 0) == 6
+    J = contacts.jaw_force_derivative(X)
+
+    def f(j):
+        teeth.set_jaw(j)
+        return teeth.forces(X).reshape(-1)
+
+    res = gc.check_jacobian(f, J, j0, tol=1e-7)
+    teeth.set_jaw(np.zeros(6))
+    assert res.ok, str(res)
+    assert np.abs(J).max() > 1.0
+    np.testing.assert_array_equal(contacts.terms[1].jaw_force_derivative(X), 0.0)  # cranium: fixed
+
+
 @pytest.fixture(scope="module")
 def sim(tiny):
     r = rig.Rig.from_model(tiny)
