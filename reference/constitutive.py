@@ -269,9 +269,10 @@ def _evaluate(terms, F, d, a, m, order):
         if order == 1:
             out = out + np.einsum("ta,taij->tij", gx, dx)
             continue
-        ddx = np.stack([inv[f"dd_{n}"] for n in names], axis=1)  # (T, n, 3, 3, 3, 3)
-        out = out + (np.einsum("ta,taijkl->tijkl", gx, ddx, optimize=True)
-                     + np.einsum("tab,taij,tbkl->tijkl", gxx, dx, dx, optimize=True))
+        # sum_a g_a d2x_a, one invariant at a time (no stacked (T, n, 3, 3, 3, 3) copy)
+        for a_, name in enumerate(names):
+            out = out + gx[:, a_, None, None, None, None] * inv[f"dd_{name}"]
+        out = out + np.einsum("tab,taij,tbkl->tijkl", gxx, dx, dx, optimize=True)
     return out
 
 
