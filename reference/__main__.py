@@ -108,9 +108,7 @@ def anatomy_pictures(model, out: Path, prefix: str, progress) -> list:
     dX = anat.volume_basis(rig.deltas)
     flesh = anat.volume_rig(rig, dX)
     muscles = anat.muscle_model(rig)
-    d = anat.muscles
-    o = d["muscle_tet_offsets"]
-    mtets = [d["muscle_tets"][o[m]:o[m + 1]] for m in range(len(o) - 1)]
+    mtets = anat.muscle_tet_lists()
 
     def draw(path, poses, titles, view, **kw):
         X = [flesh.evaluate(b, j) for b, j in poses]
@@ -189,11 +187,8 @@ def simulation_pictures(model, out: Path, progress) -> list:
         titles.append(name)
     paths = [viz.render_faces(out / "face_simulated.png", skins, model.triangles, model.albedo,
                               titles=[f"simulated: {t}" for t in titles], columns=4, view="front", zoom=1.3)]
-    d = anat.muscles
-    o = d["muscle_tet_offsets"]
-    mtets = [d["muscle_tets"][o[m]:o[m + 1]] for m in range(len(o) - 1)]
     paths.append(viz.render_anatomy(out / "face_simulated_activations.png", skins, model.triangles, fleshes,
-                                    anat.tets, mtets, anat.muscle_names, titles=[f"{t}: activation" for t in titles],
+                                    anat.tets, anat.muscle_tet_lists(), anat.muscle_names, titles=[f"{t}: activation" for t in titles],
                                     view="front", activations=acts, columns=4))
     return paths
 

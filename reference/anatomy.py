@@ -294,6 +294,11 @@ class Anatomy:
                 "curve_bary": d["muscle_curve_bary"][c0:c1],
                 "rest_length": float(d["muscle_rest_length"][m]), "full_length": float(d["muscle_full_length"][m])}
 
+    def muscle_tet_lists(self) -> list[np.ndarray]:
+        """The tets of every muscle, one array per muscle (in ``muscle_names`` order)."""
+        o = self.muscles["muscle_tet_offsets"]
+        return [self.muscles["muscle_tets"][o[m]:o[m + 1]] for m in range(len(o) - 1)]
+
     def curve_points(self, X: np.ndarray | None = None) -> np.ndarray:
         """All muscles' curve points ``C = sum_a bary_a X[tet_a]``, shape (P, 3), for flesh ``X``."""
         X = self.X if X is None else X

@@ -140,8 +140,3 @@ class MuscleModel:
         """``da/d(b, j) = diag(da/dL) dL/d(b, j)``, shape (M, K + 6)."""
         slope = activation_slope(self.lengths(b, j), self.rest_length, self.full_length, kind)
         return slope[:, None] * self.lengths_jacobian(b, j)
-
-    def muscle_targets(self, name: str, b, j) -> np.ndarray:
-        """``M_m(b, j)`` of one muscle, shape (n_m, 3)."""
-        m = self.index(name)
-        return self.targets(b, j)[self.vertex_offsets[m]:self.vertex_offsets[m + 1]]

@@ -29,6 +29,12 @@ def _pyvista():
     return pv
 
 
+def _cells(elements) -> np.ndarray:
+    """VTK's flat cell array ``[k, i0, ..., ik-1, k, ...]`` of triangles or tets, shape (E (k + 1),)."""
+    e = np.asarray(elements, dtype=np.int64)
+    return np.concatenate([np.full((len(e), 1), e.shape[1]), e], axis=1).reshape(-1)
+
+
 def _plotter(pv, n: int, columns: int, tile):
     """An off-screen plotter with ``n`` tiles, ``columns`` per row."""
     rows = (n + columns - 1) // columns
@@ -87,8 +93,7 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
     n = len(faces)
     plotter, columns = _plotter(pv, n, columns or min(n, 5), tile)
     views = [view] * n if isinstance(view, str) else list(view)
-    tri = np.asarray(triangles, dtype=np.int64)
-    cells = np.concatenate([np.full((len(tri), 1), 3), tri], axis=1).reshape(-1)
+    cells = _cells(triangles)
     centre = np.asarray(faces[0]).mean(axis=0) if focus is None else np.asarray(focus, dtype=float)
     for i, X in enumerate(faces):
         plotter.subplot(i // columns, i % columns)
@@ -143,8 +148,7 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
     n = len(skins)
     plotter, columns = _plotter(pv, n, columns or min(n, 4), tile)
     views = [view] * n if isinstance(view, str) else list(view)
-    tri = np.asarray(triangles, dtype=np.int64)
-    tri_cells = np.concatenate([np.full((len(tri), 1), 3), tri], axis=1).reshape(-1)
+    tri_cells = _cells(triangles)
     import matplotlib
 
     colours = muscle_colours(muscle_names)
@@ -154,8 +158,7 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
         plotter.subplot(i // columns, i % columns)
         plotter.set_background("white")
         for m, mt in enumerate(muscle_tets):
-            cells = np.concatenate([np.full((len(mt), 1), 4), np.asarray(tets)[mt]], axis=1).reshape(-1)
-            grid = pv.UnstructuredGrid(cells, np.full(len(mt), pv.CellType.TETRA, dtype=np.uint8),
+            grid = pv.UnstructuredGrid(_cells(np.asarray(tets)[mt]), np.full(len(mt), pv.CellType.TETRA, dtype=np.uint8),
                                        np.asarray(fleshes[i], dtype=float))
             surface = grid.extract_surface(algorithm="dataset_surface").clean().smooth_taubin(n_iter=20)
             colour = colours[m] if activations is None else heat(0.15 + 0.85 * float(activations[i][m]))[:3]

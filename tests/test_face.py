@@ -36,7 +36,8 @@ def test_muscle_face_jacobian_and_reuse(faces):
     J = mf.jacobian(w)
     assert J.shape == (3 * mf.sim.anatomy.n_skin, mf.n_controls)
     S = mf._sens
-    assert mf.jacobian(w) is not None and mf._sens is S  # same w: same factorisation
+    np.testing.assert_array_equal(mf.jacobian(w), J)
+    assert mf._sens is S  # same w: no new solve, no new factorisation
     dirs = np.random.default_rng(0).standard_normal((3, mf.n_controls)) * 0.5
     res = gc.check_jacobian(lambda v: mf.evaluate(v), J, w, tol=1e-6, directions=dirs, steps=(1e-4, 1e-5))
     assert res.ok, str(res)

@@ -143,8 +143,7 @@ for what in ("targets", "lengths", "activations"):
 
 # %%
 flesh = anat.volume_rig(rig, dX)
-o = anat.muscles["muscle_tet_offsets"]
-muscle_tets = [anat.muscles["muscle_tets"][o[m]:o[m + 1]] for m in range(len(o) - 1)]
+muscle_tets = anat.muscle_tet_lists()
 poses = {"neutral": (rig.weights(), zero_j), "jaw open": (rig.weights(AU26=1.0), j_open),
          "smile": (rig.weights(AU12_L=1.0, AU12_R=1.0), zero_j), "pucker": (rig.weights(AU18=1.0), zero_j)}
 X = [flesh.evaluate(*p) for p in poses.values()]

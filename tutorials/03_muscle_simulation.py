@@ -121,9 +121,7 @@ assert len(pairs) > 0
 # %%
 skins = [results[n].X[:anat.n_skin] for n in poses]
 path = viz.render_faces(OUT / "03_simulated.png", skins, model.triangles, model.albedo, titles=list(poses))
-o = anat.muscles["muscle_tet_offsets"]
-mtets = [anat.muscles["muscle_tets"][o[m]:o[m + 1]] for m in range(len(o) - 1)]
 path2 = viz.render_anatomy(OUT / "03_activations.png", skins, model.triangles, [results[n].X for n in poses],
-                           anat.tets, mtets, anat.muscle_names, titles=list(poses), view="front",
+                           anat.tets, anat.muscle_tet_lists(), anat.muscle_names, titles=list(poses), view="front",
                            activations=[sim.muscles.activations(*p) for p in poses.values()])
 print("wrote", path, path2)
