@@ -142,6 +142,26 @@ def anatomy_pictures(model, out: Path, prefix: str, progress) -> list:
     return paths
 
 
+def render_pictures(model, out: Path, progress) -> list:
+    """The face through the differentiable renderer (Sec. 8.3): two SH lights, the depth buffer."""
+    from . import render, viz
+
+    progress("rendering: pinhole camera, z-buffer, 9-coefficient SH light, Lambertian albedo (Sec. 8.3)")
+    rig = Rig.from_model(model)
+    camera = render.Camera.facing(model.neutral, 720, 540)
+    renderer = render.Renderer(camera, model.triangles, len(model.neutral), background=(0.1, 0.1, 0.12))
+    key = render.default_light()
+    side = render.project_light(lambda w: 0.15 + 1.3 * np.maximum(w @ np.array([0.8, 0.1, 0.6]), 0), 60, 120)
+    smile = rig.evaluate(rig.weights(**{n: 1.0 for n in ("AU12_L", "AU12_R") if n in rig.names}), np.zeros(6))
+    shots = [renderer.render(model.neutral, model.albedo, key), renderer.render(model.neutral, model.albedo, side),
+             renderer.render(smile, model.albedo, key)]
+    depth = np.where(shots[0].covered, shots[0].raster.depth, np.nan)
+    print(f"    720x540: {shots[0].covered.sum()} covered pixels, {shots[0].boundary.sum()} on silhouettes")
+    return [viz.image_grid(out / "face_render.png", [s.image for s in shots] + [depth],
+                           ["SH key light", "SH side light", "smile (rig), key light", "depth buffer (cm)"],
+                           columns=4)]
+
+
 SIMULATED = (  # poses the demo simulates, by the names each rig uses
     {"smile": ({"AU12_L": 1.0, "AU12_R": 1.0}, 0.0), "pucker": ({"AU18": 1.0}, 0.0),
      "lips pressed": ({"AU24": 1.0}, 0.0), "jaw open": ({"AU26": 1.0}, 0.3)},
@@ -197,13 +217,14 @@ def demo(args) -> int:
     out = Path(args.out)
     ict = None if args.no_ict else Path(args.ict) if args.ict else ICT_DEFAULT
     use_ict = ict is not None and ict.exists() and not args.model.startswith("ict")
-    progress = _Progress(9 + (3 if use_ict else 0))  # load, 4 surface steps, 3 per anatomy, simulation
+    progress = _Progress(10 + (3 if use_ict else 0))  # load, 4 surface steps, render, 3 per anatomy, simulation
     progress(f"loading model {args.model!r}")
     model = _load(args.model)
     rig = Rig.from_model(model)
     print(f"    {model}")
     print(f"    blendshapes: {', '.join(rig.names)}")
     paths = surface_pictures(model, out, progress)
+    paths += render_pictures(model, out, progress)
     paths += anatomy_pictures(model, out, "face", progress)
     if model.has_volume:
         paths += simulation_pictures(model, out, progress)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["render_faces", "render_anatomy", "muscle_colours", "VIEWS"]
+__all__ = ["render_faces", "render_anatomy", "muscle_colours", "image_grid", "VIEWS"]
 
 # camera (position, focal point, up) relative to the face centre, in model units (cm)
 VIEWS = {
@@ -171,3 +171,49 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
         plotter.add_mesh(skin, color=(0.85, 0.7, 0.6), opacity=skin_opacity, smooth_shading=True)
         _frame_tile(plotter, titles[i] if titles else None, views[i], centre, zoom)
     return _save(plotter, path)
+
+
+def image_grid(path, images, titles=None, columns: int | None = None, cmap: str = "RdBu_r",
+               symmetric=None, tile_inches: float = 3.2) -> Path:
+    """Save images side by side with matplotlib (off-screen), for renders and their derivatives.
+
+    Parameters
+    ----------
+    images : list of (H, W, 3) colour images in [0, 1] (clipped) or (H, W) scalar maps
+    titles : list of str, optional
+    cmap : colormap of the scalar maps
+    symmetric : list of bool, optional
+        Per image: scalar maps centred on 0 (default for scalar maps with both signs).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(images)
+    columns = columns or min(n, 4)
+    rows = -(-n // columns)
+    first = np.asarray(images[0])
+    aspect = first.shape[0] / first.shape[1]
+    fig, axes = plt.subplots(rows, columns, figsize=(tile_inches * columns, tile_inches * aspect * rows + 0.4 * rows),
+                             squeeze=False)
+    for k, ax in enumerate(axes.ravel()):
+        ax.axis("off")
+        if k >= n:
+            continue
+        img = np.asarray(images[k], dtype=float)
+        if img.ndim == 3:
+            ax.imshow(np.clip(img, 0, 1), interpolation="nearest")
+        else:
+            centred = symmetric[k] if symmetric is not None else (np.nanmin(img) < 0 < np.nanmax(img))
+            limit = np.nanpercentile(np.abs(img), 99.5) or 1.0  # a few spikes would wash out the rest
+            kw = dict(vmin=-limit, vmax=limit) if centred else {}
+            ax.imshow(img, cmap=cmap if centred else "viridis", interpolation="nearest", **kw)
+        if titles:
+            ax.set_title(titles[k], fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

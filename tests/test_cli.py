@@ -17,10 +17,11 @@ def test_demo_writes_pictures_and_meshes(tmp_path, tiny):
     proc = subprocess.run([sys.executable, "-m", "reference", "demo", "--model", "tiny", "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    total = 12 if ICT_PATH.exists() else 9
+    total = 13 if ICT_PATH.exists() else 10
     assert f"[{total}/{total}" in proc.stdout  # progress lines
     names = ["face_neutral", "face_blendshapes", "blendshape_regions", "face_jaw", "jaw_weights",
-             "face_muscles_jaw", "face_muscles_expressions", "face_simulated", "face_simulated_activations"]
+             "face_muscles_jaw", "face_muscles_expressions", "face_simulated", "face_simulated_activations",
+             "face_render"]
     if ICT_PATH.exists():
         names += ["ict_muscles_jaw", "ict_muscles_expressions"]
     for name in names:
