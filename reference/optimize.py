@@ -1,0 +1,184 @@
+"""Powell's dogleg for nonlinear least squares, and a bounded path through nlopt (Sec. 8).
+
+The paper's fits minimise sums of squares ``F(x) = 1/2 |r(x)|^2`` with Chumpy's dogleg.  Here,
+after Lourakis and Argyros (2005, "Is Levenberg-Marquardt the most efficient optimization
+algorithm for implementing bundle adjustment?", Sec. 3) and Madsen, Nielsen and Tingleff (2004,
+"Methods for non-linear least squares problems", Sec. 3.3): with the Jacobian ``J``, the
+gradient ``g = J^T r``,
+
+* the Gauss-Newton step ``h_gn`` minimises ``|r + J h|`` (a least-squares solve);
+* the steepest-descent step is ``h_sd = -alpha g`` with ``alpha = |g|^2 / |J g|^2``, the
+  minimiser of the linear model along ``-g``;
+* the dogleg step inside the trust region of radius ``Delta``: ``h_gn`` if it fits; else
+  ``-(Delta / |g|) g`` if even ``h_sd`` does not fit; else ``h_sd + beta (h_gn - h_sd)`` with
+  ``beta`` putting it on the boundary;
+* the gain ratio ``rho = (F(x) - F(x + h)) / (L(0) - L(h))``, ``L(h) = 1/2 |r + J h|^2``: the step
+  is taken when ``rho > 0``; ``Delta`` grows to ``max(Delta, 3 |h|)`` when ``rho > 0.75`` and
+  halves when ``rho < 0.25``;
+* it stops when ``|g|_inf <= gtol``, when ``|h| <= xtol (|x| + xtol)`` (the step, or the radius,
+  has become negligible), when ``|r|^2 <= ftol``, or after ``max_iter`` iterations.
+
+Shapes: ``x (n,)``, residuals ``r (m,)``, ``J (m, n)`` dense (the fits have tens of unknowns).
+
+:func:`minimize_bounded` is the bounded path: nlopt's L-BFGS (or MMA) on ``F`` with the gradient
+``J^T r`` supplied by the caller, so that a face model can give it by one adjoint solve.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from scipy.optimize import OptimizeResult
+
+__all__ = ["dogleg_step", "dogleg", "minimize_bounded"]
+
+
+def dogleg_step(J: np.ndarray, r: np.ndarray, g: np.ndarray, radius: float) -> tuple[np.ndarray, str]:
+    """The dogleg step inside the trust region of ``radius`` (module docstring), and its kind:
+    ``"gauss-newton"``, ``"steepest"`` or ``"dogleg"``."""
+    h_gn = np.linalg.lstsq(J, -r, rcond=None)[0]
+    if np.linalg.norm(h_gn) <= radius:
+        return h_gn, "gauss-newton"
+    Jg = J @ g
+    alpha = (g @ g) / max(Jg @ Jg, np.finfo(float).tiny)
+    h_sd = -alpha * g
+    if np.linalg.norm(h_sd) >= radius:
+        return -(radius / np.linalg.norm(g)) * g, "steepest"
+    # beta >= 0 solves |h_sd + beta d| = radius, d = h_gn - h_sd
+    d = h_gn - h_sd
+    a, b, c = d @ d, 2 * (h_sd @ d), h_sd @ h_sd - radius ** 2
+    beta = (-b + np.sqrt(b * b - 4 * a * c)) / (2 * a)
+    return h_sd + beta * d, "dogleg"
+
+
+def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: float = 1e-10,
+           xtol: float = 1e-12, ftol: float = 0.0, max_iter: int = 100,
+           progress: Callable[[str], None] | None = None) -> OptimizeResult:
+    """Minimise ``1/2 |fun(x)|^2`` by Powell's dogleg (module docstring).
+
+    Parameters
+    ----------
+    fun : callable ``x (n,) -> r (m,)``
+    jac : callable ``x (n,) -> J (m, n)`` (called after ``fun`` at the same ``x``, so a model
+        may reuse work)
+    x0 : (n,) start
+    radius : initial trust radius (default ``max(1, |x0|)``)
+    gtol, xtol, ftol : stopping thresholds on ``|g|_inf``, the relative step and ``|r|^2``
+    max_iter : int
+    progress : callable receiving one line per iteration, optional
+
+    Returns
+    -------
+    scipy.optimize.OptimizeResult
+        ``x``, ``fun`` (residuals), ``cost`` (``1/2 |r|^2``), ``jac``, ``grad``, ``nit``,
+        ``nfev``, ``njev``, ``status`` (0: max_iter, 1: gradient, 2: step, 3: residual),
+        ``message``, ``success``, ``history`` (cost per iteration).
+    """
+    x = np.array(x0, dtype=float)
+    r = np.asarray(fun(x), dtype=float)
+    if not np.all(np.isfinite(r)):
+        raise ValueError("dogleg: the residual at the start is not finite")
+    J = np.asarray(jac(x), dtype=float)
+    if J.shape != (r.size, x.size):
+        raise ValueError(f"dogleg: the Jacobian has shape {J.shape}, expected {(r.size, x.size)}")
+    nfev = njev = 1
+    cost = 0.5 * r @ r
+    g = J.T @ r
+    radius = float(radius) if radius is not None else max(1.0, np.linalg.norm(x))
+    history = [cost]
+    status, message = 0, "maximum number of iterations reached"
+    k = 0
+    for k in range(1, max_iter + 1):
+        if np.abs(g).max(initial=0.0) <= gtol:
+            status, message = 1, "gradient below gtol"
+            break
+        if 2 * cost <= ftol:
+            status, message = 3, "residual below ftol"
+            break
+        h, kind = dogleg_step(J, r, g, radius)
+        h_norm = np.linalg.norm(h)
+        if h_norm <= xtol * (np.linalg.norm(x) + xtol):
+            status, message = 2, "step below xtol"
+            break
+        x_new = x + h
+        r_new = np.asarray(fun(x_new), dtype=float)
+        nfev += 1
+        cost_new = 0.5 * r_new @ r_new if np.all(np.isfinite(r_new)) else np.inf
+        model = r + J @ h
+        predicted = cost - 0.5 * model @ model
+        rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
+        if rho > 0:
+            x, r, cost = x_new, r_new, cost_new
+            J = np.asarray(jac(x), dtype=float)
+            njev += 1
+            g = J.T @ r
+        if rho > 0.75:
+            radius = max(radius, 3 * h_norm)
+        elif rho < 0.25:
+            radius /= 2
+        history.append(cost)
+        if progress is not None:
+            progress(f"dogleg {k:3d}: cost {cost:.6e}  |g| {np.abs(g).max():.1e}  step {h_norm:.1e} ({kind})"
+                     f"  radius {radius:.1e}  {'taken' if rho > 0 else 'rejected'}")
+        if radius <= xtol * (np.linalg.norm(x) + xtol):
+            status, message = 2, "trust radius below xtol"
+            break
+    return OptimizeResult(x=x, fun=r, cost=cost, jac=J, grad=g, nit=k, nfev=nfev, njev=njev,
+                          status=status, message=message, success=status > 0, history=np.array(history))
+
+
+def minimize_bounded(fun_and_grad: Callable, x0, lower, upper, algorithm: str = "LD_LBFGS",
+                     ftol_rel: float = 1e-12, xtol_rel: float = 1e-10, max_eval: int = 500,
+                     progress: Callable[[str], None] | None = None) -> OptimizeResult:
+    """Minimise a smooth ``F(x)`` within ``lower <= x <= upper`` with nlopt.
+
+    Parameters
+    ----------
+    fun_and_grad : callable ``x -> (F, dF/dx (n,))`` (for a fit, ``F = 1/2 |r|^2`` and
+        ``dF/dx = J^T r``, which a face model gives by one adjoint solve)
+    x0, lower, upper : (n,); ``x0`` is clipped into the bounds
+    algorithm : an nlopt gradient algorithm that handles bounds (``"LD_LBFGS"``, ``"LD_MMA"``,
+        ``"LD_SLSQP"``)
+
+    Returns
+    -------
+    scipy.optimize.OptimizeResult with ``x``, ``fun`` (F), ``jac`` (the gradient), ``nfev``,
+    ``status`` (nlopt's code), ``message``, ``success``.
+    """
+    import nlopt
+
+    lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
+    x0 = np.asarray(x0, dtype=float)
+    if not (lower.shape == upper.shape == x0.shape):
+        raise ValueError(f"bounds {lower.shape}, {upper.shape} and start {x0.shape} must have the same shape")
+    if np.any(lower > upper):
+        raise ValueError(f"lower bound above upper bound at entries {np.flatnonzero(lower > upper)}")
+    opt = nlopt.opt(getattr(nlopt, algorithm), x0.size)
+    opt.set_lower_bounds(lower)
+    opt.set_upper_bounds(upper)
+    opt.set_ftol_rel(ftol_rel)
+    opt.set_xtol_rel(xtol_rel)
+    opt.set_maxeval(max_eval)
+    count = {"n": 0, "best": np.inf, "x": None, "grad": None}
+
+    def objective(x, grad):
+        F, dF = fun_and_grad(np.array(x))
+        count["n"] += 1
+        if grad.size:
+            grad[:] = dF
+        if F < count["best"]:
+            count.update(best=F, x=np.array(x), grad=np.array(dF))
+        if progress is not None:
+            progress(f"nlopt {count['n']:3d}: F {F:.6e}")
+        return float(F)
+
+    opt.set_min_objective(objective)
+    try:
+        x = opt.optimize(np.clip(x0, lower, upper))
+        status, message = opt.last_optimize_result(), "nlopt finished"
+    except nlopt.RoundoffLimited:
+        x, status, message = count["x"], nlopt.ROUNDOFF_LIMITED, "nlopt stopped by round-off (best point returned)"
+    F = count["best"]
+    return OptimizeResult(x=np.asarray(x), fun=F, jac=count["grad"], nfev=count["n"], status=status,
+                          message=message, success=status > 0 or status == nlopt.ROUNDOFF_LIMITED)

@@ -1,0 +1,99 @@
+"""Powell's dogleg and the bounded nlopt path."""
+
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from reference import optimize as opt
+
+
+def rosenbrock(x):
+    return np.array([10 * (x[1] - x[0] ** 2), 1 - x[0]])
+
+
+def rosenbrock_jac(x):
+    return np.array([[-20 * x[0], 10.0], [-1.0, 0.0]])
+
+
+def test_rosenbrock_from_the_classic_start():
+    res = opt.dogleg(rosenbrock, rosenbrock_jac, [-1.2, 1.0], gtol=1e-14, xtol=1e-15)
+    assert res.success, res.message
+    assert np.abs(res.x - 1).max() < 1e-8
+    assert res.nit < 60
+    assert np.all(np.diff(res.history) <= 0)  # a trust-region method never goes uphill
+
+
+def test_madsen_problem_agrees_with_scipy():
+    """Madsen's test problem (as in Lourakis' levmar suite): a minimum with non-zero residual."""
+    f = lambda x: np.array([x[0] ** 2 + x[1] ** 2 + x[0] * x[1], np.sin(x[0]), np.cos(x[1])])
+    jac = lambda x: np.array([[2 * x[0] + x[1], 2 * x[1] + x[0]], [np.cos(x[0]), 0], [0, -np.sin(x[1])]])
+    res = opt.dogleg(f, jac, [3.0, 1.0], gtol=1e-12)
+    ref = least_squares(f, [3.0, 1.0], jac=jac, xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    assert res.success
+    assert np.abs(res.x - ref.x).max() < 1e-7
+    assert abs(res.cost - ref.cost) < 1e-12
+    assert res.cost > 0.1  # the residual does not vanish at the minimum
+
+
+def test_linear_least_squares_gives_the_normal_equations_answer():
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((30, 6))
+    b = rng.standard_normal(30)
+    res = opt.dogleg(lambda x: A @ x - b, lambda x: A, np.zeros(6), radius=0.1)  # a small radius first
+    normal = np.linalg.solve(A.T @ A, A.T @ b)
+    assert np.abs(res.x - normal).max() < 1e-10
+    assert res.status in (1, 2)
+
+
+def test_exponential_fit_agrees_with_scipy():
+    t = np.linspace(0, 3, 25)
+    y = 2.0 * np.exp(-1.3 * t) + 0.5 + 0.01 * np.sin(7 * t)
+    f = lambda p: p[0] * np.exp(-p[1] * t) + p[2] - y
+    jac = lambda p: np.stack([np.exp(-p[1] * t), -p[0] * t * np.exp(-p[1] * t), np.ones_like(t)], 1)
+    res = opt.dogleg(f, jac, [1.0, 0.5, 0.0])
+    ref = least_squares(f, [1.0, 0.5, 0.0], jac=jac, xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    assert np.abs(res.x - ref.x).max() < 1e-8
+
+
+def test_dogleg_step_kinds_and_radius():
+    J = np.diag([1.0, 10.0])
+    r = np.array([1.0, 1.0])
+    g = J.T @ r
+    h, kind = opt.dogleg_step(J, r, g, 10.0)
+    assert kind == "gauss-newton" and np.allclose(J @ h, -r)
+    for radius in (1e-3, 0.5):
+        h, kind = opt.dogleg_step(J, r, g, radius)
+        assert kind in ("steepest", "dogleg") and abs(np.linalg.norm(h) - radius) < 1e-12
+
+
+def test_progress_and_bad_input():
+    lines = []
+    opt.dogleg(rosenbrock, rosenbrock_jac, [-1.2, 1.0], max_iter=3, progress=lines.append)
+    assert len(lines) == 3 and lines[0].startswith("dogleg")
+    with pytest.raises(ValueError, match="Jacobian has shape"):
+        opt.dogleg(rosenbrock, lambda x: np.zeros((3, 2)), [0.0, 0.0])
+    with pytest.raises(ValueError, match="not finite"):
+        opt.dogleg(lambda x: np.array([np.nan]), lambda x: np.zeros((1, 2)), [0.0, 0.0])
+
+
+def test_bounded_path_respects_bounds_and_matches_dogleg_when_inactive():
+    rng = np.random.default_rng(1)
+    A = rng.standard_normal((20, 5))
+    target = np.array([0.2, 0.5, 0.8, 1.6, -0.4])  # the last two outside [0, 1]
+    b = A @ target
+    fg = lambda x: (0.5 * np.sum((A @ x - b) ** 2), A.T @ (A @ x - b))
+    lower, upper = np.zeros(5), np.ones(5)
+    res = opt.minimize_bounded(fg, np.full(5, 0.5), lower, upper)
+    assert res.success
+    assert np.all(res.x >= lower) and np.all(res.x <= upper)
+    assert res.x[3] == pytest.approx(1.0) and res.x[4] == pytest.approx(0.0)  # active bounds
+    # KKT: the gradient points out of the box at active bounds, vanishes at free entries
+    free = (res.x > 1e-8) & (res.x < 1 - 1e-8)
+    assert np.abs(res.jac[free]).max() < 1e-5
+    # with wide bounds it finds the unconstrained answer, as the dogleg does
+    wide = opt.minimize_bounded(fg, np.zeros(5), np.full(5, -5.0), np.full(5, 5.0))
+    free_fit = opt.dogleg(lambda x: A @ x - b, lambda x: A, np.zeros(5))
+    assert np.abs(wide.x - free_fit.x).max() < 1e-6
+    assert np.abs(free_fit.x - target).max() < 1e-8
+    with pytest.raises(ValueError, match="lower bound above upper"):
+        opt.minimize_bounded(fg, np.zeros(5), upper, lower)
