@@ -62,6 +62,10 @@ class BlendshapeFace:
         """``dx/dw``, shape (3V, K + 6)."""
         return self.rig.jacobian(*self.split(w))
 
+    def vjp(self, w, v) -> np.ndarray:
+        """``(dx/dw)^T v`` for ``v (3V,)``: the gradient of a scalar of the surface, shape (K + 6,)."""
+        return self.jacobian(w).T @ np.asarray(v, dtype=float).reshape(-1)
+
 
 class MuscleFace(BlendshapeFace):
     """The simulated face (Eq. 6) as a face model, with its derivatives (Sec. 7).
@@ -108,6 +112,12 @@ class MuscleFace(BlendshapeFace):
     def jacobian(self, w) -> np.ndarray:
         """``E dX/dw``, shape (3V, K + 6)."""
         return self.sensitivity(w).dX_dp()[: 3 * self.sim.anatomy.n_skin]
+
+    def vjp(self, w, v) -> np.ndarray:
+        """``(E dX/dw)^T v`` by one adjoint solve with the kept factorisation (Sec. 7), shape (K + 6,)."""
+        dphi_dX = np.zeros(3 * self.sim.problem.N)
+        dphi_dX[: 3 * self.sim.anatomy.n_skin] = np.asarray(v, dtype=float).reshape(-1)
+        return self.sensitivity(w).adjoint(dphi_dX)
 
     def activations(self, w) -> np.ndarray:
         """``a(w) = a(L(C(b, j)))``, shape (M,)."""

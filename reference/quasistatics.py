@@ -248,6 +248,13 @@ class MuscleSimulation:
     activation_kind : {"smooth", "linear"}
     collisions : optional contact model (see :class:`QuasistaticProblem`), or ``"default"``
         for :func:`default_contacts` (lips and teeth, when the model names its lip groups)
+
+    Attributes
+    ----------
+    extra_activation : ndarray (M,) or None
+        Added to ``a(L(C(b, j)))`` (then clipped to [0, 1]) in every solve: a departure from the
+        paper's model, used to make targets that the rig-driven simulation cannot reproduce
+        exactly (``reference.experiments``).  Derivatives ignore it: keep it None when fitting.
     """
 
     def __init__(self, anatomy, rig, material: Material = Material(), track_stiffness=20.0,
@@ -262,6 +269,7 @@ class MuscleSimulation:
         self.tracks = Tracks(d["muscle_vertex_offsets"], d["muscle_vertices"], track_stiffness, len(anatomy.X))
         self.problem = QuasistaticProblem(self.fvm, self.tracks, anatomy.constrained, collisions)
         self.activation_kind = activation_kind
+        self.extra_activation = None
         self.last = None
         self._interpolator = None
 
@@ -284,8 +292,10 @@ class MuscleSimulation:
         proxies of the contacts follow the jaw)."""
         if self.problem.collisions is not None and hasattr(self.problem.collisions, "set_jaw"):
             self.problem.collisions.set_jaw(j)
-        return (self.anatomy.constrained_positions(j), self.muscles.activations(b, j, self.activation_kind),
-                self.muscles.targets(b, j))
+        a = self.muscles.activations(b, j, self.activation_kind)
+        if self.extra_activation is not None:
+            a = np.clip(a + self.extra_activation, 0.0, 1.0)
+        return self.anatomy.constrained_positions(j), a, self.muscles.targets(b, j)
 
     def solve(self, b, j, X0=None, warm: str = "rig", **kw) -> QuasistaticResult:
         """Solve Eq. 6 at ``(b, j)``.

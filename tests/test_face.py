@@ -46,6 +46,30 @@ def test_muscle_face_jacobian_and_reuse(faces):
     assert 1e-3 < gap < 1.0
 
 
+def test_vjp_is_the_transposed_jacobian(faces):
+    """Both faces' vjp (the muscle face's by one adjoint solve) equal J^T v."""
+    v = np.random.default_rng(5).standard_normal(3 * faces[0].rig.neutral.shape[0])
+    for f in faces:
+        w = controls(f.rig)
+        assert np.abs(f.vjp(w, v) - f.jacobian(w).T @ v).max() < 1e-9 * np.abs(f.jacobian(w).T @ v).max()
+
+
+def test_extra_activation_moves_the_simulated_face(faces):
+    _, mf = faces
+    sim = mf.sim
+    w = controls(mf.rig)
+    b, j = mf.split(w)
+    base = sim.solve(b, j, tol=1e-9).X
+    sim.extra_activation = np.zeros(sim.muscles.n_muscles)
+    sim.extra_activation[sim.muscles.index("orbicularis_oris_upper")] = 0.5
+    try:
+        assert sim.inputs(b, j)[1][sim.muscles.index("orbicularis_oris_upper")] >= 0.5
+        moved = sim.solve(b, j, tol=1e-9).X
+    finally:
+        sim.extra_activation = None
+    assert np.abs(moved - base).max() > 1e-2
+
+
 def test_muscle_face_activations(faces):
     _, mf = faces
     w = controls(mf.rig)
