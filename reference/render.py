@@ -629,7 +629,7 @@ class Renderer:
         vals = np.einsum("fvcd,fude->fvuce", ds_draw[self.triangles], dc)  # (F, v, u, ch, e)
         return self._normal_pattern.matrix(vals)
 
-    def _pixel_rows(self, r: Rendering, pixels) -> sp.csr_matrix:
+    def _pixel_rows(self, r: Rendering, pixels, edges: bool = True) -> sp.csr_matrix:
         """``[D | W_int]`` on the pixel channels of ``pixels`` (sorted flat pixel indices), rows
         ``3 k + ch`` for the k-th pixel, ``6V`` columns: ``dI/dx = D + W_int dS/dx``, with ``D`` the
         barycentric term inside and the edge term on boundaries (9 entries a row) and ``W_int``
@@ -637,7 +637,7 @@ class Renderer:
         Kept apart so a product with ``dx/dw`` never forms the denser ``W_int dS/dx``."""
         P, V = len(pixels), self.n_vertices
         rows, cols = np.divmod(pixels, self.camera.width)
-        edge = r.boundary[rows, cols]
+        edge = r.boundary[rows, cols] if edges else np.zeros(P, dtype=bool)
         inner = ~edge
         f = np.where(edge, r.front[rows, cols], r.raster.triangle[rows, cols])
         D = np.empty((P, 3, 3, 3))  # (P, ch, corner, axis)
@@ -652,18 +652,20 @@ class Renderer:
         indptr = np.arange(0, 12 * 3 * P + 1, 12)
         return sp.csr_matrix((vals.reshape(-1), idx.reshape(-1), indptr), shape=(3 * P, 6 * V))
 
-    def _active_pixels(self, r: Rendering) -> np.ndarray:
-        """Flat indices of the pixels whose derivatives can be non-zero (covered or boundary)."""
-        return np.flatnonzero((r.covered | r.boundary).reshape(-1))
+    def _active_pixels(self, r: Rendering, edges: bool = True) -> np.ndarray:
+        """Flat indices of the pixels whose derivatives can be non-zero (covered, or boundary)."""
+        return np.flatnonzero((r.covered | (r.boundary if edges else False)).reshape(-1))
 
-    def jacobians(self, r: Rendering, wrt=("x", "albedo", "gamma")) -> dict:
+    def jacobians(self, r: Rendering, wrt=("x", "albedo", "gamma"), edges: bool = True) -> dict:
         """Sparse ``dI/dx (3HW, 3V)``, ``dI/dalbedo (3HW, 3V)`` and ``dI/dgamma (3HW, 27)``
-        (``gamma`` flattened row-major, entry ``3 k + ch``); see the module docstring."""
+        (``gamma`` flattened row-major, entry ``3 k + ch``); see the module docstring.
+        ``edges=False`` drops the boundary approximation: every covered pixel then gets its
+        fixed-visibility derivative and uncovered ones none."""
         out = {}
         V = self.n_vertices
         if "x" in wrt:
-            pixels = self._active_pixels(r)
-            C = self._pixel_rows(r, pixels)
+            pixels = self._active_pixels(r, edges)
+            C = self._pixel_rows(r, pixels, edges)
             compact = C[:, :3 * V] + C[:, 3 * V:] @ self._normal_term(r)
             out["x"] = _place_rows(compact.tocsr(), pixels, self.size)
         if "albedo" in wrt or "gamma" in wrt:
@@ -690,14 +692,14 @@ class Renderer:
                 out["gamma"] = (Wm @ ds_dg).tocsr()
         return out
 
-    def apply_jacobian(self, r: Rendering, dx_dw) -> ImageJacobian:
+    def apply_jacobian(self, r: Rendering, dx_dw, edges: bool = True) -> ImageJacobian:
         """``dI/dw = (dI/dx) (dx/dw)`` for ``dx_dw (3V, n)``, kept on the rows that can be non-zero:
-        ``[D | W_int] [dx/dw ; dS/dx dx/dw]``, one sparse product."""
+        ``[D | W_int] [dx/dw ; dS/dx dx/dw]``, one sparse product (``edges`` as in :meth:`jacobians`)."""
         dx_dw = np.asarray(dx_dw, dtype=float)
         if dx_dw.ndim != 2 or dx_dw.shape[0] != 3 * self.n_vertices:
             raise ValueError(f"dx/dw must have shape ({3 * self.n_vertices}, n), got {dx_dw.shape}")
-        pixels = self._active_pixels(r)
-        C = self._pixel_rows(r, pixels)
+        pixels = self._active_pixels(r, edges)
+        C = self._pixel_rows(r, pixels, edges)
         values = C @ np.vstack([dx_dw, self._normal_term(r) @ dx_dw])  # (3P, n)
         rows = (3 * pixels[:, None] + np.arange(3)).reshape(-1)
         return ImageJacobian(rows, values, self.size)

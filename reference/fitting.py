@@ -1,0 +1,397 @@
+"""Fitting a face model to 3D geometry and to one RGB image (Sec. 8, Eq. 12-16).
+
+Every fit works through the one face interface of :mod:`reference.face`: ``face.evaluate(w)``
+gives the surface ``x(w) (V, 3)``, ``face.jacobian(w)`` its ``(3V, n_w)`` Jacobian and
+``face.vjp(w, v)`` the product ``(dx/dw)^T v`` (one adjoint solve for the muscle face), so the
+same code fits the blendshape rig and the muscle simulation.  The head moves rigidly,
+``x_R = R(theta) x(w) + t`` (Euler angles ``theta``, translation ``t``), and the unknowns are
+packed as ``p = (w, theta, t)``, ``n_w + 6`` entries (:class:`Pose`).
+
+* Eq. 12-13, :func:`fit_geometry`: ``min |R x(w) + t - x_target|^2 + lambda |w|^2`` over
+  vertices in correspondence (``lambda = 1e-6`` as in the paper).
+* Eq. 14, :func:`fit_light_albedo`: the SH light ``gamma`` and per-vertex albedo ``c`` from an
+  image of the neutral face, ``min |I(c, gamma) - I_target|^2 + lambda S(c)`` with the
+  neighbour smoothness ``S(c) = sum_edges |c_i - c_k|^2``.  The image is linear in each of
+  ``c`` and ``gamma``, so we alternate two linear least-squares solves.
+* Eq. 15, :func:`fit_curves`: rotoscoped curves, 2D distances from points drawn on the image to
+  the projected model curves (lips, eyes), ``+ lambda_1 |w|^2``.
+* Eq. 16, :func:`fit_shading`: shape from shading, the three-level Gaussian pyramid of the image
+  difference, plus the curve term and a prior towards the Eq. 15 result.
+
+Each fit runs Powell's dogleg (:func:`reference.optimize.dogleg`) or, given bounds, nlopt's
+bounded L-BFGS with the adjoint gradient, reports progress through ``progress`` (a callable
+taking one line), and returns a :class:`Fit`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from . import optimize, render
+from .face import euler_rotation, rigid_jacobian, rigid_transform
+
+__all__ = ["Pose", "Fit", "fit_geometry", "fit_light_albedo", "fit_curves", "fit_shading",
+           "project_curves", "curve_residuals", "smoothness_matrix", "mesh_edges"]
+
+
+@dataclass
+class Pose:
+    """Controls ``w`` and the rigid motion ``(theta, t)``; :meth:`pack` gives ``p = (w, theta, t)``."""
+
+    w: np.ndarray
+    theta: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def pack(self) -> np.ndarray:
+        return np.concatenate([self.w, self.theta, self.t])
+
+    @classmethod
+    def unpack(cls, p, n_w: int) -> "Pose":
+        p = np.asarray(p, dtype=float)
+        return cls(p[:n_w].copy(), p[n_w:n_w + 3].copy(), p[n_w + 3:n_w + 6].copy())
+
+
+@dataclass
+class Fit:
+    """The outcome of a fit: the pose, the fitted surface ``x (V, 3)`` (rigid motion applied),
+    the optimiser's result, and numbers worth printing (``report``)."""
+
+    pose: Pose
+    x: np.ndarray
+    result: object
+    report: dict = field(default_factory=dict)
+
+
+def _start(face, pose0) -> Pose:
+    if pose0 is None:
+        return Pose(np.zeros(face.n_controls))
+    if not isinstance(pose0, Pose):
+        pose0 = Pose(np.asarray(pose0, dtype=float))
+    if pose0.w.shape != (face.n_controls,):
+        raise ValueError(f"the start's controls must have shape ({face.n_controls},), got {pose0.w.shape}")
+    return Pose(np.array(pose0.w, float), np.array(pose0.theta, float), np.array(pose0.t, float))
+
+
+def _posed(face, p):
+    """``x_R`` and ``dx_R/dp (3V, n_w + 6)`` at packed parameters ``p``."""
+    pose = Pose.unpack(p, face.n_controls)
+    x = face.evaluate(pose.w)
+    J = face.jacobian(pose.w)  # (3V, n_w)
+    R = euler_rotation(pose.theta)
+    V = len(x)
+    J_w = np.einsum("ab,vbn->van", R, J.reshape(V, 3, -1)).reshape(3 * V, -1)
+    d_rigid, _ = rigid_jacobian(x, pose.theta)
+    return rigid_transform(x, pose.theta, pose.t), np.hstack([J_w, d_rigid])
+
+
+def _run(fun, jac, p0, method, bounds, fun_and_grad, progress, options):
+    if method == "dogleg":
+        return optimize.dogleg(fun, jac, p0, progress=progress, **options)
+    if method == "nlopt":
+        if bounds is None:
+            raise ValueError("method='nlopt' needs bounds (lower, upper) on p = (w, theta, t)")
+        return optimize.minimize_bounded(fun_and_grad, p0, *bounds, progress=progress, **options)
+    raise ValueError(f"unknown method {method!r}: use 'dogleg' or 'nlopt'")
+
+
+# ---------------------------------------------------------------------------------------------
+# Eq. 12-13: geometry
+
+
+def fit_geometry(face, target, pose0=None, lam: float = 1e-6, vertices=None, fit_rigid: bool = True,
+                 method: str = "dogleg", bounds=None, progress: Callable | None = None, **options) -> Fit:
+    """Fit controls and a rigid motion to target vertex positions in correspondence (Eq. 12-13).
+
+    ``r(p) = [ (R(theta) x(w) + t - x_target)_vertices ; sqrt(lam) w ]``.
+
+    Parameters
+    ----------
+    face : BlendshapeFace or MuscleFace
+    target : (V, 3) positions of the face's vertices
+    pose0 : Pose or (n_w,) controls, optional (default: zero)
+    lam : the L2 weight on ``w`` (the paper: 1e-6)
+    vertices : indices of the vertices in correspondence (default all)
+    fit_rigid : solve for ``(theta, t)`` too (else they stay at ``pose0``'s)
+    method : ``"dogleg"``, or ``"nlopt"`` with ``bounds = (lower, upper)`` on ``p``, using the
+        adjoint gradient ``face.vjp``
+    """
+    pose = _start(face, pose0)
+    n_w = face.n_controls
+    target = np.asarray(target, dtype=float)
+    x0 = face.evaluate(pose.w)
+    if target.shape != x0.shape:
+        raise ValueError(f"the target must have the face's shape {x0.shape}, got {target.shape}")
+    if not np.all(np.isfinite(target)):
+        raise ValueError("the target positions contain NaN or inf")
+    vertices = np.arange(len(x0)) if vertices is None else np.asarray(vertices)
+    rows = (3 * vertices[:, None] + np.arange(3)).reshape(-1)
+    fixed = None if fit_rigid else pose.pack()[n_w:]
+    root = np.sqrt(lam)
+
+    def full(p):
+        return p if fixed is None else np.concatenate([p, fixed])
+
+    def fun(p):
+        q = full(p)
+        pose_ = Pose.unpack(q, n_w)
+        x = rigid_transform(face.evaluate(pose_.w), pose_.theta, pose_.t)
+        return np.concatenate([(x - target).reshape(-1)[rows], root * pose_.w])
+
+    def jac(p):
+        _, J = _posed(face, full(p))
+        J = J[rows] if fixed is None else J[rows, :n_w]
+        reg = np.zeros((n_w, J.shape[1]))
+        reg[:, :n_w] = root * np.eye(n_w)
+        return np.vstack([J, reg])
+
+    def fun_and_grad(p):
+        q = full(p)
+        pose_ = Pose.unpack(q, n_w)
+        x = face.evaluate(pose_.w)
+        R = euler_rotation(pose_.theta)
+        e = np.zeros_like(x)
+        e.reshape(-1)[rows] = (rigid_transform(x, pose_.theta, pose_.t) - target).reshape(-1)[rows]
+        F = 0.5 * np.sum(e ** 2) + 0.5 * lam * pose_.w @ pose_.w
+        g_w = face.vjp(pose_.w, (e @ R).reshape(-1)) + lam * pose_.w  # (dx/dw)^T R^T e
+        d_rigid, _ = rigid_jacobian(x, pose_.theta)
+        g = np.concatenate([g_w, d_rigid.T @ e.reshape(-1)])
+        return F, (g if fixed is None else g[:n_w])
+
+    p0 = pose.pack() if fixed is None else pose.w
+    res = _run(fun, jac, p0, method, bounds, fun_and_grad, progress, options)
+    pose = Pose.unpack(full(res.x), n_w)
+    x = rigid_transform(face.evaluate(pose.w), pose.theta, pose.t)
+    err = np.linalg.norm((x - target)[vertices], axis=1)
+    return Fit(pose, x, res, {"rms_error": float(np.sqrt(np.mean(err ** 2))), "max_error": float(err.max())})
+
+
+# ---------------------------------------------------------------------------------------------
+# Eq. 14: light and albedo
+
+
+def mesh_edges(triangles) -> np.ndarray:
+    """The unique undirected edges ``(E, 2)`` of a triangle mesh."""
+    tri = np.asarray(triangles)
+    e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
+def smoothness_matrix(triangles, n_vertices: int) -> sp.csr_matrix:
+    """``L (3V, 3V)`` with ``c^T L c = S(c) = sum_edges |c_i - c_k|^2`` for ``c`` flattened
+    row-major (entry ``3 v + channel``): the graph Laplacian, once per channel."""
+    e = mesh_edges(triangles)
+    D = sp.csr_matrix((np.r_[np.ones(len(e)), -np.ones(len(e))],
+                       (np.r_[np.arange(len(e)), np.arange(len(e))], np.r_[e[:, 0], e[:, 1]])),
+                      shape=(len(e), n_vertices))
+    return sp.kron(D.T @ D, sp.identity(3), format="csr")
+
+
+# the paper's lambda = 2500 weighs 8-bit pixel values (0-255, our assumption); our images are in
+# [0, 1], so the same balance is 2500 / 255^2
+PAPER_ALBEDO_SMOOTHNESS = 2500.0 / 255.0 ** 2
+
+
+def fit_light_albedo(renderer: render.Renderer, x, image, albedo0, gamma0, lam: float = PAPER_ALBEDO_SMOOTHNESS,
+                     iterations: int = 20, tol: float = 1e-10, progress: Callable | None = None) -> dict:
+    """Light ``gamma`` and albedo ``c`` from an image of a face of known shape (Eq. 14).
+
+    Alternates: with ``gamma`` fixed, ``(A_c^T A_c + lam L) c = A_c^T (I_target - I_background)``
+    (``A_c = dI/dc``, sparse; :func:`smoothness_matrix`); with ``c`` fixed, ``gamma`` by dense
+    least squares on ``dI/dgamma``.  ``c gamma`` is invariant under ``(s c, gamma / s)``, so after
+    each albedo solve the albedo is rescaled to keep the mean of ``albedo0`` (and the light the
+    product).  Stops when the relative decrease of the energy falls below ``tol``.
+
+    Returns
+    -------
+    dict with ``albedo (V, 3)``, ``gamma (9, 3)``, ``energy`` (per iteration), ``rms`` (image RMS
+    on covered pixels), ``rendering``.
+    """
+    x = np.asarray(x, dtype=float)
+    image = np.asarray(image, dtype=float)
+    if image.shape != renderer.shape + (3,):
+        raise ValueError(f"the image must be {renderer.shape + (3,)}, got {image.shape}")
+    albedo = np.array(np.broadcast_to(albedo0, (renderer.n_vertices, 3)), dtype=float)
+    gamma = np.array(gamma0, dtype=float)
+    mean0 = albedo.mean()
+    L = smoothness_matrix(renderer.triangles, renderer.n_vertices)
+    target = image.reshape(-1)
+    energies = []
+    for it in range(iterations):
+        r = renderer.render(x, albedo, gamma)
+        A_c = renderer.jacobians(r, wrt=("albedo",))["albedo"]
+        background = r.image.reshape(-1) - A_c @ albedo.reshape(-1)  # the image's part without albedo
+        lhs = (A_c.T @ A_c + lam * L + 1e-10 * sp.identity(L.shape[0])).tocsc()
+        c = spla.spsolve(lhs, A_c.T @ (target - background))
+        scale = mean0 / c.mean()
+        albedo, gamma = (c * scale).reshape(-1, 3), gamma / scale
+        r = renderer.render(x, albedo, gamma)
+        A_g = renderer.jacobians(r, wrt=("gamma",))["gamma"]
+        rest = r.image.reshape(-1) - A_g @ gamma.reshape(-1)
+        covered = np.flatnonzero(A_g.getnnz(axis=1))
+        gamma = np.linalg.lstsq(A_g[covered].toarray(), (target - rest)[covered], rcond=None)[0].reshape(9, 3)
+        r = renderer.render(x, albedo, gamma)
+        e = r.image.reshape(-1) - target
+        energies.append(float(e @ e + lam * albedo.reshape(-1) @ (L @ albedo.reshape(-1))))
+        if progress is not None:
+            progress(f"light/albedo {it + 1:2d}: energy {energies[-1]:.6e}")
+        if it > 0 and energies[-2] - energies[-1] <= tol * energies[-2]:
+            break
+    cov = r.covered
+    rms = float(np.sqrt(np.mean((r.image - image)[cov] ** 2)))
+    return {"albedo": albedo, "gamma": gamma, "energy": np.array(energies), "rms": rms, "rendering": r}
+
+
+# ---------------------------------------------------------------------------------------------
+# Eq. 15: rotoscoped curves
+
+
+def project_curves(camera: render.Camera, x, curves: dict) -> dict:
+    """The model curves (vertex index lists) projected into the image, ``name -> (n, 2)`` pixels."""
+    uv, _ = camera.project(np.asarray(x, dtype=float))
+    return {name: uv[np.asarray(idx)] for name, idx in curves.items()}
+
+
+def _closest_on_polyline(points, poly):
+    """For each point ``(P, 2)`` the closest segment ``k`` of ``poly (n, 2)`` and its parameter
+    ``s`` in [0, 1] (the point ``(1 - s) poly[k] + s poly[k + 1]``)."""
+    a, b = poly[:-1], poly[1:]  # (S, 2)
+    d = b - a
+    s = np.einsum("psi,si->ps", points[:, None, :] - a[None], d) / np.maximum(np.einsum("si,si->s", d, d), 1e-300)
+    s = np.clip(s, 0.0, 1.0)  # (P, S)
+    foot = a[None] + s[..., None] * d[None]
+    k = np.argmin(np.sum((points[:, None, :] - foot) ** 2, axis=2), axis=1)
+    return k, s[np.arange(len(points)), k]
+
+
+def curve_residuals(camera, x, curves: dict, drawn: dict, dx_dp=None):
+    """Eq. 15's residuals ``q - c(q)``: each drawn point ``q`` minus the closest point of the
+    projected model curve of the same name (``2 P``, pixels); with ``dx_dp (3V, n)``, also their
+    Jacobian ``(2 P, n)`` (the closest segment and its parameter held fixed: at the closest
+    point the distance's derivative along the curve vanishes)."""
+    x = np.asarray(x, dtype=float)
+    uv, _ = camera.project(x)
+    duv = camera.projection_jacobian(x) if dx_dp is not None else None  # (V, 2, 3)
+    res, jac = [], []
+    for name, q in drawn.items():
+        if name not in curves:
+            raise KeyError(f"drawn curve {name!r} has no model curve; the model has {sorted(curves)}")
+        idx = np.asarray(curves[name])
+        q = np.asarray(q, dtype=float)
+        k, s = _closest_on_polyline(q, uv[idx])
+        ia, ib = idx[k], idx[k + 1]
+        res.append((q - ((1 - s)[:, None] * uv[ia] + s[:, None] * uv[ib])).reshape(-1))
+        if dx_dp is not None:
+            D = dx_dp.reshape(len(x), 3, -1)
+            Ja = np.einsum("pij,pjn->pin", duv[ia], D[ia])  # (P, 2, n)
+            Jb = np.einsum("pij,pjn->pin", duv[ib], D[ib])
+            jac.append(-((1 - s)[:, None, None] * Ja + s[:, None, None] * Jb).reshape(-1, D.shape[2]))
+    r = np.concatenate(res) if res else np.zeros(0)
+    return (r, np.vstack(jac)) if dx_dp is not None else r
+
+
+def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=None, lam: float = 1e-3,
+               method: str = "dogleg", bounds=None, progress: Callable | None = None, **options) -> Fit:
+    """Fit controls and a rigid motion to curves drawn on an image (Eq. 15).
+
+    ``r(p) = [ q - c(q) for every drawn point q ; sqrt(lam) w ]`` (pixels; see
+    :func:`curve_residuals`).
+    """
+    pose = _start(face, pose0)
+    n_w = face.n_controls
+    if not drawn:
+        raise ValueError("fit_curves needs at least one drawn curve")
+    root = np.sqrt(lam)
+
+    def fun(p):
+        pose_ = Pose.unpack(p, n_w)
+        x = rigid_transform(face.evaluate(pose_.w), pose_.theta, pose_.t)
+        return np.concatenate([curve_residuals(camera, x, curves, drawn), root * pose_.w])
+
+    def jac(p):
+        x, dx_dp = _posed(face, p)
+        _, J = curve_residuals(camera, x, curves, drawn, dx_dp)
+        reg = np.zeros((n_w, J.shape[1]))
+        reg[:, :n_w] = root * np.eye(n_w)
+        return np.vstack([J, reg])
+
+    def fun_and_grad(p):
+        r = fun(p)
+        return 0.5 * r @ r, jac(p).T @ r
+
+    res = _run(fun, jac, pose.pack(), method, bounds, fun_and_grad, progress, options)
+    pose = Pose.unpack(res.x, n_w)
+    x = rigid_transform(face.evaluate(pose.w), pose.theta, pose.t)
+    d = curve_residuals(camera, x, curves, drawn).reshape(-1, 2)
+    return Fit(pose, x, res, {"curve_rms_px": float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))})
+
+
+# ---------------------------------------------------------------------------------------------
+# Eq. 16: shape from shading
+
+
+def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Pose, curves: dict | None = None,
+                drawn: dict | None = None, lam_curves: float = 1e-4, lam_prior: float = 1e-3,
+                levels: int = 3, edges: bool = False, progress: Callable | None = None, **options) -> Fit:
+    """Shape from shading (Eq. 16): the Gaussian pyramid of ``I(p) - I_target``, plus the curve
+    term of Eq. 15 and a prior ``|w - w_0|^2`` towards ``pose0`` (the Eq. 15 result).
+
+    ``r(p) = [ G(I(p) - I_target) ; sqrt(lam_curves) (q - c(q)) ; sqrt(lam_prior) (w - w_0) ]``,
+    ``G`` the stacked pyramid levels (:class:`reference.render.GaussianPyramid`); its Jacobian
+    is ``G`` applied to the columns of ``dI/dp = (dI/dx)(dx/dp)`` (exact inside, OpenDR-style on
+    silhouettes with ``edges=True``).  Light and albedo stay fixed (from Eq. 14).
+
+    ``edges`` defaults to False, a departure from OpenDR: the dogleg trusts its linear model, and
+    the image-gradient approximation predicts changes at boundary pixels that small steps do not
+    make, so the trust region shrinks and the fit stalls.  On the tiny face at 160 x 120, from
+    the Eq. 15 result, the fixed-visibility Jacobian reached the true controls to 4e-5 in 24
+    iterations; with the edge terms the fit stopped 0.45 away after 60.
+    """
+    pose0 = _start(face, pose0)
+    n_w = face.n_controls
+    image = np.asarray(image, dtype=float)
+    if image.shape != renderer.shape + (3,):
+        raise ValueError(f"the image must be {renderer.shape + (3,)}, got {image.shape}")
+    pyramid = render.GaussianPyramid(*renderer.shape, levels=levels)
+    target = pyramid.stack(pyramid.apply(image))
+    use_curves = bool(drawn)
+    w_prior = pose0.w.copy()
+    cache = {}
+
+    def shot(p):
+        key = p.tobytes()
+        if cache.get("key") != key:
+            pose_ = Pose.unpack(p, n_w)
+            x = rigid_transform(face.evaluate(pose_.w), pose_.theta, pose_.t)
+            cache.update(key=key, x=x, r=renderer.render(x, albedo, gamma))
+        return cache["x"], cache["r"]
+
+    def fun(p):
+        x, r = shot(p)
+        parts = [pyramid.stack(pyramid.apply(r.image)) - target]
+        if use_curves:
+            parts.append(np.sqrt(lam_curves) * curve_residuals(renderer.camera, x, curves, drawn))
+        parts.append(np.sqrt(lam_prior) * (p[:n_w] - w_prior))
+        return np.concatenate(parts)
+
+    def jac(p):
+        x, r = shot(p)
+        _, dx_dp = _posed(face, p)
+        dI = renderer.apply_jacobian(r, dx_dp, edges=edges)
+        blocks = [pyramid.stack_columns(pyramid.apply_columns(dI))]
+        if use_curves:
+            blocks.append(np.sqrt(lam_curves) * curve_residuals(renderer.camera, x, curves, drawn, dx_dp)[1])
+        reg = np.zeros((n_w, len(p)))
+        reg[:, :n_w] = np.sqrt(lam_prior) * np.eye(n_w)
+        blocks.append(reg)
+        return np.vstack(blocks)
+
+    res = optimize.dogleg(fun, jac, pose0.pack(), progress=progress, **options)
+    pose = Pose.unpack(res.x, n_w)
+    x, r = shot(res.x)
+    cov = r.covered
+    return Fit(pose, x, res, {"image_rms": float(np.sqrt(np.mean((r.image - image)[cov] ** 2))), "rendering": r})
