@@ -24,8 +24,13 @@ import numpy as np
 from .rig import Rig
 from .sensitivities import Sensitivity
 
-__all__ = ["BlendshapeFace", "MuscleFace", "euler_rotation", "euler_rotation_derivative",
+__all__ = ["FaceEvaluationError", "BlendshapeFace", "MuscleFace", "euler_rotation", "euler_rotation_derivative",
            "rigid_transform", "rigid_jacobian"]
+
+
+class FaceEvaluationError(RuntimeError):
+    """The face model could not be evaluated at these controls (the simulation did not converge,
+    or no start without inverted tets was found).  Optimisers treat it as a rejected step."""
 
 
 class BlendshapeFace:
@@ -90,7 +95,17 @@ class MuscleFace(BlendshapeFace):
         if self._w is not None and np.array_equal(w, self._w):
             return self._result
         b, j = self.split(w)
-        self._result = self.sim.solve(b, j, warm="last", **self.options)
+        try:
+            result = self.sim.solve(b, j, warm="last", **self.options)
+        except (ValueError, RuntimeError):  # the last state was a poor start (a rejected trial step?)
+            try:
+                result = self.sim.solve(b, j, warm="rig", **self.options)
+            except ValueError as err:  # every start inverted a tet
+                raise FaceEvaluationError(f"the simulation cannot start at w = {np.round(w, 3).tolist()}: {err}") from err
+        if not result.converged:
+            raise FaceEvaluationError(f"the simulation did not converge at w = {np.round(w, 3).tolist()} "
+                                      f"(residual {result.residual:.1e} after {result.iterations} iterations)")
+        self._result = result
         self._w, self._sens = w.copy(), None
         return self._result
 

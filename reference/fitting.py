@@ -191,13 +191,16 @@ def smoothness_matrix(triangles, n_vertices: int) -> sp.csr_matrix:
     return sp.kron(D.T @ D, sp.identity(3), format="csr")
 
 
-# the paper's lambda = 2500 weighs 8-bit pixel values (0-255, our assumption); our images are in
-# [0, 1], so the same balance is 2500 / 255^2
-PAPER_ALBEDO_SMOOTHNESS = 2500.0 / 255.0 ** 2
+# The paper's lambda = 2500 balances its images and meshes; the balance depends on the pixel
+# count, the vertex count and the pixel scale, so it does not carry over.  On the tiny face at
+# 160 x 120 (pixels in [0, 1]) we chose lambda = 1 by the image experiment's outcome: the shape
+# error after Eq. 16 was 1.7, 0.79, 2.5 and 4.2 mm for lambda = 0.04, 1, 10 and 100 (a weak
+# smoothness lets the albedo absorb the shading; a strong one the light absorb the albedo).
+ALBEDO_SMOOTHNESS = 1.0
 
 
-def fit_light_albedo(renderer: render.Renderer, x, image, albedo0, gamma0, lam: float = PAPER_ALBEDO_SMOOTHNESS,
-                     iterations: int = 20, tol: float = 1e-10, progress: Callable | None = None) -> dict:
+def fit_light_albedo(renderer: render.Renderer, x, image, albedo0, gamma0, lam: float = ALBEDO_SMOOTHNESS,
+                     iterations: int = 40, tol: float = 1e-10, progress: Callable | None = None) -> dict:
     """Light ``gamma`` and albedo ``c`` from an image of a face of known shape (Eq. 14).
 
     Alternates: with ``gamma`` fixed, ``(A_c^T A_c + lam L) c = A_c^T (I_target - I_background)``
@@ -294,12 +297,14 @@ def curve_residuals(camera, x, curves: dict, drawn: dict, dx_dp=None):
     return (r, np.vstack(jac)) if dx_dp is not None else r
 
 
-def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=None, lam: float = 1e-3,
+def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=None, lam: float = 1.0,
                method: str = "dogleg", bounds=None, progress: Callable | None = None, **options) -> Fit:
     """Fit controls and a rigid motion to curves drawn on an image (Eq. 15).
 
     ``r(p) = [ q - c(q) for every drawn point q ; sqrt(lam) w ]`` (pixels; see
-    :func:`curve_residuals`).
+    :func:`curve_residuals`).  Curves leave most controls undetermined, so ``lam`` matters:
+    on the tiny face at 160 x 120 the shape error after this fit was 17, 3.3, 1.5 and 1.2 mm for
+    ``lam`` = 0.01, 0.1, 1 and 10 (squared pixels per unit weight); the default is 1.
     """
     pose = _start(face, pose0)
     n_w = face.n_controls
@@ -335,7 +340,7 @@ def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=Non
 
 
 def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Pose, curves: dict | None = None,
-                drawn: dict | None = None, lam_curves: float = 1e-4, lam_prior: float = 1e-3,
+                drawn: dict | None = None, lam_curves: float = 1e-4, lam_prior: float = 1e-2,
                 levels: int = 3, edges: bool = False, progress: Callable | None = None, **options) -> Fit:
     """Shape from shading (Eq. 16): the Gaussian pyramid of ``I(p) - I_target``, plus the curve
     term of Eq. 15 and a prior ``|w - w_0|^2`` towards ``pose0`` (the Eq. 15 result).

@@ -54,7 +54,8 @@ def dogleg_step(J: np.ndarray, r: np.ndarray, g: np.ndarray, radius: float) -> t
 
 def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: float = 1e-10,
            xtol: float = 1e-12, ftol: float = 0.0, max_iter: int = 100,
-           progress: Callable[[str], None] | None = None) -> OptimizeResult:
+           progress: Callable[[str], None] | None = None,
+           reject: tuple = (RuntimeError,)) -> OptimizeResult:
     """Minimise ``1/2 |fun(x)|^2`` by Powell's dogleg (module docstring).
 
     Parameters
@@ -67,6 +68,8 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
     gtol, xtol, ftol : stopping thresholds on ``|g|_inf``, the relative step and ``|r|^2``
     max_iter : int
     progress : callable receiving one line per iteration, optional
+    reject : exception types that ``fun`` may raise at a trial point (a simulation that does not
+        converge there): the step is rejected and the radius halved, as for a cost increase
 
     Returns
     -------
@@ -102,9 +105,14 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
             status, message = 2, "step below xtol"
             break
         x_new = x + h
-        r_new = np.asarray(fun(x_new), dtype=float)
         nfev += 1
-        cost_new = 0.5 * r_new @ r_new if np.all(np.isfinite(r_new)) else np.inf
+        try:
+            r_new = np.asarray(fun(x_new), dtype=float)
+            cost_new = 0.5 * r_new @ r_new if np.all(np.isfinite(r_new)) else np.inf
+        except reject as err:
+            r_new, cost_new = None, np.inf
+            if progress is not None:
+                progress(f"dogleg {k:3d}: the model failed at the trial point ({type(err).__name__}); step rejected")
         model = r + J @ h
         predicted = cost - 0.5 * model @ model
         rho = (cost - cost_new) / predicted if predicted > 0 else -1.0

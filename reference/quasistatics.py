@@ -277,15 +277,22 @@ class MuscleSimulation:
         """A starting guess that honours both the rig's skin and the bones: the displacement of
         Eq. 7 on the skin and of ``X_C(j)`` on the constrained vertices, extended harmonically
         (Laplace, one factorisation kept) to the rest of the flesh."""
+        return self.harmonic_fill(self.rig.evaluate(b, j), j)
+
+    def harmonic_fill(self, skin, j) -> np.ndarray:
+        """Flesh positions ``(N, 3)`` with the given skin ``(V, 3)`` and the bones at ``X_C(j)``,
+        the displacement extended harmonically inside (how a surface-only model gets a volume)."""
         from .poisson import DirichletSolver
 
         a = self.anatomy
+        skin = np.asarray(skin, dtype=float)
+        if skin.shape != (a.n_skin, 3):
+            raise ValueError(f"the skin must have shape ({a.n_skin}, 3), got {skin.shape}")
         fixed = np.concatenate([np.arange(a.n_skin), a.constrained])
         if self._interpolator is None:
             self._interpolator = DirichletSolver(a.laplacian, fixed)
-        skin = self.rig.evaluate(b, j) - a.X[:a.n_skin]
         bone = a.constrained_positions(j) - a.X[a.constrained]
-        return a.X + self._interpolator.solve(np.concatenate([skin, bone]))
+        return a.X + self._interpolator.solve(np.concatenate([skin - a.X[:a.n_skin], bone]))
 
     def inputs(self, b, j) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(X_C(j), a(b, j), M(b, j))``: everything Eq. 6 needs from the rig (and the teeth
