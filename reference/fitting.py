@@ -272,10 +272,15 @@ def _closest_on_polyline(points, poly):
 
 
 def curve_residuals(camera, x, curves: dict, drawn: dict, dx_dp=None):
-    """Eq. 15's residuals ``q - c(q)``: each drawn point ``q`` minus the closest point of the
-    projected model curve of the same name (``2 P``, pixels); with ``dx_dp (3V, n)``, also their
-    Jacobian ``(2 P, n)`` (the closest segment and its parameter held fixed: at the closest
-    point the distance's derivative along the curve vanishes)."""
+    """Eq. 15's residuals ``q - c(q)``: each drawn point ``q`` minus the closest point
+    ``c = (1 - s) u_a + s u_b`` of the projected model curve of the same name (``2 P`` entries,
+    pixels).  With ``dx_dp (3V, n)`` also their exact Jacobian ``(2 P, n)`` for the closest
+    segment held fixed: with ``e = q - u_a``, ``d = u_b - u_a``, ``s = e.d / |d|^2``,
+
+        ds/du_a = (2 s d - d - e) / |d|^2,    ds/du_b = (e - 2 s d) / |d|^2,
+        dc = (1 - s) du_a + s du_b + d ds,
+
+    and ``ds = 0`` where ``s`` is clamped to an end of the segment."""
     x = np.asarray(x, dtype=float)
     uv, _ = camera.project(x)
     duv = camera.projection_jacobian(x) if dx_dp is not None else None  # (V, 2, 3)
@@ -287,12 +292,20 @@ def curve_residuals(camera, x, curves: dict, drawn: dict, dx_dp=None):
         q = np.asarray(q, dtype=float)
         k, s = _closest_on_polyline(q, uv[idx])
         ia, ib = idx[k], idx[k + 1]
-        res.append((q - ((1 - s)[:, None] * uv[ia] + s[:, None] * uv[ib])).reshape(-1))
+        ua, ub = uv[ia], uv[ib]
+        res.append((q - ((1 - s)[:, None] * ua + s[:, None] * ub)).reshape(-1))
         if dx_dp is not None:
             D = dx_dp.reshape(len(x), 3, -1)
-            Ja = np.einsum("pij,pjn->pin", duv[ia], D[ia])  # (P, 2, n)
-            Jb = np.einsum("pij,pjn->pin", duv[ib], D[ib])
-            jac.append(-((1 - s)[:, None, None] * Ja + s[:, None, None] * Jb).reshape(-1, D.shape[2]))
+            dua = np.einsum("pij,pjn->pin", duv[ia], D[ia])  # (P, 2, n)
+            dub = np.einsum("pij,pjn->pin", duv[ib], D[ib])
+            e, d = q - ua, ub - ua
+            dd = np.maximum(np.einsum("pi,pi->p", d, d), 1e-300)[:, None]
+            inside = ((s > 0) & (s < 1))[:, None]
+            ds_dua = np.where(inside, (2 * s[:, None] * d - d - e) / dd, 0.0)  # (P, 2)
+            ds_dub = np.where(inside, (e - 2 * s[:, None] * d) / dd, 0.0)
+            ds = np.einsum("pi,pin->pn", ds_dua, dua) + np.einsum("pi,pin->pn", ds_dub, dub)  # (P, n)
+            dc = (1 - s)[:, None, None] * dua + s[:, None, None] * dub + d[:, :, None] * ds[:, None, :]
+            jac.append(-dc.reshape(-1, D.shape[2]))
     r = np.concatenate(res) if res else np.zeros(0)
     return (r, np.vstack(jac)) if dx_dp is not None else r
 

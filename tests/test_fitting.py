@@ -1,0 +1,175 @@
+"""The fits of Eq. 12-16 through the one face interface."""
+
+import numpy as np
+import pytest
+
+from reference import anatomy, face, fitting, gradcheck as gc, quasistatics as qs, render, rig
+
+
+@pytest.fixture(scope="module")
+def bf(tiny):
+    return face.BlendshapeFace(rig.Rig.from_model(tiny))
+
+
+@pytest.fixture(scope="module")
+def mf(tiny):
+    r = rig.Rig.from_model(tiny)
+    return face.MuscleFace(qs.MuscleSimulation(anatomy.Anatomy.from_model(tiny), r))
+
+
+@pytest.fixture(scope="module")
+def scene(tiny):
+    camera = render.Camera.facing(tiny.neutral, 160, 120)
+    return camera, render.Renderer(camera, tiny.triangles, len(tiny.neutral), background=(0.1, 0.1, 0.12))
+
+
+THETA, T = np.array([0.05, -0.08, 0.03]), np.array([0.3, -0.2, 0.5])
+
+
+def controls(f, **values):
+    w = np.zeros(f.n_controls)
+    for name, v in values.items():
+        w[f.names.index(name)] = v
+    return w
+
+
+def test_pose_packs_and_unpacks():
+    p = fitting.Pose(np.arange(4.0), np.array([1.0, 2, 3]), np.array([4.0, 5, 6]))
+    q = fitting.Pose.unpack(p.pack(), 4)
+    assert np.array_equal(q.w, p.w) and np.array_equal(q.theta, p.theta) and np.array_equal(q.t, p.t)
+
+
+def test_geometry_fit_recovers_rig_controls_and_head_motion(bf):
+    w_true = controls(bf, AU12_L=0.6, AU18=0.4, AU1=0.3, jaw_rx=0.05)
+    target = face.rigid_transform(bf.evaluate(w_true), THETA, T)
+    fit = fitting.fit_geometry(bf, target, lam=0.0)
+    assert fit.result.success
+    assert np.abs(fit.pose.w - w_true).max() < 1e-6
+    assert np.abs(fit.pose.theta - THETA).max() < 1e-6 and np.abs(fit.pose.t - T).max() < 1e-6
+    assert fit.report["rms_error"] < 1e-6
+    # with the paper's lambda = 1e-6 the answer moves by about lambda
+    reg = fitting.fit_geometry(bf, target, lam=1e-6)
+    assert 1e-9 < np.abs(reg.pose.w - w_true).max() < 1e-4
+    # a subset of vertices in correspondence suffices here
+    sub = fitting.fit_geometry(bf, target, lam=0.0, vertices=np.arange(0, len(target), 2))
+    assert np.abs(sub.pose.w - w_true).max() < 1e-6
+
+
+def test_geometry_fit_recovers_muscle_controls(mf):
+    w_true = controls(mf, AU12_L=0.5, AU18=0.3, jaw_rx=0.03)
+    target = face.rigid_transform(mf.evaluate(w_true), THETA, T)
+    lines = []
+    fit = fitting.fit_geometry(mf, target, lam=0.0, progress=lines.append)
+    assert lines and lines[0].startswith("dogleg")
+    assert np.abs(fit.pose.w - w_true).max() < 1e-6
+    assert np.abs(fit.pose.t - T).max() < 1e-6
+    assert fit.report["rms_error"] < 1e-6
+
+
+def test_bounded_geometry_fit(bf):
+    """nlopt with the adjoint gradient: bounds hold, and where they are inactive it reaches the
+    dogleg's answer."""
+    n = bf.n_controls
+    lower = np.r_[np.zeros(n - 6), np.full(6, -0.5), np.full(6, -np.inf)]
+    upper = np.r_[np.ones(n - 6), np.full(6, 0.5), np.full(6, np.inf)]
+    w_inside = controls(bf, AU12_L=0.6, AU18=0.4, jaw_rx=0.05)
+    target = face.rigid_transform(bf.evaluate(w_inside), THETA, T)
+    bounded = fitting.fit_geometry(bf, target, lam=0.0, method="nlopt", bounds=(lower, upper))
+    free = fitting.fit_geometry(bf, target, lam=0.0)
+    assert np.abs(bounded.pose.w - free.pose.w).max() < 1e-5
+    w_outside = controls(bf, AU12_L=1.4, AU18=0.4)  # beyond the upper bound
+    target = face.rigid_transform(bf.evaluate(w_outside), THETA, T)
+    clipped = fitting.fit_geometry(bf, target, lam=0.0, method="nlopt", bounds=(lower, upper))
+    assert np.all(clipped.pose.pack() >= lower - 1e-12) and np.all(clipped.pose.pack() <= upper + 1e-12)
+    assert clipped.pose.w[bf.names.index("AU12_L")] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="needs bounds"):
+        fitting.fit_geometry(bf, target, method="nlopt")
+
+
+def test_geometry_fit_rejects_bad_targets(bf):
+    with pytest.raises(ValueError, match="the target must have"):
+        fitting.fit_geometry(bf, np.zeros((3, 3)))
+    bad = bf.evaluate(np.zeros(bf.n_controls))
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        fitting.fit_geometry(bf, bad)
+
+
+def test_smoothness_matrix_is_the_sum_over_edges(tiny):
+    L = fitting.smoothness_matrix(tiny.triangles, len(tiny.neutral))
+    c = np.random.default_rng(0).random((len(tiny.neutral), 3))
+    e = fitting.mesh_edges(tiny.triangles)
+    assert len(e) > len(tiny.neutral)
+    assert c.reshape(-1) @ (L @ c.reshape(-1)) == pytest.approx(np.sum((c[e[:, 0]] - c[e[:, 1]]) ** 2))
+
+
+def test_light_and_albedo_from_a_neutral_image(tiny, scene):
+    _, renderer = scene
+    true_light = render.default_light()
+    image = renderer.render(tiny.neutral, tiny.albedo, true_light).image
+    flat = np.zeros((9, 3))
+    flat[0] = 0.8 / render.SH_CONSTANTS[0]
+    start = renderer.render(tiny.neutral, np.full((len(tiny.neutral), 3), 0.6), flat)
+    start_rms = np.sqrt(np.mean((start.image - image)[start.covered] ** 2))
+    out = fitting.fit_light_albedo(renderer, tiny.neutral, image, np.full((len(tiny.neutral), 3), 0.6), flat)
+    assert np.all(np.diff(out["energy"]) <= 1e-12 * out["energy"][0])  # alternating solves never go uphill
+    assert out["rms"] < 0.02 < start_rms
+    assert np.corrcoef(out["albedo"].ravel(), tiny.albedo.ravel())[0, 1] > 0.9
+    # a light smoothness reproduces the image closely (the albedo absorbs what the light misses)
+    loose = fitting.fit_light_albedo(renderer, tiny.neutral, image, np.full((len(tiny.neutral), 3), 0.6), flat, lam=1e-3)
+    assert loose["rms"] < 0.003
+    with pytest.raises(ValueError, match="the image must be"):
+        fitting.fit_light_albedo(renderer, tiny.neutral, image[:10], tiny.albedo, flat)
+
+
+def test_curve_residual_jacobian(tiny, bf, scene):
+    camera, _ = scene
+    w = controls(bf, AU12_L=0.5, AU26=0.2)
+    target = face.rigid_transform(bf.evaluate(controls(bf, AU12_L=0.8, AU18=0.2)), THETA, T)
+    drawn = fitting.project_curves(camera, target, tiny.curves)
+    p = fitting.Pose(w, THETA * 0.5, T * 0.5).pack()
+
+    def residual(q):
+        x, _ = fitting._posed(bf, q)
+        return fitting.curve_residuals(camera, x, tiny.curves, drawn)
+
+    x, dx_dp = fitting._posed(bf, p)
+    r, J = fitting.curve_residuals(camera, x, tiny.curves, drawn, dx_dp)
+    assert np.abs(r).max() > 0.5  # pixels apart: not a vacuous check
+    res = gc.check_jacobian(residual, J, p, tol=1e-6, steps=(1e-6, 1e-7))
+    assert res.ok, str(res)
+    with pytest.raises(KeyError, match="no model curve"):
+        fitting.curve_residuals(camera, x, tiny.curves, {"nose": drawn["eye_upper_L"]})
+
+
+def test_curve_fit_reaches_the_drawn_curves(tiny, bf, scene):
+    camera, _ = scene
+    w_true = controls(bf, AU12_L=0.7, AU18=0.3)
+    target = face.rigid_transform(bf.evaluate(w_true), THETA, T)
+    drawn = fitting.project_curves(camera, target, tiny.curves)
+    start = fitting.fit_curves(bf, camera, tiny.curves, drawn, pose0=fitting.Pose(np.zeros(bf.n_controls)), max_iter=1)
+    fit = fitting.fit_curves(bf, camera, tiny.curves, drawn, max_iter=30)
+    assert fit.report["curve_rms_px"] < 0.25 * start.report["curve_rms_px"]
+    assert fit.report["curve_rms_px"] < 0.5
+
+
+def test_image_fits_recover_controls_from_an_image(tiny, bf, scene):
+    """The paper's order, on an image the blendshape model made (true light and albedo, a head
+    motion to undo): curves (Eq. 15), then shading (Eq. 16) from there.  The controls come back
+    to 1e-4 (stated tolerance; measured 5e-8) when the prior towards the curve fit is negligible."""
+    camera, renderer = scene
+    light = render.default_light()
+    w_true = controls(bf, AU12_L=0.6, AU18=0.4, AU1=0.3, jaw_rx=0.05)
+    target = face.rigid_transform(bf.evaluate(w_true), THETA, T)
+    image = renderer.render(target, tiny.albedo, light).image
+    drawn = fitting.project_curves(camera, target, tiny.curves)
+    curves = fitting.fit_curves(bf, camera, tiny.curves, drawn, max_iter=30)
+    assert np.abs(curves.pose.w - w_true).max() > 1e-2  # curves alone do not pin the controls down
+    fit = fitting.fit_shading(bf, renderer, image, tiny.albedo, light, curves.pose, tiny.curves, drawn,
+                              lam_prior=1e-8, max_iter=60)
+    assert fit.result.success
+    assert np.abs(fit.pose.w - w_true).max() < 1e-4
+    assert np.abs(fit.pose.t - T).max() < 1e-4 and np.abs(fit.pose.theta - THETA).max() < 1e-4
+    assert fit.report["image_rms"] < 1e-4
+    with pytest.raises(ValueError, match="the image must be"):
+        fitting.fit_shading(bf, renderer, image[:5], tiny.albedo, light, curves.pose)
