@@ -12,10 +12,12 @@ produce), adds a little noise to the skin and moves the head rigidly.
   (Eq. 14), then rotoscoped curves (Eq. 15), then shading (Eq. 16), on a rendered target, for
   both models.
 
-Lip volume.  The muscle model has a volume; the blendshape rig only a surface.  For both we
-measure the volume of the orbicularis oris tets of a flesh state: the simulated flesh for the
-muscle model (and the target), the harmonic extension of the fitted surface for the rig
-(``MuscleSimulation.harmonic_fill``, the rule the simulation's own warm start uses).
+Lip volume.  The muscle model has a volume; the blendshape rig only a surface.  So that the
+numbers compare, one rule measures all three (target, blendshape fit, muscle fit): the volume of
+the orbicularis oris tets when the skin is the surface in question, the bones follow the jaw,
+and the flesh between is the harmonic extension (``MuscleSimulation.harmonic_fill``, the rule the
+simulation's own warm start uses).  On the tiny face the simulated flesh itself gives -6.3%
+(target) and -5.4% (muscle fit) where this rule gives -5.8% and -4.6%.
 """
 
 from __future__ import annotations
@@ -133,15 +135,18 @@ def pucker_experiment(setup: Setup, progress: Callable | None = print, lam: floa
                                           progress=(lambda s: progress("    " + s)) if progress else None)
     bf, mf = fits["blendshape"], fits["muscle"]
     K = setup.rig.n_shapes
-    flesh_b = setup.simulation.harmonic_fill(setup.blendshape.evaluate(bf.pose.w), bf.pose.w[K:])
+    fill = setup.simulation.harmonic_fill
+    flesh_t = fill(target.X[:setup.anatomy.n_skin], target.w[K:])
+    flesh_b = fill(setup.blendshape.evaluate(bf.pose.w), bf.pose.w[K:])
     flesh_m = setup.muscle.state(mf.pose.w)
     a = setup.muscle.activations(mf.pose.w)
     table = {
-        "target": {"rms_error": 0.0, "lip_volume_change": lip_volume(setup, target.X) / neutral_volume - 1,
+        "target": {"rms_error": 0.0, "lip_volume_change": lip_volume(setup, flesh_t) / neutral_volume - 1,
                    "nonzero": int(np.sum(target.w[:K] > ACTIVE)), "of": K},
         "blendshape": {"rms_error": bf.report["rms_error"], "lip_volume_change": lip_volume(setup, flesh_b) / neutral_volume - 1,
                        "nonzero": int(np.sum(np.abs(bf.pose.w[:K]) > ACTIVE)), "of": K},
-        "muscle": {"rms_error": mf.report["rms_error"], "lip_volume_change": lip_volume(setup, flesh_m) / neutral_volume - 1,
+        "muscle": {"rms_error": mf.report["rms_error"],
+                   "lip_volume_change": lip_volume(setup, fill(flesh_m[:setup.anatomy.n_skin], mf.pose.w[K:])) / neutral_volume - 1,
                    "nonzero": int(np.sum(a > ACTIVE)), "of": len(a)},
     }
     _say(progress, f"{'pucker':12s} {'RMS error':>10s} {'lip volume':>11s} {'non-zero':>14s}", lines)
