@@ -3,7 +3,9 @@
 ``demo``  loads the embedded default model (or any model file, or the ICT rig), evaluates the
           hybrid rig, builds or loads its anatomy, precomputes the muscle blendshapes and writes
           pictures and meshes to ``--out`` (default ``out/``); also for the ICT rig when
-          ``../shared`` has it.
+          ``../shared`` has it; then runs the paper's two fitting experiments (a pucker in 3D,
+          an expression from one image) with both face models (``--experiments``, on the tiny
+          face by default) and prints a summary table.
 ``info``  validates a model file and prints what it holds.
 ``build`` regenerates the stylised face (``data_small/make_face.py``) at a chosen resolution.
 """
@@ -213,11 +215,56 @@ def simulation_pictures(model, out: Path, progress) -> list:
     return paths
 
 
+def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
+    """The paper's two comparisons (Sec. 8) on the model ``name``: fits, pictures, summary lines."""
+    from . import experiments, viz
+
+    model = _load(name)
+    setup = experiments.make_setup(model)
+    say = lambda line: print(f"    {line}", flush=True)
+    progress(f"pucker experiment on the {name} face: both models fitted to a 3D target (Eq. 12-13, Fig. 5-6)")
+    pucker = experiments.pucker_experiment(setup, progress=say)
+    progress(f"image experiment on the {name} face: light/albedo, curves, shading (Eq. 14-16, Fig. 9)")
+    image = experiments.image_experiment(setup, progress=say)
+    tri = model.triangles
+    fits = pucker.fits
+    target = pucker.target.x
+    paths = [viz.render_faces(out / "fit_pucker.png", [target, fits["blendshape"].x, fits["muscle"].x], tri,
+                              model.albedo, titles=["pucker target", "blendshape fit", "muscle fit"], zoom=1.2)]
+    errors = [np.linalg.norm(fits[k].x - target, axis=1) * 10 for k in ("blendshape", "muscle")]
+    paths.append(viz.render_faces(out / "fit_pucker_error.png", [fits["blendshape"].x, fits["muscle"].x], tri,
+                                  scalars=errors, cmap="magma", clim=(0, max(e.max() for e in errors)),
+                                  titles=["blendshape fit: |x - target| (mm)", "muscle fit: |x - target| (mm)"], zoom=1.2))
+    K = setup.rig.n_shapes
+    paths.append(viz.bar_charts(out / "fit_pucker_controls.png",
+                                [dict(zip(setup.rig.names, fits["blendshape"].pose.w[:K])),
+                                 dict(zip(setup.simulation.muscles.names, pucker.activations))],
+                                ["blendshape fit: weights b", "muscle fit: activations a(L(C(b, j)))"],
+                                threshold=experiments.ACTIVE))
+    anat = setup.anatomy
+    paths.append(viz.render_anatomy(out / "fit_pucker_muscles.png", [pucker.muscle_flesh[:anat.n_skin]], tri,
+                                    [pucker.muscle_flesh], anat.tets, anat.muscle_tet_lists(), anat.muscle_names,
+                                    titles=["muscle fit: activations"], view="front", activations=[pucker.activations]))
+    shots = {k: image.fits[k, "shading"].report["rendering"].image for k in ("blendshape", "muscle")}
+    curves = {k: image.fits[k, "curves"] for k in ("blendshape", "muscle")}
+    light, albedo = image.light["gamma"], image.light["albedo"]
+    curve_shots = {k: image.renderer.render(curves[k].x, albedo, light).image for k in curves}
+    paths.append(viz.image_grid(out / "fit_image.png",
+                                [image.target_image, curve_shots["blendshape"], shots["blendshape"],
+                                 image.light["rendering"].image, curve_shots["muscle"], shots["muscle"]],
+                                ["target image", "blendshape: curves (Eq. 15)", "blendshape: shading (Eq. 16)",
+                                 "neutral, fitted light/albedo (Eq. 14)", "muscle: curves (Eq. 15)",
+                                 "muscle: shading (Eq. 16)"], columns=3))
+    return paths, pucker.lines[-4:] + image.lines[-5:]
+
+
 def demo(args) -> int:
     out = Path(args.out)
     ict = None if args.no_ict else Path(args.ict) if args.ict else ICT_DEFAULT
     use_ict = ict is not None and ict.exists() and not args.model.startswith("ict")
-    progress = _Progress(10 + (3 if use_ict else 0))  # load, 4 surface steps, render, 3 per anatomy, simulation
+    experiments = args.experiments != "none"
+    # load, 4 surface steps, render, 3 per anatomy, simulation, 2 experiments
+    progress = _Progress(10 + (3 if use_ict else 0) + (2 if experiments else 0))
     progress(f"loading model {args.model!r}")
     model = _load(args.model)
     rig = Rig.from_model(model)
@@ -234,9 +281,17 @@ def demo(args) -> int:
         paths += anatomy_pictures(io.from_ict(ict), out, "ict", progress)
     elif ict is not None and not ict.exists():
         print(f"    (the ICT face rig is not at {ict}; pass --ict PATH for its muscle pictures)")
+    summary = []
+    if experiments:
+        more, summary = experiment_pictures(args.experiments, out, progress)
+        paths += more
     print("wrote:")
     for p in paths:
         print(f"    {p}")
+    if summary:
+        print("summary of the experiments (lengths in mm, images in [0, 1]):")
+        for line in summary:
+            print(f"    {line}")
     return 0
 
 
@@ -274,6 +329,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="out", help="output folder (default out/)")
     p.add_argument("--ict", help="the ICT face rig (default ../shared/ict_face/ict_face.npz, if present)")
     p.add_argument("--no-ict", action="store_true", help="skip the ICT pictures")
+    p.add_argument("--experiments", default="tiny",
+                   help="model for the fitting experiments: tiny (default, about a minute), small (slower), "
+                        "a model file, or none")
     p.set_defaults(func=demo)
     p = sub.add_parser("info", help="validate a model file and print what it holds")
     p.add_argument("model", help="tiny, small, ict[:path] or a model file")

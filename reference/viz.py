@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["render_faces", "render_anatomy", "muscle_colours", "image_grid", "VIEWS"]
+__all__ = ["render_faces", "render_anatomy", "muscle_colours", "image_grid", "bar_charts", "VIEWS"]
 
 # camera (position, focal point, up) relative to the face centre, in model units (cm)
 VIEWS = {
@@ -211,6 +211,35 @@ def image_grid(path, images, titles=None, columns: int | None = None, cmap: str 
             ax.imshow(img, cmap=cmap if centred else "viridis", interpolation="nearest", **kw)
         if titles:
             ax.set_title(titles[k], fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def bar_charts(path, groups, titles, ylabel: str = "value", threshold: float | None = None,
+               inches=(6.5, 2.6)) -> Path:
+    """Horizontal panels of bar charts, one per ``groups`` entry, each a dict ``label -> value``
+    (e.g. a fit's blendshape weights beside its muscle activations); ``threshold`` draws the
+    line below which a value counts as zero."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(groups), figsize=(inches[0] * len(groups), inches[1] + 1.2), squeeze=False)
+    for ax, values, title in zip(axes[0], groups, titles):
+        labels, heights = list(values), np.asarray(list(values.values()), dtype=float)
+        ax.bar(range(len(heights)), heights, color=["tab:red" if h < 0 else "tab:blue" for h in heights])
+        ax.set_xticks(range(len(heights)), labels, rotation=70, ha="right", fontsize=7)
+        ax.axhline(0, color="black", lw=0.6)
+        if threshold is not None:
+            for s in (threshold, -threshold):
+                ax.axhline(s, color="grey", lw=0.5, ls="--")
+        ax.set_title(title, fontsize=9)
+        ax.set_ylabel(ylabel, fontsize=8)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

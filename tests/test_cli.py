@@ -17,17 +17,20 @@ def test_demo_writes_pictures_and_meshes(tmp_path, tiny):
     proc = subprocess.run([sys.executable, "-m", "reference", "demo", "--model", "tiny", "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    total = 13 if ICT_PATH.exists() else 10
+    total = 15 if ICT_PATH.exists() else 12
     assert f"[{total}/{total}" in proc.stdout  # progress lines
     names = ["face_neutral", "face_blendshapes", "blendshape_regions", "face_jaw", "jaw_weights",
              "face_muscles_jaw", "face_muscles_expressions", "face_simulated", "face_simulated_activations",
-             "face_render"]
+             "face_render", "fit_pucker", "fit_pucker_error", "fit_pucker_controls", "fit_pucker_muscles",
+             "fit_image"]
     if ICT_PATH.exists():
         names += ["ict_muscles_jaw", "ict_muscles_expressions"]
     for name in names:
         png = tmp_path / f"{name}.png"
         assert png.exists() and non_background_fraction(png) > 0.05, name
     assert "pucker    orbicularis_oris" in proc.stdout  # the pucker activates the lip sphincter
+    summary = proc.stdout.split("summary of the experiments")[1]
+    assert "muscle, shading" in summary and "activations" in summary
     pressed = next(line for line in proc.stdout.splitlines() if line.strip().startswith("lips pressed"))
     assert int(pressed.split()[6]) > 0  # the simulated lips are in contact
     import pyvista as pv
