@@ -73,6 +73,7 @@ __all__ = [
     "Material", "InvertedElementError", "invariant_derivatives", "TERMS",
     "term_energy", "term_first_piola", "term_first_piola_derivative", "ISOTROPIC", "FIBRE",
     "energy_density", "first_piola", "first_piola_derivative", "project_psd",
+    "isotropic_stiffness", "fibre_stiffness",
     "fibre_passive_curve", "fibre_active_curve",
 ]
 
@@ -313,14 +314,95 @@ def first_piola_derivative(F, d=None, a=None, material: Material = Material()) -
     return _total(2, F, d, a, material)
 
 
+# ----------------------------------------------------------------------------- fast stiffness
+def isotropic_stiffness(F, material: Material = Material()) -> np.ndarray:
+    """``dP/dF`` of the isotropic terms (Mooney-Rivlin + volume), the same numbers as
+    ``term_first_piola_derivative(ISOTROPIC, F)``, regrouped so that fewer (T, 81) arrays pass
+    through memory; shape (T, 3, 3, 3, 3).
+
+    The chain rule ``sum_a g_a d2x_a + sum_ab g_ab dx_a (x) dx_b`` has rank-one pieces inside the
+    second derivatives: ``4 F (x) F = dI1 (x) dI1`` in ``d2I2`` and
+    ``J Finv^T (x) Finv^T = dJ (x) dJ / J`` in ``d2J``.  Moving them into the 3 x 3 matrix
+    ``M = g_xx + diag(0, g_I2 ... )`` leaves
+
+        dP = D^T M D + 2 (g_I1 + g_I2 I1) delta_ik delta_jl
+             - 2 g_I2 (delta_ik C_jl + B_ik delta_jl + F_il F_kj) - g_J J Finv_li Finv_jk,
+
+    ``D = (dI1, dI2, dJ)`` as a (3, 9) matrix per tet: one small matrix product, a diagonal,
+    two block fills and two outer products.  A test holds it to the plain path to round-off
+    (the plain path stays the oracle).
+    """
+    F = np.asarray(F, dtype=float)
+    T = len(F)
+    inv = invariant_derivatives(F, second=False)
+    _, _, gx, gxx = _mooney_rivlin(inv, material)
+    I1, J = inv["I1"], inv["J"]
+    g_I1, g_I2 = gx[:, 0], gx[:, 1]
+    g_J = gx[:, 2] + material.kappa * (J - 1.0)
+    M = gxx.copy()
+    M[:, 2, 2] += material.kappa + g_J / J
+    M[:, 0, 0] += g_I2
+    D = np.stack([inv["d_I1"], inv["d_I2"], inv["d_J"]], axis=1).reshape(T, 3, 9)
+    out = np.transpose(D, (0, 2, 1)) @ M @ D  # (T, 9, 9)
+    out[:, np.arange(9), np.arange(9)] += (2.0 * (g_I1 + g_I2 * I1))[:, None]
+    view = out.reshape(T, 3, 3, 3, 3)
+    C = np.einsum("tki,tkj->tij", F, F)
+    B = np.einsum("tik,tjk->tij", F, F)
+    c = (2.0 * g_I2)[:, None, None]
+    for i in range(3):
+        view[:, i, :, i, :] -= c * C  # delta_ik C_jl
+        view[:, :, i, :, i] -= c * B  # B_ik delta_jl
+    Finv = np.linalg.inv(F)
+    FT = np.transpose(F, (0, 2, 1))
+    view -= (c * F)[:, :, None, None, :] * FT[:, None, :, :, None]  # F_il F_kj
+    FinvT = np.transpose(Finv, (0, 2, 1))
+    view -= ((g_J * J)[:, None, None] * FinvT)[:, :, None, None, :] * Finv[:, None, :, :, None]  # Finv_li Finv_jk
+    return view
+
+
+def fibre_stiffness(F, d, a, material: Material = Material()) -> np.ndarray:
+    """``dP/dF`` of the fibre terms (passive + ``a`` active), the same numbers as
+    ``term_first_piola_derivative(FIBRE, F, d, a)``, shape (T, 3, 3, 3, 3).
+
+    With ``w = F d``, ``lambda = |w|``, ``dlambda = w d^T / lambda`` and
+    ``d2lambda = delta_ik d_j d_l / lambda - dlambda (x) dlambda / lambda``:
+
+        dP = (g'' - g' / lambda) dlambda (x) dlambda + (g' / lambda) delta_ik d_j d_l,
+
+    ``g(lambda) = sigma_max (Psi_p + a Psi_a)``; rows with ``d = 0`` get zero.
+    """
+    F, d = np.asarray(F, dtype=float), np.asarray(d, dtype=float)
+    a = np.zeros(len(F)) if a is None else np.asarray(a, dtype=float)
+    T = len(F)
+    J = np.linalg.det(F)
+    bad = np.flatnonzero(J <= 0)
+    if bad.size:
+        raise InvertedElementError(bad, J[bad])
+    w = np.einsum("tij,tj->ti", F, d)
+    lam = np.linalg.norm(w, axis=1)
+    has = lam > 0
+    safe = np.where(has, lam, 1.0)
+    _, fp, dfp = fibre_passive_curve(lam, material)
+    _, fa, dfa = fibre_active_curve(lam)
+    g1 = material.sigma_max * (fp + a * fa) * has
+    g2 = material.sigma_max * (dfp + a * dfa) * has
+    dlam = (w[:, :, None] * d[:, None, :] / safe[:, None, None]).reshape(T, 9)
+    out = ((g2 - g1 / safe)[:, None, None] * dlam[:, :, None] * dlam[:, None, :]).reshape(T, 3, 3, 3, 3)
+    dd = (g1 / safe)[:, None, None] * d[:, :, None] * d[:, None, :]  # (T, j, l)
+    for i in range(3):
+        out[:, i, :, i, :] += dd
+    return out
+
+
 def project_psd(dP: np.ndarray) -> np.ndarray:
     """Clamp the negative eigenvalues of each ``dP/dF`` (as a symmetric 9 x 9 matrix) to zero.
 
     For robust Newton steps: the element stiffness ``vol G^T dP G`` is then positive
-    semi-definite too.  Not for derivatives, which need the exact ``dP/dF``.
+    semi-definite too.  Not for derivatives, which need the exact ``dP/dF``.  (Skipping the tets
+    that are already positive definite does not pay: in a simulated smile about half are not.)
     """
     T = len(dP)
     A = dP.reshape(T, 9, 9)
     A = 0.5 * (A + np.transpose(A, (0, 2, 1)))
     w, Q = np.linalg.eigh(A)
-    return np.einsum("tak,tk,tbk->tab", Q, np.maximum(w, 0.0), Q).reshape(T, 3, 3, 3, 3)
+    return ((Q * np.maximum(w, 0.0)[:, None, :]) @ np.transpose(Q, (0, 2, 1))).reshape(T, 3, 3, 3, 3)

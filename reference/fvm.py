@@ -62,6 +62,9 @@ class FVMMesh:
         if P and (self.fibre_dirs.shape != (P, 3) or self.fibre_muscle.shape != (P,)):
             raise ValueError("fibre_tets, fibre_dirs and fibre_muscle must have P, (P, 3) and P rows")
         self.N = len(self.X_rest)
+        # sums the (muscle, tet) pairs' fibre terms into their tets: (T, P), once
+        self._pairs_to_tets = sp.csr_matrix((np.ones(P), (self.fibre_tets, np.arange(P))), shape=(len(self.tets), P))
+        self._corner_dofs = (3 * self.tets[:, :, None] + np.arange(3)).reshape(-1)  # (T 4 3,)
         self._build_pattern()
 
     @classmethod
@@ -92,7 +95,10 @@ class FVMMesh:
         pattern.sort_indices()
         self._indptr, self._indices = pattern.indptr, pattern.indices
         keys = np.repeat(np.arange(n), np.diff(pattern.indptr)) * n + pattern.indices  # sorted
-        self._slot = np.searchsorted(keys, rows * n + cols)  # (T * 144,)
+        self._slot = np.searchsorted(keys, rows * n + cols)  # (T * 144,) in the order (t, a, i, b, k)
+        # the same slots in the order (t, i, k, a, b) that hessian() computes the entries in
+        order = np.arange(self._slot.size).reshape(-1, 4, 3, 4, 3).transpose(0, 2, 4, 1, 3).reshape(-1)
+        self._slot_ikab = self._slot[order]
         self.nnz = len(keys)
 
     # ------------------------------------------------------------ kinematics
@@ -124,14 +130,13 @@ class FVMMesh:
         P = cm.term_first_piola(cm.ISOTROPIC, F, material=self.material)
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
-            np.add.at(P, self.fibre_tets, cm.term_first_piola(cm.FIBRE, Ff, d, af, material=self.material))
+            Pf = cm.term_first_piola(cm.FIBRE, Ff, d, af, material=self.material)  # (P, 3, 3)
+            P = P + (self._pairs_to_tets @ Pf.reshape(-1, 9)).reshape(-1, 3, 3)
         return P
 
     def _scatter_forces(self, P: np.ndarray) -> np.ndarray:
         f_elem = np.einsum("tij,taj->tai", P, self.b)  # (T, 4, 3): f_a = P b_a  (Eq. 3)
-        f = np.zeros((self.N, 3))
-        np.add.at(f, self.tets, f_elem)
-        return f
+        return np.bincount(self._corner_dofs, weights=f_elem.reshape(-1), minlength=3 * self.N).reshape(self.N, 3)
 
     def forces(self, X, a=None) -> np.ndarray:
         """FVM nodal forces ``f = f_p + sum_m a_m f_a,m`` (Eq. 3-4), shape (N, 3)."""
@@ -154,10 +159,12 @@ class FVMMesh:
         """Per-tet ``dP/dF`` (all terms), shape (T, 3, 3, 3, 3); ``psd`` clamps each term's
         sum per tet to positive semi-definite."""
         F = self.deformation_gradients(X)
-        dP = cm.term_first_piola_derivative(cm.ISOTROPIC, F, material=self.material)
+        # the regrouped closed forms; tests hold them to term_first_piola_derivative (the oracle)
+        dP = cm.isotropic_stiffness(F, material=self.material)
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
-            np.add.at(dP, self.fibre_tets, cm.term_first_piola_derivative(cm.FIBRE, Ff, d, af, material=self.material))
+            fibre = cm.fibre_stiffness(Ff, d, af, material=self.material)  # (P, 3, 3, 3, 3)
+            dP += (self._pairs_to_tets @ fibre.reshape(-1, 81)).reshape(dP.shape)
         return cm.project_psd(dP) if psd else dP
 
     def hessian(self, X, a=None, psd: bool = False) -> sp.csr_matrix:
@@ -167,8 +174,13 @@ class FVMMesh:
         steps); the default is the exact Hessian, the one derivatives need.
         """
         dP = self.element_stress_derivative(X, a, psd)
-        Ke = np.einsum("t,tijkl,taj,tbl->taibk", self.vol, dP, self.G, self.G, optimize=True)  # (T, 4, 3, 4, 3)
-        data = np.bincount(self._slot, weights=Ke.reshape(-1), minlength=self.nnz)
+        T = len(dP)
+        # Ke[t, a, i, b, k] = vol sum_jl dP_ijkl G_aj G_bl, computed as two batched products in the
+        # order (t, i, k, a, b); _slot_ikab sends each entry to its place in the CSR data
+        A = np.transpose(dP, (0, 1, 3, 2, 4)).reshape(T, 9, 3, 3)  # (T, ik, j, l)
+        K = self.G[:, None] @ (A @ np.transpose(self.G, (0, 2, 1))[:, None])  # (T, ik, a, b)
+        K *= self.vol[:, None, None, None]
+        data = np.bincount(self._slot_ikab, weights=K.reshape(-1), minlength=self.nnz)
         return sp.csr_matrix((data, self._indices, self._indptr), shape=(3 * self.N, 3 * self.N))
 
     def force_jacobian(self, X, a=None) -> sp.csr_matrix:

@@ -134,6 +134,31 @@ def test_small_strain_limit_is_linear_elasticity():
     np.testing.assert_allclose(dP, C, atol=1e-12)
 
 
+def test_fast_stiffness_equals_the_chain_rule_oracle():
+    """The regrouped closed forms that the FVM assembly uses equal term_first_piola_derivative
+    (the plain chain rule) to round-off, at the test states, at random ones, and with d = 0 rows."""
+    rng = np.random.default_rng(7)
+    F = np.stack([f for f, _ in states().values()] + list(np.eye(3) + 0.3 * rng.standard_normal((200, 3, 3))))
+    F = F[np.linalg.det(F) > 0.1]
+    d = rng.standard_normal((len(F), 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d[:4] = np.stack([v for _, v in states().values()])
+    d[-5:] = 0.0  # no fibre
+    a = rng.random(len(F))
+    iso = cm.term_first_piola_derivative(cm.ISOTROPIC, F)
+    assert np.abs(cm.isotropic_stiffness(F) - iso).max() < 1e-12 * np.abs(iso).max()
+    fib = cm.term_first_piola_derivative(cm.FIBRE, F, d, a)
+    assert np.abs(fib).max() > 1.0  # the fibres do act
+    assert np.abs(cm.fibre_stiffness(F, d, a) - fib).max() < 1e-12 * np.abs(fib).max()
+    assert np.abs(cm.fibre_stiffness(F, d, a)[-5:]).max() == 0.0
+    bad = F.copy()
+    bad[3, 0] *= -1
+    with pytest.raises(cm.InvertedElementError):
+        cm.isotropic_stiffness(bad)
+    with pytest.raises(cm.InvertedElementError):
+        cm.fibre_stiffness(bad, d, a)
+
+
 def test_psd_projection():
     F, d = states()["compression"]
     dP = cm.first_piola_derivative(F[None], d[None], np.array([1.0]))
@@ -142,6 +167,10 @@ def test_psd_projection():
     assert np.linalg.eigvalsh(proj.reshape(9, 9)).min() > -1e-10
     at_rest = cm.first_piola_derivative(np.eye(3)[None])
     np.testing.assert_allclose(cm.project_psd(at_rest), at_rest, atol=1e-10)
+    # the projection is the nearest PSD matrix: eigenvalues clamped, eigenvectors kept
+    A = 0.5 * (dP.reshape(9, 9) + dP.reshape(9, 9).T)
+    w, Q = np.linalg.eigh(A)
+    np.testing.assert_allclose(proj.reshape(9, 9), Q @ np.diag(np.maximum(w, 0)) @ Q.T, atol=1e-10)
 
 
 def test_inverted_element_raises_with_indices():
