@@ -47,7 +47,11 @@ Each term is a scalar function ``g`` of a few invariants ``x`` (``(I1, I2, J)``,
     dP/dF  = sum_a g_a d2x_a/dF2 + sum_ab g_ab dx_a/dF (x) dx_b/dF
 
 with the invariants' first and second derivatives in closed form (:func:`invariant_derivatives`).
-Shapes: ``F (T, 3, 3)``, ``d (T, 3)``, ``a (T,)``; ``P (T, 3, 3)``; ``dP (T, 3, 3, 3, 3)`` with
+That is the plain path, term by term, and the oracle.  The FVM assembly calls
+:func:`isotropic_stiffness` and :func:`fibre_stiffness` instead: the same sums regrouped (the
+rank-one pieces of the second derivatives moved into a 3 x 3 matrix product), about twice as
+fast for the isotropic part and ten times for the fibres; a test holds them to the plain path
+to round-off.  Shapes: ``F (T, 3, 3)``, ``d (T, 3)``, ``a (T,)``; ``P (T, 3, 3)``; ``dP (T, 3, 3, 3, 3)`` with
 ``dP[t, i, j, k, l] = dP_ij / dF_kl``.
 
 Inverted elements (``J <= 0``) raise :class:`InvertedElementError` naming them: the deviatoric

@@ -24,7 +24,7 @@ try:  # the fast path, when it is installed
 except ImportError:  # pragma: no cover - depends on the platform
     pypardiso = None
 
-__all__ = ["SPDSolver", "BACKENDS"]
+__all__ = ["SPDSolver", "RefinedSolver", "BACKENDS"]
 
 BACKENDS = ("pardiso", "splu") if pypardiso is not None else ("splu",)
 # Below this many unknowns SuperLU in symmetric mode factorises faster here than PARDISO (whose
@@ -106,3 +106,52 @@ class SPDSolver:
         if not np.all(np.isfinite(X)):
             raise np.linalg.LinAlgError("SPDSolver: solution is not finite (singular matrix?)")
         return X
+
+
+class RefinedSolver:
+    """Solve ``A X = B`` with the factorisation of a nearby matrix, to round-off.
+
+    Iterative refinement ``X <- X + P^-1 (B - A X)`` with ``P`` an :class:`SPDSolver` of a matrix
+    close to ``A`` (the Newton matrix of the last iteration before convergence, for the exact
+    Hessian at the answer): each sweep costs one sparse product and one solve with the old
+    factors, and the error shrinks by about ``|P - A| / |A|`` per sweep.  It stops when every
+    column's residual is below ``tol (|A| |X| + |B|)`` (max norms: the backward error of a direct
+    solve); when that does not happen in ``max_sweeps``, ``A`` is factorised after all, so the
+    answer is always as exact as a direct solve.
+
+    Attributes
+    ----------
+    sweeps : int
+        Refinement sweeps of the last :meth:`solve` (0 after falling back to a fresh factorisation).
+    refactorised : bool
+        Whether the fallback factorisation was needed.
+    """
+
+    def __init__(self, A, preconditioner: SPDSolver, tol: float = 1e-13, max_sweeps: int = 12):
+        if A.shape[0] != A.shape[1] or A.shape[0] != preconditioner.n:
+            raise ValueError(f"RefinedSolver: matrix {A.shape} does not match the factorisation ({preconditioner.n})")
+        self.A = sp.csr_matrix(A)
+        self.P = preconditioner
+        self.n = A.shape[0]
+        self.tol, self.max_sweeps = tol, max_sweeps
+        self.backend = f"refined({preconditioner.backend})"
+        self.sweeps, self.refactorised = 0, False
+        self._direct = None
+        self._norm = float(abs(self.A).sum(axis=1).max()) if self.A.nnz else 0.0
+
+    def solve(self, B: np.ndarray) -> np.ndarray:
+        B = np.asarray(B, dtype=float)
+        if B.shape[0] != self.n:
+            raise ValueError(f"RefinedSolver.solve: right-hand side has {B.shape[0]} rows, expected {self.n}")
+        if self._direct is not None:
+            return self._direct.solve(B)
+        X = self.P.solve(B)
+        for sweep in range(1, self.max_sweeps + 1):
+            R = B - self.A @ X
+            scale = self._norm * np.abs(X).max(axis=0) + np.abs(B).max(axis=0)
+            if np.all(np.abs(R).max(axis=0) <= self.tol * scale):
+                self.sweeps = sweep - 1
+                return X
+            X = X + self.P.solve(R)
+        self._direct, self.refactorised, self.sweeps = SPDSolver(self.A), True, 0
+        return self._direct.solve(B)

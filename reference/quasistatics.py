@@ -28,7 +28,7 @@ import numpy as np
 
 from .constitutive import InvertedElementError, Material
 from .fvm import FVMMesh
-from .linalg import SPDSolver
+from .linalg import RefinedSolver, SPDSolver
 from .tracks import Tracks
 
 __all__ = ["QuasistaticResult", "NotConvergedError", "QuasistaticProblem", "MuscleSimulation",
@@ -125,12 +125,15 @@ class QuasistaticProblem:
         return H.tocsr()
 
     def _newton_direction(self, X, a, g, project: bool):
-        """``p = -H_UU^-1 g``, or None when the matrix cannot be factorised or ``p`` is uphill."""
+        """``p = -H_UU^-1 g``, or None when the matrix cannot be factorised or ``p`` is uphill.
+        The factorisation is kept in ``_last_solver`` (with ``_last_exact``) for derivatives."""
         H = self.hessian(X, a, project)[self.free_dofs][:, self.free_dofs]
         try:
-            p = -SPDSolver(H).solve(g)
+            solver = SPDSolver(H)
+            p = -solver.solve(g)
         except (RuntimeError, np.linalg.LinAlgError):
             return None
+        self._last_solver, self._last_exact = solver, not project
         return p if float(g @ p) < 0 else None
 
     def _safe_energy(self, X, a, M) -> float:
@@ -163,8 +166,10 @@ class QuasistaticProblem:
             convergence), falling back to the projection for a step whose exact matrix cannot be
             factorised or does not point downhill.
         keep_factorisation : bool
-            At convergence, also factorise the exact ``H_UU`` at the answer and keep it (and the
-            Hessian) in the result, for derivatives (:mod:`reference.sensitivities`).
+            At convergence, keep the exact Hessian at the answer and a solver of its ``H_UU`` in
+            the result, for derivatives (:mod:`reference.sensitivities`): the last Newton
+            factorisation refined to round-off (:class:`reference.linalg.RefinedSolver`), so
+            keeping it costs one Hessian assembly, not a factorisation.
         contact_updates : int
             The contact planes (see :mod:`reference.collisions`) are refreshed at the first
             this many Newton iterations and then frozen, so that a vertex cannot cycle between
@@ -172,6 +177,7 @@ class QuasistaticProblem:
         """
         X = (self.fvm.X_rest if X0 is None else np.asarray(X0, dtype=float)).copy()
         X[self.constrained] = X_C
+        self._last_solver, self._last_exact = None, False
         E = self._safe_energy(X, a, M)
         if not np.isfinite(E):
             raise ValueError("the starting positions (X0 with the constrained rows set to X_C) invert "
@@ -225,8 +231,15 @@ class QuasistaticProblem:
         converged = message == "converged"
         result = QuasistaticResult(X, converged, it, residuals, energies, message, tol)
         if converged and keep_factorisation:
+            # the exact H_UU at the answer; its solves reuse the last Newton factorisation (the
+            # exact matrix one step earlier) by iterative refinement, to round-off, instead of
+            # factorising again (a fresh factorisation if the last step was projected or none)
             result.hessian = self.hessian(X, a, psd=False)
-            result.factorisation = SPDSolver(result.hessian[self.free_dofs][:, self.free_dofs])
+            H_UU = result.hessian[self.free_dofs][:, self.free_dofs]
+            if self._last_exact and self._last_solver is not None:
+                result.factorisation = RefinedSolver(H_UU, self._last_solver)
+            else:
+                result.factorisation = SPDSolver(H_UU)
         if not converged and raise_on_failure:
             raise NotConvergedError(result)
         return result

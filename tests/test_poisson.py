@@ -117,6 +117,27 @@ def test_pardiso_takes_a_semi_definite_matrix():
     np.testing.assert_allclose(A @ s.solve(b), b, atol=1e-9)
 
 
+def test_refined_solver_reaches_the_direct_answer():
+    """A factorisation of a nearby matrix, refined, gives the direct solve's answer; a far one
+    falls back to factorising."""
+    from reference.linalg import RefinedSolver
+
+    rng = np.random.default_rng(1)
+    A = sp.random(80, 80, density=0.08, random_state=1)
+    A = (A @ A.T + 4 * sp.eye(80)).tocsr()
+    near = (A + 1e-3 * sp.diags(rng.random(80))).tocsr()
+    B = rng.standard_normal((80, 5))
+    direct = SPDSolver(A).solve(B)
+    r = RefinedSolver(A, SPDSolver(near))
+    np.testing.assert_allclose(r.solve(B), direct, atol=1e-12)
+    assert 1 <= r.sweeps <= 4 and not r.refactorised
+    far = RefinedSolver(A, SPDSolver((A + 50 * sp.eye(80)).tocsr()), max_sweeps=3)
+    np.testing.assert_allclose(far.solve(B), direct, atol=1e-12)
+    assert far.refactorised
+    with pytest.raises(ValueError, match="does not match"):
+        RefinedSolver(A, SPDSolver(sp.eye(3).tocsr()))
+
+
 def test_spd_solver_backend_choice():
     from reference import linalg
 

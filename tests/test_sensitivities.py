@@ -89,3 +89,18 @@ def test_kept_factorisation_gives_the_same_derivatives(state):
     fresh = sens.Sensitivity(sim, dataclasses.replace(kept, factorisation=None, hessian=None), b, j)
     assert fresh.solver is not kept.factorisation
     np.testing.assert_allclose(S2.dX_dp(), fresh.dX_dp(), rtol=1e-9, atol=1e-12)
+
+
+def test_kept_factorisation_is_the_last_newton_one_refined(state):
+    """A solve that takes Newton steps keeps its last factorisation, refined to the exact matrix
+    at the answer (no new factorisation), and the derivatives are those of a fresh one."""
+    from reference.linalg import RefinedSolver
+
+    sim, b, j, res, S = state
+    kept = sim.solve(b, j, tol=1e-11, keep_factorisation=True)  # from the rig's warm start
+    assert kept.iterations > 1
+    assert isinstance(kept.factorisation, RefinedSolver)
+    S2 = sens.Sensitivity(sim, kept, b, j)
+    fresh = sens.Sensitivity(sim, dataclasses.replace(kept, factorisation=None, hessian=None), b, j)
+    np.testing.assert_allclose(S2.dX_dp(), fresh.dX_dp(), rtol=1e-9, atol=1e-12)
+    assert not kept.factorisation.refactorised and kept.factorisation.sweeps <= 4
