@@ -33,12 +33,22 @@ def main(argv=None):
     b = r.weights(AU12_L=0.8, AU12_R=0.8, AU24=1.0, AU18=0.2)
     j = np.array([0.03, 0.0, 0.0, 0.0, 0.0, 0.0])
     K = r.n_shapes
+    # the same solve from the rig's warm start, without and with keeping a solver for derivatives
+    # (which costs one exact Hessian assembly at the answer: the last Newton factorisation is
+    # refined, not repeated); best of two each, alternating, as the machine is noisy
+    t_plain, t_kept = [], []
+    for _ in range(2):
+        t = time.perf_counter()
+        res = sim.solve(b, j, tol=1e-9)
+        t_plain.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        kept = sim.solve(b, j, tol=1e-9, keep_factorisation=True)
+        t_kept.append(time.perf_counter() - t)
+    t_solve = min(t_plain)
+    t_keep = max(min(t_kept) - t_solve, 0.0)
     t = time.perf_counter()
-    res = sim.solve(b, j, tol=1e-9)
-    t_solve = time.perf_counter() - t
-    t = time.perf_counter()
-    kept = sim.solve(b, j, X0=res.X, tol=1e-9, keep_factorisation=True)  # at the answer: the final factorisation only
-    t_keep = time.perf_counter() - t
+    sim.problem.hessian(res.X, sim.inputs(b, j)[1], psd=False)
+    t_assembly = time.perf_counter() - t
     t = time.perf_counter()
     S = sens.Sensitivity(sim, res, b, j)
     D = S.dX_dp()
@@ -69,7 +79,9 @@ def main(argv=None):
     print(f"{'full Jacobian dX/dp (K + 6 columns)':38s} {t_jac:8.2f} s   {t_jac / t_solve:.3f} x solve")
     print(f"{'adjoint gradient (own factorisation)':38s} {t_adj:8.2f} s   {t_adj / t_solve:.3f} x solve")
     print(f"{'adjoint gradient (the solve kept its':38s} {t_adj_reuse:8.3f} s   {t_adj_reuse / t_solve:.4f} x solve")
-    print(f"{'  factorisation, which cost it':38s} {t_keep:8.2f} s   {t_keep / t_solve:.3f} x solve)")
+    print(f"{'  factorisation, which cost it':38s} {t_keep:8.2f} s   {t_keep / t_solve:.3f} x solve;")
+    print(f"{'  one exact Hessian assembly is':38s} {t_assembly:8.2f} s   {t_assembly / t_solve:.3f} x solve)")
+    print(f"{'kept solver':38s} {kept.factorisation.backend}, {getattr(kept.factorisation, 'sweeps', 0)} refinement sweep(s)")
     print(f"{'finite differences of dX/dp':38s} {t_fd:8.2f} s   {t_fd / t_solve:.2f} x solve "
           f"({'all' if args.fd <= 0 else len(cols)} columns{'' if args.fd <= 0 else ', scaled'})")
     print(f"Jacobian speed-up over finite differences: {t_fd / t_jac:.0f}x; "
