@@ -173,3 +173,23 @@ def test_image_fits_recover_controls_from_an_image(tiny, bf, scene):
     assert fit.report["image_rms"] < 1e-4
     with pytest.raises(ValueError, match="the image must be"):
         fitting.fit_shading(bf, renderer, image[:5], tiny.albedo, light, curves.pose)
+
+
+def test_image_fits_bring_the_muscle_model_close(tiny, mf, scene):
+    """The same pipeline with the muscle model on an image it made: closer to the true controls
+    after shading than after the curves, and the image close (stated tolerance: image RMS 0.01;
+    the simulated face answers some controls weakly, so the dogleg needs many more iterations
+    to reach the blendshape test's 1e-4)."""
+    camera, renderer = scene
+    light = render.default_light()
+    w_true = controls(mf, AU12_L=0.5, AU18=0.3, jaw_rx=0.03)
+    target = face.rigid_transform(mf.evaluate(w_true), THETA, T)
+    image = renderer.render(target, tiny.albedo, light).image
+    drawn = fitting.project_curves(camera, target, tiny.curves)
+    curves = fitting.fit_curves(mf, camera, tiny.curves, drawn, max_iter=20)
+    fit = fitting.fit_shading(mf, renderer, image, tiny.albedo, light, curves.pose, tiny.curves, drawn,
+                              lam_prior=1e-8, max_iter=25)
+    before, after = np.abs(curves.pose.w - w_true).max(), np.abs(fit.pose.w - w_true).max()
+    assert after < 0.5 * before
+    assert np.abs(fit.pose.t - T).max() < 0.02
+    assert fit.report["image_rms"] < 0.01
