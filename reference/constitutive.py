@@ -77,7 +77,8 @@ __all__ = [
     "Material", "InvertedElementError", "invariant_derivatives", "TERMS",
     "term_energy", "term_first_piola", "term_first_piola_derivative", "ISOTROPIC", "FIBRE",
     "energy_density", "first_piola", "first_piola_derivative", "project_psd",
-    "isotropic_stiffness", "fibre_stiffness",
+    "isotropic_stiffness", "fibre_stiffness", "isotropic_eigensystem", "isotropic_stiffness_psd",
+    "fibre_stiffness_psd",
     "fibre_passive_curve", "fibre_active_curve",
 ]
 
@@ -393,6 +394,109 @@ def fibre_stiffness(F, d, a, material: Material = Material()) -> np.ndarray:
     dlam = (w[:, :, None] * d[:, None, :] / safe[:, None, None]).reshape(T, 9)
     out = ((g2 - g1 / safe)[:, None, None] * dlam[:, :, None] * dlam[:, None, :]).reshape(T, 3, 3, 3, 3)
     dd = (g1 / safe)[:, None, None] * d[:, :, None] * d[:, None, :]  # (T, j, l)
+    for i in range(3):
+        out[:, i, :, i, :] += dd
+    return out
+
+
+def isotropic_eigensystem(F, material: Material = Material()) -> tuple[np.ndarray, np.ndarray]:
+    """The eigen-system of the isotropic terms' ``dP/dF`` (as a 9 x 9 matrix) in closed form.
+
+    After Smith, de Goes and Kim 2019 ("Analytic eigensystems for isotropic distortion
+    energies"): with ``F = U diag(s) V^T`` (``U``, ``V`` rotations, ``s > 0``) and the energy
+    ``Psi(s) = f(I1, I2, J)``, ``I1 = sum s_i^2``, ``I2 = sum_{i<j} s_i^2 s_j^2``, ``J = s1 s2 s3``,
+    the nine eigenvectors are ``vec(U T V^T)``:
+
+    * scaling, ``T = diag(c)`` with ``c`` an eigenvector of the 3 x 3 Hessian ``d2 Psi / ds2``;
+    * for each pair ``(i, j)`` (``k`` the third index), ``T = (e_i e_j^T - e_j e_i^T)/sqrt 2``
+      with eigenvalue ``(Psi_i + Psi_j)/(s_i + s_j) = 2 f_1 + 2 f_2 (s_k^2 + s_i s_j) + f_J s_k``
+      and ``T = (e_i e_j^T + e_j e_i^T)/sqrt 2`` with ``(Psi_i - Psi_j)/(s_i - s_j) =
+      2 f_1 + 2 f_2 (s_k^2 - s_i s_j) - f_J s_k`` (written without the division, so equal
+      singular values, as at rest, are no special case).
+
+    Returns ``lam (T, 9)`` and ``Q (T, 9, 9)`` (eigenvectors in the columns, rows ``3 i + j``),
+    so ``dP = Q diag(lam) Q^T``; a test holds that to :func:`isotropic_stiffness`.
+    """
+    F = np.asarray(F, dtype=float)
+    T = len(F)
+    J = np.linalg.det(F)
+    bad = np.flatnonzero(J <= 0)
+    if bad.size:
+        raise InvertedElementError(bad, J[bad])
+    # the SVD through the eigen-decomposition of C = F^T F = V diag(s^2) V^T (a batched 3 x 3
+    # eigh is several times faster than a batched SVD): V a rotation, U = F V / s
+    s2_, V = np.linalg.eigh(np.einsum("tki,tkj->tij", F, F))
+    V[np.linalg.det(V) < 0, :, 0] *= -1
+    s = np.sqrt(s2_)
+    U = (F @ V) / s[:, None, :]  # a rotation too, as det F > 0
+    Vt = np.transpose(V, (0, 2, 1))
+    I1 = np.sum(s * s, axis=1)
+    I2 = 0.5 * (I1 ** 2 - np.sum(s ** 4, axis=1))
+    Js = np.prod(s, axis=1)
+    _, _, gx, gxx = _mooney_rivlin({"I1": I1, "I2": I2, "J": Js}, material)
+    f1, f2 = gx[:, 0], gx[:, 1]
+    fJ = gx[:, 2] + material.kappa * (Js - 1.0)
+    fxx = gxx.copy()
+    fxx[:, 2, 2] += material.kappa
+    # invariants' derivatives in the singular values, (T, 3 invariants, 3 values)
+    s2 = s * s
+    D = np.stack([2 * s, 2 * s * (I1[:, None] - s2), Js[:, None] / s], axis=1)
+    A = np.transpose(D, (0, 2, 1)) @ fxx @ D  # (T, 3, 3)
+    outer = s[:, :, None] * s[:, None, :]
+    off = ~np.eye(3, dtype=bool)
+    d2I2 = np.where(off, 4 * outer, 2 * (I1[:, None, None] - s2[:, :, None]) * np.eye(3))
+    d2J = np.where(off, Js[:, None, None] / np.where(off, outer, 1.0), 0.0)
+    A += 2 * f1[:, None, None] * np.eye(3) + f2[:, None, None] * d2I2 + fJ[:, None, None] * d2J
+    lam_s, C = np.linalg.eigh(A)  # (T, 3), (T, 3, 3)
+    lams, modes = [lam_s[:, m] for m in range(3)], [np.einsum("tam,tm,tmb->tab", U, C[:, :, m], Vt) for m in range(3)]
+    r2 = 1.0 / np.sqrt(2.0)
+    for i, j, k in ((0, 1, 2), (0, 2, 1), (1, 2, 0)):
+        ui, uj, vi, vj = U[:, :, i], U[:, :, j], Vt[:, i, :], Vt[:, j, :]
+        a = ui[:, :, None] * vj[:, None, :]
+        b = uj[:, :, None] * vi[:, None, :]
+        lams.append(2 * f1 + 2 * f2 * (s2[:, k] + s[:, i] * s[:, j]) + fJ * s[:, k])  # twist
+        modes.append(r2 * (a - b))
+        lams.append(2 * f1 + 2 * f2 * (s2[:, k] - s[:, i] * s[:, j]) - fJ * s[:, k])  # flip
+        modes.append(r2 * (a + b))
+    Q = np.stack([q.reshape(T, 9) for q in modes], axis=2)  # (T, 9, 9)
+    return np.stack(lams, axis=1), Q
+
+
+def isotropic_stiffness_psd(F, material: Material = Material()) -> np.ndarray:
+    """The isotropic ``dP/dF`` with its negative eigenvalues clamped to zero, from the closed
+    form eigen-system (:func:`isotropic_eigensystem`, no 9 x 9 eigendecomposition); (T, 3, 3, 3, 3)."""
+    lam, Q = isotropic_eigensystem(F, material)
+    return ((Q * np.maximum(lam, 0.0)[:, None, :]) @ np.transpose(Q, (0, 2, 1))).reshape(-1, 3, 3, 3, 3)
+
+
+def fibre_stiffness_psd(F, d, a, material: Material = Material()) -> np.ndarray:
+    """The fibre terms' ``dP/dF`` with negative eigenvalues clamped, in closed form.
+
+    In :func:`fibre_stiffness`, ``K = delta_ik d_j d_l`` is the identity on the three directions
+    ``e_i (x) d`` (zero elsewhere) and ``u = dlambda`` is a unit vector among them, so
+    ``dP = (g'' - g'/lambda) u u^T + (g'/lambda) K`` has the eigenvalue ``g''`` along ``u``,
+    ``g'/lambda`` on the other two and 0 on the rest: clamped,
+    ``max(g'', 0) u u^T + max(g'/lambda, 0) (K - u u^T)``.
+    """
+    F, d = np.asarray(F, dtype=float), np.asarray(d, dtype=float)
+    a = np.zeros(len(F)) if a is None else np.asarray(a, dtype=float)
+    T = len(F)
+    J = np.linalg.det(F)
+    bad = np.flatnonzero(J <= 0)
+    if bad.size:
+        raise InvertedElementError(bad, J[bad])
+    w = np.einsum("tij,tj->ti", F, d)
+    lam = np.linalg.norm(w, axis=1)
+    has = lam > 0
+    safe = np.where(has, lam, 1.0)
+    _, fp, dfp = fibre_passive_curve(lam, material)
+    _, fa, dfa = fibre_active_curve(lam)
+    g1 = material.sigma_max * (fp + a * fa) * has
+    g2 = material.sigma_max * (dfp + a * dfa) * has
+    beta = np.maximum(g1 / safe, 0.0)
+    u = (w[:, :, None] * d[:, None, :] / safe[:, None, None]).reshape(T, 9)
+    out = ((np.maximum(g2, 0.0) - beta)[:, None, None] * u[:, :, None] * u[:, None, :]).reshape(T, 3, 3, 3, 3)
+    dd = beta[:, None, None] * d[:, :, None] * d[:, None, :]
     for i in range(3):
         out[:, i, :, i, :] += dd
     return out

@@ -156,16 +156,24 @@ class FVMMesh:
         return out
 
     def element_stress_derivative(self, X, a=None, psd: bool = False) -> np.ndarray:
-        """Per-tet ``dP/dF`` (all terms), shape (T, 3, 3, 3, 3); ``psd`` clamps each term's
-        sum per tet to positive semi-definite."""
+        """Per-tet ``dP/dF`` (all terms), shape (T, 3, 3, 3, 3).
+
+        ``psd=True`` clamps negative eigenvalues, term by term in closed form: the isotropic part
+        of each tet through its analytic eigen-system, each (muscle, tet) fibre term on its own
+        (:func:`reference.constitutive.isotropic_stiffness_psd`, ``fibre_stiffness_psd``).  A sum
+        of PSD parts is PSD; it is not the projection of the sum (``constitutive.project_psd``,
+        a 9 x 9 eigendecomposition per tet, twice as slow here), which only the Newton steps far
+        from the answer use anyway.
+        """
         F = self.deformation_gradients(X)
         # the regrouped closed forms; tests hold them to term_first_piola_derivative (the oracle)
-        dP = cm.isotropic_stiffness(F, material=self.material)
+        dP = cm.isotropic_stiffness_psd(F, self.material) if psd else cm.isotropic_stiffness(F, self.material)
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
-            fibre = cm.fibre_stiffness(Ff, d, af, material=self.material)  # (P, 3, 3, 3, 3)
+            stiffness = cm.fibre_stiffness_psd if psd else cm.fibre_stiffness
+            fibre = stiffness(Ff, d, af, material=self.material)  # (P, 3, 3, 3, 3)
             dP += (self._pairs_to_tets @ fibre.reshape(-1, 81)).reshape(dP.shape)
-        return cm.project_psd(dP) if psd else dP
+        return dP
 
     def hessian(self, X, a=None, psd: bool = False) -> sp.csr_matrix:
         """``H = d^2 E / dX^2 = -df/dX``, shape (3N, 3N), on the fixed pattern.

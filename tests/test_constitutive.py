@@ -159,6 +159,30 @@ def test_fast_stiffness_equals_the_chain_rule_oracle():
         cm.fibre_stiffness(bad, d, a)
 
 
+def test_analytic_eigensystem_and_closed_form_projections():
+    """The isotropic eigen-system reproduces dP/dF (orthonormal vectors), also at rest and with
+    equal singular values; the closed-form projections equal the eigendecomposition's."""
+    rng = np.random.default_rng(8)
+    F = np.concatenate([np.eye(3) + 0.3 * rng.standard_normal((300, 3, 3)),
+                        np.eye(3)[None], np.diag([1.2, 1.2, 0.9])[None],
+                        np.stack([f for f, _ in states().values()])])
+    F = F[np.linalg.det(F) > 0.1]
+    lam, Q = cm.isotropic_eigensystem(F)
+    exact = cm.isotropic_stiffness(F).reshape(-1, 9, 9)
+    assert np.abs(Q @ (lam[:, :, None] * np.transpose(Q, (0, 2, 1))) - exact).max() < 1e-12 * np.abs(exact).max()
+    assert np.abs(np.transpose(Q, (0, 2, 1)) @ Q - np.eye(9)).max() < 1e-12
+    assert (lam < 0).any()  # some states are indefinite: the projection does something
+    oracle = cm.project_psd(cm.isotropic_stiffness(F))
+    assert np.abs(cm.isotropic_stiffness_psd(F) - oracle).max() < 1e-12 * np.abs(oracle).max()
+    d = rng.standard_normal((len(F), 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d[:3] = 0.0
+    a = rng.random(len(F))
+    fibre_oracle = cm.project_psd(cm.fibre_stiffness(F, d, a))
+    assert np.abs(cm.fibre_stiffness(F, d, a) - fibre_oracle).max() > 1.0  # indefinite somewhere
+    assert np.abs(cm.fibre_stiffness_psd(F, d, a) - fibre_oracle).max() < 1e-12 * np.abs(fibre_oracle).max()
+
+
 def test_psd_projection():
     F, d = states()["compression"]
     dP = cm.first_piola_derivative(F[None], d[None], np.array([1.0]))

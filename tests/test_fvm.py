@@ -121,6 +121,23 @@ def test_rest_state_and_pattern_reuse(mesh):
     assert abs(mesh.hessian(mesh.X_rest, psd=True) - H1).max() < 1e-9 * abs(H1).max()
 
 
+def test_projected_hessian_is_positive_semi_definite(mesh):
+    """Away from rest the exact Hessian is indefinite; the projected one (closed-form clamping
+    per term) is positive semi-definite, and each tet's projected dP/dF too."""
+    import scipy.sparse.linalg as spla
+
+    X = deformed(mesh.X_rest, "compression")
+    act = np.full(17, 0.8)
+    dP = mesh.element_stress_derivative(X, act)
+    assert np.linalg.eigvalsh(dP.reshape(-1, 9, 9)).min() < -1e-6  # not vacuous
+    dP_psd = mesh.element_stress_derivative(X, act, psd=True)
+    w = np.linalg.eigvalsh(0.5 * (dP_psd.reshape(-1, 9, 9) + np.transpose(dP_psd.reshape(-1, 9, 9), (0, 2, 1))))
+    assert w.min() > -1e-9 * np.abs(w).max()
+    H = mesh.hessian(X, act, psd=True)
+    smallest = spla.eigsh(H, k=1, sigma=-1.0, which="LM", return_eigenvectors=False)[0]
+    assert smallest > -1e-8 * abs(H).max()
+
+
 def test_box_stretch_energy_closed_form():
     """A uniformly deformed box: E = volume * Psi(F), and the free-surface forces sum to zero."""
     X0, tets = box_tets(2)
