@@ -354,7 +354,7 @@ def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=Non
 
 def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Pose, curves: dict | None = None,
                 drawn: dict | None = None, lam_curves: float = 1e-4, lam_prior: float = 1e-2,
-                levels: int = 3, edges: bool = False, progress: Callable | None = None, **options) -> Fit:
+                levels: int = 3, edges=False, progress: Callable | None = None, **options) -> Fit:
     """Shape from shading (Eq. 16): the Gaussian pyramid of ``I(p) - I_target``, plus the curve
     term of Eq. 15 and a prior ``|w - w_0|^2`` towards ``pose0`` (the Eq. 15 result).
 
@@ -363,11 +363,18 @@ def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Po
     is ``G`` applied to the columns of ``dI/dp = (dI/dx)(dx/dp)`` (exact inside, OpenDR-style on
     silhouettes with ``edges=True``).  Light and albedo stay fixed (from Eq. 14).
 
-    ``edges`` defaults to False, a departure from OpenDR: the dogleg trusts its linear model, and
-    the image-gradient approximation predicts changes at boundary pixels that small steps do not
-    make, so the trust region shrinks and the fit stalls.  On the tiny face at 160 x 120, from
-    the Eq. 15 result, the fixed-visibility Jacobian reached the true controls to 4e-5 in 24
-    iterations; with the edge terms the fit stopped 0.45 away after 60.
+    ``edges`` (see :meth:`reference.render.Renderer.jacobians`) defaults to False, a departure from
+    OpenDR: the dogleg trusts its linear model, and the image-gradient approximation predicts
+    changes at boundary pixels that small steps do not make, so the trust region shrinks and the
+    fit stalls.  Measured on the tiny face at 160 x 120 (an image the blendshape model made, 60
+    iterations at most), the largest control error at the end:
+
+    * ``True`` (OpenDR, all boundary pixels): 0.19 from the Eq. 15 fit, 0.55 from a random start;
+    * ``"background"`` (the uncovered side of silhouettes only): 4e-3 (still improving), 0.03;
+    * ``False``: 5e-8 (converged in 13 iterations), 0.05;
+
+    so far from the answer the silhouettes' background side helps, and near it the exact
+    fixed-visibility derivative converges quadratically.
     """
     pose0 = _start(face, pose0)
     n_w = face.n_controls

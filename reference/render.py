@@ -629,7 +629,19 @@ class Renderer:
         vals = np.einsum("fvcd,fude->fvuce", ds_draw[self.triangles], dc)  # (F, v, u, ch, e)
         return self._normal_pattern.matrix(vals)
 
-    def _pixel_rows(self, r: Rendering, pixels, edges: bool = True) -> sp.csr_matrix:
+    @staticmethod
+    def _edge_mask(r: Rendering, edges) -> np.ndarray:
+        """The pixels that get the boundary approximation: all boundary pixels (``True``), only
+        those on the background side of a silhouette (``"background"``), or none (``False``)."""
+        if edges is True or edges == "all":
+            return r.boundary
+        if edges == "background":
+            return r.boundary & ~r.covered
+        if edges is False or edges is None:
+            return np.zeros_like(r.boundary)
+        raise ValueError(f"edges must be True, 'background' or False, got {edges!r}")
+
+    def _pixel_rows(self, r: Rendering, pixels, edges=True) -> sp.csr_matrix:
         """``[D | W_int]`` on the pixel channels of ``pixels`` (sorted flat pixel indices), rows
         ``3 k + ch`` for the k-th pixel, ``6V`` columns: ``dI/dx = D + W_int dS/dx``, with ``D`` the
         barycentric term inside and the edge term on boundaries (9 entries a row) and ``W_int``
@@ -637,7 +649,7 @@ class Renderer:
         Kept apart so a product with ``dx/dw`` never forms the denser ``W_int dS/dx``."""
         P, V = len(pixels), self.n_vertices
         rows, cols = np.divmod(pixels, self.camera.width)
-        edge = r.boundary[rows, cols] if edges else np.zeros(P, dtype=bool)
+        edge = self._edge_mask(r, edges)[rows, cols]
         inner = ~edge
         f = np.where(edge, r.front[rows, cols], r.raster.triangle[rows, cols])
         D = np.empty((P, 3, 3, 3))  # (P, ch, corner, axis)
@@ -652,15 +664,16 @@ class Renderer:
         indptr = np.arange(0, 12 * 3 * P + 1, 12)
         return sp.csr_matrix((vals.reshape(-1), idx.reshape(-1), indptr), shape=(3 * P, 6 * V))
 
-    def _active_pixels(self, r: Rendering, edges: bool = True) -> np.ndarray:
+    def _active_pixels(self, r: Rendering, edges=True) -> np.ndarray:
         """Flat indices of the pixels whose derivatives can be non-zero (covered, or boundary)."""
-        return np.flatnonzero((r.covered | (r.boundary if edges else False)).reshape(-1))
+        return np.flatnonzero((r.covered | self._edge_mask(r, edges)).reshape(-1))
 
-    def jacobians(self, r: Rendering, wrt=("x", "albedo", "gamma"), edges: bool = True) -> dict:
+    def jacobians(self, r: Rendering, wrt=("x", "albedo", "gamma"), edges=True) -> dict:
         """Sparse ``dI/dx (3HW, 3V)``, ``dI/dalbedo (3HW, 3V)`` and ``dI/dgamma (3HW, 27)``
         (``gamma`` flattened row-major, entry ``3 k + ch``); see the module docstring.
         ``edges=False`` drops the boundary approximation: every covered pixel then gets its
-        fixed-visibility derivative and uncovered ones none."""
+        fixed-visibility derivative and uncovered ones none; ``edges="background"`` keeps it
+        only on the uncovered side of silhouettes (covered pixels keep their exact rows)."""
         out = {}
         V = self.n_vertices
         if "x" in wrt:
@@ -692,7 +705,7 @@ class Renderer:
                 out["gamma"] = (Wm @ ds_dg).tocsr()
         return out
 
-    def apply_jacobian(self, r: Rendering, dx_dw, edges: bool = True) -> ImageJacobian:
+    def apply_jacobian(self, r: Rendering, dx_dw, edges=True) -> ImageJacobian:
         """``dI/dw = (dI/dx) (dx/dw)`` for ``dx_dw (3V, n)``, kept on the rows that can be non-zero:
         ``[D | W_int] [dx/dw ; dS/dx dx/dw]``, one sparse product (``edges`` as in :meth:`jacobians`)."""
         dx_dw = np.asarray(dx_dw, dtype=float)

@@ -236,6 +236,24 @@ def test_boundary_approximation_predicts_image_moments(scene):
         assert abs(weight @ (interior_only @ d.reshape(-1)) - fd) > 0.2 * abs(fd)
 
 
+def test_edge_modes(scene):
+    """edges=False: only covered pixels have rows, exact there; "background": the edge rows only
+    on the uncovered side, the covered rows equal the fixed-visibility ones."""
+    renderer, x, albedo, gamma = scene
+    r = renderer.render(x, albedo, gamma)
+    full = renderer.jacobians(r, wrt=("x",), edges=True)["x"]
+    none = renderer.jacobians(r, wrt=("x",), edges=False)["x"]
+    bg = renderer.jacobians(r, wrt=("x",), edges="background")["x"]
+    rows = lambda mask: np.repeat(mask.reshape(-1), 3)
+    covered, outside = rows(r.covered), rows(r.boundary & ~r.covered)
+    assert outside.sum() > 50
+    assert none[~covered].nnz == 0
+    assert abs(bg[covered] - none[covered]).max() == 0
+    assert abs(bg[outside] - full[outside]).max() == 0 and full[outside].nnz > 0
+    with pytest.raises(ValueError, match="edges must be"):
+        renderer.jacobians(r, wrt=("x",), edges="sometimes")
+
+
 def test_apply_jacobian_equals_the_sparse_product(scene):
     renderer, x, albedo, gamma = scene
     r = renderer.render(x, albedo, gamma)
