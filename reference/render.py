@@ -64,7 +64,11 @@ pixels shifts the image near its edge by ``delta``, so ``dI/du_a ~ -mu_a grad I`
 just outside it), with ``grad I`` the central-difference image gradient; chained through the
 projection ``du/dx``.  Two 4-neighbour pixels lie across a boundary when one is background and the
 other is not, or when their triangles share no vertex; both pixels of such a pair get the
-approximation (with the nearer triangle), in place of the fixed-visibility rows.
+approximation (with the nearer triangle), in place of the fixed-visibility rows.  The
+derivative functions take ``edges``: ``True`` (this, as OpenDR), ``"background"`` (the
+approximation only on the uncovered side of silhouettes, exact rows on every covered pixel) or
+``False`` (exact rows on covered pixels, nothing elsewhere; what the shape-from-shading fit uses
+by default, see :func:`reference.fitting.fit_shading`).
 
 Pyramid (:class:`GaussianPyramid`).  Level 0 is the image; level ``l + 1`` is level ``l``
 smoothed by a Gaussian of ``sigma = 2/3`` (truncated at 4 sigma, 'reflect' border) and resampled
