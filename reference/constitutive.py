@@ -64,7 +64,8 @@ Teran, Blemker, Ng Thow Hing, Fedkiw. Finite volume methods for the simulation o
 muscle. SCA 2003.  Sifakis, Neverov, Fedkiw. Automatic determination of facial muscle
 activations from sparse motion capture marker data. SIGGRAPH 2005.  Blemker, Delp.
 Three-dimensional representation of complex muscle architectures and geometries. Ann. Biomed.
-Eng. 33, 2005.
+Eng. 33, 2005.  Smith, de Goes, Kim. Analytic eigensystems for isotropic distortion energies.
+ACM TOG 38(1), 2019 (the closed-form projection of :func:`isotropic_eigensystem`).
 """
 
 from __future__ import annotations

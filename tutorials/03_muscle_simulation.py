@@ -67,6 +67,26 @@ print(f"P: {r1.error:.1e}   dP/dF: {r2.error:.1e}")
 assert r1.ok and r2.ok
 
 # %% [markdown]
+# ## Step 2b: the stiffness's eigen-system in closed form
+#
+# Newton far from the answer needs a positive semi-definite stiffness.  For the isotropic terms,
+# with $F = U \Sigma V^T$, the nine eigenvectors of $\partial P/\partial F$ are
+# $\mathrm{vec}(U T V^T)$ for three "scaling" $T = \mathrm{diag}(c)$ and six "twist" and "flip"
+# $T = (e_i e_j^T \mp e_j e_i^T)/\sqrt2$, with eigenvalues in closed form (Smith, de Goes and
+# Kim 2019); clamping them at zero is the projection, without a 9 x 9 eigendecomposition.  The
+# fibre term has just two non-zero eigenvalues, $g''$ and $g'/\lambda$.
+
+# %%
+F_squeezed = F @ np.diag([0.7, 1.0, 1.25])
+lam, Q = cm.isotropic_eigensystem(F_squeezed[None])
+exact = cm.isotropic_stiffness(F_squeezed[None]).reshape(9, 9)
+print("isotropic eigenvalues:", np.round(np.sort(lam[0]), 2))
+print(f"Q diag(lam) Q^T vs dP/dF: {np.abs(Q[0] @ np.diag(lam[0]) @ Q[0].T - exact).max():.1e};  "
+      f"closed-form projection vs eigendecomposition: "
+      f"{np.abs(cm.isotropic_stiffness_psd(F_squeezed[None]) - cm.project_psd(exact.reshape(1, 3, 3, 3, 3))).max():.1e}")
+assert np.allclose(Q[0] @ np.diag(lam[0]) @ Q[0].T, exact, atol=1e-10)
+
+# %% [markdown]
 # ## Step 3: finite-volume forces and the stiffness
 #
 # Teran et al.'s FVM: the force on vertex $a$ of a tet is $P\,b_a$, with $b_a$ one third of the
@@ -91,8 +111,8 @@ assert r3.ok and r4.ok
 # ## Step 4: solving Eq. 6
 #
 # Newton-Raphson on the total energy with a backtracking line search.  Far from the answer each
-# tet's $\partial P/\partial F$ is projected to positive semi-definite (every step goes
-# downhill), near it the exact Hessian takes over and the force falls quadratically.  Lip-lip
+# tet's stiffness is projected to positive semi-definite, term by term as in step 2b (every step
+# goes downhill), near it the exact Hessian takes over and the force falls quadratically.  Lip-lip
 # and lip-teeth contact are penalties; the lips' groups in the model file say which skin is
 # which lip.
 
