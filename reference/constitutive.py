@@ -358,12 +358,34 @@ def isotropic_stiffness(F, material: Material = Material()) -> np.ndarray:
     for i in range(3):
         view[:, i, :, i, :] -= c * C  # delta_ik C_jl
         view[:, :, i, :, i] -= c * B  # B_ik delta_jl
-    Finv = np.linalg.inv(F)
     FT = np.transpose(F, (0, 2, 1))
     view -= (c * F)[:, :, None, None, :] * FT[:, None, :, :, None]  # F_il F_kj
-    FinvT = np.transpose(Finv, (0, 2, 1))
+    FinvT = inv["d_J"] / J[:, None, None]  # dJ = J F^-T: the inverse the invariants computed
+    Finv = np.transpose(FinvT, (0, 2, 1))
     view -= ((g_J * J)[:, None, None] * FinvT)[:, :, None, None, :] * Finv[:, None, :, :, None]  # Finv_li Finv_jk
     return view
+
+
+def _fibre_scalars(F, d, a, material: Material):
+    """What both fibre stiffnesses need: ``d (T, 3)``, ``g' (T,)``, ``g'' (T,)``, the stretch
+    ``lambda`` (1 where there is no fibre) and ``u = dlambda/dF`` flattened ``(T, 9)``;
+    ``g' = g'' = 0`` on rows with ``d = 0``."""
+    F, d = np.asarray(F, dtype=float), np.asarray(d, dtype=float)
+    a = np.zeros(len(F)) if a is None else np.asarray(a, dtype=float)
+    J = np.linalg.det(F)
+    bad = np.flatnonzero(J <= 0)
+    if bad.size:
+        raise InvertedElementError(bad, J[bad])
+    w = np.einsum("tij,tj->ti", F, d)
+    lam = np.linalg.norm(w, axis=1)
+    has = lam > 0
+    safe = np.where(has, lam, 1.0)
+    _, fp, dfp = fibre_passive_curve(lam, material)
+    _, fa, dfa = fibre_active_curve(lam)
+    g1 = material.sigma_max * (fp + a * fa) * has
+    g2 = material.sigma_max * (dfp + a * dfa) * has
+    u = (w[:, :, None] * d[:, None, :] / safe[:, None, None]).reshape(len(F), 9)
+    return d, g1, g2, safe, u
 
 
 def fibre_stiffness(F, d, a, material: Material = Material()) -> np.ndarray:
@@ -377,23 +399,9 @@ def fibre_stiffness(F, d, a, material: Material = Material()) -> np.ndarray:
 
     ``g(lambda) = sigma_max (Psi_p + a Psi_a)``; rows with ``d = 0`` get zero.
     """
-    F, d = np.asarray(F, dtype=float), np.asarray(d, dtype=float)
-    a = np.zeros(len(F)) if a is None else np.asarray(a, dtype=float)
-    T = len(F)
-    J = np.linalg.det(F)
-    bad = np.flatnonzero(J <= 0)
-    if bad.size:
-        raise InvertedElementError(bad, J[bad])
-    w = np.einsum("tij,tj->ti", F, d)
-    lam = np.linalg.norm(w, axis=1)
-    has = lam > 0
-    safe = np.where(has, lam, 1.0)
-    _, fp, dfp = fibre_passive_curve(lam, material)
-    _, fa, dfa = fibre_active_curve(lam)
-    g1 = material.sigma_max * (fp + a * fa) * has
-    g2 = material.sigma_max * (dfp + a * dfa) * has
-    dlam = (w[:, :, None] * d[:, None, :] / safe[:, None, None]).reshape(T, 9)
-    out = ((g2 - g1 / safe)[:, None, None] * dlam[:, :, None] * dlam[:, None, :]).reshape(T, 3, 3, 3, 3)
+    d, g1, g2, safe, u = _fibre_scalars(F, d, a, material)
+    T = len(d)
+    out = ((g2 - g1 / safe)[:, None, None] * u[:, :, None] * u[:, None, :]).reshape(T, 3, 3, 3, 3)
     dd = (g1 / safe)[:, None, None] * d[:, :, None] * d[:, None, :]  # (T, j, l)
     for i in range(3):
         out[:, i, :, i, :] += dd
@@ -479,23 +487,9 @@ def fibre_stiffness_psd(F, d, a, material: Material = Material()) -> np.ndarray:
     ``g'/lambda`` on the other two and 0 on the rest: clamped,
     ``max(g'', 0) u u^T + max(g'/lambda, 0) (K - u u^T)``.
     """
-    F, d = np.asarray(F, dtype=float), np.asarray(d, dtype=float)
-    a = np.zeros(len(F)) if a is None else np.asarray(a, dtype=float)
-    T = len(F)
-    J = np.linalg.det(F)
-    bad = np.flatnonzero(J <= 0)
-    if bad.size:
-        raise InvertedElementError(bad, J[bad])
-    w = np.einsum("tij,tj->ti", F, d)
-    lam = np.linalg.norm(w, axis=1)
-    has = lam > 0
-    safe = np.where(has, lam, 1.0)
-    _, fp, dfp = fibre_passive_curve(lam, material)
-    _, fa, dfa = fibre_active_curve(lam)
-    g1 = material.sigma_max * (fp + a * fa) * has
-    g2 = material.sigma_max * (dfp + a * dfa) * has
+    d, g1, g2, safe, u = _fibre_scalars(F, d, a, material)
+    T = len(d)
     beta = np.maximum(g1 / safe, 0.0)
-    u = (w[:, :, None] * d[:, None, :] / safe[:, None, None]).reshape(T, 9)
     out = ((np.maximum(g2, 0.0) - beta)[:, None, None] * u[:, :, None] * u[:, None, :]).reshape(T, 3, 3, 3, 3)
     dd = beta[:, None, None] * d[:, :, None] * d[:, None, :]
     for i in range(3):

@@ -223,27 +223,29 @@ def fit_light_albedo(renderer: render.Renderer, x, image, albedo0, gamma0, lam: 
     mean0 = albedo.mean()
     L = smoothness_matrix(renderer.triangles, renderer.n_vertices)
     target = image.reshape(-1)
+    # the shape is fixed, so visibility and normals are too: rasterise once; then the image is
+    # I = W (c * H(n) gamma) + I_background, linear in c and in gamma
+    r = renderer.render(x, albedo, gamma)
+    W = renderer.interpolation(r)
+    Hn = render.irradiance_basis(r.normals)  # (V, 9)
+    background = np.where(r.covered[..., None], 0.0, r.image).reshape(-1)
+    covered = np.repeat(r.covered.reshape(-1), 3)
     energies = []
     for it in range(iterations):
-        r = renderer.render(x, albedo, gamma)
-        A_c = renderer.jacobians(r, wrt=("albedo",))["albedo"]
-        background = r.image.reshape(-1) - A_c @ albedo.reshape(-1)  # the image's part without albedo
+        A_c = W @ sp.diags((Hn @ gamma).reshape(-1))  # dI/dc
         lhs = (A_c.T @ A_c + lam * L + 1e-10 * sp.identity(L.shape[0])).tocsc()
         c = spla.spsolve(lhs, A_c.T @ (target - background))
         scale = mean0 / c.mean()
         albedo, gamma = (c * scale).reshape(-1, 3), gamma / scale
-        r = renderer.render(x, albedo, gamma)
-        A_g = renderer.jacobians(r, wrt=("gamma",))["gamma"]
-        rest = r.image.reshape(-1) - A_g @ gamma.reshape(-1)
-        covered = np.flatnonzero(A_g.getnnz(axis=1))
-        gamma = np.linalg.lstsq(A_g[covered].toarray(), (target - rest)[covered], rcond=None)[0].reshape(9, 3)
-        r = renderer.render(x, albedo, gamma)
-        e = r.image.reshape(-1) - target
+        A_g = (W @ render.colours_light_jacobian(albedo, r.normals))[covered].toarray()  # dI/dgamma
+        gamma = np.linalg.lstsq(A_g, (target - background)[covered], rcond=None)[0].reshape(9, 3)
+        e = W @ (albedo * (Hn @ gamma)).reshape(-1) + background - target
         energies.append(float(e @ e + lam * albedo.reshape(-1) @ (L @ albedo.reshape(-1))))
         if progress is not None:
             progress(f"light/albedo {it + 1:2d}: energy {energies[-1]:.6e}")
         if it > 0 and energies[-2] - energies[-1] <= tol * energies[-2]:
             break
+    r = renderer.render(x, albedo, gamma)
     cov = r.covered
     rms = float(np.sqrt(np.mean((r.image - image)[cov] ** 2)))
     return {"albedo": albedo, "gamma": gamma, "energy": np.array(energies), "rms": rms, "rendering": r}

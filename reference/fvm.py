@@ -95,10 +95,10 @@ class FVMMesh:
         pattern.sort_indices()
         self._indptr, self._indices = pattern.indptr, pattern.indices
         keys = np.repeat(np.arange(n), np.diff(pattern.indptr)) * n + pattern.indices  # sorted
-        self._slot = np.searchsorted(keys, rows * n + cols)  # (T * 144,) in the order (t, a, i, b, k)
+        slot = np.searchsorted(keys, rows * n + cols)  # (T * 144,) in the order (t, a, i, b, k)
         # the same slots in the order (t, i, k, a, b) that hessian() computes the entries in
-        order = np.arange(self._slot.size).reshape(-1, 4, 3, 4, 3).transpose(0, 2, 4, 1, 3).reshape(-1)
-        self._slot_ikab = self._slot[order]
+        order = np.arange(slot.size).reshape(-1, 4, 3, 4, 3).transpose(0, 2, 4, 1, 3).reshape(-1)
+        self._slot_ikab = slot[order]
         self.nnz = len(keys)
 
     # ------------------------------------------------------------ kinematics

@@ -88,7 +88,7 @@ import scipy.sparse as sp
 
 __all__ = ["SH_CONSTANTS", "LAMBERT_BANDS", "sh_basis", "sh_basis_derivative",
            "irradiance_basis", "irradiance_basis_derivative", "irradiance", "project_light",
-           "default_light", "Camera", "vertex_normals", "rasterise", "Raster", "Renderer",
+           "default_light", "Camera", "vertex_normals", "summed_face_normals", "rasterise", "Raster", "Renderer",
            "Rendering", "ImageJacobian", "GaussianPyramid"]
 
 # ---------------------------------------------------------------------------------------------
@@ -346,13 +346,18 @@ def face_normals(x, triangles) -> tuple[np.ndarray, np.ndarray]:
     return c, dc
 
 
+def summed_face_normals(x, triangles) -> np.ndarray:
+    """Per vertex the sum of its faces' twice-area normals ``c_f``, ``(V, 3)`` (unnormalised)."""
+    x, triangles = np.asarray(x, dtype=float), np.asarray(triangles)
+    c, _ = face_normals(x, triangles)
+    dof = (3 * triangles[:, :, None] + np.arange(3)).reshape(-1)  # (F 3 corners 3 axes,)
+    weights = np.broadcast_to(c[:, None, :], triangles.shape + (3,)).reshape(-1)  # c_f at each corner
+    return np.bincount(dof, weights=weights, minlength=x.size).reshape(-1, 3)
+
+
 def vertex_normals(x, triangles) -> np.ndarray:
     """Unit vertex normals: normalised sums of the adjacent faces' area-weighted normals, ``(V, 3)``."""
-    x = np.asarray(x, dtype=float)
-    c, _ = face_normals(x, triangles)
-    n = np.zeros_like(x)
-    for i in range(3):
-        np.add.at(n, triangles[:, i], c)
+    n = summed_face_normals(x, triangles)
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     return n / np.where(norm > 0, norm, 1.0)
 
@@ -469,7 +474,6 @@ class Rendering:
     normals: np.ndarray
     shading: np.ndarray  # H(n) gamma per vertex, (V, 3)
     colours: np.ndarray  # s = albedo * shading, (V, 3)
-    Minv: np.ndarray = field(default=None)  # (F, 3, 3): M^-1 of each triangle (zero if unusable)
     boundary: np.ndarray = field(default=None)  # (H, W) bool
     front: np.ndarray = field(default=None)  # (H, W) triangle whose motion the boundary pixel follows
 
@@ -556,7 +560,7 @@ class Renderer:
         cov = raster.covered
         corners = self.triangles[raster.triangle[cov]]  # (P, 3)
         image[cov] = np.einsum("pi,pic->pc", raster.bary[cov], s[corners])
-        out = Rendering(image, raster, x, albedo, gamma, n, shading, s, raster.Minv)
+        out = Rendering(image, raster, x, albedo, gamma, n, shading, s)
         out.boundary, out.front = self._boundaries(raster)
         return out
 
@@ -591,7 +595,7 @@ class Renderer:
     def _barycentrics(self, r: Rendering, rows, cols, f):
         """Barycentrics ``mu`` of triangles ``f`` at pixels ``(rows, cols)`` (also outside the
         triangle, where some are negative) and the triangles' ``M^-1``."""
-        Minv = r.Minv[f]  # (P, 3, 3)
+        Minv = r.raster.Minv[f]  # (P, 3, 3)
         mu_ = (Minv @ self.camera.rays(rows, cols)[:, :, None])[:, :, 0]  # (P, 3)
         return mu_ / mu_.sum(1, keepdims=True), Minv
 
@@ -620,10 +624,8 @@ class Renderer:
 
     def _normal_term(self, r: Rendering) -> sp.csr_matrix:
         """``dS/dx`` ``(3V, 3V)``: the vertex colours' change through the normals."""
-        c, dc = face_normals(r.x, self.triangles)
-        n_raw = np.zeros_like(r.x)
-        for i in range(3):
-            np.add.at(n_raw, self.triangles[:, i], c)
+        _, dc = face_normals(r.x, self.triangles)
+        n_raw = summed_face_normals(r.x, self.triangles)
         length = np.linalg.norm(n_raw, axis=1)
         n = n_raw / length[:, None]
         dn = (np.eye(3) - n[:, :, None] * n[:, None, :]) / length[:, None, None]  # dn/dn_raw
@@ -686,28 +688,26 @@ class Renderer:
             compact = C[:, :3 * V] + C[:, 3 * V:] @ self._normal_term(r)
             out["x"] = _place_rows(compact.tocsr(), pixels, self.size)
         if "albedo" in wrt or "gamma" in wrt:
-            pixels = np.flatnonzero(r.covered.reshape(-1))
-            rows, cols = np.divmod(pixels, self.camera.width)
-            corners = self.triangles[r.raster.triangle[rows, cols]]
-            mu = r.raster.bary[rows, cols]
-            P = len(pixels)
-            W_cols = 3 * corners[:, None, :] + np.arange(3)[None, :, None]  # (P, ch, corner)
-            W_vals = np.broadcast_to(mu[:, None, :], (P, 3, 3))
-            Wm = sp.csr_matrix((W_vals.reshape(-1), W_cols.reshape(-1), np.arange(0, 9 * P + 1, 3)),
-                               shape=(3 * P, 3 * V))
-            Wm = _place_rows(Wm, pixels, self.size)
+            Wm = self.interpolation(r)
             if "albedo" in wrt:
                 out["albedo"] = (Wm @ sp.diags(r.shading.reshape(-1))).tocsr()
             if "gamma" in wrt:
-                # ds_{v,ch}/dgamma_{k,ch} = albedo_{v,ch} H_k(n_v)
-                Hn = irradiance_basis(r.normals)  # (V, 9)
-                rows_g = np.broadcast_to(3 * np.arange(V)[:, None, None] + np.arange(3)[None, :, None], (V, 3, 9))
-                cols_g = np.broadcast_to(3 * np.arange(9)[None, None, :] + np.arange(3)[None, :, None], (V, 3, 9))
-                vals = r.albedo[:, :, None] * Hn[:, None, :]
-                ds_dg = sp.csr_matrix((vals.reshape(-1), (rows_g.reshape(-1), cols_g.reshape(-1))),
-                                      shape=(3 * V, 27))
-                out["gamma"] = (Wm @ ds_dg).tocsr()
+                out["gamma"] = (Wm @ colours_light_jacobian(r.albedo, r.normals)).tocsr()
         return out
+
+    def interpolation(self, r: Rendering) -> sp.csr_matrix:
+        """``W (3HW, 3V)``: the image on covered pixels is ``W s`` for vertex colours ``s`` (rows
+        ``3 p + ch``, three entries ``mu_i`` each at columns ``3 v_i + ch``); zero elsewhere."""
+        pixels = np.flatnonzero(r.covered.reshape(-1))
+        rows, cols = np.divmod(pixels, self.camera.width)
+        corners = self.triangles[r.raster.triangle[rows, cols]]
+        mu = r.raster.bary[rows, cols]
+        P = len(pixels)
+        W_cols = 3 * corners[:, None, :] + np.arange(3)[None, :, None]  # (P, ch, corner)
+        W_vals = np.broadcast_to(mu[:, None, :], (P, 3, 3))
+        Wm = sp.csr_matrix((W_vals.reshape(-1), W_cols.reshape(-1), np.arange(0, 9 * P + 1, 3)),
+                           shape=(3 * P, 3 * self.n_vertices))
+        return _place_rows(Wm, pixels, self.size)
 
     def apply_jacobian(self, r: Rendering, dx_dw, edges=True) -> ImageJacobian:
         """``dI/dw = (dI/dx) (dx/dw)`` for ``dx_dw (3V, n)``, kept on the rows that can be non-zero:
@@ -720,6 +720,17 @@ class Renderer:
         values = C @ np.vstack([dx_dw, self._normal_term(r) @ dx_dw])  # (3P, n)
         rows = (3 * pixels[:, None] + np.arange(3)).reshape(-1)
         return ImageJacobian(rows, values, self.size)
+
+
+def colours_light_jacobian(albedo, normals) -> sp.csr_matrix:
+    """``ds/dgamma (3V, 27)`` of the vertex colours ``s_{v,ch} = albedo_{v,ch} H(n_v) gamma_ch``:
+    rows ``3 v + ch``, columns ``3 k + ch`` (``gamma`` flattened row-major)."""
+    Hn = irradiance_basis(normals)  # (V, 9)
+    V = len(Hn)
+    rows = np.broadcast_to(3 * np.arange(V)[:, None, None] + np.arange(3)[None, :, None], (V, 3, 9))
+    cols = np.broadcast_to(3 * np.arange(9)[None, None, :] + np.arange(3)[None, :, None], (V, 3, 9))
+    vals = np.asarray(albedo, dtype=float)[:, :, None] * Hn[:, None, :]
+    return sp.csr_matrix((vals.reshape(-1), (rows.reshape(-1), cols.reshape(-1))), shape=(3 * V, 27))
 
 
 def _place_rows(compact: sp.csr_matrix, pixels, n_rows: int) -> sp.csr_matrix:

@@ -173,6 +173,28 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
     return _save(plotter, path)
 
 
+def _pyplot():
+    """matplotlib's pyplot on the off-screen Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save_figure(fig, path) -> Path:
+    """Lay out, write (making the folder) and close a matplotlib figure."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def image_grid(path, images, titles=None, columns: int | None = None, cmap: str = "RdBu_r",
                symmetric=None, tile_inches: float = 3.2) -> Path:
     """Save images side by side with matplotlib (off-screen), for renders and their derivatives.
@@ -185,11 +207,7 @@ def image_grid(path, images, titles=None, columns: int | None = None, cmap: str 
     symmetric : list of bool, optional
         Per image: scalar maps centred on 0 (default for scalar maps with both signs).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     n = len(images)
     columns = columns or min(n, 4)
     rows = -(-n // columns)
@@ -211,12 +229,7 @@ def image_grid(path, images, titles=None, columns: int | None = None, cmap: str 
             ax.imshow(img, cmap=cmap if centred else "viridis", interpolation="nearest", **kw)
         if titles:
             ax.set_title(titles[k], fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path)
 
 
 def bar_charts(path, groups, titles, ylabel: str = "value", threshold: float | None = None,
@@ -224,11 +237,7 @@ def bar_charts(path, groups, titles, ylabel: str = "value", threshold: float | N
     """Horizontal panels of bar charts, one per ``groups`` entry, each a dict ``label -> value``
     (e.g. a fit's blendshape weights beside its muscle activations); ``threshold`` draws the
     line below which a value counts as zero."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     fig, axes = plt.subplots(1, len(groups), figsize=(inches[0] * len(groups), inches[1] + 1.2), squeeze=False)
     for ax, values, title in zip(axes[0], groups, titles):
         labels, heights = list(values), np.asarray(list(values.values()), dtype=float)
@@ -240,9 +249,4 @@ def bar_charts(path, groups, titles, ylabel: str = "value", threshold: float | N
                 ax.axhline(s, color="grey", lw=0.5, ls="--")
         ax.set_title(title, fontsize=9)
         ax.set_ylabel(ylabel, fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path)
