@@ -42,11 +42,17 @@ class Setup:
     """One model's two faces and what the experiments need of it."""
 
     model: object
-    rig: Rig
-    anatomy: object
     simulation: object
     blendshape: face.BlendshapeFace
     muscle: face.MuscleFace
+
+    @property
+    def rig(self) -> Rig:
+        return self.simulation.rig
+
+    @property
+    def anatomy(self):
+        return self.simulation.anatomy
 
 
 def make_setup(model) -> Setup:
@@ -57,7 +63,7 @@ def make_setup(model) -> Setup:
         contacts = quasistatics.default_contacts(a, r, (model.groups["lip_upper"], model.groups["lip_lower"]),
                                                  model.triangles)
     sim = quasistatics.MuscleSimulation(a, r, collisions=contacts)
-    return Setup(model, r, a, sim, face.BlendshapeFace(r), face.MuscleFace(sim, max_iter=100))
+    return Setup(model, sim, face.BlendshapeFace(r), face.MuscleFace(sim, max_iter=100))
 
 
 @dataclass
