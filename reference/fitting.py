@@ -35,7 +35,7 @@ import scipy.sparse.linalg as spla
 from . import optimize, render
 from .face import euler_rotation, rigid_jacobian, rigid_transform
 
-__all__ = ["Pose", "Fit", "fit_geometry", "fit_light_albedo", "fit_curves", "fit_shading",
+__all__ = ["Pose", "Fit", "fit_geometry", "geometry_objective", "fit_light_albedo", "fit_curves", "fit_shading",
            "project_curves", "curve_residuals", "smoothness_matrix", "mesh_edges"]
 
 
@@ -103,34 +103,13 @@ def _run(fun, jac, p0, method, bounds, fun_and_grad, progress, options):
 # Eq. 12-13: geometry
 
 
-def fit_geometry(face, target, pose0=None, lam: float = 1e-6, vertices=None, fit_rigid: bool = True,
-                 method: str = "dogleg", bounds=None, progress: Callable | None = None, **options) -> Fit:
-    """Fit controls and a rigid motion to target vertex positions in correspondence (Eq. 12-13).
-
-    ``r(p) = [ (R(theta) x(w) + t - x_target)_vertices ; sqrt(lam) w ]``.
-
-    Parameters
-    ----------
-    face : BlendshapeFace or MuscleFace
-    target : (V, 3) positions of the face's vertices
-    pose0 : Pose or (n_w,) controls, optional (default: zero)
-    lam : the L2 weight on ``w`` (the paper: 1e-6)
-    vertices : indices of the vertices in correspondence (default all)
-    fit_rigid : solve for ``(theta, t)`` too (else they stay at ``pose0``'s)
-    method : ``"dogleg"``, or ``"nlopt"`` with ``bounds = (lower, upper)`` on ``p``, using the
-        adjoint gradient ``face.vjp``
-    """
-    pose = _start(face, pose0)
+def geometry_objective(face, target, lam: float, vertices, fixed=None):
+    """Eq. 12-13's residual ``r(p)``, its Jacobian and ``(F, dF/dp)`` with ``F = 1/2 |r|^2``, the
+    gradient by ``face.vjp`` (one adjoint solve for the muscle face), as used by
+    :func:`fit_geometry`.  ``p = (w, theta, t)``, or ``w`` alone with the rigid part ``fixed``."""
     n_w = face.n_controls
-    target = np.asarray(target, dtype=float)
-    x0 = face.evaluate(pose.w)
-    if target.shape != x0.shape:
-        raise ValueError(f"the target must have the face's shape {x0.shape}, got {target.shape}")
-    if not np.all(np.isfinite(target)):
-        raise ValueError("the target positions contain NaN or inf")
-    vertices = np.arange(len(x0)) if vertices is None else np.asarray(vertices)
+    vertices = np.asarray(vertices)
     rows = (3 * vertices[:, None] + np.arange(3)).reshape(-1)
-    fixed = None if fit_rigid else pose.pack()[n_w:]
     root = np.sqrt(lam)
 
     def full(p):
@@ -162,9 +141,40 @@ def fit_geometry(face, target, pose0=None, lam: float = 1e-6, vertices=None, fit
         g = np.concatenate([g_w, d_rigid.T @ e.reshape(-1)])
         return F, (g if fixed is None else g[:n_w])
 
+    return fun, jac, fun_and_grad
+
+
+def fit_geometry(face, target, pose0=None, lam: float = 1e-6, vertices=None, fit_rigid: bool = True,
+                 method: str = "dogleg", bounds=None, progress: Callable | None = None, **options) -> Fit:
+    """Fit controls and a rigid motion to target vertex positions in correspondence (Eq. 12-13).
+
+    ``r(p) = [ (R(theta) x(w) + t - x_target)_vertices ; sqrt(lam) w ]``.
+
+    Parameters
+    ----------
+    face : BlendshapeFace or MuscleFace
+    target : (V, 3) positions of the face's vertices
+    pose0 : Pose or (n_w,) controls, optional (default: zero)
+    lam : the L2 weight on ``w`` (the paper: 1e-6)
+    vertices : indices of the vertices in correspondence (default all)
+    fit_rigid : solve for ``(theta, t)`` too (else they stay at ``pose0``'s)
+    method : ``"dogleg"``, or ``"nlopt"`` with ``bounds = (lower, upper)`` on ``p``, using the
+        adjoint gradient ``face.vjp``
+    """
+    pose = _start(face, pose0)
+    n_w = face.n_controls
+    target = np.asarray(target, dtype=float)
+    x0 = face.evaluate(pose.w)
+    if target.shape != x0.shape:
+        raise ValueError(f"the target must have the face's shape {x0.shape}, got {target.shape}")
+    if not np.all(np.isfinite(target)):
+        raise ValueError("the target positions contain NaN or inf")
+    vertices = np.arange(len(x0)) if vertices is None else np.asarray(vertices)
+    fixed = None if fit_rigid else pose.pack()[n_w:]
+    fun, jac, fun_and_grad = geometry_objective(face, target, lam, vertices, fixed)
     p0 = pose.pack() if fixed is None else pose.w
     res = _run(fun, jac, p0, method, bounds, fun_and_grad, progress, options)
-    pose = Pose.unpack(full(res.x), n_w)
+    pose = Pose.unpack(res.x if fixed is None else np.concatenate([res.x, fixed]), n_w)
     x = rigid_transform(face.evaluate(pose.w), pose.theta, pose.t)
     err = np.linalg.norm((x - target)[vertices], axis=1)
     return Fit(pose, x, res, {"rms_error": float(np.sqrt(np.mean(err ** 2))), "max_error": float(err.max())})

@@ -86,6 +86,26 @@ def test_bounded_geometry_fit(bf):
         fitting.fit_geometry(bf, target, method="nlopt")
 
 
+@pytest.mark.parametrize("which", ["bf", "mf"])
+def test_geometry_objective_gradient(which, request):
+    """The nlopt path's gradient (by face.vjp: an adjoint solve for the muscle face) equals
+    J^T r and central differences of F, with and without the rigid part."""
+    f = request.getfixturevalue(which)
+    target = face.rigid_transform(f.evaluate(controls(f, AU12_L=0.5, AU18=0.3)), THETA, T)
+    p = fitting.Pose(controls(f, AU12_L=0.3, AU1=0.2, jaw_rx=0.02), THETA * 0.5, T * 0.5).pack()
+    n_w = f.n_controls
+    for fixed, q in ((None, p), (p[n_w:], p[:n_w])):
+        fun, jac, fun_and_grad = fitting.geometry_objective(f, target, 1e-3, np.arange(0, len(target), 3), fixed)
+        F, g = fun_and_grad(q)
+        r = fun(q)
+        assert F == pytest.approx(0.5 * r @ r, rel=1e-12) and F > 1e-3
+        assert np.abs(g - jac(q).T @ r).max() < 1e-9 * np.abs(g).max()
+        dirs = np.random.default_rng(9).standard_normal((2, len(q))) * 0.3
+        res = gc.check_jacobian(lambda v: fun_and_grad(v)[0], g[None], q, tol=1e-6, directions=dirs,
+                                steps=(1e-4, 1e-5))
+        assert res.ok, str(res)
+
+
 def test_geometry_fit_rejects_bad_targets(bf):
     with pytest.raises(ValueError, match="the target must have"):
         fitting.fit_geometry(bf, np.zeros((3, 3)))
