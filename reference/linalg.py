@@ -15,6 +15,8 @@ Right-hand sides are solved as one block.
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -49,6 +51,10 @@ class SPDSolver:
     backend : str
         Which factorisation is in use.
     n : int
+
+    Memory: PARDISO keeps its factors in MKL's own memory, outside Python's reach, until told to
+    free them.  They are freed when the solver is dropped (garbage-collected) or, at once, by
+    :meth:`close` (also a context manager: ``with SPDSolver(A) as s: ...``).
     """
 
     def __init__(self, A, backend: str = "auto"):
@@ -76,14 +82,31 @@ class SPDSolver:
                 except pypardiso.pardiso_wrapper.PyPardisoError as err:
                     error = err
             else:
+                _free_pardiso(self._pardiso)
                 raise np.linalg.LinAlgError(f"SPDSolver: PARDISO could not factorise ({error})")
             self.mtype = mtype
+            self._release = weakref.finalize(self, _free_pardiso, self._pardiso)
             return
         A = sp.csc_matrix(A, dtype=float)
         if not np.all(np.isfinite(A.data)):
             raise ValueError("SPDSolver: matrix has non-finite entries")
         self._lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                              options={"SymmetricMode": True})
+
+    def close(self) -> None:
+        """Free the factorisation now (PARDISO's memory); the solver cannot be used afterwards."""
+        if self.backend == "pardiso":
+            self._release()
+        self._lu = None
+        self.closed = True
+
+    def __enter__(self) -> "SPDSolver":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    closed = False
 
     def solve(self, B: np.ndarray) -> np.ndarray:
         """Solve ``A X = B``.
@@ -99,6 +122,8 @@ class SPDSolver:
         B = np.asarray(B, dtype=float)
         if B.shape[0] != self.n:
             raise ValueError(f"SPDSolver.solve: right-hand side has {B.shape[0]} rows, expected {self.n}")
+        if self.closed:
+            raise RuntimeError("SPDSolver.solve: the solver was closed (its factorisation freed)")
         if self.backend == "pardiso":
             X = self._pardiso.solve(self._A, B)
         else:
@@ -106,6 +131,14 @@ class SPDSolver:
         if not np.all(np.isfinite(X)):
             raise np.linalg.LinAlgError("SPDSolver: solution is not finite (singular matrix?)")
         return X
+
+
+def _free_pardiso(solver) -> None:
+    """Release MKL's memory of one PARDISO handle (factors and internal work arrays)."""
+    try:
+        solver.free_memory(everything=True)
+    except Exception:  # pragma: no cover - at interpreter exit MKL may already be gone
+        pass
 
 
 class RefinedSolver:
