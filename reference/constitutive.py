@@ -54,9 +54,30 @@ fast for the isotropic part and ten times for the fibres; a test holds them to t
 to round-off.  Shapes: ``F (T, 3, 3)``, ``d (T, 3)``, ``a (T,)``; ``P (T, 3, 3)``; ``dP (T, 3, 3, 3, 3)`` with
 ``dP[t, i, j, k, l] = dP_ij / dF_kl``.
 
-Inverted elements (``J <= 0``) raise :class:`InvertedElementError` naming them: the deviatoric
-invariants are undefined there.  The Newton solver catches it in its line search and treats
-the trial step as infinitely expensive.
+Inverted elements: an energy defined for every ``F``
+--------------------------------------------------
+Of the four terms only the deviatoric invariants break down when a tet inverts: ``J^(-2/3)``
+is undefined for ``J <= 0``.  The volume term, the fibre terms and the invariants themselves
+are polynomials in ``F`` (or ``|F d|``).  Following the idea of Irving, Teran and Fedkiw 2004
+(extend the energy past a threshold instead of refusing the element; they extrapolate in the
+singular values, we in ``J``), the Mooney-Rivlin term uses ``phi(J)`` for ``J`` in its
+deviatoric factors,
+
+    phi(J) = J                                   J >= J_min
+           = J_min / (1 - t + t^2),  t = (J - J_min) / J_min     J < J_min,
+
+which matches ``J`` at ``J_min`` with its first and second derivatives (``phi' = 1``,
+``phi'' = 0``: the energy is C2), stays positive for every ``J`` (so the energy is finite,
+with finite derivatives, for flat and inverted tets alike) and goes to 0 as ``J -> -inf``
+(so a deeper inversion costs more).  ``J_min = Material.j_min = 0.25``: a quasi-incompressible
+tissue (Poisson ratio 0.45) never gets near it in a physical state, so above it the model is
+exactly the paper's, and below it the energy only has to lead Newton back out: a warm start
+that inverts tets (a rig's skin pushed through a thin flesh) is a valid starting point.  ``dJ``
+and ``d2J`` are written with cofactors (``dJ = cof F``, ``d2J_ijkl = e_ikm e_jln F_mn``), which
+hold for every ``F``, and the closed-form eigen-system uses the signed SVD (the smallest singular
+value negative when ``J < 0``).  Quantities that need a non-inverted tet (the mesh quality, a
+converged answer's report) count the tets below ``J_min`` themselves; :class:`InvertedElementError`
+is what they raise.
 
 References
 ----------
@@ -64,7 +85,8 @@ Teran, Blemker, Ng Thow Hing, Fedkiw. Finite volume methods for the simulation o
 muscle. SCA 2003.  Sifakis, Neverov, Fedkiw. Automatic determination of facial muscle
 activations from sparse motion capture marker data. SIGGRAPH 2005.  Blemker, Delp.
 Three-dimensional representation of complex muscle architectures and geometries. Ann. Biomed.
-Eng. 33, 2005.  Smith, de Goes, Kim. Analytic eigensystems for isotropic distortion energies.
+Eng. 33, 2005.  Irving, Teran, Fedkiw. Invertible finite elements for robust simulation of
+large deformation. SCA 2004.  Smith, de Goes, Kim. Analytic eigensystems for isotropic distortion energies.
 ACM TOG 38(1), 2019 (the closed-form projection of :func:`isotropic_eigensystem`).
 """
 
@@ -75,7 +97,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
-    "Material", "InvertedElementError", "invariant_derivatives", "TERMS",
+    "Material", "InvertedElementError", "invariant_derivatives", "volume_factor", "TERMS",
     "term_energy", "term_first_piola", "term_first_piola_derivative", "ISOTROPIC", "FIBRE",
     "energy_density", "first_piola", "first_piola_derivative", "project_psd",
     "isotropic_stiffness", "fibre_stiffness", "isotropic_eigensystem", "isotropic_stiffness_psd",
@@ -95,6 +117,7 @@ class Material:
     P1: float = 0.05
     P2: float = 6.6
     lambda_star: float = 1.4
+    j_min: float = 0.25  # below it the deviatoric terms use the C2 extension phi(J) (module docstring)
 
     @property
     def shear_modulus(self) -> float:
@@ -106,7 +129,8 @@ class Material:
 
 
 class InvertedElementError(ValueError):
-    """Some elements have ``J = det F <= 0``; ``elements`` holds their indices."""
+    """Some elements have ``J = det F <= 0`` where a caller needs them upright; ``elements``
+    holds their indices.  (The energy itself is defined for inverted elements.)"""
 
     def __init__(self, elements: np.ndarray, J: np.ndarray):
         self.elements = elements
@@ -115,8 +139,37 @@ class InvertedElementError(ValueError):
 
 
 # ----------------------------------------------------------------------------- invariants
-def _eye():
-    return np.eye(3)
+# e_ikm e_jln as a (9, 81) matrix: d2J/dF2 = F.reshape(T, 9) @ _EPS2 (rows m n, columns i j k l)
+_EPS = np.zeros((3, 3, 3))
+_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
+_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
+_EPS2 = np.einsum("ikm,jln->mnijkl", _EPS, _EPS).reshape(9, 81)
+
+
+def cofactor(F: np.ndarray) -> np.ndarray:
+    """``cof F = dJ/dF`` (``= J F^-T`` where ``F`` is invertible), shape (T, 3, 3): its columns
+    are the cross products of the other two columns of ``F``."""
+    f0, f1, f2 = F[:, :, 0], F[:, :, 1], F[:, :, 2]
+    return np.stack([np.cross(f1, f2), np.cross(f2, f0), np.cross(f0, f1)], axis=2)
+
+
+def determinant_hessian(F: np.ndarray) -> np.ndarray:
+    """``d2J/dF_ij dF_kl = e_ikm e_jln F_mn``, shape (T, 3, 3, 3, 3) (linear in ``F``)."""
+    return (F.reshape(len(F), 9) @ _EPS2).reshape(len(F), 3, 3, 3, 3)
+
+
+def volume_factor(J: np.ndarray, j_min: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(phi, phi', phi'')`` of the inversion-safe stand-in for ``J`` in the deviatoric
+    invariants: ``J`` above ``j_min``, ``j_min / (1 - t + t^2)`` with ``t = J / j_min - 1`` below
+    (C2 at ``j_min``, positive everywhere; see the module docstring)."""
+    J = np.asarray(J, dtype=float)
+    t = np.minimum(J / j_min - 1.0, 0.0)
+    q = 1.0 - t + t * t
+    below = J < j_min
+    phi = np.where(below, j_min / q, J)
+    dphi = np.where(below, (1.0 - 2.0 * t) / (q * q), 1.0)
+    ddphi = np.where(below, (2.0 * (1.0 - 2.0 * t) ** 2 / q - 2.0) / (q * q * j_min), 0.0)
+    return phi, dphi, ddphi
 
 
 def invariant_derivatives(F: np.ndarray, d: np.ndarray | None = None, second: bool = True) -> dict:
@@ -127,27 +180,24 @@ def invariant_derivatives(F: np.ndarray, d: np.ndarray | None = None, second: bo
 
     Notes
     -----
-    ``dI1 = 2 F``; ``dI2 = 2 (I1 F - F C)``; ``dJ = J F^-T``; ``dlam = (F d) d^T / lam``;
+    ``dI1 = 2 F``; ``dI2 = 2 (I1 F - F C)``; ``dJ = cof F`` (``= J F^-T``); ``dlam = (F d) d^T / lam``;
     ``d2I1_ijkl = 2 d_ik d_jl``;
     ``d2I2_ijkl = 4 F_ij F_kl + 2 I1 d_ik d_jl - 2 (d_ik C_lj + F_il F_kj + B_ik d_jl)``, ``B = F F^T``;
-    ``d2J_ijkl = J (Finv_ji Finv_lk - Finv_li Finv_jk)``;
+    ``d2J_ijkl = e_ikm e_jln F_mn`` (``= J (Finv_ji Finv_lk - Finv_li Finv_jk)``);
     ``d2lam_ijkl = d_ik d_j d_l / lam - (Fd)_i d_j (Fd)_k d_l / lam^3``.
+    All hold for any ``F``, inverted or flat ones included.
     """
-    I = _eye()
+    I = np.eye(3)
     C = np.einsum("tki,tkj->tij", F, F)  # F^T F, (T, 3, 3)
     B = np.einsum("tik,tjk->tij", F, F)  # F F^T
     I1 = np.einsum("tii->t", C)
     I2 = 0.5 * (I1 ** 2 - np.einsum("tij,tji->t", C, C))
-    J = np.linalg.det(F)
-    bad = np.flatnonzero(J <= 0)
-    if bad.size:
-        raise InvertedElementError(bad, J[bad])
-    Finv = np.linalg.inv(F)
-    FinvT = np.transpose(Finv, (0, 2, 1))
+    cof = cofactor(F)
+    J = np.einsum("tij,tij->t", F, cof) / 3.0  # each column of F dotted with its cofactor is J
     out = {"I1": I1, "I2": I2, "J": J,
            "d_I1": 2.0 * F,
            "d_I2": 2.0 * (I1[:, None, None] * F - np.einsum("tik,tkj->tij", F, C)),
-           "d_J": J[:, None, None] * FinvT}
+           "d_J": cof}
     if second:
         II = np.einsum("ik,jl->ijkl", I, I)[None]  # d_ik d_jl
         out["dd_I1"] = np.broadcast_to(2.0 * II, (len(F), 3, 3, 3, 3))
@@ -155,8 +205,7 @@ def invariant_derivatives(F: np.ndarray, d: np.ndarray | None = None, second: bo
         out["dd_I2"] = (4.0 * FF + 2.0 * I1[:, None, None, None, None] * II
                         - 2.0 * (np.einsum("ik,tlj->tijkl", I, C) + np.transpose(FF, (0, 1, 4, 3, 2))
                                  + np.einsum("tik,jl->tijkl", B, I)))
-        GG = FinvT[:, :, :, None, None] * FinvT[:, None, None, :, :]  # Finv_ji Finv_lk
-        out["dd_J"] = J[:, None, None, None, None] * (GG - np.transpose(GG, (0, 1, 4, 3, 2)))
+        out["dd_J"] = determinant_hessian(F)
     if d is not None:
         a = np.einsum("tij,tj->ti", F, d)  # F d, (T, 3)
         lam = np.linalg.norm(a, axis=1)
@@ -217,16 +266,23 @@ def fibre_active_curve(lam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 # ----------------------------------------------------------------------------- the terms
 def _mooney_rivlin(inv, m, d=None, a=None):
-    """g(I1, I2, J) = mu10 (J^-2/3 I1 - 3) + mu01 (J^-4/3 I2 - 3) and its derivatives."""
+    """g(I1, I2, J) = mu10 (phi^-2/3 I1 - 3) + mu01 (phi^-4/3 I2 - 3), ``phi = phi(J)`` (= J above
+    ``m.j_min``), and its derivatives.
+
+    ``P = g_I1 2 F + g_I2 2 (I1 F - F C) + g_J cof F`` with ``g_I1 = mu10 phi^-2/3``,
+    ``g_I2 = mu01 phi^-4/3``, ``g_J = -(2/3 mu10 phi^-5/3 I1 + 4/3 mu01 phi^-7/3 I2) phi'``.
+    """
     I1, I2, J = inv["I1"], inv["I2"], inv["J"]
-    j23, j43 = J ** (-2.0 / 3.0), J ** (-4.0 / 3.0)
+    phi, dphi, ddphi = volume_factor(J, m.j_min)
+    j23, j43 = phi ** (-2.0 / 3.0), phi ** (-4.0 / 3.0)
     g = m.mu10 * (j23 * I1 - 3.0) + m.mu01 * (j43 * I2 - 3.0)
-    gx = np.stack([m.mu10 * j23, m.mu01 * j43,
-                   -(2.0 / 3.0) * m.mu10 * j23 / J * I1 - (4.0 / 3.0) * m.mu01 * j43 / J * I2], axis=1)
+    h1 = -(2.0 / 3.0) * m.mu10 * j23 / phi * I1 - (4.0 / 3.0) * m.mu01 * j43 / phi * I2  # dg/dphi
+    h2 = (10.0 / 9.0) * m.mu10 * j23 / phi ** 2 * I1 + (28.0 / 9.0) * m.mu01 * j43 / phi ** 2 * I2
+    gx = np.stack([m.mu10 * j23, m.mu01 * j43, h1 * dphi], axis=1)
     gxx = np.zeros((len(J), 3, 3))
-    gxx[:, 0, 2] = gxx[:, 2, 0] = -(2.0 / 3.0) * m.mu10 * j23 / J
-    gxx[:, 1, 2] = gxx[:, 2, 1] = -(4.0 / 3.0) * m.mu01 * j43 / J
-    gxx[:, 2, 2] = (10.0 / 9.0) * m.mu10 * j23 / J ** 2 * I1 + (28.0 / 9.0) * m.mu01 * j43 / J ** 2 * I2
+    gxx[:, 0, 2] = gxx[:, 2, 0] = -(2.0 / 3.0) * m.mu10 * j23 / phi * dphi
+    gxx[:, 1, 2] = gxx[:, 2, 1] = -(4.0 / 3.0) * m.mu01 * j43 / phi * dphi
+    gxx[:, 2, 2] = h2 * dphi ** 2 + h1 * ddphi
     return ("I1", "I2", "J"), g, gx, gxx
 
 
@@ -326,16 +382,16 @@ def isotropic_stiffness(F, material: Material = Material()) -> np.ndarray:
     ``term_first_piola_derivative(ISOTROPIC, F)``, regrouped so that fewer (T, 81) arrays pass
     through memory; shape (T, 3, 3, 3, 3).
 
-    The chain rule ``sum_a g_a d2x_a + sum_ab g_ab dx_a (x) dx_b`` has rank-one pieces inside the
-    second derivatives: ``4 F (x) F = dI1 (x) dI1`` in ``d2I2`` and
-    ``J Finv^T (x) Finv^T = dJ (x) dJ / J`` in ``d2J``.  Moving them into the 3 x 3 matrix
-    ``M = g_xx + diag(0, g_I2 ... )`` leaves
+    The chain rule ``sum_a g_a d2x_a + sum_ab g_ab dx_a (x) dx_b`` has a rank-one piece inside
+    ``d2I2``: ``4 F (x) F = dI1 (x) dI1``.  Moving it into the 3 x 3 matrix
+    ``M = g_xx + diag(g_I2, 0, 0)`` (with the volume term's ``kappa`` added to ``M_JJ``) leaves
 
         dP = D^T M D + 2 (g_I1 + g_I2 I1) delta_ik delta_jl
-             - 2 g_I2 (delta_ik C_jl + B_ik delta_jl + F_il F_kj) - g_J J Finv_li Finv_jk,
+             - 2 g_I2 (delta_ik C_jl + B_ik delta_jl + F_il F_kj) + g_J e_ikm e_jln F_mn,
 
-    ``D = (dI1, dI2, dJ)`` as a (3, 9) matrix per tet: one small matrix product, a diagonal,
-    two block fills and two outer products.  A test holds it to the plain path to round-off
+    ``D = (dI1, dI2, dJ)`` as a (3, 9) matrix per tet, ``g_J`` the sum of both terms' ``dg/dJ``:
+    one small matrix product, a diagonal, two block fills, an outer product and one (T, 9) x
+    (9, 81) product for ``d2J`` (valid for inverted tets too).  A test holds it to the plain path to round-off
     (the plain path stays the oracle).
     """
     F = np.asarray(F, dtype=float)
@@ -346,7 +402,7 @@ def isotropic_stiffness(F, material: Material = Material()) -> np.ndarray:
     g_I1, g_I2 = gx[:, 0], gx[:, 1]
     g_J = gx[:, 2] + material.kappa * (J - 1.0)
     M = gxx.copy()
-    M[:, 2, 2] += material.kappa + g_J / J
+    M[:, 2, 2] += material.kappa
     M[:, 0, 0] += g_I2
     D = np.stack([inv["d_I1"], inv["d_I2"], inv["d_J"]], axis=1).reshape(T, 3, 9)
     out = np.transpose(D, (0, 2, 1)) @ M @ D  # (T, 9, 9)
@@ -360,9 +416,7 @@ def isotropic_stiffness(F, material: Material = Material()) -> np.ndarray:
         view[:, :, i, :, i] -= c * B  # B_ik delta_jl
     FT = np.transpose(F, (0, 2, 1))
     view -= (c * F)[:, :, None, None, :] * FT[:, None, :, :, None]  # F_il F_kj
-    FinvT = inv["d_J"] / J[:, None, None]  # dJ = J F^-T: the inverse the invariants computed
-    Finv = np.transpose(FinvT, (0, 2, 1))
-    view -= ((g_J * J)[:, None, None] * FinvT)[:, :, None, None, :] * Finv[:, None, :, :, None]  # Finv_li Finv_jk
+    out += g_J[:, None, None] * (F.reshape(T, 9) @ _EPS2).reshape(T, 9, 9)  # g_J d2J
     return view
 
 
@@ -372,10 +426,6 @@ def _fibre_scalars(F, d, a, material: Material):
     ``g' = g'' = 0`` on rows with ``d = 0``."""
     F, d = np.asarray(F, dtype=float), np.asarray(d, dtype=float)
     a = np.zeros(len(F)) if a is None else np.asarray(a, dtype=float)
-    J = np.linalg.det(F)
-    bad = np.flatnonzero(J <= 0)
-    if bad.size:
-        raise InvertedElementError(bad, J[bad])
     w = np.einsum("tij,tj->ti", F, d)
     lam = np.linalg.norm(w, axis=1)
     has = lam > 0
@@ -412,7 +462,8 @@ def isotropic_eigensystem(F, material: Material = Material()) -> tuple[np.ndarra
     """The eigen-system of the isotropic terms' ``dP/dF`` (as a 9 x 9 matrix) in closed form.
 
     After Smith, de Goes and Kim 2019 ("Analytic eigensystems for isotropic distortion
-    energies"): with ``F = U diag(s) V^T`` (``U``, ``V`` rotations, ``s > 0``) and the energy
+    energies"): with the signed SVD ``F = U diag(s) V^T`` (``U``, ``V`` rotations, ``s_0 < 0``
+    when the tet is inverted) and the energy
     ``Psi(s) = f(I1, I2, J)``, ``I1 = sum s_i^2``, ``I2 = sum_{i<j} s_i^2 s_j^2``, ``J = s1 s2 s3``,
     the nine eigenvectors are ``vec(U T V^T)``:
 
@@ -428,16 +479,17 @@ def isotropic_eigensystem(F, material: Material = Material()) -> tuple[np.ndarra
     """
     F = np.asarray(F, dtype=float)
     T = len(F)
-    J = np.linalg.det(F)
-    bad = np.flatnonzero(J <= 0)
-    if bad.size:
-        raise InvertedElementError(bad, J[bad])
     # the SVD through the eigen-decomposition of C = F^T F = V diag(s^2) V^T (a batched 3 x 3
-    # eigh is several times faster than a batched SVD): V a rotation, U = F V / s
+    # eigh is several times faster than a batched SVD), V a rotation; U's two columns of the
+    # larger singular values are F v / s, the third their cross product (so U is a rotation),
+    # and the smallest singular value is u_0 . F v_0, negative when the tet is inverted
     s2_, V = np.linalg.eigh(np.einsum("tki,tkj->tij", F, F))
     V[np.linalg.det(V) < 0, :, 0] *= -1
-    s = np.sqrt(s2_)
-    U = (F @ V) / s[:, None, :]  # a rotation too, as det F > 0
+    FV = F @ V
+    U = np.empty_like(FV)
+    U[:, :, 1:] = FV[:, :, 1:] / np.sqrt(s2_[:, None, 1:])
+    U[:, :, 0] = np.cross(U[:, :, 1], U[:, :, 2])
+    s = np.concatenate([np.einsum("ti,ti->t", U[:, :, 0], FV[:, :, 0])[:, None], np.sqrt(s2_[:, 1:])], axis=1)
     Vt = np.transpose(V, (0, 2, 1))
     I1 = np.sum(s * s, axis=1)
     I2 = 0.5 * (I1 ** 2 - np.sum(s ** 4, axis=1))
@@ -447,14 +499,17 @@ def isotropic_eigensystem(F, material: Material = Material()) -> tuple[np.ndarra
     fJ = gx[:, 2] + material.kappa * (Js - 1.0)
     fxx = gxx.copy()
     fxx[:, 2, 2] += material.kappa
-    # invariants' derivatives in the singular values, (T, 3 invariants, 3 values)
+    # invariants' derivatives in the singular values, (T, 3 invariants, 3 values), written
+    # without divisions (dJ/ds_i and d2J/ds_i ds_j are products of the other values)
     s2 = s * s
-    D = np.stack([2 * s, 2 * s * (I1[:, None] - s2), Js[:, None] / s], axis=1)
+    other = s[:, [[1, 2], [0, 2], [0, 1]]].prod(axis=2)  # (T, 3): s_j s_k
+    D = np.stack([2 * s, 2 * s * (I1[:, None] - s2), other], axis=1)
     A = np.transpose(D, (0, 2, 1)) @ fxx @ D  # (T, 3, 3)
     outer = s[:, :, None] * s[:, None, :]
     off = ~np.eye(3, dtype=bool)
     d2I2 = np.where(off, 4 * outer, 2 * (I1[:, None, None] - s2[:, :, None]) * np.eye(3))
-    d2J = np.where(off, Js[:, None, None] / np.where(off, outer, 1.0), 0.0)
+    third = s[:, [[0, 2, 1], [2, 0, 0], [1, 0, 0]]]  # (T, 3, 3): s_k for i != j (diagonal unused)
+    d2J = np.where(off, third, 0.0)
     A += 2 * f1[:, None, None] * np.eye(3) + f2[:, None, None] * d2I2 + fJ[:, None, None] * d2J
     lam_s, C = np.linalg.eigh(A)  # (T, 3), (T, 3, 3)
     lams, modes = [lam_s[:, m] for m in range(3)], [np.einsum("tam,tm,tmb->tab", U, C[:, :, m], Vt) for m in range(3)]

@@ -29,8 +29,9 @@ __all__ = ["FaceEvaluationError", "BlendshapeFace", "MuscleFace", "euler_rotatio
 
 
 class FaceEvaluationError(RuntimeError):
-    """The face model could not be evaluated at these controls (the simulation did not converge,
-    or no start without inverted tets was found).  Optimisers treat it as a rejected step."""
+    """The face model could not be evaluated at these controls: the simulation did not converge,
+    even along its continuation path (the message says where and why).  Optimisers treat it as a
+    rejected step."""
 
 
 class BlendshapeFace:
@@ -95,16 +96,12 @@ class MuscleFace(BlendshapeFace):
         if self._w is not None and np.array_equal(w, self._w):
             return self._result
         b, j = self.split(w)
-        try:
-            result = self.sim.solve(b, j, warm="last", **self.options)
-        except (ValueError, RuntimeError):  # the last state was a poor start (a rejected trial step?)
-            try:
-                result = self.sim.solve(b, j, warm="rig", **self.options)
-            except ValueError as err:  # every start inverted a tet
-                raise FaceEvaluationError(f"the simulation cannot start at w = {np.round(w, 3).tolist()}: {err}") from err
+        # from the last converged state; the simulation walks there by continuation if needed
+        result = self.sim.solve(b, j, warm="last", raise_on_failure=False, **self.options)
         if not result.converged:
-            raise FaceEvaluationError(f"the simulation did not converge at w = {np.round(w, 3).tolist()} "
-                                      f"(residual {result.residual:.1e} after {result.iterations} iterations)")
+            raise FaceEvaluationError(f"the simulation did not converge at w = {np.round(w, 3).tolist()}: "
+                                      f"{result.message}, residual {result.residual:.1e} after "
+                                      f"{result.iterations} iterations")
         self._result = result
         self._w, self._sens = w.copy(), None
         return self._result

@@ -44,7 +44,6 @@ __all__ = [
     "default_model_path",
     "load_default",
     "pack_ragged",
-    "from_ict",
     "export_surface",
     "export_tets",
 ]
@@ -86,6 +85,8 @@ SURFACE_SCHEMA = (
     Field("blendshape_names", ("K",), "U", "-", "blendshape names (FACS-like)"),
     Field("blendshape_descriptions", ("K",), "U", "-", "what each blendshape does", required=False),
     Field("blendshape_deltas", ("K", "V", 3), "f", "cm", "blendshape deltas B (Eq. 1)"),
+    Field("blendshape_jaw", ("K", 6), "f", "rad, cm", "jaw pose j_k that goes with blendshape k at weight 1 "
+          "(rigs whose jaw was estimated from jaw shapes; zero rows elsewhere)", required=False),
     Field("jaw_pivot", (3,), "f", "cm", "pivot p of the jaw joint T(j) (Eq. 2)"),
     Field("jaw_weights", ("V",), "f", "-", "jaw skinning weight per vertex in [0, 1]"),
     Field("landmark_names", ("L",), "U", "-", "landmark names"),
@@ -399,74 +400,6 @@ def default_model_path(name: str = "small") -> Path:
 def load_default(name: str = "small") -> FaceModel:
     """Load an embedded default model (``"tiny"`` or ``"small"``)."""
     return load(default_model_path(name))
-
-
-# ----------------------------------------------------------------------------- ICT face model
-# Multi-PIE 68-point landmark indices -> the names this project uses (image left = subject right).
-MP68_NAMES = {
-    8: "chin", 17: "brow_outer_R", 21: "brow_inner_R", 22: "brow_inner_L", 26: "brow_outer_L",
-    27: "nasion", 30: "nose_tip", 33: "subnasale", 36: "eye_outer_R", 39: "eye_inner_R",
-    42: "eye_inner_L", 45: "eye_outer_L", 48: "mouth_corner_R", 51: "upper_lip_top",
-    54: "mouth_corner_L", 57: "lower_lip_bottom", 62: "upper_lip_mid", 66: "lower_lip_mid",
-}
-MP68_CURVES = {
-    "lip_upper_outer": range(48, 55), "lip_lower_outer": [54, 55, 56, 57, 58, 59, 48],
-    "lip_upper_inner": [48, 60, 61, 62, 63, 64, 54], "lip_lower_inner": [54, 64, 65, 66, 67, 60, 48],
-    "eye_upper_R": [36, 37, 38, 39], "eye_lower_R": [39, 40, 41, 36],
-    "eye_upper_L": [42, 43, 44, 45], "eye_lower_L": [45, 46, 47, 42],
-}
-SKIN_ALBEDO = (0.80, 0.60, 0.50)
-
-
-def from_ict(path) -> FaceModel:
-    """Convert the ICT Face Model Light (``../shared/ict_face/ict_face.npz``) to a surface rig.
-
-    The ICT rig has no jaw joint (the jaw moves through blendshapes), so this uses a simple rule
-    that a later step refines: the pivot is the least-squares centre of the ``jawOpen``
-    displacements seen as a small rotation about an axis parallel to x (each displacement is
-    perpendicular to the lever arm: ``d_y (y - p_y) + d_z (z - p_z) = 0``), and the jaw weight
-    of a vertex is its ``jawOpen`` displacement over the 98th percentile, clipped to [0, 1].
-    The albedo is a uniform skin colour.  The jaw blendshapes stay in the blendshape basis.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise ModelFormatError(f"ICT model file {path} does not exist")
-    with np.load(path, allow_pickle=False) as d:
-        src = {k: d[k] for k in d.files}
-    for key in ("neutral", "triangles", "uv", "expression_names", "deltas", "landmarks_multipie68"):
-        if key not in src:
-            raise ModelFormatError(f"{path}: ICT field {key!r} is missing")
-    neutral = src["neutral"].astype(float)
-    names = [str(n) for n in src["expression_names"]]
-    deltas = src["deltas"].astype(float)
-    if "jawOpen" not in names:
-        raise ModelFormatError(f"{path}: ICT rig has no 'jawOpen' shape to estimate the jaw from")
-    d = deltas[names.index("jawOpen")]
-    mag = np.linalg.norm(d, axis=1)
-    moving = mag > 0.2 * mag.max()
-    A = d[moving][:, 1:]  # (n, 2): [d_y, d_z]
-    rhs = np.einsum("nd,nd->n", d[moving][:, 1:], neutral[moving][:, 1:])
-    p_yz = np.linalg.lstsq(A, rhs, rcond=None)[0]
-    weights = np.clip(mag / np.percentile(mag, 98), 0.0, 1.0)
-    lm68 = src["landmarks_multipie68"].astype(np.int64)
-    landmarks = {f"mp68_{i:02d}": int(v) for i, v in enumerate(lm68)}
-    landmarks.update({name: int(lm68[i]) for i, name in MP68_NAMES.items()})
-    curves = {k: [int(lm68[i]) for i in idx] for k, idx in MP68_CURVES.items()}
-    arrays = {
-        "format": np.array(FORMAT), "format_version": np.array(FORMAT_VERSION),
-        "units": np.array("cm"),
-        "description": np.array(f"ICT Face Model Light (face area), converted from {path.name}"),
-        "neutral": neutral, "triangles": src["triangles"].astype(np.int64),
-        "uv": np.clip(src["uv"].astype(float), 0.0, 1.0),
-        "albedo": np.tile(SKIN_ALBEDO, (len(neutral), 1)),
-        "blendshape_names": np.array(names), "blendshape_deltas": deltas,
-        "jaw_pivot": np.array([0.0, p_yz[0], p_yz[1]]), "jaw_weights": weights,
-        "landmark_names": np.array(list(landmarks)),
-        "landmark_vertices": np.array(list(landmarks.values()), dtype=np.int64),
-        **pack_ragged("curve", curves),
-    }
-    validate(arrays, source=str(path))
-    return FaceModel(_normalise(arrays), source=str(path))
 
 
 # ----------------------------------------------------------------------------- export

@@ -9,8 +9,11 @@ All three forces are minus the gradient of one energy ``E = E_elastic + E_collis
 E_tracks``, so this is the minimisation of ``E`` over ``X_U``; we use Newton-Raphson with a
 backtracking (Armijo) line search on ``E``.  The Newton matrix is ``H_UU`` (the Hessian rows and
 columns of the free degrees of freedom), with each tet's ``dP/dF`` projected to positive
-semi-definite by default, so that every step is a descent direction; a trial step that inverts
-a tet has infinite energy and is shortened.  The activations ``a`` and targets ``M`` are inputs:
+semi-definite by default, so that every step is a descent direction.  The energy is defined for
+inverted tets too (the C2 extension of :mod:`reference.constitutive` below ``J_min``), so any
+start is a valid start (a warm start that inverts tets included) and the line search never has
+to refuse a step; the result reports the tets still below ``J_min`` or inverted at the answer.
+The activations ``a`` and targets ``M`` are inputs:
 in the paper they are functions of the rig controls only, ``a = a(L(C(b, j)))``, ``M = M(b, j)``,
 independent of ``X`` (see :class:`MuscleSimulation`).
 
@@ -26,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .constitutive import InvertedElementError, Material
+from .constitutive import Material
 from .fvm import FVMMesh
 from .linalg import RefinedSolver, SPDSolver
 from .tracks import Tracks
@@ -71,6 +74,9 @@ class QuasistaticResult:
     tol: float = 0.0
     factorisation: object = field(default=None, repr=False)  # of the exact H_UU at X, on request
     hessian: object = field(default=None, repr=False)  # the exact Hessian at X, on request
+    min_J: float = 1.0  # the smallest det F of a tet at X
+    flattened: int = 0  # tets at X with det F below Material.j_min (in the energy's extension)
+    inverted: int = 0  # tets at X with det F <= 0
 
     @property
     def residual(self) -> float:
@@ -137,10 +143,10 @@ class QuasistaticProblem:
         return p if float(g @ p) < 0 else None
 
     def _safe_energy(self, X, a, M) -> float:
-        try:
-            return self.energy(X, a, M)
-        except InvertedElementError:
-            return np.inf
+        """The energy, or ``inf`` where it overflows (a trial step far out of the flesh's range)."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            e = self.energy(X, a, M)
+        return e if np.isfinite(e) else np.inf
 
     def solve(self, X_C, a, M, X0=None, tol: float = 1e-7, max_iter: int = 50, psd="auto",
               raise_on_failure: bool = True, verbose: bool = False, contact_updates: int = 10,
@@ -180,8 +186,8 @@ class QuasistaticProblem:
         self._last_solver, self._last_exact = None, False
         E = self._safe_energy(X, a, M)
         if not np.isfinite(E):
-            raise ValueError("the starting positions (X0 with the constrained rows set to X_C) invert "
-                             "some tets; start closer to the answer (e.g. MuscleSimulation's rig warm start)")
+            raise ValueError("the energy at the starting positions (X0 with the constrained rows set to "
+                             "X_C) is not finite; X0 or X_C holds NaN, inf or huge values")
         residuals, energies = [], [E]
         message = "max_iter reached"
         it = 0
@@ -229,7 +235,10 @@ class QuasistaticProblem:
             X, E = Xt, Et
             energies.append(E)
         converged = message == "converged"
-        result = QuasistaticResult(X, converged, it, residuals, energies, message, tol)
+        J = np.linalg.det(self.fvm.deformation_gradients(X))
+        result = QuasistaticResult(X, converged, it, residuals, energies, message, tol,
+                                   min_J=float(J.min()), flattened=int((J < self.fvm.material.j_min).sum()),
+                                   inverted=int((J <= 0).sum()))
         if converged and keep_factorisation:
             # the exact H_UU at the answer; its solves reuse the last Newton factorisation (the
             # exact matrix one step earlier) by iterative refinement, to round-off, instead of
@@ -283,7 +292,8 @@ class MuscleSimulation:
         self.problem = QuasistaticProblem(self.fvm, self.tracks, anatomy.constrained, collisions)
         self.activation_kind = activation_kind
         self.extra_activation = None
-        self.last = None
+        self.last = None  # the last converged result and its controls, for warm="last"
+        self._last_controls = None
         self._interpolator = None
 
     def warm_start(self, b, j) -> np.ndarray:
@@ -317,33 +327,46 @@ class MuscleSimulation:
             a = np.clip(a + self.extra_activation, 0.0, 1.0)
         return self.anatomy.constrained_positions(j), a, self.muscles.targets(b, j)
 
-    def solve(self, b, j, X0=None, warm: str = "rig", **kw) -> QuasistaticResult:
+    def solve(self, b, j, X0=None, warm: str = "rig", continuation: int = 4, **kw) -> QuasistaticResult:
         """Solve Eq. 6 at ``(b, j)``.
 
         ``warm``: ``"rig"`` starts from :meth:`warm_start` (the rig's skin and the bones, filled in
-        harmonically), ``"last"`` from the previous solution (falling back to ``"rig"``),
-        ``"rest"`` from the rest shape; ``X0`` overrides.  If the start inverts a tet, the solve
-        walks there instead: ``(s b, s j)`` for ``s = 1/4, 1/2, 3/4, 1``.
+        harmonically; it may invert tets, which the energy allows), ``"last"`` from the previous
+        converged solution moved by the change of the rig warm start (falling back to ``"rig"``),
+        ``"rest"`` from the rest shape; ``X0`` overrides.
+
+        If that solve does not converge, the solve walks there from the last converged state
+        (or from rest): controls ``p_0 + s (p - p_0)`` for ``s = 1/n, 2/n, ..., 1``
+        (``n = continuation``), each warm-started from the one before moved by the increment of
+        the rig warm start; only if a step of that walk fails does the solve fail.
         """
         b, j = np.asarray(b, dtype=float), np.asarray(j, dtype=float)
+        raise_on_failure = kw.pop("raise_on_failure", True)
         X_C, a, M = self.inputs(b, j)
+        base = self.last if (self.last is not None and self.last.converged) else None
         if X0 is None:
-            if warm == "last" and self.last is not None and self.last.converged:
-                X0 = self.last.X
+            if warm == "last" and base is not None:
+                X0 = base.X + (self.warm_start(b, j) - self.warm_start(*self._last_controls))
             elif warm in ("rig", "last"):
                 X0 = self.warm_start(b, j)
-        try:
-            result = self.problem.solve(X_C, a, M, X0=X0, **kw)
-        except ValueError:
-            # the warm start inverts a tet (coarse tets, large shapes): walk there instead, solving
-            # at (s b, s j) for s = 1/4, 1/2, 3/4, 1, each step warm-started from the last
-            X, W = self.fvm.X_rest, self.fvm.X_rest
-            for s in (0.25, 0.5, 0.75, 1.0):
-                X_C, a, M = self.inputs(s * b, s * j)
-                W_next = self.warm_start(s * b, s * j)
-                result = self.problem.solve(X_C, a, M, X0=X + (W_next - W), **kw)  # move by the increment
+            elif warm != "rest":
+                raise ValueError(f"warm must be 'rig', 'last' or 'rest', got {warm!r}")
+        result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, **kw)
+        if not result.converged and continuation > 0:
+            b0, j0 = self._last_controls if base is not None else (np.zeros_like(b), np.zeros_like(j))
+            X, W = (base.X if base is not None else self.fvm.X_rest), self.warm_start(b0, j0)
+            for s in np.arange(1, continuation + 1) / continuation:
+                bs, js = b0 + s * (b - b0), j0 + s * (j - j0)
+                W_next = self.warm_start(bs, js)
+                result = self.problem.solve(*self.inputs(bs, js), X0=X + (W_next - W), raise_on_failure=False, **kw)
+                if not result.converged:
+                    result.message += f" (on the continuation path at s = {s:.2f})"
+                    break
                 X, W = result.X, W_next
-        self.last = result
+        if result.converged:
+            self.last, self._last_controls = result, (b.copy(), j.copy())
+        elif raise_on_failure:
+            raise NotConvergedError(result)
         return result
 
 

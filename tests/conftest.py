@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 
 from reference import io
+from reference.ict import from_ict
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("REFERENCE_SHARED", REPO.parent / "shared"))
@@ -31,7 +32,7 @@ def ict_path():
 
 @pytest.fixture(scope="session")
 def ict(ict_path):
-    return io.from_ict(ict_path)
+    return from_ict(ict_path)
 
 
 @pytest.fixture(scope="session")

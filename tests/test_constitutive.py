@@ -28,6 +28,9 @@ def states():
         "stretch_exp": (stretch_along(d, 1.2, 0.93) @ (np.eye(3) + 0.03 * rng.standard_normal((3, 3))), d),
         "stretch_linear": (R @ stretch_along(d, 1.55, 0.85), d),
         "random": (R @ (S @ S.T), d),
+        # below J_min, where the deviatoric terms use the inversion-safe extension phi(J)
+        "flattened": (R @ stretch_along(d, 1.15, 0.42), d),
+        "inverted": (R @ np.diag([-0.3, 0.9, 1.1]) @ (np.eye(3) + 0.05 * rng.standard_normal((3, 3))), d),
     }
 
 
@@ -62,6 +65,43 @@ def test_derivative_ladder_per_element(term, state):
     assert np.abs(dP).max() > 1e-3 or term.startswith("fibre"), "a vacuous check"
 
 
+def test_ladder_states_reach_the_inversion_extension():
+    # the ladder covers the extension: one state below J_min, one inverted, the rest above
+    J = {name: np.linalg.det(F) for name, (F, _) in states().items()}
+    assert 0 < J["flattened"] < MAT.j_min and J["inverted"] < 0
+    assert sum(j > MAT.j_min for j in J.values()) == 4
+
+
+def test_volume_factor_is_c2_and_positive():
+    jm = MAT.j_min
+    J = np.array([-3.0, -0.4, 0.0, 0.1, jm - 1e-7, jm + 1e-7, 0.8, 1.3])
+    phi, dphi, ddphi = cm.volume_factor(J, jm)
+    assert np.all(phi > 0) and np.all(np.isfinite(phi))
+    np.testing.assert_allclose(phi[J >= jm], J[J >= jm])
+    # continuous with its first and second derivatives at J_min
+    assert abs(phi[4] - phi[5]) < 1e-6 and abs(dphi[4] - dphi[5]) < 1e-6 and abs(ddphi[4] - ddphi[5]) < 1e-5
+    assert phi[0] < phi[1] < phi[2] < phi[3]  # deeper inversion, smaller phi, larger energy
+    for j0 in (-0.4, 0.0, 0.1):
+        x = np.array([j0])
+        for k in (0, 1):
+            res = gc.check_jacobian(lambda v: cm.volume_factor(v, jm)[k], cm.volume_factor(x, jm)[k + 1][None], x,
+                                    tol=1e-8)
+            assert res.ok, f"phi derivative {k + 1} at J = {j0}: {res}"
+
+
+def test_energy_is_c2_across_the_extension_threshold():
+    # P and dP/dF are continuous where J crosses J_min (a one-parameter family of F through it)
+    d = np.array([0.0, 0.6, 0.8])
+    base = np.diag([1.0, 0.8, 1.1])
+    scale = (MAT.j_min / np.linalg.det(base)) ** (1 / 3)
+    F = np.stack([base * scale * (1 + e) for e in (-1e-7, 1e-7)])
+    P = cm.first_piola(F, np.tile(d, (2, 1)), np.array([0.5, 0.5]))
+    dP = cm.first_piola_derivative(F, np.tile(d, (2, 1)), np.array([0.5, 0.5]))
+    assert np.linalg.det(F[0]) < MAT.j_min < np.linalg.det(F[1])
+    assert np.abs(P[0] - P[1]).max() < 1e-5 * np.abs(P).max()
+    assert np.abs(dP[0] - dP[1]).max() < 1e-5 * np.abs(dP).max()
+
+
 def test_fibre_terms_are_active_in_the_ladder():
     # the ladder above must not pass on zero fibre stress
     for state, (F, d) in states().items():
@@ -73,7 +113,7 @@ def test_fibre_terms_are_active_in_the_ladder():
 
 def test_totals_are_the_sum_of_the_terms_and_batched():
     Fs, ds = zip(*states().values())
-    F, d, a = np.array(Fs), np.array(ds), np.array([0.0, 0.3, 1.0, 0.5])
+    F, d, a = np.array(Fs), np.array(ds), np.array([0.0, 0.3, 1.0, 0.5, 0.8, 0.2])
     total = cm.first_piola_derivative(F, d, a, MAT)
     parts = sum(cm.term_first_piola_derivative(t, F, d, a, MAT) for t in cm.TERMS)
     np.testing.assert_allclose(total, parts, rtol=1e-12, atol=1e-12)
@@ -138,11 +178,12 @@ def test_fast_stiffness_equals_the_chain_rule_oracle():
     """The regrouped closed forms that the FVM assembly uses equal term_first_piola_derivative
     (the plain chain rule) to round-off, at the test states, at random ones, and with d = 0 rows."""
     rng = np.random.default_rng(7)
-    F = np.stack([f for f, _ in states().values()] + list(np.eye(3) + 0.3 * rng.standard_normal((200, 3, 3))))
-    F = F[np.linalg.det(F) > 0.1]
+    F = np.stack([f for f, _ in states().values()] + list(np.eye(3) + 0.6 * rng.standard_normal((200, 3, 3))))
+    J = np.linalg.det(F)
+    assert (J < 0).sum() > 10 and ((0 < J) & (J < MAT.j_min)).sum() > 10  # inverted and flat tets too
     d = rng.standard_normal((len(F), 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    d[:4] = np.stack([v for _, v in states().values()])
+    d[:6] = np.stack([v for _, v in states().values()])
     d[-5:] = 0.0  # no fibre
     a = rng.random(len(F))
     iso = cm.term_first_piola_derivative(cm.ISOTROPIC, F)
@@ -151,12 +192,6 @@ def test_fast_stiffness_equals_the_chain_rule_oracle():
     assert np.abs(fib).max() > 1.0  # the fibres do act
     assert np.abs(cm.fibre_stiffness(F, d, a) - fib).max() < 1e-12 * np.abs(fib).max()
     assert np.abs(cm.fibre_stiffness(F, d, a)[-5:]).max() == 0.0
-    bad = F.copy()
-    bad[3, 0] *= -1
-    with pytest.raises(cm.InvertedElementError):
-        cm.isotropic_stiffness(bad)
-    with pytest.raises(cm.InvertedElementError):
-        cm.fibre_stiffness(bad, d, a)
 
 
 def test_analytic_eigensystem_and_closed_form_projections():
@@ -164,9 +199,10 @@ def test_analytic_eigensystem_and_closed_form_projections():
     equal singular values; the closed-form projections equal the eigendecomposition's."""
     rng = np.random.default_rng(8)
     F = np.concatenate([np.eye(3) + 0.3 * rng.standard_normal((300, 3, 3)),
-                        np.eye(3)[None], np.diag([1.2, 1.2, 0.9])[None],
+                        np.eye(3)[None], np.diag([1.2, 1.2, 0.9])[None], np.diag([-0.5, 1.0, 1.0])[None],
+                        np.eye(3) + 0.8 * rng.standard_normal((100, 3, 3)),  # many inverted or flat
                         np.stack([f for f, _ in states().values()])])
-    F = F[np.linalg.det(F) > 0.1]
+    assert (np.linalg.det(F) < 0).sum() > 10
     lam, Q = cm.isotropic_eigensystem(F)
     exact = cm.isotropic_stiffness(F).reshape(-1, 9, 9)
     assert np.abs(Q @ (lam[:, :, None] * np.transpose(Q, (0, 2, 1))) - exact).max() < 1e-12 * np.abs(exact).max()
@@ -197,12 +233,13 @@ def test_psd_projection():
     np.testing.assert_allclose(proj.reshape(9, 9), Q @ np.diag(np.maximum(w, 0)) @ Q.T, atol=1e-10)
 
 
-def test_inverted_element_raises_with_indices():
-    F = np.tile(np.eye(3), (4, 1, 1))
-    F[2, 0, 0] = -0.5
-    with pytest.raises(cm.InvertedElementError, match=r"1 inverted element\(s\).*first \[2\]") as err:
-        cm.energy_density(F)
-    assert err.value.elements.tolist() == [2]
+def test_inverted_elements_have_finite_growing_energy():
+    # the energy is defined through inversion and grows as a tet is squashed through J = 0
+    t = np.linspace(1.0, -1.0, 21)
+    F = np.stack([np.diag([s, 1.0, 1.0]) for s in t])
+    psi = cm.energy_density(F)
+    assert np.all(np.isfinite(psi)) and np.all(np.isfinite(cm.first_piola_derivative(F)))
+    assert np.all(np.diff(psi) > 0)
 
 
 def test_blemker_delp_curves():

@@ -70,7 +70,7 @@ def test_warm_start_from_last_is_faster(sim):
 def test_forced_failure_is_reported(sim):
     r = sim.rig
     b = r.weights(AU18=1.0)
-    with pytest.raises(qs.NotConvergedError, match="did not converge: max_iter reached after 1 iterations"):
+    with pytest.raises(qs.NotConvergedError, match="did not converge: max_iter reached"):
         sim.solve(b, np.zeros(6), max_iter=1)
     res = sim.solve(b, np.zeros(6), max_iter=1, raise_on_failure=False)
     assert not res.converged and res.residual > res.tol
@@ -89,9 +89,30 @@ def test_spring_closed_form_with_a_massless_material():
     assert res.iterations == 1  # a quadratic energy: one Newton step
 
 
-def test_bad_start_is_reported(sim):
+def test_a_start_with_inverted_tets_converges_to_the_same_answer(sim):
+    # the energy is defined through inversion, so a start that turns tets inside out is valid
+    b, j = sim.rig.weights(AU12_L=0.6), np.zeros(6)
+    X_C, a, M = sim.inputs(b, j)
+    X = sim.warm_start(b, j)
+    # push 30 free vertices through their neighbourhoods (each moved past the centroid of its
+    # neighbours, as a skin pushed into thin flesh does): their stars turn inside out
+    tets = sim.anatomy.tets
+    v = sim.problem.free[::max(1, len(sim.problem.free) // 30)][:30]
+    for u in v:
+        ring = np.unique(tets[np.any(tets == u, axis=1)])
+        centroid = X[ring[ring != u]].mean(axis=0)
+        X[u] = centroid + 1.5 * (centroid - X[u])
+    J = np.linalg.det(sim.fvm.deformation_gradients(X))
+    assert (J <= 0).sum() > 30
+    res = sim.problem.solve(X_C, a, M, X0=X, max_iter=200)
+    assert res.converged and res.inverted == 0 and res.flattened == 0
+    ref = sim.problem.solve(X_C, a, M, X0=sim.warm_start(b, j))
+    assert np.abs(res.X - ref.X).max() < 1e-6 and res.min_J == pytest.approx(ref.min_J, rel=1e-6)
+
+
+def test_non_finite_start_is_reported(sim):
     X = sim.anatomy.X.copy()
-    X[sim.problem.free[:50]] *= -1.0
+    X[sim.problem.free[3]] = np.nan
     X_C, a, M = sim.inputs(sim.rig.weights(), np.zeros(6))
-    with pytest.raises(ValueError, match="invert some tets"):
+    with pytest.raises(ValueError, match="not finite"):
         sim.problem.solve(X_C, a, M, X0=X)

@@ -1,0 +1,218 @@
+"""A real rig: the ICT Face Model Light as a hybrid rig of this project.
+
+The ICT-FaceKit light model (USC ICT, MIT licence; ``../shared/ict_face/ict_face.npz`` holds its
+face area) is an artist/scan-made FACS rig in ARKit's naming, with no jaw joint and no vertex
+groups.  :func:`from_ict` converts it to a model of this project:
+
+* **the jaw**: a 6-DOF joint, skinning weights and residual jaw shapes estimated from its
+  ``jawOpen``, ``jawLeft``, ``jawRight`` and ``jawForward`` shapes (:mod:`reference.jaw`); each
+  jaw shape ``k`` is then the pose ``(b = e_k, j = j_k)`` of the hybrid rig, and the poses are
+  stored with the model (``blendshape_jaw``) so that :func:`controls` turns ICT weights into
+  ``(b, j)``;
+* **landmarks and contours** from its Multi-PIE 68 landmarks (:data:`MP68_NAMES`,
+  :data:`MP68_CURVES`);
+* **the lips** (the ``lip_upper`` / ``lip_lower`` vertex groups, for lip contact and the mouth
+  region): :func:`lip_groups`, from the lip contours and the mouth's boundary loop;
+* **held-out expressions**: ``hold_out`` leaves shapes out of the rig (a test of a model on
+  expressions its basis does not contain); :func:`expression` gives the original shape of any
+  of the 45, to use as a target.
+
+Units: centimetres, +y up, +z out of the face (as the source).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components, dijkstra
+
+from . import io
+from .jaw import JAW_SHAPES, estimate_jaw
+
+__all__ = ["MP68_NAMES", "MP68_CURVES", "SKIN_ALBEDO", "load_source", "from_ict", "expression", "controls",
+           "lip_groups"]
+
+# Multi-PIE 68-point landmark indices -> the names this project uses (image left = subject right).
+MP68_NAMES = {
+    8: "chin", 17: "brow_outer_R", 21: "brow_inner_R", 22: "brow_inner_L", 26: "brow_outer_L",
+    27: "nasion", 30: "nose_tip", 33: "subnasale", 36: "eye_outer_R", 39: "eye_inner_R",
+    42: "eye_inner_L", 45: "eye_outer_L", 48: "mouth_corner_R", 51: "upper_lip_top",
+    54: "mouth_corner_L", 57: "lower_lip_bottom", 62: "upper_lip_mid", 66: "lower_lip_mid",
+}
+MP68_CURVES = {
+    "lip_upper_outer": range(48, 55), "lip_lower_outer": [54, 55, 56, 57, 58, 59, 48],
+    "lip_upper_inner": [48, 60, 61, 62, 63, 64, 54], "lip_lower_inner": [54, 64, 65, 66, 67, 60, 48],
+    "eye_upper_R": [36, 37, 38, 39], "eye_lower_R": [39, 40, 41, 36],
+    "eye_upper_L": [42, 43, 44, 45], "eye_lower_L": [45, 46, 47, 42],
+}
+SKIN_ALBEDO = (0.80, 0.60, 0.50)
+_FIELDS = ("neutral", "triangles", "uv", "expression_names", "deltas", "landmarks_multipie68")
+
+
+def load_source(path) -> dict:
+    """The arrays of an ICT npz file (checked for the fields the converter reads)."""
+    path = Path(path)
+    if not path.is_file():
+        raise io.ModelFormatError(f"ICT model file {path} does not exist (pass the path of ict_face.npz)")
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            src = {k: d[k] for k in d.files}
+    except Exception as err:  # noqa: BLE001 - any unreadable file gets the same clear message
+        raise io.ModelFormatError(f"{path}: not a readable npz file ({type(err).__name__}: {err})") from err
+    missing = [k for k in _FIELDS if k not in src]
+    if missing:
+        raise io.ModelFormatError(f"{path}: ICT field(s) {missing} missing")
+    return src
+
+
+def expression(path, name: str, weight: float = 1.0) -> np.ndarray:
+    """The original ICT surface of one expression at ``weight``, shape (V, 3): the neutral plus
+    ``weight`` times its delta (a target, whether or not the converted rig holds the shape)."""
+    src = load_source(path)
+    names = [str(n) for n in src["expression_names"]]
+    if name not in names:
+        raise KeyError(f"ICT has no expression {name!r}; it has {', '.join(names)}")
+    return src["neutral"].astype(float) + weight * src["deltas"][names.index(name)].astype(float)
+
+
+def controls(model: io.FaceModel, **weights: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(b, j)`` of the hybrid rig for ICT-style weights by name: ``b`` the weights, ``j`` the sum
+    of each jaw shape's pose times its weight (exact for one jaw shape at weight 1; a rotation
+    is not linear in its weight, so half a ``jawOpen`` differs from half the shape by the chord's
+    sag, about 1.5 mm at the chin)."""
+    names = [str(n) for n in model.blendshape_names]
+    poses = model.arrays.get("blendshape_jaw", np.zeros((len(names), 6)))
+    b = np.zeros(len(names))
+    for name, value in weights.items():
+        if name not in names:
+            raise KeyError(f"unknown blendshape {name!r}; the rig has {', '.join(names)}")
+        b[names.index(name)] = value
+    return b, b @ poses
+
+
+def _boundary_loops(triangles: np.ndarray, V: int) -> list[np.ndarray]:
+    """Vertices of each boundary loop (edges used by one triangle), one array per loop."""
+    e = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
+    uniq, counts = np.unique(e, axis=0, return_counts=True)
+    b = uniq[counts == 1]
+    G = sp.csr_matrix((np.ones(len(b)), (b[:, 0], b[:, 1])), shape=(V, V))
+    _, label = connected_components(G + G.T, directed=False)
+    verts = np.unique(b)
+    return [verts[label[verts] == k] for k in np.unique(label[verts])]
+
+
+def lip_groups(neutral: np.ndarray, triangles: np.ndarray, curves: dict) -> dict[str, np.ndarray]:
+    """The skin vertices of the upper and the lower lip, from the lip contours.
+
+    The lips are the skin between the mouth's boundary loop (the hole of the surface nearest
+    the inner lip contours) and the outer lip contours: the vertices whose distance to that loop
+    along the mesh's edges is at most the outer contour's (Dijkstra), and that project inside
+    the outer contour seen from the front (the xy-plane).  A vertex belongs to the lip of the
+    mouth loop's half (above or below the line between the lip corners) nearer along the mesh.
+    """
+    x = np.asarray(neutral, float)
+    V = len(x)
+    need = ("lip_upper_outer", "lip_lower_outer", "lip_upper_inner", "lip_lower_inner")
+    missing = [c for c in need if c not in curves]
+    if missing:
+        raise ValueError(f"lip_groups: the model has no curve(s) {missing}")
+    inner = np.concatenate([curves["lip_upper_inner"], curves["lip_lower_inner"]])
+    loops = _boundary_loops(triangles, V)
+    if not loops:
+        raise ValueError("lip_groups: the surface has no boundary, so no mouth opening")
+    centre = x[inner].mean(axis=0)
+    mouth = min(loops, key=lambda l: np.linalg.norm(x[l] - centre, axis=1).min())
+    e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    length = np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1)
+    G = sp.csr_matrix((length, (e[:, 0], e[:, 1])), shape=(V, V))
+    g = dijkstra(G.maximum(G.T), directed=False, indices=mouth, min_only=True)
+    outer = np.concatenate([curves["lip_upper_outer"], curves["lip_lower_outer"]])
+    ring = x[np.concatenate([curves["lip_upper_outer"], curves["lip_lower_outer"][1:]])][:, :2]  # closed, xy
+    from matplotlib.path import Path as Polygon
+
+    inside = Polygon(ring).contains_points(x[:, :2])
+    lips = np.flatnonzero(inside & (g <= g[outer].max()))
+    # the mouth loop splits at the corners into an upper and a lower half; a lip vertex belongs
+    # to the half that is nearer along the surface
+    corners = x[[curves["lip_upper_inner"][0], curves["lip_upper_inner"][-1]]]
+    t = np.clip((x[mouth, 0] - corners[0, 0]) / (corners[1, 0] - corners[0, 0]), 0, 1)
+    above = x[mouth, 1] > corners[0, 1] + t * (corners[1, 1] - corners[0, 1])
+    if above.all() or not above.any():
+        raise ValueError("lip_groups: the mouth opening does not reach both sides of the lip corners")
+    graph = G.maximum(G.T)
+    g_up = dijkstra(graph, directed=False, indices=mouth[above], min_only=True)
+    g_lo = dijkstra(graph, directed=False, indices=mouth[~above], min_only=True)
+    upper = g_up[lips] <= g_lo[lips]
+    return {"lip_upper": lips[upper], "lip_lower": lips[~upper]}
+
+
+def from_ict(path, hold_out=(), jaw: str = "estimate") -> io.FaceModel:
+    """Convert the ICT Face Model Light to a hybrid rig (see the module docstring).
+
+    Parameters
+    ----------
+    path : str or Path
+        ``ict_face.npz``.
+    hold_out : sequence of str
+        Expressions to leave out of the rig (to fit them as unseen targets).
+    jaw : {"estimate", "rule"}
+        ``"estimate"``: the joint, weights and residual jaw shapes of :func:`reference.jaw.estimate_jaw`.
+        ``"rule"``: the older rule (the pivot from the ``jawOpen`` motion seen as a small rotation
+        about an x-parallel axis, weights the ``jawOpen`` displacement over its 98th percentile,
+        the jaw shapes left as they are).
+    """
+    path = Path(path)
+    src = load_source(path)
+    neutral = src["neutral"].astype(float)
+    names = [str(n) for n in src["expression_names"]]
+    deltas = src["deltas"].astype(float)
+    unknown = [h for h in hold_out if h not in names]
+    if unknown:
+        raise KeyError(f"cannot hold out {unknown}: ICT has no such expression; it has {', '.join(names)}")
+    if jaw not in ("estimate", "rule"):
+        raise ValueError(f"jaw must be 'estimate' or 'rule', got {jaw!r}")
+    poses = np.zeros((len(names), 6))
+    if jaw == "estimate":
+        est = estimate_jaw(neutral, deltas, names)
+        pivot, weights = est.pivot, est.weights
+        for s in JAW_SHAPES:
+            deltas[names.index(s)] = est.residuals[s]
+            poses[names.index(s)] = est.poses[s]
+        how = "jaw joint estimated from its jaw shapes"
+    else:
+        if "jawOpen" not in names:
+            raise io.ModelFormatError(f"{path}: ICT rig has no 'jawOpen' shape to estimate the jaw from")
+        d = deltas[names.index("jawOpen")]
+        mag = np.linalg.norm(d, axis=1)
+        moving = mag > 0.2 * mag.max()
+        rhs = np.einsum("nd,nd->n", d[moving][:, 1:], neutral[moving][:, 1:])
+        p_yz = np.linalg.lstsq(d[moving][:, 1:], rhs, rcond=None)[0]
+        pivot, weights = np.array([0.0, p_yz[0], p_yz[1]]), np.clip(mag / np.percentile(mag, 98), 0.0, 1.0)
+        how = "jaw by the simple rule"
+    keep = [k for k, n in enumerate(names) if n not in hold_out]
+    lm68 = src["landmarks_multipie68"].astype(np.int64)
+    landmarks = {f"mp68_{i:02d}": int(v) for i, v in enumerate(lm68)}
+    landmarks.update({name: int(lm68[i]) for i, name in MP68_NAMES.items()})
+    curves = {k: [int(lm68[i]) for i in idx] for k, idx in MP68_CURVES.items()}
+    triangles = src["triangles"].astype(np.int64)
+    groups = lip_groups(neutral, triangles, curves)
+    held = f", holding out {', '.join(hold_out)}" if hold_out else ""
+    arrays = {
+        "format": np.array(io.FORMAT), "format_version": np.array(io.FORMAT_VERSION),
+        "units": np.array("cm"),
+        "description": np.array(f"ICT Face Model Light (face area), converted from {path.name} ({how}{held})"),
+        "neutral": neutral, "triangles": triangles,
+        "uv": np.clip(src["uv"].astype(float), 0.0, 1.0),
+        "albedo": np.tile(SKIN_ALBEDO, (len(neutral), 1)),
+        "blendshape_names": np.array([names[k] for k in keep]), "blendshape_deltas": deltas[keep],
+        "blendshape_jaw": poses[keep],
+        "jaw_pivot": pivot, "jaw_weights": weights,
+        "landmark_names": np.array(list(landmarks)),
+        "landmark_vertices": np.array(list(landmarks.values()), dtype=np.int64),
+        **io.pack_ragged("curve", curves),
+        **io.pack_ragged("group", {k: v.tolist() for k, v in groups.items()}),
+    }
+    io.validate(arrays, source=str(path))
+    return io.FaceModel(io._normalise(arrays), source=str(path))
