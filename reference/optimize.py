@@ -12,11 +12,18 @@ gradient ``g = J^T r``,
 * the dogleg step inside the trust region of radius ``Delta``: ``h_gn`` if it fits; else
   ``-(Delta / |g|) g`` if even ``h_sd`` does not fit; else ``h_sd + beta (h_gn - h_sd)`` with
   ``beta`` putting it on the boundary;
-* the gain ratio ``rho = (F(x) - F(x + h)) / (L(0) - L(h))``, ``L(h) = 1/2 |r + J h|^2``: the step
-  is taken when ``rho > 0``; ``Delta`` grows to ``max(Delta, 3 |h|)`` when ``rho > 0.75`` and
-  halves when ``rho < 0.25``;
-* it stops when ``|g|_inf <= gtol``, when ``|h| <= xtol (|x| + xtol)`` (the step, or the radius,
-  has become negligible), when ``|r|^2 <= ftol``, or after ``max_iter`` iterations.
+* the gain ratio ``rho = (F(x) - F(x + h)) / (L(0) - L(h))``, ``L(h) = 1/2 |r + J h|^2``, with
+  the predicted reduction written without cancellation, ``L(0) - L(h) = -r.Jh - |Jh|^2 / 2``:
+  the step is taken when ``rho > 0``; ``Delta`` grows to ``max(Delta, 3 |h|)`` when
+  ``rho > 0.75`` and shrinks to half of ``min(Delta, |h|)`` when ``rho < 0.25`` (below the step
+  just tried, so that a rejected Gauss-Newton step is not tried again);
+* it stops when ``|g|_inf <= gtol``; when ``|h| <= xtol (|x| + xtol)`` (the step, or the radius,
+  has become negligible); when ``|r|^2 <= ftol``; when the predicted reduction of the next step,
+  or the actual reduction of the last one taken, is below ``ftol_rel F(x)`` (a relative rule,
+  which a fit of any size reaches: the cost has stopped changing at the precision that matters,
+  and a step predicted to gain nothing is not worth a model evaluation); or after ``max_iter``
+  iterations.  A ``KeyboardInterrupt`` during a long fit stops it too, returning the best point
+  so far (status -1); ``callback(x, cost)`` sees every accepted point.
 
 Shapes: ``x (n,)``, residuals ``r (m,)``, ``J (m, n)`` dense (the fits have tens of unknowns).
 
@@ -53,9 +60,9 @@ def dogleg_step(J: np.ndarray, r: np.ndarray, g: np.ndarray, radius: float) -> t
 
 
 def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: float = 1e-10,
-           xtol: float = 1e-12, ftol: float = 0.0, max_iter: int = 100,
+           xtol: float = 1e-12, ftol: float = 0.0, ftol_rel: float = 1e-14, max_iter: int = 100,
            progress: Callable[[str], None] | None = None,
-           reject: tuple = (RuntimeError,)) -> OptimizeResult:
+           reject: tuple = (RuntimeError,), callback: Callable | None = None) -> OptimizeResult:
     """Minimise ``1/2 |fun(x)|^2`` by Powell's dogleg (module docstring).
 
     Parameters
@@ -66,17 +73,23 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
     x0 : (n,) start
     radius : initial trust radius (default ``max(1, |x0|)``)
     gtol, xtol, ftol : stopping thresholds on ``|g|_inf``, the relative step and ``|r|^2``
+    ftol_rel : the relative rule: stop when a step is predicted to reduce, or the last taken
+        step did reduce, the cost by less than ``ftol_rel`` times the cost
     max_iter : int
     progress : callable receiving one line per iteration, optional
     reject : exception types that ``fun`` may raise at a trial point (a simulation that does not
         converge there): the step is rejected and the radius halved, as for a cost increase
+    callback : callable ``(x, cost)``, optional
+        Called at the start and after every accepted step (to save the best point of a long fit).
 
     Returns
     -------
     scipy.optimize.OptimizeResult
         ``x``, ``fun`` (residuals), ``cost`` (``1/2 |r|^2``), ``jac``, ``grad``, ``nit``,
-        ``nfev``, ``njev``, ``status`` (0: max_iter, 1: gradient, 2: step, 3: residual),
-        ``message``, ``success``, ``history`` (cost per iteration).
+        ``nfev``, ``njev``, ``status`` (0: max_iter, 1: gradient, 2: step, 3: residual,
+        4: relative cost change, -1: interrupted), ``message``, ``success``, ``history`` (cost
+        per iteration), ``rejected`` (trial points whose cost did not decrease or whose model
+        evaluation failed).
     """
     x = np.array(x0, dtype=float)
     r = np.asarray(fun(x), dtype=float)
@@ -91,49 +104,67 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
     radius = float(radius) if radius is not None else max(1.0, np.linalg.norm(x))
     history = [cost]
     status, message = 0, "maximum number of iterations reached"
+    rejected = 0
+    if callback is not None:
+        callback(x.copy(), cost)
     k = 0
-    for k in range(1, max_iter + 1):
-        if np.abs(g).max(initial=0.0) <= gtol:
-            status, message = 1, "gradient below gtol"
-            break
-        if 2 * cost <= ftol:
-            status, message = 3, "residual below ftol"
-            break
-        h, kind = dogleg_step(J, r, g, radius)
-        h_norm = np.linalg.norm(h)
-        if h_norm <= xtol * (np.linalg.norm(x) + xtol):
-            status, message = 2, "step below xtol"
-            break
-        x_new = x + h
-        nfev += 1
-        try:
-            r_new = np.asarray(fun(x_new), dtype=float)
-            cost_new = 0.5 * r_new @ r_new if np.all(np.isfinite(r_new)) else np.inf
-        except reject as err:
-            r_new, cost_new = None, np.inf
+    try:
+        for k in range(1, max_iter + 1):
+            if np.abs(g).max(initial=0.0) <= gtol:
+                status, message = 1, "gradient below gtol"
+                break
+            if 2 * cost <= ftol:
+                status, message = 3, "residual below ftol"
+                break
+            h, kind = dogleg_step(J, r, g, radius)
+            h_norm = np.linalg.norm(h)
+            if h_norm <= xtol * (np.linalg.norm(x) + xtol):
+                status, message = 2, "step below xtol"
+                break
+            Jh = J @ h
+            predicted = -(r @ Jh) - 0.5 * (Jh @ Jh)  # L(0) - L(h), without cancellation
+            if predicted <= ftol_rel * cost:
+                status, message = 4, "predicted reduction below ftol_rel * cost"
+                break
+            x_new = x + h
+            nfev += 1
+            try:
+                r_new = np.asarray(fun(x_new), dtype=float)
+                cost_new = 0.5 * r_new @ r_new if np.all(np.isfinite(r_new)) else np.inf
+            except reject as err:
+                r_new, cost_new = None, np.inf
+                if progress is not None:
+                    progress(f"dogleg {k:3d}: the model failed at the trial point: {err}; step rejected")
+            rho = (cost - cost_new) / predicted
+            reduction = cost - cost_new
+            if rho > 0:
+                x, r, cost = x_new, r_new, cost_new
+                J = np.asarray(jac(x), dtype=float)
+                njev += 1
+                g = J.T @ r
+                if callback is not None:
+                    callback(x.copy(), cost)
+            else:
+                rejected += 1
+            if rho > 0.75:
+                radius = max(radius, 3 * h_norm)
+            elif rho < 0.25:
+                radius = 0.5 * min(radius, h_norm)
+            history.append(cost)
             if progress is not None:
-                progress(f"dogleg {k:3d}: the model failed at the trial point ({type(err).__name__}); step rejected")
-        model = r + J @ h
-        predicted = cost - 0.5 * model @ model
-        rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
-        if rho > 0:
-            x, r, cost = x_new, r_new, cost_new
-            J = np.asarray(jac(x), dtype=float)
-            njev += 1
-            g = J.T @ r
-        if rho > 0.75:
-            radius = max(radius, 3 * h_norm)
-        elif rho < 0.25:
-            radius /= 2
-        history.append(cost)
-        if progress is not None:
-            progress(f"dogleg {k:3d}: cost {cost:.6e}  |g| {np.abs(g).max():.1e}  step {h_norm:.1e} ({kind})"
-                     f"  radius {radius:.1e}  {'taken' if rho > 0 else 'rejected'}")
-        if radius <= xtol * (np.linalg.norm(x) + xtol):
-            status, message = 2, "trust radius below xtol"
-            break
+                progress(f"dogleg {k:3d}: cost {cost:.6e}  |g| {np.abs(g).max():.1e}  step {h_norm:.1e} ({kind})"
+                         f"  radius {radius:.1e}  {'taken' if rho > 0 else 'rejected'}")
+            if rho > 0 and reduction <= ftol_rel * cost:
+                status, message = 4, "cost change below ftol_rel * cost"
+                break
+            if radius <= xtol * (np.linalg.norm(x) + xtol):
+                status, message = 2, "trust radius below xtol"
+                break
+    except KeyboardInterrupt:
+        status, message = -1, "interrupted: the best point so far"
     return OptimizeResult(x=x, fun=r, cost=cost, jac=J, grad=g, nit=k, nfev=nfev, njev=njev,
-                          status=status, message=message, success=status > 0, history=np.array(history))
+                          status=status, message=message, success=status > 0, history=np.array(history),
+                          rejected=rejected)
 
 
 def minimize_bounded(fun_and_grad: Callable, x0, lower, upper, algorithm: str = "LD_LBFGS",

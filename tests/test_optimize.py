@@ -97,3 +97,54 @@ def test_bounded_path_respects_bounds_and_matches_dogleg_when_inactive():
     assert np.abs(free_fit.x - target).max() < 1e-8
     with pytest.raises(ValueError, match="lower bound above upper"):
         opt.minimize_bounded(fg, np.zeros(5), upper, lower)
+
+
+def _tanh_problem():
+    rng = np.random.default_rng(0)
+    A, b = rng.standard_normal((60, 6)), rng.standard_normal(60)
+    return (lambda x: np.tanh(A @ x) - 0.5 * b), (lambda x: (1 - np.tanh(A @ x) ** 2)[:, None] * A)
+
+
+def test_no_evaluations_wasted_at_convergence():
+    # before the relative rule and the shrinking radius, this problem took 54 evaluations, 45 of
+    # them rejected while the radius halved from 3 to 1e-12 around an unchanging Gauss-Newton step
+    f, jac = _tanh_problem()
+    res = opt.dogleg(f, jac, np.zeros(6))
+    ref = least_squares(f, np.zeros(6), jac=jac, xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    assert res.success and res.status == 4
+    assert abs(res.cost - ref.cost) <= 1e-13 * ref.cost and np.abs(res.x - ref.x).max() < 1e-6
+    assert res.nfev <= 10 and res.rejected <= 1
+
+
+def test_a_rejected_step_shrinks_the_radius_below_its_length():
+    f, jac = _tanh_problem()
+    lines, calls = [], [0]
+
+    def failing_once(x):
+        calls[0] += 1
+        if calls[0] == 2:  # the first trial point: the model "fails" there
+            raise RuntimeError("no answer here")
+        return f(x)
+
+    res = opt.dogleg(failing_once, jac, np.zeros(6), radius=100.0, progress=lines.append)
+    assert res.rejected == 1 and "no answer here" in lines[0]
+    radius_after = float(lines[1].split("radius ")[1].split()[0])
+    first_step = float(lines[1].split("step ")[1].split()[0])
+    assert radius_after <= 0.5 * first_step + 1e-12  # not the old radius / 2 = 50
+    assert res.success
+
+
+def test_interrupted_fit_returns_the_best_point_so_far():
+    f, jac = _tanh_problem()
+    seen, calls = [], [0]
+
+    def interrupted(x):
+        calls[0] += 1
+        if calls[0] == 4:
+            raise KeyboardInterrupt
+        return f(x)
+
+    res = opt.dogleg(interrupted, jac, np.zeros(6), callback=lambda x, c: seen.append(c))
+    assert res.status == -1 and not res.success and "interrupted" in res.message
+    assert res.cost == min(seen) < seen[0]  # the best accepted point, below the start
+    assert np.abs(0.5 * f(res.x) @ f(res.x) - res.cost) < 1e-12
