@@ -32,7 +32,7 @@ from . import io
 from .jaw import JAW_SHAPES, estimate_jaw
 
 __all__ = ["MP68_NAMES", "MP68_CURVES", "SKIN_ALBEDO", "load_source", "from_ict", "expression", "controls",
-           "lip_groups"]
+           "lip_groups", "read_obj", "convert_facekit"]
 
 # Multi-PIE 68-point landmark indices -> the names this project uses (image left = subject right).
 MP68_NAMES = {
@@ -65,6 +65,91 @@ def load_source(path) -> dict:
     if missing:
         raise io.ModelFormatError(f"{path}: ICT field(s) {missing} missing")
     return src
+
+
+def read_obj(path) -> tuple[np.ndarray, list, np.ndarray, list]:
+    """The vertices, polygons (vertex indices), texture coordinates and polygons' texture indices
+    of a Wavefront OBJ file, in file order (no merging or reordering, unlike most mesh loaders:
+    a rig's shapes are matched by vertex order)."""
+    v, vt, faces, ftex = [], [], [], []
+    with open(path) as f:
+        for line in f:
+            if line.startswith("v "):
+                v.append(line.split()[1:4])
+            elif line.startswith("vt "):
+                vt.append(line.split()[1:3])
+            elif line.startswith("f "):
+                corners = [c.split("/") for c in line.split()[1:]]
+                faces.append([int(c[0]) - 1 for c in corners])
+                ftex.append([int(c[1]) - 1 if len(c) > 1 and c[1] else -1 for c in corners])
+    return np.array(v, dtype=float), faces, np.array(vt, dtype=float).reshape(-1, 2), ftex
+
+
+def convert_facekit(folder, out, landmarks=None, face_vertices: int = 9409) -> Path:
+    """Make an ``ict_face.npz`` (the file :func:`from_ict` reads) from the original ICT-FaceKit
+    folder of OBJ files, for users who have it (it has more expressions than the shipped file,
+    among them ``mouthPucker`` and ``mouthFunnel``).
+
+    Parameters
+    ----------
+    folder : path
+        ``FaceXModel/`` of ICT-FaceKit: ``generic_neutral_mesh.obj`` and one OBJ per expression
+        (ARKit names); ``identity*.obj`` files are ignored.
+    out : path
+        Where to write the npz.
+    landmarks : sequence of 68 ints, optional
+        The Multi-PIE 68 landmark vertices; default those of the shipped file in
+        ``../shared/ict_face`` (same topology), if it is there.
+    face_vertices : int
+        The face area is the first this many vertices (the polygons that use only them are kept,
+        fan-triangulated).
+    """
+    folder, out = Path(folder), Path(out)
+    neutral_path = folder / "generic_neutral_mesh.obj"
+    if not neutral_path.is_file():
+        raise io.ModelFormatError(f"{folder} has no generic_neutral_mesh.obj (is it ICT-FaceKit's FaceXModel folder?)")
+    if landmarks is None:
+        shipped = Path(__file__).resolve().parents[2] / "shared" / "ict_face" / "ict_face.npz"
+        if not shipped.is_file():
+            raise ValueError("convert_facekit: pass the 68 landmark vertex indices (landmarks=...)")
+        landmarks = load_source(shipped)["landmarks_multipie68"]
+    landmarks = np.asarray(landmarks, dtype=np.int32)
+    if landmarks.shape != (68,) or landmarks.min() < 0 or landmarks.max() >= face_vertices:
+        raise ValueError(f"landmarks must be 68 vertex indices below {face_vertices}, got shape {landmarks.shape}")
+    v, faces, vt, ftex = read_obj(neutral_path)
+    if len(v) < face_vertices:
+        raise io.ModelFormatError(f"{neutral_path} has {len(v)} vertices, fewer than the face area's {face_vertices}")
+    # fan-triangulate the polygons that use only face-area vertices, grouped by their length
+    length = np.array([len(p) for p in faces])
+    keep = np.array([max(p) < face_vertices for p in faces])
+    tri = []
+    for L in np.unique(length[keep]):  # a few lengths (triangles, quads)
+        P = np.array([faces[i] for i in np.flatnonzero(keep & (length == L))])  # (n, L)
+        tri.append(np.stack([np.repeat(P[:, :1], L - 2, 1), P[:, 1:-1], P[:, 2:]], axis=2).reshape(-1, 3))
+    tri = np.concatenate(tri) if tri else np.zeros((0, 3), int)
+    # texture coordinates: the first one seen for each vertex, in file order
+    corners = np.concatenate([faces[i] for i in np.flatnonzero(keep)])
+    tex = np.concatenate([ftex[i] for i in np.flatnonzero(keep)])
+    corners, tex = corners[tex >= 0], tex[tex >= 0]
+    uv = np.zeros((face_vertices, 2))
+    first_vertex, first = np.unique(corners, return_index=True)
+    uv[first_vertex] = vt[tex[first]]
+    names, deltas = [], []
+    for path in sorted(folder.glob("*.obj")):
+        if path.name == neutral_path.name or path.stem.startswith("identity"):
+            continue
+        shape = read_obj(path)[0]
+        if len(shape) != len(v):
+            raise io.ModelFormatError(f"{path} has {len(shape)} vertices, the neutral {len(v)}")
+        names.append(path.stem)
+        deltas.append((shape - v)[:face_vertices])
+    if not names:
+        raise io.ModelFormatError(f"{folder} holds no expression OBJ files")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out, neutral=v[:face_vertices], triangles=np.array(tri, dtype=np.int32), uv=uv,
+                        expression_names=np.array(names), deltas=np.array(deltas, dtype=np.float32),
+                        landmarks_multipie68=landmarks)
+    return out
 
 
 def expression(path, name: str, weight: float = 1.0) -> np.ndarray:

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from reference import io
+from reference import ict as ict_rig
 from reference.ict import controls, expression, from_ict, load_source
 from reference.jaw import JAW_SHAPES
 from reference.rig import Rig
@@ -59,3 +60,39 @@ def test_unreadable_source_is_reported(tmp_path):
         load_source(bad)
     with pytest.raises(io.ModelFormatError, match="does not exist"):
         load_source(tmp_path / "missing.npz")
+
+
+def _write_obj(path, v, tri, uv):
+    with open(path, "w") as f:
+        f.writelines(f"v {a} {b} {c}\n" for a, b, c in v)
+        f.writelines(f"vt {a} {b}\n" for a, b in uv)
+        f.writelines(f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}\n" for a, b, c in tri)
+
+
+def test_facekit_folder_converts_to_the_npz(tmp_path, ict_path):
+    # a FaceXModel-like folder written from the shipped file (with extra head vertices and an
+    # identity file to ignore) converts back to the same arrays
+    src = load_source(ict_path)
+    n, tri, uv = src["neutral"], src["triangles"], src["uv"]
+    extra = n[:50] - [0, 0, 5.0]  # vertices beyond the face area, in a polygon that is dropped
+    v = np.concatenate([n, extra])
+    tri_all = np.concatenate([tri, [[len(n), len(n) + 1, len(n) + 2]]])
+    uv_all = np.concatenate([uv, uv[:50]])
+    folder = tmp_path / "FaceXModel"
+    folder.mkdir()
+    _write_obj(folder / "generic_neutral_mesh.obj", v, tri_all, uv_all)
+    _write_obj(folder / "identity000.obj", v + 1.0, tri_all, uv_all)
+    names = [str(s) for s in src["expression_names"][:3]]
+    for k, name in enumerate(names):
+        shape = v.copy()
+        shape[: len(n)] += src["deltas"][k]
+        _write_obj(folder / f"{name}.obj", shape, tri_all, uv_all)
+    out = ict_rig.convert_facekit(folder, tmp_path / "ict.npz", landmarks=src["landmarks_multipie68"], face_vertices=len(n))
+    got = load_source(out)
+    assert sorted(str(s) for s in got["expression_names"]) == sorted(names)
+    assert np.array_equal(got["triangles"], tri) and np.abs(got["neutral"] - n).max() < 1e-5
+    assert np.abs(got["uv"] - uv).max() < 1e-5
+    for k, name in enumerate(got["expression_names"]):
+        assert np.abs(got["deltas"][k] - src["deltas"][names.index(str(name))]).max() < 1e-4
+    with pytest.raises(io.ModelFormatError, match="generic_neutral_mesh"):
+        ict_rig.convert_facekit(tmp_path, tmp_path / "x.npz", landmarks=src["landmarks_multipie68"])
