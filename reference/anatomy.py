@@ -449,6 +449,52 @@ def _prism_tets(tri: np.ndarray, V: int, layers: int) -> np.ndarray:
     return tets.reshape(-1, 4)
 
 
+def _clamped_thickness(x, A, d, h):
+    """The wanted thickness ``h (V,)`` clamped to ``0.4 / kappa`` where the extrusion directions
+    converge at rate ``kappa`` (so that layers cannot fold on the nose or the lips), then
+    smoothed three times keeping the clamp."""
+    rows, cols = A.nonzero()
+    rate = np.linalg.norm(d[rows] - d[cols], axis=1) / np.linalg.norm(x[rows] - x[cols], axis=1)
+    kappa = np.zeros(len(x))
+    np.maximum.at(kappa, rows, rate)
+    h = np.minimum(h, 0.4 / np.maximum(kappa, 1e-12))
+    deg = np.asarray(A.sum(axis=1)).ravel()
+    for _ in range(3):  # smooth, then keep the clamp
+        h = np.minimum(h, (h + A @ h) / (1.0 + deg))
+    return h
+
+
+def _settle_thickness(x, tri, A, d, h, prisms, layers):
+    """Shrink the thickness where a prism tet would come out inverted or flat.
+
+    A tet is acceptable when its volume is at least 5% of its share of a nominal prism
+    (triangle area times the smallest layer thickness at its corners / 3): a test of orientation
+    and shape that does not depend on the thickness.  Where the layer folds, the thickness
+    shrinks, down to 5% of its first value.  What is still bad after that sits at a crease of the
+    skin (a lip rolled into the mouth, an eye corner) where no direction lies under every face.
+
+    Returns ``h (V,)``, the layered vertices ``X ((layers + 1) V, 3)``, the prism tets' volumes
+    and the mask of the bad ones.
+    """
+    V = len(x)
+    deg = np.asarray(A.sum(axis=1)).ravel()
+    area = 0.5 * np.linalg.norm(np.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]]), axis=1)
+    nominal = np.tile(np.repeat(area, 3), layers) / (3.0 * layers)
+    h = h.copy()
+    h_floor = 0.05 * h
+    for attempt in range(60):
+        X = np.concatenate([x - (layer / layers) * h[:, None] * d for layer in range(layers + 1)])
+        vol = np.linalg.det(X[prisms[:, 1:]] - X[prisms[:, :1]]) / 6.0
+        bad = vol <= 0.05 * nominal * np.tile(np.repeat(h[tri].min(axis=1), 3), layers)
+        shrink = np.unique(prisms[bad] % V)
+        shrink = shrink[h[shrink] > h_floor[shrink]]
+        if shrink.size == 0:
+            break
+        h[shrink] = np.maximum(0.8 * h[shrink], h_floor[shrink])
+        h = np.maximum(np.minimum(h, (h + A @ h) / (1.0 + deg)), h_floor)  # vary gently
+    return h, X, vol, bad
+
+
 def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=None,
           lip_free_radius: float = 1.0, bone_margin: float = 0.3, normal_smoothing: int = 10,
           progress=None) -> Anatomy:
@@ -487,36 +533,9 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
 
     say("extruding the flesh layers")
     d = _extrusion_directions(x, tri, A, normal_smoothing)  # outward unit directions
-    rows, cols = A.nonzero()
-    rate = np.linalg.norm(d[rows] - d[cols], axis=1) / np.linalg.norm(x[rows] - x[cols], axis=1)
-    kappa = np.zeros(V)
-    np.maximum.at(kappa, rows, rate)
-    h = thickness * (0.8 + 0.4 * model.jaw_weights)
-    h = np.minimum(h, 0.4 / np.maximum(kappa, 1e-12))
-    deg = np.asarray(A.sum(axis=1)).ravel()
-    for _ in range(3):  # smooth, then keep the clamp
-        h = np.minimum(h, (h + A @ h) / (1.0 + deg))
+    h = _clamped_thickness(x, A, d, thickness * (0.8 + 0.4 * model.jaw_weights))
     prisms = _prism_tets(tri, V, layers)  # (layers F 3, 4), vertex ids layer V + v
-    # A tet is acceptable when its volume is at least 5% of its share of a nominal prism
-    # (triangle area times the smallest layer thickness at its corners / 3): a test of
-    # orientation and shape that does not depend on the thickness.  Where the layer folds, the
-    # thickness shrinks, down to 5% of its first value.  What is still bad after that sits at a
-    # crease of the skin (a lip rolled into the mouth, an eye corner) where no direction lies
-    # under every face; those few tets are left out.  Leaving tets out of a conforming mesh
-    # keeps it conforming: their faces become boundary.
-    area = 0.5 * np.linalg.norm(np.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]]), axis=1)
-    nominal = np.tile(np.repeat(area, 3), layers) / (3.0 * layers)
-    h_floor = 0.05 * h
-    for attempt in range(60):
-        X = np.concatenate([x - (layer / layers) * h[:, None] * d for layer in range(layers + 1)])
-        vol = np.linalg.det(X[prisms[:, 1:]] - X[prisms[:, :1]]) / 6.0
-        bad = vol <= 0.05 * nominal * np.tile(np.repeat(h[tri].min(axis=1), 3), layers)
-        shrink = np.unique(prisms[bad] % V)
-        shrink = shrink[h[shrink] > h_floor[shrink]]
-        if shrink.size == 0:
-            break
-        h[shrink] = np.maximum(0.8 * h[shrink], h_floor[shrink])
-        h = np.maximum(np.minimum(h, (h + A @ h) / (1.0 + deg)), h_floor)  # vary gently
+    h, X, vol, bad = _settle_thickness(x, tri, A, d, h, prisms, layers)
     # and, once the thickness is settled, slivers: volume below 1e-4 of the longest edge cubed
     # (a regular tet has 0.118), which would make the elastic stiffness needlessly ill-conditioned
     P = X[prisms]
@@ -614,14 +633,17 @@ def _place_muscles(specs, model, anatomy: Anatomy, h, d, prism_tets) -> dict:
         depth = np.interp(u, [0.0, arc[-1]], s.depth)
         ext = (h[:, None] * d)[tri[tid]]  # (S, 3, 3) full-depth extrusion at the triangle corners
         inside = closest - depth[:, None] * np.einsum("sa,sad->sd", beta, ext)
-        # the point lies in the prism column of its triangle: look in that prism's tets (row
-        # layer F + triangle of prism_tets); a point a little outside them, where the prism's
-        # side quads are warped, moves onto the nearest of them
-        layer = np.minimum((depth * anatomy.layers).astype(int), anatomy.layers - 1)
-        cand = prism_tets[layer * len(tri) + tid]  # (S, 3), -1 where a tet collapsed
-        if np.any(cand.max(axis=1) < 0):
-            raise ValueError(f"muscle {s.name!r} runs under a part of the skin with no flesh")
-        cand = np.where(cand < 0, cand.max(axis=1, keepdims=True), cand)
+        if prism_tets is not None:
+            # the point lies in the prism column of its triangle: look in that prism's tets (row
+            # layer F + triangle of prism_tets); a point a little outside them, where the prism's
+            # side quads are warped, moves onto the nearest of them
+            layer = np.minimum((depth * anatomy.layers).astype(int), anatomy.layers - 1)
+            cand = prism_tets[layer * len(tri) + tid]  # (S, 3), -1 where a tet collapsed
+            if np.any(cand.max(axis=1) < 0):
+                raise ValueError(f"muscle {s.name!r} runs under a part of the skin with no flesh")
+            cand = np.where(cand < 0, cand.max(axis=1, keepdims=True), cand)
+        else:  # a general tet mesh: the tets with the nearest centroids
+            cand = None
         ct, cb = locate_points(X, tets, inside, candidates=cand, tol=np.inf)
         C = np.einsum("pa,pad->pd", cb, X[tets[ct]])  # the embedded curve C_m^0
         dist, nearest = _distance_to_polyline(centroids, C)

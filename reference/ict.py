@@ -28,7 +28,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 
-from . import io
+from . import geometry, io
 from .jaw import JAW_SHAPES, estimate_jaw
 
 __all__ = ["MP68_NAMES", "MP68_CURVES", "SKIN_ALBEDO", "load_source", "from_ict", "expression", "controls",
@@ -233,7 +233,7 @@ def lip_groups(neutral: np.ndarray, triangles: np.ndarray, curves: dict) -> dict
     return {"lip_upper": lips[upper], "lip_lower": lips[~upper]}
 
 
-def from_ict(path, hold_out=(), jaw: str = "estimate") -> io.FaceModel:
+def from_ict(path, hold_out=(), jaw: str = "estimate", untangle: bool = True) -> io.FaceModel:
     """Convert the ICT Face Model Light to a hybrid rig (see the module docstring).
 
     Parameters
@@ -247,12 +247,19 @@ def from_ict(path, hold_out=(), jaw: str = "estimate") -> io.FaceModel:
         ``"rule"``: the older rule (the pivot from the ``jawOpen`` motion seen as a small rotation
         about an x-parallel axis, weights the ``jawOpen`` displacement over its 98th percentile,
         the jaw shapes left as they are).
+    untangle : bool
+        The shipped neutral cuts itself where the lips press into each other at the mouth
+        corners (124 pairs of triangles); a volume mesher needs a surface that does not, so the
+        vertices there are smoothed apart (:func:`reference.geometry.untangle`: 90 vertices
+        inside the corners, by at most 0.3 mm).  The deltas stay, so every shape moves the same.
     """
     path = Path(path)
     src = load_source(path)
     neutral = src["neutral"].astype(float)
     names = [str(n) for n in src["expression_names"]]
     deltas = src["deltas"].astype(float)
+    if untangle:
+        neutral = geometry.untangle(neutral, src["triangles"])
     unknown = [h for h in hold_out if h not in names]
     if unknown:
         raise KeyError(f"cannot hold out {unknown}: ICT has no such expression; it has {', '.join(names)}")
@@ -284,6 +291,7 @@ def from_ict(path, hold_out=(), jaw: str = "estimate") -> io.FaceModel:
     triangles = src["triangles"].astype(np.int64)
     groups = lip_groups(neutral, triangles, curves)
     held = f", holding out {', '.join(hold_out)}" if hold_out else ""
+    held += ", lip corners untangled" if untangle else ""
     arrays = {
         "format": np.array(io.FORMAT), "format_version": np.array(io.FORMAT_VERSION),
         "units": np.array("cm"),

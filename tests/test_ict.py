@@ -16,7 +16,9 @@ def test_jaw_shapes_are_joint_poses_of_the_converted_rig(ict_path, ict):
         b, j = controls(ict, **{name: 1.0})
         assert np.abs(j).max() > 1e-3, name  # the joint moves
         x = rig.evaluate(b, j)
-        assert np.abs(x - expression(ict_path, name)).max() < 1e-9, name
+        err = np.linalg.norm(x - expression(ict_path, name), axis=1)
+        assert np.sort(err)[-91] < 1e-9, name  # exact but at the 90 untangled lip-corner vertices
+        assert err.max() < 0.04, name
     # the jaw opens about a pivot above and behind the chin, by a rotation about x
     p, chin = ict.jaw_pivot, ict.neutral[ict.landmarks["chin"]]
     assert p[1] > chin[1] + 5 and p[2] < chin[2] - 5
@@ -44,6 +46,17 @@ def test_held_out_expressions_leave_the_rig(ict_path):
     assert target.shape == model.neutral.shape
     with pytest.raises(KeyError, match="no such expression"):
         from_ict(ict_path, hold_out=("mouthPucker",))
+
+
+def test_untangled_neutral_no_longer_cuts_itself(ict_path, ict):
+    from reference.geometry import self_intersections
+
+    src = load_source(ict_path)
+    assert self_intersections(src["neutral"], src["triangles"])[0].size > 100  # the shipped lip corners
+    assert self_intersections(ict.neutral, ict.triangles)[0].size == 0
+    moved = np.linalg.norm(ict.neutral - src["neutral"], axis=1)
+    assert 0 < (moved > 0).sum() <= 120 and moved.max() < 0.04
+    assert np.abs(from_ict(ict_path, untangle=False).neutral - src["neutral"]).max() == 0
 
 
 def test_rule_jaw_is_still_available(ict_path):

@@ -1,0 +1,314 @@
+"""The volumetric flesh: a bone surface at soft-tissue depths and a tet mesh of the volume between.
+
+The prism builder of :mod:`reference.anatomy` extrudes thin layers under the skin; a real
+expression pushes the skin through them (the lips are two thin shells with a gap between, the
+mouth corners crack tips).  This builder makes the soft tissue the paper models instead: the
+volume between the skin and the bones, with solid lips.
+
+1. **Soft-tissue depth** ``h`` at anatomical landmarks, from the forensic tables of facial
+   soft-tissue thickness (De Greef et al. 2006, mean values of adults, rounded; see
+   :data:`SOFT_TISSUE_DEPTH`): forehead and brows about 5-6 mm, nasion 6.5 mm, the nose
+   3 mm, lips 11-13 mm, chin about 11 mm, cheeks 15-20 mm; harmonic interpolation over the skin
+   (a graph Laplace solve with those values fixed) in between.
+2. **The bone surface** ``B``: the skin moved inward by ``h`` along smoothed normals, with the
+   clamps of the prism builder (no fold where the directions converge, shrunk where a prism
+   between skin and bone would invert), everywhere except on **the lips** (the ``lip_upper`` /
+   ``lip_lower`` groups, up to the mouth opening), which have no bone behind them.
+3. **A closed surface**: the skin, ``B`` (facing inward), a wall along every boundary loop of
+   the skin (neck, eyes) down to ``B``, and at the mouth a wall from the skin's mouth opening
+   to the rim of ``B``'s hole behind the lips (two loops of different lengths zipped by their
+   angle about the mouth's centre), so that each lip is a solid volume from its outer skin to
+   its inner skin, closed behind by that wall (the gum side).
+4. **TetGen** (Si 2015) tetrahedralises it as a piecewise linear complex with its quality
+   bounds (radius-edge ratio, minimum dihedral angle) and a maximum tet volume (the resolution),
+   preserving the input surface (``-Y``): the first ``V`` flesh vertices are the skin vertices in
+   order, as everywhere in the project, and no Steiner point lands on the skin.  Why TetGen: it
+   keeps the skin's vertices and triangles exactly (fTetWild, the robust alternative, remeshes
+   the surface), it is fast (the ICT flesh in seconds) and reports self-intersections instead of
+   meshing them.  Its licence is the AGPL (the Python wrapper ``tetgen`` is MIT): an optional
+   dependency here, installed by the ``volumetric`` extra, never bundled.
+5. **Bones and muscles** as in the prism builder: ``B``'s vertices are constrained to the cranium
+   or the jaw by the skin's jaw weight (free in the cheek band between), the volume jaw weights
+   come from a Laplace solve, the muscles are placed from landmarks at depth fractions of ``h``.
+
+References
+----------
+De Greef, Claes, Vandermeulen, Mollemans, Suetens, Willems. Large-scale in-vivo Caucasian facial
+soft tissue thickness database for craniofacial reconstruction. Forensic Sci. Int. 159S, 2006.
+Si. TetGen, a Delaunay-based quality tetrahedral mesh generator. ACM TOMS 41(2), 2015.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import spsolve
+
+from . import io
+from .geometry import self_intersections
+from .anatomy import (Anatomy, TetQuality, _check_surface, _clamped_thickness, _extrusion_directions,
+                      _muscle_specs, _place_muscles, _prism_tets, _settle_thickness, _vertex_adjacency, tet_quality)
+
+__all__ = ["SOFT_TISSUE_DEPTH", "soft_tissue_depth", "build_volumetric"]
+
+# Soft-tissue depth (cm) at points given as affine combinations of the project's named
+# landmarks, after the adult means of De Greef et al. 2006 (rounded; the paper reports 52
+# points by sex, age and BMI): supraorbital 6 mm, glabella/nasion 6.5, mid-nasal 3 (the nose
+# here is flesh over cartilage), mid-philtrum 12, labrale superius 12, labrale inferius 13,
+# chin (pogonion) 11, menton 8, infraorbital 7, lateral orbit 6, zygomatic 8, cheek (supra-M2,
+# mid-masseter) 18-20, mental eminence 11, gonion 14, mid-mandible 11, forehead 5.5.
+SOFT_TISSUE_DEPTH = {
+    "forehead_L": ({"brow_inner_L": 1.7, "eye_inner_L": -0.7}, 0.55),
+    "forehead_R": ({"brow_inner_R": 1.7, "eye_inner_R": -0.7}, 0.55),
+    "brow_inner_L": ({"brow_inner_L": 1.0}, 0.6), "brow_inner_R": ({"brow_inner_R": 1.0}, 0.6),
+    "brow_outer_L": ({"brow_outer_L": 1.0}, 0.6), "brow_outer_R": ({"brow_outer_R": 1.0}, 0.6),
+    "nasion": ({"nasion": 1.0}, 0.65),
+    "nose_tip": ({"nose_tip": 1.0}, 0.3),
+    "subnasale": ({"subnasale": 1.0}, 1.2),
+    "eye_outer_L": ({"eye_outer_L": 1.0}, 0.6), "eye_outer_R": ({"eye_outer_R": 1.0}, 0.6),
+    "infraorbital_L": ({"eye_inner_L": 0.5, "eye_outer_L": 0.5, "mouth_corner_L": 0.25, "nose_tip": -0.25}, 0.7),
+    "infraorbital_R": ({"eye_inner_R": 0.5, "eye_outer_R": 0.5, "mouth_corner_R": 0.25, "nose_tip": -0.25}, 0.7),
+    "cheek_L": ({"eye_outer_L": 0.7, "mouth_corner_L": 0.6, "nose_tip": -0.3}, 1.8),
+    "cheek_R": ({"eye_outer_R": 0.7, "mouth_corner_R": 0.6, "nose_tip": -0.3}, 1.8),
+    "upper_lip_top": ({"upper_lip_top": 1.0}, 1.2),
+    "lower_lip_bottom": ({"lower_lip_bottom": 1.0}, 1.3),
+    "mouth_corner_L": ({"mouth_corner_L": 1.0}, 1.2), "mouth_corner_R": ({"mouth_corner_R": 1.0}, 1.2),
+    "chin": ({"chin": 1.0}, 1.1),
+    "mental_L": ({"chin": 0.6, "mouth_corner_L": 0.4}, 1.1), "mental_R": ({"chin": 0.6, "mouth_corner_R": 0.4}, 1.1),
+}
+
+
+def soft_tissue_depth(model: io.FaceModel, table: dict = SOFT_TISSUE_DEPTH) -> np.ndarray:
+    """The soft-tissue depth (cm) under every skin vertex, shape (V,): the table's values at the
+    skin vertices nearest its points, interpolated harmonically over the skin's edge graph."""
+    x, tri, V = model.neutral, model.triangles, len(model.neutral)
+    lm = model.landmarks
+    fixed, values = [], []
+    for name, (anchor, depth) in table.items():
+        missing = [k for k in anchor if k not in lm]
+        if missing:
+            raise KeyError(f"soft-tissue depth point {name!r} needs landmark(s) {missing} that the model lacks")
+        p = sum(w * x[lm[k]] for k, w in anchor.items())
+        fixed.append(int(np.argmin(np.linalg.norm(x - p, axis=1))))
+        values.append(depth)
+    fixed, first = np.unique(fixed, return_index=True)
+    values = np.asarray(values)[first]
+    A = _vertex_adjacency(tri, V)
+    L = (sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A).tocsr()
+    free = np.setdiff1d(np.arange(V), fixed)
+    h = np.zeros(V)
+    h[fixed] = values
+    h[free] = spsolve(L[free][:, free].tocsc(), -L[free][:, fixed] @ values)
+    return h
+
+
+def _loop_order(edges: np.ndarray) -> np.ndarray:
+    """The vertices of one closed loop in order, from its directed edges (each vertex once as a tail)."""
+    nxt = dict(zip(edges[:, 0].tolist(), edges[:, 1].tolist()))
+    start = int(edges[0, 0])
+    order = [start]
+    while len(order) <= len(edges):  # a walk along one loop (its length), not over elements
+        v = nxt[order[-1]]
+        if v == start:
+            break
+        order.append(v)
+    if len(order) != len(edges):
+        raise ValueError("a boundary loop is not a simple cycle (the surface is not a manifold there)")
+    return np.array(order)
+
+
+def _boundary_edges(triangles: np.ndarray) -> np.ndarray:
+    """Directed edges used by one triangle, as they run in it."""
+    e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    _, inv, counts = np.unique(np.sort(e, axis=1), axis=0, return_inverse=True, return_counts=True)
+    return e[counts[inv.ravel()] == 1]
+
+
+def _loops(edges: np.ndarray) -> list[np.ndarray]:
+    """Split directed boundary edges into their loops, each in order."""
+    from scipy.sparse.csgraph import connected_components
+
+    n = int(edges.max()) + 1
+    G = sp.csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    _, label = connected_components(G + G.T, directed=False)
+    lab = label[edges[:, 0]]
+    return [_loop_order(edges[lab == k]) for k in np.unique(lab)]
+
+
+def _zip_loops(a: np.ndarray, b: np.ndarray, xa: np.ndarray, xb: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Triangles of the strip between two closed loops (vertex ids ``a``, ``b`` at ``xa``, ``xb``),
+    both star-shaped about ``centre`` seen from the front: each is made anticlockwise in the
+    xy-plane, its vertices get their angle about the centre, and the strip steps along whichever
+    loop's next vertex comes first in angle (a merge of the two sorted angle lists)."""
+    def anticlockwise(loop, xl):
+        area = np.sum(xl[:, 0] * np.roll(xl[:, 1], -1) - np.roll(xl[:, 0], -1) * xl[:, 1])
+        return (loop, xl) if area > 0 else (loop[::-1], xl[::-1])
+
+    a, xa = anticlockwise(a, xa)
+    b, xb = anticlockwise(b, xb)
+    angle = lambda xl: np.arctan2(xl[:, 1] - centre[1], xl[:, 0] - centre[0])
+    a0 = angle(xa)[0]
+    k0 = int(np.argmin(np.abs(np.angle(np.exp(1j * (angle(xb) - a0))))))
+    b, xb = np.roll(b, -k0), np.roll(xb, -k0, axis=0)
+    ta = (angle(xa) - a0) % (2 * np.pi)
+    tb = (angle(xb) - a0) % (2 * np.pi)
+    tb[0] = tb[0] - 2 * np.pi if tb[0] > np.pi else tb[0]
+    na, nb = len(a), len(b)
+    pos = np.concatenate([np.append(ta[1:], 2 * np.pi), np.append(tb[1:], tb[0] + 2 * np.pi)])
+    step_a = np.concatenate([np.ones(na, bool), np.zeros(nb, bool)])[np.argsort(pos, kind="stable")]
+    i = np.concatenate([[0], np.cumsum(step_a)])[:-1]  # position on each loop before each step
+    j = np.concatenate([[0], np.cumsum(~step_a)])[:-1]
+    return np.where(step_a[:, None],
+                    np.stack([a[i % na], a[(i + 1) % na], b[j % nb]], axis=1),
+                    np.stack([a[i % na], b[(j + 1) % nb], b[j % nb]], axis=1))
+
+
+def _clear_of_the_skin(x, tri, bone_tri, A, d, h, say, rounds: int = 30) -> np.ndarray:
+    """Shrink the depth where the bone surface ``x - h d`` cuts the skin or itself.
+
+    Offsets of a folded skin (nostrils, eye corners) can pass through the skin's other side or
+    through each other; the triangle pairs that intersect (:func:`reference.geometry.self_intersections`
+    on the skin and the bone surface together) are found, and the depth at the bone triangles'
+    vertices and their neighbours shrinks by 30%, until none is left.
+    """
+    V = len(x)
+    faces = np.concatenate([tri, bone_tri + V])
+    h = h.copy()
+    for k in range(rounds):
+        i, j = self_intersections(np.concatenate([x, x - h[:, None] * d]), faces)
+        pair = np.concatenate([i, j])
+        bone = pair[pair >= len(tri)] - len(tri)
+        if bone.size == 0:
+            return h
+        v = np.unique(bone_tri[bone])
+        v = np.unique(np.concatenate([v, A[v].indices]))  # and their neighbours
+        h[v] *= 0.7
+        say(f"  the bone surface cuts the skin or itself at {np.unique(bone).size} triangles: "
+            f"depth shrunk at {v.size} vertices")
+    raise ValueError(f"the bone surface still cuts the skin or itself after {rounds} rounds of shrinking the depth")
+
+
+def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge: float = 1.6,
+                     min_dihedral: float = 10.0, depth_scale: float = 1.0, muscles=None,
+                     bone_margin: float = 0.3, normal_smoothing: int = 10, progress=None) -> Anatomy:
+    """Build the volumetric anatomy of a surface rig (see the module docstring).
+
+    Parameters
+    ----------
+    model : reference.io.FaceModel
+        A surface rig with ``lip_upper`` / ``lip_lower`` vertex groups and the landmarks of
+        :data:`SOFT_TISSUE_DEPTH`.
+    max_volume : float
+        The resolution: TetGen's largest tet volume (cm^3) inside the flesh.
+    radius_edge, min_dihedral : float
+        TetGen's quality bounds for the tets it makes (the tets at the preserved skin may be
+        worse: the result's ``quality`` reports what was reached).
+    depth_scale : float
+        Multiplies the soft-tissue depths.
+
+    Raises
+    ------
+    ImportError
+        Without the optional ``tetgen`` package (``pip install "reference[volumetric]"``).
+    ValueError
+        A surface that TetGen cannot mesh (it names the reason, such as self-intersections).
+    """
+    try:
+        import tetgen
+    except ImportError as err:  # pragma: no cover - depends on the installation
+        raise ImportError("the volumetric flesh needs TetGen's Python wrapper: pip install tetgen "
+                          "(or the project's extra: pip install -e \".[volumetric]\")") from err
+    say = progress or (lambda msg: None)
+    _check_surface(model)
+    specs = _muscle_specs(muscles, model)
+    if not {"lip_upper", "lip_lower"} <= set(model.groups):
+        raise ValueError(f"{model.source}: the volumetric flesh needs the 'lip_upper' and 'lip_lower' vertex groups")
+    x, tri, V = model.neutral, model.triangles, len(model.neutral)
+    A = _vertex_adjacency(tri, V)
+    i, _ = self_intersections(x, tri)
+    if i.size:
+        where = np.round(x[tri[i[0]]].mean(axis=0), 2).tolist()
+        raise ValueError(f"{model.source}: the skin cuts itself at {i.size} pairs of triangles, first near {where} "
+                         "cm (lips pressed into each other?); a volume cannot be meshed inside it: repair it "
+                         "first, for example with reference.geometry.untangle")
+    say("soft-tissue depths from the forensic table, and the bone surface")
+    d = _extrusion_directions(x, tri, A, normal_smoothing)
+    h = _clamped_thickness(x, A, d, depth_scale * soft_tissue_depth(model))
+    h, _, _, _ = _settle_thickness(x, tri, A, d, h, _prism_tets(tri, V, 1), 1)
+    lips = np.zeros(V, bool)
+    lips[np.concatenate([model.groups["lip_upper"], model.groups["lip_lower"]])] = True
+    # the bone surface: every skin triangle with no lip vertex, moved inward; ids V + k
+    on_bone = np.zeros(V, bool)
+    bone_tri = tri[~lips[tri].any(axis=1)]
+    on_bone[bone_tri.reshape(-1)] = True
+    bone_id = np.full(V, -1)
+    bone_id[on_bone] = V + np.arange(on_bone.sum())
+    h = _clear_of_the_skin(x, tri, bone_tri, A, d, h, say)
+    Y = (x - h[:, None] * d)[on_bone]
+    points = np.concatenate([x, Y])
+
+    # the closed surface: skin, bone (reversed), walls
+    skin_loops = _loops(_boundary_edges(tri))
+    bone_loops = _loops(_boundary_edges(bone_tri))
+    mouth_centre = x[lips].mean(axis=0)
+    mouth = min(range(len(skin_loops)), key=lambda k: np.linalg.norm(x[skin_loops[k]] - mouth_centre, axis=1).min())
+    faces = [tri, bone_id[bone_tri[:, ::-1]]]
+    for k, loop in enumerate(skin_loops):
+        if k == mouth:
+            continue
+        if not on_bone[loop].all():
+            raise ValueError(f"{model.source}: a boundary loop of the skin touches the lips; the volumetric "
+                             "flesh needs the lips to end at the mouth opening")
+        a, b = loop, np.roll(loop, -1)  # directed as in the skin triangles
+        faces += [np.stack([b, a, bone_id[a]], 1), np.stack([b, bone_id[a], bone_id[b]], 1)]
+    # the bone's hole behind the lips: its loop nearest the mouth, not one of the skin's walls
+    skin_walls = {frozenset(bone_id[l].tolist()) for i, l in enumerate(skin_loops) if i != mouth}
+    holes = [l for l in bone_loops if frozenset(bone_id[l].tolist()) not in skin_walls]
+    if len(holes) != 1:
+        raise ValueError(f"{model.source}: expected one hole in the bone surface behind the lips, found {len(holes)}")
+    rim = holes[0]
+    m_loop = skin_loops[mouth]
+    wall = _zip_loops(m_loop, bone_id[rim], x[m_loop], x[rim], mouth_centre)
+    faces.append(wall)
+    faces = np.concatenate(faces)
+    i, j = self_intersections(points, faces)
+    if i.size:
+        part = np.where(i < len(tri), "skin", np.where(i < len(tri) + len(bone_tri), "bone surface", "walls"))
+        kinds, counts = np.unique(part, return_counts=True)
+        where = np.round(points[faces[i[0]]].mean(axis=0), 2).tolist()
+        raise ValueError(f"{model.source}: the flesh's boundary cuts itself at {i.size} pairs of triangles "
+                         f"({', '.join(f'{n} on the {k}' for k, n in zip(kinds, counts))}), first near {where} cm; "
+                         "try a smaller depth_scale")
+
+    say(f"TetGen: {len(points)} surface points, {len(faces)} triangles")
+    switches = f"pq{radius_edge}/{min_dihedral}a{max_volume}YQ"
+    try:
+        nodes, elems = tetgen.TetGen(points, faces).tetrahedralize(switches=switches)[:2]
+    except RuntimeError as err:
+        raise ValueError(f"{model.source}: TetGen could not mesh the flesh ({err})") from err
+    if len(nodes) < len(points) or np.abs(nodes[:len(points)] - points).max() > 1e-9:
+        raise ValueError("TetGen moved or dropped surface points; the skin embedding would break")
+    tets = np.asarray(elems, dtype=np.int64)
+    D = nodes[tets[:, 1:]] - nodes[tets[:, :1]]
+    neg = np.linalg.det(D) < 0
+    tets[neg] = tets[neg][:, [0, 2, 1, 3]]
+    X = np.asarray(nodes, dtype=float)
+
+    say("constraining the bone surface to cranium and jaw")
+    w = model.jaw_weights
+    column = np.flatnonzero(on_bone)  # skin vertex above each bone vertex
+    bone_ok = (w[column] <= 0.5 - bone_margin) | (w[column] >= 0.5 + bone_margin)
+    constrained = bone_id[column[bone_ok]]
+    bone = (w[column[bone_ok]] >= 0.5).astype(np.int64)
+    anatomy = Anatomy(X, tets, V, constrained, bone, np.zeros(len(X)), np.asarray(model.jaw_pivot, float), {}, 0)
+    say("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")
+    anatomy.jaw_weights = np.clip(anatomy.poisson_solver.solve(w), 0.0, 1.0)
+    say(f"placing {len(specs)} muscles from landmarks")
+    h_lips = np.where(lips, _clamped_thickness(x, A, d, soft_tissue_depth(model)), h)
+    anatomy.muscles = _place_muscles(specs, model, anatomy, h_lips, d, None)
+    return anatomy
+
+
+def quality(anatomy: Anatomy) -> TetQuality:
+    """The mesh quality of an anatomy (volumes, dihedral angles, radius ratios)."""
+    return tet_quality(anatomy.X, anatomy.tets)

@@ -1,0 +1,41 @@
+"""The shared geometry: segment-triangle crossings, self-intersections, untangling."""
+
+import numpy as np
+import trimesh
+
+from reference import geometry
+
+
+def test_segment_crosses_a_triangle_only_through_its_interior():
+    a, b, c = np.array([[0.0, 0, 0]]), np.array([[1.0, 0, 0]]), np.array([[0.0, 1, 0]])
+    cross = geometry.segments_cross_triangles
+    assert cross(np.array([[0.2, 0.2, -1.0]]), np.array([[0, 0, 2.0]]), a, b, c)[0]
+    assert not cross(np.array([[0.2, 0.2, -1.0]]), np.array([[0, 0, 0.5]]), a, b, c)[0]  # stops short
+    assert not cross(np.array([[0.8, 0.8, -1.0]]), np.array([[0, 0, 2.0]]), a, b, c)[0]  # beside it
+    assert not cross(np.array([[0.0, 0.0, -1.0]]), np.array([[0, 0, 2.0]]), a, b, c)[0]  # through a corner
+
+
+def test_self_intersections_of_a_sphere_pushed_through_itself():
+    s = trimesh.creation.icosphere(subdivisions=2)
+    x, f = np.array(s.vertices), np.array(s.faces)
+    assert geometry.self_intersections(x, f)[0].size == 0
+    top = np.argmax(x[:, 2])
+    x[top] = [0.05, 0.02, -1.3]  # the north pole pushed out through the south (off-axis: in general position)
+    i, j = geometry.self_intersections(x, f)
+    assert i.size > 0
+    touched = np.isin(f[np.concatenate([i, j])], top).any(axis=1)
+    assert touched.any()  # the pairs involve the pushed vertex's triangles
+
+
+def test_untangle_separates_a_small_fold():
+    s = trimesh.creation.icosphere(subdivisions=3)
+    x, f = np.array(s.vertices), np.array(s.faces)
+    top = np.argmax(x[:, 2])
+    ring = np.unique(f[np.any(f == top, axis=1)])
+    ring = ring[ring != top]
+    x[top] += 3.0 * (x[ring[0]] - x[top]) - [0.0, 0.0, 0.05]  # folded over its neighbours
+    assert geometry.self_intersections(x, f)[0].size > 0
+    y = geometry.untangle(x, f)
+    assert geometry.self_intersections(y, f)[0].size == 0
+    moved = np.linalg.norm(y - x, axis=1)
+    assert moved.max() < 0.3 and 0 < (moved > 0).sum() < 20  # a local repair
