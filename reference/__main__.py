@@ -19,14 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-from . import ict, io
+from . import io
+from .ict import from_ict
 from .rig import Rig
 
 
 def _load(spec: str) -> io.FaceModel:
     """A model from a name (``tiny``, ``small``), ``ict[:path]``, or a path to a model file."""
     if spec == "ict" or spec.startswith("ict:"):
-        return ict.from_ict(spec[4:] or ICT_DEFAULT)
+        return from_ict(spec[4:] or ICT_DEFAULT)
     return io.load(spec)
 
 
@@ -278,7 +279,7 @@ def demo(args) -> int:
     else:
         progress("(no stored anatomy: the simulation is shown for models with a volumetric part)")
     if use_ict:
-        paths += anatomy_pictures(ict.from_ict(ict), out, "ict", progress)
+        paths += anatomy_pictures(from_ict(ict), out, "ict", progress)
     elif ict is not None and not ict.exists():
         print(f"    (the ICT face rig is not at {ict}; pass --ict PATH for its muscle pictures)")
     summary = []
