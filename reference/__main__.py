@@ -259,7 +259,82 @@ def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
     return paths, pucker.lines[-4:] + image.lines[-5:]
 
 
+def ict_run(args) -> int:
+    """The real rig: the ICT face with a held-out expression, its estimated jaw, the volumetric
+    flesh, simulated expressions and the held-out fit with both models (Sec. 8.2 on a real rig)."""
+    import time as _time
+
+    from . import heldout, ict as ict_module, jaw, viz
+
+    path = Path(args.ict) if args.ict else ICT_DEFAULT
+    if not path.is_file():
+        print(f"error: the ICT face rig is not at {path}; pass --ict PATH (ict_face.npz, or make one from "
+              "ICT-FaceKit's OBJ folder with reference.ict.convert_facekit)", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    src = ict_module.load_source(path)
+    names = [str(n) for n in src["expression_names"]]
+    if args.target not in names:
+        print(f"error: --target {args.target!r} is not an ICT expression; choose one of {', '.join(names)}",
+              file=sys.stderr)
+        return 2
+    progress = _Progress(5)
+    progress(f"the ICT rig without {args.target}: the jaw joint estimated from its jaw shapes")
+    print("    " + str(jaw.estimate_jaw(src["neutral"], src["deltas"].astype(float), names)).replace("\n", "\n    "))
+    progress("the volumetric flesh (forensic soft-tissue depths, solid lips, TetGen) and the muscles")
+    t = _time.perf_counter()
+    h = heldout.make_heldout(path, names=(args.target,), progress=lambda m: print(f"    {m}", flush=True))
+    anat = h.simulation.anatomy
+    print(f"    {anat.quality()}; {len(anat.constrained)} on the bones; {_time.perf_counter() - t:.0f} s")
+    progress("simulating two expressions of the rig (Eq. 6)")
+    skins, fleshes, acts, titles = [], [], [], []
+    for label, weights in (("smile (right) 0.5", {"mouthSmile_R": 0.5}), ("jaw open 0.5", {"jawOpen": 0.5})):
+        b, j = ict_module.controls(h.model, **weights)
+        t = _time.perf_counter()
+        res = h.simulation.solve(b, j, raise_on_failure=False, max_iter=60)
+        print(f"    {label:18s} converged {res.converged} in {res.iterations} Newton steps, {_time.perf_counter() - t:.0f} s, "
+              f"{res.inverted} tets inverted at the answer", flush=True)
+        skins.append(res.X[:anat.n_skin])
+        fleshes.append(res.X)
+        acts.append(h.simulation.muscles.activations(b, j))
+        titles.append(label)
+    paths = [viz.render_anatomy(out / "ict_simulated.png", skins, h.model.triangles, fleshes, anat.tets,
+                                anat.muscle_tet_lists(), anat.muscle_names, titles=titles, view="front",
+                                activations=acts)]
+    progress(f"fitting the held-out {args.target} at {args.strength:g} with both models (Eq. 12-13)")
+    rows, _ = heldout.heldout_fits(path, names=(args.target,), strengths=(args.strength,), setup=h,
+                                   muscle_max_iter=args.iterations, progress=lambda m: print(f"    {m}", flush=True))
+    progress("pictures of the fits")
+    target = ict_module.expression(path, args.target, args.strength)
+    label = {"free": "blendshape, free", "bounded": "blendshape, [0, 1]", "muscle": "muscle"}
+    fits = {label[r.model]: r.x for r in rows}
+    tri = h.model.triangles
+    lips = np.concatenate([h.model.groups["lip_upper"], h.model.groups["lip_lower"]])
+    focus = h.model.neutral[lips].mean(axis=0)
+    paths.append(viz.render_faces(out / "ict_fit.png", [target] + list(fits.values()), tri,
+                                  titles=[f"target: {args.target} {args.strength:g} (held out)"] + [f"fit: {k}" for k in fits],
+                                  zoom=2.2, focus=focus))
+    errors = [10 * np.linalg.norm(x - target, axis=1) for x in fits.values()]
+    top = max(np.percentile(e, 99.5) for e in errors)
+    paths.append(viz.render_faces(out / "ict_fit_error.png", list(fits.values()), tri, scalars=errors, cmap="magma",
+                                  clim=(0, top), titles=[f"{k}: |x - target| (mm)" for k in fits], zoom=2.2, focus=focus))
+    muscle = next(r for r in rows if r.model == "muscle")
+    paths.append(viz.render_anatomy(out / "ict_fit_activations.png", [muscle.x], tri, [muscle.flesh], anat.tets,
+                                    anat.muscle_tet_lists(), anat.muscle_names, titles=["muscle fit: activations"],
+                                    view="front", activations=[muscle.activations]))
+    print("held-out fits (errors in mm; lip volume against the target's):")
+    print(heldout.format_table(rows))
+    print("wrote:")
+    for p in paths:
+        print(f"    {p}")
+    return 0
+
+
 def demo(args) -> int:
+    if args.model == "ict" or args.model.startswith("ict:"):
+        args.ict = args.model[4:] or args.ict
+        return ict_run(args)
     out = Path(args.out)
     ict = None if args.no_ict else Path(args.ict) if args.ict else ICT_DEFAULT
     use_ict = ict is not None and ict.exists() and not args.model.startswith("ict")
@@ -333,6 +408,9 @@ def main(argv=None) -> int:
     p.add_argument("--experiments", default="tiny",
                    help="model for the fitting experiments: tiny (default, about a minute), small (slower), "
                         "a model file, or none")
+    p.add_argument("--target", default="mouthStretch_R", help="with --model ict: the expression held out and fitted")
+    p.add_argument("--strength", type=float, default=0.5, help="with --model ict: its weight (default 0.5)")
+    p.add_argument("--iterations", type=int, default=8, help="with --model ict: dogleg iterations of the muscle fit")
     p.set_defaults(func=demo)
     p = sub.add_parser("info", help="validate a model file and print what it holds")
     p.add_argument("model", help="tiny, small, ict[:path] or a model file")

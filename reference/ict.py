@@ -251,7 +251,7 @@ def from_ict(path, hold_out=(), jaw: str = "estimate", untangle: bool = True) ->
         The shipped neutral cuts itself where the lips press into each other at the mouth
         corners (124 pairs of triangles); a volume mesher needs a surface that does not, so the
         vertices there are smoothed apart (:func:`reference.geometry.untangle`: 90 vertices
-        inside the corners, by at most 0.3 mm).  The deltas stay, so every shape moves the same.
+        inside the corners, by at most 0.4 mm).  The deltas stay, so every shape moves the same.
     """
     path = Path(path)
     src = load_source(path)

@@ -89,7 +89,7 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
         ``nfev``, ``njev``, ``status`` (0: max_iter, 1: gradient, 2: step, 3: residual,
         4: relative cost change, -1: interrupted), ``message``, ``success``, ``history`` (cost
         per iteration), ``rejected`` (trial points whose cost did not decrease or whose model
-        evaluation failed).
+        evaluation failed), ``failed`` (those whose model evaluation failed).
     """
     x = np.array(x0, dtype=float)
     r = np.asarray(fun(x), dtype=float)
@@ -104,7 +104,7 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
     radius = float(radius) if radius is not None else max(1.0, np.linalg.norm(x))
     history = [cost]
     status, message = 0, "maximum number of iterations reached"
-    rejected = 0
+    rejected = failed = 0
     if callback is not None:
         callback(x.copy(), cost)
     k = 0
@@ -133,6 +133,7 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
                 cost_new = 0.5 * r_new @ r_new if np.all(np.isfinite(r_new)) else np.inf
             except reject as err:
                 r_new, cost_new = None, np.inf
+                failed += 1
                 if progress is not None:
                     progress(f"dogleg {k:3d}: the model failed at the trial point: {err}; step rejected")
             rho = (cost - cost_new) / predicted
@@ -164,7 +165,7 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
         status, message = -1, "interrupted: the best point so far"
     return OptimizeResult(x=x, fun=r, cost=cost, jac=J, grad=g, nit=k, nfev=nfev, njev=njev,
                           status=status, message=message, success=status > 0, history=np.array(history),
-                          rejected=rejected)
+                          rejected=rejected, failed=failed)
 
 
 def minimize_bounded(fun_and_grad: Callable, x0, lower, upper, algorithm: str = "LD_LBFGS",

@@ -127,7 +127,7 @@ def test_a_rejected_step_shrinks_the_radius_below_its_length():
         return f(x)
 
     res = opt.dogleg(failing_once, jac, np.zeros(6), radius=100.0, progress=lines.append)
-    assert res.rejected == 1 and "no answer here" in lines[0]
+    assert res.rejected == 1 and res.failed == 1 and "no answer here" in lines[0]
     radius_after = float(lines[1].split("radius ")[1].split()[0])
     first_step = float(lines[1].split("step ")[1].split()[0])
     assert radius_after <= 0.5 * first_step + 1e-12  # not the old radius / 2 = 50

@@ -25,6 +25,12 @@ def non_background_fraction(png):
 @pytest.mark.parametrize("script", TUTORIALS, ids=[t.stem for t in TUTORIALS])
 def test_tutorial_runs(script, tmp_path):
     env = dict(os.environ, REFERENCE_SMOKE="1", REFERENCE_OUT=str(tmp_path))
+    if "real_rig" in script.name:
+        from conftest import ICT_PATH
+
+        if not ICT_PATH.exists():
+            pytest.skip(f"the ICT face rig is not at {ICT_PATH}")
+        env["REFERENCE_ICT"] = str(ICT_PATH)
     proc = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     pictures = list(tmp_path.glob("*.png"))

@@ -1,0 +1,177 @@
+"""Held-out validation on a real rig: fit expressions that the rig was not built from (Sec. 8.2).
+
+The paper's claim is that the simulated face fits real expressions at least as well as the
+blendshape rig that drives it, with few, meaningful activations.  To test that without fitting
+the rig's own shapes back, :func:`heldout_fits` builds the ICT rig *without* some expressions
+(:func:`reference.ict.from_ict` with ``hold_out``) and fits each held-out shape, at the
+strengths given, as a 3D target in correspondence (Eq. 12-13, no rigid motion: the targets share
+the rig's frame) with three models:
+
+* ``free``: the blendshape rig, weights unbounded (dogleg);
+* ``bounded``: the blendshape rig, weights in [0, 1] (what an animator accepts) and the jaw within
+  +-0.5 rad and +-1 cm (nlopt's bounded L-BFGS);
+* ``muscle``: the simulated face (dogleg, the simulation warm-started from the last state).
+
+Each :class:`Row` reports the RMS and largest error over the face and in the mouth region (the
+skin within ``mouth_radius`` of the lips), the controls used (``|w| > 0.02``) and those outside
+[0, 1], the lips' volume change against the target's (one rule for all: the orbicularis oris
+tets of the harmonic extension of each surface), failed model evaluations, iterations and time.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import face, fitting, ict, quasistatics
+from .rig import Rig
+
+__all__ = ["MOUTH_HELD_OUT", "Row", "mouth_region", "lip_volume", "HeldOut", "heldout_fits", "format_table"]
+
+MOUTH_HELD_OUT = ("mouthRollLower", "mouthShrugUpper", "mouthSmile_L", "mouthStretch_R", "mouthClose", "mouthLeft")
+ACTIVE = 0.02
+
+
+def mouth_region(model, radius: float = 2.0) -> np.ndarray:
+    """Skin vertices within ``radius`` cm of the lips (the ``lip_upper`` / ``lip_lower`` groups)."""
+    lips = np.concatenate([model.groups["lip_upper"], model.groups["lip_lower"]])
+    d, _ = cKDTree(model.neutral[lips]).query(model.neutral, k=1)
+    return np.flatnonzero(d <= radius)
+
+
+def lip_volume(sim, X) -> float:
+    """Volume (cm^3) of the orbicularis oris tets in the flesh state ``X (N, 3)``."""
+    a = sim.anatomy
+    tets = np.unique(np.concatenate([a.muscle(n)["tets"] for n in a.muscle_names if n.startswith("orbicularis_oris")]))
+    P = np.asarray(X)[a.tets[tets]]
+    return float(np.sum(np.linalg.det(np.transpose(P[:, 1:] - P[:, :1], (0, 2, 1)))) / 6.0)
+
+
+@dataclass
+class Row:
+    target: str
+    strength: float
+    model: str
+    rms: float  # cm, over the face
+    max: float
+    mouth_rms: float
+    mouth_max: float
+    used: int  # controls with |w| > ACTIVE (activations for the muscle model)
+    of: int
+    outside: int  # weights outside [0, 1]
+    lip_volume_change: float
+    target_lip_volume_change: float
+    failed: int  # model evaluations that failed
+    iterations: int
+    seconds: float
+    x: np.ndarray = field(default=None, repr=False)  # the fitted surface (V, 3)
+    w: np.ndarray = field(default=None, repr=False)  # the fitted controls
+    activations: np.ndarray = field(default=None, repr=False)  # of the muscle fit
+    flesh: np.ndarray = field(default=None, repr=False)  # of the muscle fit (N, 3)
+
+
+@dataclass
+class HeldOut:
+    """The rig without the held-out shapes, its two faces, and what the fits need."""
+
+    model: object
+    rig: Rig
+    simulation: quasistatics.MuscleSimulation
+    blendshape: face.BlendshapeFace
+    muscle: face.MuscleFace
+    mouth: np.ndarray
+
+
+def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", progress: Callable | None = None) -> HeldOut:
+    """The ICT rig built without ``names``, with its anatomy (``"volumetric"`` or ``"prisms"``)."""
+    from . import anatomy, volumetric
+
+    model = ict.from_ict(ict_path, hold_out=names)
+    if flesh == "volumetric":
+        a = volumetric.build_volumetric(model, progress=progress)
+    elif flesh == "prisms":
+        a = anatomy.build(model, progress=progress)
+    else:
+        raise ValueError(f"flesh must be 'volumetric' or 'prisms', got {flesh!r}")
+    rig = Rig.from_model(model)
+    contacts = quasistatics.default_contacts(a, rig, (model.groups["lip_upper"], model.groups["lip_lower"]),
+                                             model.triangles)
+    sim = quasistatics.MuscleSimulation(a, rig, collisions=contacts)
+    return HeldOut(model, rig, sim, face.BlendshapeFace(rig), face.MuscleFace(sim, max_iter=60), mouth_region(model))
+
+
+def _bounds(h: HeldOut):
+    """Weights in [0, 1]; the jaw within +-0.5 rad and +-1 cm."""
+    jaw = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
+    K = h.rig.n_shapes
+    return np.concatenate([np.zeros(K), -jaw]), np.concatenate([np.ones(K), jaw])
+
+
+def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("free", "bounded", "muscle"),
+                 setup: HeldOut | None = None, max_iter: int = 30, muscle_max_iter: int = 15,
+                 progress: Callable | None = print) -> tuple[list[Row], HeldOut]:
+    """Fit every held-out shape at every strength with every model (module docstring)."""
+    h = setup or make_heldout(ict_path, names, progress=progress)
+    K = h.rig.n_shapes
+    fill = h.simulation.harmonic_fill
+    v0 = lip_volume(h.simulation, h.simulation.anatomy.X)
+    rows = []
+    for name in names:
+        for s in strengths:
+            target = ict.expression(ict_path, name, s)
+            # the target's flesh: its surface extended harmonically, the jaw at rest
+            t_change = lip_volume(h.simulation, fill(target, np.zeros(6))) / v0 - 1
+            for model in models:
+                say = (lambda line: progress(f"    {line}")) if progress else None
+                if progress:
+                    progress(f"{name} at {s:g}: fitting the {model} model")
+                t0 = time.perf_counter()
+                if model == "free":
+                    fit = fitting.fit_geometry(h.blendshape, target, fit_rigid=False, max_iter=max_iter,
+                                               ftol_rel=1e-10, progress=say)
+                elif model == "bounded":
+                    fit = fitting.fit_geometry(h.blendshape, target, fit_rigid=False, method="nlopt",
+                                               bounds=_bounds(h), progress=say)
+                elif model == "muscle":
+                    fit = fitting.fit_geometry(h.muscle, target, fit_rigid=False, max_iter=muscle_max_iter,
+                                               ftol_rel=1e-8, progress=say)
+                else:
+                    raise ValueError(f"unknown model {model!r}")
+                seconds = time.perf_counter() - t0
+                w = fit.pose.w
+                err = np.linalg.norm(fit.x - target, axis=1)
+                act = flesh = None
+                if model == "muscle":
+                    act = h.muscle.activations(w)
+                    used, of = int(np.sum(act > ACTIVE)), len(act)
+                    flesh = h.muscle.state(w)
+                    change = lip_volume(h.simulation, fill(flesh[:h.rig.n_vertices], w[K:])) / v0 - 1
+                else:
+                    used, of = int(np.sum(np.abs(w[:K]) > ACTIVE)), K
+                    change = lip_volume(h.simulation, fill(fit.x, w[K:])) / v0 - 1
+                res = fit.result
+                rows.append(Row(name, s, model, float(np.sqrt(np.mean(err ** 2))), float(err.max()),
+                                float(np.sqrt(np.mean(err[h.mouth] ** 2))), float(err[h.mouth].max()), used, of,
+                                int(np.sum((w[:K] < -1e-6) | (w[:K] > 1 + 1e-6))), change, t_change,
+                                int(getattr(res, "failed", 0)), int(getattr(res, "nit", getattr(res, "nfev", 0))),
+                                seconds, fit.x, w, act, flesh))
+                if progress:
+                    progress("    " + format_table([rows[-1]]).splitlines()[-1])
+    return rows, h
+
+
+def format_table(rows: list[Row]) -> str:
+    """A Markdown table of the rows (errors in mm)."""
+    head = ("| target | model | RMS / max (mm) | mouth RMS / max (mm) | used | outside [0, 1] | lip volume "
+            "(target) | failed | iterations | time (s) |\n|---|---|---|---|---|---|---|---|---|---|")
+    lines = [head]
+    for r in rows:
+        lines.append(f"| {r.target} {r.strength:g} | {r.model} | {10 * r.rms:.2f} / {10 * r.max:.2f} | "
+                     f"{10 * r.mouth_rms:.2f} / {10 * r.mouth_max:.2f} | {r.used}/{r.of} | {r.outside} | "
+                     f"{100 * r.lip_volume_change:+.1f}% ({100 * r.target_lip_volume_change:+.1f}%) | {r.failed} | "
+                     f"{r.iterations} | {r.seconds:.0f} |")
+    return "\n".join(lines)

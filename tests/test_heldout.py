@@ -1,0 +1,49 @@
+"""Held-out validation on the ICT rig: fits of expressions the rig was not built from."""
+
+import numpy as np
+import pytest
+
+from reference import heldout, ict
+
+pytest.importorskip("tetgen")
+
+
+@pytest.fixture(scope="module")
+def held(ict_path):
+    return heldout.make_heldout(ict_path, names=("mouthSmile_L", "mouthStretch_R"))
+
+
+def _neutral_mouth_rms(h, target):
+    return np.sqrt(np.mean(np.sum((h.model.neutral - target) ** 2, axis=1)[h.mouth]))
+
+
+def test_blendshape_fits_of_held_out_shapes(ict_path, held):
+    assert "mouthSmile_L" not in held.rig.names and "mouthSmile_R" in held.rig.names
+    rows, _ = heldout.heldout_fits(ict_path, names=("mouthSmile_L",), strengths=(0.5,), setup=held,
+                                   models=("free", "bounded"), progress=None)
+    free, bounded = rows
+    target = ict.expression(ict_path, "mouthSmile_L", 0.5)
+    neutral = _neutral_mouth_rms(held, target)
+    assert free.mouth_rms < 0.5 * neutral and bounded.mouth_rms < 0.5 * neutral
+    assert free.mouth_rms <= bounded.mouth_rms + 1e-9  # the bounds can only cost accuracy
+    assert bounded.outside == 0 and free.outside > 0  # the free fit leaves [0, 1]
+    assert free.failed == bounded.failed == 0
+    table = heldout.format_table(rows)
+    assert "| mouthSmile_L 0.5 | free |" in table and table.count("\n") == 3
+
+
+def test_mouth_region_is_around_the_lips(held):
+    x = held.model.neutral
+    lips = np.concatenate([held.model.groups["lip_upper"], held.model.groups["lip_lower"]])
+    assert np.isin(lips, held.mouth).all() and len(held.mouth) < len(x) / 3
+
+
+@pytest.mark.slow
+def test_muscle_fit_of_a_held_out_shape(ict_path, held):
+    # the simulated face fits an expression its basis does not hold, with no failed evaluation
+    rows, _ = heldout.heldout_fits(ict_path, names=("mouthStretch_R",), strengths=(0.5,), setup=held,
+                                   models=("muscle",), muscle_max_iter=6, progress=None)
+    (row,) = rows
+    target = ict.expression(ict_path, "mouthStretch_R", 0.5)
+    assert row.failed == 0
+    assert row.mouth_rms < 0.6 * _neutral_mouth_rms(held, target)

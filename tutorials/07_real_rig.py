@@ -1,0 +1,145 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+# ---
+
+# %% [markdown]
+# # Lesson 7: a real rig (the ICT face)
+#
+# The earlier lessons ran on a face this project generated.  A method is only good when it works
+# on a rig it was not designed around, so this lesson takes the ICT Face Model Light (an
+# artist/scan-made ARKit-style rig, MIT licence, in `../shared/ict_face`) through the three steps
+# a real rig needs before the paper's model applies to it:
+#
+# 1. a **jaw joint**: the rig moves its jaw by blendshapes only, the paper wants
+#    $x(b, j) = T(j)(n + Bb)$ with a 6-DOF joint;
+# 2. **the lips** as vertex groups, for lip contact and the mouth region;
+# 3. **a volumetric flesh**: the soft tissue between the skin and the bones, with solid lips.
+#
+# Then it simulates an expression on it.  Point `REFERENCE_ICT` at your own copy of
+# `ict_face.npz` if it is not in `../shared/ict_face`.
+
+# %%
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from reference import geometry, ict, jaw, quasistatics, viz, volumetric
+from reference.rig import Rig
+
+SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
+OUT = Path(os.environ.get("REFERENCE_OUT", "out"))
+ICT = Path(os.environ.get("REFERENCE_ICT", Path("..") / "shared" / "ict_face" / "ict_face.npz"))
+if not ICT.is_file():
+    print(f"the ICT rig is not at {ICT.resolve()}; set REFERENCE_ICT to your ict_face.npz")
+    sys.exit(0)
+OUT.mkdir(parents=True, exist_ok=True)
+
+# %% [markdown]
+# ## Step 1: the jaw of a rig that has none
+#
+# The vertices that move most in `jawOpen` (the chin) seed a rigid fit (Kabsch); the vertices
+# whose motion it explains to 10% form the mandible's rigid set.  Each jaw shape $k$ then has a
+# rigid motion $(R_k, c_k)$ on that set; `jawOpen` is a rotation about the pivot,
+# $c = (I - R)p$; each vertex's weight $w_v$ is the multiple of the rigid motion that best fits its
+# displacements over the four shapes; and a residual blendshape $r_k$ makes
+# $x(e_k, j_k) = n + d_k$ exactly.
+
+# %%
+src = ict.load_source(ICT)
+names = [str(n) for n in src["expression_names"]]
+est = jaw.estimate_jaw(src["neutral"], src["deltas"].astype(float), names)
+print(est)
+model = ict.from_ict(ICT)
+rig = Rig.from_model(model)
+for name in jaw.JAW_SHAPES:
+    b, j = ict.controls(model, **{name: 1.0})
+    err = np.linalg.norm(rig.evaluate(b, j) - ict.expression(ICT, name), axis=1)
+    print(f"{name:10s}: x(e_k, j_k) reproduces the shape to {np.sort(err)[-91]:.1e} cm "
+          f"(max {10 * err.max():.2f} mm at the untangled lip corners)")
+    assert np.sort(err)[-91] < 1e-9
+assert min(est.explained.values()) > 0.5  # the joint carries most of every jaw shape
+
+# %% [markdown]
+# ## Step 2: the lips, and a skin that cuts itself
+#
+# The lips are the skin between the mouth opening (the surface's hole nearest the inner lip
+# contours) and the outer lip contours, split by which half of the opening is nearer along the
+# mesh.  The shipped neutral has its lips pressed *into* each other at the mouth corners: a
+# volume cannot be meshed inside a surface that cuts itself, so the converter moves those
+# vertices apart (at most 0.4 mm).
+
+# %%
+up, lo = model.groups["lip_upper"], model.groups["lip_lower"]
+print(f"upper lip {len(up)} vertices, lower lip {len(lo)} vertices")
+before = geometry.self_intersections(src["neutral"], src["triangles"])[0].size
+after = geometry.self_intersections(model.neutral, model.triangles)[0].size
+moved = np.linalg.norm(model.neutral - src["neutral"], axis=1)
+print(f"self-intersecting triangle pairs: {before} shipped, {after} untangled "
+      f"({(moved > 0).sum()} vertices moved, at most {10 * moved.max():.2f} mm)")
+assert before > 0 and after == 0 and len(up) > 200 and len(lo) > 200
+
+# %% [markdown]
+# ## Step 3: the volumetric flesh
+#
+# Soft-tissue depths at landmarks from the forensic tables (De Greef et al. 2006: forehead
+# 5.5 mm, nose 3, lips 12-13, chin 11, cheeks 18), interpolated harmonically; the bone surface is
+# the skin moved inward by that depth (clamped where it would fold, shrunk where it would cut the
+# skin); the lips have no bone, a wall behind them closes them as solids; TetGen fills the
+# volume keeping the skin's vertices as the first flesh vertices.
+
+# %%
+t = time.perf_counter()
+anat = volumetric.build_volumetric(model)
+q = anat.quality()
+print(f"built in {time.perf_counter() - t:.0f} s: {q}")
+print(f"{len(anat.constrained)} vertices on the cranium and the jaw, {len(anat.muscle_names)} muscles")
+assert q.min_volume > 0 and np.array_equal(anat.X[:anat.n_skin], model.neutral)
+
+# %% [markdown]
+# ## Step 4: a simulated expression
+#
+# The jaw opening by a third of `jawOpen`, and the right smile at half strength, through the
+# muscle tracks (Eq. 5-6): about a minute or two each on two cores.  The energy is defined for inverted tets (Lesson 3), so the rig's warm
+# start is a valid start even where it pushes the skin through the flesh.
+
+# %%
+contacts = quasistatics.default_contacts(anat, rig, (up, lo), model.triangles)
+sim = quasistatics.MuscleSimulation(anat, rig, collisions=contacts)
+# (the tests run this lesson with REFERENCE_SMOKE=1: the rest pose only, the solves take minutes)
+poses = {"rest": {}} if SMOKE else {"jaw open 0.3": {"jawOpen": 0.3}, "smile (right) 0.5": {"mouthSmile_R": 0.5}}
+skins, fleshes, acts = [], [], []
+for label, weights in poses.items():
+    b, j = ict.controls(model, **weights)
+    t = time.perf_counter()
+    res = sim.solve(b, j, max_iter=60)
+    print(f"{label}: converged in {res.iterations} Newton steps, {time.perf_counter() - t:.0f} s, "
+          f"max |f_U| {res.residual:.1e}")
+    assert res.converged
+    skins.append(res.X[:anat.n_skin])
+    fleshes.append(res.X)
+    acts.append(sim.muscles.activations(b, j))
+
+# %% [markdown]
+# ## The picture: the lips, the jaw weights, and the simulated expressions
+
+# %%
+colours = np.tile([0.85, 0.8, 0.75], (len(model.neutral), 1))
+colours[up], colours[lo] = [0.85, 0.2, 0.2], [0.2, 0.3, 0.85]
+viz.render_faces(OUT / "07_ict_lips.png", [model.neutral], model.triangles, colors=colours,
+                 titles=["lip groups: upper red, lower blue"], zoom=2.0,
+                 focus=model.neutral[np.concatenate([up, lo])].mean(axis=0))
+viz.render_faces(OUT / "07_ict_jaw_weights.png", [model.neutral, model.neutral], model.triangles,
+                 scalars=[model.jaw_weights, model.jaw_weights], clim=(0, 1), view=["front", "side"],
+                 titles=["jaw weights (0 to 1)", "jaw weights, side"])
+path = viz.render_anatomy(OUT / "07_ict_simulated.png", skins, model.triangles, fleshes, anat.tets,
+                          anat.muscle_tet_lists(), anat.muscle_names, titles=list(poses), view="front",
+                          activations=acts)
+print(f"wrote {path}")
