@@ -150,7 +150,7 @@ class QuasistaticProblem:
 
     def solve(self, X_C, a, M, X0=None, tol: float = 1e-7, max_iter: int = 50, psd="auto",
               raise_on_failure: bool = True, verbose: bool = False, contact_updates: int = 10,
-              keep_factorisation: bool = False) -> QuasistaticResult:
+              keep_factorisation: bool = False, exact_below: float = 1e-3) -> QuasistaticResult:
         """Newton-Raphson with backtracking on the total energy.
 
         Parameters
@@ -168,7 +168,7 @@ class QuasistaticProblem:
         psd : bool or "auto"
             Project each tet's ``dP/dF`` for the Newton matrix (the line search keeps the exact
             energy, so the answer does not depend on it).  ``"auto"`` projects while the force is
-            above 1e-3 of its first value and uses the exact Hessian after that (quadratic
+            above ``exact_below`` times its first value and uses the exact Hessian after that (quadratic
             convergence), falling back to the projection for a step whose exact matrix cannot be
             factorised or does not point downhill.
         keep_factorisation : bool
@@ -205,7 +205,7 @@ class QuasistaticProblem:
                 break
             if it == max_iter:
                 break
-            project = (r > 1e-3 * residuals[0]) if psd == "auto" else bool(psd)
+            project = (r > exact_below * residuals[0]) if psd == "auto" else bool(psd)
             p = self._newton_direction(X, a, g, project)
             if p is None and not project:
                 p = self._newton_direction(X, a, g, True)

@@ -23,6 +23,11 @@ def deformed(X, kind, seed=0):
         return c + (X - c) * [0.93, 0.96, 0.9] + smooth
     if kind == "stretch":
         return c + (X - c) * [1.08, 1.05, 1.1] + smooth
+    if kind == "inverted":  # some tets inside out, some flat (the energy's extension below J_min)
+        Y = c + (X - c) * [0.93, 0.96, 0.9] + smooth
+        v = np.arange(0, len(X), max(1, len(X) // 12))
+        Y[v] += 0.6 * rng.standard_normal((len(v), 3))
+        return Y
     # a large rotation of the stretched state (rotation alone would leave fibre stretches near
     # 1, the passive curve's kink, where dP/dF jumps and central differences straddle it)
     R = rotation_from_axis_angle([0.4, -1.1, 0.7])
@@ -34,7 +39,12 @@ ACT = np.linspace(0.1, 0.9, 17)
 SMALL_STEPS = tuple(10.0 ** -k for k in range(4, 9))
 
 
-@pytest.mark.parametrize("kind", ["compression", "stretch", "rotation"])
+def test_inverted_state_reaches_the_extension(mesh):
+    J = np.linalg.det(mesh.deformation_gradients(deformed(mesh.X_rest, "inverted")))
+    assert (J <= 0).sum() >= 5 and ((J > 0) & (J < mesh.material.j_min)).sum() >= 5
+
+
+@pytest.mark.parametrize("kind", ["compression", "stretch", "rotation", "inverted"])
 def test_forces_are_minus_energy_gradient(mesh, kind):
     X = deformed(mesh.X_rest, kind)
     f = mesh.forces(X, ACT).reshape(1, -1)
@@ -45,7 +55,7 @@ def test_forces_are_minus_energy_gradient(mesh, kind):
     assert np.abs(f).max() > 1e-2  # not a vacuous check
 
 
-@pytest.mark.parametrize("kind", ["compression", "stretch", "rotation"])
+@pytest.mark.parametrize("kind", ["compression", "stretch", "rotation", "inverted"])
 def test_force_jacobian_directional(mesh, kind):
     X = deformed(mesh.X_rest, kind)
     J = mesh.force_jacobian(X, ACT)
