@@ -55,9 +55,16 @@ class Setup:
         return self.simulation.anatomy
 
 
-def make_setup(model) -> Setup:
+def make_setup(model, anatomy=None) -> Setup:
+    """Both faces of a model: its stored anatomy, the one given, or (for a surface-only model)
+    one built by :func:`reference.anatomy.build`."""
     r = Rig.from_model(model)
-    a = anatomy_mod.Anatomy.from_model(model)
+    if anatomy is not None:
+        a = anatomy
+    elif model.has_volume:
+        a = anatomy_mod.Anatomy.from_model(model)
+    else:
+        a = anatomy_mod.build(model)
     contacts = None
     if {"lip_upper", "lip_lower"} <= set(model.groups):
         contacts = quasistatics.default_contacts(a, r, (model.groups["lip_upper"], model.groups["lip_lower"]),

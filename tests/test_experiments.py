@@ -42,3 +42,15 @@ def test_image_experiment(setup):
     # on this target (made by the muscle model) the muscle fit ends closer in the image and in 3D
     assert out.table["muscle", "shading"]["image_rms"] < out.table["blendshape", "shading"]["image_rms"]
     assert out.table["muscle", "shading"]["posed_rms"] < out.table["blendshape", "shading"]["posed_rms"]
+
+
+def test_setup_of_a_surface_only_model_builds_its_anatomy(tiny):
+    from reference import anatomy, io
+
+    surface = io.FaceModel({k: v for k, v in tiny.arrays.items() if k not in {f.name for f in io.VOLUME_SCHEMA}},
+                           source="surface only")
+    assert not surface.has_volume
+    setup = ex.make_setup(surface)
+    assert setup.anatomy.n_skin == len(tiny.neutral) and len(setup.anatomy.tets) > 0
+    given = anatomy.Anatomy.from_model(tiny)
+    assert ex.make_setup(surface, given).anatomy is given
