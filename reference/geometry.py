@@ -4,16 +4,18 @@
   Trumbore 1997, vectorised over pairs);
 * :func:`self_intersections`: the pairs of triangles of a surface that cut each other without
   sharing a vertex (candidates by a k-d tree of their bounding spheres);
-* :func:`untangle`: a surface moved locally until it no longer cuts itself.
+* :func:`untangle`: a surface moved locally until it no longer cuts itself;
+* :func:`boundary_edges`, :func:`boundary_loops`: the holes of an open surface, in order.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-__all__ = ["segments_cross_triangles", "self_intersections", "untangle"]
+__all__ = ["segments_cross_triangles", "self_intersections", "untangle", "boundary_edges", "boundary_loops"]
 
 
 def segments_cross_triangles(o: np.ndarray, e: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray,
@@ -78,3 +80,38 @@ def untangle(points: np.ndarray, faces: np.ndarray, rounds: int = 30) -> np.ndar
         v = np.unique(f[np.concatenate([i, j])])
         x[v] = 0.5 * x[v] + 0.5 * (A[v] @ x) / deg[v, None]
     raise ValueError(f"the surface still cuts itself after {rounds} rounds of smoothing")
+
+
+def _loop_order(edges: np.ndarray) -> np.ndarray:
+    """The vertices of one closed loop in order, from its directed edges (each vertex once as a tail)."""
+    nxt = dict(zip(edges[:, 0].tolist(), edges[:, 1].tolist()))
+    start = int(edges[0, 0])
+    order = [start]
+    while len(order) <= len(edges):  # a walk along one loop (its length), not over elements
+        v = nxt[order[-1]]
+        if v == start:
+            break
+        order.append(v)
+    if len(order) != len(edges):
+        raise ValueError("a boundary loop is not a simple cycle (the surface is not a manifold there)")
+    return np.array(order)
+
+
+def boundary_edges(triangles: np.ndarray) -> np.ndarray:
+    """Directed edges used by one triangle, as they run in it."""
+    e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    _, inv, counts = np.unique(np.sort(e, axis=1), axis=0, return_inverse=True, return_counts=True)
+    return e[counts[inv.ravel()] == 1]
+
+
+def boundary_loops(triangles: np.ndarray) -> list[np.ndarray]:
+    """The boundary loops of a triangle surface, each an array of vertices in order (the
+    direction of the edges in their triangles)."""
+    edges = boundary_edges(triangles)
+    if not len(edges):
+        return []
+    n = int(edges.max()) + 1
+    G = sp.csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    _, label = connected_components(G + G.T, directed=False)
+    lab = label[edges[:, 0]]
+    return [_loop_order(edges[lab == k]) for k in np.unique(lab)]

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.sparse.csgraph import dijkstra
 
 from . import geometry, io
 from .jaw import JAW_SHAPES, estimate_jaw
@@ -177,17 +177,6 @@ def controls(model: io.FaceModel, **weights: float) -> tuple[np.ndarray, np.ndar
     return b, b @ poses
 
 
-def _boundary_loops(triangles: np.ndarray, V: int) -> list[np.ndarray]:
-    """Vertices of each boundary loop (edges used by one triangle), one array per loop."""
-    e = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(e, axis=0, return_counts=True)
-    b = uniq[counts == 1]
-    G = sp.csr_matrix((np.ones(len(b)), (b[:, 0], b[:, 1])), shape=(V, V))
-    _, label = connected_components(G + G.T, directed=False)
-    verts = np.unique(b)
-    return [verts[label[verts] == k] for k in np.unique(label[verts])]
-
-
 def lip_groups(neutral: np.ndarray, triangles: np.ndarray, curves: dict) -> dict[str, np.ndarray]:
     """The skin vertices of the upper and the lower lip, from the lip contours.
 
@@ -204,7 +193,7 @@ def lip_groups(neutral: np.ndarray, triangles: np.ndarray, curves: dict) -> dict
     if missing:
         raise ValueError(f"lip_groups: the model has no curve(s) {missing}")
     inner = np.concatenate([curves["lip_upper_inner"], curves["lip_lower_inner"]])
-    loops = _boundary_loops(triangles, V)
+    loops = geometry.boundary_loops(triangles)
     if not loops:
         raise ValueError("lip_groups: the surface has no boundary, so no mouth opening")
     centre = x[inner].mean(axis=0)

@@ -45,7 +45,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 
 from . import io
-from .geometry import self_intersections
+from .geometry import boundary_loops, self_intersections
 from .anatomy import (Anatomy, TetQuality, _check_surface, _clamped_thickness, _extrusion_directions,
                       _muscle_specs, _place_muscles, _prism_tets, _settle_thickness, _vertex_adjacency, tet_quality)
 
@@ -100,39 +100,6 @@ def soft_tissue_depth(model: io.FaceModel, table: dict = SOFT_TISSUE_DEPTH) -> n
     h[fixed] = values
     h[free] = spsolve(L[free][:, free].tocsc(), -L[free][:, fixed] @ values)
     return h
-
-
-def _loop_order(edges: np.ndarray) -> np.ndarray:
-    """The vertices of one closed loop in order, from its directed edges (each vertex once as a tail)."""
-    nxt = dict(zip(edges[:, 0].tolist(), edges[:, 1].tolist()))
-    start = int(edges[0, 0])
-    order = [start]
-    while len(order) <= len(edges):  # a walk along one loop (its length), not over elements
-        v = nxt[order[-1]]
-        if v == start:
-            break
-        order.append(v)
-    if len(order) != len(edges):
-        raise ValueError("a boundary loop is not a simple cycle (the surface is not a manifold there)")
-    return np.array(order)
-
-
-def _boundary_edges(triangles: np.ndarray) -> np.ndarray:
-    """Directed edges used by one triangle, as they run in it."""
-    e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
-    _, inv, counts = np.unique(np.sort(e, axis=1), axis=0, return_inverse=True, return_counts=True)
-    return e[counts[inv.ravel()] == 1]
-
-
-def _loops(edges: np.ndarray) -> list[np.ndarray]:
-    """Split directed boundary edges into their loops, each in order."""
-    from scipy.sparse.csgraph import connected_components
-
-    n = int(edges.max()) + 1
-    G = sp.csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
-    _, label = connected_components(G + G.T, directed=False)
-    lab = label[edges[:, 0]]
-    return [_loop_order(edges[lab == k]) for k in np.unique(lab)]
 
 
 def _zip_loops(a: np.ndarray, b: np.ndarray, xa: np.ndarray, xb: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -248,8 +215,8 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     points = np.concatenate([x, Y])
 
     # the closed surface: skin, bone (reversed), walls
-    skin_loops = _loops(_boundary_edges(tri))
-    bone_loops = _loops(_boundary_edges(bone_tri))
+    skin_loops = boundary_loops(tri)
+    bone_loops = boundary_loops(bone_tri)
     mouth_centre = x[lips].mean(axis=0)
     mouth = min(range(len(skin_loops)), key=lambda k: np.linalg.norm(x[skin_loops[k]] - mouth_centre, axis=1).min())
     faces = [tri, bone_id[bone_tri[:, ::-1]]]

@@ -39,3 +39,16 @@ def test_untangle_separates_a_small_fold():
     assert geometry.self_intersections(y, f)[0].size == 0
     moved = np.linalg.norm(y - x, axis=1)
     assert moved.max() < 0.3 and 0 < (moved > 0).sum() < 20  # a local repair
+
+
+def test_boundary_loops_of_a_sphere_with_two_holes():
+    s = trimesh.creation.icosphere(subdivisions=2)
+    x, f = np.array(s.vertices), np.array(s.faces)
+    north, south = np.argmax(x[:, 2]), np.argmin(x[:, 2])
+    open_f = f[~np.isin(f, [north, south]).any(axis=1)]  # two fans removed: two pentagonal holes
+    loops = geometry.boundary_loops(open_f)
+    assert sorted(len(l) for l in loops) == [5, 5]
+    edges = {tuple(e) for e in geometry.boundary_edges(open_f)}
+    for loop in loops:  # consecutive vertices are boundary edges, in their triangles' direction
+        assert all((a, b) in edges for a, b in zip(loop, np.roll(loop, -1)))
+    assert geometry.boundary_loops(f) == []
