@@ -45,9 +45,10 @@ def test_boundary_loops_of_a_sphere_with_two_holes():
     s = trimesh.creation.icosphere(subdivisions=2)
     x, f = np.array(s.vertices), np.array(s.faces)
     north, south = np.argmax(x[:, 2]), np.argmin(x[:, 2])
-    open_f = f[~np.isin(f, [north, south]).any(axis=1)]  # two fans removed: two pentagonal holes
+    open_f = f[~np.isin(f, [north, south]).any(axis=1)]  # two fans removed: two holes
     loops = geometry.boundary_loops(open_f)
-    assert sorted(len(l) for l in loops) == [5, 5]
+    valence = sorted(int(np.any(f == v, axis=1).sum()) for v in (north, south))
+    assert sorted(len(l) for l in loops) == valence
     edges = {tuple(e) for e in geometry.boundary_edges(open_f)}
     for loop in loops:  # consecutive vertices are boundary edges, in their triangles' direction
         assert all((a, b) in edges for a, b in zip(loop, np.roll(loop, -1)))
