@@ -289,7 +289,7 @@ def ict_run(args) -> int:
     print(f"    {anat.quality()}; {len(anat.constrained)} on the bones; {_time.perf_counter() - t:.0f} s")
     progress("simulating two expressions of the rig (Eq. 6)")
     skins, fleshes, acts, titles = [], [], [], []
-    for label, weights in (("smile (right) 0.5", {"mouthSmile_R": 0.5}), ("jaw open 0.5", {"jawOpen": 0.5})):
+    for label, weights in (("smile (right) 0.5", {"mouthSmile_R": 0.5}), ("jaw open 0.3", {"jawOpen": 0.3})):
         b, j = ict_module.controls(h.model, **weights)
         t = _time.perf_counter()
         res = h.simulation.solve(b, j, raise_on_failure=False, max_iter=60)

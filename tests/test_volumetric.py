@@ -77,3 +77,11 @@ def test_ict_volumetric_flesh(ict):
     a = volumetric.build_volumetric(ict)
     q = volumetric.quality(a)
     assert len(a.tets) > 50_000 and q.min_volume > 0 and np.array_equal(a.X[:a.n_skin], ict.neutral)
+
+
+def test_volumetric_anatomy_saves_and_loads(tiny, vol_tiny, tmp_path):
+    surface = {k: v for k, v in tiny.arrays.items() if k not in {f.name for f in io.VOLUME_SCHEMA}}
+    path = io.save(tmp_path / "vol.npz", {**surface, **vol_tiny.to_arrays()})
+    back = anatomy.Anatomy.from_model(io.load(path))
+    assert np.array_equal(back.tets, vol_tiny.tets) and np.array_equal(back.X, vol_tiny.X)
+    assert back.layers == 0 and back.muscle_names == vol_tiny.muscle_names
