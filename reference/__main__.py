@@ -307,18 +307,19 @@ def ict_run(args) -> int:
                                    muscle_max_iter=args.iterations, progress=lambda m: print(f"    {m}", flush=True))
     progress("pictures of the fits")
     target = ict_module.expression(path, args.target, args.strength)
-    label = {"free": "blendshape, free", "bounded": "blendshape, [0, 1]", "muscle": "muscle"}
+    label = {"free": "blendshapes, free", "bounded": "blendshapes, 0..1", "muscle": "muscle model"}
     fits = {label[r.model]: r.x for r in rows}
     tri = h.model.triangles
     lips = np.concatenate([h.model.groups["lip_upper"], h.model.groups["lip_lower"]])
     focus = h.model.neutral[lips].mean(axis=0)
     paths.append(viz.render_faces(out / "ict_fit.png", [target] + list(fits.values()), tri,
-                                  titles=[f"target: {args.target} {args.strength:g} (held out)"] + [f"fit: {k}" for k in fits],
+                                  titles=["target (held out)"] + list(fits),
                                   zoom=2.2, focus=focus))
     errors = [10 * np.linalg.norm(x - target, axis=1) for x in fits.values()]
     top = max(np.percentile(e, 99.5) for e in errors)
     paths.append(viz.render_faces(out / "ict_fit_error.png", list(fits.values()), tri, scalars=errors, cmap="magma",
-                                  clim=(0, top), titles=[f"{k}: |x - target| (mm)" for k in fits], zoom=2.2, focus=focus))
+                                  clim=(0, top), titles=[f"{k}: error" for k in fits], zoom=2.2, focus=focus,
+                                  scalar_title="|x - target| (mm)"))
     muscle = next(r for r in rows if r.model == "muscle")
     paths.append(viz.render_anatomy(out / "ict_fit_activations.png", [muscle.x], tri, [muscle.flesh], anat.tets,
                                     anat.muscle_tet_lists(), anat.muscle_names, titles=["muscle fit: activations"],

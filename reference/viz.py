@@ -63,7 +63,7 @@ def _save(plotter, path) -> Path:
 
 def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
                  columns: int | None = None, tile=(360, 420), zoom: float = 1.0,
-                 scalars=None, cmap="viridis", clim=None, focus=None) -> Path:
+                 scalars=None, cmap="viridis", clim=None, focus=None, scalar_title: str = "value") -> Path:
     """Render one or more surfaces side by side into a PNG.
 
     Parameters
@@ -82,6 +82,8 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
         Tiles per row (default: all in one row up to 5).
     scalars : list of ndarray (V,), optional
         Colour each tile by a scalar field (e.g. jaw weights) instead of ``colors``.
+    scalar_title : str
+        The colour bar's title (name and unit of the scalar field).
     focus : ndarray (3,), optional
         Point the cameras look at (default: the centre of the first surface).
 
@@ -100,8 +102,8 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
         plotter.set_background("white")
         mesh = pv.PolyData(np.asarray(X, dtype=float), cells)
         if scalars is not None:
-            mesh.point_data["value"] = np.asarray(scalars[i], dtype=float)
-            plotter.add_mesh(mesh, scalars="value", cmap=cmap, clim=clim, smooth_shading=True,
+            mesh.point_data[scalar_title] = np.asarray(scalars[i], dtype=float)
+            plotter.add_mesh(mesh, scalars=scalar_title, cmap=cmap, clim=clim, smooth_shading=True,
                              show_scalar_bar=(i == 0))
         elif colors is not None:
             mesh.point_data["rgb"] = np.round(255 * np.clip(colors, 0, 1)).astype(np.uint8)

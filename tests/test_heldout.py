@@ -40,10 +40,13 @@ def test_mouth_region_is_around_the_lips(held):
 
 @pytest.mark.slow
 def test_muscle_fit_of_a_held_out_shape(ict_path, held):
-    # the simulated face fits an expression its basis does not hold, with no failed evaluation
+    # the simulated face fits an expression its basis does not hold better than the blendshapes
+    # held to [0, 1], with few activations and no failed evaluation (measured: mouth RMS 0.37 mm
+    # against 0.47 bounded, 0.44 free and 1.98 for the neutral; 3 of 17 activations; about 5 min)
     rows, _ = heldout.heldout_fits(ict_path, names=("mouthStretch_R",), strengths=(0.5,), setup=held,
-                                   models=("muscle",), muscle_max_iter=6, progress=None)
-    (row,) = rows
+                                   muscle_max_iter=3, progress=None)
+    free, bounded, muscle = rows
     target = ict.expression(ict_path, "mouthStretch_R", 0.5)
-    assert row.failed == 0
-    assert row.mouth_rms < 0.6 * _neutral_mouth_rms(held, target)
+    assert muscle.failed == 0
+    assert muscle.mouth_rms < 0.3 * _neutral_mouth_rms(held, target)
+    assert muscle.mouth_rms < bounded.mouth_rms and muscle.used <= 6

@@ -138,7 +138,7 @@ viz.render_faces(OUT / "07_ict_lips.png", [model.neutral], model.triangles, colo
                  focus=model.neutral[np.concatenate([up, lo])].mean(axis=0))
 viz.render_faces(OUT / "07_ict_jaw_weights.png", [model.neutral, model.neutral], model.triangles,
                  scalars=[model.jaw_weights, model.jaw_weights], clim=(0, 1), view=["front", "side"],
-                 titles=["jaw weights (0 to 1)", "jaw weights, side"])
+                 titles=["jaw weights", "jaw weights, side"], scalar_title="jaw weight (0 cranium, 1 jaw)")
 path = viz.render_anatomy(OUT / "07_ict_simulated.png", skins, model.triangles, fleshes, anat.tets,
                           anat.muscle_tet_lists(), anat.muscle_names, titles=list(poses), view="front",
                           activations=acts)
