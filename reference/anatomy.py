@@ -294,6 +294,13 @@ class Anatomy:
                 "curve_bary": d["muscle_curve_bary"][c0:c1],
                 "rest_length": float(d["muscle_rest_length"][m]), "full_length": float(d["muscle_full_length"][m])}
 
+    def muscle_volume(self, X: np.ndarray, prefix: str = "orbicularis_oris") -> float:
+        """Volume (cm^3) of the tets of the muscles whose names start with ``prefix`` (each tet
+        once) in the flesh state ``X (N, 3)``: with the default, the lips' volume."""
+        tets = np.unique(np.concatenate([self.muscle(n)["tets"] for n in self.muscle_names if n.startswith(prefix)]))
+        P = np.asarray(X)[self.tets[tets]]  # (T, 4, 3)
+        return float(np.sum(np.linalg.det(np.transpose(P[:, 1:] - P[:, :1], (0, 2, 1)))) / 6.0)
+
     def muscle_tet_lists(self) -> list[np.ndarray]:
         """The tets of every muscle, one array per muscle (in ``muscle_names`` order)."""
         o = self.muscles["muscle_tet_offsets"]

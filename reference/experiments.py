@@ -111,11 +111,7 @@ def make_target(setup: Setup, weights: dict, extra: dict, noise: float = 0.01, t
 
 def lip_volume(setup: Setup, X) -> float:
     """Volume (cm^3) of the orbicularis oris tets in the flesh state ``X (N, 3)``."""
-    a = setup.anatomy
-    tets = np.unique(np.concatenate([a.muscle(name)["tets"] for name in a.muscle_names if name.startswith("orbicularis_oris")]))
-    P = np.asarray(X)[a.tets[tets]]  # (T, 4, 3)
-    D = np.transpose(P[:, 1:] - P[:, :1], (0, 2, 1))
-    return float(np.sum(np.linalg.det(D)) / 6.0)
+    return setup.anatomy.muscle_volume(X, "orbicularis_oris")
 
 
 @dataclass

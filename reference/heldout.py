@@ -30,7 +30,8 @@ from scipy.spatial import cKDTree
 from . import face, fitting, ict, quasistatics
 from .rig import Rig
 
-__all__ = ["MOUTH_HELD_OUT", "Row", "mouth_region", "lip_volume", "HeldOut", "heldout_fits", "format_table"]
+__all__ = ["MOUTH_HELD_OUT", "Row", "mouth_region", "lip_volume", "HeldOut", "make_heldout", "heldout_fits",
+           "format_table"]
 
 MOUTH_HELD_OUT = ("mouthRollLower", "mouthShrugUpper", "mouthSmile_L", "mouthStretch_R", "mouthClose", "mouthLeft")
 ACTIVE = 0.02
@@ -45,10 +46,7 @@ def mouth_region(model, radius: float = 2.0) -> np.ndarray:
 
 def lip_volume(sim, X) -> float:
     """Volume (cm^3) of the orbicularis oris tets in the flesh state ``X (N, 3)``."""
-    a = sim.anatomy
-    tets = np.unique(np.concatenate([a.muscle(n)["tets"] for n in a.muscle_names if n.startswith("orbicularis_oris")]))
-    P = np.asarray(X)[a.tets[tets]]
-    return float(np.sum(np.linalg.det(np.transpose(P[:, 1:] - P[:, :1], (0, 2, 1)))) / 6.0)
+    return sim.anatomy.muscle_volume(X, "orbicularis_oris")
 
 
 @dataclass

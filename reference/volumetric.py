@@ -46,8 +46,8 @@ from scipy.sparse.linalg import spsolve
 
 from . import io
 from .geometry import boundary_loops, self_intersections
-from .anatomy import (Anatomy, TetQuality, _check_surface, _clamped_thickness, _extrusion_directions,
-                      _muscle_specs, _place_muscles, _prism_tets, _settle_thickness, _vertex_adjacency, tet_quality)
+from .anatomy import (Anatomy, _check_surface, _clamped_thickness, _extrusion_directions, _muscle_specs,
+                      _place_muscles, _prism_tets, _settle_thickness, _vertex_adjacency)
 
 __all__ = ["SOFT_TISSUE_DEPTH", "soft_tissue_depth", "build_volumetric"]
 
@@ -274,8 +274,3 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     h_lips = np.where(lips, _clamped_thickness(x, A, d, soft_tissue_depth(model)), h)
     anatomy.muscles = _place_muscles(specs, model, anatomy, h_lips, d, None)
     return anatomy
-
-
-def quality(anatomy: Anatomy) -> TetQuality:
-    """The mesh quality of an anatomy (volumes, dihedral angles, radius ratios)."""
-    return tet_quality(anatomy.X, anatomy.tets)

@@ -209,3 +209,14 @@ def test_locate_points_round_trip(small):
     np.testing.assert_allclose(np.einsum("pa,pad->pd", ww, a.X[a.tets[tt]]), p, atol=1e-10)
     with pytest.raises(ValueError, match="outside the tet mesh"):
         anatomy.locate_points(a.X, a.tets, np.array([[0.0, 0.0, 100.0]]))
+
+
+def test_muscle_volume_counts_each_tet_once_and_scales_as_a_volume(tiny):
+    a = anatomy.Anatomy.from_model(tiny)
+    lips = np.unique(np.concatenate([a.muscle(n)["tets"] for n in a.muscle_names if n.startswith("orbicularis_oris")]))
+    P = a.X[a.tets[lips]]
+    expected = np.sum(np.linalg.det(np.transpose(P[:, 1:] - P[:, :1], (0, 2, 1)))) / 6.0
+    assert a.muscle_volume(a.X) == pytest.approx(expected, rel=1e-12) and expected > 0
+    assert a.muscle_volume(1.1 * a.X) == pytest.approx(1.331 * expected, rel=1e-12)
+    both = a.muscle_volume(a.X, "orbicularis_oris_upper") + a.muscle_volume(a.X, "orbicularis_oris_lower")
+    assert both >= a.muscle_volume(a.X) - 1e-12  # overlapping muscles are not counted twice in the union

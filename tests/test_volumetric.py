@@ -26,7 +26,7 @@ def test_mesh_is_valid_and_keeps_the_skin(tiny, vol_tiny):
     a = vol_tiny
     V = len(tiny.neutral)
     assert a.n_skin == V and np.array_equal(a.X[:V], tiny.neutral)
-    q = volumetric.quality(a)
+    q = a.quality()
     assert q.min_volume > 0 and q.min_dihedral > 0.1 and q.mean_aspect < 3.0
     assert len(a.tets) > 2 * len(anatomy.build(tiny).tets) / 3  # a filled volume, not a shell
     assert np.all(a.constrained >= V)  # bones only on the bone surface
@@ -75,7 +75,7 @@ def test_the_shipped_ict_skin_cuts_itself_and_is_refused(ict_path):
 
 def test_ict_volumetric_flesh(ict):
     a = volumetric.build_volumetric(ict)
-    q = volumetric.quality(a)
+    q = a.quality()
     assert len(a.tets) > 50_000 and q.min_volume > 0 and np.array_equal(a.X[:a.n_skin], ict.neutral)
 
 
