@@ -423,7 +423,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except io.ModelFormatError as err:
+    except (io.ModelFormatError, ImportError) as err:  # a bad model file; an optional package missing
         print(f"error: {err}", file=sys.stderr)
         return 2
 

@@ -50,3 +50,11 @@ def test_info_and_bad_file(tmp_path, capsys):
     np.savez(bad, format=np.array(io.FORMAT), format_version=np.array(1))
     assert main(["info", str(bad)]) == 2
     assert "missing required field" in capsys.readouterr().err
+
+
+def test_ict_demo_refuses_a_missing_rig_and_an_unknown_target(tmp_path, capsys, ict_path):
+    assert main(["demo", "--model", f"ict:{tmp_path / 'nowhere.npz'}", "--out", str(tmp_path)]) == 2
+    assert "is not at" in capsys.readouterr().err
+    assert main(["demo", "--model", f"ict:{ict_path}", "--target", "mouthPucker", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "not an ICT expression" in err and "mouthSmile_L" in err
