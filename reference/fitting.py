@@ -35,7 +35,8 @@ import scipy.sparse.linalg as spla
 from . import optimize, render
 from .face import euler_rotation, rigid_jacobian, rigid_transform
 
-__all__ = ["Pose", "Fit", "fit_geometry", "geometry_objective", "fit_light_albedo", "fit_curves", "fit_shading",
+__all__ = ["Pose", "Fit", "fit_geometry", "geometry_objective", "fit_light_albedo", "fit_curves", "curves_objective",
+           "fit_shading",
            "project_curves", "curve_residuals", "smoothness_matrix", "mesh_edges"]
 
 
@@ -322,19 +323,10 @@ def curve_residuals(camera, x, curves: dict, drawn: dict, dx_dp=None):
     return (r, np.vstack(jac)) if dx_dp is not None else r
 
 
-def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=None, lam: float = 1.0,
-               method: str = "dogleg", bounds=None, progress: Callable | None = None, **options) -> Fit:
-    """Fit controls and a rigid motion to curves drawn on an image (Eq. 15).
-
-    ``r(p) = [ q - c(q) for every drawn point q ; sqrt(lam) w ]`` (pixels; see
-    :func:`curve_residuals`).  Curves leave most controls undetermined, so ``lam`` matters:
-    on the tiny face at 160 x 120 the shape error after this fit was 17, 3.3, 1.5 and 1.2 mm for
-    ``lam`` = 0.01, 0.1, 1 and 10 (squared pixels per unit weight); the default is 1.
-    """
-    pose = _start(face, pose0)
+def curves_objective(face, camera: render.Camera, curves: dict, drawn: dict, lam: float):
+    """Eq. 15's residual ``r(p) = [q - c(q) ; sqrt(lam) w]``, its Jacobian and ``(F, dF/dp)``
+    with ``F = 1/2 |r|^2``, as used by :func:`fit_curves`; ``p = (w, theta, t)``."""
     n_w = face.n_controls
-    if not drawn:
-        raise ValueError("fit_curves needs at least one drawn curve")
     root = np.sqrt(lam)
 
     def fun(p):
@@ -353,6 +345,23 @@ def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=Non
         r = fun(p)
         return 0.5 * r @ r, jac(p).T @ r
 
+    return fun, jac, fun_and_grad
+
+
+def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=None, lam: float = 1.0,
+               method: str = "dogleg", bounds=None, progress: Callable | None = None, **options) -> Fit:
+    """Fit controls and a rigid motion to curves drawn on an image (Eq. 15).
+
+    ``r(p) = [ q - c(q) for every drawn point q ; sqrt(lam) w ]`` (pixels; see
+    :func:`curve_residuals`).  Curves leave most controls undetermined, so ``lam`` matters:
+    on the tiny face at 160 x 120 the shape error after this fit was 17, 3.3, 1.5 and 1.2 mm for
+    ``lam`` = 0.01, 0.1, 1 and 10 (squared pixels per unit weight); the default is 1.
+    """
+    pose = _start(face, pose0)
+    n_w = face.n_controls
+    if not drawn:
+        raise ValueError("fit_curves needs at least one drawn curve")
+    fun, jac, fun_and_grad = curves_objective(face, camera, curves, drawn, lam)
     res = _run(fun, jac, pose.pack(), method, bounds, fun_and_grad, progress, options)
     pose = Pose.unpack(res.x, n_w)
     x = rigid_transform(face.evaluate(pose.w), pose.theta, pose.t)

@@ -162,6 +162,29 @@ def test_curve_residual_jacobian(tiny, bf, scene):
         fitting.curve_residuals(camera, x, tiny.curves, {"nose": drawn["eye_upper_L"]})
 
 
+@pytest.mark.parametrize("which", ["bf", "mf"])
+def test_curves_objective_full_jacobian(tiny, scene, which, request):
+    """Eq. 15's whole residual (curve rows and the regulariser rows) by central differences,
+    and the nlopt gradient against J^T r, for both faces."""
+    f = request.getfixturevalue(which)
+    camera, _ = scene
+    target = face.rigid_transform(f.evaluate(controls(f, AU12_L=0.8, AU18=0.2)), THETA, T)
+    drawn = fitting.project_curves(camera, target, tiny.curves)
+    p = fitting.Pose(controls(f, AU12_L=0.5, AU1=0.3, jaw_rx=0.02), THETA * 0.5, T * 0.5).pack()
+    fun, jac, fun_and_grad = fitting.curves_objective(f, camera, tiny.curves, drawn, lam=0.7)
+    r, J = fun(p), jac(p)
+    n_w = f.n_controls
+    assert np.abs(r[-n_w:]).max() > 0.1 and np.abs(r[:-n_w]).max() > 0.5  # both blocks act
+    if which == "bf":  # every column
+        res = gc.check_jacobian(fun, J, p, tol=1e-6, steps=(1e-6, 1e-7))
+    else:  # the simulation converges to 1e-9: larger steps, along random directions
+        dirs = np.random.default_rng(3).standard_normal((3, len(p))) * 0.3
+        res = gc.check_jacobian(fun, J, p, tol=1e-6, directions=dirs, steps=(1e-4, 1e-5))
+    assert res.ok, str(res)
+    F, g = fun_and_grad(p)
+    assert F == pytest.approx(0.5 * r @ r, rel=1e-12) and np.abs(g - J.T @ r).max() < 1e-12 * np.abs(g).max()
+
+
 def test_curve_fit_reaches_the_drawn_curves(tiny, bf, scene):
     camera, _ = scene
     w_true = controls(bf, AU12_L=0.7, AU18=0.3)
