@@ -150,3 +150,34 @@ def test_jaw_open_with_contacts_converges(sim):
     assert res.converged
     up, lo = sim.problem.collisions.terms[0].verts  # the mouth is open: the lips far apart
     assert res.X[up, 1].mean() > res.X[lo, 1].mean() + 1.0
+
+
+@pytest.mark.parametrize("band, s", [("onset (cubic)", 0.012), ("past the onset (quadratic)", -0.02),
+                                     ("apart", 0.05)])
+def test_lip_penalty_derivatives_in_each_band(band, s):
+    """One vertex over one triangle at a height s in each band of the C2 penalty: energy, force
+    and Hessian by central differences (the onset band 0 < s < delta is the cubic part)."""
+    lips = col.LipContact(np.array([[3, 4, 5]]), np.array([[0, 1, 2]]), stiffness=200.0, delta=0.03)
+    X = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.2, 0.25, s], [5, 5, 5], [6, 5, 5]], dtype=float)
+    X[:3] += 0.01 * np.random.default_rng(4).standard_normal((3, 3))  # a tilted triangle
+    lips.pairs = np.array([[3, 0, 1, 2]])
+    d = lips.distances(X)[0]
+    g = lips.delta - d
+    if band.startswith("onset"):
+        assert 0 < g < lips.delta  # the cubic part is what this case exercises
+    elif band.startswith("past"):
+        assert g > lips.delta
+    else:
+        assert g < 0
+    f = lips.forces(X)
+    x = X.reshape(-1)
+    res = gc.check_jacobian(lambda v: lips.energy(v.reshape(-1, 3)), -f.reshape(1, -1), x, tol=1e-6,
+                            steps=(1e-5, 1e-6))
+    assert res.ok, f"{band}: forces {res}"
+    H = lips.hessian(X).toarray()
+    res = gc.check_jacobian(lambda v: lips.forces(v.reshape(-1, 3)).reshape(-1), -H, x, tol=1e-6, steps=(1e-5, 1e-6))
+    assert res.ok, f"{band}: Hessian {res}"
+    if g > 0:
+        assert np.abs(f).max() > 1e-3 and np.abs(H).max() > 1e-2  # the penalty acts
+    else:
+        assert np.abs(f).max() == 0 and np.abs(H).max() == 0
