@@ -134,7 +134,7 @@ for label, weights in poses.items():
 colours = np.tile([0.85, 0.8, 0.75], (len(model.neutral), 1))
 colours[up], colours[lo] = [0.85, 0.2, 0.2], [0.2, 0.3, 0.85]
 viz.render_faces(OUT / "07_ict_lips.png", [model.neutral], model.triangles, colors=colours,
-                 titles=["lip groups: upper red, lower blue"], zoom=2.0,
+                 titles=["lips: upper red, lower blue"], zoom=2.0, tile=(520, 440),
                  focus=model.neutral[np.concatenate([up, lo])].mean(axis=0))
 viz.render_faces(OUT / "07_ict_jaw_weights.png", [model.neutral, model.neutral], model.triangles,
                  scalars=[model.jaw_weights, model.jaw_weights], clim=(0, 1), view=["front", "side"],
