@@ -43,6 +43,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from . import io
+from .constitutive import InvertedElementError
 from .muscles import MuscleModel
 from .poisson import DirichletSolver, blendshape_volume_basis, laplacian, tet_gradients
 from .rig import Rig, jaw_transform, jaw_transform_derivative
@@ -136,7 +137,15 @@ class TetQuality:
 
 
 def tet_quality(X: np.ndarray, tets: np.ndarray) -> TetQuality:
-    """Volumes, dihedral angles and radius ratios of all tets (raises on inverted tets)."""
+    """Volumes, dihedral angles and radius ratios of all tets.
+
+    Raises :class:`reference.constitutive.InvertedElementError` naming the tets whose volume is
+    zero or negative (the measures are meaningless for them)."""
+    X, tets = np.asarray(X, dtype=float), np.asarray(tets)
+    six_vol = np.linalg.det(X[tets[:, 1:]] - X[tets[:, :1]])
+    bad = np.flatnonzero(six_vol <= 0)
+    if bad.size:
+        raise InvertedElementError(bad, six_vol[bad] / 6.0)
     G, vol = tet_gradients(X, tets)
     g = G / np.linalg.norm(G, axis=2, keepdims=True)  # inward unit normals of the opposite faces
     pairs = np.array([(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)])

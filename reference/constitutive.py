@@ -76,8 +76,9 @@ that inverts tets (a rig's skin pushed through a thin flesh) is a valid starting
 and ``d2J`` are written with cofactors (``dJ = cof F``, ``d2J_ijkl = e_ikm e_jln F_mn``), which
 hold for every ``F``, and the closed-form eigen-system uses the signed SVD (the smallest singular
 value negative when ``J < 0``).  Quantities that need a non-inverted tet (the mesh quality, a
-converged answer's report) count the tets below ``J_min`` themselves; :class:`InvertedElementError`
-is what they raise.
+converged answer's report) check the tets themselves: the quasistatic result counts those below
+``J_min`` and inverted, and :func:`reference.anatomy.tet_quality` raises
+:class:`InvertedElementError` on a tet that is not upright.
 
 References
 ----------
@@ -129,8 +130,8 @@ class Material:
 
 
 class InvertedElementError(ValueError):
-    """Some elements have ``J = det F <= 0`` where a caller needs them upright; ``elements``
-    holds their indices.  (The energy itself is defined for inverted elements.)"""
+    """Some elements are inverted or flat where a caller needs them upright (the mesh quality of
+    a rest mesh); ``elements`` holds their indices.  (The energy is defined for inverted elements.)"""
 
     def __init__(self, elements: np.ndarray, J: np.ndarray):
         self.elements = elements

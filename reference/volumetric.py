@@ -200,8 +200,8 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
                          "first, for example with reference.geometry.untangle")
     say("soft-tissue depths from the forensic table, and the bone surface")
     d = _extrusion_directions(x, tri, A, normal_smoothing)
-    h = _clamped_thickness(x, A, d, depth_scale * soft_tissue_depth(model))
-    h, _, _, _ = _settle_thickness(x, tri, A, d, h, _prism_tets(tri, V, 1), 1)
+    wanted = _clamped_thickness(x, A, d, depth_scale * soft_tissue_depth(model))
+    h, _, _, _ = _settle_thickness(x, tri, A, d, wanted, _prism_tets(tri, V, 1), 1)
     lips = np.zeros(V, bool)
     lips[np.concatenate([model.groups["lip_upper"], model.groups["lip_lower"]])] = True
     # the bone surface: every skin triangle with no lip vertex, moved inward; ids V + k
@@ -271,6 +271,6 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     say("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")
     anatomy.jaw_weights = np.clip(anatomy.poisson_solver.solve(w), 0.0, 1.0)
     say(f"placing {len(specs)} muscles from landmarks")
-    h_lips = np.where(lips, _clamped_thickness(x, A, d, soft_tissue_depth(model)), h)
+    h_lips = np.where(lips, wanted, h)  # the lips have no bone: their muscles sit at the wanted depth
     anatomy.muscles = _place_muscles(specs, model, anatomy, h_lips, d, None)
     return anatomy

@@ -220,3 +220,15 @@ def test_muscle_volume_counts_each_tet_once_and_scales_as_a_volume(tiny):
     assert a.muscle_volume(1.1 * a.X) == pytest.approx(1.331 * expected, rel=1e-12)
     both = a.muscle_volume(a.X, "orbicularis_oris_upper") + a.muscle_volume(a.X, "orbicularis_oris_lower")
     assert both >= a.muscle_volume(a.X) - 1e-12  # overlapping muscles are not counted twice in the union
+
+
+def test_tet_quality_refuses_inverted_tets_naming_them(tiny):
+    from reference.constitutive import InvertedElementError
+
+    a = anatomy.Anatomy.from_model(tiny)
+    tets = a.tets.copy()
+    tets[[3, 7]] = tets[[3, 7]][:, [0, 2, 1, 3]]  # two tets turned inside out
+    with pytest.raises(InvertedElementError, match=r"2 inverted element\(s\).*first \[3, 7\]") as err:
+        anatomy.tet_quality(a.X, tets)
+    assert err.value.elements.tolist() == [3, 7]
+    assert anatomy.tet_quality(a.X, a.tets).min_volume > 0
