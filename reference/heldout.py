@@ -27,7 +27,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import face, fitting, ict, quasistatics
+from . import anatomy, face, fitting, ict, quasistatics, volumetric
 from .rig import Rig
 
 __all__ = ["MOUTH_HELD_OUT", "Row", "mouth_region", "lip_volume", "HeldOut", "make_heldout", "heldout_fits",
@@ -86,8 +86,6 @@ class HeldOut:
 
 def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", progress: Callable | None = None) -> HeldOut:
     """The ICT rig built without ``names``, with its anatomy (``"volumetric"`` or ``"prisms"``)."""
-    from . import anatomy, volumetric
-
     model = ict.from_ict(ict_path, hold_out=names)
     if flesh == "volumetric":
         a = volumetric.build_volumetric(model, progress=progress)

@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from reference import jaw
-from reference.rig import Rig, jaw_transform
+from reference.rig import Rig
 
 
 def test_rigid_fit_recovers_a_motion_and_ignores_zero_weights():
