@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -20,7 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from . import io
+from .errors import FaceKitError, InputError
 from .ict import from_ict
+from .io import DEFAULT_MODELS
 from .rig import Rig
 
 
@@ -129,7 +132,7 @@ def anatomy_pictures(model, out: Path, prefix: str, progress) -> list:
     mouth = np.mean([model.neutral[model.landmarks[k]] for k in ("mouth_corner_L", "mouth_corner_R")], axis=0)
     paths.append(draw(out / f"{prefix}_muscles_expressions.png", [(zero_b, zero_j)] + poses,
                       ["neutral"] + list(table), "front", zoom=1.8, focus=mouth))
-    print(f"    activations a_m(L(C_m(b, j))) (Eq. 9), the three largest per expression:")
+    print("    activations a_m(L(C_m(b, j))) (Eq. 9), the three largest per expression:")
     for name, (b, j) in zip(table, poses):
         a = muscles.activations(b, j)
         top = np.argsort(-a)[:3]
@@ -264,7 +267,8 @@ def ict_run(args) -> int:
     flesh, simulated expressions and the held-out fit with both models (Sec. 8.2 on a real rig)."""
     import time as _time
 
-    from . import heldout, ict as ict_module, jaw, viz
+    from . import heldout, jaw, viz
+    from . import ict as ict_module
 
     path = Path(args.ict) if args.ict else ICT_DEFAULT
     if not path.is_file():
@@ -333,6 +337,7 @@ def ict_run(args) -> int:
 
 
 def demo(args) -> int:
+    _check_demo(args)
     if args.model == "ict" or args.model.startswith("ict:"):
         args.ict = args.model[4:] or args.ict
         return ict_run(args)
@@ -382,20 +387,58 @@ def info(args) -> int:
     print(f"  bounding box: {np.round(lo, 2).tolist()} .. {np.round(hi, 2).tolist()}")
     print(f"  blendshapes ({len(model.blendshape_names)}): {', '.join(map(str, model.blendshape_names))}")
     print(f"  landmarks ({len(model.landmarks)}): {', '.join(list(model.landmarks)[:12])}, ...")
-    print(f"  curves: " + ", ".join(f"{k} ({len(v)})" for k, v in model.curves.items()))
+    print("  curves: " + ", ".join(f"{k} ({len(v)})" for k, v in model.curves.items()))
     if model.groups:
-        print(f"  groups: " + ", ".join(f"{k} ({len(v)})" for k, v in model.groups.items()))
+        print("  groups: " + ", ".join(f"{k} ({len(v)})" for k, v in model.groups.items()))
     return 0
 
 
 def build(args) -> int:
     from data_small import make_face
 
+    if args.out and not args.columns:
+        raise InputError("build: --out needs --columns (without it, build regenerates the shipped tiny and "
+                         "small models in data_small/, and only with --in-place)")
+    if not args.columns and not args.in_place:
+        raise InputError(f"build: without --columns this rewrites the shipped models in {make_face.HERE}; "
+                         "pass --in-place to do that, or --columns N --out FILE for a model of your own")
     argv = ["--columns", str(args.columns)] if args.columns else []
-    if args.out:
-        argv += ["--out", str(args.out)]
+    if args.columns:
+        out = Path(args.out) if args.out else Path(f"face_{args.columns}.npz")
+        _writable(out.parent if str(out.parent) else Path("."), "--out")
+        argv += ["--out", str(out)]
     make_face.main(argv)
     return 0
+
+
+def _writable(folder: Path, flag: str) -> None:
+    """Make ``folder`` (and its parents) and check that a file can be written there, before any work."""
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"{flag}: {folder} exists and is not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".reference-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise InputError(f"{flag}: cannot write into {folder} ({err.strerror or err})") from None
+
+
+def _check_demo(args) -> None:
+    """Everything ``demo`` can check before it starts working."""
+    _writable(Path(args.out), "--out")
+    if args.experiments not in ("none", "tiny", "small") and not Path(args.experiments).is_file():
+        raise InputError(f"--experiments: expected tiny, small, none or a model file, got {args.experiments!r}")
+    if args.ict and not Path(args.ict).is_file():
+        raise InputError(f"--ict: no file at {args.ict}")
+    if args.model.startswith("ict:") and not Path(args.model[4:]).is_file():
+        raise InputError(f"--model: no ICT rig file at {args.model[4:]}")
+    if args.model not in DEFAULT_MODELS and not args.model.startswith("ict") and not Path(args.model).is_file():
+        raise InputError(f"--model: expected {', '.join(DEFAULT_MODELS)}, ict[:PATH] or a model file, got {args.model!r}")
+    if not 0.0 < args.strength <= 2.0:
+        raise InputError(f"--strength: expected a weight in (0, 2], got {args.strength}")
+    if args.iterations < 1:
+        raise InputError(f"--iterations: expected a positive count, got {args.iterations}")
 
 
 def main(argv=None) -> int:
@@ -418,14 +461,25 @@ def main(argv=None) -> int:
     p.set_defaults(func=info)
     p = sub.add_parser("build", help="regenerate the stylised face")
     p.add_argument("--columns", type=int, help="odd number of grid columns (default: tiny and small)")
-    p.add_argument("--out", type=Path, help="output file (with --columns)")
+    p.add_argument("--out", type=Path, help="output file (with --columns; default face_N.npz here)")
+    p.add_argument("--in-place", action="store_true",
+                   help="without --columns: rewrite the shipped tiny and small models in data_small/")
     p.set_defaults(func=build)
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (io.ModelFormatError, ImportError) as err:  # a bad model file; an optional package missing
-        print(f"error: {err}", file=sys.stderr)
+    except (FaceKitError, OSError, ImportError) as err:  # a refusal, a file system error, a missing extra
+        print(f"error: {_one_line(err)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+def _one_line(err: BaseException) -> str:
+    if isinstance(err, OSError) and err.filename:
+        return f"{err.strerror or err} ({err.filename})"
+    return " ".join(str(err).split()) or type(err).__name__
 
 
 if __name__ == "__main__":

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import InputError
+
 __all__ = ["KINDS", "activation", "activation_slope"]
 
 KINDS = ("linear", "smooth")
@@ -31,7 +33,7 @@ KINDS = ("linear", "smooth")
 def _shortening(L, L0, L1):
     L, L0, L1 = (np.asarray(a, dtype=float) for a in (L, L0, L1))
     if np.any(L1 >= L0):
-        raise ValueError("activation curves need full-activation length L1 < rest length L0")
+        raise InputError("activation curves need full-activation length L1 < rest length L0")
     span = L0 - L1
     return (L0 - L) / span, span
 
@@ -57,7 +59,7 @@ def activation(L, L0, L1, kind: str = "smooth") -> np.ndarray:
         return s
     if kind == "smooth":
         return s * s * (3.0 - 2.0 * s)
-    raise ValueError(f"unknown activation curve kind {kind!r}; choose one of {KINDS}")
+    raise InputError(f"unknown activation curve kind {kind!r}; choose one of {KINDS}")
 
 
 def activation_slope(L, L0, L1, kind: str = "smooth") -> np.ndarray:
@@ -68,4 +70,4 @@ def activation_slope(L, L0, L1, kind: str = "smooth") -> np.ndarray:
         return np.where(inside, -1.0 / span, 0.0)
     if kind == "smooth":
         return np.where(inside, -6.0 * s * (1.0 - s) / span, 0.0)
-    raise ValueError(f"unknown activation curve kind {kind!r}; choose one of {KINDS}")
+    raise InputError(f"unknown activation curve kind {kind!r}; choose one of {KINDS}")

@@ -44,6 +44,7 @@ from scipy.spatial import cKDTree
 
 from . import io
 from .constitutive import InvertedElementError
+from .errors import InputError, UnknownNameError, as_positive
 from .muscles import MuscleModel
 from .poisson import DirichletSolver, blendshape_volume_basis, laplacian, tet_gradients
 from .rig import Rig, jaw_transform, jaw_transform_derivative
@@ -194,7 +195,7 @@ def locate_points(X: np.ndarray, tets: np.ndarray, points: np.ndarray, candidate
     b = bary[rows, best]
     if np.any(b.min(axis=1) < -tol):
         bad = np.flatnonzero(b.min(axis=1) < -tol)
-        raise ValueError(f"{bad.size} point(s) lie outside the tet mesh, first at {points[bad[0]].tolist()}")
+        raise InputError(f"{bad.size} point(s) lie outside the tet mesh, first at {points[bad[0]].tolist()}")
     b = np.clip(b, 0.0, None)
     return cand[rows, best], b / b.sum(axis=1, keepdims=True)
 
@@ -293,7 +294,7 @@ class Anatomy:
         """One muscle's tets, fibres, vertices ``I_m``, curve tets and barycentric coordinates."""
         names = self.muscle_names
         if name not in names:
-            raise KeyError(f"unknown muscle {name!r}; the model has {', '.join(names)}")
+            raise UnknownNameError(f"unknown muscle {name!r}; the model has {', '.join(names)}")
         m, d = names.index(name), self.muscles
         t0, t1 = d["muscle_tet_offsets"][m:m + 2]
         v0, v1 = d["muscle_vertex_offsets"][m:m + 2]
@@ -397,8 +398,20 @@ def _check_surface(model: io.FaceModel) -> None:
     uniq, counts = np.unique(e, axis=0, return_counts=True)
     if np.any(counts > 1):
         a, b = uniq[np.argmax(counts > 1)]
-        raise ValueError(f"{model.source}: inconsistent winding: the directed edge ({a}, {b}) is used by "
+        raise InputError(f"{model.source}: inconsistent winding: the directed edge ({a}, {b}) is used by "
                          "two triangles (a neighbour is flipped); fix the triangle orientation first")
+    x = model.neutral
+    n = 0.5 * np.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]])  # area vectors
+    area = np.linalg.norm(n, axis=1)
+    flat = np.flatnonzero(area <= 1e-12 * max(area.max(), 1e-300))
+    if flat.size:
+        raise InputError(f"{model.source}: {flat.size} triangle(s) of zero area, first {flat[:5].tolist()}; "
+                         "remove or repair them first")
+    centre = x[tri].mean(axis=1)
+    middle = (area[:, None] * centre).sum(axis=0) / area.sum()
+    if float(np.einsum("ti,ti->", n, centre - middle)) < 0:
+        raise InputError(f"{model.source}: the triangles face inward (their normals point into the head); "
+                         "the winding must be counter-clockwise seen from outside: reverse every triangle")
 
 
 def _vertex_adjacency(tri: np.ndarray, V: int) -> sp.csr_matrix:
@@ -543,6 +556,17 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
     """
     say = progress or (lambda msg: None)
     _check_surface(model)
+    if isinstance(layers, bool) or not isinstance(layers, (int, np.integer)) or layers < 1:
+        raise InputError(f"layers: expected a whole number of prism layers >= 1, got {layers!r}")
+    extent = float(np.ptp(model.neutral, axis=0).max())
+    thickness = as_positive("thickness", thickness)
+    if not 0.01 * extent <= thickness <= 0.5 * extent:
+        raise InputError(f"thickness: expected a flesh thickness between 1% and 50% of the face's size "
+                         f"({0.01 * extent:.3g} to {0.5 * extent:.3g} cm), got {thickness:g} cm")
+    missing = [c for c in ("lip_upper_inner", "lip_lower_inner") if c not in model.curves]
+    if missing:
+        raise InputError(f"{model.source}: the flesh needs the inner lip curves {missing} (where the lips "
+                         "have no bone behind them); add them to the model's curves")
     specs = _muscle_specs(muscles, model)
     x, tri, V = model.neutral, model.triangles, len(model.neutral)
     A = _vertex_adjacency(tri, V)
@@ -558,14 +582,14 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
     longest = np.linalg.norm(P[:, [0, 0, 0, 1, 1, 2]] - P[:, [1, 2, 3, 2, 3, 3]], axis=2).max(axis=1)
     bad |= vol < SLIVER * longest ** 3
     if bad.mean() > 0.005:
-        raise ValueError(f"could not extrude the flesh: {bad.sum()} tets stay inverted or flat "
+        raise InputError(f"could not extrude the flesh: {bad.sum()} tets stay inverted or flat "
                          f"({100 * bad.mean():.1f}%); try a smaller thickness or fewer layers")
     keep = ~bad
     used = np.zeros((layers + 1) * V, bool)
     used[prisms[keep].reshape(-1)] = True
     if not used[:V].all():
         orphan = np.flatnonzero(~used[:V])
-        raise ValueError(f"{orphan.size} skin vertices lie under no valid flesh tet, first {orphan[:5].tolist()}")
+        raise InputError(f"{orphan.size} skin vertices lie under no valid flesh tet, first {orphan[:5].tolist()}")
     new_id = np.cumsum(used) - 1
     tets = new_id[prisms[keep]]  # skin vertices keep their ids 0..V-1
     prism_tets = np.where(keep, np.cumsum(keep) - 1, -1).reshape(layers * len(tri), 3)
@@ -610,17 +634,17 @@ def _muscle_specs(muscles, model) -> list[MuscleSpec]:
         elif m in MUSCLES:
             specs.append(MUSCLES[m])
         else:
-            raise KeyError(f"unknown muscle {m!r}; known muscles: {', '.join(MUSCLES)}")
+            raise UnknownNameError(f"unknown muscle {m!r}; known muscles: {', '.join(MUSCLES)}")
     lm = model.landmarks
     for s in specs:
         for anchor in s.anchors:
             missing = [k for k in anchor if k not in lm]
             if missing:
-                raise KeyError(f"muscle {s.name!r} needs landmark(s) {missing} that the model lacks")
+                raise UnknownNameError(f"muscle {s.name!r} needs landmark(s) {missing} that the model lacks")
             if abs(sum(anchor.values()) - 1.0) > 1e-9:
-                raise ValueError(f"muscle {s.name!r}: anchor weights must sum to 1, got {anchor}")
+                raise InputError(f"muscle {s.name!r}: anchor weights must sum to 1, got {anchor}")
         if len(s.anchors) < 2 or s.samples < 2:
-            raise ValueError(f"muscle {s.name!r} needs at least two anchors and two samples")
+            raise InputError(f"muscle {s.name!r} needs at least two anchors and two samples")
     return specs
 
 
@@ -656,7 +680,7 @@ def _place_muscles(specs, model, anatomy: Anatomy, h, d, prism_tets) -> dict:
             layer = np.minimum((depth * anatomy.layers).astype(int), anatomy.layers - 1)
             cand = prism_tets[layer * len(tri) + tid]  # (S, 3), -1 where a tet collapsed
             if np.any(cand.max(axis=1) < 0):
-                raise ValueError(f"muscle {s.name!r} runs under a part of the skin with no flesh")
+                raise InputError(f"muscle {s.name!r} runs under a part of the skin with no flesh")
             cand = np.where(cand < 0, cand.max(axis=1, keepdims=True), cand)
         else:  # a general tet mesh: the tets with the nearest centroids
             cand = None
@@ -672,7 +696,7 @@ def _place_muscles(specs, model, anatomy: Anatomy, h, d, prism_tets) -> dict:
         if mv.size == 0:  # a coarse mesh: take the free vertices of the muscle's tets
             mv = np.intersect1d(np.unique(tets[mt]), np.flatnonzero(free))
         if mv.size == 0:
-            raise ValueError(f"muscle {s.name!r} has no free flesh vertex; increase its radius")
+            raise InputError(f"muscle {s.name!r} has no free flesh vertex; increase its radius")
         length = float(np.linalg.norm(np.diff(C, axis=0), axis=1).sum())
         out["tets"].append(mt)
         out["fibres"].append(tangent[nearest_seg])

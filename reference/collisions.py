@@ -7,11 +7,16 @@ lip: among those within ``reach`` whose plane it projects into, the nearest (``|
 it does not flip between two triangles at an edge.  Between updates the pairs are fixed and the
 distance is the exact signed distance to the triangle's current plane,
 
-    s = (p - x0) . n^,   n = (x1 - x0) x (x2 - x0),   g = delta - s,
+    s = (p - x0) . n^,   n = (x1 - x0) x (x2 - x0),   g = s_on - s,   s_on = min(delta, s_rest),
     E(g) = 0 for g <= 0,   k g^3 / (6 delta) for 0 < g < delta,   k (g^2/2 - delta g/2 + delta^2/6) beyond,
 
 negative ``s`` meaning ``p`` has gone through the other lip's skin (outward normals: the skin is
-wound counter-clockwise seen from outside); ``delta`` is a small contact thickness.  The cubic
+wound counter-clockwise seen from outside); ``delta`` is a small contact thickness, and ``s_rest``
+the pair's distance in the rest shape (when the contact is given it): at the lip corners, where
+the two lips meet, and on a rig whose neutral has the lips touching, pairs are closer than
+``delta`` at rest, and a plain ``g = delta - s`` would push the rest shape apart (on the ICT face
+40 pairs, a force of 3.7 at rest); with the onset at ``s_rest`` the rest shape is free of
+contact forces and contact resists the lips coming closer than they are at rest.  The cubic
 onset makes the penalty C2, so that contacts switching on and off near ``s = delta`` do not
 make Newton chatter (with a plain ``k/2 g^2`` it crawled on the pressed lips of the small face);
 past ``delta`` it is the usual quadratic penalty.  The
@@ -138,14 +143,43 @@ class LipContact:
     """
 
     def __init__(self, triangles_upper, triangles_lower, stiffness: float = 200.0, delta: float = 0.03,
-                 depth: float = 0.4, reach: float = 1.0):
+                 depth: float = 0.4, reach: float = 1.0, rest=None):
         self.tri = (np.asarray(triangles_upper, np.int64), np.asarray(triangles_lower, np.int64))
         self.verts = (np.unique(self.tri[0]), np.unique(self.tri[1]))
         self.k, self.delta, self.depth, self.reach = float(stiffness), float(delta), float(depth), float(reach)
+        self.rest = None if rest is None else np.asarray(rest, dtype=float)
         self.pairs = np.zeros((0, 4), np.int64)  # rows (p, x0, x1, x2)
+        self._onset = (None, None)  # (the pairs they belong to, the onsets)
 
-    def update(self, X: np.ndarray) -> None:
-        """Pair each lip vertex with a triangle of the other lip at ``X`` (module docstring)."""
+    @property
+    def onset(self) -> np.ndarray:
+        """Per pair, the distance below which it pushes, shape (P,) (see :meth:`_onsets`)."""
+        if self._onset[0] is not self.pairs:
+            self._onset = (self.pairs, self._onsets(self.pairs))
+        return self._onset[1]
+
+    def _onsets(self, P: np.ndarray) -> np.ndarray:
+        """Per pair, the distance ``s_on`` below which it pushes: ``delta``, or the pair's distance in
+        the rest shape where that is smaller (at the lip corners the two lips meet, and on a rig
+        whose neutral has the lips touching they are closer than ``delta`` at rest): so the rest
+        shape is free of contact forces and contact only resists the lips moving closer."""
+        if self.rest is None or not len(P):
+            return np.full(len(P), self.delta)
+        s_rest, bary = signed_distance(*(self.rest[P[:, i]] for i in range(4)))
+        # only a pair that is close at rest (over its triangle, within delta of its plane): the
+        # plane of a triangle far away says nothing
+        close = np.all(bary >= -0.05, axis=1) & (np.abs(s_rest) < self.delta)
+        return np.where(close, s_rest, self.delta)
+
+    def update(self, X: np.ndarray, hysteresis: bool = True) -> bool:
+        """Pair each lip vertex with a triangle of the other lip at ``X`` (module docstring);
+        ``hysteresis=False`` chooses by the nearest-triangle rule alone (the pairs are then a
+        function of ``X``, whatever they were before).  Returns whether the pairs changed."""
+        before = self.pairs
+        self._pair(X, hysteresis)
+        return before.shape != self.pairs.shape or not np.array_equal(before, self.pairs)
+
+    def _pair(self, X: np.ndarray, hysteresis: bool) -> None:
         pairs = []
         for side in (0, 1):
             verts, tri = self.verts[side], self.tri[1 - side]
@@ -159,7 +193,7 @@ class LipContact:
             return
         s, bary = signed_distance(*(X[P[:, i]] for i in range(4)))
         valid = (s > -self.depth)
-        old = {tuple(r) for r in self.pairs.tolist()}
+        old = {tuple(r) for r in self.pairs.tolist()} if hysteresis else set()
         kept = np.array([tuple(r) in old for r in P.tolist()], bool) & np.all(bary >= -0.05, axis=1) & valid
         ok = (np.all(bary >= -1e-9, axis=1) & valid) | kept
         order = np.lexsort((np.abs(s), ~kept, P[:, 0]))  # per vertex: a kept pair, else the nearest
@@ -177,12 +211,13 @@ class LipContact:
     def active_pairs(self, X) -> tuple[np.ndarray, np.ndarray]:
         """Pairs in contact at ``X`` and their distances: ``(pairs (A, 4), s (A,))``."""
         s = self.distances(X)
-        on = s < self.delta
+        on = s < self.onset
         return self.pairs[on], s[on]
 
-    def _penalty(self, s):
-        """``E(g)``, ``E'(g)``, ``E''(g)`` of the C2 penalty at ``g = delta - s`` (module docstring)."""
-        g = np.maximum(self.delta - s, 0.0)
+    def _penalty(self, s, onset=None):
+        """``E(g)``, ``E'(g)``, ``E''(g)`` of the C2 penalty at ``g = s_on - s`` (module docstring;
+        ``s_on`` is each pair's onset, ``delta`` away from the lip corners)."""
+        g = np.maximum((self.onset if onset is None else onset) - s, 0.0)
         e = self.delta
         cubic = g < e
         E = np.where(cubic, g ** 3 / (6 * e), g * g / 2 - e * g / 2 + e * e / 6)
@@ -209,10 +244,10 @@ class LipContact:
         if not len(self.pairs):
             return sp.csr_matrix((n, n))
         s, _, grad, hess = self._evaluate(X, 2)
-        on = s < self.delta
+        on = s < self.onset
         if not on.any():
             return sp.csr_matrix((n, n))
-        _, dE, ddE = self._penalty(s[on])
+        _, dE, ddE = self._penalty(s[on], self.onset[on])
         g = grad[on]
         Ke = ddE[:, None, None] * np.einsum("pi,pj->pij", g, g)  # (A, 12, 12)
         if not psd:
@@ -323,10 +358,13 @@ class Contacts:
     def __init__(self, *terms):
         self.terms = list(terms)
 
-    def update(self, X) -> None:
+    def update(self, X, hysteresis: bool = True) -> bool:
+        """Re-pair every term that has pairs; True if any pair changed."""
+        changed = False
         for t in self.terms:
             if hasattr(t, "update"):
-                t.update(X)
+                changed |= bool(t.update(X, hysteresis))
+        return changed
 
     def set_jaw(self, j) -> None:
         for t in self.terms:

@@ -97,6 +97,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import InputError, InvertedElementError, UnknownNameError
+
 __all__ = [
     "Material", "InvertedElementError", "invariant_derivatives", "volume_factor", "TERMS",
     "term_energy", "term_first_piola", "term_first_piola_derivative", "ISOTROPIC", "FIBRE",
@@ -120,6 +122,19 @@ class Material:
     lambda_star: float = 1.4
     j_min: float = 0.25  # below it the deviatoric terms use the C2 extension phi(J) (module docstring)
 
+    def __post_init__(self):
+        for name in ("mu10", "mu01", "kappa", "sigma_max", "P1", "P2", "lambda_star", "j_min"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not np.isfinite(v):
+                raise InputError(f"Material.{name}: expected a finite number, got {v!r}")
+        for name in ("mu10", "mu01", "kappa", "sigma_max", "P1", "P2"):
+            if getattr(self, name) < 0:
+                raise InputError(f"Material.{name}: expected a modulus >= 0, got {getattr(self, name)!r}")
+        if self.lambda_star <= 1:
+            raise InputError(f"Material.lambda_star: expected a stretch > 1, got {self.lambda_star}")
+        if not 0 < self.j_min < 1:
+            raise InputError(f"Material.j_min: expected a threshold in (0, 1), got {self.j_min}")
+
     @property
     def shear_modulus(self) -> float:
         return 2.0 * (self.mu10 + self.mu01)
@@ -127,16 +142,6 @@ class Material:
     @property
     def lame_lambda(self) -> float:
         return self.kappa - 2.0 * self.shear_modulus / 3.0
-
-
-class InvertedElementError(ValueError):
-    """Some elements are inverted or flat where a caller needs them upright (the mesh quality of
-    a rest mesh); ``elements`` holds their indices.  (The energy is defined for inverted elements.)"""
-
-    def __init__(self, elements: np.ndarray, J: np.ndarray):
-        self.elements = elements
-        super().__init__(f"{elements.size} inverted element(s) (det F <= 0), first {elements[:5].tolist()} "
-                         f"with det F = {J[:5].tolist()}")
 
 
 # ----------------------------------------------------------------------------- invariants
@@ -313,14 +318,45 @@ ISOTROPIC = ("mooney_rivlin", "volume")  # the terms every tet has
 FIBRE = _FIBRE_TERMS  # the terms of each (muscle, tet) pair
 
 
-def _evaluate(terms, F, d, a, m, order):
+def check_inputs(F, d=None, a=None, material: Material | None = None):
+    """The arguments of the public functions, checked (``InputError`` naming the one that is wrong):
+    ``F`` a finite (T, 3, 3) array; ``d`` (T, 3) rows of unit length, or zero where no fibre runs;
+    ``a`` (T,) activations in [0, 1].  Returns them as float arrays."""
+    from .errors import as_array
+
+    F = as_array("F", F, (None, 3, 3))
+    T = len(F)
+    if d is not None:
+        d = as_array("d", d, (T, 3))
+        n = np.linalg.norm(d, axis=1)
+        bad = np.flatnonzero((np.abs(n - 1) > 1e-6) & (n > 0))
+        if bad.size:
+            raise InputError(f"d: expected unit fibre directions (or zero rows), got |d| = {n[bad[0]]:.6g} "
+                             f"at row {bad[0]} ({bad.size} rows)")
+    if a is not None:
+        a = as_array("a", a, (T,))
+        if a.size and (a.min() < 0 or a.max() > 1):
+            raise InputError(f"a: expected activations in [0, 1], got values in [{a.min():.6g}, {a.max():.6g}]")
+    if material is not None and not isinstance(material, Material):
+        raise InputError(f"material: expected a Material, got {type(material).__name__}")
+    return F, d, a
+
+
+def _evaluate(terms, F, d, a, m, order, check: bool = True):
     """The sum of several terms at one order (0: energy, 1: P, 2: dP/dF), sharing the
-    invariants (the fibre terms of a call must share ``d``)."""
+    invariants (the fibre terms of a call must share ``d``).  ``check=False`` skips the argument
+    checks (for :mod:`reference.fvm`, which checks its own inputs once)."""
     terms = (terms,) if isinstance(terms, str) else tuple(terms)
-    F = np.asarray(F, dtype=float)
+    for t in terms:
+        if t not in TERMS:
+            raise UnknownNameError(f"unknown energy term {t!r}; the terms are {', '.join(TERMS)}")
     fibre = any(t in _FIBRE_TERMS for t in terms)
     if fibre and d is None:
-        raise ValueError(f"terms {terms} need fibre directions d")
+        raise InputError(f"terms {terms} need fibre directions d")
+    if check:
+        F, d, a = check_inputs(F, d if fibre else None, a, m)
+    else:
+        F = np.asarray(F, dtype=float)
     inv = invariant_derivatives(F, np.asarray(d, dtype=float) if fibre else None, second=order >= 2)
     a = np.zeros(len(F)) if a is None else a
     out = 0.0
@@ -340,19 +376,20 @@ def _evaluate(terms, F, d, a, m, order):
     return out
 
 
-def term_energy(term, F, d=None, a=None, material: Material = Material()) -> np.ndarray:
+def term_energy(term, F, d=None, a=None, material: Material = Material(), check: bool = True) -> np.ndarray:
     """Energy density of one term (a key of :data:`TERMS`) or the sum of a tuple of them, (T,)."""
-    return _evaluate(term, F, d, a, material, 0)
+    return _evaluate(term, F, d, a, material, 0, check)
 
 
-def term_first_piola(term, F, d=None, a=None, material: Material = Material()) -> np.ndarray:
+def term_first_piola(term, F, d=None, a=None, material: Material = Material(), check: bool = True) -> np.ndarray:
     """``P = dPsi/dF`` of one term, shape (T, 3, 3)."""
-    return _evaluate(term, F, d, a, material, 1)
+    return _evaluate(term, F, d, a, material, 1, check)
 
 
-def term_first_piola_derivative(term, F, d=None, a=None, material: Material = Material()) -> np.ndarray:
+def term_first_piola_derivative(term, F, d=None, a=None, material: Material = Material(),
+                                check: bool = True) -> np.ndarray:
     """``dP/dF`` of one term, shape (T, 3, 3, 3, 3), ``[t, i, j, k, l] = dP_ij / dF_kl``."""
-    return _evaluate(term, F, d, a, material, 2)
+    return _evaluate(term, F, d, a, material, 2, check)
 
 
 def _total(order, F, d, a, material):

@@ -2,7 +2,7 @@
 
 Targets must be something neither model generates exactly, or the comparison says nothing.
 :func:`make_target` simulates an expression with the muscle model *plus extra activation* of
-chosen muscles (``MuscleSimulation.extra_activation``: activations the rig's curves do not
+chosen muscles (``extra_activation`` of ``MuscleSimulation.solve``: activations the rig's curves do not
 produce), adds a little noise to the skin and moves the head rigidly.
 
 * :func:`pucker_experiment` (Fig. 5-6): fit the blendshape rig and the muscle model to a pucker
@@ -27,7 +27,8 @@ from typing import Callable
 
 import numpy as np
 
-from . import anatomy as anatomy_mod, face, fitting, quasistatics, render
+from . import anatomy as anatomy_mod
+from . import face, fitting, quasistatics, render
 from .rig import Rig
 
 __all__ = ["Setup", "make_setup", "make_target", "lip_volume", "pucker_experiment", "image_experiment",
@@ -98,11 +99,7 @@ def make_target(setup: Setup, weights: dict, extra: dict, noise: float = 0.01, t
     for name, value in extra.items():
         e[sim.muscles.index(name)] = value
     b, j = setup.blendshape.split(w)
-    sim.extra_activation = e
-    try:
-        X = sim.solve(b, j, max_iter=100).require_converged().X
-    finally:
-        sim.extra_activation = None
+    X = sim.solve(b, j, max_iter=100, extra_activation=e).require_converged().X
     rng = np.random.default_rng(seed)
     skin = X[:setup.anatomy.n_skin] + noise * rng.standard_normal((setup.anatomy.n_skin, 3))
     theta, t = np.asarray(theta, float), np.asarray(t, float)

@@ -21,17 +21,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import FaceEvaluationError, InputError
 from .rig import Rig
 from .sensitivities import Sensitivity
 
 __all__ = ["FaceEvaluationError", "BlendshapeFace", "MuscleFace", "euler_rotation", "euler_rotation_derivative",
            "rigid_transform", "rigid_jacobian"]
-
-
-class FaceEvaluationError(RuntimeError):
-    """The face model could not be evaluated at these controls: the simulation did not converge,
-    even along its continuation path (the message says where and why).  Optimisers treat it as a
-    rejected step."""
 
 
 class BlendshapeFace:
@@ -56,7 +51,7 @@ class BlendshapeFace:
     def split(self, w):
         w = np.asarray(w, dtype=float)
         if w.shape != (self.n_controls,):
-            raise ValueError(f"controls w must have shape ({self.n_controls},), got {w.shape}")
+            raise InputError(f"controls w must have shape ({self.n_controls},), got {w.shape}")
         K = self.rig.n_shapes
         return w[:K], w[K:]
 

@@ -33,6 +33,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from . import optimize, render
+from .errors import InputError, UnknownNameError, as_array, as_positive
 from .face import euler_rotation, rigid_jacobian, rigid_transform
 
 __all__ = ["Pose", "Fit", "fit_geometry", "geometry_objective", "fit_light_albedo", "fit_curves", "curves_objective",
@@ -68,13 +69,31 @@ class Fit:
     report: dict = field(default_factory=dict)
 
 
+def _vertex_indices(vertices, V: int) -> np.ndarray:
+    v = as_array("vertices", vertices, (None,), dtype=np.int64)
+    if v.size == 0:
+        raise InputError("vertices: expected at least one vertex index, got none")
+    if v.min() < 0 or v.max() >= V:
+        raise InputError(f"vertices: expected indices in [0, {V}), got [{v.min()}, {v.max()}]")
+    return v
+
+
+def _image(renderer, image) -> np.ndarray:
+    image = as_array("image", image, finite=False)
+    if image.shape != renderer.shape + (3,):
+        raise InputError(f"image: expected shape {renderer.shape + (3,)}, got {image.shape}")
+    if not np.all(np.isfinite(image)):
+        raise InputError(f"image: {int(np.sum(~np.isfinite(image)))} pixel values are NaN or inf")
+    return image
+
+
 def _start(face, pose0) -> Pose:
     if pose0 is None:
         return Pose(np.zeros(face.n_controls))
     if not isinstance(pose0, Pose):
         pose0 = Pose(np.asarray(pose0, dtype=float))
     if pose0.w.shape != (face.n_controls,):
-        raise ValueError(f"the start's controls must have shape ({face.n_controls},), got {pose0.w.shape}")
+        raise InputError(f"the start's controls must have shape ({face.n_controls},), got {pose0.w.shape}")
     return Pose(np.array(pose0.w, float), np.array(pose0.theta, float), np.array(pose0.t, float))
 
 
@@ -95,9 +114,9 @@ def _run(fun, jac, p0, method, bounds, fun_and_grad, progress, options):
         return optimize.dogleg(fun, jac, p0, progress=progress, **options)
     if method == "nlopt":
         if bounds is None:
-            raise ValueError("method='nlopt' needs bounds (lower, upper) on p = (w, theta, t)")
+            raise InputError("method='nlopt' needs bounds (lower, upper) on p = (w, theta, t)")
         return optimize.minimize_bounded(fun_and_grad, p0, *bounds, progress=progress, **options)
-    raise ValueError(f"unknown method {method!r}: use 'dogleg' or 'nlopt'")
+    raise InputError(f"unknown method {method!r}: use 'dogleg' or 'nlopt'")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -164,13 +183,14 @@ def fit_geometry(face, target, pose0=None, lam: float = 1e-6, vertices=None, fit
     """
     pose = _start(face, pose0)
     n_w = face.n_controls
-    target = np.asarray(target, dtype=float)
-    x0 = face.evaluate(pose.w)
-    if target.shape != x0.shape:
-        raise ValueError(f"the target must have the face's shape {x0.shape}, got {target.shape}")
+    V = face.rig.n_vertices
+    target = as_array("target", target)
+    if target.shape != (V, 3):
+        raise InputError(f"target: expected the face's shape ({V}, 3), got {target.shape}")
     if not np.all(np.isfinite(target)):
-        raise ValueError("the target positions contain NaN or inf")
-    vertices = np.arange(len(x0)) if vertices is None else np.asarray(vertices)
+        raise InputError(f"target: {int(np.sum(~np.isfinite(target)))} positions are NaN or inf")
+    lam = as_positive("lam", lam, allow_zero=True)
+    vertices = np.arange(V) if vertices is None else _vertex_indices(vertices, V)
     fixed = None if fit_rigid else pose.pack()[n_w:]
     fun, jac, fun_and_grad = geometry_objective(face, target, lam, vertices, fixed)
     p0 = pose.pack() if fixed is None else pose.w
@@ -225,18 +245,20 @@ def fit_light_albedo(renderer: render.Renderer, x, image, albedo0, gamma0, lam: 
     dict with ``albedo (V, 3)``, ``gamma (9, 3)``, ``energy`` (per iteration), ``rms`` (image RMS
     on covered pixels), ``rendering``.
     """
-    x = np.asarray(x, dtype=float)
-    image = np.asarray(image, dtype=float)
-    if image.shape != renderer.shape + (3,):
-        raise ValueError(f"the image must be {renderer.shape + (3,)}, got {image.shape}")
-    albedo = np.array(np.broadcast_to(albedo0, (renderer.n_vertices, 3)), dtype=float)
-    gamma = np.array(gamma0, dtype=float)
+    x = as_array("x", x, (renderer.n_vertices, 3))
+    image = _image(renderer, image)
+    lam = as_positive("lam", lam, allow_zero=True)
+    albedo = np.array(np.broadcast_to(as_array("albedo0", albedo0), (renderer.n_vertices, 3)), dtype=float)
+    gamma = np.array(as_array("gamma0", gamma0), dtype=float)
     mean0 = albedo.mean()
     L = smoothness_matrix(renderer.triangles, renderer.n_vertices)
     target = image.reshape(-1)
     # the shape is fixed, so visibility and normals are too: rasterise once; then the image is
     # I = W (c * H(n) gamma) + I_background, linear in c and in gamma
     r = renderer.render(x, albedo, gamma)
+    if not r.covered.any():
+        raise InputError("x: the face covers no pixel of the image (it is off-screen or behind the camera); "
+                         "check the camera and the pose")
     W = renderer.interpolation(r)
     Hn = render.irradiance_basis(r.normals)  # (V, 9)
     background = np.where(r.covered[..., None], 0.0, r.image).reshape(-1)
@@ -300,7 +322,7 @@ def curve_residuals(camera, x, curves: dict, drawn: dict, dx_dp=None):
     res, jac = [], []
     for name, q in drawn.items():
         if name not in curves:
-            raise KeyError(f"drawn curve {name!r} has no model curve; the model has {sorted(curves)}")
+            raise UnknownNameError(f"drawn curve {name!r} has no model curve; the model has {sorted(curves)}")
         idx = np.asarray(curves[name])
         q = np.asarray(q, dtype=float)
         k, s = _closest_on_polyline(q, uv[idx])
@@ -360,7 +382,12 @@ def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=Non
     pose = _start(face, pose0)
     n_w = face.n_controls
     if not drawn:
-        raise ValueError("fit_curves needs at least one drawn curve")
+        raise InputError("drawn: fit_curves needs at least one drawn curve, got none")
+    lam = as_positive("lam", lam, allow_zero=True)
+    for name, q in drawn.items():
+        q = as_array(f"drawn[{name!r}]", q, (None, 2))
+        if len(q) == 0:
+            raise InputError(f"drawn[{name!r}]: expected at least one point, got none")
     fun, jac, fun_and_grad = curves_objective(face, camera, curves, drawn, lam)
     res = _run(fun, jac, pose.pack(), method, bounds, fun_and_grad, progress, options)
     pose = Pose.unpack(res.x, n_w)
@@ -399,9 +426,13 @@ def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Po
     """
     pose0 = _start(face, pose0)
     n_w = face.n_controls
-    image = np.asarray(image, dtype=float)
-    if image.shape != renderer.shape + (3,):
-        raise ValueError(f"the image must be {renderer.shape + (3,)}, got {image.shape}")
+    image = _image(renderer, image)
+    lam_curves = as_positive("lam_curves", lam_curves, allow_zero=True)
+    lam_prior = as_positive("lam_prior", lam_prior, allow_zero=True)
+    x0 = rigid_transform(face.evaluate(pose0.w), pose0.theta, pose0.t)
+    if not renderer.render(x0, albedo, gamma).covered.any():
+        raise InputError("pose0: the face covers no pixel of the image at the start (off-screen or behind the "
+                         "camera); start from a pose that shows it (the Eq. 15 fit)")
     pyramid = render.GaussianPyramid(*renderer.shape, levels=levels)
     target = pyramid.stack(pyramid.apply(image))
     use_curves = bool(drawn)

@@ -29,6 +29,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import constitutive as cm
+from .errors import InputError
 from .poisson import tet_gradients
 
 __all__ = ["FVMMesh"]
@@ -52,6 +53,12 @@ class FVMMesh:
         self.X_rest = np.asarray(X_rest, dtype=float)
         self.tets = np.asarray(tets, dtype=np.int64)
         self.material = material
+        if self.X_rest.ndim != 2 or self.X_rest.shape[1] != 3 or self.tets.ndim != 2 or self.tets.shape[1] != 4:
+            raise InputError(f"X_rest and tets: expected shapes (N, 3) and (T, 4), got {self.X_rest.shape} and "
+                             f"{self.tets.shape}")
+        if self.tets.size and (self.tets.min() < 0 or self.tets.max() >= len(self.X_rest)):
+            raise InputError(f"tets: expected vertex indices in [0, {len(self.X_rest)}), got "
+                             f"[{self.tets.min()}, {self.tets.max()}]")
         self.G, self.vol = tet_gradients(self.X_rest, self.tets)  # (T, 4, 3), (T,)
         self.b = self._area_weighted_normals()  # (T, 4, 3)
         P = 0 if fibre_tets is None else len(fibre_tets)
@@ -60,8 +67,12 @@ class FVMMesh:
         self.fibre_muscle = np.zeros(0, np.int64) if fibre_muscle is None else np.asarray(fibre_muscle, np.int64)
         self.n_muscles = int(n_muscles)
         if P and (self.fibre_dirs.shape != (P, 3) or self.fibre_muscle.shape != (P,)):
-            raise ValueError("fibre_tets, fibre_dirs and fibre_muscle must have P, (P, 3) and P rows")
+            raise InputError("fibre_tets, fibre_dirs and fibre_muscle must have P, (P, 3) and P rows")
         self.N = len(self.X_rest)
+        if P:
+            cm.check_inputs(np.broadcast_to(np.eye(3), (P, 3, 3)), self.fibre_dirs)  # unit fibres
+            if self.fibre_muscle.min() < 0 or self.fibre_muscle.max() >= self.n_muscles:
+                raise InputError(f"fibre_muscle: expected muscle indices in [0, {self.n_muscles})")
         # sums the (muscle, tet) pairs' fibre terms into their tets: (T, P), once
         self._pairs_to_tets = sp.csr_matrix((np.ones(P), (self.fibre_tets, np.arange(P))), shape=(len(self.tets), P))
         self._corner_dofs = (3 * self.tets[:, :, None] + np.arange(3)).reshape(-1)  # (T 4 3,)
@@ -104,33 +115,40 @@ class FVMMesh:
     # ------------------------------------------------------------ kinematics
     def deformation_gradients(self, X: np.ndarray) -> np.ndarray:
         """``F_t = sum_a x_a (x) G_a``, shape (T, 3, 3)."""
-        return np.einsum("tai,taj->tij", np.asarray(X, dtype=float)[self.tets], self.G)
+        X = np.asarray(X, dtype=float)
+        if X.shape != (self.N, 3):
+            raise InputError(f"X: expected shape ({self.N}, 3), got {X.shape}")
+        return np.einsum("tai,taj->tij", X[self.tets], self.G)
 
     def _fibre_activation(self, a):
         if self.n_muscles == 0:
             return np.zeros(0)
         a = np.zeros(self.n_muscles) if a is None else np.asarray(a, dtype=float)
         if a.shape != (self.n_muscles,):
-            raise ValueError(f"activations must have shape ({self.n_muscles},), got {a.shape}")
+            raise InputError(f"activations must have shape ({self.n_muscles},), got {a.shape}")
+        if not np.all(np.isfinite(a)) or a.min() < 0 or a.max() > 1:
+            raise InputError(f"activations: expected values in [0, 1], got {a[~((a >= 0) & (a <= 1))][:3].tolist()} "
+                             f"among the {self.n_muscles}")
         return a[self.fibre_muscle]
 
     # ------------------------------------------------------------ energy, forces, stiffness
     def energy(self, X, a=None) -> float:
         """``E = sum_t vol_t Psi(F_t)`` with every (muscle, tet) fibre term (kPa cm^3)."""
         F = self.deformation_gradients(X)
-        total = (self.vol * cm.term_energy(cm.ISOTROPIC, F, material=self.material)).sum()
+        total = (self.vol * cm.term_energy(cm.ISOTROPIC, F, material=self.material, check=False)).sum()
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
-            total += (self.vol[self.fibre_tets] * cm.term_energy(cm.FIBRE, Ff, d, af, material=self.material)).sum()
+            total += (self.vol[self.fibre_tets]
+                      * cm.term_energy(cm.FIBRE, Ff, d, af, material=self.material, check=False)).sum()
         return float(total)
 
     def element_stress(self, X, a=None) -> np.ndarray:
         """Per-tet first Piola-Kirchhoff stress ``P_t`` (all terms), shape (T, 3, 3)."""
         F = self.deformation_gradients(X)
-        P = cm.term_first_piola(cm.ISOTROPIC, F, material=self.material)
+        P = cm.term_first_piola(cm.ISOTROPIC, F, material=self.material, check=False)
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
-            Pf = cm.term_first_piola(cm.FIBRE, Ff, d, af, material=self.material)  # (P, 3, 3)
+            Pf = cm.term_first_piola(cm.FIBRE, Ff, d, af, material=self.material, check=False)  # (P, 3, 3)
             P = P + (self._pairs_to_tets @ Pf.reshape(-1, 9)).reshape(-1, 3, 3)
         return P
 
@@ -149,7 +167,7 @@ class FVMMesh:
         if not len(self.fibre_tets):
             return out
         Pf = cm.term_first_piola("fibre_active", F[self.fibre_tets], self.fibre_dirs,
-                                 np.ones(len(self.fibre_tets)), material=self.material)
+                                 np.ones(len(self.fibre_tets)), material=self.material, check=False)
         f_pair = np.einsum("pij,paj->pai", Pf, self.b[self.fibre_tets])  # (P, 4, 3)
         dof = (3 * self.tets[self.fibre_tets][:, :, None] + np.arange(3)).reshape(len(Pf), 12)
         np.add.at(out, (dof, np.repeat(self.fibre_muscle[:, None], 12, axis=1)), f_pair.reshape(-1, 12))

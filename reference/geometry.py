@@ -15,6 +15,8 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .errors import InputError
+
 __all__ = ["segments_cross_triangles", "self_intersections", "untangle", "boundary_edges", "boundary_loops"]
 
 
@@ -79,7 +81,7 @@ def untangle(points: np.ndarray, faces: np.ndarray, rounds: int = 30) -> np.ndar
             return x
         v = np.unique(f[np.concatenate([i, j])])
         x[v] = 0.5 * x[v] + 0.5 * (A[v] @ x) / deg[v, None]
-    raise ValueError(f"the surface still cuts itself after {rounds} rounds of smoothing")
+    raise InputError(f"the surface still cuts itself after {rounds} rounds of smoothing")
 
 
 def _loop_order(edges: np.ndarray) -> np.ndarray:
@@ -93,7 +95,7 @@ def _loop_order(edges: np.ndarray) -> np.ndarray:
             break
         order.append(v)
     if len(order) != len(edges):
-        raise ValueError("a boundary loop is not a simple cycle (the surface is not a manifold there)")
+        raise InputError("a boundary loop is not a simple cycle (the surface is not a manifold there)")
     return np.array(order)
 
 

@@ -26,6 +26,8 @@ from typing import Callable
 
 import numpy as np
 
+from .errors import InputError
+
 __all__ = [
     "numerical_jacobian",
     "relative_error",
@@ -100,7 +102,7 @@ def relative_error(a: np.ndarray, b: np.ndarray) -> float:
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     if a.shape != b.shape:
-        raise ValueError(f"relative_error: shapes differ, {a.shape} vs {b.shape}")
+        raise InputError(f"relative_error: shapes differ, {a.shape} vs {b.shape}")
     if a.size == 0:
         return 0.0
     scale = np.maximum(np.maximum(np.abs(a), np.abs(b)), 1.0)
@@ -172,7 +174,7 @@ def check_jacobian(f: Callable, jac, x: np.ndarray, tol: float = 1e-6,
     J = J.toarray() if hasattr(J, "toarray") else np.asarray(J, dtype=float)
     m = _flat(f, x).size
     if J.shape != (m, x.size):
-        raise ValueError(f"check_jacobian: Jacobian has shape {J.shape}, expected {(m, x.size)}")
+        raise InputError(f"check_jacobian: Jacobian has shape {J.shape}, expected {(m, x.size)}")
     if directions is not None:
         D = np.atleast_2d(np.asarray(directions, dtype=float))
         expected = J @ D.T

@@ -28,6 +28,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import anatomy, face, fitting, ict, quasistatics, volumetric
+from .errors import InputError
 from .rig import Rig
 
 __all__ = ["MOUTH_HELD_OUT", "Row", "mouth_region", "lip_volume", "HeldOut", "make_heldout", "heldout_fits",
@@ -92,7 +93,7 @@ def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", prog
     elif flesh == "prisms":
         a = anatomy.build(model, progress=progress)
     else:
-        raise ValueError(f"flesh must be 'volumetric' or 'prisms', got {flesh!r}")
+        raise InputError(f"flesh must be 'volumetric' or 'prisms', got {flesh!r}")
     rig = Rig.from_model(model)
     contacts = quasistatics.default_contacts(a, rig, (model.groups["lip_upper"], model.groups["lip_lower"]),
                                              model.triangles)
@@ -136,7 +137,7 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
                     fit = fitting.fit_geometry(h.muscle, target, fit_rigid=False, max_iter=muscle_max_iter,
                                                ftol_rel=1e-8, progress=say)
                 else:
-                    raise ValueError(f"unknown model {model!r}")
+                    raise InputError(f"unknown model {model!r}")
                 seconds = time.perf_counter() - t0
                 w = fit.pose.w
                 err = np.linalg.norm(fit.x - target, axis=1)

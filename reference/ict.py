@@ -29,6 +29,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
 from . import geometry, io
+from .errors import InputError, UnknownNameError
 from .jaw import JAW_SHAPES, estimate_jaw
 
 __all__ = ["MP68_NAMES", "MP68_CURVES", "SKIN_ALBEDO", "load_source", "from_ict", "expression", "controls",
@@ -111,11 +112,11 @@ def convert_facekit(folder, out, landmarks=None, face_vertices: int = 9409) -> P
     if landmarks is None:
         shipped = Path(__file__).resolve().parents[2] / "shared" / "ict_face" / "ict_face.npz"
         if not shipped.is_file():
-            raise ValueError("convert_facekit: pass the 68 landmark vertex indices (landmarks=...)")
+            raise InputError("convert_facekit: pass the 68 landmark vertex indices (landmarks=...)")
         landmarks = load_source(shipped)["landmarks_multipie68"]
     landmarks = np.asarray(landmarks, dtype=np.int32)
     if landmarks.shape != (68,) or landmarks.min() < 0 or landmarks.max() >= face_vertices:
-        raise ValueError(f"landmarks must be 68 vertex indices below {face_vertices}, got shape {landmarks.shape}")
+        raise InputError(f"landmarks must be 68 vertex indices below {face_vertices}, got shape {landmarks.shape}")
     v, faces, vt, ftex = read_obj(neutral_path)
     if len(v) < face_vertices:
         raise io.ModelFormatError(f"{neutral_path} has {len(v)} vertices, fewer than the face area's {face_vertices}")
@@ -158,7 +159,7 @@ def expression(path, name: str, weight: float = 1.0) -> np.ndarray:
     src = load_source(path)
     names = [str(n) for n in src["expression_names"]]
     if name not in names:
-        raise KeyError(f"ICT has no expression {name!r}; it has {', '.join(names)}")
+        raise UnknownNameError(f"ICT has no expression {name!r}; it has {', '.join(names)}")
     return src["neutral"].astype(float) + weight * src["deltas"][names.index(name)].astype(float)
 
 
@@ -172,7 +173,7 @@ def controls(model: io.FaceModel, **weights: float) -> tuple[np.ndarray, np.ndar
     b = np.zeros(len(names))
     for name, value in weights.items():
         if name not in names:
-            raise KeyError(f"unknown blendshape {name!r}; the rig has {', '.join(names)}")
+            raise UnknownNameError(f"unknown blendshape {name!r}; the rig has {', '.join(names)}")
         b[names.index(name)] = value
     return b, b @ poses
 
@@ -191,11 +192,11 @@ def lip_groups(neutral: np.ndarray, triangles: np.ndarray, curves: dict) -> dict
     need = ("lip_upper_outer", "lip_lower_outer", "lip_upper_inner", "lip_lower_inner")
     missing = [c for c in need if c not in curves]
     if missing:
-        raise ValueError(f"lip_groups: the model has no curve(s) {missing}")
+        raise InputError(f"lip_groups: the model has no curve(s) {missing}")
     inner = np.concatenate([curves["lip_upper_inner"], curves["lip_lower_inner"]])
     loops = geometry.boundary_loops(triangles)
     if not loops:
-        raise ValueError("lip_groups: the surface has no boundary, so no mouth opening")
+        raise InputError("lip_groups: the surface has no boundary, so no mouth opening")
     centre = x[inner].mean(axis=0)
     mouth = min(loops, key=lambda l: np.linalg.norm(x[l] - centre, axis=1).min())
     e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
@@ -214,7 +215,7 @@ def lip_groups(neutral: np.ndarray, triangles: np.ndarray, curves: dict) -> dict
     t = np.clip((x[mouth, 0] - corners[0, 0]) / (corners[1, 0] - corners[0, 0]), 0, 1)
     above = x[mouth, 1] > corners[0, 1] + t * (corners[1, 1] - corners[0, 1])
     if above.all() or not above.any():
-        raise ValueError("lip_groups: the mouth opening does not reach both sides of the lip corners")
+        raise InputError("lip_groups: the mouth opening does not reach both sides of the lip corners")
     graph = G.maximum(G.T)
     g_up = dijkstra(graph, directed=False, indices=mouth[above], min_only=True)
     g_lo = dijkstra(graph, directed=False, indices=mouth[~above], min_only=True)
@@ -251,9 +252,9 @@ def from_ict(path, hold_out=(), jaw: str = "estimate", untangle: bool = True) ->
         neutral = geometry.untangle(neutral, src["triangles"])
     unknown = [h for h in hold_out if h not in names]
     if unknown:
-        raise KeyError(f"cannot hold out {unknown}: ICT has no such expression; it has {', '.join(names)}")
+        raise UnknownNameError(f"cannot hold out {unknown}: ICT has no such expression; it has {', '.join(names)}")
     if jaw not in ("estimate", "rule"):
-        raise ValueError(f"jaw must be 'estimate' or 'rule', got {jaw!r}")
+        raise InputError(f"jaw must be 'estimate' or 'rule', got {jaw!r}")
     poses = np.zeros((len(names), 6))
     if jaw == "estimate":
         est = estimate_jaw(neutral, deltas, names)

@@ -22,15 +22,19 @@ and MeshLab open; tetrahedral meshes to VTU through pyvista, which ParaView open
 
 from __future__ import annotations
 
+import glob
 import io as _io
 import os
 import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+
+from .errors import InputError, ModelFormatError, as_array
 
 __all__ = [
     "ModelFormatError",
@@ -51,10 +55,6 @@ __all__ = [
 FORMAT = "reference-face-model"
 FORMAT_VERSION = 1
 DEFAULT_MODELS = ("tiny", "small")
-
-
-class ModelFormatError(ValueError):
-    """A model file is missing a field or has a malformed one; the message names which."""
 
 
 @dataclass(frozen=True)
@@ -138,7 +138,8 @@ def save(path, arrays: dict) -> Path:
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     validate(arrays, source=str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
+    _remove_stale_temporaries(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED) as zf:
             for key in sorted(arrays):
@@ -155,6 +156,30 @@ def save(path, arrays: dict) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Delete the temporary files of earlier saves to ``path`` whose process is gone (a save killed
+    by a signal cannot clean up after itself; its file is named ``.NAME.PID.XXXX.tmp``)."""
+    for tmp in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        pid = tmp.name[len(path.name) + 2:].split(".", 1)[0]
+        if pid.isdigit() and not _process_alive(int(pid)):
+            try:
+                tmp.unlink()
+            except OSError:  # another process got there first
+                pass
+
+
+def _process_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):  # alive but not ours, or a platform without signals
+        return True
+    return True
 
 
 # ----------------------------------------------------------------------------- reading
@@ -179,8 +204,10 @@ def load(path) -> "FaceModel":
     try:
         with np.load(path, allow_pickle=False) as npz:
             arrays = {k: npz[k] for k in npz.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as err:
-        raise ModelFormatError(f"{path}: not a readable npz model file ({err})") from err
+    except (OSError, ValueError, EOFError, TypeError, KeyError, zipfile.BadZipFile, zlib.error) as err:
+        # np.load's own advice (allow_pickle) does not apply: a model file holds no objects
+        reason = "it holds pickled objects" if "pickle" in str(err) else " ".join(str(err).split())
+        raise ModelFormatError(f"{path}: not a readable npz model file ({type(err).__name__}: {reason})") from None
     validate(arrays, source=str(path))
     return FaceModel(_normalise(arrays), source=str(path))
 
@@ -247,7 +274,17 @@ def validate(arrays: dict, source: str = "model") -> dict:
             bad = tuple(int(i) for i in np.argwhere(~np.isfinite(a))[0])
             fail(f"field {f.name!r} has a non-finite value (NaN or inf) at index {bad}")
 
+    units = str(np.asarray(arrays["units"]))
+    if units != "cm":
+        fail(f"field 'units' is {units!r}; this code works in centimetres ('cm'): convert the positions "
+             "(x 100 from metres, x 0.1 from millimetres) and set units to 'cm'")
     V = sizes["V"]
+    if V < 3 or sizes["F"] < 1:
+        fail(f"the surface has {V} vertices and {sizes['F']} triangles; a face needs at least 3 and 1")
+    extent = float(np.ptp(np.asarray(arrays["neutral"], dtype=float), axis=0).max())
+    if not 2.0 <= extent <= 100.0:
+        fail(f"the neutral surface is {extent:.3g} cm across; a face is 10-30 cm: is it at the wrong scale "
+             "(metres or millimetres read as centimetres)?")
     for name in ("triangles", "landmark_vertices", "curve_vertices", "group_vertices"):
         if name in arrays:
             a = np.asarray(arrays[name])
@@ -391,7 +428,7 @@ def _unpack(arrays: dict, prefix: str) -> dict[str, np.ndarray]:
 def default_model_path(name: str = "small") -> Path:
     """Path of an embedded default model (``"tiny"`` or ``"small"``) in ``data_small/``."""
     if name not in DEFAULT_MODELS:
-        raise ValueError(f"unknown default model {name!r}; choose one of {DEFAULT_MODELS}")
+        raise InputError(f"unknown default model {name!r}; choose one of {DEFAULT_MODELS}")
     import data_small  # the generator package, installed beside this one
 
     return Path(data_small.__file__).resolve().parent / f"face_{name}.npz"
@@ -421,12 +458,14 @@ def export_surface(path, vertices: np.ndarray, triangles: np.ndarray, uv: np.nda
     import trimesh
 
     path = Path(path)
-    vertices = np.asarray(vertices, dtype=float)
-    triangles = np.asarray(triangles, dtype=np.int64)
-    if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ValueError(f"export_surface: vertices must have shape (V, 3), got {vertices.shape}")
-    if triangles.ndim != 2 or triangles.shape[1] != 3 or (triangles.size and triangles.max() >= len(vertices)):
-        raise ValueError("export_surface: triangles must have shape (F, 3) with indices < V")
+    vertices = as_array("export_surface: vertices", vertices, (None, 3))
+    triangles = as_array("export_surface: triangles", triangles, (None, 3), dtype=np.int64)
+    if triangles.size and (triangles.min() < 0 or triangles.max() >= len(vertices)):
+        raise InputError(f"export_surface: triangles must have indices 0 <= i < V = {len(vertices)}, "
+                         f"got [{triangles.min()}, {triangles.max()}]")
+    for name, values, width in (("uv", uv, 2), ("colors", colors, 3)):
+        if values is not None:
+            as_array(f"export_surface: {name}", values, (len(vertices), width))
     visual = None
     if uv is not None and path.suffix.lower() == ".obj":
         visual = trimesh.visual.TextureVisuals(uv=np.asarray(uv, dtype=float))
@@ -451,10 +490,15 @@ def export_tets(path, points: np.ndarray, tets: np.ndarray, point_data: dict | N
     """
     import pyvista as pv
 
-    points = np.asarray(points, dtype=float)
-    tets = np.asarray(tets, dtype=np.int64)
-    if tets.ndim != 2 or tets.shape[1] != 4:
-        raise ValueError(f"export_tets: tets must have shape (T, 4), got {tets.shape}")
+    points = as_array("export_tets: points", points, (None, 3))
+    tets = as_array("export_tets: tets", tets, (None, 4), dtype=np.int64)
+    if tets.size and (tets.min() < 0 or tets.max() >= len(points)):
+        raise InputError(f"export_tets: tets must have vertex indices 0 <= i < N = {len(points)}, "
+                         f"got [{tets.min()}, {tets.max()}]")
+    for kind, data, n in (("point_data", point_data, len(points)), ("cell_data", cell_data, len(tets))):
+        for name, values in (data or {}).items():
+            if len(np.asarray(values)) != n:
+                raise InputError(f"export_tets: {kind}[{name!r}] has {len(np.asarray(values))} rows, expected {n}")
     cells = np.concatenate([np.full((len(tets), 1), 4), tets], axis=1).reshape(-1)
     grid = pv.UnstructuredGrid(cells, np.full(len(tets), pv.CellType.TETRA, dtype=np.uint8), points)
     for name, values in (point_data or {}).items():

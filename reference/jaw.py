@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .errors import InputError
 from .rig import jaw_transform
 
 __all__ = ["JAW_SHAPES", "JawEstimate", "rigid_fit", "estimate_jaw"]
@@ -129,12 +130,12 @@ def estimate_jaw(neutral: np.ndarray, deltas: np.ndarray, names, jaw_shapes=JAW_
     names = [str(s) for s in names]
     missing = [s for s in jaw_shapes if s not in names]
     if missing:
-        raise ValueError(f"estimate_jaw: the rig has no shape(s) {missing}; it has {', '.join(names)}")
+        raise InputError(f"estimate_jaw: the rig has no shape(s) {missing}; it has {', '.join(names)}")
     D = {s: np.asarray(deltas[names.index(s)], float) for s in jaw_shapes}
     d_open = D[jaw_shapes[0]]
     mag = np.linalg.norm(d_open, axis=1)
     if mag.max() <= 0:
-        raise ValueError(f"estimate_jaw: {jaw_shapes[0]!r} moves no vertex")
+        raise InputError(f"estimate_jaw: {jaw_shapes[0]!r} moves no vertex")
     rigid = np.flatnonzero(mag > 0.5 * mag.max())  # seed: the chin
     for _ in range(30):
         R, c = rigid_fit(n[rigid], n[rigid] + d_open[rigid])

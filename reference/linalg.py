@@ -21,6 +21,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .errors import InputError
+
 try:  # the fast path, when it is installed
     import pypardiso
 except ImportError:  # pragma: no cover - depends on the platform
@@ -59,18 +61,18 @@ class SPDSolver:
 
     def __init__(self, A, backend: str = "auto"):
         if A.shape[0] != A.shape[1]:
-            raise ValueError(f"SPDSolver: matrix must be square, got {A.shape}")
+            raise InputError(f"SPDSolver: matrix must be square, got {A.shape}")
         if backend == "auto":
             backend = "pardiso" if "pardiso" in BACKENDS and A.shape[0] >= PARDISO_MIN_SIZE else "splu"
         if backend not in BACKENDS:
-            raise ValueError(f"SPDSolver: backend {backend!r} is not available; choose one of {BACKENDS}")
+            raise InputError(f"SPDSolver: backend {backend!r} is not available; choose one of {BACKENDS}")
         self.n = A.shape[0]
         self.backend = backend
         if backend == "pardiso":
             self._A = sp.triu(sp.csr_matrix(A, dtype=float), format="csr")
             self._A.sort_indices()
             if not np.all(np.isfinite(self._A.data)):
-                raise ValueError("SPDSolver: matrix has non-finite entries")
+                raise InputError("SPDSolver: matrix has non-finite entries")
             # SPD (mtype 2) first; a matrix that is only semi-definite to round-off (a Newton
             # matrix after eigenvalue clamping) makes it fail with a zero pivot, and then the
             # symmetric indefinite factorisation with Bunch-Kaufman pivoting (mtype -2) takes it
@@ -89,7 +91,7 @@ class SPDSolver:
             return
         A = sp.csc_matrix(A, dtype=float)
         if not np.all(np.isfinite(A.data)):
-            raise ValueError("SPDSolver: matrix has non-finite entries")
+            raise InputError("SPDSolver: matrix has non-finite entries")
         self._lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                              options={"SymmetricMode": True})
 
@@ -121,7 +123,7 @@ class SPDSolver:
         """
         B = np.asarray(B, dtype=float)
         if B.shape[0] != self.n:
-            raise ValueError(f"SPDSolver.solve: right-hand side has {B.shape[0]} rows, expected {self.n}")
+            raise InputError(f"SPDSolver.solve: right-hand side has {B.shape[0]} rows, expected {self.n}")
         if self.closed:
             raise RuntimeError("SPDSolver.solve: the solver was closed (its factorisation freed)")
         if self.backend == "pardiso":
@@ -162,7 +164,7 @@ class RefinedSolver:
 
     def __init__(self, A, preconditioner: SPDSolver, tol: float = 1e-13, max_sweeps: int = 12):
         if A.shape[0] != A.shape[1] or A.shape[0] != preconditioner.n:
-            raise ValueError(f"RefinedSolver: matrix {A.shape} does not match the factorisation ({preconditioner.n})")
+            raise InputError(f"RefinedSolver: matrix {A.shape} does not match the factorisation ({preconditioner.n})")
         self.A = sp.csr_matrix(A)
         self.P = preconditioner
         self.n = A.shape[0]
@@ -175,7 +177,7 @@ class RefinedSolver:
     def solve(self, B: np.ndarray) -> np.ndarray:
         B = np.asarray(B, dtype=float)
         if B.shape[0] != self.n:
-            raise ValueError(f"RefinedSolver.solve: right-hand side has {B.shape[0]} rows, expected {self.n}")
+            raise InputError(f"RefinedSolver.solve: right-hand side has {B.shape[0]} rows, expected {self.n}")
         if self._direct is not None:
             return self._direct.solve(B)
         X = self.P.solve(B)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from .activation import activation, activation_slope
+from .errors import UnknownNameError
 from .rig import Rig
 
 __all__ = ["curve_lengths", "curve_lengths_jacobian", "MuscleModel"]
@@ -104,7 +105,7 @@ class MuscleModel:
 
     def index(self, name: str) -> int:
         if name not in self.names:
-            raise KeyError(f"unknown muscle {name!r}; the model has {', '.join(self.names)}")
+            raise UnknownNameError(f"unknown muscle {name!r}; the model has {', '.join(self.names)}")
         return self.names.index(name)
 
     def targets(self, b, j) -> np.ndarray:

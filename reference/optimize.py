@@ -38,6 +38,8 @@ from typing import Callable
 import numpy as np
 from scipy.optimize import OptimizeResult
 
+from .errors import InputError
+
 __all__ = ["dogleg_step", "dogleg", "minimize_bounded"]
 
 
@@ -94,10 +96,10 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
     x = np.array(x0, dtype=float)
     r = np.asarray(fun(x), dtype=float)
     if not np.all(np.isfinite(r)):
-        raise ValueError("dogleg: the residual at the start is not finite")
+        raise InputError("dogleg: the residual at the start is not finite")
     J = np.asarray(jac(x), dtype=float)
     if J.shape != (r.size, x.size):
-        raise ValueError(f"dogleg: the Jacobian has shape {J.shape}, expected {(r.size, x.size)}")
+        raise InputError(f"dogleg: the Jacobian has shape {J.shape}, expected {(r.size, x.size)}")
     nfev = njev = 1
     cost = 0.5 * r @ r
     g = J.T @ r
@@ -191,9 +193,9 @@ def minimize_bounded(fun_and_grad: Callable, x0, lower, upper, algorithm: str = 
     lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
     x0 = np.asarray(x0, dtype=float)
     if not (lower.shape == upper.shape == x0.shape):
-        raise ValueError(f"bounds {lower.shape}, {upper.shape} and start {x0.shape} must have the same shape")
+        raise InputError(f"bounds {lower.shape}, {upper.shape} and start {x0.shape} must have the same shape")
     if np.any(lower > upper):
-        raise ValueError(f"lower bound above upper bound at entries {np.flatnonzero(lower > upper)}")
+        raise InputError(f"lower bound above upper bound at entries {np.flatnonzero(lower > upper)}")
     opt = nlopt.opt(getattr(nlopt, algorithm), x0.size)
     opt.set_lower_bounds(lower)
     opt.set_upper_bounds(upper)

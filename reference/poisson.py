@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from .errors import InputError
 from .linalg import SPDSolver
 
 __all__ = ["tet_gradients", "laplacian", "DirichletSolver", "blendshape_volume_basis"]
@@ -59,7 +60,7 @@ def tet_gradients(X: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarr
     scale = np.max(np.abs(D), axis=(1, 2)) ** 3
     bad = np.flatnonzero(vol <= 1e-14 * scale)
     if bad.size:
-        raise ValueError(f"{bad.size} tet(s) with non-positive volume (inverted or degenerate), "
+        raise InputError(f"{bad.size} tet(s) with non-positive volume (inverted or degenerate), "
                          f"first {bad[:5].tolist()} with volumes {vol[bad[:5]].tolist()}")
     Dinv = np.linalg.inv(D)  # (T, 3, 3): column i is grad phi_{i+1}
     G = np.empty((len(tets), 4, 3))
@@ -147,7 +148,7 @@ def blendshape_volume_basis(solver: DirichletSolver, deltas: np.ndarray) -> np.n
     """
     K, V, _ = deltas.shape
     if V != len(solver.fixed):
-        raise ValueError(f"deltas have {V} vertices, the solver fixes {len(solver.fixed)}")
+        raise InputError(f"deltas have {V} vertices, the solver fixes {len(solver.fixed)}")
     g = np.transpose(deltas, (1, 0, 2)).reshape(V, 3 * K)  # (V, 3K): column 3k + d
     u = solver.solve(g)  # (N, 3K)
     return np.transpose(u.reshape(solver.N, K, 3), (1, 0, 2))

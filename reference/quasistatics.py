@@ -30,21 +30,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .constitutive import Material
+from .errors import InputError, NotConvergedError, as_array
 from .fvm import FVMMesh
 from .linalg import RefinedSolver, SPDSolver
 from .tracks import Tracks
 
 __all__ = ["QuasistaticResult", "NotConvergedError", "QuasistaticProblem", "MuscleSimulation",
            "default_contacts"]
-
-
-class NotConvergedError(RuntimeError):
-    """A quasistatic solve did not converge; ``result`` holds its history."""
-
-    def __init__(self, result: "QuasistaticResult"):
-        self.result = result
-        super().__init__(f"quasistatic solve did not converge: {result.message} after {result.iterations} "
-                         f"iterations, max |f_U| = {result.residual:.3e} (tol {result.tol:.1e})")
 
 
 @dataclass
@@ -77,6 +69,8 @@ class QuasistaticResult:
     min_J: float = 1.0  # the smallest det F of a tet at X
     flattened: int = 0  # tets at X with det F below Material.j_min (in the energy's extension)
     inverted: int = 0  # tets at X with det F <= 0
+    controls: tuple = field(default=None, repr=False)  # (b, j) of a MuscleSimulation solve
+    extra_activation: np.ndarray = field(default=None, repr=False)  # of that solve, if any
 
     @property
     def residual(self) -> float:
@@ -179,24 +173,47 @@ class QuasistaticProblem:
         contact_updates : int
             The contact planes (see :mod:`reference.collisions`) are refreshed at the first
             this many Newton iterations and then frozen, so that a vertex cannot cycle between
-            planes and Newton ends quadratically on one smooth problem.
+            planes and Newton ends quadratically on one smooth problem.  At convergence the pairs
+            are chosen again by the nearest-triangle rule alone (no hysteresis); if that changes
+            them, Newton goes on with the new ones (at most three times), so that the pairs of
+            the answer are a function of the answer, not of the path to it.
+        psd : ``"adaptive"`` also: the exact Hessian after a projected step that was taken whole
+            (inside Newton's basin), the projection again after an exact step that had to be
+            shortened to less than half.
         """
-        X = (self.fvm.X_rest if X0 is None else np.asarray(X0, dtype=float)).copy()
-        X[self.constrained] = X_C
+        if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) or not tol >= 0:
+            raise InputError(f"tol: expected a force tolerance >= 0, got {tol!r}")
+        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 0:
+            raise InputError(f"max_iter: expected a whole number >= 0, got {max_iter!r}")
+        X = (self.fvm.X_rest if X0 is None else as_array("X0", X0, (self.N, 3))).copy()
+        X[self.constrained] = as_array("X_C", X_C, (len(self.constrained), 3))
         self._last_solver, self._last_exact = None, False
         E = self._safe_energy(X, a, M)
         if not np.isfinite(E):
-            raise ValueError("the energy at the starting positions (X0 with the constrained rows set to "
+            raise InputError("the energy at the starting positions (X0 with the constrained rows set to "
                              "X_C) is not finite; X0 or X_C holds NaN, inf or huge values")
         residuals, energies = [], [E]
+        trust_exact = False
         message = "max_iter reached"
+        pairing = self.collisions is not None and hasattr(self.collisions, "update")
+        final_pairings = 0
         it = 0
         for it in range(max_iter + 1):
-            if self.collisions is not None and hasattr(self.collisions, "update") and it < contact_updates:
+            if pairing and it < contact_updates:
                 self.collisions.update(X)  # contact planes, fixed during the line search
                 E = self._safe_energy(X, a, M)
             g = -self.forces(X, a, M).reshape(-1)[self.free_dofs]  # dE/dX_U
             r = float(np.abs(g).max()) if g.size else 0.0
+            if r <= tol and pairing and final_pairings < 3:
+                # the answer's pairs by the nearest-triangle rule alone, so that they are a
+                # function of the answer and not of the path; if that changes them, go on
+                final_pairings += 1
+                if self.collisions.update(X, hysteresis=False):
+                    E = self._safe_energy(X, a, M)
+                    g = -self.forces(X, a, M).reshape(-1)[self.free_dofs]
+                    r = float(np.abs(g).max()) if g.size else 0.0
+                else:
+                    final_pairings = 3
             residuals.append(r)
             if verbose:
                 print(f"  newton {it:2d}: max|f_U| {r:.3e}  E {E:.6e}")
@@ -205,9 +222,15 @@ class QuasistaticProblem:
                 break
             if it == max_iter:
                 break
-            project = (r > exact_below * residuals[0]) if psd == "auto" else bool(psd)
+            if psd == "auto":
+                project = r > exact_below * residuals[0]
+            elif psd == "adaptive":
+                project = not trust_exact
+            else:
+                project = bool(psd)
             p = self._newton_direction(X, a, g, project)
             if p is None and not project:
+                project = True
                 p = self._newton_direction(X, a, g, True)
             if p is None:
                 message = "Newton matrix is singular"
@@ -233,6 +256,9 @@ class QuasistaticProblem:
                 message = "line search failed"
                 break
             X, E = Xt, Et
+            # "adaptive": the exact Hessian once a projected step was taken whole (Newton's basin),
+            # back to the projection after an exact step that had to be shortened
+            trust_exact = alpha == 1.0 if project else alpha >= 0.5
             energies.append(E)
         converged = message == "converged"
         J = np.linalg.det(self.fvm.deformation_gradients(X))
@@ -271,12 +297,10 @@ class MuscleSimulation:
     collisions : optional contact model (see :class:`QuasistaticProblem`), or ``"default"``
         for :func:`default_contacts` (lips and teeth, when the model names its lip groups)
 
-    Attributes
-    ----------
-    extra_activation : ndarray (M,) or None
-        Added to ``a(L(C(b, j)))`` (then clipped to [0, 1]) in every solve: a departure from the
-        paper's model, used to make targets that the rig-driven simulation cannot reproduce
-        exactly (``reference.experiments``).  Derivatives ignore it: keep it None when fitting.
+    A solve's answer is a function of its arguments: :meth:`solve` may start from the last
+    converged state (``warm="last"``), but it converges to the tolerance and the contact pairs are
+    chosen by a rule of the final state (:meth:`QuasistaticProblem.solve`), so the state it
+    keeps only changes where Newton starts.
     """
 
     def __init__(self, anatomy, rig, material: Material = Material(), track_stiffness=20.0,
@@ -291,7 +315,6 @@ class MuscleSimulation:
         self.tracks = Tracks(d["muscle_vertex_offsets"], d["muscle_vertices"], track_stiffness, len(anatomy.X))
         self.problem = QuasistaticProblem(self.fvm, self.tracks, anatomy.constrained, collisions)
         self.activation_kind = activation_kind
-        self.extra_activation = None
         self.last = None  # the last converged result and its controls, for warm="last"
         self._last_controls = None
         self._interpolator = None
@@ -310,47 +333,83 @@ class MuscleSimulation:
         a = self.anatomy
         skin = np.asarray(skin, dtype=float)
         if skin.shape != (a.n_skin, 3):
-            raise ValueError(f"the skin must have shape ({a.n_skin}, 3), got {skin.shape}")
+            raise InputError(f"the skin must have shape ({a.n_skin}, 3), got {skin.shape}")
         fixed = np.concatenate([np.arange(a.n_skin), a.constrained])
         if self._interpolator is None:
             self._interpolator = DirichletSolver(a.laplacian, fixed)
         bone = a.constrained_positions(j) - a.X[a.constrained]
         return a.X + self._interpolator.solve(np.concatenate([skin - a.X[:a.n_skin], bone]))
 
-    def inputs(self, b, j) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def inputs(self, b, j, extra_activation=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(X_C(j), a(b, j), M(b, j))``: everything Eq. 6 needs from the rig (and the teeth
-        proxies of the contacts follow the jaw)."""
+        proxies of the contacts follow the jaw).
+
+        ``extra_activation`` (M,), optional, is added to ``a(L(C(b, j)))`` and the sum clipped to
+        [0, 1]: a departure from the paper's model, used to make targets that the rig-driven
+        simulation cannot reproduce exactly (``reference.experiments``)."""
         if self.problem.collisions is not None and hasattr(self.problem.collisions, "set_jaw"):
             self.problem.collisions.set_jaw(j)
         a = self.muscles.activations(b, j, self.activation_kind)
-        if self.extra_activation is not None:
-            a = np.clip(a + self.extra_activation, 0.0, 1.0)
+        if extra_activation is not None:
+            a = np.clip(a + as_array("extra_activation", extra_activation, a.shape), 0.0, 1.0)
         return self.anatomy.constrained_positions(j), a, self.muscles.targets(b, j)
 
-    def solve(self, b, j, X0=None, warm: str = "rig", continuation: int = 4, **kw) -> QuasistaticResult:
+    def _predict(self, base, b, j, X_C, a, M) -> np.ndarray:
+        """The previous converged state carried to the controls ``(b, j)``: by its tangent,
+        ``X + (dX/dp) dp`` (Sec. 7's forward sensitivity, one solve with the factorisation that
+        solve kept), or moved by the change of the rig warm start; whichever start has the
+        lower energy at the new controls.  The tangent is the continuation predictor: for a small
+        ``dp`` it starts Newton ``O(dp^2)`` from the answer."""
+        b0, j0 = self._last_controls
+        starts = [base.X + (self.warm_start(b, j) - self.warm_start(b0, j0))]
+        if base.factorisation is not None and base.extra_activation is None:
+            from .sensitivities import Sensitivity
+
+            dp = np.concatenate([b - b0, j - j0])
+            tangent = Sensitivity(self, base, b0, j0).jvp(dp).reshape(-1, 3)
+            self.inputs(b, j)  # the contacts follow the new jaw again (Sensitivity set the old one)
+            starts.append(base.X + tangent)
+        energies = []
+        for X in starts:
+            X = X.copy()
+            X[self.problem.constrained] = X_C
+            energies.append(self.problem._safe_energy(X, a, M))
+        return starts[int(np.argmin(energies))]
+
+    def solve(self, b, j, X0=None, warm: str = "rig", continuation: int = 4, extra_activation=None,
+              **kw) -> QuasistaticResult:
         """Solve Eq. 6 at ``(b, j)``.
 
         ``warm``: ``"rig"`` starts from :meth:`warm_start` (the rig's skin and the bones, filled in
         harmonically; it may invert tets, which the energy allows), ``"last"`` from the previous
-        converged solution moved by the change of the rig warm start (falling back to ``"rig"``),
-        ``"rest"`` from the rest shape; ``X0`` overrides.
+        converged solution carried to the new controls (:meth:`_predict`; falling back to
+        ``"rig"``), ``"rest"`` from the rest shape; ``X0`` overrides.
 
         If that solve does not converge, the solve walks there from the last converged state
         (or from rest): controls ``p_0 + s (p - p_0)`` for ``s = 1/n, 2/n, ..., 1``
         (``n = continuation``), each warm-started from the one before moved by the increment of
         the rig warm start; only if a step of that walk fails does the solve fail.
+
+        ``extra_activation``: see :meth:`inputs` (the derivatives of
+        :mod:`reference.sensitivities` do not include it, so they refuse such a result).
         """
-        b, j = np.asarray(b, dtype=float), np.asarray(j, dtype=float)
+        b = as_array("b", b, (self.rig.n_shapes,))
+        j = as_array("j", j, (6,))
+        if X0 is not None:
+            X0 = as_array("X0", X0, (self.problem.N, 3))
+        if warm not in ("rig", "last", "rest"):
+            raise InputError(f"warm: expected 'rig', 'last' or 'rest', got {warm!r}")
         raise_on_failure = kw.pop("raise_on_failure", True)
-        X_C, a, M = self.inputs(b, j)
+        extra = extra_activation
+        X_C, a, M = self.inputs(b, j, extra)
         base = self.last if (self.last is not None and self.last.converged) else None
         if X0 is None:
             if warm == "last" and base is not None:
-                X0 = base.X + (self.warm_start(b, j) - self.warm_start(*self._last_controls))
+                X0 = self._predict(base, b, j, X_C, a, M)
             elif warm in ("rig", "last"):
                 X0 = self.warm_start(b, j)
             elif warm != "rest":
-                raise ValueError(f"warm must be 'rig', 'last' or 'rest', got {warm!r}")
+                raise InputError(f"warm must be 'rig', 'last' or 'rest', got {warm!r}")
         result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, **kw)
         if not result.converged and continuation > 0:
             b0, j0 = self._last_controls if base is not None else (np.zeros_like(b), np.zeros_like(j))
@@ -358,11 +417,14 @@ class MuscleSimulation:
             for s in np.arange(1, continuation + 1) / continuation:
                 bs, js = b0 + s * (b - b0), j0 + s * (j - j0)
                 W_next = self.warm_start(bs, js)
-                result = self.problem.solve(*self.inputs(bs, js), X0=X + (W_next - W), raise_on_failure=False, **kw)
+                result = self.problem.solve(*self.inputs(bs, js, extra), X0=X + (W_next - W),
+                                            raise_on_failure=False, **kw)
                 if not result.converged:
                     result.message += f" (on the continuation path at s = {s:.2f})"
                     break
                 X, W = result.X, W_next
+        result.controls = (b.copy(), j.copy())
+        result.extra_activation = None if extra is None else np.array(extra, dtype=float)
         if result.converged:
             self.last, self._last_controls = result, (b.copy(), j.copy())
         elif raise_on_failure:
@@ -388,9 +450,9 @@ def default_contacts(anatomy, rig, lip_groups, triangles=None, stiffness: float 
     from .collisions import Contacts, LipContact, TeethProxy, lip_triangles
 
     if lip_groups is None or triangles is None:
-        raise ValueError("default contacts need the lip vertex groups and the skin triangles")
+        raise InputError("default contacts need the lip vertex groups and the skin triangles")
     up, lo = (np.asarray(g, np.int64) for g in lip_groups)
-    lips = LipContact(lip_triangles(triangles, up), lip_triangles(triangles, lo), stiffness)
+    lips = LipContact(lip_triangles(triangles, up), lip_triangles(triangles, lo), stiffness, rest=anatomy.X)
     X = anatomy.X
     mouth = np.concatenate([up, lo])
     centre = X[mouth].mean(axis=0)

@@ -80,11 +80,13 @@ Jacobian.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
+
+from .errors import InputError, as_array
 
 __all__ = ["SH_CONSTANTS", "LAMBERT_BANDS", "sh_basis", "sh_basis_derivative",
            "irradiance_basis", "irradiance_basis_derivative", "irradiance", "project_light",
@@ -109,7 +111,7 @@ LAMBERT_BANDS = np.array([math.pi] + [2 * math.pi / 3] * 3 + [math.pi / 4] * 5)
 def _unit(n, name="n"):
     n = np.asarray(n, dtype=float)
     if n.ndim != 2 or n.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {n.shape}")
+        raise InputError(f"{name} must have shape (N, 3), got {n.shape}")
     return n
 
 
@@ -158,11 +160,11 @@ def irradiance(n, gamma) -> np.ndarray:
 
 
 def _light(gamma) -> np.ndarray:
-    gamma = np.asarray(gamma, dtype=float)
+    gamma = as_array("light gamma", gamma)
     if gamma.ndim == 1:
         gamma = gamma[:, None]
-    if gamma.shape[0] != 9:
-        raise ValueError(f"the SH light gamma must have 9 rows (one per coefficient), got {gamma.shape}")
+    if gamma.ndim != 2 or gamma.shape[0] != 9:
+        raise InputError(f"the SH light gamma must have 9 rows (one per coefficient), got {gamma.shape}")
     return gamma
 
 
@@ -230,10 +232,15 @@ class Camera:
     def __post_init__(self):
         self.R = np.asarray(self.R, dtype=float).reshape(3, 3)
         self.t = np.asarray(self.t, dtype=float).reshape(3)
-        if not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-9) or np.linalg.det(self.R) < 0:
-            raise ValueError("the camera rotation R must be a proper rotation (R R^T = I, det R = 1)")
-        if self.width < 1 or self.height < 1 or self.fx <= 0 or self.fy <= 0:
-            raise ValueError(f"bad camera: {self.width}x{self.height} pixels, focal ({self.fx}, {self.fy})")
+        if not np.all(np.isfinite(self.R)) or not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-9) \
+                or np.linalg.det(self.R) < 0:
+            raise InputError("the camera rotation R must be a proper rotation (R R^T = I, det R = 1)")
+        values = np.array([self.fx, self.fy, self.cx, self.cy, self.near], dtype=float)
+        if not np.all(np.isfinite(values)) or not (np.all(np.isfinite(self.R)) and np.all(np.isfinite(self.t))):
+            raise InputError(f"bad camera: focal ({self.fx}, {self.fy}), centre ({self.cx}, {self.cy}), near "
+                             f"{self.near}, R and t must be finite")
+        if self.width < 1 or self.height < 1 or self.fx <= 0 or self.fy <= 0 or self.near <= 0:
+            raise InputError(f"bad camera: {self.width}x{self.height} pixels, focal ({self.fx}, {self.fy})")
         self.width, self.height = int(self.width), int(self.height)
 
     @property
@@ -256,7 +263,7 @@ class Camera:
         forward /= np.linalg.norm(forward)
         right = np.cross(forward, up)
         if np.linalg.norm(right) < 1e-9:
-            raise ValueError("the camera's up vector is parallel to its viewing direction")
+            raise InputError("the camera's up vector is parallel to its viewing direction")
         right /= np.linalg.norm(right)
         down = np.cross(forward, right)
         R = np.stack([right, down, forward])  # rows: the camera axes in world coordinates
@@ -407,7 +414,7 @@ def rasterise(camera: Camera, x, triangles, max_fragments: int = 2_000_000) -> R
     x = np.asarray(x, dtype=float)
     triangles = np.asarray(triangles, dtype=np.int64)
     if x.ndim != 2 or x.shape[1] != 3 or not np.all(np.isfinite(x)):
-        raise ValueError(f"vertex positions must be a finite (V, 3) array, got shape {x.shape}")
+        raise InputError(f"vertex positions must be a finite (V, 3) array, got shape {x.shape}")
     H, W = camera.height, camera.width
     Minv, ok = _camera_inverses(camera, x, triangles)
     uv, _ = camera.project(x)
@@ -512,9 +519,9 @@ class Renderer:
         self.camera = camera
         self.triangles = np.asarray(triangles, dtype=np.int64)
         if self.triangles.ndim != 2 or self.triangles.shape[1] != 3:
-            raise ValueError(f"triangles must have shape (F, 3), got {self.triangles.shape}")
+            raise InputError(f"triangles must have shape (F, 3), got {self.triangles.shape}")
         if self.triangles.min() < 0 or self.triangles.max() >= n_vertices:
-            raise ValueError(f"triangle indices must lie in [0, {n_vertices})")
+            raise InputError(f"triangle indices must lie in [0, {n_vertices})")
         self.n_vertices = int(n_vertices)
         self.background = np.asarray(background, dtype=float).reshape(3)
         # pattern of dS/dx: rows (v, ch) for each corner v of a face, columns (u, e) for each corner u
@@ -537,15 +544,18 @@ class Renderer:
         return 3 * self.camera.height * self.camera.width
 
     def _check(self, x, albedo, gamma):
-        x = np.asarray(x, dtype=float)
-        if x.shape != (self.n_vertices, 3):
-            raise ValueError(f"vertex positions must have shape ({self.n_vertices}, 3), got {x.shape}")
-        albedo = np.broadcast_to(np.asarray(albedo, dtype=float), (self.n_vertices, 3))
+        x = as_array("vertex positions x", x, (self.n_vertices, 3))
+        albedo = as_array("albedo", albedo)
+        try:
+            albedo = np.broadcast_to(albedo, (self.n_vertices, 3))
+        except ValueError:
+            raise InputError(f"albedo: expected shape ({self.n_vertices}, 3) (or one that broadcasts to it), "
+                             f"got {albedo.shape}") from None
         gamma = _light(gamma)
         if gamma.shape[1] == 1:
             gamma = np.repeat(gamma, 3, axis=1)
         if gamma.shape != (9, 3):
-            raise ValueError(f"the SH light gamma must have shape (9, 3), got {gamma.shape}")
+            raise InputError(f"the SH light gamma must have shape (9, 3), got {gamma.shape}")
         return x, albedo, gamma
 
     def render(self, x, albedo, gamma) -> Rendering:
@@ -645,7 +655,7 @@ class Renderer:
             return r.boundary & ~r.covered
         if edges is False or edges is None:
             return np.zeros_like(r.boundary)
-        raise ValueError(f"edges must be True, 'background' or False, got {edges!r}")
+        raise InputError(f"edges must be True, 'background' or False, got {edges!r}")
 
     def _pixel_rows(self, r: Rendering, pixels, edges=True) -> sp.csr_matrix:
         """``[D | W_int]`` on the pixel channels of ``pixels`` (sorted flat pixel indices), rows
@@ -714,7 +724,7 @@ class Renderer:
         ``[D | W_int] [dx/dw ; dS/dx dx/dw]``, one sparse product (``edges`` as in :meth:`jacobians`)."""
         dx_dw = np.asarray(dx_dw, dtype=float)
         if dx_dw.ndim != 2 or dx_dw.shape[0] != 3 * self.n_vertices:
-            raise ValueError(f"dx/dw must have shape ({3 * self.n_vertices}, n), got {dx_dw.shape}")
+            raise InputError(f"dx/dw must have shape ({3 * self.n_vertices}, n), got {dx_dw.shape}")
         pixels = self._active_pixels(r, edges)
         C = self._pixel_rows(r, pixels, edges)
         values = C @ np.vstack([dx_dw, self._normal_term(r) @ dx_dw])  # (3P, n)
@@ -813,7 +823,7 @@ class GaussianPyramid:
     def apply(self, image) -> list[np.ndarray]:
         image = np.asarray(image, dtype=float)
         if image.shape[:2] != self.shape:
-            raise ValueError(f"image must be {self.shape[0]} x {self.shape[1]}, got {image.shape[:2]}")
+            raise InputError(f"image must be {self.shape[0]} x {self.shape[1]}, got {image.shape[:2]}")
         flat = image.reshape(self.shape[0], self.shape[1], -1)  # (H, W, C)
         out = [image]
         for Py, Px in self.ops:
@@ -828,7 +838,7 @@ class GaussianPyramid:
         H, W = self.shape
         J = np.asarray(J, dtype=float)
         if J.shape[0] != 3 * H * W:
-            raise ValueError(f"a Jacobian of {H}x{W}x3 images has {3 * H * W} rows, got {J.shape[0]}")
+            raise InputError(f"a Jacobian of {H}x{W}x3 images has {3 * H * W} rows, got {J.shape[0]}")
         n = J.shape[1]
         flat = J.reshape(H, W, 3 * n)  # columns become channels
         out = [J]

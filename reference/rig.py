@@ -39,6 +39,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import InputError, UnknownNameError, as_array
+
 __all__ = [
     "hat",
     "rotation_from_axis_angle",
@@ -218,23 +220,23 @@ class Rig:
     def __post_init__(self):
         n = np.asarray(self.neutral, dtype=float)
         if n.ndim != 2 or n.shape[1] != 3:
-            raise ValueError(f"Rig: neutral must have shape (V, 3), got {n.shape}")
+            raise InputError(f"Rig: neutral must have shape (V, 3), got {n.shape}")
         V = n.shape[0]
         B = np.asarray(self.deltas, dtype=float)
         if B.ndim != 3 or B.shape[1:] != (V, 3):
-            raise ValueError(f"Rig: deltas must have shape (K, V, 3) = (K, {V}, 3), got {B.shape}")
+            raise InputError(f"Rig: deltas must have shape (K, V, 3) = (K, {V}, 3), got {B.shape}")
         w = np.asarray(self.jaw_weights, dtype=float)
         if w.shape != (V,):
-            raise ValueError(f"Rig: jaw_weights must have shape (V,) = ({V},), got {w.shape}")
+            raise InputError(f"Rig: jaw_weights must have shape (V,) = ({V},), got {w.shape}")
         if np.any(w < 0) or np.any(w > 1):
-            raise ValueError("Rig: jaw_weights must lie in [0, 1]")
+            raise InputError("Rig: jaw_weights must lie in [0, 1]")
         p = _as_vector(self.jaw_pivot, 3, "jaw_pivot")
         names = tuple(str(s) for s in self.names)
         if names and len(names) != B.shape[0]:
-            raise ValueError(f"Rig: {len(names)} names for {B.shape[0]} blendshapes")
+            raise InputError(f"Rig: {len(names)} names for {B.shape[0]} blendshapes")
         for a in (n, B, w, p):
             if not np.all(np.isfinite(a)):
-                raise ValueError("Rig: neutral, deltas, jaw_pivot and jaw_weights must be finite")
+                raise InputError("Rig: neutral, deltas, jaw_pivot and jaw_weights must be finite")
         object.__setattr__(self, "neutral", n)
         object.__setattr__(self, "deltas", B)
         object.__setattr__(self, "jaw_weights", w)
@@ -266,7 +268,7 @@ class Rig:
         b = np.zeros(self.n_shapes)
         for name, value in named.items():
             if name not in self.names:
-                raise KeyError(f"unknown blendshape {name!r}; the rig has {', '.join(self.names)}")
+                raise UnknownNameError(f"unknown blendshape {name!r}; the rig has {', '.join(self.names)}")
             b[self.names.index(name)] = value
         return b
 
@@ -307,11 +309,14 @@ class Rig:
         return np.concatenate([J_b, J_j], axis=2).reshape(3 * V, K + N_JAW)
 
 
+# Jaw parameters beyond these are not a jaw pose but a bad input (a full turn, a metre)
+JAW_LIMITS = np.array([np.pi, np.pi, np.pi, 100.0, 100.0, 100.0])
+
+
 def _as_vector(a, n: int, name: str) -> np.ndarray:
-    """``a`` as a finite float vector of length ``n``, or a ValueError naming it."""
-    v = np.asarray(a, dtype=float)
-    if v.shape != (n,):
-        raise ValueError(f"{name} must have shape ({n},), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise ValueError(f"{name} must be finite, got {v}")
+    """``a`` as a finite real vector of length ``n``, or an InputError naming it."""
+    v = as_array(name, a, (n,))
+    if name == "j" and np.any(np.abs(v) > JAW_LIMITS):
+        raise InputError(f"j: jaw rotations must lie within +-pi rad and translations within +-100 cm, got "
+                         f"{v.tolist()}")
     return v

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import InputError, as_array
 from .linalg import SPDSolver
 from .quasistatics import MuscleSimulation, QuasistaticResult
 
@@ -47,7 +48,16 @@ class Sensitivity:
     def __init__(self, sim: MuscleSimulation, result: QuasistaticResult, b, j):
         result.require_converged()
         self.sim, self.result = sim, result
-        self.b, self.j = np.asarray(b, dtype=float), np.asarray(j, dtype=float)
+        self.b = as_array("b", b, (sim.rig.n_shapes,))
+        self.j = as_array("j", j, (6,))
+        if result.controls is not None and not (np.array_equal(result.controls[0], self.b)
+                                                and np.array_equal(result.controls[1], self.j)):
+            raise InputError("result: it was solved at other controls than (b, j); derivatives there would be "
+                             "wrong: solve at (b, j) first")
+        if result.extra_activation is not None:
+            raise InputError("result: it was solved with extra_activation, which the derivatives do not include")
+        if result.X.shape != (sim.problem.N, 3):
+            raise InputError(f"result: its X has shape {result.X.shape}, the simulation has ({sim.problem.N}, 3)")
         prob = sim.problem
         X_C, self.a, self.M = sim.inputs(self.b, self.j)
         X = result.X
@@ -81,6 +91,8 @@ class Sensitivity:
         g = g - self.H_UC @ dXC
         col = sim.problem.collisions
         if col is not None and hasattr(col, "jaw_force_derivative"):
+            if hasattr(col, "set_jaw"):
+                col.set_jaw(self.j)  # at this state's jaw, whatever was solved since
             g[:, -6:] += col.jaw_force_derivative(X)[U]
         self._g = np.asarray(g)
         return self._g
@@ -101,7 +113,7 @@ class Sensitivity:
 
     def jvp(self, dp: np.ndarray) -> np.ndarray:
         """``(dX/dp) dp``, shape (3N,), with one solve."""
-        dp = np.asarray(dp, dtype=float)
+        dp = as_array("dp", dp, (self.n_controls,))
         out = np.zeros(3 * self.sim.problem.N)
         out[self.U] = self.solver.solve(self.force_derivative() @ dp)
         out[self.C] = self.dXC_dp() @ dp
@@ -109,7 +121,7 @@ class Sensitivity:
 
     def adjoint(self, dphi_dX: np.ndarray) -> np.ndarray:
         """``dphi/dp`` for a scalar ``phi(X)`` from its gradient ``dphi/dX`` (3N,), one solve."""
-        dphi_dX = np.asarray(dphi_dX, dtype=float).reshape(-1)
+        dphi_dX = as_array("dphi_dX", np.asarray(dphi_dX).reshape(-1), (3 * self.sim.problem.N,))
         lam = self.solver.solve(dphi_dX[self.U])
         return lam @ self.force_derivative() + dphi_dX[self.C] @ self.dXC_dp()
 

@@ -17,6 +17,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from .errors import InputError
+
 __all__ = ["Tracks"]
 
 
@@ -40,7 +42,7 @@ class Tracks:
         M = len(self.offsets) - 1
         k = np.broadcast_to(np.asarray(stiffness, dtype=float), (M,))
         if np.any(k < 0):
-            raise ValueError("track stiffness must be non-negative")
+            raise InputError("track stiffness must be non-negative")
         self.stiffness = k.copy()
         self.k_point = np.repeat(self.stiffness, np.diff(self.offsets))  # (n,)
         self.N = int(n_vertices)

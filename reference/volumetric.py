@@ -45,9 +45,19 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 
 from . import io
+from .anatomy import (
+    Anatomy,
+    _check_surface,
+    _clamped_thickness,
+    _extrusion_directions,
+    _muscle_specs,
+    _place_muscles,
+    _prism_tets,
+    _settle_thickness,
+    _vertex_adjacency,
+)
+from .errors import InputError, UnknownNameError
 from .geometry import boundary_loops, self_intersections
-from .anatomy import (Anatomy, _check_surface, _clamped_thickness, _extrusion_directions, _muscle_specs,
-                      _place_muscles, _prism_tets, _settle_thickness, _vertex_adjacency)
 
 __all__ = ["SOFT_TISSUE_DEPTH", "soft_tissue_depth", "build_volumetric"]
 
@@ -87,7 +97,7 @@ def soft_tissue_depth(model: io.FaceModel, table: dict = SOFT_TISSUE_DEPTH) -> n
     for name, (anchor, depth) in table.items():
         missing = [k for k in anchor if k not in lm]
         if missing:
-            raise KeyError(f"soft-tissue depth point {name!r} needs landmark(s) {missing} that the model lacks")
+            raise UnknownNameError(f"soft-tissue depth point {name!r} needs landmark(s) {missing} that the model lacks")
         p = sum(w * x[lm[k]] for k, w in anchor.items())
         fixed.append(int(np.argmin(np.linalg.norm(x - p, axis=1))))
         values.append(depth)
@@ -152,7 +162,7 @@ def _clear_of_the_skin(x, tri, bone_tri, A, d, h, say, rounds: int = 30) -> np.n
         h[v] *= 0.7
         say(f"  the bone surface cuts the skin or itself at {np.unique(bone).size} triangles: "
             f"depth shrunk at {v.size} vertices")
-    raise ValueError(f"the bone surface still cuts the skin or itself after {rounds} rounds of shrinking the depth")
+    raise InputError(f"the bone surface still cuts the skin or itself after {rounds} rounds of shrinking the depth")
 
 
 def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge: float = 1.6,
@@ -189,13 +199,13 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     _check_surface(model)
     specs = _muscle_specs(muscles, model)
     if not {"lip_upper", "lip_lower"} <= set(model.groups):
-        raise ValueError(f"{model.source}: the volumetric flesh needs the 'lip_upper' and 'lip_lower' vertex groups")
+        raise InputError(f"{model.source}: the volumetric flesh needs the 'lip_upper' and 'lip_lower' vertex groups")
     x, tri, V = model.neutral, model.triangles, len(model.neutral)
     A = _vertex_adjacency(tri, V)
     i, _ = self_intersections(x, tri)
     if i.size:
         where = np.round(x[tri[i[0]]].mean(axis=0), 2).tolist()
-        raise ValueError(f"{model.source}: the skin cuts itself at {i.size} pairs of triangles, first near {where} "
+        raise InputError(f"{model.source}: the skin cuts itself at {i.size} pairs of triangles, first near {where} "
                          "cm (lips pressed into each other?); a volume cannot be meshed inside it: repair it "
                          "first, for example with reference.geometry.untangle")
     say("soft-tissue depths from the forensic table, and the bone surface")
@@ -224,7 +234,7 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
         if k == mouth:
             continue
         if not on_bone[loop].all():
-            raise ValueError(f"{model.source}: a boundary loop of the skin touches the lips; the volumetric "
+            raise InputError(f"{model.source}: a boundary loop of the skin touches the lips; the volumetric "
                              "flesh needs the lips to end at the mouth opening")
         a, b = loop, np.roll(loop, -1)  # directed as in the skin triangles
         faces += [np.stack([b, a, bone_id[a]], 1), np.stack([b, bone_id[a], bone_id[b]], 1)]
@@ -232,7 +242,7 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     skin_walls = {frozenset(bone_id[l].tolist()) for i, l in enumerate(skin_loops) if i != mouth}
     holes = [l for l in bone_loops if frozenset(bone_id[l].tolist()) not in skin_walls]
     if len(holes) != 1:
-        raise ValueError(f"{model.source}: expected one hole in the bone surface behind the lips, found {len(holes)}")
+        raise InputError(f"{model.source}: expected one hole in the bone surface behind the lips, found {len(holes)}")
     rim = holes[0]
     m_loop = skin_loops[mouth]
     wall = _zip_loops(m_loop, bone_id[rim], x[m_loop], x[rim], mouth_centre)
@@ -243,7 +253,7 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
         part = np.where(i < len(tri), "skin", np.where(i < len(tri) + len(bone_tri), "bone surface", "walls"))
         kinds, counts = np.unique(part, return_counts=True)
         where = np.round(points[faces[i[0]]].mean(axis=0), 2).tolist()
-        raise ValueError(f"{model.source}: the flesh's boundary cuts itself at {i.size} pairs of triangles "
+        raise InputError(f"{model.source}: the flesh's boundary cuts itself at {i.size} pairs of triangles "
                          f"({', '.join(f'{n} on the {k}' for k, n in zip(kinds, counts))}), first near {where} cm; "
                          "try a smaller depth_scale")
 
@@ -252,9 +262,9 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     try:
         nodes, elems = tetgen.TetGen(points, faces).tetrahedralize(switches=switches)[:2]
     except RuntimeError as err:
-        raise ValueError(f"{model.source}: TetGen could not mesh the flesh ({err})") from err
+        raise InputError(f"{model.source}: TetGen could not mesh the flesh ({err})") from err
     if len(nodes) < len(points) or np.abs(nodes[:len(points)] - points).max() > 1e-9:
-        raise ValueError("TetGen moved or dropped surface points; the skin embedding would break")
+        raise InputError("TetGen moved or dropped surface points; the skin embedding would break")
     tets = np.asarray(elems, dtype=np.int64)
     D = nodes[tets[:, 1:]] - nodes[tets[:, :1]]
     neg = np.linalg.det(D) < 0

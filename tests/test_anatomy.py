@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from reference import anatomy, gradcheck as gc, io, poisson, rig
+from reference import anatomy, io, poisson, rig
+from reference import gradcheck as gc
 
 
 @pytest.fixture(scope="module", params=["tiny", "small", "ict"])

@@ -5,10 +5,10 @@ import sys
 
 import numpy as np
 import trimesh
+from test_tutorials import non_background_fraction
 
 from reference import io
 from reference.__main__ import main
-from test_tutorials import non_background_fraction
 
 
 def test_demo_writes_pictures_and_meshes(tmp_path, tiny):
@@ -54,7 +54,7 @@ def test_info_and_bad_file(tmp_path, capsys):
 
 def test_ict_demo_refuses_a_missing_rig_and_an_unknown_target(tmp_path, capsys, ict_path):
     assert main(["demo", "--model", f"ict:{tmp_path / 'nowhere.npz'}", "--out", str(tmp_path)]) == 2
-    assert "is not at" in capsys.readouterr().err
+    assert "no ICT rig file at" in capsys.readouterr().err
     assert main(["demo", "--model", f"ict:{ict_path}", "--target", "mouthPucker", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "not an ICT expression" in err and "mouthSmile_L" in err

@@ -3,7 +3,10 @@
 import numpy as np
 import pytest
 
-from reference import anatomy, collisions as col, gradcheck as gc, quasistatics as qs, rig
+from reference import anatomy, rig
+from reference import collisions as col
+from reference import gradcheck as gc
+from reference import quasistatics as qs
 
 
 @pytest.fixture(scope="module")
@@ -181,3 +184,41 @@ def test_lip_penalty_derivatives_in_each_band(band, s):
         assert np.abs(f).max() > 1e-3 and np.abs(H).max() > 1e-2  # the penalty acts
     else:
         assert np.abs(f).max() == 0 and np.abs(H).max() == 0
+
+
+def test_rest_shape_is_free_of_contact_forces(ict, ict_anatomy):
+    """On the ICT face the lips touch at rest (closer than delta at the corners): those pairs push
+    only when the lips come closer than at rest, so the rest shape is free of contact forces."""
+    contacts = qs.default_contacts(ict_anatomy, rig.Rig.from_model(ict),
+                                   (ict.groups["lip_upper"], ict.groups["lip_lower"]), ict.triangles)
+    lips = contacts.terms[0]
+    X = ict_anatomy.X
+    lips.update(X, hysteresis=False)
+    s = lips.distances(X)
+    assert (s < lips.delta).sum() >= 10  # pairs inside the contact thickness at rest ...
+    assert np.all(lips.onset <= lips.delta) and (lips.onset < lips.delta).sum() >= 10
+    assert np.abs(contacts.forces(X)).max() == 0.0  # ... that do not push there
+    plain = col.LipContact(*lips.tri, stiffness=lips.k, delta=lips.delta)  # without the rest shape
+    plain.update(X)
+    assert np.abs(plain.forces(X)).max() > 1.0  # which the plain onset would (3.7 on this face)
+
+
+def test_lip_penalty_derivatives_with_a_rest_onset():
+    """A pair 0.01 apart at rest (inside delta): its onset is 0.01, and the cubic band below it
+    has exact derivatives."""
+    rest = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.2, 0.25, 0.01]], dtype=float)
+    lips = col.LipContact(np.array([[3, 0, 1]])[:0], np.array([[0, 1, 2]]), stiffness=200.0, delta=0.03,
+                          rest=rest)
+    lips.pairs = np.array([[3, 0, 1, 2]])
+    assert lips.onset[0] == pytest.approx(0.01)
+    X = rest.copy()
+    X[3, 2] = 0.004  # 0.006 into the onset band of this pair
+    X[:3] += 0.01 * np.random.default_rng(5).standard_normal((3, 3))
+    f, H = lips.forces(X), lips.hessian(X).toarray()
+    assert np.abs(f).max() > 1e-3 and np.abs(H).max() > 1e-2
+    x = X.reshape(-1)
+    assert gc.check_jacobian(lambda v: lips.energy(v.reshape(-1, 3)), -f.reshape(1, -1), x, tol=1e-6,
+                             steps=(1e-5, 1e-6)).ok
+    assert gc.check_jacobian(lambda v: lips.forces(v.reshape(-1, 3)).reshape(-1), -H, x, tol=1e-6,
+                             steps=(1e-5, 1e-6)).ok
+    assert np.abs(lips.forces(rest)).max() == 0.0

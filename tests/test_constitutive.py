@@ -124,7 +124,7 @@ def test_totals_are_the_sum_of_the_terms_and_batched():
 
 def test_active_part_is_linear_in_a():
     F, d = states()["compression"]
-    P = [cm.first_piola(F[None], d[None], np.array([a]), MAT) for a in (0.0, 1.0, 2.5)]
+    P = [cm.first_piola(F[None], d[None], np.array([a]), MAT) for a in (0.0, 0.4, 1.0)]
     np.testing.assert_allclose(P[2] - P[0], 2.5 * (P[1] - P[0]), rtol=1e-12, atol=1e-12)
 
 

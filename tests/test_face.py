@@ -3,7 +3,11 @@
 import numpy as np
 import pytest
 
-from reference import anatomy, face, gradcheck as gc, quasistatics as qs, rig
+from reference import anatomy, face, rig
+from reference import gradcheck as gc
+from reference import quasistatics as qs
+from reference.errors import InputError
+from reference.sensitivities import Sensitivity
 
 
 @pytest.fixture(scope="module")
@@ -60,14 +64,15 @@ def test_extra_activation_moves_the_simulated_face(faces):
     w = controls(mf.rig)
     b, j = mf.split(w)
     base = sim.solve(b, j, tol=1e-9).X
-    sim.extra_activation = np.zeros(sim.muscles.n_muscles)
-    sim.extra_activation[sim.muscles.index("orbicularis_oris_upper")] = 0.5
-    try:
-        assert sim.inputs(b, j)[1][sim.muscles.index("orbicularis_oris_upper")] >= 0.5
-        moved = sim.solve(b, j, tol=1e-9).X
-    finally:
-        sim.extra_activation = None
-    assert np.abs(moved - base).max() > 1e-2
+    extra = np.zeros(sim.muscles.n_muscles)
+    extra[sim.muscles.index("orbicularis_oris_upper")] = 0.5
+    assert sim.inputs(b, j, extra)[1][sim.muscles.index("orbicularis_oris_upper")] >= 0.5
+    moved = sim.solve(b, j, tol=1e-9, extra_activation=extra)
+    assert np.abs(moved.X - base).max() > 1e-2
+    with pytest.raises(InputError, match="extra_activation"):
+        Sensitivity(sim, moved, b, j)
+    # nothing stays behind: the next solve without it gives the first answer
+    np.testing.assert_allclose(sim.solve(b, j, tol=1e-9, warm="last").X, base, atol=1e-8)
 
 
 def test_muscle_face_activations(faces):

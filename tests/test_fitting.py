@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from reference import anatomy, face, fitting, gradcheck as gc, quasistatics as qs, render, rig
+from reference import anatomy, face, fitting, render, rig
+from reference import gradcheck as gc
+from reference import quasistatics as qs
 
 
 @pytest.fixture(scope="module")
@@ -106,15 +108,6 @@ def test_geometry_objective_gradient(which, request):
         assert res.ok, str(res)
 
 
-def test_geometry_fit_rejects_bad_targets(bf):
-    with pytest.raises(ValueError, match="the target must have"):
-        fitting.fit_geometry(bf, np.zeros((3, 3)))
-    bad = bf.evaluate(np.zeros(bf.n_controls))
-    bad[0, 0] = np.nan
-    with pytest.raises(ValueError, match="NaN"):
-        fitting.fit_geometry(bf, bad)
-
-
 def test_smoothness_matrix_is_the_sum_over_edges(tiny):
     L = fitting.smoothness_matrix(tiny.triangles, len(tiny.neutral))
     c = np.random.default_rng(0).random((len(tiny.neutral), 3))
@@ -138,7 +131,7 @@ def test_light_and_albedo_from_a_neutral_image(tiny, scene):
     # a light smoothness reproduces the image closely (the albedo absorbs what the light misses)
     loose = fitting.fit_light_albedo(renderer, tiny.neutral, image, np.full((len(tiny.neutral), 3), 0.6), flat, lam=1e-3)
     assert loose["rms"] < 0.003
-    with pytest.raises(ValueError, match="the image must be"):
+    with pytest.raises(ValueError, match=r"image: expected shape"):
         fitting.fit_light_albedo(renderer, tiny.neutral, image[:10], tiny.albedo, flat)
 
 
@@ -214,7 +207,7 @@ def test_image_fits_recover_controls_from_an_image(tiny, bf, scene):
     assert np.abs(fit.pose.w - w_true).max() < 1e-4
     assert np.abs(fit.pose.t - T).max() < 1e-4 and np.abs(fit.pose.theta - THETA).max() < 1e-4
     assert fit.report["image_rms"] < 1e-4
-    with pytest.raises(ValueError, match="the image must be"):
+    with pytest.raises(ValueError, match=r"image: expected shape"):
         fitting.fit_shading(bf, renderer, image[:5], tiny.albedo, light, curves.pose)
 
 

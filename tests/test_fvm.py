@@ -2,9 +2,10 @@
 
 import numpy as np
 import pytest
-
 from helpers import box_tets, regular_tet
-from reference import anatomy, constitutive as cm, fvm
+
+from reference import anatomy, fvm
+from reference import constitutive as cm
 from reference import gradcheck as gc
 from reference.rig import rotation_from_axis_angle
 

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from reference import io
 from reference import ict as ict_rig
+from reference import io
 from reference.ict import controls, expression, from_ict, load_source
 from reference.jaw import JAW_SHAPES
 from reference.rig import Rig

@@ -1,5 +1,7 @@
 """Model files: round trip, validation with errors that name the field, ICT rig, exports."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -153,5 +155,23 @@ def test_export_obj_ply_vtu(tmp_path, tiny):
     grid = pv.read(vtu)
     assert grid.n_cells == 2 and grid.n_points == 5
     np.testing.assert_array_equal(grid.cell_data["muscle"], [0, 1])
-    with pytest.raises(ValueError, match=r"tets must have shape \(T, 4\)"):
+    with pytest.raises(ValueError, match=r"tets: expected shape \(any, 4\)"):
         io.export_tets(tmp_path / "x.vtu", pts, tets[:, :3])
+
+
+def test_a_save_removes_the_temporaries_of_killed_saves(tmp_path, tiny):
+    import subprocess
+    import sys
+
+    # a process that has exited: its pid is free (and not reused within this test)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = tmp_path / f".m.npz.{int(dead.stdout)}.x1y2.tmp"
+    stale.write_bytes(b"half a zip")
+    live = tmp_path / f".m.npz.{os.getppid()}.a1b2.tmp"  # a running process's save in progress
+    live.write_bytes(b"")
+    other = tmp_path / f".other.npz.{int(dead.stdout)}.z.tmp"  # another file's: not ours to judge here
+    other.write_bytes(b"")
+    io.save(tmp_path / "m.npz", tiny.arrays)
+    assert not stale.exists() and live.exists() and other.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([live.name, other.name, "m.npz"])
+    io.load(tmp_path / "m.npz")

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from helpers import boundary_vertices, box_tets, regular_tet
 
-from helpers import box_tets, boundary_vertices, regular_tet
 from reference import poisson
 from reference.linalg import BACKENDS, SPDSolver
 

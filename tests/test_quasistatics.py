@@ -2,9 +2,11 @@
 
 import numpy as np
 import pytest
-
 from helpers import regular_tet
-from reference import anatomy, constitutive as cm, fvm, quasistatics as qs, rig
+
+from reference import anatomy, fvm, rig
+from reference import constitutive as cm
+from reference import quasistatics as qs
 from reference.tracks import Tracks
 
 
@@ -114,5 +116,5 @@ def test_non_finite_start_is_reported(sim):
     X = sim.anatomy.X.copy()
     X[sim.problem.free[3]] = np.nan
     X_C, a, M = sim.inputs(sim.rig.weights(), np.zeros(6))
-    with pytest.raises(ValueError, match="not finite"):
+    with pytest.raises(ValueError, match="X0: expected finite values"):
         sim.problem.solve(X_C, a, M, X0=X)

@@ -4,10 +4,9 @@ import math
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
 
-from reference import face, gradcheck as gc, render, rig
-
+from reference import face, render, rig
+from reference import gradcheck as gc
 
 # -- spherical harmonics --------------------------------------------------------------------
 
@@ -155,7 +154,7 @@ def test_nearer_triangle_wins_and_blocks_agree(scene):
 
 def test_bad_input_is_named(scene):
     renderer, x, albedo, gamma = scene
-    with pytest.raises(ValueError, match="vertex positions must have shape"):
+    with pytest.raises(ValueError, match="vertex positions x: expected shape"):
         renderer.render(x[:-1], albedo, gamma)
     with pytest.raises(ValueError, match="SH light gamma"):
         renderer.render(x, albedo, gamma[:4])

@@ -150,9 +150,9 @@ def test_weights_by_name_and_errors():
     np.testing.assert_array_equal(r.weights(s1=0.5), [0, 0.5, 0, 0, 0])
     with pytest.raises(KeyError, match="unknown blendshape 'smile'"):
         r.weights(smile=1.0)
-    with pytest.raises(ValueError, match=r"b must have shape \(5,\)"):
+    with pytest.raises(ValueError, match=r"b: expected shape \(5,\)"):
         r.evaluate(np.zeros(4), np.zeros(6))
-    with pytest.raises(ValueError, match="j must be finite"):
+    with pytest.raises(ValueError, match="j: expected finite values"):
         r.evaluate(np.zeros(5), np.array([np.nan, 0, 0, 0, 0, 0]))
     with pytest.raises(ValueError, match="jaw_weights must lie in"):
         rig.Rig(r.neutral, r.deltas, r.jaw_pivot, r.jaw_weights + 1)

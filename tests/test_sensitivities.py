@@ -5,7 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from reference import anatomy, gradcheck as gc, quasistatics as qs, rig, sensitivities as sens
+from reference import anatomy, rig
+from reference import gradcheck as gc
+from reference import quasistatics as qs
+from reference import sensitivities as sens
 
 
 @pytest.fixture(scope="module")

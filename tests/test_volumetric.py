@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from reference import anatomy, io, quasistatics as qs, volumetric
+from reference import anatomy, io, volumetric
+from reference import quasistatics as qs
 from reference.rig import Rig
 
 pytest.importorskip("tetgen")

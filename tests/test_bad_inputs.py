@@ -1,0 +1,290 @@
+"""What the library refuses, and how: one row per bad input.
+
+Each row is ``(case, call, exception type, phrase)``: ``call(ctx)`` must raise the exception
+(every one is a :class:`reference.errors.FaceKitError`) with the phrase in its message.  The rows
+are grouped by stage; read them as the list of inputs the library checks at its public boundary.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from functools import cached_property
+
+import numpy as np
+import pytest
+
+from reference import anatomy, fitting, io, render
+from reference import constitutive as cm
+from reference.errors import (
+    FaceKitError,
+    InputError,
+    InvertedElementError,
+    ModelFormatError,
+    UnknownNameError,
+)
+from reference.face import BlendshapeFace, MuscleFace
+from reference.fvm import FVMMesh
+from reference.quasistatics import MuscleSimulation
+from reference.rig import Rig
+from reference.sensitivities import Sensitivity
+
+
+class Context:
+    """The tiny model and what is built from it, made on first use and shared by the rows."""
+
+    def __init__(self, tmp_path_factory):
+        self._tmp = tmp_path_factory
+
+    @cached_property
+    def model(self):
+        return io.load_default("tiny")
+
+    @cached_property
+    def rig(self):
+        return Rig.from_model(self.model)
+
+    @cached_property
+    def anatomy(self):
+        return anatomy.Anatomy.from_model(self.model)
+
+    @cached_property
+    def sim(self):
+        return MuscleSimulation(self.anatomy, self.rig)
+
+    @cached_property
+    def result(self):
+        """A converged solve at a small smile, with the controls it was solved at."""
+        b = self.rig.weights(AU12_L=0.3)
+        return self.sim.solve(b, np.zeros(6), tol=1e-9), b
+
+    @cached_property
+    def renderer(self):
+        cam = render.Camera.facing(self.model.neutral, width=40, height=30)
+        return render.Renderer(cam, self.model.triangles, len(self.model.neutral))
+
+    @property
+    def tmp(self):
+        return self._tmp.mktemp("bad")
+
+    def surface(self, **changes):
+        """The tiny surface rig (no volume) with some arrays changed."""
+        keep = {f.name for f in io.SURFACE_SCHEMA}
+        arrays = {k: v for k, v in self.model.arrays.items() if k in keep}
+        arrays.update(changes)
+        io.validate(arrays)
+        return io.FaceModel(arrays)
+
+    def file(self, name: str, data: bytes):
+        path = self.tmp / name
+        path.write_bytes(data)
+        return path
+
+
+def _npz_without(ctx, key):
+    arrays = dict(ctx.model.arrays)
+    del arrays[key]
+    path = ctx.tmp / "m.npz"
+    np.savez(path, **arrays)
+    return path
+
+
+def _flipped(ctx):
+    return ctx.surface(triangles=ctx.model.triangles[:, ::-1].copy())
+
+
+def _scaled(ctx, s):
+    m = ctx.model
+    return ctx.surface(neutral=m.neutral * s, blendshape_deltas=m.blendshape_deltas * s, jaw_pivot=m.jaw_pivot * s)
+
+
+def _F(*shape):
+    return np.broadcast_to(np.eye(3), shape + (3, 3)).copy()
+
+
+def _nan_F():
+    F = _F(2)
+    F[1, 0, 0] = np.nan
+    return F
+
+
+def _fvm(ctx):
+    return ctx.sim.fvm
+
+
+def _other_controls_sensitivity(ctx):
+    result, b = ctx.result
+    return Sensitivity(ctx.sim, result, 1.5 * b, np.zeros(6))
+
+
+def _face_w(ctx, w):
+    return BlendshapeFace(ctx.rig).evaluate(w)
+
+
+CASES = [
+    # ---------------------------------------------------------------- model files
+    ("model file absent", lambda c: io.load(c.tmp / "none.npz"), ModelFormatError, "does not exist"),
+    ("model file empty", lambda c: io.load(c.file("e.npz", b"")), ModelFormatError, "not a readable npz"),
+    ("model file truncated", lambda c: io.load(c.file("t.npz", io.default_model_path("tiny").read_bytes()[:5000])),
+     ModelFormatError, "not a readable npz"),
+    ("model file is text", lambda c: io.load(c.file("x.npz", b"hello, world\n" * 20)), ModelFormatError,
+     "not a readable npz"),
+    ("model file is a pickle", lambda c: io.load(c.file("p.npy", b"\x80\x04\x95" + b"\0" * 40)), ModelFormatError,
+     "not a readable npz"),
+    ("model field missing", lambda c: io.load(_npz_without(c, "triangles")), ModelFormatError, "'triangles'"),
+    ("model without vertices", lambda c: c.surface(neutral=np.zeros((0, 3))), ModelFormatError, "neutral"),
+    ("model without triangles", lambda c: c.surface(triangles=np.zeros((0, 3), np.int64)), ModelFormatError,
+     "triangles"),
+    ("unsupported units", lambda c: c.surface(units=np.array("m")), ModelFormatError, "units"),
+    ("model at the wrong scale", lambda c: _scaled(c, 0.001), ModelFormatError, "scale"),
+    ("unknown default model", lambda c: io.default_model_path("huge"), InputError, "unknown default model"),
+    # ---------------------------------------------------------------- exports
+    ("export NaN vertices", lambda c: io.export_surface(c.tmp / "s.obj", np.full((3, 3), np.nan),
+                                                         np.array([[0, 1, 2]])), InputError, "finite"),
+    ("export triangle index out of range", lambda c: io.export_surface(c.tmp / "s.obj", np.eye(3),
+                                                                        np.array([[0, 1, 3]])), InputError, "< V"),
+    ("export tet index out of range", lambda c: io.export_tets(c.tmp / "t.vtu", np.eye(4)[:, :3],
+                                                               np.array([[0, 1, 2, 4]])), InputError, "indices"),
+    ("export NaN tet points", lambda c: io.export_tets(c.tmp / "t.vtu", np.full((4, 3), np.nan),
+                                                       np.array([[0, 1, 2, 3]])), InputError, "finite"),
+    # ---------------------------------------------------------------- the rig
+    ("controls of the wrong length", lambda c: c.rig.evaluate(np.zeros(3), np.zeros(6)), InputError, "shape"),
+    ("complex controls", lambda c: c.rig.evaluate(np.zeros(c.rig.n_shapes, complex), np.zeros(6)), InputError,
+     "real"),
+    ("string controls", lambda c: c.rig.evaluate(["a"] * c.rig.n_shapes, np.zeros(6)), InputError, "real"),
+    ("NaN weight", lambda c: c.rig.evaluate(np.full(c.rig.n_shapes, np.nan), np.zeros(6)), InputError, "finite"),
+    ("huge jaw angle", lambda c: c.rig.evaluate(np.zeros(c.rig.n_shapes), np.array([1e300, 0, 0, 0, 0, 0])),
+     InputError, "jaw"),
+    ("unknown blendshape name", lambda c: c.rig.weights(AU99=1.0), UnknownNameError, "AU99"),
+    ("face controls of the wrong length", lambda c: _face_w(c, np.zeros(2)), InputError, "shape"),
+    # ---------------------------------------------------------------- building the anatomy
+    ("flipped surface", lambda c: anatomy.build(_flipped(c)), InputError, "inward"),
+    ("surface at the wrong scale", lambda c: anatomy.build(c.surface(), thickness=1e-6), InputError, "thickness"),
+    ("no layers", lambda c: anatomy.build(c.surface(), layers=0), InputError, "layers"),
+    ("NaN thickness", lambda c: anatomy.build(c.surface(), thickness=np.nan), InputError, "thickness"),
+    ("negative thickness", lambda c: anatomy.build(c.surface(), thickness=-1.0), InputError, "thickness"),
+    ("no lip curves", lambda c: anatomy.build(c.surface(curve_names=np.array([], dtype="<U1"),
+                                                        curve_offsets=np.zeros(1, np.int64),
+                                                        curve_vertices=np.zeros(0, np.int64))),
+     InputError, "lip"),
+    ("unknown muscle", lambda c: anatomy.build(c.surface(), muscles=["biceps"]), UnknownNameError, "biceps"),
+    # ---------------------------------------------------------------- the constitutive model
+    ("a single F", lambda c: cm.energy_density(np.eye(3)), InputError, "shape"),
+    ("NaN F", lambda c: cm.first_piola(_nan_F()), InputError, "finite"),
+    ("inf F", lambda c: cm.energy_density(np.full((1, 3, 3), np.inf)), InputError, "finite"),
+    ("fibres not unit", lambda c: cm.energy_density(_F(1), np.array([[2.0, 0, 0]])), InputError, "unit"),
+    ("activation above 1", lambda c: cm.first_piola(_F(1), np.array([[1.0, 0, 0]]), np.array([1.5])),
+     InputError, "[0, 1]"),
+    ("activations of the wrong length", lambda c: cm.energy_density(_F(2), np.eye(3)[:2], np.ones(3)),
+     InputError, "shape"),
+    ("unknown term", lambda c: cm.term_energy("neo_hookean", _F(1)), UnknownNameError, "neo_hookean"),
+    ("negative modulus", lambda c: cm.Material(mu10=-1.0), InputError, "mu10"),
+    ("NaN modulus", lambda c: cm.Material(kappa=np.nan), InputError, "kappa"),
+    ("j_min outside (0, 1)", lambda c: cm.Material(j_min=1.5), InputError, "j_min"),
+    # ---------------------------------------------------------------- FVM and the simulation
+    ("FVM activations of the wrong length", lambda c: _fvm(c).forces(c.anatomy.X, np.zeros(1)), InputError,
+     "shape"),
+    ("FVM NaN activations", lambda c: _fvm(c).forces(c.anatomy.X, np.full(_fvm(c).n_muscles, np.nan)),
+     InputError, "[0, 1]"),
+    ("FVM negative activation", lambda c: _fvm(c).energy(c.anatomy.X, -np.ones(_fvm(c).n_muscles)), InputError,
+     "[0, 1]"),
+    ("FVM positions of the wrong shape", lambda c: _fvm(c).energy(c.anatomy.X[:-1]), InputError, "X"),
+    ("FVM tets out of range", lambda c: FVMMesh(np.eye(4)[:, :3], np.array([[0, 1, 2, 7]])), InputError, "tets"),
+    ("rest mesh with an inverted tet", lambda c: anatomy.tet_quality(np.eye(4)[:, :3],
+                                                                       np.array([[0, 1, 2, 3]])),
+     InvertedElementError, "inverted"),
+    ("X0 of the wrong shape", lambda c: c.sim.solve(np.zeros(c.rig.n_shapes), np.zeros(6), X0=np.zeros((3, 3))),
+     InputError, "X0"),
+    ("unknown warm start", lambda c: c.sim.solve(np.zeros(c.rig.n_shapes), np.zeros(6), warm="cold"), InputError,
+     "warm"),
+    ("negative tol", lambda c: c.sim.solve(np.zeros(c.rig.n_shapes), np.zeros(6), tol=-1.0), InputError, "tol"),
+    ("NaN tol", lambda c: c.sim.solve(np.zeros(c.rig.n_shapes), np.zeros(6), tol=np.nan), InputError, "tol"),
+    ("sensitivity at other controls", _other_controls_sensitivity, InputError, "other controls"),
+    ("adjoint of the wrong length", lambda c: Sensitivity(c.sim, c.result[0], c.result[1], np.zeros(6)).adjoint(
+        np.zeros(5)), InputError, "shape"),
+    ("muscle face controls of the wrong length", lambda c: MuscleFace(c.sim).evaluate(np.zeros(2)), InputError,
+     "shape"),
+    # ---------------------------------------------------------------- rendering
+    ("NaN albedo", lambda c: c.renderer.render(c.model.neutral, np.full((len(c.model.neutral), 3), np.nan),
+                                               render.default_light()), InputError, "albedo"),
+    ("albedo of the wrong shape", lambda c: c.renderer.render(c.model.neutral, np.ones((2, 3)),
+                                                              render.default_light()), InputError, "albedo"),
+    ("NaN light", lambda c: c.renderer.render(c.model.neutral, 0.5, np.full((9, 3), np.nan)), InputError, "light"),
+    ("NaN vertex", lambda c: c.renderer.render(np.full_like(c.model.neutral, np.nan), 0.5, render.default_light()),
+     InputError, "finite"),
+    ("NaN camera focal length", lambda c: replace(c.renderer.camera, fx=np.nan), InputError, "camera"),
+    ("camera of zero pixels", lambda c: replace(c.renderer.camera, width=0), InputError, "camera"),
+    # ---------------------------------------------------------------- fitting
+    ("target of the wrong shape", lambda c: fitting.fit_geometry(BlendshapeFace(c.rig), np.zeros((3, 3))),
+     InputError, "target"),
+    ("NaN target", lambda c: fitting.fit_geometry(BlendshapeFace(c.rig), np.full_like(c.model.neutral, np.nan)),
+     InputError, "NaN"),
+    ("fit vertices out of range", lambda c: fitting.fit_geometry(BlendshapeFace(c.rig), c.model.neutral,
+                                                                 vertices=[0, 10 ** 6]), InputError, "vertices"),
+    ("no fit vertices", lambda c: fitting.fit_geometry(BlendshapeFace(c.rig), c.model.neutral, vertices=[]),
+     InputError, "vertices"),
+    ("negative regulariser", lambda c: fitting.fit_geometry(BlendshapeFace(c.rig), c.model.neutral, lam=-1.0),
+     InputError, "lam"),
+    ("image of the wrong shape", lambda c: fitting.fit_light_albedo(c.renderer, c.model.neutral, np.zeros((3, 3, 3)),
+                                                                    0.5, render.default_light()), InputError, "image"),
+    ("NaN image", lambda c: fitting.fit_light_albedo(c.renderer, c.model.neutral, np.full(c.renderer.shape + (3,),
+                                                                                          np.nan),
+                                                     0.5, render.default_light()), InputError, "image"),
+    ("face off-screen", lambda c: fitting.fit_light_albedo(c.renderer, c.model.neutral + [0, 0, 1e3],
+                                                           np.zeros(c.renderer.shape + (3,)), 0.5,
+                                                           render.default_light()), InputError, "no pixel"),
+    ("no drawn curves", lambda c: fitting.fit_curves(BlendshapeFace(c.rig), c.renderer.camera, {}, {}), InputError,
+     "curve"),
+]
+
+
+@pytest.fixture(scope="module")
+def ctx(tmp_path_factory):
+    return Context(tmp_path_factory)
+
+
+@pytest.mark.parametrize("case, call, error, phrase", CASES, ids=[row[0] for row in CASES])
+def test_refused(ctx, case, call, error, phrase):
+    with pytest.raises(error) as info:
+        call(ctx)
+    assert isinstance(info.value, FaceKitError), f"{case}: {type(info.value).__name__} is not a FaceKitError"
+    assert phrase.lower() in str(info.value).lower(), f"{case}: {phrase!r} not in {str(info.value)!r}"
+
+
+def test_every_row_names_a_distinct_case():
+    names = [row[0] for row in CASES]
+    assert len(names) == len(set(names))
+
+
+# ---------------------------------------------------------------------------- the command line
+def _not_a_folder(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("")
+    return str(f)
+
+
+CLI_CASES = [
+    ("--out is a file", lambda t: ["demo", "--out", _not_a_folder(t)], "not a folder"),
+    ("--out unwritable", lambda t: ["demo", "--out", "/proc/no-such-dir"], "cannot write"),
+    ("--experiments unknown", lambda t: ["demo", "--out", str(t), "--experiments", "bogus"], "--experiments"),
+    ("--ict missing", lambda t: ["demo", "--out", str(t), "--ict", str(t / "none.npz")], "--ict"),
+    ("--model missing", lambda t: ["demo", "--out", str(t), "--model", str(t / "none.npz")], "--model"),
+    ("--strength out of range", lambda t: ["demo", "--out", str(t), "--strength", "-1"], "--strength"),
+    ("info of a missing file", lambda t: ["info", str(t / "none.npz")], "does not exist"),
+    ("info of a text file", lambda t: ["info", _not_a_folder(t)], "not a readable npz"),
+    ("build --out without --columns", lambda t: ["build", "--out", str(t / "m.npz")], "needs --columns"),
+    ("build over the shipped models", lambda t: ["build"], "--in-place"),
+]
+
+
+@pytest.mark.parametrize("case, argv, phrase", CLI_CASES, ids=[row[0] for row in CLI_CASES])
+def test_cli_refuses_in_one_line(tmp_path, capsys, case, argv, phrase):
+    from reference.__main__ import main
+
+    shipped = {p: p.stat().st_mtime_ns for p in (io.default_model_path(n) for n in io.DEFAULT_MODELS)}
+    assert main(argv(tmp_path)) == 2
+    out = capsys.readouterr()
+    lines = out.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), out.err
+    assert phrase in lines[0], lines[0]
+    assert "Traceback" not in out.out + out.err
+    assert {p: p.stat().st_mtime_ns for p in shipped} == shipped  # nothing shipped was rewritten
