@@ -179,6 +179,13 @@ class LipContact:
         self._pair(X, hysteresis)
         return before.shape != self.pairs.shape or not np.array_equal(before, self.pairs)
 
+    def pairing(self) -> np.ndarray:
+        """A copy of the pairs (for :meth:`restore`)."""
+        return self.pairs.copy()
+
+    def restore(self, pairs: np.ndarray) -> None:
+        self.pairs = np.array(pairs, dtype=np.int64).reshape(-1, 4)
+
     def _pair(self, X: np.ndarray, hysteresis: bool) -> None:
         pairs = []
         for side in (0, 1):
@@ -357,6 +364,15 @@ class Contacts:
 
     def __init__(self, *terms):
         self.terms = list(terms)
+
+    def pairing(self) -> list:
+        """The pairs of every term that has them (for :meth:`restore`)."""
+        return [t.pairing() if hasattr(t, "pairing") else None for t in self.terms]
+
+    def restore(self, pairing: list) -> None:
+        for t, pairs in zip(self.terms, pairing):
+            if pairs is not None:
+                t.restore(pairs)
 
     def update(self, X, hysteresis: bool = True) -> bool:
         """Re-pair every term that has pairs; True if any pair changed."""

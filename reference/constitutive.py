@@ -14,7 +14,8 @@ The fibre stress along the fibre is ``sigma_max (f_p(lambda) + a f_a(lambda))`` 
 force-length curves of Blemker and Delp 2005 (optimal fibre length 1):
 
     f_p(l) = 0                                          l <= 1
-           = P1 (exp(P2 (l - 1)) - 1 - P2 (l - 1))      1 < l <= l*
+           = c2 x^2 + c3 x^3 + c4 x^4,  x = l - 1       1 < l < 1 + h    (a C2 start, below)
+           = P1 (exp(P2 (l - 1)) - 1)                   1 + h <= l <= l*
            = f_p(l*) + f_p'(l*) (l - l*)                l > l*     (C1 continuation)
     f_a(l) = 9 (l - 0.4)^2 on [0.4, 0.6],  1 - 4 (1 - l)^2 on [0.6, 1.4],
              9 (l - 1.6)^2 on [1.4, 1.6],  0 elsewhere,
@@ -27,9 +28,13 @@ Where we depart from Blemker and Delp: their passive curve ``P1 (exp(P2 (l - 1))
 with slope ``P1 P2`` at ``l = 1``, so the fibre stiffness jumps exactly at every fibre's rest
 length, the state a face starts from: the equilibrium then has a second derivative that jumps
 wherever a fibre crosses its rest length (a Taylor test of the whole simulation observed order
-1.5 instead of 2), and Newton loses its quadratic end near rest.  Subtracting ``P1 P2 (l - 1)``
-makes the curve start flat (C1 force, continuous stiffness) and leaves it within a few per cent
-of theirs by ``l = 1.3``.
+1.5 instead of 2), and Newton loses its quadratic end near rest.  So on a short interval above
+rest, ``1 < l < 1 + h`` (``h = Material.passive_blend = 0.05``), the curve is a quartic that
+starts flat (zero force and slope at ``l = 1``) and meets theirs at ``1 + h`` with the same
+value, slope and curvature (C2); from ``1 + h`` on it *is* theirs.  The largest departure is
+inside the blend, ``0.0017 sigma_max`` at ``l = 1.0125`` (theirs is 0.0043 there), and none beyond
+(a test holds both).  (An earlier version subtracted ``P1 P2 (l - 1)`` everywhere: 32% below
+theirs at ``l = 1.3``, and the gap grew without bound.)
 
 Units: lengths in cm, stresses in kPa (so energies in kPa cm^3 = mJ).  The defaults give a soft
 tissue with shear modulus ``mu = 2 (mu10 + mu01) = 5 kPa`` and bulk modulus 50 kPa (Poisson
@@ -120,10 +125,11 @@ class Material:
     P1: float = 0.05
     P2: float = 6.6
     lambda_star: float = 1.4
+    passive_blend: float = 0.05  # the passive curve starts flat and is Blemker and Delp's from 1 + this
     j_min: float = 0.25  # below it the deviatoric terms use the C2 extension phi(J) (module docstring)
 
     def __post_init__(self):
-        for name in ("mu10", "mu01", "kappa", "sigma_max", "P1", "P2", "lambda_star", "j_min"):
+        for name in ("mu10", "mu01", "kappa", "sigma_max", "P1", "P2", "lambda_star", "passive_blend", "j_min"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not np.isfinite(v):
                 raise InputError(f"Material.{name}: expected a finite number, got {v!r}")
@@ -132,6 +138,9 @@ class Material:
                 raise InputError(f"Material.{name}: expected a modulus >= 0, got {getattr(self, name)!r}")
         if self.lambda_star <= 1:
             raise InputError(f"Material.lambda_star: expected a stretch > 1, got {self.lambda_star}")
+        if not 0 < self.passive_blend < self.lambda_star - 1:
+            raise InputError(f"Material.passive_blend: expected a stretch interval in (0, lambda_star - 1), got "
+                             f"{self.passive_blend}")
         if not 0 < self.j_min < 1:
             raise InputError(f"Material.j_min: expected a threshold in (0, 1), got {self.j_min}")
 
@@ -227,25 +236,50 @@ def invariant_derivatives(F: np.ndarray, d: np.ndarray | None = None, second: bo
 
 
 # ----------------------------------------------------------------------------- fibre curves
-def fibre_passive_curve(lam: np.ndarray, m: Material) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(Psi_p, f_p, f_p')`` at stretch ``lam``: the passive antiderivative, force and slope.
+def _passive_blend(m: Material) -> np.ndarray:
+    """``(c2, c3, c4)`` of the blend ``f = c2 x^2 + c3 x^3 + c4 x^4`` on ``0 < x = l - 1 < h``: it
+    starts flat (``f = f' = 0`` at rest) and meets Blemker and Delp's ``P1 (e^{P2 x} - 1)`` at
+    ``x = h`` with the same value, slope and curvature (C2)."""
+    h, P1, P2 = m.passive_blend, m.P1, m.P2
+    e = np.exp(P2 * h)
+    A = np.array([[h ** 2, h ** 3, h ** 4], [2 * h, 3 * h ** 2, 4 * h ** 3], [2.0, 6 * h, 12 * h ** 2]])
+    return np.linalg.solve(A, [P1 * np.expm1(P2 * h), P1 * P2 * e, P1 * P2 * P2 * e])
 
-    ``f_p = P1 (exp(P2 (l - 1)) - 1 - P2 (l - 1))`` on ``(1, l*]``, continued linearly (C1)
-    beyond ``l*``, zero below 1.  (Blemker and Delp's curve without the ``- P2 (l - 1)``: see
-    the module docstring for why we depart from it.)
+
+def fibre_passive_curve(lam: np.ndarray, m: Material) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(Psi_p, f_p, f_p')`` at stretch ``lam``: the passive antiderivative (from ``l = 1``),
+    force and slope.  With ``x = l - 1``, ``h = m.passive_blend`` and ``x* = l* - 1``:
+
+    * ``x <= 0``: 0 (a fibre resists stretch only);
+    * ``0 < x < h``: the C2 blend ``c2 x^2 + c3 x^3 + c4 x^4`` (:func:`_passive_blend`);
+    * ``h <= x <= x*``: Blemker and Delp's curve itself, ``P1 (exp(P2 x) - 1)``;
+    * ``x > x*``: continued linearly (C1), as they do.
+
+    See the module docstring for why the start is blended.
     """
     lam = np.asarray(lam, dtype=float)
-    ls = m.lambda_star
-    x = np.minimum(lam, ls) - 1.0  # the exponential branch, up to l*
-    e = np.exp(m.P2 * x)
-    psi_exp = m.P1 * ((e - 1.0) / m.P2 - x - 0.5 * m.P2 * x * x)
-    f_exp = m.P1 * (e - 1.0 - m.P2 * x)
-    df_exp = m.P1 * m.P2 * (e - 1.0)
-    beyond = np.maximum(lam - ls, 0.0)  # the linear continuation beyond l*
-    psi = psi_exp + f_exp * beyond + 0.5 * df_exp * beyond ** 2
-    f = f_exp + df_exp * beyond
-    below = lam <= 1.0
-    return np.where(below, 0.0, psi), np.where(below, 0.0, f), np.where(below, 0.0, df_exp)
+    h, P1, P2 = m.passive_blend, m.P1, m.P2
+    xs = m.lambda_star - 1.0
+    c2, c3, c4 = _passive_blend(m)
+    x = lam - 1.0
+    # the blend, on [0, h]
+    xb = np.clip(x, 0.0, h)
+    f_b = xb * xb * (c2 + xb * (c3 + xb * c4))
+    df_b = xb * (2 * c2 + xb * (3 * c3 + xb * 4 * c4))
+    psi_b = xb ** 3 * (c2 / 3 + xb * (c3 / 4 + xb * c4 / 5))
+    # Blemker and Delp's exponential, on [h, x*] (expm1: no cancellation just above h)
+    xe = np.clip(x, h, xs)
+    f_e = P1 * np.expm1(P2 * xe)
+    df_e = P1 * P2 * np.exp(P2 * xe)
+    psi_e = P1 * ((np.exp(P2 * xe) - np.exp(P2 * h)) / P2 - (xe - h))
+    # the linear continuation beyond x*
+    beyond = np.maximum(x - xs, 0.0)
+    exp_part = x > h
+    f = np.where(exp_part, f_e + df_e * beyond, f_b)
+    df = np.where(exp_part, df_e, df_b)
+    psi = psi_b + np.where(exp_part, psi_e + f_e * beyond + 0.5 * df_e * beyond ** 2, 0.0)
+    below = x <= 0.0
+    return np.where(below, 0.0, psi), np.where(below, 0.0, f), np.where(below, 0.0, df)
 
 
 _A06 = 3.0 * 0.2 ** 3  # antiderivative of f_a from 0.4 up to 0.6

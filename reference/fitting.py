@@ -400,6 +400,54 @@ def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=Non
 # Eq. 16: shape from shading
 
 
+def shading_objective(face, renderer: render.Renderer, image, albedo, gamma, w_prior, curves=None, drawn=None,
+                      lam_curves: float = 1e-4, lam_prior: float = 1e-2, levels: int = 3, edges=False):
+    """Eq. 16's residual ``r(p) = [G(I(p) - I_target) ; sqrt(lam_curves) (q - c(q)) ; sqrt(lam_prior) (w - w_prior)]``,
+    its Jacobian, ``(F, dF/dp)`` with ``F = 1/2 |r|^2``, and ``shot(p) -> (x, rendering)``, as used by
+    :func:`fit_shading`; ``p = (w, theta, t)``.  The Jacobian is exact where visibility does not
+    change (``edges=False``)."""
+    n_w = face.n_controls
+    pyramid = render.GaussianPyramid(*renderer.shape, levels=levels)
+    target = pyramid.stack(pyramid.apply(image))
+    use_curves = bool(drawn)
+    w_prior = np.array(w_prior, dtype=float)
+    cache = {}
+
+    def shot(p):
+        key = p.tobytes()
+        if cache.get("key") != key:
+            pose_ = Pose.unpack(p, n_w)
+            x = rigid_transform(face.evaluate(pose_.w), pose_.theta, pose_.t)
+            cache.update(key=key, x=x, r=renderer.render(x, albedo, gamma))
+        return cache["x"], cache["r"]
+
+    def fun(p):
+        x, r = shot(p)
+        parts = [pyramid.stack(pyramid.apply(r.image)) - target]
+        if use_curves:
+            parts.append(np.sqrt(lam_curves) * curve_residuals(renderer.camera, x, curves, drawn))
+        parts.append(np.sqrt(lam_prior) * (p[:n_w] - w_prior))
+        return np.concatenate(parts)
+
+    def jac(p):
+        x, r = shot(p)
+        _, dx_dp = _posed(face, p)
+        dI = renderer.apply_jacobian(r, dx_dp, edges=edges)
+        blocks = [pyramid.stack_columns(pyramid.apply_columns(dI))]
+        if use_curves:
+            blocks.append(np.sqrt(lam_curves) * curve_residuals(renderer.camera, x, curves, drawn, dx_dp)[1])
+        reg = np.zeros((n_w, len(p)))
+        reg[:, :n_w] = np.sqrt(lam_prior) * np.eye(n_w)
+        blocks.append(reg)
+        return np.vstack(blocks)
+
+    def fun_and_grad(p):
+        r = fun(p)
+        return 0.5 * r @ r, jac(p).T @ r
+
+    return fun, jac, fun_and_grad, shot
+
+
 def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Pose, curves: dict | None = None,
                 drawn: dict | None = None, lam_curves: float = 1e-4, lam_prior: float = 1e-2,
                 levels: int = 3, edges=False, progress: Callable | None = None, **options) -> Fit:
@@ -433,40 +481,8 @@ def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Po
     if not renderer.render(x0, albedo, gamma).covered.any():
         raise InputError("pose0: the face covers no pixel of the image at the start (off-screen or behind the "
                          "camera); start from a pose that shows it (the Eq. 15 fit)")
-    pyramid = render.GaussianPyramid(*renderer.shape, levels=levels)
-    target = pyramid.stack(pyramid.apply(image))
-    use_curves = bool(drawn)
-    w_prior = pose0.w.copy()
-    cache = {}
-
-    def shot(p):
-        key = p.tobytes()
-        if cache.get("key") != key:
-            pose_ = Pose.unpack(p, n_w)
-            x = rigid_transform(face.evaluate(pose_.w), pose_.theta, pose_.t)
-            cache.update(key=key, x=x, r=renderer.render(x, albedo, gamma))
-        return cache["x"], cache["r"]
-
-    def fun(p):
-        x, r = shot(p)
-        parts = [pyramid.stack(pyramid.apply(r.image)) - target]
-        if use_curves:
-            parts.append(np.sqrt(lam_curves) * curve_residuals(renderer.camera, x, curves, drawn))
-        parts.append(np.sqrt(lam_prior) * (p[:n_w] - w_prior))
-        return np.concatenate(parts)
-
-    def jac(p):
-        x, r = shot(p)
-        _, dx_dp = _posed(face, p)
-        dI = renderer.apply_jacobian(r, dx_dp, edges=edges)
-        blocks = [pyramid.stack_columns(pyramid.apply_columns(dI))]
-        if use_curves:
-            blocks.append(np.sqrt(lam_curves) * curve_residuals(renderer.camera, x, curves, drawn, dx_dp)[1])
-        reg = np.zeros((n_w, len(p)))
-        reg[:, :n_w] = np.sqrt(lam_prior) * np.eye(n_w)
-        blocks.append(reg)
-        return np.vstack(blocks)
-
+    fun, jac, fun_and_grad, shot = shading_objective(face, renderer, image, albedo, gamma, pose0.w, curves, drawn,
+                                                     lam_curves, lam_prior, levels, edges)
     res = optimize.dogleg(fun, jac, pose0.pack(), progress=progress, **options)
     pose = Pose.unpack(res.x, n_w)
     x, r = shot(res.x)

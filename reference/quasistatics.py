@@ -136,6 +136,32 @@ class QuasistaticProblem:
         self._last_solver, self._last_exact = solver, not project
         return p if float(g @ p) < 0 else None
 
+    def _gradient(self, X, a, M) -> tuple[np.ndarray, float]:
+        """``dE/dX_U`` (flattened) and its largest entry, the residual ``max |f_U|``."""
+        g = -self.forces(X, a, M).reshape(-1)[self.free_dofs]
+        return g, float(np.abs(g).max()) if g.size else 0.0
+
+    def _line_search(self, X, E, g, r, p, a, M):
+        """Backtracking along ``p`` (``-g`` if ``p`` is not downhill) until the energy decreases
+        enough (Armijo, ``c = 1e-4``), or, where the change is at round-off, the force does;
+        ``(X, E, alpha)`` of the accepted step, or None after 40 halvings."""
+        slope = float(g @ p)
+        if slope >= 0:  # not a descent direction: go downhill
+            p, slope = -g, -float(g @ g)
+        alpha = 1.0
+        for _ in range(40):
+            Xt = X.copy()
+            Xt.reshape(-1)[self.free_dofs] += alpha * p
+            Et = self._safe_energy(Xt, a, M)
+            if Et <= E + 1e-4 * alpha * slope:
+                return Xt, Et, alpha
+            if np.isfinite(Et) and abs(Et - E) <= 1e-12 * max(abs(E), 1.0):
+                # the energy change is at round-off: judge the step by the force instead
+                if self._gradient(Xt, a, M)[1] < r:
+                    return Xt, Et, alpha
+            alpha *= 0.5
+        return None
+
     def _safe_energy(self, X, a, M) -> float:
         """The energy, or ``inf`` where it overflows (a trial step far out of the flesh's range)."""
         with np.errstate(over="ignore", invalid="ignore"):
@@ -196,31 +222,27 @@ class QuasistaticProblem:
         trust_exact = False
         message = "max_iter reached"
         pairing = self.collisions is not None and hasattr(self.collisions, "update")
-        final_pairings = 0
+        settled = None  # (X, E, pairs, iteration) at the first convergence, before the final pairing
         it = 0
         for it in range(max_iter + 1):
             if pairing and it < contact_updates:
                 self.collisions.update(X)  # contact planes, fixed during the line search
                 E = self._safe_energy(X, a, M)
-            g = -self.forces(X, a, M).reshape(-1)[self.free_dofs]  # dE/dX_U
-            r = float(np.abs(g).max()) if g.size else 0.0
-            if r <= tol and pairing and final_pairings < 3:
+            g, r = self._gradient(X, a, M)
+            if r <= tol and pairing and settled is None:
                 # the answer's pairs by the nearest-triangle rule alone, so that they are a
                 # function of the answer and not of the path; if that changes them, go on
-                final_pairings += 1
+                settled = (X, E, self.collisions.pairing(), it)
                 if self.collisions.update(X, hysteresis=False):
                     E = self._safe_energy(X, a, M)
-                    g = -self.forces(X, a, M).reshape(-1)[self.free_dofs]
-                    r = float(np.abs(g).max()) if g.size else 0.0
-                else:
-                    final_pairings = 3
+                    g, r = self._gradient(X, a, M)
             residuals.append(r)
             if verbose:
                 print(f"  newton {it:2d}: max|f_U| {r:.3e}  E {E:.6e}")
             if r <= tol:
                 message = "converged"
                 break
-            if it == max_iter:
+            if it == max_iter or (settled is not None and it - settled[3] >= 20):
                 break
             if psd == "auto":
                 project = r > exact_below * residuals[0]
@@ -235,32 +257,24 @@ class QuasistaticProblem:
             if p is None:
                 message = "Newton matrix is singular"
                 break
-            slope = float(g @ p)
-            if slope >= 0:  # not a descent direction: go downhill
-                p, slope = -g, -float(g @ g)
-            alpha, accepted = 1.0, False
-            for _ in range(40):
-                Xt = X.copy()
-                Xt.reshape(-1)[self.free_dofs] += alpha * p
-                Et = self._safe_energy(Xt, a, M)
-                if Et <= E + 1e-4 * alpha * slope:
-                    accepted = True
-                elif np.isfinite(Et) and abs(Et - E) <= 1e-12 * max(abs(E), 1.0):
-                    # the energy change is at round-off: judge the step by the force instead
-                    rt = np.abs(self.forces(Xt, a, M).reshape(-1)[self.free_dofs]).max()
-                    accepted = rt < r
-                if accepted:
-                    break
-                alpha *= 0.5
-            if not accepted:
+            step = self._line_search(X, E, g, r, p, a, M)
+            if step is None:
                 message = "line search failed"
                 break
-            X, E = Xt, Et
+            X, E, alpha = step
             # "adaptive": the exact Hessian once a projected step was taken whole (Newton's basin),
             # back to the projection after an exact step that had to be shortened
             trust_exact = alpha == 1.0 if project else alpha >= 0.5
             energies.append(E)
-        converged = message == "converged"
+        if message != "converged" and settled is not None:
+            # the re-paired problem did not converge: keep the answer with the path's pairs
+            X, E, pairs, _ = settled
+            self.collisions.restore(pairs)
+            residuals.append(self._gradient(X, a, M)[1])
+            message = "converged (with the path's contact pairs: the re-paired problem did not converge)"
+        elif message == "converged" and settled is not None and settled[3] < it:
+            message = "converged (the contact pairs chosen again at the answer, and converged again)"
+        converged = message.startswith("converged")
         J = np.linalg.det(self.fvm.deformation_gradients(X))
         result = QuasistaticResult(X, converged, it, residuals, energies, message, tol,
                                    min_J=float(J.min()), flattened=int((J < self.fvm.material.j_min).sum()),

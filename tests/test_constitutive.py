@@ -242,17 +242,40 @@ def test_inverted_elements_have_finite_growing_energy():
     assert np.all(np.diff(psi) > 0)
 
 
+def test_passive_curve_is_blemker_delp_after_a_flat_c2_start():
+    """The passive curve departs from Blemker and Delp's only on (1, 1 + h): by at most 0.0018
+    (of sigma_max; 0.0017 measured, at l = 1.0125), not at all from 1 + h on (to round-off, up
+    to l* and on its linear continuation); it starts flat and is C2 where the two meet."""
+    m = MAT
+    h, ls = m.passive_blend, m.lambda_star
+    l = np.linspace(0.9, 1.8, 90001)
+    _, f, df = cm.fibre_passive_curve(l, m)
+    fs, dfs = m.P1 * np.expm1(m.P2 * (ls - 1)), m.P1 * m.P2 * np.exp(m.P2 * (ls - 1))
+    theirs = np.where(l <= 1, 0.0, np.where(l <= ls, m.P1 * np.expm1(m.P2 * (l - 1)), fs + dfs * (l - ls)))
+    gap = np.abs(f - theirs)
+    assert 1e-3 < gap.max() < 1.8e-3 and 1 < l[np.argmax(gap)] < 1 + h
+    assert gap[l >= 1 + h].max() < 1e-14
+    assert np.all(np.diff(f) >= 0) and f.min() == 0  # monotone, never pushing
+    _, f1, df1 = cm.fibre_passive_curve(np.array([1 + 1e-6]), m)
+    assert f1[0] < 1e-10 and df1[0] < 1e-4  # flat at rest: force and stiffness start from zero
+    # C2 at 1 + h: the slope's one-sided differences agree (a C1 join would differ by O(1))
+    e = 1e-7
+    _, _, d = cm.fibre_passive_curve(np.array([1 + h - 2 * e, 1 + h - e, 1 + h, 1 + h + e, 1 + h + 2 * e]), m)
+    left, right = (d[2] - d[0]) / (2 * e), (d[4] - d[2]) / (2 * e)
+    assert abs(left - right) < 1e-4 * abs(right)
+
+
 def test_blemker_delp_curves():
     # passive: zero up to 1 and flat there (C1 at rest), C1 at lambda*; active: 1 at the
     # optimal length, zero outside [0.4, 1.6]
     ls = MAT.lambda_star
     _, f, df = cm.fibre_passive_curve(np.array([0.9, 1.0, ls - 1e-9, ls + 1e-9, 1.0 + 1e-9]), MAT)
     assert f[0] == f[1] == 0 and f[2] == pytest.approx(f[3]) and df[2] == pytest.approx(df[3])
-    assert df[4] < 1e-8  # no stiffness jump at the rest length
+    assert df[4] < 1e-7  # no stiffness jump at the rest length
     psi, f, _ = cm.fibre_active_curve(np.array([0.3, 0.6, 1.0, 1.4, 1.7]))
     np.testing.assert_allclose(f, [0, 0.36, 1, 0.36, 0])
     assert psi[2] == 0 and psi[0] < 0 < psi[4]
-    for curve, points in ((lambda l: cm.fibre_passive_curve(l, MAT), [1.2, 1.6]),
+    for curve, points in ((lambda l: cm.fibre_passive_curve(l, MAT), [1.02, 1.2, 1.6]),
                           (cm.fibre_active_curve, [0.5, 0.9, 1.2, 1.5])):
         for l in points:
             x = np.array([l])

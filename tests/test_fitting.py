@@ -189,6 +189,37 @@ def test_curve_fit_reaches_the_drawn_curves(tiny, bf, scene):
     assert fit.report["curve_rms_px"] < 0.5
 
 
+def test_shading_objective_full_jacobian(tiny, bf, scene):
+    """Eq. 16's whole residual (pyramid, curve and prior rows) by central differences, on a target
+    the model does not reproduce (other controls, other light, noise), where every block is
+    non-zero.  The image rows are differentiable only while no pixel changes triangle: steps of
+    1e-7 along random directions stay inside that (the check fails loudly if one does not)."""
+    camera, renderer = scene
+    rng = np.random.default_rng(7)
+    w_true = controls(bf, AU12_L=0.6, AU18=0.4, jaw_rx=0.05)
+    target = face.rigid_transform(bf.evaluate(w_true), THETA, T)
+    image = renderer.render(target, tiny.albedo * 0.9, 1.1 * render.default_light()).image
+    image = image + 0.01 * rng.standard_normal(image.shape)
+    drawn = fitting.project_curves(camera, target, tiny.curves)
+    start = fitting.Pose(controls(bf, AU12_L=0.4, AU1=0.2, jaw_rx=0.03), THETA * 0.9, T * 0.9)
+    fun, jac, fun_and_grad, _ = fitting.shading_objective(bf, renderer, image, tiny.albedo, render.default_light(),
+                                                          np.zeros(bf.n_controls), tiny.curves, drawn,
+                                                          lam_curves=1e-3, lam_prior=0.5, levels=3)
+    p = start.pack()
+    r, J = fun(p), jac(p)
+    n_w = bf.n_controls
+    n_curve = sum(2 * len(q) for q in drawn.values())
+    image_rows = len(r) - n_curve - n_w
+    assert np.abs(r[:image_rows]).max() > 0.05 and np.abs(r[image_rows:-n_w]).max() > 1e-3
+    assert np.abs(r[-n_w:]).max() > 0.1  # the pyramid, curve and prior blocks all act
+    assert np.abs(J[:image_rows]).max() > 0.1 and np.abs(J[image_rows:-n_w]).max() > 1e-2
+    dirs = rng.standard_normal((4, len(p))) * np.concatenate([np.full(n_w, 0.3), np.full(6, 0.05)])
+    res = gc.check_jacobian(fun, J, p, tol=1e-5, directions=dirs, steps=(1e-7, 1e-8))
+    assert res.ok, str(res)
+    F, g = fun_and_grad(p)
+    assert F == pytest.approx(0.5 * r @ r, rel=1e-12) and np.abs(g - J.T @ r).max() < 1e-12 * np.abs(g).max()
+
+
 def test_image_fits_recover_controls_from_an_image(tiny, bf, scene):
     """The paper's order, on an image the blendshape model made (true light and albedo, a head
     motion to undo): curves (Eq. 15), then shading (Eq. 16) from there.  The controls come back

@@ -118,3 +118,53 @@ def test_non_finite_start_is_reported(sim):
     X_C, a, M = sim.inputs(sim.rig.weights(), np.zeros(6))
     with pytest.raises(ValueError, match="X0: expected finite values"):
         sim.problem.solve(X_C, a, M, X0=X)
+
+
+# ----------------------------------------------------------------------------- the same question, the same answer
+_HISTORY_SCRIPT = """
+import hashlib, sys
+import numpy as np
+from reference import anatomy, io, quasistatics as qs, rig
+m = io.load_default("tiny")
+r, a = rig.Rig.from_model(m), anatomy.Anatomy.from_model(m)
+c = qs.default_contacts(a, r, (m.groups["lip_upper"], m.groups["lip_lower"]), m.triangles)
+sim = qs.MuscleSimulation(a, r, collisions=c)
+X = sim.solve(r.weights(AU24=1.0, AU12_L=0.3), np.zeros(6), tol=1e-9).X
+sys.stdout.write(hashlib.sha256(np.ascontiguousarray(X).tobytes()).hexdigest())
+"""
+
+
+def _contact_sim(tiny):
+    r, a = rig.Rig.from_model(tiny), anatomy.Anatomy.from_model(tiny)
+    c = qs.default_contacts(a, r, (tiny.groups["lip_upper"], tiny.groups["lip_lower"]), tiny.triangles)
+    return qs.MuscleSimulation(a, r, collisions=c)
+
+
+def test_an_answer_does_not_depend_on_what_was_solved_before(tiny):
+    """A, then B, then A again (from B's state, warm="last", as a fit does): the same A to 1e-9
+    relative, with the lips in contact; and the same as a fresh simulation's A."""
+    sim = _contact_sim(tiny)
+    r = sim.rig
+    A = (r.weights(AU24=1.0, AU12_L=0.3), np.zeros(6))
+    B = (r.weights(AU12_L=1.0, AU12_R=0.6, AU26=0.5), np.array([0.05, 0, 0, 0, 0, 0]))
+    first = sim.solve(*A, tol=1e-9, keep_factorisation=True)
+    lips = sim.problem.collisions.terms[0]
+    assert len(lips.active_pairs(first.X)[0]) >= 3  # the lips are in contact at A
+    pairs_A = lips.pairs.copy()
+    sim.solve(*B, tol=1e-9, warm="last", keep_factorisation=True)
+    assert not np.array_equal(lips.pairs, pairs_A)  # B paired the lips differently
+    again = sim.solve(*A, tol=1e-9, warm="last")
+    scale = np.abs(first.X).max()
+    assert np.abs(again.X - first.X).max() <= 1e-9 * scale
+    np.testing.assert_array_equal(lips.pairs, pairs_A)  # the pairs are those of the answer
+    fresh = _contact_sim(tiny).solve(*A, tol=1e-9)
+    assert np.abs(fresh.X - first.X).max() <= 1e-9 * scale
+
+
+def test_two_processes_give_the_same_bytes(tiny):
+    import subprocess
+    import sys
+
+    runs = [subprocess.run([sys.executable, "-c", _HISTORY_SCRIPT], capture_output=True, text=True, check=True).stdout
+            for _ in range(2)]
+    assert len(runs[0]) == 64 and runs[0] == runs[1]

@@ -18,8 +18,9 @@ def state(tiny):
     contacts = qs.default_contacts(a, r, (tiny.groups["lip_upper"], tiny.groups["lip_lower"]), tiny.triangles)
     sim = qs.MuscleSimulation(a, r, collisions=contacts)
     # a non-trivial state: smiling, puckering, lips pressed (in contact), jaw a little off rest
+    # and pushed forward, so that the lower lip's flesh is inside the lower teeth
     b = r.weights(AU12_L=0.6, AU24=2.0, AU17=1.0, AU18=0.3)
-    j = np.array([0.02, 0.01, -0.01, 0.02, -0.01, 0.01])
+    j = np.array([0.02, 0.01, -0.01, 0.02, -0.01, 0.25])
     res = sim.solve(b, j, tol=1e-11)
     return sim, b, j, res, sens.Sensitivity(sim, res, b, j)
 
@@ -36,6 +37,9 @@ def test_the_state_is_not_trivial(state):
     assert np.sum(a > 0.05) >= 4  # muscles active
     _, _, M = sim.inputs(b, j)
     assert np.abs(sim.tracks.forces(res.X, M)).max() > 0.1  # tracks pulling
+    teeth = sim.problem.collisions.terms[2]  # the lower teeth, on the jaw
+    assert teeth.energy(res.X) > 0  # flesh inside them: the df_teeth/dj term acts
+    assert np.abs(sim.problem.collisions.jaw_force_derivative(res.X)[sim.problem.free_dofs]).max() > 1.0
 
 
 def test_dX_dp_against_full_solves(state):
