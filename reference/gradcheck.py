@@ -7,8 +7,10 @@ Three tools:
   against round-off (as scipy's ``_numdiff`` does for 3-point differences).
 * :func:`check_jacobian`: compares an analytic Jacobian (or its products with a few directions)
   with central differences over a sweep of steps and keeps the best, so that neither an unlucky
-  step nor round-off decides the verdict.  Entries are compared by the rule
-  ``|a - b| <= tol * max(|a|, |b|, 1)`` (relative for large entries, absolute for small ones).
+  step nor round-off decides the verdict.  The arrays are compared by the rule
+  ``max |a - b| <= tol * max(max |a|, max |b|)``: relative to their scale, whatever it is (an
+  earlier rule, ``|a - b| <= tol max(|a|, |b|, 1)`` entrywise, was absolute below 1 and so
+  looser than it read on small quantities).
 * :func:`taylor_test`: the remainder ``r(eps) = |f(x + eps dx) - f(x) - eps J dx|`` shrinks as
   ``eps^2`` exactly when ``J`` is the derivative; the observed order is the fitted slope of
   ``log r`` against ``log eps`` (after pyadjoint's ``taylor_to_dict``).  A wrong ``J`` leaves a
@@ -97,21 +99,26 @@ def numerical_directional(f: Callable, x: np.ndarray, directions: np.ndarray,
     return np.stack(columns, axis=1)
 
 
-def relative_error(a: np.ndarray, b: np.ndarray) -> float:
-    """``max |a - b| / max(|a|, |b|, 1)`` over all entries (0 for empty arrays)."""
+def relative_error(a: np.ndarray, b: np.ndarray, floor: float = 0.0) -> float:
+    """``max |a - b| / max(max |a|, max |b|, floor)``: the largest difference relative to the
+    arrays' scale (so it reads the same for a Jacobian of size 1e-3 as of size 1e3; an entry
+    much smaller than the largest is compared at the largest's scale, where finite differences
+    are accurate).  ``floor`` (default 0) is an absolute scale below which a difference counts
+    as zero-level noise (for quantities that vanish); 0 for empty or all-zero arrays."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     if a.shape != b.shape:
         raise InputError(f"relative_error: shapes differ, {a.shape} vs {b.shape}")
     if a.size == 0:
         return 0.0
-    scale = np.maximum(np.maximum(np.abs(a), np.abs(b)), 1.0)
-    return float(np.max(np.abs(a - b) / scale))
+    diff = float(np.max(np.abs(a - b)))
+    scale = max(float(np.max(np.abs(a))), float(np.max(np.abs(b))), float(floor))
+    return diff / scale if scale > 0 else diff
 
 
-def allclose(a: np.ndarray, b: np.ndarray, tol: float) -> bool:
-    """The comparison rule of the project: ``|a - b| <= tol * max(|a|, |b|, 1)`` everywhere."""
-    return relative_error(a, b) <= tol
+def allclose(a: np.ndarray, b: np.ndarray, tol: float, floor: float = 0.0) -> bool:
+    """The comparison rule of the project: ``max |a - b| <= tol * max(max |a|, max |b|, floor)``."""
+    return relative_error(a, b, floor) <= tol
 
 
 @dataclass

@@ -242,7 +242,7 @@ class QuasistaticProblem:
             if r <= tol:
                 message = "converged"
                 break
-            if it == max_iter or (settled is not None and it - settled[3] >= 20):
+            if it == max_iter or (settled is not None and it - settled[3] >= 8):
                 break
             if psd == "auto":
                 project = r > exact_below * residuals[0]

@@ -71,9 +71,11 @@ def test_force_jacobian_directional(mesh, kind):
 def test_taylor_of_forces(mesh):
     X = deformed(mesh.X_rest, "compression").reshape(-1)
     dx = 0.05 * np.random.default_rng(3).standard_normal(X.size)
-    res = gc.taylor_test(lambda x: mesh.forces(x.reshape(-1, 3), ACT), None, X, dx=dx, eps0=1e-1,
+    # steps from 1e-2 down: a correct Jacobian gives order 2.00, one scaled by 1 + 1e-3 gives 1.18
+    # (from eps0 = 1e-1 the same error still read 1.79, too close to 2 to trust)
+    res = gc.taylor_test(lambda x: mesh.forces(x.reshape(-1, 3), ACT), None, X, dx=dx, eps0=1e-2,
                          jvp=lambda x, d: mesh.force_jacobian(x.reshape(-1, 3), ACT) @ d)
-    assert abs(res.order - 2) < 0.2, str(res)
+    assert abs(res.order - 2) < 0.05, str(res)
 
 
 def test_active_forces_are_df_da(mesh):

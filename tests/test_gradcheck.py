@@ -28,9 +28,12 @@ def test_numerical_jacobian_matches_exact():
 
 
 def test_relative_error_rule():
-    # |a - b| <= tol * max(|a|, |b|, 1): absolute below 1, relative above
-    assert gc.relative_error(np.array([1e-3]), np.array([2e-3])) == pytest.approx(1e-3)
+    # max |a - b| / max(max |a|, max |b|): relative at every scale, against the largest entry
+    assert gc.relative_error(np.array([1e-3]), np.array([2e-3])) == pytest.approx(0.5)
+    assert gc.relative_error(np.array([1e-3, 1e-9]), np.array([1e-3, 2e-9])) == pytest.approx(1e-6)
     assert gc.relative_error(np.array([1e3]), np.array([1e3 + 1])) == pytest.approx(1 / (1e3 + 1))
+    assert gc.relative_error(np.array([1e-12]), np.array([0.0]), floor=1e-6) == pytest.approx(1e-6)
+    assert gc.relative_error(np.zeros(3), np.zeros(3)) == 0.0
     assert gc.allclose(np.array([5.0]), np.array([5.0 + 4e-6]), 1e-6)
     assert not gc.allclose(np.array([5.0]), np.array([5.0 + 6e-6]), 1e-6)
     with pytest.raises(ValueError, match="shapes differ"):
