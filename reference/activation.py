@@ -16,6 +16,17 @@ Both are in [0, 1], 0 at rest and beyond (a stretched muscle is not activated), 
 curve has shortened to ``L1``.  The per-muscle parameters ``L0`` and ``L1`` live in the model file
 (``muscle_rest_length``, ``muscle_full_length``).
 
+What the activations mean: ``a`` reads the *fraction* of the full shortening a curve has made,
+so two muscles that pull the same point by the same distance read differently when their rest
+lengths differ.  In the smile (``AU12_L = AU12_R = 1``, ``AU6 = 0.5``) on the small face, the lip
+corner moves up and back; zygomaticus major (rest length 4.48 cm) shortens by 0.52 cm and
+risorius (2.28 cm) by 0.31 cm; with ``L1 = 0.75 L0`` for both (the builder's default
+``contraction``), that is 47% and 54% of their full shortening, so ``a`` = 0.45 and 0.56 (the
+smooth curve): risorius reads more active although zygomaticus moves the corner further.  That is
+what the curves and the shapes imply, not an error; an animator's reading (zygomaticus first in a
+smile) needs per-muscle ``L1`` fitted to each muscle's largest shortening over the rig's shapes,
+as the paper's per-muscle activation curves do.
+
 Shapes: every function takes ``L``, ``L0``, ``L1`` of shape ``(M,)`` (or broadcastable).
 """
 
