@@ -16,10 +16,11 @@ import argparse
 import time
 
 import numpy as np
-import scipy.sparse as sp
 
 from data_small import make_face
-from reference import anatomy, constitutive as cm, io, quasistatics as qs
+from reference import anatomy, io
+from reference import constitutive as cm
+from reference import quasistatics as qs
 from reference.fvm import FVMMesh
 from reference.linalg import BACKENDS, SPDSolver
 from reference.rig import Rig

@@ -17,6 +17,7 @@ import numpy as np
 
 from reference import io, render
 from reference.face import BlendshapeFace
+from reference.pyramid import GaussianPyramid
 from reference.rig import Rig
 
 
@@ -55,7 +56,7 @@ def main(argv=None):
     t_render, r = best_of(lambda: renderer.render(x, model.albedo, gamma), args.repeat)
     t_jac, J = best_of(lambda: renderer.apply_jacobian(r, dx_dw), args.repeat)
     t_lin, _ = best_of(lambda: renderer.jacobians(r, wrt=("albedo", "gamma")), args.repeat)
-    pyramid = render.GaussianPyramid(args.height, args.width)
+    pyramid = GaussianPyramid(args.height, args.width)
     t_pyr, _ = best_of(lambda: pyramid.apply_columns(J), 1)
 
     covered = int(r.covered.sum())

@@ -17,7 +17,9 @@ import time
 
 import numpy as np
 
-from reference import anatomy, io, quasistatics as qs, sensitivities as sens
+from reference import anatomy, io
+from reference import quasistatics as qs
+from reference import sensitivities as sens
 from reference.rig import Rig
 
 

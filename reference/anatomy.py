@@ -45,8 +45,14 @@ from scipy.spatial import cKDTree
 from . import io
 from .constitutive import InvertedElementError
 from .errors import InputError, UnknownNameError, as_positive
+from .geometry import (
+    closest_on_polyline,
+    tet_gradients,
+    vertex_adjacency,
+    vertex_normals,
+)
 from .muscles import MuscleModel
-from .poisson import DirichletSolver, blendshape_volume_basis, laplacian, tet_gradients
+from .poisson import DirichletSolver, blendshape_volume_basis, laplacian
 from .rig import Rig, jaw_transform, jaw_transform_derivative
 
 __all__ = ["MuscleSpec", "MUSCLES", "Anatomy", "TetQuality", "build", "tet_quality", "locate_points"]
@@ -198,16 +204,6 @@ def locate_points(X: np.ndarray, tets: np.ndarray, points: np.ndarray, candidate
         raise InputError(f"{bad.size} point(s) lie outside the tet mesh, first at {points[bad[0]].tolist()}")
     b = np.clip(b, 0.0, None)
     return cand[rows, best], b / b.sum(axis=1, keepdims=True)
-
-
-def _distance_to_polyline(P: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distance from points ``P (n, 3)`` to the polyline ``C (p, 3)``, and the nearest segment."""
-    A, B = C[:-1], C[1:]  # (s, 3)
-    AB = B - A
-    t = np.clip(np.einsum("nsd,sd->ns", P[:, None] - A[None], AB) / np.einsum("sd,sd->s", AB, AB), 0, 1)
-    d = np.linalg.norm(P[:, None] - (A[None] + t[..., None] * AB[None]), axis=2)  # (n, s)
-    seg = np.argmin(d, axis=1)
-    return d[np.arange(len(P)), seg], seg
 
 
 # ----------------------------------------------------------------------------- the anatomy
@@ -414,19 +410,8 @@ def _check_surface(model: io.FaceModel) -> None:
                          "the winding must be counter-clockwise seen from outside: reverse every triangle")
 
 
-def _vertex_adjacency(tri: np.ndarray, V: int) -> sp.csr_matrix:
-    e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
-    A = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(V, V))
-    A = ((A + A.T) > 0).astype(float)
-    return A.tocsr()
-
-
 def _smoothed_normals(X, tri, A, iterations):
-    n = np.cross(X[tri[:, 1]] - X[tri[:, 0]], X[tri[:, 2]] - X[tri[:, 0]])  # area-weighted
-    vn = np.zeros_like(X)
-    for k in range(3):
-        np.add.at(vn, tri[:, k], n)
-    vn /= np.linalg.norm(vn, axis=1, keepdims=True)
+    vn = vertex_normals(X, tri)
     S = A + sp.eye(A.shape[0])
     for _ in range(iterations):
         vn = S @ vn
@@ -569,7 +554,7 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
                          "have no bone behind them); add them to the model's curves")
     specs = _muscle_specs(muscles, model)
     x, tri, V = model.neutral, model.triangles, len(model.neutral)
-    A = _vertex_adjacency(tri, V)
+    A = vertex_adjacency(tri, V)
 
     say("extruding the flesh layers")
     d = _extrusion_directions(x, tri, A, normal_smoothing)  # outward unit directions
@@ -686,12 +671,12 @@ def _place_muscles(specs, model, anatomy: Anatomy, h, d, prism_tets) -> dict:
             cand = None
         ct, cb = locate_points(X, tets, inside, candidates=cand, tol=np.inf)
         C = np.einsum("pa,pad->pd", cb, X[tets[ct]])  # the embedded curve C_m^0
-        dist, nearest = _distance_to_polyline(centroids, C)
+        nearest, _, dist = closest_on_polyline(centroids, C)
         mt = np.union1d(np.flatnonzero(dist <= s.radius), ct)
-        _, nearest_seg = _distance_to_polyline(centroids[mt], C)
+        nearest_seg, _, _ = closest_on_polyline(centroids[mt], C)
         tangent = C[1:] - C[:-1]
         tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-        vd, _ = _distance_to_polyline(X, C)
+        _, _, vd = closest_on_polyline(X, C)
         mv = np.flatnonzero(free & (vd <= s.radius))
         if mv.size == 0:  # a coarse mesh: take the free vertices of the muscle's tets
             mv = np.intersect1d(np.unique(tets[mt]), np.flatnonzero(free))

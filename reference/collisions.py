@@ -55,7 +55,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from .rig import hat, jaw_transform, jaw_transform_derivative
+from .geometry import skew
+from .rig import jaw_transform, jaw_transform_derivative
 
 __all__ = ["LipContact", "TeethProxy", "Contacts", "lip_triangles", "signed_distance"]
 
@@ -113,7 +114,7 @@ def signed_distance(p, x0, x1, x2, derivatives: int = 0):
     Pu = np.einsum("pij,pj->pi", Pm, u)
     f_n = Pu / nu[:, None]
     # dn/dz = -[e2]x dE1 + [e1]x dE2, (P, 3, 12)
-    N = np.einsum("pab,bi->pai", -hat(e2), _DE1) + np.einsum("pab,bi->pai", hat(e1), _DE2)
+    N = np.einsum("pab,bi->pai", -skew(e2), _DE1) + np.einsum("pab,bi->pai", skew(e1), _DE2)
     grad = nh @ _DU + np.einsum("pa,pai->pi", f_n, N)
     if derivatives == 1:
         return s, bary, grad

@@ -35,10 +35,12 @@ import scipy.sparse.linalg as spla
 from . import optimize, render
 from .errors import InputError, UnknownNameError, as_array, as_positive
 from .face import euler_rotation, rigid_jacobian, rigid_transform
+from .geometry import closest_on_polyline, mesh_edges
+from .pyramid import GaussianPyramid
 
 __all__ = ["Pose", "Fit", "fit_geometry", "geometry_objective", "fit_light_albedo", "fit_curves", "curves_objective",
            "fit_shading",
-           "project_curves", "curve_residuals", "smoothness_matrix", "mesh_edges"]
+           "project_curves", "curve_residuals", "smoothness_matrix"]
 
 
 @dataclass
@@ -205,13 +207,6 @@ def fit_geometry(face, target, pose0=None, lam: float = 1e-6, vertices=None, fit
 # Eq. 14: light and albedo
 
 
-def mesh_edges(triangles) -> np.ndarray:
-    """The unique undirected edges ``(E, 2)`` of a triangle mesh."""
-    tri = np.asarray(triangles)
-    e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
-    return np.unique(np.sort(e, axis=1), axis=0)
-
-
 def smoothness_matrix(triangles, n_vertices: int) -> sp.csr_matrix:
     """``L (3V, 3V)`` with ``c^T L c = S(c) = sum_edges |c_i - c_k|^2`` for ``c`` flattened
     row-major (entry ``3 v + channel``): the graph Laplacian, once per channel."""
@@ -294,18 +289,6 @@ def project_curves(camera: render.Camera, x, curves: dict) -> dict:
     return {name: uv[np.asarray(idx)] for name, idx in curves.items()}
 
 
-def _closest_on_polyline(points, poly):
-    """For each point ``(P, 2)`` the closest segment ``k`` of ``poly (n, 2)`` and its parameter
-    ``s`` in [0, 1] (the point ``(1 - s) poly[k] + s poly[k + 1]``)."""
-    a, b = poly[:-1], poly[1:]  # (S, 2)
-    d = b - a
-    s = np.einsum("psi,si->ps", points[:, None, :] - a[None], d) / np.maximum(np.einsum("si,si->s", d, d), 1e-300)
-    s = np.clip(s, 0.0, 1.0)  # (P, S)
-    foot = a[None] + s[..., None] * d[None]
-    k = np.argmin(np.sum((points[:, None, :] - foot) ** 2, axis=2), axis=1)
-    return k, s[np.arange(len(points)), k]
-
-
 def curve_residuals(camera, x, curves: dict, drawn: dict, dx_dp=None):
     """Eq. 15's residuals ``q - c(q)``: each drawn point ``q`` minus the closest point
     ``c = (1 - s) u_a + s u_b`` of the projected model curve of the same name (``2 P`` entries,
@@ -325,7 +308,7 @@ def curve_residuals(camera, x, curves: dict, drawn: dict, dx_dp=None):
             raise UnknownNameError(f"drawn curve {name!r} has no model curve; the model has {sorted(curves)}")
         idx = np.asarray(curves[name])
         q = np.asarray(q, dtype=float)
-        k, s = _closest_on_polyline(q, uv[idx])
+        k, s, _ = closest_on_polyline(q, uv[idx])
         ia, ib = idx[k], idx[k + 1]
         ua, ub = uv[ia], uv[ib]
         res.append((q - ((1 - s)[:, None] * ua + s[:, None] * ub)).reshape(-1))
@@ -407,7 +390,7 @@ def shading_objective(face, renderer: render.Renderer, image, albedo, gamma, w_p
     :func:`fit_shading`; ``p = (w, theta, t)``.  The Jacobian is exact where visibility does not
     change (``edges=False``)."""
     n_w = face.n_controls
-    pyramid = render.GaussianPyramid(*renderer.shape, levels=levels)
+    pyramid = GaussianPyramid(*renderer.shape, levels=levels)
     target = pyramid.stack(pyramid.apply(image))
     use_curves = bool(drawn)
     w_prior = np.array(w_prior, dtype=float)
@@ -455,7 +438,7 @@ def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Po
     term of Eq. 15 and a prior ``|w - w_0|^2`` towards ``pose0`` (the Eq. 15 result).
 
     ``r(p) = [ G(I(p) - I_target) ; sqrt(lam_curves) (q - c(q)) ; sqrt(lam_prior) (w - w_0) ]``,
-    ``G`` the stacked pyramid levels (:class:`reference.render.GaussianPyramid`); its Jacobian
+    ``G`` the stacked pyramid levels (:class:`reference.pyramid.GaussianPyramid`); its Jacobian
     is ``G`` applied to the columns of ``dI/dp = (dI/dx)(dx/dp)`` (exact inside, OpenDR-style on
     silhouettes with ``edges=True``).  Light and albedo stay fixed (from Eq. 14).
 

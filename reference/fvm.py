@@ -30,7 +30,7 @@ import scipy.sparse as sp
 
 from . import constitutive as cm
 from .errors import InputError
-from .poisson import tet_gradients
+from .geometry import tet_gradients
 
 __all__ = ["FVMMesh"]
 

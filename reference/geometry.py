@@ -1,4 +1,15 @@
-"""Geometry that several rooms need, written once; imports nothing of the package.
+"""Geometry that several rooms need, written once; imports nothing of the package but its errors.
+
+The small helpers of every mesh module:
+
+* :func:`skew`: the cross-product matrix ``[v]_x`` (batched);
+* :func:`tet_gradients`: the gradients of a tet's barycentric (hat) functions, and its volume;
+* :func:`mesh_edges`, :func:`vertex_adjacency`: the edges and the vertex graph of a triangle mesh;
+* :func:`vertex_normals`: area-weighted unit vertex normals;
+* :func:`closest_on_polyline`: the closest point of a polyline (any dimension);
+* :class:`CSRPattern`: a sparse pattern built once, filled by one ``bincount`` per assembly;
+
+and the surface tools of the volumetric builder:
 
 * :func:`segments_cross_triangles`: which segments pass through which triangles (Moller and
   Trumbore 1997, vectorised over pairs);
@@ -17,7 +28,123 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError
 
-__all__ = ["segments_cross_triangles", "self_intersections", "untangle", "boundary_edges", "boundary_loops"]
+__all__ = ["skew", "tet_gradients", "mesh_edges", "vertex_adjacency", "vertex_normals", "closest_on_polyline",
+           "CSRPattern", "segments_cross_triangles", "self_intersections", "untangle", "boundary_edges",
+           "boundary_loops"]
+
+# ----------------------------------------------------------------------------- small helpers
+def skew(v) -> np.ndarray:
+    """The cross-product matrix ``[v]_x`` with ``[v]_x w = v x w``, shape ``(..., 3) -> (..., 3, 3)``."""
+    v = np.asarray(v, dtype=float)
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def tet_gradients(X: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gradients of the four barycentric (hat) functions of every tet, and the volumes.
+
+    With the edge matrix ``D`` whose rows are ``x_i - x_0`` (i = 1, 2, 3), the hat functions
+    satisfy ``D grad phi_i = e_i``, so ``grad phi_1..3`` are the columns of ``D^-1`` and
+    ``grad phi_0 = -(grad phi_1 + grad phi_2 + grad phi_3)``.
+
+    Parameters
+    ----------
+    X : ndarray, shape (N, 3)
+    tets : ndarray, shape (T, 4)
+
+    Returns
+    -------
+    G : ndarray, shape (T, 4, 3)
+        ``G[t, a] = grad phi_a`` on tet ``t``.
+    vol : ndarray, shape (T,)
+        Signed volumes ``det(D) / 6``.
+
+    Raises
+    ------
+    InputError
+        If a tet has non-positive volume (inverted or degenerate), naming the first ones.
+    """
+    X = np.asarray(X, dtype=float)
+    tets = np.asarray(tets, dtype=np.int64)
+    D = X[tets[:, 1:]] - X[tets[:, :1]]  # (T, 3, 3): row i is x_{i+1} - x_0
+    vol = np.linalg.det(D) / 6.0
+    scale = np.max(np.abs(D), axis=(1, 2)) ** 3
+    bad = np.flatnonzero(vol <= 1e-14 * scale)
+    if bad.size:
+        raise InputError(f"{bad.size} tet(s) with non-positive volume (inverted or degenerate), "
+                         f"first {bad[:5].tolist()} with volumes {vol[bad[:5]].tolist()}")
+    Dinv = np.linalg.inv(D)  # (T, 3, 3): column i is grad phi_{i+1}
+    G = np.empty((len(tets), 4, 3))
+    G[:, 1:] = np.transpose(Dinv, (0, 2, 1))
+    G[:, 0] = -G[:, 1:].sum(axis=1)
+    return G, vol
+
+
+def mesh_edges(triangles) -> np.ndarray:
+    """The unique undirected edges ``(E, 2)`` of a triangle mesh, each as ``(i, k)`` with ``i < k``."""
+    tri = np.asarray(triangles)
+    e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
+def vertex_adjacency(triangles, n_vertices: int) -> sp.csr_matrix:
+    """The vertex graph ``A (V, V)`` of a triangle mesh: 1 where two vertices share an edge."""
+    e = mesh_edges(triangles)
+    A = sp.csr_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                      shape=(n_vertices, n_vertices))
+    return A
+
+
+def vertex_normals(x, triangles) -> np.ndarray:
+    """Unit vertex normals: the normalised sums of the adjacent faces' area-weighted normals
+    ``(x_1 - x_0) x (x_2 - x_0)``, shape (V, 3) (zero rows for vertices in no triangle)."""
+    x, tri = np.asarray(x, dtype=float), np.asarray(triangles, dtype=np.int64)
+    c = np.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]])
+    dof = (3 * tri[:, :, None] + np.arange(3)).reshape(-1)  # (F 3 corners 3 axes,)
+    n = np.bincount(dof, weights=np.broadcast_to(c[:, None, :], tri.shape + (3,)).reshape(-1),
+                    minlength=x.size).reshape(-1, 3)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return n / np.where(norm > 0, norm, 1.0)
+
+
+def closest_on_polyline(points, polyline) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each point ``(P, d)`` the closest point of the polyline ``(n, d)`` (any dimension ``d``):
+    its segment ``k (P,)``, the parameter ``s (P,)`` in [0, 1] of the point
+    ``(1 - s) polyline[k] + s polyline[k + 1]``, and the distance ``(P,)``."""
+    points, poly = np.asarray(points, dtype=float), np.asarray(polyline, dtype=float)
+    a, d = poly[:-1], poly[1:] - poly[:-1]  # (S, d)
+    s = np.einsum("psi,si->ps", points[:, None, :] - a[None], d) / np.maximum(np.einsum("si,si->s", d, d), 1e-300)
+    s = np.clip(s, 0.0, 1.0)  # (P, S)
+    dist2 = np.sum((points[:, None, :] - (a[None] + s[..., None] * d[None])) ** 2, axis=2)
+    k = np.argmin(dist2, axis=1)
+    rows = np.arange(len(points))
+    return k, s[rows, k], np.sqrt(dist2[rows, k])
+
+
+class CSRPattern:
+    """A CSR sparsity pattern built once from (row, col) pairs, repeats allowed: ``matrix(values)``
+    sums the values of repeated pairs into it (one ``bincount``, no new COO matrix per assembly).
+
+    ``slot[i]`` is the position in ``data`` that pair ``i`` adds to."""
+
+    def __init__(self, rows, cols, shape):
+        key = np.asarray(rows, dtype=np.int64) * shape[1] + np.asarray(cols, dtype=np.int64)
+        unique, self.slot = np.unique(key, return_inverse=True)
+        r, c = np.divmod(unique, shape[1])
+        self.indptr = np.searchsorted(r, np.arange(shape[0] + 1)).astype(np.int64)
+        self.indices = c.astype(np.int64)
+        self.shape = tuple(shape)
+        self.nnz = len(unique)
+
+    def matrix(self, values, slot=None) -> sp.csr_matrix:
+        """The matrix with ``values`` added at the pairs (or at ``slot`` given in their order)."""
+        data = np.bincount(self.slot if slot is None else slot, weights=np.asarray(values).reshape(-1),
+                           minlength=self.nnz)
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
+
 
 
 def segments_cross_triangles(o: np.ndarray, e: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray,
@@ -71,9 +198,7 @@ def untangle(points: np.ndarray, faces: np.ndarray, rounds: int = 30) -> np.ndar
     """
     x = np.array(points, dtype=float)
     f = np.asarray(faces, np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    A = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(x), len(x)))
-    A = ((A + A.T) > 0).astype(float).tocsr()
+    A = vertex_adjacency(f, len(x))
     deg = np.asarray(A.sum(axis=1)).ravel()
     for _ in range(rounds):
         i, j = self_intersections(x, f)

@@ -24,49 +24,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import InputError
+from .geometry import tet_gradients
 from .linalg import SPDSolver
 
-__all__ = ["tet_gradients", "laplacian", "DirichletSolver", "blendshape_volume_basis"]
-
-
-def tet_gradients(X: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Gradients of the four barycentric (hat) functions of every tet, and the volumes.
-
-    With the edge matrix ``D`` whose rows are ``x_i - x_0`` (i = 1, 2, 3), the hat functions
-    satisfy ``D grad phi_i = e_i``, so ``grad phi_1..3`` are the columns of ``D^-1`` and
-    ``grad phi_0 = -(grad phi_1 + grad phi_2 + grad phi_3)``.
-
-    Parameters
-    ----------
-    X : ndarray, shape (N, 3)
-    tets : ndarray, shape (T, 4)
-
-    Returns
-    -------
-    G : ndarray, shape (T, 4, 3)
-        ``G[t, a] = grad phi_a`` on tet ``t``.
-    vol : ndarray, shape (T,)
-        Signed volumes ``det(D) / 6``.
-
-    Raises
-    ------
-    ValueError
-        If a tet has non-positive volume (inverted or degenerate), naming the first ones.
-    """
-    X = np.asarray(X, dtype=float)
-    tets = np.asarray(tets, dtype=np.int64)
-    D = X[tets[:, 1:]] - X[tets[:, :1]]  # (T, 3, 3): row i is x_{i+1} - x_0
-    vol = np.linalg.det(D) / 6.0
-    scale = np.max(np.abs(D), axis=(1, 2)) ** 3
-    bad = np.flatnonzero(vol <= 1e-14 * scale)
-    if bad.size:
-        raise InputError(f"{bad.size} tet(s) with non-positive volume (inverted or degenerate), "
-                         f"first {bad[:5].tolist()} with volumes {vol[bad[:5]].tolist()}")
-    Dinv = np.linalg.inv(D)  # (T, 3, 3): column i is grad phi_{i+1}
-    G = np.empty((len(tets), 4, 3))
-    G[:, 1:] = np.transpose(Dinv, (0, 2, 1))
-    G[:, 0] = -G[:, 1:].sum(axis=1)
-    return G, vol
+__all__ = ["laplacian", "DirichletSolver", "blendshape_volume_basis"]
 
 
 def laplacian(X: np.ndarray, tets: np.ndarray) -> sp.csr_matrix:

@@ -200,9 +200,12 @@ class QuasistaticProblem:
             The contact planes (see :mod:`reference.collisions`) are refreshed at the first
             this many Newton iterations and then frozen, so that a vertex cannot cycle between
             planes and Newton ends quadratically on one smooth problem.  At convergence the pairs
-            are chosen again by the nearest-triangle rule alone (no hysteresis); if that changes
-            them, Newton goes on with the new ones (at most three times), so that the pairs of
-            the answer are a function of the answer, not of the path to it.
+            are chosen again by the nearest-triangle rule alone (no hysteresis), so that they are
+            a function of the answer, not of the path to it: where that changes only pairs out
+            of contact the answer stands; where it changes the forces Newton goes on with the
+            new pairs for at most eight steps, and if that does not converge, the answer with the
+            path's pairs is kept (the message says so).  (On the stylised faces the re-paired
+            problem converges; on the ICT face's mouth corners it often does not.)
         psd : ``"adaptive"`` also: the exact Hessian after a projected step that was taken whole
             (inside Newton's basin), the projection again after an exact step that had to be
             shortened to less than half.

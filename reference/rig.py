@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError, UnknownNameError, as_array
+from .geometry import skew
 
 __all__ = [
     "hat",
@@ -53,23 +54,8 @@ __all__ = [
 N_JAW = 6  # three axis-angle rotation parameters, then three translations
 
 
-def hat(omega: np.ndarray) -> np.ndarray:
-    """The cross-product matrix ``[omega]_x`` with ``[omega]_x v = omega x v``.
-
-    Parameters
-    ----------
-    omega : ndarray, shape (..., 3)
-
-    Returns
-    -------
-    ndarray, shape (..., 3, 3)
-    """
-    omega = np.asarray(omega, dtype=float)
-    K = np.zeros(omega.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2] = -omega[..., 2], omega[..., 1]
-    K[..., 1, 0], K[..., 1, 2] = omega[..., 2], -omega[..., 0]
-    K[..., 2, 0], K[..., 2, 1] = -omega[..., 1], omega[..., 0]
-    return K
+# the cross-product matrix [omega]_x of the rotation formulas (written once, in reference.geometry)
+hat = skew
 
 
 def _rodrigues_coefficients(theta: float) -> tuple[float, float, float, float]:

@@ -54,10 +54,9 @@ from .anatomy import (
     _place_muscles,
     _prism_tets,
     _settle_thickness,
-    _vertex_adjacency,
 )
 from .errors import InputError, UnknownNameError
-from .geometry import boundary_loops, self_intersections
+from .geometry import boundary_loops, self_intersections, vertex_adjacency
 
 __all__ = ["SOFT_TISSUE_DEPTH", "soft_tissue_depth", "build_volumetric"]
 
@@ -103,7 +102,7 @@ def soft_tissue_depth(model: io.FaceModel, table: dict = SOFT_TISSUE_DEPTH) -> n
         values.append(depth)
     fixed, first = np.unique(fixed, return_index=True)
     values = np.asarray(values)[first]
-    A = _vertex_adjacency(tri, V)
+    A = vertex_adjacency(tri, V)
     L = (sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A).tocsr()
     free = np.setdiff1d(np.arange(V), fixed)
     h = np.zeros(V)
@@ -201,7 +200,7 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     if not {"lip_upper", "lip_lower"} <= set(model.groups):
         raise InputError(f"{model.source}: the volumetric flesh needs the 'lip_upper' and 'lip_lower' vertex groups")
     x, tri, V = model.neutral, model.triangles, len(model.neutral)
-    A = _vertex_adjacency(tri, V)
+    A = vertex_adjacency(tri, V)
     i, _ = self_intersections(x, tri)
     if i.size:
         where = np.round(x[tri[i[0]]].mean(axis=0), 2).tolist()

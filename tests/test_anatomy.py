@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from reference import anatomy, io, poisson, rig
+from reference import anatomy, geometry, io, rig
 from reference import gradcheck as gc
 
 
@@ -23,7 +23,7 @@ def faces_of(tets):
 
 def test_tets_positive_not_degenerate_and_conforming(built):
     model, a = built
-    G, vol = poisson.tet_gradients(a.X, a.tets)  # raises on inverted tets
+    G, vol = geometry.tet_gradients(a.X, a.tets)  # raises on inverted tets
     P = a.X[a.tets]
     longest = np.linalg.norm(P[:, [0, 0, 0, 1, 1, 2]] - P[:, [1, 2, 3, 2, 3, 3]], axis=2).max(axis=1)
     assert np.all(vol >= anatomy.SLIVER * longest ** 3)

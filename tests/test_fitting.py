@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from reference import anatomy, face, fitting, render, rig
+from reference import anatomy, face, fitting, geometry, render, rig
 from reference import gradcheck as gc
 from reference import quasistatics as qs
 
@@ -111,7 +111,7 @@ def test_geometry_objective_gradient(which, request):
 def test_smoothness_matrix_is_the_sum_over_edges(tiny):
     L = fitting.smoothness_matrix(tiny.triangles, len(tiny.neutral))
     c = np.random.default_rng(0).random((len(tiny.neutral), 3))
-    e = fitting.mesh_edges(tiny.triangles)
+    e = geometry.mesh_edges(tiny.triangles)
     assert len(e) > len(tiny.neutral)
     assert c.reshape(-1) @ (L @ c.reshape(-1)) == pytest.approx(np.sum((c[e[:, 0]] - c[e[:, 1]]) ** 2))
 

@@ -5,7 +5,7 @@ import pytest
 import scipy.sparse as sp
 from helpers import boundary_vertices, box_tets, regular_tet
 
-from reference import poisson
+from reference import geometry, poisson
 from reference.linalg import BACKENDS, SPDSolver
 
 
@@ -61,12 +61,12 @@ def test_inverted_tet_is_reported():
     flat = X.copy()
     flat[3] = flat[:3].mean(axis=0)
     with pytest.raises(ValueError, match="inverted or degenerate"):
-        poisson.tet_gradients(flat, tets)
+        geometry.tet_gradients(flat, tets)
 
 
 def test_gradients_reproduce_linear_functions():
     X, tets = box_tets(2, jitter=0.3)
-    G, vol = poisson.tet_gradients(X, tets)
+    G, vol = geometry.tet_gradients(X, tets)
     a = np.array([0.4, -1.0, 2.5])
     f = X @ a
     grad = np.einsum("ta,tad->td", f[tets], G)

@@ -7,6 +7,7 @@ import pytest
 
 from reference import face, render, rig
 from reference import gradcheck as gc
+from reference import pyramid as pyramid_module
 
 # -- spherical harmonics --------------------------------------------------------------------
 
@@ -294,7 +295,7 @@ def test_pyramid_equals_scikit_image(shape):
     from skimage.transform import pyramid_gaussian
 
     image = np.random.default_rng(5).random(shape + (3,))
-    pyramid = render.GaussianPyramid(*shape, levels=3)
+    pyramid = pyramid_module.GaussianPyramid(*shape, levels=3)
     ours = pyramid.apply(image)
     theirs = list(pyramid_gaussian(image, max_layer=2, downscale=2, channel_axis=-1))
     assert len(ours) == len(theirs) == 3
@@ -306,7 +307,7 @@ def test_pyramid_equals_scikit_image(shape):
 def test_pyramid_of_jacobian_columns_and_its_adjoint():
     H, W, n = 20, 27, 4
     rng = np.random.default_rng(6)
-    pyramid = render.GaussianPyramid(H, W)
+    pyramid = pyramid_module.GaussianPyramid(H, W)
     J = rng.standard_normal((3 * H * W, n))
     columns = pyramid.stack_columns(pyramid.apply_columns(J))
     one_by_one = np.stack([pyramid.stack(pyramid.apply(J[:, k].reshape(H, W, 3))) for k in range(n)], 1)

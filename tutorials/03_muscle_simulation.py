@@ -25,7 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import anatomy, constitutive as cm, fvm, gradcheck, io, quasistatics as qs, viz
+from reference import anatomy, fvm, gradcheck, io, viz
+from reference import constitutive as cm
+from reference import quasistatics as qs
 from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"

@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import anatomy, face, gradcheck, io, quasistatics as qs, sensitivities, viz
+from reference import anatomy, face, gradcheck, io, sensitivities, viz
+from reference import quasistatics as qs
 from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"

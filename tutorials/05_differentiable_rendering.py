@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from reference import face, io, render, viz
+from reference.pyramid import GaussianPyramid
 from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
@@ -127,7 +128,7 @@ print(f"dI/dgamma: linear to {np.abs(J @ dg.reshape(-1) - change.reshape(-1)).ma
 # %%
 from skimage.transform import pyramid_gaussian
 
-pyramid = render.GaussianPyramid(H, W)
+pyramid = GaussianPyramid(H, W)
 levels = pyramid.apply(shot.image)
 theirs = list(pyramid_gaussian(shot.image, max_layer=2, downscale=2, channel_axis=-1))
 print("levels", [l.shape[:2] for l in levels], "vs scikit-image:",

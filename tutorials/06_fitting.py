@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 
 from reference import experiments, face, fitting, io, optimize, viz
-from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
 OUT = Path(os.environ.get("REFERENCE_OUT", Path(__file__).resolve().parent / "out"))

@@ -1,0 +1,65 @@
+"""Benchmark of the re-solves a fit makes: how many Newton steps a solve needs when it starts
+next to its answer.
+
+A fit evaluates the simulated face at controls close to the last ones.  On the small face (lips
+in contact): one solve from the rig's warm start, then from that answer (``warm="last"``)
+
+* the same controls again (the answer is already there: 0 steps expected),
+* controls moved by 0.02 and by 0.1 (a dogleg step's size),
+
+each with the Newton matrix policies ``psd="auto"`` (project while the force is above 1e-3 of
+this solve's first force) and ``psd="adaptive"`` (exact once a projected step is taken whole),
+and with the start carried by the tangent ``X + (dX/dp) dp`` or by the rig warm start's change
+alone (``tangent=False``, the earlier behaviour).  Prints Newton steps and seconds per case.
+
+    python benchmarks/bench_resolve.py [--model small]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from reference import anatomy, io
+from reference import quasistatics as qs
+from reference.rig import Rig
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default="small")
+    args = p.parse_args(argv)
+    model = io.load_default(args.model)
+    r, a = Rig.from_model(model), anatomy.Anatomy.from_model(model)
+    contacts = qs.default_contacts(a, r, (model.groups["lip_upper"], model.groups["lip_lower"]), model.triangles)
+    sim = qs.MuscleSimulation(a, r, collisions=contacts)
+    b0 = r.weights(AU12_L=0.6, AU12_R=0.6, AU24=1.0, AU18=0.2)
+    j0 = np.array([0.03, 0.0, 0.0, 0.0, 0.0, 0.0])
+    rng = np.random.default_rng(0)
+    direction = np.concatenate([rng.uniform(-1, 1, r.n_shapes), 0.1 * rng.uniform(-1, 1, 6)])
+    print(f"{args.model}: {len(a.tets)} tets; the first solve from the rig's warm start ...", flush=True)
+    t = time.perf_counter()
+    base = sim.solve(b0, j0, tol=1e-9, keep_factorisation=True)
+    print(f"  {base.iterations} Newton steps, {time.perf_counter() - t:.1f} s")
+    print("| start | step | psd | Newton steps | time (s) |\n|---|---|---|---|---|")
+    for size in (0.0, 0.02, 0.1):
+        dp = size * direction
+        b, j = np.clip(b0 + dp[:r.n_shapes], 0, None), j0 + dp[r.n_shapes:]
+        for tangent in (False, True):
+            for psd in ("auto", "adaptive"):
+                sim.last, sim._last_controls = base, (b0.copy(), j0.copy())
+                factorisation = base.factorisation
+                if not tangent:
+                    base.factorisation = None  # the predictor then uses the rig warm start's change only
+                t = time.perf_counter()
+                res = sim.solve(b, j, warm="last", tol=1e-9, psd=psd)
+                seconds = time.perf_counter() - t
+                base.factorisation = factorisation
+                start = "tangent" if tangent else "rig change"
+                print(f"| {start} | {size:g} | {psd} | {res.iterations} | {seconds:.1f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
