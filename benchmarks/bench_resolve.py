@@ -33,7 +33,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     model = io.load_default(args.model)
     r, a = Rig.from_model(model), anatomy.Anatomy.from_model(model)
-    contacts = qs.default_contacts(a, r, (model.groups["lip_upper"], model.groups["lip_lower"]), model.triangles)
+    contacts = qs.default_contacts(a, model)
     sim = qs.MuscleSimulation(a, r, collisions=contacts)
     b0 = r.weights(AU12_L=0.6, AU12_R=0.6, AU24=1.0, AU18=0.2)
     j0 = np.array([0.03, 0.0, 0.0, 0.0, 0.0, 0.0])

@@ -30,7 +30,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     model = io.load_default(args.model)
     r, a = Rig.from_model(model), anatomy.Anatomy.from_model(model)
-    contacts = qs.default_contacts(a, r, (model.groups["lip_upper"], model.groups["lip_lower"]), model.triangles)
+    contacts = qs.default_contacts(a, model)
     sim = qs.MuscleSimulation(a, r, collisions=contacts)
     b = r.weights(AU12_L=0.8, AU12_R=0.8, AU24=1.0, AU18=0.2)
     j = np.array([0.03, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -76,7 +76,7 @@ def main(argv=None):
         err = max(err, np.abs(fd - D[:, k]).max() / max(np.abs(D[:, k]).max(), 1e-12))
     t_fd = (time.perf_counter() - t) * (K + 6) / len(cols)
     print(f"small face: {len(a.tets)} tets, {len(sim.problem.free_dofs)} free dofs, {K + 6} controls, "
-          f"{len(contacts.terms[0].active_pairs(res.X)[0])} lip contacts, {res.iterations} Newton steps")
+          f"{len(contacts.lips.active_pairs(res.X)[0])} lip contacts, {res.iterations} Newton steps")
     print(f"{'one quasistatic solve':38s} {t_solve:8.2f} s   1.00")
     print(f"{'full Jacobian dX/dp (K + 6 columns)':38s} {t_jac:8.2f} s   {t_jac / t_solve:.3f} x solve")
     print(f"{'adjoint gradient (own factorisation)':38s} {t_adj:8.2f} s   {t_adj / t_solve:.3f} x solve")

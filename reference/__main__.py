@@ -189,8 +189,7 @@ def simulation_pictures(model, out: Path, progress) -> list:
     progress("simulating expressions: muscle tracks, activations, lip and teeth contact (Eq. 3-6)")
     contacts = None
     if {"lip_upper", "lip_lower"} <= set(model.groups):
-        contacts = quasistatics.default_contacts(anat, rig, (model.groups["lip_upper"], model.groups["lip_lower"]),
-                                                 model.triangles)
+        contacts = quasistatics.default_contacts(anat, model)
     sim = quasistatics.MuscleSimulation(anat, rig, collisions=contacts)
     print(f"    {'pose':13s} {'Newton':>6s} {'max |f_U|':>10s} {'time':>7s} {'|x - x_rig|':>11s} {'contacts':>8s}  most active")
     skins, fleshes, acts, titles = [], [], [], []
@@ -201,8 +200,8 @@ def simulation_pictures(model, out: Path, progress) -> list:
         a = sim.muscles.activations(b, j)
         n_contacts = 0
         if contacts is not None:
-            contacts.terms[0].update(res.X)
-            n_contacts = len(contacts.terms[0].active_pairs(res.X)[0])
+            contacts.lips.update(res.X)
+            n_contacts = len(contacts.lips.active_pairs(res.X)[0])
         gap = np.abs(res.X[:anat.n_skin] - rig.evaluate(b, j)).max()
         top = np.argsort(-a)[:2]
         print(f"    {name:13s} {res.iterations:6d} {res.residual:10.1e} {_time.perf_counter() - t:6.1f}s {gap:9.3f}cm "

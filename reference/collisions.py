@@ -361,10 +361,21 @@ class TeethProxy:
 
 
 class Contacts:
-    """Several contact terms summed, with one ``update`` and ``set_jaw`` for all."""
+    """Several contact terms summed, with one ``update`` and ``set_jaw`` for all.
+
+    ``lips`` is the lip contact (the first :class:`LipContact` term, or None) and ``teeth`` the
+    teeth proxies, so that callers name the term they mean instead of indexing ``terms``."""
 
     def __init__(self, *terms):
         self.terms = list(terms)
+
+    @property
+    def lips(self):
+        return next((t for t in self.terms if isinstance(t, LipContact)), None)
+
+    @property
+    def teeth(self) -> list:
+        return [t for t in self.terms if isinstance(t, TeethProxy)]
 
     def pairing(self) -> list:
         """The pairs of every term that has them (for :meth:`restore`)."""

@@ -68,8 +68,7 @@ def make_setup(model, anatomy=None) -> Setup:
         a = anatomy_mod.build(model)
     contacts = None
     if {"lip_upper", "lip_lower"} <= set(model.groups):
-        contacts = quasistatics.default_contacts(a, r, (model.groups["lip_upper"], model.groups["lip_lower"]),
-                                                 model.triangles)
+        contacts = quasistatics.default_contacts(a, model)
     sim = quasistatics.MuscleSimulation(a, r, collisions=contacts)
     return Setup(model, sim, face.BlendshapeFace(r), face.MuscleFace(sim, max_iter=100))
 

@@ -95,8 +95,7 @@ def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", prog
     else:
         raise InputError(f"flesh must be 'volumetric' or 'prisms', got {flesh!r}")
     rig = Rig.from_model(model)
-    contacts = quasistatics.default_contacts(a, rig, (model.groups["lip_upper"], model.groups["lip_lower"]),
-                                             model.triangles)
+    contacts = quasistatics.default_contacts(a, model)
     sim = quasistatics.MuscleSimulation(a, rig, collisions=contacts)
     return HeldOut(model, rig, sim, face.BlendshapeFace(rig), face.MuscleFace(sim, max_iter=60), mouth_region(model))
 

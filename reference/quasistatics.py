@@ -185,12 +185,18 @@ class QuasistaticProblem:
             Warm start (its constrained rows are replaced by ``X_C``); default the rest shape.
         tol : float
             Converged when ``max |f_U| <= tol`` (kPa cm^2).
-        psd : bool or "auto"
+        psd : bool, "auto" (default) or "adaptive"
             Project each tet's ``dP/dF`` for the Newton matrix (the line search keeps the exact
-            energy, so the answer does not depend on it).  ``"auto"`` projects while the force is
-            above ``exact_below`` times its first value and uses the exact Hessian after that (quadratic
-            convergence), falling back to the projection for a step whose exact matrix cannot be
-            factorised or does not point downhill.
+            energy, so the answer does not depend on it).  ``"adaptive"`` projects until a
+            projected step is taken whole (Newton's basin), then uses the exact Hessian
+            (quadratic convergence), and projects again after an exact step that had to be
+            shortened to less than half.  ``"auto"`` projects while the force is above
+            ``exact_below`` times its first value: a solve that starts next to its answer then
+            projects almost to the end and converges linearly (small face, controls moved by
+            0.02 from the last answer: 6 steps against 3; ``benchmarks/bench_resolve.py``).  Both
+            fall back to the projection for a step whose exact matrix cannot be factorised or
+            does not point downhill.  ("auto" stays the default: with "adaptive" the final
+            re-pairing of the contacts below more often fails to converge again.)
         keep_factorisation : bool
             At convergence, keep the exact Hessian at the answer and a solver of its ``H_UU`` in
             the result, for derivatives (:mod:`reference.sensitivities`): the last Newton
@@ -206,9 +212,6 @@ class QuasistaticProblem:
             new pairs for at most eight steps, and if that does not converge, the answer with the
             path's pairs is kept (the message says so).  (On the stylised faces the re-paired
             problem converges; on the ICT face's mouth corners it often does not.)
-        psd : ``"adaptive"`` also: the exact Hessian after a projected step that was taken whole
-            (inside Newton's basin), the projection again after an exact step that had to be
-            shortened to less than half.
         """
         if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) or not tol >= 0:
             raise InputError(f"tol: expected a force tolerance >= 0, got {tol!r}")
@@ -311,8 +314,8 @@ class MuscleSimulation:
     track_stiffness : float or ndarray (M,)
         ``K_m`` (kPa cm).
     activation_kind : {"smooth", "linear"}
-    collisions : optional contact model (see :class:`QuasistaticProblem`), or ``"default"``
-        for :func:`default_contacts` (lips and teeth, when the model names its lip groups)
+    collisions : optional contact model (see :class:`QuasistaticProblem`), for example
+        :func:`default_contacts` ``(anatomy, model)`` (lips and teeth)
 
     A solve's answer is a function of its arguments: :meth:`solve` may start from the last
     converged state (``warm="last"``), but it converges to the tolerance and the contact pairs are
@@ -321,13 +324,14 @@ class MuscleSimulation:
     """
 
     def __init__(self, anatomy, rig, material: Material = Material(), track_stiffness=20.0,
-                 activation_kind: str = "smooth", collisions=None, lip_groups=None):
+                 activation_kind: str = "smooth", collisions=None):
         self.anatomy, self.rig = anatomy, rig
         self.dX = anatomy.volume_basis(rig.deltas)
         self.muscles = anatomy.muscle_model(rig)
         self.fvm = FVMMesh.from_anatomy(anatomy, material)
-        if isinstance(collisions, str) and collisions == "default":
-            collisions = default_contacts(anatomy, rig, lip_groups)
+        if isinstance(collisions, str):
+            raise InputError("collisions: expected a contact model, got a string; build the default one with "
+                             "default_contacts(anatomy, model)")
         d = anatomy.muscles
         self.tracks = Tracks(d["muscle_vertex_offsets"], d["muscle_vertices"], track_stiffness, len(anatomy.X))
         self.problem = QuasistaticProblem(self.fvm, self.tracks, anatomy.constrained, collisions)
@@ -449,16 +453,20 @@ class MuscleSimulation:
         return result
 
 
-def default_contacts(anatomy, rig, lip_groups, triangles=None, stiffness: float = 200.0):
+def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness: float = 200.0):
     """Lip-lip contact between the skin triangles of the two lips, and two teeth proxies.
 
     Parameters
     ----------
-    lip_groups : (ndarray, ndarray)
-        Skin vertices of the upper and of the lower lip (the model's ``groups["lip_upper"]``,
-        ``groups["lip_lower"]``).
-    triangles : ndarray (F, 3)
-        The skin triangles.
+    anatomy : reference.anatomy.Anatomy
+    model : reference.io.FaceModel
+        The surface rig the anatomy was built from: its ``groups["lip_upper"]``,
+        ``groups["lip_lower"]`` and ``triangles`` are used (one call: ``default_contacts(anatomy,
+        model)``).  (Anything else, with ``lip_groups`` and ``triangles`` given.)
+    lip_groups : (ndarray, ndarray), optional
+        Skin vertices of the upper and of the lower lip, instead of the model's.
+    triangles : ndarray (F, 3), optional
+        The skin triangles, instead of the model's.
 
     The teeth are ellipsoids behind the lips (upper: cranium, lower: jaw), across the mouth's
     width, pushed back until no flesh vertex is inside them at rest; the free flesh vertices
@@ -466,8 +474,14 @@ def default_contacts(anatomy, rig, lip_groups, triangles=None, stiffness: float 
     """
     from .collisions import Contacts, LipContact, TeethProxy, lip_triangles
 
+    groups = getattr(model, "groups", None) or {}
+    if lip_groups is None and "lip_upper" in groups and "lip_lower" in groups:
+        lip_groups = (groups["lip_upper"], groups["lip_lower"])
+    if triangles is None:
+        triangles = getattr(model, "triangles", None)
     if lip_groups is None or triangles is None:
-        raise InputError("default contacts need the lip vertex groups and the skin triangles")
+        raise InputError("default_contacts: the model names no 'lip_upper' / 'lip_lower' vertex groups (or has no "
+                         "triangles); pass lip_groups and triangles")
     up, lo = (np.asarray(g, np.int64) for g in lip_groups)
     lips = LipContact(lip_triangles(triangles, up), lip_triangles(triangles, lo), stiffness, rest=anatomy.X)
     X = anatomy.X

@@ -24,7 +24,7 @@ from reference.errors import (
 )
 from reference.face import BlendshapeFace, MuscleFace
 from reference.fvm import FVMMesh
-from reference.quasistatics import MuscleSimulation
+from reference.quasistatics import MuscleSimulation, default_contacts
 from reference.rig import Rig
 from reference.sensitivities import Sensitivity
 
@@ -95,6 +95,16 @@ def _flipped(ctx):
 def _scaled(ctx, s):
     m = ctx.model
     return ctx.surface(neutral=m.neutral * s, blendshape_deltas=m.blendshape_deltas * s, jaw_pivot=m.jaw_pivot * s)
+
+
+def _collapsed(ctx):
+    """The tiny surface with one vertex moved onto its neighbour's edge: a triangle of zero area."""
+    m = ctx.model
+    tri = m.triangles
+    x = m.neutral.copy()
+    a, b, c = tri[100]
+    x[c] = 0.5 * (x[a] + x[b])
+    return ctx.surface(neutral=x)
 
 
 def _F(*shape):
@@ -198,6 +208,17 @@ CASES = [
      "warm"),
     ("negative tol", lambda c: c.sim.solve(np.zeros(c.rig.n_shapes), np.zeros(6), tol=-1.0), InputError, "tol"),
     ("NaN tol", lambda c: c.sim.solve(np.zeros(c.rig.n_shapes), np.zeros(6), tol=np.nan), InputError, "tol"),
+    ("contacts by a string", lambda c: MuscleSimulation(c.anatomy, c.rig, collisions="default"), InputError,
+     "default_contacts"),
+    ("contacts without lip groups", lambda c: default_contacts(c.anatomy, c.rig), InputError, "lip_upper"),
+    ("zero thickness", lambda c: anatomy.build(c.surface(), thickness=0.0), InputError, "thickness"),
+    ("a zero-area triangle", lambda c: anatomy.build(_collapsed(c)), InputError, "zero area"),
+    ("NaN drawn curve", lambda c: fitting.fit_curves(BlendshapeFace(c.rig), c.renderer.camera, c.model.curves,
+                                                     {"lip_upper_outer": np.full((4, 2), np.nan)}), InputError,
+     "finite"),
+    ("shading fit starting off-screen", lambda c: fitting.fit_shading(
+        BlendshapeFace(c.rig), c.renderer, np.zeros(c.renderer.shape + (3,)), 0.5, render.default_light(),
+        fitting.Pose(np.zeros(c.rig.n_controls), np.zeros(3), np.array([0.0, 0.0, 1e3]))), InputError, "no pixel"),
     ("sensitivity at other controls", _other_controls_sensitivity, InputError, "other controls"),
     ("adjoint of the wrong length", lambda c: Sensitivity(c.sim, c.result[0], c.result[1], np.zeros(6)).adjoint(
         np.zeros(5)), InputError, "shape"),

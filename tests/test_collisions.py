@@ -13,7 +13,7 @@ from reference import quasistatics as qs
 def setup(tiny):
     r = rig.Rig.from_model(tiny)
     a = anatomy.Anatomy.from_model(tiny)
-    contacts = qs.default_contacts(a, r, (tiny.groups["lip_upper"], tiny.groups["lip_lower"]), tiny.triangles)
+    contacts = qs.default_contacts(a, tiny)
     return r, a, contacts
 
 
@@ -50,7 +50,7 @@ def test_signed_distance_gradient_and_hessian_fd():
 
 def test_lip_contact_derivatives_with_contacts_active(setup):
     r, a, contacts = setup
-    lips = contacts.terms[0]
+    lips = contacts.lips
     X = pressed(r, a)
     lips.update(X)
     pairs, s = lips.active_pairs(X)
@@ -72,7 +72,7 @@ def test_lip_contact_derivatives_with_contacts_active(setup):
 
 def test_teeth_proxy_derivatives_and_motion(setup):
     r, a, contacts = setup
-    teeth = contacts.terms[2]  # lower teeth, on the jaw
+    teeth = contacts.teeth[1]  # lower teeth, on the jaw
     X = a.X.copy()
     assert teeth.energy(X) == 0.0  # nothing inside at rest
     inside = teeth.vertices[:5]
@@ -99,7 +99,7 @@ def test_teeth_proxy_derivatives_and_motion(setup):
 def test_teeth_jaw_force_derivative(setup):
     """df/dj of the jaw's teeth at fixed flesh, against central differences, with vertices inside."""
     r, a, contacts = setup
-    teeth = contacts.terms[2]
+    teeth = contacts.teeth[1]
     j0 = np.array([0.1, 0.02, -0.01, 0.05, 0.0, 0.03])
     R, t = rig.jaw_transform(j0, teeth.pivot)
     X = a.X.copy()
@@ -116,14 +116,14 @@ def test_teeth_jaw_force_derivative(setup):
     teeth.set_jaw(np.zeros(6))
     assert res.ok, str(res)
     assert np.abs(J).max() > 1.0
-    np.testing.assert_array_equal(contacts.terms[1].jaw_force_derivative(X), 0.0)  # cranium: fixed
+    np.testing.assert_array_equal(contacts.teeth[0].jaw_force_derivative(X), 0.0)  # cranium: fixed
 
 
 @pytest.fixture(scope="module")
 def sim(tiny):
     r = rig.Rig.from_model(tiny)
     a = anatomy.Anatomy.from_model(tiny)
-    contacts = qs.default_contacts(a, r, (tiny.groups["lip_upper"], tiny.groups["lip_lower"]), tiny.triangles)
+    contacts = qs.default_contacts(a, tiny)
     return qs.MuscleSimulation(a, r, collisions=contacts)
 
 
@@ -134,7 +134,7 @@ def test_solve_keeps_the_lips_apart(sim, pose):
             "clench": (r.weights(), np.array([-0.04, 0, 0, 0, 0, 0])),
             # the jaw opened a little while the lips press and the chin pushes the lower lip up
             "jaw_open_pressed": (r.weights(AU24=2.0, AU17=1.0), np.array([0.02, 0, 0, 0, 0, 0]))}[pose]
-    lips = sim.problem.collisions.terms[0]
+    lips = sim.problem.collisions.lips
     rig_skin = sim.anatomy.X.copy()
     rig_skin[:sim.anatomy.n_skin] = r.evaluate(b, j)
     lips.update(rig_skin)
@@ -151,7 +151,7 @@ def test_jaw_open_with_contacts_converges(sim):
     r = sim.rig
     res = sim.solve(r.weights(AU26=1.0), np.array([0.3, 0, 0, 0, 0, 0]))
     assert res.converged
-    up, lo = sim.problem.collisions.terms[0].verts  # the mouth is open: the lips far apart
+    up, lo = sim.problem.collisions.lips.verts  # the mouth is open: the lips far apart
     assert res.X[up, 1].mean() > res.X[lo, 1].mean() + 1.0
 
 
@@ -189,9 +189,8 @@ def test_lip_penalty_derivatives_in_each_band(band, s):
 def test_rest_shape_is_free_of_contact_forces(ict, ict_anatomy):
     """On the ICT face the lips touch at rest (closer than delta at the corners): those pairs push
     only when the lips come closer than at rest, so the rest shape is free of contact forces."""
-    contacts = qs.default_contacts(ict_anatomy, rig.Rig.from_model(ict),
-                                   (ict.groups["lip_upper"], ict.groups["lip_lower"]), ict.triangles)
-    lips = contacts.terms[0]
+    contacts = qs.default_contacts(ict_anatomy, ict)
+    lips = contacts.lips
     X = ict_anatomy.X
     lips.update(X, hysteresis=False)
     s = lips.distances(X)

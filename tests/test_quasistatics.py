@@ -127,7 +127,7 @@ import numpy as np
 from reference import anatomy, io, quasistatics as qs, rig
 m = io.load_default("tiny")
 r, a = rig.Rig.from_model(m), anatomy.Anatomy.from_model(m)
-c = qs.default_contacts(a, r, (m.groups["lip_upper"], m.groups["lip_lower"]), m.triangles)
+c = qs.default_contacts(a, m)
 sim = qs.MuscleSimulation(a, r, collisions=c)
 X = sim.solve(r.weights(AU24=1.0, AU12_L=0.3), np.zeros(6), tol=1e-9).X
 sys.stdout.write(hashlib.sha256(np.ascontiguousarray(X).tobytes()).hexdigest())
@@ -136,7 +136,7 @@ sys.stdout.write(hashlib.sha256(np.ascontiguousarray(X).tobytes()).hexdigest())
 
 def _contact_sim(tiny):
     r, a = rig.Rig.from_model(tiny), anatomy.Anatomy.from_model(tiny)
-    c = qs.default_contacts(a, r, (tiny.groups["lip_upper"], tiny.groups["lip_lower"]), tiny.triangles)
+    c = qs.default_contacts(a, tiny)
     return qs.MuscleSimulation(a, r, collisions=c)
 
 
@@ -148,7 +148,7 @@ def test_an_answer_does_not_depend_on_what_was_solved_before(tiny):
     A = (r.weights(AU24=1.0, AU12_L=0.3), np.zeros(6))
     B = (r.weights(AU12_L=1.0, AU12_R=0.6, AU26=0.5), np.array([0.05, 0, 0, 0, 0, 0]))
     first = sim.solve(*A, tol=1e-9, keep_factorisation=True)
-    lips = sim.problem.collisions.terms[0]
+    lips = sim.problem.collisions.lips
     assert len(lips.active_pairs(first.X)[0]) >= 3  # the lips are in contact at A
     pairs_A = lips.pairs.copy()
     sim.solve(*B, tol=1e-9, warm="last", keep_factorisation=True)

@@ -15,7 +15,7 @@ from reference import sensitivities as sens
 def state(tiny):
     r = rig.Rig.from_model(tiny)
     a = anatomy.Anatomy.from_model(tiny)
-    contacts = qs.default_contacts(a, r, (tiny.groups["lip_upper"], tiny.groups["lip_lower"]), tiny.triangles)
+    contacts = qs.default_contacts(a, tiny)
     sim = qs.MuscleSimulation(a, r, collisions=contacts)
     # a non-trivial state: smiling, puckering, lips pressed (in contact), jaw a little off rest
     # and pushed forward, so that the lower lip's flesh is inside the lower teeth
@@ -31,13 +31,13 @@ def solve_X(sim, b, j, X0):
 
 def test_the_state_is_not_trivial(state):
     sim, b, j, res, S = state
-    lips = sim.problem.collisions.terms[0]
+    lips = sim.problem.collisions.lips
     assert len(lips.active_pairs(res.X)[0]) >= 3  # lips in contact
     a = sim.muscles.activations(b, j)
     assert np.sum(a > 0.05) >= 4  # muscles active
     _, _, M = sim.inputs(b, j)
     assert np.abs(sim.tracks.forces(res.X, M)).max() > 0.1  # tracks pulling
-    teeth = sim.problem.collisions.terms[2]  # the lower teeth, on the jaw
+    teeth = sim.problem.collisions.teeth[1]  # the lower teeth, on the jaw
     assert teeth.energy(res.X) > 0  # flesh inside them: the df_teeth/dj term acts
     assert np.abs(sim.problem.collisions.jaw_force_derivative(res.X)[sim.problem.free_dofs]).max() > 1.0
 

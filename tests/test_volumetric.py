@@ -48,7 +48,7 @@ def test_lips_are_solid(tiny, vol_tiny):
 
 def test_simulation_runs_on_the_volumetric_flesh(tiny, vol_tiny):
     rig = Rig.from_model(tiny)
-    contacts = qs.default_contacts(vol_tiny, rig, (tiny.groups["lip_upper"], tiny.groups["lip_lower"]), tiny.triangles)
+    contacts = qs.default_contacts(vol_tiny, tiny)
     sim = qs.MuscleSimulation(vol_tiny, rig, collisions=contacts)
     r = sim.solve(rig.weights(AU12_L=1.0, AU26=0.5), np.array([0.2, 0, 0, 0, 0, 0]))
     assert r.converged and r.inverted == 0

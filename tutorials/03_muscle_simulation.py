@@ -119,7 +119,7 @@ assert r3.ok and r4.ok
 # which lip.
 
 # %%
-contacts = qs.default_contacts(anat, rig, (model.groups["lip_upper"], model.groups["lip_lower"]), model.triangles)
+contacts = qs.default_contacts(anat, model)
 sim = qs.MuscleSimulation(anat, rig, collisions=contacts)
 poses = {"smile": (rig.weights(AU12_L=1.0, AU12_R=1.0), np.zeros(6)),
          "lips pressed": (rig.weights(AU24=1.0), np.array([-0.03, 0, 0, 0, 0, 0]))}
@@ -129,7 +129,7 @@ for name, (b, j) in poses.items():
     results[name] = res
     print(f"{name}: {res.iterations} Newton steps, max|f_U| " + " -> ".join(f"{r:.0e}" for r in res.residuals))
     assert res.converged
-lips = contacts.terms[0]
+lips = contacts.lips
 lips.update(results["lips pressed"].X)
 pairs, s = lips.active_pairs(results["lips pressed"].X)
 print(f"lips pressed: {len(pairs)} contacts, deepest {-s.min() * 10:.2f} mm (the penalty's give)")

@@ -35,7 +35,7 @@ SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
 OUT = Path(os.environ.get("REFERENCE_OUT", Path(__file__).resolve().parent / "out"))
 model = io.load_default("tiny" if SMOKE else "small")
 rig, anat = Rig.from_model(model), anatomy.Anatomy.from_model(model)
-contacts = qs.default_contacts(anat, rig, (model.groups["lip_upper"], model.groups["lip_lower"]), model.triangles)
+contacts = qs.default_contacts(anat, model)
 sim = qs.MuscleSimulation(anat, rig, collisions=contacts)
 K = rig.n_shapes
 
@@ -48,7 +48,7 @@ K = rig.n_shapes
 b = rig.weights(AU12_L=0.8, AU12_R=0.8, AU24=1.5)
 j = np.array([0.02, 0.0, 0.0, 0.0, 0.0, 0.0])
 res = sim.solve(b, j, tol=1e-10)
-print(f"converged in {res.iterations} Newton steps; {len(contacts.terms[0].active_pairs(res.X)[0])} lip contacts; "
+print(f"converged in {res.iterations} Newton steps; {len(contacts.lips.active_pairs(res.X)[0])} lip contacts; "
       f"activations up to {sim.muscles.activations(b, j).max():.2f}")
 
 # %% [markdown]

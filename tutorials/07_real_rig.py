@@ -111,7 +111,7 @@ assert q.min_volume > 0 and np.array_equal(anat.X[:anat.n_skin], model.neutral)
 # start is a valid start even where it pushes the skin through the flesh.
 
 # %%
-contacts = quasistatics.default_contacts(anat, rig, (up, lo), model.triangles)
+contacts = quasistatics.default_contacts(anat, model)  # the lips' groups and the skin triangles
 sim = quasistatics.MuscleSimulation(anat, rig, collisions=contacts)
 # (the tests run this lesson with REFERENCE_SMOKE=1: the rest pose only, the solves take minutes)
 poses = {"rest": {}} if SMOKE else {"jaw open 0.3": {"jawOpen": 0.3}, "smile (right) 0.5": {"mouthSmile_R": 0.5}}
