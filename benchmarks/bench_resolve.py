@@ -9,8 +9,9 @@ in contact): one solve from the rig's warm start, then from that answer (``warm=
 
 each with the Newton matrix policies ``psd="auto"`` (project while the force is above 1e-3 of
 this solve's first force) and ``psd="adaptive"`` (exact once a projected step is taken whole),
-and with the start carried by the tangent ``X + (dX/dp) dp`` or by the rig warm start's change
-alone (``tangent=False``, the earlier behaviour).  Prints Newton steps and seconds per case.
+and with the start carried by the rig warm start's change alone (the earlier behaviour) or,
+as :class:`reference.face.MuscleFace` does, also by the tangent ``X + (dX/dp) dp`` (whichever
+has the lower energy).  Prints Newton steps and seconds per case.
 
     python benchmarks/bench_resolve.py [--model small]
 """
@@ -50,13 +51,12 @@ def main(argv=None):
         for tangent in (False, True):
             for psd in ("auto", "adaptive"):
                 sim.last, sim._last_controls = base, (b0.copy(), j0.copy())
-                factorisation = base.factorisation
-                if not tangent:
-                    base.factorisation = None  # the predictor then uses the rig warm start's change only
                 t = time.perf_counter()
-                res = sim.solve(b, j, warm="last", tol=1e-9, psd=psd)
+                starts = []
+                if tangent:  # as MuscleFace does: X + (dX/dp) dp with the kept factorisation
+                    starts = [base.X + Sensitivity(sim, base, b0, j0).jvp(np.concatenate([b - b0, j - j0])).reshape(-1, 3)]
+                res = sim.solve(b, j, warm="last", tol=1e-9, psd=psd, starts=starts)
                 seconds = time.perf_counter() - t
-                base.factorisation = factorisation
                 start = "tangent" if tangent else "rig change"
                 print(f"| {start} | {size:g} | {psd} | {res.iterations} | {seconds:.1f} |", flush=True)
 

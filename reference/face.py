@@ -91,8 +91,17 @@ class MuscleFace(BlendshapeFace):
         if self._w is not None and np.array_equal(w, self._w):
             return self._result
         b, j = self.split(w)
-        # from the last converged state; the simulation walks there by continuation if needed
-        result = self.sim.solve(b, j, warm="last", raise_on_failure=False, **self.options)
+        # from the last converged state, carried by its tangent (the continuation predictor:
+        # X + (dX/dp) dp, one solve with the kept factorisation) or by the rig; the simulation
+        # walks there by continuation if needed
+        starts = []
+        last = self.sim.last
+        if last is not None and last.factorisation is not None and last.controls is not None \
+                and last.extra_activation is None:
+            sens = Sensitivity(self.sim, last, *last.controls)
+            dp = np.concatenate([b - last.controls[0], j - last.controls[1]])
+            starts.append(last.X + sens.jvp(dp).reshape(-1, 3))
+        result = self.sim.solve(b, j, warm="last", raise_on_failure=False, starts=starts, **self.options)
         if not result.converged:
             raise FaceEvaluationError(f"the simulation did not converge at w = {np.round(w, 3).tolist()}: "
                                       f"{result.message}, residual {result.residual:.1e} after "

@@ -375,30 +375,22 @@ class MuscleSimulation:
             a = np.clip(a + as_array("extra_activation", extra_activation, a.shape), 0.0, 1.0)
         return self.anatomy.constrained_positions(j), a, self.muscles.targets(b, j)
 
-    def _predict(self, base, b, j, X_C, a, M) -> np.ndarray:
-        """The previous converged state carried to the controls ``(b, j)``: by its tangent,
-        ``X + (dX/dp) dp`` (Sec. 7's forward sensitivity, one solve with the factorisation that
-        solve kept), or moved by the change of the rig warm start; whichever start has the
-        lower energy at the new controls.  The tangent is the continuation predictor: for a small
-        ``dp`` it starts Newton ``O(dp^2)`` from the answer."""
+    def _predict(self, base, b, j, X_C, a, M, starts=()) -> np.ndarray:
+        """The previous converged state carried to the controls ``(b, j)``: moved by the change
+        of the rig warm start, or any of ``starts`` (for example the tangent predictor
+        ``X + (dX/dp) dp`` of :class:`reference.face.MuscleFace`); whichever start has the lower
+        energy at the new controls."""
         b0, j0 = self._last_controls
-        starts = [base.X + (self.warm_start(b, j) - self.warm_start(b0, j0))]
-        if base.factorisation is not None and base.extra_activation is None:
-            from .sensitivities import Sensitivity
-
-            dp = np.concatenate([b - b0, j - j0])
-            tangent = Sensitivity(self, base, b0, j0).jvp(dp).reshape(-1, 3)
-            self.inputs(b, j)  # the contacts follow the new jaw again (Sensitivity set the old one)
-            starts.append(base.X + tangent)
+        candidates = [base.X + (self.warm_start(b, j) - self.warm_start(b0, j0))] + list(starts)
         energies = []
-        for X in starts:
-            X = X.copy()
+        for X in candidates:
+            X = np.array(X, dtype=float)
             X[self.problem.constrained] = X_C
             energies.append(self.problem._safe_energy(X, a, M))
-        return starts[int(np.argmin(energies))]
+        return candidates[int(np.argmin(energies))]
 
     def solve(self, b, j, X0=None, warm: str = "rig", continuation: int = 4, extra_activation=None,
-              **kw) -> QuasistaticResult:
+              starts=(), **kw) -> QuasistaticResult:
         """Solve Eq. 6 at ``(b, j)``.
 
         ``warm``: ``"rig"`` starts from :meth:`warm_start` (the rig's skin and the bones, filled in
@@ -410,6 +402,8 @@ class MuscleSimulation:
         (or from rest): controls ``p_0 + s (p - p_0)`` for ``s = 1/n, 2/n, ..., 1``
         (``n = continuation``), each warm-started from the one before moved by the increment of
         the rig warm start; only if a step of that walk fails does the solve fail.
+
+        ``starts``: more candidate starts for ``warm="last"`` (:meth:`_predict`).
 
         ``extra_activation``: see :meth:`inputs` (the derivatives of
         :mod:`reference.sensitivities` do not include it, so they refuse such a result).
@@ -426,7 +420,7 @@ class MuscleSimulation:
         base = self.last if (self.last is not None and self.last.converged) else None
         if X0 is None:
             if warm == "last" and base is not None:
-                X0 = self._predict(base, b, j, X_C, a, M)
+                X0 = self._predict(base, b, j, X_C, a, M, starts)
             elif warm in ("rig", "last"):
                 X0 = self.warm_start(b, j)
             elif warm != "rest":
