@@ -26,6 +26,7 @@ import numpy as np
 from reference import anatomy, io
 from reference import quasistatics as qs
 from reference.rig import Rig
+from reference.sensitivities import Sensitivity
 
 
 def main(argv=None):
@@ -54,7 +55,8 @@ def main(argv=None):
                 t = time.perf_counter()
                 starts = []
                 if tangent:  # as MuscleFace does: X + (dX/dp) dp with the kept factorisation
-                    starts = [base.X + Sensitivity(sim, base, b0, j0).jvp(np.concatenate([b - b0, j - j0])).reshape(-1, 3)]
+                    dp_ = np.concatenate([b - b0, j - j0])
+                    starts = [base.X + Sensitivity(sim, base, b0, j0).jvp(dp_).reshape(-1, 3)]
                 res = sim.solve(b, j, warm="last", tol=1e-9, psd=psd, starts=starts)
                 seconds = time.perf_counter() - t
                 start = "tangent" if tangent else "rig change"
