@@ -401,6 +401,8 @@ def build(args) -> int:
     if not args.columns and not args.in_place:
         raise InputError(f"build: without --columns this rewrites the shipped models in {make_face.HERE}; "
                          "pass --in-place to do that, or --columns N --out FILE for a model of your own")
+    if args.columns is not None and (args.columns < 15 or args.columns % 2 == 0):
+        raise InputError(f"--columns: expected an odd number of grid columns >= 15, got {args.columns}")
     argv = ["--columns", str(args.columns)] if args.columns else []
     if args.columns:
         out = Path(args.out) if args.out else Path(f"face_{args.columns}.npz")

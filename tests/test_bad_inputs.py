@@ -294,6 +294,9 @@ CLI_CASES = [
     ("info of a text file", lambda t: ["info", _not_a_folder(t)], "not a readable npz"),
     ("build --out without --columns", lambda t: ["build", "--out", str(t / "m.npz")], "needs --columns"),
     ("build over the shipped models", lambda t: ["build"], "--in-place"),
+    ("build --columns even", lambda t: ["build", "--columns", "20", "--out", str(t / "m.npz")], "--columns"),
+    ("build --columns too few", lambda t: ["build", "--columns", "3", "--out", str(t / "m.npz")], "--columns"),
+    ("build --out unwritable", lambda t: ["build", "--columns", "17", "--out", "/proc/x/m.npz"], "cannot write"),
 ]
 
 
