@@ -75,13 +75,16 @@ class MuscleFace(BlendshapeFace):
     ----------
     simulation : reference.quasistatics.MuscleSimulation
     solve_options : dict, optional
-        Passed to every solve (``tol``, ``max_iter``, ...).
+        Passed to every solve (``tol``, ``max_iter``, ...).  The defaults: ``tol=1e-9``, a kept
+        factorisation (for the Jacobian and the next start's tangent) and ``psd="adaptive"``
+        (from a start next to the answer, 3-4 Newton steps instead of 6-9 on the small face:
+        ``benchmarks/bench_resolve.py``).
     """
 
     def __init__(self, simulation, **solve_options):
         super().__init__(simulation.rig)
         self.sim = simulation
-        self.options = {"tol": 1e-9, "keep_factorisation": True, **solve_options}
+        self.options = {"tol": 1e-9, "keep_factorisation": True, "psd": "adaptive", **solve_options}
         self._w = None
         self._result = None
         self._sens = None

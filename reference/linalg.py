@@ -92,8 +92,11 @@ class SPDSolver:
         A = sp.csc_matrix(A, dtype=float)
         if not np.all(np.isfinite(A.data)):
             raise InputError("SPDSolver: matrix has non-finite entries")
-        self._lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                             options={"SymmetricMode": True})
+        try:
+            self._lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                 options={"SymmetricMode": True})
+        except RuntimeError as err:  # SuperLU's "Factor is exactly singular": one error for both paths
+            raise np.linalg.LinAlgError(f"SPDSolver: SuperLU could not factorise ({err})") from None
 
     def close(self) -> None:
         """Free the factorisation now (PARDISO's memory); the solver cannot be used afterwards."""

@@ -131,7 +131,7 @@ class QuasistaticProblem:
         try:
             solver = SPDSolver(H)
             p = -solver.solve(g)
-        except (RuntimeError, np.linalg.LinAlgError):
+        except np.linalg.LinAlgError:  # singular or not factorisable (both solver paths say so)
             return None
         self._last_solver, self._last_exact = solver, not project
         return p if float(g @ p) < 0 else None
