@@ -55,10 +55,11 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from .errors import InputError
 from .geometry import skew
 from .rig import jaw_transform, jaw_transform_derivative
 
-__all__ = ["LipContact", "TeethProxy", "Contacts", "lip_triangles", "signed_distance"]
+__all__ = ["ContactTerm", "LipContact", "TeethProxy", "Contacts", "lip_triangles", "signed_distance"]
 
 _I3 = np.eye(3)
 _Z3 = np.zeros((3, 3))
@@ -126,7 +127,45 @@ def signed_distance(p, x0, x1, x2, derivatives: int = 0):
     return s, bary, grad, hess
 
 
-class LipContact:
+class ContactTerm:
+    """The interface of a contact term, written once: every term (and their sum, :class:`Contacts`)
+    has all of these, so the solver and the derivatives call them without asking.
+
+    * ``energy(X) -> float``, ``forces(X) -> (N, 3)`` (``-dE/dX``), ``hessian(X, psd=False) ->
+      (3N, 3N)`` sparse (``psd``: a positive semi-definite part for Newton steps);
+    * ``update(X, hysteresis=True) -> bool``: choose the pairs at ``X`` (True if they changed);
+      ``pairing()`` / ``restore(p)``: save and put back the pairs;
+    * ``set_jaw(j)``: move with the jaw; ``jaw_force_derivative(X) -> (3N, 6)``: ``df/dj`` at fixed ``X``.
+
+    The defaults here are those of a term with no pairs that does not move with the jaw.
+    """
+
+    def energy(self, X) -> float:
+        raise NotImplementedError
+
+    def forces(self, X) -> np.ndarray:
+        raise NotImplementedError
+
+    def hessian(self, X, psd: bool = False) -> sp.csr_matrix:
+        raise NotImplementedError
+
+    def update(self, X, hysteresis: bool = True) -> bool:
+        return False
+
+    def pairing(self):
+        return None
+
+    def restore(self, pairing) -> None:
+        pass
+
+    def set_jaw(self, j) -> None:
+        pass
+
+    def jaw_force_derivative(self, X) -> np.ndarray:
+        return np.zeros((3 * len(X), 6))
+
+
+class LipContact(ContactTerm):
     """Penalty between the two lips' skins (vertex of one lip against the other's surface).
 
     Parameters
@@ -266,7 +305,7 @@ class LipContact:
         return sp.csr_matrix((Ke.reshape(-1), (rows, cols)), shape=(n, n))
 
 
-class TeethProxy:
+class TeethProxy(ContactTerm):
     """An ellipsoid carried by a bone that flesh vertices may not enter.
 
     Parameters
@@ -360,13 +399,17 @@ class TeethProxy:
         return sp.csr_matrix((blocks.reshape(-1), (rows, cols)), shape=(n, n))
 
 
-class Contacts:
+class Contacts(ContactTerm):
     """Several contact terms summed, with one ``update`` and ``set_jaw`` for all.
 
     ``lips`` is the lip contact (the first :class:`LipContact` term, or None) and ``teeth`` the
     teeth proxies, so that callers name the term they mean instead of indexing ``terms``."""
 
     def __init__(self, *terms):
+        for t in terms:
+            if not isinstance(t, ContactTerm):
+                raise InputError(f"Contacts: expected contact terms (reference.collisions.ContactTerm), got "
+                                 f"{type(t).__name__}")
         self.terms = list(terms)
 
     @property
@@ -378,26 +421,21 @@ class Contacts:
         return [t for t in self.terms if isinstance(t, TeethProxy)]
 
     def pairing(self) -> list:
-        """The pairs of every term that has them (for :meth:`restore`)."""
-        return [t.pairing() if hasattr(t, "pairing") else None for t in self.terms]
+        """The pairs of every term (for :meth:`restore`)."""
+        return [t.pairing() for t in self.terms]
 
     def restore(self, pairing: list) -> None:
         for t, pairs in zip(self.terms, pairing):
-            if pairs is not None:
-                t.restore(pairs)
+            t.restore(pairs)
 
     def update(self, X, hysteresis: bool = True) -> bool:
-        """Re-pair every term that has pairs; True if any pair changed."""
-        changed = False
-        for t in self.terms:
-            if hasattr(t, "update"):
-                changed |= bool(t.update(X, hysteresis))
-        return changed
+        """Re-pair every term; True if any pair changed."""
+        changed = [t.update(X, hysteresis) for t in self.terms]
+        return any(changed)
 
     def set_jaw(self, j) -> None:
         for t in self.terms:
-            if hasattr(t, "set_jaw"):
-                t.set_jaw(j)
+            t.set_jaw(j)
 
     def energy(self, X) -> float:
         return sum(t.energy(X) for t in self.terms)
@@ -412,6 +450,5 @@ class Contacts:
         """``df/dj`` at fixed ``X`` of the terms that move with the jaw, shape (3N, 6)."""
         out = np.zeros((3 * len(X), 6))
         for t in self.terms:
-            if hasattr(t, "jaw_force_derivative"):
-                out += t.jaw_force_derivative(X)
+            out += t.jaw_force_derivative(X)
         return out

@@ -305,7 +305,7 @@ def fibre_active_curve(lam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 
 # ----------------------------------------------------------------------------- the terms
-def _mooney_rivlin(inv, m, d=None, a=None):
+def _mooney_rivlin(inv, m, a=None):
     """g(I1, I2, J) = mu10 (phi^-2/3 I1 - 3) + mu01 (phi^-4/3 I2 - 3), ``phi = phi(J)`` (= J above
     ``m.j_min``), and its derivatives.
 
@@ -326,30 +326,32 @@ def _mooney_rivlin(inv, m, d=None, a=None):
     return ("I1", "I2", "J"), g, gx, gxx
 
 
-def _volume(inv, m, d=None, a=None):
-    """g(J) = kappa / 2 (J - 1)^2."""
+def _volume(inv, m, a=None):
+    """g(J) = kappa / 2 (J - 1)^2, so ``P = kappa (J - 1) cof F`` (``cof F = J F^-T``)."""
     J = inv["J"]
     return ("J",), 0.5 * m.kappa * (J - 1.0) ** 2, (m.kappa * (J - 1.0))[:, None], np.full((len(J), 1, 1), m.kappa)
 
 
-def _fibre_passive(inv, m, d=None, a=None):
-    """g(lambda) = sigma_max Psi_p(lambda)."""
+def _fibre_passive(inv, m, a=None):
+    """g(lambda) = sigma_max Psi_p(lambda), so ``P = sigma_max f_p(lambda) (F d) d^T / lambda``
+    (``dlambda/dF = (F d) d^T / lambda``, ``lambda = |F d|``)."""
     psi, f, df = fibre_passive_curve(inv["lam"], m)
     return ("lam",), m.sigma_max * psi, (m.sigma_max * f)[:, None], (m.sigma_max * df)[:, None, None]
 
 
-def _fibre_active(inv, m, d=None, a=None):
-    """g(lambda) = a sigma_max Psi_a(lambda): linear in the activation a."""
+def _fibre_active(inv, m, a=None):
+    """g(lambda) = a sigma_max Psi_a(lambda): linear in the activation a, so
+    ``P = a sigma_max f_a(lambda) (F d) d^T / lambda``."""
     psi, f, df = fibre_active_curve(inv["lam"])
     s = m.sigma_max * np.asarray(a, dtype=float)
     return ("lam",), s * psi, (s * f)[:, None], (s * df)[:, None, None]
 
 
+# each term: (invariants, material, activations) -> (the invariants it uses, g, dg/dx, d2g/dx2)
 TERMS = {"mooney_rivlin": _mooney_rivlin, "volume": _volume,
          "fibre_passive": _fibre_passive, "fibre_active": _fibre_active}
-_FIBRE_TERMS = ("fibre_passive", "fibre_active")
 ISOTROPIC = ("mooney_rivlin", "volume")  # the terms every tet has
-FIBRE = _FIBRE_TERMS  # the terms of each (muscle, tet) pair
+FIBRE = ("fibre_passive", "fibre_active")  # the terms of each (muscle, tet) pair
 
 
 def check_inputs(F, d=None, a=None, material: Material | None = None):
@@ -384,7 +386,7 @@ def _evaluate(terms, F, d, a, m, order, check: bool = True):
     for t in terms:
         if t not in TERMS:
             raise UnknownNameError(f"unknown energy term {t!r}; the terms are {', '.join(TERMS)}")
-    fibre = any(t in _FIBRE_TERMS for t in terms)
+    fibre = any(t in FIBRE for t in terms)
     if fibre and d is None:
         raise InputError(f"terms {terms} need fibre directions d")
     if check:
@@ -395,7 +397,7 @@ def _evaluate(terms, F, d, a, m, order, check: bool = True):
     a = np.zeros(len(F)) if a is None else a
     out = 0.0
     for term in terms:
-        names, g, gx, gxx = TERMS[term](inv, m, d, a)
+        names, g, gx, gxx = TERMS[term](inv, m, a)
         if order == 0:
             out = out + g
             continue

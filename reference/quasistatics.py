@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .collisions import ContactTerm
 from .constitutive import Material
 from .errors import InputError, NotConvergedError, as_array
 from .fvm import FVMMesh
@@ -91,11 +92,14 @@ class QuasistaticProblem:
     fvm : reference.fvm.FVMMesh
     tracks : reference.tracks.Tracks
     constrained : ndarray of int, shape (NX,)
-    collisions : object with ``energy(X)``, ``forces(X)``, ``hessian(X, psd)``, optional
-        (and ``update(X)``, ``set_jaw(j)``, ``jaw_force_derivative(X)`` when it has them)
+    collisions : reference.collisions.ContactTerm, optional
+        The contact model (its interface is written once there)
     """
 
     def __init__(self, fvm: FVMMesh, tracks: Tracks, constrained, collisions=None):
+        if collisions is not None and not isinstance(collisions, ContactTerm):
+            raise InputError(f"collisions: expected a contact term (reference.collisions.ContactTerm, e.g. "
+                             f"default_contacts(anatomy, model)), got {type(collisions).__name__}")
         self.fvm, self.tracks, self.collisions = fvm, tracks, collisions
         self.N = fvm.N
         self.constrained = np.asarray(constrained, dtype=np.int64)
@@ -119,7 +123,7 @@ class QuasistaticProblem:
 
     def hessian(self, X, a, psd: bool = False):
         """``d^2 E/dX^2 = -df/dX``, shape (3N, 3N); exact unless ``psd``."""
-        H = self.fvm.hessian(X, a, psd) + self.tracks.hessian()
+        H = self.fvm.hessian(X, a, psd) + self.tracks.hessian(X, psd=psd)
         if self.collisions is not None:
             H = H + self.collisions.hessian(X, psd)
         return H.tocsr()
@@ -227,7 +231,7 @@ class QuasistaticProblem:
         residuals, energies = [], [E]
         trust_exact = False
         message = "max_iter reached"
-        pairing = self.collisions is not None and hasattr(self.collisions, "update")
+        pairing = self.collisions is not None
         settled = None  # (X, E, pairs, iteration) at the first convergence, before the final pairing
         it = 0
         for it in range(max_iter + 1):
@@ -326,7 +330,6 @@ class MuscleSimulation:
     def __init__(self, anatomy, rig, material: Material = Material(), track_stiffness=20.0,
                  activation_kind: str = "smooth", collisions=None):
         self.anatomy, self.rig = anatomy, rig
-        self.dX = anatomy.volume_basis(rig.deltas)
         self.muscles = anatomy.muscle_model(rig)
         self.fvm = FVMMesh.from_anatomy(anatomy, material)
         if isinstance(collisions, str):
@@ -368,7 +371,7 @@ class MuscleSimulation:
         ``extra_activation`` (M,), optional, is added to ``a(L(C(b, j)))`` and the sum clipped to
         [0, 1]: a departure from the paper's model, used to make targets that the rig-driven
         simulation cannot reproduce exactly (``reference.experiments``)."""
-        if self.problem.collisions is not None and hasattr(self.problem.collisions, "set_jaw"):
+        if self.problem.collisions is not None:
             self.problem.collisions.set_jaw(j)
         a = self.muscles.activations(b, j, self.activation_kind)
         if extra_activation is not None:

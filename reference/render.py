@@ -103,7 +103,7 @@ LAMBERT_BANDS = np.array([math.pi] + [2 * math.pi / 3] * 3 + [math.pi / 4] * 5)
 """A_l of each coefficient: the clamped cosine's SH convolution weights (Eq. 8-9 of R-H 2001)."""
 
 
-def _unit(n, name="n"):
+def _normals_array(n, name="n"):
     n = np.asarray(n, dtype=float)
     if n.ndim != 2 or n.shape[1] != 3:
         raise InputError(f"{name} must have shape (N, 3), got {n.shape}")
@@ -112,7 +112,7 @@ def _unit(n, name="n"):
 
 def sh_basis(n) -> np.ndarray:
     """The 9 real SH functions ``Y_k(n)`` at unit directions ``n (N, 3)``; returns ``(N, 9)``."""
-    n = _unit(n)
+    n = _normals_array(n)
     x, y, z = n[:, 0], n[:, 1], n[:, 2]
     one = np.ones_like(x)
     poly = np.stack([one, y, z, x, x * y, y * z, 3 * z * z - 1, x * z, x * x - y * y], axis=1)
@@ -121,7 +121,7 @@ def sh_basis(n) -> np.ndarray:
 
 def sh_basis_derivative(n) -> np.ndarray:
     """``dY_k / dn_d`` of :func:`sh_basis` (as polynomials in n), shape ``(N, 9, 3)``."""
-    n = _unit(n)
+    n = _normals_array(n)
     x, y, z = n[:, 0], n[:, 1], n[:, 2]
     zero = np.zeros_like(x)
     one = np.ones_like(x)
@@ -611,11 +611,11 @@ class Renderer:
     def _edge_mask(r: Rendering, edges) -> np.ndarray:
         """The pixels that get the boundary approximation: all boundary pixels (``True``), only
         those on the background side of a silhouette (``"background"``), or none (``False``)."""
-        if edges is True or edges == "all":
+        if edges is True:
             return r.boundary
         if edges == "background":
             return r.boundary & ~r.covered
-        if edges is False or edges is None:
+        if edges is False:
             return np.zeros_like(r.boundary)
         raise InputError(f"edges must be True, 'background' or False, got {edges!r}")
 

@@ -90,9 +90,8 @@ class Sensitivity:
         dXC = self.dXC_dp()  # (3NX, K+6)
         g = g - self.H_UC @ dXC
         col = sim.problem.collisions
-        if col is not None and hasattr(col, "jaw_force_derivative"):
-            if hasattr(col, "set_jaw"):
-                col.set_jaw(self.j)  # at this state's jaw, whatever was solved since
+        if col is not None:
+            col.set_jaw(self.j)  # at this state's jaw, whatever was solved since
             g[:, -6:] += col.jaw_force_derivative(X)[U]
         self._g = np.asarray(g)
         return self._g

@@ -57,8 +57,10 @@ class Tracks:
         np.add.at(f, self.vertices, self.k_point[:, None] * (np.asarray(M) - np.asarray(X)[self.vertices]))
         return f
 
-    def hessian(self) -> sp.csr_matrix:
-        """``d^2 E/dX^2 = -df/dX``: diagonal, ``sum_m K_m`` on the three rows of each vertex."""
+    def hessian(self, X=None, M=None, psd: bool = False) -> sp.csr_matrix:
+        """``d^2 E/dX^2 = -df/dX``: diagonal, ``sum_m K_m`` on the three rows of each vertex.
+        (Constant: ``X``, ``M`` and ``psd`` are taken for the signature every mesh-level term
+        shares, ``hessian(X, inputs, psd)``, and do not change it.)"""
         k = np.bincount(self.vertices, weights=self.k_point, minlength=self.N)
         return sp.diags(np.repeat(k, 3)).tocsr()
 

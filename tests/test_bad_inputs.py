@@ -210,6 +210,8 @@ CASES = [
     ("NaN tol", lambda c: c.sim.solve(np.zeros(c.rig.n_shapes), np.zeros(6), tol=np.nan), InputError, "tol"),
     ("contacts by a string", lambda c: MuscleSimulation(c.anatomy, c.rig, collisions="default"), InputError,
      "default_contacts"),
+    ("contacts of the wrong type", lambda c: MuscleSimulation(c.anatomy, c.rig, collisions=object()), InputError,
+     "ContactTerm"),
     ("contacts without lip groups", lambda c: default_contacts(c.anatomy, c.rig), InputError, "lip_upper"),
     ("zero thickness", lambda c: anatomy.build(c.surface(), thickness=0.0), InputError, "thickness"),
     ("a zero-area triangle", lambda c: anatomy.build(_collapsed(c)), InputError, "zero area"),
