@@ -228,22 +228,16 @@ class QuasistaticProblem:
         if not np.isfinite(E):
             raise InputError("the energy at the starting positions (X0 with the constrained rows set to "
                              "X_C) is not finite; X0 or X_C holds NaN, inf or huge values")
-        residuals, energies = [], [E]
-        trust_exact = False
-        message = "max_iter reached"
-        pairing = self.collisions is not None
-        settled = None  # (X, E, pairs, iteration) at the first convergence, before the final pairing
-        it = 0
+        residuals, energies, trust_exact, settled = [], [E], False, None
+        message, it = "max_iter reached", 0
         for it in range(max_iter + 1):
-            if pairing and it < contact_updates:
+            if self.collisions is not None and it < contact_updates:
                 self.collisions.update(X)  # contact planes, fixed during the line search
                 E = self._safe_energy(X, a, M)
             g, r = self._gradient(X, a, M)
-            if r <= tol and pairing and settled is None:
-                # the answer's pairs by the nearest-triangle rule alone, so that they are a
-                # function of the answer and not of the path; if that changes them, go on
-                settled = (X, E, self.collisions.pairing(), it)
-                if self.collisions.update(X, hysteresis=False):
+            if r <= tol and self.collisions is not None and settled is None:
+                settled = (X, E, self.collisions.pairing(), it)  # the answer, before its own pairing
+                if self.collisions.update(X, hysteresis=False):  # pairs of the answer, not the path
                     E = self._safe_energy(X, a, M)
                     g, r = self._gradient(X, a, M)
             residuals.append(r)
@@ -254,16 +248,10 @@ class QuasistaticProblem:
                 break
             if it == max_iter or (settled is not None and it - settled[3] >= 8):
                 break
-            if psd == "auto":
-                project = r > exact_below * residuals[0]
-            elif psd == "adaptive":
-                project = not trust_exact
-            else:
-                project = bool(psd)
+            project = self._project(psd, r, residuals[0], exact_below, trust_exact)
             p = self._newton_direction(X, a, g, project)
-            if p is None and not project:
-                project = True
-                p = self._newton_direction(X, a, g, True)
+            if p is None and not project:  # the exact matrix failed: project this step
+                project, p = True, self._newton_direction(X, a, g, True)
             if p is None:
                 message = "Newton matrix is singular"
                 break
@@ -272,18 +260,34 @@ class QuasistaticProblem:
                 message = "line search failed"
                 break
             X, E, alpha = step
-            # "adaptive": the exact Hessian once a projected step was taken whole (Newton's basin),
-            # back to the projection after an exact step that had to be shortened
-            trust_exact = alpha == 1.0 if project else alpha >= 0.5
             energies.append(E)
-        if message != "converged" and settled is not None:
-            # the re-paired problem did not converge: keep the answer with the path's pairs
-            X, E, pairs, _ = settled
+            trust_exact = alpha == 1.0 if project else alpha >= 0.5  # for psd="adaptive"
+        if settled is not None and message != "converged":
+            X, E, pairs, _ = settled  # the re-paired problem did not converge: keep the path's pairs
             self.collisions.restore(pairs)
             residuals.append(self._gradient(X, a, M)[1])
             message = "converged (with the path's contact pairs: the re-paired problem did not converge)"
-        elif message == "converged" and settled is not None and settled[3] < it:
+        elif settled is not None and settled[3] < it:
             message = "converged (the contact pairs chosen again at the answer, and converged again)"
+        result = self._receipt(X, a, M, it, residuals, energies, message, tol, keep_factorisation)
+        if not result.converged and raise_on_failure:
+            raise NotConvergedError(result)
+        return result
+
+    @staticmethod
+    def _project(psd, r, r0, exact_below, trust_exact) -> bool:
+        """Whether this Newton step uses the projected (positive semi-definite) matrix: ``psd``
+        itself when it is a bool; ``"auto"``: while the force is above ``exact_below`` of the
+        first; ``"adaptive"``: until a projected step was taken whole (``trust_exact``)."""
+        if psd == "auto":
+            return r > exact_below * r0
+        if psd == "adaptive":
+            return not trust_exact
+        return bool(psd)
+
+    def _receipt(self, X, a, M, it, residuals, energies, message, tol, keep_factorisation) -> QuasistaticResult:
+        """The result of a solve: where it stopped, its history, the tets it left flattened or
+        inverted, and on request the exact Hessian and a solver of ``H_UU`` at the answer."""
         converged = message.startswith("converged")
         J = np.linalg.det(self.fvm.deformation_gradients(X))
         result = QuasistaticResult(X, converged, it, residuals, energies, message, tol,
@@ -299,8 +303,6 @@ class QuasistaticProblem:
                 result.factorisation = RefinedSolver(H_UU, self._last_solver)
             else:
                 result.factorisation = SPDSolver(H_UU)
-        if not converged and raise_on_failure:
-            raise NotConvergedError(result)
         return result
 
 
