@@ -23,6 +23,7 @@ and MeshLab open; tetrahedral meshes to VTU through pyvista, which ParaView open
 from __future__ import annotations
 
 import glob
+import importlib.resources
 import io as _io
 import os
 import tempfile
@@ -429,9 +430,9 @@ def default_model_path(name: str = "small") -> Path:
     """Path of an embedded default model (``"tiny"`` or ``"small"``) in ``data_small/``."""
     if name not in DEFAULT_MODELS:
         raise InputError(f"unknown default model {name!r}; choose one of {DEFAULT_MODELS}")
-    import data_small  # the generator package, installed beside this one
-
-    return Path(data_small.__file__).resolve().parent / f"face_{name}.npz"
+    # a data file of the data_small package, installed beside this one (read as a resource: the
+    # package's generator, which imports this package, is not imported)
+    return Path(str(importlib.resources.files("data_small") / f"face_{name}.npz"))
 
 
 def load_default(name: str = "small") -> FaceModel:

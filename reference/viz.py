@@ -175,25 +175,21 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
     return _save(plotter, path)
 
 
-def _pyplot():
-    """matplotlib's pyplot on the off-screen Agg backend."""
-    import matplotlib
+def _figure(rows: int, columns: int, figsize, **kw):
+    """A matplotlib figure and its axes, without pyplot: no global state and no backend switch,
+    so a notebook's backend stays as the user set it (the file is written by Agg on save)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(rows, columns, **kw)
 
 
 def _save_figure(fig, path) -> Path:
-    """Lay out, write (making the folder) and close a matplotlib figure."""
-    import matplotlib.pyplot as plt
-
+    """Lay out and write (making the folder) a matplotlib figure."""
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
-    plt.close(fig)
     return path
 
 
@@ -209,14 +205,13 @@ def image_grid(path, images, titles=None, columns: int | None = None, cmap: str 
     symmetric : list of bool, optional
         Per image: scalar maps centred on 0 (default for scalar maps with both signs).
     """
-    plt = _pyplot()
     n = len(images)
     columns = columns or min(n, 4)
     rows = -(-n // columns)
     first = np.asarray(images[0])
     aspect = first.shape[0] / first.shape[1]
-    fig, axes = plt.subplots(rows, columns, figsize=(tile_inches * columns, tile_inches * aspect * rows + 0.4 * rows),
-                             squeeze=False)
+    fig, axes = _figure(rows, columns, figsize=(tile_inches * columns, tile_inches * aspect * rows + 0.4 * rows),
+                        squeeze=False)
     for k, ax in enumerate(axes.ravel()):
         ax.axis("off")
         if k >= n:
@@ -239,8 +234,7 @@ def bar_charts(path, groups, titles, ylabel: str = "value", threshold: float | N
     """Horizontal panels of bar charts, one per ``groups`` entry, each a dict ``label -> value``
     (e.g. a fit's blendshape weights beside its muscle activations); ``threshold`` draws the
     line below which a value counts as zero."""
-    plt = _pyplot()
-    fig, axes = plt.subplots(1, len(groups), figsize=(inches[0] * len(groups), inches[1] + 1.2), squeeze=False)
+    fig, axes = _figure(1, len(groups), figsize=(inches[0] * len(groups), inches[1] + 1.2), squeeze=False)
     for ax, values, title in zip(axes[0], groups, titles):
         labels, heights = list(values), np.asarray(list(values.values()), dtype=float)
         ax.bar(range(len(heights)), heights, color=["tab:red" if h < 0 else "tab:blue" for h in heights])
