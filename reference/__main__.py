@@ -1,4 +1,4 @@
-"""Command line: ``python -m reference demo | info | build``.
+"""Command line: ``python -m reference demo | info | build | oracle``.
 
 ``demo``  loads the embedded default model (or any model file, or the ICT rig), evaluates the
           hybrid rig, builds or loads its anatomy, precomputes the muscle blendshapes and writes
@@ -8,6 +8,8 @@
           face by default) and prints a summary table.
 ``info``  validates a model file and prints what it holds.
 ``build`` regenerates the stylised face (``data_small/make_face.py``) at a chosen resolution.
+``oracle`` writes the golden cases (``oracle dump DIR``) or checks a backend module against them
+          (``oracle check --backend MODULE_OR_FILE [--cases GLOB]``), :mod:`reference.oracle`.
 """
 
 from __future__ import annotations
@@ -442,6 +444,18 @@ def _check_demo(args) -> None:
         raise InputError(f"--iterations: expected a positive count, got {args.iterations}")
 
 
+def oracle_command(args) -> int:
+    from . import oracle
+
+    if args.action == "dump":
+        folder = oracle.dump(args.dir)
+        print(f"wrote {len(oracle.cases())} cases and manifest.json to {folder}")
+        return 0
+    rows = oracle.check(oracle.load_backend(args.backend), args.cases)
+    print(oracle.format_rows(rows))
+    return 1 if any(r.status in ("FAIL", "error") for r in rows) else 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m reference", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -466,6 +480,14 @@ def main(argv=None) -> int:
     p.add_argument("--in-place", action="store_true",
                    help="without --columns: rewrite the shipped tiny and small models in data_small/")
     p.set_defaults(func=build)
+    p = sub.add_parser("oracle", help="golden cases for a backend: dump them, or check a backend against them")
+    osub = p.add_subparsers(dest="action", required=True)
+    q = osub.add_parser("dump", help="write every case and the reference's output (npz) and manifest.json")
+    q.add_argument("dir", help="output folder")
+    q = osub.add_parser("check", help="run a backend on every case it implements and compare")
+    q.add_argument("--backend", required=True, help="module name or path to a .py file")
+    q.add_argument("--cases", help="glob over case or function names (default all)")
+    p.set_defaults(func=oracle_command)
     args = parser.parse_args(argv)
     try:
         return args.func(args)

@@ -343,6 +343,7 @@ def _fibre_active(inv, m, a=None):
     """g(lambda) = a sigma_max Psi_a(lambda): linear in the activation a, so
     ``P = a sigma_max f_a(lambda) (F d) d^T / lambda``."""
     psi, f, df = fibre_active_curve(inv["lam"])
+    psi = np.where(inv["lam"] > 0, psi, 0.0)  # a row without a fibre (d = 0) has no fibre energy
     s = m.sigma_max * np.asarray(a, dtype=float)
     return ("lam",), s * psi, (s * f)[:, None], (s * df)[:, None, None]
 

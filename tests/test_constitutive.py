@@ -283,3 +283,13 @@ def test_blemker_delp_curves():
             assert res.ok, str(res)
             res = gc.check_jacobian(lambda v: curve(v)[1], curve(x)[2][None], x, tol=1e-8)
             assert res.ok, str(res)
+
+
+def test_rows_without_a_fibre_have_no_fibre_energy():
+    """``d = 0`` marks a tet without a fibre: its energy is the isotropic one whatever ``a`` is
+    (the active antiderivative is negative at zero stretch; found by the oracle's JAX backend)."""
+    rng = np.random.default_rng(3)
+    F = np.eye(3) + 0.1 * rng.standard_normal((4, 3, 3))
+    d = np.zeros((4, 3))
+    a = np.full(4, 0.8)
+    np.testing.assert_allclose(cm.energy_density(F, d, a, MAT), cm.energy_density(F, material=MAT), rtol=1e-14)
