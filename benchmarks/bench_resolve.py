@@ -23,9 +23,8 @@ import time
 
 import numpy as np
 
-from reference import anatomy, io
+from reference import io
 from reference import quasistatics as qs
-from reference.rig import Rig
 from reference.sensitivities import Sensitivity
 
 
@@ -34,9 +33,8 @@ def main(argv=None):
     p.add_argument("--model", default="small")
     args = p.parse_args(argv)
     model = io.load_default(args.model)
-    r, a = Rig.from_model(model), anatomy.Anatomy.from_model(model)
-    contacts = qs.default_contacts(a, model)
-    sim = qs.MuscleSimulation(a, r, collisions=contacts)
+    sim = qs.MuscleSimulation.from_model(model)
+    r, a = sim.rig, sim.anatomy
     b0 = r.weights(AU12_L=0.6, AU12_R=0.6, AU24=1.0, AU18=0.2)
     j0 = np.array([0.03, 0.0, 0.0, 0.0, 0.0, 0.0])
     rng = np.random.default_rng(0)

@@ -17,10 +17,9 @@ import time
 
 import numpy as np
 
-from reference import anatomy, io
+from reference import io
 from reference import quasistatics as qs
 from reference import sensitivities as sens
-from reference.rig import Rig
 
 
 def main(argv=None):
@@ -29,9 +28,8 @@ def main(argv=None):
     p.add_argument("--model", default="small")
     args = p.parse_args(argv)
     model = io.load_default(args.model)
-    r, a = Rig.from_model(model), anatomy.Anatomy.from_model(model)
-    contacts = qs.default_contacts(a, model)
-    sim = qs.MuscleSimulation(a, r, collisions=contacts)
+    sim = qs.MuscleSimulation.from_model(model)
+    r, a, contacts = sim.rig, sim.anatomy, sim.problem.collisions
     b = r.weights(AU12_L=0.8, AU12_R=0.8, AU24=1.0, AU18=0.2)
     j = np.array([0.03, 0.0, 0.0, 0.0, 0.0, 0.0])
     K = r.n_shapes

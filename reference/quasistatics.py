@@ -345,6 +345,17 @@ class MuscleSimulation:
         self._last_controls = None
         self._interpolator = None
 
+    @classmethod
+    def from_model(cls, model, contacts: bool = True, **kw) -> "MuscleSimulation":
+        """The simulation of a model file with its volumetric part (``reference.io.FaceModel``):
+        its anatomy, its rig and (``contacts``) the default lip and teeth contacts."""
+        from .anatomy import Anatomy
+        from .rig import Rig
+
+        anatomy = Anatomy.from_model(model)
+        return cls(anatomy, Rig.from_model(model), collisions=default_contacts(anatomy, model) if contacts else None,
+                   **kw)
+
     def warm_start(self, b, j) -> np.ndarray:
         """A starting guess that honours both the rig's skin and the bones: the displacement of
         Eq. 7 on the skin and of ``X_C(j)`` on the constrained vertices, extended harmonically
