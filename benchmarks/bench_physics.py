@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from data_small import make_face
-from reference import anatomy, io
+from reference import anatomy, builder, io
 from reference import constitutive as cm
 from reference import quasistatics as qs
 from reference.fvm import FVMMesh
@@ -89,7 +89,7 @@ def main(argv=None):
     small = io.load_default("small")
     rows.append(run("small", anatomy.Anatomy.from_model(small), Rig.from_model(small)))
     surface = io.FaceModel(make_face.make_face(args.columns), source=f"make_face({args.columns})")
-    big = anatomy.build(surface, layers=args.layers)
+    big = builder.build(surface, layers=args.layers)
     rows.append(run(f"columns={args.columns}, layers={args.layers}", big, Rig.from_model(surface)))
     print(f"{'model':24s} {'tets':>7s} {'dofs':>7s} {'f':>7s} {'H':>7s} {'H psd':>7s} {'tets/s':>9s} "
           f"{'loop tets/s':>11s} {'speed-up':>8s} {'factor':>7s} {'step':>7s} {'(f+Hpsd)/factor':>15s}")

@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from data_small import make_face
-from reference import anatomy, io, poisson
+from reference import anatomy, builder, io, poisson
 
 
 def timed(f, *args, repeat=1):
@@ -53,7 +53,7 @@ def main(argv=None):
     rows.append(run("small", anatomy.Anatomy.from_model(small), small.blendshape_deltas))
     t = time.perf_counter()
     surface = io.FaceModel(make_face.make_face(args.columns), source=f"make_face({args.columns})")
-    big = anatomy.build(surface, layers=args.layers, muscles=[])
+    big = builder.build(surface, layers=args.layers, muscles=[])
     print(f"built the large model in {time.perf_counter() - t:.1f} s (incl. one factorisation for the weights)")
     rows.append(run(f"columns={args.columns}, layers={args.layers}", big, surface.blendshape_deltas))
     head = f"{'model':28s} {'tets':>9s} {'unknowns':>9s} {'K':>3s} {'assembly':>9s} {'tets/s':>10s} " \

@@ -4,7 +4,7 @@ Run ``python -m data_small.make_face`` from the repository root to rewrite ``fac
 ``face_small.npz`` beside this file (byte-identical to the committed ones), or
 ``python -m data_small.make_face --columns 121 --out face_large.npz`` for a finer face.  Each file
 holds the surface rig and its volumetric model (flesh tets, constraints, muscles), made by
-:func:`reference.anatomy.build` from the surface alone.
+:func:`reference.builder.build` from the surface alone.
 
 How the face is made
 --------------------
@@ -442,14 +442,14 @@ def _round(a):
 
 
 def with_anatomy(arrays: dict, layers: int = 2) -> dict:
-    """The surface rig plus its volumetric part (:func:`reference.anatomy.build`), rounded.
+    """The surface rig plus its volumetric part (:func:`reference.builder.build`), rounded.
 
     Floats are rounded like the surface's, and the rest lengths are measured again on the
     rounded curve, so that a loaded model is at rest exactly where it was written.
     """
-    from reference import anatomy, muscles
+    from reference import builder, muscles
 
-    anat = anatomy.build(io.FaceModel(arrays, source="make_face"), layers=layers)
+    anat = builder.build(io.FaceModel(arrays, source="make_face"), layers=layers)
     vol = anat.to_arrays()
     X = _round(vol["flesh_vertices"])
     X[: len(arrays["neutral"])] = arrays["neutral"]

@@ -101,7 +101,7 @@ def surface_pictures(model, out: Path, progress) -> list:
 
 def anatomy_pictures(model, out: Path, prefix: str, progress) -> list:
     """The muscles at rest and with the jaw open (Fig. 2) and under expressions (Fig. 4)."""
-    from . import anatomy, viz
+    from . import anatomy, builder, viz
 
     rig = Rig.from_model(model)
     if model.has_volume:
@@ -109,7 +109,7 @@ def anatomy_pictures(model, out: Path, prefix: str, progress) -> list:
         anat = anatomy.Anatomy.from_model(model)
     else:
         progress(f"{prefix}: building the anatomy from the surface (flesh tets, bones, muscles)")
-        anat = anatomy.build(model, progress=lambda m: print(f"    {m}", flush=True))
+        anat = builder.build(model, progress=lambda m: print(f"    {m}", flush=True))
     print(f"    {anat.quality()}; {len(anat.constrained)} constrained vertices, "
           f"{len(anat.muscle_names)} muscles")
     progress(f"{prefix}: the per-blendshape Poisson solves (Eq. 10-11) and the muscle blendshapes (Eq. 7-9)")

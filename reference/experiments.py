@@ -28,7 +28,7 @@ from typing import Callable
 import numpy as np
 
 from . import anatomy as anatomy_mod
-from . import face, fitting, quasistatics, render
+from . import builder, face, fitting, quasistatics, render
 from .rig import Rig
 
 __all__ = ["Setup", "make_setup", "make_target", "lip_volume", "pucker_experiment", "image_experiment",
@@ -58,14 +58,14 @@ class Setup:
 
 def make_setup(model, anatomy=None) -> Setup:
     """Both faces of a model: its stored anatomy, the one given, or (for a surface-only model)
-    one built by :func:`reference.anatomy.build`."""
+    one built by :func:`reference.builder.build`."""
     r = Rig.from_model(model)
     if anatomy is not None:
         a = anatomy
     elif model.has_volume:
         a = anatomy_mod.Anatomy.from_model(model)
     else:
-        a = anatomy_mod.build(model)
+        a = builder.build(model)
     contacts = None
     if {"lip_upper", "lip_lower"} <= set(model.groups):
         contacts = quasistatics.default_contacts(a, model)

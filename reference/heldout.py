@@ -27,7 +27,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import anatomy, face, fitting, ict, quasistatics, volumetric
+from . import builder, face, fitting, ict, quasistatics, volumetric
 from .errors import InputError
 from .rig import Rig
 
@@ -91,7 +91,7 @@ def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", prog
     if flesh == "volumetric":
         a = volumetric.build_volumetric(model, progress=progress)
     elif flesh == "prisms":
-        a = anatomy.build(model, progress=progress)
+        a = builder.build(model, progress=progress)
     else:
         raise InputError(f"flesh must be 'volumetric' or 'prisms', got {flesh!r}")
     rig = Rig.from_model(model)

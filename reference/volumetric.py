@@ -45,8 +45,8 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 
 from . import io
-from .anatomy import (
-    Anatomy,
+from .anatomy import Anatomy
+from .builder import (
     _check_surface,
     _clamped_thickness,
     _extrusion_directions,

@@ -37,6 +37,6 @@ def ict(ict_path):
 
 @pytest.fixture(scope="session")
 def ict_anatomy(ict):
-    from reference import anatomy
+    from reference import builder
 
-    return anatomy.build(ict)
+    return builder.build(ict)

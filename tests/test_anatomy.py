@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from reference import anatomy, geometry, io, rig
+from reference import anatomy, builder, geometry, io, rig
 from reference import gradcheck as gc
 
 
@@ -26,7 +26,7 @@ def test_tets_positive_not_degenerate_and_conforming(built):
     G, vol = geometry.tet_gradients(a.X, a.tets)  # raises on inverted tets
     P = a.X[a.tets]
     longest = np.linalg.norm(P[:, [0, 0, 0, 1, 1, 2]] - P[:, [1, 2, 3, 2, 3, 3]], axis=2).max(axis=1)
-    assert np.all(vol >= anatomy.SLIVER * longest ** 3)
+    assert np.all(vol >= builder.SLIVER * longest ** 3)
     # conforming: a face is shared by at most two tets, and then with opposite orientations
     f = faces_of(a.tets)
     key = np.sort(f, axis=1)
@@ -151,23 +151,23 @@ def flipped(model, t=10):
 
 def test_bad_input_is_named(tiny):
     with pytest.raises(ValueError, match="inconsistent winding"):
-        anatomy.build(flipped(tiny))
+        builder.build(flipped(tiny))
     arrays = {k: v.copy() for k, v in tiny.arrays.items()}
     arrays["neutral"][3, 0] = np.nan
     with pytest.raises(io.ModelFormatError, match="'neutral' has a non-finite value"):
-        anatomy.build(io.FaceModel(arrays))
+        builder.build(io.FaceModel(arrays))
     arrays = {k: v.copy() for k, v in tiny.arrays.items()}
     arrays["landmark_vertices"][0] = 10 ** 6
     with pytest.raises(io.ModelFormatError, match="'landmark_vertices' has vertex indices outside"):
-        anatomy.build(io.FaceModel(arrays))
+        builder.build(io.FaceModel(arrays))
     with pytest.raises(KeyError, match="unknown muscle 'buccinator_X'"):
-        anatomy.build(tiny, muscles=["mentalis", "buccinator_X"])
-    spec = anatomy.MuscleSpec("nasalis", ({"nose_wing_L": 1.0}, {"nose_tip": 1.0}))
+        builder.build(tiny, muscles=["mentalis", "buccinator_X"])
+    spec = builder.MuscleSpec("nasalis", ({"nose_wing_L": 1.0}, {"nose_tip": 1.0}))
     with pytest.raises(KeyError, match="muscle 'nasalis' needs landmark"):
-        anatomy.build(tiny, muscles=[spec])
-    bad = anatomy.MuscleSpec("odd", ({"chin": 0.5}, {"nose_tip": 1.0}))
+        builder.build(tiny, muscles=[spec])
+    bad = builder.MuscleSpec("odd", ({"chin": 0.5}, {"nose_tip": 1.0}))
     with pytest.raises(ValueError, match="must sum to 1"):
-        anatomy.build(tiny, muscles=[bad])
+        builder.build(tiny, muscles=[bad])
 
 
 def test_model_without_volume_is_refused(tmp_path, tiny):

@@ -13,7 +13,7 @@ from functools import cached_property
 import numpy as np
 import pytest
 
-from reference import anatomy, fitting, io, render
+from reference import anatomy, builder, fitting, io, render
 from reference import constitutive as cm
 from reference.errors import (
     FaceKitError,
@@ -167,16 +167,16 @@ CASES = [
     ("unknown blendshape name", lambda c: c.rig.weights(AU99=1.0), UnknownNameError, "AU99"),
     ("face controls of the wrong length", lambda c: _face_w(c, np.zeros(2)), InputError, "shape"),
     # ---------------------------------------------------------------- building the anatomy
-    ("flipped surface", lambda c: anatomy.build(_flipped(c)), InputError, "inward"),
-    ("surface at the wrong scale", lambda c: anatomy.build(c.surface(), thickness=1e-6), InputError, "thickness"),
-    ("no layers", lambda c: anatomy.build(c.surface(), layers=0), InputError, "layers"),
-    ("NaN thickness", lambda c: anatomy.build(c.surface(), thickness=np.nan), InputError, "thickness"),
-    ("negative thickness", lambda c: anatomy.build(c.surface(), thickness=-1.0), InputError, "thickness"),
-    ("no lip curves", lambda c: anatomy.build(c.surface(curve_names=np.array([], dtype="<U1"),
+    ("flipped surface", lambda c: builder.build(_flipped(c)), InputError, "inward"),
+    ("surface at the wrong scale", lambda c: builder.build(c.surface(), thickness=1e-6), InputError, "thickness"),
+    ("no layers", lambda c: builder.build(c.surface(), layers=0), InputError, "layers"),
+    ("NaN thickness", lambda c: builder.build(c.surface(), thickness=np.nan), InputError, "thickness"),
+    ("negative thickness", lambda c: builder.build(c.surface(), thickness=-1.0), InputError, "thickness"),
+    ("no lip curves", lambda c: builder.build(c.surface(curve_names=np.array([], dtype="<U1"),
                                                         curve_offsets=np.zeros(1, np.int64),
                                                         curve_vertices=np.zeros(0, np.int64))),
      InputError, "lip"),
-    ("unknown muscle", lambda c: anatomy.build(c.surface(), muscles=["biceps"]), UnknownNameError, "biceps"),
+    ("unknown muscle", lambda c: builder.build(c.surface(), muscles=["biceps"]), UnknownNameError, "biceps"),
     # ---------------------------------------------------------------- the constitutive model
     ("a single F", lambda c: cm.energy_density(np.eye(3)), InputError, "shape"),
     ("NaN F", lambda c: cm.first_piola(_nan_F()), InputError, "finite"),
@@ -213,8 +213,8 @@ CASES = [
     ("contacts of the wrong type", lambda c: MuscleSimulation(c.anatomy, c.rig, collisions=object()), InputError,
      "ContactTerm"),
     ("contacts without lip groups", lambda c: default_contacts(c.anatomy, c.rig), InputError, "lip_upper"),
-    ("zero thickness", lambda c: anatomy.build(c.surface(), thickness=0.0), InputError, "thickness"),
-    ("a zero-area triangle", lambda c: anatomy.build(_collapsed(c)), InputError, "zero area"),
+    ("zero thickness", lambda c: builder.build(c.surface(), thickness=0.0), InputError, "thickness"),
+    ("a zero-area triangle", lambda c: builder.build(_collapsed(c)), InputError, "zero area"),
     ("NaN drawn curve", lambda c: fitting.fit_curves(BlendshapeFace(c.rig), c.renderer.camera, c.model.curves,
                                                      {"lip_upper_outer": np.full((4, 2), np.nan)}), InputError,
      "finite"),

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from reference import anatomy, io, volumetric
+from reference import anatomy, builder, io, volumetric
 from reference import quasistatics as qs
 from reference.rig import Rig
 
@@ -29,7 +29,7 @@ def test_mesh_is_valid_and_keeps_the_skin(tiny, vol_tiny):
     assert a.n_skin == V and np.array_equal(a.X[:V], tiny.neutral)
     q = a.quality()
     assert q.min_volume > 0 and q.min_dihedral > 0.1 and q.mean_aspect < 3.0
-    assert len(a.tets) > 2 * len(anatomy.build(tiny).tets) / 3  # a filled volume, not a shell
+    assert len(a.tets) > 2 * len(builder.build(tiny).tets) / 3  # a filled volume, not a shell
     assert np.all(a.constrained >= V)  # bones only on the bone surface
     assert set(np.unique(a.bone)) == {0, 1}
     lips = np.concatenate([tiny.groups["lip_upper"], tiny.groups["lip_lower"]])

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import anatomy, gradcheck, io, viz
+from reference import anatomy, builder, gradcheck, io, viz
 from reference.poisson import DirichletSolver
 from reference.rig import Rig
 
@@ -37,14 +37,14 @@ rig = Rig.from_model(model)
 # %% [markdown]
 # ## Step 1: the flesh, extruded from the skin
 #
-# `anatomy.build` extrudes a few layers of prisms inward along smoothed normals and cuts each
+# `builder.build` extrudes a few layers of prisms inward along smoothed normals and cuts each
 # prism into three tets.  The cut follows the vertex indices (on a side quad with skin vertices
 # $u < w$, the diagonal joins $u$ on the inner layer to $w$ on the outer one), so two prisms
 # that share a quad cut it the same way: the mesh is conforming.  The first $V$ flesh vertices
 # are the skin vertices, so the surface is $x = E X$ with $E = [I\ 0]$.
 
 # %%
-built = anatomy.build(model, progress=lambda m: print("  ", m))
+built = builder.build(model, progress=lambda m: print("  ", m))
 print(built.quality())
 stored = anatomy.Anatomy.from_model(model)  # the same thing, as shipped in data_small/
 assert np.array_equal(built.tets, stored.tets) and np.allclose(built.X, stored.X, atol=1e-8)
