@@ -30,7 +30,7 @@ import scipy.sparse as sp
 
 from . import constitutive as cm
 from .errors import InputError
-from .geometry import tet_gradients
+from .geometry import CSRPattern, tet_gradients
 
 __all__ = ["FVMMesh"]
 
@@ -101,16 +101,11 @@ class FVMMesh:
         rows = np.repeat(dof, 12, axis=1).reshape(-1)
         cols = np.tile(dof, (1, 12)).reshape(-1)
         n = 3 * self.N
-        pattern = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
-        pattern.sum_duplicates()
-        pattern.sort_indices()
-        self._indptr, self._indices = pattern.indptr, pattern.indices
-        keys = np.repeat(np.arange(n), np.diff(pattern.indptr)) * n + pattern.indices  # sorted
-        slot = np.searchsorted(keys, rows * n + cols)  # (T * 144,) in the order (t, a, i, b, k)
+        self._pattern = CSRPattern(rows, cols, (n, n))  # slot in the order (t, a, i, b, k)
         # the same slots in the order (t, i, k, a, b) that hessian() computes the entries in
-        order = np.arange(slot.size).reshape(-1, 4, 3, 4, 3).transpose(0, 2, 4, 1, 3).reshape(-1)
-        self._slot_ikab = slot[order]
-        self.nnz = len(keys)
+        order = np.arange(rows.size).reshape(-1, 4, 3, 4, 3).transpose(0, 2, 4, 1, 3).reshape(-1)
+        self._slot_ikab = self._pattern.slot[order]
+        self.nnz = self._pattern.nnz
 
     # ------------------------------------------------------------ kinematics
     def deformation_gradients(self, X: np.ndarray) -> np.ndarray:
@@ -206,8 +201,7 @@ class FVMMesh:
         A = np.transpose(dP, (0, 1, 3, 2, 4)).reshape(T, 9, 3, 3)  # (T, ik, j, l)
         K = self.G[:, None] @ (A @ np.transpose(self.G, (0, 2, 1))[:, None])  # (T, ik, a, b)
         K *= self.vol[:, None, None, None]
-        data = np.bincount(self._slot_ikab, weights=K.reshape(-1), minlength=self.nnz)
-        return sp.csr_matrix((data, self._indices, self._indptr), shape=(3 * self.N, 3 * self.N))
+        return self._pattern.matrix(K, slot=self._slot_ikab)
 
     def force_jacobian(self, X, a=None) -> sp.csr_matrix:
         """``df/dX = -H`` (exact)."""

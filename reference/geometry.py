@@ -134,8 +134,10 @@ class CSRPattern:
         key = np.asarray(rows, dtype=np.int64) * shape[1] + np.asarray(cols, dtype=np.int64)
         unique, self.slot = np.unique(key, return_inverse=True)
         r, c = np.divmod(unique, shape[1])
-        self.indptr = np.searchsorted(r, np.arange(shape[0] + 1)).astype(np.int64)
-        self.indices = c.astype(np.int64)
+        # the index dtype SciPy keeps (int32 while it fits), so every matrix shares these arrays
+        index = np.int32 if max(len(unique), *shape) < 2 ** 31 - 1 else np.int64
+        self.indptr = np.searchsorted(r, np.arange(shape[0] + 1)).astype(index)
+        self.indices = c.astype(index)
         self.shape = tuple(shape)
         self.nnz = len(unique)
 

@@ -369,6 +369,20 @@ def _normalise(arrays: dict) -> dict:
     return out
 
 
+def _field(name: str) -> property:
+    """A read-only attribute for the model file's field ``name`` (AttributeError if the file has none)."""
+    doc = next((f"{f.doc} ({', '.join(map(str, f.shape)) or 'scalar'}; {f.units})"
+                for f in SURFACE_SCHEMA + VOLUME_SCHEMA if f.name == name), name)
+
+    def get(self):
+        try:
+            return self.arrays[name]
+        except KeyError:
+            raise AttributeError(f"{type(self).__name__} {self.source!r} has no field {name!r}") from None
+
+    return property(get, doc=doc)
+
+
 class FaceModel:
     """A validated surface rig: named access to the arrays of a model file.
 
@@ -382,11 +396,48 @@ class FaceModel:
         self.arrays = arrays
         self.source = source
 
-    def __getattr__(self, name):
-        arrays = self.__dict__.get("arrays", {})
-        if name in arrays:
-            return arrays[name]
-        raise AttributeError(f"{type(self).__name__} has no field {name!r}")
+    # the fields, by name (the schema above says their shapes and units); the ragged ones are
+    # also read as dicts: landmarks, curves, groups
+    format = _field("format")
+    format_version = _field("format_version")
+    units = _field("units")
+    description = _field("description")
+    neutral = _field("neutral")
+    triangles = _field("triangles")
+    uv = _field("uv")
+    albedo = _field("albedo")
+    blendshape_names = _field("blendshape_names")
+    blendshape_descriptions = _field("blendshape_descriptions")
+    blendshape_deltas = _field("blendshape_deltas")
+    blendshape_jaw = _field("blendshape_jaw")
+    jaw_pivot = _field("jaw_pivot")
+    jaw_weights = _field("jaw_weights")
+    landmark_names = _field("landmark_names")
+    landmark_vertices = _field("landmark_vertices")
+    curve_names = _field("curve_names")
+    curve_offsets = _field("curve_offsets")
+    curve_vertices = _field("curve_vertices")
+    group_names = _field("group_names")
+    group_offsets = _field("group_offsets")
+    group_vertices = _field("group_vertices")
+    # the volumetric part (reference.anatomy.Anatomy.from_model reads it as a whole)
+    flesh_vertices = _field("flesh_vertices")
+    flesh_tets = _field("flesh_tets")
+    flesh_layers = _field("flesh_layers")
+    flesh_constrained = _field("flesh_constrained")
+    flesh_constrained_bone = _field("flesh_constrained_bone")
+    flesh_jaw_weights = _field("flesh_jaw_weights")
+    muscle_names = _field("muscle_names")
+    muscle_tet_offsets = _field("muscle_tet_offsets")
+    muscle_tets = _field("muscle_tets")
+    muscle_fibres = _field("muscle_fibres")
+    muscle_vertex_offsets = _field("muscle_vertex_offsets")
+    muscle_vertices = _field("muscle_vertices")
+    muscle_curve_offsets = _field("muscle_curve_offsets")
+    muscle_curve_tets = _field("muscle_curve_tets")
+    muscle_curve_bary = _field("muscle_curve_bary")
+    muscle_rest_length = _field("muscle_rest_length")
+    muscle_full_length = _field("muscle_full_length")
 
     def __repr__(self) -> str:
         return (f"FaceModel({self.source!r}: {len(self.neutral)} vertices, "

@@ -29,7 +29,10 @@ def test_load_by_name_and_accessors(tiny):
     assert set(tiny.groups) == {"lip_upper", "lip_lower"}
     r = rig.Rig.from_model(tiny)
     assert r.n_shapes == len(tiny.blendshape_names) and r.names[0] == "AU1"
-    with pytest.raises(AttributeError, match="no field 'nonsense'"):
+    assert "blendshape_jaw" not in tiny.arrays
+    with pytest.raises(AttributeError, match="has no field 'blendshape_jaw'"):  # an optional field absent
+        tiny.blendshape_jaw
+    with pytest.raises(AttributeError, match="no attribute 'nonsense'"):
         tiny.nonsense
     with pytest.raises(ValueError, match="unknown default model 'huge'"):
         io.default_model_path("huge")
