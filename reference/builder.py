@@ -266,6 +266,24 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
         muscle or landmark, a flesh layer that cannot be made without inverted tets.
     """
     say = progress or (lambda msg: None)
+    _check_build_inputs(model, layers, thickness)
+    specs = _muscle_specs(muscles, model)
+    say("extruding the flesh layers")
+    X, tets, prism_tets, h, d, used, dropped = _extrude(model, layers, thickness, normal_smoothing)
+    say("constraining the inner layer to cranium and jaw")
+    constrained, bone = _constrain(model, used, layers, lip_free_radius, bone_margin)
+    anatomy = Anatomy(X, tets, len(model.neutral), constrained, bone, np.zeros(len(X)),
+                      np.asarray(model.jaw_pivot, float), {}, layers)
+    say("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")
+    anatomy.jaw_weights = np.clip(anatomy.poisson_solver.solve(model.jaw_weights), 0.0, 1.0)
+    say(f"placing {len(specs)} muscles from landmarks")
+    anatomy.dropped_tets = dropped
+    anatomy.muscles = _place_muscles(specs, model, anatomy, h, d, prism_tets)
+    return anatomy
+
+
+def _check_build_inputs(model, layers, thickness) -> None:
+    """The surface (winding, orientation, areas) and the arguments of :func:`build`."""
     _check_surface(model)
     if isinstance(layers, bool) or not isinstance(layers, (int, np.integer)) or layers < 1:
         raise InputError(f"layers: expected a whole number of prism layers >= 1, got {layers!r}")
@@ -278,11 +296,15 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
     if missing:
         raise InputError(f"{model.source}: the flesh needs the inner lip curves {missing} (where the lips "
                          "have no bone behind them); add them to the model's curves")
-    specs = _muscle_specs(muscles, model)
+
+
+def _extrude(model, layers: int, thickness: float, normal_smoothing: int):
+    """The prism flesh: ``(X, tets, prism_tets, h, d, used, dropped)`` with the rest vertices
+    (skin first, exactly), the tets, each prism's three tets (-1 where dropped), the thickness and
+    the extrusion direction per skin vertex, which of the ``(layers + 1) V`` candidate vertices are
+    used, and how many tets were dropped as inverted or slivers."""
     x, tri, V = model.neutral, model.triangles, len(model.neutral)
     A = vertex_adjacency(tri, V)
-
-    say("extruding the flesh layers")
     d = _extrusion_directions(x, tri, A, normal_smoothing)  # outward unit directions
     h = _clamped_thickness(x, A, d, thickness * (0.8 + 0.4 * model.jaw_weights))
     prisms = _prism_tets(tri, V, layers)  # (layers F 3, 4), vertex ids layer V + v
@@ -306,33 +328,23 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
     prism_tets = np.where(keep, np.cumsum(keep) - 1, -1).reshape(layers * len(tri), 3)
     X = X[used]
     X[:V] = x  # exactly the skin
-    dropped = int(bad.sum())
+    return X, tets, prism_tets, h, d, used, int(bad.sum())
 
-    say("constraining the inner layer to cranium and jaw")
+
+def _constrain(model, used, layers: int, lip_free_radius: float, bone_margin: float):
+    """The constrained flesh vertices (on the innermost layer) and their bone (0 cranium, 1 jaw)."""
+    x, V = model.neutral, len(model.neutral)
     column = np.flatnonzero(used) % V  # skin vertex above each flesh vertex
     layer_of = np.flatnonzero(used) // V
-    mouth = np.concatenate([model.curves[c] for c in ("lip_upper_inner", "lip_lower_inner") if c in model.curves])
-    if mouth.size:
-        near_mouth = cKDTree(x[mouth]).query(x, k=1)[0] < lip_free_radius
-    else:
-        near_mouth = np.zeros(V, bool)
+    mouth = np.concatenate([model.curves[c] for c in ("lip_upper_inner", "lip_lower_inner")])
+    near_mouth = cKDTree(x[mouth]).query(x, k=1)[0] < lip_free_radius
     # bone where the skin clearly follows one of them; where the jaw weight is in between (the
     # cheek between maxilla and mandible) the flesh stays free, or opening the jaw would tear
     # the tets that span a cranium-bound and a jaw-bound vertex
     w_col = model.jaw_weights[column]
     on_bone = (w_col <= 0.5 - bone_margin) | (w_col >= 0.5 + bone_margin)
     constrained = np.flatnonzero((layer_of == layers) & ~near_mouth[column] & on_bone)
-    bone = (w_col[constrained] >= 0.5).astype(np.int64)
-
-    anatomy = Anatomy(X, tets, V, constrained, bone, np.zeros(len(X)), np.asarray(model.jaw_pivot, float),
-                      {}, layers)
-    say("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")
-    anatomy.jaw_weights = np.clip(anatomy.poisson_solver.solve(model.jaw_weights), 0.0, 1.0)
-
-    say(f"placing {len(specs)} muscles from landmarks")
-    anatomy.dropped_tets = dropped
-    anatomy.muscles = _place_muscles(specs, model, anatomy, h, d, prism_tets)
-    return anatomy
+    return constrained, (w_col[constrained] >= 0.5).astype(np.int64)
 
 
 def _muscle_specs(muscles, model) -> list[MuscleSpec]:

@@ -229,6 +229,17 @@ def validate(arrays: dict, source: str = "model") -> dict:
     def fail(msg):
         raise ModelFormatError(f"{source}: {msg}")
 
+    has_volume = _check_header(arrays, fail)
+    sizes = _check_fields(arrays, fail)
+    _check_contents(arrays, sizes, fail)
+    if has_volume:
+        _validate_volume(arrays, sizes, fail)
+    return sizes
+
+
+def _check_header(arrays: dict, fail) -> bool:
+    """The format name and version, and that every required field is there; whether the file has
+    the volumetric part."""
     fmt = arrays.get("format")
     if fmt is None:
         fail("field 'format' is missing (is this a model file of this project?)")
@@ -244,7 +255,12 @@ def validate(arrays: dict, source: str = "model") -> dict:
     version = np.asarray(arrays["format_version"])
     if version.dtype.kind not in "iu" or version.shape != () or int(version) != FORMAT_VERSION:
         fail(f"field 'format_version' is {version!r}, this code reads version {FORMAT_VERSION}")
+    return has_volume
 
+
+def _check_fields(arrays: dict, fail) -> dict:
+    """Each field's dtype kind, number of dimensions and sizes (symbolic sizes must agree across
+    fields) and that floats are finite; returns the bound sizes."""
     sizes: dict[str, int] = {}
     bound_by: dict[str, str] = {}
     for f in SURFACE_SCHEMA + VOLUME_SCHEMA:
@@ -274,7 +290,12 @@ def validate(arrays: dict, source: str = "model") -> dict:
         if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
             bad = tuple(int(i) for i in np.argwhere(~np.isfinite(a))[0])
             fail(f"field {f.name!r} has a non-finite value (NaN or inf) at index {bad}")
+    return sizes
 
+
+def _check_contents(arrays: dict, sizes: dict, fail) -> None:
+    """Units, the surface's size and scale, indices in range, weights and colours in [0, 1],
+    ragged offsets, triangles that repeat no vertex."""
     units = str(np.asarray(arrays["units"]))
     if units != "cm":
         fail(f"field 'units' is {units!r}; this code works in centimetres ('cm'): convert the positions "
@@ -306,9 +327,6 @@ def validate(arrays: dict, source: str = "model") -> dict:
     tri = np.asarray(arrays["triangles"])
     if np.any((tri[:, 0] == tri[:, 1]) | (tri[:, 1] == tri[:, 2]) | (tri[:, 0] == tri[:, 2])):
         fail("field 'triangles' has a triangle that repeats a vertex")
-    if has_volume:
-        _validate_volume(arrays, sizes, fail)
-    return sizes
 
 
 def _validate_volume(a: dict, sizes: dict, fail) -> None:
