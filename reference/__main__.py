@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 import time
@@ -22,11 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import io
+from . import io, log_progress
 from .errors import FaceKitError, InputError
 from .ict import from_ict
 from .io import DEFAULT_MODELS
 from .rig import Rig
+
+log = logging.getLogger("reference.__main__")  # the numbered steps (a name, not __name__: "__main__" when run with -m)
 
 
 def _load(spec: str) -> io.FaceModel:
@@ -44,7 +47,7 @@ class _Progress:
 
     def __call__(self, message: str) -> None:
         self.step += 1
-        print(f"[{self.step}/{self.total} {time.perf_counter() - self.t0:6.1f} s] {message}", flush=True)
+        log.info(f"[{self.step}/{self.total} {time.perf_counter() - self.t0:6.1f} s] {message}")
 
 
 EXPRESSIONS = (  # the paper's Fig. 4 poses, by the names each rig uses
@@ -109,7 +112,7 @@ def anatomy_pictures(model, out: Path, prefix: str, progress) -> list:
         anat = anatomy.Anatomy.from_model(model)
     else:
         progress(f"{prefix}: building the anatomy from the surface (flesh tets, bones, muscles)")
-        anat = builder.build(model, progress=lambda m: print(f"    {m}", flush=True))
+        anat = builder.build(model)
     print(f"    {anat.quality()}; {len(anat.constrained)} constrained vertices, "
           f"{len(anat.muscle_names)} muscles")
     progress(f"{prefix}: the per-blendshape Poisson solves (Eq. 10-11) and the muscle blendshapes (Eq. 7-9)")
@@ -226,11 +229,10 @@ def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
 
     model = _load(name)
     setup = experiments.make_setup(model)
-    say = lambda line: print(f"    {line}", flush=True)
     progress(f"pucker experiment on the {name} face: both models fitted to a 3D target (Eq. 12-13, Fig. 5-6)")
-    pucker = experiments.pucker_experiment(setup, progress=say)
+    pucker = experiments.pucker_experiment(setup)
     progress(f"image experiment on the {name} face: light/albedo, curves, shading (Eq. 14-16, Fig. 9)")
-    image = experiments.image_experiment(setup, progress=say)
+    image = experiments.image_experiment(setup)
     tri = model.triangles
     fits = pucker.fits
     target = pucker.target.x
@@ -289,7 +291,7 @@ def ict_run(args) -> int:
     print("    " + str(jaw.estimate_jaw(src["neutral"], src["deltas"].astype(float), names)).replace("\n", "\n    "))
     progress("the volumetric flesh (forensic soft-tissue depths, solid lips, TetGen) and the muscles")
     t = _time.perf_counter()
-    h = heldout.make_heldout(path, names=(args.target,), progress=lambda m: print(f"    {m}", flush=True))
+    h = heldout.make_heldout(path, names=(args.target,))
     anat = h.simulation.anatomy
     print(f"    {anat.quality()}; {len(anat.constrained)} on the bones; {_time.perf_counter() - t:.0f} s")
     progress("simulating two expressions of the rig (Eq. 6)")
@@ -309,7 +311,7 @@ def ict_run(args) -> int:
                                 activations=acts)]
     progress(f"fitting the held-out {args.target} at {args.strength:g} with both models (Eq. 12-13)")
     rows, _ = heldout.heldout_fits(path, names=(args.target,), strengths=(args.strength,), setup=h,
-                                   muscle_max_iter=args.iterations, progress=lambda m: print(f"    {m}", flush=True))
+                                   muscle_max_iter=args.iterations)
     progress("pictures of the fits")
     target = ict_module.expression(path, args.target, args.strength)
     label = {"free": "blendshapes, free", "bounded": "blendshapes, 0..1", "muscle": "muscle model"}
@@ -489,6 +491,7 @@ def main(argv=None) -> int:
     q.add_argument("--cases", help="glob over case or function names (default all)")
     p.set_defaults(func=oracle_command)
     args = parser.parse_args(argv)
+    log_progress()  # the steps (numbered here) and the library's progress lines, on stdout
     try:
         return args.func(args)
     except (FaceKitError, OSError, ImportError) as err:  # a refusal, a file system error, a missing extra

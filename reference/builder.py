@@ -35,6 +35,7 @@ style (``*_offsets (M + 1,)``), as in :mod:`reference.io`.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +46,8 @@ from . import io
 from .anatomy import Anatomy, locate_points
 from .errors import InputError, UnknownNameError, as_positive
 from .geometry import closest_on_polyline, vertex_adjacency, vertex_normals
+
+log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
 __all__ = ["MuscleSpec", "MUSCLES", "build"]
 
@@ -237,7 +240,7 @@ def _settle_thickness(x, tri, A, d, h, prisms, layers):
 
 def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=None,
           lip_free_radius: float = 1.0, bone_margin: float = 0.3, normal_smoothing: int = 10,
-          progress=None) -> Anatomy:
+          ) -> Anatomy:
     """Build the volumetric model of a surface rig (see the module docstring).
 
     Parameters
@@ -256,8 +259,6 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
     bone_margin : float
         Inner-layer vertices are bone only where the skin's jaw weight is at most
         ``0.5 - bone_margin`` (cranium) or at least ``0.5 + bone_margin`` (jaw).
-    progress : callable(str), optional
-        Called with a message at each step.
 
     Raises
     ------
@@ -265,18 +266,17 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
         Inconsistent winding, NaN, out-of-range indices (via the model validation), an unknown
         muscle or landmark, a flesh layer that cannot be made without inverted tets.
     """
-    say = progress or (lambda msg: None)
     _check_build_inputs(model, layers, thickness)
     specs = _muscle_specs(muscles, model)
-    say("extruding the flesh layers")
+    log.info("extruding the flesh layers")
     X, tets, prism_tets, h, d, used, dropped = _extrude(model, layers, thickness, normal_smoothing)
-    say("constraining the inner layer to cranium and jaw")
+    log.info("constraining the inner layer to cranium and jaw")
     constrained, bone = _constrain(model, used, layers, lip_free_radius, bone_margin)
     anatomy = Anatomy(X, tets, len(model.neutral), constrained, bone, np.zeros(len(X)),
                       np.asarray(model.jaw_pivot, float), {}, layers)
-    say("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")
+    log.info("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")
     anatomy.jaw_weights = np.clip(anatomy.poisson_solver.solve(model.jaw_weights), 0.0, 1.0)
-    say(f"placing {len(specs)} muscles from landmarks")
+    log.info(f"placing {len(specs)} muscles from landmarks")
     anatomy.dropped_tets = dropped
     anatomy.muscles = _place_muscles(specs, model, anatomy, h, d, prism_tets)
     return anatomy

@@ -22,14 +22,16 @@ simulation's own warm start uses).  On the tiny face the simulated flesh itself 
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
 from . import anatomy as anatomy_mod
 from . import builder, face, fitting, quasistatics, render
 from .rig import Rig
+
+log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
 __all__ = ["Setup", "make_setup", "make_target", "lip_volume", "pucker_experiment", "image_experiment",
            "ACTIVE"]
@@ -120,13 +122,13 @@ class PuckerResult:
     lines: list = field(default_factory=list)
 
 
-def _say(progress, line, lines):
+def _say(line, lines):
+    """A line of the experiment's report: logged, and kept for the summary."""
     lines.append(line)
-    if progress is not None:
-        progress(line)
+    log.info(line)
 
 
-def pucker_experiment(setup: Setup, progress: Callable | None = print, lam: float = 1e-6,
+def pucker_experiment(setup: Setup, lam: float = 1e-6,
                       max_iter: int = 40) -> PuckerResult:
     """Fit both models to a pucker target in 3D and compare them (Fig. 5-6)."""
     lines = []
@@ -135,9 +137,8 @@ def pucker_experiment(setup: Setup, progress: Callable | None = print, lam: floa
     neutral_volume = lip_volume(setup, setup.anatomy.X)
     fits = {}
     for name, f in (("blendshape", setup.blendshape), ("muscle", setup.muscle)):
-        _say(progress, f"fitting the {name} model to the pucker target (Eq. 12-13)", lines)
-        fits[name] = fitting.fit_geometry(f, target.x, lam=lam, max_iter=max_iter,
-                                          progress=(lambda s: progress("    " + s)) if progress else None)
+        _say(f"fitting the {name} model to the pucker target (Eq. 12-13)", lines)
+        fits[name] = fitting.fit_geometry(f, target.x, lam=lam, max_iter=max_iter)
     bf, mf = fits["blendshape"], fits["muscle"]
     K = setup.rig.n_shapes
     fill = setup.simulation.harmonic_fill
@@ -154,10 +155,10 @@ def pucker_experiment(setup: Setup, progress: Callable | None = print, lam: floa
                    "lip_volume_change": lip_volume(setup, fill(flesh_m[:setup.anatomy.n_skin], mf.pose.w[K:])) / neutral_volume - 1,
                    "nonzero": int(np.sum(a > ACTIVE)), "of": len(a)},
     }
-    _say(progress, f"{'pucker':12s} {'RMS error':>10s} {'lip volume':>11s} {'non-zero':>14s}", lines)
+    _say(f"{'pucker':12s} {'RMS error':>10s} {'lip volume':>11s} {'non-zero':>14s}", lines)
     for name, row in table.items():
         what = "weights" if name != "muscle" else "activations"
-        _say(progress, f"{name:12s} {row['rms_error'] * 10:8.3f}mm {100 * row['lip_volume_change']:+10.1f}% "
+        _say(f"{name:12s} {row['rms_error'] * 10:8.3f}mm {100 * row['lip_volume_change']:+10.1f}% "
                        f"{row['nonzero']:3d}/{row['of']:<3d}{what}", lines)
     return PuckerResult(target, fits, table, a, flesh_m, lines)
 
@@ -186,7 +187,7 @@ def _draw(camera, x, curves, noise_px, rng, density: int = 3) -> dict:
     return drawn
 
 
-def image_experiment(setup: Setup, size=(160, 120), progress: Callable | None = print,
+def image_experiment(setup: Setup, size=(160, 120),
                      max_iter: int = 15) -> ImageResult:
     """Light/albedo on a neutral render, then curves, then shading, for both models (Fig. 9)."""
     lines = []
@@ -197,13 +198,12 @@ def image_experiment(setup: Setup, size=(160, 120), progress: Callable | None = 
     true_light = render.default_light()
     rng = np.random.default_rng(1)
     # step 1: light and albedo from the neutral face (its shape known), starting from a grey albedo
-    _say(progress, "light and albedo from a neutral image (Eq. 14)", lines)
+    _say("light and albedo from a neutral image (Eq. 14)", lines)
     neutral_image = renderer.render(model.neutral, model.albedo, true_light).image
     flat = np.zeros((9, 3))
     flat[0] = 0.8 / render.SH_CONSTANTS[0]
-    light = fitting.fit_light_albedo(renderer, model.neutral, neutral_image, np.full((len(model.neutral), 3), 0.6), flat,
-                                     progress=(lambda s: progress("    " + s)) if progress else None)
-    _say(progress, f"    image RMS {light['rms']:.4f} on the neutral render", lines)
+    light = fitting.fit_light_albedo(renderer, model.neutral, neutral_image, np.full((len(model.neutral), 3), 0.6), flat)
+    _say(f"    image RMS {light['rms']:.4f} on the neutral render", lines)
     # the target: a smile with extra activation and a head motion, rendered with the true light
     target = make_target(setup, {"AU12_L": 0.7, "AU12_R": 0.5, "AU26": 0.3},
                          {"zygomaticus_major_L": 0.2, "risorius_R": 0.2}, noise=0.0)
@@ -213,12 +213,11 @@ def image_experiment(setup: Setup, size=(160, 120), progress: Callable | None = 
     target_covered = renderer.render(target.x, model.albedo, true_light).covered
     target_shape = target.X[:setup.anatomy.n_skin]
     for name, f in (("blendshape", setup.blendshape), ("muscle", setup.muscle)):
-        say = (lambda s: progress("    " + s)) if progress else None
-        _say(progress, f"{name} model: rotoscoped curves (Eq. 15)", lines)
-        curves = fitting.fit_curves(f, camera, model.curves, drawn, max_iter=max_iter, progress=say)
-        _say(progress, f"{name} model: shape from shading (Eq. 16)", lines)
+        _say(f"{name} model: rotoscoped curves (Eq. 15)", lines)
+        curves = fitting.fit_curves(f, camera, model.curves, drawn, max_iter=max_iter)
+        _say(f"{name} model: shape from shading (Eq. 16)", lines)
         shading = fitting.fit_shading(f, renderer, target_image, light["albedo"], light["gamma"], curves.pose,
-                                      model.curves, drawn, max_iter=max_iter, progress=say)
+                                      model.curves, drawn, max_iter=max_iter)
         fits[name, "curves"], fits[name, "shading"] = curves, shading
         for stage, fit in (("curves", curves), ("shading", shading)):
             shot = renderer.render(fit.x, light["albedo"], light["gamma"])
@@ -232,8 +231,8 @@ def image_experiment(setup: Setup, size=(160, 120), progress: Callable | None = 
                 "posed_rms": float(np.sqrt(np.mean(np.sum((fit.x - target.x) ** 2, axis=1)))),
                 "curve_rms_px": float(np.sqrt(np.mean(fitting.curve_residuals(camera, fit.x, model.curves, drawn) ** 2) * 2)),
             }
-    _say(progress, f"{'image fit':22s} {'image RMS':>10s} {'shape RMS':>10s} {'posed RMS':>10s} {'curves':>8s}", lines)
+    _say(f"{'image fit':22s} {'image RMS':>10s} {'shape RMS':>10s} {'posed RMS':>10s} {'curves':>8s}", lines)
     for (name, stage), row in table.items():
-        _say(progress, f"{name + ', ' + stage:22s} {row['image_rms']:10.4f} {row['shape_rms'] * 10:8.3f}mm "
+        _say(f"{name + ', ' + stage:22s} {row['image_rms']:10.4f} {row['shape_rms'] * 10:8.3f}mm "
                        f"{row['posed_rms'] * 10:8.3f}mm {row['curve_rms_px']:6.2f}px", lines)
     return ImageResult(target, target_image, drawn, light, fits, table, renderer, lines)

@@ -19,14 +19,14 @@ packed as ``p = (w, theta, t)``, ``n_w + 6`` entries (:class:`Pose`).
   difference, plus the curve term and a prior towards the Eq. 15 result.
 
 Each fit runs Powell's dogleg (:func:`reference.optimize.dogleg`) or, given bounds, nlopt's
-bounded L-BFGS with the adjoint gradient, reports progress through ``progress`` (a callable
-taking one line), and returns a :class:`Fit`.
+bounded L-BFGS with the adjoint gradient, logs one line per iteration (``reference.log_progress()``
+shows them) and returns a :class:`Fit`.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -37,6 +37,8 @@ from .errors import InputError, UnknownNameError, as_array, as_positive
 from .face import euler_rotation, rigid_jacobian, rigid_transform
 from .geometry import closest_on_polyline, mesh_edges
 from .pyramid import GaussianPyramid
+
+log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
 __all__ = ["Pose", "Fit", "fit_geometry", "geometry_objective", "fit_light_albedo", "fit_curves", "curves_objective",
            "fit_shading",
@@ -111,13 +113,13 @@ def _posed(face, p):
     return rigid_transform(x, pose.theta, pose.t), np.hstack([J_w, d_rigid])
 
 
-def _run(fun, jac, p0, method, bounds, fun_and_grad, progress, options):
+def _run(fun, jac, p0, method, bounds, fun_and_grad, options):
     if method == "dogleg":
-        return optimize.dogleg(fun, jac, p0, progress=progress, **options)
+        return optimize.dogleg(fun, jac, p0, **options)
     if method == "nlopt":
         if bounds is None:
             raise InputError("method='nlopt' needs bounds (lower, upper) on p = (w, theta, t)")
-        return optimize.minimize_bounded(fun_and_grad, p0, *bounds, progress=progress, **options)
+        return optimize.minimize_bounded(fun_and_grad, p0, *bounds, **options)
     raise InputError(f"unknown method {method!r}: use 'dogleg' or 'nlopt'")
 
 
@@ -167,7 +169,7 @@ def geometry_objective(face, target, lam: float, vertices, fixed=None):
 
 
 def fit_geometry(face, target, pose0=None, lam: float = 1e-6, vertices=None, fit_rigid: bool = True,
-                 method: str = "dogleg", bounds=None, progress: Callable | None = None, **options) -> Fit:
+                 method: str = "dogleg", bounds=None, **options) -> Fit:
     """Fit controls and a rigid motion to target vertex positions in correspondence (Eq. 12-13).
 
     ``r(p) = [ (R(theta) x(w) + t - x_target)_vertices ; sqrt(lam) w ]``.
@@ -196,7 +198,7 @@ def fit_geometry(face, target, pose0=None, lam: float = 1e-6, vertices=None, fit
     fixed = None if fit_rigid else pose.pack()[n_w:]
     fun, jac, fun_and_grad = geometry_objective(face, target, lam, vertices, fixed)
     p0 = pose.pack() if fixed is None else pose.w
-    res = _run(fun, jac, p0, method, bounds, fun_and_grad, progress, options)
+    res = _run(fun, jac, p0, method, bounds, fun_and_grad, options)
     pose = Pose.unpack(res.x if fixed is None else np.concatenate([res.x, fixed]), n_w)
     x = rigid_transform(face.evaluate(pose.w), pose.theta, pose.t)
     err = np.linalg.norm((x - target)[vertices], axis=1)
@@ -226,7 +228,7 @@ ALBEDO_SMOOTHNESS = 1.0
 
 
 def fit_light_albedo(renderer: render.Renderer, x, image, albedo0, gamma0, lam: float = ALBEDO_SMOOTHNESS,
-                     iterations: int = 40, tol: float = 1e-10, progress: Callable | None = None) -> dict:
+                     iterations: int = 40, tol: float = 1e-10) -> dict:
     """Light ``gamma`` and albedo ``c`` from an image of a face of known shape (Eq. 14).
 
     Alternates: with ``gamma`` fixed, ``(A_c^T A_c + lam L) c = A_c^T (I_target - I_background)``
@@ -269,8 +271,7 @@ def fit_light_albedo(renderer: render.Renderer, x, image, albedo0, gamma0, lam: 
         gamma = np.linalg.lstsq(A_g, (target - background)[covered], rcond=None)[0].reshape(9, 3)
         e = W @ (albedo * (Hn @ gamma)).reshape(-1) + background - target
         energies.append(float(e @ e + lam * albedo.reshape(-1) @ (L @ albedo.reshape(-1))))
-        if progress is not None:
-            progress(f"light/albedo {it + 1:2d}: energy {energies[-1]:.6e}")
+        log.info(f"light/albedo {it + 1:2d}: energy {energies[-1]:.6e}")
         if it > 0 and energies[-2] - energies[-1] <= tol * energies[-2]:
             break
     r = renderer.render(x, albedo, gamma)
@@ -354,7 +355,7 @@ def curves_objective(face, camera: render.Camera, curves: dict, drawn: dict, lam
 
 
 def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=None, lam: float = 1.0,
-               method: str = "dogleg", bounds=None, progress: Callable | None = None, **options) -> Fit:
+               method: str = "dogleg", bounds=None, **options) -> Fit:
     """Fit controls and a rigid motion to curves drawn on an image (Eq. 15).
 
     ``r(p) = [ q - c(q) for every drawn point q ; sqrt(lam) w ]`` (pixels; see
@@ -372,7 +373,7 @@ def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=Non
         if len(q) == 0:
             raise InputError(f"drawn[{name!r}]: expected at least one point, got none")
     fun, jac, fun_and_grad = curves_objective(face, camera, curves, drawn, lam)
-    res = _run(fun, jac, pose.pack(), method, bounds, fun_and_grad, progress, options)
+    res = _run(fun, jac, pose.pack(), method, bounds, fun_and_grad, options)
     pose = Pose.unpack(res.x, n_w)
     x = rigid_transform(face.evaluate(pose.w), pose.theta, pose.t)
     d = curve_residuals(camera, x, curves, drawn).reshape(-1, 2)
@@ -433,7 +434,7 @@ def shading_objective(face, renderer: render.Renderer, image, albedo, gamma, w_p
 
 def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Pose, curves: dict | None = None,
                 drawn: dict | None = None, lam_curves: float = 1e-4, lam_prior: float = 1e-2,
-                levels: int = 3, edges=False, progress: Callable | None = None, **options) -> Fit:
+                levels: int = 3, edges=False, **options) -> Fit:
     """Shape from shading (Eq. 16): the Gaussian pyramid of ``I(p) - I_target``, plus the curve
     term of Eq. 15 and a prior ``|w - w_0|^2`` towards ``pose0`` (the Eq. 15 result).
 
@@ -466,7 +467,7 @@ def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Po
                          "camera); start from a pose that shows it (the Eq. 15 fit)")
     fun, jac, fun_and_grad, shot = shading_objective(face, renderer, image, albedo, gamma, pose0.w, curves, drawn,
                                                      lam_curves, lam_prior, levels, edges)
-    res = optimize.dogleg(fun, jac, pose0.pack(), progress=progress, **options)
+    res = optimize.dogleg(fun, jac, pose0.pack(), **options)
     pose = Pose.unpack(res.x, n_w)
     x, r = shot(res.x)
     cov = r.covered

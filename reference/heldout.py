@@ -20,9 +20,9 @@ tets of the harmonic extension of each surface), failed model evaluations, itera
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -30,6 +30,8 @@ from scipy.spatial import cKDTree
 from . import builder, face, fitting, ict, quasistatics, volumetric
 from .errors import InputError
 from .rig import Rig
+
+log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
 __all__ = ["MOUTH_HELD_OUT", "Row", "mouth_region", "lip_volume", "HeldOut", "make_heldout", "heldout_fits",
            "format_table"]
@@ -85,13 +87,13 @@ class HeldOut:
     mouth: np.ndarray
 
 
-def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", progress: Callable | None = None) -> HeldOut:
+def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric") -> HeldOut:
     """The ICT rig built without ``names``, with its anatomy (``"volumetric"`` or ``"prisms"``)."""
     model = ict.from_ict(ict_path, hold_out=names)
     if flesh == "volumetric":
-        a = volumetric.build_volumetric(model, progress=progress)
+        a = volumetric.build_volumetric(model)
     elif flesh == "prisms":
-        a = builder.build(model, progress=progress)
+        a = builder.build(model)
     else:
         raise InputError(f"flesh must be 'volumetric' or 'prisms', got {flesh!r}")
     rig = Rig.from_model(model)
@@ -109,9 +111,9 @@ def _bounds(h: HeldOut):
 
 def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("free", "bounded", "muscle"),
                  setup: HeldOut | None = None, max_iter: int = 30, muscle_max_iter: int = 15,
-                 progress: Callable | None = print) -> tuple[list[Row], HeldOut]:
+                 ) -> tuple[list[Row], HeldOut]:
     """Fit every held-out shape at every strength with every model (module docstring)."""
-    h = setup or make_heldout(ict_path, names, progress=progress)
+    h = setup or make_heldout(ict_path, names)
     K = h.rig.n_shapes
     fill = h.simulation.harmonic_fill
     v0 = lip_volume(h.simulation, h.simulation.anatomy.X)
@@ -122,19 +124,17 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
             # the target's flesh: its surface extended harmonically, the jaw at rest
             t_change = lip_volume(h.simulation, fill(target, np.zeros(6))) / v0 - 1
             for model in models:
-                say = (lambda line: progress(f"    {line}")) if progress else None
-                if progress:
-                    progress(f"{name} at {s:g}: fitting the {model} model")
+                log.info(f"{name} at {s:g}: fitting the {model} model")
                 t0 = time.perf_counter()
                 if model == "free":
                     fit = fitting.fit_geometry(h.blendshape, target, fit_rigid=False, max_iter=max_iter,
-                                               ftol_rel=1e-10, progress=say)
+                                               ftol_rel=1e-10)
                 elif model == "bounded":
                     fit = fitting.fit_geometry(h.blendshape, target, fit_rigid=False, method="nlopt",
-                                               bounds=_bounds(h), progress=say)
+                                               bounds=_bounds(h))
                 elif model == "muscle":
                     fit = fitting.fit_geometry(h.muscle, target, fit_rigid=False, max_iter=muscle_max_iter,
-                                               ftol_rel=1e-8, progress=say)
+                                               ftol_rel=1e-8)
                 else:
                     raise InputError(f"unknown model {model!r}")
                 seconds = time.perf_counter() - t0
@@ -155,8 +155,7 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
                                 int(np.sum((w[:K] < -1e-6) | (w[:K] > 1 + 1e-6))), change, t_change,
                                 int(getattr(res, "failed", 0)), int(getattr(res, "nit", getattr(res, "nfev", 0))),
                                 seconds, fit.x, w, act, flesh))
-                if progress:
-                    progress("    " + format_table([rows[-1]]).splitlines()[-1])
+                log.info("    " + format_table([rows[-1]]).splitlines()[-1])
     return rows, h
 
 

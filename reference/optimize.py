@@ -33,12 +33,15 @@ Shapes: ``x (n,)``, residuals ``r (m,)``, ``J (m, n)`` dense (the fits have tens
 
 from __future__ import annotations
 
+import logging
 from typing import Callable
 
 import numpy as np
 from scipy.optimize import OptimizeResult
 
 from .errors import InputError
+
+log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
 __all__ = ["dogleg_step", "dogleg", "minimize_bounded"]
 
@@ -63,7 +66,6 @@ def dogleg_step(J: np.ndarray, r: np.ndarray, g: np.ndarray, radius: float) -> t
 
 def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: float = 1e-10,
            xtol: float = 1e-12, ftol: float = 0.0, ftol_rel: float = 1e-14, max_iter: int = 100,
-           progress: Callable[[str], None] | None = None,
            reject: tuple = (RuntimeError,), callback: Callable | None = None) -> OptimizeResult:
     """Minimise ``1/2 |fun(x)|^2`` by Powell's dogleg (module docstring).
 
@@ -78,7 +80,6 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
     ftol_rel : the relative rule: stop when a step is predicted to reduce, or the last taken
         step did reduce, the cost by less than ``ftol_rel`` times the cost
     max_iter : int
-    progress : callable receiving one line per iteration, optional
     reject : exception types that ``fun`` may raise at a trial point (a simulation that does not
         converge there): the step is rejected and the radius halved, as for a cost increase
     callback : callable ``(x, cost)``, optional
@@ -136,8 +137,7 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
             except reject as err:
                 r_new, cost_new = None, np.inf
                 failed += 1
-                if progress is not None:
-                    progress(f"dogleg {k:3d}: the model failed at the trial point: {err}; step rejected")
+                log.info(f"dogleg {k:3d}: the model failed at the trial point: {err}; step rejected")
             rho = (cost - cost_new) / predicted
             reduction = cost - cost_new
             if rho > 0:
@@ -154,9 +154,8 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
             elif rho < 0.25:
                 radius = 0.5 * min(radius, h_norm)
             history.append(cost)
-            if progress is not None:
-                progress(f"dogleg {k:3d}: cost {cost:.6e}  |g| {np.abs(g).max():.1e}  step {h_norm:.1e} ({kind})"
-                         f"  radius {radius:.1e}  {'taken' if rho > 0 else 'rejected'}")
+            log.info(f"dogleg {k:3d}: cost {cost:.6e}  |g| {np.abs(g).max():.1e}  step {h_norm:.1e} ({kind})"
+                     f"  radius {radius:.1e}  {'taken' if rho > 0 else 'rejected'}")
             if rho > 0 and reduction <= ftol_rel * cost:
                 status, message = 4, "cost change below ftol_rel * cost"
                 break
@@ -171,8 +170,7 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
 
 
 def minimize_bounded(fun_and_grad: Callable, x0, lower, upper, algorithm: str = "LD_LBFGS",
-                     ftol_rel: float = 1e-12, xtol_rel: float = 1e-10, max_eval: int = 500,
-                     progress: Callable[[str], None] | None = None) -> OptimizeResult:
+                     ftol_rel: float = 1e-12, xtol_rel: float = 1e-10, max_eval: int = 500) -> OptimizeResult:
     """Minimise a smooth ``F(x)`` within ``lower <= x <= upper`` with nlopt.
 
     Parameters
@@ -211,8 +209,7 @@ def minimize_bounded(fun_and_grad: Callable, x0, lower, upper, algorithm: str = 
             grad[:] = dF
         if F < count["best"]:
             count.update(best=F, x=np.array(x), grad=np.array(dF))
-        if progress is not None:
-            progress(f"nlopt {count['n']:3d}: F {F:.6e}")
+        log.info(f"nlopt {count['n']:3d}: F {F:.6e}")
         return float(F)
 
     opt.set_min_objective(objective)

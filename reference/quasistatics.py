@@ -25,6 +25,7 @@ differentiated: :meth:`QuasistaticResult.require_converged`).
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,6 +36,8 @@ from .errors import InputError, NotConvergedError, as_array
 from .fvm import FVMMesh
 from .linalg import RefinedSolver, SPDSolver
 from .tracks import Tracks
+
+log = logging.getLogger(__name__)  # Newton's residuals at DEBUG (reference.log_progress(logging.DEBUG))
 
 __all__ = ["QuasistaticResult", "NotConvergedError", "QuasistaticProblem", "MuscleSimulation",
            "default_contacts"]
@@ -173,7 +176,7 @@ class QuasistaticProblem:
         return e if np.isfinite(e) else np.inf
 
     def solve(self, X_C, a, M, X0=None, tol: float = 1e-7, max_iter: int = 50, psd="auto",
-              raise_on_failure: bool = True, verbose: bool = False, contact_updates: int = 10,
+              raise_on_failure: bool = True, contact_updates: int = 10,
               keep_factorisation: bool = False, exact_below: float = 1e-3) -> QuasistaticResult:
         """Newton-Raphson with backtracking on the total energy.
 
@@ -241,8 +244,7 @@ class QuasistaticProblem:
                     E = self._safe_energy(X, a, M)
                     g, r = self._gradient(X, a, M)
             residuals.append(r)
-            if verbose:
-                print(f"  newton {it:2d}: max|f_U| {r:.3e}  E {E:.6e}")
+            log.debug(f"newton {it:2d}: max|f_U| {r:.3e}  E {E:.6e}")
             if r <= tol:
                 message = "converged"
                 break

@@ -40,6 +40,8 @@ Si. TetGen, a Delaunay-based quality tetrahedral mesh generator. ACM TOMS 41(2),
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
@@ -57,6 +59,8 @@ from .builder import (
 )
 from .errors import InputError, UnknownNameError
 from .geometry import boundary_loops, self_intersections, vertex_adjacency
+
+log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
 __all__ = ["SOFT_TISSUE_DEPTH", "soft_tissue_depth", "build_volumetric"]
 
@@ -139,7 +143,7 @@ def _zip_loops(a: np.ndarray, b: np.ndarray, xa: np.ndarray, xb: np.ndarray, cen
                     np.stack([a[i % na], b[(j + 1) % nb], b[j % nb]], axis=1))
 
 
-def _clear_of_the_skin(x, tri, bone_tri, A, d, h, say, rounds: int = 30) -> np.ndarray:
+def _clear_of_the_skin(x, tri, bone_tri, A, d, h, rounds: int = 30) -> np.ndarray:
     """Shrink the depth where the bone surface ``x - h d`` cuts the skin or itself.
 
     Offsets of a folded skin (nostrils, eye corners) can pass through the skin's other side or
@@ -159,14 +163,14 @@ def _clear_of_the_skin(x, tri, bone_tri, A, d, h, say, rounds: int = 30) -> np.n
         v = np.unique(bone_tri[bone])
         v = np.unique(np.concatenate([v, A[v].indices]))  # and their neighbours
         h[v] *= 0.7
-        say(f"  the bone surface cuts the skin or itself at {np.unique(bone).size} triangles: "
+        log.info(f"  the bone surface cuts the skin or itself at {np.unique(bone).size} triangles: "
             f"depth shrunk at {v.size} vertices")
     raise InputError(f"the bone surface still cuts the skin or itself after {rounds} rounds of shrinking the depth")
 
 
 def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge: float = 1.6,
                      min_dihedral: float = 10.0, depth_scale: float = 1.0, muscles=None,
-                     bone_margin: float = 0.3, normal_smoothing: int = 10, progress=None) -> Anatomy:
+                     bone_margin: float = 0.3, normal_smoothing: int = 10) -> Anatomy:
     """Build the volumetric anatomy of a surface rig (see the module docstring).
 
     Parameters
@@ -194,7 +198,6 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     except ImportError as err:  # pragma: no cover - depends on the installation
         raise ImportError("the volumetric flesh needs TetGen's Python wrapper: pip install tetgen "
                           "(or the project's extra: pip install -e \".[volumetric]\")") from err
-    say = progress or (lambda msg: None)
     _check_surface(model)
     specs = _muscle_specs(muscles, model)
     if not {"lip_upper", "lip_lower"} <= set(model.groups):
@@ -207,7 +210,7 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
         raise InputError(f"{model.source}: the skin cuts itself at {i.size} pairs of triangles, first near {where} "
                          "cm (lips pressed into each other?); a volume cannot be meshed inside it: repair it "
                          "first, for example with reference.geometry.untangle")
-    say("soft-tissue depths from the forensic table, and the bone surface")
+    log.info("soft-tissue depths from the forensic table, and the bone surface")
     d = _extrusion_directions(x, tri, A, normal_smoothing)
     wanted = _clamped_thickness(x, A, d, depth_scale * soft_tissue_depth(model))
     h, _, _, _ = _settle_thickness(x, tri, A, d, wanted, _prism_tets(tri, V, 1), 1)
@@ -219,7 +222,7 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     on_bone[bone_tri.reshape(-1)] = True
     bone_id = np.full(V, -1)
     bone_id[on_bone] = V + np.arange(on_bone.sum())
-    h = _clear_of_the_skin(x, tri, bone_tri, A, d, h, say)
+    h = _clear_of_the_skin(x, tri, bone_tri, A, d, h)
     Y = (x - h[:, None] * d)[on_bone]
     points = np.concatenate([x, Y])
 
@@ -256,7 +259,7 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
                          f"({', '.join(f'{n} on the {k}' for k, n in zip(kinds, counts))}), first near {where} cm; "
                          "try a smaller depth_scale")
 
-    say(f"TetGen: {len(points)} surface points, {len(faces)} triangles")
+    log.info(f"TetGen: {len(points)} surface points, {len(faces)} triangles")
     switches = f"pq{radius_edge}/{min_dihedral}a{max_volume}YQ"
     try:
         nodes, elems = tetgen.TetGen(points, faces).tetrahedralize(switches=switches)[:2]
@@ -270,16 +273,16 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     tets[neg] = tets[neg][:, [0, 2, 1, 3]]
     X = np.asarray(nodes, dtype=float)
 
-    say("constraining the bone surface to cranium and jaw")
+    log.info("constraining the bone surface to cranium and jaw")
     w = model.jaw_weights
     column = np.flatnonzero(on_bone)  # skin vertex above each bone vertex
     bone_ok = (w[column] <= 0.5 - bone_margin) | (w[column] >= 0.5 + bone_margin)
     constrained = bone_id[column[bone_ok]]
     bone = (w[column[bone_ok]] >= 0.5).astype(np.int64)
     anatomy = Anatomy(X, tets, V, constrained, bone, np.zeros(len(X)), np.asarray(model.jaw_pivot, float), {}, 0)
-    say("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")
+    log.info("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")
     anatomy.jaw_weights = np.clip(anatomy.poisson_solver.solve(w), 0.0, 1.0)
-    say(f"placing {len(specs)} muscles from landmarks")
+    log.info(f"placing {len(specs)} muscles from landmarks")
     h_lips = np.where(lips, wanted, h)  # the lips have no bone: their muscles sit at the wanted depth
     anatomy.muscles = _place_muscles(specs, model, anatomy, h_lips, d, None)
     return anatomy

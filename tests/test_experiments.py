@@ -20,7 +20,7 @@ def test_target_is_not_a_model_output(setup):
 
 
 def test_pucker_experiment(setup):
-    out = ex.pucker_experiment(setup, progress=None)
+    out = ex.pucker_experiment(setup)
     t, b, m = out.table["target"], out.table["blendshape"], out.table["muscle"]
     assert m["rms_error"] < b["rms_error"] < 0.1  # both fit (within 1 mm); the muscle model better
     # the muscle fit keeps the lips' volume closer to the target's than the blendshape fit
@@ -32,7 +32,7 @@ def test_pucker_experiment(setup):
 
 
 def test_image_experiment(setup):
-    out = ex.image_experiment(setup, progress=None)
+    out = ex.image_experiment(setup)
     assert out.light["rms"] < 0.02  # light and albedo explain the neutral image
     for name in ("blendshape", "muscle"):
         curves, shading = out.table[name, "curves"], out.table[name, "shading"]

@@ -57,12 +57,13 @@ def test_geometry_fit_recovers_rig_controls_and_head_motion(bf):
     assert np.abs(sub.pose.w - w_true).max() < 1e-6
 
 
-def test_geometry_fit_recovers_muscle_controls(mf):
+def test_geometry_fit_recovers_muscle_controls(mf, caplog):
     w_true = controls(mf, AU12_L=0.5, AU18=0.3, jaw_rx=0.03)
     target = face.rigid_transform(mf.evaluate(w_true), THETA, T)
-    lines = []
-    fit = fitting.fit_geometry(mf, target, lam=0.0, progress=lines.append)
-    assert lines and lines[0].startswith("dogleg")
+    with caplog.at_level("INFO", logger="reference"):
+        fit = fitting.fit_geometry(mf, target, lam=0.0)
+    lines = [r.getMessage() for r in caplog.records if r.name == "reference.optimize"]
+    assert lines and lines[0].startswith("dogleg")  # one logged line per iteration
     assert np.abs(fit.pose.w - w_true).max() < 1e-6
     assert np.abs(fit.pose.t - T).max() < 1e-6
     assert fit.report["rms_error"] < 1e-6

@@ -20,7 +20,7 @@ def _neutral_mouth_rms(h, target):
 def test_blendshape_fits_of_held_out_shapes(ict_path, held):
     assert "mouthSmile_L" not in held.rig.names and "mouthSmile_R" in held.rig.names
     rows, _ = heldout.heldout_fits(ict_path, names=("mouthSmile_L",), strengths=(0.5,), setup=held,
-                                   models=("free", "bounded"), progress=None)
+                                   models=("free", "bounded"))
     free, bounded = rows
     target = ict.expression(ict_path, "mouthSmile_L", 0.5)
     neutral = _neutral_mouth_rms(held, target)
@@ -44,7 +44,7 @@ def test_muscle_fit_of_a_held_out_shape(ict_path, held):
     # held to [0, 1], with few activations and no failed evaluation (measured: mouth RMS 0.37 mm
     # against 0.47 bounded, 0.44 free and 1.98 for the neutral; 3 of 17 activations; about 5 min)
     rows, _ = heldout.heldout_fits(ict_path, names=("mouthStretch_R",), strengths=(0.5,), setup=held,
-                                   muscle_max_iter=3, progress=None)
+                                   muscle_max_iter=3)
     free, bounded, muscle = rows
     target = ict.expression(ict_path, "mouthStretch_R", 0.5)
     assert muscle.failed == 0

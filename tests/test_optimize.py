@@ -66,9 +66,15 @@ def test_dogleg_step_kinds_and_radius():
         assert kind in ("steepest", "dogleg") and abs(np.linalg.norm(h) - radius) < 1e-12
 
 
-def test_progress_and_bad_input():
-    lines = []
-    opt.dogleg(rosenbrock, rosenbrock_jac, [-1.2, 1.0], max_iter=3, progress=lines.append)
+def _logged(caplog, call):
+    caplog.clear()
+    with caplog.at_level("INFO", logger="reference.optimize"):
+        out = call()
+    return out, [r.getMessage() for r in caplog.records if r.name == "reference.optimize"]
+
+
+def test_progress_and_bad_input(caplog):
+    _, lines = _logged(caplog, lambda: opt.dogleg(rosenbrock, rosenbrock_jac, [-1.2, 1.0], max_iter=3))
     assert len(lines) == 3 and lines[0].startswith("dogleg")
     with pytest.raises(ValueError, match="Jacobian has shape"):
         opt.dogleg(rosenbrock, lambda x: np.zeros((3, 2)), [0.0, 0.0])
@@ -116,7 +122,7 @@ def test_no_evaluations_wasted_at_convergence():
     assert res.nfev <= 10 and res.rejected <= 1
 
 
-def test_a_rejected_step_shrinks_the_radius_below_its_length():
+def test_a_rejected_step_shrinks_the_radius_below_its_length(caplog):
     f, jac = _tanh_problem()
     lines, calls = [], [0]
 
@@ -126,7 +132,7 @@ def test_a_rejected_step_shrinks_the_radius_below_its_length():
             raise RuntimeError("no answer here")
         return f(x)
 
-    res = opt.dogleg(failing_once, jac, np.zeros(6), radius=100.0, progress=lines.append)
+    res, lines = _logged(caplog, lambda: opt.dogleg(failing_once, jac, np.zeros(6), radius=100.0))
     assert res.rejected == 1 and res.failed == 1 and "no answer here" in lines[0]
     radius_after = float(lines[1].split("radius ")[1].split()[0])
     first_step = float(lines[1].split("step ")[1].split()[0])

@@ -25,11 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import anatomy, builder, gradcheck, io, viz
+from reference import anatomy, builder, gradcheck, io, log_progress, viz
 from reference.poisson import DirichletSolver
 from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
+log_progress()  # show the long steps' progress lines (the library logs them)
 OUT = Path(os.environ.get("REFERENCE_OUT", Path(__file__).resolve().parent / "out"))
 model = io.load_default("tiny" if SMOKE else "small")
 rig = Rig.from_model(model)
@@ -44,7 +45,7 @@ rig = Rig.from_model(model)
 # are the skin vertices, so the surface is $x = E X$ with $E = [I\ 0]$.
 
 # %%
-built = builder.build(model, progress=lambda m: print("  ", m))
+built = builder.build(model)  # its steps are logged (log_progress above shows them)
 print(built.quality())
 stored = anatomy.Anatomy.from_model(model)  # the same thing, as shipped in data_small/
 assert np.array_equal(built.tets, stored.tets) and np.allclose(built.X, stored.X, atol=1e-8)

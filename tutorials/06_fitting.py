@@ -22,9 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import experiments, face, fitting, io, optimize, viz
+from reference import experiments, face, fitting, io, log_progress, optimize, viz
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
+log_progress()  # show the long steps' progress lines (the library logs them)
 OUT = Path(os.environ.get("REFERENCE_OUT", Path(__file__).resolve().parent / "out"))
 ITERATIONS = 8 if SMOKE else 15
 
@@ -71,7 +72,7 @@ for f in (setup.blendshape, setup.muscle):
 # three surfaces), and how many controls each fit uses.
 
 # %%
-pucker = experiments.pucker_experiment(setup, progress=lambda line: None)
+pucker = experiments.pucker_experiment(setup)
 print("\n".join(pucker.lines[-4:]))
 table = pucker.table
 assert table["muscle"]["nonzero"] < table["blendshape"]["nonzero"]
@@ -89,7 +90,7 @@ assert table["muscle"]["nonzero"] < table["blendshape"]["nonzero"]
 #    columns of $dI/dw = (dI/dx)(dx/dw)$ from lesson 5.
 
 # %%
-image = experiments.image_experiment(setup, progress=lambda line: None, max_iter=ITERATIONS)
+image = experiments.image_experiment(setup, max_iter=ITERATIONS)
 print("\n".join(image.lines[-5:]))
 for name in ("blendshape", "muscle"):
     assert image.table[name, "shading"]["image_rms"] < image.table[name, "curves"]["image_rms"]

@@ -31,10 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import geometry, ict, jaw, quasistatics, viz, volumetric
+from reference import geometry, ict, jaw, log_progress, quasistatics, viz, volumetric
 from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
+log_progress()  # show the long steps' progress lines (the library logs them)
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))
 ICT = Path(os.environ.get("REFERENCE_ICT", Path("..") / "shared" / "ict_face" / "ict_face.npz"))
 if not ICT.is_file():
