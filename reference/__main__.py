@@ -39,6 +39,22 @@ def _load(spec: str) -> io.FaceModel:
     return io.load(spec)
 
 
+def _bar(items, desc: str, unit: str):
+    """A progress bar over the items of a long step, on a terminal only (stderr; not in pipes,
+    logs or tests)."""
+    from tqdm import tqdm
+
+    items = list(items)
+    return tqdm(items, desc=f"    {desc}", unit=unit, leave=False, disable=not sys.stderr.isatty())
+
+
+def _write(line: str) -> None:
+    """A line of output that does not break a progress bar."""
+    from tqdm import tqdm
+
+    tqdm.write(line, file=sys.stdout)
+
+
 class _Progress:
     """Prints numbered steps with elapsed time, so long runs show where they are."""
 
@@ -198,7 +214,7 @@ def simulation_pictures(model, out: Path, progress) -> list:
     sim = quasistatics.MuscleSimulation(anat, rig, collisions=contacts)
     print(f"    {'pose':13s} {'Newton':>6s} {'max |f_U|':>10s} {'time':>7s} {'|x - x_rig|':>11s} {'contacts':>8s}  most active")
     skins, fleshes, acts, titles = [], [], [], []
-    for name, (w, jaw) in table.items():
+    for name, (w, jaw) in _bar(table.items(), "simulating", "pose"):
         b, j = rig.weights(**w), np.array([jaw, 0, 0, 0, 0, 0])
         t = _time.perf_counter()
         res = sim.solve(b, j, max_iter=100)
@@ -209,8 +225,8 @@ def simulation_pictures(model, out: Path, progress) -> list:
             n_contacts = len(contacts.lips.active_pairs(res.X)[0])
         gap = np.abs(res.X[:anat.n_skin] - rig.evaluate(b, j)).max()
         top = np.argsort(-a)[:2]
-        print(f"    {name:13s} {res.iterations:6d} {res.residual:10.1e} {_time.perf_counter() - t:6.1f}s {gap:9.3f}cm "
-              f"{n_contacts:8d}  " + ", ".join(f"{sim.muscles.names[k]} {a[k]:.2f}" for k in top), flush=True)
+        _write(f"    {name:13s} {res.iterations:6d} {res.residual:10.1e} {_time.perf_counter() - t:6.1f}s {gap:9.3f}cm "
+               f"{n_contacts:8d}  " + ", ".join(f"{sim.muscles.names[k]} {a[k]:.2f}" for k in top))
         skins.append(res.X[:anat.n_skin])
         fleshes.append(res.X)
         acts.append(a)
@@ -296,12 +312,13 @@ def ict_run(args) -> int:
     print(f"    {anat.quality()}; {len(anat.constrained)} on the bones; {_time.perf_counter() - t:.0f} s")
     progress("simulating two expressions of the rig (Eq. 6)")
     skins, fleshes, acts, titles = [], [], [], []
-    for label, weights in (("smile (right) 0.5", {"mouthSmile_R": 0.5}), ("jaw open 0.3", {"jawOpen": 0.3})):
+    for label, weights in _bar((("smile (right) 0.5", {"mouthSmile_R": 0.5}), ("jaw open 0.3", {"jawOpen": 0.3})),
+                               "simulating", "expression"):
         b, j = ict_module.controls(h.model, **weights)
         t = _time.perf_counter()
         res = h.simulation.solve(b, j, raise_on_failure=False, max_iter=60)
-        print(f"    {label:18s} converged {res.converged} in {res.iterations} Newton steps, {_time.perf_counter() - t:.0f} s, "
-              f"{res.inverted} tets inverted at the answer", flush=True)
+        _write(f"    {label:18s} converged {res.converged} in {res.iterations} Newton steps, "
+               f"{_time.perf_counter() - t:.0f} s, {res.inverted} tets inverted at the answer")
         skins.append(res.X[:anat.n_skin])
         fleshes.append(res.X)
         acts.append(h.simulation.muscles.activations(b, j))

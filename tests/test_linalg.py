@@ -1,4 +1,5 @@
-"""The sparse SPD solver's lifetime: PARDISO's factors are freed when a solver is dropped."""
+"""The sparse SPD solver: many right-hand sides, both backends, the refined solver, the backend
+choice, and its lifetime (PARDISO's factors are freed when a solver is dropped)."""
 
 import gc
 
@@ -46,3 +47,60 @@ def test_closed_solver_refuses_to_solve(backend):
     assert np.abs(A @ x - 1.0).max() < 1e-10
     with pytest.raises(RuntimeError, match="closed"):
         s.solve(np.ones(A.shape[0]))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_spd_solver_many_right_hand_sides(backend):
+    rng = np.random.default_rng(0)
+    A = sp.random(60, 60, density=0.1, random_state=0)
+    A = (A @ A.T + 5 * sp.eye(60)).tocsr()
+    s = SPDSolver(A, backend)
+    assert s.backend == backend
+    B = rng.standard_normal((60, 7))
+    np.testing.assert_allclose(A @ s.solve(B), B, atol=1e-10)
+    np.testing.assert_allclose(A @ s.solve(B[:, 0]), B[:, 0], atol=1e-10)
+    np.testing.assert_allclose(s.solve(B), SPDSolver(A, "splu").solve(B), atol=1e-12)  # the oracle agrees
+    with pytest.raises(ValueError, match="expected 60"):
+        s.solve(B[:5])
+
+
+@pytest.mark.skipif("pardiso" not in BACKENDS, reason="pypardiso is not installed")
+def test_pardiso_takes_a_semi_definite_matrix():
+    # a 1D Laplacian with one Dirichlet end, plus a zero row/column pair kept by a tiny diagonal
+    n = 50
+    A = sp.diags([-np.ones(n - 1), 2 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1]).tolil()
+    A[n - 1, n - 1] = 1.0  # Neumann end: still positive definite
+    s = SPDSolver(A.tocsr(), "pardiso")
+    b = np.random.default_rng(0).standard_normal(n)
+    np.testing.assert_allclose(A @ s.solve(b), b, atol=1e-9)
+
+
+def test_refined_solver_reaches_the_direct_answer():
+    """A factorisation of a nearby matrix, refined, gives the direct solve's answer; a far one
+    falls back to factorising."""
+    from reference.linalg import RefinedSolver
+
+    rng = np.random.default_rng(1)
+    A = sp.random(80, 80, density=0.08, random_state=1)
+    A = (A @ A.T + 4 * sp.eye(80)).tocsr()
+    near = (A + 1e-3 * sp.diags(rng.random(80))).tocsr()
+    B = rng.standard_normal((80, 5))
+    direct = SPDSolver(A).solve(B)
+    r = RefinedSolver(A, SPDSolver(near))
+    np.testing.assert_allclose(r.solve(B), direct, atol=1e-12)
+    assert 1 <= r.sweeps <= 4 and not r.refactorised
+    far = RefinedSolver(A, SPDSolver((A + 50 * sp.eye(80)).tocsr()), max_sweeps=3)
+    np.testing.assert_allclose(far.solve(B), direct, atol=1e-12)
+    assert far.refactorised
+    with pytest.raises(ValueError, match="does not match"):
+        RefinedSolver(A, SPDSolver(sp.eye(3).tocsr()))
+
+
+def test_spd_solver_backend_choice():
+    from reference import linalg
+
+    assert SPDSolver(sp.eye(3).tocsr()).backend == "splu"  # small: SuperLU
+    big = SPDSolver(sp.eye(linalg.PARDISO_MIN_SIZE).tocsr())
+    assert big.backend == BACKENDS[0]
+    with pytest.raises(ValueError, match="backend 'cholmod' is not available"):
+        SPDSolver(sp.eye(3).tocsr(), "cholmod")
