@@ -157,7 +157,7 @@ def _tiny():
 
 def cases() -> list[Case]:
     """Every case, built from seeds and the tiny model (the same arrays every call)."""
-    from .render import vertex_normals
+    from .geometry import vertex_normals
     from .rig import Rig
 
     model, anat = _tiny()
