@@ -109,3 +109,14 @@ def test_the_pytest_entry_from_outside_the_package(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(tmp_path)],
                           capture_output=True, text=True, cwd=tmp_path)
     assert proc.returncode == 0 and "1 passed" in proc.stdout, proc.stdout + proc.stderr
+
+
+def test_the_lip_case_crosses_every_band_of_the_penalty():
+    from reference.collisions import signed_distance
+
+    case = oracle.select("lip_forces*")[0]
+    X, pairs, onset, delta = (case.inputs[k] for k in ("X", "pairs", "onset", "delta"))
+    s, _ = signed_distance(*(X[pairs[:, i]] for i in range(4)))
+    g = onset - s
+    assert (g < 0).sum() >= 3 and ((g > 0) & (g < delta)).sum() >= 3 and (g > delta).sum() >= 3
+    assert (onset < delta).sum() >= 3  # and pairs with a rest onset below delta
