@@ -102,7 +102,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError, InvertedElementError, UnknownNameError
+from .errors import InputError, InvertedElementError, UnknownNameError, as_array
 
 __all__ = [
     "Material", "InvertedElementError", "invariant_derivatives", "volume_factor", "TERMS",
@@ -359,8 +359,6 @@ def check_inputs(F, d=None, a=None, material: Material | None = None):
     """The arguments of the public functions, checked (``InputError`` naming the one that is wrong):
     ``F`` a finite (T, 3, 3) array; ``d`` (T, 3) rows of unit length, or zero where no fibre runs;
     ``a`` (T,) activations in [0, 1].  Returns them as float arrays."""
-    from .errors import as_array
-
     F = as_array("F", F, (None, 3, 3))
     T = len(F)
     if d is not None:

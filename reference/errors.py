@@ -25,7 +25,7 @@ import numbers
 import numpy as np
 
 __all__ = ["FaceKitError", "InputError", "UnknownNameError", "ModelFormatError", "InvertedElementError",
-           "NotConvergedError", "FaceEvaluationError", "as_array", "as_positive", "as_choice", "as_name"]
+           "NotConvergedError", "FaceEvaluationError", "as_array", "as_positive"]
 
 
 class FaceKitError(Exception):
@@ -123,18 +123,3 @@ def as_positive(name: str, value, allow_zero: bool = False) -> float:
     if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         raise InputError(f"{name}: expected a finite number {'>= 0' if allow_zero else '> 0'}, got {value!r}")
     return v
-
-
-def as_choice(name: str, value, choices) -> str:
-    """``value`` if it is one of ``choices``, else :class:`InputError` listing them."""
-    if not isinstance(value, str) or value not in choices:
-        raise InputError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
-    return value
-
-
-def as_name(what: str, value, known) -> str:
-    """``value`` if it is among ``known`` names, else :class:`UnknownNameError` listing them."""
-    known = list(known)
-    if value not in known:
-        raise UnknownNameError(f"unknown {what} {value!r}; known: {', '.join(map(str, known))}")
-    return value

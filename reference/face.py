@@ -108,7 +108,7 @@ class MuscleFace(BlendshapeFace):
         if not result.converged:
             raise FaceEvaluationError(f"the simulation did not converge at w = {np.round(w, 3).tolist()}: "
                                       f"{result.message}, residual {result.residual:.1e} after "
-                                      f"{result.iterations} iterations")
+                                      f"{result.iterations} iterations", cause=result)
         self._result = result
         self._w, self._sens = w.copy(), None
         return self._result

@@ -99,3 +99,16 @@ def test_rigid_transform_and_derivatives():
     res = gc.check_jacobian(lambda y: face.rigid_transform(y.reshape(-1, 3), theta, t),
                             np.kron(np.eye(len(x)), R2), x.reshape(-1), tol=1e-8)
     assert res.ok, str(res)
+
+
+def test_a_failed_evaluation_carries_its_cause(faces):
+    from reference.errors import FaceEvaluationError
+
+    _, mf = faces
+    fresh = qs.MuscleSimulation(mf.sim.anatomy, mf.sim.rig)  # no last state to start next to
+    stuck = face.MuscleFace(fresh, max_iter=0, continuation=0)  # and no Newton step allowed
+    w = controls(mf.rig)
+    with pytest.raises(FaceEvaluationError, match="did not converge") as err:
+        stuck.evaluate(w)
+    assert err.value.cause is not None and not err.value.cause.converged
+    assert err.value.cause.controls is not None and np.array_equal(err.value.cause.controls[0], mf.split(w)[0])
