@@ -22,10 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import experiments, face, fitting, io, log_progress, optimize, viz
+from reference import experiments, face, fitting, io, optimize, viz
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
-log_progress()  # show the long steps' progress lines (the library logs them)
 OUT = Path(os.environ.get("REFERENCE_OUT", Path(__file__).resolve().parent / "out"))
 ITERATIONS = 8 if SMOKE else 15
 
