@@ -101,7 +101,9 @@ class MuscleFace(BlendshapeFace):
         last = self.sim.last
         if last is not None and last.factorisation is not None and last.controls is not None \
                 and last.extra_activation is None:
-            sens = Sensitivity(self.sim, last, *last.controls)
+            # the derivatives at the last state: those the Jacobian there already built, if any
+            sens = self._sens if (self._sens is not None and self._result is last) else \
+                Sensitivity(self.sim, last, *last.controls)
             dp = np.concatenate([b - last.controls[0], j - last.controls[1]])
             starts.append(last.X + sens.jvp(dp).reshape(-1, 3))
         result = self.sim.solve(b, j, warm="last", raise_on_failure=False, starts=starts, **self.options)
