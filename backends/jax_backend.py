@@ -11,9 +11,14 @@ again from their definitions: Mooney-Rivlin on the deviatoric invariants with th
 
 from __future__ import annotations
 
+import functools
+import hashlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 jax.config.update("jax_enable_x64", True)
 
@@ -79,45 +84,65 @@ def _m(material):
     return {k: float(v) for k, v in material.items()}
 
 
+def _key(material):
+    """A hashable form of the material, for the compiled functions below."""
+    return tuple(sorted(_m(material).items()))
+
+
+@functools.lru_cache(maxsize=8)
+def _density_fns(key):
+    """The compiled (jit of vmap) density, P and dP/dF for one material: compiled once per
+    material and process, whichever case asks first (a cache of code, not of answers)."""
+    m = dict(key)
+    psi = lambda F_, d_, a_: _psi(F_, d_, a_, m)  # noqa: E731
+    zero_d = jnp.zeros(3)
+    iso = lambda F_: _psi(F_, zero_d, 0.0, m)  # noqa: E731
+    fib = lambda F_, d_, a_: _psi(F_, d_, a_, m) - _psi(F_, zero_d, 0.0, m)  # noqa: E731
+    return {"psi": jax.jit(jax.vmap(psi)), "P": jax.jit(jax.vmap(jax.grad(psi))),
+            "dP": jax.jit(jax.vmap(jax.hessian(psi))), "iso_dP": jax.jit(jax.vmap(jax.hessian(iso))),
+            "fib_dP": jax.jit(jax.vmap(jax.hessian(fib)))}
+
+
+def _check_fibres(d):
+    """The contract's refusal: fibre directions are unit vectors or zero rows."""
+    n = np.linalg.norm(np.asarray(d), axis=1)
+    bad = (np.abs(n - 1.0) > 1e-6) & (n > 0)
+    if bad.any():
+        raise ValueError(f"fibre directions must be unit vectors or zero: {int(bad.sum())} rows are not")
+
+
 def energy_density(F, d, a, material):
-    m = _m(material)
-    return np.asarray(jax.vmap(lambda F_, d_, a_: _psi(F_, d_, a_, m))(F, d, a))
+    _check_fibres(d)
+    return np.asarray(_density_fns(_key(material))["psi"](F, d, a))
 
 
 def first_piola(F, d, a, material):
-    m = _m(material)
-    return np.asarray(jax.vmap(jax.grad(lambda F_, d_, a_: _psi(F_, d_, a_, m)))(F, d, a))
+    _check_fibres(d)
+    return np.asarray(_density_fns(_key(material))["P"](F, d, a))
 
 
 def first_piola_derivative(F, d, a, material):
-    m = _m(material)
-    return np.asarray(jax.vmap(jax.hessian(lambda F_, d_, a_: _psi(F_, d_, a_, m)))(F, d, a))
+    _check_fibres(d)
+    return np.asarray(_density_fns(_key(material))["dP"](F, d, a))
 
 
 # ----------------------------------------------------------------------------- the flesh
 def _element_setup(X_rest, tets):
     D = X_rest[tets[:, 1:]] - X_rest[tets[:, :1]]  # (T, 3, 3), rows x_i - x_0
     vol = np.linalg.det(D) / 6.0
+    if np.any(vol <= 0):
+        raise ValueError(f"{int(np.sum(vol <= 0))} rest tets have non-positive volume (inverted or flat)")
     Dinv = np.linalg.inv(D)
     G = np.concatenate([-Dinv.sum(axis=2, keepdims=True).transpose(0, 2, 1), np.transpose(Dinv, (0, 2, 1))], axis=1)
     return G, vol  # G[t, a] = grad of the hat function of corner a
 
 
-def _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, material):
-    """A function of one element's corner positions (4, 3) (and which element) to its energy:
-    the isotropic part, plus every (muscle, tet) fibre term of that tet."""
-    m = _m(material)
-    G, vol = _element_setup(np.asarray(X_rest), np.asarray(tets))
-    T = len(tets)
-    # the fibre pairs of each tet, padded to the most any tet has (zero directions pad)
-    per_tet = np.bincount(fibre_tets, minlength=T)
-    width = max(int(per_tet.max()) if len(fibre_tets) else 0, 1)
-    order = np.argsort(fibre_tets, kind="stable")
-    slot = np.arange(len(fibre_tets)) - np.repeat(np.cumsum(per_tet) - per_tet, per_tet)
-    dirs = np.zeros((T, width, 3))
-    acts = np.zeros((T, width))
-    dirs[fibre_tets[order], slot] = fibre_dirs[order]
-    acts[fibre_tets[order], slot] = np.asarray(a)[fibre_muscle[order]]
+@functools.lru_cache(maxsize=8)
+def _element_fns(key):
+    """One element's energy as a function of its corner positions (4, 3), its shape gradients,
+    volume, fibre directions and activations (the isotropic part plus every (muscle, tet) fibre
+    term of the tet), and its compiled derivatives, for one material."""
+    m = dict(key)
     zero_d = jnp.zeros(3)
 
     def energy(x, G_t, vol_t, dirs_t, acts_t):
@@ -126,20 +151,38 @@ def _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, mat
         fib = jnp.sum(jax.vmap(lambda d_, a_: _psi(F, d_, a_, m) - _psi(F, zero_d, 0.0, m))(dirs_t, acts_t))
         return vol_t * (iso + fib)
 
-    return energy, G, vol, dirs, acts
+    return {"E": jax.jit(jax.vmap(energy)), "grad": jax.jit(jax.vmap(jax.grad(energy))),
+            "hessian": jax.jit(jax.vmap(jax.hessian(energy))),
+            "grad_acts": jax.jit(jax.vmap(jax.jacfwd(jax.grad(energy), argnums=4)))}
+
+
+def _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, material):
+    """The element functions and their per-element inputs, the fibre pairs of each tet padded to
+    the most any tet has (zero directions pad)."""
+    G, vol = _element_setup(np.asarray(X_rest), np.asarray(tets))
+    T = len(tets)
+    per_tet = np.bincount(fibre_tets, minlength=T)
+    width = max(int(per_tet.max()) if len(fibre_tets) else 0, 1)
+    order = np.argsort(fibre_tets, kind="stable")
+    slot = np.arange(len(fibre_tets)) - np.repeat(np.cumsum(per_tet) - per_tet, per_tet)
+    dirs = np.zeros((T, width, 3))
+    acts = np.zeros((T, width))
+    dirs[fibre_tets[order], slot] = fibre_dirs[order]
+    acts[fibre_tets[order], slot] = np.asarray(a)[fibre_muscle[order]]
+    return _element_fns(_key(material)), G, vol, dirs, acts
 
 
 def fvm_forces(X_rest, tets, X, fibre_tets, fibre_dirs, fibre_muscle, a, material):
-    energy, G, vol, dirs, acts = _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, material)
-    grads = jax.vmap(jax.grad(energy))(jnp.asarray(X)[tets], G, vol, dirs, acts)  # (T, 4, 3)
+    fns, G, vol, dirs, acts = _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, material)
+    grads = fns["grad"](jnp.asarray(X)[tets], G, vol, dirs, acts)  # (T, 4, 3)
     f = np.zeros_like(np.asarray(X, dtype=float))
     np.add.at(f, tets, -np.asarray(grads))
     return f
 
 
 def fvm_hessian(X_rest, tets, X, fibre_tets, fibre_dirs, fibre_muscle, a, material):
-    energy, G, vol, dirs, acts = _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, material)
-    H = np.asarray(jax.vmap(jax.hessian(energy))(jnp.asarray(X)[tets], G, vol, dirs, acts))  # (T, 4, 3, 4, 3)
+    fns, G, vol, dirs, acts = _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, material)
+    H = np.asarray(fns["hessian"](jnp.asarray(X)[tets], G, vol, dirs, acts))  # (T, 4, 3, 4, 3)
     n = 3 * len(X)
     dof = (3 * np.asarray(tets)[:, :, None] + np.arange(3)).reshape(len(tets), 12)
     out = np.zeros((n, n))
@@ -219,8 +262,12 @@ def _lip_energy(z, onset, k, delta):
     return k * jnp.where(g < delta, g ** 3 / (6 * delta), g * g / 2 - delta * g / 2 + delta * delta / 6)
 
 
+_lip_grad = jax.jit(jax.vmap(jax.grad(_lip_energy), in_axes=(0, 0, None, None)))
+_lip_hessian = jax.jit(jax.vmap(jax.hessian(_lip_energy), in_axes=(0, 0, None, None)))
+
+
 def lip_forces(X, pairs, onset, stiffness, delta):
-    grads = jax.vmap(jax.grad(_lip_energy), in_axes=(0, 0, None, None))(
+    grads = _lip_grad(
         jnp.asarray(X)[pairs], jnp.asarray(onset), float(stiffness), float(delta))
     f = np.zeros_like(np.asarray(X, dtype=float))
     np.add.at(f, pairs, -np.asarray(grads))
@@ -228,10 +275,180 @@ def lip_forces(X, pairs, onset, stiffness, delta):
 
 
 def lip_hessian(X, pairs, onset, stiffness, delta):
-    H = np.asarray(jax.vmap(jax.hessian(_lip_energy), in_axes=(0, 0, None, None))(
+    H = np.asarray(_lip_hessian(
         jnp.asarray(X)[pairs], jnp.asarray(onset), float(stiffness), float(delta)))  # (P, 4, 3, 4, 3)
     n = 3 * len(X)
     dof = (3 * np.asarray(pairs)[:, :, None] + np.arange(3)).reshape(len(pairs), 12)
     out = np.zeros((n, n))
     np.add.at(out, (dof[:, :, None], dof[:, None, :]), H.reshape(len(pairs), 12, 12))
     return out
+
+
+# ----------------------------------------------------------------------------- projected stiffness
+def _clamp(H):
+    """Each symmetric 9 x 9 matrix with its negative eigenvalues set to zero (a plain eigh)."""
+    A = H.reshape(-1, 9, 9)
+    A = 0.5 * (A + np.transpose(A, (0, 2, 1)))
+    w, Q = np.linalg.eigh(A)
+    return ((Q * np.maximum(w, 0.0)[:, None, :]) @ np.transpose(Q, (0, 2, 1))).reshape(H.shape)
+
+
+def projected_stiffness(F, d, a, material):
+    """The isotropic and the fibre parts of the autodiff ``dP/dF``, each clamped by eigh, summed."""
+    fns = _density_fns(_key(material))
+    iso, fib = fns["iso_dP"](F), fns["fib_dP"](F, d, a)
+    return _clamp(np.asarray(iso)) + _clamp(np.asarray(fib))
+
+
+# ----------------------------------------------------------------------------- the teeth proxy
+def _teeth_energy(X, centre, radii, vertices, bone, pivot, stiffness, j):
+    R = _rotation(jnp.asarray(j[:3])) if bone else jnp.eye(3)
+    t = (pivot - R @ pivot + j[3:]) if bone else jnp.zeros(3)
+    y = (X[vertices] - t) @ R  # each vertex in the bone's rest frame
+    u = (y - centre) / radii
+    phi = 1.0 - jnp.sum(u * u, axis=1)
+    return 0.5 * stiffness * jnp.sum(jnp.maximum(phi, 0.0) ** 2)
+
+
+def teeth_forces(X, centre, radii, vertices, bone, pivot, stiffness, j):
+    g = jax.grad(_teeth_energy)(jnp.asarray(X), centre, radii, vertices, int(bone), pivot, float(stiffness), j)
+    return -np.asarray(g)
+
+
+def teeth_hessian(X, centre, radii, vertices, bone, pivot, stiffness, j):
+    H = jax.hessian(_teeth_energy)(jnp.asarray(X), centre, radii, vertices, int(bone), pivot, float(stiffness), j)
+    return np.asarray(H).reshape(3 * len(X), 3 * len(X))
+
+
+# ----------------------------------------------------------------------------- Poisson, curves, activations
+def dirichlet_solve(X, tets, fixed, values):
+    """Minimise the Dirichlet energy with ``u[fixed] = values``: one dense solve on the free block."""
+    L = laplacian(X, tets)
+    free = np.setdiff1d(np.arange(len(X)), fixed)
+    u = np.zeros((len(X), values.shape[1]))
+    u[fixed] = values
+    u[free] = np.linalg.solve(L[np.ix_(free, free)], -L[np.ix_(free, fixed)] @ values)
+    return u
+
+
+def curve_lengths(C, offsets):
+    lengths = []
+    for m in range(len(offsets) - 1):
+        P = jnp.asarray(C[offsets[m]:offsets[m + 1]])
+        lengths.append(jnp.sum(jnp.linalg.norm(P[1:] - P[:-1], axis=1)))
+    return np.asarray(jnp.stack(lengths))
+
+
+def activations(L, L0, L1):
+    s = np.clip((L0 - L) / (L0 - L1), 0.0, 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+# ----------------------------------------------------------------------------- the quasistatic solve
+def _problem(i):
+    """Energy, gradient and dense Hessian of the whole problem (flesh and tracks) from the element
+    energies' autodiff, and the linear map from activations to each (tet, slot)'s activation."""
+    fns, G, vol, dirs, _ = _element_energies(i["X_rest"], i["tets"], i["fibre_tets"], i["fibre_dirs"],
+                                                i["fibre_muscle"], i["a"], i["material"])
+    tets, tv, k = np.asarray(i["tets"]), np.asarray(i["track_vertices"]), np.asarray(i["track_k"])
+    N, T, width = len(i["X_rest"]), dirs.shape[0], dirs.shape[1]
+    per_tet = np.bincount(i["fibre_tets"], minlength=T)
+    order = np.argsort(i["fibre_tets"], kind="stable")
+    slot = np.arange(len(i["fibre_tets"])) - np.repeat(np.cumsum(per_tet) - per_tet, per_tet)
+    S = np.zeros((T, width, len(i["a"])))
+    S[i["fibre_tets"][order], slot, i["fibre_muscle"][order]] = 1.0
+    dof = (3 * tets[:, :, None] + np.arange(3)).reshape(T, 12)
+    e_all, g_all, h_all = fns["E"], fns["grad"], fns["hessian"]
+    ga_all = fns["grad_acts"]  # d(grad)/d(slot activations)
+
+    def E(X, a):
+        r = X[tv] - i["track_targets"]
+        return float(jnp.sum(e_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a))) + 0.5 * float(np.sum(k * np.sum(r * r, 1)))
+
+    def grad(X, a):
+        g = np.zeros(3 * N)
+        np.add.at(g, dof, np.asarray(g_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a)).reshape(T, 12))
+        np.add.at(g, (3 * tv[:, None] + np.arange(3)).reshape(-1), (k[:, None] * (X[tv] - i["track_targets"])).reshape(-1))
+        return g
+
+    rows, cols = np.broadcast_to(dof[:, :, None], (T, 12, 12)), np.broadcast_to(dof[:, None, :], (T, 12, 12))
+    td = (3 * tv[:, None] + np.arange(3)).reshape(-1)
+
+    def hess(X, a):
+        """Sparse (assembly is bookkeeping; every entry comes from jax.hessian)."""
+        He = np.asarray(h_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a)).reshape(-1)
+        H = sp.coo_matrix((np.concatenate([He, np.repeat(k, 3)]),
+                           (np.concatenate([rows.reshape(-1), td]), np.concatenate([cols.reshape(-1), td]))),
+                          shape=(3 * N, 3 * N))
+        return H.tocsc()
+
+    def grad_a(X, a):
+        Ge = np.asarray(ga_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a)).reshape(T, 12, width)
+        out = np.zeros((3 * N, len(a)))
+        np.add.at(out, dof, np.einsum("tew,twm->tem", Ge, S))
+        return out
+
+    free = np.setdiff1d(np.arange(N), i["fixed"])
+    return E, grad, hess, grad_a, (3 * free[:, None] + np.arange(3)).reshape(-1)
+
+
+def _solve(i):
+    """Newton on the free positions with the autodiff Hessian (shifted until Cholesky succeeds where
+    it is not positive definite), backtracking on the energy, to ``max |grad| <= 1e-11``."""
+    E, grad, hess, grad_a, U = _problem(i)
+    a = np.asarray(i["a"], dtype=float)
+    X_rest, fixed = np.asarray(i["X_rest"], dtype=float), np.asarray(i["fixed"])
+    # start from the fixed vertices' displacement extended harmonically (the backend's own solve)
+    X = X_rest + dirichlet_solve(X_rest, i["tets"], fixed, np.asarray(i["X_fixed"]) - X_rest[fixed])
+    for it in range(100):
+        g = grad(X, a)[U]
+        if np.abs(g).max() <= 1e-11:
+            break
+        H = hess(X, a)[U][:, U]
+        shift = 0.0
+        while True:  # shift the Hessian until its Newton step goes downhill
+            p = -spla.spsolve((H + shift * sp.identity(len(U))).tocsc(), g)
+            if np.all(np.isfinite(p)) and g @ p < 0:
+                break
+            shift = max(4 * shift, 1e-6 * np.abs(H.diagonal()).max())
+        e0, step = E(X, a), 1.0
+        while step > 1e-12:
+            Y = X.copy()
+            Y.reshape(-1)[U] += step * p
+            if E(Y, a) <= e0 + 1e-4 * step * (g @ p):
+                break
+            step *= 0.5
+        X = Y
+    return X, a, grad, hess, grad_a, U
+
+
+_MEMO = {}  # the last solve, by its inputs (dX_da and adjoint of the same case reuse it)
+
+
+def _solved(i):
+    key = hashlib.sha256(b"".join(np.ascontiguousarray(v).tobytes() for k, v in sorted(i.items())
+                                  if k not in ("r", "material")) + repr(sorted(i["material"].items())).encode()
+                         ).hexdigest()
+    if key not in _MEMO:
+        _MEMO.clear()
+        _MEMO[key] = _solve(i)
+    return _MEMO[key]
+
+
+def quasistatic_solve(**i):
+    return _solved(i)[0].copy()
+
+
+def dX_da(**i):
+    """Differentiate ``grad E(X(a), a) = 0``: ``dX_U/da = -H_UU^-1 d(grad E)_U/da``, both by autodiff."""
+    X, a, grad, hess, grad_a, U = _solved(i)
+    out = np.zeros((X.size, len(a)))
+    out[U] = -spla.splu(hess(X, a)[U][:, U].tocsc()).solve(grad_a(X, a)[U])
+    return out
+
+
+def adjoint(r, **i):
+    """``(dX/da)^T r`` by one adjoint solve ``H_UU lam = r_U``, then ``-lam^T d(grad E)_U/da``."""
+    X, a, grad, hess, grad_a, U = _solved(i)
+    lam = spla.spsolve(hess(X, a)[U][:, U].tocsc(), np.asarray(r)[U])
+    return -grad_a(X, a)[U].T @ lam

@@ -9,7 +9,7 @@
 ``info``  validates a model file and prints what it holds.
 ``build`` regenerates the stylised face (``data_small/make_face.py``) at a chosen resolution.
 ``oracle`` writes the golden cases (``oracle dump DIR``) or checks a backend module against them
-          (``oracle check --backend MODULE_OR_FILE [--cases GLOB]``), :mod:`reference.oracle`.
+          (``oracle check --backend MODULE_OR_FILE [--cases GLOB] [--dtype float32]``), :mod:`reference.oracle`.
 """
 
 from __future__ import annotations
@@ -470,7 +470,7 @@ def oracle_command(args) -> int:
         folder = oracle.dump(args.dir)
         print(f"wrote {len(oracle.cases())} cases and manifest.json to {folder}")
         return 0
-    rows = oracle.check(oracle.load_backend(args.backend), args.cases)
+    rows = oracle.check(oracle.load_backend(args.backend), args.cases, dtype=args.dtype, golden=args.golden)
     print(oracle.format_rows(rows))
     return 1 if any(r.status in ("FAIL", "error") for r in rows) else 0
 
@@ -506,6 +506,9 @@ def main(argv=None) -> int:
     q = osub.add_parser("check", help="run a backend on every case it implements and compare")
     q.add_argument("--backend", required=True, help="module name or path to a .py file")
     q.add_argument("--cases", help="glob over case or function names (default all)")
+    q.add_argument("--dtype", default="float64", choices=("float64", "float32"),
+                   help="precision of the inputs handed to the backend and of the tolerance rule")
+    q.add_argument("--golden", help="a folder written by 'oracle dump': take the cases and answers from its files")
     p.set_defaults(func=oracle_command)
     args = parser.parse_args(argv)
     log_progress()  # the steps (numbered here) and the library's progress lines, on stdout

@@ -5,7 +5,9 @@ the same name, arguments and output shape as here (plain NumPy arrays in, an arr
 ``python -m reference oracle check --backend MODULE`` runs every case whose function the module
 has, compares with this package's answer, and prints one row per case; ``oracle dump DIR`` writes
 the cases and answers as files (``CASE.npz`` and ``manifest.json``, the same bytes every time),
-for backends that cannot import Python.
+for backends that cannot import Python; ``oracle check --golden DIR`` checks against such files
+instead of this package's live answers, and ``--dtype float32`` hands the backend single-precision
+inputs and holds it to the float32 rule below.  Units: cm, kPa (forces kPa cm^2), radians.
 
 The contract (shapes: ``V`` surface vertices, ``K`` blendshapes, ``T`` tets or elements, ``N``
 flesh vertices, ``M`` muscles; rows of flattened positions ``3 v + axis``):
@@ -29,7 +31,37 @@ function                   arguments                                            
 ``lip_forces``             X (N,3), pairs (P,4) rows (p, x0, x1, x2), onset (P,),       f (N, 3)
                            stiffness, delta  (the lip penalty of ``collisions``)
 ``lip_hessian``            same                                                         (3N, 3N) dense
+``teeth_forces``           X (N,3), centre (3,), radii (3,), vertices (n,), bone 0 or 1, f (N, 3)
+                           pivot (3,), stiffness, j (6,)  (the ellipsoid proxy, moved by
+                           ``T(j)`` when ``bone`` is 1)
+``teeth_hessian``          same                                                         (3N, 3N) dense
+``projected_stiffness``    as ``energy_density``: the isotropic part of ``dP/dF`` and   (T, 3, 3, 3, 3)
+                           the fibre part, each with its negative eigenvalues (as a
+                           symmetric 9 x 9 matrix) set to zero, then summed
+``dirichlet_solve``        X (N,3), tets (T,4), fixed (B,), values (B, r)  (Eq. 11:     (N, r)
+                           ``L u = 0`` off ``fixed``, ``u = values`` on it)
+``curve_lengths``          C (p,3), offsets (M+1,)  (Eq. 8, polyline lengths)            (M,)
+``activations``            L (M,), L0 (M,), L1 (M,)  (Eq. 9, ``s^2 (3 - 2 s)`` of       (M,)
+                           ``s = clip((L0 - L) / (L0 - L1), 0, 1)``)
+``quasistatic_solve``      the ``fvm_forces`` mesh (without ``X``), fixed (B,),         X (N, 3)
+                           X_fixed (B,3), track_vertices (n,), track_targets (n,3),
+                           track_k (n,)  (Eq. 6: the energy's minimiser with
+                           ``X[fixed] = X_fixed``, from the rest shape)
+``dX_da``                  same (at the solved state)  (Sec. 7)                         (3N, M)
+``adjoint``                same, and r (3N,): ``(dX/da)^T r``                           (M,)
+``render_image``           camera {fx, fy, cx, cy, R (3,3), t (3,), width, height},     (H, W, 3)
+                           x (V,3), triangles (F,3), albedo (V,3), gamma (9,3)
+                           (Eq. 14-15: pinhole, Lambertian, 9 SH coefficients)
+``render_depth``           same; camera ``Z`` of the visible surface, 0 off the face     (H, W)
+``render_dI_dx``           same; rows ``3 (W row + col) + channel``                     (3HW, 3V) dense
+``render_dI_dalbedo``      same                                                         (3HW, 3V) dense
+``render_dI_dgamma``       same; columns ``3 k + channel``                              (3HW, 27) dense
+``pyramid``                image (H,W,3), levels, sigma  (the Gaussian pyramid of the    (n,)
+                           image loss, all levels flattened and stacked)
 =========================  ===========================================================  ==============
+
+Some cases are *refusals*: the contract requires the function to raise (an inverted rest tet,
+fibre directions that are not unit vectors); a backend that returns a value there fails.
 
 Tolerances are derived per case, not guessed: the difference allowed is
 ``rtol * max|reference|`` with ``rtol = condition * eps`` for the dtype (``eps = 2.2e-16`` for
@@ -37,7 +69,10 @@ float64, ``1.2e-7`` for float32) and a stated ``condition`` per function: how ma
 formula loses (the number of terms summed and the cancellation in it, measured on the
 reference against an independent engine): 1e3 for plain sums (rig, SH, tracks, Laplacian), 1e4
 for ``P`` and the forces (invariant chains), 1e5 for ``dP/dF`` and the stiffness (second
-derivatives through ``J^(-5/3)``-type factors and the inversion extension).
+derivatives through ``J^(-5/3)``-type factors and the inversion extension).  The solve and its
+sensitivities are iterative: their tolerance has a floor, :data:`SOLVE_RTOL`, stated with the
+stopping rule (the reference stops its Newton iteration at ``max |f_free| <= 1e-10``
+kPa cm^2; a backend that stops at ``1e-8`` or below passes).
 """
 
 from __future__ import annotations
@@ -57,15 +92,21 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["CONTRACT", "Case", "cases", "reference_output", "dump", "check", "Row", "format_rows",
+__all__ = ["CONTRACT", "Case", "cases", "reference_output", "dump", "load_case", "check", "Row", "format_rows",
            "pytest_check"]
 
 VERSION = "1"
 EPS = {"float64": float(np.finfo(np.float64).eps), "float32": float(np.finfo(np.float32).eps)}
 CONDITION = {"rig_evaluate": 1e3, "rig_jacobian": 1e3, "energy_density": 1e4, "first_piola": 1e4,
              "first_piola_derivative": 1e5, "fvm_forces": 1e4, "fvm_hessian": 1e5, "laplacian": 1e3,
-             "sh_basis": 1e3, "tracks_forces": 1e3, "lip_forces": 1e4, "lip_hessian": 1e5}
+             "sh_basis": 1e3, "tracks_forces": 1e3, "lip_forces": 1e4, "lip_hessian": 1e5,
+             "teeth_forces": 1e3, "teeth_hessian": 1e3, "projected_stiffness": 1e5, "dirichlet_solve": 1e5,
+             "curve_lengths": 1e3, "activations": 1e3, "quasistatic_solve": 1e5, "dX_da": 1e5, "adjoint": 1e5,
+             "render_image": 1e3, "render_depth": 1e3, "render_dI_dx": 1e5, "render_dI_dalbedo": 1e3,
+             "render_dI_dgamma": 1e3, "pyramid": 1e3}
 CONTRACT = tuple(CONDITION)
+SOLVE_TOL = 1e-10  # the reference's Newton stopping rule, max |f_free| (kPa cm^2)
+SOLVE_RTOL = {"quasistatic_solve": 1e-7, "dX_da": 1e-6, "adjoint": 1e-6}  # floors of the iterative ones
 
 
 @dataclass
@@ -73,9 +114,10 @@ class Case:
     name: str
     function: str
     inputs: dict = field(repr=False)
+    refuse: bool = False  # the contract requires an exception here
 
     def tolerance(self, dtype: str = "float64") -> float:
-        return CONDITION[self.function] * EPS[dtype]
+        return max(CONDITION[self.function] * EPS[dtype], SOLVE_RTOL.get(self.function, 0.0))
 
 
 # ----------------------------------------------------------------------------- the reference side
@@ -98,9 +140,90 @@ def _fvm(inputs):
                    inputs["fibre_muscle"], len(inputs["a"]), _material(inputs["material"]))
 
 
-def _reference_functions() -> dict[str, Callable]:
+def _problem(i):
+    """The quasistatic problem of a case: its mesh, tracks and fixed vertices (no contact)."""
+    from .quasistatics import QuasistaticProblem
+    from .tracks import Tracks
+
+    fvm = _fvm(i)
+    offsets = np.arange(len(i["track_vertices"]) + 1)  # one "muscle" per tracked vertex
+    tracks = Tracks(offsets, i["track_vertices"], i["track_k"], fvm.N)
+    return QuasistaticProblem(fvm, tracks, i["fixed"])
+
+
+_SOLVED: dict = {}  # answers by the hash of their inputs (a pure function's memo: same inputs, same X)
+
+
+def _inputs_hash(i: dict) -> str:
+    h = hashlib.sha256()
+    for k, v in sorted(i.items()):
+        for kk, vv in (sorted(v.items()) if isinstance(v, dict) else [("", v)]):
+            h.update(f"{k}.{kk}".encode())
+            h.update(np.ascontiguousarray(vv).tobytes())
+    return h.hexdigest()
+
+
+def _solved(i):
+    problem = _problem(i)
+    key = _inputs_hash({k: v for k, v in i.items() if k != "r"})
+    if key not in _SOLVED:
+        result = problem.solve(np.asarray(i["X_fixed"], float), np.asarray(i["a"], float), i["track_targets"],
+                               tol=SOLVE_TOL, max_iter=100, psd="adaptive")
+        _SOLVED.clear()
+        _SOLVED[key] = result.X
+    return problem, _SOLVED[key].copy()
+
+
+def _dX_da(i):
+    """Implicit differentiation of ``f(X, a) = 0`` on the free vertices: ``H_UU dX_U = df_U/da``."""
+    from .linalg import SPDSolver
+
+    problem, X = _solved(i)
+    U = problem.free_dofs
+    H = problem.hessian(X, i["a"])[U][:, U]
+    out = np.zeros((3 * problem.N, len(i["a"])))
+    out[U] = SPDSolver(H).solve(problem.fvm.active_forces(X)[U])
+    return out
+
+
+def _renderer(i):
+    from .render import Camera, Renderer
+
+    c = i["camera"]
+    camera = Camera(float(c["fx"]), float(c["fy"]), float(c["cx"]), float(c["cy"]), c["R"], c["t"],
+                    int(c["width"]), int(c["height"]))
+    renderer = Renderer(camera, i["triangles"], len(i["x"]))
+    return renderer, renderer.render(i["x"], i["albedo"], i["gamma"])
+
+
+def _render_jacobian(i, wrt):
+    renderer, r = _renderer(i)
+    return renderer.jacobians(r, wrt=(wrt,))[wrt].toarray()
+
+
+def _projected_stiffness(F, d, a, material):
     from . import constitutive as cm
-    from . import poisson, render
+
+    m = _material(material)
+    F, d, a = (np.asarray(v, dtype=float) for v in (F, d, a))
+    out = cm.isotropic_stiffness_psd(F, m)
+    has = np.linalg.norm(d, axis=1) > 0
+    out[has] += cm.fibre_stiffness_psd(F[has], d[has], a[has], m)
+    return out
+
+
+def _teeth(i):
+    from .collisions import TeethProxy
+
+    term = TeethProxy(i["centre"], i["radii"], i["vertices"], int(i["bone"]), i["pivot"], float(i["stiffness"]))
+    term.set_jaw(i["j"])
+    return term
+
+
+def _reference_functions() -> dict[str, Callable]:
+    from . import activation, muscles, poisson, render
+    from . import constitutive as cm
+    from .pyramid import GaussianPyramid
     from .tracks import Tracks
 
     def tracks_forces(X, vertices, M, k):
@@ -128,6 +251,23 @@ def _reference_functions() -> dict[str, Callable]:
         "laplacian": lambda X, tets: poisson.laplacian(X, tets).toarray(),
         "sh_basis": lambda n: render.sh_basis(n),
         "tracks_forces": tracks_forces,
+        "teeth_forces": lambda **i: _teeth(i).forces(np.asarray(i["X"], dtype=float)),
+        "teeth_hessian": lambda **i: _teeth(i).hessian(np.asarray(i["X"], dtype=float)).toarray(),
+        "projected_stiffness": _projected_stiffness,
+        "dirichlet_solve": lambda X, tets, fixed, values: poisson.DirichletSolver(
+            poisson.laplacian(X, tets), fixed).solve(values),
+        "curve_lengths": lambda C, offsets: muscles.curve_lengths(np.asarray(C, float), offsets),
+        "activations": lambda L, L0, L1: activation.activation(L, L0, L1, "smooth"),
+        "quasistatic_solve": lambda **i: _solved(i)[1],
+        "dX_da": lambda **i: _dX_da(i),
+        "adjoint": lambda **i: _dX_da(i).T @ np.asarray(i["r"], dtype=float),
+        "render_image": lambda **i: _renderer(i)[1].image,
+        "render_depth": lambda **i: (lambda r: np.where(r.covered, r.raster.depth, 0.0))(_renderer(i)[1]),
+        "render_dI_dx": lambda **i: _render_jacobian(i, "x"),
+        "render_dI_dalbedo": lambda **i: _render_jacobian(i, "albedo"),
+        "render_dI_dgamma": lambda **i: _render_jacobian(i, "gamma"),
+        "pyramid": lambda image, levels, sigma: (lambda P: P.stack(P.apply(image)))(
+            GaussianPyramid(image.shape[0], image.shape[1], int(levels), float(sigma))),
     }
 
 
@@ -217,6 +357,73 @@ def cases() -> list[Case]:
     out.append(Case("tracks_forces/tiny", "tracks_forces",
                     {"X": X, "vertices": v, "M": X[v] + 0.05 * rng.standard_normal((len(v), 3)),
                      "k": rng.uniform(5, 30, len(v))}))
+    out += _more_cases(model, anat, rig, mesh, v, np.random.default_rng(2))
+    return out
+
+
+def _teeth_inputs(rng, bone: int) -> dict:
+    """Points inside, on and outside an ellipsoid carried by the cranium or by a jaw at 30 degrees."""
+    from .rig import jaw_transform
+
+    j = np.array([0.52, 0.05, -0.03, 0.1, -0.2, 0.3]) if bone else np.zeros(6)
+    pivot = np.array([0.0, 1.0, -2.0])
+    y = rng.standard_normal((40, 3)) * [0.9, 0.6, 0.7] + [0.2, -0.1, 0.1]  # in the bone's rest frame
+    R, t = jaw_transform(j, pivot)
+    return {"X": y @ R.T + t, "centre": np.array([0.1, -0.2, 0.0]), "radii": np.array([1.0, 0.6, 0.8]),
+            "vertices": np.arange(0, 40, 2), "bone": np.int64(bone), "pivot": pivot, "stiffness": 200.0, "j": j}
+
+
+def _more_cases(model, anat, rig, mesh, track_vertices, rng) -> list[Case]:
+    """Contacts with the teeth, the projected stiffness, Dirichlet solve, curves and activations,
+    the quasistatic solve and its sensitivities, the renderer and the pyramid, and refusals."""
+    from .render import Camera, default_light
+    from .rig import jaw_transform
+
+    out = []
+    for label, bone in (("cranium", 0), ("jaw_30deg", 1)):
+        for fn in ("teeth_forces", "teeth_hessian"):
+            out.append(Case(f"{fn}/{label}", fn, _teeth_inputs(np.random.default_rng(5 + bone), bone)))
+    for seed in (0, 1):
+        out.append(Case(f"projected_stiffness/states_{seed}", "projected_stiffness", _constitutive_inputs(seed)))
+    V = anat.n_skin
+    values = np.stack([np.sin(anat.X[:V, 0]), anat.X[:V, 1] * anat.X[:V, 2], np.ones(V)], axis=1)
+    out.append(Case("dirichlet_solve/tiny_skin_fixed", "dirichlet_solve",
+                    {"X": anat.X, "tets": anat.tets, "fixed": np.arange(V), "values": values}))
+    C = np.cumsum(rng.standard_normal((15, 3)), axis=0)
+    out.append(Case("curve_lengths/three_curves", "curve_lengths", {"C": C, "offsets": np.array([0, 5, 9, 15])}))
+    L0, L1 = np.full(12, 2.0), np.full(12, 1.2)
+    out.append(Case("activations/every_band", "activations",
+                    {"L": np.linspace(1.0, 2.2, 12), "L0": L0, "L1": L1}))
+    # the solve: bones moved (the jaw opened 0.15 rad), muscles active, tracks pulling
+    R, t = jaw_transform(np.array([0.15, 0.0, 0.0, 0.0, 0.0, 0.0]), anat.jaw_pivot)
+    fixed = anat.constrained
+    Xf = anat.X[fixed].copy()
+    on_jaw = anat.bone == 1
+    Xf[on_jaw] = Xf[on_jaw] @ R.T + t
+    tv = track_vertices[::3]
+    solve = {k: mesh[k] for k in ("X_rest", "tets", "fibre_tets", "fibre_dirs", "fibre_muscle", "material")}
+    solve.update({"a": rng.uniform(0.2, 0.8, len(mesh["a"])), "fixed": fixed, "X_fixed": Xf, "track_vertices": tv,
+                  "track_targets": anat.X[tv] + 0.03 * rng.standard_normal((len(tv), 3)),
+                  "track_k": np.full(len(tv), 10.0)})
+    out.append(Case("quasistatic_solve/tiny_jaw_open", "quasistatic_solve", solve))
+    out.append(Case("dX_da/tiny_jaw_open", "dX_da", solve))
+    out.append(Case("adjoint/tiny_jaw_open", "adjoint", {**solve, "r": rng.standard_normal(3 * len(anat.X))}))
+    cam = Camera.facing(model.neutral, width=32, height=24)
+    render = {"camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "R": cam.R, "t": cam.t,
+                         "width": np.int64(cam.width), "height": np.int64(cam.height)},
+              "x": rig.evaluate(rng.uniform(0, 0.6, rig.n_shapes), np.zeros(6)), "triangles": model.triangles,
+              "albedo": 0.5 + 0.3 * rng.uniform(size=(len(model.neutral), 3)), "gamma": default_light()}
+    for fn in ("render_image", "render_depth", "render_dI_dx", "render_dI_dalbedo", "render_dI_dgamma"):
+        out.append(Case(f"{fn}/tiny_32x24", fn, render))
+    out.append(Case("pyramid/random_24x32", "pyramid",
+                    {"image": rng.uniform(size=(24, 32, 3)), "levels": np.int64(3), "sigma": 2.0 / 3.0}))
+    # refusals: an inverted rest tet; fibre directions that are not unit vectors
+    flipped = dict(mesh, tets=mesh["tets"].copy())
+    flipped["tets"][7] = flipped["tets"][7][[0, 2, 1, 3]]
+    out.append(Case("fvm_forces/refuse_inverted_rest_tet", "fvm_forces", flipped, refuse=True))
+    long_fibres = _constitutive_inputs(0)
+    long_fibres["d"] = 2.0 * long_fibres["d"]
+    out.append(Case("energy_density/refuse_fibre_not_unit", "energy_density", long_fibres, refuse=True))
     return out
 
 
@@ -237,7 +444,7 @@ def _npz_bytes(arrays: dict) -> bytes:
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
         for key in sorted(arrays):
             a = _io.BytesIO()
-            np.lib.format.write_array(a, np.ascontiguousarray(arrays[key]), allow_pickle=False)
+            np.lib.format.write_array(a, np.array(arrays[key], order="C"), allow_pickle=False)  # 0-d stays 0-d
             info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.compress_type = zipfile.ZIP_DEFLATED
             zf.writestr(info, a.getvalue())
@@ -261,17 +468,40 @@ def dump(folder) -> Path:
     manifest = {"version": VERSION, "dtype": "float64", "cases": []}
     for case in cases():
         arrays = {f"input.{k}": v for k, v in _flat_inputs(case).items()}
-        arrays["output"] = reference_output(case)
+        if not case.refuse:
+            arrays["output"] = reference_output(case)
         data = _npz_bytes(arrays)
         name = case.name.replace("/", "__") + ".npz"
         (folder / name).write_bytes(data)
         manifest["cases"].append({
-            "case": case.name, "function": case.function, "file": name,
+            "case": case.name, "function": case.function, "file": name, "refuse": case.refuse,
             "inputs_sha256": {k: hashlib.sha256(np.ascontiguousarray(v).tobytes()).hexdigest()
                               for k, v in sorted(_flat_inputs(case).items())},
             "rtol": {"float64": case.tolerance("float64"), "float32": case.tolerance("float32")}})
     (folder / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     return folder
+
+
+def load_case(path) -> tuple[Case, np.ndarray | None]:
+    """A case and its golden output (None for a refusal) from a file of :func:`dump`."""
+    path = Path(path)
+    try:
+        manifest = json.loads((path.parent / "manifest.json").read_text())
+        entry = next(e for e in manifest["cases"] if e["file"] == path.name)
+    except (OSError, ValueError, StopIteration) as err:
+        raise InputError(f"{path}: not a file of an oracle dump (no manifest.json entry for it: {err})") from None
+    inputs: dict = {}
+    with np.load(path, allow_pickle=False) as z:
+        output = z["output"] if "output" in z.files else None
+        for key in z.files:
+            if not key.startswith("input."):
+                continue
+            name, _, member = key[len("input."):].partition(".")
+            if member:  # a dict (the material, the camera): its scalars as Python numbers again
+                inputs.setdefault(name, {})[member] = z[key].item() if z[key].ndim == 0 else z[key]
+            else:
+                inputs[name] = z[key]
+    return Case(entry["case"], entry["function"], inputs, bool(entry.get("refuse", False))), output
 
 
 # ----------------------------------------------------------------------------- checking a backend
@@ -287,26 +517,68 @@ class Row:
     note: str = ""
 
 
-def check(backend, pattern: str | None = None) -> list[Row]:
-    """Run every case ``backend`` (a module or an object with the contract's functions) implements."""
+def _cast(value, dtype):
+    """A case input for the backend: a fresh copy, floating arrays in ``dtype``."""
+    if isinstance(value, dict):
+        return {k: _cast(v, dtype) for k, v in value.items()}
+    if isinstance(value, (float, int)):
+        return value  # constants (the material's, a stiffness) stay Python numbers
+    a = np.array(value)
+    return a.astype(dtype) if a.dtype.kind == "f" else a
+
+
+def _golden_cases(folder, pattern):
+    folder = Path(folder)
+    if not (folder / "manifest.json").is_file():
+        raise InputError(f"--golden: {folder} holds no manifest.json (write one with: python -m reference oracle dump DIR)")
+    manifest = json.loads((folder / "manifest.json").read_text())
+    chosen = [e for e in manifest["cases"] if not pattern or fnmatch.fnmatch(e["case"], pattern)
+              or fnmatch.fnmatch(e["function"], pattern)]
+    if not chosen:
+        raise InputError(f"--cases: no case of {folder} matches {pattern!r}")
+    return [load_case(folder / e["file"]) for e in chosen]
+
+
+def check(backend, pattern: str | None = None, dtype: str = "float64", golden=None) -> list[Row]:
+    """Run every case ``backend`` (a module or an object with the contract's functions) implements.
+
+    ``dtype="float32"`` hands the backend every floating input in single precision and holds its
+    answer to the float32 rule (the same condition factors times float32's epsilon).  ``golden``
+    (a folder of :func:`dump`) takes the cases and the expected answers from those files instead
+    of computing them (for a backend checked against a stated version of the reference)."""
+    if dtype not in EPS:
+        raise InputError(f"dtype must be one of {', '.join(EPS)}, got {dtype!r}")
     rows = []
-    for case in select(pattern):
+    todo = _golden_cases(golden, pattern) if golden is not None else [(c, None) for c in select(pattern)]
+    for case, stored in todo:
         fn = getattr(backend, case.function, None)
         if fn is None:
             rows.append(Row(case.name, "skip", note=f"{case.function} not implemented"))
             continue
         t0 = time.perf_counter()
-        expected = reference_output(case)
+        try:
+            expected = stored if (golden is not None or case.refuse) else reference_output(case)
+        except Exception as err:  # noqa: BLE001 - the reference's own failure is reported, never hidden
+            rows.append(Row(case.name, "error", note=f"the reference raised {type(err).__name__}: {err}"))
+            continue
         t_ref = time.perf_counter() - t0
         try:
             t0 = time.perf_counter()
-            got = fn(**{k: (dict(v) if isinstance(v, dict) else np.array(v)) for k, v in case.inputs.items()})
+            got = fn(**{k: _cast(v, dtype) for k, v in case.inputs.items()})
             t_back = time.perf_counter() - t0
             got = np.asarray(got)
         except Exception as err:  # noqa: BLE001 - a backend's failure is a row, not a traceback
-            rows.append(Row(case.name, "error", reference_s=t_ref, note=f"raised {type(err).__name__}: {err}"))
+            t_back = time.perf_counter() - t0
+            if case.refuse:
+                rows.append(Row(case.name, "pass", backend_s=t_back, note=f"refused: {type(err).__name__}: {err}"))
+            else:
+                rows.append(Row(case.name, "error", reference_s=t_ref, note=f"raised {type(err).__name__}: {err}"))
             continue
-        tol = case.tolerance("float32" if got.dtype == np.float32 else "float64")
+        if case.refuse:
+            rows.append(Row(case.name, "FAIL", backend_s=t_back,
+                            note="returned a value where the contract requires an exception"))
+            continue
+        tol = case.tolerance(dtype)
         if got.shape != expected.shape:
             rows.append(Row(case.name, "FAIL", tol=tol, backend_s=t_back, reference_s=t_ref,
                             note=f"shape {got.shape}, expected {expected.shape}"))

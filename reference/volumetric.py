@@ -169,7 +169,7 @@ def _clear_of_the_skin(x, tri, bone_tri, A, d, h, rounds: int = 30) -> np.ndarra
 
 
 def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge: float = 1.6,
-                     min_dihedral: float = 10.0, depth_scale: float = 1.0, muscles=None,
+                     min_dihedral: float = 10.0, max_dihedral: float = 160.0, depth_scale: float = 1.0, muscles=None,
                      bone_margin: float = 0.3, normal_smoothing: int = 10) -> Anatomy:
     """Build the volumetric anatomy of a surface rig (see the module docstring).
 
@@ -183,6 +183,11 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     radius_edge, min_dihedral : float
         TetGen's quality bounds for the tets it makes (the tets at the preserved skin may be
         worse: the result's ``quality`` reports what was reached).
+    max_dihedral : float
+        The largest dihedral angle (degrees) TetGen's mesh optimisation aims below (its ``-o/``
+        switch; TetGen's own default is 177).  Flat tets ("slivers") have dihedral angles near 0
+        and 180 degrees; at 160 the ICT flesh has 109 tets with an angle under 3 degrees instead
+        of 1045, which are the tets that flatten first at the mouth corners.
     depth_scale : float
         Multiplies the soft-tissue depths.
 
@@ -260,7 +265,7 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
                          "try a smaller depth_scale")
 
     log.info(f"TetGen: {len(points)} surface points, {len(faces)} triangles")
-    switches = f"pq{radius_edge}/{min_dihedral}a{max_volume}YQ"
+    switches = f"pq{radius_edge}/{min_dihedral}a{max_volume}o/{max_dihedral}YQ"
     try:
         nodes, elems = tetgen.TetGen(points, faces).tetrahedralize(switches=switches)[:2]
     except RuntimeError as err:

@@ -37,18 +37,66 @@ def test_every_contract_function_has_a_case():
     assert {c.function for c in oracle.cases()} == set(oracle.CONTRACT)
 
 
-def test_the_reference_passes_its_own_cases():
-    rows = oracle.check(_Reference())
-    assert rows and all(r.status == "pass" and r.max_abs == 0.0 for r in rows), oracle.format_rows(rows)
+def test_the_reference_passes_its_own_cases_and_its_own_dump(tmp_path):
+    refusals = {c.name for c in oracle.cases() if c.refuse}
+    assert len(refusals) >= 2
+    for golden in (None, oracle.dump(tmp_path)):
+        rows = oracle.check(_Reference(), golden=golden)
+        assert len(rows) == len(oracle.cases())
+        for r in rows:
+            assert r.status == "pass", oracle.format_rows([r])
+            assert (r.case in refusals and r.note.startswith("refused")) or r.max_abs == 0.0, oracle.format_rows([r])
+
+
+def test_the_cases_exercise_their_terms():
+    """Each case reaches the part of its function it is there for (a case that did not would pass
+    a backend that drops that part)."""
+    out = {c.name: oracle.reference_output(c) for c in oracle.cases() if not c.refuse}
+    for name in ("teeth_forces/cranium", "teeth_forces/jaw_30deg"):
+        assert np.abs(out[name]).max() > 1.0, name  # vertices inside the ellipsoid
+    exact = oracle.reference_output(oracle.select("first_piola_derivative/states_0")[0])
+    clamped = out["projected_stiffness/states_0"]
+    assert np.abs(clamped - exact).max() > 1.0  # some eigenvalues were negative and clamped
+    case = oracle.select("quasistatic_solve*")[0]
+    moved = np.abs(out[case.name] - case.inputs["X_rest"]).max()
+    assert moved > 0.1 and np.abs(out["dX_da/tiny_jaw_open"]).max() > 0.1
+    a = out["activations/every_band"]
+    assert (a == 0).sum() >= 2 and (a == 1).sum() >= 2 and ((a > 0) & (a < 1)).sum() >= 4
+    image = out["render_image/tiny_32x24"]
+    covered = out["render_depth/tiny_32x24"] > 0
+    assert 0.2 < covered.mean() < 0.9  # the face and a background around it (silhouette edges)
+    assert np.abs(out["render_dI_dx/tiny_32x24"]).max() > 0.1 and image.max() > 0.1
+
+
+def test_the_float32_rule():
+    """A backend answering in float32 from float32 inputs is held to float32's epsilon: the
+    reference rounded to float32 passes it and fails the float64 rule."""
+    class Single:
+        @staticmethod
+        def energy_density(F, d, a, material):
+            assert F.dtype == np.float32  # the inputs came in single precision
+            return _Reference().energy_density(F.astype(float), d.astype(float), a.astype(float),
+                                               material).astype(np.float32)
+
+    rows = oracle.check(Single(), "energy_density/states_*", dtype="float32")
+    assert rows and all(r.status == "pass" and r.max_abs > 0 for r in rows), oracle.format_rows(rows)
+    assert all(r.tol == oracle.CONDITION["energy_density"] * oracle.EPS["float32"] for r in rows)
+    with pytest.raises(AssertionError):  # at float64 the backend sees float64 inputs
+        Single.energy_density(**oracle.select("energy_density/states_0")[0].inputs)
 
 
 def test_the_jax_backend_passes_every_case():
     pytest.importorskip("jax")
     rows = oracle.check(oracle.load_backend(str(BACKENDS / "jax_backend.py")))
-    assert all(r.status == "pass" for r in rows), oracle.format_rows(rows)
-    # autodiff of the energy agrees with the hand-derived P and dP/dF to round-off, not just within tol
-    worst = {r.case.split("/")[0]: r.max_rel for r in rows}
+    implemented = [r for r in rows if r.status != "skip"]
+    assert all(r.status == "pass" for r in implemented), oracle.format_rows(rows)
+    assert {r.case.split("/")[0] for r in rows if r.status == "skip"} <= {
+        "render_image", "render_depth", "render_dI_dx", "render_dI_dalbedo", "render_dI_dgamma", "pyramid"}
+    # autodiff of the energy agrees with the hand-derived P and dP/dF to round-off, not just within tol;
+    # its own Newton solve and implicit derivatives agree with the reference's far below the solve's floor
+    worst = {r.case.split("/")[0]: r.max_rel for r in implemented}
     assert worst["first_piola"] < 1e-14 and worst["first_piola_derivative"] < 1e-13 and worst["fvm_hessian"] < 1e-13
+    assert worst["projected_stiffness"] < 1e-13 and worst["quasistatic_solve"] < 1e-12 and worst["dX_da"] < 1e-11
 
 
 def test_a_broken_backend_fails_exactly_its_cases():
@@ -96,6 +144,17 @@ def test_the_command_line(capsys):
     assert main(["oracle", "check", "--backend", "no_such_backend_module"]) == 2
     assert "cannot import" in capsys.readouterr().err
     assert main(["oracle", "check", "--backend", str(BACKENDS / "broken_backend.py"), "--cases", "nothing*"]) == 2
+    assert main(["oracle", "check", "--backend", str(BACKENDS / "broken_backend.py"), "--golden", "/nonexistent"]) == 2
+    assert "manifest.json" in capsys.readouterr().err
+
+
+def test_the_command_line_against_golden_files_in_float32(tmp_path, capsys):
+    assert main(["oracle", "dump", str(tmp_path)]) == 0
+    capsys.readouterr()
+    code = main(["oracle", "check", "--backend", str(BACKENDS / "broken_backend.py"), "--golden", str(tmp_path),
+                 "--cases", "tracks_forces*", "--dtype", "float32"])
+    out = capsys.readouterr().out
+    assert code == 0 and "tracks_forces/tiny" in out and "1 pass" in out
 
 
 def test_the_pytest_entry_from_outside_the_package(tmp_path):

@@ -111,3 +111,17 @@ def test_kept_factorisation_is_the_last_newton_one_refined(state):
     fresh = sens.Sensitivity(sim, dataclasses.replace(kept, factorisation=None, hessian=None), b, j)
     np.testing.assert_allclose(S2.dX_dp(), fresh.dX_dp(), rtol=1e-9, atol=1e-12)
     assert not kept.factorisation.refactorised and kept.factorisation.sweeps <= 4
+
+
+def test_taylor_order_two_in_the_jaw_alone(state):
+    """dX/dj by itself (the rig's jaw, the bones and the teeth moving with it): the remainder of
+    the first-order model falls as h^2, and as h with the jaw columns' sign slipped."""
+    sim, b, j, res, S = state
+    K = sim.rig.n_shapes
+    dj = np.array([0.04, -0.02, 0.03, 0.02, 0.01, -0.03])
+    D = S.dX_dp()[:, K:]
+    assert np.abs(D @ dj).max() > 1e-3  # the jaw moves the flesh
+    out = gc.taylor_test(lambda q: solve_X(sim, b, q, res.X), D, j, dx=dj, eps0=2e-3, n=4)
+    assert abs(out.order - 2) < 0.1, str(out)
+    wrong = gc.taylor_test(lambda q: solve_X(sim, b, q, res.X), -D, j, dx=dj, eps0=2e-3, n=4)
+    assert abs(wrong.order - 1) < 0.1, str(wrong)
