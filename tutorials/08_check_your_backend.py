@@ -83,7 +83,13 @@ assert broken[0].status == "FAIL" and broken[0].max_rel > 0.1
 # ```bash
 # python -m reference oracle check --backend backends/jax_backend.py
 # python -m reference oracle dump golden/      # npz files and manifest.json, for non-Python backends
+# python -m reference oracle check --backend my_backend.py --golden golden/ --dtype float32
 # ```
+#
+# (`--golden` takes the cases and answers from the files, `--dtype float32` hands the backend
+# single-precision inputs and holds it to float32's epsilon.)  Some cases are *refusals*: an
+# inverted rest tet, fibre directions that are not unit vectors; the contract requires an
+# exception there, and a backend that returns a value fails.
 #
 # and from another project's test suite, one line:
 #
