@@ -326,7 +326,8 @@ def _tiny():
 
 
 def cases() -> list[Case]:
-    """Every case, built from seeds and the tiny model (the same arrays every call)."""
+    """Every case, built from seeds and the tiny and small models (the same arrays every call)."""
+    from . import io
     from .geometry import vertex_normals
     from .rig import Rig
 
@@ -358,6 +359,15 @@ def cases() -> list[Case]:
                     {"X": X, "vertices": v, "M": X[v] + 0.05 * rng.standard_normal((len(v), 3)),
                      "k": rng.uniform(5, 30, len(v))}))
     out += _more_cases(model, anat, rig, mesh, v, np.random.default_rng(2))
+    # the small model, for the functions whose cost grows only linearly with it
+    small = io.load_default("small")
+    rs = Rig.from_model(small)
+    b = rng.uniform(-0.2, 1.0, rs.n_shapes)
+    j = np.array([0.3, -0.1, 0.05, 0.05, 0.1, 0.2])
+    base = {"neutral": rs.neutral, "deltas": rs.deltas, "jaw_weights": rs.jaw_weights, "pivot": rs.jaw_pivot}
+    for fn in ("rig_evaluate", "rig_jacobian"):
+        out.append(Case(f"{fn}/small_jaw_turned", fn, {**base, "b": b, "j": j}))
+    out.append(Case("sh_basis/small_normals", "sh_basis", {"n": vertex_normals(rs.evaluate(b, j), small.triangles)}))
     return out
 
 

@@ -24,7 +24,11 @@ class _Reference:
 
 
 def test_the_dump_is_the_same_bytes_twice(tmp_path):
-    a, b = oracle.dump(tmp_path / "a"), oracle.dump(tmp_path / "b")
+    """Here and in a fresh process (no memo of a solve shared): the same bytes."""
+    a = oracle.dump(tmp_path / "a")
+    subprocess.run([sys.executable, "-m", "reference", "oracle", "dump", str(tmp_path / "b")], check=True,
+                   capture_output=True)
+    b = tmp_path / "b"
     files = sorted(p.name for p in a.iterdir())
     assert len(files) == len(oracle.cases()) + 1 and "manifest.json" in files
     for name in files:
@@ -167,7 +171,7 @@ def test_the_pytest_entry_from_outside_the_package(tmp_path):
         "test_against_reference = pytest_check(MyBackend, 'sh_basis*')\n")
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(tmp_path)],
                           capture_output=True, text=True, cwd=tmp_path)
-    assert proc.returncode == 0 and "1 passed" in proc.stdout, proc.stdout + proc.stderr
+    assert proc.returncode == 0 and "2 passed" in proc.stdout, proc.stdout + proc.stderr  # the two SH cases
 
 
 def test_the_lip_case_crosses_every_band_of_the_penalty():
