@@ -31,7 +31,7 @@ import numpy as np
 from reference import gradcheck, io, rig, viz
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
-OUT = Path(os.environ.get("REFERENCE_OUT", Path(__file__).resolve().parent / "out"))
+OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
 
 # %% [markdown]
 # ## Step 1: the model file

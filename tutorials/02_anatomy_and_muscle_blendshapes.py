@@ -31,7 +31,7 @@ from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
 log_progress()  # show the long steps' progress lines (the library logs them)
-OUT = Path(os.environ.get("REFERENCE_OUT", Path(__file__).resolve().parent / "out"))
+OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
 model = io.load_default("tiny" if SMOKE else "small")
 rig = Rig.from_model(model)
 

@@ -31,7 +31,7 @@ from reference import quasistatics as qs
 from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
-OUT = Path(os.environ.get("REFERENCE_OUT", Path(__file__).resolve().parent / "out"))
+OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
 model = io.load_default("tiny" if SMOKE else "small")
 rig, anat = Rig.from_model(model), anatomy.Anatomy.from_model(model)
 
@@ -102,10 +102,13 @@ rng = np.random.default_rng(0)
 X = anat.X + 0.02 * np.sin(anat.X @ rng.standard_normal((3, 3)))
 act = np.linspace(0.0, 0.8, mesh.n_muscles)
 dirs = rng.standard_normal((2, X.size))
+# Steps down to 1e-8: on the small face ~100 fibres sit within 1e-4 of their rest length, where the
+# passive curve's second derivative jumps (the curve is C2 in the energy, not smoother), so central
+# differences there converge as h, not h^2 (1e-4 at h = 1e-5, 2e-8 at 1e-8).
 r3 = gradcheck.check_jacobian(lambda x: mesh.energy(x.reshape(-1, 3), act), -mesh.forces(X, act).reshape(1, -1),
-                              X.reshape(-1), directions=dirs, tol=1e-6, steps=(1e-5, 1e-6, 1e-7))
+                              X.reshape(-1), directions=dirs, tol=1e-6, steps=(1e-5, 1e-6, 1e-7, 1e-8))
 r4 = gradcheck.check_jacobian(lambda x: mesh.forces(x.reshape(-1, 3), act), mesh.force_jacobian(X, act),
-                              X.reshape(-1), directions=dirs, tol=1e-6, steps=(1e-5, 1e-6, 1e-7))
+                              X.reshape(-1), directions=dirs, tol=1e-6, steps=(1e-5, 1e-6, 1e-7, 1e-8))
 print(f"forces = -dE/dX: {r3.error:.1e};  df/dX: {r4.error:.1e};  stiffness nnz {mesh.nnz}")
 assert r3.ok and r4.ok
 
@@ -127,7 +130,10 @@ results = {}
 for name, (b, j) in poses.items():
     res = sim.solve(b, j)
     results[name] = res
-    print(f"{name}: {res.iterations} Newton steps, max|f_U| " + " -> ".join(f"{r:.0e}" for r in res.residuals))
+    shown = [f"{r:.0e}" for r in res.residuals]
+    if len(shown) > 8:  # the first and last few: the start, and the quadratic convergence at the end
+        shown = shown[:3] + ["..."] + shown[-4:]
+    print(f"{name}: {res.iterations} Newton steps, max|f_U| " + " -> ".join(shown))
     assert res.converged
 lips = contacts.lips
 lips.update(results["lips pressed"].X)

@@ -32,7 +32,7 @@ from reference import quasistatics as qs
 from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
-OUT = Path(os.environ.get("REFERENCE_OUT", Path(__file__).resolve().parent / "out"))
+OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
 model = io.load_default("tiny" if SMOKE else "small")
 rig, anat = Rig.from_model(model), anatomy.Anatomy.from_model(model)
 contacts = qs.default_contacts(anat, model)

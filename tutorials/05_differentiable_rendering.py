@@ -26,7 +26,7 @@ from reference.pyramid import GaussianPyramid
 from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
-OUT = Path(os.environ.get("REFERENCE_OUT", Path(__file__).resolve().parent / "out"))
+OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
 model = io.load_default("tiny" if SMOKE else "small")
 W, H = (160, 120) if SMOKE else (720, 540)
 

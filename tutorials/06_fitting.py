@@ -25,7 +25,7 @@ import numpy as np
 from reference import experiments, face, fitting, io, optimize, viz
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
-OUT = Path(os.environ.get("REFERENCE_OUT", Path(__file__).resolve().parent / "out"))
+OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
 ITERATIONS = 8 if SMOKE else 15
 
 # %% [markdown]
