@@ -185,8 +185,8 @@ def render_pictures(model, out: Path, progress) -> list:
     depth = np.where(shots[0].covered, shots[0].raster.depth, np.nan)
     print(f"    720x540: {shots[0].covered.sum()} covered pixels, {shots[0].boundary.sum()} on silhouettes")
     return [viz.image_grid(out / "face_render.png", [s.image for s in shots] + [depth],
-                           ["SH key light", "SH side light", "smile (rig), key light", "depth buffer (cm)"],
-                           columns=4)]
+                           ["SH key light", "SH side light", "smile (rig), key light", "depth buffer"],
+                           columns=4, bar_titles=[None, None, None, "camera depth Z (cm)"])]
 
 
 SIMULATED = (  # poses the demo simulates, by the names each rig uses

@@ -284,3 +284,17 @@ def taylor_test(f: Callable, jac, x: np.ndarray, dx: np.ndarray | None = None,
     else:
         order = np.inf  # remainder vanished: f is linear along dx and J is exact
     return TaylorResult(order, eps, r0, r1, rates, roundoff)
+
+
+class LessonChecks(dict):
+    """The numbers a lesson prints as its checks, by name; :meth:`save` writes them as JSON
+    (``OUT/NN_checks.json``) so that the test suite holds every lesson to stated values, the way
+    it runs them (scikit-fem's habit: each example imported by a test with its golden numbers)."""
+
+    def save(self, path) -> None:
+        import json
+        from pathlib import Path
+
+        clean = {k: (float(v) if isinstance(v, (float, np.floating, int, np.integer)) else v) for k, v in self.items()}
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(clean, indent=1, sort_keys=True) + "\n")

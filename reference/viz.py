@@ -144,17 +144,19 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
     curves : list of ndarray (P, 3), optional
         Muscle centre-line points per tile, split by ``curve_offsets`` (M + 1,).
     activations : list of ndarray (M,), optional
-        Colour the muscles of each tile by activation (0 white, 1 dark red) instead of by name.
+        Colour the muscles of each tile by activation (0 white, 1 dark red, with a colour bar)
+        instead of by name (then a legend names the muscles by colour).
     """
     pv = _pyvista()
     n = len(skins)
-    plotter, columns = _plotter(pv, n, columns or min(n, 4), tile)
+    legend = activations is None  # then one more tile: which colour is which muscle
+    plotter, columns = _plotter(pv, n + legend, columns or min(n + legend, 5), tile)
     views = [view] * n if isinstance(view, str) else list(view)
     tri_cells = _cells(triangles)
     import matplotlib
 
     colours = muscle_colours(muscle_names)
-    heat = matplotlib.colormaps["Reds"]
+    heat = matplotlib.colors.ListedColormap(matplotlib.colormaps["Reds"](np.linspace(0.15, 1.0, 256)))
     centre = np.asarray(skins[0]).mean(axis=0) if focus is None else np.asarray(focus, dtype=float)
     for i in range(n):
         plotter.subplot(i // columns, i % columns)
@@ -163,8 +165,14 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
             grid = pv.UnstructuredGrid(_cells(np.asarray(tets)[mt]), np.full(len(mt), pv.CellType.TETRA, dtype=np.uint8),
                                        np.asarray(fleshes[i], dtype=float))
             surface = grid.extract_surface(algorithm="dataset_surface").clean().smooth_taubin(n_iter=20)
-            colour = colours[m] if activations is None else heat(0.15 + 0.85 * float(activations[i][m]))[:3]
-            plotter.add_mesh(surface, color=colour, smooth_shading=True)
+            if activations is None:
+                plotter.add_mesh(surface, color=colours[m], smooth_shading=True)
+            else:  # one scalar per muscle on a shared 0..1 scale, its bar on the first tile only
+                surface.point_data["muscle activation"] = np.full(surface.n_points, float(activations[i][m]))
+                plotter.add_mesh(surface, scalars="muscle activation", cmap=heat, clim=(0.0, 1.0), smooth_shading=True,
+                                 show_scalar_bar=(i == 0 and m == 0),
+                                 scalar_bar_args=dict(title="muscle activation", color="black", n_labels=3,
+                                                      fmt="%.1f", vertical=False, position_x=0.25, width=0.5))
         if curves is not None:
             for m in range(len(curve_offsets) - 1):
                 pts = np.asarray(curves[i])[curve_offsets[m]:curve_offsets[m + 1]]
@@ -172,6 +180,15 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
         skin = pv.PolyData(np.asarray(skins[i], dtype=float), tri_cells)
         plotter.add_mesh(skin, color=(0.85, 0.7, 0.6), opacity=skin_opacity, smooth_shading=True)
         _frame_tile(plotter, titles[i] if titles else None, views[i], centre, zoom)
+    if legend:  # a left/right pair shares a colour: one entry per pair
+        plotter.subplot(n // columns, n % columns)
+        plotter.set_background("white")
+        pairs = {}
+        for k, nm in enumerate(muscle_names):
+            pairs.setdefault(nm.removesuffix("_L").removesuffix("_R").replace("_", " "), colours[k])
+        plotter.add_legend([[nm, c] for nm, c in pairs.items()], bcolor="white", face="rectangle",
+                           size=(0.9, min(0.9, 0.05 * len(pairs))), loc="center")
+        plotter.add_text("muscles", position="upper_edge", font_size=10, color="black")
     return _save(plotter, path)
 
 
@@ -194,7 +211,7 @@ def _save_figure(fig, path) -> Path:
 
 
 def image_grid(path, images, titles=None, columns: int | None = None, cmap: str = "RdBu_r",
-               symmetric=None, tile_inches: float = 3.2) -> Path:
+               symmetric=None, tile_inches: float = 3.2, bar_titles=None) -> Path:
     """Save images side by side with matplotlib (off-screen), for renders and their derivatives.
 
     Parameters
@@ -204,6 +221,9 @@ def image_grid(path, images, titles=None, columns: int | None = None, cmap: str 
     cmap : colormap of the scalar maps
     symmetric : list of bool, optional
         Per image: scalar maps centred on 0 (default for scalar maps with both signs).
+    bar_titles : list of str or None, optional
+        Per image: the name and unit of a scalar map's colour bar (each scalar map gets one; NaN
+        pixels, such as the background of a depth map, are left white).
     """
     n = len(images)
     columns = columns or min(n, 4)
@@ -223,7 +243,13 @@ def image_grid(path, images, titles=None, columns: int | None = None, cmap: str 
             centred = symmetric[k] if symmetric is not None else (np.nanmin(img) < 0 < np.nanmax(img))
             limit = np.nanpercentile(np.abs(img), 99.5) or 1.0  # a few spikes would wash out the rest
             kw = dict(vmin=-limit, vmax=limit) if centred else {}
-            ax.imshow(img, cmap=cmap if centred else "viridis", interpolation="nearest", **kw)
+            shown = ax.imshow(img, cmap=cmap if centred else "viridis", interpolation="nearest", **kw)
+            bar = fig.colorbar(shown, ax=ax, orientation="horizontal", fraction=0.05, pad=0.03)
+            bar.ax.tick_params(labelsize=7)
+            bar.locator = __import__("matplotlib").ticker.MaxNLocator(4)
+            bar.update_ticks()
+            if bar_titles is not None and bar_titles[k]:
+                bar.set_label(bar_titles[k], fontsize=8)
         if titles:
             ax.set_title(titles[k], fontsize=9)
     return _save_figure(fig, path)
@@ -245,4 +271,11 @@ def bar_charts(path, groups, titles, ylabel: str = "value", threshold: float | N
                 ax.axhline(s, color="grey", lw=0.5, ls="--")
         ax.set_title(title, fontsize=9)
         ax.set_ylabel(ylabel, fontsize=8)
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    key = [Patch(color="tab:blue", label="positive"), Patch(color="tab:red", label="negative")]
+    if threshold is not None:
+        key.append(Line2D([], [], color="grey", lw=0.5, ls="--", label=f"|value| = {threshold:g}: counted as used"))
+    axes[0][-1].legend(handles=key, fontsize=7, loc="upper right")
     return _save_figure(fig, path)

@@ -1,6 +1,11 @@
-"""Every tutorial runs as a script (on the tiny face) and leaves its picture."""
+"""Every lesson runs as a notebook (converted by jupytext, executed by nbclient, the way a learner
+opens it), on the tiny face, and leaves its picture and its checks; a slow test runs each one as
+a script exactly as the README says.  The numbers each lesson checks (``OUT/NN_checks.json``)
+are held to the stated ranges below, the same in both modes."""
 
+import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -10,9 +15,27 @@ import pytest
 
 TUTORIALS = sorted((Path(__file__).resolve().parents[1] / "tutorials").glob("[0-9][0-9]_*.py"))
 
+# per lesson: check-name pattern -> (low, high); every pattern must match at least one check
+EXPECTED = {
+    "01": {"mouth opening \\(cm\\)": (1.0, 4.0), "rig Jacobian vs differences": (0, 1e-7),
+           "Taylor order": (1.9, 2.1), "Taylor order, Jacobian 0.1% wrong": (0.9, 1.6)},
+    "02": {"P1 exactness": (0, 1e-10), "smile: zygomaticus L": (0.3, 1.0), "smile: zygomaticus R": (0, 0.3),
+           ".* Jacobian vs differences": (0, 1e-6)},
+    "03": {"P vs differences": (0, 1e-7), "dP/dF vs differences": (0, 1e-6), "forces vs differences": (0, 1e-6),
+           "stiffness vs differences": (0, 1e-6), ".*: Newton steps": (1, 60), ".*: residual": (0, 1e-7),
+           "lips pressed: contacts": (1, 10_000)},
+    "04": {"dX/d.* vs solves": (0, 1e-6), ".*Face Jacobian vs differences": (0, 1e-6)},
+    "05": {"depth vs trimesh \\(cm\\)": (0, 1e-9), "dI/dw vs differences": (0, 1e-6)},
+    "06": {"Rosenbrock error": (0, 1e-8), ".*Face fit error": (0, 1e-6), "pucker: muscle controls": (1, 17),
+           "pucker: blendshape controls": (1, 200)},
+    "07": {".* reproduced \\(cm\\)": (0, 1e-9), "jaw: least explained": (0.5, 1.0)},
+    "08": {"broken SH: relative error": (0.1, 10.0)},
+}
+
 
 def test_tutorials_exist():
     assert TUTORIALS, "no tutorials found"
+    assert {t.name[:2] for t in TUTORIALS} == set(EXPECTED)
 
 
 def non_background_fraction(png):
@@ -22,18 +45,49 @@ def non_background_fraction(png):
     return float(np.mean(np.abs(img - 255).sum(axis=2) > 30))
 
 
-@pytest.mark.parametrize("script", TUTORIALS, ids=[t.stem for t in TUTORIALS])
-def test_tutorial_runs(script, tmp_path):
-    env = dict(os.environ, REFERENCE_SMOKE="1", REFERENCE_OUT=str(tmp_path))
+def _environment(script, out, smoke):
+    env = {"REFERENCE_OUT": str(out), "REFERENCE_SMOKE": "1" if smoke else "0"}
     if "real_rig" in script.name:
         from conftest import ICT_PATH
 
         if not ICT_PATH.exists():
             pytest.skip(f"the ICT face rig is not at {ICT_PATH}")
         env["REFERENCE_ICT"] = str(ICT_PATH)
-    proc = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    pictures = list(tmp_path.glob("*.png"))
-    assert pictures, "the tutorial left no picture"
+    return env
+
+
+def _check_outputs(script, out):
+    pictures = list(out.glob("*.png"))
+    assert pictures, "the lesson left no picture"
     for png in pictures:
         assert non_background_fraction(png) > 0.05, f"{png.name} is blank"
+    nn = script.name[:2]
+    checks = json.loads((out / f"{nn}_checks.json").read_text())
+    for pattern, (lo, hi) in EXPECTED[nn].items():
+        hits = {k: v for k, v in checks.items() if re.fullmatch(pattern, k)}
+        assert hits, f"lesson {nn} printed no check matching {pattern!r}; it has {sorted(checks)}"
+        for k, v in hits.items():
+            assert lo <= v <= hi, f"lesson {nn}: {k} = {v:.3g}, expected in [{lo:g}, {hi:g}]"
+
+
+@pytest.mark.parametrize("script", TUTORIALS, ids=[t.stem for t in TUTORIALS])
+def test_lesson_runs_as_a_notebook(script, tmp_path, monkeypatch):
+    jupytext = pytest.importorskip("jupytext")
+    nbclient = pytest.importorskip("nbclient")
+    for k, v in _environment(script, tmp_path / "out", smoke=True).items():
+        monkeypatch.setenv(k, v)
+    nb = jupytext.read(script)
+    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
+                            resources={"metadata": {"path": str(tmp_path)}}).execute()
+    _check_outputs(script, tmp_path / "out")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", TUTORIALS, ids=[t.stem for t in TUTORIALS])
+def test_lesson_runs_as_the_readme_says(script, tmp_path):
+    """``python tutorials/NN_name.py`` from the repository root, at its default size (no SMOKE)."""
+    env = dict(os.environ, **_environment(script, tmp_path / "out", smoke=False))
+    proc = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=1800,
+                          cwd=script.parents[1])
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    _check_outputs(script, tmp_path / "out")

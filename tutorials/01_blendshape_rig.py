@@ -32,6 +32,7 @@ from reference import gradcheck, io, rig, viz
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
+checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests assert them)
 
 # %% [markdown]
 # ## Step 1: the model file
@@ -92,6 +93,7 @@ x = face.evaluate(b, j)  # (V, 3)
 lip_up, lip_lo = model.curves["lip_upper_inner"], model.curves["lip_lower_inner"]
 opening = (x[lip_up, 1] - x[lip_lo, 1]).max()
 print(f"mouth opening at the middle: {opening:.2f} cm (at rest {(n[lip_up, 1] - n[lip_lo, 1]).max():.2f} cm)")
+checks["mouth opening (cm)"] = opening
 assert opening > 1.0
 
 # %% [markdown]
@@ -107,6 +109,7 @@ controls = np.concatenate([b, j + np.array([0, 0.1, -0.05, 0.1, 0.0, 0.2])])
 J = face.jacobian(controls[:K], controls[K:])
 result = gradcheck.check_jacobian(lambda w: face.evaluate(w[:K], w[K:]), J, controls, tol=1e-7)
 print(result)
+checks["rig Jacobian vs differences"] = result.error
 assert result.ok
 
 # %% [markdown]
@@ -120,6 +123,7 @@ taylor = gradcheck.taylor_test(lambda w: face.evaluate(w[:K], w[K:]), J, control
 print(taylor)
 wrong = gradcheck.taylor_test(lambda w: face.evaluate(w[:K], w[K:]), J * (1 + 1e-3), controls, eps0=1e-2)
 print(f"with a Jacobian wrong by 0.1 %: order {wrong.order:.2f}")
+checks["Taylor order"], checks["Taylor order, Jacobian 0.1% wrong"] = taylor.order, wrong.order
 assert abs(taylor.order - 2) < 0.1 and wrong.order < 1.6
 
 # %% [markdown]
@@ -131,3 +135,7 @@ assert abs(taylor.order - 2) < 0.1 and wrong.order < 1.6
 path = viz.render_faces(OUT / "01_blendshape_rig.png", [n, y, x], model.triangles, model.albedo,
                         titles=["neutral", "AU12 L+R", "AU12 + jaw 0.3 rad"], view="three_quarter")
 print("wrote", path)
+
+# %%
+checks.save(OUT / "01_checks.json")
+print("checks:", {k: round(float(v), 12) for k, v in checks.items()})

@@ -32,6 +32,7 @@ from reference.rig import Rig
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
 log_progress()  # show the long steps' progress lines (the library logs them)
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
+checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests assert them)
 model = io.load_default("tiny" if SMOKE else "small")
 rig = Rig.from_model(model)
 
@@ -88,6 +89,7 @@ u = DirichletSolver(L, boundary).solve(anat.X[boundary] @ a_lin)  # linear value
 inside = np.setdiff1d(np.arange(len(anat.X)), boundary)
 error = np.abs(u[inside] - anat.X[inside] @ a_lin).max()
 print(f"P1 exactness: a linear field is reproduced at the {len(inside)} interior vertices to {error:.1e}")
+checks["P1 exactness"] = error
 assert error < 1e-10
 
 # %% [markdown]
@@ -119,6 +121,8 @@ for name, w in {"smile": dict(AU12_L=1.0, AU12_R=1.0), "pucker": dict(AU18=1.0),
     top = np.argsort(-a)[:2]
     print(f"{name:13s}: " + ", ".join(f"{muscles.names[k]} {a[k]:.2f}" for k in top))
 smile = dict(zip(muscles.names, muscles.activations(rig.weights(AU12_L=1.0), zero_j)))
+checks["smile: zygomaticus L"] = smile["zygomaticus_major_L"]
+checks["smile: zygomaticus R"] = smile["zygomaticus_major_R"]
 assert smile["zygomaticus_major_L"] > 0.3 > smile["zygomaticus_major_R"]
 
 # %% [markdown]
@@ -135,6 +139,7 @@ for what in ("targets", "lengths", "activations"):
     res = gradcheck.check_jacobian(lambda v: f(v[:K], v[K:]), getattr(muscles, f"{what}_jacobian")(w[:K], w[K:]),
                                    w, tol=1e-6)
     print(f"{what:12s}: {res.error:.1e} (step {res.step:.0e})")
+    checks[f"{what} Jacobian vs differences"] = res.error
     assert res.ok
 
 # %% [markdown]
@@ -153,3 +158,7 @@ path = viz.render_anatomy(OUT / "02_anatomy.png", [x[:V] for x in X], model.tria
                           curve_offsets=muscles.curve_offsets, titles=list(poses),
                           view=["front", "three_quarter", "front", "front"])
 print("wrote", path)
+
+# %%
+checks.save(OUT / "02_checks.json")
+print("checks:", {k: round(float(v), 12) for k, v in checks.items()})

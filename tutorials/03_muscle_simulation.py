@@ -32,6 +32,7 @@ from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
+checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests assert them)
 model = io.load_default("tiny" if SMOKE else "small")
 rig, anat = Rig.from_model(model), anatomy.Anatomy.from_model(model)
 
@@ -66,6 +67,7 @@ r1 = gradcheck.check_jacobian(lambda f: cm.energy_density(f.reshape(1, 3, 3), d,
 r2 = gradcheck.check_jacobian(lambda f: cm.first_piola(f.reshape(1, 3, 3), d, a),
                               cm.first_piola_derivative(F[None], d, a).reshape(9, 9), F.reshape(-1), tol=1e-6)
 print(f"P: {r1.error:.1e}   dP/dF: {r2.error:.1e}")
+checks["P vs differences"], checks["dP/dF vs differences"] = r1.error, r2.error
 assert r1.ok and r2.ok
 
 # %% [markdown]
@@ -110,6 +112,7 @@ r3 = gradcheck.check_jacobian(lambda x: mesh.energy(x.reshape(-1, 3), act), -mes
 r4 = gradcheck.check_jacobian(lambda x: mesh.forces(x.reshape(-1, 3), act), mesh.force_jacobian(X, act),
                               X.reshape(-1), directions=dirs, tol=1e-6, steps=(1e-5, 1e-6, 1e-7, 1e-8))
 print(f"forces = -dE/dX: {r3.error:.1e};  df/dX: {r4.error:.1e};  stiffness nnz {mesh.nnz}")
+checks["forces vs differences"], checks["stiffness vs differences"] = r3.error, r4.error
 assert r3.ok and r4.ok
 
 # %% [markdown]
@@ -134,11 +137,13 @@ for name, (b, j) in poses.items():
     if len(shown) > 8:  # the first and last few: the start, and the quadratic convergence at the end
         shown = shown[:3] + ["..."] + shown[-4:]
     print(f"{name}: {res.iterations} Newton steps, max|f_U| " + " -> ".join(shown))
+    checks[f"{name}: Newton steps"], checks[f"{name}: residual"] = res.iterations, res.residual
     assert res.converged
 lips = contacts.lips
 lips.update(results["lips pressed"].X)
 pairs, s = lips.active_pairs(results["lips pressed"].X)
 print(f"lips pressed: {len(pairs)} contacts, deepest {-s.min() * 10:.2f} mm (the penalty's give)")
+checks["lips pressed: contacts"] = len(pairs)
 assert len(pairs) > 0
 
 # %% [markdown]
@@ -153,3 +158,7 @@ path2 = viz.render_anatomy(OUT / "03_activations.png", skins, model.triangles, [
                            anat.tets, anat.muscle_tet_lists(), anat.muscle_names, titles=list(poses), view="front",
                            activations=[sim.muscles.activations(*p) for p in poses.values()])
 print("wrote", path, path2)
+
+# %%
+checks.save(OUT / "03_checks.json")
+print("checks:", {k: round(float(v), 12) for k, v in checks.items()})

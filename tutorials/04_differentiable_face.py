@@ -33,6 +33,7 @@ from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
+checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests assert them)
 model = io.load_default("tiny" if SMOKE else "small")
 rig, anat = Rig.from_model(model), anatomy.Anatomy.from_model(model)
 contacts = qs.default_contacts(anat, model)
@@ -66,6 +67,7 @@ for k in (rig.names.index("AU12_L"), K + 0, K + 4):  # a blendshape, the jaw ope
     err = np.abs((Xp - Xm) / (2 * h) - D[:, k]).max() / np.abs(D[:, k]).max()
     name = rig.names[k] if k < K else f"jaw parameter {k - K}"
     print(f"{name:16s}: relative difference {err:.1e}")
+    checks[f"dX/d{name} vs solves"] = err
     assert err < 1e-6
 
 # %% [markdown]
@@ -98,6 +100,7 @@ for f in (bf, mf):
     res_ = gradcheck.check_jacobian(f.evaluate, J, w, directions=np.random.default_rng(0).standard_normal((2, len(w))),
                                     steps=(5e-6, 2e-6, 1e-6), tol=1e-6)
     print(f"{type(f).__name__:15s}: jacobian {J.shape}, directional check {res_.error:.1e}")
+    checks[f"{type(f).__name__} Jacobian vs differences"] = res_.error
     assert res_.ok
 print(f"the simulated skin differs from the rig's by up to {np.abs(mf.evaluate(w) - bf.evaluate(w)).max():.2f} cm")
 
@@ -112,3 +115,7 @@ move = np.linalg.norm(D[: 3 * V, rig.names.index("AU12_L")].reshape(V, 3), axis=
 path = viz.render_faces(OUT / "04_sensitivity.png", [mf.evaluate(w)], model.triangles,
                         scalars=[move], titles=["|dx / db_AU12_L| on the simulated skin (cm)"], cmap="magma")
 print("wrote", path)
+
+# %%
+checks.save(OUT / "04_checks.json")
+print("checks:", {k: round(float(v), 12) for k, v in checks.items()})

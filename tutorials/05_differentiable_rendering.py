@@ -21,12 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import face, io, render, viz
+from reference import face, gradcheck, io, render, viz
 from reference.pyramid import GaussianPyramid
 from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
+checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests assert them)
 model = io.load_default("tiny" if SMOKE else "small")
 W, H = (160, 120) if SMOKE else (720, 540)
 
@@ -65,6 +66,7 @@ hits, index, _ = mesh.ray.intersects_location(np.repeat(camera.centre[None], len
 depth_trimesh = np.einsum("pd,d->p", hits - camera.centre, camera.R[2])
 err = np.abs(depth_trimesh - raster.depth[rows[pick], cols[pick]][index]).max()
 print(f"{raster.covered.sum()} covered pixels; depth vs trimesh on 200 of them: {err:.1e} cm")
+checks["depth vs trimesh (cm)"] = err
 assert err < 1e-9
 
 # %% [markdown]
@@ -110,6 +112,7 @@ interior = np.repeat((shot.covered & ~shot.boundary).reshape(-1), 3)
 column = dI_dw.toarray()[:, k]
 err = np.abs(fd - column)[interior].max() / np.abs(fd[interior]).max()
 print(f"dI/dw_AU12_L vs central differences on {interior.sum() // 3} interior pixels: {err:.1e}")
+checks["dI/dw vs differences"] = err
 assert err < 1e-6
 
 # the light and the albedo enter linearly: their derivatives are exact
@@ -143,6 +146,11 @@ print("levels", [l.shape[:2] for l in levels], "vs scikit-image:",
 depth = np.where(shot.covered, shot.raster.depth, np.nan)
 path = viz.image_grid(OUT / "05_rendering.png",
                       [shot.image, depth, column.reshape(H, W, 3).sum(2), levels[2]],
-                      ["render (SH light, albedo)", "depth (cm)", "dI/dw for AU12_L (sum of RGB)",
-                       "pyramid level 2"], columns=4)
+                      ["render (SH light, albedo)", "depth", "dI/dw for AU12_L (sum of RGB)",
+                       "pyramid level 2"], columns=4,
+                      bar_titles=[None, "camera depth Z (cm)", "change of intensity per unit weight", None])
 print("wrote", path)
+
+# %%
+checks.save(OUT / "05_checks.json")
+print("checks:", {k: round(float(v), 12) for k, v in checks.items()})

@@ -22,10 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import experiments, face, fitting, io, optimize, viz
+from reference import experiments, face, fitting, gradcheck, io, optimize, viz
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
+checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests assert them)
 ITERATIONS = 8 if SMOKE else 15
 
 # %% [markdown]
@@ -41,6 +42,7 @@ ITERATIONS = 8 if SMOKE else 15
 res = optimize.dogleg(lambda x: np.array([10 * (x[1] - x[0] ** 2), 1 - x[0]]),
                       lambda x: np.array([[-20 * x[0], 10.0], [-1.0, 0.0]]), [-1.2, 1.0], gtol=1e-14)
 print(f"Rosenbrock: x = {res.x}, {res.nit} iterations, {res.message}")
+checks["Rosenbrock error"] = np.abs(res.x - 1).max()
 assert np.abs(res.x - 1).max() < 1e-8
 
 # %% [markdown]
@@ -60,6 +62,7 @@ for f in (setup.blendshape, setup.muscle):
     fit = fitting.fit_geometry(f, target, lam=0.0)
     err = max(np.abs(fit.pose.w - w_true).max(), np.abs(fit.pose.t - t).max())
     print(f"{type(f).__name__:15s}: {fit.result.nit} dogleg iterations, controls and head motion back to {err:.1e}")
+    checks[f"{type(f).__name__} fit error"] = err
     assert err < 1e-6
 
 # %% [markdown]
@@ -74,6 +77,8 @@ for f in (setup.blendshape, setup.muscle):
 pucker = experiments.pucker_experiment(setup)
 print("\n".join(pucker.lines[-4:]))
 table = pucker.table
+checks["pucker: muscle controls"] = table["muscle"]["nonzero"]
+checks["pucker: blendshape controls"] = table["blendshape"]["nonzero"]
 assert table["muscle"]["nonzero"] < table["blendshape"]["nonzero"]
 
 # %% [markdown]
@@ -111,3 +116,7 @@ shots = [image.target_image] + [image.fits[k, "shading"].report["rendering"].ima
 path = viz.image_grid(OUT / "06_image_fits.png", shots, ["target", "blendshape fit (Eq. 16)", "muscle fit (Eq. 16)"],
                       columns=3)
 print("wrote", path)
+
+# %%
+checks.save(OUT / "06_checks.json")
+print("checks:", {k: round(float(v), 12) for k, v in checks.items()})

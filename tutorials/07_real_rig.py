@@ -31,12 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import geometry, ict, jaw, log_progress, quasistatics, viz, volumetric
+from reference import geometry, gradcheck, ict, jaw, log_progress, quasistatics, viz, volumetric
 from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
 log_progress()  # show the long steps' progress lines (the library logs them)
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))
+checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests assert them)
 ICT = Path(os.environ.get("REFERENCE_ICT", Path("..") / "shared" / "ict_face" / "ict_face.npz"))
 if not ICT.is_file():
     print(f"the ICT rig is not at {ICT.resolve()}; set REFERENCE_ICT to your ict_face.npz")
@@ -65,7 +66,9 @@ for name in jaw.JAW_SHAPES:
     err = np.linalg.norm(rig.evaluate(b, j) - ict.expression(ICT, name), axis=1)
     print(f"{name:10s}: x(e_k, j_k) reproduces the shape to {np.sort(err)[-91]:.1e} cm "
           f"(max {10 * err.max():.2f} mm at the untangled lip corners)")
+    checks[f"{name} reproduced (cm)"] = np.sort(err)[-91]
     assert np.sort(err)[-91] < 1e-9
+checks["jaw: least explained"] = min(est.explained.values())
 assert min(est.explained.values()) > 0.5  # the joint carries most of every jaw shape
 
 # %% [markdown]
@@ -144,3 +147,7 @@ path = viz.render_anatomy(OUT / "07_ict_simulated.png", skins, model.triangles, 
                           anat.muscle_tet_lists(), anat.muscle_names, titles=list(poses), view="front",
                           activations=acts)
 print(f"wrote {path}")
+
+# %%
+checks.save(OUT / "07_checks.json")
+print("checks:", {k: round(float(v), 12) for k, v in checks.items()})

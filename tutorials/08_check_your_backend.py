@@ -27,9 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import oracle, render
+from reference import gradcheck, oracle, render
 
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
+checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests assert them)
 print("the contract:", ", ".join(oracle.CONTRACT))
 print(f"{len(oracle.cases())} cases, for example:", ", ".join(c.name for c in oracle.cases()[:4]), "...")
 
@@ -74,6 +75,7 @@ class Broken:
 
 broken = oracle.check(Broken, "sh_basis*")
 print(oracle.format_rows(broken))
+checks["broken SH: relative error"] = broken[0].max_rel
 assert broken[0].status == "FAIL" and broken[0].max_rel > 0.1
 
 # %% [markdown]
@@ -124,3 +126,7 @@ fig.tight_layout()
 OUT.mkdir(parents=True, exist_ok=True)
 fig.savefig(OUT / "08_oracle_check.png", dpi=100)
 print("wrote", OUT / "08_oracle_check.png")
+
+# %%
+checks.save(OUT / "08_checks.json")
+print("checks:", {k: round(float(v), 12) for k, v in checks.items()})
