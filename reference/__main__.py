@@ -101,7 +101,7 @@ def surface_pictures(model, out: Path, progress) -> list:
                                   titles=wanted, columns=4, tile=(300, 340), zoom=1.5))
     magnitudes = [np.linalg.norm(model.blendshape_deltas[rig.names.index(s)], axis=1) for s in wanted]
     paths.append(viz.render_faces(out / "blendshape_regions.png", [n] * len(wanted), model.triangles,
-                                  scalars=magnitudes, titles=[f"{s}: |delta| (cm)" for s in wanted],
+                                  scalars=magnitudes, titles=wanted, scalar_title="displacement (cm)",
                                   columns=4, tile=(300, 340), cmap="magma"))
     progress("opening the jaw (axis-angle about x at the pivot, linear blend skinning)")
     angles = (0.0, 0.15, 0.3)
@@ -110,7 +110,8 @@ def surface_pictures(model, out: Path, progress) -> list:
     paths.append(viz.render_faces(out / "face_jaw.png", jaw, model.triangles, colors,
                                   titles=[f"jaw {a:.2f} rad" for a in angles], view="three_quarter"))
     paths.append(viz.render_faces(out / "jaw_weights.png", [n], model.triangles,
-                                  scalars=[model.jaw_weights], titles=["jaw skinning weights"]))
+                                  scalars=[model.jaw_weights], titles=["jaw skinning weights"],
+                                  scalar_title="weight (0 cranium, 1 jaw)"))
     progress("exporting meshes (OBJ with UVs for Blender, PLY with colours)")
     paths.append(io.export_surface(out / "face_neutral.obj", n, model.triangles, uv=model.uv))
     paths.append(io.export_surface(out / "face_neutral.ply", n, model.triangles, colors=colors))
@@ -257,7 +258,8 @@ def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
     errors = [np.linalg.norm(fits[k].x - target, axis=1) * 10 for k in ("blendshape", "muscle")]
     paths.append(viz.render_faces(out / "fit_pucker_error.png", [fits["blendshape"].x, fits["muscle"].x], tri,
                                   scalars=errors, cmap="magma", clim=(0, max(e.max() for e in errors)),
-                                  titles=["blendshape fit: |x - target| (mm)", "muscle fit: |x - target| (mm)"], zoom=1.2))
+                                  titles=["blendshape fit: error", "muscle fit: error"],
+                                  scalar_title="distance to the target (mm)", zoom=1.2))
     K = setup.rig.n_shapes
     paths.append(viz.bar_charts(out / "fit_pucker_controls.png",
                                 [dict(zip(setup.rig.names, fits["blendshape"].pose.w[:K])),
@@ -343,7 +345,7 @@ def ict_run(args) -> int:
     top = max(np.percentile(e, 99.5) for e in errors)
     paths.append(viz.render_faces(out / "ict_fit_error.png", list(fits.values()), tri, scalars=errors, cmap="magma",
                                   clim=(0, top), titles=[f"{k}: error" for k in fits], zoom=2.2, focus=focus,
-                                  scalar_title="|x - target| (mm)"))
+                                  scalar_title="distance to the target (mm)"))
     muscle = next(r for r in rows if r.model == "muscle")
     paths.append(viz.render_anatomy(out / "ict_fit_activations.png", [muscle.x], tri, [muscle.flesh], anat.tets,
                                     anat.muscle_tet_lists(), anat.muscle_names, titles=["muscle fit: activations"],

@@ -544,7 +544,14 @@ def export_surface(path, vertices: np.ndarray, triangles: np.ndarray, uv: np.nda
         visual = trimesh.visual.ColorVisuals(vertex_colors=np.round(255 * rgba).astype(np.uint8))
     mesh = trimesh.Trimesh(vertices, triangles, visual=visual, process=False)
     path.parent.mkdir(parents=True, exist_ok=True)
-    mesh.export(path)
+    if path.suffix.lower() == ".obj":
+        # texture coordinates without a material: trimesh would also write material.mtl and a
+        # placeholder 2 x 2 texture beside the file, which nothing here has
+        text = trimesh.exchange.obj.export_obj(mesh, include_texture=uv is not None, write_texture=False)
+        path.write_text("".join(line for line in text.splitlines(keepends=True)
+                                if not line.startswith(("mtllib", "usemtl"))))
+    else:
+        mesh.export(path)
     return path
 
 

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import InputError
+
 __all__ = ["render_faces", "render_anatomy", "muscle_colours", "image_grid", "bar_charts", "VIEWS"]
 
 # camera (position, focal point, up) relative to the face centre, in model units (cm)
@@ -46,6 +48,8 @@ def _plotter(pv, n: int, columns: int, tile):
 def _frame_tile(plotter, title, view: str, centre, zoom: float) -> None:
     """Title and camera of the current tile (a view of :data:`VIEWS` about ``centre``)."""
     if title:
+        if "|" in title:
+            raise InputError(f"picture title {title!r}: VTK's font has no '|' (it would vanish); say it in words")
         plotter.add_text(title, position="upper_edge", font_size=10, color="black")
     pos, focal, up = VIEWS[view]
     plotter.camera_position = [tuple(centre + pos), tuple(centre + focal), up]
@@ -96,15 +100,20 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
     plotter, columns = _plotter(pv, n, columns or min(n, 5), tile)
     views = [view] * n if isinstance(view, str) else list(view)
     cells = _cells(triangles)
+    if scalars is not None and clim is None:
+        clim = (min(float(np.min(v)) for v in scalars), max(float(np.max(v)) for v in scalars))
     centre = np.asarray(faces[0]).mean(axis=0) if focus is None else np.asarray(focus, dtype=float)
     for i, X in enumerate(faces):
         plotter.subplot(i // columns, i % columns)
         plotter.set_background("white")
         mesh = pv.PolyData(np.asarray(X, dtype=float), cells)
-        if scalars is not None:
+        if scalars is not None:  # one scale for all tiles, its bar (name and unit) on the first
             mesh.point_data[scalar_title] = np.asarray(scalars[i], dtype=float)
             plotter.add_mesh(mesh, scalars=scalar_title, cmap=cmap, clim=clim, smooth_shading=True,
-                             show_scalar_bar=(i == 0))
+                             show_scalar_bar=(i == 0),
+                             scalar_bar_args=dict(title=scalar_title, color="black", n_labels=3, fmt="%.2g",
+                                                  vertical=False, position_x=0.2, width=0.6,
+                                                  title_font_size=14, label_font_size=12))
         elif colors is not None:
             mesh.point_data["rgb"] = np.round(255 * np.clip(colors, 0, 1)).astype(np.uint8)
             plotter.add_mesh(mesh, scalars="rgb", rgb=True, smooth_shading=True)

@@ -146,6 +146,11 @@ def test_export_obj_ply_vtu(tmp_path, tiny):
     assert sum(l.startswith("v ") for l in lines) == V
     assert sum(l.startswith("vt ") for l in lines) == V
     assert sum(l.startswith("f ") for l in lines) == F
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["face.obj"]  # no material.mtl or texture beside it
+    assert not any(l.startswith(("mtllib", "usemtl")) for l in lines)
+    back = trimesh.load(obj, process=False)
+    np.testing.assert_allclose(back.vertices, tiny.neutral, atol=1e-7)
+    np.testing.assert_allclose(back.visual.uv, tiny.uv, atol=1e-7)
     ply = io.export_surface(tmp_path / "face.ply", tiny.neutral, tiny.triangles, colors=tiny.albedo)
     mesh = trimesh.load(ply, process=False)
     np.testing.assert_allclose(mesh.vertices, tiny.neutral, atol=1e-6)

@@ -113,7 +113,8 @@ print(f"the simulated skin differs from the rig's by up to {np.abs(mf.evaluate(w
 V = anat.n_skin
 move = np.linalg.norm(D[: 3 * V, rig.names.index("AU12_L")].reshape(V, 3), axis=1)
 path = viz.render_faces(OUT / "04_sensitivity.png", [mf.evaluate(w)], model.triangles,
-                        scalars=[move], titles=["|dx / db_AU12_L| on the simulated skin (cm)"], cmap="magma")
+                        scalars=[move], titles=["the simulated skin's sensitivity to AU12_L"], cmap="magma",
+                        scalar_title="length of dx/db (cm per unit weight)")
 print("wrote", path)
 
 # %%

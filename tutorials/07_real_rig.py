@@ -31,7 +31,16 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import geometry, gradcheck, ict, jaw, log_progress, quasistatics, viz, volumetric
+from reference import (
+    geometry,
+    gradcheck,
+    ict,
+    jaw,
+    log_progress,
+    quasistatics,
+    viz,
+    volumetric,
+)
 from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"

@@ -1,0 +1,46 @@
+"""The pictures' helpers: what they draw can be checked in their pixels."""
+
+import numpy as np
+import pytest
+from skimage import io as skio
+
+from reference import viz
+from reference.errors import InputError
+
+
+def _pixels(path):
+    return skio.imread(path)[..., :3].astype(float)
+
+
+def test_a_scalar_map_gets_a_colour_bar_a_colour_image_does_not(tmp_path):
+    img = np.linspace(0, 1, 40 * 30).reshape(30, 40)
+    scalar = _pixels(viz.image_grid(tmp_path / "a.png", [img], ["depth"], bar_titles=["camera depth Z (cm)"]))
+    colour = _pixels(viz.image_grid(tmp_path / "b.png", [np.stack([img] * 3, axis=2)], ["depth"]))
+    inked = lambda rgb: int(np.sum((np.abs(rgb - 255).sum(axis=2) > 30).any(axis=1)))  # noqa: E731
+    assert scalar.shape == colour.shape
+    assert inked(scalar) > inked(colour) + 10  # the bar, its ticks and its label below the map
+
+
+def test_scalar_tiles_share_one_scale(tmp_path, tiny):
+    n = tiny.neutral
+    a, b = np.zeros(len(n)), np.full(len(n), 2.0)
+    path = viz.render_faces(tmp_path / "f.png", [n, n], tiny.triangles, scalars=[a, b], cmap="magma",
+                            scalar_title="displacement (cm)")
+    rgb = _pixels(path)
+    left, right = rgb[:, : rgb.shape[1] // 2], rgb[:, rgb.shape[1] // 2:]
+    # one scale: the tile of zeros is drawn dark (magma's low end), the tile of twos bright
+    face = lambda t: t[(np.abs(t - 255).sum(axis=2) > 30)]  # noqa: E731
+    assert face(left).mean() < face(right).mean() - 40
+
+
+def test_a_title_with_a_bar_character_is_refused(tmp_path, tiny):
+    with pytest.raises(InputError, match="no '\\|'"):
+        viz.render_faces(tmp_path / "g.png", [tiny.neutral], tiny.triangles, titles=["|x - target|"])
+    assert not (tmp_path / "g.png").exists()
+
+
+def test_the_control_charts_explain_their_colours(tmp_path):
+    path = viz.bar_charts(tmp_path / "c.png", [{"a": 0.5, "b": 0.3, "c": 0.0}], ["weights"], threshold=0.02)
+    rgb = _pixels(path)
+    red = (rgb[..., 0] > 180) & (rgb[..., 1] < 90) & (rgb[..., 2] < 90)
+    assert red.sum() > 20  # no bar is negative: the red is the key's ("negative")
