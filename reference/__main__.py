@@ -254,12 +254,12 @@ def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
     fits = pucker.fits
     target = pucker.target.x
     paths = [viz.render_faces(out / "fit_pucker.png", [target, fits["blendshape"].x, fits["muscle"].x], tri,
-                              model.albedo, titles=["pucker target", "blendshape fit", "muscle fit"], zoom=1.2)]
+                              model.albedo, titles=["pucker target", "blendshape fit", "muscle fit"], zoom=1.0)]
     errors = [np.linalg.norm(fits[k].x - target, axis=1) * 10 for k in ("blendshape", "muscle")]
     paths.append(viz.render_faces(out / "fit_pucker_error.png", [fits["blendshape"].x, fits["muscle"].x], tri,
                                   scalars=errors, cmap="magma", clim=(0, max(e.max() for e in errors)),
                                   titles=["blendshape fit: error", "muscle fit: error"],
-                                  scalar_title="distance to the target (mm)", zoom=1.2))
+                                  scalar_title="distance to the target (mm)", zoom=0.95))
     K = setup.rig.n_shapes
     paths.append(viz.bar_charts(out / "fit_pucker_controls.png",
                                 [dict(zip(setup.rig.names, fits["blendshape"].pose.w[:K])),

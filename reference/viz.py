@@ -26,8 +26,12 @@ VIEWS = {
 def _pyvista():
     os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
     import pyvista as pv
+    from vtkmodules.vtkCommonCore import vtkLogger
 
     pv.OFF_SCREEN = True
+    # VTK tries an X display before falling back to off-screen rendering and logs a warning each
+    # time ("bad X server connection"); errors still show
+    vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_ERROR)
     return pv
 
 
@@ -112,8 +116,8 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
             plotter.add_mesh(mesh, scalars=scalar_title, cmap=cmap, clim=clim, smooth_shading=True,
                              show_scalar_bar=(i == 0),
                              scalar_bar_args=dict(title=scalar_title, color="black", n_labels=3, fmt="%.2g",
-                                                  vertical=False, position_x=0.2, width=0.6,
-                                                  title_font_size=14, label_font_size=12))
+                                                  vertical=False, position_x=0.15, position_y=0.02, width=0.7,
+                                                  height=0.06, title_font_size=13, label_font_size=11))
         elif colors is not None:
             mesh.point_data["rgb"] = np.round(255 * np.clip(colors, 0, 1)).astype(np.uint8)
             plotter.add_mesh(mesh, scalars="rgb", rgb=True, smooth_shading=True)
