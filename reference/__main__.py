@@ -152,8 +152,10 @@ def anatomy_pictures(model, out: Path, prefix: str, progress) -> list:
     table = _expressions(rig)
     poses = [(rig.weights(**w), zero_j) for w in table.values()]
     mouth = np.mean([model.neutral[model.landmarks[k]] for k in ("mouth_corner_L", "mouth_corner_R")], axis=0)
+    # coloured by activation: the shapes differ by millimetres, the activations by a lot
     paths.append(draw(out / f"{prefix}_muscles_expressions.png", [(zero_b, zero_j)] + poses,
-                      ["neutral"] + list(table), "front", zoom=1.8, focus=mouth))
+                      ["neutral"] + list(table), "front", zoom=1.3, focus=mouth,
+                      activations=[muscles.activations(b, j) for b, j in [(zero_b, zero_j)] + poses]))
     print("    activations a_m(L(C_m(b, j))) (Eq. 9), the three largest per expression:")
     for name, (b, j) in zip(table, poses):
         a = muscles.activations(b, j)
