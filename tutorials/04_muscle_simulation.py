@@ -8,15 +8,16 @@
 # ---
 
 # %% [markdown]
-# # Lesson 3: the muscle simulation (Eq. 3-6)
+# # Lesson 4: the muscle simulation (Eq. 3-6)
 #
 # The flesh is a hyperelastic solid with muscle fibres.  The paper balances three forces on its
 # free vertices,
 #
 # $$f_{fvm}(X; a) + f_{collisions}(X) + f_{tracks}(X; M) = 0,\qquad X_C = X_C(j),$$
 #
-# with the activations $a$ and the track targets $M$ coming from the rig (lesson 2).  Here we
-# build each force, check it against finite differences, and solve.
+# with the activations $a$ and the track targets $M$ coming from the rig (lesson 2) and the
+# material of lesson 3.  Here we assemble the forces over the mesh, check them against finite
+# differences, and solve.
 # `REFERENCE_SMOKE=1` uses the tiny face; `REFERENCE_OUT` says where the pictures go.
 
 # %%
@@ -26,7 +27,6 @@ from pathlib import Path
 import numpy as np
 
 from reference import anatomy, fvm, gradcheck, io, viz
-from reference import constitutive as cm
 from reference import quasistatics as qs
 from reference.rig import Rig
 
@@ -37,61 +37,7 @@ model = io.load_default("tiny" if SMOKE else "small")
 rig, anat = Rig.from_model(model), anatomy.Anatomy.from_model(model)
 
 # %% [markdown]
-# ## Step 1: the material
-#
-# $\Psi = \mu_{10}(\tilde I_1 - 3) + \mu_{01}(\tilde I_2 - 3) + \frac{\kappa}{2}(J-1)^2
-#   + \sigma_{max}\,[\Psi_p(\lambda) + a\,\Psi_a(\lambda)]$, with $\lambda = |F d|$ and the
-# force-length curves of Blemker and Delp.  Two closed forms: at small strain it is linear
-# elasticity with shear modulus $\mu = 2(\mu_{10} + \mu_{01})$; at rest an active fibre pulls with
-# $\sigma_{max}$ along itself.
-
-# %%
-mat = cm.Material()
-dP = cm.first_piola_derivative(np.eye(3)[None])[0]
-print(f"shear modulus {mat.shear_modulus} kPa: dP_0101 + dP_0110 = {dP[0, 1, 0, 1] + dP[0, 1, 1, 0]:.3f} "
-      f"(2 mu = {2 * mat.shear_modulus})")
-d = np.array([[0.0, 0.6, 0.8]])
-print("active stress at rest along d = (0, .6, .8):\n", np.round(cm.first_piola(np.eye(3)[None], d, np.ones(1))[0], 3))
-
-# %% [markdown]
-# ## Step 2: the derivative ladder on one element
-#
-# Energy, then $P = \partial\Psi/\partial F$, then $\partial P/\partial F$, each against central
-# differences of the one before.
-
-# %%
-F = np.array([[1.1, 0.05, -0.02], [0.03, 0.92, 0.04], [-0.01, 0.06, 1.04]])
-a = np.array([0.6])
-r1 = gradcheck.check_jacobian(lambda f: cm.energy_density(f.reshape(1, 3, 3), d, a),
-                              cm.first_piola(F[None], d, a).reshape(1, 9), F.reshape(-1), tol=1e-7)
-r2 = gradcheck.check_jacobian(lambda f: cm.first_piola(f.reshape(1, 3, 3), d, a),
-                              cm.first_piola_derivative(F[None], d, a).reshape(9, 9), F.reshape(-1), tol=1e-6)
-print(f"P: {r1.error:.1e}   dP/dF: {r2.error:.1e}")
-checks["P vs differences"], checks["dP/dF vs differences"] = r1.error, r2.error
-assert r1.ok and r2.ok
-
-# %% [markdown]
-# ## Step 2b: the stiffness's eigen-system in closed form
-#
-# Newton far from the answer needs a positive semi-definite stiffness.  For the isotropic terms,
-# with $F = U \Sigma V^T$, the nine eigenvectors of $\partial P/\partial F$ are
-# $\mathrm{vec}(U T V^T)$ for three "scaling" $T = \mathrm{diag}(c)$ and six "twist" and "flip"
-# $T = (e_i e_j^T \mp e_j e_i^T)/\sqrt2$, with eigenvalues in closed form (Smith, de Goes and
-# Kim 2019); clamping them at zero is the projection, without a 9 x 9 eigendecomposition.  The
-# fibre term has just two non-zero eigenvalues, $g''$ and $g'/\lambda$.
-
-# %%
-F_squeezed = F @ np.diag([0.7, 1.0, 1.25])
-lam, Q = cm.isotropic_eigensystem(F_squeezed[None])
-exact = cm.isotropic_stiffness(F_squeezed[None]).reshape(9, 9)
-print("isotropic eigenvalues:", np.round(np.sort(lam[0]), 2))
-print(f"Q diag(lam) Q^T vs dP/dF: {np.abs(Q[0] @ np.diag(lam[0]) @ Q[0].T - exact).max():.1e};  "
-      f"closed-form projection vs eigendecomposition: "
-      f"{np.abs(cm.isotropic_stiffness_psd(F_squeezed[None]) - cm.project_psd(exact.reshape(1, 3, 3, 3, 3))).max():.1e}")
-assert np.allclose(Q[0] @ np.diag(lam[0]) @ Q[0].T, exact, atol=1e-10)
-
-# %% [markdown]
-# ## Step 3: finite-volume forces and the stiffness
+# ## Step 1: finite-volume forces and the stiffness
 #
 # Teran et al.'s FVM: the force on vertex $a$ of a tet is $P\,b_a$, with $b_a$ one third of the
 # area-weighted outward normal of the face opposite $a$.  On linear tets this is exactly
@@ -116,10 +62,10 @@ checks["forces vs differences"], checks["stiffness vs differences"] = r3.error, 
 assert r3.ok and r4.ok
 
 # %% [markdown]
-# ## Step 4: solving Eq. 6
+# ## Step 2: solving Eq. 6
 #
 # Newton-Raphson on the total energy with a backtracking line search.  Far from the answer each
-# tet's stiffness is projected to positive semi-definite, term by term as in step 2b (every step
+# tet's stiffness is projected to positive semi-definite, term by term as in lesson 3's closed-form eigen-system (every step
 # goes downhill), near it the exact Hessian takes over and the force falls quadratically.  Lip-lip
 # and lip-teeth contact are penalties; the lips' groups in the model file say which skin is
 # which lip.
@@ -147,18 +93,18 @@ checks["lips pressed: contacts"] = len(pairs)
 assert len(pairs) > 0
 
 # %% [markdown]
-# ## Step 5: a picture
+# ## Step 3: a picture
 #
 # The simulated smile and pressed lips, and their muscles coloured by activation.
 
 # %%
 skins = [results[n].X[:anat.n_skin] for n in poses]
-path = viz.render_faces(OUT / "03_simulated.png", skins, model.triangles, model.albedo, titles=list(poses))
-path2 = viz.render_anatomy(OUT / "03_activations.png", skins, model.triangles, [results[n].X for n in poses],
+path = viz.render_faces(OUT / "04_simulated.png", skins, model.triangles, model.albedo, titles=list(poses))
+path2 = viz.render_anatomy(OUT / "04_activations.png", skins, model.triangles, [results[n].X for n in poses],
                            anat.tets, anat.muscle_tet_lists(), anat.muscle_names, titles=list(poses), view="front",
                            activations=[sim.muscles.activations(*p) for p in poses.values()])
 print("wrote", path, path2)
 
 # %%
-checks.save(OUT / "03_checks.json")
+checks.save(OUT / "04_checks.json")
 print("checks:", {k: round(float(v), 12) for k, v in checks.items()})

@@ -8,7 +8,7 @@
 # ---
 
 # %% [markdown]
-# # Lesson 6: fitting the face to 3D geometry and to one image (Sec. 8)
+# # Lesson 7: fitting the face to 3D geometry and to one image (Sec. 8)
 #
 # Everything so far makes the face a differentiable function $x(w)$ of the controls.  Now we
 # invert it: given a target, find $w$ (and the head's rigid motion) by nonlinear least squares
@@ -91,7 +91,7 @@ assert table["muscle"]["nonzero"] < table["blendshape"]["nonzero"]
 #    the projected model curves;
 # 3. shape from shading (Eq. 16): the three-level Gaussian pyramid of the image difference,
 #    plus the curves and a prior towards the curve fit; its Jacobian is the pyramid of the
-#    columns of $dI/dw = (dI/dx)(dx/dw)$ from lesson 5.
+#    columns of $dI/dw = (dI/dx)(dx/dw)$ from lesson 6.
 
 # %%
 image = experiments.image_experiment(setup, max_iter=ITERATIONS)
@@ -107,16 +107,16 @@ for name in ("blendshape", "muscle"):
 
 # %%
 K = setup.rig.n_shapes
-path = viz.bar_charts(OUT / "06_pucker_controls.png",
+path = viz.bar_charts(OUT / "07_pucker_controls.png",
                       [dict(zip(setup.rig.names, pucker.fits["blendshape"].pose.w[:K])),
                        dict(zip(setup.simulation.muscles.names, pucker.activations))],
                       ["blendshape fit: weights", "muscle fit: activations"], threshold=experiments.ACTIVE)
 print("wrote", path)
 shots = [image.target_image] + [image.fits[k, "shading"].report["rendering"].image for k in ("blendshape", "muscle")]
-path = viz.image_grid(OUT / "06_image_fits.png", shots, ["target", "blendshape fit (Eq. 16)", "muscle fit (Eq. 16)"],
+path = viz.image_grid(OUT / "07_image_fits.png", shots, ["target", "blendshape fit (Eq. 16)", "muscle fit (Eq. 16)"],
                       columns=3)
 print("wrote", path)
 
 # %%
-checks.save(OUT / "06_checks.json")
+checks.save(OUT / "07_checks.json")
 print("checks:", {k: round(float(v), 12) for k, v in checks.items()})
