@@ -75,6 +75,7 @@ class QuasistaticResult:
     inverted: int = 0  # tets at X with det F <= 0
     controls: tuple = field(default=None, repr=False)  # (b, j) of a MuscleSimulation solve
     extra_activation: np.ndarray = field(default=None, repr=False)  # of that solve, if any
+    pairing: object = field(default=None, repr=False)  # the contact pairs the answer was solved with
 
     @property
     def residual(self) -> float:
@@ -177,7 +178,7 @@ class QuasistaticProblem:
 
     def solve(self, X_C, a, M, X0=None, tol: float = 1e-7, max_iter: int = 50, psd="auto",
               raise_on_failure: bool = True, contact_updates: int = 10,
-              keep_factorisation: bool = False, exact_below: float = 1e-3) -> QuasistaticResult:
+              keep_factorisation: bool = False, exact_below: float = 1e-3, contact_pairs=None) -> QuasistaticResult:
         """Newton-Raphson with backtracking on the total energy.
 
         Parameters
@@ -219,6 +220,12 @@ class QuasistaticProblem:
             new pairs for at most eight steps, and if that does not converge, the answer with the
             path's pairs is kept (the message says so).  (On the stylised faces the re-paired
             problem converges; on the ICT face's mouth corners it often does not.)
+        contact_pairs : optional
+            A pairing to hold for the whole solve (``result.pairing`` of an earlier solve): no
+            updates and no re-pairing at the answer.  For derivatives checked by differences
+            of solves: ``dX/dp`` is the derivative of the problem with the answer's pairs, and a
+            vertex whose nearest triangle changes between two nearby solves is a jump that no
+            derivative sees (the penalty uses the paired triangle's plane).
         """
         if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) or not tol >= 0:
             raise InputError(f"tol: expected a force tolerance >= 0, got {tol!r}")
@@ -231,6 +238,10 @@ class QuasistaticProblem:
         if not np.isfinite(E):
             raise InputError("the energy at the starting positions (X0 with the constrained rows set to "
                              "X_C) is not finite; X0 or X_C holds NaN, inf or huge values")
+        if contact_pairs is not None and self.collisions is not None:
+            self.collisions.restore(contact_pairs)
+            contact_updates = 0
+            E = self._safe_energy(X, a, M)
         residuals, energies, trust_exact, settled = [], [E], False, None
         message, it = "max_iter reached", 0
         for it in range(max_iter + 1):
@@ -238,7 +249,7 @@ class QuasistaticProblem:
                 self.collisions.update(X)  # contact planes, fixed during the line search
                 E = self._safe_energy(X, a, M)
             g, r = self._gradient(X, a, M)
-            if r <= tol and self.collisions is not None and settled is None:
+            if r <= tol and self.collisions is not None and settled is None and contact_pairs is None:
                 settled = (X, E, self.collisions.pairing(), it)  # the answer, before its own pairing
                 if self.collisions.update(X, hysteresis=False):  # pairs of the answer, not the path
                     E = self._safe_energy(X, a, M)
@@ -295,6 +306,7 @@ class QuasistaticProblem:
         result = QuasistaticResult(X, converged, it, residuals, energies, message, tol,
                                    min_J=float(J.min()), flattened=int((J < self.fvm.material.j_min).sum()),
                                    inverted=int((J <= 0).sum()))
+        result.pairing = None if self.collisions is None else self.collisions.pairing()
         if converged and keep_factorisation:
             # the exact H_UU at the answer; its solves reuse the last Newton factorisation (the
             # exact matrix one step earlier) by iterative refinement, to round-off, instead of

@@ -66,6 +66,8 @@ class Sensitivity:
         if result.factorisation is not None:  # kept by the solve: no new factorisation
             H, self.solver = result.hessian, result.factorisation
         else:
+            if prob.collisions is not None and result.pairing is not None:
+                prob.collisions.restore(result.pairing)  # the answer's pairs, whatever was solved since
             H = prob.hessian(X, self.a, psd=False)  # exact: derivatives need the true Jacobian
             self.solver = SPDSolver(H[U][:, U])
         self.H_UC = H[U][:, C]

@@ -125,3 +125,29 @@ def test_taylor_order_two_in_the_jaw_alone(state):
     assert abs(out.order - 2) < 0.1, str(out)
     wrong = gc.taylor_test(lambda q: solve_X(sim, b, q, res.X), -D, j, dx=dj, eps0=2e-3, n=4)
     assert abs(wrong.order - 1) < 0.1, str(wrong)
+
+
+def test_derivatives_do_not_depend_on_what_was_solved_since(state):
+    """The lips' contact pairs live in the simulation; a result records its own, and its
+    derivatives use them whatever the simulation solved in between."""
+    sim, b, j, res, S = state
+    before = sens.Sensitivity(sim, dataclasses.replace(res, factorisation=None, hessian=None), b, j).dX_dp()
+    other = sim.solve(sim.rig.weights(AU12_L=1.0, AU12_R=1.0), np.array([0.2, 0, 0, 0, 0, 0]), tol=1e-9)
+    lips = sim.problem.collisions.lips
+    assert not np.array_equal(other.pairing[0], res.pairing[0])  # the other pose has other pairs
+    after = sens.Sensitivity(sim, dataclasses.replace(res, factorisation=None, hessian=None), b, j).dX_dp()
+    assert np.abs(after - before).max() <= 1e-9 * np.abs(before).max()
+    assert lips is sim.problem.collisions.lips
+
+
+def test_held_pairs_make_the_solution_smooth_in_the_controls(state):
+    """With contact_pairs held, differences of solves match dX/dp even where a free re-pairing
+    could switch a pair (the derivative's problem is the one with the answer's pairs)."""
+    sim, b, j, res, S = state
+    D = S.dX_dp()
+    k, h = sim.rig.names.index("AU24"), 5e-6
+    dp = np.zeros(len(b))
+    dp[k] = h
+    Xp = sim.solve(b + dp, j, X0=res.X, tol=1e-11, contact_pairs=res.pairing).X.reshape(-1)
+    Xm = sim.solve(b - dp, j, X0=res.X, tol=1e-11, contact_pairs=res.pairing).X.reshape(-1)
+    assert np.abs((Xp - Xm) / (2 * h) - D[:, k]).max() <= 1e-6 * np.abs(D[:, k]).max()

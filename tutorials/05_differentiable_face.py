@@ -59,11 +59,16 @@ print(f"converged in {res.iterations} Newton steps; {len(contacts.lips.active_pa
 S = sensitivities.Sensitivity(sim, res, b, j)
 D = S.dX_dp()  # (3N, K + 6)
 h = 5e-6  # small: the contact penalty's onset is curved on a 0.3 mm scale
+# The differences hold the answer's contact pairs (contact_pairs=res.pairing): dX/dp is the
+# derivative of the problem with those pairs.  Left free, a lip vertex whose nearest triangle on
+# the other lip changes between the two solves jumps to the new triangle's plane (on the small
+# face a 1e-3 cm jump at h = 5e-6: a "difference" 200 times the derivative), which no derivative
+# can see: the pairing is piecewise constant in the state.
 for k in (rig.names.index("AU12_L"), K + 0, K + 4):  # a blendshape, the jaw opening, a jaw slide
     dp = np.zeros(K + 6)
     dp[k] = h
-    Xp = sim.solve(b + dp[:K], j + dp[K:], X0=res.X, tol=1e-11).X.reshape(-1)
-    Xm = sim.solve(b - dp[:K], j - dp[K:], X0=res.X, tol=1e-11).X.reshape(-1)
+    Xp = sim.solve(b + dp[:K], j + dp[K:], X0=res.X, tol=1e-11, contact_pairs=res.pairing).X.reshape(-1)
+    Xm = sim.solve(b - dp[:K], j - dp[K:], X0=res.X, tol=1e-11, contact_pairs=res.pairing).X.reshape(-1)
     err = np.abs((Xp - Xm) / (2 * h) - D[:, k]).max() / np.abs(D[:, k]).max()
     name = rig.names[k] if k < K else f"jaw parameter {k - K}"
     print(f"{name:16s}: relative difference {err:.1e}")
@@ -94,7 +99,9 @@ assert np.allclose(grad, D.T @ c)
 
 # %%
 w = np.concatenate([b, j])
-bf, mf = face.BlendshapeFace(rig), face.MuscleFace(sim)
+# (the differences of the muscle face hold the contact pairs of step 1's answer, as in step 2:
+# MuscleFace passes its keyword arguments to every solve)
+bf, mf = face.BlendshapeFace(rig), face.MuscleFace(sim, contact_pairs=res.pairing)
 for f in (bf, mf):
     J = f.jacobian(w)
     res_ = gradcheck.check_jacobian(f.evaluate, J, w, directions=np.random.default_rng(0).standard_normal((2, len(w))),
@@ -113,7 +120,7 @@ print(f"the simulated skin differs from the rig's by up to {np.abs(mf.evaluate(w
 V = anat.n_skin
 move = np.linalg.norm(D[: 3 * V, rig.names.index("AU12_L")].reshape(V, 3), axis=1)
 path = viz.render_faces(OUT / "05_sensitivity.png", [mf.evaluate(w)], model.triangles,
-                        scalars=[move], titles=["the simulated skin's sensitivity to AU12_L"], cmap="magma",
+                        scalars=[move], titles=["sensitivity to AU12_L"], cmap="magma", clim=(0, move.max()),
                         scalar_title="length of dx/db (cm per unit weight)")
 print("wrote", path)
 
