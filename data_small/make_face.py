@@ -500,11 +500,12 @@ def with_anatomy(arrays: dict, layers: int = 2) -> dict:
     bary /= bary.sum(axis=1, keepdims=True)
     C = np.einsum("pa,pad->pd", bary, X[vol["flesh_tets"][vol["muscle_curve_tets"]]])
     rest = muscles.curve_lengths(C, vol["muscle_curve_offsets"])
-    ratio = vol["muscle_full_length"] / vol["muscle_rest_length"]
+    ratio = vol["muscle_full_length"] / vol["muscle_rest_length"]  # L1 is rounded below: its last bit
+    # otherwise differs between numpy builds (a product of two measured lengths)
     fibres = _round(vol["muscle_fibres"])
     vol.update(flesh_vertices=X, flesh_jaw_weights=_round(vol["flesh_jaw_weights"]), muscle_curve_bary=bary,
                muscle_fibres=fibres / np.linalg.norm(fibres, axis=1, keepdims=True),
-               muscle_rest_length=rest, muscle_full_length=rest * ratio)
+               muscle_rest_length=rest, muscle_full_length=_round(rest * ratio))
     return {**arrays, **vol}
 
 

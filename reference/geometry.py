@@ -119,7 +119,11 @@ def closest_on_polyline(points, polyline) -> tuple[np.ndarray, np.ndarray, np.nd
     s = np.einsum("psi,si->ps", points[:, None, :] - a[None], d) / np.maximum(np.einsum("si,si->s", d, d), 1e-300)
     s = np.clip(s, 0.0, 1.0)  # (P, S)
     dist2 = np.sum((points[:, None, :] - (a[None] + s[..., None] * d[None])) ** 2, axis=2)
-    k = np.argmin(dist2, axis=1)
+    # ties (a point nearest to the vertex two segments share) go to the first segment, also when
+    # rounding makes one of the equal distances a bit smaller: the answer must not depend on
+    # the last bit of a product, which differs between numpy builds
+    best = dist2.min(axis=1, keepdims=True)
+    k = np.argmax(dist2 <= best * (1.0 + 1e-12) + 1e-300, axis=1)
     rows = np.arange(len(points))
     return k, s[rows, k], np.sqrt(dist2[rows, k])
 
