@@ -243,7 +243,7 @@ def image_grid(path, images, titles=None, columns: int | None = None, cmap: str 
     rows = -(-n // columns)
     first = np.asarray(images[0])
     aspect = first.shape[0] / first.shape[1]
-    fig, axes = _figure(rows, columns, figsize=(tile_inches * columns, tile_inches * aspect * rows + 0.4 * rows),
+    fig, axes = _figure(rows, columns, figsize=(tile_inches * columns, tile_inches * aspect * rows + 1.0 * rows),
                         squeeze=False)
     for k, ax in enumerate(axes.ravel()):
         ax.axis("off")
