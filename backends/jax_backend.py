@@ -157,8 +157,9 @@ def _element_fns(key):
 
 
 def _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, material):
-    """The element functions and their per-element inputs, the fibre pairs of each tet padded to
-    the most any tet has (zero directions pad)."""
+    """The element functions and their per-element inputs: the fibre pairs of each tet padded to
+    the most any tet has (zero directions pad), their activations ``acts = S @ a`` and the 0/1
+    map ``S (T, width, M)`` from the muscles' activations to them."""
     G, vol = _element_setup(np.asarray(X_rest), np.asarray(tets))
     T = len(tets)
     per_tet = np.bincount(fibre_tets, minlength=T)
@@ -166,14 +167,14 @@ def _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, mat
     order = np.argsort(fibre_tets, kind="stable")
     slot = np.arange(len(fibre_tets)) - np.repeat(np.cumsum(per_tet) - per_tet, per_tet)
     dirs = np.zeros((T, width, 3))
-    acts = np.zeros((T, width))
     dirs[fibre_tets[order], slot] = fibre_dirs[order]
-    acts[fibre_tets[order], slot] = np.asarray(a)[fibre_muscle[order]]
-    return _element_fns(_key(material)), G, vol, dirs, acts
+    S = np.zeros((T, width, len(a)))
+    S[fibre_tets[order], slot, fibre_muscle[order]] = 1.0
+    return _element_fns(_key(material)), G, vol, dirs, S @ np.asarray(a, dtype=float), S
 
 
 def fvm_forces(X_rest, tets, X, fibre_tets, fibre_dirs, fibre_muscle, a, material):
-    fns, G, vol, dirs, acts = _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, material)
+    fns, G, vol, dirs, acts, _ = _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, material)
     grads = fns["grad"](jnp.asarray(X)[tets], G, vol, dirs, acts)  # (T, 4, 3)
     f = np.zeros_like(np.asarray(X, dtype=float))
     np.add.at(f, tets, -np.asarray(grads))
@@ -181,7 +182,7 @@ def fvm_forces(X_rest, tets, X, fibre_tets, fibre_dirs, fibre_muscle, a, materia
 
 
 def fvm_hessian(X_rest, tets, X, fibre_tets, fibre_dirs, fibre_muscle, a, material):
-    fns, G, vol, dirs, acts = _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, material)
+    fns, G, vol, dirs, acts, _ = _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, material)
     H = np.asarray(fns["hessian"](jnp.asarray(X)[tets], G, vol, dirs, acts))  # (T, 4, 3, 4, 3)
     n = 3 * len(X)
     dof = (3 * np.asarray(tets)[:, :, None] + np.arange(3)).reshape(len(tets), 12)
@@ -346,17 +347,12 @@ def activations(L, L0, L1):
 
 # ----------------------------------------------------------------------------- the quasistatic solve
 def _problem(i):
-    """Energy, gradient and dense Hessian of the whole problem (flesh and tracks) from the element
-    energies' autodiff, and the linear map from activations to each (tet, slot)'s activation."""
-    fns, G, vol, dirs, _ = _element_energies(i["X_rest"], i["tets"], i["fibre_tets"], i["fibre_dirs"],
+    """Energy, gradient, sparse Hessian and d(gradient)/da of the whole problem (flesh and tracks),
+    from the element energies' autodiff, as functions of the positions and the activations."""
+    fns, G, vol, dirs, _, S = _element_energies(i["X_rest"], i["tets"], i["fibre_tets"], i["fibre_dirs"],
                                                 i["fibre_muscle"], i["a"], i["material"])
     tets, tv, k = np.asarray(i["tets"]), np.asarray(i["track_vertices"]), np.asarray(i["track_k"])
     N, T, width = len(i["X_rest"]), dirs.shape[0], dirs.shape[1]
-    per_tet = np.bincount(i["fibre_tets"], minlength=T)
-    order = np.argsort(i["fibre_tets"], kind="stable")
-    slot = np.arange(len(i["fibre_tets"])) - np.repeat(np.cumsum(per_tet) - per_tet, per_tet)
-    S = np.zeros((T, width, len(i["a"])))
-    S[i["fibre_tets"][order], slot, i["fibre_muscle"][order]] = 1.0
     dof = (3 * tets[:, :, None] + np.arange(3)).reshape(T, 12)
     e_all, g_all, h_all = fns["E"], fns["grad"], fns["hessian"]
     ga_all = fns["grad_acts"]  # d(grad)/d(slot activations)

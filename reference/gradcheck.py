@@ -22,8 +22,10 @@ flattened (row-major) to ``(m,)``; Jacobians are ``(m, n)``.
 
 from __future__ import annotations
 
+import json
 import warnings
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -38,6 +40,7 @@ __all__ = [
     "GradCheckResult",
     "taylor_test",
     "TaylorResult",
+    "LessonChecks",
 ]
 
 EPS = np.finfo(float).eps
@@ -292,9 +295,6 @@ class LessonChecks(dict):
     it runs them (scikit-fem's habit: each example imported by a test with its golden numbers)."""
 
     def save(self, path) -> None:
-        import json
-        from pathlib import Path
-
         clean = {k: (float(v) if isinstance(v, (float, np.floating, int, np.integer)) else v) for k, v in self.items()}
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_text(json.dumps(clean, indent=1, sort_keys=True) + "\n")

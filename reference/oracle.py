@@ -156,10 +156,9 @@ _SOLVED: dict = {}  # answers by the hash of their inputs (a pure function's mem
 
 def _inputs_hash(i: dict) -> str:
     h = hashlib.sha256()
-    for k, v in sorted(i.items()):
-        for kk, vv in (sorted(v.items()) if isinstance(v, dict) else [("", v)]):
-            h.update(f"{k}.{kk}".encode())
-            h.update(np.ascontiguousarray(vv).tobytes())
+    for k, v in sorted(_flatten(i).items()):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(v).tobytes())
     return h.hexdigest()
 
 
@@ -462,8 +461,13 @@ def _npz_bytes(arrays: dict) -> bytes:
 
 
 def _flat_inputs(case: Case) -> dict:
+    return _flatten(case.inputs)
+
+
+def _flatten(inputs: dict) -> dict:
+    """Inputs with their dicts (the material, the camera) spread into ``name.member`` arrays."""
     out = {}
-    for k, v in case.inputs.items():
+    for k, v in inputs.items():
         if isinstance(v, dict):
             out.update({f"{k}.{kk}": np.asarray(vv) for kk, vv in v.items()})
         else:

@@ -127,13 +127,18 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
     return _save(plotter, path)
 
 
+def _pair_name(name: str) -> str:
+    """A muscle's name without its side (``zygomaticus_major_L`` -> ``zygomaticus_major``)."""
+    return name.removesuffix("_L").removesuffix("_R")
+
+
 def muscle_colours(names) -> list[tuple]:
     """One colour per muscle, the same for a left/right pair (``_L`` / ``_R``)."""
     import matplotlib
 
-    bases = list(dict.fromkeys(n.removesuffix("_L").removesuffix("_R") for n in names))
+    bases = list(dict.fromkeys(_pair_name(n) for n in names))
     cmap = matplotlib.colormaps["tab10"]
-    return [cmap(bases.index(n.removesuffix("_L").removesuffix("_R")) % 10)[:3] for n in names]
+    return [cmap(bases.index(_pair_name(n)) % 10)[:3] for n in names]
 
 
 def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_names, curves=None,
@@ -198,7 +203,7 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
         plotter.set_background("white")
         pairs = {}
         for k, nm in enumerate(muscle_names):
-            pairs.setdefault(nm.removesuffix("_L").removesuffix("_R").replace("_", " "), colours[k])
+            pairs.setdefault(_pair_name(nm).replace("_", " "), colours[k])
         plotter.add_legend([[nm, c] for nm, c in pairs.items()], bcolor="white", face="rectangle",
                            size=(0.9, min(0.9, 0.05 * len(pairs))), loc="center")
         plotter.add_text("muscles", position="upper_edge", font_size=10, color="black")
@@ -238,6 +243,8 @@ def image_grid(path, images, titles=None, columns: int | None = None, cmap: str 
         Per image: the name and unit of a scalar map's colour bar (each scalar map gets one; NaN
         pixels, such as the background of a depth map, are left white).
     """
+    from matplotlib.ticker import MaxNLocator
+
     n = len(images)
     columns = columns or min(n, 4)
     rows = -(-n // columns)
@@ -259,7 +266,7 @@ def image_grid(path, images, titles=None, columns: int | None = None, cmap: str 
             shown = ax.imshow(img, cmap=cmap if centred else "viridis", interpolation="nearest", **kw)
             bar = fig.colorbar(shown, ax=ax, orientation="horizontal", fraction=0.05, pad=0.03)
             bar.ax.tick_params(labelsize=7)
-            bar.locator = __import__("matplotlib").ticker.MaxNLocator(4)
+            bar.locator = MaxNLocator(4)
             bar.update_ticks()
             if bar_titles is not None and bar_titles[k]:
                 bar.set_label(bar_titles[k], fontsize=8)
