@@ -297,5 +297,5 @@ def bar_charts(path, groups, titles, ylabel: str = "value", threshold: float | N
     key = [Patch(color="tab:blue", label="positive"), Patch(color="tab:red", label="negative")]
     if threshold is not None:
         key.append(Line2D([], [], color="grey", lw=0.5, ls="--", label=f"|value| = {threshold:g}: counted as used"))
-    axes[0][-1].legend(handles=key, fontsize=7, loc="upper right")
+    axes[0][0].legend(handles=key, fontsize=7, loc="best")  # where the bars leave room
     return _save_figure(fig, path)
