@@ -227,23 +227,30 @@ class LipContact(ContactTerm):
         self.pairs = np.array(pairs, dtype=np.int64).reshape(-1, 4)
 
     def _pair(self, X: np.ndarray, hysteresis: bool) -> None:
-        pairs = []
+        rows, ranks = [], []
         for side in (0, 1):
             verts, tri = self.verts[side], self.tri[1 - side]
             if not len(verts) or not len(tri):
                 continue
-            found = cKDTree(X[tri].mean(axis=1)).query_ball_point(X[verts], self.reach)
-            pairs += [(v, *tri[t]) for v, ts in zip(verts, found) for t in ts]
-        P = np.array(pairs, dtype=np.int64).reshape(-1, 4)
+            # every (vertex, triangle) of the other lip whose centroid is within reach
+            near = cKDTree(X[verts]).sparse_distance_matrix(cKDTree(X[tri].mean(axis=1)), self.reach,
+                                                            output_type="ndarray")
+            rows.append(np.column_stack([verts[near["i"]], tri[near["j"]]]))
+            ranks.append(side * len(self.tri[0]) + near["j"])  # ties go to the first triangle
+        P = np.concatenate(rows).astype(np.int64) if rows else np.zeros((0, 4), np.int64)
         if not len(P):
             self.pairs = P
             return
+        rank = np.concatenate(ranks)
         s, bary = signed_distance(*(X[P[:, i]] for i in range(4)))
         valid = (s > -self.depth)
-        old = {tuple(r) for r in self.pairs.tolist()} if hysteresis else set()
-        kept = np.array([tuple(r) in old for r in P.tolist()], bool) & np.all(bary >= -0.05, axis=1) & valid
+        kept = np.zeros(len(P), bool)
+        if hysteresis and len(self.pairs):
+            both = np.unique(np.concatenate([self.pairs, P]), axis=0, return_inverse=True)[1].reshape(-1)
+            kept = np.isin(both[len(self.pairs):], both[:len(self.pairs)])
+        kept &= np.all(bary >= -0.05, axis=1) & valid
         ok = (np.all(bary >= -1e-9, axis=1) & valid) | kept
-        order = np.lexsort((np.abs(s), ~kept, P[:, 0]))  # per vertex: a kept pair, else the nearest
+        order = np.lexsort((rank, np.abs(s), ~kept, P[:, 0]))  # per vertex: a kept pair, else the nearest
         order = order[ok[order]]
         first = np.unique(P[order, 0], return_index=True)[1]
         self.pairs = P[order[first]]

@@ -15,6 +15,7 @@ Right-hand sides are solved as one block.
 
 from __future__ import annotations
 
+import os
 import weakref
 
 import numpy as np
@@ -27,6 +28,15 @@ try:  # the fast path, when it is installed
     import pypardiso
 except ImportError:  # pragma: no cover - depends on the platform
     pypardiso = None
+
+if pypardiso is not None and "PYPARDISO_MKL_RT" not in os.environ:
+    # Every new pypardiso solver looks for MKL's library again, by walking the directory tree
+    # under sys.prefix: 0.5-1 s per factorisation here (a third of a Newton step on the 76k-tet
+    # ICT flesh).  pypardiso reads the path from this variable first; give it the library it
+    # found when it was imported.
+    _mkl = getattr(getattr(pypardiso, "ps", None), "libmkl", None)
+    if getattr(_mkl, "_name", None):
+        os.environ["PYPARDISO_MKL_RT"] = _mkl._name
 
 __all__ = ["SPDSolver", "RefinedSolver", "BACKENDS"]
 

@@ -25,6 +25,16 @@ gradient ``g = J^T r``,
   iterations.  A ``KeyboardInterrupt`` during a long fit stops it too, returning the best point
   so far (status -1); ``callback(x, cost)`` sees every accepted point.
 
+With bounds ``lower <= x <= upper`` (controls an animator would accept, weights in [0, 1]) the
+trust region is measured in the max norm, so that it and the bounds together are one box, and
+the step minimises the linear model ``|r + J h|`` exactly over that box (a bounded linear least
+squares problem, SciPy's BVLS); the gain ratio and the radius rules are those above, the
+gradient test uses the projected gradient (zero at a bounded minimiser).  This is the
+"rectangular trust region" of Voglis and Lagaris (2004, "A rectangular trust region dogleg
+approach for unconstrained and bound constrained nonlinear optimization"), with the exact
+box-constrained model minimiser in place of their dogleg path: the fits have tens of unknowns,
+so the exact subproblem costs nothing next to one model evaluation.
+
 Shapes: ``x (n,)``, residuals ``r (m,)``, ``J (m, n)`` dense (the fits have tens of unknowns).
 
 :func:`minimize_bounded` is the bounded path: nlopt's L-BFGS (or MMA) on ``F`` with the gradient
@@ -37,13 +47,13 @@ import logging
 from typing import Callable
 
 import numpy as np
-from scipy.optimize import OptimizeResult
+from scipy.optimize import OptimizeResult, lsq_linear
 
 from .errors import InputError
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
-__all__ = ["dogleg_step", "dogleg", "minimize_bounded"]
+__all__ = ["dogleg_step", "box_step", "projected_gradient", "dogleg", "minimize_bounded"]
 
 
 def dogleg_step(J: np.ndarray, r: np.ndarray, g: np.ndarray, radius: float) -> tuple[np.ndarray, str]:
@@ -64,10 +74,38 @@ def dogleg_step(J: np.ndarray, r: np.ndarray, g: np.ndarray, radius: float) -> t
     return h_sd + beta * d, "dogleg"
 
 
+def box_step(J: np.ndarray, r: np.ndarray, x: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+             radius: float) -> tuple[np.ndarray, str]:
+    """The bounded step (module docstring): ``min |r + J h|`` over the box
+    ``max(lower - x, -radius) <= h <= min(upper - x, radius)``, solved exactly by SciPy's
+    bounded-variable least squares (BVLS); controls pinned at a bound by both limits stay put.
+    The kind is ``"gauss-newton"`` when no limit is active at the solution, else ``"box"``."""
+    lo, hi = np.maximum(lower - x, -radius), np.minimum(upper - x, radius)
+    h = np.zeros_like(x)
+    free = hi > lo
+    if free.any():
+        h[free] = lsq_linear(J[:, free], -r, bounds=(lo[free], hi[free]), method="bvls").x
+    h = np.clip(h, lo, hi)
+    tight = 1e-12 * max(1.0, radius)
+    at_limit = (h <= lo + tight) | (h >= hi - tight)
+    return h, ("box" if at_limit.any() else "gauss-newton")
+
+
+def projected_gradient(g: np.ndarray, x: np.ndarray, lower, upper) -> np.ndarray:
+    """``g`` without the components that push ``x`` out through a bound it sits on (its norm is
+    zero at a minimiser of the bounded problem, the first-order (KKT) condition)."""
+    if lower is None:
+        return g
+    g = g.copy()
+    g[(x <= lower) & (g > 0)] = 0.0
+    g[(x >= upper) & (g < 0)] = 0.0
+    return g
+
+
 def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: float = 1e-10,
            xtol: float = 1e-12, ftol: float = 0.0, ftol_rel: float = 1e-14, max_iter: int = 100,
-           reject: tuple = (RuntimeError,), callback: Callable | None = None) -> OptimizeResult:
-    """Minimise ``1/2 |fun(x)|^2`` by Powell's dogleg (module docstring).
+           reject: tuple = (RuntimeError,), callback: Callable | None = None, bounds=None) -> OptimizeResult:
+    """Minimise ``1/2 |fun(x)|^2`` by Powell's dogleg (module docstring), optionally within bounds.
 
     Parameters
     ----------
@@ -84,6 +122,10 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
         converge there): the step is rejected and the radius halved, as for a cost increase
     callback : callable ``(x, cost)``, optional
         Called at the start and after every accepted step (to save the best point of a long fit).
+    bounds : ``(lower, upper)``, optional
+        Keep ``lower <= x <= upper`` (``x0`` is clipped into them): the trust region becomes the
+        box ``|h|_inf <= radius`` and each step is :func:`box_step`; ``gtol`` then applies to
+        :func:`projected_gradient`.
 
     Returns
     -------
@@ -95,6 +137,12 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
         evaluation failed), ``failed`` (those whose model evaluation failed).
     """
     x = np.array(x0, dtype=float)
+    lower = upper = None
+    if bounds is not None:
+        lower, upper = (np.broadcast_to(np.asarray(b, dtype=float), x.shape).copy() for b in bounds)
+        if np.any(lower > upper):
+            raise InputError(f"dogleg: lower bound above upper bound at entries {np.flatnonzero(lower > upper)}")
+        x = np.clip(x, lower, upper)
     r = np.asarray(fun(x), dtype=float)
     if not np.all(np.isfinite(r)):
         raise InputError("dogleg: the residual at the start is not finite")
@@ -113,14 +161,18 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
     k = 0
     try:
         for k in range(1, max_iter + 1):
-            if np.abs(g).max(initial=0.0) <= gtol:
+            if np.abs(projected_gradient(g, x, lower, upper)).max(initial=0.0) <= gtol:
                 status, message = 1, "gradient below gtol"
                 break
             if 2 * cost <= ftol:
                 status, message = 3, "residual below ftol"
                 break
-            h, kind = dogleg_step(J, r, g, radius)
-            h_norm = np.linalg.norm(h)
+            if bounds is None:
+                h, kind = dogleg_step(J, r, g, radius)
+                h_norm = np.linalg.norm(h)
+            else:
+                h, kind = box_step(J, r, x, lower, upper, radius)
+                h_norm = np.abs(h).max(initial=0.0)
             if h_norm <= xtol * (np.linalg.norm(x) + xtol):
                 status, message = 2, "step below xtol"
                 break
@@ -129,7 +181,7 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
             if predicted <= ftol_rel * cost:
                 status, message = 4, "predicted reduction below ftol_rel * cost"
                 break
-            x_new = x + h
+            x_new = x + h if bounds is None else np.clip(x + h, lower, upper)
             nfev += 1
             try:
                 r_new = np.asarray(fun(x_new), dtype=float)
@@ -154,7 +206,7 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
             elif rho < 0.25:
                 radius = 0.5 * min(radius, h_norm)
             history.append(cost)
-            log.info(f"dogleg {k:3d}: cost {cost:.6e}  |g| {np.abs(g).max():.1e}  step {h_norm:.1e} ({kind})"
+            log.info(f"dogleg {k:3d}: cost {cost:.6e}  |g| {np.abs(projected_gradient(g, x, lower, upper)).max():.1e}  step {h_norm:.1e} ({kind})"
                      f"  radius {radius:.1e}  {'taken' if rho > 0 else 'rejected'}")
             if rho > 0 and reduction <= ftol_rel * cost:
                 status, message = 4, "cost change below ftol_rel * cost"

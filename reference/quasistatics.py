@@ -274,6 +274,7 @@ class QuasistaticProblem:
                 break
             X, E, alpha = step
             energies.append(E)
+            log.debug(f"         step {alpha:.3g} of the {'projected' if project else 'exact'} Newton direction")
             trust_exact = alpha == 1.0 if project else alpha >= 0.5  # for psd="adaptive"
         if settled is not None and message != "converged":
             X, E, pairs, _ = settled  # the re-paired problem did not converge: keep the path's pairs

@@ -154,3 +154,44 @@ def test_interrupted_fit_returns_the_best_point_so_far():
     assert res.status == -1 and not res.success and "interrupted" in res.message
     assert res.cost == min(seen) < seen[0]  # the best accepted point, below the start
     assert np.abs(0.5 * f(res.x) @ f(res.x) - res.cost) < 1e-12
+
+
+def test_bounded_dogleg_on_a_linear_problem_matches_bvls():
+    """With bounds, the fit of a linear model is a bounded linear least-squares problem: the
+    bounded dogleg must land on SciPy's BVLS answer, with some bounds active there."""
+    from scipy.optimize import lsq_linear
+
+    rng = np.random.default_rng(3)
+    A, b = rng.standard_normal((40, 7)), rng.standard_normal(40)
+    lower, upper = np.zeros(7), np.ones(7)
+    lower[6] = upper[6] = 0.3  # a control pinned by its bounds
+    ref = lsq_linear(A[:, :6], b - 0.3 * A[:, 6], bounds=(lower[:6], upper[:6]), method="bvls")
+    seen = []
+    res = opt.dogleg(lambda x: A @ x - b, lambda x: A, np.full(7, 0.5), bounds=(lower, upper), gtol=1e-12,
+                     callback=lambda x, c: seen.append(x))
+    assert res.success, res.message
+    active = (ref.x <= 1e-12) | (ref.x >= 1 - 1e-12)
+    assert active.sum() >= 2  # the bounds matter at the answer
+    assert np.abs(res.x[:6] - ref.x).max() < 1e-9 and res.x[6] == 0.3
+    assert all(np.all(x >= lower) and np.all(x <= upper) for x in seen)
+    # the unbounded answer is elsewhere (so the test is not passing by accident)
+    assert np.abs(np.linalg.lstsq(A[:, :6], b - 0.3 * A[:, 6], rcond=None)[0] - ref.x).max() > 0.1
+
+
+def test_bounded_dogleg_on_a_nonlinear_problem_matches_scipy_trf():
+    """Rosenbrock held to x_0 <= 0.8 (the minimum at (1, 1) out of reach): SciPy's bounded
+    trust-region reflective method is the independent answer."""
+    lower, upper = np.array([-2.0, -2.0]), np.array([0.8, 2.0])
+    res = opt.dogleg(rosenbrock, rosenbrock_jac, [-1.2, 1.0], bounds=(lower, upper), gtol=1e-12, max_iter=200)
+    ref = least_squares(rosenbrock, [-1.2, 1.0], jac=rosenbrock_jac, bounds=(lower, upper), method="trf",
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    assert res.success, res.message
+    assert res.x[0] == 0.8  # on the bound
+    assert np.abs(res.x - ref.x).max() < 1e-7 and abs(res.cost - ref.cost) < 1e-12
+    assert np.abs(opt.projected_gradient(res.grad, res.x, lower, upper)).max() < 1e-10
+    assert abs(res.grad[0]) > 0.1  # the plain gradient is not zero there: the bound holds it
+
+
+def test_bounded_dogleg_refuses_crossed_bounds():
+    with pytest.raises(opt.InputError, match="lower bound above upper"):
+        opt.dogleg(rosenbrock, rosenbrock_jac, [0.0, 0.0], bounds=([1.0, 0.0], [0.0, 1.0]))
