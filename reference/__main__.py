@@ -335,7 +335,8 @@ def ict_run(args) -> int:
                                    muscle_max_iter=args.iterations)
     progress("pictures of the fits")
     target = ict_module.expression(path, args.target, args.strength)
-    label = {"free": "blendshapes, free", "bounded": "blendshapes, 0..1", "muscle": "muscle model"}
+    label = {"free": "blendshapes, free", "bounded": "blendshapes, 0..1", "muscle": "muscle model, 0..1",
+             "muscle_free": "muscle model, free"}
     fits = {label[r.model]: r.x for r in rows}
     tri = h.model.triangles
     lips = np.concatenate([h.model.groups["lip_upper"], h.model.groups["lip_lower"]])

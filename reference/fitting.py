@@ -115,7 +115,7 @@ def _posed(face, p):
 
 def _run(fun, jac, p0, method, bounds, fun_and_grad, options):
     if method == "dogleg":
-        return optimize.dogleg(fun, jac, p0, **options)
+        return optimize.dogleg(fun, jac, p0, bounds=bounds, **options)
     if method == "nlopt":
         if bounds is None:
             raise InputError("method='nlopt' needs bounds (lower, upper) on p = (w, theta, t)")
@@ -182,7 +182,8 @@ def fit_geometry(face, target, pose0=None, lam: float = 1e-6, vertices=None, fit
     lam : the L2 weight on ``w`` (the paper: 1e-6)
     vertices : indices of the vertices in correspondence (default all)
     fit_rigid : solve for ``(theta, t)`` too (else they stay at ``pose0``'s)
-    method : ``"dogleg"``, or ``"nlopt"`` with ``bounds = (lower, upper)`` on ``p``, using the
+    method : ``"dogleg"`` (with ``bounds = (lower, upper)`` on ``p``, optional: the box trust
+        region of :func:`reference.optimize.dogleg`), or ``"nlopt"`` with bounds, using the
         adjoint gradient ``face.vjp``
     """
     pose = _start(face, pose0)

@@ -9,8 +9,11 @@ the rig's frame) with three models:
 
 * ``free``: the blendshape rig, weights unbounded (dogleg);
 * ``bounded``: the blendshape rig, weights in [0, 1] (what an animator accepts) and the jaw within
-  +-0.5 rad and +-1 cm (nlopt's bounded L-BFGS);
-* ``muscle``: the simulated face (dogleg, the simulation warm-started from the last state).
+  +-0.5 rad and +-1 cm (the bounded dogleg of :func:`reference.optimize.dogleg`);
+* ``muscle``: the simulated face driven by the same bounded controls (the bounded dogleg, the
+  simulation warm-started from the last state), so that its controls are as plausible as the
+  bounded rig's and the comparison is of the two models, not of how far their weights may go;
+* ``muscle_free``: the simulated face with unbounded controls.
 
 Each :class:`Row` reports the RMS and largest error over the face and in the mouth region (the
 skin within ``mouth_radius`` of the lips), the controls used (``|w| > 0.02``) and those outside
@@ -130,18 +133,18 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
                     fit = fitting.fit_geometry(h.blendshape, target, fit_rigid=False, max_iter=max_iter,
                                                ftol_rel=1e-10)
                 elif model == "bounded":
-                    fit = fitting.fit_geometry(h.blendshape, target, fit_rigid=False, method="nlopt",
-                                               bounds=_bounds(h))
-                elif model == "muscle":
+                    fit = fitting.fit_geometry(h.blendshape, target, fit_rigid=False, bounds=_bounds(h),
+                                               max_iter=max_iter, ftol_rel=1e-10)
+                elif model in ("muscle", "muscle_free"):
                     fit = fitting.fit_geometry(h.muscle, target, fit_rigid=False, max_iter=muscle_max_iter,
-                                               ftol_rel=1e-8)
+                                               ftol_rel=1e-8, bounds=_bounds(h) if model == "muscle" else None)
                 else:
                     raise InputError(f"unknown model {model!r}")
                 seconds = time.perf_counter() - t0
                 w = fit.pose.w
                 err = np.linalg.norm(fit.x - target, axis=1)
                 act = flesh = None
-                if model == "muscle":
+                if model.startswith("muscle"):
                     act = h.muscle.activations(w)
                     used, of = int(np.sum(act > ACTIVE)), len(act)
                     flesh = h.muscle.state(w)

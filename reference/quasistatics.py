@@ -420,6 +420,43 @@ class MuscleSimulation:
             energies.append(self.problem._safe_energy(X, a, M))
         return candidates[int(np.argmin(energies))]
 
+    def _walk(self, b, j, base, continuation, extra, kw, min_step: float = 1.0 / 64):
+        """Walk to ``(b, j)`` from the last converged state (or rest) by continuation: controls
+        ``p_0 + s (p - p_0)``, ``s`` growing by steps of ``1 / continuation``; each step starts
+        from the state before, moved by the increment of the rig warm start or not moved,
+        whichever has the lower energy.  A step that does not converge is halved and tried
+        again from the last converged state, down to ``min_step``; then the controls are taken
+        to be out of reach and the last result (not converged) is returned, its message naming
+        where the walk stopped.  After a step that converges the step doubles again (up to
+        ``1 / continuation``)."""
+        b0, j0 = self._last_controls if base is not None else (np.zeros_like(b), np.zeros_like(j))
+        X, W = (base.X if base is not None else self.fvm.X_rest), self.warm_start(b0, j0)
+        s, ds, top = 0.0, 1.0 / continuation, 1.0 / continuation
+        halvings = 0
+        while True:
+            t = min(1.0, s + ds)
+            bs, js = b0 + t * (b - b0), j0 + t * (j - j0)
+            X_C, a, M = self.inputs(bs, js, extra)
+            W_next = self.warm_start(bs, js)
+            starts = [X + (W_next - W), X.copy()]
+            for Y in starts:
+                Y[self.problem.constrained] = X_C
+            X0 = min(starts, key=lambda Y: self.problem._safe_energy(Y, a, M))
+            result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, **kw)
+            if result.converged:
+                if t >= 1.0:
+                    if halvings:
+                        result.message += f" (by continuation, {halvings} step(s) halved)"
+                    return result
+                X, W, s, ds = result.X, W_next, t, min(2 * ds, top)
+                continue
+            if ds / 2 < min_step:
+                result.message += (f" (on the continuation path at s = {t:.3f}, after the step was halved to "
+                                   f"{ds:.3g}: the controls look out of reach from s = {s:.3f})")
+                return result
+            ds, halvings = ds / 2, halvings + 1
+            log.debug(f"continuation: no convergence at s = {t:.3f}; step halved to {ds:.3g}")
+
     def solve(self, b, j, X0=None, warm: str = "rig", continuation: int = 4, extra_activation=None,
               starts=(), **kw) -> QuasistaticResult:
         """Solve Eq. 6 at ``(b, j)``.
@@ -430,9 +467,10 @@ class MuscleSimulation:
         ``"rig"``), ``"rest"`` from the rest shape; ``X0`` overrides.
 
         If that solve does not converge, the solve walks there from the last converged state
-        (or from rest): controls ``p_0 + s (p - p_0)`` for ``s = 1/n, 2/n, ..., 1``
-        (``n = continuation``), each warm-started from the one before moved by the increment of
-        the rig warm start; only if a step of that walk fails does the solve fail.
+        (or from rest) by continuation (:meth:`_walk`): controls ``p_0 + s (p - p_0)`` in steps
+        of ``1 / continuation``, a step that fails halved until it converges; only if a step
+        below 1/64 fails does the solve fail (the controls are then out of reach, and the
+        message says where the walk stopped).
 
         ``starts``: more candidate starts for ``warm="last"`` (:meth:`_predict`).
 
@@ -458,17 +496,7 @@ class MuscleSimulation:
                 raise InputError(f"warm must be 'rig', 'last' or 'rest', got {warm!r}")
         result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, **kw)
         if not result.converged and continuation > 0:
-            b0, j0 = self._last_controls if base is not None else (np.zeros_like(b), np.zeros_like(j))
-            X, W = (base.X if base is not None else self.fvm.X_rest), self.warm_start(b0, j0)
-            for s in np.arange(1, continuation + 1) / continuation:
-                bs, js = b0 + s * (b - b0), j0 + s * (j - j0)
-                W_next = self.warm_start(bs, js)
-                result = self.problem.solve(*self.inputs(bs, js, extra), X0=X + (W_next - W),
-                                            raise_on_failure=False, **kw)
-                if not result.converged:
-                    result.message += f" (on the continuation path at s = {s:.2f})"
-                    break
-                X, W = result.X, W_next
+            result = self._walk(b, j, base, continuation, extra, kw)
         result.controls = (b.copy(), j.copy())
         result.extra_activation = None if extra is None else np.array(extra, dtype=float)
         if result.converged:

@@ -80,6 +80,24 @@ def test_forced_failure_is_reported(sim):
         res.require_converged()
 
 
+def test_a_continuation_step_that_fails_is_halved(sim):
+    """With Newton held to 4 steps a pucker is out of reach in one go (and in one continuation
+    step); halving the failed steps walks there, to the answer of an unrestricted solve."""
+    b, j = sim.rig.weights(AU18=1.0), np.zeros(6)
+    sim.last = None
+    ref = sim.solve(b, j)
+    assert ref.iterations > 4  # so a 4-step solve from rest cannot get there directly
+    sim.last = None
+    res = sim.solve(b, j, max_iter=4, continuation=1, raise_on_failure=False)
+    assert res.converged and "halved" in res.message, res.message
+    assert np.abs(res.X - ref.X).max() < 1e-6
+    # with no Newton step at all nothing is in reach: reported, with where the walk stopped
+    sim.last = None
+    res = sim.solve(b, j, max_iter=0, raise_on_failure=False)
+    assert not res.converged and "out of reach" in res.message and "s = 0.016" in res.message
+    sim.last = None
+
+
 def test_spring_closed_form_with_a_massless_material():
     """No elastic stiffness: the free vertex goes exactly to its track target."""
     X0, tets = regular_tet(1.0)
