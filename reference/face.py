@@ -19,11 +19,16 @@ And the rigid head motion the fits solve for, ``x_R = R(theta) x + t`` with Eule
 
 from __future__ import annotations
 
+import logging
+import time
+
 import numpy as np
 
 from .errors import FaceEvaluationError, InputError
 from .rig import Rig
 from .sensitivities import Sensitivity
+
+log = logging.getLogger(__name__)  # one line per simulated evaluation (reference.log_progress() shows them)
 
 __all__ = ["FaceEvaluationError", "BlendshapeFace", "MuscleFace", "euler_rotation", "euler_rotation_derivative",
            "rigid_transform", "rigid_jacobian"]
@@ -106,7 +111,10 @@ class MuscleFace(BlendshapeFace):
                 Sensitivity(self.sim, last, *last.controls)
             dp = np.concatenate([b - last.controls[0], j - last.controls[1]])
             starts.append(last.X + sens.jvp(dp).reshape(-1, 3))
+        t0 = time.perf_counter()
         result = self.sim.solve(b, j, warm="last", raise_on_failure=False, starts=starts, **self.options)
+        log.info(f"    simulated face: {result.message} in {result.iterations} Newton steps, "
+                 f"{time.perf_counter() - t0:.1f} s")
         if not result.converged:
             raise FaceEvaluationError(f"the simulation did not converge at w = {np.round(w, 3).tolist()}: "
                                       f"{result.message}, residual {result.residual:.1e} after "

@@ -54,7 +54,9 @@ def _frame_tile(plotter, title, view: str, centre, zoom: float) -> None:
     if title:
         if "|" in title:
             raise InputError(f"picture title {title!r}: VTK's font has no '|' (it would vanish); say it in words")
-        plotter.add_text(title, position="upper_edge", font_size=10, color="black")
+        text = plotter.add_text(title, position="upper_edge", font_size=10, color="black")
+        # on a white box: a close-up fills the tile, and black text on a dark colour map vanishes
+        text.prop.background_color, text.prop.background_opacity = "white", 0.85
     pos, focal, up = VIEWS[view]
     plotter.camera_position = [tuple(centre + pos), tuple(centre + focal), up]
     plotter.camera.view_angle = 22.0

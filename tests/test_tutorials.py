@@ -31,6 +31,9 @@ EXPECTED = {
            "pucker: blendshape controls": (1, 200)},
     "08": {".* reproduced \\(cm\\)": (0, 1e-9), "jaw: least explained": (0.5, 1.0)},
     "09": {"broken SH: relative error": (0.1, 10.0)},
+    "10": {"OBJ round trip \\(cm\\)": (0, 1e-5), "bad landmark refused": (1, 1),
+           "stored anatomy round trip \\(cm\\)": (0, 1e-12), "smile: residual": (0, 1e-7),
+           ".*: fit RMS \\(mm\\)": (0.05, 1.2), "neutral RMS \\(mm\\)": (1.5, 3.0)},
 }
 
 
