@@ -522,8 +522,14 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
         The skin triangles, instead of the model's.
 
     The teeth are ellipsoids behind the lips (upper: cranium, lower: jaw), across the mouth's
-    width, pushed back until no flesh vertex is inside them at rest; the free flesh vertices
-    within 2.5 cm of the mouth are tested against them.
+    width, pushed back until no flesh vertex is inside them at rest, and (for a model with
+    blendshapes) until no skin vertex is inside them in any of the rig's shapes at weight 1 (with
+    its jaw pose, ``blendshape_jaw``, where the model has one): the rig's skin is where the lips
+    really go, so a proxy that the rig's own expressions enter is in the wrong place, and it would
+    fight the muscle tracks (on the ICT face, whose lips roll back over the teeth in a smile, the
+    proxies placed from the rest shape alone had 163 skin and flesh vertices inside at half a
+    smile, crushed 23 tets inside out at the answer and held Newton to linear convergence).  The
+    free flesh vertices within 2.5 cm of the mouth are tested against them.
     """
     from .collisions import Contacts, LipContact, TeethProxy, lip_triangles
 
@@ -545,13 +551,46 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
     is_free[anatomy.constrained] = False
     near = np.flatnonzero(is_free & (np.linalg.norm(X - centre, axis=1) < 2.5))
     terms = [lips]
+    shapes = _rig_skins(model, anatomy, near)
     for bone, dy in ((0, 0.45), (1, -0.45)):
         radii = np.array([0.55 * width, 0.45, 1.2])
         c = centre + [0.0, dy, -1.2]
         proxy = TeethProxy(c, radii, near, bone, anatomy.jaw_pivot, stiffness)
-        for _ in range(100):  # back it off until nothing is inside at rest
-            if proxy.level(X)[0].max() < -0.02:
+        for _ in range(100):  # back it off until nothing is inside at rest, nor in the rig's shapes
+            if proxy.level(X)[0].max() < -0.02 and _deepest(proxy, X, shapes) < -0.02:
                 break
             proxy.c = proxy.c - [0.0, 0.0, 0.1]
+        proxy.set_jaw(np.zeros(6))
         terms.append(proxy)
     return Contacts(*terms)
+
+
+def _rig_skins(model, anatomy, near):
+    """The rig's shapes at weight 1, each with its jaw pose: ``[(skin vertices among near (S,),
+    their positions (K, S, 3), jaw poses (K, 6))]``, or None for a model without blendshapes."""
+    deltas = getattr(model, "blendshape_deltas", None)
+    if deltas is None or not len(deltas):
+        return None
+    from .rig import Rig
+
+    rig = Rig.from_model(model)
+    skin = near[near < anatomy.n_skin]
+    poses = np.asarray(getattr(model, "arrays", {}).get("blendshape_jaw", np.zeros((rig.n_shapes, 6))), float)
+    eye = np.eye(rig.n_shapes)
+    positions = np.stack([rig.evaluate(eye[k], poses[k])[skin] for k in range(rig.n_shapes)])
+    return skin, positions, poses
+
+
+def _deepest(proxy, X, shapes) -> float:
+    """The largest level value (positive inside) of the rig's skin in any of its shapes."""
+    if shapes is None:
+        return -np.inf
+    skin, positions, poses = shapes
+    rows = np.flatnonzero(np.isin(proxy.vertices, skin))
+    deepest = -np.inf
+    Y = X.copy()
+    for k in range(len(positions)):  # one level evaluation per shape (tens of shapes)
+        Y[skin] = positions[k]
+        proxy.set_jaw(poses[k])
+        deepest = max(deepest, float(proxy.level(Y)[0][rows].max(initial=-np.inf)))
+    return deepest

@@ -221,3 +221,25 @@ def test_lip_penalty_derivatives_with_a_rest_onset():
     assert gc.check_jacobian(lambda v: lips.forces(v.reshape(-1, 3)).reshape(-1), -H, x, tol=1e-6,
                              steps=(1e-5, 1e-6)).ok
     assert np.abs(lips.forces(rest)).max() == 0.0
+
+
+def test_teeth_stay_out_of_the_rigs_own_shapes(tiny):
+    """A rig whose lips roll back over the teeth in one of its shapes (the ICT face's do): the
+    proxies must move back until that shape's skin is outside them, not fight the rig."""
+    from reference import io
+
+    a = anatomy.Anatomy.from_model(tiny)
+    plain = qs.default_contacts(a, tiny)
+    lips = np.concatenate([tiny.groups["lip_upper"], tiny.groups["lip_lower"]])
+    delta = np.zeros_like(tiny.neutral)
+    delta[lips] = [0.0, 0.0, -1.5]  # the lips pulled 1.5 cm into the mouth
+    arrays = dict(tiny.arrays, blendshape_names=np.append(tiny.blendshape_names, "lips_back"),
+                  blendshape_deltas=np.concatenate([tiny.blendshape_deltas, delta[None]]))
+    rolled = io.FaceModel(arrays)
+    contacts = qs.default_contacts(a, rolled)
+    X = a.X.copy()
+    X[:a.n_skin] = tiny.neutral + delta
+    for before, after in zip(plain.teeth, contacts.teeth):
+        assert before.level(X)[0].max() > 0  # the proxy placed from the rest shape: the shape enters it
+        assert after.level(X)[0].max() < 0 and after.c[2] < before.c[2]  # moved back, out of the shape
+        assert after.level(a.X)[0].max() < 0 and np.array_equal(after.j, np.zeros(6))
