@@ -213,7 +213,10 @@ class QuasistaticProblem:
         contact_updates : int
             The contact planes (see :mod:`reference.collisions`) are refreshed at the first
             this many Newton iterations and then frozen, so that a vertex cannot cycle between
-            planes and Newton ends quadratically on one smooth problem.  At convergence the pairs
+            planes and Newton ends quadratically on one smooth problem; they are frozen at once
+            when an update returns to a pairing already tried in this solve (on the small
+            face's pressed lips two pairings alternated at every update, the force jumping
+            between 1.4 and 6.5, until the tenth froze them).  At convergence the pairs
             are chosen again by the nearest-triangle rule alone (no hysteresis), so that they are
             a function of the answer, not of the path to it: where that changes only pairs out
             of contact the answer stands; where it changes the forces Newton goes on with the
@@ -244,10 +247,15 @@ class QuasistaticProblem:
             E = self._safe_energy(X, a, M)
         residuals, energies, trust_exact, settled = [], [E], False, None
         message, it = "max_iter reached", 0
+        seen = set()  # the pairings of this solve, to catch a cycle
         for it in range(max_iter + 1):
             if self.collisions is not None and it < contact_updates:
-                self.collisions.update(X)  # contact planes, fixed during the line search
-                E = self._safe_energy(X, a, M)
+                if self.collisions.update(X):  # contact planes, fixed during the line search
+                    E = self._safe_energy(X, a, M)
+                    key = _pairing_key(self.collisions.pairing())
+                    if key in seen:  # back to pairs already tried: cycling, so keep these
+                        contact_updates = it
+                    seen.add(key)
             g, r = self._gradient(X, a, M)
             if r <= tol and self.collisions is not None and settled is None and contact_pairs is None:
                 settled = (X, E, self.collisions.pairing(), it)  # the answer, before its own pairing
@@ -319,6 +327,18 @@ class QuasistaticProblem:
             else:
                 result.factorisation = SPDSolver(H_UU)
         return result
+
+
+def _pairing_key(pairing) -> bytes:
+    """A hashable digest of a contact pairing (``ContactTerm.pairing()``: arrays, lists, None)."""
+    import hashlib
+
+    h = hashlib.sha1()
+    for p in (pairing if isinstance(pairing, list) else [pairing]):
+        if p is not None:
+            h.update(np.ascontiguousarray(p).tobytes())
+        h.update(b"|")
+    return h.digest()
 
 
 class MuscleSimulation:

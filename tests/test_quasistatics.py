@@ -98,6 +98,42 @@ def test_a_continuation_step_that_fails_is_halved(sim):
     sim.last = None
 
 
+def test_contact_pairs_that_cycle_are_frozen(sim):
+    """A contact term whose pairs alternate between two sets at every update (what the small
+    face's pressed lips did): the solve keeps the pairing once it comes back, instead of
+    flipping for all of its first ``contact_updates`` iterations."""
+    from reference.collisions import ContactTerm
+
+    class Flipping(ContactTerm):
+        def __init__(self):
+            self.calls, self.pairs = 0, np.zeros((1, 4), np.int64)
+
+        def energy(self, X):
+            return 0.0
+
+        def forces(self, X):
+            return np.zeros_like(X)
+
+        def hessian(self, X, psd=False):
+            import scipy.sparse as sp
+            return sp.csr_matrix((3 * len(X), 3 * len(X)))
+
+        def update(self, X, hysteresis=True):
+            self.calls += 1
+            self.pairs = np.full((1, 4), self.calls % 2, np.int64)
+            return True
+
+        def pairing(self):
+            return self.pairs.copy()
+
+    flip = Flipping()
+    problem = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained, flip)
+    b, j = sim.rig.weights(AU12_L=0.8), np.zeros(6)
+    res = problem.solve(*sim.inputs(b, j), X0=sim.warm_start(b, j), contact_updates=10)
+    assert res.converged and res.iterations >= 4
+    assert flip.calls <= 3 + 1  # A, B, A (frozen), and the re-pairing at the answer
+
+
 def test_spring_closed_form_with_a_massless_material():
     """No elastic stiffness: the free vertex goes exactly to its track target."""
     X0, tets = regular_tet(1.0)
