@@ -98,7 +98,7 @@ def surface_pictures(model, out: Path, progress) -> list:
     zero_j = np.zeros(6)
     shapes = [rig.evaluate(rig.weights(**{s: 1.0}), zero_j) for s in wanted]
     paths.append(viz.render_faces(out / "face_blendshapes.png", shapes, model.triangles, colors,
-                                  titles=wanted, columns=4, tile=(300, 340), zoom=1.5))
+                                  titles=wanted, columns=4, tile=(300, 340), zoom=1.5, mouth=viz.mouth_loop(model)))
     magnitudes = [np.linalg.norm(model.blendshape_deltas[rig.names.index(s)], axis=1) for s in wanted]
     paths.append(viz.render_faces(out / "blendshape_regions.png", [n] * len(wanted), model.triangles,
                                   scalars=magnitudes, titles=wanted, scalar_title="displacement (cm)",
@@ -108,7 +108,8 @@ def surface_pictures(model, out: Path, progress) -> list:
     correct = {"AU26": 1.0} if "AU26" in rig.names else {}
     jaw = [rig.evaluate(rig.weights(**(correct if a else {})), np.array([a, 0, 0, 0, 0, 0])) for a in angles]
     paths.append(viz.render_faces(out / "face_jaw.png", jaw, model.triangles, colors,
-                                  titles=[f"jaw {a:.2f} rad" for a in angles], view="three_quarter"))
+                                  titles=[f"jaw {a:.2f} rad" for a in angles], view="three_quarter",
+                                  mouth=viz.mouth_loop(model)))
     paths.append(viz.render_faces(out / "jaw_weights.png", [n], model.triangles,
                                   scalars=[model.jaw_weights], titles=["jaw skinning weights"],
                                   scalar_title="weight (0 cranium, 1 jaw)"))
@@ -235,7 +236,8 @@ def simulation_pictures(model, out: Path, progress) -> list:
         acts.append(a)
         titles.append(name)
     paths = [viz.render_faces(out / "face_simulated.png", skins, model.triangles, model.albedo,
-                              titles=[f"simulated: {t}" for t in titles], columns=4, view="front", zoom=1.3)]
+                              titles=[f"simulated: {t}" for t in titles], columns=4, view="front", zoom=1.3,
+                              mouth=viz.mouth_loop(model))]
     paths.append(viz.render_anatomy(out / "face_simulated_activations.png", skins, model.triangles, fleshes,
                                     anat.tets, anat.muscle_tet_lists(), anat.muscle_names, titles=[f"{t}: activation" for t in titles],
                                     view="front", activations=acts, columns=4))
@@ -256,7 +258,8 @@ def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
     fits = pucker.fits
     target = pucker.target.x
     paths = [viz.render_faces(out / "fit_pucker.png", [target, fits["blendshape"].x, fits["muscle"].x], tri,
-                              model.albedo, titles=["pucker target", "blendshape fit", "muscle fit"], zoom=1.0)]
+                              model.albedo, titles=["pucker target", "blendshape fit", "muscle fit"], zoom=1.0,
+                              mouth=viz.mouth_loop(model))]
     errors = [np.linalg.norm(fits[k].x - target, axis=1) * 10 for k in ("blendshape", "muscle")]
     paths.append(viz.render_faces(out / "fit_pucker_error.png", [fits["blendshape"].x, fits["muscle"].x], tri,
                                   scalars=errors, cmap="magma", clim=(0, max(e.max() for e in errors)),
@@ -343,7 +346,7 @@ def ict_run(args) -> int:
     focus = h.model.neutral[lips].mean(axis=0)
     paths.append(viz.render_faces(out / "ict_fit.png", [target] + list(fits.values()), tri,
                                   titles=["target (held out)"] + list(fits),
-                                  zoom=2.2, focus=focus))
+                                  zoom=2.2, focus=focus, mouth=viz.mouth_loop(h.model)))
     errors = [10 * np.linalg.norm(x - target, axis=1) for x in fits.values()]
     top = max(np.percentile(e, 99.5) for e in errors)
     paths.append(viz.render_faces(out / "ict_fit_error.png", list(fits.values()), tri, scalars=errors, cmap="magma",

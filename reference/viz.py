@@ -13,7 +13,8 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["render_faces", "render_anatomy", "muscle_colours", "image_grid", "bar_charts", "VIEWS"]
+__all__ = ["render_faces", "render_anatomy", "muscle_colours", "image_grid", "bar_charts", "mouth_loop", "mouth_cavity",
+           "VIEWS"]
 
 # camera (position, focal point, up) relative to the face centre, in model units (cm)
 VIEWS = {
@@ -71,9 +72,31 @@ def _save(plotter, path) -> Path:
     return path
 
 
+def mouth_loop(model) -> np.ndarray | None:
+    """The inner contour of the lips as one closed loop of skin vertices (the upper lip's inner
+    curve, then the lower one's back to the first corner), or None for a model without them."""
+    curves = getattr(model, "curves", {})
+    if "lip_upper_inner" not in curves or "lip_lower_inner" not in curves:
+        return None
+    upper, lower = np.asarray(curves["lip_upper_inner"]), np.asarray(curves["lip_lower_inner"])
+    return np.concatenate([upper, lower[::-1][1:-1]])
+
+
+def mouth_cavity(x, loop, depth: float = 1.5):
+    """A dark cone that closes the mouth's opening: the inner lip contour ``x[loop]`` joined to a
+    point ``depth`` cm behind its centre (behind = -z, the face looks along +z), so that an open
+    mouth shows a mouth, not the background.  Returns ``(points (n + 1, 3), triangles (n, 3))``."""
+    ring = np.asarray(x, dtype=float)[np.asarray(loop)]
+    n = len(ring)
+    apex = ring.mean(axis=0) - [0.0, 0.0, depth]
+    tris = np.stack([np.arange(n), (np.arange(n) + 1) % n, np.full(n, n)], axis=1)
+    return np.vstack([ring, apex]), tris
+
+
 def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
                  columns: int | None = None, tile=(360, 420), zoom: float = 1.0,
-                 scalars=None, cmap="viridis", clim=None, focus=None, scalar_title: str = "value") -> Path:
+                 scalars=None, cmap="viridis", clim=None, focus=None, scalar_title: str = "value",
+                 mouth=None) -> Path:
     """Render one or more surfaces side by side into a PNG.
 
     Parameters
@@ -96,6 +119,9 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
         The colour bar's title (name and unit of the scalar field).
     focus : ndarray (3,), optional
         Point the cameras look at (default: the centre of the first surface).
+    mouth : ndarray of int, optional
+        The inner lip contour as a loop (:func:`mouth_loop`): a dark mouth interior is drawn
+        behind it (:func:`mouth_cavity`).
 
     Returns
     -------
@@ -125,6 +151,9 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
             plotter.add_mesh(mesh, scalars="rgb", rgb=True, smooth_shading=True)
         else:
             plotter.add_mesh(mesh, color="lightgrey", smooth_shading=True)
+        if mouth is not None:
+            points, tris = mouth_cavity(X, mouth)
+            plotter.add_mesh(pv.PolyData(points, _cells(tris)), color=(0.22, 0.06, 0.07), smooth_shading=False)
         _frame_tile(plotter, titles[i] if titles else None, views[i], centre, zoom)
     return _save(plotter, path)
 

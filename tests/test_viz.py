@@ -44,3 +44,19 @@ def test_the_control_charts_explain_their_colours(tmp_path):
     rgb = _pixels(path)
     red = (rgb[..., 0] > 180) & (rgb[..., 1] < 90) & (rgb[..., 2] < 90)
     assert red.sum() > 20  # no bar is negative: the red is the key's ("negative")
+
+
+def test_an_open_mouth_shows_a_mouth_interior_not_the_background(tmp_path, tiny):
+    from reference import rig
+
+    r = rig.Rig.from_model(tiny)
+    x = r.evaluate(r.weights(), np.array([0.3, 0, 0, 0, 0, 0]))  # the jaw open
+    loop = viz.mouth_loop(tiny)
+    assert loop[0] == tiny.curves["lip_upper_inner"][0] and len(np.unique(loop)) == len(loop)
+    plain = _pixels(viz.render_faces(tmp_path / "a.png", [x], tiny.triangles, zoom=1.5))
+    inside = _pixels(viz.render_faces(tmp_path / "b.png", [x], tiny.triangles, zoom=1.5, mouth=loop))
+    white = lambda rgb: int(np.sum(rgb.min(axis=2) > 250))  # noqa: E731
+    dark_red = lambda rgb: int(np.sum((rgb[..., 0] < 90) & (rgb[..., 0] > rgb[..., 2] + 5)))  # noqa: E731
+    assert white(plain) - white(inside) > 200  # the hole in the face is filled
+    assert dark_red(inside) > 200 and dark_red(plain) < 20
+    assert viz.mouth_loop(object()) is None

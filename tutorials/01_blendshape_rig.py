@@ -133,7 +133,8 @@ assert abs(taylor.order - 2) < 0.1 and wrong.order < 1.6
 
 # %%
 path = viz.render_faces(OUT / "01_blendshape_rig.png", [n, y, x], model.triangles, model.albedo,
-                        titles=["neutral", "AU12 L+R", "AU12 + jaw 0.3 rad"], view="three_quarter")
+                        titles=["neutral", "AU12 L+R", "AU12 + jaw 0.3 rad"], view="three_quarter",
+                        mouth=viz.mouth_loop(model))  # a dark mouth interior behind the inner lip contour
 print("wrote", path)
 
 # %%

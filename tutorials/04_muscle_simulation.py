@@ -99,7 +99,8 @@ assert len(pairs) > 0
 
 # %%
 skins = [results[n].X[:anat.n_skin] for n in poses]
-path = viz.render_faces(OUT / "04_simulated.png", skins, model.triangles, model.albedo, titles=list(poses))
+path = viz.render_faces(OUT / "04_simulated.png", skins, model.triangles, model.albedo, titles=list(poses),
+                        mouth=viz.mouth_loop(model))
 path2 = viz.render_anatomy(OUT / "04_activations.png", skins, model.triangles, [results[n].X for n in poses],
                            anat.tets, anat.muscle_tet_lists(), anat.muscle_names, titles=list(poses), view="front",
                            activations=[sim.muscles.activations(*p) for p in poses.values()])

@@ -180,7 +180,8 @@ top = max(float(np.percentile(e, 99.5)) for e in errors)
 lips = np.concatenate([model.groups["lip_upper"], model.groups["lip_lower"]])
 focus = model.neutral[lips].mean(axis=0)
 viz.render_faces(OUT / "10_your_rig_fits.png", [target] + [f.x for f in fits.values()], model.triangles,
-                 titles=[f"target: {HELD_OUT} (not in the rig)"] + [f"{k} fit" for k in fits], zoom=1.8, focus=focus)
+                 titles=[f"target: {HELD_OUT} (not in the rig)"] + [f"{k} fit" for k in fits], zoom=1.8, focus=focus,
+                 mouth=viz.mouth_loop(model))
 viz.render_faces(OUT / "10_your_rig_errors.png", [f.x for f in fits.values()], model.triangles, scalars=errors,
                  cmap="magma", clim=(0, top), titles=[f"{k}: error" for k in fits], zoom=1.8, focus=focus,
                  scalar_title="distance to the target (mm)")
