@@ -285,6 +285,18 @@ def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
                                 ["target image", "blendshape: curves (Eq. 15)", "blendshape: shading (Eq. 16)",
                                  "neutral, fitted light/albedo (Eq. 14)", "muscle: curves (Eq. 15)",
                                  "muscle: shading (Eq. 16)"], columns=3))
+    # the renders look alike at this size: the 3D error of each shape from one image says more
+    # (the expression without the head pose, which one image cannot pin down in depth)
+    truth = image.target.X[:setup.anatomy.n_skin]
+    faces = {"blendshape": setup.blendshape, "muscle": setup.muscle}
+    shapes = [faces[k].evaluate(image.fits[k, "shading"].pose.w) for k in faces]
+    errors = [10 * np.linalg.norm(x - truth, axis=1) for x in shapes]
+    lips = np.concatenate([model.groups["lip_upper"], model.groups["lip_lower"]])
+    paths.append(viz.render_faces(out / "fit_image_error.png", shapes, tri, scalars=errors, cmap="magma",
+                                  clim=(0, max(float(np.percentile(e, 99.5)) for e in errors)),
+                                  titles=["blendshape fit: error", "muscle fit: error"],
+                                  scalar_title="fit from one image: distance to the truth (mm)", zoom=1.6,
+                                  focus=model.neutral[lips].mean(axis=0), mouth=viz.mouth_loop(model)))
     return paths, pucker.lines[-4:] + image.lines[-5:]
 
 

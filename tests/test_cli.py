@@ -22,7 +22,7 @@ def test_demo_writes_pictures_and_meshes(tmp_path, tiny):
     names = ["face_neutral", "face_blendshapes", "blendshape_regions", "face_jaw", "jaw_weights",
              "face_muscles_jaw", "face_muscles_expressions", "face_simulated", "face_simulated_activations",
              "face_render", "fit_pucker", "fit_pucker_error", "fit_pucker_controls", "fit_pucker_muscles",
-             "fit_image"]
+             "fit_image", "fit_image_error"]
     if ICT_PATH.exists():
         names += ["ict_muscles_jaw", "ict_muscles_expressions"]
     for name in names:
