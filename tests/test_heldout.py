@@ -40,9 +40,10 @@ def test_mouth_region_is_around_the_lips(held):
 
 @pytest.mark.slow
 def test_muscle_fit_of_a_held_out_shape(ict_path, held):
-    # the simulated face fits an expression its basis does not hold better than the blendshapes
-    # held to [0, 1], with few activations and no failed evaluation (measured: mouth RMS 0.37 mm
-    # against 0.47 bounded, 0.44 free and 1.98 for the neutral; 3 of 17 activations; about 5 min)
+    # the simulated face, its controls held to [0, 1] like the bounded rig's, fits an expression
+    # its basis does not hold better than the bounded blendshapes, with few activations and no
+    # failed evaluation (measured with 5 iterations: mouth RMS 0.44 mm against 0.47 bounded, 0.44
+    # free and 1.98 for the neutral; 3 of 17 activations; about 2 minutes)
     rows, _ = heldout.heldout_fits(ict_path, names=("mouthStretch_R",), strengths=(0.5,), setup=held,
                                    muscle_max_iter=3)
     free, bounded, muscle = rows
@@ -50,3 +51,4 @@ def test_muscle_fit_of_a_held_out_shape(ict_path, held):
     assert muscle.failed == 0
     assert muscle.mouth_rms < 0.3 * _neutral_mouth_rms(held, target)
     assert muscle.mouth_rms < bounded.mouth_rms and muscle.used <= 6
+    assert muscle.outside == 0  # the bounded dogleg kept the weights in [0, 1]
