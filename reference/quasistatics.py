@@ -526,7 +526,8 @@ class MuscleSimulation:
         return result
 
 
-def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness: float = 200.0):
+def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness: float = 200.0,
+                     clear_rig_shapes: bool = True):
     """Lip-lip contact between the skin triangles of the two lips, and two teeth proxies.
 
     Parameters
@@ -540,6 +541,9 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
         Skin vertices of the upper and of the lower lip, instead of the model's.
     triangles : ndarray (F, 3), optional
         The skin triangles, instead of the model's.
+    clear_rig_shapes : bool
+        Move the teeth back until the rig's own shapes are clear of them (below); False places
+        them from the rest shape alone (``benchmarks/bench_ict_evaluation.py`` compares the two).
 
     The teeth are ellipsoids behind the lips (upper: cranium, lower: jaw), across the mouth's
     width, pushed back until no flesh vertex is inside them at rest, and (for a model with
@@ -571,7 +575,7 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
     is_free[anatomy.constrained] = False
     near = np.flatnonzero(is_free & (np.linalg.norm(X - centre, axis=1) < 2.5))
     terms = [lips]
-    shapes = _rig_skins(model, anatomy, near)
+    shapes = _rig_skins(model, anatomy, near) if clear_rig_shapes else None
     for bone, dy in ((0, 0.45), (1, -0.45)):
         radii = np.array([0.55 * width, 0.45, 1.2])
         c = centre + [0.0, dy, -1.2]
