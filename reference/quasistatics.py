@@ -448,11 +448,14 @@ class MuscleSimulation:
         again from the last converged state, down to ``min_step``; then the controls are taken
         to be out of reach and the last result (not converged) is returned, its message naming
         where the walk stopped.  After a step that converges the step doubles again (up to
-        ``1 / continuation``)."""
+        ``1 / continuation``).  The whole walk may take ``max(4 max_iter, 50)`` Newton steps, so that a
+        failure costs a bounded time (a fit's trial point out of reach is then one failed
+        evaluation, not many minutes)."""
         b0, j0 = self._last_controls if base is not None else (np.zeros_like(b), np.zeros_like(j))
         X, W = (base.X if base is not None else self.fvm.X_rest), self.warm_start(b0, j0)
         s, ds, top = 0.0, 1.0 / continuation, 1.0 / continuation
-        halvings = 0
+        halvings, steps = 0, 0
+        budget = max(4 * kw.get("max_iter", 50), 50)  # Newton steps for the whole walk
         while True:
             t = min(1.0, s + ds)
             bs, js = b0 + t * (b - b0), j0 + t * (j - j0)
@@ -463,6 +466,7 @@ class MuscleSimulation:
                 Y[self.problem.constrained] = X_C
             X0 = min(starts, key=lambda Y: self.problem._safe_energy(Y, a, M))
             result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, **kw)
+            steps += result.iterations
             if result.converged:
                 if t >= 1.0:
                     if halvings:
@@ -473,6 +477,10 @@ class MuscleSimulation:
             if ds / 2 < min_step:
                 result.message += (f" (on the continuation path at s = {t:.3f}, after the step was halved to "
                                    f"{ds:.3g}: the controls look out of reach from s = {s:.3f})")
+                return result
+            if steps >= budget:
+                result.message += (f" (on the continuation path at s = {t:.3f}: the walk used its {budget} Newton "
+                                   f"steps and stopped at s = {s:.3f})")
                 return result
             ds, halvings = ds / 2, halvings + 1
             log.debug(f"continuation: no convergence at s = {t:.3f}; step halved to {ds:.3g}")

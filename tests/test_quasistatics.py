@@ -95,6 +95,10 @@ def test_a_continuation_step_that_fails_is_halved(sim):
     sim.last = None
     res = sim.solve(b, j, max_iter=0, raise_on_failure=False)
     assert not res.converged and "out of reach" in res.message and "s = 0.016" in res.message
+    # three Newton steps per solve: the walk creeps forward and stops at its budget of steps
+    sim.last = None
+    res = sim.solve(b, j, max_iter=3, continuation=1, raise_on_failure=False)
+    assert not res.converged and "used its 50 Newton steps" in res.message
     sim.last = None
 
 

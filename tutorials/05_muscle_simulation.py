@@ -8,15 +8,15 @@
 # ---
 
 # %% [markdown]
-# # Lesson 4: the muscle simulation (Eq. 3-6)
+# # Lesson 5: the muscle simulation (Eq. 3-6)
 #
 # The flesh is a hyperelastic solid with muscle fibres.  The paper balances three forces on its
 # free vertices,
 #
 # $$f_{fvm}(X; a) + f_{collisions}(X) + f_{tracks}(X; M) = 0,\qquad X_C = X_C(j),$$
 #
-# with the activations $a$ and the track targets $M$ coming from the rig (lesson 2) and the
-# material of lesson 3.  Here we assemble the forces over the mesh, check them against finite
+# with the activations $a$ and the track targets $M$ coming from the rig (lesson 3) and the
+# material of lesson 4.  Here we assemble the forces over the mesh, check them against finite
 # differences, and solve.
 # `REFERENCE_SMOKE=1` uses the tiny face; `REFERENCE_OUT` says where the pictures go.
 
@@ -65,7 +65,7 @@ assert r3.ok and r4.ok
 # ## Step 2: solving Eq. 6
 #
 # Newton-Raphson on the total energy with a backtracking line search.  Far from the answer each
-# tet's stiffness is projected to positive semi-definite, term by term as in lesson 3's closed-form eigen-system (every step
+# tet's stiffness is projected to positive semi-definite, term by term as in lesson 4's closed-form eigen-system (every step
 # goes downhill), near it the exact Hessian takes over and the force falls quadratically.  Lip-lip
 # and lip-teeth contact are penalties; the lips' groups in the model file say which skin is
 # which lip.
@@ -99,13 +99,13 @@ assert len(pairs) > 0
 
 # %%
 skins = [results[n].X[:anat.n_skin] for n in poses]
-path = viz.render_faces(OUT / "04_simulated.png", skins, model.triangles, model.albedo, titles=list(poses),
+path = viz.render_faces(OUT / "05_simulated.png", skins, model.triangles, model.albedo, titles=list(poses),
                         mouth=viz.mouth_loop(model))
-path2 = viz.render_anatomy(OUT / "04_activations.png", skins, model.triangles, [results[n].X for n in poses],
+path2 = viz.render_anatomy(OUT / "05_activations.png", skins, model.triangles, [results[n].X for n in poses],
                            anat.tets, anat.muscle_tet_lists(), anat.muscle_names, titles=list(poses), view="front",
                            activations=[sim.muscles.activations(*p) for p in poses.values()])
 print("wrote", path, path2)
 
 # %%
-checks.save(OUT / "04_checks.json")
+checks.save(OUT / "05_checks.json")
 print("checks:", {k: round(float(v), 12) for k, v in checks.items()})

@@ -8,13 +8,13 @@
 # ---
 
 # %% [markdown]
-# # Lesson 3: the material of the flesh and the muscles (Sec. 5, Eq. 3)
+# # Lesson 4: the material of the flesh and the muscles (Sec. 5, Eq. 3)
 #
 # Every tet of the flesh stores energy as it deforms, $\Psi(F)$ per unit rest volume, with $F$ the
 # deformation gradient.  The paper's material: a quasi-incompressible Mooney-Rivlin solid, and in
 # the muscles a fibre term whose active part scales with the activation $a$.  Everything the
 # simulation needs comes from $\Psi$: the first Piola-Kirchhoff stress $P = \partial \Psi/\partial F$
-# (forces, lesson 4) and $\partial P/\partial F$ (Newton's matrix and the sensitivities, lesson 5).
+# (forces, lesson 5) and $\partial P/\partial F$ (Newton's matrix and the sensitivities, lesson 6).
 # This lesson states $\Psi$, checks each derivative against finite differences of the one before,
 # finds the stiffness's eigen-system in closed form, and draws the curves that make the muscle.
 # `REFERENCE_OUT` says where the picture goes (a second or two: there is no mesh here).
@@ -129,7 +129,7 @@ ax[2].set(xlabel="stretch along the fibre", ylabel="$P_{11}$ (kPa)", title="unia
 ax[2].legend(fontsize=8)
 fig.tight_layout()
 OUT.mkdir(parents=True, exist_ok=True)
-path = OUT / "03_material.png"
+path = OUT / "04_material.png"
 fig.savefig(path, dpi=100)
 print("wrote", path)
 at_rest = cm.first_piola(np.eye(3)[None], along_x[:1], np.ones(1))[0, 0, 0]
@@ -137,5 +137,5 @@ checks["active stress at rest (kPa)"] = at_rest
 assert abs(at_rest - mat.sigma_max) < 1e-9  # f_a(1) = 1: the fibre pulls with sigma_max
 
 # %%
-checks.save(OUT / "03_checks.json")
+checks.save(OUT / "04_checks.json")
 print("checks:", {k: round(float(v), 12) for k, v in checks.items()})

@@ -8,7 +8,7 @@
 # ---
 
 # %% [markdown]
-# # Lesson 5: the differentiable face (Sec. 7)
+# # Lesson 6: the differentiable face (Sec. 7)
 #
 # The paper's contribution: because the track targets $M(b, j)$ and the activations
 # $a(L(C(b, j)))$ are functions of the rig controls, the simulated face is a differentiable
@@ -119,11 +119,11 @@ print(f"the simulated skin differs from the rig's by up to {np.abs(mf.evaluate(w
 # %%
 V = anat.n_skin
 move = np.linalg.norm(D[: 3 * V, rig.names.index("AU12_L")].reshape(V, 3), axis=1)
-path = viz.render_faces(OUT / "05_sensitivity.png", [mf.evaluate(w)], model.triangles,
+path = viz.render_faces(OUT / "06_sensitivity.png", [mf.evaluate(w)], model.triangles,
                         scalars=[move], titles=["sensitivity to AU12_L"], cmap="magma", clim=(0, move.max()),
                         scalar_title="length of dx/db (cm per unit weight)")
 print("wrote", path)
 
 # %%
-checks.save(OUT / "05_checks.json")
+checks.save(OUT / "06_checks.json")
 print("checks:", {k: round(float(v), 12) for k, v in checks.items()})

@@ -8,7 +8,7 @@
 # ---
 
 # %% [markdown]
-# # Lesson 10: bring your own rig
+# # Lesson 12: bring your own rig
 #
 # Everything so far ran on rigs this kit ships or converts.  This lesson is the recipe for yours:
 # a neutral mesh and one mesh per blendshape, as OBJ files from Blender, Maya or a capture
@@ -86,7 +86,7 @@ assert checks["OBJ round trip (cm)"] < 1e-5  # OBJ keeps about 8 digits
 # tool), the inner contour of each lip (curves, also used for rotoscoping in Eq. 16) and the
 # vertices of each lip (groups, for lip contact and the mouth region).  The jaw joint $T(j)$
 # (Eq. 2) needs a pivot and per-vertex skinning weights; a rig without a jaw joint gets both
-# from its jaw shapes as lesson 8 shows (`reference.jaw`).  Here they come from the stand-in.
+# from its jaw shapes as lesson 10 shows (`reference.jaw`).  Here they come from the stand-in.
 
 # %%
 print("landmarks:", ", ".join(source.landmarks))
@@ -125,7 +125,7 @@ print(model)
 # ## Step 4: the anatomy, stored in the same file
 #
 # `builder.build` extrudes the flesh under the skin, places the bones and the muscles
-# (`reference/volumetric.py` is the tetrahedral-mesher path for a real rig, lesson 8).  Its
+# (`reference/volumetric.py` is the tetrahedral-mesher path for a real rig, lesson 10).  Its
 # arrays go into the model file beside the surface, so the next session loads it in a second.
 
 # %%
@@ -179,14 +179,14 @@ errors = [10 * np.linalg.norm(f.x - target, axis=1) for f in fits.values()]
 top = max(float(np.percentile(e, 99.5)) for e in errors)
 lips = np.concatenate([model.groups["lip_upper"], model.groups["lip_lower"]])
 focus = model.neutral[lips].mean(axis=0)
-viz.render_faces(OUT / "10_your_rig_fits.png", [target] + [f.x for f in fits.values()], model.triangles,
+viz.render_faces(OUT / "12_your_rig_fits.png", [target] + [f.x for f in fits.values()], model.triangles,
                  titles=[f"target: {HELD_OUT} (not in the rig)"] + [f"{k} fit" for k in fits], zoom=1.8, focus=focus,
                  mouth=viz.mouth_loop(model))
-viz.render_faces(OUT / "10_your_rig_errors.png", [f.x for f in fits.values()], model.triangles, scalars=errors,
+viz.render_faces(OUT / "12_your_rig_errors.png", [f.x for f in fits.values()], model.triangles, scalars=errors,
                  cmap="magma", clim=(0, top), titles=[f"{k}: error" for k in fits], zoom=1.8, focus=focus,
                  scalar_title="distance to the target (mm)")
-print("wrote", OUT / "10_your_rig_fits.png", "and", OUT / "10_your_rig_errors.png")
+print("wrote", OUT / "12_your_rig_fits.png", "and", OUT / "12_your_rig_errors.png")
 
 # %%
-checks.save(OUT / "10_checks.json")
+checks.save(OUT / "12_checks.json")
 print("checks:", {k: round(float(v), 6) for k, v in checks.items()})

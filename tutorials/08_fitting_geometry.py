@@ -8,13 +8,13 @@
 # ---
 
 # %% [markdown]
-# # Lesson 7: fitting the face to 3D geometry and to one image (Sec. 8)
+# # Lesson 8: fitting the face to 3D geometry (Sec. 8.1-8.2, Eq. 12-13)
 #
 # Everything so far makes the face a differentiable function $x(w)$ of the controls.  Now we
 # invert it: given a target, find $w$ (and the head's rigid motion) by nonlinear least squares
 # with Powell's dogleg, for the blendshape rig and for the muscle simulation through one
-# interface, and compare the two as the paper does.  The muscle fits run on the tiny face so the
-# lesson takes about a minute; `REFERENCE_SMOKE=1` also shortens the image fits.
+# interface, and compare the two as the paper does (the pucker of Fig. 5-6).  The muscle fits
+# run on the tiny face.
 
 # %%
 import os
@@ -27,7 +27,6 @@ from reference import experiments, face, fitting, gradcheck, io, optimize, viz
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
 checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests assert them)
-ITERATIONS = 8 if SMOKE else 15
 
 # %% [markdown]
 # ## Step 1: Powell's dogleg
@@ -82,41 +81,19 @@ checks["pucker: blendshape controls"] = table["blendshape"]["nonzero"]
 assert table["muscle"]["nonzero"] < table["blendshape"]["nonzero"]
 
 # %% [markdown]
-# ## Step 4: from one image (Eq. 14-16, Fig. 9)
+# ## Step 4: a picture of what each fit uses
 #
-# 1. light $\gamma$ and albedo $c$ from an image of the neutral face (Eq. 14): the image is
-#    linear in each, so we alternate two linear least-squares solves, with the neighbour
-#    smoothness $\lambda S(c)$;
-# 2. rotoscoped curves (Eq. 15): 2D distances from points drawn on the image (lips, eyes) to
-#    the projected model curves;
-# 3. shape from shading (Eq. 16): the three-level Gaussian pyramid of the image difference,
-#    plus the curves and a prior towards the curve fit; its Jacobian is the pyramid of the
-#    columns of $dI/dw = (dI/dx)(dx/dw)$ from lesson 6.
-
-# %%
-image = experiments.image_experiment(setup, max_iter=ITERATIONS)
-print("\n".join(image.lines[-5:]))
-for name in ("blendshape", "muscle"):
-    assert image.table[name, "shading"]["image_rms"] < image.table[name, "curves"]["image_rms"]
-
-# %% [markdown]
-# ## Step 5: pictures
-#
-# What each fit uses: the blendshape fit's weights (many, some negative or above one) against
-# the muscle fit's activations (a few lip muscles); and the image fits.
+# The blendshape fit's weights (many, some negative or above one) against the muscle fit's
+# activations (a few lip muscles).
 
 # %%
 K = setup.rig.n_shapes
-path = viz.bar_charts(OUT / "07_pucker_controls.png",
+path = viz.bar_charts(OUT / "08_pucker_controls.png",
                       [dict(zip(setup.rig.names, pucker.fits["blendshape"].pose.w[:K])),
                        dict(zip(setup.simulation.muscles.names, pucker.activations))],
                       ["blendshape fit: weights", "muscle fit: activations"], threshold=experiments.ACTIVE)
 print("wrote", path)
-shots = [image.target_image] + [image.fits[k, "shading"].report["rendering"].image for k in ("blendshape", "muscle")]
-path = viz.image_grid(OUT / "07_image_fits.png", shots, ["target", "blendshape fit (Eq. 16)", "muscle fit (Eq. 16)"],
-                      columns=3)
-print("wrote", path)
 
 # %%
-checks.save(OUT / "07_checks.json")
+checks.save(OUT / "08_checks.json")
 print("checks:", {k: round(float(v), 12) for k, v in checks.items()})

@@ -8,7 +8,7 @@
 # ---
 
 # %% [markdown]
-# # Lesson 6: a differentiable renderer (Sec. 8.3)
+# # Lesson 7: a differentiable renderer (Sec. 8.3)
 #
 # To fit the face to a photograph the paper renders it with OpenDR: a pinhole camera, a light
 # of 9 spherical-harmonics coefficients $\gamma$, Lambertian skin with per-vertex albedo $c$,
@@ -144,7 +144,7 @@ print("levels", [l.shape[:2] for l in levels], "vs scikit-image:",
 
 # %%
 depth = np.where(shot.covered, shot.raster.depth, np.nan)
-path = viz.image_grid(OUT / "06_rendering.png",
+path = viz.image_grid(OUT / "07_rendering.png",
                       [shot.image, depth, column.reshape(H, W, 3).sum(2), levels[2]],
                       ["render (SH light, albedo)", "depth", "dI/dw for AU12_L (sum of RGB)",
                        "pyramid level 2"], columns=4,
@@ -152,5 +152,5 @@ path = viz.image_grid(OUT / "06_rendering.png",
 print("wrote", path)
 
 # %%
-checks.save(OUT / "06_checks.json")
+checks.save(OUT / "07_checks.json")
 print("checks:", {k: round(float(v), 12) for k, v in checks.items()})

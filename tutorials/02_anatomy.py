@@ -8,16 +8,13 @@
 # ---
 
 # %% [markdown]
-# # Lesson 2: the anatomy and the muscle blendshapes (Sec. 4-6, Eq. 7-11)
+# # Lesson 2: the anatomy built from the surface (Sec. 4-5)
 #
 # The paper's simulation needs a volume: flesh tets under the skin, bones that hold the inner
-# side, and muscles with fibres.  Its key idea is then to give every muscle a *blendshape basis*
-# by one Poisson solve per surface blendshape, so that the muscle-track targets and the
-# activations become functions of the rig controls $(b, j)$.
-#
-# This lesson builds the volume from the surface rig of lesson 1, checks the Laplacian,
-# precomputes $dX_k$, evaluates Eq. 7-9 and checks their derivatives.
-# `REFERENCE_SMOKE=1` runs it on the tiny face, `REFERENCE_OUT` says where the pictures go.
+# side, and muscles with fibres.  This lesson builds that volume from the surface rig of
+# lesson 1, attaches its inner side to the bones and checks the Laplacian that the next lesson
+# solves with.  `REFERENCE_SMOKE=1` runs it on the tiny face, `REFERENCE_OUT` says where the
+# pictures go.
 
 # %%
 import os
@@ -93,70 +90,15 @@ checks["P1 exactness"] = error
 assert error < 1e-10
 
 # %% [markdown]
-# ## Step 4: one Poisson solve per blendshape (Eq. 10-11)
+# ## Step 4: a picture of the anatomy (the paper's Fig. 2, at rest)
 #
-# $L\, dX_k = 0$ inside, $dX_k = B_k$ on the skin, natural conditions on the inner side.  One
-# factorisation of $L_{FF}$, then all $3K$ right-hand sides as one block.  The precompute is
-# linear: the solve of $\sum_k b_k B_k$ is $\sum_k b_k\, dX_k$.
+# The muscles inside a translucent skin, each with its colour (the legend names them), from the
+# front and three-quarter views.
 
 # %%
-dX = anat.volume_basis(rig.deltas)  # (K, N, 3)
-b = rig.weights(AU12_L=0.7, AU12_R=0.7, AU18=0.3)
-together = anat.volume_basis(np.einsum("k,kvd->vd", b, rig.deltas)[None])[0]
-print(f"linearity: {np.abs(together - np.einsum('k,knd->nd', b, dX)).max():.1e}")
-assert np.abs(together - np.einsum("k,knd->nd", b, dX)).max() < 1e-10
-
-# %% [markdown]
-# ## Step 5: muscles, curves, activations (Eq. 7-9)
-#
-# $M_m(b,j) = T^M_m(j)(M_m^0 + \sum_k M_m^k b_k)$ at the muscle's vertices $I_m$, the centre line
-# $C_m(b, j)$ the same way at its embedded points, $L_m = \sum_i |C_i - C_{i-1}|$, and the
-# activation $a_m(L_m)$ rises from 0 as the curve shortens below its rest length.
-
-# %%
-muscles = anat.muscle_model(rig)
-zero_j = np.zeros(6)
-for name, w in {"smile": dict(AU12_L=1.0, AU12_R=1.0), "pucker": dict(AU18=1.0), "brow lowerer": dict(AU4=1.0)}.items():
-    a = muscles.activations(rig.weights(**w), zero_j)
-    top = np.argsort(-a)[:2]
-    print(f"{name:13s}: " + ", ".join(f"{muscles.names[k]} {a[k]:.2f}" for k in top))
-smile = dict(zip(muscles.names, muscles.activations(rig.weights(AU12_L=1.0), zero_j)))
-checks["smile: zygomaticus L"] = smile["zygomaticus_major_L"]
-checks["smile: zygomaticus R"] = smile["zygomaticus_major_R"]
-assert smile["zygomaticus_major_L"] > 0.3 > smile["zygomaticus_major_R"]
-
-# %% [markdown]
-# ## Step 6: derivatives, by finite differences
-#
-# Every map here is smooth in $(b, j)$ (away from the activation curve's ends), and its
-# Jacobian is built by the chain rule: $da/dw = a'(L)\, (dL/dC)\, (dC/dw)$.
-
-# %%
-K = rig.n_shapes
-w = np.concatenate([np.random.default_rng(0).uniform(0, 1, K), [0.2, 0.05, 0, 0.1, 0, 0]])
-for what in ("targets", "lengths", "activations"):
-    f = getattr(muscles, what)
-    res = gradcheck.check_jacobian(lambda v: f(v[:K], v[K:]), getattr(muscles, f"{what}_jacobian")(w[:K], w[K:]),
-                                   w, tol=1e-6)
-    print(f"{what:12s}: {res.error:.1e} (step {res.step:.0e})")
-    checks[f"{what} Jacobian vs differences"] = res.error
-    assert res.ok
-
-# %% [markdown]
-# ## Step 7: pictures (the paper's Fig. 2 and Fig. 4)
-#
-# Every flesh vertex moved by Eq. 7, the muscles drawn inside a translucent skin.
-
-# %%
-flesh = anat.volume_rig(rig, dX)
-muscle_tets = anat.muscle_tet_lists()
-poses = {"neutral": (rig.weights(), zero_j), "jaw open": (rig.weights(AU26=1.0), j_open),
-         "smile": (rig.weights(AU12_L=1.0, AU12_R=1.0), zero_j), "pucker": (rig.weights(AU18=1.0), zero_j)}
-X = [flesh.evaluate(*p) for p in poses.values()]
-path = viz.render_anatomy(OUT / "02_anatomy.png", [x[:V] for x in X], model.triangles, X, anat.tets, muscle_tets,
-                          anat.muscle_names, curves=[muscles.curves(*p) for p in poses.values()],
-                          curve_offsets=muscles.curve_offsets, titles=list(poses),
-                          view=["front", "three_quarter", "front", "front"])
+path = viz.render_anatomy(OUT / "02_anatomy.png", [anat.X[:V]] * 2, model.triangles, [anat.X] * 2, anat.tets,
+                          anat.muscle_tet_lists(), anat.muscle_names, titles=["front", "three-quarter"],
+                          view=["front", "three_quarter"])
 print("wrote", path)
 
 # %%

@@ -8,7 +8,7 @@
 # ---
 
 # %% [markdown]
-# # Lesson 8: a real rig (the ICT face)
+# # Lesson 10: a real rig (the ICT face)
 #
 # The earlier lessons ran on a face this project generated.  A method is only good when it works
 # on a rig it was not designed around, so this lesson takes the ICT Face Model Light (an
@@ -120,7 +120,7 @@ assert q.min_volume > 0 and np.array_equal(anat.X[:anat.n_skin], model.neutral)
 # ## Step 4: a simulated expression
 #
 # The jaw opening by a third of `jawOpen`, and the right smile at half strength, through the
-# muscle tracks (Eq. 5-6): about a minute or two each on two cores.  The energy is defined for inverted tets (lesson 3), so the rig's warm
+# muscle tracks (Eq. 5-6): about a minute or two each on two cores.  The energy is defined for inverted tets (lesson 4), so the rig's warm
 # start is a valid start even where it pushes the skin through the flesh.
 
 # %%
@@ -146,17 +146,17 @@ for label, weights in poses.items():
 # %%
 colours = np.tile([0.85, 0.8, 0.75], (len(model.neutral), 1))
 colours[up], colours[lo] = [0.85, 0.2, 0.2], [0.2, 0.3, 0.85]
-viz.render_faces(OUT / "08_ict_lips.png", [model.neutral], model.triangles, colors=colours,
+viz.render_faces(OUT / "10_ict_lips.png", [model.neutral], model.triangles, colors=colours,
                  titles=["lips: upper red, lower blue"], zoom=2.0, tile=(520, 440),
                  focus=model.neutral[np.concatenate([up, lo])].mean(axis=0))
-viz.render_faces(OUT / "08_ict_jaw_weights.png", [model.neutral, model.neutral], model.triangles,
+viz.render_faces(OUT / "10_ict_jaw_weights.png", [model.neutral, model.neutral], model.triangles,
                  scalars=[model.jaw_weights, model.jaw_weights], clim=(0, 1), view=["front", "side"],
                  titles=["jaw weights", "jaw weights, side"], scalar_title="jaw weight (0 cranium, 1 jaw)")
-path = viz.render_anatomy(OUT / "08_ict_simulated.png", skins, model.triangles, fleshes, anat.tets,
+path = viz.render_anatomy(OUT / "10_ict_simulated.png", skins, model.triangles, fleshes, anat.tets,
                           anat.muscle_tet_lists(), anat.muscle_names, titles=list(poses), view="front",
                           activations=acts)
 print(f"wrote {path}")
 
 # %%
-checks.save(OUT / "08_checks.json")
+checks.save(OUT / "10_checks.json")
 print("checks:", {k: round(float(v), 12) for k, v in checks.items()})
