@@ -448,14 +448,14 @@ class MuscleSimulation:
         again from the last converged state, down to ``min_step``; then the controls are taken
         to be out of reach and the last result (not converged) is returned, its message naming
         where the walk stopped.  After a step that converges the step doubles again (up to
-        ``1 / continuation``).  The whole walk may take ``max(4 max_iter, 50)`` Newton steps, so that a
+        ``1 / continuation``).  The whole walk may take ``max(2 max_iter, 50)`` Newton steps, so that a
         failure costs a bounded time (a fit's trial point out of reach is then one failed
         evaluation, not many minutes)."""
         b0, j0 = self._last_controls if base is not None else (np.zeros_like(b), np.zeros_like(j))
         X, W = (base.X if base is not None else self.fvm.X_rest), self.warm_start(b0, j0)
         s, ds, top = 0.0, 1.0 / continuation, 1.0 / continuation
         halvings, steps = 0, 0
-        budget = max(4 * kw.get("max_iter", 50), 50)  # Newton steps for the whole walk
+        budget = max(2 * kw.get("max_iter", 50), 50)  # Newton steps for the whole walk
         while True:
             t = min(1.0, s + ds)
             bs, js = b0 + t * (b - b0), j0 + t * (j - j0)
