@@ -20,7 +20,7 @@
 # 4. build the anatomy from the surface and store it in the same file;
 # 5. simulate an expression and fit one the rig was not built from, with both models.
 #
-# So that the lesson runs anywhere, "your rig" is written out first from the small stylised face
+# So that the lesson runs anywhere, "your rig" is written out first from the tiny stylised face
 # as OBJ files; point `MY_RIG` at a folder of your own (`neutral.obj` and one OBJ per shape) and
 # the rest runs unchanged, once the landmark indices of step 2 are yours.
 
@@ -35,10 +35,9 @@ import trimesh
 from reference import builder, experiments, fitting, gradcheck, io, viz
 from reference.anatomy import Anatomy
 
-SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
 checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests assert them)
-source = io.load_default("tiny" if SMOKE else "small")  # stands in for your rig below
+source = io.load_default("tiny")  # stands in for your rig below (481 vertices: the lesson takes seconds)
 MY_RIG = Path(os.environ.get("MY_RIG", OUT / "my_rig"))
 if "MY_RIG" not in os.environ:  # write the stand-in: one OBJ per shape
     io.export_surface(MY_RIG / "neutral.obj", source.neutral, source.triangles, uv=source.uv)
