@@ -25,6 +25,7 @@ differentiated: :meth:`QuasistaticResult.require_converged`).
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from dataclasses import dataclass, field
 
@@ -331,8 +332,6 @@ class QuasistaticProblem:
 
 def _pairing_key(pairing) -> bytes:
     """A hashable digest of a contact pairing (``ContactTerm.pairing()``: arrays, lists, None)."""
-    import hashlib
-
     h = hashlib.sha1()
     for p in (pairing if isinstance(pairing, list) else [pairing]):
         if p is not None:
@@ -448,8 +447,8 @@ class MuscleSimulation:
         again from the last converged state, down to ``min_step``; then the controls are taken
         to be out of reach and the last result (not converged) is returned, its message naming
         where the walk stopped.  After a step that converges the step doubles again (up to
-        ``1 / continuation``).  The whole walk may take ``max(2 max_iter, 50)`` Newton steps, so that a
-        failure costs a bounded time (a fit's trial point out of reach is then one failed
+        ``1 / continuation``).  The whole walk may take ``max(2 max_iter, 50)`` Newton steps, so
+        that a failure costs a bounded time (a fit's trial point out of reach is then one failed
         evaluation, not many minutes)."""
         b0, j0 = self._last_controls if base is not None else (np.zeros_like(b), np.zeros_like(j))
         X, W = (base.X if base is not None else self.fvm.X_rest), self.warm_start(b0, j0)
