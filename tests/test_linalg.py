@@ -104,3 +104,17 @@ def test_spd_solver_backend_choice():
     assert big.backend == BACKENDS[0]
     with pytest.raises(ValueError, match="backend 'cholmod' is not available"):
         SPDSolver(sp.eye(3).tocsr(), "cholmod")
+
+
+def test_pardiso_is_told_where_mkl_is():
+    """pypardiso searches the disk for MKL at every solver it makes unless told (0.6-1 s each,
+    once per Newton step); importing reference.linalg tells it, with the library it found."""
+    import os
+    from pathlib import Path
+
+    pypardiso = pytest.importorskip("pypardiso")
+    from reference import linalg  # noqa: F401
+
+    path = os.environ.get("PYPARDISO_MKL_RT")
+    assert path and Path(path).is_file() and "mkl_rt" in Path(path).name
+    assert pypardiso.PyPardisoSolver(mtype=2).libmkl._name == path
