@@ -63,13 +63,13 @@ path = viz.image_grid(OUT / "09_image_fits.png", shots, ["target", "blendshape f
 print("wrote", path)
 truth = image.target.X[:setup.anatomy.n_skin]
 faces = {"blendshape": setup.blendshape, "muscle": setup.muscle}
-errors = {k: 10 * np.linalg.norm(f.evaluate(image.fits[k, "shading"].pose.w) - truth, axis=1) for k, f in faces.items()}
+shapes = {k: f.evaluate(image.fits[k, "shading"].pose.w) for k, f in faces.items()}  # one solve each
+errors = {k: 10 * np.linalg.norm(x - truth, axis=1) for k, x in shapes.items()}
 for k, e in errors.items():
     print(f"{k:10s} from the image: 3D error RMS {np.sqrt(np.mean(e ** 2)):.2f} mm")
     checks[f"{k}: 3D error RMS (mm)"] = float(np.sqrt(np.mean(e ** 2)))
 lips = np.concatenate([tiny.groups["lip_upper"], tiny.groups["lip_lower"]])
-path = viz.render_faces(OUT / "09_image_fit_errors.png", [f.evaluate(image.fits[k, "shading"].pose.w)
-                                                          for k, f in faces.items()], tiny.triangles,
+path = viz.render_faces(OUT / "09_image_fit_errors.png", list(shapes.values()), tiny.triangles,
                        scalars=list(errors.values()), cmap="magma",
                        clim=(0, max(float(np.percentile(e, 99.5)) for e in errors.values())),
                        titles=["blendshape fit: error", "muscle fit: error"], zoom=1.6,
