@@ -432,12 +432,19 @@ class MuscleSimulation:
         energy at the new controls."""
         b0, j0 = self._last_controls
         candidates = [base.X + (self.warm_start(b, j) - self.warm_start(b0, j0))] + list(starts)
-        energies = []
+        return self._lowest_energy(candidates, X_C, a, M)
+
+    def _lowest_energy(self, candidates, X_C, a, M) -> np.ndarray:
+        """Of several starts, the one with the lowest energy at ``(X_C, a, M)`` (the first of
+        equals), its constrained rows set to ``X_C``."""
+        best, best_E = None, np.inf
         for X in candidates:
             X = np.array(X, dtype=float)
             X[self.problem.constrained] = X_C
-            energies.append(self.problem._safe_energy(X, a, M))
-        return candidates[int(np.argmin(energies))]
+            E = self.problem._safe_energy(X, a, M)
+            if best is None or E < best_E:
+                best, best_E = X, E
+        return best
 
     def _walk(self, b, j, base, continuation, extra, kw, min_step: float = 1.0 / 64):
         """Walk to ``(b, j)`` from the last converged state (or rest) by continuation: controls
@@ -460,10 +467,7 @@ class MuscleSimulation:
             bs, js = b0 + t * (b - b0), j0 + t * (j - j0)
             X_C, a, M = self.inputs(bs, js, extra)
             W_next = self.warm_start(bs, js)
-            starts = [X + (W_next - W), X.copy()]
-            for Y in starts:
-                Y[self.problem.constrained] = X_C
-            X0 = min(starts, key=lambda Y: self.problem._safe_energy(Y, a, M))
+            X0 = self._lowest_energy([X + (W_next - W), X], X_C, a, M)
             result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, **kw)
             steps += result.iterations
             if result.converged:
