@@ -50,6 +50,7 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere
 # grid columns of make_face for each rung (odd, at least 15; 3 layers: tets ~ 27.8 columns^2)
 LADDER = {"30k": 33, "150k": 73, "500k": 135, "1.5M": 229}
 SMILE = {"AU12_L": 0.35, "AU12_R": 0.35}  # a moderate expression
+FIT_TARGET = {"AU12_L": 0.45, "AU12_R": 0.4, "AU25": 0.2}  # the target of one geometry-fit iteration
 
 
 # ----------------------------------------------------------------------------- measuring
@@ -97,12 +98,14 @@ class Tally:
     """Wraps a callable and adds up its wall time and calls."""
 
     def __init__(self, fn):
-        self.fn, self.seconds, self.calls = fn, 0.0, 0
+        self.fn, self.seconds, self.calls, self.reused = fn, 0.0, 0, 0
 
     def __call__(self, *args, **kw):
         t = time.perf_counter()
         try:
-            return self.fn(*args, **kw)
+            out = self.fn(*args, **kw)
+            self.reused += bool(getattr(out, "reused", False))  # a solver that reused an analysis
+            return out
         finally:
             self.seconds += time.perf_counter() - t
             self.calls += 1
@@ -173,7 +176,7 @@ def jax_stiffness_seconds(F, material) -> tuple[float | None, float | None]:
 
 
 # ----------------------------------------------------------------------------- one size
-def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_columns: int,
+def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_columns: int, fit: bool = True,
             render_size=(1920, 1080)) -> dict:
     from data_small import make_face
     from reference import builder, io, render
@@ -208,6 +211,7 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
     row.update(newton=res.iterations, message=res.message, inverted=res.inverted,
                assembly_per_step=hessian.seconds / max(hessian.calls, 1),
                factor_per_step=factor.seconds / max(factor.calls, 1), factorisations=factor.calls,
+               analyses_reused=factor.reused,
                energies=energy.calls, energy_seconds=energy.seconds,
                dofs=len(prob.free_dofs))
     S = sens.Sensitivity(sim, res, b, j)
@@ -231,6 +235,17 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
         J = renderer.apply_jacobian(r, dx_dw)
     row["covered_pixels"] = int(r.covered.sum())
     del J, r
+    if fit:
+        from reference.face import MuscleFace
+        from reference.fitting import fit_geometry
+
+        target = rig.evaluate(rig.weights(**FIT_TARGET), j)  # the rig's skin at another expression
+        face = MuscleFace(sim)
+        w0 = np.concatenate([b, j])
+        with stage(row, "fit_iteration"):
+            fitted = fit_geometry(face, target, pose0=w0, max_iter=1)
+        row["fit_rms_before_mm"] = float(10 * np.sqrt(np.mean(np.sum((res.X[:anat.n_skin] - target) ** 2, axis=1))))
+        row["fit_rms_after_mm"] = 10 * fitted.report["rms_error"]
     if compare:
         X = res.X
         F = sim.fvm.deformation_gradients(X)
@@ -276,8 +291,36 @@ def jacobian_column(S, k: int) -> np.ndarray:
     return S.jvp(dp)
 
 
+def measure_render(vertices: int, shapes: int, size=(1920, 1080)) -> dict:
+    """The render of a skin of about ``vertices`` vertices (the paper's 300k: the surface
+    alone, ``make_face`` at the columns that give it) and its image Jacobian for all K + 6
+    controls of the blendshape face."""
+    from data_small import make_face
+    from reference import io, render
+    from reference.face import BlendshapeFace
+    from reference.rig import Rig
+
+    columns = int(np.sqrt(vertices / 1.585)) | 1  # make_face has about 1.585 columns^2 vertices
+    row = {"columns": columns, "shapes": shapes, "width": size[0], "height": size[1]}
+    surface = io.FaceModel(with_shapes(make_face.make_face(columns), shapes), source=f"make_face({columns})")
+    face = BlendshapeFace(Rig.from_model(surface))
+    w = np.zeros(face.n_controls)
+    w[:shapes] = face.rig.weights(**SMILE)
+    x = face.evaluate(w)
+    dx_dw = face.jacobian(w)
+    row.update(vertices=len(x), triangles=len(surface.triangles))
+    print(f"  the render of a {len(x)}-vertex skin at {size[0]} x {size[1]}:", flush=True)
+    renderer = render.Renderer(render.Camera.facing(x, *size), surface.triangles, len(x), background=(0.1, 0.1, 0.12))
+    with stage(row, "render"):
+        r = renderer.render(x, surface.albedo, render.default_light())
+    with stage(row, "render_jacobian"):
+        renderer.apply_jacobian(r, dx_dw)
+    row["covered_pixels"] = int(r.covered.sum())
+    return row
+
+
 # ----------------------------------------------------------------------------- the ladder
-STAGES = ["build", "precompute", "solve", "jacobian", "adjoint", "render", "render_jacobian"]
+STAGES = ["build", "precompute", "solve", "jacobian", "adjoint", "render", "render_jacobian", "fit_iteration"]
 
 
 def exponents(rows: list[dict], keys) -> dict:
@@ -292,14 +335,16 @@ def exponents(rows: list[dict], keys) -> dict:
 
 
 def table(rows: list[dict]) -> str:
+    """The ladder as a fixed-width table (seconds; per Newton step for assembly and factor)."""
     head = (f"{'tets':>9} {'K':>4} {'build':>7} {'precomp':>7} {'Newton':>6} {'assembly':>8} {'factor':>7} "
-            f"{'solve':>7} {'dX/dp':>7} {'adjoint':>7} {'render':>7} {'dI/dw':>7} {'peak GB':>7}")
+            f"{'solve':>7} {'dX/dp':>7} {'adjoint':>7} {'render':>7} {'dI/dw':>7} {'fit it.':>7} {'peak GB':>7}")
     lines = [head]
     for r in rows:
+        fit = f"{r['fit_iteration']:7.1f}" if "fit_iteration" in r else f"{'-':>7}"
         lines.append(f"{r['tets']:9d} {r['shapes']:4d} {r['build']:7.1f} {r['precompute']:7.1f} {r['newton']:6d} "
                      f"{r['assembly_per_step']:8.2f} {r['factor_per_step']:7.2f} {r['solve']:7.1f} "
                      f"{r['jacobian']:7.1f} {r['adjoint']:7.2f} {r['render']:7.2f} {r['render_jacobian']:7.2f} "
-                     f"{r['peak_gb']:7.2f}")
+                     f"{fit} {r['peak_gb']:7.2f}")
     return "\n".join(lines)
 
 
@@ -309,15 +354,26 @@ def main(argv=None):
     p.add_argument("--columns", type=int, nargs="*", help="grid columns instead of --sizes")
     p.add_argument("--shapes", default="20,146", help="blendshape counts, comma-separated")
     p.add_argument("--no-compare", action="store_true", help="skip the side-by-side comparisons")
+    p.add_argument("--no-fit", action="store_true", help="skip the geometry-fit iteration")
+    p.add_argument("--render-size", default="1920x1080", help="image size of the renders, WIDTHxHEIGHT")
+    p.add_argument("--render-vertices", type=int, default=0,
+                   help="also render a surface of about this many vertices (e.g. 300000) at 1920 x 1080, with dI/dw")
     p.add_argument("--fd-columns", type=int, default=2, help="Jacobian columns checked by finite differences")
     p.add_argument("--superlu-max-dofs", type=int, default=200_000, help="largest system SuperLU factorises")
     p.add_argument("--json", default="bench_scale.json")
     p.add_argument("--in-process", action="store_true", help="no subprocess per size (peak memory is cumulative)")
     p.add_argument("--one", type=int, nargs=2, metavar=("COLUMNS", "SHAPES"), help=argparse.SUPPRESS)
+    p.add_argument("--render-one", type=int, nargs=2, metavar=("VERTICES", "SHAPES"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    options = dict(compare=not args.no_compare, superlu_max_dofs=args.superlu_max_dofs, fd_columns=args.fd_columns)
+    size = tuple(int(v) for v in args.render_size.lower().split("x"))
+    options = dict(compare=not args.no_compare, superlu_max_dofs=args.superlu_max_dofs, fd_columns=args.fd_columns,
+                   fit=not args.no_fit, render_size=size)
     if args.one:
         row = measure(*args.one, **options)
+        print("RESULT " + json.dumps(row), flush=True)
+        return [row]
+    if args.render_one:
+        row = measure_render(*args.render_one, size)
         print("RESULT " + json.dumps(row), flush=True)
         return [row]
     columns = args.columns or [LADDER[s] for s in args.sizes.split(",")]
@@ -329,20 +385,25 @@ def main(argv=None):
             if args.in_process:
                 rows.append(measure(c, k, **options))
                 continue
-            cmd = [sys.executable, __file__, "--one", str(c), str(k), "--fd-columns", str(args.fd_columns),
-                   "--superlu-max-dofs", str(args.superlu_max_dofs)] + (["--no-compare"] if args.no_compare else [])
-            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
-            result = None
-            for line in proc.stdout:
-                if line.startswith("RESULT "):
-                    result = json.loads(line[7:])
-                else:
-                    print(line, end="", flush=True)
-            if proc.wait() != 0 or result is None:
-                print(f"  make_face({c}), {k} shapes: failed (exit {proc.returncode})", flush=True)
+            cmd = ["--one", str(c), str(k), "--fd-columns", str(args.fd_columns), "--render-size", args.render_size,
+                   "--superlu-max-dofs", str(args.superlu_max_dofs)] + (["--no-compare"] if args.no_compare else []) \
+                + (["--no-fit"] if args.no_fit else [])
+            result = in_subprocess(cmd)
+            if result is None:
+                print(f"  make_face({c}), {k} shapes: failed", flush=True)
                 continue
             rows.append(result)
+    renders = []
+    if args.render_vertices:
+        print(f"a skin of {args.render_vertices} vertices, {shapes[-1]} shapes:", flush=True)
+        one = ["--render-one", str(args.render_vertices), str(shapes[-1]), "--render-size", args.render_size]
+        renders = [measure_render(args.render_vertices, shapes[-1], size) if args.in_process else in_subprocess(one)]
+        renders = [r for r in renders if r is not None]
     print(table(rows))
+    for r in renders:
+        print(f"render of a {r['vertices']}-vertex, {r['triangles']}-triangle skin at {r['width']} x {r['height']} "
+              f"({r['covered_pixels']} covered pixels): {r['render']:.2f} s, dI/dw for {r['shapes'] + 6} controls "
+              f"{r['render_jacobian']:.2f} s, peak {max(r['render_peak_gb'], r['render_jacobian_peak_gb']):.2f} GB")
     keys = STAGES + ["assembly_per_step", "factor_per_step", "peak_gb"]
     growth = {k: exponents([r for r in rows if r["shapes"] == n], keys) for n in shapes}
     for n, g in growth.items():
@@ -360,9 +421,23 @@ def main(argv=None):
                   (f"; dX/dp {r['jacobian']:.1f} s against finite differences {r['jacobian_fd']:.0f} s "
                    f"(scaled from {args.fd_columns} columns, largest relative difference "
                    f"{r['jacobian_fd_error']:.1e})" if "jacobian_fd" in r else ""))
-    Path(args.json).write_text(json.dumps({"machine": machine(), "rows": rows, "growth": growth}, indent=1))
+    Path(args.json).write_text(json.dumps({"machine": machine(), "rows": rows, "growth": growth, "renders": renders},
+                                          indent=1))
     print(f"wrote {args.json}")
     return rows
+
+
+def in_subprocess(arguments: list[str]) -> dict | None:
+    """Runs this script on one size in a fresh process (so that its peak memory is its own),
+    passing its progress through; the row it measured, or None if it failed."""
+    proc = subprocess.Popen([sys.executable, __file__] + arguments, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    result = None
+    for line in proc.stdout:
+        if line.startswith("RESULT "):
+            result = json.loads(line[7:])
+        else:
+            print(line, end="", flush=True)
+    return result if proc.wait() == 0 else None
 
 
 def machine() -> dict:
@@ -370,7 +445,8 @@ def machine() -> dict:
 
     import scipy
 
-    return {"cpus": os.cpu_count(), "memory_gb": round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 1e9, 1),
+    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 1e9
+    return {"cpus": os.cpu_count(), "memory_gb": round(memory, 1),
             "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
             "processor": platform.processor() or platform.machine()}
 

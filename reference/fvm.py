@@ -30,7 +30,7 @@ import scipy.sparse as sp
 
 from . import constitutive as cm
 from .errors import InputError
-from .geometry import CSRPattern, tet_gradients
+from .geometry import ElementBlockPattern, tet_gradients
 
 __all__ = ["FVMMesh"]
 
@@ -96,15 +96,10 @@ class FVMMesh:
         return b
 
     def _build_pattern(self) -> None:
-        """CSR structure of the stiffness and, per element entry, its slot in ``data``."""
-        dof = (3 * self.tets[:, :, None] + np.arange(3)).reshape(-1, 12)  # (T, 12)
-        rows = np.repeat(dof, 12, axis=1).reshape(-1)
-        cols = np.tile(dof, (1, 12)).reshape(-1)
-        n = 3 * self.N
-        self._pattern = CSRPattern(rows, cols, (n, n))  # slot in the order (t, a, i, b, k)
-        # the same slots in the order (t, i, k, a, b) that hessian() computes the entries in
-        order = np.arange(rows.size).reshape(-1, 4, 3, 4, 3).transpose(0, 2, 4, 1, 3).reshape(-1)
-        self._slot_ikab = self._pattern.slot[order]
+        """CSR structure of the stiffness and, per element entry in the order ``(t, i, k, a, b)``
+        that :meth:`hessian` computes them in, its slot in ``data`` (from the tets' vertex pairs:
+        :class:`reference.geometry.ElementBlockPattern`)."""
+        self._pattern = ElementBlockPattern(self.tets, self.N, 3)
         self.nnz = self._pattern.nnz
 
     # ------------------------------------------------------------ kinematics
@@ -197,11 +192,11 @@ class FVMMesh:
         dP = self.element_stress_derivative(X, a, psd)
         T = len(dP)
         # Ke[t, a, i, b, k] = vol sum_jl dP_ijkl G_aj G_bl, computed as two batched products in the
-        # order (t, i, k, a, b); _slot_ikab sends each entry to its place in the CSR data
+        # order (t, i, k, a, b), the order of the pattern's slots
         A = np.transpose(dP, (0, 1, 3, 2, 4)).reshape(T, 9, 3, 3)  # (T, ik, j, l)
         K = self.G[:, None] @ (A @ np.transpose(self.G, (0, 2, 1))[:, None])  # (T, ik, a, b)
         K *= self.vol[:, None, None, None]
-        return self._pattern.matrix(K, slot=self._slot_ikab)
+        return self._pattern.matrix(K)
 
     def force_jacobian(self, X, a=None) -> sp.csr_matrix:
         """``df/dX = -H`` (exact)."""

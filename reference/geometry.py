@@ -8,6 +8,8 @@ The small helpers of every mesh module:
 * :func:`vertex_normals`: area-weighted unit vertex normals;
 * :func:`closest_on_polyline`: the closest point of a polyline (any dimension);
 * :class:`CSRPattern`: a sparse pattern built once, filled by one ``bincount`` per assembly;
+* :class:`ElementBlockPattern`: the same for a matrix of ``d x d`` vertex blocks assembled from
+  elements (the stiffness), built from the element's vertex pairs, not its scalar entries;
 
 and the surface tools of the volumetric builder:
 
@@ -29,7 +31,7 @@ from scipy.spatial import cKDTree
 from .errors import InputError
 
 __all__ = ["skew", "tet_gradients", "mesh_edges", "vertex_adjacency", "vertex_normals", "closest_on_polyline",
-           "CSRPattern", "segments_cross_triangles", "self_intersections", "untangle", "boundary_edges",
+           "CSRPattern", "ElementBlockPattern", "segments_cross_triangles", "self_intersections", "untangle", "boundary_edges",
            "boundary_loops"]
 
 # ----------------------------------------------------------------------------- small helpers
@@ -151,6 +153,53 @@ class CSRPattern:
                            minlength=self.nnz)
         return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
 
+
+class ElementBlockPattern:
+    """The CSR pattern of a matrix assembled from dense element blocks, built once.
+
+    Element ``e`` with vertices ``v_0 .. v_{m-1}`` (a row of ``elements (E, m)``) adds its
+    ``(m d) x (m d)`` block at rows ``d v_a + i`` and columns ``d v_b + k``.  The same pattern
+    as :class:`CSRPattern` of those ``E (m d)^2`` pairs, found from the ``E m^2`` vertex pairs
+    instead: at the paper's scale (1.47M tets, ``d = 3``) that is 24M keys to sort instead of
+    212M (the scalar path needed 13.9 GB there).  In the matrix every vertex block ``(v, w)`` is
+    present as a whole, so the place of entry ``(d v + i, d w + k)`` in CSR ``data`` is
+
+        9 s_v + 3 n_v i + 3 r_vw + k        (d = 3; in general d^2 s_v + d n_v i + d r_vw + k)
+
+    with ``s_v`` the number of blocks in the block rows before ``v``, ``n_v`` the blocks in
+    row ``v`` and ``r_vw`` the rank of ``w`` among them.
+
+    ``slot`` sends each element entry, in the order ``(e, i, k, a, b)``, to its place;
+    :meth:`matrix` sums values given in that order.
+    """
+
+    def __init__(self, elements, n_vertices: int, dim: int = 3):
+        el = np.asarray(elements, dtype=np.int64)
+        E, m = el.shape
+        N, d = int(n_vertices), int(dim)
+        key = np.repeat(el, m, axis=1).reshape(-1) * N + np.tile(el, (1, m)).reshape(-1)  # (E m m,) in (e, a, b)
+        unique, block = np.unique(key, return_inverse=True)  # blocks sorted by (row vertex, column vertex)
+        row_v, col_v = np.divmod(unique, N)
+        start = np.searchsorted(row_v, np.arange(N + 1))  # first block of each block row
+        count = np.diff(start)
+        rank = np.arange(len(unique)) - start[row_v]
+        base, step = d * d * start[row_v] + d * rank, d * count[row_v]  # per block: its (i=0, k=0) place, row step
+        nnz = d * d * len(unique)
+        index = np.int32 if max(nnz, d * N) < 2 ** 31 - 1 else np.int64
+        ik = np.arange(d)
+        self.indptr = (d * d * start[:-1, None] + d * count[:, None] * ik).reshape(-1)
+        self.indptr = np.append(self.indptr, nnz).astype(index)
+        self.indices = np.empty(nnz, index)
+        self.indices[(base[:, None, None] + step[:, None, None] * ik[:, None] + ik).reshape(-1)] = \
+            np.broadcast_to(d * col_v[:, None, None] + ik, (len(unique), d, d)).reshape(-1)
+        B = block.reshape(E, 1, 1, m, m)
+        self.slot = (base[B] + step[B] * ik[:, None, None, None] + ik[:, None, None]).reshape(-1)
+        self.shape, self.nnz = (d * N, d * N), nnz
+
+    def matrix(self, values) -> sp.csr_matrix:
+        """The matrix with the element entries ``values`` (order ``(e, i, k, a, b)``) summed in."""
+        data = np.bincount(self.slot, weights=np.asarray(values).reshape(-1), minlength=self.nnz)
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
 
 
 def segments_cross_triangles(o: np.ndarray, e: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray,

@@ -57,6 +57,11 @@ class SPDSolver:
         solution that :meth:`solve` reports).
     backend : {"auto", "pardiso", "splu"}
         ``"auto"``: PARDISO when importable and ``n >= PARDISO_MIN_SIZE``, else SuperLU.
+    reuse : SPDSolver, optional
+        A solver that is no longer needed (it is closed here, its memory freed before this
+        factorisation): when it is PARDISO's, positive definite, and its matrix has this
+        matrix's pattern, its symbolic analysis is reused (:meth:`_refactor`; ``reused`` says
+        whether it was).  The factors are the same either way.
 
     Attributes
     ----------
@@ -69,7 +74,7 @@ class SPDSolver:
     :meth:`close` (also a context manager: ``with SPDSolver(A) as s: ...``).
     """
 
-    def __init__(self, A, backend: str = "auto"):
+    def __init__(self, A, backend: str = "auto", reuse: "SPDSolver | None" = None):
         if A.shape[0] != A.shape[1]:
             raise InputError(f"SPDSolver: matrix must be square, got {A.shape}")
         if backend == "auto":
@@ -83,6 +88,8 @@ class SPDSolver:
             self._A.sort_indices()
             if not np.all(np.isfinite(self._A.data)):
                 raise InputError("SPDSolver: matrix has non-finite entries")
+            if reuse is not None and self._refactor(reuse):
+                return
             # SPD (mtype 2) first; a matrix that is only semi-definite to round-off (a Newton
             # matrix after eigenvalue clamping) makes it fail with a zero pivot, and then the
             # symmetric indefinite factorisation with Bunch-Kaufman pivoting (mtype -2) takes it
@@ -107,6 +114,38 @@ class SPDSolver:
                                  options={"SymmetricMode": True})
         except RuntimeError as err:  # SuperLU's "Factor is exactly singular": one error for both paths
             raise np.linalg.LinAlgError(f"SPDSolver: SuperLU could not factorise ({err})") from None
+
+    def _refactor(self, old: "SPDSolver") -> bool:
+        """Take over ``old``'s PARDISO handle and factorise this matrix with its symbolic
+        analysis (the ordering and the factor's structure; MKL's phase 22 instead of 12), when
+        both matrices have the same pattern: a Newton step's matrix has its predecessor's pattern
+        unless the contacts changed, and the analysis is about a third of a factorisation.
+        ``old`` is closed either way; False (nothing done) when its analysis does not apply."""
+        handle = getattr(old, "_pardiso", None)
+        usable = (not old.closed and old.backend == "pardiso" and getattr(old, "mtype", None) == 2
+                  and handle is not None and old._A.shape == self._A.shape and old._A.nnz == self._A.nnz
+                  and np.array_equal(old._A.indptr, self._A.indptr) and np.array_equal(old._A.indices, self._A.indices))
+        if not usable:
+            old.close()
+            return False
+        old._release.detach()  # the handle is ours now; old cannot solve any more
+        old._pardiso, old.closed = None, True
+        try:
+            handle.set_phase(22)
+            handle._call_pardiso(self._A, np.zeros((self.n, 1)))
+        except pypardiso.pardiso_wrapper.PyPardisoError:  # not positive definite: analyse afresh
+            _free_pardiso(handle)
+            return False
+        finally:
+            handle.set_phase(13)
+        # what pypardiso's factorize() records, so that its solve() knows the factors are this matrix's
+        handle.factorized_A = (handle._hash_csr_matrix(self._A) if self._A.nnz > handle.size_limit_storage
+                               else self._A.copy())
+        self._pardiso, self.mtype, self.reused = handle, 2, True
+        self._release = weakref.finalize(self, _free_pardiso, handle)
+        return True
+
+    reused = False  # whether the factorisation reused an earlier solver's analysis
 
     def close(self) -> None:
         """Free the factorisation now (PARDISO's memory); the solver cannot be used afterwards."""

@@ -137,8 +137,9 @@ class QuasistaticProblem:
         """``p = -H_UU^-1 g``, or None when the matrix cannot be factorised or ``p`` is uphill.
         The factorisation is kept in ``_last_solver`` (with ``_last_exact``) for derivatives."""
         H = self.hessian(X, a, project)[self.free_dofs][:, self.free_dofs]
-        try:
-            solver = SPDSolver(H)
+        previous, self._last_solver = self._last_solver, None
+        try:  # the last step's solver is done with: its analysis is reused where the pattern allows
+            solver = SPDSolver(H, reuse=previous)
             p = -solver.solve(g)
         except np.linalg.LinAlgError:  # singular or not factorisable (both solver paths say so)
             return None

@@ -22,14 +22,26 @@ def test_ict_evaluation_benchmark_runs_on_the_tiny_face(capsys):
 
 
 def test_scale_benchmark_runs_on_the_tiny_face(tmp_path, capsys):
-    out_json = tmp_path / "scale.json"
-    rows = _load("bench_scale").main(["--columns", "15", "--shapes", "20,24", "--in-process", "--fd-columns", "1",
-                                      "--json", str(out_json)])
-    out = capsys.readouterr().out
-    assert [r["shapes"] for r in rows] == [20, 24] and all(r["message"].startswith("converged") for r in rows)
-    assert all(r["jacobian_fd_error"] < 1e-3 and r["adjoint_vs_forward"] < 1e-8 for r in rows)
-    assert "growth exponents" not in out  # one size: no slope to fit
     import json
 
+    out_json = tmp_path / "scale.json"
+    rows = _load("bench_scale").main(["--columns", "15", "--shapes", "24", "--in-process", "--fd-columns", "1",
+                                      "--render-size", "320x240", "--render-vertices", "3000", "--json", str(out_json)])
+    out = capsys.readouterr().out
+    (row,) = rows
+    assert row["shapes"] == 24 and row["message"].startswith("converged") and row["newton"] >= 1
+    assert row["jacobian_fd_error"] < 1e-3 and row["adjoint_vs_forward"] < 1e-8
+    assert row["stiffness_jax"] is None or row["stiffness_jax_difference"] < 1e-12
+    assert row["fit_rms_after_mm"] < row["fit_rms_before_mm"]  # the fit iteration moved toward its target
+    assert "growth exponents" not in out  # one size: no slope to fit
+    assert "render of a" in out and "-vertex" in out
     saved = json.loads(out_json.read_text())
-    assert len(saved["rows"]) == 2 and saved["machine"]["cpus"] >= 1
+    assert len(saved["rows"]) == 1 and len(saved["renders"]) == 1 and saved["machine"]["cpus"] >= 1
+
+
+def test_scale_benchmark_fits_growth_exponents():
+    bench = _load("bench_scale")
+    rows = [{"tets": 1000, "solve": 2.0, "peak_gb": 1.0}, {"tets": 8000, "solve": 16.0, "peak_gb": 1.0},
+            {"tets": 64000, "solve": 128.0, "peak_gb": 1.0}]
+    e = bench.exponents(rows, ["solve", "peak_gb", "jacobian"])
+    assert abs(e["solve"] - 1.0) < 1e-12 and abs(e["peak_gb"]) < 1e-12 and "jacobian" not in e

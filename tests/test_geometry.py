@@ -1,6 +1,7 @@
 """The shared geometry: segment-triangle crossings, self-intersections, untangling."""
 
 import numpy as np
+import scipy.sparse as sp
 import trimesh
 
 from reference import geometry
@@ -53,3 +54,24 @@ def test_boundary_loops_of_a_sphere_with_two_holes():
     for loop in loops:  # consecutive vertices are boundary edges, in their triangles' direction
         assert all((a, b) in edges for a, b in zip(loop, np.roll(loop, -1)))
     assert geometry.boundary_loops(f) == []
+
+
+def test_element_block_pattern_is_the_scalar_assembly_of_the_element_blocks():
+    """The block pattern (built from vertex pairs) gives the matrix that a COO assembly of every
+    scalar entry gives, in canonical CSR form (sorted, no duplicates), for tets and triangles."""
+    from reference.geometry import ElementBlockPattern
+
+    rng = np.random.default_rng(3)
+    for m, d, N in ((4, 3, 40), (3, 2, 25)):
+        el = np.array([rng.choice(N - 5, m, replace=False) for _ in range(70)])  # 5 vertices in no element
+        vals = rng.standard_normal((len(el), d, d, m, m))
+        pattern = ElementBlockPattern(el, N, d)
+        A = pattern.matrix(vals)
+        i = np.arange(d)
+        rows = np.broadcast_to(d * el[:, None, None, :, None] + i[:, None, None, None], vals.shape)
+        cols = np.broadcast_to(d * el[:, None, None, None, :] + i[:, None, None], vals.shape)
+        ref = sp.coo_matrix((vals.reshape(-1), (rows.reshape(-1), cols.reshape(-1))), shape=(d * N, d * N)).tocsr()
+        A.check_format(full_check=True)
+        assert A.has_canonical_format and A.shape == ref.shape
+        assert A.nnz == ref.nnz == pattern.nnz
+        assert abs(A - ref).max() < 1e-13

@@ -118,3 +118,38 @@ def test_pardiso_is_told_where_mkl_is():
     path = os.environ.get("PYPARDISO_MKL_RT")
     assert path and Path(path).is_file() and "mkl_rt" in Path(path).name
     assert pypardiso.PyPardisoSolver(mtype=2).libmkl._name == path
+
+
+@pytest.mark.skipif("pardiso" not in BACKENDS, reason="pypardiso is not installed")
+def test_pardiso_reuses_the_analysis_of_a_matrix_with_the_same_pattern():
+    """A Newton step's matrix has the last one's pattern: the new solver takes over the old
+    one's PARDISO handle and factorises with its analysis; the answer is a fresh solver's, the
+    old solver is closed, and a different pattern or an indefinite matrix is analysed afresh."""
+    A = _laplacian_3d(12)
+    rng = np.random.default_rng(0)
+    b = rng.standard_normal(A.shape[0])
+    D = sp.diags(rng.uniform(0.5, 2.0, A.shape[0]))
+    A2 = (D @ A @ D).tocsr()  # the same pattern, other values
+    old = SPDSolver(A, "pardiso")
+    new = SPDSolver(A2, "pardiso", reuse=old)
+    assert new.reused and old.closed
+    with pytest.raises(RuntimeError):
+        old.solve(b)
+    x = new.solve(b)
+    assert np.abs(A2 @ x - b).max() < 1e-10 * np.abs(b).max()
+    assert np.abs(x - SPDSolver(A2, "pardiso").solve(b)).max() < 1e-12 * np.abs(x).max()
+    # a chain of reuses keeps working (one handle passed along)
+    third = SPDSolver(A, "pardiso", reuse=new)
+    assert third.reused and np.abs(A @ third.solve(b) - b).max() < 1e-10 * np.abs(b).max()
+    # another pattern: no reuse, still right, and the old solver is closed all the same
+    A3 = (A + sp.eye(A.shape[0], k=7) + sp.eye(A.shape[0], k=-7)).tocsr()
+    fourth = SPDSolver(A3, "pardiso", reuse=third)
+    assert not fourth.reused and third.closed
+    assert np.abs(A3 @ fourth.solve(b) - b).max() < 1e-9 * np.abs(b).max()
+    # the same pattern but indefinite: phase 22 refuses it, the fresh path (mtype -2) takes it
+    fifth = SPDSolver(A3, "pardiso")
+    A4 = (A3 - 3.0 * sp.eye(A3.shape[0])).tocsr()  # eigenvalues on both sides of 0, the same entries
+    assert np.array_equal(A4.indices, A3.indices) and np.array_equal(A4.indptr, A3.indptr)
+    sixth = SPDSolver(A4, "pardiso", reuse=fifth)
+    assert fifth.closed and not sixth.reused and sixth.mtype == -2
+    assert np.abs(A4 @ sixth.solve(b) - b).max() < 1e-8 * np.abs(b).max()

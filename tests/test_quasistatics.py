@@ -81,23 +81,25 @@ def test_forced_failure_is_reported(sim):
 
 
 def test_a_continuation_step_that_fails_is_halved(sim):
-    """With Newton held to 4 steps a pucker is out of reach in one go (and in one continuation
+    """With Newton held to 3 steps a pucker is out of reach in one go (and in one continuation
     step); halving the failed steps walks there, to the answer of an unrestricted solve."""
     b, j = sim.rig.weights(AU18=1.0), np.zeros(6)
     sim.last = None
     ref = sim.solve(b, j)
-    assert ref.iterations > 4  # so a 4-step solve from rest cannot get there directly
+    assert ref.iterations > 3  # so a 3-step solve from rest cannot get there directly
     sim.last = None
-    res = sim.solve(b, j, max_iter=4, continuation=1, raise_on_failure=False)
+    res = sim.solve(b, j, max_iter=3, continuation=1, raise_on_failure=False)
     assert res.converged and "halved" in res.message, res.message
     assert np.abs(res.X - ref.X).max() < 1e-6
     # with no Newton step at all nothing is in reach: reported, with where the walk stopped
     sim.last = None
     res = sim.solve(b, j, max_iter=0, raise_on_failure=False)
     assert not res.converged and "out of reach" in res.message and "s = 0.016" in res.message
-    # three Newton steps per solve: the walk creeps forward and stops at its budget of steps
+    # three Newton steps per solve, a pucker with the lips pressed: the walk creeps forward and
+    # stops at its budget of steps
     sim.last = None
-    res = sim.solve(b, j, max_iter=3, continuation=1, raise_on_failure=False)
+    res = sim.solve(sim.rig.weights(AU18=1.0, AU24=1.0), j, max_iter=3, continuation=1, raise_on_failure=False,
+                    tol=1e-9)
     assert not res.converged and "used its 50 Newton steps" in res.message
     sim.last = None
 
