@@ -180,7 +180,7 @@ class QuasistaticProblem:
 
     def solve(self, X_C, a, M, X0=None, tol: float = 1e-7, max_iter: int = 50, psd="auto",
               raise_on_failure: bool = True, contact_updates: int = 10,
-              keep_factorisation: bool = False, exact_below: float = 1e-3, contact_pairs=None) -> QuasistaticResult:
+              keep_factorisation: bool = False, exact_below: float = 0.1, contact_pairs=None) -> QuasistaticResult:
         """Newton-Raphson with backtracking on the total energy.
 
         Parameters
@@ -201,9 +201,13 @@ class QuasistaticProblem:
             projected step is taken whole (Newton's basin), then uses the exact Hessian
             (quadratic convergence), and projects again after an exact step that had to be
             shortened to less than half.  ``"auto"`` projects while the force is above
-            ``exact_below`` times its first value: a solve that starts next to its answer then
-            projects almost to the end and converges linearly (small face, controls moved by
-            0.02 from the last answer: 6 steps against 3; ``benchmarks/bench_resolve.py``).  Both
+            ``exact_below`` (0.1) times its first value, and again after the contacts are paired
+            anew at the answer (then measured against the force right after that re-pairing: a
+            new problem, whose first exact step at the old reference landed the tiny face's
+            pressed lips in another equilibrium).  The exact Hessian from a tenth of the first
+            force on: 5 Newton steps instead of 7 for a smile on the stylised face at 150k tets
+            (with ``exact_below=1e-3``, the default before, a solve that starts next to its
+            answer projects almost to the end and converges linearly).  Both
             fall back to the projection for a step whose exact matrix cannot be factorised or
             does not point downhill.  ("auto" stays the default: with "adaptive" the final
             re-pairing of the contacts below more often fails to converge again.)
@@ -248,6 +252,7 @@ class QuasistaticProblem:
             contact_updates = 0
             E = self._safe_energy(X, a, M)
         residuals, energies, trust_exact, settled = [], [E], False, None
+        r_ref = None  # the force the projection rule of psd="auto" measures against
         message, it = "max_iter reached", 0
         seen = set()  # the pairings of this solve, to catch a cycle
         for it in range(max_iter + 1):
@@ -264,14 +269,16 @@ class QuasistaticProblem:
                 if self.collisions.update(X, hysteresis=False):  # pairs of the answer, not the path
                     E = self._safe_energy(X, a, M)
                     g, r = self._gradient(X, a, M)
+                    r_ref = r  # a new problem: projected again until its force has fallen as far
             residuals.append(r)
+            r_ref = r if r_ref is None else r_ref
             log.debug(f"newton {it:2d}: max|f_U| {r:.3e}  E {E:.6e}")
             if r <= tol:
                 message = "converged"
                 break
             if it == max_iter or (settled is not None and it - settled[3] >= 8):
                 break
-            project = self._project(psd, r, residuals[0], exact_below, trust_exact)
+            project = self._project(psd, r, r_ref, exact_below, trust_exact)
             p = self._newton_direction(X, a, g, project)
             if p is None and not project:  # the exact matrix failed: project this step
                 project, p = True, self._newton_direction(X, a, g, True)
