@@ -49,8 +49,8 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere
 
 # grid columns of make_face for each rung (odd, at least 15; 3 layers: tets ~ 27.8 columns^2)
 LADDER = {"30k": 33, "150k": 73, "500k": 135, "1.5M": 229}
-SMILE = {"AU12_L": 0.35, "AU12_R": 0.35}  # a moderate expression
-FIT_TARGET = {"AU12_L": 0.45, "AU12_R": 0.4, "AU25": 0.2}  # the target of one geometry-fit iteration
+SMILE = {"AU12_L": 0.175, "AU12_R": 0.175}  # a moderate smile (issue 15's ladder; --strength scales it)
+FIT_TARGET = {"AU12_L": 0.25, "AU12_R": 0.2, "AU25": 0.1}  # the target of one geometry-fit iteration
 
 
 # ----------------------------------------------------------------------------- measuring
@@ -177,7 +177,7 @@ def jax_stiffness_seconds(F, material) -> tuple[float | None, float | None]:
 
 # ----------------------------------------------------------------------------- one size
 def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_columns: int, fit: bool = True,
-            render_size=(1920, 1080)) -> dict:
+            render_size=(1920, 1080), strength: float = 1.0) -> dict:
     from data_small import make_face
     from reference import builder, io, render
     from reference import constitutive as cm
@@ -186,7 +186,7 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
     from reference.linalg import BACKENDS, SPDSolver
     from reference.rig import Rig
 
-    row = {"columns": columns, "shapes": shapes}
+    row = {"columns": columns, "shapes": shapes, "strength": strength}
     with stage(row, "build"):
         surface = io.FaceModel(with_shapes(make_face.make_face(columns), shapes), source=f"make_face({columns})")
         anat = builder.build(surface, layers=3)
@@ -201,7 +201,7 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
     factor = Tally(qs.SPDSolver)
     prob.hessian, prob._safe_energy = hessian, energy
     qs.SPDSolver = factor
-    b, j = rig.weights(**SMILE), np.zeros(6)
+    b, j = rig.weights(**{k: strength * v for k, v in SMILE.items()}), np.zeros(6)
     try:
         with stage(row, "solve"):
             res = sim.solve(b, j, keep_factorisation=True)
@@ -355,6 +355,7 @@ def main(argv=None):
     p.add_argument("--shapes", default="20,146", help="blendshape counts, comma-separated")
     p.add_argument("--no-compare", action="store_true", help="skip the side-by-side comparisons")
     p.add_argument("--no-fit", action="store_true", help="skip the geometry-fit iteration")
+    p.add_argument("--strength", type=float, default=1.0, help="scales the smile (1: AU12_L = AU12_R = 0.175)")
     p.add_argument("--render-size", default="1920x1080", help="image size of the renders, WIDTHxHEIGHT")
     p.add_argument("--render-vertices", type=int, default=0,
                    help="also render a surface of about this many vertices (e.g. 300000) at 1920 x 1080, with dI/dw")
@@ -367,7 +368,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     size = tuple(int(v) for v in args.render_size.lower().split("x"))
     options = dict(compare=not args.no_compare, superlu_max_dofs=args.superlu_max_dofs, fd_columns=args.fd_columns,
-                   fit=not args.no_fit, render_size=size)
+                   fit=not args.no_fit, render_size=size, strength=args.strength)
     if args.one:
         row = measure(*args.one, **options)
         print("RESULT " + json.dumps(row), flush=True)
@@ -386,6 +387,7 @@ def main(argv=None):
                 rows.append(measure(c, k, **options))
                 continue
             cmd = ["--one", str(c), str(k), "--fd-columns", str(args.fd_columns), "--render-size", args.render_size,
+                   "--strength", str(args.strength),
                    "--superlu-max-dofs", str(args.superlu_max_dofs)] + (["--no-compare"] if args.no_compare else []) \
                 + (["--no-fit"] if args.no_fit else [])
             result = in_subprocess(cmd)
@@ -400,6 +402,13 @@ def main(argv=None):
         renders = [measure_render(args.render_vertices, shapes[-1], size) if args.in_process else in_subprocess(one)]
         renders = [r for r in renders if r is not None]
     print(table(rows))
+    for r in rows:
+        budget = r["precompute"] + r["solve"] + r["jacobian"]
+        peak = max(r[f"{k}_peak_gb"] for k in ("precompute", "solve", "jacobian"))
+        print(f"{r['tets']} tets, {r['shapes']} shapes: precompute + solve + full Jacobian {budget:.0f} s "
+              f"(the paper-scale budget: 900 s), peak memory {peak:.1f} GB (budget 16 GB); {r['newton']} Newton "
+              f"steps, {r['analyses_reused']} of {r['factorisations']} factorisations reused the analysis; "
+              f"{r['message']}, {r['inverted']} tets inverted at the answer")
     for r in renders:
         print(f"render of a {r['vertices']}-vertex, {r['triangles']}-triangle skin at {r['width']} x {r['height']} "
               f"({r['covered_pixels']} covered pixels): {r['render']:.2f} s, dI/dw for {r['shapes'] + 6} controls "
