@@ -14,12 +14,21 @@ seeded), and measures at each size, in a fresh process so that the peak memory i
     adjoint       one adjoint gradient (one more solve)
     render        the skin at 1920 x 1080 and its image Jacobian dI/dw (K + 6 columns)
 
+    fit_iteration one dogleg iteration of a geometry fit (Eq. 12-13) of the simulated face to
+                  the rig's skin at another expression
+
 with the wall time and the peak resident memory of each stage, then the growth exponent of
 each (a least-squares fit of log time against log tets).  Side by side, in the same run: the
 element stiffness against JAX's per-tet Hessian of the same energy (``jit(vmap(hessian))``,
 if JAX is installed) and against a per-element Python loop; the full Jacobian against central
 finite differences (two columns, scaled); the Newton step against the bare factorisation of its
 matrix; PARDISO against SuperLU (and CHOLMOD if it is installed) on the Newton matrix.
+
+The muscle tracks are weighted by volume (``track_weighting="volume"``, ``--tracks``): with a
+spring of the same stiffness at every muscle vertex (``--tracks vertex``, Eq. 5 as the paper
+writes it for its one mesh) the tracks stiffen with the vertex count while the flesh does not,
+so each rung would solve a different problem (at 500k tets the smile inverted 80 tets at the
+mouth corners and took 16 Newton steps instead of 6).
 
     python benchmarks/bench_scale.py                        # 30k, 150k, 500k; 20 and 146 shapes
     python benchmarks/bench_scale.py --sizes 1.5M --shapes 146
@@ -49,7 +58,7 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere
 
 # grid columns of make_face for each rung (odd, at least 15; 3 layers: tets ~ 27.8 columns^2)
 LADDER = {"30k": 33, "150k": 73, "500k": 135, "1.5M": 229}
-SMILE = {"AU12_L": 0.175, "AU12_R": 0.175}  # a moderate smile (issue 15's ladder; --strength scales it)
+SMILE = {"AU12_L": 0.35, "AU12_R": 0.35}  # a moderate smile (--strength scales it)
 FIT_TARGET = {"AU12_L": 0.25, "AU12_R": 0.2, "AU25": 0.1}  # the target of one geometry-fit iteration
 
 
@@ -177,7 +186,7 @@ def jax_stiffness_seconds(F, material) -> tuple[float | None, float | None]:
 
 # ----------------------------------------------------------------------------- one size
 def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_columns: int, fit: bool = True,
-            render_size=(1920, 1080), strength: float = 1.0) -> dict:
+            render_size=(1920, 1080), strength: float = 1.0, tracks: str = "volume", fd_max_tets: int = 200_000) -> dict:
     from data_small import make_face
     from reference import builder, io, render
     from reference import constitutive as cm
@@ -186,7 +195,7 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
     from reference.linalg import BACKENDS, SPDSolver
     from reference.rig import Rig
 
-    row = {"columns": columns, "shapes": shapes, "strength": strength}
+    row = {"columns": columns, "shapes": shapes, "strength": strength, "tracks": tracks}
     with stage(row, "build"):
         surface = io.FaceModel(with_shapes(make_face.make_face(columns), shapes), source=f"make_face({columns})")
         anat = builder.build(surface, layers=3)
@@ -194,7 +203,7 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
     row.update(tets=len(anat.tets), vertices=len(anat.X), skin_vertices=anat.n_skin)
     print(f"  {row['tets']} tets, {row['vertices']} vertices, {shapes} shapes", flush=True)
     with stage(row, "precompute"):
-        sim = qs.MuscleSimulation(anat, rig, collisions=qs.default_contacts(anat, surface))
+        sim = qs.MuscleSimulation(anat, rig, collisions=qs.default_contacts(anat, surface), track_weighting=tracks)
         sim.warm_start(np.zeros(rig.n_shapes), np.zeros(6))  # the harmonic fill's factorisation
     prob = sim.problem
     hessian, energy = Tally(prob.hessian), Tally(prob._safe_energy)
@@ -267,7 +276,7 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
                     pass
                 best = min(best, time.perf_counter() - t)
             row["factor_by"][backend] = best
-        if fd_columns:
+        if fd_columns and row["tets"] <= fd_max_tets:
             h, cols = 1e-4, np.linspace(0, rig.n_shapes - 1, fd_columns).astype(int)
             t = time.perf_counter()
             err = 0.0
@@ -355,20 +364,31 @@ def main(argv=None):
     p.add_argument("--shapes", default="20,146", help="blendshape counts, comma-separated")
     p.add_argument("--no-compare", action="store_true", help="skip the side-by-side comparisons")
     p.add_argument("--no-fit", action="store_true", help="skip the geometry-fit iteration")
-    p.add_argument("--strength", type=float, default=1.0, help="scales the smile (1: AU12_L = AU12_R = 0.175)")
+    p.add_argument("--tracks", choices=("volume", "vertex"), default="volume",
+                   help="track springs weighted by volume (the default: the same physics at every size) or per vertex")
+    p.add_argument("--fd-max-tets", type=int, default=200_000, help="largest size whose Jacobian is differenced")
+    p.add_argument("--strength", type=float, default=1.0, help="scales the smile (1: AU12_L = AU12_R = 0.35)")
     p.add_argument("--render-size", default="1920x1080", help="image size of the renders, WIDTHxHEIGHT")
     p.add_argument("--render-vertices", type=int, default=0,
                    help="also render a surface of about this many vertices (e.g. 300000) at 1920 x 1080, with dI/dw")
     p.add_argument("--fd-columns", type=int, default=2, help="Jacobian columns checked by finite differences")
     p.add_argument("--superlu-max-dofs", type=int, default=200_000, help="largest system SuperLU factorises")
     p.add_argument("--json", default="bench_scale.json")
+    p.add_argument("--newton", action="store_true", help="print each Newton step (residual, energy, step length)")
     p.add_argument("--in-process", action="store_true", help="no subprocess per size (peak memory is cumulative)")
     p.add_argument("--one", type=int, nargs=2, metavar=("COLUMNS", "SHAPES"), help=argparse.SUPPRESS)
     p.add_argument("--render-one", type=int, nargs=2, metavar=("VERTICES", "SHAPES"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     size = tuple(int(v) for v in args.render_size.lower().split("x"))
     options = dict(compare=not args.no_compare, superlu_max_dofs=args.superlu_max_dofs, fd_columns=args.fd_columns,
-                   fit=not args.no_fit, render_size=size, strength=args.strength)
+                   fit=not args.no_fit, render_size=size, strength=args.strength, tracks=args.tracks,
+                   fd_max_tets=args.fd_max_tets)
+    if args.newton:
+        import logging
+
+        import reference
+
+        reference.log_progress(logging.DEBUG)
     if args.one:
         row = measure(*args.one, **options)
         print("RESULT " + json.dumps(row), flush=True)
@@ -387,9 +407,10 @@ def main(argv=None):
                 rows.append(measure(c, k, **options))
                 continue
             cmd = ["--one", str(c), str(k), "--fd-columns", str(args.fd_columns), "--render-size", args.render_size,
-                   "--strength", str(args.strength),
-                   "--superlu-max-dofs", str(args.superlu_max_dofs)] + (["--no-compare"] if args.no_compare else []) \
-                + (["--no-fit"] if args.no_fit else [])
+                   "--strength", str(args.strength), "--superlu-max-dofs", str(args.superlu_max_dofs),
+                   "--tracks", args.tracks, "--fd-max-tets", str(args.fd_max_tets)]
+            cmd += [flag for flag, on in (("--no-compare", args.no_compare), ("--no-fit", args.no_fit),
+                                          ("--newton", args.newton)) if on]
             result = in_subprocess(cmd)
             if result is None:
                 print(f"  make_face({c}), {k} shapes: failed", flush=True)

@@ -86,6 +86,10 @@ class FVMMesh:
                    np.repeat(np.arange(len(counts)), counts), len(counts), material)
 
     # ------------------------------------------------------------ set-up
+    def vertex_volumes(self) -> np.ndarray:
+        """Each vertex's share of the rest volume (a quarter of each tet it is in), shape (N,)."""
+        return np.bincount(self.tets.reshape(-1), weights=np.repeat(self.vol / 4.0, 4), minlength=self.N)
+
     def _area_weighted_normals(self) -> np.ndarray:
         """``b_a = A_a N_a / 3`` at rest: area times outward normal of the face opposite ``a``."""
         P = self.X_rest[self.tets]  # (T, 4, 3)
@@ -197,6 +201,11 @@ class FVMMesh:
         K = self.G[:, None] @ (A @ np.transpose(self.G, (0, 2, 1))[:, None])  # (T, ik, a, b)
         K *= self.vol[:, None, None, None]
         return self._pattern.matrix(K)
+
+    def add_to_hessian(self, H: sp.csr_matrix, other) -> sp.csr_matrix:
+        """``H + other`` for ``H`` from :meth:`hessian` and a sparse ``other`` with few entries
+        (tracks, contacts), added into ``H``'s pattern (``H`` is changed)."""
+        return self._pattern.add(H, other)
 
     def force_jacobian(self, X, a=None) -> sp.csr_matrix:
         """``df/dX = -H`` (exact)."""

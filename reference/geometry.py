@@ -192,14 +192,41 @@ class ElementBlockPattern:
         self.indices = np.empty(nnz, index)
         self.indices[(base[:, None, None] + step[:, None, None] * ik[:, None] + ik).reshape(-1)] = \
             np.broadcast_to(d * col_v[:, None, None] + ik, (len(unique), d, d)).reshape(-1)
-        B = block.reshape(E, 1, 1, m, m)
-        self.slot = (base[B] + step[B] * ik[:, None, None, None] + ik[:, None, None]).reshape(-1)
+        B = block.reshape(E, m, m)
+        base_e, step_e = base[B], step[B]  # (E, m, m)
+        slot = np.empty((E, d, d, m, m), np.int64)
+        for i in range(d):  # d^2 fills (not a loop over elements): one (E, m, m) array at a time
+            for k in range(d):
+                np.multiply(step_e, i, out=slot[:, i, k])
+                slot[:, i, k] += base_e + k
+        self.slot = slot.reshape(-1)
         self.shape, self.nnz = (d * N, d * N), nnz
 
     def matrix(self, values) -> sp.csr_matrix:
         """The matrix with the element entries ``values`` (order ``(e, i, k, a, b)``) summed in."""
         data = np.bincount(self.slot, weights=np.asarray(values).reshape(-1), minlength=self.nnz)
         return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
+
+    def add(self, A: sp.csr_matrix, B) -> sp.csr_matrix:
+        """``A + B`` for ``A`` on this pattern (a :meth:`matrix`) and a sparse ``B`` with few
+        entries (tracks, contacts): ``B``'s entries that fall on the pattern are added into
+        ``A.data`` in place (``A`` is changed), the others by SciPy's sum.  The same matrix as
+        ``A + B`` without a merge of the whole pattern, which cost 0.46 of a 3.3 s stiffness at
+        150k tets."""
+        B = sp.coo_matrix(B)
+        if B.nnz == 0:
+            return A
+        if getattr(self, "_keys", None) is None:  # the sorted (row, column) keys of the pattern, once
+            rows = np.repeat(np.arange(self.shape[0], dtype=np.int64), np.diff(self.indptr))
+            self._keys = rows * self.shape[1] + self.indices
+        key = B.row.astype(np.int64) * self.shape[1] + B.col
+        pos = np.minimum(np.searchsorted(self._keys, key), self.nnz - 1)
+        on = self._keys[pos] == key
+        A.data += np.bincount(pos[on], weights=B.data[on], minlength=self.nnz)
+        if on.all():
+            return A
+        off = ~on
+        return (A + sp.csr_matrix((B.data[off], (B.row[off], B.col[off])), shape=self.shape)).tocsr()
 
 
 def segments_cross_triangles(o: np.ndarray, e: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray,

@@ -40,7 +40,7 @@ from .tracks import Tracks
 
 log = logging.getLogger(__name__)  # Newton's residuals at DEBUG (reference.log_progress(logging.DEBUG))
 
-__all__ = ["QuasistaticResult", "NotConvergedError", "QuasistaticProblem", "MuscleSimulation",
+__all__ = ["QuasistaticResult", "NotConvergedError", "QuasistaticProblem", "MuscleSimulation", "TRACK_REFERENCE_VOLUME",
            "default_contacts"]
 
 
@@ -128,10 +128,10 @@ class QuasistaticProblem:
 
     def hessian(self, X, a, psd: bool = False):
         """``d^2 E/dX^2 = -df/dX``, shape (3N, 3N); exact unless ``psd``."""
-        H = self.fvm.hessian(X, a, psd) + self.tracks.hessian(X, psd=psd)
+        small = self.tracks.hessian(X, psd=psd)
         if self.collisions is not None:
-            H = H + self.collisions.hessian(X, psd)
-        return H.tocsr()
+            small = small + self.collisions.hessian(X, psd)
+        return self.fvm.add_to_hessian(self.fvm.hessian(X, a, psd), small)
 
     def _newton_direction(self, X, a, g, project: bool):
         """``p = -H_UU^-1 g``, or None when the matrix cannot be factorised or ``p`` is uphill.
@@ -348,6 +348,11 @@ def _pairing_key(pairing) -> bytes:
     return h.digest()
 
 
+# cm^3: the mean flesh volume per muscle vertex of the shipped small face (30720 tets), so that
+# track_weighting="volume" keeps the meaning of K_m at that density (a unit, not a fitted value)
+TRACK_REFERENCE_VOLUME = 0.019
+
+
 class MuscleSimulation:
     """The simulated face of the paper: rig controls ``(b, j)`` to flesh positions ``X``.
 
@@ -361,6 +366,11 @@ class MuscleSimulation:
     material : Material
     track_stiffness : float or ndarray (M,)
         ``K_m`` (kPa cm).
+    track_weighting : {"vertex", "volume"}
+        ``"vertex"``: every muscle vertex's spring has stiffness ``K_m`` (Eq. 5 as written, for
+        one mesh); ``"volume"``: ``K_m V_i / V_ref``, ``V_i`` the vertex's share of the flesh
+        volume and ``V_ref = TRACK_REFERENCE_VOLUME`` (so the tracks, like the flesh, do not
+        stiffen as the mesh is refined: :mod:`reference.tracks`).
     activation_kind : {"smooth", "linear"}
     collisions : optional contact model (see :class:`QuasistaticProblem`), for example
         :func:`default_contacts` ``(anatomy, model)`` (lips and teeth)
@@ -372,7 +382,7 @@ class MuscleSimulation:
     """
 
     def __init__(self, anatomy, rig, material: Material = Material(), track_stiffness=20.0,
-                 activation_kind: str = "smooth", collisions=None):
+                 activation_kind: str = "smooth", collisions=None, track_weighting: str = "vertex"):
         self.anatomy, self.rig = anatomy, rig
         self.muscles = anatomy.muscle_model(rig)
         self.fvm = FVMMesh.from_anatomy(anatomy, material)
@@ -380,7 +390,13 @@ class MuscleSimulation:
             raise InputError("collisions: expected a contact model, got a string; build the default one with "
                              "default_contacts(anatomy, model)")
         d = anatomy.muscles
-        self.tracks = Tracks(d["muscle_vertex_offsets"], d["muscle_vertices"], track_stiffness, len(anatomy.X))
+        if track_weighting not in ("vertex", "volume"):
+            raise InputError(f"track_weighting: expected 'vertex' or 'volume', got {track_weighting!r}")
+        weights = None
+        if track_weighting == "volume":  # each spring by its vertex's share of the flesh (reference.tracks)
+            weights = self.fvm.vertex_volumes()[d["muscle_vertices"]] / TRACK_REFERENCE_VOLUME
+        self.tracks = Tracks(d["muscle_vertex_offsets"], d["muscle_vertices"], track_stiffness, len(anatomy.X),
+                             weights)
         self.problem = QuasistaticProblem(self.fvm, self.tracks, anatomy.constrained, collisions)
         self.activation_kind = activation_kind
         self.last = None  # the last converged result and its controls, for warm="last"

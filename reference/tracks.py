@@ -6,6 +6,16 @@ Each muscle ``m`` pulls its free vertices ``I_m X`` towards the targets ``M_m(b,
     f_tracks,m = K_m (M_m - I_m X),                                             (Eq. 5)
 
 so ``df/dX = -sum_m K_m I_m^T I_m`` (a diagonal matrix) and ``df/dM = K`` at the matching rows.
+
+Per-vertex springs make the tracks' total stiffness grow with the number of muscle vertices,
+while the flesh's stays that of the continuum: refine the mesh and the tracks win.  On the
+stylised face at 500k tets (16 times the small face's vertex density) a smile then drove the
+tracks' targets' crack-tip singularity at the mouth corners into the flesh: 80 tets inverted
+at the answer and 16 Newton steps; with each spring weighted by its vertex's share of the
+flesh volume, ``w_i = V_i / V_ref``, the same smile took 6 steps and inverted none
+(``benchmarks/bench_scale.py``).  ``weights`` sets the ``w_i``
+(:class:`reference.quasistatics.MuscleSimulation` ``track_weighting="volume"`` computes
+them); without it every spring has weight 1 (Eq. 5 as the paper writes it, for one mesh).
 A vertex in several muscles feels each of their springs.  Shapes: ``X (N, 3)``; the targets of
 all muscles stacked ``M (n, 3)``, muscle ``m`` being rows ``offsets[m]:offsets[m+1]`` (as in
 :class:`reference.muscles.MuscleModel`), with ``vertices (n,)`` their flesh vertices.
@@ -34,9 +44,11 @@ class Tracks:
         ``K_m``.
     n_vertices : int
         ``N``, the number of flesh vertices.
+    weights : ndarray, shape (n,), optional
+        A factor per spring (module docstring); default 1.
     """
 
-    def __init__(self, offsets, vertices, stiffness, n_vertices: int):
+    def __init__(self, offsets, vertices, stiffness, n_vertices: int, weights=None):
         self.offsets = np.asarray(offsets, dtype=np.int64)
         self.vertices = np.asarray(vertices, dtype=np.int64)
         M = len(self.offsets) - 1
@@ -45,6 +57,12 @@ class Tracks:
             raise InputError("track stiffness must be non-negative")
         self.stiffness = k.copy()
         self.k_point = np.repeat(self.stiffness, np.diff(self.offsets))  # (n,)
+        if weights is not None:
+            w = np.asarray(weights, dtype=float)
+            if w.shape != self.k_point.shape or not np.all(np.isfinite(w)) or np.any(w < 0):
+                raise InputError(f"track weights: expected {len(self.k_point)} finite values >= 0 (one per spring), "
+                                 f"got shape {w.shape}")
+            self.k_point = self.k_point * w
         self.N = int(n_vertices)
 
     def energy(self, X, M) -> float:

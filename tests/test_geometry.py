@@ -75,3 +75,21 @@ def test_element_block_pattern_is_the_scalar_assembly_of_the_element_blocks():
         assert A.has_canonical_format and A.shape == ref.shape
         assert A.nnz == ref.nnz == pattern.nnz
         assert abs(A - ref).max() < 1e-13
+
+
+def test_element_block_pattern_adds_a_few_entries_in_place():
+    """``pattern.add(A, B)`` is ``A + B``: entries on the pattern added into ``A.data``, the
+    others (here a coupling of two vertices in no common element) by a sparse sum."""
+    from reference.geometry import ElementBlockPattern
+
+    rng = np.random.default_rng(5)
+    el = np.array([[0, 1, 2, 3], [1, 2, 3, 4], [5, 6, 7, 8]])
+    pattern = ElementBlockPattern(el, 9)
+    vals = rng.standard_normal((3, 3, 3, 4, 4))
+    B = sp.csr_matrix(([2.0, -1.0, 0.5, 4.0], ([0, 4, 14, 3], [0, 13, 14, 25])), shape=(27, 27))  # (1, 8) is off
+    ref = (pattern.matrix(vals) + B).toarray()
+    out = pattern.add(pattern.matrix(vals), B)
+    assert np.abs(out.toarray() - ref).max() < 1e-14 and out.nnz == pattern.nnz + 1
+    on = sp.csr_matrix(([2.0, 0.5], ([0, 14], [0, 14])), shape=(27, 27))
+    out = pattern.add(pattern.matrix(vals), on)
+    assert out.nnz == pattern.nnz and np.abs(out.toarray() - (pattern.matrix(vals) + on).toarray()).max() < 1e-14

@@ -7,10 +7,10 @@ from reference import gradcheck as gc
 from reference.tracks import Tracks
 
 
-@pytest.fixture
-def tracks():
-    # two muscles sharing vertex 2
-    return Tracks([0, 3, 5], [0, 2, 4, 2, 5], [3.0, 7.0], 6)
+@pytest.fixture(params=[None, [0.5, 2.0, 1.0, 3.0, 0.25]], ids=["per vertex", "weighted"])
+def tracks(request):
+    # two muscles sharing vertex 2; unweighted (Eq. 5 as written) and with a weight per spring
+    return Tracks([0, 3, 5], [0, 2, 4, 2, 5], [3.0, 7.0], 6, weights=request.param)
 
 
 def test_energy_forces_hessian_fd(tracks):
@@ -24,7 +24,8 @@ def test_energy_forces_hessian_fd(tracks):
     res = gc.check_jacobian(lambda m: tracks.forces(X, m.reshape(5, 3)), tracks.force_target_jacobian(),
                             M.reshape(-1), tol=1e-8)
     assert res.ok, str(res)
-    assert tracks.hessian().diagonal()[6] == pytest.approx(10.0)  # vertex 2 feels both springs
+    w = np.ones(5) if np.allclose(tracks.k_point, [3, 3, 3, 7, 7]) else np.array([0.5, 2.0, 1.0, 3.0, 0.25])
+    assert tracks.hessian().diagonal()[6] == pytest.approx(3.0 * w[1] + 7.0 * w[3])  # vertex 2 feels both springs
 
 
 def test_single_spring_closed_form():
@@ -41,3 +42,35 @@ def test_single_spring_closed_form():
 def test_negative_stiffness_rejected():
     with pytest.raises(ValueError, match="non-negative"):
         Tracks([0, 1], [0], -1.0, 1)
+
+
+def test_bad_track_weights_are_refused():
+    from reference.errors import InputError
+
+    with pytest.raises(InputError, match="one per spring"):
+        Tracks([0, 3, 5], [0, 2, 4, 2, 5], [3.0, 7.0], 6, weights=np.ones(4))
+    with pytest.raises(InputError, match="one per spring"):
+        Tracks([0, 3, 5], [0, 2, 4, 2, 5], [3.0, 7.0], 6, weights=[1.0, -1.0, 1.0, 1.0, 1.0])
+
+
+def test_volume_weighted_tracks_do_not_stiffen_as_the_mesh_is_refined():
+    """The tracks' total stiffness on the stylised face built at two densities (about 2.6 times
+    the vertices): per vertex it grows with the vertex count, weighted by volume it stays."""
+    from data_small import make_face
+    from reference import builder, io
+    from reference import quasistatics as qs
+    from reference.rig import Rig
+
+    totals, vertices = {}, {}
+    for columns in (15, 25):
+        surface = io.FaceModel(make_face.make_face(columns), source=f"make_face({columns})")
+        anat = builder.build(surface, layers=2)
+        vertices[columns] = len(anat.X)
+        for kind in ("vertex", "volume"):
+            sim = qs.MuscleSimulation(anat, Rig.from_model(surface), track_weighting=kind)
+            totals[kind, columns] = sim.tracks.k_point.sum()
+    assert vertices[25] > 2 * vertices[15]
+    assert totals["vertex", 25] / totals["vertex", 15] > 2.0  # per-vertex springs: the total follows the count
+    assert abs(totals["volume", 25] / totals["volume", 15] - 1.0) < 0.15  # by volume: the flesh's own
+    with pytest.raises(Exception, match="track_weighting"):
+        qs.MuscleSimulation(anat, Rig.from_model(surface), track_weighting="area")
