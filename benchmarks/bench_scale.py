@@ -101,6 +101,7 @@ def stage(row: dict, name: str, say=print):
     row[name] = time.perf_counter() - t
     row[f"{name}_peak_gb"] = peak.peak
     say(f"  {name}: {row[name]:.2f} s, peak {peak.peak:.2f} GB", flush=True)
+    say("PARTIAL " + json.dumps(row), flush=True)  # what a parent keeps if this process dies later
 
 
 class Tally:
@@ -349,11 +350,12 @@ def table(rows: list[dict]) -> str:
             f"{'solve':>7} {'dX/dp':>7} {'adjoint':>7} {'render':>7} {'dI/dw':>7} {'fit it.':>7} {'peak GB':>7}")
     lines = [head]
     for r in rows:
-        fit = f"{r['fit_iteration']:7.1f}" if "fit_iteration" in r else f"{'-':>7}"
-        lines.append(f"{r['tets']:9d} {r['shapes']:4d} {r['build']:7.1f} {r['precompute']:7.1f} {r['newton']:6d} "
-                     f"{r['assembly_per_step']:8.2f} {r['factor_per_step']:7.2f} {r['solve']:7.1f} "
-                     f"{r['jacobian']:7.1f} {r['adjoint']:7.2f} {r['render']:7.2f} {r['render_jacobian']:7.2f} "
-                     f"{fit} {r['peak_gb']:7.2f}")
+        g = lambda key, fmt: format(r[key], fmt) if key in r else "-"  # noqa: E731
+        lines.append(f"{r['tets']:9d} {r['shapes']:4d} {g('build', '7.1f'):>7} {g('precompute', '7.1f'):>7} "
+                     f"{g('newton', '6d'):>6} {g('assembly_per_step', '8.2f'):>8} {g('factor_per_step', '7.2f'):>7} "
+                     f"{g('solve', '7.1f'):>7} {g('jacobian', '7.1f'):>7} {g('adjoint', '7.2f'):>7} "
+                     f"{g('render', '7.2f'):>7} {g('render_jacobian', '7.2f'):>7} {g('fit_iteration', '7.1f'):>7} "
+                     f"{g('peak_gb', '7.2f'):>7}" + (f"  ({r['failed']})" if "failed" in r else ""))
     return "\n".join(lines)
 
 
@@ -424,6 +426,8 @@ def main(argv=None):
         renders = [r for r in renders if r is not None]
     print(table(rows))
     for r in rows:
+        if not all(k in r for k in ("precompute", "solve", "jacobian")):
+            continue
         budget = r["precompute"] + r["solve"] + r["jacobian"]
         peak = max(r[f"{k}_peak_gb"] for k in ("precompute", "solve", "jacobian"))
         print(f"{r['tets']} tets, {r['shapes']} shapes: precompute + solve + full Jacobian {budget:.0f} s "
@@ -459,15 +463,23 @@ def main(argv=None):
 
 def in_subprocess(arguments: list[str]) -> dict | None:
     """Runs this script on one size in a fresh process (so that its peak memory is its own),
-    passing its progress through; the row it measured, or None if it failed."""
+    passing its progress through; the row it measured, or, if it died (out of memory, say),
+    the stages it finished with ``failed`` saying so, or None if it finished none."""
     proc = subprocess.Popen([sys.executable, __file__] + arguments, stdout=subprocess.PIPE, text=True, cwd=ROOT)
-    result = None
+    result, partial = None, None
     for line in proc.stdout:
         if line.startswith("RESULT "):
             result = json.loads(line[7:])
+        elif line.startswith("PARTIAL "):
+            partial = json.loads(line[8:])
         else:
             print(line, end="", flush=True)
-    return result if proc.wait() == 0 else None
+    if proc.wait() == 0 and result is not None:
+        return result
+    if partial is not None:
+        partial["failed"] = f"exit {proc.returncode} after the stages recorded"
+        partial.setdefault("peak_gb", max(v for k, v in partial.items() if k.endswith("_peak_gb")))
+    return partial
 
 
 def machine() -> dict:
