@@ -439,7 +439,7 @@ def main(argv=None):
               f"({r['covered_pixels']} covered pixels): {r['render']:.2f} s, dI/dw for {r['shapes'] + 6} controls "
               f"{r['render_jacobian']:.2f} s, peak {max(r['render_peak_gb'], r['render_jacobian_peak_gb']):.2f} GB")
     keys = STAGES + ["assembly_per_step", "factor_per_step", "peak_gb"]
-    growth = {k: exponents([r for r in rows if r["shapes"] == n], keys) for n in shapes}
+    growth = {n: exponents([r for r in rows if r["shapes"] == n], keys) for n in shapes}
     for n, g in growth.items():
         if g:
             print(f"growth exponents (time ~ tets^e), {n} shapes: " + ", ".join(f"{k} {v:.2f}" for k, v in g.items()))
