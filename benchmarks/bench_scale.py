@@ -22,7 +22,7 @@ each (a least-squares fit of log time against log tets).  Side by side, in the s
 element stiffness against JAX's per-tet Hessian of the same energy (``jit(vmap(hessian))``,
 if JAX is installed) and against a per-element Python loop; the full Jacobian against central
 finite differences (two columns, scaled); the Newton step against the bare factorisation of its
-matrix; PARDISO against SuperLU (and CHOLMOD if it is installed) on the Newton matrix.
+matrix; PARDISO against SuperLU on the Newton matrix (every backend of ``SPDSolver``).
 
 The muscle tracks are weighted by volume (``track_weighting="volume"``, ``--tracks``): with a
 spring of the same stiffness at every muscle vertex (``--tracks vertex``, Eq. 5 as the paper

@@ -57,6 +57,9 @@ class SPDSolver:
         solution that :meth:`solve` reports).
     backend : {"auto", "pardiso", "splu"}
         ``"auto"``: PARDISO when importable and ``n >= PARDISO_MIN_SIZE``, else SuperLU.
+    definite : bool
+        Refuse a matrix that is not positive definite (``LinAlgError``) instead of factorising
+        it as symmetric indefinite (PARDISO's ``mtype=-2``, below); SuperLU's path is unchanged.
     reuse : SPDSolver, optional
         A solver that is no longer needed (it is closed here, its memory freed before this
         factorisation): when it is PARDISO's, positive definite, and its matrix has this
@@ -74,7 +77,7 @@ class SPDSolver:
     :meth:`close` (also a context manager: ``with SPDSolver(A) as s: ...``).
     """
 
-    def __init__(self, A, backend: str = "auto", reuse: "SPDSolver | None" = None):
+    def __init__(self, A, backend: str = "auto", reuse: "SPDSolver | None" = None, definite: bool = False):
         if A.shape[0] != A.shape[1]:
             raise InputError(f"SPDSolver: matrix must be square, got {A.shape}")
         if backend == "auto":
@@ -93,7 +96,7 @@ class SPDSolver:
             # SPD (mtype 2) first; a matrix that is only semi-definite to round-off (a Newton
             # matrix after eigenvalue clamping) makes it fail with a zero pivot, and then the
             # symmetric indefinite factorisation with Bunch-Kaufman pivoting (mtype -2) takes it
-            for mtype in (2, -2):
+            for mtype in ((2,) if definite else (2, -2)):
                 self._pardiso = pypardiso.PyPardisoSolver(mtype=mtype)  # defaults: METIS ordering
                 try:
                     self._pardiso.factorize(self._A)

@@ -139,7 +139,9 @@ class QuasistaticProblem:
         H = self.hessian(X, a, project)[self.free_dofs][:, self.free_dofs]
         previous, self._last_solver = self._last_solver, None
         try:  # the last step's solver is done with: its analysis is reused where the pattern allows
-            solver = SPDSolver(H, reuse=previous)
+            # an exact matrix that is not positive definite is refused at once (the step is then
+            # projected) rather than factorised as indefinite, a direction seldom worth a line search
+            solver = SPDSolver(H, reuse=previous, definite=not project)
             p = -solver.solve(g)
         except np.linalg.LinAlgError:  # singular or not factorisable (both solver paths say so)
             return None
@@ -201,7 +203,9 @@ class QuasistaticProblem:
             projected step is taken whole (Newton's basin), then uses the exact Hessian
             (quadratic convergence), and projects again after an exact step that had to be
             shortened to less than half.  ``"auto"`` projects while the force is above
-            ``exact_below`` (0.1) times its first value, and again after the contacts are paired
+            ``exact_below`` (0.1) times its first value, for the step after an exact one that had
+            to be shortened below half (at 1.5M tets the first exact step of a smile was cut to
+            1/16), and again after the contacts are paired
             anew at the answer (then measured against the force right after that re-pairing: a
             new problem, whose first exact step at the old reference landed the tiny face's
             pressed lips in another equilibrium).  The exact Hessian from a tenth of the first
@@ -252,6 +256,7 @@ class QuasistaticProblem:
             contact_updates = 0
             E = self._safe_energy(X, a, M)
         residuals, energies, trust_exact, settled = [], [E], False, None
+        shortened = False  # the last step was exact and had to be cut below half (psd="auto" projects the next)
         r_ref = None  # the force the projection rule of psd="auto" measures against
         message, it = "max_iter reached", 0
         seen = set()  # the pairings of this solve, to catch a cycle
@@ -278,7 +283,7 @@ class QuasistaticProblem:
                 break
             if it == max_iter or (settled is not None and it - settled[3] >= 8):
                 break
-            project = self._project(psd, r, r_ref, exact_below, trust_exact)
+            project = self._project(psd, r, r_ref, exact_below, trust_exact) or (psd == "auto" and shortened)
             p = self._newton_direction(X, a, g, project)
             if p is None and not project:  # the exact matrix failed: project this step
                 project, p = True, self._newton_direction(X, a, g, True)
@@ -293,6 +298,7 @@ class QuasistaticProblem:
             energies.append(E)
             log.debug(f"         step {alpha:.3g} of the {'projected' if project else 'exact'} Newton direction")
             trust_exact = alpha == 1.0 if project else alpha >= 0.5  # for psd="adaptive"
+            shortened = not project and alpha < 0.5
         if settled is not None and message != "converged":
             X, E, pairs, _ = settled  # the re-paired problem did not converge: keep the path's pairs
             self.collisions.restore(pairs)

@@ -153,3 +153,12 @@ def test_pardiso_reuses_the_analysis_of_a_matrix_with_the_same_pattern():
     sixth = SPDSolver(A4, "pardiso", reuse=fifth)
     assert fifth.closed and not sixth.reused and sixth.mtype == -2
     assert np.abs(A4 @ sixth.solve(b) - b).max() < 1e-8 * np.abs(b).max()
+
+
+@pytest.mark.skipif("pardiso" not in BACKENDS, reason="pypardiso is not installed")
+def test_a_definite_solver_refuses_an_indefinite_matrix():
+    A = (_laplacian_3d(8) - 3.0 * sp.eye(512)).tocsr()
+    with pytest.raises(np.linalg.LinAlgError):
+        SPDSolver(A, "pardiso", definite=True)
+    assert SPDSolver(A, "pardiso").mtype == -2  # without it: the indefinite factorisation
+    assert SPDSolver(_laplacian_3d(8), "pardiso", definite=True).mtype == 2
