@@ -268,7 +268,7 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
         Hm = prob.hessian(X, a, True)[prob.free_dofs][:, prob.free_dofs]
         row["factor_by"] = {}
         for backend in BACKENDS:
-            if backend == "superlu" and Hm.shape[0] > superlu_max_dofs:
+            if backend == "splu" and Hm.shape[0] > superlu_max_dofs:
                 continue
             best = np.inf
             for _ in range(2 if Hm.shape[0] < 100_000 else 1):  # the first call of a small one pays set-up
