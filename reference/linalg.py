@@ -109,6 +109,8 @@ class SPDSolver:
             self.mtype = mtype
             self._release = weakref.finalize(self, _free_pardiso, self._pardiso)
             return
+        if reuse is not None:  # SuperLU has no analysis to hand over: the old solver is only freed
+            reuse.close()
         A = sp.csc_matrix(A, dtype=float)
         if not np.all(np.isfinite(A.data)):
             raise InputError("SPDSolver: matrix has non-finite entries")

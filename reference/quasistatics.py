@@ -389,6 +389,8 @@ class MuscleSimulation:
 
     def __init__(self, anatomy, rig, material: Material = Material(), track_stiffness=20.0,
                  activation_kind: str = "smooth", collisions=None, track_weighting: str = "vertex"):
+        if track_weighting not in ("vertex", "volume"):
+            raise InputError(f"track_weighting: expected 'vertex' or 'volume', got {track_weighting!r}")
         self.anatomy, self.rig = anatomy, rig
         self.muscles = anatomy.muscle_model(rig)
         self.fvm = FVMMesh.from_anatomy(anatomy, material)
@@ -396,8 +398,6 @@ class MuscleSimulation:
             raise InputError("collisions: expected a contact model, got a string; build the default one with "
                              "default_contacts(anatomy, model)")
         d = anatomy.muscles
-        if track_weighting not in ("vertex", "volume"):
-            raise InputError(f"track_weighting: expected 'vertex' or 'volume', got {track_weighting!r}")
         weights = None
         if track_weighting == "volume":  # each spring by its vertex's share of the flesh (reference.tracks)
             weights = self.fvm.vertex_volumes()[d["muscle_vertices"]] / TRACK_REFERENCE_VOLUME
