@@ -31,7 +31,7 @@ so each rung would solve a different problem (at 500k tets the smile inverted 80
 mouth corners and took 16 Newton steps instead of 6).
 
     python benchmarks/bench_scale.py                        # 30k, 150k, 500k; 20 and 146 shapes
-    python benchmarks/bench_scale.py --sizes 1.5M --shapes 146
+    python benchmarks/bench_scale.py --sizes 1.5M --shapes 146 --no-fit --newton   # about 25 minutes, 19 GB
     python benchmarks/bench_scale.py --columns 15 --shapes 20   # a quick run on a tiny face
 
 Results go to ``--json`` (default ``bench_scale.json``); ``benchmarks/README.md`` holds the
