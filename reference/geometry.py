@@ -201,6 +201,7 @@ class ElementBlockPattern:
                 slot[:, i, k] += base_e + k
         self.slot = slot.reshape(-1)
         self.shape, self.nnz = (d * N, d * N), nnz
+        self._keys = None  # the sorted (row, column) keys of the pattern, made by the first add()
 
     def matrix(self, values) -> sp.csr_matrix:
         """The matrix with the element entries ``values`` (order ``(e, i, k, a, b)``) summed in."""
@@ -216,7 +217,7 @@ class ElementBlockPattern:
         B = sp.coo_matrix(B)
         if B.nnz == 0:
             return A
-        if getattr(self, "_keys", None) is None:  # the sorted (row, column) keys of the pattern, once
+        if self._keys is None:
             rows = np.repeat(np.arange(self.shape[0], dtype=np.int64), np.diff(self.indptr))
             self._keys = rows * self.shape[1] + self.indices
         key = B.row.astype(np.int64) * self.shape[1] + B.col

@@ -283,7 +283,7 @@ class QuasistaticProblem:
                 break
             if it == max_iter or (settled is not None and it - settled[3] >= 8):
                 break
-            project = self._project(psd, r, r_ref, exact_below, trust_exact) or (psd == "auto" and shortened)
+            project = self._project(psd, r, r_ref, exact_below, trust_exact, shortened)
             p = self._newton_direction(X, a, g, project)
             if p is None and not project:  # the exact matrix failed: project this step
                 project, p = True, self._newton_direction(X, a, g, True)
@@ -312,12 +312,13 @@ class QuasistaticProblem:
         return result
 
     @staticmethod
-    def _project(psd, r, r0, exact_below, trust_exact) -> bool:
+    def _project(psd, r, r0, exact_below, trust_exact, shortened=False) -> bool:
         """Whether this Newton step uses the projected (positive semi-definite) matrix: ``psd``
         itself when it is a bool; ``"auto"``: while the force is above ``exact_below`` of the
-        first; ``"adaptive"``: until a projected step was taken whole (``trust_exact``)."""
+        reference ``r0``, or after an exact step cut below half (``shortened``); ``"adaptive"``:
+        until a projected step was taken whole (``trust_exact``)."""
         if psd == "auto":
-            return r > exact_below * r0
+            return r > exact_below * r0 or shortened
         if psd == "adaptive":
             return not trust_exact
         return bool(psd)
