@@ -181,7 +181,8 @@ def check_jacobian(f: Callable, jac, x: np.ndarray, tol: float = 1e-6,
     """
     x = np.asarray(x, dtype=float).reshape(-1)
     J = jac(x) if callable(jac) else jac
-    J = J.toarray() if hasattr(J, "toarray") else np.asarray(J, dtype=float)
+    if directions is None or not hasattr(J, "toarray"):  # a sparse J stays sparse for J @ d
+        J = J.toarray() if hasattr(J, "toarray") else np.asarray(J, dtype=float)
     m = _flat(f, x).size
     if J.shape != (m, x.size):
         raise InputError(f"check_jacobian: Jacobian has shape {J.shape}, expected {(m, x.size)}")

@@ -24,6 +24,14 @@ import scipy.sparse.linalg as spla
 
 from .errors import InputError
 
+# MKL's conditional numerical reproducibility: without it PARDISO's threads may add the same
+# numbers in a different order from one run to the next, and a solve on two cores gave answers
+# that differ at round-off between two processes (and, now and then, between two factorisations
+# of one matrix in one process).  "AUTO" fixes the code path for this CPU; measured here at the same
+# speed.  It has to be set before MKL starts, so before pypardiso is imported (a user who wants
+# another mode sets it first).
+os.environ.setdefault("MKL_CBWR", "AUTO")
+
 try:  # the fast path, when it is installed
     import pypardiso
 except ImportError:  # pragma: no cover - depends on the platform
@@ -42,8 +50,11 @@ __all__ = ["SPDSolver", "RefinedSolver", "BACKENDS"]
 
 BACKENDS = ("pardiso", "splu") if pypardiso is not None else ("splu",)
 # Below this many unknowns SuperLU in symmetric mode factorises faster here than PARDISO (whose
-# threads cost more than they save on a 2-core machine): measured by benchmarks/bench_physics.py.
-PARDISO_MIN_SIZE = 40_000
+# threads cost more than they save on small matrices): on this 2-core machine a 3D Laplacian with
+# 3 unknowns per node, 3000 unknowns: 18 ms and 21 ms, 6591: 58 and 44 ms, 12288: 225 and 103 ms;
+# the small face's Newton matrix (17460 unknowns): 0.5-0.7 s and 0.14-0.19 s (0.10 s reusing the
+# analysis).  (40000 before MKL's library was found once per process, see PYPARDISO_MKL_RT above.)
+PARDISO_MIN_SIZE = 3_000
 
 
 class SPDSolver:

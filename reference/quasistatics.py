@@ -139,9 +139,11 @@ class QuasistaticProblem:
         H = self.hessian(X, a, project)[self.free_dofs][:, self.free_dofs]
         previous, self._last_solver = self._last_solver, None
         try:  # the last step's solver is done with: its analysis is reused where the pattern allows
-            # an exact matrix that is not positive definite is refused at once (the step is then
-            # projected) rather than factorised as indefinite, a direction seldom worth a line search
-            solver = SPDSolver(H, reuse=previous, definite=not project)
+            # an exact matrix that is not positive definite is factorised as indefinite, and its
+            # step taken if it points downhill: on the small face's pressed lips the exact matrix
+            # stays slightly indefinite near the answer, and refusing it (projecting instead)
+            # made Newton crawl linearly, 45 steps instead of 25
+            solver = SPDSolver(H, reuse=previous)
             p = -solver.solve(g)
         except np.linalg.LinAlgError:  # singular or not factorisable (both solver paths say so)
             return None

@@ -60,6 +60,20 @@ def test_check_jacobian_fails_single_wrong_entry():
     assert not gc.check_jacobian(f, wrong, X, tol=1e-6)
 
 
+def test_check_jacobian_takes_a_sparse_jacobian_both_ways():
+    """A sparse Jacobian is checked like the dense one: densified for the full comparison, used as
+    ``J @ d`` (never densified: the stiffness of a mesh) along directions; wrong is caught both ways."""
+    import scipy.sparse as sp
+
+    D = np.random.default_rng(2).standard_normal((2, 3))
+    for directions in (None, D):
+        dense = gc.check_jacobian(f, df(X), X, tol=1e-8, directions=directions)
+        sparse = gc.check_jacobian(f, sp.csr_matrix(df(X)), X, tol=1e-8, directions=directions)
+        assert sparse.ok and sparse.errors == dense.errors
+        wrong = sp.csr_matrix(df(X) * (1 + 1e-3))
+        assert not gc.check_jacobian(f, wrong, X, tol=1e-6, directions=directions)
+
+
 def test_check_jacobian_rejects_wrong_shape():
     with pytest.raises(ValueError, match="expected"):
         gc.check_jacobian(f, df(X)[:, :2], X)

@@ -100,12 +100,13 @@ assert np.allclose(grad, D.T @ c)
 # %%
 w = np.concatenate([b, j])
 # (the differences of the muscle face hold the contact pairs of step 1's answer, as in step 2:
-# MuscleFace passes its keyword arguments to every solve)
+# MuscleFace passes its keyword arguments to every solve).  One step, two directions: four solves
+# (a sweep of steps 5e-6, 2e-6, 1e-6 gave 1.2e-7, 2.1e-7, 1.0e-7 here, at three times the cost).
 bf, mf = face.BlendshapeFace(rig), face.MuscleFace(sim, contact_pairs=res.pairing)
 for f in (bf, mf):
     J = f.jacobian(w)
     res_ = gradcheck.check_jacobian(f.evaluate, J, w, directions=np.random.default_rng(0).standard_normal((2, len(w))),
-                                    steps=(5e-6, 2e-6, 1e-6), tol=1e-6)
+                                    steps=(5e-6,), tol=1e-6)
     print(f"{type(f).__name__:15s}: jacobian {J.shape}, directional check {res_.error:.1e}")
     checks[f"{type(f).__name__} Jacobian vs differences"] = res_.error
     assert res_.ok
