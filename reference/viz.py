@@ -67,6 +67,10 @@ def _frame_tile(plotter, title, view: str, centre, zoom: float) -> None:
 def _save(plotter, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    for bar in plotter.scalar_bars.values():
+        # the tick labels below a horizontal bar, its title above: VTK puts both above by default,
+        # where a long title sits on the middle tick label
+        bar.SetTextPositionToPrecedeScalarBar()
     plotter.screenshot(str(path))
     plotter.close()
     return path
