@@ -67,10 +67,6 @@ def _frame_tile(plotter, title, view: str, centre, zoom: float) -> None:
 def _save(plotter, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    for bar in plotter.scalar_bars.values():
-        # the tick labels below a horizontal bar, its title above: VTK puts both above by default,
-        # where a long title sits on the middle tick label
-        bar.SetTextPositionToPrecedeScalarBar()
     plotter.screenshot(str(path))
     plotter.close()
     return path
@@ -144,10 +140,12 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
         plotter.set_background("white")
         mesh = pv.PolyData(np.asarray(X, dtype=float), cells)
         if scalars is not None:  # one scale for all tiles, its bar (name and unit) on the first
+            # (labelled at its two ends: VTK centres the title over the labels, where a middle
+            # label would sit under the title's text)
             mesh.point_data[scalar_title] = np.asarray(scalars[i], dtype=float)
             plotter.add_mesh(mesh, scalars=scalar_title, cmap=cmap, clim=clim, smooth_shading=True,
                              show_scalar_bar=(i == 0),
-                             scalar_bar_args=dict(title=scalar_title, color="black", n_labels=3, fmt="%.2g",
+                             scalar_bar_args=dict(title=scalar_title, color="black", n_labels=2, fmt="%.2g",
                                                   vertical=False, position_x=0.15, position_y=0.02, width=0.7,
                                                   height=0.06, title_font_size=13, label_font_size=11))
         elif colors is not None:
@@ -224,7 +222,7 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
                 surface.point_data["muscle activation"] = np.full(surface.n_points, float(activations[i][m]))
                 plotter.add_mesh(surface, scalars="muscle activation", cmap=heat, clim=(0.0, 1.0), smooth_shading=True,
                                  show_scalar_bar=(i == 0 and m == 0),
-                                 scalar_bar_args=dict(title="muscle activation", color="black", n_labels=3,
+                                 scalar_bar_args=dict(title="muscle activation", color="black", n_labels=2,
                                                       fmt="%.1f", vertical=False, position_x=0.25, width=0.5))
         if curves is not None:
             for m in range(len(curve_offsets) - 1):

@@ -31,9 +31,12 @@ EXPECTED = {
     "08": {"Rosenbrock error": (0, 1e-8), ".*Face fit error": (0, 1e-6), "pucker: muscle controls": (1, 17),
            "pucker: blendshape controls": (1, 200)},
     "09": {".*: 3D error RMS \\(mm\\)": (0.05, 1.5)},
-    "10": {".* reproduced \\(cm\\)": (0, 1e-9), "jaw: least explained": (0.5, 1.0)},
-    "11": {"broken SH: relative error": (0.1, 10.0)},
-    "12": {"OBJ round trip \\(cm\\)": (0, 1e-5), "bad landmark refused": (1, 1),
+    "10": {".* reproduced \\(cm\\)": (0, 1e-9), "jaw: least explained": (0.5, 1.0),
+           "stored flesh round trip \\(cm\\)": (0, 0)},
+    "11": {"simulated: residual": (0, 1e-7), "simulated: Newton steps": (0, 60),
+           "simulated vs rig, largest \\(mm\\)": (0, 20)},
+    "12": {"broken SH: relative error": (0.1, 10.0)},
+    "13": {"OBJ round trip \\(cm\\)": (0, 1e-5), "bad landmark refused": (1, 1),
            "stored anatomy round trip \\(cm\\)": (0, 1e-12), "smile: residual": (0, 1e-7),
            ".*: fit RMS \\(mm\\)": (0.05, 1.2), "neutral RMS \\(mm\\)": (1.5, 3.0)},
 }
@@ -62,6 +65,16 @@ def _environment(script, out, smoke):
     return env
 
 
+def _out(script, tmp_path, tmp_path_factory, mode):
+    """Where a lesson writes: its own folder, except that the two ICT lessons share one per mode,
+    as they do for a learner (lesson 11 reads the flesh lesson 10 stored; run alone, it builds it)."""
+    if "real_rig" not in script.name:
+        return tmp_path / "out"
+    shared = tmp_path_factory.getbasetemp() / f"real_rig_{mode}"
+    shared.mkdir(exist_ok=True)
+    return shared
+
+
 def _check_outputs(script, out):
     pictures = list(out.glob("*.png"))
     assert pictures, "the lesson left no picture"
@@ -77,23 +90,25 @@ def _check_outputs(script, out):
 
 
 @pytest.mark.parametrize("script", TUTORIALS, ids=[t.stem for t in TUTORIALS])
-def test_lesson_runs_as_a_notebook(script, tmp_path, monkeypatch):
+def test_lesson_runs_as_a_notebook(script, tmp_path, tmp_path_factory, monkeypatch):
     jupytext = pytest.importorskip("jupytext")
     nbclient = pytest.importorskip("nbclient")
-    for k, v in _environment(script, tmp_path / "out", smoke=True).items():
+    out = _out(script, tmp_path, tmp_path_factory, "notebook")
+    for k, v in _environment(script, out, smoke=True).items():
         monkeypatch.setenv(k, v)
     nb = jupytext.read(script)
     nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
                             resources={"metadata": {"path": str(tmp_path)}}).execute()
-    _check_outputs(script, tmp_path / "out")
+    _check_outputs(script, out)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("script", TUTORIALS, ids=[t.stem for t in TUTORIALS])
-def test_lesson_runs_as_the_readme_says(script, tmp_path):
+def test_lesson_runs_as_the_readme_says(script, tmp_path, tmp_path_factory):
     """``python tutorials/NN_name.py`` from the repository root, at its default size (no SMOKE)."""
-    env = dict(os.environ, **_environment(script, tmp_path / "out", smoke=False))
+    out = _out(script, tmp_path, tmp_path_factory, "script")
+    env = dict(os.environ, **_environment(script, out, smoke=False))
     proc = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=1800,
                           cwd=script.parents[1])
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    _check_outputs(script, tmp_path / "out")
+    _check_outputs(script, out)

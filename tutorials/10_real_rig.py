@@ -20,8 +20,8 @@
 # 2. **the lips** as vertex groups, for lip contact and the mouth region;
 # 3. **a volumetric flesh**: the soft tissue between the skin and the bones, with solid lips.
 #
-# Then it simulates an expression on it.  Point `REFERENCE_ICT` at your own copy of
-# `ict_face.npz` if it is not in `../shared/ict_face`.
+# It stores the flesh in a model file beside the rig; lesson 11 simulates expressions on it.
+# Point `REFERENCE_ICT` at your own copy of `ict_face.npz` if it is not in `../shared/ict_face`.
 
 # %%
 import os
@@ -32,12 +32,13 @@ from pathlib import Path
 import numpy as np
 
 from reference import (
+    anatomy,
     geometry,
     gradcheck,
     ict,
+    io,
     jaw,
     log_progress,
-    quasistatics,
     viz,
     volumetric,
 )
@@ -117,31 +118,21 @@ print(f"{len(anat.constrained)} vertices on the cranium and the jaw, {len(anat.m
 assert q.min_volume > 0 and np.array_equal(anat.X[:anat.n_skin], model.neutral)
 
 # %% [markdown]
-# ## Step 4: a simulated expression
+# ## Step 4: the flesh stored with the rig
 #
-# The jaw opening by a third of `jawOpen`, and the right smile at half strength, through the
-# muscle tracks (Eq. 5-6): about a minute or two each on two cores.  The energy is defined for inverted tets (lesson 4), so the rig's warm
-# start is a valid start even where it pushes the skin through the flesh.
+# The anatomy's arrays (flesh vertices, tets, bones, muscles, fibres) go into the model file
+# beside the surface, as for any rig (lesson 13); loading it takes a fraction of a second, the
+# build took the seconds above.  Lesson 11 reads this file.
 
 # %%
-contacts = quasistatics.default_contacts(anat, model)  # the lips' groups and the skin triangles
-sim = quasistatics.MuscleSimulation(anat, rig, collisions=contacts)
-# (the tests run this lesson with REFERENCE_SMOKE=1: the rest pose only, the solves take minutes)
-poses = {"rest": {}} if SMOKE else {"jaw open 0.3": {"jawOpen": 0.3}, "smile (right) 0.5": {"mouthSmile_R": 0.5}}
-skins, fleshes, acts = [], [], []
-for label, weights in poses.items():
-    b, j = ict.controls(model, **weights)
-    t = time.perf_counter()
-    res = sim.solve(b, j, max_iter=60)
-    print(f"{label}: converged in {res.iterations} Newton steps, {time.perf_counter() - t:.0f} s, "
-          f"max |f_U| {res.residual:.1e}")
-    assert res.converged
-    skins.append(res.X[:anat.n_skin])
-    fleshes.append(res.X)
-    acts.append(sim.muscles.activations(b, j))
+stored = io.save(OUT / "10_ict_face_with_flesh.npz", {**model.arrays, **anat.to_arrays()})
+again = anatomy.Anatomy.from_model(io.load(stored))
+print(f"stored {stored} ({stored.stat().st_size / 1e6:.1f} MB)")
+checks["stored flesh round trip (cm)"] = float(np.abs(again.X - anat.X).max())
+assert np.array_equal(again.tets, anat.tets) and checks["stored flesh round trip (cm)"] == 0.0
 
 # %% [markdown]
-# ## The picture: the lips, the jaw weights, and the simulated expressions
+# ## The picture: the lips, the jaw weights, and the muscles in the flesh
 
 # %%
 colours = np.tile([0.85, 0.8, 0.75], (len(model.neutral), 1))
@@ -152,10 +143,10 @@ viz.render_faces(OUT / "10_ict_lips.png", [model.neutral], model.triangles, colo
 viz.render_faces(OUT / "10_ict_jaw_weights.png", [model.neutral, model.neutral], model.triangles,
                  scalars=[model.jaw_weights, model.jaw_weights], clim=(0, 1), view=["front", "side"],
                  titles=["jaw weights", "jaw weights, side"], scalar_title="jaw weight (0 cranium, 1 jaw)")
-path = viz.render_anatomy(OUT / "10_ict_simulated.png", skins, model.triangles, fleshes, anat.tets,
-                          anat.muscle_tet_lists(), anat.muscle_names, titles=list(poses), view="front",
-                          activations=acts)
-print(f"wrote {path}")
+path = viz.render_anatomy(OUT / "10_ict_anatomy.png", [model.neutral] * 2, model.triangles, [anat.X] * 2, anat.tets,
+                          anat.muscle_tet_lists(), anat.muscle_names, titles=["muscles in the flesh", "side"],
+                          view=["front", "side"])
+print(f"wrote {OUT / '10_ict_lips.png'}, {OUT / '10_ict_jaw_weights.png'}, {path}")
 
 # %%
 checks.save(OUT / "10_checks.json")

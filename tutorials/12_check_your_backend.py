@@ -8,7 +8,7 @@
 # ---
 
 # %% [markdown]
-# # Lesson 11: check your backend against the oracle
+# # Lesson 12: check your backend against the oracle
 #
 # A faster implementation of a stage (JAX, PyTorch, C++, a GPU kernel) is right when it gives
 # this package's answers on inputs that exercise every branch.  `reference.oracle` holds those
@@ -124,9 +124,9 @@ ax.set_title("backend A: SH 1e-13 off, tracks exact (both pass); backend B: a si
 ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8)
 fig.tight_layout()
 OUT.mkdir(parents=True, exist_ok=True)
-fig.savefig(OUT / "11_oracle_check.png", dpi=100)
-print("wrote", OUT / "11_oracle_check.png")
+fig.savefig(OUT / "12_oracle_check.png", dpi=100)
+print("wrote", OUT / "12_oracle_check.png")
 
 # %%
-checks.save(OUT / "11_checks.json")
+checks.save(OUT / "12_checks.json")
 print("checks:", {k: round(float(v), 12) for k, v in checks.items()})

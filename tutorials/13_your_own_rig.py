@@ -8,7 +8,7 @@
 # ---
 
 # %% [markdown]
-# # Lesson 12: bring your own rig
+# # Lesson 13: bring your own rig
 #
 # Everything so far ran on rigs this kit ships or converts.  This lesson is the recipe for yours:
 # a neutral mesh and one mesh per blendshape, as OBJ files from Blender, Maya or a capture
@@ -178,14 +178,14 @@ errors = [10 * np.linalg.norm(f.x - target, axis=1) for f in fits.values()]
 top = max(float(np.percentile(e, 99.5)) for e in errors)
 lips = np.concatenate([model.groups["lip_upper"], model.groups["lip_lower"]])
 focus = model.neutral[lips].mean(axis=0)
-viz.render_faces(OUT / "12_your_rig_fits.png", [target] + [f.x for f in fits.values()], model.triangles,
+viz.render_faces(OUT / "13_your_rig_fits.png", [target] + [f.x for f in fits.values()], model.triangles,
                  titles=[f"target: {HELD_OUT} (not in the rig)"] + [f"{k} fit" for k in fits], zoom=1.8, focus=focus,
                  mouth=viz.mouth_loop(model))
-viz.render_faces(OUT / "12_your_rig_errors.png", [f.x for f in fits.values()], model.triangles, scalars=errors,
+viz.render_faces(OUT / "13_your_rig_errors.png", [f.x for f in fits.values()], model.triangles, scalars=errors,
                  cmap="magma", clim=(0, top), titles=[f"{k}: error" for k in fits], zoom=1.8, focus=focus,
                  scalar_title="distance to the target (mm)")
-print("wrote", OUT / "12_your_rig_fits.png", "and", OUT / "12_your_rig_errors.png")
+print("wrote", OUT / "13_your_rig_fits.png", "and", OUT / "13_your_rig_errors.png")
 
 # %%
-checks.save(OUT / "12_checks.json")
+checks.save(OUT / "13_checks.json")
 print("checks:", {k: round(float(v), 6) for k, v in checks.items()})

@@ -1,0 +1,100 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+# ---
+
+# %% [markdown]
+# # Lesson 11: the real rig simulated
+#
+# Lesson 10 gave the ICT face a jaw joint, lip groups and a volumetric flesh, and stored them in
+# one model file.  Here the paper's simulation runs on it: the rig's controls $(b, j)$ set the
+# bones, the muscle tracks and the activations (Eq. 5, 7-9), and the flesh settles where the
+# forces balance (Eq. 6).  The simulated skin is not the rig's: where the rig's blendshape pushes
+# the skin, the flesh behind it answers with its own volume and stiffness.
+#
+# Run lesson 10 first (it writes `out/10_ict_face_with_flesh.npz`); without that file this lesson
+# builds the flesh itself (about 20 s more).  `REFERENCE_SMOKE=1` solves the rest pose only.
+
+# %%
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from reference import anatomy, gradcheck, ict, io, log_progress, quasistatics, viz, volumetric
+from reference.rig import Rig
+
+SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
+log_progress()  # the long steps' progress lines
+OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
+checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests assert them)
+ICT = Path(os.environ.get("REFERENCE_ICT", Path("..") / "shared" / "ict_face" / "ict_face.npz"))
+STORED = OUT / "10_ict_face_with_flesh.npz"
+if STORED.is_file():
+    model = io.load(STORED)
+    print(f"read the rig and its flesh from {STORED}")
+elif ICT.is_file():
+    print(f"{STORED} is not there (lesson 10 writes it): building the flesh now")
+    model = ict.from_ict(ICT)
+    model = io.load(io.save(STORED, {**model.arrays, **volumetric.build_volumetric(model).to_arrays()}))
+else:
+    print(f"the ICT rig is not at {ICT.resolve()}; set REFERENCE_ICT to your ict_face.npz")
+    sys.exit(0)
+rig, anat = Rig.from_model(model), anatomy.Anatomy.from_model(model)
+print(f"{len(anat.tets)} tets, {len(anat.X)} flesh vertices, {len(anat.muscle_names)} muscles")
+
+# %% [markdown]
+# ## Step 1: the simulation of the real rig
+#
+# `MuscleSimulation` precomputes the Poisson solves of every blendshape (Eq. 10-11, one
+# factorisation), places the muscle tracks, and pairs the lips for contact.  A pose of the jaw
+# and a smile on one side, together: the joint opens the jaw by a fifth of `jawOpen`, and the
+# right side's smile muscles (risorius, zygomaticus) shorten with the rig's smile shape.  The rig's warm start pushes skin through thin flesh at the mouth corners;
+# the energy is defined for inverted tets (lesson 4), so Newton starts there anyway.
+
+# %%
+t = time.perf_counter()
+contacts = quasistatics.default_contacts(anat, model)  # the lips' groups and the skin triangles
+sim = quasistatics.MuscleSimulation(anat, rig, collisions=contacts)
+print(f"precomputed {rig.n_shapes} blendshapes' Poisson solves in {time.perf_counter() - t:.1f} s")
+label, weights = ("rest", {}) if SMOKE else ("jaw open 0.2, smile (right) 0.5", {"jawOpen": 0.2, "mouthSmile_R": 0.5})
+b, j = ict.controls(model, **weights)
+t = time.perf_counter()
+res = sim.solve(b, j, max_iter=60)
+print(f"{label}: {res.message} in {res.iterations} Newton steps, {time.perf_counter() - t:.0f} s, "
+      f"max |f_U| {res.residual:.1e}; {res.inverted} tets inverted at the answer")
+checks["simulated: residual"], checks["simulated: Newton steps"] = res.residual, res.iterations
+assert res.converged
+
+# %% [markdown]
+# ## Step 2: the rig against the simulation
+#
+# The rig's skin $x(b, j)$ and the simulated skin, both coloured by how far apart they are.  The activations come
+# from the rig's controls (Eq. 7-9); the brightest muscle is the one the smile contracts.
+
+# %%
+acts = sim.muscles.activations(b, j)
+skin_rig, skin_sim = rig.evaluate(b, j), res.X[:anat.n_skin]
+gap = 10 * np.linalg.norm(skin_sim - skin_rig, axis=1)  # mm
+print(f"the simulated skin is up to {gap.max():.1f} mm from the rig's (mean {gap.mean():.2f} mm); "
+      f"most active: {anat.muscle_names[int(np.argmax(acts))]} {acts.max():.2f}")
+checks["simulated vs rig, largest (mm)"] = gap.max()
+assert SMOKE or gap.max() > 0.5  # the simulation is not the rig
+path = viz.render_faces(OUT / "11_ict_rig_vs_simulated.png", [skin_rig, skin_sim], model.triangles,
+                        scalars=[gap, gap], clim=(0, max(gap.max(), 1e-3)), cmap="YlOrRd",
+                        titles=["the rig, x(b, j)", "simulated (Eq. 6)"], mouth=viz.mouth_loop(model),
+                        scalar_title="distance, simulated to rig (mm)")
+path2 = viz.render_anatomy(OUT / "11_ict_simulated.png", [skin_sim], model.triangles, [res.X], anat.tets,
+                           anat.muscle_tet_lists(), anat.muscle_names, titles=[label], view="front",
+                           activations=[acts])
+print(f"wrote {path}, {path2}")
+
+# %%
+checks.save(OUT / "11_checks.json")
+print("checks:", {k: round(float(v), 12) for k, v in checks.items()})
