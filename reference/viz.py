@@ -67,6 +67,10 @@ def _frame_tile(plotter, title, view: str, centre, zoom: float) -> None:
 def _save(plotter, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    for bar in plotter.scalar_bars.values():  # black text on a white box: readable over a dark face
+        for text in (bar.GetTitleTextProperty(), bar.GetLabelTextProperty()):
+            text.SetBackgroundColor(1.0, 1.0, 1.0)
+            text.SetBackgroundOpacity(0.85)
     plotter.screenshot(str(path))
     plotter.close()
     return path

@@ -122,7 +122,7 @@ V = anat.n_skin
 move = np.linalg.norm(D[: 3 * V, rig.names.index("AU12_L")].reshape(V, 3), axis=1)
 path = viz.render_faces(OUT / "06_sensitivity.png", [mf.evaluate(w)], model.triangles,
                         scalars=[move], titles=["sensitivity to AU12_L"], cmap="magma", clim=(0, move.max()),
-                        scalar_title="length of dx/db (cm per unit weight)")
+                        scalar_title="length of dx/db (cm per unit weight)", mouth=viz.mouth_loop(model))
 print("wrote", path)
 
 # %%

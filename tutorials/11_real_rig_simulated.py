@@ -27,7 +27,16 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import anatomy, gradcheck, ict, io, log_progress, quasistatics, viz, volumetric
+from reference import (
+    anatomy,
+    gradcheck,
+    ict,
+    io,
+    log_progress,
+    quasistatics,
+    viz,
+    volumetric,
+)
 from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
