@@ -270,7 +270,7 @@ def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
                                 [dict(zip(setup.rig.names, fits["blendshape"].pose.w[:K])),
                                  dict(zip(setup.simulation.muscles.names, pucker.activations))],
                                 ["blendshape fit: weights b", "muscle fit: activations a(L(C(b, j)))"],
-                                threshold=experiments.ACTIVE))
+                                threshold=experiments.ACTIVE, ylabel=["blendshape weight", "muscle activation"]))
     anat = setup.anatomy
     paths.append(viz.render_anatomy(out / "fit_pucker_muscles.png", [pucker.muscle_flesh[:anat.n_skin]], tri,
                                     [pucker.muscle_flesh], anat.tets, anat.muscle_tet_lists(), anat.muscle_names,

@@ -222,6 +222,13 @@ class RefinedSolver:
     solve); when that does not happen in ``max_sweeps``, ``A`` is factorised after all, so the
     answer is always as exact as a direct solve.
 
+    A block of more than ``max_block`` right-hand sides is not refined: ``A`` is factorised
+    for it (and for every solve after it), the nearby factors freed first.  Each sweep is a
+    solve of the whole block, and a solve of many columns costs about as much as a
+    factorisation: at 1.47M tets the 152 columns of ``dX/dp`` took 188 s of sweeps against a
+    26 s factorisation, and the sweeps' residual blocks set the run's peak memory.  A few
+    columns (the adjoint's one) are where refinement pays.
+
     Attributes
     ----------
     sweeps : int
@@ -230,13 +237,13 @@ class RefinedSolver:
         Whether the fallback factorisation was needed.
     """
 
-    def __init__(self, A, preconditioner: SPDSolver, tol: float = 1e-13, max_sweeps: int = 12):
+    def __init__(self, A, preconditioner: SPDSolver, tol: float = 1e-13, max_sweeps: int = 12, max_block: int = 8):
         if A.shape[0] != A.shape[1] or A.shape[0] != preconditioner.n:
             raise InputError(f"RefinedSolver: matrix {A.shape} does not match the factorisation ({preconditioner.n})")
         self.A = sp.csr_matrix(A)
         self.P = preconditioner
         self.n = A.shape[0]
-        self.tol, self.max_sweeps = tol, max_sweeps
+        self.tol, self.max_sweeps, self.max_block = tol, max_sweeps, max_block
         self.backend = f"refined({preconditioner.backend})"
         self.sweeps, self.refactorised = 0, False
         self._direct = None
@@ -246,6 +253,8 @@ class RefinedSolver:
         B = np.asarray(B, dtype=float)
         if B.shape[0] != self.n:
             raise InputError(f"RefinedSolver.solve: right-hand side has {B.shape[0]} rows, expected {self.n}")
+        if self._direct is None and B.ndim == 2 and B.shape[1] > self.max_block:
+            self._factorise()
         if self._direct is not None:
             return self._direct.solve(B)
         X = self.P.solve(B)
@@ -256,5 +265,10 @@ class RefinedSolver:
                 self.sweeps = sweep - 1
                 return X
             X = X + self.P.solve(R)
-        self._direct, self.refactorised, self.sweeps = SPDSolver(self.A), True, 0
+        self._factorise()
         return self._direct.solve(B)
+
+    def _factorise(self) -> None:
+        """Factorise ``A`` itself (after freeing the nearby factors: one set in memory at a time)."""
+        self.P.close()
+        self._direct, self.refactorised, self.sweeps = SPDSolver(self.A), True, 0

@@ -312,13 +312,14 @@ def image_grid(path, images, titles=None, columns: int | None = None, cmap: str 
     return _save_figure(fig, path)
 
 
-def bar_charts(path, groups, titles, ylabel: str = "value", threshold: float | None = None,
+def bar_charts(path, groups, titles, ylabel="value", threshold: float | None = None,
                inches=(6.5, 2.6)) -> Path:
     """Horizontal panels of bar charts, one per ``groups`` entry, each a dict ``label -> value``
-    (e.g. a fit's blendshape weights beside its muscle activations); ``threshold`` draws the
-    line below which a value counts as zero."""
+    (e.g. a fit's blendshape weights beside its muscle activations); ``ylabel`` names the values
+    (one name, or one per panel); ``threshold`` draws the line below which a value counts as zero."""
     fig, axes = _figure(1, len(groups), figsize=(inches[0] * len(groups), inches[1] + 1.2), squeeze=False)
-    for ax, values, title in zip(axes[0], groups, titles):
+    ylabels = [ylabel] * len(groups) if isinstance(ylabel, str) else list(ylabel)
+    for ax, values, title, ylabel in zip(axes[0], groups, titles, ylabels):
         labels, heights = list(values), np.asarray(list(values.values()), dtype=float)
         ax.bar(range(len(heights)), heights, color=["tab:red" if h < 0 else "tab:blue" for h in heights])
         ax.set_xticks(range(len(heights)), labels, rotation=70, ha="right", fontsize=7)

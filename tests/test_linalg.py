@@ -89,6 +89,10 @@ def test_refined_solver_reaches_the_direct_answer():
     r = RefinedSolver(A, SPDSolver(near))
     np.testing.assert_allclose(r.solve(B), direct, atol=1e-12)
     assert 1 <= r.sweeps <= 4 and not r.refactorised
+    wide = RefinedSolver(A, SPDSolver(near), max_block=4)  # 5 columns: factorised, not refined
+    np.testing.assert_allclose(wide.solve(B), direct, atol=1e-12)
+    assert wide.refactorised and wide.P.closed  # the nearby factors freed
+    np.testing.assert_allclose(wide.solve(B[:, 0]), direct[:, 0], atol=1e-12)  # and used from then on
     far = RefinedSolver(A, SPDSolver((A + 50 * sp.eye(80)).tocsr()), max_sweeps=3)
     np.testing.assert_allclose(far.solve(B), direct, atol=1e-12)
     assert far.refactorised

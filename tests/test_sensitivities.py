@@ -100,7 +100,8 @@ def test_kept_factorisation_gives_the_same_derivatives(state):
 
 def test_kept_factorisation_is_the_last_newton_one_refined(state):
     """A solve that takes Newton steps keeps its last factorisation, refined to the exact matrix
-    at the answer (no new factorisation), and the derivatives are those of a fresh one."""
+    at the answer for the adjoint's one column (no new factorisation); the K + 6 columns of
+    dX/dp get a factorisation of their own; both are those of a fresh factorisation."""
     from reference.linalg import RefinedSolver
 
     sim, b, j, res, S = state
@@ -109,8 +110,11 @@ def test_kept_factorisation_is_the_last_newton_one_refined(state):
     assert isinstance(kept.factorisation, RefinedSolver)
     S2 = sens.Sensitivity(sim, kept, b, j)
     fresh = sens.Sensitivity(sim, dataclasses.replace(kept, factorisation=None, hessian=None), b, j)
-    np.testing.assert_allclose(S2.dX_dp(), fresh.dX_dp(), rtol=1e-9, atol=1e-12)
+    c = np.random.default_rng(3).standard_normal(kept.X.size)
+    np.testing.assert_allclose(S2.adjoint(c), fresh.adjoint(c), rtol=1e-9, atol=1e-12)
     assert not kept.factorisation.refactorised and kept.factorisation.sweeps <= 4
+    np.testing.assert_allclose(S2.dX_dp(), fresh.dX_dp(), rtol=1e-9, atol=1e-12)
+    assert kept.factorisation.refactorised
 
 
 def test_taylor_order_two_in_the_jaw_alone(state):

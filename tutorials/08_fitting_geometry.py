@@ -91,7 +91,8 @@ K = setup.rig.n_shapes
 path = viz.bar_charts(OUT / "08_pucker_controls.png",
                       [dict(zip(setup.rig.names, pucker.fits["blendshape"].pose.w[:K])),
                        dict(zip(setup.simulation.muscles.names, pucker.activations))],
-                      ["blendshape fit: weights", "muscle fit: activations"], threshold=experiments.ACTIVE)
+                      ["blendshape fit: weights", "muscle fit: activations"], threshold=experiments.ACTIVE,
+                      ylabel=["blendshape weight", "muscle activation"])
 print("wrote", path)
 
 # %%
