@@ -264,7 +264,7 @@ def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
     paths.append(viz.render_faces(out / "fit_pucker_error.png", [fits["blendshape"].x, fits["muscle"].x], tri,
                                   scalars=errors, cmap="magma", clim=(0, max(e.max() for e in errors)),
                                   titles=["blendshape fit: error", "muscle fit: error"],
-                                  scalar_title="distance to the target (mm)", zoom=0.95))
+                                  scalar_title="distance to the target (mm)", zoom=0.95, mouth=viz.mouth_loop(model)))
     K = setup.rig.n_shapes
     paths.append(viz.bar_charts(out / "fit_pucker_controls.png",
                                 [dict(zip(setup.rig.names, fits["blendshape"].pose.w[:K])),
@@ -363,7 +363,7 @@ def ict_run(args) -> int:
     top = max(np.percentile(e, 99.5) for e in errors)
     paths.append(viz.render_faces(out / "ict_fit_error.png", list(fits.values()), tri, scalars=errors, cmap="magma",
                                   clim=(0, top), titles=[f"{k}: error" for k in fits], zoom=2.2, focus=focus,
-                                  scalar_title="distance to the target (mm)"))
+                                  scalar_title="distance to the target (mm)", mouth=viz.mouth_loop(h.model)))
     muscle = next(r for r in rows if r.model == "muscle")
     paths.append(viz.render_anatomy(out / "ict_fit_activations.png", [muscle.x], tri, [muscle.flesh], anat.tets,
                                     anat.muscle_tet_lists(), anat.muscle_names, titles=["muscle fit: activations"],

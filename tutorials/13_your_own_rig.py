@@ -183,7 +183,7 @@ viz.render_faces(OUT / "13_your_rig_fits.png", [target] + [f.x for f in fits.val
                  mouth=viz.mouth_loop(model))
 viz.render_faces(OUT / "13_your_rig_errors.png", [f.x for f in fits.values()], model.triangles, scalars=errors,
                  cmap="magma", clim=(0, top), titles=[f"{k}: error" for k in fits], zoom=1.8, focus=focus,
-                 scalar_title="distance to the target (mm)")
+                 scalar_title="distance to the target (mm)", mouth=viz.mouth_loop(model))
 print("wrote", OUT / "13_your_rig_fits.png", "and", OUT / "13_your_rig_errors.png")
 
 # %%
