@@ -190,6 +190,12 @@ class LipContact(ContactTerm):
         self.rest = None if rest is None else np.asarray(rest, dtype=float)
         self.pairs = np.zeros((0, 4), np.int64)  # rows (p, x0, x1, x2)
         self._onset = (None, None)  # (the pairs they belong to, the onsets)
+        # each lip triangle as one integer, sorted: a pair row's key is (p, its triangle's place)
+        tri = np.concatenate(self.tri)
+        self._base = int(tri.max()) + 1 if len(tri) else 1
+        code = self._triangle_codes(tri)
+        self._code_order = np.argsort(code, kind="stable")
+        self._codes = code[self._code_order]
 
     @property
     def onset(self) -> np.ndarray:
@@ -226,6 +232,23 @@ class LipContact(ContactTerm):
     def restore(self, pairs: np.ndarray) -> None:
         self.pairs = np.array(pairs, dtype=np.int64).reshape(-1, 4)
 
+    def _triangle_codes(self, tri: np.ndarray) -> np.ndarray:
+        b = self._base
+        return (tri[:, 0] * b + tri[:, 1]) * b + tri[:, 2]
+
+    def _row_keys(self, rows: np.ndarray) -> np.ndarray:
+        """One integer per pair row ``(p, x0, x1, x2)``: equal keys for equal rows, different
+        keys for rows of different lip triangles or vertices (a row whose triangle is not one of
+        the lips', possible in a restored pairing, gets its vertex's key with place 0, which no
+        candidate row has).  Comparing rows by these keys is a sort of integers, not
+        ``np.unique(rows, axis=0)`` (2 s per contact update at 500k tets)."""
+        if not len(rows) or not len(self._codes):
+            return np.zeros(len(rows), np.int64)
+        code = self._triangle_codes(rows[:, 1:])
+        pos = np.minimum(np.searchsorted(self._codes, code), len(self._codes) - 1)
+        place = np.where(self._codes[pos] == code, self._code_order[pos], -1)
+        return rows[:, 0] * (len(self._codes) + 1) + place + 1
+
     def _pair(self, X: np.ndarray, hysteresis: bool) -> None:
         rows, ranks = [], []
         for side in (0, 1):
@@ -245,9 +268,8 @@ class LipContact(ContactTerm):
         s, bary = signed_distance(*(X[P[:, i]] for i in range(4)))
         valid = (s > -self.depth)
         kept = np.zeros(len(P), bool)
-        if hysteresis and len(self.pairs):
-            both = np.unique(np.concatenate([self.pairs, P]), axis=0, return_inverse=True)[1].reshape(-1)
-            kept = np.isin(both[len(self.pairs):], both[:len(self.pairs)])
+        if hysteresis and len(self.pairs):  # the candidates that are pairs already
+            kept = np.isin(self._row_keys(P), self._row_keys(self.pairs))
         kept &= np.all(bary >= -0.05, axis=1) & valid
         ok = (np.all(bary >= -1e-9, axis=1) & valid) | kept
         order = np.lexsort((rank, np.abs(s), ~kept, P[:, 0]))  # per vertex: a kept pair, else the nearest

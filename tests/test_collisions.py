@@ -243,3 +243,18 @@ def test_teeth_stay_out_of_the_rigs_own_shapes(tiny):
         assert before.level(X)[0].max() > 0  # the proxy placed from the rest shape: the shape enters it
         assert after.level(X)[0].max() < 0 and after.c[2] < before.c[2]  # moved back, out of the shape
         assert after.level(a.X)[0].max() < 0 and np.array_equal(after.j, np.zeros(6))
+
+
+def test_pair_keys_are_equal_exactly_for_equal_rows():
+    """The hysteresis compares candidate pairs with the kept ones by integer keys: the same key
+    for the same row (vertex, triangle in its order), different ones otherwise (one row here with
+    a triangle that is not a lip's), the same answer as comparing the rows themselves."""
+    upper = np.array([[0, 1, 2], [1, 3, 2]])
+    lower = np.array([[4, 5, 6], [5, 7, 6]])
+    lips = col.LipContact(upper, lower)
+    rows = np.array([[4, 0, 1, 2], [4, 1, 3, 2], [0, 4, 5, 6], [0, 5, 7, 6],
+                     [4, 1, 2, 0],  # a triangle's vertices rotated: not a lip triangle's row
+                     [5, 0, 1, 2], [4, 0, 1, 2]])  # another vertex; the first row again
+    keys = lips._row_keys(rows)
+    same_row = (rows[:, None, :] == rows[None, :, :]).all(axis=2)
+    np.testing.assert_array_equal(keys[:, None] == keys[None, :], same_row)

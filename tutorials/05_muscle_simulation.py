@@ -21,12 +21,13 @@
 # `REFERENCE_SMOKE=1` uses the tiny face; `REFERENCE_OUT` says where the pictures go.
 
 # %%
+import logging
 import os
 from pathlib import Path
 
 import numpy as np
 
-from reference import anatomy, fvm, gradcheck, io, viz
+from reference import anatomy, fvm, gradcheck, io, log_progress, viz
 from reference import quasistatics as qs
 from reference.rig import Rig
 
@@ -76,7 +77,9 @@ sim = qs.MuscleSimulation(anat, rig, collisions=contacts)
 poses = {"smile": (rig.weights(AU12_L=1.0, AU12_R=1.0), np.zeros(6)),
          "lips pressed": (rig.weights(AU24=1.0), np.array([-0.03, 0, 0, 0, 0, 0]))}
 results = {}
+log_progress(logging.DEBUG)  # print each Newton step as it is taken (the pressed lips take ~30 s)
 for name, (b, j) in poses.items():
+    print(f"{name}:")
     res = sim.solve(b, j)
     results[name] = res
     shown = [f"{r:.0e}" for r in res.residuals]
@@ -85,6 +88,7 @@ for name, (b, j) in poses.items():
     print(f"{name}: {res.iterations} Newton steps, max|f_U| " + " -> ".join(shown))
     checks[f"{name}: Newton steps"], checks[f"{name}: residual"] = res.iterations, res.residual
     assert res.converged
+log_progress()  # back to the long steps only
 lips = contacts.lips
 lips.update(results["lips pressed"].X)
 pairs, s = lips.active_pairs(results["lips pressed"].X)

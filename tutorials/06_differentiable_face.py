@@ -22,12 +22,13 @@
 # interface that the fits will use.  `REFERENCE_SMOKE=1` uses the tiny face.
 
 # %%
+import logging
 import os
 from pathlib import Path
 
 import numpy as np
 
-from reference import anatomy, face, gradcheck, io, sensitivities, viz
+from reference import anatomy, face, gradcheck, io, log_progress, sensitivities, viz
 from reference import quasistatics as qs
 from reference.rig import Rig
 
@@ -48,7 +49,9 @@ K = rig.n_shapes
 # %%
 b = rig.weights(AU12_L=0.8, AU12_R=0.8, AU24=1.5)
 j = np.array([0.02, 0.0, 0.0, 0.0, 0.0, 0.0])
+log_progress(logging.DEBUG)  # each Newton step as it is taken
 res = sim.solve(b, j, tol=1e-10)
+log_progress()  # the many solves below print one line per check instead
 print(f"converged in {res.iterations} Newton steps; {len(contacts.lips.active_pairs(res.X)[0])} lip contacts; "
       f"activations up to {sim.muscles.activations(b, j).max():.2f}")
 

@@ -20,6 +20,7 @@
 # builds the flesh itself (about 20 s more).  `REFERENCE_SMOKE=1` solves the rest pose only.
 
 # %%
+import logging
 import os
 import sys
 import time
@@ -75,7 +76,9 @@ print(f"precomputed {rig.n_shapes} blendshapes' Poisson solves in {time.perf_cou
 label, weights = ("rest", {}) if SMOKE else ("jaw open 0.2, smile (right) 0.5", {"jawOpen": 0.2, "mouthSmile_R": 0.5})
 b, j = ict.controls(model, **weights)
 t = time.perf_counter()
+log_progress(logging.DEBUG)  # each Newton step as it is taken (about 2.5 s each here)
 res = sim.solve(b, j, max_iter=60)
+log_progress()
 print(f"{label}: {res.message} in {res.iterations} Newton steps, {time.perf_counter() - t:.0f} s, "
       f"max |f_U| {res.residual:.1e}; {res.inverted} tets inverted at the answer")
 checks["simulated: residual"], checks["simulated: Newton steps"] = res.residual, res.iterations
