@@ -88,14 +88,15 @@ class Sensitivity:
         dadp = sim.muscles.activations_jacobian(self.b, self.j, sim.activation_kind)  # (M, K+6)
         dfdM = sim.tracks.force_target_jacobian()[U]  # (3nU, 3n)
         dMdp = sim.muscles.targets_jacobian(self.b, self.j)  # (3n, K+6)
-        g = dfda @ dadp + dfdM @ dMdp
-        dXC = self.dXC_dp()  # (3NX, K+6)
-        g = g - self.H_UC @ dXC
+        # summed in place: each term is a (3 n_U, K + 6) block, 0.96 GB at the paper's scale
+        g = np.asarray(dfda @ dadp, dtype=float)
+        g += np.asarray(dfdM @ dMdp)
+        g -= np.asarray(self.H_UC @ self.dXC_dp())  # dX_C/dp: (3NX, K+6)
         col = sim.problem.collisions
         if col is not None:
             col.set_jaw(self.j)  # at this state's jaw, whatever was solved since
             g[:, -6:] += col.jaw_force_derivative(X)[U]
-        self._g = np.asarray(g)
+        self._g = g
         return self._g
 
     def dXC_dp(self) -> np.ndarray:
@@ -105,10 +106,16 @@ class Sensitivity:
         J[:, K:] = self.sim.anatomy.constrained_jacobian(self.j)
         return J
 
-    def dX_dp(self) -> np.ndarray:
-        """``dX/dp`` for all controls, shape (3N, K + 6): one factorisation, one block solve."""
+    def dX_dp(self, block: int = 80) -> np.ndarray:
+        """``dX/dp`` for all controls, shape (3N, K + 6): one factorisation, the right-hand sides
+        solved ``block`` columns at a time (the solver's work arrays are a block's size: at the
+        paper's scale, 152 columns of 787k unknowns, the whole block set the run's peak memory)."""
         out = np.zeros((3 * self.sim.problem.N, self.n_controls))
-        out[self.U] = self.solver.solve(self.force_derivative())
+        g = self.force_derivative()
+        n = g.shape[1]
+        parts = max(1, -(-n // block))  # as few blocks as the limit allows, of equal width
+        for cols in np.array_split(np.arange(n), parts):
+            out[self.U, cols[0]:cols[-1] + 1] = self.solver.solve(g[:, cols[0]:cols[-1] + 1])
         out[self.C] = self.dXC_dp()
         return out
 

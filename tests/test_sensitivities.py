@@ -155,3 +155,11 @@ def test_held_pairs_make_the_solution_smooth_in_the_controls(state):
     Xp = sim.solve(b + dp, j, X0=res.X, tol=1e-11, contact_pairs=res.pairing).X.reshape(-1)
     Xm = sim.solve(b - dp, j, X0=res.X, tol=1e-11, contact_pairs=res.pairing).X.reshape(-1)
     assert np.abs((Xp - Xm) / (2 * h) - D[:, k]).max() <= 1e-6 * np.abs(D[:, k]).max()
+
+
+def test_dX_dp_in_blocks_is_the_same(state):
+    """The right-hand sides solved a few columns at a time (for memory) give the same dX/dp."""
+    sim, b, j, res, S = state
+    whole = S.dX_dp()
+    assert S.n_controls > 7
+    np.testing.assert_allclose(S.dX_dp(block=7), whole, rtol=1e-12, atol=1e-14)
