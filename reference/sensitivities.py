@@ -113,9 +113,9 @@ class Sensitivity:
         out = np.zeros((3 * self.sim.problem.N, self.n_controls))
         g = self.force_derivative()
         n = g.shape[1]
-        parts = max(1, -(-n // block))  # as few blocks as the limit allows, of equal width
-        for cols in np.array_split(np.arange(n), parts):
-            out[self.U, cols[0]:cols[-1] + 1] = self.solver.solve(g[:, cols[0]:cols[-1] + 1])
+        width = -(-n // -(-n // block))  # as few blocks as the limit allows, of about equal width
+        for lo in range(0, n, width):
+            out[self.U, lo:lo + width] = self.solver.solve(g[:, lo:lo + width])
         out[self.C] = self.dXC_dp()
         return out
 
