@@ -39,8 +39,10 @@ transform), ``phi(x) = 1 - |A (y - c)|^2`` is positive inside; a flesh vertex in
 When pairs are found.  Candidate triangles come from a k-d tree of triangle centroids, queried
 at :meth:`LipContact.update` (within ``reach`` of each vertex).  The quasistatic solver calls
 ``update`` at the start of each of its first Newton iterations and keeps the pairs fixed during
-the line search and after that, so that the energy it minimises is one smooth function; which
-pairs are *active* (``s < delta``) is decided at every evaluation.  The teeth need no pairs.
+the line search and after that, so that the energy it minimises is one smooth function, except
+that a pair gone stale (its vertex slid far off its triangle, or the triangle crushed flat) is
+dropped (:meth:`LipContact.refresh`), which can only lower the energy; a crushed triangle is
+never paired.  Which pairs are *active* (``s < delta``) is decided at every evaluation.  The teeth need no pairs.
 A ``LipContact`` keeps its pairs from one solve to the next (that is what the hysteresis
 compares against), so near a triangle edge the answer of a solve can depend on the previous
 solve's pairing; finite differences and warm starts from one state see the same pairs.
@@ -134,6 +136,8 @@ class ContactTerm:
     * ``energy(X) -> float``, ``forces(X) -> (N, 3)`` (``-dE/dX``), ``hessian(X, psd=False) ->
       (3N, 3N)`` sparse (``psd``: a positive semi-definite part for Newton steps);
     * ``update(X, hysteresis=True) -> bool``: choose the pairs at ``X`` (True if they changed);
+      ``refresh(X) -> bool``: drop the pairs that have become meaningless at ``X`` (the solver
+      calls it at every Newton step once the pairs are frozen);
       ``pairing()`` / ``restore(p)``: save and put back the pairs;
     * ``set_jaw(j)``: move with the jaw; ``jaw_force_derivative(X) -> (3N, 6)``: ``df/dj`` at fixed ``X``.
 
@@ -150,6 +154,9 @@ class ContactTerm:
         raise NotImplementedError
 
     def update(self, X, hysteresis: bool = True) -> bool:
+        return False
+
+    def refresh(self, X) -> bool:
         return False
 
     def pairing(self):
@@ -180,13 +187,23 @@ class LipContact(ContactTerm):
         Planes further behind a vertex than this (cm) are ignored (the other side of the mouth).
     reach : float
         Radius (cm) of the candidate search around each vertex.
+    rest : ndarray (N, 3), optional
+        The rest positions: for each pair's onset (:meth:`_onsets`) and each triangle's rest area.
+    min_area : float
+        A triangle whose area has shrunk below this fraction of its rest area (a fold of the skin
+        crushed to a needle) is no contact plane: its plane turns freely and ``ds/dz`` grows as
+        ``1 / |n|`` (needs ``rest``).
+    outside : float
+        A pair whose vertex projects further than this (in barycentric coordinates) outside its
+        triangle is stale (:meth:`refresh`).
     """
 
     def __init__(self, triangles_upper, triangles_lower, stiffness: float = 200.0, delta: float = 0.03,
-                 depth: float = 0.4, reach: float = 1.0, rest=None):
+                 depth: float = 0.4, reach: float = 1.0, rest=None, min_area: float = 0.05, outside: float = 0.5):
         self.tri = (np.asarray(triangles_upper, np.int64), np.asarray(triangles_lower, np.int64))
         self.verts = (np.unique(self.tri[0]), np.unique(self.tri[1]))
         self.k, self.delta, self.depth, self.reach = float(stiffness), float(delta), float(depth), float(reach)
+        self.min_area, self.outside = float(min_area), float(outside)
         self.rest = None if rest is None else np.asarray(rest, dtype=float)
         self.pairs = np.zeros((0, 4), np.int64)  # rows (p, x0, x1, x2)
         self._onset = (None, None)  # (the pairs they belong to, the onsets)
@@ -224,6 +241,35 @@ class LipContact(ContactTerm):
         before = self.pairs
         self._pair(X, hysteresis)
         return before.shape != self.pairs.shape or not np.array_equal(before, self.pairs)
+
+    def refresh(self, X: np.ndarray) -> bool:
+        """Drop the pairs that have gone stale at ``X``: whose vertex projects more than
+        ``outside`` beyond its triangle, or whose triangle is crushed below ``min_area`` of its
+        rest area.  Between updates a pair's plane is extended without limit; once a vertex has
+        slid far off its triangle, or the triangle has folded flat, that plane means nothing (on
+        the ICT face's full smile a mouth-corner triangle crushed to 1/600 of its area pushed
+        with a force of 8,700 on a vertex 5,000 triangle widths away, and Newton's force rose to
+        1e9).  Dropping a pair can only lower the energy (a penalty is never negative), so a
+        descent method's energies still fall, where pairing such a vertex again changed the
+        energy under Newton's feet at every step and it did not converge; the pairs at the
+        answer are chosen afresh anyway.  Returns whether a pair was dropped."""
+        if not len(self.pairs):
+            return False
+        _, bary = self._evaluate(X, 0)
+        stale = (bary < -self.outside).any(axis=1) | self._crushed(X, self.pairs[:, 1:])
+        if not stale.any():
+            return False
+        self.pairs = self.pairs[~stale]
+        return True
+
+    def _crushed(self, X: np.ndarray, tri: np.ndarray) -> np.ndarray:
+        """Per triangle ``(F, 3)``, whether its area at ``X`` is below ``min_area`` of its rest area."""
+        if self.rest is None or not len(tri):
+            return np.zeros(len(tri), bool)
+
+        def area2(Y):
+            return np.linalg.norm(np.cross(Y[tri[:, 1]] - Y[tri[:, 0]], Y[tri[:, 2]] - Y[tri[:, 0]]), axis=1)
+        return area2(X) < self.min_area * area2(self.rest)
 
     def pairing(self) -> np.ndarray:
         """A copy of the pairs (for :meth:`restore`)."""
@@ -266,7 +312,7 @@ class LipContact(ContactTerm):
             return
         rank = np.concatenate(ranks)
         s, bary = signed_distance(*(X[P[:, i]] for i in range(4)))
-        valid = (s > -self.depth)
+        valid = (s > -self.depth) & ~self._crushed(X, P[:, 1:])
         kept = np.zeros(len(P), bool)
         if hysteresis and len(self.pairs):  # the candidates that are pairs already
             kept = np.isin(self._row_keys(P), self._row_keys(self.pairs))
@@ -460,6 +506,11 @@ class Contacts(ContactTerm):
     def update(self, X, hysteresis: bool = True) -> bool:
         """Re-pair every term; True if any pair changed."""
         changed = [t.update(X, hysteresis) for t in self.terms]
+        return any(changed)
+
+    def refresh(self, X) -> bool:
+        """Drop every term's pairs that have become meaningless; True if any was dropped."""
+        changed = [t.refresh(X) for t in self.terms]
         return any(changed)
 
     def set_jaw(self, j) -> None:

@@ -9,10 +9,12 @@ the rig's frame) with three models:
 
 * ``free``: the blendshape rig, weights unbounded (dogleg);
 * ``bounded``: the blendshape rig, weights in [0, 1] (what an animator accepts) and the jaw within
-  +-0.5 rad and +-1 cm (the bounded dogleg of :func:`reference.optimize.dogleg`);
-* ``muscle``: the simulated face driven by the same bounded controls (the bounded dogleg, the
-  simulation warm-started from the last state), so that its controls are as plausible as the
-  bounded rig's and the comparison is of the two models, not of how far their weights may go;
+  the range its own jaw shapes span (:func:`reference.ict.jaw_range`; the bounded dogleg of
+  :func:`reference.optimize.dogleg`);
+* ``muscle``: the simulated face driven by the same bounded controls (the bounded dogleg from the
+  bounded rig fit's controls, the simulation warm-started from the last state), so that its
+  controls are as plausible as the bounded rig's and the comparison is of the two models, not of
+  how far their weights may go;
 * ``muscle_free``: the simulated face with unbounded controls.
 
 Each :class:`Row` reports the RMS and largest error over the face and in the mouth region (the
@@ -106,16 +108,24 @@ def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric") -> H
 
 
 def _bounds(h: HeldOut):
-    """Weights in [0, 1]; the jaw within +-0.5 rad and +-1 cm."""
-    jaw = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
+    """Weights in [0, 1]; the jaw within the range of the rig's jaw shapes (:func:`reference.ict.jaw_range`)."""
+    lo, hi = ict.jaw_range(h.model)
     K = h.rig.n_shapes
-    return np.concatenate([np.zeros(K), -jaw]), np.concatenate([np.ones(K), jaw])
+    return np.concatenate([np.zeros(K), lo]), np.concatenate([np.ones(K), hi])
 
 
 def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("free", "bounded", "muscle"),
                  setup: HeldOut | None = None, max_iter: int = 30, muscle_max_iter: int = 15,
-                 ) -> tuple[list[Row], HeldOut]:
-    """Fit every held-out shape at every strength with every model (module docstring)."""
+                 muscle_start: str = "bounded", muscle_radius: float = 0.25) -> tuple[list[Row], HeldOut]:
+    """Fit every held-out shape at every strength with every model (module docstring).
+
+    ``muscle_start``: the muscle fits start from the bounded rig fit's controls (``"bounded"``,
+    when that model is fitted first; they share the controls) or from zero (``"zero"``), with
+    the trust radius ``muscle_radius`` (from zero the dogleg's first box step put most mouth
+    weights near 1 at once, a whole expression for the simulation's first trial point; from the
+    rig's answer each trial point is a small change, 2-5 Newton steps from the last state)."""
+    if muscle_start not in ("bounded", "zero"):
+        raise InputError(f"muscle_start: expected 'bounded' or 'zero', got {muscle_start!r}")
     h = setup or make_heldout(ict_path, names)
     K = h.rig.n_shapes
     fill = h.simulation.harmonic_fill
@@ -126,6 +136,7 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
             target = ict.expression(ict_path, name, s)
             # the target's flesh: its surface extended harmonically, the jaw at rest
             t_change = lip_volume(h.simulation, fill(target, np.zeros(6))) / v0 - 1
+            start = None  # the muscle fits' start: the bounded rig fit's controls, once fitted
             for model in models:
                 log.info(f"{name} at {s:g}: fitting the {model} model")
                 t0 = time.perf_counter()
@@ -136,12 +147,15 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
                     fit = fitting.fit_geometry(h.blendshape, target, fit_rigid=False, bounds=_bounds(h),
                                                max_iter=max_iter, ftol_rel=1e-10)
                 elif model in ("muscle", "muscle_free"):
-                    fit = fitting.fit_geometry(h.muscle, target, fit_rigid=False, max_iter=muscle_max_iter,
-                                               ftol_rel=1e-8, bounds=_bounds(h) if model == "muscle" else None)
+                    fit = fitting.fit_geometry(h.muscle, target, pose0=start, fit_rigid=False, max_iter=muscle_max_iter,
+                                               ftol_rel=1e-8, bounds=_bounds(h) if model == "muscle" else None,
+                                               radius=muscle_radius)
                 else:
                     raise InputError(f"unknown model {model!r}")
                 seconds = time.perf_counter() - t0
                 w = fit.pose.w
+                if model == "bounded" and muscle_start == "bounded":
+                    start = w.copy()
                 err = np.linalg.norm(fit.x - target, axis=1)
                 act = flesh = None
                 if model.startswith("muscle"):

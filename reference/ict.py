@@ -32,7 +32,7 @@ from . import geometry, io
 from .errors import InputError, UnknownNameError
 from .jaw import JAW_SHAPES, estimate_jaw
 
-__all__ = ["MP68_NAMES", "MP68_CURVES", "SKIN_ALBEDO", "load_source", "from_ict", "expression", "controls",
+__all__ = ["MP68_NAMES", "MP68_CURVES", "SKIN_ALBEDO", "load_source", "from_ict", "expression", "controls", "jaw_range",
            "lip_groups", "read_obj", "convert_facekit"]
 
 # Multi-PIE 68-point landmark indices -> the names this project uses (image left = subject right).
@@ -176,6 +176,22 @@ def controls(model: io.FaceModel, **weights: float) -> tuple[np.ndarray, np.ndar
             raise UnknownNameError(f"unknown blendshape {name!r}; the rig has {', '.join(names)}")
         b[names.index(name)] = value
     return b, b @ poses
+
+
+def jaw_range(model: io.FaceModel) -> tuple[np.ndarray, np.ndarray]:
+    """The jaw's range of motion as the rig's author made it: per joint coordinate ``(omega, t)``,
+    the interval from the rest pose (0) to the extremes of the jaw shapes' poses (``jawOpen``
+    opens by 0.33 rad, ``jawLeft`` / ``jawRight`` slide by 2.9 mm, ``jawForward`` juts by 7 mm on
+    ICT).  A fit whose jaw stays in this box stays in motions the rig's own jaw shapes make;
+    without it the bounded blendshape fit of a one-sided smile slid the jaw 8 mm sideways, three
+    times ``jawRight``, to move a mouth corner.  Shape (6,) each; a model without jaw poses
+    (the ``"rule"`` jaw) gets +-0.5 rad and +-1 cm."""
+    poses = model.arrays.get("blendshape_jaw")
+    if poses is None or not np.any(poses):
+        jaw = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
+        return -jaw, jaw
+    poses = np.asarray(poses, dtype=float)
+    return np.minimum(poses.min(axis=0), 0.0), np.maximum(poses.max(axis=0), 0.0)
 
 
 def lip_groups(neutral: np.ndarray, triangles: np.ndarray, curves: dict) -> dict[str, np.ndarray]:

@@ -228,7 +228,9 @@ class QuasistaticProblem:
             planes and Newton ends quadratically on one smooth problem; they are frozen at once
             when an update returns to a pairing already tried in this solve (on the small
             face's pressed lips two pairings alternated at every update, the force jumping
-            between 1.4 and 6.5, until the tenth froze them).  At convergence the pairs
+            between 1.4 and 6.5, until the tenth froze them); once frozen, a pair that has gone
+            stale (``ContactTerm.refresh``: its vertex far off its triangle, or the triangle
+            crushed flat) is dropped, which can only lower the energy.  At convergence the pairs
             are chosen again by the nearest-triangle rule alone (no hysteresis), so that they are
             a function of the answer, not of the path to it: where that changes only pairs out
             of contact the answer stands; where it changes the forces Newton goes on with the
@@ -270,6 +272,8 @@ class QuasistaticProblem:
                     if key in seen:  # back to pairs already tried: cycling, so keep these
                         contact_updates = it
                     seen.add(key)
+            elif self.collisions is not None and contact_pairs is None and self.collisions.refresh(X):
+                E = self._safe_energy(X, a, M)  # frozen pairs, but some had gone stale: dropped
             g, r = self._gradient(X, a, M)
             if r <= tol and self.collisions is not None and settled is None and contact_pairs is None:
                 settled = (X, E, self.collisions.pairing(), it)  # the answer, before its own pairing

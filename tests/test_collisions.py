@@ -258,3 +258,27 @@ def test_pair_keys_are_equal_exactly_for_equal_rows():
     keys = lips._row_keys(rows)
     same_row = (rows[:, None, :] == rows[None, :, :]).all(axis=2)
     np.testing.assert_array_equal(keys[:, None] == keys[None, :], same_row)
+
+
+def test_stale_pairs_are_dropped_and_crushed_triangles_never_paired():
+    """A frozen pair whose vertex has slid far off its triangle (or whose triangle is crushed)
+    pushes along a plane that means nothing: ``refresh`` drops it, which cannot raise the
+    energy; a pair still over its triangle stays; a crushed triangle is not paired."""
+    rest = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.2, 0.2, 0.01], [0.3, 0.3, 0.01]], dtype=float)
+    lips = col.LipContact(np.zeros((0, 3), np.int64), np.array([[0, 1, 2]]), stiffness=200.0, delta=0.03,
+                          rest=rest)
+    lips.verts = (np.array([3, 4]), np.zeros(0, np.int64))  # two vertices of the "upper lip" over the triangle
+    X = rest.copy()
+    X[3:, 2] = -0.02  # both pushed through the triangle
+    lips.update(X)
+    assert len(lips.pairs) == 2 and not lips.refresh(X)  # both over their triangle: nothing stale
+    X[4, :2] = [3.0, 3.0]  # one slides far off (barycentric -5): its plane is meaningless there
+    E = lips.energy(X)
+    assert E > 0 and lips.refresh(X)
+    np.testing.assert_array_equal(lips.pairs[:, 0], [3])
+    assert lips.energy(X) <= E and lips.energy(X) > 0  # the pair still over its triangle still pushes
+    crushed = X.copy()
+    crushed[2] = [0.5, 1e-3, 0]  # the triangle folded to a needle (area 1/1000 of its rest)
+    assert lips.refresh(crushed) and len(lips.pairs) == 0
+    lips.update(crushed)
+    assert len(lips.pairs) == 0  # and never paired again while crushed

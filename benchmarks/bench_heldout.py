@@ -1,0 +1,63 @@
+"""The held-out table of the README: the ICT rig built without six mouth expressions, each fitted
+at full and half strength by the free rig, the rig in [0, 1] and the simulated face in [0, 1]
+(:func:`reference.heldout.heldout_fits`), with every row's errors, controls, lip volumes, failed
+evaluations, iterations and time, printed as a Markdown table and written as JSON.
+
+    python benchmarks/bench_heldout.py [--ict PATH] [--targets mouthLeft,mouthClose] [--strengths 1,0.5]
+                                       [--iterations 5] [--models free,bounded,muscle] [--json out.json]
+
+The whole table (12 targets, three models) takes about an hour here; one target without the
+muscle model a minute.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from reference import heldout, log_progress
+
+ICT = Path(__file__).resolve().parents[1].parent / "shared" / "ict_face" / "ict_face.npz"
+
+
+def main(argv=None) -> list:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--ict", default=str(ICT), help="the ICT rig (ict_face.npz)")
+    p.add_argument("--targets", default=",".join(heldout.MOUTH_HELD_OUT), help="held-out expressions, comma-separated")
+    p.add_argument("--strengths", default="1,0.5", help="strengths, comma-separated")
+    p.add_argument("--iterations", type=int, default=5, help="dogleg iterations of each muscle fit")
+    p.add_argument("--models", default="free,bounded,muscle", help="models, comma-separated")
+    p.add_argument("--json", default=None, help="write the rows here")
+    args = p.parse_args(argv)
+    if not Path(args.ict).is_file():
+        print(f"error: the ICT rig is not at {args.ict}; pass --ict PATH", file=sys.stderr)
+        raise SystemExit(2)
+    targets = [t for t in args.targets.split(",") if t]
+    strengths = [float(s) for s in args.strengths.split(",") if s]
+    models = [m for m in args.models.split(",") if m]
+    t0 = time.perf_counter()
+    log_progress(logging.INFO)
+    h = heldout.make_heldout(args.ict, names=tuple(heldout.MOUTH_HELD_OUT))
+    print(f"the rig without {', '.join(heldout.MOUTH_HELD_OUT)}: {h.simulation.anatomy.quality()}; "
+          f"{time.perf_counter() - t0:.0f} s", flush=True)
+    rows = []
+    for name in targets:
+        for s in strengths:
+            out, _ = heldout.heldout_fits(args.ict, names=(name,), strengths=(s,), models=models, setup=h,
+                                          muscle_max_iter=args.iterations)
+            rows += out
+            print(heldout.format_table(out).split("\n", 2)[2], flush=True)
+    print(heldout.format_table(rows))
+    if args.json:
+        keep = ("target", "strength", "model", "rms", "max", "mouth_rms", "mouth_max", "used", "of", "outside",
+                "lip_volume_change", "target_lip_volume_change", "failed", "iterations", "seconds")
+        Path(args.json).write_text(json.dumps([{k: getattr(r, k) for k in keep} for r in rows], indent=1))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
