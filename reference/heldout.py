@@ -116,7 +116,7 @@ def _bounds(h: HeldOut):
 
 def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("free", "bounded", "muscle"),
                  setup: HeldOut | None = None, max_iter: int = 30, muscle_max_iter: int = 15,
-                 muscle_start: str = "bounded", muscle_radius: float = 0.25) -> tuple[list[Row], HeldOut]:
+                 muscle_start: str = "bounded", muscle_radius: float = 0.1) -> tuple[list[Row], HeldOut]:
     """Fit every held-out shape at every strength with every model (module docstring).
 
     ``muscle_start``: the muscle fits start from the bounded rig fit's controls (``"bounded"``,

@@ -234,8 +234,9 @@ class QuasistaticProblem:
             are chosen again by the nearest-triangle rule alone (no hysteresis), so that they are
             a function of the answer, not of the path to it: where that changes only pairs out
             of contact the answer stands; where it changes the forces Newton goes on with the
-            new pairs for at most eight steps, and if that does not converge, the answer with the
-            path's pairs is kept (the message says so).  (On the stylised faces the re-paired
+            new pairs for at most twelve steps (on the ICT face a re-paired problem was at 3e-5
+            and converging quadratically after eight, the limit before), and if that does not
+            converge, the answer with the path's pairs is kept (the message says so).  (On the stylised faces the re-paired
             problem converges; on the ICT face's mouth corners it often does not.)
         contact_pairs : optional
             A pairing to hold for the whole solve (``result.pairing`` of an earlier solve): no
@@ -287,7 +288,7 @@ class QuasistaticProblem:
             if r <= tol:
                 message = "converged"
                 break
-            if it == max_iter or (settled is not None and it - settled[3] >= 8):
+            if it == max_iter or (settled is not None and it - settled[3] >= 12):
                 break
             project = self._project(psd, r, r_ref, exact_below, trust_exact, shortened)
             p = self._newton_direction(X, a, g, project)

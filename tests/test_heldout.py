@@ -32,6 +32,17 @@ def test_blendshape_fits_of_held_out_shapes(ict_path, held):
     assert "| mouthSmile_L 0.5 | free |" in table and table.count("\n") == 3
 
 
+def test_bounded_fits_keep_the_jaw_in_the_range_of_its_shapes(ict_path, held):
+    rows, _ = heldout.heldout_fits(ict_path, names=("mouthSmile_L",), strengths=(1.0,), setup=held,
+                                   models=("bounded",))
+    lo, hi = ict.jaw_range(held.model)
+    j = rows[0].w[held.rig.n_shapes:]
+    assert np.all(j >= lo - 1e-12) and np.all(j <= hi + 1e-12)
+    assert np.any(np.isclose(j, lo) | np.isclose(j, hi))  # the range binds: the smile pulls the jaw aside
+    with pytest.raises(ValueError, match="muscle_start"):
+        heldout.heldout_fits(ict_path, names=("mouthSmile_L",), setup=held, muscle_start="rig")
+
+
 def test_mouth_region_is_around_the_lips(held):
     x = held.model.neutral
     lips = np.concatenate([held.model.groups["lip_upper"], held.model.groups["lip_lower"]])
@@ -52,3 +63,18 @@ def test_muscle_fit_of_a_held_out_shape(ict_path, held):
     assert muscle.mouth_rms < 0.3 * _neutral_mouth_rms(held, target)
     assert muscle.mouth_rms < bounded.mouth_rms and muscle.used <= 6
     assert muscle.outside == 0  # the bounded dogleg kept the weights in [0, 1]
+
+
+@pytest.mark.slow
+def test_full_smile_solves_from_the_rig_warm_start(ict_path, held):
+    # the controls of the bounded rig fit of mouthSmile_L at full strength: a whole expression
+    # whose rig warm start inverts hundreds of tets and crushes mouth-corner skin triangles (the
+    # frozen lip pairs on them pushed with forces of 1e3-1e9 and Newton never converged, before
+    # stale pairs were dropped); it converges now, about 40 Newton steps
+    rows, _ = heldout.heldout_fits(ict_path, names=("mouthSmile_L",), strengths=(1.0,), setup=held,
+                                   models=("bounded",))
+    b, j = held.muscle.split(rows[0].w)
+    fvm = held.simulation.problem.fvm
+    assert (np.linalg.det(fvm.deformation_gradients(held.simulation.warm_start(b, j))) <= 0).sum() > 100
+    res = held.simulation.solve(b, j, warm="rig", raise_on_failure=False, max_iter=60, tol=1e-9)
+    assert res.converged, res.message

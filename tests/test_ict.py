@@ -26,6 +26,18 @@ def test_jaw_shapes_are_joint_poses_of_the_converted_rig(ict_path, ict):
     assert np.degrees(abs(j[0])) > 10 and np.abs(j[1:3]).max() < 0.05 * abs(j[0])
 
 
+def test_jaw_range_is_the_box_of_the_jaw_shapes_poses(ict_path, ict):
+    lo, hi = ict_rig.jaw_range(ict)
+    poses = np.array([controls(ict, **{name: 1.0})[1] for name in JAW_SHAPES])
+    np.testing.assert_array_equal(lo, np.minimum(poses.min(axis=0), 0))
+    np.testing.assert_array_equal(hi, np.maximum(poses.max(axis=0), 0))
+    assert np.all(lo <= 0) and np.all(hi >= 0) and np.all(hi - lo > 0)  # every joint coordinate can move
+    assert hi[0] == pytest.approx(controls(ict, jawOpen=1.0)[1][0])  # opens as far as jawOpen
+    assert np.abs(np.r_[lo[3:], hi[3:]]).max() < 1.0  # no slide of a centimetre, as +-1 cm allowed
+    rule = from_ict(ict_path, jaw="rule")  # no jaw poses: the plain box
+    np.testing.assert_array_equal(ict_rig.jaw_range(rule)[1], [0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
+
+
 def test_lip_groups_are_the_two_lips(ict):
     up, lo = ict.groups["lip_upper"], ict.groups["lip_lower"]
     assert len(up) > 200 and len(lo) > 200 and not np.intersect1d(up, lo).size
