@@ -45,3 +45,28 @@ def test_scale_benchmark_fits_growth_exponents():
             {"tets": 64000, "solve": 128.0, "peak_gb": 1.0}]
     e = bench.exponents(rows, ["solve", "peak_gb", "jacobian"])
     assert abs(e["solve"] - 1.0) < 1e-12 and abs(e["peak_gb"]) < 1e-12 and "jacobian" not in e
+
+
+def test_heldout_benchmark_runs_one_target_without_the_muscle_model(ict_path, tmp_path, capsys):
+    import json
+
+    import pytest
+
+    pytest.importorskip("tetgen")
+    out = tmp_path / "rows.json"
+    rows = _load("bench_heldout").main(["--ict", str(ict_path), "--targets", "mouthStretch_R", "--strengths", "0.5",
+                                        "--models", "free,bounded", "--json", str(out)])
+    assert [r.model for r in rows] == ["free", "bounded"]
+    written = json.loads(out.read_text())
+    assert [r["model"] for r in written] == ["free", "bounded"]
+    assert [r["mouth_rms"] for r in written] == [r.mouth_rms for r in rows]  # the rows, as fitted
+    assert written[1]["outside"] == 0 and written[0]["outside"] > 0  # the bounded fit kept to [0, 1]
+    assert "| mouthStretch_R 0.5 | bounded |" in capsys.readouterr().out
+
+
+def test_heldout_benchmark_names_a_missing_rig(tmp_path, capsys):
+    import pytest
+
+    with pytest.raises(SystemExit):
+        _load("bench_heldout").main(["--ict", str(tmp_path / "nothing.npz")])
+    assert "ICT rig is not at" in capsys.readouterr().err
