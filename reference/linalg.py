@@ -113,9 +113,13 @@ class SPDSolver:
                     self._pardiso.factorize(self._A)
                     break
                 except pypardiso.pardiso_wrapper.PyPardisoError as err:
-                    error = err
+                    # the failed attempt holds MKL's analysis and part of a factor: freed now (a
+                    # fit on the ICT face's pressed lips, its exact Newton matrices indefinite,
+                    # grew by 25 MB per Newton step until the kernel killed it at 24 GB)
+                    _free_pardiso(self._pardiso)
+                    error = str(err)  # not the exception: its traceback holds this frame, and so
+                    # self, in a cycle that only the garbage collector breaks (the factors with it)
             else:
-                _free_pardiso(self._pardiso)
                 raise np.linalg.LinAlgError(f"SPDSolver: PARDISO could not factorise ({error})")
             self.mtype = mtype
             self._release = weakref.finalize(self, _free_pardiso, self._pardiso)

@@ -39,6 +39,27 @@ def test_dropped_pardiso_solvers_free_their_factors():
     assert growth < 40.0, f"resident memory grew by {growth:.0f} MB over 8 dropped factorisations"
 
 
+@pytest.mark.skipif("pardiso" not in BACKENDS, reason="pypardiso is not installed")
+def test_an_indefinite_matrix_leaves_no_failed_factorisation_behind():
+    # PARDISO tries the SPD factorisation first; on an indefinite matrix (an exact Newton matrix
+    # of pressed lips) it fails and the indefinite one takes over.  The failed attempt's memory
+    # was never freed: a fit on the ICT face grew by 25 MB per Newton step until it was killed
+    A = (_laplacian_3d(30) - 1.0 * sp.eye(27000)).tocsr()  # eigenvalues on both sides of 0
+    b = np.ones(A.shape[0])
+    s = SPDSolver(A, "pardiso")
+    assert s.mtype == -2  # the indefinite factorisation was needed
+    del s
+    gc.collect()
+    before = _resident_mb()
+    for _ in range(8):
+        s = SPDSolver(A, "pardiso")
+        x = s.solve(b)
+        del s
+    growth = _resident_mb() - before
+    assert np.abs(A @ x - b).max() < 1e-8
+    assert growth < 40.0, f"resident memory grew by {growth:.0f} MB over 8 indefinite factorisations"
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_closed_solver_refuses_to_solve(backend):
     A = _laplacian_3d(6)
