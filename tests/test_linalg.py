@@ -21,21 +21,27 @@ def _resident_mb() -> float:
         return int(f.read().split()[1]) * 4096 / 1e6
 
 
+def _growth_over_dropped_solvers(A, n: int = 8) -> float:
+    """Resident memory growth (MB) over ``n`` PARDISO solvers of ``A``, each solved once and
+    dropped (no garbage collection in between: a dropped solver must free at once)."""
+    b = np.ones(A.shape[0])
+    gc.collect()
+    before = _resident_mb()
+    for _ in range(n):
+        s = SPDSolver(A, "pardiso")
+        x = s.solve(b)
+        del s
+    assert np.abs(A @ x - b).max() < 1e-8
+    return _resident_mb() - before
+
+
 @pytest.mark.skipif("pardiso" not in BACKENDS, reason="pypardiso is not installed")
 def test_dropped_pardiso_solvers_free_their_factors():
     # each factorisation of this 27000-unknown Laplacian holds ~45 MB in MKL's memory; kept
     # (the behaviour before the solver freed it) eight of them grew the process by ~360 MB
     A = _laplacian_3d(30)
-    b = np.ones(A.shape[0])
-    SPDSolver(A, "pardiso").solve(b)
-    gc.collect()
-    before = _resident_mb()
-    for _ in range(8):
-        s = SPDSolver(A, "pardiso")
-        x = s.solve(b)
-        del s
-    growth = _resident_mb() - before
-    assert np.abs(A @ x - b).max() < 1e-8
+    SPDSolver(A, "pardiso").solve(np.ones(A.shape[0]))
+    growth = _growth_over_dropped_solvers(A)
     assert growth < 40.0, f"resident memory grew by {growth:.0f} MB over 8 dropped factorisations"
 
 
@@ -45,18 +51,10 @@ def test_an_indefinite_matrix_leaves_no_failed_factorisation_behind():
     # of pressed lips) it fails and the indefinite one takes over.  The failed attempt's memory
     # was never freed: a fit on the ICT face grew by 25 MB per Newton step until it was killed
     A = (_laplacian_3d(30) - 1.0 * sp.eye(27000)).tocsr()  # eigenvalues on both sides of 0
-    b = np.ones(A.shape[0])
     s = SPDSolver(A, "pardiso")
     assert s.mtype == -2  # the indefinite factorisation was needed
     del s
-    gc.collect()
-    before = _resident_mb()
-    for _ in range(8):
-        s = SPDSolver(A, "pardiso")
-        x = s.solve(b)
-        del s
-    growth = _resident_mb() - before
-    assert np.abs(A @ x - b).max() < 1e-8
+    growth = _growth_over_dropped_solvers(A)
     assert growth < 40.0, f"resident memory grew by {growth:.0f} MB over 8 indefinite factorisations"
 
 
