@@ -537,9 +537,10 @@ class MuscleSimulation:
 
         If that solve does not converge, the solve walks there from the last converged state
         (or from rest) by continuation (:meth:`_walk`): controls ``p_0 + s (p - p_0)`` in steps
-        of ``1 / continuation``, a step that fails halved until it converges; only if a step
-        below 1/64 fails does the solve fail (the controls are then out of reach, and the
-        message says where the walk stopped).
+        of ``1 / continuation``, a step that fails halved until it converges; if that walk
+        (from the last state) stops short, a second one walks from rest; only if a step below
+        1/64 fails or a walk's Newton budget is spent does it fail (the controls are then out of
+        reach, and the message says where the walks stopped).
 
         ``starts``: more candidate starts for ``warm="last"`` (:meth:`_predict`).
 
@@ -566,6 +567,13 @@ class MuscleSimulation:
         result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, **kw)
         if not result.converged and continuation > 0:
             result = self._walk(b, j, base, continuation, extra, kw)
+            if not result.converged and base is not None:
+                # the last state can be a poor place to walk from (on the ICT face the walk from
+                # a full mouthClose to half of it stopped 3/8 of the way): walk from rest
+                first = result.message
+                result = self._walk(b, j, None, continuation, extra, kw)
+                if not result.converged:
+                    result.message += f"; from the last state: {first}"
         result.controls = (b.copy(), j.copy())
         result.extra_activation = None if extra is None else np.array(extra, dtype=float)
         if result.converged:

@@ -104,6 +104,35 @@ def test_a_continuation_step_that_fails_is_halved(sim):
     sim.last = None
 
 
+def test_a_walk_from_the_last_state_that_stops_short_is_tried_again_from_rest(sim, monkeypatch):
+    """The walk from the last converged state can stop short where one from rest gets there (the
+    ICT face's half mouthClose after its full one): the solve then walks from rest."""
+    b, j = sim.rig.weights(AU18=1.0), np.zeros(6)
+    sim.last = None
+    sim.solve(sim.rig.weights(AU12_L=0.5), j)  # a last state to walk from
+    assert sim.last is not None
+    walk, bases = sim._walk, []
+
+    def stops_short_from_the_last_state(b_, j_, base, *args):
+        bases.append(base)
+        res = walk(b_, j_, base, *args)
+        if base is not None:  # as if the controls were out of reach from there
+            res.converged, res.message = False, "stopped at s = 0.375 (forced)"
+        return res
+
+    monkeypatch.setattr(sim, "_walk", stops_short_from_the_last_state)
+    res = sim.solve(b, j, max_iter=3, continuation=1, raise_on_failure=False)
+    assert res.converged and [x is None for x in bases] == [False, True]  # from the last state, then rest
+    monkeypatch.undo()
+    sim.last = None
+    ref = sim.solve(b, j)
+    assert np.abs(res.X - ref.X).max() < 1e-6  # the answer of an unrestricted solve
+    # out of reach from both: the message names both walks
+    res = sim.solve(b * 1.1, j, max_iter=0, raise_on_failure=False)
+    assert not res.converged and "from the last state:" in res.message and res.message.count("out of reach") == 2
+    sim.last = None
+
+
 def test_contact_pairs_that_cycle_are_frozen(sim):
     """A contact term whose pairs alternate between two sets at every update (what the small
     face's pressed lips did): the solve keeps the pairing once it comes back, instead of
