@@ -42,7 +42,8 @@ at :meth:`LipContact.update` (within ``reach`` of each vertex).  The quasistatic
 the line search and after that, so that the energy it minimises is one smooth function, except
 that a pair gone stale (its vertex slid far off its triangle, or the triangle crushed flat) is
 dropped (:meth:`LipContact.refresh`), which can only lower the energy; a crushed triangle is
-never paired.  Which pairs are *active* (``s < delta``) is decided at every evaluation.  The teeth need no pairs.
+never paired.  Which pairs are *active* (``s < delta``) is decided at every evaluation.  The
+teeth need no pairs.
 A ``LipContact`` keeps its pairs from one solve to the next (that is what the hysteresis
 compares against), so near a triangle edge the answer of a solve can depend on the previous
 solve's pairing; finite differences and warm starts from one state see the same pairs.

@@ -123,7 +123,7 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
     when that model is fitted first; they share the controls) or from zero (``"zero"``), with
     the trust radius ``muscle_radius`` (from zero the dogleg's first box step put most mouth
     weights near 1 at once, a whole expression for the simulation's first trial point; from the
-    rig's answer each trial point is a small change, 2-5 Newton steps from the last state)."""
+    rig's answer each trial point is a small change of the controls)."""
     if muscle_start not in ("bounded", "zero"):
         raise InputError(f"muscle_start: expected 'bounded' or 'zero', got {muscle_start!r}")
     h = setup or make_heldout(ict_path, names)

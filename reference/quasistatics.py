@@ -236,8 +236,9 @@ class QuasistaticProblem:
             of contact the answer stands; where it changes the forces Newton goes on with the
             new pairs for at most twelve steps (on the ICT face a re-paired problem was at 3e-5
             and converging quadratically after eight, the limit before), and if that does not
-            converge, the answer with the path's pairs is kept (the message says so).  (On the stylised faces the re-paired
-            problem converges; on the ICT face's mouth corners it often does not.)
+            converge, the answer with the path's pairs is kept (the message says so).  (On the
+            stylised faces the re-paired problem converges; on the ICT face's mouth corners it
+            often does not.)
         contact_pairs : optional
             A pairing to hold for the whole solve (``result.pairing`` of an earlier solve): no
             updates and no re-pairing at the answer.  For derivatives checked by differences
