@@ -54,8 +54,10 @@ def main(argv=None) -> list:
     print(heldout.format_table(rows))
     if args.json:
         keep = ("target", "strength", "model", "rms", "max", "mouth_rms", "mouth_max", "used", "of", "outside",
-                "lip_volume_change", "target_lip_volume_change", "failed", "iterations", "seconds")
-        Path(args.json).write_text(json.dumps([{k: getattr(r, k) for k in keep} for r in rows], indent=1))
+                "lip_volume_change", "target_lip_volume_change", "failed", "iterations", "seconds", "message")
+        def plain(v):  # a fit that could not start has no errors: null in the JSON, not NaN
+            return None if isinstance(v, float) and v != v else v
+        Path(args.json).write_text(json.dumps([{k: plain(getattr(r, k)) for k in keep} for r in rows], indent=1))
     return rows
 
 

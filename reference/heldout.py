@@ -33,7 +33,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import builder, face, fitting, ict, quasistatics, volumetric
-from .errors import InputError
+from .errors import FaceEvaluationError, InputError
 from .rig import Rig
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
@@ -78,6 +78,7 @@ class Row:
     w: np.ndarray = field(default=None, repr=False)  # the fitted controls
     activations: np.ndarray = field(default=None, repr=False)  # of the muscle fit
     flesh: np.ndarray = field(default=None, repr=False)  # of the muscle fit (N, 3)
+    message: str = ""  # why a fit could not start (its row then holds no errors)
 
 
 @dataclass
@@ -147,9 +148,18 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
                     fit = fitting.fit_geometry(h.blendshape, target, fit_rigid=False, bounds=_bounds(h),
                                                max_iter=max_iter, ftol_rel=1e-10)
                 elif model in ("muscle", "muscle_free"):
-                    fit = fitting.fit_geometry(h.muscle, target, pose0=start, fit_rigid=False, max_iter=muscle_max_iter,
-                                               ftol_rel=1e-8, bounds=_bounds(h) if model == "muscle" else None,
-                                               radius=muscle_radius)
+                    try:
+                        fit = fitting.fit_geometry(h.muscle, target, pose0=start, fit_rigid=False,
+                                                   max_iter=muscle_max_iter, ftol_rel=1e-8,
+                                                   bounds=_bounds(h) if model == "muscle" else None,
+                                                   radius=muscle_radius)
+                    except FaceEvaluationError as err:
+                        # the simulation failed at the fit's start: a row that says so, and the
+                        # table goes on (the other targets do not depend on this one)
+                        rows.append(_failed_row(name, s, model, len(h.simulation.anatomy.muscles), t_change,
+                                                time.perf_counter() - t0, str(err)))
+                        log.warning(f"{name} at {s:g}: the {model} fit could not start: {err}")
+                        continue
                 else:
                     raise InputError(f"unknown model {model!r}")
                 seconds = time.perf_counter() - t0
@@ -176,12 +186,24 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
     return rows, h
 
 
+def _failed_row(name, strength, model, n_controls, t_change, seconds, message) -> Row:
+    """The row of a fit whose first evaluation failed: no errors, one failed evaluation."""
+    nan = float("nan")
+    return Row(name, strength, model, nan, nan, nan, nan, 0, n_controls, 0, nan, t_change, 1, 0, seconds,
+               message=message)
+
+
 def format_table(rows: list[Row]) -> str:
     """A Markdown table of the rows (errors in mm)."""
     head = ("| target | model | RMS / max (mm) | mouth RMS / max (mm) | used | outside [0, 1] | lip volume "
             "(target) | failed | iterations | time (s) |\n|---|---|---|---|---|---|---|---|---|---|")
     lines = [head]
     for r in rows:
+        if r.message:
+            lines.append(f"| {r.target} {r.strength:g} | {r.model} | could not start | - | - | - | - "
+                         f"({100 * r.target_lip_volume_change:+.1f}%) | {r.failed} | {r.iterations} | "
+                         f"{r.seconds:.0f} |")
+            continue
         lines.append(f"| {r.target} {r.strength:g} | {r.model} | {10 * r.rms:.2f} / {10 * r.max:.2f} | "
                      f"{10 * r.mouth_rms:.2f} / {10 * r.mouth_max:.2f} | {r.used}/{r.of} | {r.outside} | "
                      f"{100 * r.lip_volume_change:+.1f}% ({100 * r.target_lip_volume_change:+.1f}%) | {r.failed} | "
