@@ -245,6 +245,10 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
         J = renderer.apply_jacobian(r, dx_dw)
     row["covered_pixels"] = int(r.covered.sum())
     del J, r
+    differenced = compare and fd_columns and row["tets"] <= fd_max_tets
+    del g, renderer
+    if not differenced:
+        del S  # and with it the Jacobian's forces (a GB at the paper's scale): the fit builds its own
     if fit:
         from reference.face import MuscleFace
         from reference.fitting import fit_geometry
@@ -256,6 +260,8 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
             fitted = fit_geometry(face, target, pose0=w0, max_iter=1)
         row["fit_rms_before_mm"] = float(10 * np.sqrt(np.mean(np.sum((res.X[:anat.n_skin] - target) ** 2, axis=1))))
         row["fit_rms_after_mm"] = 10 * fitted.report["rms_error"]
+        row["fit_evaluations"] = int(fitted.result.nfev)
+        del face, fitted
     if compare:
         X = res.X
         F = sim.fvm.deformation_gradients(X)
@@ -266,18 +272,30 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
         row["stiffness_jax"], row["stiffness_jax_difference"] = jax_stiffness_seconds(F, sim.fvm.material)
         X_C, a, M = sim.inputs(b, j)
         Hm = prob.hessian(X, a, True)[prob.free_dofs][:, prob.free_dofs]
-        row["factor_by"] = {}
+        row["factor_by"], row["block_solve_by"] = {}, {}
+        rhs = np.random.default_rng(0).standard_normal((Hm.shape[0], rig.n_controls))  # dX/dp's width
+        reference_answer = None
         for backend in BACKENDS:
             if backend == "splu" and Hm.shape[0] > superlu_max_dofs:
                 continue
             best = np.inf
             for _ in range(2 if Hm.shape[0] < 100_000 else 1):  # the first call of a small one pays set-up
                 t = time.perf_counter()
-                with SPDSolver(Hm, backend):
-                    pass
+                solver = SPDSolver(Hm, backend)
                 best = min(best, time.perf_counter() - t)
             row["factor_by"][backend] = best
-        if fd_columns and row["tets"] <= fd_max_tets:
+            t = time.perf_counter()
+            answer = solver.solve(rhs)  # all K + 6 columns as one block
+            row["block_solve_by"][backend] = time.perf_counter() - t
+            solver.close()
+            if reference_answer is None:
+                reference_answer = answer
+            else:  # the backends agree (the matrix is well conditioned at the answer)
+                row.setdefault("backend_difference", {})[backend] = float(
+                    np.abs(answer - reference_answer).max() / np.abs(reference_answer).max())
+            del answer
+        del rhs, reference_answer
+        if differenced:
             h, cols = 1e-4, np.linspace(0, rig.n_shapes - 1, fd_columns).astype(int)
             t = time.perf_counter()
             err = 0.0
@@ -452,6 +470,8 @@ def main(argv=None):
                   f"{r['assembly_per_step'] + r['factor_per_step']:.2f} s against the bare factorisation "
                   f"{r['factor_per_step']:.2f} s; factorisation by " +
                   ", ".join(f"{k} {v:.2f} s" for k, v in r["factor_by"].items()) +
+                  f"; a {r['shapes'] + 6}-column block solve by " +
+                  ", ".join(f"{k} {v:.2f} s" for k, v in r.get("block_solve_by", {}).items()) +
                   (f"; dX/dp {r['jacobian']:.1f} s against finite differences {r['jacobian_fd']:.0f} s "
                    f"(scaled from {args.fd_columns} columns, largest relative difference "
                    f"{r['jacobian_fd_error']:.1e})" if "jacobian_fd" in r else ""))

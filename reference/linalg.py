@@ -10,7 +10,9 @@ pattern) *and* SuperLU's symmetric mode with diagonal pivots (``SymmetricMode=Tr
 vanish.  The symmetric mode matters more than the ordering: without it, partial pivoting
 reorders rows away from the fill-reducing order; on the 18816-unknown Laplacian of the ICT
 flesh it took 20 s instead of 0.14 s here (2.0 and 1.9 million factor entries).
-Right-hand sides are solved as one block.
+Right-hand sides are solved as one block.  SuiteSparse's CHOLMOD (supernodal Cholesky, through
+``scikit-sparse``, which needs SuiteSparse installed on the system) is a third backend when it
+imports, chosen by name only: ``benchmarks/`` compares the three on the same matrices.
 """
 
 from __future__ import annotations
@@ -46,9 +48,16 @@ if pypardiso is not None and "PYPARDISO_MKL_RT" not in os.environ:
     if getattr(_mkl, "_name", None):
         os.environ["PYPARDISO_MKL_RT"] = _mkl._name
 
+try:  # SuiteSparse's CHOLMOD, optional: scikit-sparse needs SuiteSparse from the system
+    from sksparse import cholmod
+except ImportError:  # pragma: no cover - depends on the system
+    cholmod = None
+
 __all__ = ["SPDSolver", "RefinedSolver", "BACKENDS"]
 
-BACKENDS = ("pardiso", "splu") if pypardiso is not None else ("splu",)
+# the order is the preference of "auto" above PARDISO_MIN_SIZE (the first); CHOLMOD is never
+# chosen by "auto" (it is there to be compared, and for machines without MKL: ask for it)
+BACKENDS = (("pardiso",) if pypardiso is not None else ()) + ("splu",) + (("cholmod",) if cholmod is not None else ())
 # Below this many unknowns SuperLU in symmetric mode factorises faster here than PARDISO (whose
 # threads cost more than they save on small matrices): on this 2-core machine a 3D Laplacian with
 # 3 unknowns per node, 3000 unknowns: 18 ms and 21 ms, 6591: 58 and 44 ms, 12288: 225 and 103 ms;
@@ -66,8 +75,12 @@ class SPDSolver:
         Symmetric positive definite (only checked for shape and finiteness here; an indefinite
         matrix fails in the factorisation, raising ``numpy.linalg.LinAlgError``, or gives a
         solution that :meth:`solve` reports).
-    backend : {"auto", "pardiso", "splu"}
+    backend : {"auto", "pardiso", "splu", "cholmod"}
         ``"auto"``: PARDISO when importable and ``n >= PARDISO_MIN_SIZE``, else SuperLU.
+        ``"cholmod"``: SuiteSparse's supernodal Cholesky ``L L^T`` (scikit-sparse, optional);
+        a matrix that is not positive definite is factorised as ``L D L^T`` without pivoting
+        instead (CHOLMOD's simplicial mode: what SuperLU's symmetric mode with diagonal pivots
+        does), unless ``definite``.
     definite : bool
         Refuse a matrix that is not positive definite (``LinAlgError``) instead of factorising
         it as symmetric indefinite (PARDISO's ``mtype=-2``, below); SuperLU's path is unchanged.
@@ -124,6 +137,9 @@ class SPDSolver:
             self.mtype = mtype
             self._release = weakref.finalize(self, _free_pardiso, self._pardiso)
             return
+        if backend == "cholmod":
+            self._cholmod(A, reuse, definite)
+            return
         if reuse is not None:  # SuperLU has no analysis to hand over: the old solver is only freed
             reuse.close()
         A = sp.csc_matrix(A, dtype=float)
@@ -165,13 +181,42 @@ class SPDSolver:
         self._release = weakref.finalize(self, _free_pardiso, handle)
         return True
 
+    def _cholmod(self, A, reuse: "SPDSolver | None", definite: bool) -> None:
+        """CHOLMOD's factorisation of ``A`` (its lower triangle, CSC).  With ``reuse`` a CHOLMOD
+        solver of a matrix with this pattern, its symbolic analysis (the fill-reducing ordering
+        and the supernodes) is refactorised in place, as PARDISO's is in :meth:`_refactor`."""
+        A = sp.csc_matrix(A, dtype=float)
+        A.sort_indices()
+        if not np.all(np.isfinite(A.data)):
+            raise InputError("SPDSolver: matrix has non-finite entries")
+        old = getattr(reuse, "_factor", None) if reuse is not None and not reuse.closed else None
+        same = (old is not None and reuse.backend == "cholmod" and reuse._pattern[0].shape == A.indptr.shape
+                and np.array_equal(reuse._pattern[0], A.indptr) and np.array_equal(reuse._pattern[1], A.indices))
+        if reuse is not None:
+            reuse._factor, reuse.closed = None, True
+        self._pattern = (A.indptr.copy(), A.indices.copy())
+        try:
+            if same and reuse.mtype == 2:
+                old.cholesky_inplace(A)
+                self._factor, self.mtype, self.reused = old, 2, True
+                return
+            self._factor, self.mtype = cholmod.cholesky(A, mode="supernodal"), 2
+        except cholmod.CholmodNotPositiveDefiniteError as err:
+            if definite:
+                raise np.linalg.LinAlgError(f"SPDSolver: CHOLMOD could not factorise ({err})") from None
+            # L D L^T with D's signs free: no pivoting, so a zero leading minor still fails
+            try:
+                self._factor, self.mtype = cholmod.cholesky(A, mode="simplicial"), -2
+            except cholmod.CholmodError as err2:
+                raise np.linalg.LinAlgError(f"SPDSolver: CHOLMOD could not factorise ({err2})") from None
+
     reused = False  # whether the factorisation reused an earlier solver's analysis
 
     def close(self) -> None:
         """Free the factorisation now (PARDISO's memory); the solver cannot be used afterwards."""
         if self.backend == "pardiso":
             self._release()
-        self._lu = None
+        self._lu = self._factor = None
         self.closed = True
 
     def __enter__(self) -> "SPDSolver":
@@ -200,6 +245,8 @@ class SPDSolver:
             raise RuntimeError("SPDSolver.solve: the solver was closed (its factorisation freed)")
         if self.backend == "pardiso":
             X = self._pardiso.solve(self._A, B)
+        elif self.backend == "cholmod":
+            X = self._factor(B)  # the permuted L L^T (or L D L^T) solve, all columns as one block
         else:
             X = self._lu.solve(B)
         if not np.all(np.isfinite(X)):

@@ -125,8 +125,30 @@ def test_spd_solver_backend_choice():
     assert SPDSolver(sp.eye(3).tocsr()).backend == "splu"  # small: SuperLU
     big = SPDSolver(sp.eye(linalg.PARDISO_MIN_SIZE).tocsr())
     assert big.backend == BACKENDS[0]
-    with pytest.raises(ValueError, match="backend 'cholmod' is not available"):
-        SPDSolver(sp.eye(3).tocsr(), "cholmod")
+    with pytest.raises(ValueError, match="backend 'umfpack' is not available"):
+        SPDSolver(sp.eye(3).tocsr(), "umfpack")
+    if "cholmod" in BACKENDS:  # never chosen unless asked for
+        assert big.backend != "cholmod" and SPDSolver(sp.eye(3).tocsr(), "cholmod").backend == "cholmod"
+
+
+@pytest.mark.skipif("cholmod" not in BACKENDS, reason="scikit-sparse (CHOLMOD) is not installed")
+def test_cholmod_reuses_its_analysis_and_takes_an_indefinite_matrix():
+    A = _laplacian_3d(12)
+    B = np.random.default_rng(2).standard_normal((A.shape[0], 4))
+    first = SPDSolver(A, "cholmod")
+    assert first.mtype == 2 and not first.reused
+    second = SPDSolver((2.0 * A + sp.eye(A.shape[0])).tocsr(), "cholmod", reuse=first)  # same pattern
+    assert second.reused and first.closed
+    np.testing.assert_allclose(second.solve(B), SPDSolver((2.0 * A + sp.eye(A.shape[0])).tocsr(), "splu").solve(B),
+                               atol=1e-12)
+    other = SPDSolver((A + sp.eye(A.shape[0], k=5)).tocsr() + sp.eye(A.shape[0], k=-5), "cholmod", reuse=second)
+    assert not other.reused  # another pattern: analysed afresh
+    indefinite = (A - 1.0 * sp.eye(A.shape[0])).tocsr()  # eigenvalues on both sides of 0
+    s = SPDSolver(indefinite, "cholmod")
+    assert s.mtype == -2  # L D L^T
+    np.testing.assert_allclose(indefinite @ s.solve(B), B, atol=1e-8)
+    with pytest.raises(np.linalg.LinAlgError, match="CHOLMOD"):
+        SPDSolver(indefinite, "cholmod", definite=True)
 
 
 def test_pardiso_is_told_where_mkl_is():
