@@ -62,7 +62,7 @@ from .errors import InputError
 from .geometry import skew
 from .rig import jaw_transform, jaw_transform_derivative
 
-__all__ = ["ContactTerm", "LipContact", "TeethProxy", "Contacts", "lip_triangles", "signed_distance"]
+__all__ = ["ContactTerm", "LipContact", "SmoothLipContact", "TeethProxy", "Contacts", "lip_triangles", "signed_distance"]
 
 _I3 = np.eye(3)
 _Z3 = np.zeros((3, 3))
@@ -76,6 +76,8 @@ _EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
 # d^2 n_c / dz_i dz_j = eps_cab (E1_ai E2_bj + E1_aj E2_bi): constant, (3, 12, 12)
 _DDN = np.einsum("cab,ai,bj->cij", _EPS, _DE1, _DE2)
 _DDN = _DDN + np.transpose(_DDN, (0, 2, 1))
+# d(p - centroid)/dz: (3, 12)
+_DUC = np.concatenate([_I3, -_I3 / 3, -_I3 / 3, -_I3 / 3], axis=1)
 
 def lip_triangles(triangles: np.ndarray, group: np.ndarray) -> np.ndarray:
     """The triangles whose three vertices all belong to ``group`` (indices of a lip's vertices)."""
@@ -381,6 +383,264 @@ class LipContact(ContactTerm):
         return sp.csr_matrix((Ke.reshape(-1), (rows, cols)), shape=(n, n))
 
 
+class SmoothLipContact(ContactTerm):
+    """Lip contact without pairs: each lip vertex against a smooth implicit surface of the other lip.
+
+    The other lip's skin near a point ``p`` is replaced by a moving-least-squares implicit
+    function: a weighted mean of the (scaled) signed distances to its triangles' planes,
+
+        d(p) = sum_t psi_t (p - c_t) . m_t / 2  /  sum_t psi_t A_t,
+        psi_t = (1 - |p - c_t|^2 / h^2)^3 within h of the centroid c_t, 0 beyond,
+
+    with ``m_t = (x1 - x0) x (x2 - x0)`` (twice the area times the outward normal) and ``A_t`` the
+    triangle's rest area.  On a flat patch ``d`` is the distance to the plane times the patch's
+    area stretch (``|m_t| / 2A_t``), so its zero set is the skin and its sign says which side.
+    (Implicit surfaces of this kind: Shen, O'Brien and Shewchuk, "Interpolating and
+    approximating implicit surfaces from polygon soup", SIGGRAPH 2004; Kolluri, "Provably good
+    moving least squares", 2008.)  Its coverage ``c(p) = sum_t psi_t A_t / (pi h^2 / 4)`` is
+    about 1 on a flat patch, 1/2 at its border, and falls to 0 beyond the border and away from
+    the skin; the penalty fades with it,
+
+        E = sum_p k F(c(p)) P(s_on(p) - d(p)),
+
+    ``P`` the C2 penalty of :class:`LipContact` (thickness ``delta``), ``F`` the C2 smoothstep from
+    0 at ``c = fade[0]`` to 1 at ``c = fade[1]``, ``s_on`` the vertex's onset (``delta``, or its
+    rest ``d`` where that is smaller, as for the pairs).  Every part is C2 in all the positions
+    (``psi`` has zero value, slope and curvature at ``h``), so the energy is one function of
+    ``X``: no pairs to choose, freeze or refresh, and the answer of a solve cannot depend on its
+    path through them.  A triangle entering or leaving the radius ``h`` changes nothing, which
+    is why the neighbours are looked up afresh at every evaluation.  The cost: ``d`` is an
+    average over a radius ``h`` (the mean of the planes of a curved lip, not its closest point),
+    and a vertex pushed deeper than about ``h/2`` into the other lip (``c`` below ``fade[1]``)
+    is held less, until at about ``2h/3`` it is let go.
+
+    The derivatives: per (vertex, triangle) the 12 coordinates ``z = (p, x0, x1, x2)``; the
+    numerator's and denominator's terms ``N_t = psi_t sigma_t`` (``sigma = u . m / 2``,
+    ``u = p - c``) and ``D_t = A_t psi_t`` have closed-form gradients and Hessians (``m`` is
+    bilinear in the edges), and the quotient and the fade are chained per vertex over the union
+    of its triangles' corners.  The Hessian of one vertex's term is dense over that union: a
+    few dozen vertices.
+
+    Parameters
+    ----------
+    triangles_upper, triangles_lower : ndarray (F_u, 3), (F_l, 3)
+        Skin triangles of each lip (flesh indices).
+    rest : ndarray (N, 3)
+        The rest positions: the triangles' rest areas and each vertex's onset.
+    stiffness, delta : float
+        As :class:`LipContact`'s.
+    radius : float, optional
+        ``h`` (cm); default three times the median edge length of the lips' triangles.
+    fade : (float, float)
+        The coverage over which the penalty fades in.
+    """
+
+    def __init__(self, triangles_upper, triangles_lower, rest, stiffness: float = 200.0, delta: float = 0.03,
+                 radius: float | None = None, fade=(0.1, 0.3)):
+        self.tri = (np.asarray(triangles_upper, np.int64).reshape(-1, 3),
+                    np.asarray(triangles_lower, np.int64).reshape(-1, 3))
+        self.verts = (np.unique(self.tri[0]), np.unique(self.tri[1]))
+        self.rest = np.asarray(rest, dtype=float)
+        self.k, self.delta = float(stiffness), float(delta)
+        lo, hi = (float(v) for v in fade)
+        if not 0.0 <= lo < hi:
+            raise InputError(f"SmoothLipContact: fade must be 0 <= fade[0] < fade[1], got {fade}")
+        self.fade = (lo, hi)
+        tri = np.concatenate(self.tri)
+        if radius is None:
+            if not len(tri):
+                raise InputError("SmoothLipContact: no lip triangles, so no radius; pass radius")
+            edges = self.rest[tri] - self.rest[np.roll(tri, 1, axis=1)]
+            radius = 3.0 * float(np.median(np.linalg.norm(edges, axis=2)))
+        if not radius > 0:
+            raise InputError(f"SmoothLipContact: radius must be positive, got {radius}")
+        self.h = float(radius)
+        self.full = np.pi * self.h ** 2 / 4  # sum psi A of a point on a wide flat patch
+        self.area = tuple(0.5 * np.linalg.norm(np.cross(self.rest[t[:, 1]] - self.rest[t[:, 0]],
+                                                        self.rest[t[:, 2]] - self.rest[t[:, 0]]), axis=1)
+                          for t in self.tri)
+        self.onset = self._onsets()
+
+    # ------------------------------------------------------------------ per (vertex, triangle)
+    def _near(self, X):
+        """Every (vertex of one lip, triangle of the other) within ``h``: the vertex, the
+        triangle's corners and rest area, and which side (0: upper-lip vertices)."""
+        rows, areas, sides = [], [], []
+        for side in (0, 1):
+            verts, tri = self.verts[side], self.tri[1 - side]
+            if not len(verts) or not len(tri):
+                continue
+            near = cKDTree(X[verts]).sparse_distance_matrix(cKDTree(X[tri].mean(axis=1)), self.h,
+                                                            output_type="ndarray")
+            r = np.column_stack([verts[near["i"]], tri[near["j"]]])
+            own = (r[:, 1:] == r[:, :1]).any(axis=1)  # a corner vertex in both lips: not its own triangles
+            rows.append(r[~own])
+            areas.append(self.area[1 - side][near["j"]][~own])
+            sides.append(np.full((~own).sum(), side))
+        if not rows:
+            return np.zeros((0, 4), np.int64), np.zeros(0), np.zeros(0, np.int64)
+        return np.concatenate(rows).astype(np.int64), np.concatenate(areas), np.concatenate(sides)
+
+    def _terms(self, X, P, A, derivatives: int):
+        """``N_t``, ``D_t`` per row of ``P`` (and their gradients (R, 12), Hessians (R, 12, 12))."""
+        p, x0, x1, x2 = (X[P[:, i]] for i in range(4))
+        u = p - (x0 + x1 + x2) / 3
+        e1, e2 = x1 - x0, x2 - x0
+        m = np.cross(e1, e2)
+        q = np.einsum("rd,rd->r", u, u) / self.h ** 2
+        w = np.clip(1.0 - q, 0.0, None)
+        psi = w ** 3
+        sigma = 0.5 * np.einsum("rd,rd->r", u, m)
+        N, D = psi * sigma, A * psi
+        if derivatives == 0:
+            return N, D
+        dpsi, ddpsi = -3.0 * w ** 2, 6.0 * w  # d/dq, d^2/dq^2
+        gq = 2.0 * u @ _DUC / self.h ** 2  # (R, 12)
+        Dm = np.einsum("rab,bi->rai", -skew(e2), _DE1) + np.einsum("rab,bi->rai", skew(e1), _DE2)  # (R, 3, 12)
+        gsig = 0.5 * (m @ _DUC + np.einsum("ra,rai->ri", u, Dm))
+        gpsi = dpsi[:, None] * gq
+        gN = sigma[:, None] * gpsi + psi[:, None] * gsig
+        gD = A[:, None] * gpsi
+        if derivatives == 1:
+            return N, D, gN, gD
+        hq = 2.0 * (_DUC.T @ _DUC) / self.h ** 2  # (12, 12), constant
+        hpsi = ddpsi[:, None, None] * np.einsum("ri,rj->rij", gq, gq) + dpsi[:, None, None] * hq
+        UM = np.einsum("ai,raj->rij", _DUC, Dm)
+        hsig = 0.5 * (UM + np.transpose(UM, (0, 2, 1)) + np.einsum("rc,cij->rij", u, _DDN))
+        cross = np.einsum("ri,rj->rij", gpsi, gsig)
+        hN = sigma[:, None, None] * hpsi + cross + np.transpose(cross, (0, 2, 1)) + psi[:, None, None] * hsig
+        hD = A[:, None, None] * hpsi
+        return N, D, gN, gD, hN, hD
+
+    # ------------------------------------------------------------------ per vertex
+    def _sums(self, X):
+        """The rows near ``X`` and, per lip vertex (``self.vertices``): ``d``, the coverage."""
+        P, A, _ = self._near(X)
+        N, D = self._terms(X, P, A, 0)
+        idx = np.searchsorted(self.vertices, P[:, 0])
+        Ns = np.bincount(idx, N, len(self.vertices)).astype(float)  # (an empty bincount is of ints)
+        Ds = np.bincount(idx, D, len(self.vertices)).astype(float)
+        d = np.divide(Ns, Ds, out=np.zeros_like(Ns), where=Ds > 0)
+        return P, A, idx, d, Ds / self.full
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """Every lip vertex that is tested (both lips), sorted."""
+        return np.union1d(*self.verts)
+
+    def _onsets(self) -> np.ndarray:
+        """Per vertex, the implicit distance below which it is pushed: ``delta``, or its rest
+        distance where smaller (so that the rest shape is free of contact forces)."""
+        _, _, _, d, cov = self._sums(self.rest)
+        return np.where(cov > self.fade[0], np.minimum(d, self.delta), self.delta)
+
+    def _fade(self, c):
+        t = np.clip((c - self.fade[0]) / (self.fade[1] - self.fade[0]), 0.0, 1.0)
+        s = 1.0 / (self.fade[1] - self.fade[0])
+        F = t ** 3 * (10 - 15 * t + 6 * t * t)
+        dF = 30 * t * t * (1 - t) ** 2 * s
+        ddF = 60 * t * (1 - t) * (1 - 2 * t) * s * s
+        return F, dF, ddF
+
+    def _penalty(self, g):
+        g = np.maximum(g, 0.0)
+        e = self.delta
+        cubic = g < e
+        E = np.where(cubic, g ** 3 / (6 * e), g * g / 2 - e * g / 2 + e * e / 6)
+        dE = np.where(cubic, g * g / (2 * e), g - e / 2)
+        ddE = np.where(cubic, g / e, 1.0)
+        return self.k * E, self.k * dE, self.k * ddE
+
+    def distances(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """Per lip vertex (``vertices``): the implicit distance ``d`` and the coverage ``c``."""
+        _, _, _, d, cov = self._sums(X)
+        return d, cov
+
+    def active(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """The lip vertices that are pushed at ``X`` and their implicit distances."""
+        d, cov = self.distances(X)
+        on = (d < self.onset) & (cov > self.fade[0])
+        return self.vertices[on], d[on]
+
+    def energy(self, X) -> float:
+        d, cov = self.distances(X)
+        return float(np.sum(self._fade(cov)[0] * self._penalty(self.onset - d)[0]))
+
+    def _coefficients(self, d, cov):
+        """Per vertex: ``F, F', F''`` of the coverage and ``P, P', P''`` of ``g = s_on - d``."""
+        return self._fade(cov), self._penalty(self.onset - d)
+
+    def forces(self, X) -> np.ndarray:
+        f = np.zeros_like(X)
+        P, A, idx, d, cov = self._sums(X)
+        if not len(P):
+            return f
+        Ds = cov * self.full
+        (F, dF, _), (E, dE, _) = self._coefficients(d, cov)
+        # dE_p = F' E dc - F E' dd,  dd = (dN - d dD) / Ds,  dc = dD / full: per row a combination
+        safe = np.where(Ds > 0, Ds, 1.0)
+        alpha = dF * E / self.full + F * dE * d / safe  # times dD_t
+        beta = -F * dE / safe  # times dN_t
+        _, _, gN, gD = self._terms(X, P, A, 1)
+        grad = alpha[idx, None] * gD + beta[idx, None] * gN
+        np.add.at(f, P, -grad.reshape(-1, 4, 3))
+        return f
+
+    def hessian(self, X, psd: bool = False) -> sp.csr_matrix:
+        """The exact Hessian, per lip vertex dense over its triangles' corners; ``psd``: each
+        vertex's block with its negative eigenvalues clamped to zero."""
+        n = 3 * len(X)
+        P, A, idx, d, cov = self._sums(X)
+        (F, dF, ddF), (E, dE, ddE) = self._coefficients(d, cov)
+        on = (F > 0) & (E > 0)  # vertices with a non-zero term (F = 0 and E = 0 carry no curvature)
+        keep = on[idx]
+        if not keep.any():
+            return sp.csr_matrix((n, n))
+        P, A, idx = P[keep], A[keep], idx[keep]
+        _, _, gN, gD, hN, hD = self._terms(X, P, A, 2)
+        # each active vertex's corners: local numbers within its own list
+        q, qi = np.unique(idx, return_inverse=True)  # the active vertices, each row's vertex among them
+        Q = len(q)
+        key = qi[:, None] * len(X) + P  # (R, 4)
+        uniq, local = np.unique(key, return_inverse=True)
+        local = local.reshape(-1, 4)
+        owner = uniq // len(X)
+        start = np.searchsorted(owner, np.arange(Q))
+        slot = local - start[qi][:, None]  # (R, 4) place in the vertex's own list
+        L = int(np.bincount(owner, minlength=Q).max())
+        verts = np.full((Q, L), -1, np.int64)
+        verts[owner, np.arange(len(uniq)) - start[owner]] = uniq % len(X)
+        # dof positions (R, 12) within each vertex's 3L
+        pos = (3 * slot[:, :, None] + np.arange(3)).reshape(-1, 12)
+        W = 3 * L
+        GN = np.zeros((Q, W))
+        GD = np.zeros((Q, W))
+        np.add.at(GN, (qi[:, None], pos), gN)
+        np.add.at(GD, (qi[:, None], pos), gD)
+        flat = ((qi[:, None, None] * W + pos[:, :, None]) * W + pos[:, None, :]).reshape(-1)
+        HN = np.bincount(flat, hN.reshape(-1), Q * W * W).reshape(Q, W, W)
+        HD = np.bincount(flat, hD.reshape(-1), Q * W * W).reshape(Q, W, W)
+        Ds = cov[q] * self.full
+        dq = d[q]
+        gd = (GN - dq[:, None] * GD) / Ds[:, None]
+        Hd = (HN - dq[:, None, None] * HD - np.einsum("qi,qj->qij", gd, GD) - np.einsum("qi,qj->qij", GD, gd)) \
+            / Ds[:, None, None]
+        gc, Hc = GD / self.full, HD / self.full
+        F, dF, ddF, E, dE, ddE = (v[q] for v in (F, dF, ddF, E, dE, ddE))
+        outer = np.einsum("qi,qj->qij", gc, gd)
+        H = ((ddF * E)[:, None, None] * np.einsum("qi,qj->qij", gc, gc) + (dF * E)[:, None, None] * Hc
+             - (dF * dE)[:, None, None] * (outer + np.transpose(outer, (0, 2, 1)))
+             + (F * ddE)[:, None, None] * np.einsum("qi,qj->qij", gd, gd) - (F * dE)[:, None, None] * Hd)
+        if psd:
+            lam, V = np.linalg.eigh(H)
+            H = np.einsum("qij,qj,qkj->qik", V, np.maximum(lam, 0.0), V)
+        dof = np.where(np.repeat(verts, 3, axis=1) >= 0, 3 * np.repeat(verts, 3, axis=1) + np.tile(np.arange(3), L), -1)
+        rows = np.broadcast_to(dof[:, :, None], H.shape).reshape(-1)
+        cols = np.broadcast_to(dof[:, None, :], H.shape).reshape(-1)
+        ok = (rows >= 0) & (cols >= 0)
+        return sp.csr_matrix((H.reshape(-1)[ok], (rows[ok], cols[ok])), shape=(n, n))
+
+
 class TeethProxy(ContactTerm):
     """An ellipsoid carried by a bone that flesh vertices may not enter.
 
@@ -490,7 +750,7 @@ class Contacts(ContactTerm):
 
     @property
     def lips(self):
-        return next((t for t in self.terms if isinstance(t, LipContact)), None)
+        return next((t for t in self.terms if isinstance(t, (LipContact, SmoothLipContact))), None)
 
     @property
     def teeth(self) -> list:

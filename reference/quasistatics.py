@@ -585,7 +585,7 @@ class MuscleSimulation:
 
 
 def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness: float = 200.0,
-                     clear_rig_shapes: bool = True):
+                     clear_rig_shapes: bool = True, lips: str = "pairs"):
     """Lip-lip contact between the skin triangles of the two lips, and two teeth proxies.
 
     Parameters
@@ -613,7 +613,13 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
     smile, crushed 23 tets inside out at the answer and held Newton to linear convergence).  The
     free flesh vertices within 2.5 cm of the mouth are tested against them.
     """
-    from .collisions import Contacts, LipContact, TeethProxy, lip_triangles
+    from .collisions import (
+        Contacts,
+        LipContact,
+        SmoothLipContact,
+        TeethProxy,
+        lip_triangles,
+    )
 
     groups = getattr(model, "groups", None) or {}
     if lip_groups is None and "lip_upper" in groups and "lip_lower" in groups:
@@ -624,7 +630,12 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
         raise InputError("default_contacts: the model names no 'lip_upper' / 'lip_lower' vertex groups (or has no "
                          "triangles); pass lip_groups and triangles")
     up, lo = (np.asarray(g, np.int64) for g in lip_groups)
-    lips = LipContact(lip_triangles(triangles, up), lip_triangles(triangles, lo), stiffness, rest=anatomy.X)
+    if lips == "pairs":
+        lips = LipContact(lip_triangles(triangles, up), lip_triangles(triangles, lo), stiffness, rest=anatomy.X)
+    elif lips == "smooth":
+        lips = SmoothLipContact(lip_triangles(triangles, up), lip_triangles(triangles, lo), anatomy.X, stiffness)
+    else:
+        raise InputError(f"default_contacts: lips must be 'pairs' or 'smooth', got {lips!r}")
     X = anatomy.X
     mouth = np.concatenate([up, lo])
     centre = X[mouth].mean(axis=0)
