@@ -249,19 +249,6 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
     del g, renderer
     if not differenced:
         del S  # and with it the Jacobian's forces (a GB at the paper's scale): the fit builds its own
-    if fit:
-        from reference.face import MuscleFace
-        from reference.fitting import fit_geometry
-
-        target = rig.evaluate(rig.weights(**FIT_TARGET), j)  # the rig's skin at another expression
-        face = MuscleFace(sim)
-        w0 = np.concatenate([b, j])
-        with stage(row, "fit_iteration"):
-            fitted = fit_geometry(face, target, pose0=w0, max_iter=1)
-        row["fit_rms_before_mm"] = float(10 * np.sqrt(np.mean(np.sum((res.X[:anat.n_skin] - target) ** 2, axis=1))))
-        row["fit_rms_after_mm"] = 10 * fitted.report["rms_error"]
-        row["fit_evaluations"] = int(fitted.result.nfev)
-        del face, fitted
     if compare:
         X = res.X
         F = sim.fvm.deformation_gradients(X)
@@ -294,7 +281,7 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
                 row.setdefault("backend_difference", {})[backend] = float(
                     np.abs(answer - reference_answer).max() / np.abs(reference_answer).max())
             del answer
-        del rhs, reference_answer
+        del rhs, reference_answer, Hm, F
         if differenced:
             h, cols = 1e-4, np.linspace(0, rig.n_shapes - 1, fd_columns).astype(int)
             t = time.perf_counter()
@@ -308,6 +295,20 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
                 err = max(err, float(np.abs((Xp - Xm) / (2 * h) - col).max() / max(np.abs(col).max(), 1e-12)))
             row["jacobian_fd"] = (time.perf_counter() - t) * (rig.n_shapes + 6) / len(cols)
             row["jacobian_fd_error"] = err
+    if differenced:
+        del S
+    if fit:
+        from reference.face import MuscleFace
+        from reference.fitting import fit_geometry
+
+        target = rig.evaluate(rig.weights(**FIT_TARGET), j)  # the rig's skin at another expression
+        face = MuscleFace(sim)
+        w0 = np.concatenate([b, j])
+        with stage(row, "fit_iteration"):
+            fitted = fit_geometry(face, target, pose0=w0, max_iter=1)
+        row["fit_rms_before_mm"] = float(10 * np.sqrt(np.mean(np.sum((res.X[:anat.n_skin] - target) ** 2, axis=1))))
+        row["fit_rms_after_mm"] = 10 * fitted.report["rms_error"]
+        row["fit_evaluations"] = int(fitted.result.nfev)
     row["peak_gb"] = max(v for k, v in row.items() if k.endswith("_peak_gb"))
     return row
 

@@ -31,6 +31,12 @@ chained through ``u`` (linear in the coordinates) and ``n`` (bilinear in the edg
 of the positions, and its Hessian is exact, so the quasistatic derivatives of
 :mod:`reference.sensitivities` are exact while the same pairs stay in contact.
 
+Lips without pairs.  :class:`SmoothLipContact` pushes each lip vertex out of a smooth implicit
+surface of the other lip (a moving-least-squares mean of its triangles' planes within a radius
+``h``) instead of out of one paired triangle's plane: its energy is one C2 function of the
+positions, with nothing to choose, freeze or drop, at the price of a distance averaged over
+``h`` (``default_contacts(..., lips="smooth")``; the pairs stay the default).
+
 Teeth.  Each set of teeth is a smooth proxy, an ellipsoid carried by its bone (upper teeth:
 cranium, lower teeth: jaw).  In the bone's rest frame ``y = R^T (x - t)`` (``(R, t)`` the bone's
 transform), ``phi(x) = 1 - |A (y - c)|^2`` is positive inside; a flesh vertex inside pays

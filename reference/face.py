@@ -111,6 +111,12 @@ class MuscleFace(BlendshapeFace):
                 Sensitivity(self.sim, last, *last.controls)
             dp = np.concatenate([b - last.controls[0], j - last.controls[1]])
             starts.append(last.X + sens.jvp(dp).reshape(-1, 3))
+            # the last state's derivatives and factors have done their work (the predictor): freed
+            # before the new solve builds its own (at 1.47M tets they are 4-5 GB: the fit's peak was
+            # the solve's plus these).  Derivatives asked for there again are built afresh.
+            del sens
+            self._sens = None
+            _release_factors(last)
         t0 = time.perf_counter()
         result = self.sim.solve(b, j, warm="last", raise_on_failure=False, starts=starts, **self.options)
         log.info(f"    simulated face: {result.message} in {result.iterations} Newton steps, "
@@ -140,7 +146,8 @@ class MuscleFace(BlendshapeFace):
 
     def jacobian(self, w) -> np.ndarray:
         """``E dX/dw``, shape (3V, K + 6)."""
-        return self.sensitivity(w).dX_dp()[: 3 * self.sim.anatomy.n_skin]
+        # a copy of the skin's rows, not a view that would keep the whole flesh's dX/dp alive
+        return self.sensitivity(w).dX_dp()[: 3 * self.sim.anatomy.n_skin].copy()
 
     def vjp(self, w, v) -> np.ndarray:
         """``(E dX/dw)^T v`` by one adjoint solve with the kept factorisation (Sec. 7), shape (K + 6,)."""
@@ -201,3 +208,13 @@ def rigid_jacobian(x, theta) -> tuple[np.ndarray, np.ndarray]:
     d_theta = np.einsum("kab,vb->vak", dR, x)  # (V, 3, 3)
     d_t = np.broadcast_to(np.eye(3), (len(x), 3, 3))
     return np.concatenate([d_theta, d_t], axis=2).reshape(-1, 6), euler_rotation(theta)
+
+
+def _release_factors(result) -> None:
+    """Free a solve's kept factorisation and exact Hessian (a :class:`Sensitivity` made from it
+    afterwards builds them again: the same derivatives, one factorisation later)."""
+    solver = result.factorisation
+    result.factorisation = result.hessian = None
+    for s in (solver, getattr(solver, "P", None), getattr(solver, "_direct", None)):
+        if s is not None and hasattr(s, "close"):
+            s.close()
