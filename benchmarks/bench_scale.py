@@ -22,7 +22,8 @@ each (a least-squares fit of log time against log tets).  Side by side, in the s
 element stiffness against JAX's per-tet Hessian of the same energy (``jit(vmap(hessian))``,
 if JAX is installed) and against a per-element Python loop; the full Jacobian against central
 finite differences (two columns, scaled); the Newton step against the bare factorisation of its
-matrix; PARDISO against SuperLU on the Newton matrix (every backend of ``SPDSolver``).
+matrix; PARDISO against SuperLU and CHOLMOD on the Newton matrix (every backend of ``SPDSolver``
+that imports), its factorisation and a block solve of ``dX/dp``'s width.
 
 The muscle tracks are weighted by volume (``track_weighting="volume"``, ``--tracks``): with a
 spring of the same stiffness at every muscle vertex (``--tracks vertex``, Eq. 5 as the paper
@@ -31,7 +32,7 @@ so each rung would solve a different problem (at 500k tets the smile inverted 80
 mouth corners and took 16 Newton steps instead of 6).
 
     python benchmarks/bench_scale.py                        # 30k, 150k, 500k; 20 and 146 shapes
-    python benchmarks/bench_scale.py --sizes 1.5M --shapes 146 --no-fit --newton   # about 25 minutes, 19 GB
+    python benchmarks/bench_scale.py --sizes 1.5M --shapes 146 --fd-columns 0   # about 25 minutes, 16.4 GB
     python benchmarks/bench_scale.py --columns 15 --shapes 20   # a quick run on a tiny face
 
 Results go to ``--json`` (default ``bench_scale.json``); ``benchmarks/README.md`` holds the
