@@ -50,6 +50,28 @@ def test_muscle_face_jacobian_and_reuse(faces):
     assert 1e-3 < gap < 1.0
 
 
+def test_muscle_face_frees_the_last_state_before_the_next_solve(tiny):
+    # a fit's memory: the factors and derivatives of the last state are freed once the next
+    # state's predictor is computed (at 1.47M tets they kept a fit iteration 4-5 GB above the
+    # solve's peak); derivatives asked for there again are rebuilt, and equal
+    r = rig.Rig.from_model(tiny)
+    mf = face.MuscleFace(qs.MuscleSimulation(anatomy.Anatomy.from_model(tiny), r))
+    w0 = controls(r)
+    J0 = mf.jacobian(w0)
+    assert J0.flags.owndata and J0.base is None  # a copy of the skin's rows, not a view of dX/dp
+    first = mf._result
+    assert first.factorisation is not None and first.hessian is not None
+    solver = first.factorisation
+    w1 = w0.copy()
+    w1[r.names.index("AU12_L")] += 0.1
+    mf.evaluate(w1)
+    assert first.factorisation is None and first.hessian is None  # freed ...
+    assert all(getattr(s, "closed", True) for s in (solver, getattr(solver, "P", None), getattr(solver, "_direct", None))
+               if s is not None)
+    assert mf._result is not first and mf._result.factorisation is not None  # ... the new state's kept
+    np.testing.assert_allclose(mf.jacobian(w0), J0, rtol=0, atol=1e-8 * np.abs(J0).max())  # rebuilt, equal
+
+
 def test_vjp_is_the_transposed_jacobian(faces):
     """Both faces' vjp (the muscle face's by one adjoint solve) equal J^T v."""
     v = np.random.default_rng(5).standard_normal(3 * faces[0].rig.neutral.shape[0])
