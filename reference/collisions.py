@@ -629,22 +629,31 @@ class SmoothLipContact(ContactTerm):
         Ds = cov[q] * self.full
         dq = d[q]
         gd = (GN - dq[:, None] * GD) / Ds[:, None]
-        Hd = (HN - dq[:, None, None] * HD - np.einsum("qi,qj->qij", gd, GD) - np.einsum("qi,qj->qij", GD, gd)) \
-            / Ds[:, None, None]
-        gc, Hc = GD / self.full, HD / self.full
         F, dF, ddF, E, dE, ddE = (v[q] for v in (F, dF, ddF, E, dE, ddE))
-        outer = np.einsum("qi,qj->qij", gc, gd)
-        H = ((ddF * E)[:, None, None] * np.einsum("qi,qj->qij", gc, gc) + (dF * E)[:, None, None] * Hc
-             - (dF * dE)[:, None, None] * (outer + np.transpose(outer, (0, 2, 1)))
-             + (F * ddE)[:, None, None] * np.einsum("qi,qj->qij", gd, gd) - (F * dE)[:, None, None] * Hd)
+        # the Hessian of F(c) P(s_on - d) with c = D / full and d = N / D (k is inside P):
+        #   F'' P dc dc^T + F' P d2c - F' P' (dc dd^T + dd dc^T) + F P'' dd dd^T - F P' d2d,
+        #   d2d = (HN - d HD - dd dD^T - dD dd^T) / D:
+        # the outer products of (dc, dd) as one batched product, then the sums' Hessians
+        G = np.stack([GD / self.full, gd], axis=2)  # (Q, W, 2)
+        C = np.empty((Q, 2, 2))
+        C[:, 0, 0], C[:, 1, 1] = ddF * E, F * ddE
+        C[:, 0, 1] = C[:, 1, 0] = -dF * dE
+        H = G @ C @ np.transpose(G, (0, 2, 1))
+        fc = F * dE / Ds
+        sym = gd[:, :, None] * GD[:, None, :]
+        H += fc[:, None, None] * (sym + np.transpose(sym, (0, 2, 1)))
+        H += (dF * E / self.full + fc * dq)[:, None, None] * HD - fc[:, None, None] * HN
         if psd:
             lam, V = np.linalg.eigh(H)
-            H = np.einsum("qij,qj,qkj->qik", V, np.maximum(lam, 0.0), V)
-        dof = np.where(np.repeat(verts, 3, axis=1) >= 0, 3 * np.repeat(verts, 3, axis=1) + np.tile(np.arange(3), L), -1)
-        rows = np.broadcast_to(dof[:, :, None], H.shape).reshape(-1)
-        cols = np.broadcast_to(dof[:, None, :], H.shape).reshape(-1)
-        ok = (rows >= 0) & (cols >= 0)
-        return sp.csr_matrix((H.reshape(-1)[ok], (rows[ok], cols[ok])), shape=(n, n))
+            H = (V * np.maximum(lam, 0.0)[:, None, :]) @ np.transpose(V, (0, 2, 1))  # (a batched product:
+            # a three-operand einsum here was half of a Newton step on the ICT face's pressed lips)
+        # only the real corners (a vertex's list is padded to the longest one's)
+        dof = 3 * np.repeat(verts, 3, axis=1) + np.tile(np.arange(3), L)
+        real = np.repeat(verts >= 0, 3, axis=1)
+        mask = real[:, :, None] & real[:, None, :]
+        rows = np.broadcast_to(dof[:, :, None], H.shape)[mask]
+        cols = np.broadcast_to(dof[:, None, :], H.shape)[mask]
+        return sp.csr_matrix((H[mask], (rows, cols)), shape=(n, n))
 
 
 class TeethProxy(ContactTerm):
