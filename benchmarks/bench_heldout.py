@@ -4,7 +4,8 @@ at full and half strength by the free rig, the rig in [0, 1] and the simulated f
 evaluations, iterations and time, printed as a Markdown table and written as JSON.
 
     python benchmarks/bench_heldout.py [--ict PATH] [--targets mouthLeft,mouthClose] [--strengths 1,0.5]
-                                       [--iterations 5] [--models free,bounded,muscle] [--json out.json]
+                                       [--iterations 5] [--models free,bounded,muscle] [--lips pairs]
+                                       [--json out.json]
 
 The whole table (12 targets, three models) takes about an hour here; one target without the
 muscle model a minute.
@@ -31,6 +32,8 @@ def main(argv=None) -> list:
     p.add_argument("--strengths", default="1,0.5", help="strengths, comma-separated")
     p.add_argument("--iterations", type=int, default=5, help="dogleg iterations of each muscle fit")
     p.add_argument("--models", default="free,bounded,muscle", help="models, comma-separated")
+    p.add_argument("--lips", choices=("pairs", "smooth"), default="pairs",
+                   help="the lip contact of the simulated face (reference.quasistatics.default_contacts)")
     p.add_argument("--json", default=None, help="write the rows here")
     args = p.parse_args(argv)
     if not Path(args.ict).is_file():
@@ -41,7 +44,7 @@ def main(argv=None) -> list:
     models = [m for m in args.models.split(",") if m]
     t0 = time.perf_counter()
     log_progress(logging.INFO)
-    h = heldout.make_heldout(args.ict, names=tuple(heldout.MOUTH_HELD_OUT))
+    h = heldout.make_heldout(args.ict, names=tuple(heldout.MOUTH_HELD_OUT), lips=args.lips)
     print(f"the rig without {', '.join(heldout.MOUTH_HELD_OUT)}: {h.simulation.anatomy.quality()}; "
           f"{time.perf_counter() - t0:.0f} s", flush=True)
     rows = []

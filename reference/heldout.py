@@ -93,8 +93,9 @@ class HeldOut:
     mouth: np.ndarray
 
 
-def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric") -> HeldOut:
-    """The ICT rig built without ``names``, with its anatomy (``"volumetric"`` or ``"prisms"``)."""
+def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", lips: str = "pairs") -> HeldOut:
+    """The ICT rig built without ``names``, with its anatomy (``"volumetric"`` or ``"prisms"``) and
+    its lip contact (``"pairs"`` or ``"smooth"``: :func:`reference.quasistatics.default_contacts`)."""
     model = ict.from_ict(ict_path, hold_out=names)
     if flesh == "volumetric":
         a = volumetric.build_volumetric(model)
@@ -103,7 +104,7 @@ def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric") -> H
     else:
         raise InputError(f"flesh must be 'volumetric' or 'prisms', got {flesh!r}")
     rig = Rig.from_model(model)
-    contacts = quasistatics.default_contacts(a, model)
+    contacts = quasistatics.default_contacts(a, model, lips=lips)
     sim = quasistatics.MuscleSimulation(a, rig, collisions=contacts)
     return HeldOut(model, rig, sim, face.BlendshapeFace(rig), face.MuscleFace(sim, max_iter=60), mouth_region(model))
 

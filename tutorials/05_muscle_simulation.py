@@ -97,14 +97,44 @@ checks["lips pressed: contacts"] = len(pairs)
 assert len(pairs) > 0
 
 # %% [markdown]
+# ## Step 2b: contact without pairs
+#
+# The lip contact above pairs each lip vertex with one triangle of the other lip and freezes the
+# pairs during Newton's line search, so which pairs a solve ends with can depend on where it came
+# from.  `default_contacts(..., lips="smooth")` replaces the paired triangle's plane by a smooth
+# implicit surface of the other lip, the weighted mean of its triangles' planes within a radius
+# $h$ (three lip edges):
+#
+# $$d(p) = \frac{\sum_t \psi_t\,(p - c_t)\cdot m_t / 2}{\sum_t \psi_t A_t},\qquad
+#   \psi_t = \left(1 - |p - c_t|^2/h^2\right)^3_+,$$
+#
+# ($c_t$ the centroid, $m_t$ twice the area times the normal, $A_t$ the rest area), and fades the
+# penalty out where the other lip's coverage $\sum_t \psi_t A_t$ runs out.  The energy is one C2
+# function of $X$: nothing to pair or freeze.  The same pressed lips:
+
+# %%
+smooth = qs.MuscleSimulation(anat, rig, collisions=qs.default_contacts(anat, model, lips="smooth"))
+res_s = smooth.solve(*poses["lips pressed"])
+pushed, d = smooth.problem.collisions.lips.active(res_s.X)
+gap = np.abs(res_s.X - results["lips pressed"].X).max()
+print(f"lips pressed, contact without pairs: {res_s.iterations} Newton steps (with pairs "
+      f"{results['lips pressed'].iterations}), {len(pushed)} lip vertices pushed; the two answers differ by "
+      f"{10 * gap:.2f} mm at most (two models of contact, not round-off)")
+checks["lips pressed, smooth contact: Newton steps"], checks["lips pressed, smooth contact: residual"] = \
+    res_s.iterations, res_s.residual
+checks["lips pressed, smooth contact: pushed"] = len(pushed)
+assert res_s.converged and len(pushed) > 0
+
+# %% [markdown]
 # ## Step 3: a picture
 #
-# The simulated smile and pressed lips, and their muscles coloured by activation.
+# The simulated smile and pressed lips (with both contacts), and their muscles coloured by
+# activation.
 
 # %%
 skins = [results[n].X[:anat.n_skin] for n in poses]
-path = viz.render_faces(OUT / "05_simulated.png", skins, model.triangles, model.albedo, titles=list(poses),
-                        mouth=viz.mouth_loop(model))
+path = viz.render_faces(OUT / "05_simulated.png", skins + [res_s.X[:anat.n_skin]], model.triangles, model.albedo,
+                        titles=list(poses) + ["lips pressed, no pairs"], mouth=viz.mouth_loop(model))
 path2 = viz.render_anatomy(OUT / "05_activations.png", skins, model.triangles, [results[n].X for n in poses],
                            anat.tets, anat.muscle_tet_lists(), anat.muscle_names, titles=list(poses), view="front",
                            activations=[sim.muscles.activations(*p) for p in poses.values()])
