@@ -138,6 +138,30 @@ def signed_distance(p, x0, x1, x2, derivatives: int = 0):
     return s, bary, grad, hess
 
 
+def _c2_penalty(g, k: float, delta: float):
+    """``E(g)``, ``E'(g)``, ``E''(g)`` of the lips' C2 penalty (module docstring): 0 for
+    ``g <= 0``, ``k g^3 / (6 delta)`` up to ``delta``, quadratic beyond."""
+    g = np.maximum(g, 0.0)
+    e = delta
+    cubic = g < e
+    E = np.where(cubic, g ** 3 / (6 * e), g * g / 2 - e * g / 2 + e * e / 6)
+    dE = np.where(cubic, g * g / (2 * e), g - e / 2)
+    ddE = np.where(cubic, g / e, 1.0)
+    return k * E, k * dE, k * ddE
+
+
+def _near_rows(X, verts, tris, radius: float):
+    """For each side (0: the upper lip's vertices against the lower lip's triangles, 1: the
+    reverse), every vertex and triangle of the other lip whose centroid is within ``radius``:
+    yields ``(side, rows (R, 4) of (p, x0, x1, x2), each triangle's place in its lip (R,))``."""
+    for side in (0, 1):
+        v, t = verts[side], tris[1 - side]
+        if not len(v) or not len(t):
+            continue
+        near = cKDTree(X[v]).sparse_distance_matrix(cKDTree(X[t].mean(axis=1)), radius, output_type="ndarray")
+        yield side, np.column_stack([v[near["i"]], t[near["j"]]]), near["j"]
+
+
 class ContactTerm:
     """The interface of a contact term, written once: every term (and their sum, :class:`Contacts`)
     has all of these, so the solver and the derivatives call them without asking.
@@ -306,15 +330,9 @@ class LipContact(ContactTerm):
 
     def _pair(self, X: np.ndarray, hysteresis: bool) -> None:
         rows, ranks = [], []
-        for side in (0, 1):
-            verts, tri = self.verts[side], self.tri[1 - side]
-            if not len(verts) or not len(tri):
-                continue
-            # every (vertex, triangle) of the other lip whose centroid is within reach
-            near = cKDTree(X[verts]).sparse_distance_matrix(cKDTree(X[tri].mean(axis=1)), self.reach,
-                                                            output_type="ndarray")
-            rows.append(np.column_stack([verts[near["i"]], tri[near["j"]]]))
-            ranks.append(side * len(self.tri[0]) + near["j"])  # ties go to the first triangle
+        for side, r, place in _near_rows(X, self.verts, self.tri, self.reach):
+            rows.append(r)
+            ranks.append(side * len(self.tri[0]) + place)  # ties go to the first triangle
         P = np.concatenate(rows).astype(np.int64) if rows else np.zeros((0, 4), np.int64)
         if not len(P):
             self.pairs = P
@@ -348,13 +366,7 @@ class LipContact(ContactTerm):
     def _penalty(self, s, onset=None):
         """``E(g)``, ``E'(g)``, ``E''(g)`` of the C2 penalty at ``g = s_on - s`` (module docstring;
         ``s_on`` is each pair's onset, ``delta`` away from the lip corners)."""
-        g = np.maximum((self.onset if onset is None else onset) - s, 0.0)
-        e = self.delta
-        cubic = g < e
-        E = np.where(cubic, g ** 3 / (6 * e), g * g / 2 - e * g / 2 + e * e / 6)
-        dE = np.where(cubic, g * g / (2 * e), g - e / 2)
-        ddE = np.where(cubic, g / e, 1.0)
-        return self.k * E, self.k * dE, self.k * ddE
+        return _c2_penalty((self.onset if onset is None else onset) - s, self.k, self.delta)
 
     def energy(self, X) -> float:
         return float(self._penalty(self.distances(X))[0].sum())
@@ -472,16 +484,10 @@ class SmoothLipContact(ContactTerm):
         """Every (vertex of one lip, triangle of the other) within ``h``: the vertex, the
         triangle's corners and rest area, and which side (0: upper-lip vertices)."""
         rows, areas, sides = [], [], []
-        for side in (0, 1):
-            verts, tri = self.verts[side], self.tri[1 - side]
-            if not len(verts) or not len(tri):
-                continue
-            near = cKDTree(X[verts]).sparse_distance_matrix(cKDTree(X[tri].mean(axis=1)), self.h,
-                                                            output_type="ndarray")
-            r = np.column_stack([verts[near["i"]], tri[near["j"]]])
+        for side, r, place in _near_rows(X, self.verts, self.tri, self.h):
             own = (r[:, 1:] == r[:, :1]).any(axis=1)  # a corner vertex in both lips: not its own triangles
             rows.append(r[~own])
-            areas.append(self.area[1 - side][near["j"]][~own])
+            areas.append(self.area[1 - side][place][~own])
             sides.append(np.full((~own).sum(), side))
         if not rows:
             return np.zeros((0, 4), np.int64), np.zeros(0), np.zeros(0, np.int64)
@@ -549,13 +555,7 @@ class SmoothLipContact(ContactTerm):
         return F, dF, ddF
 
     def _penalty(self, g):
-        g = np.maximum(g, 0.0)
-        e = self.delta
-        cubic = g < e
-        E = np.where(cubic, g ** 3 / (6 * e), g * g / 2 - e * g / 2 + e * e / 6)
-        dE = np.where(cubic, g * g / (2 * e), g - e / 2)
-        ddE = np.where(cubic, g / e, 1.0)
-        return self.k * E, self.k * dE, self.k * ddE
+        return _c2_penalty(g, self.k, self.delta)
 
     def distances(self, X) -> tuple[np.ndarray, np.ndarray]:
         """Per lip vertex (``vertices``): the implicit distance ``d`` and the coverage ``c``."""
