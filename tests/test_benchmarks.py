@@ -33,6 +33,10 @@ def test_scale_benchmark_runs_on_the_tiny_face(tmp_path, capsys):
     assert row["jacobian_fd_error"] < 1e-3 and row["adjoint_vs_forward"] < 1e-8
     assert row["stiffness_jax"] is None or row["stiffness_jax_difference"] < 1e-12
     assert row["fit_rms_after_mm"] < row["fit_rms_before_mm"]  # the fit iteration moved toward its target
+    # every backend factorised and solved the Jacobian-wide block, and they agree
+    assert set(row["block_solve_by"]) == set(row["factor_by"]) and "splu" in row["factor_by"]
+    assert all(v < 1e-10 for v in row.get("backend_difference", {}).values())
+    assert len(row.get("backend_difference", {})) == len(row["factor_by"]) - 1
     assert "growth exponents" not in out  # one size: no slope to fit
     assert "render of a" in out and "-vertex" in out
     saved = json.loads(out_json.read_text())
