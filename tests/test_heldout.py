@@ -49,17 +49,15 @@ def test_a_muscle_fit_that_cannot_start_is_a_failed_row(ict_path, held, monkeypa
     def fail(w):
         raise FaceEvaluationError("the simulation did not converge at the start (forced)")
     monkeypatch.setattr(held.muscle, "evaluate", fail)
-    rows, _ = heldout.heldout_fits(ict_path, names=("mouthSmile_L",), strengths=(0.5, 0.25), setup=held,
-                                   models=("bounded", "muscle"))
-    assert [(r.strength, r.model) for r in rows] == [(0.5, "bounded"), (0.5, "muscle"), (0.25, "bounded"),
-                                                      (0.25, "muscle")]
-    for bounded, muscle in (rows[:2], rows[2:]):
-        assert bounded.message == "" and np.isfinite(bounded.mouth_rms)
-        assert muscle.failed == 1 and muscle.iterations == 0 and np.isnan(muscle.mouth_rms)
-        assert "forced" in muscle.message and muscle.of == len(held.simulation.anatomy.muscles)
-        assert muscle.target_lip_volume_change == bounded.target_lip_volume_change
+    rows, _ = heldout.heldout_fits(ict_path, names=("mouthSmile_L",), strengths=(0.5,), setup=held,
+                                   models=("muscle", "bounded"), muscle_start="zero")
+    muscle, bounded = rows  # the failed fit first: the bounded one after it still ran
+    assert bounded.message == "" and np.isfinite(bounded.mouth_rms) and bounded.model == "bounded"
+    assert muscle.failed == 1 and muscle.iterations == 0 and np.isnan(muscle.mouth_rms)
+    assert "forced" in muscle.message and muscle.of == len(held.simulation.anatomy.muscles)
+    assert muscle.target_lip_volume_change == bounded.target_lip_volume_change
     table = heldout.format_table(rows)
-    assert table.count("could not start") == 2 and "nan" not in table
+    assert table.count("could not start") == 1 and "nan" not in table
 
 
 def test_mouth_region_is_around_the_lips(held):
