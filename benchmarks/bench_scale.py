@@ -248,8 +248,6 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
     del J, r
     differenced = compare and fd_columns and row["tets"] <= fd_max_tets
     del g, renderer
-    if not differenced:
-        del S  # and with it the Jacobian's forces (a GB at the paper's scale): the fit builds its own
     if compare:
         X = res.X
         F = sim.fvm.deformation_gradients(X)
@@ -296,8 +294,7 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
                 err = max(err, float(np.abs((Xp - Xm) / (2 * h) - col).max() / max(np.abs(col).max(), 1e-12)))
             row["jacobian_fd"] = (time.perf_counter() - t) * (rig.n_shapes + 6) / len(cols)
             row["jacobian_fd_error"] = err
-    if differenced:
-        del S
+    del S  # and with it the Jacobian's forces (a GB at the paper's scale): the fit builds its own
     if fit:
         from reference.face import MuscleFace
         from reference.fitting import fit_geometry

@@ -92,6 +92,11 @@ def lip_triangles(triangles: np.ndarray, group: np.ndarray) -> np.ndarray:
     return triangles[inside[triangles].all(axis=1)]
 
 
+def _normal_jacobian(e1, e2) -> np.ndarray:
+    """``dn/dz`` of ``n = e1 x e2`` for ``z = (p, x0, x1, x2)``: ``-[e2]x dE1 + [e1]x dE2``, (P, 3, 12)."""
+    return np.einsum("pab,bi->pai", -skew(e2), _DE1) + np.einsum("pab,bi->pai", skew(e1), _DE2)
+
+
 def signed_distance(p, x0, x1, x2, derivatives: int = 0):
     """Signed distances of points to triangle planes, with gradient and Hessian on request.
 
@@ -125,8 +130,7 @@ def signed_distance(p, x0, x1, x2, derivatives: int = 0):
     Pm = _I3[None] - np.einsum("pi,pj->pij", nh, nh)  # (P, 3, 3)
     Pu = np.einsum("pij,pj->pi", Pm, u)
     f_n = Pu / nu[:, None]
-    # dn/dz = -[e2]x dE1 + [e1]x dE2, (P, 3, 12)
-    N = np.einsum("pab,bi->pai", -skew(e2), _DE1) + np.einsum("pab,bi->pai", skew(e1), _DE2)
+    N = _normal_jacobian(e1, e2)
     grad = nh @ _DU + np.einsum("pa,pai->pi", f_n, N)
     if derivatives == 1:
         return s, bary, grad
@@ -458,6 +462,7 @@ class SmoothLipContact(ContactTerm):
         self.tri = (np.asarray(triangles_upper, np.int64).reshape(-1, 3),
                     np.asarray(triangles_lower, np.int64).reshape(-1, 3))
         self.verts = (np.unique(self.tri[0]), np.unique(self.tri[1]))
+        self.vertices = np.union1d(*self.verts)  # every lip vertex tested (both lips), sorted
         self.rest = np.asarray(rest, dtype=float)
         self.k, self.delta = float(stiffness), float(delta)
         lo, hi = (float(v) for v in fade)
@@ -481,17 +486,16 @@ class SmoothLipContact(ContactTerm):
 
     # ------------------------------------------------------------------ per (vertex, triangle)
     def _near(self, X):
-        """Every (vertex of one lip, triangle of the other) within ``h``: the vertex, the
-        triangle's corners and rest area, and which side (0: upper-lip vertices)."""
-        rows, areas, sides = [], [], []
+        """Every (vertex of one lip, triangle of the other) within ``h``: rows ``(p, x0, x1, x2)``
+        and the triangles' rest areas."""
+        rows, areas = [], []
         for side, r, place in _near_rows(X, self.verts, self.tri, self.h):
             own = (r[:, 1:] == r[:, :1]).any(axis=1)  # a corner vertex in both lips: not its own triangles
             rows.append(r[~own])
             areas.append(self.area[1 - side][place][~own])
-            sides.append(np.full((~own).sum(), side))
         if not rows:
-            return np.zeros((0, 4), np.int64), np.zeros(0), np.zeros(0, np.int64)
-        return np.concatenate(rows).astype(np.int64), np.concatenate(areas), np.concatenate(sides)
+            return np.zeros((0, 4), np.int64), np.zeros(0)
+        return np.concatenate(rows).astype(np.int64), np.concatenate(areas)
 
     def _terms(self, X, P, A, derivatives: int):
         """``N_t``, ``D_t`` per row of ``P`` (and their gradients (R, 12), Hessians (R, 12, 12))."""
@@ -508,7 +512,7 @@ class SmoothLipContact(ContactTerm):
             return N, D
         dpsi, ddpsi = -3.0 * w ** 2, 6.0 * w  # d/dq, d^2/dq^2
         gq = 2.0 * u @ _DUC / self.h ** 2  # (R, 12)
-        Dm = np.einsum("rab,bi->rai", -skew(e2), _DE1) + np.einsum("rab,bi->rai", skew(e1), _DE2)  # (R, 3, 12)
+        Dm = _normal_jacobian(e1, e2)
         gsig = 0.5 * (m @ _DUC + np.einsum("ra,rai->ri", u, Dm))
         gpsi = dpsi[:, None] * gq
         gN = sigma[:, None] * gpsi + psi[:, None] * gsig
@@ -527,18 +531,13 @@ class SmoothLipContact(ContactTerm):
     # ------------------------------------------------------------------ per vertex
     def _sums(self, X):
         """The rows near ``X`` and, per lip vertex (``self.vertices``): ``d``, the coverage."""
-        P, A, _ = self._near(X)
+        P, A = self._near(X)
         N, D = self._terms(X, P, A, 0)
         idx = np.searchsorted(self.vertices, P[:, 0])
         Ns = np.bincount(idx, N, len(self.vertices)).astype(float)  # (an empty bincount is of ints)
         Ds = np.bincount(idx, D, len(self.vertices)).astype(float)
         d = np.divide(Ns, Ds, out=np.zeros_like(Ns), where=Ds > 0)
         return P, A, idx, d, Ds / self.full
-
-    @property
-    def vertices(self) -> np.ndarray:
-        """Every lip vertex that is tested (both lips), sorted."""
-        return np.union1d(*self.verts)
 
     def _onsets(self) -> np.ndarray:
         """Per vertex, the implicit distance below which it is pushed: ``delta``, or its rest

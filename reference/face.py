@@ -215,6 +215,5 @@ def _release_factors(result) -> None:
     afterwards builds them again: the same derivatives, one factorisation later)."""
     solver = result.factorisation
     result.factorisation = result.hessian = None
-    for s in (solver, getattr(solver, "P", None), getattr(solver, "_direct", None)):
-        if s is not None and hasattr(s, "close"):
-            s.close()
+    if solver is not None:
+        solver.close()

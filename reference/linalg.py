@@ -190,13 +190,13 @@ class SPDSolver:
         if not np.all(np.isfinite(A.data)):
             raise InputError("SPDSolver: matrix has non-finite entries")
         old = getattr(reuse, "_factor", None) if reuse is not None and not reuse.closed else None
-        same = (old is not None and reuse.backend == "cholmod" and reuse._pattern[0].shape == A.indptr.shape
+        same = (old is not None and reuse.backend == "cholmod" and reuse.mtype == 2
                 and np.array_equal(reuse._pattern[0], A.indptr) and np.array_equal(reuse._pattern[1], A.indices))
         if reuse is not None:
             reuse._factor, reuse.closed = None, True
         self._pattern = (A.indptr.copy(), A.indices.copy())
         try:
-            if same and reuse.mtype == 2:
+            if same:
                 old.cholesky_inplace(A)
                 self._factor, self.mtype, self.reused = old, 2, True
                 return
@@ -318,6 +318,12 @@ class RefinedSolver:
             X = X + self.P.solve(R)
         self._factorise()
         return self._direct.solve(B)
+
+    def close(self) -> None:
+        """Free both factorisations (the nearby one and the fallback's, if made)."""
+        self.P.close()
+        if self._direct is not None:
+            self._direct.close()
 
     def _factorise(self) -> None:
         """Factorise ``A`` itself (after freeing the nearby factors: one set in memory at a time)."""

@@ -629,13 +629,12 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
     if lip_groups is None or triangles is None:
         raise InputError("default_contacts: the model names no 'lip_upper' / 'lip_lower' vertex groups (or has no "
                          "triangles); pass lip_groups and triangles")
-    up, lo = (np.asarray(g, np.int64) for g in lip_groups)
-    if lips == "pairs":
-        lips = LipContact(lip_triangles(triangles, up), lip_triangles(triangles, lo), stiffness, rest=anatomy.X)
-    elif lips == "smooth":
-        lips = SmoothLipContact(lip_triangles(triangles, up), lip_triangles(triangles, lo), anatomy.X, stiffness)
-    else:
+    if lips not in ("pairs", "smooth"):
         raise InputError(f"default_contacts: lips must be 'pairs' or 'smooth', got {lips!r}")
+    up, lo = (np.asarray(g, np.int64) for g in lip_groups)
+    tri_up, tri_lo = lip_triangles(triangles, up), lip_triangles(triangles, lo)
+    lip_term = (LipContact(tri_up, tri_lo, stiffness, rest=anatomy.X) if lips == "pairs"
+                else SmoothLipContact(tri_up, tri_lo, anatomy.X, stiffness))
     X = anatomy.X
     mouth = np.concatenate([up, lo])
     centre = X[mouth].mean(axis=0)
@@ -643,7 +642,7 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
     is_free = np.ones(len(X), bool)
     is_free[anatomy.constrained] = False
     near = np.flatnonzero(is_free & (np.linalg.norm(X - centre, axis=1) < 2.5))
-    terms = [lips]
+    terms = [lip_term]
     shapes = _rig_skins(model, anatomy, near) if clear_rig_shapes else None
     for bone, dy in ((0, 0.45), (1, -0.45)):
         radii = np.array([0.55 * width, 0.45, 1.2])
