@@ -56,8 +56,8 @@ def main(argv=None) -> list:
             print(heldout.format_table(out).split("\n", 2)[2], flush=True)
     print(heldout.format_table(rows))
     if args.json:
-        keep = ("target", "strength", "model", "rms", "max", "mouth_rms", "mouth_max", "used", "of", "outside",
-                "lip_volume_change", "target_lip_volume_change", "failed", "iterations", "seconds", "message")
+        keep = ("target", "strength", "model", "rms", "max", "mouth_rms", "mouth_max", "mouth_crease", "used", "of",
+                "outside", "lip_volume_change", "target_lip_volume_change", "failed", "iterations", "seconds", "message")
         def plain(v):  # a fit that could not start has no errors: null in the JSON, not NaN
             return None if isinstance(v, float) and v != v else v
         Path(args.json).write_text(json.dumps([{k: plain(getattr(r, k)) for k in keep} for r in rows], indent=1))

@@ -20,7 +20,8 @@ the rig's frame) with three models:
 Each :class:`Row` reports the RMS and largest error over the face and in the mouth region (the
 skin within ``mouth_radius`` of the lips), the controls used (``|w| > 0.02``) and those outside
 [0, 1], the lips' volume change against the target's (one rule for all: the orbicularis oris
-tets of the harmonic extension of each surface), failed model evaluations, iterations and time.
+tets of the harmonic extension of each surface), how creased the fitted skin is in the mouth
+region (:func:`crease`), failed model evaluations, iterations and time.
 """
 
 from __future__ import annotations
@@ -34,11 +35,12 @@ from scipy.spatial import cKDTree
 
 from . import builder, face, fitting, ict, quasistatics, volumetric
 from .errors import FaceEvaluationError, InputError
+from .geometry import vertex_adjacency
 from .rig import Rig
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
-__all__ = ["MOUTH_HELD_OUT", "Row", "mouth_region", "lip_volume", "HeldOut", "make_heldout", "heldout_fits",
+__all__ = ["MOUTH_HELD_OUT", "Row", "mouth_region", "lip_volume", "crease", "HeldOut", "make_heldout", "heldout_fits",
            "format_table"]
 
 MOUTH_HELD_OUT = ("mouthRollLower", "mouthShrugUpper", "mouthSmile_L", "mouthStretch_R", "mouthClose", "mouthLeft")
@@ -55,6 +57,29 @@ def mouth_region(model, radius: float = 2.0) -> np.ndarray:
 def lip_volume(sim, X) -> float:
     """Volume (cm^3) of the orbicularis oris tets in the flesh state ``X (N, 3)``."""
     return sim.anatomy.muscle_volume(X, "orbicularis_oris")
+
+
+def crease(x, target, triangles, vertices=None) -> float:
+    """How creased a fitted surface is against its target: the RMS over ``vertices`` (all when
+    ``None``) of ``|e_v - mean_{u ~ v} e_u|``, the error ``e = x - target`` at a vertex less its
+    mean over the vertex's mesh neighbours (cm).
+
+    An error that varies smoothly over the surface (a blendshape fit's: a sum of smooth shapes)
+    has almost none of it (a rigid shift has none); a crease or a wave at the scale of the mesh's
+    edges, which the target does not have, shows as its depth.  It measures what "no crumpled
+    lips" asks for without a picture (which :func:`reference.viz` still draws)."""
+    x, target = np.asarray(x, dtype=float), np.asarray(target, dtype=float)
+    if x.shape != target.shape:
+        raise InputError(f"crease: x {x.shape} and target {target.shape} differ in shape")
+    A = vertex_adjacency(triangles, len(x))
+    degree = np.asarray(A.sum(axis=1)).ravel()
+    e = x - target
+    d = e - (A @ e) / np.maximum(degree, 1)[:, None]
+    d[degree == 0] = 0.0  # a vertex in no triangle has no neighbours to differ from
+    d = np.linalg.norm(d, axis=1)
+    if vertices is not None:
+        d = d[vertices]
+    return float(np.sqrt(np.mean(d ** 2)))
 
 
 @dataclass
@@ -74,6 +99,7 @@ class Row:
     failed: int  # model evaluations that failed
     iterations: int
     seconds: float
+    mouth_crease: float = float("nan")  # cm, :func:`crease` over the mouth region
     x: np.ndarray = field(default=None, repr=False)  # the fitted surface (V, 3)
     w: np.ndarray = field(default=None, repr=False)  # the fitted controls
     activations: np.ndarray = field(default=None, repr=False)  # of the muscle fit
@@ -182,7 +208,8 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
                                 float(np.sqrt(np.mean(err[h.mouth] ** 2))), float(err[h.mouth].max()), used, of,
                                 int(np.sum((w[:K] < -1e-6) | (w[:K] > 1 + 1e-6))), change, t_change,
                                 int(getattr(res, "failed", 0)), int(getattr(res, "nit", getattr(res, "nfev", 0))),
-                                seconds, fit.x, w, act, flesh))
+                                seconds, crease(fit.x, target, h.model.triangles, h.mouth), fit.x, w, act,
+                                flesh))
                 log.info("    " + format_table([rows[-1]]).splitlines()[-1])
     return rows, h
 
@@ -196,17 +223,18 @@ def _failed_row(name, strength, model, n_controls, t_change, seconds, message) -
 
 def format_table(rows: list[Row]) -> str:
     """A Markdown table of the rows (errors in mm)."""
-    head = ("| target | model | RMS / max (mm) | mouth RMS / max (mm) | used | outside [0, 1] | lip volume "
-            "(target) | failed | iterations | time (s) |\n|---|---|---|---|---|---|---|---|---|---|")
+    head = ("| target | model | RMS / max (mm) | mouth RMS / max (mm) | mouth crease (mm) | used | outside [0, 1] | "
+            "lip volume (target) | failed | iterations | time (s) |\n|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [head]
     for r in rows:
         if r.message:
-            lines.append(f"| {r.target} {r.strength:g} | {r.model} | could not start | - | - | - | - "
+            lines.append(f"| {r.target} {r.strength:g} | {r.model} | could not start | - | - | - | - | - "
                          f"({100 * r.target_lip_volume_change:+.1f}%) | {r.failed} | {r.iterations} | "
                          f"{r.seconds:.0f} |")
             continue
         lines.append(f"| {r.target} {r.strength:g} | {r.model} | {10 * r.rms:.2f} / {10 * r.max:.2f} | "
-                     f"{10 * r.mouth_rms:.2f} / {10 * r.mouth_max:.2f} | {r.used}/{r.of} | {r.outside} | "
+                     f"{10 * r.mouth_rms:.2f} / {10 * r.mouth_max:.2f} | {10 * r.mouth_crease:.3f} | {r.used}/{r.of} | "
+                     f"{r.outside} | "
                      f"{100 * r.lip_volume_change:+.1f}% ({100 * r.target_lip_volume_change:+.1f}%) | {r.failed} | "
                      f"{r.iterations} | {r.seconds:.0f} |")
     return "\n".join(lines)

@@ -95,3 +95,22 @@ def test_full_smile_solves_from_the_rig_warm_start(ict_path, held):
     assert (np.linalg.det(fvm.deformation_gradients(held.simulation.warm_start(b, j))) <= 0).sum() > 100
     res = held.simulation.solve(b, j, warm="rig", raise_on_failure=False, max_iter=60, tol=1e-9)
     assert res.converged, res.message
+
+
+def test_crease_measures_waves_at_the_scale_of_the_mesh_not_smooth_errors(small):
+    x0, tri = small.neutral, small.triangles
+    rng = np.random.default_rng(3)
+    assert heldout.crease(x0 + [0.3, -0.1, 0.2], x0, tri) < 1e-12  # a rigid shift has no crease
+    # a smooth error (a shape of the rig) has little; the same size of error as a wave across edges, much
+    smooth = 0.5 * small.blendshape_deltas[0] / np.abs(small.blendshape_deltas[0]).max()
+    wave = np.where((np.arange(len(x0)) % 2 == 0)[:, None], 1.0, -1.0) * np.abs(smooth)
+    assert np.linalg.norm(wave) == pytest.approx(np.linalg.norm(smooth))
+    c_smooth, c_wave = heldout.crease(x0 + smooth, x0, tri), heldout.crease(x0 + wave, x0, tri)
+    assert c_smooth > 0 and c_wave > 3 * c_smooth
+    # noise of depth 1 mm on some vertices: a crease of that order where it is
+    noisy = rng.choice(len(x0), 20, replace=False)
+    bump = np.zeros_like(x0)
+    bump[noisy, 2] = 0.1
+    assert 0.05 < heldout.crease(x0 + bump, x0, tri, noisy) <= 0.1
+    with pytest.raises(ValueError, match="differ in shape"):
+        heldout.crease(x0[:-1], x0, tri)
