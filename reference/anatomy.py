@@ -250,6 +250,23 @@ class Anatomy:
     def quality(self) -> TetQuality:
         return tet_quality(self.X, self.tets)
 
+    def skin_triangles(self) -> np.ndarray:
+        """The skin as triangles of the tet mesh, shape (F, 3): the boundary faces (in one tet
+        only) whose three corners are skin vertices (unoriented)."""
+        faces = np.sort(self.tets[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
+        unique, count = np.unique(faces, axis=0, return_counts=True)
+        boundary = unique[count == 1]
+        return boundary[(boundary < self.n_skin).all(axis=1)]
+
+    def skin_depth(self) -> np.ndarray:
+        """Each tet's depth under the skin at rest: its centroid's distance (cm) from the skin
+        triangles (:meth:`skin_triangles`), shape (T,)."""
+        import trimesh
+
+        skin = trimesh.Trimesh(self.X, self.skin_triangles(), process=False)
+        _, depth, _ = trimesh.proximity.closest_point(skin, self.X[self.tets].mean(axis=1))
+        return np.asarray(depth, dtype=float)
+
     def constrained_positions(self, j: np.ndarray) -> np.ndarray:
         """``X_C(j)``, shape (NX, 3): each constrained vertex moved rigidly with its bone."""
         R, t = jaw_transform(j, self.jaw_pivot)

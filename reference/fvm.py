@@ -18,6 +18,11 @@ so ``df/da_m = f_a,m``.  The stiffness ``H = d^2 E / dX^2 = -df/dX`` has the ele
 ``H_ab = vol sum_jl dP_ijkl G_aj G_bl`` (``G_a = grad phi_a`` at rest), assembled into a CSR
 matrix whose pattern is computed once: each Newton step only refills its ``data`` array.
 
+A tet's isotropic term may carry a factor ``s_t`` (``stiffness``): ``E = sum_t vol_t (s_t Psi_iso(F_t)
++ Psi_fibre(F_t))``, so its stress and its ``dP/dF`` scale with it too; a skin layer stiffer than
+the flesh under it is such a factor (:class:`reference.quasistatics.MuscleSimulation`
+``skin_stiffness``).
+
 Fibres: a tet may lie in several muscles; each (muscle, tet) pair adds its own fibre term with
 that muscle's direction and activation.  Shapes: ``X (N, 3)``, forces ``(N, 3)``, ``H (3N, 3N)``
 with rows ``3 v + axis``; activations ``a (M,)``.
@@ -46,10 +51,12 @@ class FVMMesh:
         The (muscle, tet) pairs: tet index, unit fibre direction, muscle index.
     n_muscles : int
     material : constitutive.Material
+    stiffness : ndarray, shape (T,), optional
+        A factor per tet (> 0) on the isotropic term (module docstring); default 1 everywhere.
     """
 
     def __init__(self, X_rest, tets, fibre_tets=None, fibre_dirs=None, fibre_muscle=None,
-                 n_muscles: int = 0, material: cm.Material = cm.Material()):
+                 n_muscles: int = 0, material: cm.Material = cm.Material(), stiffness=None):
         self.X_rest = np.asarray(X_rest, dtype=float)
         self.tets = np.asarray(tets, dtype=np.int64)
         self.material = material
@@ -60,6 +67,15 @@ class FVMMesh:
             raise InputError(f"tets: expected vertex indices in [0, {len(self.X_rest)}), got "
                              f"[{self.tets.min()}, {self.tets.max()}]")
         self.G, self.vol = tet_gradients(self.X_rest, self.tets)  # (T, 4, 3), (T,)
+        self.stiffness = None  # None: 1 everywhere (no product to take)
+        if stiffness is not None:
+            s = np.asarray(stiffness, dtype=float)
+            if s.shape != (len(self.tets),) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+                raise InputError(f"stiffness: expected one finite factor > 0 per tet ({len(self.tets)}), got "
+                                 f"shape {s.shape}" + (f", range [{s.min():g}, {s.max():g}]" if s.size else ""))
+            self.stiffness = s
+        # the isotropic term's weight per tet: its volume times its factor
+        self._iso_vol = self.vol if self.stiffness is None else self.vol * self.stiffness
         self.b = self._area_weighted_normals()  # (T, 4, 3)
         P = 0 if fibre_tets is None else len(fibre_tets)
         self.fibre_tets = np.zeros(0, np.int64) if fibre_tets is None else np.asarray(fibre_tets, np.int64)
@@ -79,11 +95,11 @@ class FVMMesh:
         self._build_pattern()
 
     @classmethod
-    def from_anatomy(cls, anatomy, material: cm.Material = cm.Material()) -> "FVMMesh":
+    def from_anatomy(cls, anatomy, material: cm.Material = cm.Material(), stiffness=None) -> "FVMMesh":
         d = anatomy.muscles
         counts = np.diff(d["muscle_tet_offsets"])
         return cls(anatomy.X, anatomy.tets, d["muscle_tets"], d["muscle_fibres"],
-                   np.repeat(np.arange(len(counts)), counts), len(counts), material)
+                   np.repeat(np.arange(len(counts)), counts), len(counts), material, stiffness)
 
     # ------------------------------------------------------------ set-up
     def vertex_volumes(self) -> np.ndarray:
@@ -129,7 +145,7 @@ class FVMMesh:
     def energy(self, X, a=None) -> float:
         """``E = sum_t vol_t Psi(F_t)`` with every (muscle, tet) fibre term (kPa cm^3)."""
         F = self.deformation_gradients(X)
-        total = (self.vol * cm.term_energy(cm.ISOTROPIC, F, material=self.material, check=False)).sum()
+        total = (self._iso_vol * cm.term_energy(cm.ISOTROPIC, F, material=self.material, check=False)).sum()
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
             total += (self.vol[self.fibre_tets]
@@ -140,6 +156,8 @@ class FVMMesh:
         """Per-tet first Piola-Kirchhoff stress ``P_t`` (all terms), shape (T, 3, 3)."""
         F = self.deformation_gradients(X)
         P = cm.term_first_piola(cm.ISOTROPIC, F, material=self.material, check=False)
+        if self.stiffness is not None:
+            P *= self.stiffness[:, None, None]
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
             Pf = cm.term_first_piola(cm.FIBRE, Ff, d, af, material=self.material, check=False)  # (P, 3, 3)
@@ -180,6 +198,8 @@ class FVMMesh:
         F = self.deformation_gradients(X)
         # the regrouped closed forms; tests hold them to term_first_piola_derivative (the oracle)
         dP = cm.isotropic_stiffness_psd(F, self.material) if psd else cm.isotropic_stiffness(F, self.material)
+        if self.stiffness is not None:  # a positive factor keeps the projected part PSD
+            dP *= self.stiffness[:, None, None, None, None]
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
             stiffness = cm.fibre_stiffness_psd if psd else cm.fibre_stiffness

@@ -389,6 +389,16 @@ class MuscleSimulation:
     activation_kind : {"smooth", "linear"}
     collisions : optional contact model (see :class:`QuasistaticProblem`), for example
         :func:`default_contacts` ``(anatomy, model)`` (lips and teeth)
+    skin_stiffness, skin_thickness : float
+        A skin layer: the isotropic term of every tet whose centroid lies within ``skin_thickness``
+        cm of the skin (:meth:`reference.anatomy.Anatomy.skin_depth`) is ``skin_stiffness`` times
+        stiffer (:class:`reference.fvm.FVMMesh` ``stiffness``).  The default 1 is the paper's one
+        flesh.  Why one might want it: the dermis is much stiffer than the fat under it, and a
+        stiff film on a soft base wrinkles at a wavelength of its own, ``2 pi h (E_f / 3 E_s)^(1/3)``
+        (Cerda and Mahadevan 2003, Phys. Rev. Lett. 90, 074302), while a uniform compressed solid
+        has no length scale to pick (Biot 1963, Appl. Sci. Res. A 12) and a mesh gives it its own.
+        Measured on the ICT face (README, "The real rig"), a layer of 2 mm, 30 times stiffer,
+        took a quarter of the fitted skin's creases away.
 
     A solve's answer is a function of its arguments: :meth:`solve` may start from the last
     converged state (``warm="last"``), but it converges to the tolerance and the contact pairs are
@@ -397,12 +407,20 @@ class MuscleSimulation:
     """
 
     def __init__(self, anatomy, rig, material: Material = Material(), track_stiffness=20.0,
-                 activation_kind: str = "smooth", collisions=None, track_weighting: str = "vertex"):
+                 activation_kind: str = "smooth", collisions=None, track_weighting: str = "vertex",
+                 skin_stiffness: float = 1.0, skin_thickness: float = 0.2):
         if track_weighting not in ("vertex", "volume"):
             raise InputError(f"track_weighting: expected 'vertex' or 'volume', got {track_weighting!r}")
+        for name, v in (("skin_stiffness", skin_stiffness), ("skin_thickness", skin_thickness)):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not v > 0 \
+                    or not np.isfinite(v):
+                raise InputError(f"{name}: expected a finite number > 0, got {v!r}")
         self.anatomy, self.rig = anatomy, rig
         self.muscles = anatomy.muscle_model(rig)
-        self.fvm = FVMMesh.from_anatomy(anatomy, material)
+        stiffness = None
+        if skin_stiffness != 1.0:  # the skin layer's tets (a factor on their isotropic term)
+            stiffness = np.where(anatomy.skin_depth() < skin_thickness, float(skin_stiffness), 1.0)
+        self.fvm = FVMMesh.from_anatomy(anatomy, material, stiffness)
         if isinstance(collisions, str):
             raise InputError("collisions: expected a contact model, got a string; build the default one with "
                              "default_contacts(anatomy, model)")

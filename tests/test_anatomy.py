@@ -233,3 +233,27 @@ def test_tet_quality_refuses_inverted_tets_naming_them(tiny):
         anatomy.tet_quality(a.X, tets)
     assert err.value.elements.tolist() == [3, 7]
     assert anatomy.tet_quality(a.X, a.tets).min_volume > 0
+
+
+def test_skin_triangles_and_depth(tiny):
+    a = anatomy.Anatomy.from_model(tiny)
+    tri = a.skin_triangles()
+    # the skin of the tet mesh is the model's skin surface, triangle for triangle
+    assert {tuple(t) for t in np.sort(tri, axis=1)} == {tuple(t) for t in np.sort(tiny.triangles, axis=1)}
+    depth = a.skin_depth()
+    assert depth.shape == (len(a.tets),) and depth.min() > 0
+    on_skin = (a.tets < a.n_skin).sum(axis=1) == 3  # tets with a face on the skin
+    assert depth[on_skin].max() < np.median(depth[~on_skin])
+    # a centroid's depth is at most its distance to the nearest skin vertex
+    from scipy.spatial import cKDTree
+    nearest, _ = cKDTree(a.X[:a.n_skin]).query(a.X[a.tets].mean(axis=1))
+    assert np.all(depth <= nearest + 1e-12) and np.any(depth < nearest - 1e-3)
+
+
+@pytest.mark.parametrize("kw", [{"skin_stiffness": 0.0}, {"skin_stiffness": -2.0}, {"skin_thickness": 0.0},
+                                {"skin_stiffness": float("inf")}, {"skin_stiffness": "stiff"}])
+def test_bad_skin_layer_is_named(tiny, kw):
+    from reference import quasistatics as qs
+    from reference.rig import Rig
+    with pytest.raises(ValueError, match=f"{next(iter(kw))}: expected a finite number > 0"):
+        qs.MuscleSimulation(anatomy.Anatomy.from_model(tiny), Rig.from_model(tiny), **kw)

@@ -165,3 +165,55 @@ def test_box_stretch_energy_closed_form():
 def test_bad_activations(mesh):
     with pytest.raises(ValueError, match=r"activations must have shape \(17,\)"):
         mesh.forces(mesh.X_rest, np.zeros(3))
+
+
+@pytest.fixture(scope="module")
+def layered(tiny):
+    # a factor per tet from 1 to 30, as a stiff skin layer would have (and varied within it)
+    a = anatomy.Anatomy.from_model(tiny)
+    s = np.random.default_rng(7).uniform(1.0, 30.0, len(a.tets))
+    return fvm.FVMMesh.from_anatomy(a, stiffness=s)
+
+
+@pytest.mark.parametrize("kind", ["compression", "inverted"])
+def test_per_tet_stiffness_forces_and_jacobian(layered, mesh, kind):
+    X = deformed(layered.X_rest, kind)
+    # the factor changes the answer (a check that could not tell them apart would pass anyway)
+    assert np.abs(layered.forces(X, ACT) - mesh.forces(X, ACT)).max() > 1.0
+    f = layered.forces(X, ACT).reshape(1, -1)
+    dirs = np.random.default_rng(8).standard_normal((3, X.size))
+    res = gc.check_jacobian(lambda x: layered.energy(x.reshape(-1, 3), ACT), -f, X.reshape(-1), tol=1e-6,
+                            directions=dirs, steps=SMALL_STEPS)
+    assert res.ok, str(res)
+    for psd in (False, True):
+        H = layered.hessian(X, ACT, psd=psd)
+        assert abs(H - H.T).max() <= 1e-10 * abs(H).max()
+    res = gc.check_jacobian(lambda x: layered.forces(x.reshape(-1, 3), ACT), layered.force_jacobian(X, ACT),
+                            X.reshape(-1), tol=1e-6, directions=dirs, steps=SMALL_STEPS)
+    assert res.ok, str(res)
+    # a positive factor keeps each tet's projected dP/dF PSD, so the projected Hessian too
+    Hp = layered.hessian(X, ACT, psd=True)
+    v = np.random.default_rng(9).standard_normal((X.size, 20))
+    assert np.einsum("ij,ij->j", v, Hp @ v).min() >= -1e-9 * abs(Hp).max()
+
+
+def test_per_tet_stiffness_scales_the_isotropic_term_only(mesh):
+    twice = fvm.FVMMesh(mesh.X_rest, mesh.tets, mesh.fibre_tets, mesh.fibre_dirs, mesh.fibre_muscle,
+                        mesh.n_muscles, stiffness=np.full(len(mesh.tets), 2.0))
+    X = deformed(mesh.X_rest, "stretch")
+    fibre_active = mesh.energy(X, ACT) - mesh.energy(X, 0 * ACT)
+    assert abs(fibre_active) > 1e-3  # the fibres' active part is there, and unchanged by the factor
+    assert twice.energy(X, ACT) - twice.energy(X, 0 * ACT) == pytest.approx(fibre_active, rel=1e-12)
+    F = mesh.deformation_gradients(X)
+    passive_iso = float((mesh.vol * cm.term_energy(cm.ISOTROPIC, F)).sum())
+    assert twice.energy(X, ACT) - mesh.energy(X, ACT) == pytest.approx(passive_iso, rel=1e-10)
+    np.testing.assert_allclose(twice.active_forces(X), mesh.active_forces(X), atol=1e-12)
+
+
+@pytest.mark.parametrize("bad", [np.ones(3), np.zeros(40), -np.ones(40), np.full(40, np.nan)])
+def test_bad_per_tet_stiffness(mesh, bad):
+    s = np.ones(len(mesh.tets))
+    s[:len(bad)] = bad if len(bad) == 40 else 1.0
+    s = bad if len(bad) == 3 else s
+    with pytest.raises(ValueError, match="stiffness: expected one finite factor > 0 per tet"):
+        fvm.FVMMesh(mesh.X_rest, mesh.tets, stiffness=s)

@@ -163,3 +163,22 @@ def test_dX_dp_in_blocks_is_the_same(state):
     whole = S.dX_dp()
     assert S.n_controls > 7
     np.testing.assert_allclose(S.dX_dp(block=7), whole, rtol=1e-12, atol=1e-14)
+
+
+def test_taylor_order_two_with_a_skin_layer(state):
+    # the whole chain with a skin layer 10 times stiffer (a factor per tet in the flesh's energy)
+    sim, b, j, res, _ = state
+    layered = qs.MuscleSimulation(sim.anatomy, sim.rig, collisions=sim.problem.collisions, skin_stiffness=10.0,
+                                  skin_thickness=0.3)
+    s = layered.fvm.stiffness
+    assert 0.1 * len(s) < (s == 10.0).sum() < 0.9 * len(s)  # a layer, not all or nothing
+    depth = sim.anatomy.skin_depth()
+    assert depth[s == 10.0].max() < 0.3 <= depth[s == 1.0].min()
+    r2 = layered.solve(b, j, X0=res.X, tol=1e-11)
+    assert np.abs(r2.X - res.X).max() > 1e-2  # the layer changes the answer
+    S2 = sens.Sensitivity(layered, r2, b, j)
+    K = sim.rig.n_shapes
+    dp = np.random.default_rng(4).uniform(-1, 1, K + 6) * np.concatenate([np.full(K, 0.5), [0.05] * 6])
+    out = gc.taylor_test(lambda q: solve_X(layered, q[:K], q[K:], r2.X), None, np.concatenate([b, j]), dx=dp,
+                         eps0=2e-3, n=5, jvp=lambda q, d: S2.jvp(d))
+    assert abs(out.order - 2) < 0.1, str(out)
