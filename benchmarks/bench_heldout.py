@@ -34,6 +34,10 @@ def main(argv=None) -> list:
     p.add_argument("--models", default="free,bounded,muscle", help="models, comma-separated")
     p.add_argument("--lips", choices=("pairs", "smooth"), default="pairs",
                    help="the lip contact of the simulated face (reference.quasistatics.default_contacts)")
+    p.add_argument("--track-stiffness", type=float, default=20.0, help="K_m of every muscle's tracks (kPa cm)")
+    p.add_argument("--skin-stiffness", type=float, default=1.0,
+                   help="a skin layer this many times stiffer than the flesh (1: none; MuscleSimulation)")
+    p.add_argument("--skin-thickness", type=float, default=0.2, help="the skin layer's thickness (cm)")
     p.add_argument("--json", default=None, help="write the rows here")
     args = p.parse_args(argv)
     if not Path(args.ict).is_file():
@@ -44,7 +48,9 @@ def main(argv=None) -> list:
     models = [m for m in args.models.split(",") if m]
     t0 = time.perf_counter()
     log_progress(logging.INFO)
-    h = heldout.make_heldout(args.ict, names=tuple(heldout.MOUTH_HELD_OUT), lips=args.lips)
+    h = heldout.make_heldout(args.ict, names=tuple(heldout.MOUTH_HELD_OUT), lips=args.lips,
+                             track_stiffness=args.track_stiffness, skin_stiffness=args.skin_stiffness,
+                             skin_thickness=args.skin_thickness)
     print(f"the rig without {', '.join(heldout.MOUTH_HELD_OUT)}: {h.simulation.anatomy.quality()}; "
           f"{time.perf_counter() - t0:.0f} s", flush=True)
     rows = []

@@ -119,9 +119,12 @@ class HeldOut:
     mouth: np.ndarray
 
 
-def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", lips: str = "pairs") -> HeldOut:
+def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", lips: str = "pairs",
+                 **simulation_options) -> HeldOut:
     """The ICT rig built without ``names``, with its anatomy (``"volumetric"`` or ``"prisms"``) and
-    its lip contact (``"pairs"`` or ``"smooth"``: :func:`reference.quasistatics.default_contacts`)."""
+    its lip contact (``"pairs"`` or ``"smooth"``: :func:`reference.quasistatics.default_contacts`);
+    ``simulation_options`` go to :class:`reference.quasistatics.MuscleSimulation` (for example
+    ``track_stiffness``, ``skin_stiffness``)."""
     model = ict.from_ict(ict_path, hold_out=names)
     if flesh == "volumetric":
         a = volumetric.build_volumetric(model)
@@ -131,7 +134,7 @@ def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", lips
         raise InputError(f"flesh must be 'volumetric' or 'prisms', got {flesh!r}")
     rig = Rig.from_model(model)
     contacts = quasistatics.default_contacts(a, model, lips=lips)
-    sim = quasistatics.MuscleSimulation(a, rig, collisions=contacts)
+    sim = quasistatics.MuscleSimulation(a, rig, collisions=contacts, **simulation_options)
     return HeldOut(model, rig, sim, face.BlendshapeFace(rig), face.MuscleFace(sim, max_iter=60), mouth_region(model))
 
 

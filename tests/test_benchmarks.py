@@ -59,12 +59,13 @@ def test_heldout_benchmark_runs_one_target_without_the_muscle_model(ict_path, tm
     pytest.importorskip("tetgen")
     out = tmp_path / "rows.json"
     rows = _load("bench_heldout").main(["--ict", str(ict_path), "--targets", "mouthStretch_R", "--strengths", "0.5",
-                                        "--models", "free,bounded", "--json", str(out)])
+                                        "--models", "free,bounded", "--json", str(out), "--skin-stiffness", "10"])
     assert [r.model for r in rows] == ["free", "bounded"]
     written = json.loads(out.read_text())
     assert [r["model"] for r in written] == ["free", "bounded"]
     assert [r["mouth_rms"] for r in written] == [r.mouth_rms for r in rows]  # the rows, as fitted
     assert written[1]["outside"] == 0 and written[0]["outside"] > 0  # the bounded fit kept to [0, 1]
+    assert 0 < written[0]["mouth_crease"] < written[0]["mouth_rms"]  # a smooth fit: its error is barely creased
     assert "| mouthStretch_R 0.5 | bounded |" in capsys.readouterr().out
 
 
