@@ -31,6 +31,7 @@ import numpy as np
 from reference import (
     anatomy,
     gradcheck,
+    heldout,
     ict,
     io,
     log_progress,
@@ -106,6 +107,40 @@ path2 = viz.render_anatomy(OUT / "11_ict_simulated.png", [skin_sim], model.trian
                            anat.muscle_tet_lists(), anat.muscle_names, titles=[label], view="front",
                            activations=[acts])
 print(f"wrote {path}, {path2}")
+
+# %% [markdown]
+# ## Step 3: how creased is the simulated skin, and a skin layer
+#
+# The rig's skin is a sum of smooth shapes; the simulated skin is the surface of a tet mesh, and
+# where the muscle tracks drag the flesh it can crease at the scale of the tets.  One number for
+# that: the difference $e = x_{sim} - x_{rig}$ at a vertex less its mean over the vertex's
+# neighbours, $|e_v - \frac{1}{|N(v)|} \sum_{u \in N(v)} e_u|$, RMS over the skin
+# (`heldout.crease`; zero for any smooth difference, a rigid shift included).  Real skin
+# has a stiff layer, the dermis, over soft fat, and a stiff film on a soft base wrinkles at a
+# wavelength of its own (Cerda and Mahadevan 2003) instead of the mesh's; `skin_stiffness`
+# makes the tets within `skin_thickness` of the skin that many times stiffer.
+
+# %%
+crease = heldout.crease(skin_sim, skin_rig, model.triangles)
+t = time.perf_counter()
+layered = quasistatics.MuscleSimulation(anat, rig, collisions=contacts, skin_stiffness=30.0, skin_thickness=0.2)
+print(f"skin layer: {int((layered.fvm.stiffness > 1).sum())} of {len(anat.tets)} tets within 2 mm of the skin, "
+      f"30 times stiffer")
+res_l = layered.solve(b, j, X0=res.X, max_iter=60)
+crease_l = heldout.crease(res_l.X[:anat.n_skin], skin_rig, model.triangles)
+gap_l = 10 * np.linalg.norm(res_l.X[:anat.n_skin] - skin_rig, axis=1)
+print(f"with the layer: {res_l.message} in {res_l.iterations} Newton steps, {time.perf_counter() - t:.0f} s; "
+      f"crease against the rig {10 * crease:.3f} mm without the layer, {10 * crease_l:.3f} mm with it "
+      f"(largest distance to the rig {gap.max():.1f} and {gap_l.max():.1f} mm)")
+checks["skin layer: residual"] = res_l.residual
+checks["crease, simulated vs rig (mm)"] = 10 * crease
+checks["crease with the skin layer (mm)"] = 10 * crease_l
+assert res_l.converged and (SMOKE or crease_l < crease)  # the layer smooths the simulated skin
+path3 = viz.render_faces(OUT / "11_ict_skin_layer.png", [skin_sim, res_l.X[:anat.n_skin]], model.triangles,
+                         scalars=[gap, gap_l], clim=(0, max(gap.max(), 1e-3)), cmap="YlOrRd",
+                         titles=["one flesh", "a skin layer 30x stiffer"], mouth=viz.mouth_loop(model),
+                         scalar_title="distance, simulated to rig (mm)")
+print(f"wrote {path3}")
 
 # %%
 checks.save(OUT / "11_checks.json")
