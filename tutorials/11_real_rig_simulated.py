@@ -137,7 +137,7 @@ checks["crease, simulated vs rig (mm)"] = 10 * crease
 checks["crease with the skin layer (mm)"] = 10 * crease_l
 assert res_l.converged and (SMOKE or crease_l < crease)  # the layer smooths the simulated skin
 path3 = viz.render_faces(OUT / "11_ict_skin_layer.png", [skin_sim, res_l.X[:anat.n_skin]], model.triangles,
-                         scalars=[gap, gap_l], clim=(0, max(gap.max(), 1e-3)), cmap="YlOrRd",
+                         scalars=[gap, gap_l], clim=(0, max(gap.max(), gap_l.max(), 1e-3)), cmap="YlOrRd",
                          titles=["one flesh", "a skin layer 30x stiffer"], mouth=viz.mouth_loop(model),
                          scalar_title="distance, simulated to rig (mm)")
 print(f"wrote {path3}")
