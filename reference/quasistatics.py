@@ -398,7 +398,8 @@ class MuscleSimulation:
         (Cerda and Mahadevan 2003, Phys. Rev. Lett. 90, 074302), while a uniform compressed solid
         has no length scale to pick (Biot 1963, Appl. Sci. Res. A 12) and a mesh gives it its own.
         Measured on the ICT face (README, "The real rig"), a layer of 2 mm, 30 times stiffer,
-        took a quarter of the fitted skin's creases away.
+        lowered the held-out fits' crease (:func:`reference.heldout.crease`) by 2-20% with an
+        error as low or lower; it does not remove it.
 
     A solve's answer is a function of its arguments: :meth:`solve` may start from the last
     converged state (``warm="last"``), but it converges to the tolerance and the contact pairs are
