@@ -321,12 +321,17 @@ def ict_run(args) -> int:
         print(f"error: --target {args.target!r} is not an ICT expression; choose one of {', '.join(names)}",
               file=sys.stderr)
         return 2
+    for flag, v in (("--skin-stiffness", args.skin_stiffness), ("--skin-thickness", args.skin_thickness)):
+        if not (np.isfinite(v) and v > 0):
+            print(f"error: {flag} must be a number > 0, got {v:g}", file=sys.stderr)
+            return 2
     progress = _Progress(5)
     progress(f"the ICT rig without {args.target}: the jaw joint estimated from its jaw shapes")
     print("    " + str(jaw.estimate_jaw(src["neutral"], src["deltas"].astype(float), names)).replace("\n", "\n    "))
     progress("the volumetric flesh (forensic soft-tissue depths, solid lips, TetGen) and the muscles")
     t = _time.perf_counter()
-    h = heldout.make_heldout(path, names=(args.target,))
+    h = heldout.make_heldout(path, names=(args.target,), skin_stiffness=args.skin_stiffness,
+                             skin_thickness=args.skin_thickness)
     anat = h.simulation.anatomy
     print(f"    {anat.quality()}; {len(anat.constrained)} on the bones; {_time.perf_counter() - t:.0f} s")
     progress("simulating two expressions of the rig (Eq. 6)")
@@ -509,6 +514,9 @@ def main(argv=None) -> int:
     p.add_argument("--target", default="mouthStretch_R", help="with --model ict: the expression held out and fitted")
     p.add_argument("--strength", type=float, default=0.5, help="with --model ict: its weight (default 0.5)")
     p.add_argument("--iterations", type=int, default=8, help="with --model ict: dogleg iterations of the muscle fit")
+    p.add_argument("--skin-stiffness", type=float, default=1.0,
+                   help="with --model ict: a skin layer this many times stiffer than the flesh (default 1: none)")
+    p.add_argument("--skin-thickness", type=float, default=0.2, help="with --model ict: the skin layer's thickness (cm)")
     p.set_defaults(func=demo)
     p = sub.add_parser("info", help="validate a model file and print what it holds")
     p.add_argument("model", help="tiny, small, ict[:path] or a model file")
