@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from . import io, log_progress
-from .errors import FaceKitError, InputError
+from .errors import FaceKitError, InputError, as_positive
 from .ict import from_ict
 from .io import DEFAULT_MODELS
 from .rig import Rig
@@ -321,10 +321,12 @@ def ict_run(args) -> int:
         print(f"error: --target {args.target!r} is not an ICT expression; choose one of {', '.join(names)}",
               file=sys.stderr)
         return 2
-    for flag, v in (("--skin-stiffness", args.skin_stiffness), ("--skin-thickness", args.skin_thickness)):
-        if not (np.isfinite(v) and v > 0):
-            print(f"error: {flag} must be a number > 0, got {v:g}", file=sys.stderr)
-            return 2
+    try:  # checked before the flesh is built (20 s), by the rule the simulation applies
+        for flag, v in (("--skin-stiffness", args.skin_stiffness), ("--skin-thickness", args.skin_thickness)):
+            as_positive(flag, v)
+    except InputError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     progress = _Progress(5)
     progress(f"the ICT rig without {args.target}: the jaw joint estimated from its jaw shapes")
     print("    " + str(jaw.estimate_jaw(src["neutral"], src["deltas"].astype(float), names)).replace("\n", "\n    "))

@@ -33,7 +33,7 @@ import numpy as np
 
 from .collisions import ContactTerm
 from .constitutive import Material
-from .errors import InputError, NotConvergedError, as_array
+from .errors import InputError, NotConvergedError, as_array, as_positive
 from .fvm import FVMMesh
 from .linalg import RefinedSolver, SPDSolver
 from .tracks import Tracks
@@ -412,15 +412,13 @@ class MuscleSimulation:
                  skin_stiffness: float = 1.0, skin_thickness: float = 0.2):
         if track_weighting not in ("vertex", "volume"):
             raise InputError(f"track_weighting: expected 'vertex' or 'volume', got {track_weighting!r}")
-        for name, v in (("skin_stiffness", skin_stiffness), ("skin_thickness", skin_thickness)):
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not v > 0 \
-                    or not np.isfinite(v):
-                raise InputError(f"{name}: expected a finite number > 0, got {v!r}")
+        skin_stiffness = as_positive("skin_stiffness", skin_stiffness)
+        skin_thickness = as_positive("skin_thickness", skin_thickness)
         self.anatomy, self.rig = anatomy, rig
         self.muscles = anatomy.muscle_model(rig)
         stiffness = None
         if skin_stiffness != 1.0:  # the skin layer's tets (a factor on their isotropic term)
-            stiffness = np.where(anatomy.skin_depth() < skin_thickness, float(skin_stiffness), 1.0)
+            stiffness = np.where(anatomy.skin_depth() < skin_thickness, skin_stiffness, 1.0)
         self.fvm = FVMMesh.from_anatomy(anatomy, material, stiffness)
         if isinstance(collisions, str):
             raise InputError("collisions: expected a contact model, got a string; build the default one with "

@@ -210,10 +210,12 @@ def test_per_tet_stiffness_scales_the_isotropic_term_only(mesh):
     np.testing.assert_allclose(twice.active_forces(X), mesh.active_forces(X), atol=1e-12)
 
 
-@pytest.mark.parametrize("bad", [np.ones(3), np.zeros(40), -np.ones(40), np.full(40, np.nan)])
+@pytest.mark.parametrize("bad", ["short", "zero", "negative", "nan"])
 def test_bad_per_tet_stiffness(mesh, bad):
     s = np.ones(len(mesh.tets))
-    s[:len(bad)] = bad if len(bad) == 40 else 1.0
-    s = bad if len(bad) == 3 else s
+    if bad == "short":
+        s = s[:3]
+    else:
+        s[:40] = {"zero": 0.0, "negative": -1.0, "nan": np.nan}[bad]
     with pytest.raises(ValueError, match="stiffness: expected one finite factor > 0 per tet"):
         fvm.FVMMesh(mesh.X_rest, mesh.tets, stiffness=s)
