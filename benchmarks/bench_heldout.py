@@ -38,6 +38,8 @@ def main(argv=None) -> list:
     p.add_argument("--skin-stiffness", type=float, default=1.0,
                    help="a skin layer this many times stiffer than the flesh (1: none; MuscleSimulation)")
     p.add_argument("--skin-thickness", type=float, default=0.2, help="the skin layer's thickness (cm)")
+    p.add_argument("--skin-bending", type=float, default=0.0,
+                   help="the skin's bending stiffness D as a thin plate (kPa cm^3; 0: none; reference.bending)")
     p.add_argument("--json", default=None, help="write the rows here")
     args = p.parse_args(argv)
     if not Path(args.ict).is_file():
@@ -50,7 +52,7 @@ def main(argv=None) -> list:
     log_progress(logging.INFO)
     h = heldout.make_heldout(args.ict, names=tuple(heldout.MOUTH_HELD_OUT), lips=args.lips,
                              track_stiffness=args.track_stiffness, skin_stiffness=args.skin_stiffness,
-                             skin_thickness=args.skin_thickness)
+                             skin_thickness=args.skin_thickness, skin_bending=args.skin_bending)
     print(f"the rig without {', '.join(heldout.MOUTH_HELD_OUT)}: {h.simulation.anatomy.quality()}; "
           f"{time.perf_counter() - t0:.0f} s", flush=True)
     rows = []

@@ -324,6 +324,7 @@ def ict_run(args) -> int:
     try:  # checked before the flesh is built (20 s), by the rule the simulation applies
         for flag, v in (("--skin-stiffness", args.skin_stiffness), ("--skin-thickness", args.skin_thickness)):
             as_positive(flag, v)
+        as_positive("--skin-bending", args.skin_bending, allow_zero=True)
     except InputError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -333,7 +334,7 @@ def ict_run(args) -> int:
     progress("the volumetric flesh (forensic soft-tissue depths, solid lips, TetGen) and the muscles")
     t = _time.perf_counter()
     h = heldout.make_heldout(path, names=(args.target,), skin_stiffness=args.skin_stiffness,
-                             skin_thickness=args.skin_thickness)
+                             skin_thickness=args.skin_thickness, skin_bending=args.skin_bending)
     anat = h.simulation.anatomy
     print(f"    {anat.quality()}; {len(anat.constrained)} on the bones; {_time.perf_counter() - t:.0f} s")
     progress("simulating two expressions of the rig (Eq. 6)")
@@ -519,6 +520,8 @@ def main(argv=None) -> int:
     p.add_argument("--skin-stiffness", type=float, default=1.0,
                    help="with --model ict: a skin layer this many times stiffer than the flesh (default 1: none)")
     p.add_argument("--skin-thickness", type=float, default=0.2, help="with --model ict: the skin layer's thickness (cm)")
+    p.add_argument("--skin-bending", type=float, default=0.0,
+                   help="with --model ict: the skin's bending stiffness as a thin plate (kPa cm^3; default 0: none)")
     p.set_defaults(func=demo)
     p = sub.add_parser("info", help="validate a model file and print what it holds")
     p.add_argument("model", help="tiny, small, ict[:path] or a model file")

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .collisions import ContactTerm
+from .collisions import Contacts, ContactTerm
 from .constitutive import Material
 from .errors import InputError, NotConvergedError, as_array, as_positive
 from .fvm import FVMMesh
@@ -400,6 +400,10 @@ class MuscleSimulation:
         Measured on the ICT face (README, "The real rig"), a layer of 2 mm, 30 times stiffer,
         lowered the held-out fits' crease (:func:`reference.heldout.crease`) by 2-20% with an
         error as low or lower; it does not remove it.
+    skin_bending : float
+        ``D`` (kPa cm^3): the skin resists bending as a thin plate (:mod:`reference.bending`,
+        an energy on the skin vertices relative to the rest skin carried by the bones), added to
+        the contact terms.  The default 0 is the paper's model (no such term).
 
     A solve's answer is a function of its arguments: :meth:`solve` may start from the last
     converged state (``warm="last"``), but it converges to the tolerance and the contact pairs are
@@ -409,11 +413,12 @@ class MuscleSimulation:
 
     def __init__(self, anatomy, rig, material: Material = Material(), track_stiffness=20.0,
                  activation_kind: str = "smooth", collisions=None, track_weighting: str = "vertex",
-                 skin_stiffness: float = 1.0, skin_thickness: float = 0.2):
+                 skin_stiffness: float = 1.0, skin_thickness: float = 0.2, skin_bending: float = 0.0):
         if track_weighting not in ("vertex", "volume"):
             raise InputError(f"track_weighting: expected 'vertex' or 'volume', got {track_weighting!r}")
         skin_stiffness = as_positive("skin_stiffness", skin_stiffness)
         skin_thickness = as_positive("skin_thickness", skin_thickness)
+        skin_bending = as_positive("skin_bending", skin_bending, allow_zero=True)
         self.anatomy, self.rig = anatomy, rig
         self.muscles = anatomy.muscle_model(rig)
         stiffness = None
@@ -423,6 +428,14 @@ class MuscleSimulation:
         if isinstance(collisions, str):
             raise InputError("collisions: expected a contact model, got a string; build the default one with "
                              "default_contacts(anatomy, model)")
+        if skin_bending > 0:  # the skin as a thin plate: one more term of the energy, beside the contacts
+            from .bending import SkinBending
+
+            plate = SkinBending(anatomy.X[:anatomy.n_skin], anatomy.skin_triangles(), skin_bending, len(anatomy.X),
+                                rig.jaw_weights, rig.jaw_pivot)
+            terms = [] if collisions is None else list(getattr(collisions, "terms", [collisions]))
+            collisions = Contacts(*terms, plate)
+        self.skin_bending = skin_bending
         d = anatomy.muscles
         weights = None
         if track_weighting == "volume":  # each spring by its vertex's share of the flesh (reference.tracks)

@@ -59,7 +59,8 @@ def test_heldout_benchmark_runs_one_target_without_the_muscle_model(ict_path, tm
     pytest.importorskip("tetgen")
     out = tmp_path / "rows.json"
     rows = _load("bench_heldout").main(["--ict", str(ict_path), "--targets", "mouthStretch_R", "--strengths", "0.5",
-                                        "--models", "free,bounded", "--json", str(out), "--skin-stiffness", "10"])
+                                        "--models", "free,bounded", "--json", str(out), "--skin-stiffness", "10",
+                                        "--skin-bending", "0.3"])
     assert [r.model for r in rows] == ["free", "bounded"]
     written = json.loads(out.read_text())
     assert [r["model"] for r in written] == ["free", "bounded"]

@@ -60,3 +60,5 @@ def test_ict_demo_refuses_a_missing_rig_and_an_unknown_target(tmp_path, capsys, 
     assert "not an ICT expression" in err and "mouthSmile_L" in err
     assert main(["demo", "--model", f"ict:{ict_path}", "--skin-stiffness", "0", "--out", str(tmp_path)]) == 2
     assert "--skin-stiffness: expected a finite number > 0, got 0" in capsys.readouterr().err
+    assert main(["demo", "--model", f"ict:{ict_path}", "--skin-bending", "-1", "--out", str(tmp_path)]) == 2
+    assert "--skin-bending: expected a finite number >= 0, got -1" in capsys.readouterr().err
