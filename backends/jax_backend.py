@@ -212,6 +212,53 @@ def tracks_forces(X, vertices, M, k):
     return -np.asarray(jax.grad(energy)(jnp.asarray(X)))
 
 
+def _plate_energy(X, rest, triangles, stiffness, jaw_weights, pivot, j):
+    """The skin's thin plate from its definition: ``L u`` as minus the gradient of the P1
+    Dirichlet energy of the rest triangles (so no cotangent formula is written here), then
+    ``D/2 sum_v |(L u)_v|^2 / A_v`` with ``A_v`` a third of the adjacent triangles' areas."""
+    rest, t = jnp.asarray(rest), np.asarray(triangles)
+    V = rest.shape[0]
+    e1, e2 = rest[t[:, 1]] - rest[t[:, 0]], rest[t[:, 2]] - rest[t[:, 0]]
+    area = 0.5 * jnp.linalg.norm(jnp.cross(e1, e2), axis=1)
+    g11, g12, g22 = jnp.sum(e1 * e1, 1), jnp.sum(e1 * e2, 1), jnp.sum(e2 * e2, 1)
+    gram_inv = jnp.linalg.inv(jnp.stack([jnp.stack([g11, g12], -1), jnp.stack([g12, g22], -1)], -2))  # (F, 2, 2)
+
+    def dirichlet(u):  # 1/2 sum_t A_t |grad u|^2, grad u from the two edge differences
+        du = jnp.stack([u[t[:, 1]] - u[t[:, 0]], u[t[:, 2]] - u[t[:, 0]]], axis=1)  # (F, 2, 3)
+        return 0.5 * jnp.sum(area[:, None] * jnp.einsum("fad,fab,fbd->fd", du, gram_inv, du))
+
+    lumped = jnp.zeros(V).at[t.reshape(-1)].add(jnp.repeat(area / 3.0, 3))
+    R = _rotation(jnp.asarray(j)[:3])
+    moved = (rest - pivot) @ R.T + pivot + jnp.asarray(j)[3:]
+    ref = rest + jnp.asarray(jaw_weights)[:, None] * (moved - rest)
+    u = X[:V] - ref
+    Lu = -jax.grad(dirichlet)(u)
+    return 0.5 * stiffness * jnp.sum(Lu * Lu / lumped[:, None])
+
+
+def bending_forces(X, rest, triangles, stiffness, jaw_weights, pivot, j):
+    grad = jax.jit(jax.grad(lambda x: _plate_energy(x, rest, triangles, stiffness, jaw_weights, pivot, j)))
+    return -np.asarray(grad(jnp.asarray(X)))
+
+
+def bending_hessian(X, rest, triangles, stiffness, jaw_weights, pivot, j):
+    """The energy is one quadratic form per axis, the same for x, y and z, and zero off the
+    skin: its Hessian is that of one axis (autodiff over the V skin values, the others held at
+    the reference) on each axis's rows."""
+    V, n = len(rest), len(X)
+    X = jnp.asarray(X)
+
+    def one_axis(u):  # the x coordinates of the skin varied, the rest of X fixed
+        return _plate_energy(X.at[:V, 0].set(u), rest, triangles, stiffness, jaw_weights, pivot, j)
+
+    H = np.asarray(jax.jit(jax.hessian(one_axis))(X[:V, 0]))  # (V, V)
+    out = np.zeros((3 * n, 3 * n))
+    for axis in range(3):
+        rows = 3 * np.arange(V) + axis
+        out[np.ix_(rows, rows)] = H
+    return out
+
+
 # ----------------------------------------------------------------------------- the rig and light
 def _rotation(omega):
     """exp([omega]_x) by Rodrigues, with the series where the angle is tiny (safe to differentiate)."""

@@ -35,6 +35,11 @@ function                   arguments                                            
                            pivot (3,), stiffness, j (6,)  (the ellipsoid proxy, moved by
                            ``T(j)`` when ``bone`` is 1)
 ``teeth_hessian``          same                                                         (3N, 3N) dense
+``bending_forces``         X (N,3), rest (V,3) the first V flesh vertices at rest,      f (N, 3)
+                           triangles (F,3), stiffness D, jaw_weights (V,), pivot (3,),
+                           j (6,)  (the skin's thin plate of ``bending``: ``D/2 sum
+                           u^T L^T M^-1 L u``, ``u = x - x_ref(j)``)
+``bending_hessian``        same                                                         (3N, 3N) dense
 ``projected_stiffness``    as ``energy_density``: the isotropic part of ``dP/dF`` and   (T, 3, 3, 3, 3)
                            the fibre part, each with its negative eigenvalues (as a
                            symmetric 9 x 9 matrix) set to zero, then summed
@@ -100,7 +105,7 @@ EPS = {"float64": float(np.finfo(np.float64).eps), "float32": float(np.finfo(np.
 CONDITION = {"rig_evaluate": 1e3, "rig_jacobian": 1e3, "energy_density": 1e4, "first_piola": 1e4,
              "first_piola_derivative": 1e5, "fvm_forces": 1e4, "fvm_hessian": 1e5, "laplacian": 1e3,
              "sh_basis": 1e3, "tracks_forces": 1e3, "lip_forces": 1e4, "lip_hessian": 1e5,
-             "teeth_forces": 1e3, "teeth_hessian": 1e3, "projected_stiffness": 1e5, "dirichlet_solve": 1e5,
+             "teeth_forces": 1e3, "teeth_hessian": 1e3, "bending_forces": 1e4, "bending_hessian": 1e4, "projected_stiffness": 1e5, "dirichlet_solve": 1e5,
              "curve_lengths": 1e3, "activations": 1e3, "quasistatic_solve": 1e5, "dX_da": 1e5, "adjoint": 1e5,
              "render_image": 1e3, "render_depth": 1e3, "render_dI_dx": 1e5, "render_dI_dalbedo": 1e3,
              "render_dI_dgamma": 1e3, "pyramid": 1e3}
@@ -237,7 +242,16 @@ def _reference_functions() -> dict[str, Callable]:
         term._onset = (term.pairs, np.asarray(onset, dtype=float))  # the case's onsets, not a rest shape's
         return term
 
+    def plate(X, rest, triangles, stiffness, jaw_weights, pivot, j):
+        from .bending import SkinBending
+
+        term = SkinBending(rest, triangles, float(stiffness), len(X), jaw_weights, pivot)
+        term.set_jaw(j)
+        return term
+
     return {
+        "bending_forces": lambda **i: plate(**i).forces(np.asarray(i["X"], dtype=float)),
+        "bending_hessian": lambda **i: plate(**i).hessian().toarray(),
         "lip_forces": lambda **i: lips(**i).forces(np.asarray(i["X"], dtype=float)),
         "lip_hessian": lambda **i: lips(**i).hessian(np.asarray(i["X"], dtype=float)).toarray(),
         "rig_evaluate": lambda **i: _rig(i).evaluate(i["b"], i["j"]),
@@ -395,6 +409,12 @@ def _more_cases(model, anat, rig, mesh, track_vertices, rng) -> list[Case]:
     for seed in (0, 1):
         out.append(Case(f"projected_stiffness/states_{seed}", "projected_stiffness", _constitutive_inputs(seed)))
     V = anat.n_skin
+    # the skin's plate: the skin bent at the scale of its edges, the jaw turned and pushed
+    plate = {"X": mesh["X"], "rest": anat.X[:V], "triangles": anat.skin_triangles(), "stiffness": 0.3,
+             "jaw_weights": rig.jaw_weights, "pivot": rig.jaw_pivot, "j": np.array([0.2, 0.03, -0.02, 0.0, 0.01, 0.05])}
+    for fn in ("bending_forces", "bending_hessian"):
+        out.append(Case(f"{fn}/tiny_jaw_turned", fn, plate))
+
     values = np.stack([np.sin(anat.X[:V, 0]), anat.X[:V, 1] * anat.X[:V, 2], np.ones(V)], axis=1)
     out.append(Case("dirichlet_solve/tiny_skin_fixed", "dirichlet_solve",
                     {"X": anat.X, "tets": anat.tets, "fixed": np.arange(V), "values": values}))

@@ -36,7 +36,7 @@ EXPECTED = {
            "stored flesh round trip \\(cm\\)": (0, 0)},
     "11": {"simulated: residual": (0, 1e-7), "simulated: Newton steps": (0, 60),
            "simulated vs rig, largest \\(mm\\)": (0, 20), "skin layer: residual": (0, 1e-7),
-           "crease.*\\(mm\\)": (0, 2)},
+           "skin plate: residual": (0, 1e-7), "crease.*\\(mm\\)": (0, 2)},
     "12": {"broken SH: relative error": (0.1, 10.0)},
     "13": {"OBJ round trip \\(cm\\)": (0, 1e-5), "bad landmark refused": (1, 1),
            "stored anatomy round trip \\(cm\\)": (0, 1e-12), "smile: residual": (0, 1e-7),

@@ -136,10 +136,39 @@ checks["skin layer: residual"] = res_l.residual
 checks["crease, simulated vs rig (mm)"] = 10 * crease
 checks["crease with the skin layer (mm)"] = 10 * crease_l
 assert res_l.converged and (SMOKE or crease_l < crease)  # the layer smooths the simulated skin
-path3 = viz.render_faces(OUT / "11_ict_skin_layer.png", [skin_sim, res_l.X[:anat.n_skin]], model.triangles,
-                         scalars=[gap, gap_l], clim=(0, max(gap.max(), gap_l.max(), 1e-3)), cmap="YlOrRd",
-                         titles=["one flesh", "a skin layer 30x stiffer"], mouth=viz.mouth_loop(model),
-                         scalar_title="distance, simulated to rig (mm)")
+
+# %% [markdown]
+# ## Step 4: the skin as a plate
+#
+# A layer one tet thick stiffens the skin against stretching but hardly against bending, and a
+# crease is a bend.  `skin_bending` gives the skin vertices the energy of a thin plate instead
+# (`reference/bending.py`; Terzopoulos et al. 1987, Botsch and Sorkine 2008):
+#
+# $$E_{bend} = \frac{D}{2} \int_S |\Delta u|^2\,dA \approx \frac{D}{2} \sum_{axes} u^T L^T M^{-1} L\, u,
+# \qquad u = x - x_{ref}(j),$$
+#
+# with $L$ the cotangent Laplacian of the rest skin, $M$ its vertex areas and $x_{ref}(j)$ the
+# rest skin carried by the bones (the rig at $b = 0$), so the jaw's rigid motion costs nothing.
+# $D = 0.3$ kPa cm$^3$ is the plate $E h^3 / 12 (1 - \nu^2)$ of the layer above (2 mm, $E$
+# about 450 kPa).  Its Hessian is constant, so a Newton step costs what it did.
+
+# %%
+t = time.perf_counter()
+plated = quasistatics.MuscleSimulation(anat, rig, collisions=contacts, skin_bending=0.3)
+res_p = plated.solve(b, j, X0=res.X, max_iter=60)
+crease_p = heldout.crease(res_p.X[:anat.n_skin], skin_rig, model.triangles)
+gap_p = 10 * np.linalg.norm(res_p.X[:anat.n_skin] - skin_rig, axis=1)
+print(f"with the plate: {res_p.message} in {res_p.iterations} Newton steps, {time.perf_counter() - t:.0f} s; "
+      f"crease against the rig {10 * crease_p:.3f} mm (one flesh {10 * crease:.3f}, the layer {10 * crease_l:.3f}); "
+      f"largest distance to the rig {gap_p.max():.1f} mm")
+checks["skin plate: residual"] = res_p.residual
+checks["crease with the skin plate (mm)"] = 10 * crease_p
+assert res_p.converged and (SMOKE or crease_p < crease)  # the plate smooths the simulated skin
+skins = [skin_sim, res_l.X[:anat.n_skin], res_p.X[:anat.n_skin]]
+path3 = viz.render_faces(OUT / "11_ict_skin_layer.png", skins, model.triangles, scalars=[gap, gap_l, gap_p],
+                         clim=(0, max(gap.max(), gap_l.max(), gap_p.max(), 1e-3)), cmap="YlOrRd",
+                         titles=["one flesh", "a skin layer 30x stiffer", "the skin as a plate"],
+                         mouth=viz.mouth_loop(model), scalar_title="distance, simulated to rig (mm)")
 print(f"wrote {path3}")
 
 # %%
