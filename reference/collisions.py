@@ -178,7 +178,9 @@ class ContactTerm:
       ``pairing()`` / ``restore(p)``: save and put back the pairs;
     * ``set_jaw(j)``: move with the jaw; ``jaw_force_derivative(X) -> (3N, 6)``: ``df/dj`` at fixed ``X``.
 
-    The defaults here are those of a term with no pairs that does not move with the jaw.
+    The defaults here are those of a term with no pairs that does not move with the jaw.  The
+    skin's thin plate (:class:`reference.bending.SkinBending`) is not a contact but has this
+    interface too, so that the solve and the derivatives take it as one more term.
     """
 
     def energy(self, X) -> float:

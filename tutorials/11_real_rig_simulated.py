@@ -149,12 +149,13 @@ assert res_l.converged and (SMOKE or crease_l < crease)  # the layer smooths the
 #
 # with $L$ the cotangent Laplacian of the rest skin, $M$ its vertex areas and $x_{ref}(j)$ the
 # rest skin carried by the bones (the rig at $b = 0$), so the jaw's rigid motion costs nothing.
-# $D = 0.3$ kPa cm$^3$ is the plate $E h^3 / 12 (1 - \nu^2)$ of the layer above (2 mm, $E$
-# about 450 kPa).  Its Hessian is constant, so a Newton step costs what it did.
+# $D = 1$ kPa cm$^3$ (chosen on one held-out expression, the full smile, and reported on the
+# others in the README) is the plate $E h^3 / 12 (1 - \nu^2)$ of a sheet 2 mm thick with $E$
+# about 1.2 MPa.  Its Hessian is constant, so a Newton step costs what it did.
 
 # %%
 t = time.perf_counter()
-plated = quasistatics.MuscleSimulation(anat, rig, collisions=contacts, skin_bending=0.3)
+plated = quasistatics.MuscleSimulation(anat, rig, collisions=contacts, skin_bending=1.0)
 res_p = plated.solve(b, j, X0=res.X, max_iter=60)
 crease_p = heldout.crease(res_p.X[:anat.n_skin], skin_rig, model.triangles)
 gap_p = 10 * np.linalg.norm(res_p.X[:anat.n_skin] - skin_rig, axis=1)
