@@ -38,8 +38,9 @@ def main(argv=None) -> list:
     p.add_argument("--skin-stiffness", type=float, default=1.0,
                    help="a skin layer this many times stiffer than the flesh (1: none; MuscleSimulation)")
     p.add_argument("--skin-thickness", type=float, default=0.2, help="the skin layer's thickness (cm)")
-    p.add_argument("--skin-bending", type=float, default=0.0,
-                   help="the skin's bending stiffness D as a thin plate (kPa cm^3; 0: none; reference.bending)")
+    p.add_argument("--skin-bending", type=float, default=heldout.SKIN_BENDING,
+                   help="the skin's bending stiffness D as a thin plate (kPa cm^3; default %(default)s; "
+                        "0: the paper's one flesh; reference.bending)")
     p.add_argument("--json", default=None, help="write the rows here")
     args = p.parse_args(argv)
     if not Path(args.ict).is_file():

@@ -337,6 +337,7 @@ def ict_run(args) -> int:
                              skin_thickness=args.skin_thickness, skin_bending=args.skin_bending)
     anat = h.simulation.anatomy
     print(f"    {anat.quality()}; {len(anat.constrained)} on the bones; {_time.perf_counter() - t:.0f} s")
+    print(f"    the skin: {'a thin plate, D = %g kPa cm^3 (reference.bending)' % args.skin_bending if args.skin_bending > 0 else 'one flesh (the paper)'}")
     progress("simulating two expressions of the rig (Eq. 6)")
     skins, fleshes, acts, titles = [], [], [], []
     for label, weights in _bar((("smile (right) 0.5", {"mouthSmile_R": 0.5}), ("jaw open 0.3", {"jawOpen": 0.3})),
@@ -520,8 +521,9 @@ def main(argv=None) -> int:
     p.add_argument("--skin-stiffness", type=float, default=1.0,
                    help="with --model ict: a skin layer this many times stiffer than the flesh (default 1: none)")
     p.add_argument("--skin-thickness", type=float, default=0.2, help="with --model ict: the skin layer's thickness (cm)")
-    p.add_argument("--skin-bending", type=float, default=0.0,
-                   help="with --model ict: the skin's bending stiffness as a thin plate (kPa cm^3; default 0: none)")
+    p.add_argument("--skin-bending", type=float, default=1.0,
+                   help="with --model ict: the skin's bending stiffness as a thin plate (kPa cm^3; default 1, "
+                        "reference.heldout.SKIN_BENDING; 0: the paper's one flesh)")
     p.set_defaults(func=demo)
     p = sub.add_parser("info", help="validate a model file and print what it holds")
     p.add_argument("model", help="tiny, small, ict[:path] or a model file")

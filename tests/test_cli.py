@@ -62,3 +62,14 @@ def test_ict_demo_refuses_a_missing_rig_and_an_unknown_target(tmp_path, capsys, 
     assert "--skin-stiffness: expected a finite number > 0, got 0" in capsys.readouterr().err
     assert main(["demo", "--model", f"ict:{ict_path}", "--skin-bending", "-1", "--out", str(tmp_path)]) == 2
     assert "--skin-bending: expected a finite number >= 0, got -1" in capsys.readouterr().err
+
+
+def test_the_ict_demos_skin_plate_is_the_held_out_default(capsys):
+    import pytest
+
+    from reference import heldout
+
+    with pytest.raises(SystemExit):
+        main(["demo", "--help"])
+    words = " ".join(capsys.readouterr().out.split())  # argparse wraps the help's lines
+    assert f"default {heldout.SKIN_BENDING:g}, reference.heldout.SKIN_BENDING" in words

@@ -97,6 +97,32 @@ def test_full_smile_solves_from_the_rig_warm_start(ict_path, held):
     assert res.converged, res.message
 
 
+@pytest.mark.slow
+def test_the_skin_plate_keeps_the_simulated_skin_as_smooth_as_the_rigs(ict_path, held):
+    # at the bounded rig fit's controls of the full smile (measured: the rig's mouth crease 0.116
+    # mm, the simulated face's 0.111 with the plate and 0.230 with the paper's one flesh; about
+    # 4 minutes)
+    from reference import quasistatics
+    from reference.bending import SkinBending
+    from reference.collisions import Contacts
+
+    rows, _ = heldout.heldout_fits(ict_path, names=("mouthSmile_L",), strengths=(1.0,), setup=held,
+                                   models=("bounded",))
+    b, j = held.muscle.split(rows[0].w)
+    target, tri, mouth = ict.expression(ict_path, "mouthSmile_L", 1.0), held.model.triangles, held.mouth
+    sim = held.simulation
+    assert sim.skin_bending == heldout.SKIN_BENDING > 0  # the real-rig path's default
+    plate = sim.solve(b, j, max_iter=80)
+    contacts = Contacts(*[t for t in sim.problem.collisions.terms if not isinstance(t, SkinBending)])
+    one = quasistatics.MuscleSimulation(sim.anatomy, sim.rig, collisions=contacts, skin_bending=0.0)
+    flesh = one.solve(b, j, max_iter=80)
+    c_rig = heldout.crease(rows[0].x, target, tri, mouth)
+    c_plate = heldout.crease(plate.X[:len(target)], target, tri, mouth)
+    c_one = heldout.crease(flesh.X[:len(target)], target, tri, mouth)
+    assert c_one > 1.5 * c_rig  # the paper's one flesh creases here: the state tests the plate
+    assert c_plate < 1.1 * c_rig
+
+
 def test_crease_measures_waves_at_the_scale_of_the_mesh_not_smooth_errors(small):
     x0, tri = small.neutral, small.triangles
     rng = np.random.default_rng(3)
