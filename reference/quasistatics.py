@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .bending import SkinBending
 from .collisions import Contacts, ContactTerm
 from .constitutive import Material
 from .errors import InputError, NotConvergedError, as_array, as_positive
@@ -403,7 +404,8 @@ class MuscleSimulation:
     skin_bending : float
         ``D`` (kPa cm^3): the skin resists bending as a thin plate (:mod:`reference.bending`,
         an energy on the skin vertices relative to the rest skin carried by the bones), added to
-        the contact terms.  The default 0 is the paper's model (no such term).
+        the contact terms (one plate: a plate among the given ``collisions`` is left out).  The
+        default 0 is the paper's model (no such term).
 
     A solve's answer is a function of its arguments: :meth:`solve` may start from the last
     converged state (``warm="last"``), but it converges to the tolerance and the contact pairs are
@@ -428,13 +430,7 @@ class MuscleSimulation:
         if isinstance(collisions, str):
             raise InputError("collisions: expected a contact model, got a string; build the default one with "
                              "default_contacts(anatomy, model)")
-        if skin_bending > 0:  # the skin as a thin plate: one more term of the energy, beside the contacts
-            from .bending import SkinBending
-
-            plate = SkinBending(anatomy.X[:anatomy.n_skin], anatomy.skin_triangles(), skin_bending, len(anatomy.X),
-                                rig.jaw_weights, rig.jaw_pivot)
-            terms = [] if collisions is None else list(getattr(collisions, "terms", [collisions]))
-            collisions = Contacts(*terms, plate)
+        collisions = self._with_plate(collisions, anatomy, rig, skin_bending)
         self.skin_bending = skin_bending
         d = anatomy.muscles
         weights = None
@@ -447,6 +443,20 @@ class MuscleSimulation:
         self.last = None  # the last converged result and its controls, for warm="last"
         self._last_controls = None
         self._interpolator = None
+
+    @staticmethod
+    def _with_plate(collisions, anatomy, rig, skin_bending):
+        """The contact terms with this simulation's skin plate (:mod:`reference.bending`) among
+        them when ``skin_bending > 0``.  A plate already among the given terms (another
+        simulation's ``problem.collisions``) is left out: the plate is ``skin_bending``'s alone."""
+        terms = [] if collisions is None else list(getattr(collisions, "terms", [collisions]))
+        others = [t for t in terms if not isinstance(t, SkinBending)]
+        if skin_bending == 0 and len(others) == len(terms):
+            return collisions  # nothing to add or take away: the caller's object itself
+        if skin_bending > 0:  # the skin as a thin plate: one more term of the energy, beside the contacts
+            others.append(SkinBending(anatomy.X[:anatomy.n_skin], anatomy.skin_triangles(), skin_bending,
+                                      len(anatomy.X), rig.jaw_weights, rig.jaw_pivot))
+        return Contacts(*others) if others else None
 
     @classmethod
     def from_model(cls, model, contacts: bool = True, **kw) -> "MuscleSimulation":

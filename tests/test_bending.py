@@ -144,6 +144,21 @@ def test_a_plate_smooths_the_simulated_skin(smile):
     assert np.abs(still.X - a.X).max() < 1e-6 and still.iterations == 0
 
 
+def test_a_simulation_has_one_plate_whatever_contacts_it_is_given(smile, tiny):
+    r, a, _, _ = smile
+    contacts = qs.default_contacts(a, tiny)
+    plated = qs.MuscleSimulation(a, r, collisions=contacts, skin_bending=0.3)
+    again = qs.MuscleSimulation(a, r, collisions=plated.problem.collisions, skin_bending=1.0)
+    plates = [t for t in again.problem.collisions.terms if isinstance(t, SkinBending)]
+    assert len(plates) == 1 and plates[0].D == 1.0 and again.problem.collisions.lips is contacts.lips
+    bare = qs.MuscleSimulation(a, r, collisions=plated.problem.collisions, skin_bending=0.0)
+    assert not any(isinstance(t, SkinBending) for t in bare.problem.collisions.terms)
+    assert len(bare.problem.collisions.terms) == len(contacts.terms)
+    assert qs.MuscleSimulation(a, r, collisions=contacts).problem.collisions is contacts  # untouched
+    only = qs.MuscleSimulation(a, r, skin_bending=0.3)
+    assert qs.MuscleSimulation(a, r, collisions=only.problem.collisions).problem.collisions is None
+
+
 def test_taylor_order_two_with_the_plate(smile, tiny):
     # the whole chain, dX/dp, with the plate on the skin and the lips' contact: the jaw moves
     # the plate's reference (df/dj of the plate acts)

@@ -103,8 +103,6 @@ def test_the_skin_plate_keeps_the_simulated_skin_as_smooth_as_the_rigs(ict_path,
     # mm, the simulated face's 0.111 with the plate and 0.230 with the paper's one flesh; about
     # 4 minutes)
     from reference import quasistatics
-    from reference.bending import SkinBending
-    from reference.collisions import Contacts
 
     rows, _ = heldout.heldout_fits(ict_path, names=("mouthSmile_L",), strengths=(1.0,), setup=held,
                                    models=("bounded",))
@@ -113,8 +111,7 @@ def test_the_skin_plate_keeps_the_simulated_skin_as_smooth_as_the_rigs(ict_path,
     sim = held.simulation
     assert sim.skin_bending == heldout.SKIN_BENDING > 0  # the real-rig path's default
     plate = sim.solve(b, j, max_iter=80)
-    contacts = Contacts(*[t for t in sim.problem.collisions.terms if not isinstance(t, SkinBending)])
-    one = quasistatics.MuscleSimulation(sim.anatomy, sim.rig, collisions=contacts, skin_bending=0.0)
+    one = quasistatics.MuscleSimulation(sim.anatomy, sim.rig, collisions=sim.problem.collisions, skin_bending=0.0)
     flesh = one.solve(b, j, max_iter=80)
     c_rig = heldout.crease(rows[0].x, target, tri, mouth)
     c_plate = heldout.crease(plate.X[:len(target)], target, tri, mouth)
