@@ -26,7 +26,7 @@ region (:func:`crease`), failed model evaluations, iterations and time.
 The simulated face of this real-rig path has its skin as a thin plate
 (:mod:`reference.bending`, ``skin_bending = SKIN_BENDING``), a departure from the paper's one
 flesh: without it the fitted skin creases at the scale of the tets (twice the bounded rig's
-crease on the full smile); with it the crease is the rig's and the error lower on every
+crease on the full smile); with it the crease is the rig's and the error lower or the same on every
 target measured (README, "The real rig").  ``make_heldout(..., skin_bending=0)`` is the
 paper's model.
 """
