@@ -145,11 +145,11 @@ def _element_fns(key):
     m = dict(key)
     zero_d = jnp.zeros(3)
 
-    def energy(x, G_t, vol_t, dirs_t, acts_t):
+    def energy(x, G_t, vol_t, dirs_t, acts_t, s_t):
         F = x.T @ G_t  # sum_a x_a (x) G_a
         iso = _psi(F, zero_d, 0.0, m)
         fib = jnp.sum(jax.vmap(lambda d_, a_: _psi(F, d_, a_, m) - _psi(F, zero_d, 0.0, m))(dirs_t, acts_t))
-        return vol_t * (iso + fib)
+        return vol_t * (s_t * iso + fib)  # s_t: the tet's factor on its isotropic term (a skin layer)
 
     return {"E": jax.jit(jax.vmap(energy)), "grad": jax.jit(jax.vmap(jax.grad(energy))),
             "hessian": jax.jit(jax.vmap(jax.hessian(energy))),
@@ -173,17 +173,22 @@ def _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, mat
     return _element_fns(_key(material)), G, vol, dirs, S @ np.asarray(a, dtype=float), S
 
 
-def fvm_forces(X_rest, tets, X, fibre_tets, fibre_dirs, fibre_muscle, a, material):
+def _factors(stiffness, T):
+    return np.ones(T) if stiffness is None else np.asarray(stiffness, dtype=float)
+
+
+def fvm_forces(X_rest, tets, X, fibre_tets, fibre_dirs, fibre_muscle, a, material, stiffness=None):
     fns, G, vol, dirs, acts, _ = _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, material)
-    grads = fns["grad"](jnp.asarray(X)[tets], G, vol, dirs, acts)  # (T, 4, 3)
+    grads = fns["grad"](jnp.asarray(X)[tets], G, vol, dirs, acts, _factors(stiffness, len(tets)))  # (T, 4, 3)
     f = np.zeros_like(np.asarray(X, dtype=float))
     np.add.at(f, tets, -np.asarray(grads))
     return f
 
 
-def fvm_hessian(X_rest, tets, X, fibre_tets, fibre_dirs, fibre_muscle, a, material):
+def fvm_hessian(X_rest, tets, X, fibre_tets, fibre_dirs, fibre_muscle, a, material, stiffness=None):
     fns, G, vol, dirs, acts, _ = _element_energies(X_rest, tets, fibre_tets, fibre_dirs, fibre_muscle, a, material)
-    H = np.asarray(fns["hessian"](jnp.asarray(X)[tets], G, vol, dirs, acts))  # (T, 4, 3, 4, 3)
+    H = np.asarray(fns["hessian"](jnp.asarray(X)[tets], G, vol, dirs, acts,
+                                  _factors(stiffness, len(tets))))  # (T, 4, 3, 4, 3)
     n = 3 * len(X)
     dof = (3 * np.asarray(tets)[:, :, None] + np.arange(3)).reshape(len(tets), 12)
     out = np.zeros((n, n))
@@ -403,14 +408,15 @@ def _problem(i):
     dof = (3 * tets[:, :, None] + np.arange(3)).reshape(T, 12)
     e_all, g_all, h_all = fns["E"], fns["grad"], fns["hessian"]
     ga_all = fns["grad_acts"]  # d(grad)/d(slot activations)
+    ones = np.ones(T)  # no skin layer in the solve's cases
 
     def E(X, a):
         r = X[tv] - i["track_targets"]
-        return float(jnp.sum(e_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a))) + 0.5 * float(np.sum(k * np.sum(r * r, 1)))
+        return float(jnp.sum(e_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a, ones))) + 0.5 * float(np.sum(k * np.sum(r * r, 1)))
 
     def grad(X, a):
         g = np.zeros(3 * N)
-        np.add.at(g, dof, np.asarray(g_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a)).reshape(T, 12))
+        np.add.at(g, dof, np.asarray(g_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a, ones)).reshape(T, 12))
         np.add.at(g, (3 * tv[:, None] + np.arange(3)).reshape(-1), (k[:, None] * (X[tv] - i["track_targets"])).reshape(-1))
         return g
 
@@ -419,14 +425,14 @@ def _problem(i):
 
     def hess(X, a):
         """Sparse (assembly is bookkeeping; every entry comes from jax.hessian)."""
-        He = np.asarray(h_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a)).reshape(-1)
+        He = np.asarray(h_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a, ones)).reshape(-1)
         H = sp.coo_matrix((np.concatenate([He, np.repeat(k, 3)]),
                            (np.concatenate([rows.reshape(-1), td]), np.concatenate([cols.reshape(-1), td]))),
                           shape=(3 * N, 3 * N))
         return H.tocsc()
 
     def grad_a(X, a):
-        Ge = np.asarray(ga_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a)).reshape(T, 12, width)
+        Ge = np.asarray(ga_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a, ones)).reshape(T, 12, width)
         out = np.zeros((3 * N, len(a)))
         np.add.at(out, dof, np.einsum("tew,twm->tem", Ge, S))
         return out

@@ -23,7 +23,9 @@ function                   arguments                                            
 ``first_piola``            same                                                         P (T, 3, 3)
 ``first_piola_derivative`` same; ``[t, i, j, k, l] = dP_ij / dF_kl``                    (T, 3, 3, 3, 3)
 ``fvm_forces``             X_rest (N,3), tets (T,4), X (N,3), fibre_tets (P,),           f (N, 3)
-                           fibre_dirs (P,3), fibre_muscle (P,), a (M,), material (Eq. 3-4)
+                           fibre_dirs (P,3), fibre_muscle (P,), a (M,), material (Eq. 3-4);
+                           in the ``*stiffness_per_tet`` cases also stiffness (T,), a
+                           factor on each tet's isotropic term (``FVMMesh(stiffness=)``)
 ``fvm_hessian``            same                                                         (3N, 3N) dense
 ``laplacian``              X (N,3), tets (T,4)  (Eq. 10, the P1 stiffness)               (N, N) dense
 ``sh_basis``               n (V,3) unit normals                                         (V, 9)
@@ -142,7 +144,7 @@ def _fvm(inputs):
     from .fvm import FVMMesh
 
     return FVMMesh(inputs["X_rest"], inputs["tets"], inputs["fibre_tets"], inputs["fibre_dirs"],
-                   inputs["fibre_muscle"], len(inputs["a"]), _material(inputs["material"]))
+                   inputs["fibre_muscle"], len(inputs["a"]), _material(inputs["material"]), inputs.get("stiffness"))
 
 
 def _problem(i):
@@ -364,6 +366,9 @@ def cases() -> list[Case]:
             "a": rng.uniform(0, 1, len(counts)), "material": _constitutive_inputs(0)["material"]}
     for fn in ("fvm_forces", "fvm_hessian"):
         out.append(Case(f"{fn}/tiny_deformed", fn, mesh))
+    layered = dict(mesh, stiffness=np.random.default_rng(7).uniform(1.0, 30.0, len(anat.tets)))  # a skin layer's
+    for fn in ("fvm_forces", "fvm_hessian"):
+        out.append(Case(f"{fn}/tiny_stiffness_per_tet", fn, layered))
     out.append(Case("laplacian/tiny", "laplacian", {"X": anat.X, "tets": anat.tets}))
     out.append(Case("sh_basis/tiny_normals", "sh_basis", {"n": vertex_normals(model.neutral, model.triangles)}))
     out += [Case(f"{fn}/bands", fn, _lip_inputs(3)) for fn in ("lip_forces", "lip_hessian")]

@@ -183,3 +183,16 @@ def test_the_lip_case_crosses_every_band_of_the_penalty():
     g = onset - s
     assert (g < 0).sum() >= 3 and ((g > 0) & (g < delta)).sum() >= 3 and (g > delta).sum() >= 3
     assert (onset < delta).sum() >= 3  # and pairs with a rest onset below delta
+
+
+def test_a_backend_that_ignores_the_stiffness_per_tet_fails_those_cases():
+    ref = oracle._reference_functions()
+
+    class Ignores:  # the reference's own forces, with the skin layer's factors dropped
+        @staticmethod
+        def fvm_forces(stiffness=None, **inputs):
+            return ref["fvm_forces"](**inputs)
+
+    rows = {r.case: r for r in oracle.check(Ignores(), "fvm_forces/*")}
+    assert rows["fvm_forces/tiny_deformed"].status == "pass"  # no factors there: the same answer
+    assert rows["fvm_forces/tiny_stiffness_per_tet"].status == "FAIL"
