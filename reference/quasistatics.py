@@ -138,6 +138,10 @@ class QuasistaticProblem:
         """``p = -H_UU^-1 g``, or None when the matrix cannot be factorised or ``p`` is uphill.
         The factorisation is kept in ``_last_solver`` (with ``_last_exact``) for derivatives."""
         H = self.hessian(X, a, project)[self.free_dofs][:, self.free_dofs]
+        # the force's round-off here: positions are known to eps |X|, so a force can be settled
+        # no closer than about eps max_i sum_j |H_ij| |X_j| (a stiff term, such as the skin's
+        # plate on tiny triangles, puts that above a tight tol; solve stops there, and says so)
+        self._force_floor = float(EPS * (abs(H) @ np.abs(X.reshape(-1)[self.free_dofs])).max()) if H.shape[0] else 0.0
         previous, self._last_solver = self._last_solver, None
         try:  # the last step's solver is done with: its analysis is reused where the pattern allows
             # an exact matrix that is not positive definite is factorised as indefinite, and its
@@ -254,6 +258,7 @@ class QuasistaticProblem:
         X = (self.fvm.X_rest if X0 is None else as_array("X0", X0, (self.N, 3))).copy()
         X[self.constrained] = as_array("X_C", X_C, (len(self.constrained), 3))
         self._last_solver, self._last_exact = None, False
+        self._force_floor = 0.0  # the force's round-off at the last Newton matrix (_newton_direction)
         E = self._safe_energy(X, a, M)
         if not np.isfinite(E):
             raise InputError("the energy at the starting positions (X0 with the constrained rows set to "
@@ -278,7 +283,8 @@ class QuasistaticProblem:
             elif self.collisions is not None and contact_pairs is None and self.collisions.refresh(X):
                 E = self._safe_energy(X, a, M)  # frozen pairs, but some had gone stale: dropped
             g, r = self._gradient(X, a, M)
-            if r <= tol and self.collisions is not None and settled is None and contact_pairs is None:
+            floor = self._force_floor  # 0 until a Newton matrix has been assembled
+            if r <= max(tol, floor) and self.collisions is not None and settled is None and contact_pairs is None:
                 settled = (X, E, self.collisions.pairing(), it)  # the answer, before its own pairing
                 if self.collisions.update(X, hysteresis=False):  # pairs of the answer, not the path
                     E = self._safe_energy(X, a, M)
@@ -289,6 +295,10 @@ class QuasistaticProblem:
             log.debug(f"newton {it:2d}: max|f_U| {r:.3e}  E {E:.6e}")
             if r <= tol:
                 message = "converged"
+                break
+            if r <= floor:  # as close as the arithmetic can tell: tol is below the force's round-off
+                message = (f"converged at round-off (max |f_U| {r:.2e} above tol {tol:.0e} but below the force's "
+                           f"round-off eps max(|H_UU| |X_U|) = {floor:.2e})")
                 break
             if it == max_iter or (settled is not None and it - settled[3] >= 12):
                 break
@@ -308,7 +318,7 @@ class QuasistaticProblem:
             log.debug(f"         step {alpha:.3g} of the {'projected' if project else 'exact'} Newton direction")
             trust_exact = alpha == 1.0 if project else alpha >= 0.5  # for psd="adaptive"
             shortened = not project and alpha < 0.5
-        if settled is not None and message != "converged":
+        if settled is not None and not message.startswith("converged"):
             X, E, pairs, _ = settled  # the re-paired problem did not converge: keep the path's pairs
             self.collisions.restore(pairs)
             residuals.append(self._gradient(X, a, M)[1])
@@ -352,6 +362,9 @@ class QuasistaticProblem:
             else:
                 result.factorisation = SPDSolver(H_UU)
         return result
+
+
+EPS = float(np.finfo(float).eps)
 
 
 def _pairing_key(pairing) -> bytes:

@@ -257,3 +257,22 @@ def test_two_processes_give_the_same_bytes(tiny):
     runs = [subprocess.run([sys.executable, "-c", _HISTORY_SCRIPT], capture_output=True, text=True, check=True).stdout
             for _ in range(2)]
     assert len(runs[0]) == 64 and runs[0] == runs[1]
+
+
+def test_a_tolerance_below_the_forces_round_off_is_met_at_round_off(sim, tiny):
+    # a stiff term (the skin's plate, 1000 kPa cm^3) puts the force's round-off, eps max(|H||X|),
+    # above tol = 1e-13: Newton cannot settle the force below it, so the solve stops there and
+    # says so instead of failing at a state as converged as the arithmetic allows
+    a, r = sim.anatomy, sim.rig
+    b, j = r.weights(AU12_L=0.8, AU12_R=0.8, AU26=0.4), np.array([0.08, 0.01, 0.0, 0.0, 0.0, 0.05])
+    stiff = qs.MuscleSimulation(a, r, skin_bending=1e3)
+    res = stiff.solve(b, j, tol=1e-13, max_iter=40)
+    floor = stiff.problem._force_floor
+    assert res.converged and "round-off" in res.message and 1e-13 < res.residual <= floor
+    assert floor < 1e-7  # a floor of round-off, not a loose tolerance
+    reachable = stiff.solve(b, j, tol=1e-7)
+    assert reachable.message == "converged"  # tol above the floor: the plain rule
+    np.testing.assert_allclose(res.X, reachable.X, atol=1e-7)
+    # without the stiff term the floor is far below a tight tol: the rule never applies
+    plain = sim.solve(b, j, tol=1e-11)
+    assert plain.message == "converged" and sim.problem._force_floor < 1e-11
