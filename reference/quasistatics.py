@@ -203,7 +203,9 @@ class QuasistaticProblem:
         X0 : ndarray, shape (N, 3), optional
             Warm start (its constrained rows are replaced by ``X_C``); default the rest shape.
         tol : float
-            Converged when ``max |f_U| <= tol`` (kPa cm^2).
+            Converged when ``max |f_U| <= tol`` (kPa cm^2), or, where ``tol`` is below what the
+            arithmetic can settle, when ``max |f_U|`` is below the force's round-off ``eps max_i
+            sum_j |H_ij| |X_j|`` at the last Newton matrix (the message says "at round-off").
         psd : bool, "auto" (default) or "adaptive"
             Project each tet's ``dP/dF`` for the Newton matrix (the line search keeps the exact
             energy, so the answer does not depend on it).  ``"adaptive"`` projects until a

@@ -99,9 +99,9 @@ def test_full_smile_solves_from_the_rig_warm_start(ict_path, held):
 
 @pytest.mark.slow
 def test_the_skin_plate_keeps_the_simulated_skin_as_smooth_as_the_rigs(ict_path, held):
-    # at the bounded rig fit's controls of the full smile (measured: the rig's mouth crease 0.116
-    # mm, the simulated face's 0.111 with the plate and 0.230 with the paper's one flesh; about
-    # 4 minutes)
+    # at the bounded rig fit's controls of the full smile (measured with only mouthSmile_L held
+    # out: the rig's mouth crease 0.116 mm, the simulated face's 0.111 with a plate of D = 1,
+    # 0.092 with D = 10 and 0.230 with the paper's one flesh; about 4 minutes)
     from reference import quasistatics
 
     rows, _ = heldout.heldout_fits(ict_path, names=("mouthSmile_L",), strengths=(1.0,), setup=held,
@@ -117,7 +117,7 @@ def test_the_skin_plate_keeps_the_simulated_skin_as_smooth_as_the_rigs(ict_path,
     c_plate = heldout.crease(plate.X[:len(target)], target, tri, mouth)
     c_one = heldout.crease(flesh.X[:len(target)], target, tri, mouth)
     assert c_one > 1.5 * c_rig  # the paper's one flesh creases here: the state tests the plate
-    assert c_plate < 1.1 * c_rig
+    assert c_plate < c_rig
 
 
 def test_crease_measures_waves_at_the_scale_of_the_mesh_not_smooth_errors(small):
