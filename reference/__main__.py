@@ -521,8 +521,8 @@ def main(argv=None) -> int:
     p.add_argument("--skin-stiffness", type=float, default=1.0,
                    help="with --model ict: a skin layer this many times stiffer than the flesh (default 1: none)")
     p.add_argument("--skin-thickness", type=float, default=0.2, help="with --model ict: the skin layer's thickness (cm)")
-    p.add_argument("--skin-bending", type=float, default=10.0,
-                   help="with --model ict: the skin's bending stiffness as a thin plate (kPa cm^3; default 10, "
+    p.add_argument("--skin-bending", type=float, default=1.0,
+                   help="with --model ict: the skin's bending stiffness as a thin plate (kPa cm^3; default 1, "
                         "reference.heldout.SKIN_BENDING; 0: the paper's one flesh)")
     p.set_defaults(func=demo)
     p = sub.add_parser("info", help="validate a model file and print what it holds")

@@ -149,10 +149,9 @@ assert res_l.converged and (SMOKE or crease_l < crease)  # the layer smooths the
 #
 # with $L$ the cotangent Laplacian of the rest skin, $M$ its vertex areas and $x_{ref}(j)$ the
 # rest skin carried by the bones (the rig at $b = 0$), so the jaw's rigid motion costs nothing.
-# $D$ = `heldout.SKIN_BENDING` = 10 kPa cm$^3$ (chosen on one held-out expression, the full
-# smile, and reported on the others in the README) is the plate $E h^3 / 12 (1 - \nu^2)$ of a
-# sheet 2 mm thick with $E$ about 12 MPa.  Its Hessian is constant, so a Newton step costs what
-# it did.
+# $D$ = `heldout.SKIN_BENDING` = 1 kPa cm$^3$ (measured on twelve held-out expressions in the
+# README, with 10 beside it) is the plate $E h^3 / 12 (1 - \nu^2)$ of a sheet 2 mm thick with
+# $E$ about 1.2 MPa.  Its Hessian is constant, so a Newton step costs what it did.
 
 # %%
 t = time.perf_counter()
