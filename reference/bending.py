@@ -144,8 +144,8 @@ class SkinBending(ContactTerm):
 
     def hessian(self, X=None, psd: bool = False) -> sp.csr_matrix:
         """``D K (x) I_3``, shape (3N, 3N): constant and positive semi-definite (``X`` and ``psd``
-        are taken for the interface)."""
-        return self._H
+        are taken for the interface).  A copy: the caller may change it without changing this term."""
+        return self._H.copy()
 
     def jaw_force_derivative(self, X) -> np.ndarray:
         """``df/dj`` at fixed ``X``, shape (3N, 6): ``D K dx_ref/dj`` on the skin rows."""
