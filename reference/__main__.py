@@ -337,7 +337,9 @@ def ict_run(args) -> int:
                              skin_thickness=args.skin_thickness, skin_bending=args.skin_bending)
     anat = h.simulation.anatomy
     print(f"    {anat.quality()}; {len(anat.constrained)} on the bones; {_time.perf_counter() - t:.0f} s")
-    print(f"    the skin: {'a thin plate, D = %g kPa cm^3 (reference.bending)' % args.skin_bending if args.skin_bending > 0 else 'one flesh (the paper)'}")
+    skin = f"a thin plate, D = {args.skin_bending:g} kPa cm^3 (reference.bending)" if args.skin_bending > 0 else \
+        "one flesh (the paper)"
+    print(f"    the skin: {skin}")
     progress("simulating two expressions of the rig (Eq. 6)")
     skins, fleshes, acts, titles = [], [], [], []
     for label, weights in _bar((("smile (right) 0.5", {"mouthSmile_R": 0.5}), ("jaw open 0.3", {"jawOpen": 0.3})),

@@ -48,7 +48,7 @@ import scipy.sparse as sp
 
 from .collisions import ContactTerm
 from .errors import InputError, as_array, as_positive
-from .rig import jaw_transform, jaw_transform_derivative
+from .rig import Rig
 
 __all__ = ["cotangent_laplacian", "SkinBending"]
 
@@ -63,8 +63,8 @@ def cotangent_laplacian(x, triangles) -> tuple[sp.csr_matrix, np.ndarray]:
     if t.ndim != 2 or t.shape[1] != 3 or (t.size and (t.min() < 0 or t.max() >= len(x))):
         raise InputError(f"triangles: expected (F, 3) indices into {len(x)} vertices, got shape {t.shape}")
     double_area = np.linalg.norm(np.cross(x[t[:, 1]] - x[t[:, 0]], x[t[:, 2]] - x[t[:, 0]]), axis=1)
-    if np.any(double_area <= 1e-12 * max(np.ptp(x), 1e-300) ** 2):
-        bad = np.flatnonzero(double_area <= 1e-12 * max(np.ptp(x), 1e-300) ** 2)
+    bad = np.flatnonzero(double_area <= 1e-12 * max(np.ptp(x), 1e-300) ** 2)
+    if len(bad):
         raise InputError(f"cotangent_laplacian: {len(bad)} triangle(s) of zero area (the first: {bad[0]})")
     rows, cols, vals = [], [], []
     for k in range(3):  # the corner o opposite edge (i, j): cot = (u . v) / |u x v|
@@ -109,8 +109,9 @@ class SkinBending(ContactTerm):
             raise InputError(f"n_vertices: expected a whole number >= {V} (the skin's vertices come first), "
                              f"got {n_vertices!r}")
         self.N = int(n_vertices)
-        self.w = as_array("jaw_weights", jaw_weights, (V,))
-        self.pivot = as_array("pivot", pivot, (3,))
+        # the rest skin as a rig with no blendshapes: x_ref(j) and its jaw Jacobian are the rig's (Eq. 1-2)
+        self.bones = Rig(self.rest, np.zeros((0, V, 3)), as_array("pivot", pivot, (3,)),
+                         as_array("jaw_weights", jaw_weights, (V,)))
         L, area = cotangent_laplacian(self.rest, triangles)
         used = area > 0  # a vertex in no triangle has no plate: its row of K stays empty
         self.K = (L.T @ sp.diags(np.where(used, 1.0 / np.where(used, area, 1.0), 0.0)) @ L).tocsr()
@@ -123,9 +124,7 @@ class SkinBending(ContactTerm):
 
     def reference(self) -> np.ndarray:
         """``x_ref(j)``, shape (V, 3): the rest skin carried by the bones at the current jaw."""
-        R, t = jaw_transform(self.j, self.pivot)
-        s = self.rest
-        return s + self.w[:, None] * (s @ R.T + t - s)
+        return self.bones.evaluate(np.zeros(0), self.j)
 
     def _displacement(self, X) -> np.ndarray:
         X = np.asarray(X, dtype=float)
@@ -149,10 +148,8 @@ class SkinBending(ContactTerm):
 
     def jaw_force_derivative(self, X) -> np.ndarray:
         """``df/dj`` at fixed ``X``, shape (3N, 6): ``D K dx_ref/dj`` on the skin rows."""
-        dR, dt = jaw_transform_derivative(self.j, self.pivot)
-        dref = self.w[:, None, None] * (np.einsum("kab,vb->vka", dR, self.rest) + dt[None])  # (V, 6, 3)
-        out = np.zeros((3 * self.N, 6))
         V = len(self.rest)
-        Kd = self.D * (self.K @ dref.reshape(V, 18)).reshape(V, 6, 3)  # (V, 6, 3)
-        out[:3 * V] = np.transpose(Kd, (0, 2, 1)).reshape(3 * V, 6)
+        dref = self.bones.jacobian(np.zeros(0), self.j).reshape(V, 3 * 6)  # rows v, columns (axis, j_k)
+        out = np.zeros((3 * self.N, 6))
+        out[:3 * V] = (self.D * (self.K @ dref)).reshape(3 * V, 6)
         return out

@@ -121,17 +121,24 @@ print(f"wrote {path}, {path2}")
 # makes the tets within `skin_thickness` of the skin that many times stiffer.
 
 # %%
+def solve_against_the_rig(simulation, label):
+    """The same pose solved by another simulation (from the one flesh's answer): its result, its
+    crease against the rig and its distance to the rig per vertex (mm)."""
+    t = time.perf_counter()
+    result = simulation.solve(b, j, X0=res.X, max_iter=60)
+    skin = result.X[:anat.n_skin]
+    c, distance = heldout.crease(skin, skin_rig, model.triangles), 10 * np.linalg.norm(skin - skin_rig, axis=1)
+    print(f"{label}: {result.message} in {result.iterations} Newton steps, {time.perf_counter() - t:.0f} s; "
+          f"crease against the rig {10 * c:.3f} mm (one flesh {10 * crease:.3f}); largest distance to the rig "
+          f"{distance.max():.1f} mm (one flesh {gap.max():.1f})")
+    return result, c, distance
+
+
 crease = heldout.crease(skin_sim, skin_rig, model.triangles)
-t = time.perf_counter()
 layered = quasistatics.MuscleSimulation(anat, rig, collisions=contacts, skin_stiffness=30.0, skin_thickness=0.2)
 print(f"skin layer: {int((layered.fvm.stiffness > 1).sum())} of {len(anat.tets)} tets within 2 mm of the skin, "
       f"30 times stiffer")
-res_l = layered.solve(b, j, X0=res.X, max_iter=60)
-crease_l = heldout.crease(res_l.X[:anat.n_skin], skin_rig, model.triangles)
-gap_l = 10 * np.linalg.norm(res_l.X[:anat.n_skin] - skin_rig, axis=1)
-print(f"with the layer: {res_l.message} in {res_l.iterations} Newton steps, {time.perf_counter() - t:.0f} s; "
-      f"crease against the rig {10 * crease:.3f} mm without the layer, {10 * crease_l:.3f} mm with it "
-      f"(largest distance to the rig {gap.max():.1f} and {gap_l.max():.1f} mm)")
+res_l, crease_l, gap_l = solve_against_the_rig(layered, "with the layer")
 checks["skin layer: residual"] = res_l.residual
 checks["crease, simulated vs rig (mm)"] = 10 * crease
 checks["crease with the skin layer (mm)"] = 10 * crease_l
@@ -154,14 +161,8 @@ assert res_l.converged and (SMOKE or crease_l < crease)  # the layer smooths the
 # $E$ about 1.2 MPa.  Its Hessian is constant, so a Newton step costs what it did.
 
 # %%
-t = time.perf_counter()
 plated = quasistatics.MuscleSimulation(anat, rig, collisions=contacts, skin_bending=heldout.SKIN_BENDING)
-res_p = plated.solve(b, j, X0=res.X, max_iter=60)
-crease_p = heldout.crease(res_p.X[:anat.n_skin], skin_rig, model.triangles)
-gap_p = 10 * np.linalg.norm(res_p.X[:anat.n_skin] - skin_rig, axis=1)
-print(f"with the plate: {res_p.message} in {res_p.iterations} Newton steps, {time.perf_counter() - t:.0f} s; "
-      f"crease against the rig {10 * crease_p:.3f} mm (one flesh {10 * crease:.3f}, the layer {10 * crease_l:.3f}); "
-      f"largest distance to the rig {gap_p.max():.1f} mm")
+res_p, crease_p, gap_p = solve_against_the_rig(plated, "with the plate")
 checks["skin plate: residual"] = res_p.residual
 checks["crease with the skin plate (mm)"] = 10 * crease_p
 assert res_p.converged and (SMOKE or crease_p < crease)  # the plate smooths the simulated skin
