@@ -157,16 +157,17 @@ def _bounds(h: HeldOut):
 
 def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("free", "bounded", "muscle"),
                  setup: HeldOut | None = None, max_iter: int = 30, muscle_max_iter: int = 15,
-                 muscle_start: str = "bounded", muscle_radius: float = 0.1) -> tuple[list[Row], HeldOut]:
+                 muscle_start: str = "rig", muscle_radius: float = 0.1) -> tuple[list[Row], HeldOut]:
     """Fit every held-out shape at every strength with every model (module docstring).
 
-    ``muscle_start``: the muscle fits start from the bounded rig fit's controls (``"bounded"``,
-    when that model is fitted first; they share the controls) or from zero (``"zero"``), with
+    ``muscle_start``: each muscle fit starts from the controls of the rig fit held to the same
+    bounds (``"rig"``: ``muscle`` from ``bounded``, ``muscle_free`` from ``free``, when that rig
+    model is fitted first; the two faces share the controls) or from zero (``"zero"``), with
     the trust radius ``muscle_radius`` (from zero the dogleg's first box step put most mouth
     weights near 1 at once, a whole expression for the simulation's first trial point; from the
     rig's answer each trial point is a small change of the controls)."""
-    if muscle_start not in ("bounded", "zero"):
-        raise InputError(f"muscle_start: expected 'bounded' or 'zero', got {muscle_start!r}")
+    if muscle_start not in ("rig", "zero"):
+        raise InputError(f"muscle_start: expected 'rig' or 'zero', got {muscle_start!r}")
     h = setup or make_heldout(ict_path, names)
     K = h.rig.n_shapes
     fill = h.simulation.harmonic_fill
@@ -177,7 +178,7 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
             target = ict.expression(ict_path, name, s)
             # the target's flesh: its surface extended harmonically, the jaw at rest
             t_change = lip_volume(h.simulation, fill(target, np.zeros(6))) / v0 - 1
-            start = None  # the muscle fits' start: the bounded rig fit's controls, once fitted
+            starts = {}  # each muscle fit's start: the controls of the rig fit with its bounds, once fitted
             for model in models:
                 log.info(f"{name} at {s:g}: fitting the {model} model")
                 t0 = time.perf_counter()
@@ -189,7 +190,7 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
                                                max_iter=max_iter, ftol_rel=1e-10)
                 elif model in ("muscle", "muscle_free"):
                     try:
-                        fit = fitting.fit_geometry(h.muscle, target, pose0=start, fit_rigid=False,
+                        fit = fitting.fit_geometry(h.muscle, target, pose0=starts.get(model), fit_rigid=False,
                                                    max_iter=muscle_max_iter, ftol_rel=1e-8,
                                                    bounds=_bounds(h) if model == "muscle" else None,
                                                    radius=muscle_radius)
@@ -204,8 +205,8 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
                     raise InputError(f"unknown model {model!r}")
                 seconds = time.perf_counter() - t0
                 w = fit.pose.w
-                if model == "bounded" and muscle_start == "bounded":
-                    start = w.copy()
+                if model in ("free", "bounded") and muscle_start == "rig":
+                    starts["muscle" if model == "bounded" else "muscle_free"] = w.copy()
                 err = np.linalg.norm(fit.x - target, axis=1)
                 act = flesh = None
                 if model.startswith("muscle"):

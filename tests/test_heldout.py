@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from reference import heldout, ict
+from reference import fitting, heldout, ict
 from reference.errors import FaceEvaluationError
 
 pytest.importorskip("tetgen")
@@ -41,7 +41,25 @@ def test_bounded_fits_keep_the_jaw_in_the_range_of_its_shapes(ict_path, held):
     assert np.all(j >= lo - 1e-12) and np.all(j <= hi + 1e-12)
     assert np.any(np.isclose(j, lo) | np.isclose(j, hi))  # the range binds: the smile pulls the jaw aside
     with pytest.raises(ValueError, match="muscle_start"):
-        heldout.heldout_fits(ict_path, names=("mouthSmile_L",), setup=held, muscle_start="rig")
+        heldout.heldout_fits(ict_path, names=("mouthSmile_L",), setup=held, muscle_start="bounded")
+
+
+def test_each_muscle_fit_starts_from_the_rig_fit_with_its_bounds(ict_path, held, monkeypatch):
+    # muscle from the bounded rig's answer, muscle_free from the free rig's; stopped at the start
+    fit_geometry, starts = fitting.fit_geometry, {}
+
+    def spy(face, target, pose0=None, bounds=None, **kw):
+        if face is held.muscle:
+            starts["muscle" if bounds is not None else "muscle_free"] = np.array(pose0, dtype=float)
+            raise FaceEvaluationError("stopped at the start (test)")
+        return fit_geometry(face, target, bounds=bounds, **kw)
+    monkeypatch.setattr(fitting, "fit_geometry", spy)
+    rows, _ = heldout.heldout_fits(ict_path, names=("mouthSmile_L",), strengths=(0.5,), setup=held,
+                                   models=("free", "bounded", "muscle", "muscle_free"))
+    free, bounded = rows[:2]
+    assert np.array_equal(starts["muscle"], bounded.w) and np.array_equal(starts["muscle_free"], free.w)
+    assert not np.allclose(free.w, bounded.w)  # two different starts
+    assert [r.model for r in rows[2:]] == ["muscle", "muscle_free"] and all(r.failed == 1 for r in rows[2:])
 
 
 def test_a_muscle_fit_that_cannot_start_is_a_failed_row(ict_path, held, monkeypatch):
