@@ -119,6 +119,18 @@ class Sensitivity:
         out[self.C] = self.dXC_dp()
         return out
 
+    def dX_da(self) -> np.ndarray:
+        """``dX/da`` at fixed controls, shape (3N, M): how the equilibrium moves when muscle ``m``'s
+        activation alone changes, ``H_UU^-1 f_a,m`` (its active fibre forces, Eq. 5) on the free
+        rows, zero on the constrained ones.  The paper's model has no such control (its
+        activations are ``a(w)``); this is the building block of ``dX/dw``'s activation part
+        (``dX/da da/dp``) and of the question "what could direct activations add to a fit"
+        (``benchmarks/bench_reach.py``).  One block solve with this state's factorisation."""
+        out = np.zeros((3 * self.sim.problem.N, self.sim.fvm.n_muscles))
+        dfda = self.sim.fvm.active_forces(self.result.X)[self.U]
+        out[self.U] = self.solver.solve(dfda)
+        return out
+
     def jvp(self, dp: np.ndarray) -> np.ndarray:
         """``(dX/dp) dp``, shape (3N,), with one solve."""
         dp = as_array("dp", dp, (self.n_controls,))

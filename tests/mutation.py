@@ -83,6 +83,7 @@ MUTATIONS = {
                                      ["test_anatomy.py", "test_sensitivities.py"]),
     "sensitivities.force_derivative": ("reference.sensitivities", "Sensitivity.force_derivative", "scale",
                                        ["test_sensitivities.py"]),
+    "sensitivities.dX_da": ("reference.sensitivities", "Sensitivity.dX_da", "scale", ["test_sensitivities.py"]),
     "sensitivities.dXC_dp": ("reference.sensitivities", "Sensitivity.dXC_dp", "scale", ["test_sensitivities.py"]),
     "face.euler_rotation_derivative": ("reference.face", "euler_rotation_derivative", "scale", ["test_face.py"]),
     "face.rigid_jacobian": ("reference.face", "rigid_jacobian", "scale:0", ["test_face.py", "test_fitting.py"]),

@@ -76,3 +76,13 @@ def test_heldout_benchmark_names_a_missing_rig(tmp_path, capsys):
     with pytest.raises(SystemExit):
         _load("bench_heldout").main(["--ict", str(tmp_path / "nothing.npz")])
     assert "ICT rig is not at" in capsys.readouterr().err
+
+
+def test_reach_benchmark_sees_what_direct_activations_add_on_the_tiny_face(capsys):
+    # the tiny face's target is made with extra activation: the activations must reach what the
+    # controls alone cannot, and the table must say so
+    (row,) = _load("bench_reach").main(["--model", "tiny"])
+    assert row["muscle"] > 0 and row["moves"] > 0
+    assert row["dw+da"] < 0.2 * min(row["dw"], row["da"])  # together they reach the target to first order
+    assert row["dw"] < row["muscle"] and row["da"] < row["muscle"]
+    assert "| tiny pucker (extra activation) |" in capsys.readouterr().out

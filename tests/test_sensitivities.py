@@ -57,6 +57,27 @@ def test_dX_dp_against_full_solves(state):
         assert err < 1e-6, f"control {k}: relative error {err:.2e}"
 
 
+def test_dX_da_against_full_solves(state):
+    # the equilibrium's response to one muscle's activation, against solves with extra activation
+    sim, b, j, res, S = state
+    D = S.dX_da()
+    a = sim.muscles.activations(b, j)
+    h = 1e-5
+    inside = np.flatnonzero((a > 10 * h) & (a < 1 - 10 * h))  # where a +- h is not clipped to [0, 1]
+    assert len(inside) >= 3
+    for m in inside[:3]:
+        e = np.zeros(len(a))
+        e[m] = h
+        plus = sim.solve(b, j, X0=res.X, tol=1e-11, extra_activation=e).X.reshape(-1)
+        minus = sim.solve(b, j, X0=res.X, tol=1e-11, extra_activation=-e).X.reshape(-1)
+        fd = (plus - minus) / (2 * h)
+        assert np.abs(D[:, m]).max() > 1e-3  # the muscle moves the flesh: the test can see a wrong column
+        err = np.abs(fd - D[:, m]).max() / np.abs(D[:, m]).max()
+        assert err < 1e-6, f"muscle {m}: relative error {err:.2e}"
+    C = (3 * sim.problem.constrained[:, None] + np.arange(3)).reshape(-1)
+    assert not D[C].any()  # the bones do not move
+
+
 def test_taylor_order_two(state):
     sim, b, j, res, S = state
     K = sim.rig.n_shapes
