@@ -17,7 +17,7 @@ predicts, to first order, how far each set of controls could take the fit; and "
 largest motion of a mouth vertex per unit activation of any one muscle (mm).
 
     python benchmarks/bench_reach.py                      # the ICT held-out targets at full strength
-    python benchmarks/bench_reach.py --targets mouthLeft --strengths 1,0.5
+    python benchmarks/bench_reach.py --targets mouthLeft --strengths 1,0.5 --track-stiffness 2
     python benchmarks/bench_reach.py --model tiny         # the tiny face, a pucker made with extra activation
 """
 
@@ -75,6 +75,7 @@ def main(argv=None) -> list:
     p.add_argument("--ict", default=str(ICT), help="the ICT rig (ict_face.npz)")
     p.add_argument("--targets", default=",".join(heldout.MOUTH_HELD_OUT), help="held-out expressions (ICT)")
     p.add_argument("--strengths", default="1", help="strengths, comma-separated (ICT)")
+    p.add_argument("--track-stiffness", type=float, default=20.0, help="K_m of every muscle's tracks (kPa cm; ICT)")
     args = p.parse_args(argv)
     rows = []
     if args.model == "tiny":
@@ -91,7 +92,7 @@ def main(argv=None) -> list:
         if not Path(args.ict).is_file():
             print(f"error: the ICT rig is not at {args.ict}; pass --ict PATH", file=sys.stderr)
             raise SystemExit(2)
-        h = heldout.make_heldout(args.ict)
+        h = heldout.make_heldout(args.ict, track_stiffness=args.track_stiffness)
         for name in [t for t in args.targets.split(",") if t]:
             if name not in heldout.MOUTH_HELD_OUT:
                 print(f"error: {name!r} is not held out of the rig (held out: {', '.join(heldout.MOUTH_HELD_OUT)})",

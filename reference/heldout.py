@@ -15,7 +15,7 @@ the rig's frame) with three models:
   bounded rig fit's controls, the simulation warm-started from the last state), so that its
   controls are as plausible as the bounded rig's and the comparison is of the two models, not of
   how far their weights may go;
-* ``muscle_free``: the simulated face with unbounded controls.
+* ``muscle_free``: the simulated face with unbounded controls, from the free rig fit's controls.
 
 Each :class:`Row` reports the RMS and largest error over the face and in the mouth region (the
 skin within ``mouth_radius`` of the lips), the controls used (``|w| > 0.02``) and those outside
