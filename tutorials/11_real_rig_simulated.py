@@ -36,6 +36,7 @@ from reference import (
     io,
     log_progress,
     quasistatics,
+    sensitivities,
     viz,
     volumetric,
 )
@@ -172,6 +173,46 @@ path3 = viz.render_faces(OUT / "11_ict_skin_layer.png", skins, model.triangles, 
                          titles=["one flesh", "a skin layer 30x stiffer", "the skin as a plate"],
                          mouth=viz.mouth_loop(model), scalar_title="distance, simulated to rig (mm)")
 print(f"wrote {path3}")
+
+# %% [markdown]
+# ## Step 5: what one muscle alone can move
+#
+# In the paper's model the activations are not controls: they follow the rig's controls through
+# the muscles' lengths, $a(L(C(b, j)))$ (Eq. 7-9).  Suppose one muscle were driven directly.  At
+# an equilibrium $f(X, a) = 0$ a change of activation $\delta a_m$ moves the flesh by
+#
+# $$\frac{\partial X}{\partial a_m} = H_{UU}^{-1} f_{a,m},$$
+#
+# with $f_{a,m}$ the active fibre forces of muscle $m$ at unit activation (Eq. 5) and $H_{UU}$
+# the stiffness of Sec. 7: one factorisation for all muscles (`Sensitivity.dX_da`).  Checked
+# against a solve with a little extra activation; the picture shows where the muscle that moves
+# the mouth most moves the skin, and beside it the most that any one muscle moves each vertex.  A unit of activation moves this face by millimetres at most: the tracks hold
+# each muscle's shape to the rig's, so this model's expressions come from the rig's shapes
+# (README, "Why the bounded muscle fit stays near the bounded rig").
+
+# %%
+t = time.perf_counter()
+dXda = sensitivities.Sensitivity(plated, res_p, b, j).dX_da()
+motion = 10 * np.linalg.norm(dXda[:3 * anat.n_skin].reshape(anat.n_skin, 3, -1), axis=1)  # mm per unit, (V, M)
+mouth = heldout.mouth_region(model)  # the skin within 2 cm of the lips
+m = int(np.argmax(motion[mouth].max(axis=0)))  # the muscle that moves the mouth most
+h = 1e-5
+extra = np.zeros(len(anat.muscle_names))
+extra[m] = h
+moved = plated.solve(b, j, X0=res_p.X, tol=1e-11, max_iter=30, extra_activation=extra)
+fd = (moved.X - res_p.X).reshape(-1) / h
+err = np.abs(fd - dXda[:, m]).max() / np.abs(dXda[:, m]).max()
+print(f"dX/da for {len(anat.muscle_names)} muscles in {time.perf_counter() - t:.0f} s; the one that moves the "
+      f"mouth most, {anat.muscle_names[m]}, moves it by up to {motion[mouth, m].max():.2f} mm per unit activation "
+      f"(any muscle, anywhere: {motion.max():.2f} mm); against a solve with {h:g} more: relative error {err:.1e}")
+checks["dX/da vs a solve"] = err
+checks["one muscle's reach at the mouth: largest (mm per unit)"] = motion[mouth, m].max()
+assert moved.converged and err < 1e-3
+path4 = viz.render_faces(OUT / "11_ict_one_muscle.png", [res_p.X[:anat.n_skin]] * 2, model.triangles,
+                         scalars=[motion[:, m], motion.max(axis=1)], clim=(0, max(motion.max(), 1e-6)),
+                         cmap="viridis", titles=[f"{anat.muscle_names[m]} alone", f"largest of the {len(anat.muscle_names)}"],
+                         mouth=viz.mouth_loop(model), scalar_title="skin motion per unit activation (mm)")
+print(f"wrote {path4}")
 
 # %%
 checks.save(OUT / "11_checks.json")
