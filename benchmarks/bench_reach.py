@@ -92,12 +92,14 @@ def main(argv=None) -> list:
         if not Path(args.ict).is_file():
             print(f"error: the ICT rig is not at {args.ict}; pass --ict PATH", file=sys.stderr)
             raise SystemExit(2)
+        names = [t for t in args.targets.split(",") if t]
+        wrong = [n for n in names if n not in heldout.MOUTH_HELD_OUT]
+        if wrong or not names:
+            print(f"error: --targets {args.targets!r}: {', '.join(wrong) or 'none given'} not held out of the rig "
+                  f"(held out: {', '.join(heldout.MOUTH_HELD_OUT)})", file=sys.stderr)
+            raise SystemExit(2)
         h = heldout.make_heldout(args.ict, track_stiffness=args.track_stiffness)
-        for name in [t for t in args.targets.split(",") if t]:
-            if name not in heldout.MOUTH_HELD_OUT:
-                print(f"error: {name!r} is not held out of the rig (held out: {', '.join(heldout.MOUTH_HELD_OUT)})",
-                      file=sys.stderr)
-                raise SystemExit(2)
+        for name in names:
             for s in [float(s) for s in args.strengths.split(",") if s]:
                 target = ict.expression(args.ict, name, s)
                 rows.append({"target": f"{name} {s:g}",

@@ -86,3 +86,13 @@ def test_reach_benchmark_sees_what_direct_activations_add_on_the_tiny_face(capsy
     assert row["dw+da"] < 0.2 * min(row["dw"], row["da"])  # together they reach the target to first order
     assert row["dw"] < row["muscle"] and row["da"] < row["muscle"]
     assert "| tiny pucker (extra activation) |" in capsys.readouterr().out
+
+
+def test_reach_benchmark_refuses_a_target_the_rig_was_built_with(ict_path, capsys):
+    import pytest
+
+    with pytest.raises(SystemExit) as stop:
+        _load("bench_reach").main(["--ict", str(ict_path), "--targets", "mouthLeft,jawOpen"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "jawOpen" in err and "mouthLeft" in err.split("held out:")[1]  # names the wrong one and the choices

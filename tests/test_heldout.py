@@ -138,6 +138,17 @@ def test_the_skin_plate_keeps_the_simulated_skin_as_smooth_as_the_rigs(ict_path,
     assert c_plate < 1.1 * c_rig
 
 
+@pytest.mark.slow
+def test_with_free_controls_the_muscle_fit_is_at_or_below_the_free_rigs(ict_path, held):
+    # like for like (README, "Why the bounded muscle fit stays near the bounded rig"): both with
+    # unbounded controls, the muscle model from the free rig's answer
+    rows, _ = heldout.heldout_fits(ict_path, names=("mouthStretch_R",), strengths=(0.5,), setup=held,
+                                   models=("free", "muscle_free"), muscle_max_iter=3)
+    free, muscle = rows
+    assert muscle.model == "muscle_free" and muscle.failed == 0 and muscle.outside > 0  # free controls, used
+    assert muscle.mouth_rms < 0.95 * free.mouth_rms  # measured 0.37 against 0.44 mm
+
+
 def test_crease_measures_waves_at_the_scale_of_the_mesh_not_smooth_errors(small):
     x0, tri = small.neutral, small.triangles
     rng = np.random.default_rng(3)
