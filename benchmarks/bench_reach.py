@@ -18,6 +18,7 @@ largest motion of a mouth vertex per unit activation of any one muscle (mm).
 
     python benchmarks/bench_reach.py                      # the ICT held-out targets at full strength
     python benchmarks/bench_reach.py --targets mouthLeft --strengths 1,0.5 --track-stiffness 2
+    python benchmarks/bench_reach.py --controls free     # from the free rig's answer, no bounds
     python benchmarks/bench_reach.py --model tiny         # the tiny face, a pucker made with extra activation
 """
 
@@ -39,9 +40,11 @@ ICT = Path(__file__).resolve().parents[2] / "shared" / "ict_face" / "ict_face.np
 
 
 def reach(muscle, blendshape, target, bounds, region) -> dict:
-    """The bounded rig fit of ``target``, the simulated face at its controls, and the linear
-    predictions of the module docstring; errors are RMS over ``region`` in the target's units."""
-    lo, hi = bounds
+    """The rig fit of ``target`` within ``bounds`` (``None``: free), the simulated face at its
+    controls, and the linear predictions of the module docstring; errors are RMS over ``region``
+    in the target's units, ``step`` the largest control change of the ``dw`` prediction."""
+    n = blendshape.n_controls
+    lo, hi = bounds if bounds is not None else (np.full(n, -np.inf), np.full(n, np.inf))
     rig_fit = fitting.fit_geometry(blendshape, target, fit_rigid=False, bounds=bounds, max_iter=30, ftol_rel=1e-10)
     w = rig_fit.pose.w
     t0 = time.perf_counter()
@@ -64,6 +67,8 @@ def reach(muscle, blendshape, target, bounds, region) -> dict:
         lo_k, hi_k = box[key]
         sol = lsq_linear(Jk, -r, bounds=(lo_k, np.maximum(hi_k, lo_k + 1e-12)), lsmr_tol="auto")
         out[key] = rms(r + Jk @ sol.x)
+        if key == "dw":
+            out["step"] = float(np.abs(sol.x).max())
     out["moves"] = float(np.linalg.norm(J["da"].reshape(V, 3, -1)[region], axis=1).max())
     out["seconds"] = time.perf_counter() - t0
     return out
@@ -76,6 +81,8 @@ def main(argv=None) -> list:
     p.add_argument("--targets", default=",".join(heldout.MOUTH_HELD_OUT), help="held-out expressions (ICT)")
     p.add_argument("--strengths", default="1", help="strengths, comma-separated (ICT)")
     p.add_argument("--track-stiffness", type=float, default=20.0, help="K_m of every muscle's tracks (kPa cm; ICT)")
+    p.add_argument("--controls", choices=("bounded", "free"), default="bounded",
+                   help="the controls' bounds: weights in [0, 1] and the jaw in its shapes' range, or none (ICT)")
     args = p.parse_args(argv)
     rows = []
     if args.model == "tiny":
@@ -103,9 +110,10 @@ def main(argv=None) -> list:
             for s in [float(s) for s in args.strengths.split(",") if s]:
                 target = ict.expression(args.ict, name, s)
                 rows.append({"target": f"{name} {s:g}",
-                             **reach(h.muscle, h.blendshape, target, heldout._bounds(h), h.mouth)})
+                             **reach(h.muscle, h.blendshape, target,
+                                     heldout._bounds(h) if args.controls == "bounded" else None, h.mouth)})
                 print(_line(rows[-1]), flush=True)
-    print("| target | bounded rig | muscle at its controls | + dw | + da | + dw and da | moves (per unit activation) | "
+    print("| target | rig | muscle at its controls | + dw (largest step) | + da | + dw and da | moves (per unit activation) | "
           "solve and Jacobians (s) |\n|---|---|---|---|---|---|---|---|")
     for row in rows:
         print(_line(row))
@@ -114,7 +122,7 @@ def main(argv=None) -> list:
 
 def _line(row) -> str:
     mm = {k: 10 * v for k, v in row.items() if k in ("rig", "muscle", "dw", "da", "dw+da", "moves")}  # cm -> mm
-    return (f"| {row['target']} | {mm['rig']:.2f} | {mm['muscle']:.2f} | {mm['dw']:.2f} | {mm['da']:.2f} | "
+    return (f"| {row['target']} | {mm['rig']:.2f} | {mm['muscle']:.2f} | {mm['dw']:.2f} ({row['step']:.2f}) | {mm['da']:.2f} | "
             f"{mm['dw+da']:.2f} | {mm['moves']:.2f} | {row['seconds']:.0f} |")
 
 
