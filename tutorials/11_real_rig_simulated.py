@@ -186,9 +186,10 @@ print(f"wrote {path3}")
 # with $f_{a,m}$ the active fibre forces of muscle $m$ at unit activation (Eq. 5) and $H_{UU}$
 # the stiffness of Sec. 7: one factorisation for all muscles (`Sensitivity.dX_da`).  Checked
 # against a solve with a little extra activation; the picture shows where the muscle that moves
-# the mouth most moves the skin, and beside it the most that any one muscle moves each vertex.  A unit of activation moves this face by millimetres at most: the tracks hold
-# each muscle's shape to the rig's, so this model's expressions come from the rig's shapes
-# (README, "Why the bounded muscle fit stays near the bounded rig").
+# the mouth most moves the skin, and beside it the most that any one muscle moves each vertex.
+# A unit of activation moves this face by millimetres at most: the tracks hold each muscle's
+# shape to the rig's, so this model's expressions come from the rig's shapes (README, "Why the
+# bounded muscle fit stays near the bounded rig").
 
 # %%
 t = time.perf_counter()
