@@ -31,7 +31,9 @@ def main(argv=None) -> list:
     p.add_argument("--targets", default=",".join(heldout.MOUTH_HELD_OUT), help="held-out expressions, comma-separated")
     p.add_argument("--strengths", default="1,0.5", help="strengths, comma-separated")
     p.add_argument("--iterations", type=int, default=5, help="dogleg iterations of each muscle fit")
-    p.add_argument("--models", default="free,bounded,muscle", help="models, comma-separated: free, bounded, muscle, muscle_free (each muscle fit from the rig fit with its bounds)")
+    p.add_argument("--models", default="free,bounded,muscle",
+                   help="models, comma-separated: free, bounded, muscle, muscle_free (each muscle fit from the rig "
+                        "fit with its bounds)")
     p.add_argument("--lips", choices=("pairs", "smooth"), default="pairs",
                    help="the lip contact of the simulated face (reference.quasistatics.default_contacts)")
     p.add_argument("--track-stiffness", type=float, default=20.0, help="K_m of every muscle's tracks (kPa cm)")

@@ -113,7 +113,8 @@ def main(argv=None) -> list:
                              **reach(h.muscle, h.blendshape, target,
                                      heldout._bounds(h) if args.controls == "bounded" else None, h.mouth)})
                 print(_line(rows[-1]), flush=True)
-    print("| target | rig | muscle at its controls | + dw (largest step) | + da | + dw and da | moves (per unit activation) | "
+    print("| target | rig | muscle at its controls | + dw (largest step) | + da | + dw and da | "
+          "moves (per unit activation) | "
           "solve and Jacobians (s) |\n|---|---|---|---|---|---|---|---|")
     for row in rows:
         print(_line(row))
@@ -122,7 +123,8 @@ def main(argv=None) -> list:
 
 def _line(row) -> str:
     mm = {k: 10 * v for k, v in row.items() if k in ("rig", "muscle", "dw", "da", "dw+da", "moves")}  # cm -> mm
-    return (f"| {row['target']} | {mm['rig']:.2f} | {mm['muscle']:.2f} | {mm['dw']:.2f} ({row['step']:.2f}) | {mm['da']:.2f} | "
+    return (f"| {row['target']} | {mm['rig']:.2f} | {mm['muscle']:.2f} | {mm['dw']:.2f} ({row['step']:.2f}) | "
+            f"{mm['da']:.2f} | "
             f"{mm['dw+da']:.2f} | {mm['moves']:.2f} | {row['seconds']:.0f} |")
 
 

@@ -47,8 +47,8 @@ from .rig import Rig
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
-__all__ = ["MOUTH_HELD_OUT", "SKIN_BENDING", "Row", "mouth_region", "lip_volume", "crease", "HeldOut", "make_heldout", "heldout_fits",
-           "format_table"]
+__all__ = ["MOUTH_HELD_OUT", "SKIN_BENDING", "Row", "mouth_region", "lip_volume", "crease", "HeldOut", "make_heldout",
+           "heldout_fits", "format_table"]
 
 SKIN_BENDING = 1.0  # kPa cm^3, the skin plate's D (README, "The skin as a plate": why 1 and not 10)
 MOUTH_HELD_OUT = ("mouthRollLower", "mouthShrugUpper", "mouthSmile_L", "mouthStretch_R", "mouthClose", "mouthLeft")

@@ -67,8 +67,9 @@ print(f"{len(anat.tets)} tets, {len(anat.X)} flesh vertices, {len(anat.muscle_na
 # `MuscleSimulation` precomputes the Poisson solves of every blendshape (Eq. 10-11, one
 # factorisation), places the muscle tracks, and pairs the lips for contact.  A pose of the jaw
 # and a smile on one side, together: the joint opens the jaw by a fifth of `jawOpen`, and the
-# right side's smile muscles (risorius, zygomaticus) shorten with the rig's smile shape.  The rig's warm start pushes skin through thin flesh at the mouth corners;
-# the energy is defined for inverted tets (lesson 4), so Newton starts there anyway.
+# right side's smile muscles (risorius, zygomaticus) shorten with the rig's smile shape.  The
+# rig's warm start pushes skin through thin flesh at the mouth corners; the energy is defined for
+# inverted tets (lesson 4), so Newton starts there anyway.
 
 # %%
 t = time.perf_counter()
@@ -211,7 +212,8 @@ checks["one muscle's reach at the mouth: largest (mm per unit)"] = motion[mouth,
 assert moved.converged and err < 1e-3
 path4 = viz.render_faces(OUT / "11_ict_one_muscle.png", [res_p.X[:anat.n_skin]] * 2, model.triangles,
                          scalars=[motion[:, m], motion.max(axis=1)], clim=(0, max(motion.max(), 1e-6)),
-                         cmap="viridis", titles=[f"{anat.muscle_names[m]} alone", f"largest of the {len(anat.muscle_names)}"],
+                         cmap="viridis",
+                         titles=[f"{anat.muscle_names[m]} alone", f"largest of the {len(anat.muscle_names)}"],
                          mouth=viz.mouth_loop(model), scalar_title="skin motion per unit activation (mm)")
 print(f"wrote {path4}")
 
