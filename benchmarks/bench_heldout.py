@@ -20,6 +20,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from reference import heldout, log_progress
 
 ICT = Path(__file__).resolve().parents[1].parent / "shared" / "ict_face" / "ict_face.npz"
@@ -68,8 +70,12 @@ def main(argv=None) -> list:
     print(heldout.format_table(rows))
     if args.json:
         keep = ("target", "strength", "model", "rms", "max", "mouth_rms", "mouth_max", "mouth_crease", "used", "of",
-                "outside", "lip_volume_change", "target_lip_volume_change", "failed", "iterations", "seconds", "message")
-        def plain(v):  # a fit that could not start has no errors: null in the JSON, not NaN
+                "outside", "lip_volume_change", "target_lip_volume_change", "failed", "iterations", "seconds", "message",
+                "w", "activations")
+
+        def plain(v):  # a fit that could not start has no errors: null in the JSON, not NaN; arrays as lists
+            if isinstance(v, np.ndarray):
+                return v.tolist()
             return None if isinstance(v, float) and v != v else v
         Path(args.json).write_text(json.dumps([{k: plain(getattr(r, k)) for k in keep} for r in rows], indent=1))
     return rows

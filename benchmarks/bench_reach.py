@@ -34,7 +34,7 @@ from scipy.optimize import lsq_linear
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from reference import experiments, fitting, heldout, ict, io  # noqa: E402
+from reference import experiments, fitting, heldout, io  # noqa: E402
 
 ICT = Path(__file__).resolve().parents[2] / "shared" / "ict_face" / "ict_face.npz"
 
@@ -108,8 +108,8 @@ def main(argv=None) -> list:
         h = heldout.make_heldout(args.ict, track_stiffness=args.track_stiffness)
         for name in names:
             for s in [float(s) for s in args.strengths.split(",") if s]:
-                target = ict.expression(args.ict, name, s)
-                rows.append({"target": f"{name} {s:g}",
+                target = heldout.target(args.ict, name, s)
+                rows.append({"target": f"{heldout.target_expression(name)} {s:g}",
                              **reach(h.muscle, h.blendshape, target,
                                      heldout._bounds(h) if args.controls == "bounded" else None, h.mouth)})
                 print(_line(rows[-1]), flush=True)

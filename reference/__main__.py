@@ -360,7 +360,7 @@ def ict_run(args) -> int:
     rows, _ = heldout.heldout_fits(path, names=(args.target,), strengths=(args.strength,), setup=h,
                                    muscle_max_iter=args.iterations)
     progress("pictures of the fits")
-    target = ict_module.expression(path, args.target, args.strength)
+    target = heldout.target(path, args.target, args.strength)
     label = {"free": "blendshapes, free", "bounded": "blendshapes, 0..1", "muscle": "muscle model, 0..1",
              "muscle_free": "muscle model, free"}
     fits = {label[r.model]: r.x for r in rows}

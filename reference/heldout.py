@@ -5,7 +5,8 @@ blendshape rig that drives it, with few, meaningful activations.  To test that w
 the rig's own shapes back, :func:`heldout_fits` builds the ICT rig *without* some expressions
 (:func:`reference.ict.from_ict` with ``hold_out``) and fits each held-out shape, at the
 strengths given, as a 3D target in correspondence (Eq. 12-13, no rigid motion: the targets share
-the rig's frame) with three models:
+the rig's frame; a shape sculpted on another's pose, ICT's mouthClose on jawOpen, is fitted with
+that pose, :data:`POSED_ON`) with these models:
 
 * ``free``: the blendshape rig, weights unbounded (dogleg);
 * ``bounded``: the blendshape rig, weights in [0, 1] (what an animator accepts) and the jaw within
@@ -47,12 +48,39 @@ from .rig import Rig
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
-__all__ = ["MOUTH_HELD_OUT", "SKIN_BENDING", "Row", "mouth_region", "lip_volume", "crease", "HeldOut", "make_heldout",
-           "heldout_fits", "format_table"]
+__all__ = ["MOUTH_HELD_OUT", "POSED_ON", "SKIN_BENDING", "Row", "target_expression", "target", "target_jaw",
+           "mouth_region", "lip_volume", "crease", "HeldOut", "make_heldout", "heldout_fits", "format_table"]
 
 SKIN_BENDING = 1.0  # kPa cm^3, the skin plate's D (README, "The skin as a plate": why 1 and not 10)
 MOUTH_HELD_OUT = ("mouthRollLower", "mouthShrugUpper", "mouthSmile_L", "mouthStretch_R", "mouthClose", "mouthLeft")
 ACTIVE = 0.02
+# ARKit-style shapes sculpted on another shape's pose: the held-out target is the two together.
+# ICT's mouthClose, like ARKit's, closes the lips of an open jaw ("a closing of the lips without
+# relation to the position of the jaw ... some values of the mouthClose coefficient can produce
+# unrealistic facial expressions unless other coefficients are also set", Apple's ARKit
+# documentation, ARFaceAnchor.BlendShapeLocation.mouthClose); alone, its lower lip passes up
+# through the upper one (README, "The lone mouthClose").
+POSED_ON = {"mouthClose": "jawOpen"}
+
+
+def target_expression(name: str) -> str:
+    """The ICT expression fitted for the held-out shape ``name``: ``name`` itself, or ``name`` with
+    the shape it is sculpted on (:data:`POSED_ON`; ``"mouthClose"`` -> ``"mouthClose+jawOpen"``)."""
+    return f"{name}+{POSED_ON[name]}" if name in POSED_ON else name
+
+
+def target(ict_path, name: str, strength: float = 1.0) -> np.ndarray:
+    """The held-out target of shape ``name`` at ``strength``: the ICT surface of
+    :func:`target_expression` (every part at ``strength``), shape (V, 3)."""
+    return ict.expression(ict_path, target_expression(name), strength)
+
+
+def target_jaw(model, name: str, strength: float = 1.0) -> np.ndarray:
+    """The jaw pose (6,) of the held-out target of ``name`` at ``strength``: the rig's pose of each
+    of its parts that is a jaw shape of ``model`` (:func:`reference.ict.controls`), zero if none."""
+    names = {str(n) for n in model.blendshape_names}
+    parts = [p for p in target_expression(name).split("+") if p in names]
+    return ict.controls(model, **{p: strength for p in parts})[1]
 
 
 def mouth_region(model, radius: float = 2.0) -> np.ndarray:
@@ -175,29 +203,29 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
     rows = []
     for name in names:
         for s in strengths:
-            target = ict.expression(ict_path, name, s)
-            # the target's flesh: its surface extended harmonically, the jaw at rest
-            t_change = lip_volume(h.simulation, fill(target, np.zeros(6))) / v0 - 1
+            surface = target(ict_path, name, s)
+            # the target's flesh: its surface extended harmonically, the jaw where its jaw shapes put it
+            t_change = lip_volume(h.simulation, fill(surface, target_jaw(h.model, name, s))) / v0 - 1
             starts = {}  # each muscle fit's start: the controls of the rig fit with its bounds, once fitted
             for model in models:
                 log.info(f"{name} at {s:g}: fitting the {model} model")
                 t0 = time.perf_counter()
                 if model == "free":
-                    fit = fitting.fit_geometry(h.blendshape, target, fit_rigid=False, max_iter=max_iter,
+                    fit = fitting.fit_geometry(h.blendshape, surface, fit_rigid=False, max_iter=max_iter,
                                                ftol_rel=1e-10)
                 elif model == "bounded":
-                    fit = fitting.fit_geometry(h.blendshape, target, fit_rigid=False, bounds=_bounds(h),
+                    fit = fitting.fit_geometry(h.blendshape, surface, fit_rigid=False, bounds=_bounds(h),
                                                max_iter=max_iter, ftol_rel=1e-10)
                 elif model in ("muscle", "muscle_free"):
                     try:
-                        fit = fitting.fit_geometry(h.muscle, target, pose0=starts.get(model), fit_rigid=False,
+                        fit = fitting.fit_geometry(h.muscle, surface, pose0=starts.get(model), fit_rigid=False,
                                                    max_iter=muscle_max_iter, ftol_rel=1e-8,
                                                    bounds=_bounds(h) if model == "muscle" else None,
                                                    radius=muscle_radius)
                     except FaceEvaluationError as err:
                         # the simulation failed at the fit's start: a row that says so, and the
                         # table goes on (the other targets do not depend on this one)
-                        rows.append(_failed_row(name, s, model, len(h.simulation.anatomy.muscles), t_change,
+                        rows.append(_failed_row(target_expression(name), s, model, len(h.simulation.anatomy.muscles), t_change,
                                                 time.perf_counter() - t0, str(err)))
                         log.warning(f"{name} at {s:g}: the {model} fit could not start: {err}")
                         continue
@@ -207,7 +235,7 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
                 w = fit.pose.w
                 if model in ("free", "bounded") and muscle_start == "rig":
                     starts["muscle" if model == "bounded" else "muscle_free"] = w.copy()
-                err = np.linalg.norm(fit.x - target, axis=1)
+                err = np.linalg.norm(fit.x - surface, axis=1)
                 act = flesh = None
                 if model.startswith("muscle"):
                     act = h.muscle.activations(w)
@@ -218,11 +246,11 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
                     used, of = int(np.sum(np.abs(w[:K]) > ACTIVE)), K
                     change = lip_volume(h.simulation, fill(fit.x, w[K:])) / v0 - 1
                 res = fit.result
-                rows.append(Row(name, s, model, float(np.sqrt(np.mean(err ** 2))), float(err.max()),
+                rows.append(Row(target_expression(name), s, model, float(np.sqrt(np.mean(err ** 2))), float(err.max()),
                                 float(np.sqrt(np.mean(err[h.mouth] ** 2))), float(err[h.mouth].max()), used, of,
                                 int(np.sum((w[:K] < -1e-6) | (w[:K] > 1 + 1e-6))), change, t_change,
                                 int(getattr(res, "failed", 0)), int(getattr(res, "nit", getattr(res, "nfev", 0))),
-                                seconds, crease(fit.x, target, h.model.triangles, h.mouth), fit.x, w, act,
+                                seconds, crease(fit.x, surface, h.model.triangles, h.mouth), fit.x, w, act,
                                 flesh))
                 log.info("    " + format_table([rows[-1]]).splitlines()[-1])
     return rows, h

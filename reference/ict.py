@@ -155,12 +155,19 @@ def convert_facekit(folder, out, landmarks=None, face_vertices: int = 9409) -> P
 
 def expression(path, name: str, weight: float = 1.0) -> np.ndarray:
     """The original ICT surface of one expression at ``weight``, shape (V, 3): the neutral plus
-    ``weight`` times its delta (a target, whether or not the converted rig holds the shape)."""
+    ``weight`` times its delta (a target, whether or not the converted rig holds the shape).
+
+    ``name`` may join expressions with ``+`` (``"mouthClose+jawOpen"``): the neutral plus
+    ``weight`` times the sum of their deltas, as the ICT model combines them."""
     src = load_source(path)
     names = [str(n) for n in src["expression_names"]]
-    if name not in names:
-        raise UnknownNameError(f"ICT has no expression {name!r}; it has {', '.join(names)}")
-    return src["neutral"].astype(float) + weight * src["deltas"][names.index(name)].astype(float)
+    parts = str(name).split("+")
+    unknown = [p for p in parts if p not in names]
+    if unknown:
+        raise UnknownNameError(f"ICT has no expression {', '.join(map(repr, unknown))} (in {name!r}); "
+                               f"it has {', '.join(names)}")
+    delta = sum(src["deltas"][names.index(p)].astype(float) for p in parts)
+    return src["neutral"].astype(float) + weight * delta
 
 
 def controls(model: io.FaceModel, **weights: float) -> tuple[np.ndarray, np.ndarray]:
@@ -237,6 +244,31 @@ def lip_groups(neutral: np.ndarray, triangles: np.ndarray, curves: dict) -> dict
     g_lo = dijkstra(graph, directed=False, indices=mouth[~above], min_only=True)
     upper = g_up[lips] <= g_lo[lips]
     return {"lip_upper": lips[upper], "lip_lower": lips[~upper]}
+
+
+def lip_midline(model: io.FaceModel, x=None, band: float = 0.2) -> tuple[float, float]:
+    """Where the lower lip's top is against the upper lip's bottom at the mouth's midline, for a
+    surface ``x`` (V, 3) of ``model`` (default its neutral): ``(rise, ahead)`` in model units,
+    how far the lower lip's highest vertex is above the upper lip's lowest one and in front of it,
+    among the lip vertices within ``band`` of the midline (the plane ``x = const`` through the
+    neutral lips' centre; a face looking along +z with y up, as ICT's).
+
+    Lips that meet: ``rise`` about 0.  A lower lip rolled or tucked behind the upper: ``rise > 0``
+    with ``ahead < 0``.  A lower lip that has passed up *through* the upper one: ``rise > 0``
+    with ``ahead > 0`` (ICT's mouthClose without its jawOpen: :data:`reference.heldout.POSED_ON`)."""
+    if "lip_upper" not in model.groups or "lip_lower" not in model.groups:
+        raise InputError("lip_midline: the model has no lip_upper / lip_lower groups")
+    x = model.neutral if x is None else np.asarray(x, dtype=float)
+    if x.shape != model.neutral.shape:
+        raise InputError(f"lip_midline: x has shape {x.shape}, the model's surface {model.neutral.shape}")
+    up, lo = model.groups["lip_upper"], model.groups["lip_lower"]
+    mid = model.neutral[np.concatenate([up, lo])].mean(axis=0)[0]
+    a, b = up[np.abs(x[up, 0] - mid) < band], lo[np.abs(x[lo, 0] - mid) < band]
+    if not len(a) or not len(b):
+        raise InputError(f"lip_midline: no {'upper' if not len(a) else 'lower'} lip vertex within {band:g} "
+                         f"of the midline x = {mid:.3g}")
+    top, bottom = b[np.argmax(x[b, 1])], a[np.argmin(x[a, 1])]
+    return float(x[top, 1] - x[bottom, 1]), float(x[top, 2] - x[bottom, 2])
 
 
 def from_ict(path, hold_out=(), jaw: str = "estimate", untangle: bool = True) -> io.FaceModel:

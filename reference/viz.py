@@ -13,8 +13,8 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["render_faces", "render_anatomy", "muscle_colours", "image_grid", "bar_charts", "mouth_loop", "mouth_cavity",
-           "VIEWS"]
+__all__ = ["render_faces", "render_anatomy", "muscle_colours", "image_grid", "bar_charts", "lip_profiles", "mouth_loop",
+           "mouth_cavity", "VIEWS"]
 
 # camera (position, focal point, up) relative to the face centre, in model units (cm)
 VIEWS = {
@@ -263,6 +263,48 @@ def _save_figure(fig, path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
     return path
+
+
+def lip_profiles(path, faces, triangles, model, titles=None, band: float = 0.2, margin: float = 0.8) -> Path:
+    """Each face's sagittal section through the mouth's midline (the plane ``x = const`` through
+    the neutral lips' centre of ``model``), side by side on one scale: the skin's profile in
+    black, the lip vertices within ``band`` of the plane in red (upper) and blue (lower), the
+    lower lip's top and the upper lip's bottom ringed (:func:`reference.ict.lip_midline`'s
+    points), in one window around every face's lips with ``margin``.  Lips that have passed
+    through each other show at a glance."""
+    pv = _pyvista()
+    up, lo = model.groups["lip_upper"], model.groups["lip_lower"]
+    centre = model.neutral[np.concatenate([up, lo])].mean(axis=0)
+    titles = titles or [f"face {i}" for i in range(len(faces))]
+    # one window for all: every face's lips near the midline, with a margin
+    near = np.concatenate([np.asarray(x, dtype=float)[np.concatenate([up, lo])] for x in faces])
+    near = near[np.abs(near[:, 0] - centre[0]) < band]
+    lo_, hi_ = near.min(axis=0) - margin, near.max(axis=0) + margin
+    zlim, ylim = (lo_[2], hi_[2]), (lo_[1], hi_[1])
+    fig, axes = _figure(1, len(faces), (3.6 * len(faces), 4.4), squeeze=False)
+    for ax, x, title in zip(axes[0], faces, titles):
+        x = np.asarray(x, dtype=float)
+        section = pv.PolyData(x, _cells(triangles)).slice(normal="x", origin=tuple(centre))
+        if section.n_cells:
+            segments = section.points[section.lines.reshape(-1, 3)[:, 1:]]  # (S, 2, 3)
+            from matplotlib.collections import LineCollection
+            ax.add_collection(LineCollection(segments[:, :, [2, 1]], colors="black", linewidths=1.0))
+        ends = []
+        for group, colour, pick in ((up, "tab:red", np.argmin), (lo, "tab:blue", np.argmax)):
+            near = group[np.abs(x[group, 0] - centre[0]) < band]
+            ax.plot(x[near, 2], x[near, 1], ".", color=colour, ms=4)
+            if len(near):
+                ends.append(near[pick(x[near, 1])])
+        for v, colour in zip(ends, ("tab:red", "tab:blue")):
+            ax.plot(x[v, 2], x[v, 1], "o", mfc="none", mec=colour, ms=10, mew=1.5)
+        ax.set_xlim(*zlim)
+        ax.set_ylim(*ylim)
+        ax.set_aspect("equal")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("z (forward)")
+    axes[0][0].set_ylabel("y (up)")
+    fig.suptitle("the mouth's midline section: skin (black), upper lip (red), lower lip (blue)", fontsize=10)
+    return _save_figure(fig, path)
 
 
 def image_grid(path, images, titles=None, columns: int | None = None, cmap: str = "RdBu_r",

@@ -33,6 +33,25 @@ def test_blendshape_fits_of_held_out_shapes(ict_path, held):
     assert "| mouthSmile_L 0.5 | free |" in table and table.count("\n") == 3
 
 
+def test_a_shape_sculpted_on_the_open_jaw_is_fitted_with_it(ict_path, held):
+    # ICT's mouthClose closes the lips of an open jaw (heldout.POSED_ON): its target is
+    # mouthClose+jawOpen, its jaw jawOpen's pose, and its row is named after what was fitted
+    assert heldout.target_expression("mouthClose") == "mouthClose+jawOpen"
+    assert heldout.target_expression("mouthSmile_L") == "mouthSmile_L"
+    assert np.array_equal(heldout.target(ict_path, "mouthClose", 0.5),
+                          ict.expression(ict_path, "mouthClose+jawOpen", 0.5))
+    j = heldout.target_jaw(held.model, "mouthClose", 0.5)
+    assert np.array_equal(j, ict.controls(held.model, jawOpen=0.5)[1]) and abs(j[0]) > 0.05
+    assert not heldout.target_jaw(held.model, "mouthSmile_L").any()
+    # this rig holds both shapes: the free rig fits the pair (half a jaw rotation is not half
+    # jawOpen's delta: the chord's sag, about 1.5 mm at the chin, is what is left)
+    (row,), _ = heldout.heldout_fits(ict_path, names=("mouthClose",), strengths=(0.5,), setup=held,
+                                     models=("free",))
+    target = heldout.target(ict_path, "mouthClose", 0.5)
+    assert row.target == "mouthClose+jawOpen"
+    assert row.mouth_rms < 0.1 * _neutral_mouth_rms(held, target)
+
+
 def test_bounded_fits_keep_the_jaw_in_the_range_of_its_shapes(ict_path, held):
     rows, _ = heldout.heldout_fits(ict_path, names=("mouthSmile_L",), strengths=(1.0,), setup=held,
                                    models=("bounded",))

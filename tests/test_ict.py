@@ -60,6 +60,29 @@ def test_held_out_expressions_leave_the_rig(ict_path):
         from_ict(ict_path, hold_out=("mouthPucker",))
 
 
+def test_expressions_joined_by_plus_add_their_deltas(ict_path, ict):
+    neutral = load_source(ict_path)["neutral"].astype(float)
+    both = expression(ict_path, "mouthClose+jawOpen", 0.5)
+    parts = expression(ict_path, "mouthClose", 0.5) + expression(ict_path, "jawOpen", 0.5) - neutral
+    assert np.allclose(both, parts, atol=1e-12) and np.abs(both - neutral).max() > 0.5
+    with pytest.raises(KeyError, match="'mouthShut'"):  # the unknown part is named
+        expression(ict_path, "jawOpen+mouthShut")
+
+
+def test_mouth_close_alone_crosses_the_lips_and_meets_them_on_the_open_jaw(ict_path, ict):
+    # why reference.heldout fits mouthClose with jawOpen (heldout.POSED_ON): at the midline the
+    # lone shape lifts the lower lip's top above the upper lip's lowest point and in front of it
+    rise, ahead = ict_rig.lip_midline(ict)
+    assert abs(rise) < 0.1 and ahead < 0  # the neutral's lips meet
+    for w in (0.5, 1.0):
+        rise, ahead = ict_rig.lip_midline(ict, expression(ict_path, "mouthClose", w))
+        assert rise > 1.5 * w and ahead > 0.5 * w, w  # passed up through the upper lip
+        rise, ahead = ict_rig.lip_midline(ict, expression(ict_path, "mouthClose+jawOpen", w))
+        assert rise < 0.6 and ahead < -0.2, w  # tucked behind the upper lip, as lips close
+    with pytest.raises(ValueError, match="no upper lip vertex within 0.2"):
+        ict_rig.lip_midline(ict, ict.neutral + [5.0, 0.0, 0.0])  # the lips moved off the midline
+
+
 def test_untangled_neutral_no_longer_cuts_itself(ict_path, ict):
     from reference.geometry import self_intersections
 

@@ -17,7 +17,8 @@
 #
 # 1. a **jaw joint**: the rig moves its jaw by blendshapes only, the paper wants
 #    $x(b, j) = T(j)(n + Bb)$ with a 6-DOF joint;
-# 2. **the lips** as vertex groups, for lip contact and the mouth region;
+# 2. **the lips** as vertex groups, for lip contact and the mouth region (and a shape whose lips
+#    cross unless it is posed on another: the held-out targets need to know);
 # 3. **a volumetric flesh**: the soft tissue between the skin and the bones, with solid lips.
 #
 # It stores the flesh in a model file beside the rig; lesson 11 simulates expressions on it.
@@ -101,7 +102,35 @@ print(f"self-intersecting triangle pairs: {before} shipped, {after} untangled "
 assert before > 0 and after == 0 and len(up) > 200 and len(lo) > 200
 
 # %% [markdown]
-# ## Step 3: the volumetric flesh
+# ## Step 3: a shape sculpted on another's pose
+#
+# Lesson 11 and `reference.heldout` fit expressions held out of the rig.  Most ICT shapes are
+# made on the neutral; `mouthClose` is not: as ARKit's, it closes the lips *of an open jaw*
+# (Apple's documentation: it describes the lips' closing "without relation to the position of
+# the jaw", so some values "can produce unrealistic facial expressions" unless the others are
+# set too).  `ict.lip_midline` says where the lower lip's top is against the upper lip's bottom
+# at the mouth's midline: alone, mouthClose lifts the lower lip *through* the upper one (above
+# it and in front); on `jawOpen`, the lips meet, the lower tucked behind the upper.  No face can
+# fit the lone shape without its lips crossing, so the held-out target is the pair
+# (`heldout.POSED_ON`, `heldout.target`), written `mouthClose+jawOpen` (`ict.expression`
+# adds the deltas of expressions joined by `+`).
+
+# %%
+shapes = {"neutral": model.neutral, "mouthClose alone": ict.expression(ICT, "mouthClose"),
+          "jawOpen": ict.expression(ICT, "jawOpen"), "mouthClose + jawOpen": ict.expression(ICT, "mouthClose+jawOpen")}
+where = {name: ict.lip_midline(model, x) for name, x in shapes.items()}
+for name, (rise, ahead) in where.items():
+    print(f"{name:22s} lower lip's top {10 * rise:+6.1f} mm above the upper's bottom, {10 * ahead:+6.1f} mm in front")
+checks["mouthClose alone: lower lip above the upper (cm)"] = where["mouthClose alone"][0]
+checks["mouthClose alone: lower lip in front (cm)"] = where["mouthClose alone"][1]
+checks["mouthClose + jawOpen: lower lip in front (cm)"] = where["mouthClose + jawOpen"][1]
+path = viz.lip_profiles(
+    OUT / "10_ict_mouth_close.png", list(shapes.values()), model.triangles, model,
+    titles=[f"{n}\nlower lip: {10 * r:+.0f} mm up, {10 * a:+.0f} ahead" for n, (r, a) in where.items()])
+print(f"wrote {path}")
+
+# %% [markdown]
+# ## Step 4: the volumetric flesh
 #
 # Soft-tissue depths at landmarks from the forensic tables (De Greef et al. 2006: forehead
 # 5.5 mm, nose 3, lips 12-13, chin 11, cheeks 18), interpolated harmonically; the bone surface is
@@ -118,7 +147,7 @@ print(f"{len(anat.constrained)} vertices on the cranium and the jaw, {len(anat.m
 assert q.min_volume > 0 and np.array_equal(anat.X[:anat.n_skin], model.neutral)
 
 # %% [markdown]
-# ## Step 4: the flesh stored with the rig
+# ## Step 5: the flesh stored with the rig
 #
 # The anatomy's arrays (flesh vertices, tets, bones, muscles, fibres) go into the model file
 # beside the surface, as for any rig (lesson 13); loading it takes a fraction of a second, the
