@@ -70,8 +70,8 @@ def main(argv=None) -> list:
     print(heldout.format_table(rows))
     if args.json:
         keep = ("target", "strength", "model", "rms", "max", "mouth_rms", "mouth_max", "mouth_crease", "used", "of",
-                "outside", "lip_volume_change", "target_lip_volume_change", "failed", "iterations", "seconds", "message",
-                "w", "activations")
+                "outside", "lip_volume_change", "target_lip_volume_change", "failed", "iterations", "seconds",
+                "message", "w", "activations")
 
         def plain(v):  # a fit that could not start has no errors: null in the JSON, not NaN; arrays as lists
             if isinstance(v, np.ndarray):
