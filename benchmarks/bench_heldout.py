@@ -5,7 +5,7 @@ evaluations, iterations and time, printed as a Markdown table and written as JSO
 
     python benchmarks/bench_heldout.py [--ict PATH] [--targets mouthLeft,mouthClose] [--strengths 1,0.5]
                                        [--iterations 5] [--models free,bounded,muscle] [--lips pairs]
-                                       [--json out.json]
+                                       [--json out.json]  (and out.npz: each row's surfaces)
 
 The whole table (12 targets, three models) takes about an hour here; one target without the
 muscle model a minute.
@@ -45,7 +45,7 @@ def main(argv=None) -> list:
     p.add_argument("--skin-bending", type=float, default=heldout.SKIN_BENDING,
                    help="the skin's bending stiffness D as a thin plate (kPa cm^3; default %(default)s; "
                         "0: the paper's one flesh; reference.bending)")
-    p.add_argument("--json", default=None, help="write the rows here")
+    p.add_argument("--json", default=None, help="write the rows here (and their surfaces to the same name .npz)")
     args = p.parse_args(argv)
     if not Path(args.ict).is_file():
         print(f"error: the ICT rig is not at {args.ict}; pass --ict PATH", file=sys.stderr)
@@ -78,6 +78,10 @@ def main(argv=None) -> list:
                 return v.tolist()
             return None if isinstance(v, float) and v != v else v
         Path(args.json).write_text(json.dumps([{k: plain(getattr(r, k)) for k in keep} for r in rows], indent=1))
+        # beside it, each row's fitted surface and (muscle rows) flesh, by the row's place in the JSON
+        arrays = {f"{i}_{k}": getattr(r, k) for i, r in enumerate(rows) for k in ("x", "flesh")
+                  if getattr(r, k) is not None}
+        np.savez_compressed(Path(args.json).with_suffix(".npz"), **arrays)
     return rows
 
 

@@ -4,6 +4,8 @@ not the tests' to time (this machine is shared and noisy)."""
 import importlib.util
 from pathlib import Path
 
+import numpy as np
+
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
@@ -67,6 +69,10 @@ def test_heldout_benchmark_runs_one_target_without_the_muscle_model(ict_path, tm
     assert [r["mouth_rms"] for r in written] == [r.mouth_rms for r in rows]  # the rows, as fitted
     assert written[1]["outside"] == 0 and written[0]["outside"] > 0  # the bounded fit kept to [0, 1]
     assert 0 < written[0]["mouth_crease"] < written[0]["mouth_rms"]  # a smooth fit: its error is barely creased
+    # the controls and the surfaces, to measure a row again without fitting it again
+    assert np.array_equal(written[1]["w"], rows[1].w) and written[1]["activations"] is None
+    with np.load(out.with_suffix(".npz")) as arrays:
+        assert sorted(arrays.files) == ["0_x", "1_x"] and np.array_equal(arrays["1_x"], rows[1].x)
     assert "| mouthStretch_R 0.5 | bounded |" in capsys.readouterr().out
 
 
