@@ -45,6 +45,8 @@ def main(argv=None) -> list:
     p.add_argument("--skin-bending", type=float, default=heldout.SKIN_BENDING,
                    help="the skin's bending stiffness D as a thin plate (kPa cm^3; default %(default)s; "
                         "0: the paper's one flesh; reference.bending)")
+    p.add_argument("--lip-fill", choices=("harmonic", "elastic"), default="harmonic",
+                   help="the flesh behind each surface for the lips' volume (heldout.heldout_fits)")
     p.add_argument("--json", default=None, help="write the rows here (and their surfaces to the same name .npz)")
     args = p.parse_args(argv)
     if not Path(args.ict).is_file():
@@ -64,7 +66,7 @@ def main(argv=None) -> list:
     for name in targets:
         for s in strengths:
             out, _ = heldout.heldout_fits(args.ict, names=(name,), strengths=(s,), models=models, setup=h,
-                                          muscle_max_iter=args.iterations)
+                                          muscle_max_iter=args.iterations, lip_fill=args.lip_fill)
             rows += out
             print(heldout.format_table(out).split("\n", 2)[2], flush=True)
     print(heldout.format_table(rows))

@@ -21,7 +21,8 @@ that pose, :data:`POSED_ON`) with these models:
 Each :class:`Row` reports the RMS and largest error over the face and in the mouth region (the
 skin within ``mouth_radius`` of the lips), the controls used (``|w| > 0.02``) and those outside
 [0, 1], the lips' volume change against the target's (one rule for all: the orbicularis oris
-tets of the harmonic extension of each surface), how creased the fitted skin is in the mouth
+tets of the flesh behind each surface, extended harmonically or at the passive flesh's
+equilibrium: ``lip_fill``), how creased the fitted skin is in the mouth
 region (:func:`crease`), failed model evaluations, iterations and time.
 
 The simulated face of this real-rig path has its skin as a thin plate
@@ -185,7 +186,8 @@ def _bounds(h: HeldOut):
 
 def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("free", "bounded", "muscle"),
                  setup: HeldOut | None = None, max_iter: int = 30, muscle_max_iter: int = 15,
-                 muscle_start: str = "rig", muscle_radius: float = 0.1) -> tuple[list[Row], HeldOut]:
+                 muscle_start: str = "rig", muscle_radius: float = 0.1,
+                 lip_fill: str = "harmonic") -> tuple[list[Row], HeldOut]:
     """Fit every held-out shape at every strength with every model (module docstring).
 
     ``muscle_start``: each muscle fit starts from the controls of the rig fit held to the same
@@ -193,12 +195,24 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
     model is fitted first; the two faces share the controls) or from zero (``"zero"``), with
     the trust radius ``muscle_radius`` (from zero the dogleg's first box step put most mouth
     weights near 1 at once, a whole expression for the simulation's first trial point; from the
-    rig's answer each trial point is a small change of the controls)."""
+    rig's answer each trial point is a small change of the controls).
+
+    ``lip_fill``: how each surface gets the flesh whose lips' volume is reported, the same for
+    the target and every fit: ``"harmonic"`` (the displacement extended harmonically,
+    :meth:`~reference.quasistatics.MuscleSimulation.harmonic_fill`) or ``"elastic"`` (the passive
+    flesh's equilibrium behind the surface, :meth:`~reference.quasistatics.MuscleSimulation.elastic_fill`;
+    a solve per surface)."""
     if muscle_start not in ("rig", "zero"):
         raise InputError(f"muscle_start: expected 'rig' or 'zero', got {muscle_start!r}")
+    if lip_fill not in ("harmonic", "elastic"):
+        raise InputError(f"lip_fill: expected 'harmonic' or 'elastic', got {lip_fill!r}")
     h = setup or make_heldout(ict_path, names)
     K = h.rig.n_shapes
-    fill = h.simulation.harmonic_fill
+    if lip_fill == "harmonic":
+        fill = h.simulation.harmonic_fill
+    else:
+        def fill(skin, j):
+            return h.simulation.elastic_fill(skin, j).X
     v0 = lip_volume(h.simulation, h.simulation.anatomy.X)
     rows = []
     for name in names:

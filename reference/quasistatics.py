@@ -458,6 +458,7 @@ class MuscleSimulation:
         self.last = None  # the last converged result and its controls, for warm="last"
         self._last_controls = None
         self._interpolator = None
+        self._filler = None  # the problem of elastic_fill, built at its first call
 
     @staticmethod
     def _with_plate(collisions, anatomy, rig, skin_bending):
@@ -504,6 +505,24 @@ class MuscleSimulation:
             self._interpolator = DirichletSolver(a.laplacian, fixed)
         bone = a.constrained_positions(j) - a.X[a.constrained]
         return a.X + self._interpolator.solve(np.concatenate([skin - a.X[:a.n_skin], bone]))
+
+    def elastic_fill(self, skin, j, tol: float = 1e-7, max_iter: int = 40) -> QuasistaticResult:
+        """The flesh behind a given skin ``(V, 3)``, the bones at ``X_C(j)``, as the passive flesh
+        fills it: Eq. 6 with the skin and the bones held (no activation, no tracks, no contact),
+        solved from :meth:`harmonic_fill`.  Where the harmonic extension knows nothing of the
+        material, this one is nearly incompressible (``kappa``): a surface that stretches the
+        flesh between a closed mouth and an open jaw thins it, where the harmonic extension
+        swells it.  (How a surface-only model's volume is judged: the lips' volume of
+        :mod:`reference.heldout`.)  Returns the solve's result (``X``, ``converged``, ...)."""
+        a = self.anatomy
+        if self._filler is None:  # the skin and the bones held: one more problem on the same mesh
+            held = np.concatenate([np.arange(a.n_skin), a.constrained])
+            passive = Tracks(self.tracks.offsets, self.tracks.vertices, 0.0, len(a.X))
+            self._filler = QuasistaticProblem(self.fvm, passive, held)
+        X0 = self.harmonic_fill(skin, j)
+        held = np.concatenate([np.asarray(skin, dtype=float), a.constrained_positions(j)])  # exactly as given
+        return self._filler.solve(held, np.zeros(len(self.muscles.names)), a.X[self.tracks.vertices], X0=X0, tol=tol,
+                                  max_iter=max_iter, raise_on_failure=False)
 
     def inputs(self, b, j, extra_activation=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(X_C(j), a(b, j), M(b, j))``: everything Eq. 6 needs from the rig (and the teeth

@@ -61,6 +61,30 @@ def test_bounded_fits_keep_the_jaw_in_the_range_of_its_shapes(ict_path, held):
     assert np.any(np.isclose(j, lo) | np.isclose(j, hi))  # the range binds: the smile pulls the jaw aside
     with pytest.raises(ValueError, match="muscle_start"):
         heldout.heldout_fits(ict_path, names=("mouthSmile_L",), setup=held, muscle_start="bounded")
+    with pytest.raises(ValueError, match="lip_fill: expected 'harmonic' or 'elastic'"):
+        heldout.heldout_fits(ict_path, names=("mouthSmile_L",), setup=held, lip_fill="tetgen")
+
+
+def test_the_lips_volume_of_every_surface_by_one_fill(ict_path, held, monkeypatch):
+    # lip_fill="elastic": the target and the fit both get elastic_fill's flesh (here a stand-in:
+    # the harmonic fill scaled by 1.01 about the origin, so that its lips' volume is 1.01^3 times)
+    filled, harmonic_fill = [], held.simulation.harmonic_fill
+
+    class Filled:
+        def __init__(self, X):
+            self.X = X
+
+    def spy(skin, j, **kw):
+        filled.append(np.array(skin))
+        return Filled(1.01 * harmonic_fill(skin, j))
+    monkeypatch.setattr(held.simulation, "elastic_fill", spy)
+    (row,), _ = heldout.heldout_fits(ict_path, names=("mouthStretch_R",), strengths=(0.5,), setup=held,
+                                     models=("bounded",), lip_fill="elastic")
+    target = ict.expression(ict_path, "mouthStretch_R", 0.5)
+    assert len(filled) == 2 and np.array_equal(filled[0], target) and np.array_equal(filled[1], row.x)
+    v0 = heldout.lip_volume(held.simulation, held.simulation.anatomy.X)
+    harmonic = heldout.lip_volume(held.simulation, harmonic_fill(target, np.zeros(6))) / v0
+    assert np.isclose(row.target_lip_volume_change + 1, 1.01 ** 3 * harmonic, rtol=1e-9)
 
 
 def test_each_muscle_fit_starts_from_the_rig_fit_with_its_bounds(ict_path, held, monkeypatch):

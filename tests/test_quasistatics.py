@@ -47,6 +47,27 @@ def test_solutions_balance_the_forces(sim, pose):
     assert 1e-3 < gap < 1.0
 
 
+def test_elastic_fill_is_the_passive_flesh_behind_a_held_skin(sim):
+    r, a = sim.rig, sim.anatomy
+    rest = sim.elastic_fill(a.X[:a.n_skin], np.zeros(6))
+    assert rest.converged and rest.iterations == 0 and np.allclose(rest.X, a.X, atol=1e-12)
+    b, j = r.weights(AU26=1.0, AU12_L=1.0), np.array([0.3, 0, 0, 0, 0, 0])
+    skin = r.evaluate(b, j)
+    res, harmonic = sim.elastic_fill(skin, j), sim.harmonic_fill(skin, j)
+    assert res.converged
+    # the skin and the bones are where they were given; the inside balances the passive flesh alone
+    assert np.array_equal(res.X[:a.n_skin], skin)
+    np.testing.assert_allclose(res.X[a.constrained], a.constrained_positions(j), atol=1e-12)
+    inside = np.setdiff1d(np.arange(a.n_skin, len(a.X)), a.constrained)
+    passive = np.zeros(len(sim.muscles.names))
+    assert len(inside) and np.abs(sim.fvm.forces(res.X, passive)[inside]).max() <= 1e-7
+    # ... and is not the harmonic start: the material has its say, at a lower elastic energy
+    assert np.abs(res.X - harmonic).max() > 1e-3
+    assert sim.fvm.energy(res.X, passive) < sim.fvm.energy(harmonic, passive)
+    # the simulation's own problem is untouched (its skin is free, its tracks pull)
+    assert len(sim.problem.constrained) == len(a.constrained)
+
+
 def test_activation_alone_shortens_the_muscle(sim):
     """With the targets at rest, activating the zygomaticus pulls its curve shorter."""
     a_m = sim.muscles
