@@ -212,7 +212,11 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
         fill = h.simulation.harmonic_fill
     else:
         def fill(skin, j):
-            return h.simulation.elastic_fill(skin, j).X
+            res = h.simulation.elastic_fill(skin, j)
+            if not res.converged:  # still a flesh behind the surface, at a lower energy than its start
+                log.warning(f"the elastic fill did not converge ({res.message}, max |f| {res.residual:.1e}); "
+                            f"its lips' volume is that of its last Newton step")
+            return res.X
     v0 = lip_volume(h.simulation, h.simulation.anatomy.X)
     rows = []
     for name in names:

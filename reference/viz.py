@@ -272,6 +272,8 @@ def lip_profiles(path, faces, triangles, model, titles=None, band: float = 0.2, 
     lower lip's top and the upper lip's bottom ringed (:func:`reference.ict.lip_midline`'s
     points), in one window around every face's lips with ``margin``.  Lips that have passed
     through each other show at a glance."""
+    if "lip_upper" not in model.groups or "lip_lower" not in model.groups:
+        raise InputError("lip_profiles: the model has no lip_upper / lip_lower groups")
     pv = _pyvista()
     up, lo = model.groups["lip_upper"], model.groups["lip_lower"]
     centre = model.neutral[np.concatenate([up, lo])].mean(axis=0)

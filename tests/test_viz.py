@@ -60,3 +60,24 @@ def test_an_open_mouth_shows_a_mouth_interior_not_the_background(tmp_path, tiny)
     assert white(plain) - white(inside) > 200  # the hole in the face is filled
     assert dark_red(inside) > 200 and dark_red(plain) < 20
     assert viz.mouth_loop(object()) is None
+
+
+def test_lip_profiles_put_the_lips_where_they_are(tmp_path, tiny):
+    # the lower lip lifted 1.5 cm: in its tile the blue (lower lip) marks are above the red ones
+    lo = tiny.groups["lip_lower"]
+    lifted = tiny.neutral.copy()
+    lifted[lo, 1] += 1.5
+    rgb = _pixels(viz.lip_profiles(tmp_path / "p.png", [tiny.neutral, lifted], tiny.triangles, tiny,
+                                   titles=["neutral", "lifted"]))
+
+    def rows(tile, colour):  # mean image row of the pixels near a matplotlib colour
+        near = np.abs(tile - np.array(colour)).sum(axis=2) < 60
+        assert near.sum() > 20
+        return np.nonzero(near)[0].mean()
+    red, blue = (214, 39, 40), (31, 119, 180)  # tab:red, tab:blue
+    half = rgb.shape[1] // 2
+    assert rows(rgb[:, :half], blue) > rows(rgb[:, :half], red)  # rest: the lower lip below
+    assert rows(rgb[:, half:], blue) < rows(rgb[:, half:], red)  # lifted above the upper lip
+    bare = type(tiny)({k: v for k, v in tiny.arrays.items() if not k.startswith("group_")})
+    with pytest.raises(InputError, match="no lip_upper / lip_lower"):
+        viz.lip_profiles(tmp_path / "q.png", [tiny.neutral], tiny.triangles, bare)
