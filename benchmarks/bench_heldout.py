@@ -7,8 +7,9 @@ evaluations, iterations and time, printed as a Markdown table and written as JSO
                                        [--iterations 5] [--models free,bounded,muscle] [--lips pairs]
                                        [--json out.json]  (and out.npz: each row's surfaces)
 
-The whole table (12 targets, three models) takes about an hour here; one target without the
-muscle model a minute.
+The whole table (12 targets, three models) took 19 and 13 minutes here as two runs of three
+targets side by side (2026-12-20); one target without the muscle model a minute.  mouthClose
+is fitted on the jawOpen it is sculpted on (``heldout.POSED_ON``).
 """
 
 from __future__ import annotations
