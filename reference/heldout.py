@@ -222,7 +222,7 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
     for name in names:
         for s in strengths:
             surface = target(ict_path, name, s)
-            # the target's flesh: its surface extended harmonically, the jaw where its jaw shapes put it
+            # the target's flesh, by the fits' fill; the jaw where its jaw shapes put it
             t_change = lip_volume(h.simulation, fill(surface, target_jaw(h.model, name, s))) / v0 - 1
             starts = {}  # each muscle fit's start: the controls of the rig fit with its bounds, once fitted
             for model in models:

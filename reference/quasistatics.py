@@ -509,11 +509,12 @@ class MuscleSimulation:
     def elastic_fill(self, skin, j, tol: float = 1e-7, max_iter: int = 40) -> QuasistaticResult:
         """The flesh behind a given skin ``(V, 3)``, the bones at ``X_C(j)``, as the passive flesh
         fills it: Eq. 6 with the skin and the bones held (no activation, no tracks, no contact),
-        solved from :meth:`harmonic_fill`.  Where the harmonic extension knows nothing of the
-        material, this one is nearly incompressible (``kappa``): a surface that stretches the
-        flesh between a closed mouth and an open jaw thins it, where the harmonic extension
-        swells it.  (How a surface-only model's volume is judged: the lips' volume of
-        :mod:`reference.heldout`.)  Returns the solve's result (``X``, ``converged``, ...)."""
+        solved from :meth:`harmonic_fill`.  The harmonic extension knows nothing of the material;
+        this one is the material's own answer (nearly incompressible, ``kappa``, as far as the held
+        boundary lets it be), so a volume measured in it is the flesh's, not the interpolation's.
+        (How a surface-only model's volume is judged: the lips' volume of :mod:`reference.heldout`;
+        on the ICT held-out targets the two fills' lip volumes differ by at most ten points: the
+        skin and the bones decide it.)  Returns the solve's result (``X``, ``converged``, ...)."""
         a = self.anatomy
         if self._filler is None:  # the skin and the bones held: one more problem on the same mesh
             held = np.concatenate([np.arange(a.n_skin), a.constrained])
