@@ -283,22 +283,22 @@ def lip_profiles(path, faces, triangles, model, titles=None, band: float = 0.2, 
     near = near[np.abs(near[:, 0] - centre[0]) < band]
     lo_, hi_ = near.min(axis=0) - margin, near.max(axis=0) + margin
     zlim, ylim = (lo_[2], hi_[2]), (lo_[1], hi_[1])
-    fig, axes = _figure(1, len(faces), (3.6 * len(faces), 4.4), squeeze=False)
+    fig, axes = _figure(1, len(faces), (3.2 * len(faces), 4.2), squeeze=False)
     for ax, x, title in zip(axes[0], faces, titles):
         x = np.asarray(x, dtype=float)
         section = pv.PolyData(x, _cells(triangles)).slice(normal="x", origin=tuple(centre))
         if section.n_cells:
             segments = section.points[section.lines.reshape(-1, 3)[:, 1:]]  # (S, 2, 3)
             from matplotlib.collections import LineCollection
-            ax.add_collection(LineCollection(segments[:, :, [2, 1]], colors="black", linewidths=1.0))
+            ax.add_collection(LineCollection(segments[:, :, [2, 1]], colors="black", linewidths=2.0))
         ends = []
         for group, colour, pick in ((up, "tab:red", np.argmin), (lo, "tab:blue", np.argmax)):
             near = group[np.abs(x[group, 0] - centre[0]) < band]
-            ax.plot(x[near, 2], x[near, 1], ".", color=colour, ms=4)
+            ax.plot(x[near, 2], x[near, 1], "o", color=colour, ms=4)
             if len(near):
                 ends.append(near[pick(x[near, 1])])
         for v, colour in zip(ends, ("tab:red", "tab:blue")):
-            ax.plot(x[v, 2], x[v, 1], "o", mfc="none", mec=colour, ms=10, mew=1.5)
+            ax.plot(x[v, 2], x[v, 1], "o", mfc="none", mec=colour, ms=12, mew=2.0)
         ax.set_xlim(*zlim)
         ax.set_ylim(*ylim)
         ax.set_aspect("equal")

@@ -70,7 +70,9 @@ def test_the_lips_volume_of_every_surface_by_one_fill(ict_path, held, monkeypatc
     # the harmonic fill scaled by 1.01 about the origin, so that its lips' volume is 1.01^3 times)
     filled, harmonic_fill = [], held.simulation.harmonic_fill
 
-    class Filled:
+    class Filled:  # what elastic_fill returns, as far as heldout_fits reads it
+        converged = True
+
         def __init__(self, X):
             self.X = X
 
