@@ -111,7 +111,7 @@ def main(argv=None) -> list:
                 target = heldout.target(args.ict, name, s)
                 rows.append({"target": f"{heldout.target_expression(name)} {s:g}",
                              **reach(h.muscle, h.blendshape, target,
-                                     heldout._bounds(h) if args.controls == "bounded" else None, h.mouth)})
+                                     heldout.bounds(h) if args.controls == "bounded" else None, h.mouth)})
                 print(_line(rows[-1]), flush=True)
     print("| target | rig | muscle at its controls | + dw (largest step) | + da | + dw and da | "
           "moves (per unit activation) | "

@@ -50,7 +50,7 @@ from .rig import Rig
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
 __all__ = ["MOUTH_HELD_OUT", "POSED_ON", "SKIN_BENDING", "Row", "target_expression", "target", "target_jaw",
-           "mouth_region", "lip_volume", "crease", "HeldOut", "make_heldout", "heldout_fits", "format_table"]
+           "mouth_region", "lip_volume", "crease", "HeldOut", "make_heldout", "bounds", "heldout_fits", "format_table"]
 
 SKIN_BENDING = 1.0  # kPa cm^3, the skin plate's D (README, "The skin as a plate": why 1 and not 10)
 MOUTH_HELD_OUT = ("mouthRollLower", "mouthShrugUpper", "mouthSmile_L", "mouthStretch_R", "mouthClose", "mouthLeft")
@@ -177,8 +177,10 @@ def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", lips
     return HeldOut(model, rig, sim, face.BlendshapeFace(rig), face.MuscleFace(sim, max_iter=60), mouth_region(model))
 
 
-def _bounds(h: HeldOut):
-    """Weights in [0, 1]; the jaw within the range of the rig's jaw shapes (:func:`reference.ict.jaw_range`)."""
+def bounds(h: HeldOut) -> tuple[np.ndarray, np.ndarray]:
+    """The box of the bounded fits, ``(lower, upper)`` over the rig's controls (its K weights, then
+    the jaw's 6): weights in [0, 1], the jaw within the range of the rig's jaw shapes
+    (:func:`reference.ict.jaw_range`)."""
     lo, hi = ict.jaw_range(h.model)
     K = h.rig.n_shapes
     return np.concatenate([np.zeros(K), lo]), np.concatenate([np.ones(K), hi])
@@ -232,13 +234,13 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
                     fit = fitting.fit_geometry(h.blendshape, surface, fit_rigid=False, max_iter=max_iter,
                                                ftol_rel=1e-10)
                 elif model == "bounded":
-                    fit = fitting.fit_geometry(h.blendshape, surface, fit_rigid=False, bounds=_bounds(h),
+                    fit = fitting.fit_geometry(h.blendshape, surface, fit_rigid=False, bounds=bounds(h),
                                                max_iter=max_iter, ftol_rel=1e-10)
                 elif model in ("muscle", "muscle_free"):
                     try:
                         fit = fitting.fit_geometry(h.muscle, surface, pose0=starts.get(model), fit_rigid=False,
                                                    max_iter=muscle_max_iter, ftol_rel=1e-8,
-                                                   bounds=_bounds(h) if model == "muscle" else None,
+                                                   bounds=bounds(h) if model == "muscle" else None,
                                                    radius=muscle_radius)
                     except FaceEvaluationError as err:
                         # the simulation failed at the fit's start: a row that says so, and the

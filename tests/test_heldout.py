@@ -56,7 +56,10 @@ def test_bounded_fits_keep_the_jaw_in_the_range_of_its_shapes(ict_path, held):
     rows, _ = heldout.heldout_fits(ict_path, names=("mouthSmile_L",), strengths=(1.0,), setup=held,
                                    models=("bounded",))
     lo, hi = ict.jaw_range(held.model)
-    j = rows[0].w[held.rig.n_shapes:]
+    K = held.rig.n_shapes
+    box = heldout.bounds(held)  # the box the bounded fits are held to
+    assert np.array_equal(box[0], np.r_[np.zeros(K), lo]) and np.array_equal(box[1], np.r_[np.ones(K), hi])
+    j = rows[0].w[K:]
     assert np.all(j >= lo - 1e-12) and np.all(j <= hi + 1e-12)
     assert np.any(np.isclose(j, lo) | np.isclose(j, hi))  # the range binds: the smile pulls the jaw aside
     with pytest.raises(ValueError, match="muscle_start"):
