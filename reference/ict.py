@@ -246,28 +246,35 @@ def lip_groups(neutral: np.ndarray, triangles: np.ndarray, curves: dict) -> dict
     return {"lip_upper": lips[upper], "lip_lower": lips[~upper]}
 
 
-def lip_midline(model: io.FaceModel, x=None, band: float = 0.2) -> tuple[float, float]:
-    """Where the lower lip's top is against the upper lip's bottom at the mouth's midline, for a
-    surface ``x`` (V, 3) of ``model`` (default its neutral): ``(rise, ahead)`` in model units,
-    how far the lower lip's highest vertex is above the upper lip's lowest one and in front of it,
-    among the lip vertices within ``band`` of the midline (the plane ``x = const`` through the
-    neutral lips' centre; a face looking along +z with y up, as ICT's).
-
-    Lips that meet: ``rise`` about 0.  A lower lip rolled or tucked behind the upper: ``rise > 0``
-    with ``ahead < 0``.  A lower lip that has passed up *through* the upper one: ``rise > 0``
-    with ``ahead > 0`` (ICT's mouthClose without its jawOpen: :data:`reference.heldout.POSED_ON`)."""
+def midline_lips(model: io.FaceModel, x=None, band: float = 0.2) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """The lip vertices of a surface ``x`` (V, 3) of ``model`` (default its neutral) within
+    ``band`` of the mouth's midline (the plane ``x = const`` through the neutral lips' centre),
+    ``(upper, lower, top, bottom)``: the upper and the lower lip's, the lower lip's highest and
+    the upper lip's lowest of them (a face looking along +z with y up, as ICT's)."""
     if "lip_upper" not in model.groups or "lip_lower" not in model.groups:
-        raise InputError("lip_midline: the model has no lip_upper / lip_lower groups")
+        raise InputError("the model has no lip_upper / lip_lower groups")
     x = model.neutral if x is None else np.asarray(x, dtype=float)
     if x.shape != model.neutral.shape:
-        raise InputError(f"lip_midline: x has shape {x.shape}, the model's surface {model.neutral.shape}")
+        raise InputError(f"the surface has shape {x.shape}, the model's {model.neutral.shape}")
     up, lo = model.groups["lip_upper"], model.groups["lip_lower"]
     mid = model.neutral[np.concatenate([up, lo])].mean(axis=0)[0]
     a, b = up[np.abs(x[up, 0] - mid) < band], lo[np.abs(x[lo, 0] - mid) < band]
     if not len(a) or not len(b):
-        raise InputError(f"lip_midline: no {'upper' if not len(a) else 'lower'} lip vertex within {band:g} "
-                         f"of the midline x = {mid:.3g}")
-    top, bottom = b[np.argmax(x[b, 1])], a[np.argmin(x[a, 1])]
+        raise InputError(f"no {'upper' if not len(a) else 'lower'} lip vertex within {band:g} of the midline "
+                         f"x = {mid:.3g}")
+    return a, b, int(b[np.argmax(x[b, 1])]), int(a[np.argmin(x[a, 1])])
+
+
+def lip_midline(model: io.FaceModel, x=None, band: float = 0.2) -> tuple[float, float]:
+    """Where the lower lip's top is against the upper lip's bottom at the mouth's midline
+    (:func:`midline_lips`): ``(rise, ahead)`` in model units, how far the lower lip's highest
+    vertex there is above the upper lip's lowest one and in front of it.
+
+    Lips that meet: ``rise`` about 0.  A lower lip rolled or tucked behind the upper: ``rise > 0``
+    with ``ahead < 0``.  A lower lip that has passed up *through* the upper one: ``rise > 0``
+    with ``ahead > 0`` (ICT's mouthClose without its jawOpen: :data:`reference.heldout.POSED_ON`)."""
+    x = model.neutral if x is None else np.asarray(x, dtype=float)
+    _, _, top, bottom = midline_lips(model, x, band)
     return float(x[top, 1] - x[bottom, 1]), float(x[top, 2] - x[bottom, 2])
 
 

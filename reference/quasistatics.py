@@ -517,13 +517,12 @@ class MuscleSimulation:
         skin and the bones decide it.)  Returns the solve's result (``X``, ``converged``, ...)."""
         a = self.anatomy
         if self._filler is None:  # the skin and the bones held: one more problem on the same mesh
-            held = np.concatenate([np.arange(a.n_skin), a.constrained])
             passive = Tracks(self.tracks.offsets, self.tracks.vertices, 0.0, len(a.X))
-            self._filler = QuasistaticProblem(self.fvm, passive, held)
+            self._filler = QuasistaticProblem(self.fvm, passive, np.concatenate([np.arange(a.n_skin), a.constrained]))
         X0 = self.harmonic_fill(skin, j)
-        held = np.concatenate([np.asarray(skin, dtype=float), a.constrained_positions(j)])  # exactly as given
-        return self._filler.solve(held, np.zeros(len(self.muscles.names)), a.X[self.tracks.vertices], X0=X0, tol=tol,
-                                  max_iter=max_iter, raise_on_failure=False)
+        X_held = np.concatenate([np.asarray(skin, dtype=float), a.constrained_positions(j)])  # exactly as given
+        return self._filler.solve(X_held, np.zeros(len(self.muscles.names)), a.X[self.tracks.vertices], X0=X0,
+                                  tol=tol, max_iter=max_iter, raise_on_failure=False)
 
     def inputs(self, b, j, extra_activation=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(X_C(j), a(b, j), M(b, j))``: everything Eq. 6 needs from the rig (and the teeth

@@ -269,42 +269,37 @@ def lip_profiles(path, faces, triangles, model, titles=None, band: float = 0.2, 
     """Each face's sagittal section through the mouth's midline (the plane ``x = const`` through
     the neutral lips' centre of ``model``), side by side on one scale: the skin's profile in
     black, the lip vertices within ``band`` of the plane in red (upper) and blue (lower), the
-    lower lip's top and the upper lip's bottom ringed (:func:`reference.ict.lip_midline`'s
-    points), in one window around every face's lips with ``margin``.  Lips that have passed
-    through each other show at a glance."""
-    if "lip_upper" not in model.groups or "lip_lower" not in model.groups:
-        raise InputError("lip_profiles: the model has no lip_upper / lip_lower groups")
+    lower lip's top and the upper lip's bottom ringed (:func:`reference.ict.midline_lips`), in
+    one window around every face's lips with ``margin``.  Lips that have passed through each
+    other show at a glance."""
+    from matplotlib.collections import LineCollection
+
+    from .ict import midline_lips
+
+    faces = [np.asarray(x, dtype=float) for x in faces]
+    lips = [midline_lips(model, x, band) for x in faces]  # refuses a model without lips
     pv = _pyvista()
     up, lo = model.groups["lip_upper"], model.groups["lip_lower"]
     centre = model.neutral[np.concatenate([up, lo])].mean(axis=0)
     titles = titles or [f"face {i}" for i in range(len(faces))]
     # one window for all: every face's lips near the midline, with a margin
-    near = np.concatenate([np.asarray(x, dtype=float)[np.concatenate([up, lo])] for x in faces])
-    near = near[np.abs(near[:, 0] - centre[0]) < band]
-    lo_, hi_ = near.min(axis=0) - margin, near.max(axis=0) + margin
-    zlim, ylim = (lo_[2], hi_[2]), (lo_[1], hi_[1])
+    near = np.concatenate([x[np.concatenate([a, b])] for x, (a, b, _, _) in zip(faces, lips)])
+    low, high = near.min(axis=0) - margin, near.max(axis=0) + margin
     fig, axes = _figure(1, len(faces), (3.2 * len(faces), 4.2), squeeze=False)
-    for ax, x, title in zip(axes[0], faces, titles):
-        x = np.asarray(x, dtype=float)
+    for ax, x, (a, b, top, bottom), title in zip(axes[0], faces, lips, titles):
         section = pv.PolyData(x, _cells(triangles)).slice(normal="x", origin=tuple(centre))
         if section.n_cells:
             segments = section.points[section.lines.reshape(-1, 3)[:, 1:]]  # (S, 2, 3)
-            from matplotlib.collections import LineCollection
             ax.add_collection(LineCollection(segments[:, :, [2, 1]], colors="black", linewidths=2.0))
-        ends = []
-        for group, colour, pick in ((up, "tab:red", np.argmin), (lo, "tab:blue", np.argmax)):
-            near = group[np.abs(x[group, 0] - centre[0]) < band]
-            ax.plot(x[near, 2], x[near, 1], "o", color=colour, ms=4)
-            if len(near):
-                ends.append(near[pick(x[near, 1])])
-        for v, colour in zip(ends, ("tab:red", "tab:blue")):
-            ax.plot(x[v, 2], x[v, 1], "o", mfc="none", mec=colour, ms=12, mew=2.0)
-        ax.set_xlim(*zlim)
-        ax.set_ylim(*ylim)
+        for group, end, colour in ((a, bottom, "tab:red"), (b, top, "tab:blue")):
+            ax.plot(x[group, 2], x[group, 1], "o", color=colour, ms=4)
+            ax.plot(x[end, 2], x[end, 1], "o", mfc="none", mec=colour, ms=12, mew=2.0)
+        ax.set_xlim(low[2], high[2])
+        ax.set_ylim(low[1], high[1])
         ax.set_aspect("equal")
         ax.set_title(title, fontsize=10)
-        ax.set_xlabel("z (forward)")
-    axes[0][0].set_ylabel("y (up)")
+        ax.set_xlabel("z (cm, forward)")
+    axes[0][0].set_ylabel("y (cm, up)")
     fig.suptitle("the mouth's midline section: skin (black), upper lip (red), lower lip (blue)", fontsize=10)
     return _save_figure(fig, path)
 
