@@ -165,7 +165,7 @@ def anatomy_pictures(model, out: Path, prefix: str, progress) -> list:
     cell_muscle = np.full(len(anat.tets), -1)
     for m, mt in enumerate(mtets):
         cell_muscle[mt] = m
-    bone = np.full(len(anat.X), -1)
+    bone = np.full(len(anat.X), -1.0)  # -1: free; else the jaw's share of the bone motion
     bone[anat.constrained] = anat.bone
     paths.append(io.export_tets(out / f"{prefix}_flesh.vtu", anat.X, anat.tets,
                                 point_data={"jaw_weight": anat.jaw_weights, "bone": bone},

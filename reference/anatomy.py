@@ -137,8 +137,10 @@ class Anatomy:
         ``V``, the number of surface vertices.
     constrained : ndarray of int, shape (NX,)
         Indices of ``X_C``.
-    bone : ndarray of int, shape (NX,)
-        0: attached to the cranium, 1: to the jaw.
+    bone : ndarray, shape (NX,)
+        The jaw's share of each constrained vertex's motion: 0 attached to the cranium, 1 to the
+        jaw, a value between for a vertex carried by both bones (linear blend skinning of the
+        two rigid motions, as the rig skins its surface; the volumetric flesh's ``hung`` band).
     jaw_weights : ndarray, shape (N,)
         Volume skinning weights of the jaw (Sec. 8.1).
     jaw_pivot : ndarray, shape (3,)
@@ -268,17 +270,19 @@ class Anatomy:
         return np.asarray(depth, dtype=float)
 
     def constrained_positions(self, j: np.ndarray) -> np.ndarray:
-        """``X_C(j)``, shape (NX, 3): each constrained vertex moved rigidly with its bone."""
+        """``X_C(j) = (1 - s) X_C^0 + s (R X_C^0 + t)``, shape (NX, 3), ``s`` = :attr:`bone`: a
+        vertex with ``s`` = 0 or 1 moves rigidly with its bone (exactly), one between with the blend."""
         R, t = jaw_transform(j, self.jaw_pivot)
         X0 = self.X[self.constrained]
-        return np.where(self.bone[:, None] == 1, X0 @ R.T + t, X0)
+        s = np.asarray(self.bone, dtype=float)[:, None]
+        return (1.0 - s) * X0 + s * (X0 @ R.T + t)
 
     def constrained_jacobian(self, j: np.ndarray) -> np.ndarray:
-        """``dX_C/dj``, shape (3 NX, 6), rows ``3 c + axis``."""
+        """``dX_C/dj = s (dR X_C^0 + dt)``, shape (3 NX, 6), rows ``3 c + axis``."""
         dR, dt = jaw_transform_derivative(j, self.jaw_pivot)
         X0 = self.X[self.constrained]
         J = np.einsum("kab,cb->cak", dR, X0) + dt.T[None]  # (NX, 3, 6)
-        return (J * (self.bone[:, None, None] == 1)).reshape(-1, 6)
+        return (J * np.asarray(self.bone, dtype=float)[:, None, None]).reshape(-1, 6)
 
     @cached_property
     def laplacian(self) -> sp.csr_matrix:

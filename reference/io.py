@@ -106,7 +106,8 @@ VOLUME_SCHEMA = (
     Field("flesh_tets", ("T", 4), "i", "index", "positively oriented tets"),
     Field("flesh_layers", (), "i", "-", "prism layers through the flesh"),
     Field("flesh_constrained", ("NX",), "i", "index", "constrained vertices X_C"),
-    Field("flesh_constrained_bone", ("NX",), "i", "-", "0: cranium, 1: jaw"),
+    Field("flesh_constrained_bone", ("NX",), "f", "-",
+          "the jaw's share of the vertex's motion: 0 cranium, 1 jaw, between a blend of the two"),
     Field("flesh_jaw_weights", ("N",), "f", "-", "volume skinning weights of the jaw (Sec. 8.1)"),
     Field("muscle_names", ("M",), "U", "-", "anatomical muscle names"),
     Field("muscle_tet_offsets", ("M+1",), "i", "index", "muscle m is muscle_tets[o[m]:o[m+1]]"),
@@ -346,8 +347,10 @@ def _validate_volume(a: dict, sizes: dict, fail) -> None:
     if np.any(vol <= 0):
         bad = np.flatnonzero(vol <= 0)
         fail(f"field 'flesh_tets' has {bad.size} inverted or degenerate tet(s), first {bad[:5].tolist()}")
-    if not np.all(np.isin(a["flesh_constrained_bone"], (0, 1))):
-        fail("field 'flesh_constrained_bone' must hold 0 (cranium) or 1 (jaw)")
+    s = np.asarray(a["flesh_constrained_bone"], dtype=float)
+    if s.size and (s.min() < 0 or s.max() > 1):
+        fail(f"field 'flesh_constrained_bone' must lie in [0, 1] (0 cranium, 1 jaw, between a blend), "
+             f"got min {s.min():.3g}, max {s.max():.3g}")
     w = np.asarray(a["flesh_jaw_weights"], dtype=float)
     if w.min() < 0 or w.max() > 1:
         fail(f"field 'flesh_jaw_weights' must lie in [0, 1], has range [{w.min():g}, {w.max():g}]")

@@ -114,6 +114,31 @@ def test_constrained_jacobian_fd(tiny):
     assert res.ok, str(res)
 
 
+def test_blended_bone_vertices_follow_both_bones_and_their_derivative(tiny):
+    """A constrained vertex with the jaw's share ``s`` between 0 and 1 moves by the blend
+    ``(1 - s) X + s (R X + t)``; its derivative in the jaw is ``s`` times the rigid one."""
+    import dataclasses
+
+    a = anatomy.Anatomy.from_model(tiny)
+    s = np.random.default_rng(0).uniform(0.05, 0.95, len(a.constrained))
+    s[:5], s[5:10] = 0.0, 1.0  # some rigid ones among them
+    b = dataclasses.replace(a, bone=s)
+    j = np.array([0.3, -0.1, 0.05, 0.2, 0.0, -0.1])
+    R, t = rig.jaw_transform(j, a.jaw_pivot)
+    X0 = a.X[a.constrained]
+    XC = b.constrained_positions(j)
+    np.testing.assert_allclose(XC, (1 - s[:, None]) * X0 + s[:, None] * (X0 @ R.T + t), atol=1e-12)
+    np.testing.assert_array_equal(XC[:5], X0[:5])  # the cranium's exactly at rest
+    np.testing.assert_array_equal(XC[5:10], X0[5:10] @ R.T + t)  # the jaw's exactly rigid
+    assert np.linalg.norm(XC[10:] - X0[10:], axis=1).min() > 1e-4  # the blended ones move
+    J = b.constrained_jacobian(j)
+    res = gc.check_jacobian(lambda jj: b.constrained_positions(jj), J, j, tol=1e-8)
+    assert res.ok, str(res)
+    # the check can fail: the rigid rule's derivative (the blended share rounded to a bone) is wrong
+    rounded = dataclasses.replace(a, bone=np.round(s)).constrained_jacobian(j)
+    assert not gc.check_jacobian(lambda jj: b.constrained_positions(jj), rounded, j, tol=1e-8).ok
+
+
 def test_volume_skinning_weights(built):
     model, a = built
     V = len(model.neutral)

@@ -82,6 +82,11 @@ def test_semantic_checks(arrays):
     bad = dict(arrays, jaw_weights=arrays["jaw_weights"] * 2)
     with pytest.raises(io.ModelFormatError, match=r"'jaw_weights' must lie in \[0, 1\]"):
         io.validate(bad)
+    blended = dict(arrays, flesh_constrained_bone=np.where(arrays["flesh_constrained_bone"] == 1, 0.7, 0.0))
+    io.validate(blended)  # a vertex carried by both bones is a share in [0, 1]
+    bad = dict(arrays, flesh_constrained_bone=arrays["flesh_constrained_bone"] * 1.5)
+    with pytest.raises(io.ModelFormatError, match=r"'flesh_constrained_bone' must lie in \[0, 1\].*max 1.5"):
+        io.validate(bad)
     bad = dict(arrays, curve_offsets=arrays["curve_offsets"][::-1].copy())
     with pytest.raises(io.ModelFormatError, match="'curve_offsets' must start at 0"):
         io.validate(bad)

@@ -203,3 +203,27 @@ def test_taylor_order_two_with_a_skin_layer(state):
     out = gc.taylor_test(lambda q: solve_X(layered, q[:K], q[K:], r2.X), None, np.concatenate([b, j]), dx=dp,
                          eps0=2e-3, n=5, jvp=lambda q, d: S2.jvp(d))
     assert abs(out.order - 2) < 0.1, str(out)
+
+
+def test_jaw_columns_with_bone_vertices_carried_by_both_bones(tiny):
+    """dX/dj through bone vertices whose motion is a blend of the two bones' (the volumetric
+    flesh's hung band): every constrained vertex given a jaw share of 0.25 or 0.75 instead of 0
+    or 1, the whole chain's jaw columns against central differences of full solves."""
+    r = rig.Rig.from_model(tiny)
+    a0 = anatomy.Anatomy.from_model(tiny)
+    a = dataclasses.replace(a0, bone=0.25 + 0.5 * a0.bone)
+    sim = qs.MuscleSimulation(a, r, collisions=qs.default_contacts(a, tiny))
+    b, j = r.weights(AU12_L=0.5, AU24=1.0), np.array([0.1, 0.01, -0.01, 0.02, -0.01, 0.1])
+    res = sim.solve(b, j, tol=1e-11)
+    np.testing.assert_allclose(res.X[a.constrained], a.constrained_positions(j), atol=1e-12)
+    cranium = a0.bone == 0
+    assert np.linalg.norm(res.X[a.constrained[cranium]] - a.X[a.constrained[cranium]], axis=1).min() > 1e-3
+    D = sens.Sensitivity(sim, res, b, j).dX_dp()[:, r.n_shapes:]
+    h = 1e-5
+    for k in (0, 3, 5):
+        dj = np.zeros(6)
+        dj[k] = h
+        fd = (solve_X(sim, b, j + dj, res.X) - solve_X(sim, b, j - dj, res.X)) / (2 * h)
+        assert np.abs(D[:, k]).max() > 1e-2
+        err = np.abs(fd - D[:, k]).max() / np.abs(D[:, k]).max()
+        assert err < 1e-6, f"jaw dof {k}: relative error {err:.2e}"
