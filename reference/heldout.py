@@ -157,8 +157,10 @@ class HeldOut:
 
 
 def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", lips: str = "pairs",
-                 **simulation_options) -> HeldOut:
-    """The ICT rig built without ``names``, with its anatomy (``"volumetric"`` or ``"prisms"``) and
+                 hung_floor: bool = True, **simulation_options) -> HeldOut:
+    """The ICT rig built without ``names``, with its anatomy (``"volumetric"`` or ``"prisms"``; the
+    volumetric flesh's floor of the mouth carried by both bones unless ``hung_floor`` is False:
+    :func:`reference.volumetric.build_volumetric`) and
     its lip contact (``"pairs"`` or ``"smooth"``: :func:`reference.quasistatics.default_contacts`);
     ``simulation_options`` go to :class:`reference.quasistatics.MuscleSimulation` (for example
     ``track_stiffness``, ``skin_stiffness``); ``skin_bending`` is :data:`SKIN_BENDING` unless
@@ -166,7 +168,7 @@ def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", lips
     simulation_options.setdefault("skin_bending", SKIN_BENDING)
     model = ict.from_ict(ict_path, hold_out=names)
     if flesh == "volumetric":
-        a = volumetric.build_volumetric(model)
+        a = volumetric.build_volumetric(model, hung_floor=hung_floor)
     elif flesh == "prisms":
         a = builder.build(model)
     else:

@@ -28,7 +28,8 @@ volume between the skin and the bones, with solid lips.
    meshing them.  Its licence is the AGPL (the Python wrapper ``tetgen`` is MIT): an optional
    dependency here, installed by the ``volumetric`` extra, never bundled.
 5. **Bones and muscles** as in the prism builder: ``B``'s vertices are constrained to the cranium
-   or the jaw by the skin's jaw weight (free in the cheek band between), the volume jaw weights
+   or the jaw by the skin's jaw weight (free in the cheek band between, except below the chin,
+   the floor of the mouth, where they follow a blend of the two bones), the volume jaw weights
    come from a Laplace solve, the muscles are placed from landmarks at depth fractions of ``h``.
 
 References
@@ -170,7 +171,7 @@ def _clear_of_the_skin(x, tri, bone_tri, A, d, h, rounds: int = 30) -> np.ndarra
 
 def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge: float = 1.6,
                      min_dihedral: float = 10.0, max_dihedral: float = 160.0, depth_scale: float = 1.0, muscles=None,
-                     bone_margin: float = 0.3, normal_smoothing: int = 10) -> Anatomy:
+                     bone_margin: float = 0.3, normal_smoothing: int = 10, hung_floor: bool = True) -> Anatomy:
     """Build the volumetric anatomy of a surface rig (see the module docstring).
 
     Parameters
@@ -190,6 +191,18 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
         of 1045, which are the tets that flatten first at the mouth corners.
     depth_scale : float
         Multiplies the soft-tissue depths.
+    bone_margin : float
+        The bone surface is constrained to the cranium where the skin's jaw weight above it is at
+        most ``0.5 - bone_margin``, to the jaw where it is at least ``0.5 + bone_margin``, and
+        left free in the band between (the cheeks beside the mouth, whose inside slides over the
+        teeth), except for the floor (``hung_floor``).
+    hung_floor : bool
+        Below the chin (lower than the ``chin`` landmark, +y up), the band's bone surface is the
+        floor of the mouth, which hangs from the mandible to the hyoid and moves partly with the
+        jaw: there each bone vertex is carried by both bones, its share of the jaw's motion the
+        skin's jaw weight above it (:attr:`reference.anatomy.Anatomy.bone`).  False leaves it
+        free like the rest of the band (as before 2026-12-20; the skin under the chin then hangs
+        between the two bones when the jaw opens).
 
     Raises
     ------
@@ -282,8 +295,14 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     w = model.jaw_weights
     column = np.flatnonzero(on_bone)  # skin vertex above each bone vertex
     bone_ok = (w[column] <= 0.5 - bone_margin) | (w[column] >= 0.5 + bone_margin)
+    bone = (w[column] >= 0.5).astype(float)
+    if hung_floor:
+        floor = ~bone_ok & (x[column, 1] < x[model.landmarks["chin"], 1])
+        bone[floor] = w[column[floor]]
+        bone_ok |= floor
+        log.info(f"  the floor of the mouth: {floor.sum()} bone vertices below the chin carried by both bones")
     constrained = bone_id[column[bone_ok]]
-    bone = (w[column[bone_ok]] >= 0.5).astype(np.int64)
+    bone = bone[bone_ok]
     anatomy = Anatomy(X, tets, V, constrained, bone, np.zeros(len(X)), np.asarray(model.jaw_pivot, float), {}, 0)
     log.info("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")
     anatomy.jaw_weights = np.clip(anatomy.poisson_solver.solve(w), 0.0, 1.0)

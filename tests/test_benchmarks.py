@@ -102,3 +102,25 @@ def test_reach_benchmark_refuses_a_target_the_rig_was_built_with(ict_path, capsy
     assert stop.value.code == 2
     err = capsys.readouterr().err
     assert "jawOpen" in err and "mouthLeft" in err.split("held out:")[1]  # names the wrong one and the choices
+
+
+def test_heldout_benchmark_passes_the_floor_rule_to_the_anatomy(ict_path, monkeypatch):
+    """``--free-floor`` reaches ``volumetric.build_volumetric`` (the tables before 2026-12-20)."""
+    import pytest
+
+    from reference import heldout
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+
+    def spy(model, **options):
+        seen.append(options)
+        raise Stop
+
+    monkeypatch.setattr(heldout.volumetric, "build_volumetric", spy)
+    for extra in ([], ["--free-floor"]):
+        with pytest.raises(Stop):
+            _load("bench_heldout").main(["--ict", str(ict_path), "--targets", "mouthStretch_R", *extra])
+    assert seen == [{"hung_floor": True}, {"hung_floor": False}]

@@ -164,6 +164,24 @@ def test_full_smile_solves_from_the_rig_warm_start(ict_path, held):
 
 
 @pytest.mark.slow
+def test_the_hung_floor_carries_the_skin_under_the_chin_with_the_jaw(ict_path, held):
+    # at the rig's own jawOpen 0.5 (README, "The volumetric flesh": the band of jaw weight 0.1-0.9
+    # 3.20 mm from the rig with the floor free, 2.16 with it hung, the mouth 0.34 mm both)
+    free = heldout.make_heldout(ict_path, names=("mouthSmile_L", "mouthStretch_R"), hung_floor=False)
+    b, j = ict.controls(held.model, jawOpen=0.5)
+    w = held.model.jaw_weights
+    band = (w >= 0.1) & (w < 0.9)
+    err = {}
+    for name, h in (("hung", held), ("free", free)):
+        res = h.simulation.solve(b, j, raise_on_failure=False, max_iter=60)
+        assert res.converged, res.message
+        e = np.sum((res.X[:h.rig.n_vertices] - h.rig.evaluate(b, j)) ** 2, axis=1)
+        err[name] = np.sqrt(e[band].mean()), np.sqrt(e[h.mouth].mean())
+    assert err["hung"][0] < 0.8 * err["free"][0], err  # the band follows the jaw closer
+    assert err["hung"][1] < err["free"][1] + 0.005, err  # and the mouth is no worse (0.05 mm)
+
+
+@pytest.mark.slow
 def test_the_skin_plate_keeps_the_simulated_skin_as_smooth_as_the_rigs(ict_path, held):
     # at the bounded rig fit's controls of the full smile (measured with only mouthSmile_L held
     # out: the rig's mouth crease 0.116 mm, the simulated face's 0.111 with a plate of D = 1,

@@ -34,6 +34,7 @@ EXPECTED = {
     "09": {".*: 3D error RMS \\(mm\\)": (0.05, 1.5)},
     "10": {".* reproduced \\(cm\\)": (0, 1e-9), "jaw: least explained": (0.5, 1.0),
            "stored flesh round trip \\(cm\\)": (0, 0),
+           "floor of the mouth: vertices carried by both bones": (20, 5000),
            "mouthClose alone: lower lip above the upper \\(cm\\)": (1, 10),
            "mouthClose alone: lower lip in front \\(cm\\)": (0.3, 5),
            "mouthClose \\+ jawOpen: lower lip in front \\(cm\\)": (-2, -0.1)},

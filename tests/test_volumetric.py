@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from reference import anatomy, builder, io, volumetric
 from reference import quasistatics as qs
@@ -78,6 +79,24 @@ def test_ict_volumetric_flesh(ict):
     a = volumetric.build_volumetric(ict)
     q = a.quality()
     assert len(a.tets) > 50_000 and q.min_volume > 0 and np.array_equal(a.X[:a.n_skin], ict.neutral)
+    # the floor of the mouth: the band's bone vertices below the chin follow both bones, their
+    # share of the jaw the skin's jaw weight above them (the bone surface is the skin moved in)
+    V, x, w = a.n_skin, ict.neutral, ict.jaw_weights
+    hung = (a.bone > 0) & (a.bone < 1)
+    assert hung.sum() > 50
+    skin = cKDTree(x)
+    above = skin.query(a.X[a.constrained[hung]])[1]  # about the skin vertex over each
+    assert np.mean(x[above, 1] < x[ict.landmarks["chin"], 1]) > 0.95
+    assert np.mean(np.abs(w[above] - 0.5) < 0.3) > 0.95 and np.corrcoef(a.bone[hung], w[above])[0, 1] > 0.8
+    j = np.array([0.3, 0, 0, 0, 0, 0])
+    moved = np.linalg.norm(a.constrained_positions(j) - a.X[a.constrained], axis=1)
+    jaw = a.bone == 1
+    assert 0 < moved[hung].mean() < moved[jaw].mean()  # moved, and less than the mandible
+    # the rest of the band, beside the mouth, stays free
+    free = np.setdiff1d(np.arange(V, len(a.X)), a.constrained)
+    assert np.sum(np.abs(w[skin.query(a.X[free])[1]] - 0.5) < 0.3) > 100
+    plain = volumetric.build_volumetric(ict, hung_floor=False)
+    assert set(np.unique(plain.bone)) == {0, 1} and len(plain.constrained) == len(a.constrained) - hung.sum()
 
 
 def test_volumetric_anatomy_saves_and_loads(tiny, vol_tiny, tmp_path):

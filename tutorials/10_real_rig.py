@@ -137,13 +137,25 @@ print(f"wrote {path}")
 # the skin moved inward by that depth (clamped where it would fold, shrunk where it would cut the
 # skin); the lips have no bone, a wall behind them closes them as solids; TetGen fills the
 # volume keeping the skin's vertices as the first flesh vertices.
+#
+# The bone surface holds the flesh: on the cranium where the skin's jaw weight $w$ is low, on
+# the jaw where it is high.  In the band between ($|w - 0.5| < 0.3$) it is left free: the inside
+# of the cheeks slides over the teeth.  Below the chin the band is the floor of the mouth, which
+# hangs from the mandible to the hyoid bone and moves partly with the jaw: there each bone
+# vertex $X$ follows both bones, $X(j) = (1 - s) X + s\,T(j) X$ with $s$ the jaw weight of the
+# skin above it (linear blend skinning, as the rig moves its skin).  Without it the skin under
+# the chin hangs between the bones when the jaw opens (the README's held-out section).
 
 # %%
 t = time.perf_counter()
 anat = volumetric.build_volumetric(model)
 q = anat.quality()
 print(f"built in {time.perf_counter() - t:.0f} s: {q}")
-print(f"{len(anat.constrained)} vertices on the cranium and the jaw, {len(anat.muscle_names)} muscles")
+s = anat.bone  # each held vertex's share of the jaw's motion
+floor = np.sum((s > 0) & (s < 1))
+print(f"{len(anat.constrained)} vertices held by the bones: {np.sum(s == 0)} on the cranium, {np.sum(s == 1)} "
+      f"on the jaw, {floor} on the floor of the mouth carried by both; {len(anat.muscle_names)} muscles")
+checks["floor of the mouth: vertices carried by both bones"] = floor
 assert q.min_volume > 0 and np.array_equal(anat.X[:anat.n_skin], model.neutral)
 
 # %% [markdown]
