@@ -206,6 +206,9 @@ class QuasistaticProblem:
             Converged when ``max |f_U| <= tol`` (kPa cm^2), or, where ``tol`` is below what the
             arithmetic can settle, when ``max |f_U|`` is below the force's round-off ``eps max_i
             sum_j |H_ij| |X_j|`` at the last Newton matrix (the message says "at round-off").
+        max_iter : int
+            Newton steps to reach the answer; its re-pairing (``contact_updates``) has
+            :data:`REPAIRED_STEPS` more of its own.
         psd : bool, "auto" (default) or "adaptive"
             Project each tet's ``dP/dF`` for the Newton matrix (the line search keeps the exact
             energy, so the answer does not depend on it).  ``"adaptive"`` projects until a
@@ -241,9 +244,13 @@ class QuasistaticProblem:
             are chosen again by the nearest-triangle rule alone (no hysteresis), so that they are
             a function of the answer, not of the path to it: where that changes only pairs out
             of contact the answer stands; where it changes the forces Newton goes on with the
-            new pairs for at most twelve steps (on the ICT face a re-paired problem was at 3e-5
-            and converging quadratically after eight, the limit before), and if that does not
-            converge, the answer with the path's pairs is kept (the message says so).  (On the
+            new pairs for at most twelve steps (:data:`REPAIRED_STEPS`; on the ICT face a
+            re-paired problem was at 3e-5 and converging quadratically after eight, the limit
+            before), and if that does not converge, the answer with the path's pairs is kept (the
+            message says so).  Those steps are the re-paired problem's own, beyond ``max_iter``,
+            which bounds the path: a path that converged at its last step used to leave the new
+            pairs no step at all (a held-out fit's solve converged at step 59 of 60 and kept its
+            path's pairs; given its steps, the re-paired problem converged in three).  (On the
             stylised faces the re-paired problem converges; on the ICT face's mouth corners it
             often does not.)
         contact_pairs : optional
@@ -274,7 +281,7 @@ class QuasistaticProblem:
         r_ref = None  # the force the projection rule of psd="auto" measures against
         message, it = "max_iter reached", 0
         seen = set()  # the pairings of this solve, to catch a cycle
-        for it in range(max_iter + 1):
+        for it in range(max_iter + REPAIRED_STEPS + 1):
             if self.collisions is not None and it < contact_updates:
                 if self.collisions.update(X):  # contact planes, fixed during the line search
                     E = self._safe_energy(X, a, M)
@@ -302,8 +309,8 @@ class QuasistaticProblem:
                 message = (f"converged at round-off (max |f_U| {r:.2e} above tol {tol:.0e} but below the force's "
                            f"round-off eps max(|H_UU| |X_U|) = {floor:.2e})")
                 break
-            if it == max_iter or (settled is not None and it - settled[3] >= 12):
-                break
+            if (settled is None and it >= max_iter) or (settled is not None and it - settled[3] >= REPAIRED_STEPS):
+                break  # max_iter bounds the path; the re-paired problem has steps of its own
             project = self._project(psd, r, r_ref, exact_below, trust_exact, shortened)
             p = self._newton_direction(X, a, g, project)
             if p is None and not project:  # the exact matrix failed: project this step
@@ -367,6 +374,8 @@ class QuasistaticProblem:
 
 
 EPS = float(np.finfo(float).eps)
+# Newton steps the problem re-paired at the answer gets, beyond the path's max_iter (solve)
+REPAIRED_STEPS = 12
 
 
 def _pairing_key(pairing) -> bytes:

@@ -297,3 +297,61 @@ def test_a_tolerance_below_the_forces_round_off_is_met_at_round_off(sim, tiny):
     # without the stiff term the floor is far below a tight tol: the rule never applies
     plain = sim.solve(b, j, tol=1e-11)
     assert plain.message == "converged" and sim.problem._force_floor < 1e-11
+
+
+def test_the_pairs_chosen_again_at_the_answer_get_steps_of_their_own(sim):
+    """``max_iter`` bounds the path; the problem re-paired at the answer has ``REPAIRED_STEPS``
+    more.  A contact term that pushes only once its pairs are chosen again at the answer: a path
+    that converges at exactly ``max_iter`` must still converge with the answer's pairs (it
+    kept the path's pairs when the two shared one budget)."""
+    from reference.collisions import ContactTerm
+
+    class PushesWhenRepaired(ContactTerm):
+        """No force along the path; at the answer's pairing, a spring on one free vertex."""
+
+        def __init__(self, vertex, target):
+            self.v, self.target, self.on = vertex, target, False
+
+        def energy(self, X):
+            return 0.5 * 50.0 * float(np.sum((X[self.v] - self.target) ** 2)) if self.on else 0.0
+
+        def forces(self, X):
+            f = np.zeros_like(X)
+            if self.on:
+                f[self.v] = -50.0 * (X[self.v] - self.target)
+            return f
+
+        def hessian(self, X, psd=False):
+            import scipy.sparse as sp
+
+            n = 3 * len(X)
+            d = np.zeros(n)
+            if self.on:
+                d[3 * self.v:3 * self.v + 3] = 50.0
+            return sp.diags(d).tocsr()
+
+        def update(self, X, hysteresis=True):
+            changed = not hysteresis and not self.on
+            self.on = self.on or not hysteresis
+            return changed
+
+        def pairing(self):
+            return np.array([self.on], np.int64)
+
+        def restore(self, pairing):
+            self.on = bool(np.asarray(pairing)[0])
+
+    b, j = sim.rig.weights(AU12_L=0.8), np.zeros(6)
+    v = int(sim.anatomy.free[0])
+    X_C, a, M = sim.inputs(b, j)
+    X0 = sim.warm_start(b, j)
+    quiet = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained)
+    n = quiet.solve(X_C, a, M, X0=X0, tol=1e-9).iterations  # the path's own steps
+    assert n >= 2
+    target = sim.anatomy.X[v] + np.array([0.0, 0.05, 0.02])
+    term = PushesWhenRepaired(v, target)
+    res = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained, term).solve(
+        X_C, a, M, X0=X0, tol=1e-9, max_iter=n, raise_on_failure=False)
+    assert term.on and res.converged and "chosen again" in res.message, res.message
+    assert n < res.iterations <= n + qs.REPAIRED_STEPS
+    assert np.linalg.norm(res.X[v] - target) < np.linalg.norm(X0[v] - target)  # the new pair's push is in the answer
