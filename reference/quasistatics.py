@@ -244,15 +244,16 @@ class QuasistaticProblem:
             are chosen again by the nearest-triangle rule alone (no hysteresis), so that they are
             a function of the answer, not of the path to it: where that changes only pairs out
             of contact the answer stands; where it changes the forces Newton goes on with the
-            new pairs for at most twelve steps (:data:`REPAIRED_STEPS`; on the ICT face a
-            re-paired problem was at 3e-5 and converging quadratically after eight, the limit
-            before), and if that does not converge, the answer with the path's pairs is kept (the
-            message says so).  Those steps are the re-paired problem's own, beyond ``max_iter``,
-            which bounds the path: a path that converged at its last step used to leave the new
-            pairs no step at all (a held-out fit's solve converged at step 59 of 60 and kept its
-            path's pairs; given its steps, the re-paired problem converged in three).  (On the
-            stylised faces the re-paired problem converges; on the ICT face's mouth corners it
-            often does not.)
+            new pairs for at most :data:`REPAIRED_STEPS` = 24 steps, and if that does not
+            converge, the answer with the path's pairs is kept (the message says so).  Those
+            steps are the re-paired problem's own, beyond ``max_iter``, which bounds the path: a
+            path that converged at its last step used to leave the new pairs no step at all (a
+            held-out fit's solve converged at step 59 of 60 and kept its path's pairs; given
+            steps, the re-paired problem converged in three).  Why 24: on the ICT face a
+            re-paired problem was converging quadratically after eight steps (eight was the
+            limit before twelve), and a free-controls fit of mouthClose+jawOpen met one that
+            needed 21.  (On the stylised faces the re-paired problem converges; on the ICT
+            face's mouth corners it often does not.)
         contact_pairs : optional
             A pairing to hold for the whole solve (``result.pairing`` of an earlier solve): no
             updates and no re-pairing at the answer.  For derivatives checked by differences
@@ -374,8 +375,8 @@ class QuasistaticProblem:
 
 
 EPS = float(np.finfo(float).eps)
-# Newton steps the problem re-paired at the answer gets, beyond the path's max_iter (solve)
-REPAIRED_STEPS = 12
+# Newton steps the problem re-paired at the answer gets, beyond the path's max_iter (solve's docstring)
+REPAIRED_STEPS = 24
 
 
 def _pairing_key(pairing) -> bytes:
