@@ -140,7 +140,8 @@ class Anatomy:
     bone : ndarray, shape (NX,)
         The jaw's share of each constrained vertex's motion: 0 attached to the cranium, 1 to the
         jaw, a value between for a vertex carried by both bones (linear blend skinning of the
-        two rigid motions, as the rig skins its surface; the volumetric flesh's ``hung`` band).
+        two rigid motions, as the rig skins its surface: the volumetric flesh's floor of the mouth,
+        ``hung_floor`` of :func:`reference.volumetric.build_volumetric`).
     jaw_weights : ndarray, shape (N,)
         Volume skinning weights of the jaw (Sec. 8.1).
     jaw_pivot : ndarray, shape (3,)

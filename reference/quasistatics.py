@@ -249,11 +249,10 @@ class QuasistaticProblem:
             steps are the re-paired problem's own, beyond ``max_iter``, which bounds the path: a
             path that converged at its last step used to leave the new pairs no step at all (a
             held-out fit's solve converged at step 59 of 60 and kept its path's pairs; given
-            steps, the re-paired problem converged in three).  Why 24: on the ICT face a
-            re-paired problem was converging quadratically after eight steps (eight was the
-            limit before twelve), and a free-controls fit of mouthClose+jawOpen met one that
-            needed 21.  (On the stylised faces the re-paired problem converges; on the ICT
-            face's mouth corners it often does not.)
+            steps, the re-paired problem converged in three).  Why 24: a free-controls fit of
+            mouthClose+jawOpen on the ICT face met a re-paired problem that needed 21 steps
+            (twelve, the limit before, kept its path's pairs).  (On the stylised faces the
+            re-paired problem converges; on the ICT face's mouth corners it often does not.)
         contact_pairs : optional
             A pairing to hold for the whole solve (``result.pairing`` of an earlier solve): no
             updates and no re-pairing at the answer.  For derivatives checked by differences
