@@ -405,7 +405,6 @@ def _more_cases(model, anat, rig, mesh, track_vertices, rng) -> list[Case]:
     """Contacts with the teeth, the projected stiffness, Dirichlet solve, curves and activations,
     the quasistatic solve and its sensitivities, the renderer and the pyramid, and refusals."""
     from .render import Camera, default_light
-    from .rig import jaw_transform
 
     out = []
     for label, bone in (("cranium", 0), ("jaw_30deg", 1)):
@@ -429,11 +428,8 @@ def _more_cases(model, anat, rig, mesh, track_vertices, rng) -> list[Case]:
     out.append(Case("activations/every_band", "activations",
                     {"L": np.linspace(1.0, 2.2, 12), "L0": L0, "L1": L1}))
     # the solve: bones moved (the jaw opened 0.15 rad), muscles active, tracks pulling
-    R, t = jaw_transform(np.array([0.15, 0.0, 0.0, 0.0, 0.0, 0.0]), anat.jaw_pivot)
     fixed = anat.constrained
-    Xf = anat.X[fixed].copy()
-    on_jaw = anat.bone == 1
-    Xf[on_jaw] = Xf[on_jaw] @ R.T + t
+    Xf = anat.constrained_positions(np.array([0.15, 0.0, 0.0, 0.0, 0.0, 0.0]))  # each by its share of the jaw
     tv = track_vertices[::3]
     solve = {k: mesh[k] for k in ("X_rest", "tets", "fibre_tets", "fibre_dirs", "fibre_muscle", "material")}
     solve.update({"a": rng.uniform(0.2, 0.8, len(mesh["a"])), "fixed": fixed, "X_fixed": Xf, "track_vertices": tv,
