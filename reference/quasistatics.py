@@ -225,8 +225,12 @@ class QuasistaticProblem:
             (with ``exact_below=1e-3``, the default before, a solve that starts next to its
             answer projects almost to the end and converges linearly).  Both
             fall back to the projection for a step whose exact matrix cannot be factorised or
-            does not point downhill.  ("auto" stays the default: with "adaptive" the final
-            re-pairing of the contacts below more often fails to converge again.)
+            does not point downhill.  The problem re-paired at the answer (``contact_updates``)
+            always takes "auto"'s rule: its start is not next to its answer, where "adaptive"
+            pays.  With "adaptive" it went on trusting the exact steps of the path's end: on a
+            free-controls fit of mouthClose+jawOpen on the ICT face its force wandered between 1
+            and 1000 for 24 steps and the path's pairs were kept; with "auto"'s rule it converged
+            in 16, to the path's answer within 1e-12.  ("auto" stays the default.)
         keep_factorisation : bool
             At convergence, keep the exact Hessian at the answer and a solver of its ``H_UU`` in
             the result, for derivatives (:mod:`reference.sensitivities`): the last Newton
@@ -299,6 +303,7 @@ class QuasistaticProblem:
                     E = self._safe_energy(X, a, M)
                     g, r = self._gradient(X, a, M)
                     r_ref = r  # a new problem: projected again until its force has fallen as far
+                    psd = "auto" if psd == "adaptive" else psd  # a start not next to its answer (docstring)
             residuals.append(r)
             r_ref = r if r_ref is None else r_ref
             log.debug(f"newton {it:2d}: max|f_U| {r:.3e}  E {E:.6e}")
