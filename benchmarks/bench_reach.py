@@ -20,6 +20,7 @@ largest motion of a mouth vertex per unit activation of any one muscle (mm).
     python benchmarks/bench_reach.py --targets mouthLeft --strengths 1,0.5 --track-stiffness 2
     python benchmarks/bench_reach.py --controls free     # from the free rig's answer, no bounds
     python benchmarks/bench_reach.py --model tiny         # the tiny face, a pucker made with extra activation
+    python benchmarks/bench_reach.py --held-out mouthFrown_L,mouthPress_R   # a rig without other expressions
 """
 
 from __future__ import annotations
@@ -78,7 +79,10 @@ def main(argv=None) -> list:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", choices=("ict", "tiny"), default="ict")
     p.add_argument("--ict", default=str(ICT), help="the ICT rig (ict_face.npz)")
-    p.add_argument("--targets", default=",".join(heldout.MOUTH_HELD_OUT), help="held-out expressions (ICT)")
+    p.add_argument("--held-out", default=",".join(heldout.MOUTH_HELD_OUT),
+                   help="expressions the rig is built without (ICT; another set than the report's to choose a "
+                        "parameter on)")
+    p.add_argument("--targets", default=None, help="held-out expressions to fit (ICT; default all of --held-out)")
     p.add_argument("--strengths", default="1", help="strengths, comma-separated (ICT)")
     p.add_argument("--track-stiffness", type=float, default=20.0, help="K_m of every muscle's tracks (kPa cm; ICT)")
     p.add_argument("--controls", choices=("bounded", "free"), default="bounded",
@@ -99,13 +103,14 @@ def main(argv=None) -> list:
         if not Path(args.ict).is_file():
             print(f"error: the ICT rig is not at {args.ict}; pass --ict PATH", file=sys.stderr)
             raise SystemExit(2)
-        names = [t for t in args.targets.split(",") if t]
-        wrong = [n for n in names if n not in heldout.MOUTH_HELD_OUT]
+        held_out = tuple(t for t in args.held_out.split(",") if t)
+        names = held_out if args.targets is None else [t for t in args.targets.split(",") if t]
+        wrong = [n for n in names if n not in held_out]
         if wrong or not names:
             print(f"error: --targets {args.targets!r}: {', '.join(wrong) or 'none given'} not held out of the rig "
-                  f"(held out: {', '.join(heldout.MOUTH_HELD_OUT)})", file=sys.stderr)
+                  f"(held out: {', '.join(held_out) or 'none'})", file=sys.stderr)
             raise SystemExit(2)
-        h = heldout.make_heldout(args.ict, track_stiffness=args.track_stiffness)
+        h = heldout.make_heldout(args.ict, names=held_out, track_stiffness=args.track_stiffness)
         for name in names:
             for s in [float(s) for s in args.strengths.split(",") if s]:
                 target = heldout.target(args.ict, name, s)

@@ -124,3 +124,32 @@ def test_heldout_benchmark_passes_the_floor_rule_to_the_anatomy(ict_path, monkey
         with pytest.raises(Stop):
             _load("bench_heldout").main(["--ict", str(ict_path), "--targets", "mouthStretch_R", *extra])
     assert seen == [{"hung_floor": True}, {"hung_floor": False}]
+
+
+def test_reach_benchmark_builds_the_rig_without_the_set_it_is_given(ict_path, monkeypatch, capsys):
+    """``--held-out`` names the expressions the rig is built without (a set to choose a
+    parameter on, other than the report's); ``--targets`` must be among them."""
+    import pytest
+
+    from reference import heldout
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+
+    def spy(path, names, **options):
+        seen.append((tuple(names), options))
+        raise Stop
+
+    monkeypatch.setattr(heldout, "make_heldout", spy)
+    with pytest.raises(Stop):
+        _load("bench_reach").main(["--ict", str(ict_path), "--held-out", "mouthFrown_L,mouthPress_R",
+                                   "--track-stiffness", "2"])
+    with pytest.raises(Stop):
+        _load("bench_reach").main(["--ict", str(ict_path)])
+    assert seen == [(("mouthFrown_L", "mouthPress_R"), {"track_stiffness": 2.0}),
+                    (heldout.MOUTH_HELD_OUT, {"track_stiffness": 20.0})]
+    with pytest.raises(SystemExit) as stop:
+        _load("bench_reach").main(["--ict", str(ict_path), "--held-out", "mouthFrown_L", "--targets", "mouthLeft"])
+    assert stop.value.code == 2 and "mouthLeft" in capsys.readouterr().err
