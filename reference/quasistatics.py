@@ -207,8 +207,8 @@ class QuasistaticProblem:
             arithmetic can settle, when ``max |f_U|`` is below the force's round-off ``eps max_i
             sum_j |H_ij| |X_j|`` at the last Newton matrix (the message says "at round-off").
         max_iter : int
-            Newton steps to reach the answer; its re-pairing (``contact_updates``) has
-            :data:`REPAIRED_STEPS` more of its own.
+            Newton steps to reach the answer; the problem re-paired at the answer
+            (``contact_updates``) has as many again of its own.
         psd : bool, "auto" (default) or "adaptive"
             Project each tet's ``dP/dF`` for the Newton matrix (the line search keeps the exact
             energy, so the answer does not depend on it).  ``"adaptive"`` projects until a
@@ -225,12 +225,8 @@ class QuasistaticProblem:
             (with ``exact_below=1e-3``, the default before, a solve that starts next to its
             answer projects almost to the end and converges linearly).  Both
             fall back to the projection for a step whose exact matrix cannot be factorised or
-            does not point downhill.  The problem re-paired at the answer (``contact_updates``)
-            always takes "auto"'s rule: its start is not next to its answer, where "adaptive"
-            pays.  With "adaptive" it went on trusting the exact steps of the path's end: on a
-            free-controls fit of mouthClose+jawOpen on the ICT face its force wandered between 1
-            and 1000 for 24 steps and the path's pairs were kept; with "auto"'s rule it converged
-            in 16, to the path's answer within 1e-12.  ("auto" stays the default.)
+            does not point downhill.  ("auto" stays the default: with "adaptive" the final
+            re-pairing of the contacts below more often fails to converge again.)
         keep_factorisation : bool
             At convergence, keep the exact Hessian at the answer and a solver of its ``H_UU`` in
             the result, for derivatives (:mod:`reference.sensitivities`): the last Newton
@@ -248,15 +244,15 @@ class QuasistaticProblem:
             are chosen again by the nearest-triangle rule alone (no hysteresis), so that they are
             a function of the answer, not of the path to it: where that changes only pairs out
             of contact the answer stands; where it changes the forces Newton goes on with the
-            new pairs for at most :data:`REPAIRED_STEPS` = 24 steps, and if that does not
-            converge, the answer with the path's pairs is kept (the message says so).  Those
-            steps are the re-paired problem's own, beyond ``max_iter``, which bounds the path: a
-            path that converged at its last step used to leave the new pairs no step at all (a
+            new pairs for at most ``max_iter`` more steps, and if that does not converge, the
+            answer with the path's pairs is kept (the message says so).  The re-paired problem
+            is a new problem, so it gets a budget of its own, as large as the path's: a path
+            that converged at its last step used to leave the new pairs no step at all (a
             held-out fit's solve converged at step 59 of 60 and kept its path's pairs; given
-            steps, the re-paired problem converged in three).  Why 24: a free-controls fit of
-            mouthClose+jawOpen on the ICT face met a re-paired problem that needed 21 steps
-            (twelve, the limit before, kept its path's pairs).  (On the stylised faces the
-            re-paired problem converges; on the ICT face's mouth corners it often does not.)
+            steps, the re-paired problem converged in three), and a fixed budget of 12, then
+            24, was too small for re-paired problems of mouthClose+jawOpen on the ICT face that
+            needed 21 and 36 steps.  (On the stylised faces the re-paired problem converges in
+            a few steps; on the ICT face's mouth corners it can take tens.)
         contact_pairs : optional
             A pairing to hold for the whole solve (``result.pairing`` of an earlier solve): no
             updates and no re-pairing at the answer.  For derivatives checked by differences
@@ -285,7 +281,7 @@ class QuasistaticProblem:
         r_ref = None  # the force the projection rule of psd="auto" measures against
         message, it = "max_iter reached", 0
         seen = set()  # the pairings of this solve, to catch a cycle
-        for it in range(max_iter + REPAIRED_STEPS + 1):
+        for it in range(2 * max_iter + 1):
             if self.collisions is not None and it < contact_updates:
                 if self.collisions.update(X):  # contact planes, fixed during the line search
                     E = self._safe_energy(X, a, M)
@@ -303,7 +299,6 @@ class QuasistaticProblem:
                     E = self._safe_energy(X, a, M)
                     g, r = self._gradient(X, a, M)
                     r_ref = r  # a new problem: projected again until its force has fallen as far
-                    psd = "auto" if psd == "adaptive" else psd  # a start not next to its answer (docstring)
             residuals.append(r)
             r_ref = r if r_ref is None else r_ref
             log.debug(f"newton {it:2d}: max|f_U| {r:.3e}  E {E:.6e}")
@@ -314,8 +309,8 @@ class QuasistaticProblem:
                 message = (f"converged at round-off (max |f_U| {r:.2e} above tol {tol:.0e} but below the force's "
                            f"round-off eps max(|H_UU| |X_U|) = {floor:.2e})")
                 break
-            if (settled is None and it >= max_iter) or (settled is not None and it - settled[3] >= REPAIRED_STEPS):
-                break  # max_iter bounds the path; the re-paired problem has steps of its own
+            if it - (0 if settled is None else settled[3]) >= max_iter:
+                break  # max_iter bounds the path, and the re-paired problem has as many of its own
             project = self._project(psd, r, r_ref, exact_below, trust_exact, shortened)
             p = self._newton_direction(X, a, g, project)
             if p is None and not project:  # the exact matrix failed: project this step
@@ -379,8 +374,6 @@ class QuasistaticProblem:
 
 
 EPS = float(np.finfo(float).eps)
-# Newton steps the problem re-paired at the answer gets, beyond the path's max_iter (solve's docstring)
-REPAIRED_STEPS = 24
 
 
 def _pairing_key(pairing) -> bytes:

@@ -2,13 +2,11 @@
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
 from helpers import regular_tet
 
 from reference import anatomy, fvm, rig
 from reference import constitutive as cm
 from reference import quasistatics as qs
-from reference.collisions import ContactTerm
 from reference.tracks import Tracks
 
 
@@ -160,6 +158,8 @@ def test_contact_pairs_that_cycle_are_frozen(sim):
     """A contact term whose pairs alternate between two sets at every update (what the small
     face's pressed lips did): the solve keeps the pairing once it comes back, instead of
     flipping for all of its first ``contact_updates`` iterations."""
+    from reference.collisions import ContactTerm
+
     class Flipping(ContactTerm):
         def __init__(self):
             self.calls, self.pairs = 0, np.zeros((1, 4), np.int64)
@@ -299,45 +299,48 @@ def test_a_tolerance_below_the_forces_round_off_is_met_at_round_off(sim, tiny):
     assert plain.message == "converged" and sim.problem._force_floor < 1e-11
 
 
-class _PushesWhenRepaired(ContactTerm):
-    """No force along the path; at the answer's pairing, a spring on one free vertex."""
-
-    def __init__(self, vertex, target):
-        self.v, self.target, self.on = vertex, target, False
-
-    def energy(self, X):
-        return 0.5 * 50.0 * float(np.sum((X[self.v] - self.target) ** 2)) if self.on else 0.0
-
-    def forces(self, X):
-        f = np.zeros_like(X)
-        if self.on:
-            f[self.v] = -50.0 * (X[self.v] - self.target)
-        return f
-
-    def hessian(self, X, psd=False):
-        n = 3 * len(X)
-        d = np.zeros(n)
-        if self.on:
-            d[3 * self.v:3 * self.v + 3] = 50.0
-        return sp.diags(d).tocsr()
-
-    def update(self, X, hysteresis=True):
-        changed = not hysteresis and not self.on
-        self.on = self.on or not hysteresis
-        return changed
-
-    def pairing(self):
-        return np.array([self.on], np.int64)
-
-    def restore(self, pairing):
-        self.on = bool(np.asarray(pairing)[0])
-
-
 def test_the_pairs_chosen_again_at_the_answer_get_steps_of_their_own(sim):
-    """``max_iter`` bounds the path; the problem re-paired at the answer has ``REPAIRED_STEPS``
-    more.  A contact term that pushes only once its pairs are chosen again at the answer: a path
-    that converges at exactly ``max_iter`` must still converge with the answer's pairs (it
+    """``max_iter`` bounds the path; the problem re-paired at the answer has as many steps again
+    of its own.  A contact term that pushes only once its pairs are chosen again at the answer: a
+    path that converges at exactly ``max_iter`` must still converge with the answer's pairs (it
     kept the path's pairs when the two shared one budget)."""
+    from reference.collisions import ContactTerm
+
+    class PushesWhenRepaired(ContactTerm):
+        """No force along the path; at the answer's pairing, a spring on one free vertex."""
+
+        def __init__(self, vertex, target):
+            self.v, self.target, self.on = vertex, target, False
+
+        def energy(self, X):
+            return 0.5 * 50.0 * float(np.sum((X[self.v] - self.target) ** 2)) if self.on else 0.0
+
+        def forces(self, X):
+            f = np.zeros_like(X)
+            if self.on:
+                f[self.v] = -50.0 * (X[self.v] - self.target)
+            return f
+
+        def hessian(self, X, psd=False):
+            import scipy.sparse as sp
+
+            n = 3 * len(X)
+            d = np.zeros(n)
+            if self.on:
+                d[3 * self.v:3 * self.v + 3] = 50.0
+            return sp.diags(d).tocsr()
+
+        def update(self, X, hysteresis=True):
+            changed = not hysteresis and not self.on
+            self.on = self.on or not hysteresis
+            return changed
+
+        def pairing(self):
+            return np.array([self.on], np.int64)
+
+        def restore(self, pairing):
+            self.on = bool(np.asarray(pairing)[0])
+
     b, j = sim.rig.weights(AU12_L=0.8), np.zeros(6)
     v = int(sim.anatomy.free[0])
     X_C, a, M = sim.inputs(b, j)
@@ -346,36 +349,9 @@ def test_the_pairs_chosen_again_at_the_answer_get_steps_of_their_own(sim):
     n = quiet.solve(X_C, a, M, X0=X0, tol=1e-9).iterations  # the path's own steps
     assert n >= 2
     target = sim.anatomy.X[v] + np.array([0.0, 0.05, 0.02])
-    term = _PushesWhenRepaired(v, target)
+    term = PushesWhenRepaired(v, target)
     res = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained, term).solve(
         X_C, a, M, X0=X0, tol=1e-9, max_iter=n, raise_on_failure=False)
     assert term.on and res.converged and "chosen again" in res.message, res.message
-    assert n < res.iterations <= n + qs.REPAIRED_STEPS
+    assert n < res.iterations <= 2 * n
     assert np.linalg.norm(res.X[v] - target) < np.linalg.norm(X0[v] - target)  # the new pair's push is in the answer
-
-
-def test_the_pairs_chosen_again_take_the_auto_rule_under_adaptive(sim, monkeypatch):
-    """With ``psd="adaptive"`` the path ends on exact steps (it trusts them once a projected
-    step is whole); the problem re-paired at the answer is a new problem whose start is not
-    next to its answer, so its first steps are projected ("auto"'s rule, measured against its
-    own first force) until its force has fallen a tenth, then exact again."""
-    b, j = sim.rig.weights(AU12_L=0.8), np.zeros(6)
-    v = int(sim.anatomy.free[0])
-    X_C, a, M = sim.inputs(b, j)
-    X0 = sim.warm_start(b, j)
-    term = _PushesWhenRepaired(v, sim.anatomy.X[v] + np.array([0.0, 0.05, 0.02]))
-    problem = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained, term)
-    calls = []  # (pushing, projected) per Newton direction
-    direction = problem._newton_direction
-
-    def spy(X, a_, g, project):
-        calls.append((term.on, bool(project)))
-        return direction(X, a_, g, project)
-    monkeypatch.setattr(problem, "_newton_direction", spy)
-    res = problem.solve(X_C, a, M, X0=X0, tol=1e-9, psd="adaptive")
-    assert res.converged and "chosen again" in res.message, res.message
-    path = [p for on, p in calls if not on]
-    repaired = [p for on, p in calls if on]
-    assert path[-1] is False, path  # the path ends on exact steps: the rule's switch matters here
-    assert repaired[0] is True, repaired  # a new problem starts projected
-    assert repaired[-1] is False, repaired  # and ends exact (the auto rule, not the projection alone)
