@@ -51,6 +51,9 @@ def main(argv=None) -> list:
     p.add_argument("--free-floor", action="store_true",
                    help="leave the floor of the mouth free, as the rest of the cheek band (the tables before "
                         "2026-12-20; volumetric.build_volumetric's hung_floor)")
+    p.add_argument("--no-floor-muscles", action="store_true",
+                   help="the 17 muscles without the two of the floor of the mouth (reference.builder.FLOOR_OF_MOUTH; "
+                        "the tables before 2026-12-20's last)")
     p.add_argument("--json", default=None, help="write the rows here (and their surfaces to the same name .npz)")
     args = p.parse_args(argv)
     if not Path(args.ict).is_file():
@@ -62,7 +65,7 @@ def main(argv=None) -> list:
     t0 = time.perf_counter()
     log_progress(logging.INFO)
     h = heldout.make_heldout(args.ict, names=tuple(heldout.MOUTH_HELD_OUT), lips=args.lips,
-                             hung_floor=not args.free_floor,
+                             hung_floor=not args.free_floor, floor_muscles=not args.no_floor_muscles,
                              track_stiffness=args.track_stiffness, skin_stiffness=args.skin_stiffness,
                              skin_thickness=args.skin_thickness, skin_bending=args.skin_bending)
     print(f"the rig without {', '.join(heldout.MOUTH_HELD_OUT)}: {h.simulation.anatomy.quality()}; "

@@ -49,7 +49,7 @@ from .geometry import closest_on_polyline, vertex_adjacency, vertex_normals
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
-__all__ = ["MuscleSpec", "MUSCLES", "build"]
+__all__ = ["MuscleSpec", "MUSCLES", "FLOOR_OF_MOUTH", "build"]
 
 
 # ----------------------------------------------------------------------------- muscle specs
@@ -112,6 +112,28 @@ MUSCLES: dict[str, MuscleSpec] = {m.name: m for m in _sided("L") + _sided("R") +
                                           {"mouth_corner_L": 1.0}), depth=(0.45, 0.45), radius=0.5, contraction=0.2),
     MuscleSpec("mentalis", ({"lower_lip_bottom": 0.5, "chin": 0.5}, {"chin": 1.0}), depth=(0.9, 0.3), radius=0.6),
 ]}
+
+
+
+def _floor_of_mouth(side: str) -> MuscleSpec:
+    """The floor of the mouth on one side (mylohyoid and anterior digastric together): from the
+    hyoid, about 4.5 cm behind and 2 cm below the chin, forward to the inside of the mandible
+    behind the chin, a third of the mouth's width off the midline.  No landmark lies under the
+    chin, so the origin extrapolates: the chin less 1.42 times its height below the lower lip
+    (downwards) plus 4.06 times the nose tip's reach in front of the subnasale (backwards); the
+    coefficients put it at that place on the ICT rig, and scale with any face."""
+    s = 1.0 if side == "L" else -1.0
+    lateral = {"mouth_corner_L": 0.3 * s, "mouth_corner_R": -0.3 * s}  # 0.6 of half the mouth's width
+    origin = {"chin": -0.42, "lower_lip_bottom": 1.42, "subnasale": 4.06, "nose_tip": -4.06, **lateral}
+    insertion = {"chin": 1.0, **lateral}
+    return MuscleSpec(f"floor_of_mouth_{side}", (origin, insertion), depth=(0.5, 0.5), radius=1.2)
+
+
+# Muscles a rig with a neck can add (``build(..., muscles=[*MUSCLES, *FLOOR_OF_MOUTH.values()])``;
+# ``heldout.make_heldout(..., floor_muscles=True)``): the tissue under the chin, which the rig's
+# open jaw sculpts into a bulge that passive flesh does not make; their tracks carry it (README,
+# "The jaw line with the jaw open").  Not in :data:`MUSCLES`: the stylised faces have no neck.
+FLOOR_OF_MOUTH: dict[str, MuscleSpec] = {m.name: m for m in (_floor_of_mouth("L"), _floor_of_mouth("R"))}
 
 
 # ----------------------------------------------------------------------------- building

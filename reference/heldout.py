@@ -157,20 +157,23 @@ class HeldOut:
 
 
 def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", lips: str = "pairs",
-                 hung_floor: bool = True, **simulation_options) -> HeldOut:
+                 hung_floor: bool = True, floor_muscles: bool = True, **simulation_options) -> HeldOut:
     """The ICT rig built without ``names``, with its anatomy (``"volumetric"`` or ``"prisms"``; the
     volumetric flesh's floor of the mouth carried by both bones unless ``hung_floor`` is False:
-    :func:`reference.volumetric.build_volumetric`) and
+    :func:`reference.volumetric.build_volumetric`; with ``floor_muscles`` the two muscles of the
+    floor of the mouth, :data:`reference.builder.FLOOR_OF_MOUTH`, join the default 17: README,
+    "The jaw line with the jaw open") and
     its lip contact (``"pairs"`` or ``"smooth"``: :func:`reference.quasistatics.default_contacts`);
     ``simulation_options`` go to :class:`reference.quasistatics.MuscleSimulation` (for example
     ``track_stiffness``, ``skin_stiffness``); ``skin_bending`` is :data:`SKIN_BENDING` unless
     given (0: the paper's one flesh)."""
     simulation_options.setdefault("skin_bending", SKIN_BENDING)
     model = ict.from_ict(ict_path, hold_out=names)
+    muscles = [*builder.MUSCLES, *builder.FLOOR_OF_MOUTH.values()] if floor_muscles else None
     if flesh == "volumetric":
-        a = volumetric.build_volumetric(model, hung_floor=hung_floor)
+        a = volumetric.build_volumetric(model, hung_floor=hung_floor, muscles=muscles)
     elif flesh == "prisms":
-        a = builder.build(model)
+        a = builder.build(model, muscles=muscles)
     else:
         raise InputError(f"flesh must be 'volumetric' or 'prisms', got {flesh!r}")
     rig = Rig.from_model(model)

@@ -105,7 +105,7 @@ def test_reach_benchmark_refuses_a_target_the_rig_was_built_with(ict_path, capsy
 
 
 def test_heldout_benchmark_passes_the_floor_rule_to_the_anatomy(ict_path, monkeypatch):
-    """``--free-floor`` reaches ``volumetric.build_volumetric`` (the tables before 2026-12-20)."""
+    """``--free-floor`` and ``--no-floor-muscles`` reach ``volumetric.build_volumetric``."""
     import pytest
 
     from reference import heldout
@@ -120,10 +120,14 @@ def test_heldout_benchmark_passes_the_floor_rule_to_the_anatomy(ict_path, monkey
         raise Stop
 
     monkeypatch.setattr(heldout.volumetric, "build_volumetric", spy)
-    for extra in ([], ["--free-floor"]):
+    for extra in ([], ["--free-floor"], ["--no-floor-muscles"]):
         with pytest.raises(Stop):
             _load("bench_heldout").main(["--ict", str(ict_path), "--targets", "mouthStretch_R", *extra])
-    assert seen == [{"hung_floor": True}, {"hung_floor": False}]
+    assert [o["hung_floor"] for o in seen] == [True, False, True]
+    from reference import builder
+    for o in seen[:2]:  # the 17 and the two of the floor of the mouth
+        assert [getattr(m, "name", m) for m in o["muscles"]] == [*builder.MUSCLES, *builder.FLOOR_OF_MOUTH]
+    assert seen[2]["muscles"] is None  # the 17 alone
 
 
 def test_reach_benchmark_builds_the_rig_without_the_set_it_is_given(ict_path, monkeypatch, capsys):

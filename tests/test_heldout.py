@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from reference import fitting, heldout, ict
 from reference.errors import FaceEvaluationError
@@ -16,6 +17,26 @@ def held(ict_path):
 
 def _neutral_mouth_rms(h, target):
     return np.sqrt(np.mean(np.sum((h.model.neutral - target) ** 2, axis=1)[h.mouth]))
+
+
+def test_the_floor_of_the_mouth_has_its_muscles_under_the_chin(held):
+    """``builder.FLOOR_OF_MOUTH``, placed on the ICT rig by the held-out path: a muscle on each
+    side, under the chin and behind it, in the tissue that hangs between the two bones."""
+    from reference import builder
+
+    a, m = held.simulation.anatomy, held.model
+    assert a.muscle_names[-2:] == list(builder.FLOOR_OF_MOUTH)
+    chin = m.neutral[m.landmarks["chin"]]
+    skin = cKDTree(m.neutral)
+    for name, side in (("floor_of_mouth_L", 1.0), ("floor_of_mouth_R", -1.0)):
+        V = a.X[a.muscle(name)["vertices"]]
+        assert len(V) > 100
+        # from the hyoid to the inside of the mandible behind the chin: most of it below the chin's
+        # lowest point (the chin landmark), all of it behind the chin
+        assert np.mean(V[:, 1] < chin[1]) > 0.6 and np.mean(V[:, 2] < chin[2]) > 0.9 and np.median(V[:, 2]) < chin[2] - 1.0
+        assert np.mean(side * V[:, 0] > 0) > 0.9  # on its own side
+        w = m.jaw_weights[skin.query(V)[1]]  # the skin's jaw weight over it: between the bones, and
+        assert np.mean((w > 0.1) & (w < 0.9)) > 0.5 and np.mean(w < 0.1) < 0.05  # the jaw near the chin
 
 
 def test_blendshape_fits_of_held_out_shapes(ict_path, held):
@@ -164,21 +185,29 @@ def test_full_smile_solves_from_the_rig_warm_start(ict_path, held):
 
 
 @pytest.mark.slow
-def test_the_hung_floor_carries_the_skin_under_the_chin_with_the_jaw(ict_path, held):
-    # at the rig's own jawOpen 0.5 (README, "The volumetric flesh": the band of jaw weight 0.1-0.9
-    # 3.20 mm from the rig with the floor free, 2.16 with it hung, the mouth 0.34 mm both)
-    free = heldout.make_heldout(ict_path, names=("mouthSmile_L", "mouthStretch_R"), hung_floor=False)
+def test_the_floor_of_the_mouth_carries_the_skin_under_the_chin_with_the_jaw(ict_path, held):
+    # at the rig's own jawOpen 0.5 (README, "The volumetric flesh" and "The jaw line with the jaw
+    # open"; the band of jaw weight 0.1-0.9 3.20 mm from the rig with the floor free, 2.16 with it
+    # hung, 1.49 with its muscles too; under the chin 4.85 mm hung, 2.25 with the muscles; the
+    # mouth 0.34, 0.34, 0.33 mm)
+    names = ("mouthSmile_L", "mouthStretch_R")
+    hung = heldout.make_heldout(ict_path, names=names, floor_muscles=False)
+    free = heldout.make_heldout(ict_path, names=names, hung_floor=False, floor_muscles=False)
+    assert len(held.simulation.anatomy.muscle_names) == len(hung.simulation.anatomy.muscle_names) + 2
     b, j = ict.controls(held.model, jawOpen=0.5)
-    w = held.model.jaw_weights
+    w, y = held.model.jaw_weights, held.model.neutral[:, 1]
     band = (w >= 0.1) & (w < 0.9)
+    under = band & (y < y[held.model.landmarks["chin"]])
     err = {}
-    for name, h in (("hung", held), ("free", free)):
+    for name, h in (("muscles", held), ("hung", hung), ("free", free)):
         res = h.simulation.solve(b, j, raise_on_failure=False, max_iter=60)
         assert res.converged, res.message
         e = np.sum((res.X[:h.rig.n_vertices] - h.rig.evaluate(b, j)) ** 2, axis=1)
-        err[name] = np.sqrt(e[band].mean()), np.sqrt(e[h.mouth].mean())
-    assert err["hung"][0] < 0.8 * err["free"][0], err  # the band follows the jaw closer
+        err[name] = np.sqrt(e[band].mean()), np.sqrt(e[h.mouth].mean()), np.sqrt(e[under].mean())
+    assert err["hung"][0] < 0.8 * err["free"][0], err  # the hung floor: the band follows the jaw closer
     assert err["hung"][1] < err["free"][1] + 0.005, err  # and the mouth is no worse (0.05 mm)
+    assert err["muscles"][2] < 0.7 * err["hung"][2], err  # its muscles' tracks: the skin under the chin
+    assert err["muscles"][1] < err["hung"][1] + 0.005, err  # and the mouth no worse
 
 
 @pytest.mark.slow

@@ -34,6 +34,7 @@ import numpy as np
 
 from reference import (
     anatomy,
+    builder,
     geometry,
     gradcheck,
     ict,
@@ -145,10 +146,16 @@ print(f"wrote {path}")
 # vertex $X$ follows both bones, $X(j) = (1 - s) X + s\,T(j) X$ with $s$ the jaw weight of the
 # skin above it (linear blend skinning, as the rig moves its skin).  Without it the skin under
 # the chin hangs between the bones when the jaw opens (the README's held-out section).
+#
+# The tissue of that floor is muscle (the mylohyoid and the anterior digastric), and the rig's
+# open jaw sculpts it into a bulge that a passive flesh does not make.  So the real rig gets two
+# muscles more than the stylised face's 17, `builder.FLOOR_OF_MOUTH`, one on each side from the
+# hyoid to the inside of the mandible behind the chin; their tracks (Sec. 5) carry the tissue
+# under the chin where the rig's shapes put it (lesson 11 and the README measure what that buys).
 
 # %%
 t = time.perf_counter()
-anat = volumetric.build_volumetric(model)
+anat = volumetric.build_volumetric(model, muscles=[*builder.MUSCLES, *builder.FLOOR_OF_MOUTH.values()])
 q = anat.quality()
 print(f"built in {time.perf_counter() - t:.0f} s: {q}")
 s = anat.bone  # each held vertex's share of the jaw's motion

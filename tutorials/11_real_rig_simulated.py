@@ -30,6 +30,7 @@ import numpy as np
 
 from reference import (
     anatomy,
+    builder,
     gradcheck,
     heldout,
     ict,
@@ -54,7 +55,9 @@ if STORED.is_file():
 elif ICT.is_file():
     print(f"{STORED} is not there (lesson 10 writes it): building the flesh now")
     model = ict.from_ict(ICT)
-    model = io.load(io.save(STORED, {**model.arrays, **volumetric.build_volumetric(model).to_arrays()}))
+    muscles = [*builder.MUSCLES, *builder.FLOOR_OF_MOUTH.values()]  # lesson 10's: the 17 and the floor's two
+    flesh = volumetric.build_volumetric(model, muscles=muscles)
+    model = io.load(io.save(STORED, {**model.arrays, **flesh.to_arrays()}))
 else:
     print(f"the ICT rig is not at {ICT.resolve()}; set REFERENCE_ICT to your ict_face.npz")
     sys.exit(0)
