@@ -170,12 +170,14 @@ def _pair_name(name: str) -> str:
 
 
 def muscle_colours(names) -> list[tuple]:
-    """One colour per muscle, the same for a left/right pair (``_L`` / ``_R``)."""
+    """One colour per muscle, the same for a left/right pair (``_L`` / ``_R``), and a different
+    one for each pair (matplotlib's ten-colour table, or its twenty for more pairs than ten)."""
     import matplotlib
 
     bases = list(dict.fromkeys(_pair_name(n) for n in names))
-    cmap = matplotlib.colormaps["tab10"]
-    return [cmap(bases.index(_pair_name(n)) % 10)[:3] for n in names]
+    table = "tab10" if len(bases) <= 10 else "tab20"
+    cmap, size = matplotlib.colormaps[table], (10 if len(bases) <= 10 else 20)
+    return [cmap(bases.index(_pair_name(n)) % size)[:3] for n in names]
 
 
 def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_names, curves=None,

@@ -81,3 +81,15 @@ def test_lip_profiles_put_the_lips_where_they_are(tmp_path, tiny):
     bare = type(tiny)({k: v for k, v in tiny.arrays.items() if not k.startswith("group_")})
     with pytest.raises(InputError, match="no lip_upper / lip_lower"):
         viz.lip_profiles(tmp_path / "q.png", [tiny.neutral], tiny.triangles, bare)
+
+
+def test_muscle_colours_pair_the_sides_and_tell_the_pairs_apart():
+    from reference import builder, viz
+
+    names = [*builder.MUSCLES, *builder.FLOOR_OF_MOUTH]  # 11 pairs and singles
+    colours = viz.muscle_colours(names)
+    by_pair = {}
+    for n, c in zip(names, colours):
+        by_pair.setdefault(n.removesuffix("_L").removesuffix("_R"), set()).add(c)
+    assert all(len(c) == 1 for c in by_pair.values())  # a pair shares its colour
+    assert len({next(iter(c)) for c in by_pair.values()}) == len(by_pair) > 10  # and no two pairs share one
