@@ -33,7 +33,8 @@ def test_the_floor_of_the_mouth_has_its_muscles_under_the_chin(held):
         assert len(V) > 100
         # from the hyoid to the inside of the mandible behind the chin: most of it below the chin's
         # lowest point (the chin landmark), all of it behind the chin
-        assert np.mean(V[:, 1] < chin[1]) > 0.6 and np.mean(V[:, 2] < chin[2]) > 0.9 and np.median(V[:, 2]) < chin[2] - 1.0
+        assert np.mean(V[:, 1] < chin[1]) > 0.6
+        assert np.mean(V[:, 2] < chin[2]) > 0.9 and np.median(V[:, 2]) < chin[2] - 1.0
         assert np.mean(side * V[:, 0] > 0) > 0.9  # on its own side
         w = m.jaw_weights[skin.query(V)[1]]  # the skin's jaw weight over it: between the bones, and
         assert np.mean((w > 0.1) & (w < 0.9)) > 0.5 and np.mean(w < 0.1) < 0.05  # the jaw near the chin
