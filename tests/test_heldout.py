@@ -32,7 +32,7 @@ def test_the_floor_of_the_mouth_has_its_muscles_under_the_chin(held):
         V = a.X[a.muscle(name)["vertices"]]
         assert len(V) > 100
         # from the hyoid to the inside of the mandible behind the chin: most of it below the chin's
-        # lowest point (the chin landmark), all of it behind the chin
+        # lowest point (the chin landmark), nearly all of it behind the chin
         assert np.mean(V[:, 1] < chin[1]) > 0.6
         assert np.mean(V[:, 2] < chin[2]) > 0.9 and np.median(V[:, 2]) < chin[2] - 1.0
         assert np.mean(side * V[:, 0] > 0) > 0.9  # on its own side
