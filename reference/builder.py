@@ -49,7 +49,7 @@ from .geometry import closest_on_polyline, vertex_adjacency, vertex_normals
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
-__all__ = ["MuscleSpec", "MUSCLES", "FLOOR_OF_MOUTH", "build"]
+__all__ = ["MuscleSpec", "MUSCLES", "FLOOR_OF_MOUTH", "WITH_FLOOR_OF_MOUTH", "build"]
 
 
 # ----------------------------------------------------------------------------- muscle specs
@@ -114,7 +114,6 @@ MUSCLES: dict[str, MuscleSpec] = {m.name: m for m in _sided("L") + _sided("R") +
 ]}
 
 
-
 def _floor_of_mouth(side: str) -> MuscleSpec:
     """The floor of the mouth on one side (mylohyoid and anterior digastric together): from the
     hyoid, about 4.5 cm behind and 2 cm below the chin, forward to the inside of the mandible
@@ -129,15 +128,19 @@ def _floor_of_mouth(side: str) -> MuscleSpec:
     return MuscleSpec(f"floor_of_mouth_{side}", (origin, insertion), depth=(0.5, 0.5), radius=1.2)
 
 
-# Muscles a rig with a neck can add (``build(..., muscles=[*MUSCLES, *FLOOR_OF_MOUTH.values()])``;
-# ``heldout.make_heldout(..., floor_muscles=True)``): the tissue under the chin, which the rig's
-# open jaw sculpts into a bulge that passive flesh does not make; their tracks carry it (README,
-# "The jaw line with the jaw open").  Not in :data:`MUSCLES`: the stylised faces have no neck.
+# Muscles a rig with a neck can add: the tissue under the chin, which the rig's open jaw sculpts
+# into a bulge that passive flesh does not make; their tracks carry it (README, "The jaw line
+# with the jaw open").  Not in :data:`MUSCLES`: the stylised faces have no neck.
 FLOOR_OF_MOUTH: dict[str, MuscleSpec] = {m.name: m for m in (_floor_of_mouth("L"), _floor_of_mouth("R"))}
+# The real rig's muscle names (``build(..., muscles=WITH_FLOOR_OF_MOUTH)``; ``heldout.make_heldout``'s
+# ``floor_muscles``): the 17 and the floor's two.
+WITH_FLOOR_OF_MOUTH: tuple[str, ...] = (*MUSCLES, *FLOOR_OF_MOUTH)
 
 
 # ----------------------------------------------------------------------------- building
 SLIVER = 1e-4  # smallest accepted volume / (longest edge)^3 of a flesh tet
+
+
 def _check_surface(model: io.FaceModel) -> None:
     io.validate(model.arrays, source=model.source)
     tri = model.triangles
@@ -376,10 +379,10 @@ def _muscle_specs(muscles, model) -> list[MuscleSpec]:
     for m in muscles:
         if isinstance(m, MuscleSpec):
             specs.append(m)
-        elif m in MUSCLES:
-            specs.append(MUSCLES[m])
+        elif m in MUSCLES or m in FLOOR_OF_MOUTH:
+            specs.append(MUSCLES.get(m) or FLOOR_OF_MOUTH[m])
         else:
-            raise UnknownNameError(f"unknown muscle {m!r}; known muscles: {', '.join(MUSCLES)}")
+            raise UnknownNameError(f"unknown muscle {m!r}; known muscles: {', '.join(WITH_FLOOR_OF_MOUTH)}")
     lm = model.landmarks
     for s in specs:
         for anchor in s.anchors:

@@ -169,7 +169,7 @@ def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric", lips
     given (0: the paper's one flesh)."""
     simulation_options.setdefault("skin_bending", SKIN_BENDING)
     model = ict.from_ict(ict_path, hold_out=names)
-    muscles = [*builder.MUSCLES, *builder.FLOOR_OF_MOUTH.values()] if floor_muscles else None
+    muscles = builder.WITH_FLOOR_OF_MOUTH if floor_muscles else None
     if flesh == "volumetric":
         a = volumetric.build_volumetric(model, hung_floor=hung_floor, muscles=muscles)
     elif flesh == "prisms":

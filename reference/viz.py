@@ -175,8 +175,8 @@ def muscle_colours(names) -> list[tuple]:
     import matplotlib
 
     bases = list(dict.fromkeys(_pair_name(n) for n in names))
-    table = "tab10" if len(bases) <= 10 else "tab20"
-    cmap, size = matplotlib.colormaps[table], (10 if len(bases) <= 10 else 20)
+    size = 10 if len(bases) <= 10 else 20
+    cmap = matplotlib.colormaps[f"tab{size}"]
     return [cmap(bases.index(_pair_name(n)) % size)[:3] for n in names]
 
 

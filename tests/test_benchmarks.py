@@ -126,7 +126,7 @@ def test_heldout_benchmark_passes_the_floor_rule_to_the_anatomy(ict_path, monkey
     assert [o["hung_floor"] for o in seen] == [True, False, True]
     from reference import builder
     for o in seen[:2]:  # the 17 and the two of the floor of the mouth
-        assert [getattr(m, "name", m) for m in o["muscles"]] == [*builder.MUSCLES, *builder.FLOOR_OF_MOUTH]
+        assert list(o["muscles"]) == [*builder.MUSCLES, *builder.FLOOR_OF_MOUTH]
     assert seen[2]["muscles"] is None  # the 17 alone
 
 

@@ -86,7 +86,7 @@ def test_lip_profiles_put_the_lips_where_they_are(tmp_path, tiny):
 def test_muscle_colours_pair_the_sides_and_tell_the_pairs_apart():
     from reference import builder, viz
 
-    names = [*builder.MUSCLES, *builder.FLOOR_OF_MOUTH]  # 11 pairs and singles
+    names = builder.WITH_FLOOR_OF_MOUTH  # 11 pairs and singles
     colours = viz.muscle_colours(names)
     by_pair = {}
     for n, c in zip(names, colours):

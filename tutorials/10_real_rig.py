@@ -155,7 +155,7 @@ print(f"wrote {path}")
 
 # %%
 t = time.perf_counter()
-anat = volumetric.build_volumetric(model, muscles=[*builder.MUSCLES, *builder.FLOOR_OF_MOUTH.values()])
+anat = volumetric.build_volumetric(model, muscles=builder.WITH_FLOOR_OF_MOUTH)  # the 17 and the floor's two
 q = anat.quality()
 print(f"built in {time.perf_counter() - t:.0f} s: {q}")
 s = anat.bone  # each held vertex's share of the jaw's motion

@@ -55,8 +55,7 @@ if STORED.is_file():
 elif ICT.is_file():
     print(f"{STORED} is not there (lesson 10 writes it): building the flesh now")
     model = ict.from_ict(ICT)
-    muscles = [*builder.MUSCLES, *builder.FLOOR_OF_MOUTH.values()]  # lesson 10's: the 17 and the floor's two
-    flesh = volumetric.build_volumetric(model, muscles=muscles)
+    flesh = volumetric.build_volumetric(model, muscles=builder.WITH_FLOOR_OF_MOUTH)  # lesson 10's muscles
     model = io.load(io.save(STORED, {**model.arrays, **flesh.to_arrays()}))
 else:
     print(f"the ICT rig is not at {ICT.resolve()}; set REFERENCE_ICT to your ict_face.npz")
