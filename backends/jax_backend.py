@@ -412,12 +412,14 @@ def _problem(i):
 
     def E(X, a):
         r = X[tv] - i["track_targets"]
-        return float(jnp.sum(e_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a, ones))) + 0.5 * float(np.sum(k * np.sum(r * r, 1)))
+        flesh = float(jnp.sum(e_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a, ones)))
+        return flesh + 0.5 * float(np.sum(k * np.sum(r * r, 1)))
 
     def grad(X, a):
         g = np.zeros(3 * N)
         np.add.at(g, dof, np.asarray(g_all(jnp.asarray(X)[tets], G, vol, dirs, S @ a, ones)).reshape(T, 12))
-        np.add.at(g, (3 * tv[:, None] + np.arange(3)).reshape(-1), (k[:, None] * (X[tv] - i["track_targets"])).reshape(-1))
+        np.add.at(g, (3 * tv[:, None] + np.arange(3)).reshape(-1),
+                  (k[:, None] * (X[tv] - i["track_targets"])).reshape(-1))
         return g
 
     rows, cols = np.broadcast_to(dof[:, :, None], (T, 12, 12)), np.broadcast_to(dof[:, None, :], (T, 12, 12))

@@ -82,7 +82,8 @@ def run(name, model_or_anat, rig):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--columns", type=int, default=71, help="grid columns of the larger model (71, 3 layers: ~100k tets)")
+    p.add_argument("--columns", type=int, default=71,
+                   help="grid columns of the larger model (71, 3 layers: ~100k tets)")
     p.add_argument("--layers", type=int, default=3)
     args = p.parse_args(argv)
     rows = []

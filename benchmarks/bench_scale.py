@@ -188,7 +188,8 @@ def jax_stiffness_seconds(F, material) -> tuple[float | None, float | None]:
 
 # ----------------------------------------------------------------------------- one size
 def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_columns: int, fit: bool = True,
-            render_size=(1920, 1080), strength: float = 1.0, tracks: str = "volume", fd_max_tets: int = 200_000) -> dict:
+            render_size=(1920, 1080), strength: float = 1.0, tracks: str = "volume",
+            fd_max_tets: int = 200_000) -> dict:
     from data_small import make_face
     from reference import builder, io, render
     from reference import constitutive as cm

@@ -81,7 +81,8 @@ def main(argv=None):
     print(f"{'adjoint gradient (the solve kept its':38s} {t_adj_reuse:8.3f} s   {t_adj_reuse / t_solve:.4f} x solve")
     print(f"{'  factorisation, which cost it':38s} {t_keep:8.2f} s   {t_keep / t_solve:.3f} x solve;")
     print(f"{'  one exact Hessian assembly is':38s} {t_assembly:8.2f} s   {t_assembly / t_solve:.3f} x solve)")
-    print(f"{'kept solver':38s} {kept.factorisation.backend}, {getattr(kept.factorisation, 'sweeps', 0)} refinement sweep(s)")
+    sweeps = getattr(kept.factorisation, 'sweeps', 0)
+    print(f"{'kept solver':38s} {kept.factorisation.backend}, {sweeps} refinement sweep(s)")
     print(f"{'finite differences of dX/dp':38s} {t_fd:8.2f} s   {t_fd / t_solve:.2f} x solve "
           f"({'all' if args.fd <= 0 else len(cols)} columns{'' if args.fd <= 0 else ', scaled'})")
     print(f"Jacobian speed-up over finite differences: {t_fd / t_jac:.0f}x; "

@@ -216,7 +216,8 @@ def simulation_pictures(model, out: Path, progress) -> list:
     if {"lip_upper", "lip_lower"} <= set(model.groups):
         contacts = quasistatics.default_contacts(anat, model)
     sim = quasistatics.MuscleSimulation(anat, rig, collisions=contacts)
-    print(f"    {'pose':13s} {'Newton':>6s} {'max |f_U|':>10s} {'time':>7s} {'|x - x_rig|':>11s} {'contacts':>8s}  most active")
+    print(f"    {'pose':13s} {'Newton':>6s} {'max |f_U|':>10s} {'time':>7s} {'|x - x_rig|':>11s} "
+          f"{'contacts':>8s}  most active")
     skins, fleshes, acts, titles = [], [], [], []
     for name, (w, jaw) in _bar(table.items(), "simulating", "pose"):
         b, j = rig.weights(**w), np.array([jaw, 0, 0, 0, 0, 0])
@@ -239,7 +240,8 @@ def simulation_pictures(model, out: Path, progress) -> list:
                               titles=[f"simulated: {t}" for t in titles], columns=4, view="front", zoom=1.3,
                               mouth=viz.mouth_loop(model))]
     paths.append(viz.render_anatomy(out / "face_simulated_activations.png", skins, model.triangles, fleshes,
-                                    anat.tets, anat.muscle_tet_lists(), anat.muscle_names, titles=[f"{t}: activation" for t in titles],
+                                    anat.tets, anat.muscle_tet_lists(), anat.muscle_names,
+                                    titles=[f"{t}: activation" for t in titles],
                                     view="front", activations=acts, columns=4))
     return paths
 
@@ -487,7 +489,8 @@ def _check_demo(args) -> None:
     if args.model.startswith("ict:") and not Path(args.model[4:]).is_file():
         raise InputError(f"--model: no ICT rig file at {args.model[4:]}")
     if args.model not in DEFAULT_MODELS and not args.model.startswith("ict") and not Path(args.model).is_file():
-        raise InputError(f"--model: expected {', '.join(DEFAULT_MODELS)}, ict[:PATH] or a model file, got {args.model!r}")
+        raise InputError(f"--model: expected {', '.join(DEFAULT_MODELS)}, ict[:PATH] or a model file, "
+                         f"got {args.model!r}")
     if not 0.0 < args.strength <= 2.0:
         raise InputError(f"--strength: expected a weight in (0, 2], got {args.strength}")
     if args.iterations < 1:
@@ -522,7 +525,8 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=8, help="with --model ict: dogleg iterations of the muscle fit")
     p.add_argument("--skin-stiffness", type=float, default=1.0,
                    help="with --model ict: a skin layer this many times stiffer than the flesh (default 1: none)")
-    p.add_argument("--skin-thickness", type=float, default=0.2, help="with --model ict: the skin layer's thickness (cm)")
+    p.add_argument("--skin-thickness", type=float, default=0.2,
+                   help="with --model ict: the skin layer's thickness (cm)")
     p.add_argument("--skin-bending", type=float, default=1.0,
                    help="with --model ict: the skin's bending stiffness as a thin plate (kPa cm^3; default 1, "
                         "reference.heldout.SKIN_BENDING; 0: the paper's one flesh)")

@@ -242,8 +242,8 @@ class Anatomy:
         d = self.muscles
         P = len(d["muscle_curve_tets"])
         rows = np.repeat(np.arange(P), 4)
-        return sp.csr_matrix((d["muscle_curve_bary"].reshape(-1), (rows, self.tets[d["muscle_curve_tets"]].reshape(-1))),
-                             shape=(P, len(self.X)))
+        cols = self.tets[d["muscle_curve_tets"]].reshape(-1)
+        return sp.csr_matrix((d["muscle_curve_bary"].reshape(-1), (rows, cols)), shape=(P, len(self.X)))
 
     def surface_embedding(self) -> sp.csr_matrix:
         """``E = [I_V 0]``, shape (V, N): the skin is the first ``V`` flesh vertices."""

@@ -68,7 +68,8 @@ from .errors import InputError
 from .geometry import skew
 from .rig import jaw_transform, jaw_transform_derivative
 
-__all__ = ["ContactTerm", "LipContact", "SmoothLipContact", "TeethProxy", "Contacts", "lip_triangles", "signed_distance"]
+__all__ = ["ContactTerm", "LipContact", "SmoothLipContact", "TeethProxy", "Contacts", "lip_triangles",
+           "signed_distance"]
 
 _I3 = np.eye(3)
 _Z3 = np.zeros((3, 3))
@@ -135,7 +136,8 @@ def signed_distance(p, x0, x1, x2, derivatives: int = 0):
     if derivatives == 1:
         return s, bary, grad
     f_un = Pm / nu[:, None, None]
-    f_nn = -(s[:, None, None] * Pm + np.einsum("pi,pj->pij", nh, Pu) + np.einsum("pi,pj->pij", Pu, nh)) / nn[:, None, None]
+    f_nn = -(s[:, None, None] * Pm + np.einsum("pi,pj->pij", nh, Pu)
+             + np.einsum("pi,pj->pij", Pu, nh)) / nn[:, None, None]
     UN = np.einsum("ai,pab,pbj->pij", _DU, f_un, N)
     hess = (UN + np.transpose(UN, (0, 2, 1)) + np.einsum("pai,pab,pbj->pij", N, f_nn, N)
             + np.einsum("pc,cij->pij", f_n, _DDN))

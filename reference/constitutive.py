@@ -298,7 +298,8 @@ def fibre_active_curve(lam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     l = np.asarray(lam, dtype=float)
     psi = _active_antiderivative(l) - _active_antiderivative(np.array(1.0))
     f = np.where((l >= 0.4) & (l <= 0.6), 9.0 * (l - 0.4) ** 2, np.where(
-        (l > 0.6) & (l <= 1.4), 1.0 - 4.0 * (1.0 - l) ** 2, np.where((l > 1.4) & (l <= 1.6), 9.0 * (l - 1.6) ** 2, 0.0)))
+        (l > 0.6) & (l <= 1.4), 1.0 - 4.0 * (1.0 - l) ** 2,
+        np.where((l > 1.4) & (l <= 1.6), 9.0 * (l - 1.6) ** 2, 0.0)))
     df = np.where((l >= 0.4) & (l <= 0.6), 18.0 * (l - 0.4), np.where(
         (l > 0.6) & (l <= 1.4), 8.0 * (1.0 - l), np.where((l > 1.4) & (l <= 1.6), 18.0 * (l - 1.6), 0.0)))
     return psi, f, df

@@ -149,10 +149,12 @@ def pucker_experiment(setup: Setup, lam: float = 1e-6,
     table = {
         "target": {"rms_error": 0.0, "lip_volume_change": lip_volume(setup, flesh_t) / neutral_volume - 1,
                    "nonzero": int(np.sum(target.w[:K] > ACTIVE)), "of": K},
-        "blendshape": {"rms_error": bf.report["rms_error"], "lip_volume_change": lip_volume(setup, flesh_b) / neutral_volume - 1,
+        "blendshape": {"rms_error": bf.report["rms_error"],
+                       "lip_volume_change": lip_volume(setup, flesh_b) / neutral_volume - 1,
                        "nonzero": int(np.sum(np.abs(bf.pose.w[:K]) > ACTIVE)), "of": K},
         "muscle": {"rms_error": mf.report["rms_error"],
-                   "lip_volume_change": lip_volume(setup, fill(flesh_m[:setup.anatomy.n_skin], mf.pose.w[K:])) / neutral_volume - 1,
+                   "lip_volume_change": lip_volume(setup, fill(flesh_m[:setup.anatomy.n_skin], mf.pose.w[K:]))
+                   / neutral_volume - 1,
                    "nonzero": int(np.sum(a > ACTIVE)), "of": len(a)},
     }
     _say(f"{'pucker':12s} {'RMS error':>10s} {'lip volume':>11s} {'non-zero':>14s}", lines)
@@ -202,7 +204,8 @@ def image_experiment(setup: Setup, size=(160, 120),
     neutral_image = renderer.render(model.neutral, model.albedo, true_light).image
     flat = np.zeros((9, 3))
     flat[0] = 0.8 / render.SH_CONSTANTS[0]
-    light = fitting.fit_light_albedo(renderer, model.neutral, neutral_image, np.full((len(model.neutral), 3), 0.6), flat)
+    grey = np.full((len(model.neutral), 3), 0.6)
+    light = fitting.fit_light_albedo(renderer, model.neutral, neutral_image, grey, flat)
     _say(f"    image RMS {light['rms']:.4f} on the neutral render", lines)
     # the target: a smile with extra activation and a head motion, rendered with the true light
     target = make_target(setup, {"AU12_L": 0.7, "AU12_R": 0.5, "AU26": 0.3},
@@ -229,7 +232,8 @@ def image_experiment(setup: Setup, size=(160, 120),
                 "image_rms": float(np.sqrt(np.mean((shot.image - target_image)[both] ** 2))),
                 "shape_rms": float(np.sqrt(np.mean(np.sum((shape - target_shape) ** 2, axis=1)))),
                 "posed_rms": float(np.sqrt(np.mean(np.sum((fit.x - target.x) ** 2, axis=1)))),
-                "curve_rms_px": float(np.sqrt(np.mean(fitting.curve_residuals(camera, fit.x, model.curves, drawn) ** 2) * 2)),
+                "curve_rms_px": float(np.sqrt(2 * np.mean(
+                    fitting.curve_residuals(camera, fit.x, model.curves, drawn) ** 2))),
             }
     _say(f"{'image fit':22s} {'image RMS':>10s} {'shape RMS':>10s} {'posed RMS':>10s} {'curves':>8s}", lines)
     for (name, stage), row in table.items():

@@ -31,8 +31,8 @@ from scipy.spatial import cKDTree
 from .errors import InputError
 
 __all__ = ["skew", "tet_gradients", "mesh_edges", "vertex_adjacency", "vertex_normals", "closest_on_polyline",
-           "CSRPattern", "ElementBlockPattern", "segments_cross_triangles", "self_intersections", "untangle", "boundary_edges",
-           "boundary_loops"]
+           "CSRPattern", "ElementBlockPattern", "segments_cross_triangles", "self_intersections", "untangle",
+           "boundary_edges", "boundary_loops"]
 
 # ----------------------------------------------------------------------------- small helpers
 def skew(v) -> np.ndarray:

@@ -286,7 +286,8 @@ def _check_fields(arrays: dict, fail) -> dict:
                 continue
             if expected is not None and n != expected:
                 sym = dim if isinstance(dim, str) else ""
-                origin = f" ({sym.split('+')[0]} = {sizes[sym.split('+')[0]]} from {bound_by[sym.split('+')[0]]!r})" if sym else ""
+                head = sym.split('+')[0]
+                origin = f" ({head} = {sizes[head]} from {bound_by[head]!r})" if sym else ""
                 fail(f"field {f.name!r} has shape {a.shape}, expected {_spec(f.shape)}{origin}")
         if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
             bad = tuple(int(i) for i in np.argwhere(~np.isfinite(a))[0])

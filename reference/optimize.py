@@ -206,7 +206,8 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
             elif rho < 0.25:
                 radius = 0.5 * min(radius, h_norm)
             history.append(cost)
-            log.info(f"dogleg {k:3d}: cost {cost:.6e}  |g| {np.abs(projected_gradient(g, x, lower, upper)).max():.1e}  step {h_norm:.1e} ({kind})"
+            pg = np.abs(projected_gradient(g, x, lower, upper)).max()
+            log.info(f"dogleg {k:3d}: cost {cost:.6e}  |g| {pg:.1e}  step {h_norm:.1e} ({kind})"
                      f"  radius {radius:.1e}  {'taken' if rho > 0 else 'rejected'}")
             if rho > 0 and reduction <= ftol_rel * cost:
                 status, message = 4, "cost change below ftol_rel * cost"

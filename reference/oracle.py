@@ -107,7 +107,8 @@ EPS = {"float64": float(np.finfo(np.float64).eps), "float32": float(np.finfo(np.
 CONDITION = {"rig_evaluate": 1e3, "rig_jacobian": 1e3, "energy_density": 1e4, "first_piola": 1e4,
              "first_piola_derivative": 1e5, "fvm_forces": 1e4, "fvm_hessian": 1e5, "laplacian": 1e3,
              "sh_basis": 1e3, "tracks_forces": 1e3, "lip_forces": 1e4, "lip_hessian": 1e5,
-             "teeth_forces": 1e3, "teeth_hessian": 1e3, "bending_forces": 1e4, "bending_hessian": 1e4, "projected_stiffness": 1e5, "dirichlet_solve": 1e5,
+             "teeth_forces": 1e3, "teeth_hessian": 1e3, "bending_forces": 1e4, "bending_hessian": 1e4,
+             "projected_stiffness": 1e5, "dirichlet_solve": 1e5,
              "curve_lengths": 1e3, "activations": 1e3, "quasistatic_solve": 1e5, "dX_da": 1e5, "adjoint": 1e5,
              "render_image": 1e3, "render_depth": 1e3, "render_dI_dx": 1e5, "render_dI_dalbedo": 1e3,
              "render_dI_dgamma": 1e3, "pyramid": 1e3}
@@ -565,7 +566,8 @@ def _cast(value, dtype):
 def _golden_cases(folder, pattern):
     folder = Path(folder)
     if not (folder / "manifest.json").is_file():
-        raise InputError(f"--golden: {folder} holds no manifest.json (write one with: python -m reference oracle dump DIR)")
+        raise InputError(f"--golden: {folder} holds no manifest.json "
+                         "(write one with: python -m reference oracle dump DIR)")
     manifest = json.loads((folder / "manifest.json").read_text())
     chosen = [e for e in manifest["cases"] if not pattern or fnmatch.fnmatch(e["case"], pattern)
               or fnmatch.fnmatch(e["function"], pattern)]

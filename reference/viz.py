@@ -219,8 +219,8 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
         plotter.subplot(i // columns, i % columns)
         plotter.set_background("white")
         for m, mt in enumerate(muscle_tets):
-            grid = pv.UnstructuredGrid(_cells(np.asarray(tets)[mt]), np.full(len(mt), pv.CellType.TETRA, dtype=np.uint8),
-                                       np.asarray(fleshes[i], dtype=float))
+            kinds = np.full(len(mt), pv.CellType.TETRA, dtype=np.uint8)
+            grid = pv.UnstructuredGrid(_cells(np.asarray(tets)[mt]), kinds, np.asarray(fleshes[i], dtype=float))
             surface = grid.extract_surface(algorithm="dataset_surface").clean().smooth_taubin(n_iter=20)
             if activations is None:
                 plotter.add_mesh(surface, color=colours[m], smooth_shading=True)

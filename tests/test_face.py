@@ -66,8 +66,8 @@ def test_muscle_face_frees_the_last_state_before_the_next_solve(tiny):
     w1[r.names.index("AU12_L")] += 0.1
     mf.evaluate(w1)
     assert first.factorisation is None and first.hessian is None  # freed ...
-    assert all(getattr(s, "closed", True) for s in (solver, getattr(solver, "P", None), getattr(solver, "_direct", None))
-               if s is not None)
+    parts = (solver, getattr(solver, "P", None), getattr(solver, "_direct", None))
+    assert all(getattr(s, "closed", True) for s in parts if s is not None)
     assert mf._result is not first and mf._result.factorisation is not None  # ... the new state's kept
     np.testing.assert_allclose(mf.jacobian(w0), J0, rtol=0, atol=1e-8 * np.abs(J0).max())  # rebuilt, equal
 

@@ -146,7 +146,8 @@ def test_blendshapes_are_named_local_and_mirrored(small):
 def test_landmarks_and_albedo_look_like_a_face(small):
     X, lm, a = small.neutral, small.landmarks, small.albedo
     assert X[lm["nose_tip"], 2] > np.percentile(X[:, 2], 99)  # the nose sticks out
-    assert X[lm["chin"], 1] < X[lm["mouth_corner_L"], 1] < X[lm["nose_tip"], 1] < X[lm["eye_inner_L"], 1] < X[lm["brow_inner_L"], 1]
+    heights = [X[lm[k], 1] for k in ("chin", "mouth_corner_L", "nose_tip", "eye_inner_L", "brow_inner_L")]
+    assert np.all(np.diff(heights) > 0), heights  # chin < mouth corner < nose tip < eye < brow
     for s, sign in (("L", 1), ("R", -1)):
         for part in ("eye_outer", "mouth_corner", "brow_outer", "cheek"):
             assert sign * X[lm[f"{part}_{s}"], 0] > 0.5

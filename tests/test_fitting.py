@@ -130,7 +130,8 @@ def test_light_and_albedo_from_a_neutral_image(tiny, scene):
     assert out["rms"] < 0.02 < start_rms
     assert np.corrcoef(out["albedo"].ravel(), tiny.albedo.ravel())[0, 1] > 0.9
     # a light smoothness reproduces the image closely (the albedo absorbs what the light misses)
-    loose = fitting.fit_light_albedo(renderer, tiny.neutral, image, np.full((len(tiny.neutral), 3), 0.6), flat, lam=1e-3)
+    grey = np.full((len(tiny.neutral), 3), 0.6)
+    loose = fitting.fit_light_albedo(renderer, tiny.neutral, image, grey, flat, lam=1e-3)
     assert loose["rms"] < 0.003
     with pytest.raises(ValueError, match=r"image: expected shape"):
         fitting.fit_light_albedo(renderer, tiny.neutral, image[:10], tiny.albedo, flat)

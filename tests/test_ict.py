@@ -135,7 +135,8 @@ def test_facekit_folder_converts_to_the_npz(tmp_path, ict_path):
         shape = v.copy()
         shape[: len(n)] += src["deltas"][k]
         _write_obj(folder / f"{name}.obj", shape, tri_all, uv_all)
-    out = ict_rig.convert_facekit(folder, tmp_path / "ict.npz", landmarks=src["landmarks_multipie68"], face_vertices=len(n))
+    out = ict_rig.convert_facekit(folder, tmp_path / "ict.npz", landmarks=src["landmarks_multipie68"],
+                                  face_vertices=len(n))
     got = load_source(out)
     assert sorted(str(s) for s in got["expression_names"]) == sorted(names)
     assert np.array_equal(got["triangles"], tri) and np.abs(got["neutral"] - n).max() < 1e-5

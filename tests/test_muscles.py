@@ -19,7 +19,8 @@ def states(K):
     return {
         "rest_jaw": (np.zeros(K), np.array([0.2, 0, 0, 0, 0, 0.0])),
         "random": (rng.uniform(0, 1, K), np.array([0.25, 0.08, -0.06, 0.1, -0.15, 0.2])),
-        "thirty_degrees": (rng.uniform(0, 0.5, K), np.concatenate([np.deg2rad(30) * np.array([0.8, 0.36, 0.48]), [0, 0, 0]])),
+        "thirty_degrees": (rng.uniform(0, 0.5, K),
+                           np.concatenate([np.deg2rad(30) * np.array([0.8, 0.36, 0.48]), [0, 0, 0]])),
     }
 
 

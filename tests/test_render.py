@@ -280,7 +280,8 @@ def test_image_derivative_through_the_rig(tiny, scene):
     for k in [bf.names.index("AU12_L"), bf.names.index("AU1"), bf.n_controls - 6, bf.n_controls - 2]:
         dw = np.zeros_like(w)
         dw[k] = eps
-        rp, rm = renderer.render(bf.evaluate(w + dw), albedo, gamma), renderer.render(bf.evaluate(w - dw), albedo, gamma)
+        rp = renderer.render(bf.evaluate(w + dw), albedo, gamma)
+        rm = renderer.render(bf.evaluate(w - dw), albedo, gamma)
         assert np.array_equal(rp.raster.triangle, r.raster.triangle)
         fd = ((rp.image - rm.image) / (2 * eps)).reshape(-1)
         assert np.abs(fd[interior]).max() > 1e-3

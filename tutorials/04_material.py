@@ -81,9 +81,9 @@ F_squeezed = F @ np.diag([0.7, 1.0, 1.25])
 lam, Q = cm.isotropic_eigensystem(F_squeezed[None])
 exact = cm.isotropic_stiffness(F_squeezed[None]).reshape(9, 9)
 print("isotropic eigenvalues:", np.round(np.sort(lam[0]), 2))
+projection_gap = np.abs(cm.isotropic_stiffness_psd(F_squeezed[None]) - cm.project_psd(exact.reshape(1, 3, 3, 3, 3)))
 print(f"Q diag(lam) Q^T vs dP/dF: {np.abs(Q[0] @ np.diag(lam[0]) @ Q[0].T - exact).max():.1e};  "
-      f"closed-form projection vs eigendecomposition: "
-      f"{np.abs(cm.isotropic_stiffness_psd(F_squeezed[None]) - cm.project_psd(exact.reshape(1, 3, 3, 3, 3))).max():.1e}")
+      f"closed-form projection vs eigendecomposition: {projection_gap.max():.1e}")
 checks["eigen-system vs dP/dF"] = np.abs(Q[0] @ np.diag(lam[0]) @ Q[0].T - exact).max()
 assert np.allclose(Q[0] @ np.diag(lam[0]) @ Q[0].T, exact, atol=1e-10)
 

@@ -66,10 +66,10 @@ assert r3.ok and r4.ok
 # ## Step 2: solving Eq. 6
 #
 # Newton-Raphson on the total energy with a backtracking line search.  Far from the answer each
-# tet's stiffness is projected to positive semi-definite, term by term as in lesson 4's closed-form eigen-system (every step
-# goes downhill), near it the exact Hessian takes over and the force falls quadratically.  Lip-lip
-# and lip-teeth contact are penalties; the lips' groups in the model file say which skin is
-# which lip.
+# tet's stiffness is projected to positive semi-definite, term by term as in lesson 4's closed-form
+# eigen-system (every step goes downhill), near it the exact Hessian takes over and the force falls
+# quadratically.  Lip-lip and lip-teeth contact are penalties; the lips' groups in the model file
+# say which skin is which lip.
 
 # %%
 contacts = qs.default_contacts(anat, model)

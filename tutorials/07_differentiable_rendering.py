@@ -82,7 +82,8 @@ gamma = render.default_light()  # (9, 3): one column per colour channel
 omega, weights = render.sphere_quadrature(200, 400)
 n = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
 numeric = np.maximum(n @ omega.T, 0) @ (weights[:, None] * (render.sh_basis(omega) @ gamma))
-print("irradiance, closed form vs quadrature:", np.round(render.irradiance(n, gamma)[:, 0], 4), np.round(numeric[:, 0], 4))
+print("irradiance, closed form vs quadrature:", np.round(render.irradiance(n, gamma)[:, 0], 4),
+      np.round(numeric[:, 0], 4))
 assert np.allclose(render.irradiance(n, gamma), numeric, rtol=1e-3)
 
 renderer = render.Renderer(camera, model.triangles, len(model.neutral), background=(0.1, 0.1, 0.12))

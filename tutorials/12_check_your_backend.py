@@ -111,7 +111,8 @@ perturbed = type("Perturbed", (), {"sh_basis": staticmethod(lambda n: render.sh_
                                    "tracks_forces": staticmethod(reference["tracks_forces"])})
 mine = oracle.check(perturbed)
 shown = [r for r in mine if r.status != "skip"] + broken
-labels = [f"backend A: {r.case}" for r in mine if r.status != "skip"] + [f"backend B (sign slip): {r.case}" for r in broken]
+labels = ([f"backend A: {r.case}" for r in mine if r.status != "skip"]
+          + [f"backend B (sign slip): {r.case}" for r in broken])
 fig = Figure(figsize=(9, 3.2))
 ax = fig.subplots()
 errors = [max(r.max_rel, 1e-18) for r in shown]  # (an exact match drawn at 1e-18)
