@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
 import os
 import sys
@@ -120,14 +121,24 @@ def surface_pictures(model, out: Path, progress) -> list:
     return paths
 
 
-def anatomy_pictures(model, out: Path, prefix: str, progress) -> list:
-    """The muscles at rest and with the jaw open (Fig. 2) and under expressions (Fig. 4)."""
-    from . import anatomy, builder, viz
+def anatomy_pictures(model, out: Path, prefix: str, progress, real_rig: bool = False) -> list:
+    """The muscles at rest and with the jaw open (Fig. 2) and under expressions (Fig. 4).  A model
+    without a stored anatomy gets the prism builder's, or with ``real_rig`` the real-rig path's:
+    the volumetric flesh with the floor of the mouth's two muscles (as ``heldout.make_heldout``)."""
+    from . import anatomy, builder, viz, volumetric
 
     rig = Rig.from_model(model)
+    if real_rig and not model.has_volume and importlib.util.find_spec("tetgen") is None:
+        print(f"    ({prefix}: TetGen's wrapper is not installed (pip install \"reference[volumetric]\"): "
+              "the prism builder's flesh and its 17 muscles instead)")
+        real_rig = False
     if model.has_volume:
         progress(f"{prefix}: loading the anatomy stored in the model file")
         anat = anatomy.Anatomy.from_model(model)
+    elif real_rig:
+        progress(f"{prefix}: building the volumetric flesh (TetGen), the bones and "
+                 f"{len(builder.WITH_FLOOR_OF_MOUTH)} muscles")
+        anat = volumetric.build_volumetric(model, muscles=builder.WITH_FLOOR_OF_MOUTH)
     else:
         progress(f"{prefix}: building the anatomy from the surface (flesh tets, bones, muscles)")
         anat = builder.build(model)
@@ -413,7 +424,7 @@ def demo(args) -> int:
     else:
         progress("(no stored anatomy: the simulation is shown for models with a volumetric part)")
     if use_ict:
-        paths += anatomy_pictures(from_ict(ict), out, "ict", progress)
+        paths += anatomy_pictures(from_ict(ict), out, "ict", progress, real_rig=True)
     elif ict is not None and not ict.exists():
         print(f"    (the ICT face rig is not at {ict}; pass --ict PATH for its muscle pictures)")
     summary = []

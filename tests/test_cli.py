@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 import trimesh
 from test_tutorials import non_background_fraction
 
@@ -25,6 +26,8 @@ def test_demo_writes_pictures_and_meshes(tmp_path, tiny):
              "fit_image", "fit_image_error"]
     if ICT_PATH.exists():
         names += ["ict_muscles_jaw", "ict_muscles_expressions"]
+        # drawn as the real-rig path builds it: the volumetric flesh and the floor of the mouth's muscles
+        assert "ict: building the volumetric flesh (TetGen), the bones and 19 muscles" in proc.stdout
     for name in names:
         png = tmp_path / f"{name}.png"
         assert png.exists() and non_background_fraction(png) > 0.05, name
@@ -41,6 +44,30 @@ def test_demo_writes_pictures_and_meshes(tmp_path, tiny):
     np.testing.assert_allclose(mesh.vertices, tiny.neutral, atol=1e-5)
     opened = trimesh.load(tmp_path / "face_jaw_open.ply", process=False)
     assert opened.vertices[:, 1].min() < tiny.neutral[:, 1].min() - 0.5  # the chin went down
+
+
+def test_the_real_rigs_drawing_says_when_tetgen_is_missing(tiny, tmp_path, monkeypatch, capsys):
+    # without the optional TetGen wrapper the demo's drawing of a real rig falls back to the prism
+    # builder and says so; the build is stopped at its call (what it would draw is another test's)
+    import importlib.util
+
+    from reference import builder
+    from reference.__main__ import anatomy_pictures
+
+    class Built(Exception):
+        pass
+
+    def stop(model, *args, **kwargs):
+        raise Built
+
+    surface = io.FaceModel({k: v for k, v in tiny.arrays.items() if k not in {f.name for f in io.VOLUME_SCHEMA}})
+    assert not surface.has_volume
+    found = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "tetgen" else found(name, *a))
+    monkeypatch.setattr(builder, "build", stop)
+    with pytest.raises(Built):
+        anatomy_pictures(surface, tmp_path, "ict", lambda message: None, real_rig=True)
+    assert "TetGen's wrapper is not installed" in capsys.readouterr().out
 
 
 def test_info_and_bad_file(tmp_path, capsys):
