@@ -179,11 +179,14 @@ def test_held_pairs_make_the_solution_smooth_in_the_controls(state):
 
 
 def test_dX_dp_in_blocks_is_the_same(state):
-    """The right-hand sides solved a few columns at a time (for memory) give the same dX/dp."""
+    """The right-hand sides solved a few columns at a time (for memory) give the same dX/dp, to
+    round-off: a direct solver's blocked kernels may round differently for another number of
+    right-hand sides (MKL 2026.2's PARDISO: one entry of 1e5 off by 1e-14, 1.5e-11 of itself), so
+    the tolerance is relative to the largest entry, far below what a misplaced block would give."""
     sim, b, j, res, S = state
     whole = S.dX_dp()
     assert S.n_controls > 7
-    np.testing.assert_allclose(S.dX_dp(block=7), whole, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(S.dX_dp(block=7), whole, rtol=1e-10, atol=1e-12 * np.abs(whole).max())
 
 
 def test_taylor_order_two_with_a_skin_layer(state):
