@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import logging
 import os
 import sys
@@ -128,17 +127,18 @@ def anatomy_pictures(model, out: Path, prefix: str, progress, real_rig: bool = F
     from . import anatomy, builder, viz, volumetric
 
     rig = Rig.from_model(model)
-    if real_rig and not model.has_volume and importlib.util.find_spec("tetgen") is None:
-        print(f"    ({prefix}: TetGen's wrapper is not installed (pip install \"reference[volumetric]\"): "
-              "the prism builder's flesh and its 17 muscles instead)")
-        real_rig = False
     if model.has_volume:
         progress(f"{prefix}: loading the anatomy stored in the model file")
         anat = anatomy.Anatomy.from_model(model)
     elif real_rig:
         progress(f"{prefix}: building the volumetric flesh (TetGen), the bones and "
                  f"{len(builder.WITH_FLOOR_OF_MOUTH)} muscles")
-        anat = volumetric.build_volumetric(model, muscles=builder.WITH_FLOOR_OF_MOUTH)
+        try:
+            anat = volumetric.build_volumetric(model, muscles=builder.WITH_FLOOR_OF_MOUTH)
+        except ImportError as err:  # the optional TetGen wrapper (its message says how to install it)
+            print(f"    ({prefix}: TetGen's wrapper is not installed, {err}; the prism builder's flesh "
+                  "and its 17 muscles instead)")
+            anat = builder.build(model)
     else:
         progress(f"{prefix}: building the anatomy from the surface (flesh tets, bones, muscles)")
         anat = builder.build(model)

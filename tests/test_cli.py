@@ -48,9 +48,8 @@ def test_demo_writes_pictures_and_meshes(tmp_path, tiny):
 
 def test_the_real_rigs_drawing_says_when_tetgen_is_missing(tiny, tmp_path, monkeypatch, capsys):
     # without the optional TetGen wrapper the demo's drawing of a real rig falls back to the prism
-    # builder and says so; the build is stopped at its call (what it would draw is another test's)
-    import importlib.util
-
+    # builder and says so (build_volumetric's own ImportError); the build is stopped at its call
+    # (what it would draw is another test's)
     from reference import builder
     from reference.__main__ import anatomy_pictures
 
@@ -62,8 +61,7 @@ def test_the_real_rigs_drawing_says_when_tetgen_is_missing(tiny, tmp_path, monke
 
     surface = io.FaceModel({k: v for k, v in tiny.arrays.items() if k not in {f.name for f in io.VOLUME_SCHEMA}})
     assert not surface.has_volume
-    found = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "tetgen" else found(name, *a))
+    monkeypatch.setitem(sys.modules, "tetgen", None)  # `import tetgen` raises ImportError
     monkeypatch.setattr(builder, "build", stop)
     with pytest.raises(Built):
         anatomy_pictures(surface, tmp_path, "ict", lambda message: None, real_rig=True)
