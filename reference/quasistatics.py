@@ -244,8 +244,9 @@ class QuasistaticProblem:
             are chosen again by the nearest-triangle rule alone (no hysteresis), so that they are
             a function of the answer, not of the path to it: where that changes only pairs out
             of contact the answer stands; where it changes the forces Newton goes on with the
-            new pairs for at most ``max_iter`` more steps, and if that does not converge, the
-            answer with the path's pairs is kept (the message says so).  The re-paired problem
+            new pairs for at most ``max_iter`` more steps, and if that does not converge, or
+            stalls first (:func:`_stalled`: ten steps with no progress), the answer with the
+            path's pairs is kept (the message says so).  The re-paired problem
             is a new problem, so it gets a budget of its own, as large as the path's: a path
             that converged at its last step used to leave the new pairs no step at all (a
             held-out fit's solve converged at step 59 of 60 and kept its path's pairs; given
@@ -277,6 +278,7 @@ class QuasistaticProblem:
             contact_updates = 0
             E = self._safe_energy(X, a, M)
         residuals, energies, trust_exact, settled = [], [E], False, None
+        repaired = []  # (E, max |f_U|) at each step of the re-paired problem, to tell a stall
         shortened = False  # the last step was exact and had to be cut below half (psd="auto" projects the next)
         r_ref = None  # the force the projection rule of psd="auto" measures against
         message, it = "max_iter reached", 0
@@ -311,6 +313,11 @@ class QuasistaticProblem:
                 break
             if it - (0 if settled is None else settled[3]) >= max_iter:
                 break  # max_iter bounds the path, and the re-paired problem has as many of its own
+            if settled is not None:
+                repaired.append((E, r))
+                if _stalled(repaired):
+                    message = f"stalled at max |f_U| {r:.1e} over its last {STALL_WINDOW} steps"
+                    break
             project = self._project(psd, r, r_ref, exact_below, trust_exact, shortened)
             p = self._newton_direction(X, a, g, project)
             if p is None and not project:  # the exact matrix failed: project this step
@@ -331,7 +338,12 @@ class QuasistaticProblem:
             X, E, pairs, _ = settled  # the re-paired problem did not converge: keep the path's pairs
             self.collisions.restore(pairs)
             residuals.append(self._gradient(X, a, M)[1])
-            message = "converged (with the path's contact pairs: the re-paired problem did not converge)"
+            why = f"; it {message}" if message.startswith("stalled") else ""
+            message = f"converged (with the path's contact pairs: the re-paired problem did not converge{why})"
+            # the last Newton matrix is the re-paired problem's, at another X and with other pairs:
+            # no preconditioner for the exact Hessian at the path's answer (its refinement would
+            # sweep and then factorise anyway)
+            self._last_solver, self._last_exact = None, False
         elif settled is not None and settled[3] < it:
             message = "converged (the contact pairs chosen again at the answer, and converged again)"
         result = self._receipt(X, a, M, it, residuals, energies, message, tol, keep_factorisation)
@@ -374,6 +386,29 @@ class QuasistaticProblem:
 
 
 EPS = float(np.finfo(float).eps)
+
+# A re-paired problem has stalled when over this many Newton steps its energy fell by less than
+# STALL_ENERGY of itself and its force reached no low below half its lowest before them
+STALL_WINDOW, STALL_ENERGY = 10, 1e-6
+
+
+def _stalled(history, window: int = STALL_WINDOW, rel: float = STALL_ENERGY) -> bool:
+    """Whether Newton has stopped making progress on a problem: ``history`` holds ``(E, max
+    |f_U|)`` at each of its steps; stalled when over the last ``window`` steps the energy fell by
+    less than ``rel |E|`` and the force's lowest value in them is above half its lowest before.
+
+    For the problem re-paired at the answer (:meth:`QuasistaticProblem.solve`), which has the path's
+    answer to fall back on.  On the ICT face's free-controls mouthClose+jawOpen fit a re-paired
+    problem whose stale pairs were dropped (:meth:`reference.collisions.LipContact.refresh`) crept
+    back towards the path's answer: 46 Newton steps at a force of 0.41-0.48 with the energy falling
+    by 4e-8 of itself per step, until its budget of 60 was spent and the path's answer kept anyway.
+    A Newton phase that converges lowers its energy by far more (1e-4 of itself over ten steps at
+    the slowest seen there) or its force by far more."""
+    if len(history) <= window:
+        return False
+    E = [e for e, _ in history]
+    r = [f for _, f in history]
+    return E[-1 - window] - E[-1] <= rel * abs(E[-1]) and min(r[-window:]) > 0.5 * min(r[:-window])
 
 
 def _pairing_key(pairing) -> bytes:

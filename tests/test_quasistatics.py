@@ -190,6 +190,86 @@ def test_contact_pairs_that_cycle_are_frozen(sim):
     assert flip.calls <= 3 + 1  # A, B, A (frozen), and the re-pairing at the answer
 
 
+def test_a_re_paired_problem_that_stalls_keeps_the_paths_answer_early(sim):
+    """A re-paired problem that makes no progress is given up after ``STALL_WINDOW`` steps, not
+    after its whole budget, and the path's answer is kept (what the ICT face's free-controls
+    mouthClose+jawOpen did: 46 steps at a force of 0.4 after stale pairs were dropped).  A contact
+    term that, once re-paired, holds one vertex by a spring whose anchor creeps at every refresh:
+    Newton follows it, and the force never falls."""
+    from reference.collisions import ContactTerm
+
+    k, creep = 50.0, np.array([0.0, 1e-6, 0.0])
+
+    class Creeping(ContactTerm):
+        def __init__(self, vertex):
+            self.v, self.on, self.anchor, self.refreshes = vertex, False, None, 0
+
+        def energy(self, X):
+            return 0.5 * k * float(np.sum((X[self.v] - self.anchor) ** 2)) if self.on else 0.0
+
+        def forces(self, X):
+            f = np.zeros_like(X)
+            if self.on:
+                f[self.v] = -k * (X[self.v] - self.anchor)
+            return f
+
+        def hessian(self, X, psd=False):
+            import scipy.sparse as sp
+
+            d = np.zeros(3 * len(X))
+            if self.on:
+                d[3 * self.v:3 * self.v + 3] = k
+            return sp.diags(d).tocsr()
+
+        def update(self, X, hysteresis=True):
+            if hysteresis or self.on:
+                return False
+            self.on, self.anchor = True, X[self.v] + creep
+            return True
+
+        def refresh(self, X):
+            if not self.on:
+                return False
+            self.anchor, self.refreshes = self.anchor + creep, self.refreshes + 1
+            return True
+
+        def pairing(self):
+            return np.array([self.on], np.int64)
+
+        def restore(self, pairing):
+            self.on = bool(np.asarray(pairing)[0])
+
+    b, j = sim.rig.weights(AU12_L=0.8), np.zeros(6)
+    v = int(sim.anatomy.free[0])
+    X_C, a, M = sim.inputs(b, j)
+    X0 = sim.warm_start(b, j)
+    path = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained).solve(X_C, a, M, X0=X0, tol=1e-9)
+    term = Creeping(v)
+    res = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained, term).solve(
+        X_C, a, M, X0=X0, tol=1e-9, max_iter=40, contact_updates=0, raise_on_failure=False)
+    assert term.refreshes > 0  # the re-paired problem ran, and its anchor crept
+    assert res.converged and "path's contact pairs" in res.message and "stalled" in res.message, res.message
+    # given up after the window, not after the re-paired problem's 40 steps
+    assert res.iterations <= path.iterations + qs.STALL_WINDOW + 2, (res.iterations, path.iterations)
+    assert not term.on  # the path's pairing put back
+    np.testing.assert_allclose(res.X, path.X, atol=1e-8)  # the path's answer
+
+
+def test_stalled_tells_a_stall_from_slow_progress():
+    """``_stalled`` on Newton histories ``(E, max |f_U|)``: the ICT face's creeping re-paired
+    problem, against a Newton phase converging quadratically, one whose force zigzags while its
+    energy falls, and one too short to judge."""
+    creeping = [(2549.7420 - 1e-4 * i, 0.41 + 0.002 * i) for i in range(14)]
+    creeping = [(2722.4, 92.3), (2595.1, 153.8), (2549.9, 12.4), (2549.75, 1.41)] + creeping
+    assert qs._stalled(creeping)
+    # its energy settles at once (by the force squared), so only its force tells it is converging
+    quadratic = [(2590.2 + 1e-4 * 0.25 ** i, 0.1 * 0.5 ** i) for i in range(14)]
+    assert not qs._stalled(quadratic)
+    zigzag = [(2600.0 - 0.5 * i, 50.0 if i % 2 else 200.0) for i in range(20)]  # the energy falls 4e-4 of itself
+    assert not qs._stalled(zigzag)
+    assert not qs._stalled(creeping[:qs.STALL_WINDOW])
+
+
 def test_spring_closed_form_with_a_massless_material():
     """No elastic stiffness: the free vertex goes exactly to its track target."""
     X0, tets = regular_tet(1.0)
