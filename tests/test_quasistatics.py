@@ -2,11 +2,13 @@
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 from helpers import regular_tet
 
 from reference import anatomy, fvm, rig
 from reference import constitutive as cm
 from reference import quasistatics as qs
+from reference.collisions import ContactTerm
 from reference.tracks import Tracks
 
 
@@ -19,6 +21,57 @@ def free_residual(sim, res, b, j):
     X_C, a, M = sim.inputs(b, j)
     f = sim.problem.forces(res.X, a, M).reshape(-1)[sim.problem.free_dofs]
     return np.abs(f).max()
+
+
+class RepairedSpring(ContactTerm):
+    """A contact term with no force along the path: chosen again at the answer
+    (``update(X, hysteresis=False)``), it holds one vertex by a spring of stiffness ``k`` to
+    ``target`` (default: where the vertex is then, plus ``creep``); with ``creep``, each refresh
+    of the frozen pairs moves the anchor by ``creep`` more, so that Newton chases it."""
+
+    def __init__(self, vertex, target=None, creep=None, k=50.0):
+        self.v, self.target, self.creep, self.k = vertex, target, creep, k
+        self.on, self.anchor, self.refreshes = False, None, 0
+
+    def energy(self, X):
+        return 0.5 * self.k * float(np.sum((X[self.v] - self.anchor) ** 2)) if self.on else 0.0
+
+    def forces(self, X):
+        f = np.zeros_like(X)
+        if self.on:
+            f[self.v] = -self.k * (X[self.v] - self.anchor)
+        return f
+
+    def hessian(self, X, psd=False):
+        d = np.zeros(3 * len(X))
+        if self.on:
+            d[3 * self.v:3 * self.v + 3] = self.k
+        return sp.diags(d).tocsr()
+
+    def update(self, X, hysteresis=True):
+        if hysteresis or self.on:
+            return False
+        self.on = True
+        self.anchor = self.target if self.target is not None else X[self.v] + self.creep
+        return True
+
+    def refresh(self, X):
+        if not self.on or self.creep is None:
+            return False
+        self.anchor, self.refreshes = self.anchor + self.creep, self.refreshes + 1
+        return True
+
+    def pairing(self):
+        return np.array([self.on], np.int64)
+
+    def restore(self, pairing):
+        self.on = bool(np.asarray(pairing)[0])
+
+
+def smile_problem(sim):
+    """``(X_C, a, M, X0)`` of a smile on the small face, its rig warm start."""
+    b, j = sim.rig.weights(AU12_L=0.8), np.zeros(6)
+    return (*sim.inputs(b, j), sim.warm_start(b, j))
 
 
 def test_rest_state_is_returned_at_once(sim):
@@ -158,7 +211,6 @@ def test_contact_pairs_that_cycle_are_frozen(sim):
     """A contact term whose pairs alternate between two sets at every update (what the small
     face's pressed lips did): the solve keeps the pairing once it comes back, instead of
     flipping for all of its first ``contact_updates`` iterations."""
-    from reference.collisions import ContactTerm
 
     class Flipping(ContactTerm):
         def __init__(self):
@@ -193,58 +245,12 @@ def test_contact_pairs_that_cycle_are_frozen(sim):
 def test_a_re_paired_problem_that_stalls_keeps_the_paths_answer_early(sim):
     """A re-paired problem that makes no progress is given up after ``STALL_WINDOW`` steps, not
     after its whole budget, and the path's answer is kept (what the ICT face's free-controls
-    mouthClose+jawOpen did: 46 steps at a force of 0.4 after stale pairs were dropped).  A contact
-    term that, once re-paired, holds one vertex by a spring whose anchor creeps at every refresh:
-    Newton follows it, and the force never falls."""
-    from reference.collisions import ContactTerm
-
-    k, creep = 50.0, np.array([0.0, 1e-6, 0.0])
-
-    class Creeping(ContactTerm):
-        def __init__(self, vertex):
-            self.v, self.on, self.anchor, self.refreshes = vertex, False, None, 0
-
-        def energy(self, X):
-            return 0.5 * k * float(np.sum((X[self.v] - self.anchor) ** 2)) if self.on else 0.0
-
-        def forces(self, X):
-            f = np.zeros_like(X)
-            if self.on:
-                f[self.v] = -k * (X[self.v] - self.anchor)
-            return f
-
-        def hessian(self, X, psd=False):
-            import scipy.sparse as sp
-
-            d = np.zeros(3 * len(X))
-            if self.on:
-                d[3 * self.v:3 * self.v + 3] = k
-            return sp.diags(d).tocsr()
-
-        def update(self, X, hysteresis=True):
-            if hysteresis or self.on:
-                return False
-            self.on, self.anchor = True, X[self.v] + creep
-            return True
-
-        def refresh(self, X):
-            if not self.on:
-                return False
-            self.anchor, self.refreshes = self.anchor + creep, self.refreshes + 1
-            return True
-
-        def pairing(self):
-            return np.array([self.on], np.int64)
-
-        def restore(self, pairing):
-            self.on = bool(np.asarray(pairing)[0])
-
-    b, j = sim.rig.weights(AU12_L=0.8), np.zeros(6)
-    v = int(sim.anatomy.free[0])
-    X_C, a, M = sim.inputs(b, j)
-    X0 = sim.warm_start(b, j)
+    mouthClose+jawOpen did: 46 steps at a force of 0.4 after stale pairs were dropped).  Once
+    re-paired, a spring whose anchor creeps at every refresh: Newton follows it, and the force
+    never falls."""
+    X_C, a, M, X0 = smile_problem(sim)
     path = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained).solve(X_C, a, M, X0=X0, tol=1e-9)
-    term = Creeping(v)
+    term = RepairedSpring(int(sim.anatomy.free[0]), creep=np.array([0.0, 1e-6, 0.0]))
     res = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained, term).solve(
         X_C, a, M, X0=X0, tol=1e-9, max_iter=40, contact_updates=0, raise_on_failure=False)
     assert term.refreshes > 0  # the re-paired problem ran, and its anchor crept
@@ -384,52 +390,13 @@ def test_the_pairs_chosen_again_at_the_answer_get_steps_of_their_own(sim):
     of its own.  A contact term that pushes only once its pairs are chosen again at the answer: a
     path that converges at exactly ``max_iter`` must still converge with the answer's pairs (it
     kept the path's pairs when the two shared one budget)."""
-    from reference.collisions import ContactTerm
-
-    class PushesWhenRepaired(ContactTerm):
-        """No force along the path; at the answer's pairing, a spring on one free vertex."""
-
-        def __init__(self, vertex, target):
-            self.v, self.target, self.on = vertex, target, False
-
-        def energy(self, X):
-            return 0.5 * 50.0 * float(np.sum((X[self.v] - self.target) ** 2)) if self.on else 0.0
-
-        def forces(self, X):
-            f = np.zeros_like(X)
-            if self.on:
-                f[self.v] = -50.0 * (X[self.v] - self.target)
-            return f
-
-        def hessian(self, X, psd=False):
-            import scipy.sparse as sp
-
-            n = 3 * len(X)
-            d = np.zeros(n)
-            if self.on:
-                d[3 * self.v:3 * self.v + 3] = 50.0
-            return sp.diags(d).tocsr()
-
-        def update(self, X, hysteresis=True):
-            changed = not hysteresis and not self.on
-            self.on = self.on or not hysteresis
-            return changed
-
-        def pairing(self):
-            return np.array([self.on], np.int64)
-
-        def restore(self, pairing):
-            self.on = bool(np.asarray(pairing)[0])
-
-    b, j = sim.rig.weights(AU12_L=0.8), np.zeros(6)
+    X_C, a, M, X0 = smile_problem(sim)
     v = int(sim.anatomy.free[0])
-    X_C, a, M = sim.inputs(b, j)
-    X0 = sim.warm_start(b, j)
     quiet = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained)
     n = quiet.solve(X_C, a, M, X0=X0, tol=1e-9).iterations  # the path's own steps
     assert n >= 2
     target = sim.anatomy.X[v] + np.array([0.0, 0.05, 0.02])
-    term = PushesWhenRepaired(v, target)
+    term = RepairedSpring(v, target=target)
     res = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained, term).solve(
         X_C, a, M, X0=X0, tol=1e-9, max_iter=n, raise_on_failure=False)
     assert term.on and res.converged and "chosen again" in res.message, res.message
