@@ -342,7 +342,9 @@ class QuasistaticProblem:
             message = f"converged (with the path's contact pairs: the re-paired problem did not converge{why})"
             # the last Newton matrix is the re-paired problem's, at another X and with other pairs:
             # no preconditioner for the exact Hessian at the path's answer (its refinement would
-            # sweep and then factorise anyway)
+            # sweep and then factorise anyway), so its factors are freed now
+            if self._last_solver is not None:
+                self._last_solver.close()
             self._last_solver, self._last_exact = None, False
         elif settled is not None and settled[3] < it:
             message = "converged (the contact pairs chosen again at the answer, and converged again)"

@@ -252,13 +252,19 @@ def test_a_re_paired_problem_that_stalls_keeps_the_paths_answer_early(sim):
     path = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained).solve(X_C, a, M, X0=X0, tol=1e-9)
     term = RepairedSpring(int(sim.anatomy.free[0]), creep=np.array([0.0, 1e-6, 0.0]))
     res = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained, term).solve(
-        X_C, a, M, X0=X0, tol=1e-9, max_iter=40, contact_updates=0, raise_on_failure=False)
+        X_C, a, M, X0=X0, tol=1e-9, max_iter=40, contact_updates=0, raise_on_failure=False,
+        keep_factorisation=True, psd=False)  # exact steps: the receipt would refine with the last one
     assert term.refreshes > 0  # the re-paired problem ran, and its anchor crept
     assert res.converged and "path's contact pairs" in res.message and "stalled" in res.message, res.message
     # given up after the window, not after the re-paired problem's 40 steps
     assert res.iterations <= path.iterations + qs.STALL_WINDOW + 2, (res.iterations, path.iterations)
     assert not term.on  # the path's pairing put back
     np.testing.assert_allclose(res.X, path.X, atol=1e-8)  # the path's answer
+    # the kept solver is of the exact Hessian at that answer, with the path's pairs (the spring off)
+    free = sim.problem.free_dofs
+    H = res.hessian[free][:, free]
+    rhs = np.random.default_rng(0).standard_normal(len(free))
+    np.testing.assert_allclose(H @ res.factorisation.solve(rhs), rhs, atol=1e-8 * np.abs(rhs).max())
 
 
 def test_stalled_tells_a_stall_from_slow_progress():
