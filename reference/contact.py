@@ -1,0 +1,357 @@
+"""Contact that cannot cross: the lips and the teeth as surfaces under IPC's barrier (Eq. 3).
+
+The collision surface is a few patches of triangles: the skin of the upper lip, the skin of the
+lower lip (both moving with the flesh ``X``), and the teeth (obstacles carried rigidly by their
+bone: the upper teeth by the cranium, the lower by the jaw ``T(j)``).  Every pair of primitives
+from two different patches (a point and a triangle, or two edges; never two obstacles) closer than
+``dhat`` adds IPC's barrier on its true distance (:mod:`reference.barrier`),
+
+    E_c(X) = kappa sum_pt b(d_pt^2) + kappa sum_ee m(x_ee) b(d_ee^2).
+
+There are no pairs to choose: the sum runs over whatever is within ``dhat`` at ``X``, and each
+term vanishes to second order as its pair leaves, so ``E_c`` is one C1 function of the positions
+(C2 away from the boundaries between closest-feature cases), infinite where two patches touch.
+A solve that keeps every accepted state finite never lets the lips cross; the quasistatic solve
+guarantees it by cutting each step to the collision-free length found by continuous collision
+detection (:meth:`BarrierContact.max_step`, IPC Toolkit's ``compute_collision_free_stepsize``).
+
+Units and their rule.  ``dhat`` is a length (cm): the barrier acts on pairs closer than it, so the
+lips keep a gap of a fraction of ``dhat`` when pressed.  The default, 0.05 cm (half a millimetre),
+is a third of the ICT face's median lip edge and a sixth of the stylised face's: on a new rig, take
+``dhat`` below its median lip edge so that a vertex feels only the triangles next to it.  The
+stiffness is given as a force (kPa cm^2, as every force here; 1 kPa cm^2 = 0.1 N): ``force`` is
+what one pair pushes with when its distance is ``dhat / 2``, so ``kappa = force / |dE/dd|`` there
+(``kappa`` in kPa cm^-1, since ``b`` is in cm^4).  The default, 1 kPa cm^2, is a third of what the
+lips' old penalty pushed with at its contact depth; on a new rig, take it near the largest track
+force on a lip vertex (``K_m`` times the lips' motion), so that pressed lips stop within ``dhat``.
+
+Where the lips meet.  At the corners of the mouth the two lips' skins run into each other, and on
+a rig whose neutral has the lips nearly closed they lie closer than ``dhat`` at rest.  Pairs that
+are within ``dhat`` in the rest shape are left out of the energy for good (a fixed list, made once
+from the rest shape: the answer stays a function of the inputs), so the rest shape is free of
+contact forces; they are still held apart by the step cut (continuous collision detection sees
+every pair).  The rest shape itself must be free of crossings (:meth:`BarrierContact.crossings`).
+
+Candidates (the broad phase) come from k-d trees of the triangles' and edges' centres, vectorised
+over pairs; IPC Toolkit serves for continuous collision detection, for intersection tests and as
+the independent check of the energy, gradient and Hessian (``tests/test_contact.py``).
+
+Shapes: ``X (N, 3)`` flesh positions; forces ``(N, 3)``; Hessians ``(3N, 3N)`` CSR.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from . import barrier as bar
+from .collisions import ContactTerm
+from .errors import InputError
+from .geometry import mesh_edges, self_intersections
+from .rig import jaw_transform, jaw_transform_derivative
+
+__all__ = ["Obstacle", "BarrierContact", "DHAT", "FORCE", "stiffness_for"]
+
+DHAT = 0.05  # cm: see the module docstring
+FORCE = 1.0  # kPa cm^2: the force of one pair at dhat / 2
+
+
+def stiffness_for(dhat: float, force: float) -> float:
+    """``kappa`` such that one pair at distance ``dhat / 2`` pushes with ``force``:
+    ``|d(kappa b(d^2))/dd| = kappa |b'(d^2)| 2 d`` there."""
+    d = 0.5 * dhat
+    return force / (abs(float(bar.barrier(d * d, dhat * dhat, 1)[1])) * 2.0 * d)
+
+
+class Obstacle:
+    """A rigid surface carried by a bone: ``points`` (n, 3) in the bone's rest frame, ``triangles``
+    (m, 3) wound outward, ``bone`` 0 (cranium, never moves) or 1 (jaw: ``x = T(j) y``)."""
+
+    def __init__(self, points, triangles, bone: int, name: str = "teeth"):
+        self.points = np.asarray(points, dtype=float).reshape(-1, 3)
+        self.triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+        if bone not in (0, 1):
+            raise InputError(f"Obstacle {name!r}: bone must be 0 (cranium) or 1 (jaw), got {bone!r}")
+        if not np.isfinite(self.points).all():
+            raise InputError(f"Obstacle {name!r}: its points hold NaN or inf")
+        if len(self.triangles) and (self.triangles.min() < 0 or self.triangles.max() >= len(self.points)):
+            raise InputError(f"Obstacle {name!r}: a triangle names a point outside 0..{len(self.points) - 1}")
+        self.bone, self.name = int(bone), name
+
+
+class BarrierContact(ContactTerm):
+    """IPC's barrier between patches of skin triangles and rigid obstacles (module docstring).
+
+    Parameters
+    ----------
+    patches : sequence of ndarray (F_k, 3)
+        Skin triangles of each patch (flesh indices), e.g. ``(upper lip, lower lip)``; a vertex
+        belongs to one patch only.
+    n_vertices : int
+        ``N``, the flesh's vertex count.
+    rest : ndarray (N, 3)
+        The rest positions: the edges' mollifier thresholds and the pairs left out at rest.
+    obstacles : sequence of :class:`Obstacle`
+    pivot : ndarray (3,)
+        The jaw's pivot (for obstacles on the jaw).
+    dhat : float
+        Activation distance (cm).
+    force : float
+        The force of one pair at ``dhat / 2`` (kPa cm^2); ``kappa = stiffness_for(dhat, force)``.
+    """
+
+    def __init__(self, patches, n_vertices: int, rest, obstacles=(), pivot=None, dhat: float = DHAT,
+                 force: float = FORCE):
+        if not (np.isfinite(dhat) and dhat > 0):
+            raise InputError(f"BarrierContact: dhat must be a positive length (cm), got {dhat!r}")
+        if not (np.isfinite(force) and force > 0):
+            raise InputError(f"BarrierContact: force must be positive (kPa cm^2), got {force!r}")
+        self.dhat, self.force = float(dhat), float(force)
+        self.kappa = stiffness_for(self.dhat, self.force)
+        self.N = int(n_vertices)
+        rest = np.asarray(rest, dtype=float)
+        if rest.shape != (self.N, 3):
+            raise InputError(f"BarrierContact: rest must have shape ({self.N}, 3), got {rest.shape}")
+        patches = [np.asarray(t, np.int64).reshape(-1, 3) for t in patches]
+        tri = np.concatenate(patches) if patches else np.zeros((0, 3), np.int64)
+        if len(tri) and (tri.min() < 0 or tri.max() >= self.N):
+            raise InputError(f"BarrierContact: a patch triangle names a vertex outside 0..{self.N - 1}")
+        self.flesh = np.unique(tri)  # the flesh vertices on the collision surface
+        label = np.full(self.N, -1)
+        for k, t in enumerate(patches):
+            v = np.unique(t)
+            if (label[v] >= 0).any():
+                raise InputError(f"BarrierContact: patch {k} shares vertices with an earlier patch; a vertex "
+                                 f"belongs to one patch")
+            label[v] = k
+        local = np.full(self.N, -1, np.int64)
+        local[self.flesh] = np.arange(len(self.flesh))
+        self.obstacles = list(obstacles)
+        self.pivot = np.zeros(3) if pivot is None else np.asarray(pivot, dtype=float)
+        faces, patch, bone = [local[tri]], [label[self.flesh]], [np.full(len(self.flesh), -1)]
+        n = len(self.flesh)
+        for k, ob in enumerate(self.obstacles):  # obstacle vertices after the flesh's
+            faces.append(ob.triangles + n)
+            patch.append(np.full(len(ob.points), len(patches) + k))
+            bone.append(np.full(len(ob.points), ob.bone))
+            n += len(ob.points)
+        self.faces = np.concatenate(faces)
+        self.patch = np.concatenate(patch)
+        self.bone = np.concatenate(bone)  # -1 flesh, 0 cranium, 1 jaw
+        self.n_flesh = len(self.flesh)
+        self.edges = mesh_edges(self.faces) if len(self.faces) else np.zeros((0, 2), np.int64)
+        self.j = np.zeros(6)
+        self._obstacle_rest = (np.concatenate([ob.points for ob in self.obstacles])
+                               if self.obstacles else np.zeros((0, 3)))
+        self._mesh = None  # IPC Toolkit's collision mesh, built at the first CCD or intersection test
+        V_rest = self.positions(rest)
+        self._excluded = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        pt, ee = self._pairs(V_rest)
+        self._excluded = (self._pt_keys(pt), self._ee_keys(ee))  # within dhat at rest: not contacts
+        self._eps_rest = V_rest  # for the mollifier thresholds
+
+    # ------------------------------------------------------------------ the collision surface
+    def set_jaw(self, j) -> None:
+        """Carry the obstacles on the jaw to ``T(j)``."""
+        self.j = np.array(j, dtype=float).reshape(6)
+
+    def positions(self, X) -> np.ndarray:
+        """The collision surface's vertices at ``X`` (flesh first, then the obstacles at the jaw), (V, 3)."""
+        X = np.asarray(X, dtype=float)
+        V = np.empty((len(self.patch), 3))
+        V[:self.n_flesh] = X[self.flesh]
+        if len(self._obstacle_rest):
+            R, t = jaw_transform(self.j, self.pivot)
+            Y = self._obstacle_rest
+            jaw = self.bone[self.n_flesh:] == 1
+            V[self.n_flesh:] = np.where(jaw[:, None], Y @ R.T + t, Y)
+        return V
+
+    def _pt_keys(self, pt):
+        return pt[:, 0] * max(len(self.faces), 1) + pt[:, 1]
+
+    def _ee_keys(self, ee):
+        return ee[:, 0] * max(len(self.edges), 1) + ee[:, 1]
+
+    def _pairs(self, V):
+        """The point-triangle pairs ``(vertex, face)`` (A, 2) and edge-edge pairs ``(edge, edge)``
+        (B, 2) of different patches, not both on obstacles, closer than ``dhat``, less those left
+        out at rest."""
+        F, Ed, h = self.faces, self.edges, self.dhat
+        pt = np.zeros((0, 2), np.int64)
+        ee = np.zeros((0, 2), np.int64)
+        if len(F):
+            c = V[F].mean(axis=1)
+            r = np.linalg.norm(V[F] - c[:, None], axis=2).max(axis=1)
+            near = cKDTree(V).sparse_distance_matrix(cKDTree(c), h + r.max(), output_type="ndarray")
+            v, f = near["i"].astype(np.int64), near["j"].astype(np.int64)
+            keep = (self.patch[v] != self.patch[F[f, 0]]) & ~((self.bone[v] >= 0) & (self.bone[F[f, 0]] >= 0))
+            pt = np.column_stack([v[keep], f[keep]])
+            m = Ed.shape[0]
+            mid = V[Ed].mean(axis=1)
+            half = 0.5 * np.linalg.norm(V[Ed[:, 1]] - V[Ed[:, 0]], axis=1)
+            pairs = cKDTree(mid).query_pairs(h + 2.0 * half.max(), output_type="ndarray").astype(np.int64)
+            if m and len(pairs):
+                a, b = pairs[:, 0], pairs[:, 1]
+                keep = (self.patch[Ed[a, 0]] != self.patch[Ed[b, 0]]) & ~((self.bone[Ed[a, 0]] >= 0)
+                                                                          & (self.bone[Ed[b, 0]] >= 0))
+                ee = pairs[keep]
+        pt = pt[self._pt_distance(V, pt)[0] < h * h] if len(pt) else pt
+        ee = ee[self._ee_distance(V, ee)[0] < h * h] if len(ee) else ee
+        pt = pt[~np.isin(self._pt_keys(pt), self._excluded[0])]
+        ee = ee[~np.isin(self._ee_keys(ee), self._excluded[1])]
+        return pt, ee
+
+    def _pt_stencil(self, pt):
+        return np.column_stack([pt[:, 0], self.faces[pt[:, 1]]])  # (A, 4) surface vertices
+
+    def _ee_stencil(self, ee):
+        return np.column_stack([self.edges[ee[:, 0]], self.edges[ee[:, 1]]])  # (B, 4)
+
+    def _pt_distance(self, V, pt, derivatives: int = 0):
+        return bar.point_triangle_distance(V[self._pt_stencil(pt)], derivatives)
+
+    def _ee_distance(self, V, ee, derivatives: int = 0):
+        return bar.edge_edge_distance(V[self._ee_stencil(ee)], derivatives)
+
+    # ------------------------------------------------------------------ the energy and its derivatives
+    def _local(self, V, derivatives: int):
+        """Per pair: its stencil (P, 4) and its energy, gradient (P, 12) and Hessian (P, 12, 12)."""
+        pt, ee = self._pairs(V)
+        s_hat = self.dhat ** 2
+        out = []
+        if len(pt):
+            d = self._pt_distance(V, pt, derivatives)
+            out.append((self._pt_stencil(pt), self._chain(bar.barrier(d[0], s_hat, derivatives), d)))
+        if len(ee):
+            st = self._ee_stencil(ee)
+            d = self._ee_distance(V, ee, derivatives)
+            b = self._chain(bar.barrier(d[0], s_hat, derivatives), d)
+            eps = bar.mollifier_threshold(self._eps_rest[st])
+            x = bar.edge_cross(V[st], derivatives)
+            m = self._chain(bar.mollifier(x[0], eps, derivatives), x)
+            out.append((st, _product(m, b)))
+        return out
+
+    @staticmethod
+    def _chain(f, d):
+        """``phi(s(z))``: value, gradient and Hessian from ``phi, phi', phi''`` and ``s, ds, d2s``."""
+        f = f if isinstance(f, tuple) else (f,)
+        res = [f[0]]
+        if len(d) > 1:
+            res.append(f[1][:, None] * d[1])
+        if len(d) > 2:
+            res.append(f[2][:, None, None] * np.einsum("pi,pj->pij", d[1], d[1]) + f[1][:, None, None] * d[2])
+        return res
+
+    def energy(self, X) -> float:
+        V = self.positions(X)
+        return float(self.kappa * sum(e[0].sum() for _, e in self._local(V, 0)))
+
+    def surface_gradient(self, X) -> np.ndarray:
+        """``dE_c/dV`` on the collision surface's vertices (obstacles included), (V, 3)."""
+        V = self.positions(X)
+        g = np.zeros_like(V)
+        for st, e in self._local(V, 1):
+            np.add.at(g, st, self.kappa * e[1].reshape(-1, 4, 3))
+        return g
+
+    def forces(self, X) -> np.ndarray:
+        f = np.zeros((self.N, 3))
+        f[self.flesh] = -self.surface_gradient(X)[:self.n_flesh]
+        return f
+
+    def surface_hessian(self, X, psd: bool = False) -> sp.csr_matrix:
+        """``d^2 E_c/dV^2`` on the collision surface (3V, 3V); ``psd``: each pair's 12 x 12 block
+        projected to positive semi-definite (:func:`reference.barrier.project_psd`)."""
+        V = self.positions(X)
+        n = 3 * len(V)
+        rows, cols, vals = [], [], []
+        for st, e in self._local(V, 2):
+            H = self.kappa * e[2]
+            if psd:
+                H = bar.project_psd(H)
+            dof = (3 * st[:, :, None] + np.arange(3)).reshape(-1, 12)
+            rows.append(np.repeat(dof, 12, axis=1).reshape(-1))
+            cols.append(np.tile(dof, (1, 12)).reshape(-1))
+            vals.append(H.reshape(-1))
+        if not vals:
+            return sp.csr_matrix((n, n))
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+
+    def _flesh_dofs(self) -> np.ndarray:
+        return (3 * self.flesh[:, None] + np.arange(3)).reshape(-1)
+
+    def hessian(self, X, psd: bool = False) -> sp.csr_matrix:
+        Hs = self.surface_hessian(X, psd)
+        k = 3 * self.n_flesh
+        P = sp.csr_matrix((np.ones(k), (self._flesh_dofs(), np.arange(k))), shape=(3 * self.N, k))
+        return (P @ Hs[:k][:, :k] @ P.T).tocsr()
+
+    def jaw_force_derivative(self, X) -> np.ndarray:
+        """``df/dj`` at fixed ``X`` (3N, 6): the lower teeth move with the jaw, so
+        ``df_flesh/dj = -H[flesh, teeth] dV_teeth/dj`` with ``dV/dj_k = dR_k y + dt_k``."""
+        out = np.zeros((3 * self.N, 6))
+        jaw = np.flatnonzero(self.bone == 1)
+        if not len(jaw):
+            return out
+        dR, dt = jaw_transform_derivative(self.j, self.pivot)
+        Y = self._obstacle_rest[jaw - self.n_flesh]
+        dV = np.einsum("kab,nb->nak", dR, Y) + dt.T[None]  # (n, 3, 6)
+        Hs = self.surface_hessian(X)
+        jdofs = (3 * jaw[:, None] + np.arange(3)).reshape(-1)
+        out[self._flesh_dofs()] = -(Hs[:3 * self.n_flesh][:, jdofs] @ dV.reshape(-1, 6))
+        return out
+
+    # ------------------------------------------------------------------ no crossing
+    def _ipc_mesh(self):
+        """IPC Toolkit's collision mesh of the surface: patches may not touch themselves, obstacles
+        not each other."""
+        if self._mesh is None:
+            import ipctk
+
+            V0 = np.asfortranarray(self._eps_rest)
+            self._mesh = ipctk.CollisionMesh(V0, np.asfortranarray(self.edges, dtype=np.int32),
+                                             np.asfortranarray(self.faces, dtype=np.int32))
+            self._mesh.can_collide = (ipctk.make_vertex_patches_filter(self.patch.astype(np.int32))
+                                      & ipctk.make_static_obstacle_filter(self.n_flesh))
+        return self._mesh
+
+    def max_step(self, X, dX) -> float:
+        """The largest ``alpha`` in [0, 1] such that the straight path from ``X`` to ``X + alpha dX``
+        crosses no two patches (continuous collision detection; the obstacles stand still)."""
+        import ipctk
+
+        V0 = self.positions(X)
+        V1 = self.positions(np.asarray(X) + np.asarray(dX))
+        return float(ipctk.compute_collision_free_stepsize(self._ipc_mesh(), np.asfortranarray(V0),
+                                                           np.asfortranarray(V1)))
+
+    def crossings(self, X) -> int:
+        """How many pairs of triangles of different patches cut each other at ``X`` (0 for a state
+        the solve may accept)."""
+        V = self.positions(X)
+        i, j = self_intersections(V, self.faces)
+        p, ob = self.patch[self.faces[:, 0]], self.bone[self.faces[:, 0]] >= 0
+        return int(((p[i] != p[j]) & ~(ob[i] & ob[j])).sum())
+
+    def min_distance(self, X) -> float:
+        """The smallest distance between two patches among the pairs within ``dhat`` (``inf``
+        where none is), cm."""
+        V = self.positions(X)
+        pt, ee = self._pairs(V)
+        s = [self._pt_distance(V, pt)[0]] if len(pt) else []
+        s += [self._ee_distance(V, ee)[0]] if len(ee) else []
+        return float(np.sqrt(np.concatenate(s).min())) if s else np.inf
+
+
+def _product(m, b):
+    """``m b`` of two chained functions (value, gradient, Hessian lists)."""
+    out = [m[0] * b[0]]
+    if len(m) > 1:
+        out.append(m[1] * b[0][:, None] + m[0][:, None] * b[1])
+    if len(m) > 2:
+        cross = np.einsum("pi,pj->pij", m[1], b[1])
+        out.append(m[2] * b[0][:, None, None] + cross + np.transpose(cross, (0, 2, 1)) + m[0][:, None, None] * b[2])
+    return out
