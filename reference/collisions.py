@@ -212,6 +212,17 @@ class ContactTerm:
     def jaw_force_derivative(self, X) -> np.ndarray:
         return np.zeros((3 * len(X), 6))
 
+    def max_step(self, X, dX) -> float:
+        """The largest fraction of the step ``dX`` that crosses no surfaces (1: a term that does not
+        prevent crossing; :class:`reference.contact.BarrierContact` answers by continuous collision
+        detection)."""
+        return 1.0
+
+    def crossings(self, X) -> int:
+        """How many pairs of this term's triangles cut each other at ``X`` (0: none, or a term that
+        does not look)."""
+        return 0
+
 
 class LipContact(ContactTerm):
     """Penalty between the two lips' skins (vertex of one lip against the other's surface).
@@ -811,3 +822,9 @@ class Contacts(ContactTerm):
         for t in self.terms:
             out += t.jaw_force_derivative(X)
         return out
+
+    def max_step(self, X, dX) -> float:
+        return min((t.max_step(X, dX) for t in self.terms), default=1.0)
+
+    def crossings(self, X) -> int:
+        return sum(t.crossings(X) for t in self.terms)

@@ -51,17 +51,22 @@ from .errors import InputError
 from .geometry import mesh_edges, self_intersections
 from .rig import jaw_transform, jaw_transform_derivative
 
-__all__ = ["Obstacle", "BarrierContact", "DHAT", "FORCE", "stiffness_for"]
+__all__ = ["Obstacle", "ellipsoid_obstacle", "BarrierContact", "DHAT", "FORCE", "stiffness_for"]
 
 DHAT = 0.05  # cm: see the module docstring
 FORCE = 1.0  # kPa cm^2: the force of one pair at dhat / 2
+REST_FRACTION = 0.5  # a pair closer than dhat / REST_FRACTION at rest activates at this fraction of its rest distance
 
 
-def stiffness_for(dhat: float, force: float) -> float:
-    """``kappa`` such that one pair at distance ``dhat / 2`` pushes with ``force``:
-    ``|d(kappa b(d^2))/dd| = kappa |b'(d^2)| 2 d`` there."""
-    d = 0.5 * dhat
-    return force / (abs(float(bar.barrier(d * d, dhat * dhat, 1)[1])) * 2.0 * d)
+def stiffness_for(dhat, force: float):
+    """``kappa`` such that one pair at distance ``dhat / 2`` pushes with ``force``.  With
+    ``s^ = dhat^2``, at ``s = s^ / 4`` the barrier's slope is ``b'(s) = -c s^``, ``c = 3 ln 4 / 2 +
+    9 / 4``, and the force ``kappa |b'(s)| 2 d = kappa c dhat^3``; so ``kappa = force / (c dhat^3)``
+    (``b`` scales as ``dhat^4``: a shorter reach needs a stiffer barrier for the same force)."""
+    return force / (_C_HALF * np.asarray(dhat, dtype=float) ** 3)
+
+
+_C_HALF = 1.5 * np.log(4.0) + 2.25  # -b'(s^/4) / s^: see stiffness_for
 
 
 class Obstacle:
@@ -78,6 +83,16 @@ class Obstacle:
         if len(self.triangles) and (self.triangles.min() < 0 or self.triangles.max() >= len(self.points)):
             raise InputError(f"Obstacle {name!r}: a triangle names a point outside 0..{len(self.points) - 1}")
         self.bone, self.name = int(bone), name
+
+
+def ellipsoid_obstacle(centre, radii, bone: int, subdivisions: int = 3) -> Obstacle:
+    """An ellipsoid's surface as an obstacle: an icosphere (``subdivisions`` times refined, 1280
+    triangles at 3) scaled by ``radii`` about ``centre``, in the bone's rest frame."""
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=subdivisions)
+    return Obstacle(np.asarray(s.vertices) * np.asarray(radii, float) + np.asarray(centre, float), s.faces, bone,
+                    "upper teeth" if bone == 0 else "lower teeth")
 
 
 class BarrierContact(ContactTerm):
@@ -102,13 +117,14 @@ class BarrierContact(ContactTerm):
     """
 
     def __init__(self, patches, n_vertices: int, rest, obstacles=(), pivot=None, dhat: float = DHAT,
-                 force: float = FORCE):
+                 force: float = FORCE, rest_fraction: float = REST_FRACTION):
         if not (np.isfinite(dhat) and dhat > 0):
             raise InputError(f"BarrierContact: dhat must be a positive length (cm), got {dhat!r}")
         if not (np.isfinite(force) and force > 0):
             raise InputError(f"BarrierContact: force must be positive (kPa cm^2), got {force!r}")
         self.dhat, self.force = float(dhat), float(force)
-        self.kappa = stiffness_for(self.dhat, self.force)
+        self.kappa = float(stiffness_for(self.dhat, self.force))  # of a pair that is not close at rest
+        self.rest_fraction = float(rest_fraction)
         self.N = int(n_vertices)
         rest = np.asarray(rest, dtype=float)
         if rest.shape != (self.N, 3):
@@ -145,11 +161,7 @@ class BarrierContact(ContactTerm):
         self._obstacle_rest = (np.concatenate([ob.points for ob in self.obstacles])
                                if self.obstacles else np.zeros((0, 3)))
         self._mesh = None  # IPC Toolkit's collision mesh, built at the first CCD or intersection test
-        V_rest = self.positions(rest)
-        self._excluded = (np.zeros(0, np.int64), np.zeros(0, np.int64))
-        pt, ee = self._pairs(V_rest)
-        self._excluded = (self._pt_keys(pt), self._ee_keys(ee))  # within dhat at rest: not contacts
-        self._eps_rest = V_rest  # for the mollifier thresholds
+        self._eps_rest = self.positions(rest)  # the surface at rest: activation distances, mollifier thresholds
 
     # ------------------------------------------------------------------ the collision surface
     def set_jaw(self, j) -> None:
@@ -168,40 +180,51 @@ class BarrierContact(ContactTerm):
             V[self.n_flesh:] = np.where(jaw[:, None], Y @ R.T + t, Y)
         return V
 
-    def _pt_keys(self, pt):
-        return pt[:, 0] * max(len(self.faces), 1) + pt[:, 1]
-
-    def _ee_keys(self, ee):
-        return ee[:, 0] * max(len(self.edges), 1) + ee[:, 1]
-
     def _pairs(self, V):
-        """The point-triangle pairs ``(vertex, face)`` (A, 2) and edge-edge pairs ``(edge, edge)``
-        (B, 2) of different patches, not both on obstacles, closer than ``dhat``, less those left
-        out at rest."""
-        F, Ed, h = self.faces, self.edges, self.dhat
-        pt = np.zeros((0, 2), np.int64)
-        ee = np.zeros((0, 2), np.int64)
-        if len(F):
-            c = V[F].mean(axis=1)
-            r = np.linalg.norm(V[F] - c[:, None], axis=2).max(axis=1)
-            near = cKDTree(V).sparse_distance_matrix(cKDTree(c), h + r.max(), output_type="ndarray")
-            v, f = near["i"].astype(np.int64), near["j"].astype(np.int64)
-            keep = (self.patch[v] != self.patch[F[f, 0]]) & ~((self.bone[v] >= 0) & (self.bone[F[f, 0]] >= 0))
-            pt = np.column_stack([v[keep], f[keep]])
-            m = Ed.shape[0]
-            mid = V[Ed].mean(axis=1)
-            half = 0.5 * np.linalg.norm(V[Ed[:, 1]] - V[Ed[:, 0]], axis=1)
-            pairs = cKDTree(mid).query_pairs(h + 2.0 * half.max(), output_type="ndarray").astype(np.int64)
-            if m and len(pairs):
-                a, b = pairs[:, 0], pairs[:, 1]
-                keep = (self.patch[Ed[a, 0]] != self.patch[Ed[b, 0]]) & ~((self.bone[Ed[a, 0]] >= 0)
-                                                                          & (self.bone[Ed[b, 0]] >= 0))
-                ee = pairs[keep]
-        pt = pt[self._pt_distance(V, pt)[0] < h * h] if len(pt) else pt
-        ee = ee[self._ee_distance(V, ee)[0] < h * h] if len(ee) else ee
-        pt = pt[~np.isin(self._pt_keys(pt), self._excluded[0])]
-        ee = ee[~np.isin(self._ee_keys(ee), self._excluded[1])]
-        return pt, ee
+        """The pairs of different patches (not both on obstacles) closer than their activation
+        distance: point-triangle pairs ``(vertex, face)`` (A, 2), edge-edge pairs ``(edge, edge)``
+        (B, 2), and each pair's squared activation distance (:meth:`activation`), ``(A,)``, ``(B,)``.
+        Candidates: the flesh's points against every triangle and the obstacles' points against
+        the flesh's triangles, by a k-d tree of the triangles' centres; the flesh's edges against
+        every edge, by a k-d tree of the edges' midpoints."""
+        F, Ed, h, nf = self.faces, self.edges, self.dhat, self.n_flesh
+        none = np.zeros((0, 2), np.int64)
+        if not len(F):
+            return none, none, np.zeros(0), np.zeros(0)
+        c = V[F].mean(axis=1)
+        r = np.linalg.norm(V[F] - c[:, None], axis=2).max(axis=1) + h  # a point within dhat lies in this ball
+        fl_f = np.flatnonzero(self.bone[F[:, 0]] < 0)
+        pt = [_near(V[:nf], c, r.max(), np.arange(nf), np.arange(len(F))),
+              _near(V[nf:], c[fl_f], r.max(), np.arange(nf, len(V)), fl_f)]
+        pt = np.concatenate(pt)
+        pt = pt[self.patch[pt[:, 0]] != self.patch[F[pt[:, 1], 0]]]
+        mid = V[Ed].mean(axis=1)
+        half = 0.5 * np.linalg.norm(V[Ed[:, 1]] - V[Ed[:, 0]], axis=1)
+        fl_e = np.flatnonzero(self.bone[Ed[:, 0]] < 0)
+        ee = _near(mid[fl_e], mid, h + 2.0 * half.max(), fl_e, np.arange(len(Ed)))
+        pe = self.patch[Ed[:, 0]]
+        ee = ee[(pe[ee[:, 0]] != pe[ee[:, 1]]) & ((self.bone[Ed[ee[:, 1], 0]] < 0) <= (ee[:, 0] < ee[:, 1]))]
+        # (a pair of flesh edges is found from both sides: kept once, with the lower index first)
+        keep_pt, s_pt = self._active(V, self._pt_stencil(pt), bar.point_triangle_distance)
+        keep_ee, s_ee = self._active(V, self._ee_stencil(ee), bar.edge_edge_distance)
+        return pt[keep_pt], ee[keep_ee], s_pt[keep_pt], s_ee[keep_ee]
+
+    def _active(self, V, stencil, distance):
+        """Which pairs of ``stencil`` (P, 4) are within their activation distance at ``V``, and
+        their squared activation distances."""
+        if not len(stencil):
+            return np.zeros(0, bool), np.zeros(0)
+        s = distance(V[stencil])[0]
+        s_hat = self.activation(distance(self._eps_rest[stencil])[0])
+        return s < s_hat, s_hat
+
+    def activation(self, s_rest) -> np.ndarray:
+        """A pair's squared activation distance from its squared rest distance: ``dhat^2``, or
+        ``(rest_fraction d_rest)^2`` where that is smaller (the lips meet at the corners of the
+        mouth and nearly close at rest on every rig here, so a pair that is close at rest starts
+        pushing only once it has come ``rest_fraction`` of the way closer; the rest shape is
+        free of contact forces)."""
+        return np.minimum(self.dhat ** 2, self.rest_fraction ** 2 * np.asarray(s_rest, dtype=float))
 
     def _pt_stencil(self, pt):
         return np.column_stack([pt[:, 0], self.faces[pt[:, 1]]])  # (A, 4) surface vertices
@@ -209,30 +232,29 @@ class BarrierContact(ContactTerm):
     def _ee_stencil(self, ee):
         return np.column_stack([self.edges[ee[:, 0]], self.edges[ee[:, 1]]])  # (B, 4)
 
-    def _pt_distance(self, V, pt, derivatives: int = 0):
-        return bar.point_triangle_distance(V[self._pt_stencil(pt)], derivatives)
-
-    def _ee_distance(self, V, ee, derivatives: int = 0):
-        return bar.edge_edge_distance(V[self._ee_stencil(ee)], derivatives)
-
     # ------------------------------------------------------------------ the energy and its derivatives
     def _local(self, V, derivatives: int):
-        """Per pair: its stencil (P, 4) and its energy, gradient (P, 12) and Hessian (P, 12, 12)."""
-        pt, ee = self._pairs(V)
-        s_hat = self.dhat ** 2
+        """Per pair: its stencil (P, 4) and ``kappa`` times its energy, gradient (P, 12) and
+        Hessian (P, 12, 12)."""
+        pt, ee, h_pt, h_ee = self._pairs(V)
         out = []
         if len(pt):
-            d = self._pt_distance(V, pt, derivatives)
-            out.append((self._pt_stencil(pt), self._chain(bar.barrier(d[0], s_hat, derivatives), d)))
+            st = self._pt_stencil(pt)
+            d = bar.point_triangle_distance(V[st], derivatives)
+            out.append((st, _scaled(self._chain(bar.barrier(d[0], h_pt, derivatives), d), self.stiffness(h_pt))))
         if len(ee):
             st = self._ee_stencil(ee)
-            d = self._ee_distance(V, ee, derivatives)
-            b = self._chain(bar.barrier(d[0], s_hat, derivatives), d)
-            eps = bar.mollifier_threshold(self._eps_rest[st])
+            d = bar.edge_edge_distance(V[st], derivatives)
+            b = self._chain(bar.barrier(d[0], h_ee, derivatives), d)
             x = bar.edge_cross(V[st], derivatives)
-            m = self._chain(bar.mollifier(x[0], eps, derivatives), x)
-            out.append((st, _product(m, b)))
+            m = self._chain(bar.mollifier(x[0], bar.mollifier_threshold(self._eps_rest[st]), derivatives), x)
+            out.append((st, _scaled(_product(m, b), self.stiffness(h_ee))))
         return out
+
+    def stiffness(self, s_hat) -> np.ndarray:
+        """``kappa`` of pairs whose squared activation distance is ``s_hat``: each pushes with
+        ``force`` at half its activation distance (:func:`stiffness_for`)."""
+        return stiffness_for(np.sqrt(s_hat), self.force)
 
     @staticmethod
     def _chain(f, d):
@@ -247,14 +269,14 @@ class BarrierContact(ContactTerm):
 
     def energy(self, X) -> float:
         V = self.positions(X)
-        return float(self.kappa * sum(e[0].sum() for _, e in self._local(V, 0)))
+        return float(sum(e[0].sum() for _, e in self._local(V, 0)))
 
     def surface_gradient(self, X) -> np.ndarray:
         """``dE_c/dV`` on the collision surface's vertices (obstacles included), (V, 3)."""
         V = self.positions(X)
         g = np.zeros_like(V)
         for st, e in self._local(V, 1):
-            np.add.at(g, st, self.kappa * e[1].reshape(-1, 4, 3))
+            np.add.at(g, st, e[1].reshape(-1, 4, 3))
         return g
 
     def forces(self, X) -> np.ndarray:
@@ -269,7 +291,7 @@ class BarrierContact(ContactTerm):
         n = 3 * len(V)
         rows, cols, vals = [], [], []
         for st, e in self._local(V, 2):
-            H = self.kappa * e[2]
+            H = e[2]
             if psd:
                 H = bar.project_psd(H)
             dof = (3 * st[:, :, None] + np.arange(3)).reshape(-1, 12)
@@ -340,10 +362,23 @@ class BarrierContact(ContactTerm):
         """The smallest distance between two patches among the pairs within ``dhat`` (``inf``
         where none is), cm."""
         V = self.positions(X)
-        pt, ee = self._pairs(V)
-        s = [self._pt_distance(V, pt)[0]] if len(pt) else []
-        s += [self._ee_distance(V, ee)[0]] if len(ee) else []
-        return float(np.sqrt(np.concatenate(s).min())) if s else np.inf
+        pt, ee, _, _ = self._pairs(V)
+        s = [bar.point_triangle_distance(V[self._pt_stencil(pt)])[0], bar.edge_edge_distance(V[self._ee_stencil(ee)])[0]]
+        s = np.concatenate(s)
+        return float(np.sqrt(s.min())) if len(s) else np.inf
+
+
+def _near(points, centres, radius: float, point_ids, centre_ids) -> np.ndarray:
+    """Rows ``(point id, centre id)`` of every point within ``radius`` of a centre (a k-d tree)."""
+    if not len(points) or not len(centres):
+        return np.zeros((0, 2), np.int64)
+    near = cKDTree(points).sparse_distance_matrix(cKDTree(centres), radius, output_type="ndarray")
+    return np.column_stack([point_ids[near["i"]], centre_ids[near["j"]]]).astype(np.int64)
+
+
+def _scaled(parts, k):
+    """Each of (value, gradient, Hessian) times the per-pair factor ``k`` (P,)."""
+    return [p * k.reshape((-1,) + (1,) * (p.ndim - 1)) for p in parts]
 
 
 def _product(m, b):

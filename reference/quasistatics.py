@@ -78,6 +78,8 @@ class QuasistaticResult:
     controls: tuple = field(default=None, repr=False)  # (b, j) of a MuscleSimulation solve
     extra_activation: np.ndarray = field(default=None, repr=False)  # of that solve, if any
     pairing: object = field(default=None, repr=False)  # the contact pairs the answer was solved with
+    crossings: int = 0  # pairs of contact triangles that cut each other at X (ContactTerm.crossings)
+    start_fraction: float = 1.0  # how much of the warm start a crossing-free start kept (1: all of it)
 
     @property
     def residual(self) -> float:
@@ -163,11 +165,17 @@ class QuasistaticProblem:
     def _line_search(self, X, E, g, r, p, a, M):
         """Backtracking along ``p`` (``-g`` if ``p`` is not downhill) until the energy decreases
         enough (Armijo, ``c = 1e-4``), or, where the change is at round-off, the force does;
-        ``(X, E, alpha)`` of the accepted step, or None after 40 halvings."""
+        ``(X, E, alpha)`` of the accepted step, or None after 40 halvings.  With a contact term that
+        prevents crossing, the first trial is the collision-free fraction of the step
+        (``ContactTerm.max_step``), so no accepted state has two surfaces through each other."""
         slope = float(g @ p)
         if slope >= 0:  # not a descent direction: go downhill
             p, slope = -g, -float(g @ g)
         alpha = 1.0
+        if self.collisions is not None:  # no step may carry two surfaces through each other
+            dX = np.zeros_like(X)
+            dX.reshape(-1)[self.free_dofs] = p
+            alpha = min(1.0, self.collisions.max_step(X, dX))
         for _ in range(40):
             Xt = X.copy()
             Xt.reshape(-1)[self.free_dofs] += alpha * p
@@ -189,7 +197,8 @@ class QuasistaticProblem:
 
     def solve(self, X_C, a, M, X0=None, tol: float = 1e-7, max_iter: int = 50, psd="auto",
               raise_on_failure: bool = True, contact_updates: int = 10,
-              keep_factorisation: bool = False, exact_below: float = 0.1, contact_pairs=None) -> QuasistaticResult:
+              keep_factorisation: bool = False, exact_below: float = 0.1, contact_pairs=None,
+              anchor=None) -> QuasistaticResult:
         """Newton-Raphson with backtracking on the total energy.
 
         Parameters
@@ -260,6 +269,9 @@ class QuasistaticProblem:
             of solves: ``dX/dp`` is the derivative of the problem with the answer's pairs, and a
             vertex whose nearest triangle changes between two nearby solves is a jump that no
             derivative sees (the penalty uses the paired triangle's plane).
+        anchor : callable, optional
+            Returns a state ``(N, 3)`` whose contact surfaces do not cross, to start from when
+            ``X0`` crosses them (:meth:`_uncrossed`; the rest shape otherwise).
         """
         if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) or not tol >= 0:
             raise InputError(f"tol: expected a force tolerance >= 0, got {tol!r}")
@@ -267,6 +279,7 @@ class QuasistaticProblem:
             raise InputError(f"max_iter: expected a whole number >= 0, got {max_iter!r}")
         X = (self.fvm.X_rest if X0 is None else as_array("X0", X0, (self.N, 3))).copy()
         X[self.constrained] = as_array("X_C", X_C, (len(self.constrained), 3))
+        X, kept = self._uncrossed(X, anchor)
         self._last_solver, self._last_exact = None, False
         self._force_floor = 0.0  # the force's round-off at the last Newton matrix (_newton_direction)
         E = self._safe_energy(X, a, M)
@@ -348,10 +361,37 @@ class QuasistaticProblem:
             self._last_solver, self._last_exact = None, False
         elif settled is not None and settled[3] < it:
             message = "converged (the contact pairs chosen again at the answer, and converged again)"
+        if kept < 1.0:
+            message += (f" (the warm start crossed the contact surfaces: it started {kept:.1%} of the way to it from "
+                        f"a state that does not)")
         result = self._receipt(X, a, M, it, residuals, energies, message, tol, keep_factorisation)
+        result.start_fraction = kept
         if not result.converged and raise_on_failure:
             raise NotConvergedError(result)
         return result
+
+    def _uncrossed(self, X0, anchor):
+        """A start that crosses no contact surfaces, and how much of ``X0`` it keeps: ``X0`` itself
+        (1.0) where it does not cross; otherwise the straight path from a state that does not cross
+        (``anchor()``, or else the rest shape with the bones at ``X_C``) towards ``X0``, cut by
+        continuous collision detection where it first touches (``t`` of the way, ``t < 1``)."""
+        col = self.collisions
+        if col is None or not col.crossings(X0):
+            return X0, 1.0
+        tried = []
+        for name, make in (("the anchor", anchor), ("the rest shape", lambda: self.fvm.X_rest)):
+            if make is None:
+                continue
+            A = np.array(make(), dtype=float)
+            A[self.constrained] = X0[self.constrained]
+            n = col.crossings(A)
+            if n:
+                tried.append(f"{name} crosses at {n} triangle pair(s)")
+                continue
+            t = col.max_step(A, X0 - A)
+            return A + t * (X0 - A), t
+        raise InputError(f"the start crosses the contact surfaces at {col.crossings(X0)} triangle pair(s), and no "
+                         f"state to start from instead is free of crossings ({'; '.join(tried)})")
 
     @staticmethod
     def _project(psd, r, r0, exact_below, trust_exact, shortened=False) -> bool:
@@ -374,6 +414,7 @@ class QuasistaticProblem:
                                    min_J=float(J.min()), flattened=int((J < self.fvm.material.j_min).sum()),
                                    inverted=int((J <= 0).sum()))
         result.pairing = None if self.collisions is None else self.collisions.pairing()
+        result.crossings = 0 if self.collisions is None else int(self.collisions.crossings(X))
         if converged and keep_factorisation:
             # the exact H_UU at the answer; its solves reuse the last Newton factorisation (the
             # exact matrix one step earlier) by iterative refinement, to round-off, instead of
@@ -582,6 +623,11 @@ class MuscleSimulation:
             a = np.clip(a + as_array("extra_activation", extra_activation, a.shape), 0.0, 1.0)
         return self.anatomy.constrained_positions(j), a, self.muscles.targets(b, j)
 
+    def _anchor(self, j):
+        """A start for a solve whose warm start crosses the contact surfaces: the rig's neutral skin
+        with the jaw at ``j`` and the flesh filled in behind it (called only when needed)."""
+        return lambda: self.warm_start(np.zeros(self.rig.n_shapes), j)
+
     def _predict(self, base, b, j, X_C, a, M, starts=()) -> np.ndarray:
         """The previous converged state carried to the controls ``(b, j)``: moved by the change
         of the rig warm start, or any of ``starts`` (for example the tangent predictor
@@ -625,7 +671,7 @@ class MuscleSimulation:
             X_C, a, M = self.inputs(bs, js, extra)
             W_next = self.warm_start(bs, js)
             X0 = self._lowest_energy([X + (W_next - W), X], X_C, a, M)
-            result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, **kw)
+            result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, anchor=self._anchor(js), **kw)
             steps += result.iterations
             if result.converged:
                 if t >= 1.0:
@@ -683,7 +729,7 @@ class MuscleSimulation:
                 X0 = self.warm_start(b, j)
             elif warm != "rest":
                 raise InputError(f"warm must be 'rig', 'last' or 'rest', got {warm!r}")
-        result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, **kw)
+        result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, anchor=self._anchor(j), **kw)
         if not result.converged and continuation > 0:
             result = self._walk(b, j, base, continuation, extra, kw)
             if not result.converged and base is not None:
@@ -703,7 +749,7 @@ class MuscleSimulation:
 
 
 def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness: float = 200.0,
-                     clear_rig_shapes: bool = True, lips: str = "pairs"):
+                     clear_rig_shapes: bool = True, lips: str = "pairs", barrier=None):
     """Lip-lip contact between the skin triangles of the two lips, and two teeth proxies.
 
     Parameters
@@ -720,6 +766,13 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
     clear_rig_shapes : bool
         Move the teeth back until the rig's own shapes are clear of them (below); False places
         them from the rest shape alone (``benchmarks/bench_ict_evaluation.py`` compares the two).
+
+    lips : {"pairs", "smooth", "barrier"}
+        The lips' model: the paired-plane penalty (:class:`reference.collisions.LipContact`), the
+        moving-least-squares surface (:class:`~reference.collisions.SmoothLipContact`), or IPC's
+        barrier on the true distances between the lips' and the teeth's surfaces
+        (:class:`reference.contact.BarrierContact`, the teeth as the proxies' triangulated
+        surfaces; ``barrier``: its keyword arguments, ``dhat`` and ``force``).
 
     The teeth are ellipsoids behind the lips (upper: cranium, lower: jaw), across the mouth's
     width, pushed back until no flesh vertex is inside them at rest, and (for a model with
@@ -747,12 +800,12 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
     if lip_groups is None or triangles is None:
         raise InputError("default_contacts: the model names no 'lip_upper' / 'lip_lower' vertex groups (or has no "
                          "triangles); pass lip_groups and triangles")
-    if lips not in ("pairs", "smooth"):
-        raise InputError(f"default_contacts: lips must be 'pairs' or 'smooth', got {lips!r}")
+    if lips not in ("pairs", "smooth", "barrier"):
+        raise InputError(f"default_contacts: lips must be 'pairs', 'smooth' or 'barrier', got {lips!r}")
     up, lo = (np.asarray(g, np.int64) for g in lip_groups)
     tri_up, tri_lo = lip_triangles(triangles, up), lip_triangles(triangles, lo)
     lip_term = (LipContact(tri_up, tri_lo, stiffness, rest=anatomy.X) if lips == "pairs"
-                else SmoothLipContact(tri_up, tri_lo, anatomy.X, stiffness))
+                else SmoothLipContact(tri_up, tri_lo, anatomy.X, stiffness) if lips == "smooth" else None)
     X = anatomy.X
     mouth = np.concatenate([up, lo])
     centre = X[mouth].mean(axis=0)
@@ -760,7 +813,7 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
     is_free = np.ones(len(X), bool)
     is_free[anatomy.constrained] = False
     near = np.flatnonzero(is_free & (np.linalg.norm(X - centre, axis=1) < 2.5))
-    terms = [lip_term]
+    terms = [] if lip_term is None else [lip_term]
     shapes = _rig_skins(model, anatomy, near) if clear_rig_shapes else None
     for bone, dy in ((0, 0.45), (1, -0.45)):
         radii = np.array([0.55 * width, 0.45, 1.2])
@@ -772,6 +825,11 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
             proxy.c = proxy.c - [0.0, 0.0, 0.1]
         proxy.set_jaw(np.zeros(6))
         terms.append(proxy)
+    if lips == "barrier":  # the lips and the proxies' surfaces under one barrier (reference.contact)
+        from .contact import BarrierContact, ellipsoid_obstacle
+
+        obstacles = [ellipsoid_obstacle(p.c, 1.0 / np.diag(p.A), p.bone) for p in terms]
+        return Contacts(BarrierContact((tri_up, tri_lo), len(X), X, obstacles, anatomy.jaw_pivot, **(barrier or {})))
     return Contacts(*terms)
 
 
