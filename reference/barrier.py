@@ -89,54 +89,71 @@ def _cross_hessian(DA, DB) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- the three forms
-def _pp(z, DU):
-    """``|u|^2`` with ``u = DU z``: value, gradient, Hessian."""
+def _pp(z, derivatives, DU):
+    """``|u|^2`` with ``u = DU z``: value, gradient, Hessian (as many as ``derivatives`` asks)."""
     u = z @ DU.T
-    return np.einsum("pd,pd->p", u, u), 2.0 * u @ DU, np.broadcast_to(2.0 * DU.T @ DU, (len(z), 12, 12))
+    out = [np.einsum("pd,pd->p", u, u)]
+    if derivatives >= 1:
+        out.append(2.0 * u @ DU)
+    if derivatives >= 2:
+        out.append(np.broadcast_to(2.0 * DU.T @ DU, (len(z), 12, 12)))
+    return out
 
 
-def _pl(z, DU, DE):
+def _quotient(f, g, derivatives):
+    """``q = f / g`` from ``(f, grad f, Hess f)`` and ``(g, grad g, Hess g)``."""
+    q = f[0] / g[0]
+    out = [q]
+    if derivatives >= 1:
+        out.append((f[1] - q[:, None] * g[1]) / g[0][:, None])
+    if derivatives >= 2:
+        outer = np.einsum("pi,pj->pij", f[1], g[1])
+        out.append((f[2] - (outer + np.transpose(outer, (0, 2, 1))) / g[0][:, None, None]
+                    + 2.0 * q[:, None, None] * np.einsum("pi,pj->pij", g[1], g[1]) / g[0][:, None, None]
+                    - q[:, None, None] * g[2]) / g[0][:, None, None])
+    return out
+
+
+def _cross_form(a, b, DA, DB, derivatives):
+    """``c = a x b`` with ``a = DA z``, ``b = DB z``: ``c`` (P, 3), ``dc/dz`` (P, 3, 12) when asked."""
+    c = np.cross(a, b)
+    if derivatives == 0:
+        return c, None
+    return c, np.einsum("pab,bi->pai", -skew(b), DA) + np.einsum("pab,bi->pai", skew(a), DB)
+
+
+def _squared_norm(c, Jc, DA, DB, derivatives):
+    """``|c|^2`` of a cross product ``c = a x b`` and its derivatives."""
+    out = [np.einsum("pd,pd->p", c, c)]
+    if derivatives >= 1:
+        out.append(2.0 * np.einsum("pa,pai->pi", c, Jc))
+    if derivatives >= 2:
+        out.append(2.0 * np.einsum("pai,paj->pij", Jc, Jc) + 2.0 * np.einsum("pc,cij->pij", c, _cross_hessian(DA, DB)))
+    return out
+
+
+def _pl(z, derivatives, DU, DE):
     """``|u x e|^2 / |e|^2`` (the squared distance of a point to a line), ``u = DU z``, ``e = DE z``."""
     u, e = z @ DU.T, z @ DE.T
-    c = np.cross(u, e)
-    Jc = np.einsum("pab,bi->pai", -skew(e), DU) + np.einsum("pab,bi->pai", skew(u), DE)  # dc/dz (P, 3, 12)
-    f = np.einsum("pd,pd->p", c, c)
-    gf = 2.0 * np.einsum("pa,pai->pi", c, Jc)
-    Hf = 2.0 * np.einsum("pai,paj->pij", Jc, Jc) + 2.0 * np.einsum("pc,cij->pij", c, _cross_hessian(DU, DE))
-    g = np.einsum("pd,pd->p", e, e)
-    gg = 2.0 * e @ DE
-    Hg = 2.0 * DE.T @ DE
-    q = f / g
-    grad = gf / g[:, None] - q[:, None] * gg / g[:, None]
-    outer = np.einsum("pi,pj->pij", gf, gg)
-    hess = (Hf - (outer + np.transpose(outer, (0, 2, 1))) / g[:, None, None]
-            + 2.0 * q[:, None, None] * np.einsum("pi,pj->pij", gg, gg) / g[:, None, None]
-            - q[:, None, None] * Hg[None]) / g[:, None, None]
-    return q, grad, hess
+    c, Jc = _cross_form(u, e, DU, DE, derivatives)
+    g = [np.einsum("pd,pd->p", e, e), 2.0 * e @ DE, 2.0 * DE.T @ DE]
+    return _quotient(_squared_norm(c, Jc, DU, DE, derivatives), g, derivatives)
 
 
-def _plane(z, DU, D1, D2):
+def _plane(z, derivatives, DU, D1, D2):
     """``(u . n)^2 / |n|^2`` with ``n = e1 x e2`` (a point to a plane, or a line to a line)."""
     u, e1, e2 = z @ DU.T, z @ D1.T, z @ D2.T
-    n = np.cross(e1, e2)
-    Jn = np.einsum("pab,bi->pai", -skew(e2), D1) + np.einsum("pab,bi->pai", skew(e1), D2)  # dn/dz
-    t = np.einsum("pd,pd->p", u, n)  # u . n
-    gt = n @ DU + np.einsum("pa,pai->pi", u, Jn)
-    UN = np.einsum("ai,paj->pij", DU, Jn)
-    Ht = UN + np.transpose(UN, (0, 2, 1)) + np.einsum("pc,cij->pij", u, _cross_hessian(D1, D2))
-    g = np.einsum("pd,pd->p", n, n)
-    gg = 2.0 * np.einsum("pa,pai->pi", n, Jn)
-    Hg = 2.0 * np.einsum("pai,paj->pij", Jn, Jn) + 2.0 * np.einsum("pc,cij->pij", n, _cross_hessian(D1, D2))
-    q = t * t / g
-    # q = f / g with f = t^2: grad f = 2 t gt, Hess f = 2 gt gt^T + 2 t Ht
-    gf = 2.0 * t[:, None] * gt
-    Hf = 2.0 * np.einsum("pi,pj->pij", gt, gt) + 2.0 * t[:, None, None] * Ht
-    grad = gf / g[:, None] - q[:, None] * gg / g[:, None]
-    outer = np.einsum("pi,pj->pij", gf, gg)
-    hess = (Hf - (outer + np.transpose(outer, (0, 2, 1))) / g[:, None, None]
-            + 2.0 * q[:, None, None] * np.einsum("pi,pj->pij", gg, gg) / g[:, None, None]
-            - q[:, None, None] * Hg) / g[:, None, None]
-    return q, grad, hess
+    n, Jn = _cross_form(e1, e2, D1, D2, derivatives)
+    t = np.einsum("pd,pd->p", u, n)  # u . n, and f = t^2
+    f = [t * t]
+    if derivatives >= 1:
+        gt = n @ DU + np.einsum("pa,pai->pi", u, Jn)
+        f.append(2.0 * t[:, None] * gt)
+    if derivatives >= 2:
+        UN = np.einsum("ai,paj->pij", DU, Jn)
+        Ht = UN + np.transpose(UN, (0, 2, 1)) + np.einsum("pc,cij->pij", u, _cross_hessian(D1, D2))
+        f.append(2.0 * np.einsum("pi,pj->pij", gt, gt) + 2.0 * t[:, None, None] * Ht)
+    return _quotient(f, _squared_norm(n, Jn, D1, D2, derivatives), derivatives)
 
 
 def _evaluate(z, cases, forms, derivatives: int):
@@ -150,12 +167,13 @@ def _evaluate(z, cases, forms, derivatives: int):
         if not len(rows):
             continue
         zr = z[rows]
-        q, g, h = _pp(zr, D[0]) if kind == "pp" else _pl(zr, D[0], D[1]) if kind == "pl" else _plane(zr, *D)
-        s[rows] = q
+        form = _pp if kind == "pp" else _pl if kind == "pl" else _plane
+        parts = form(zr, derivatives, *(d for d in D if d is not None))
+        s[rows] = parts[0]
         if derivatives >= 1:
-            grad[rows] = g
+            grad[rows] = parts[1]
         if derivatives >= 2:
-            hess[rows] = h
+            hess[rows] = parts[2]
     return (s,) if derivatives == 0 else (s, grad) if derivatives == 1 else (s, grad, hess)
 
 
@@ -277,17 +295,8 @@ _DEA, _DEB = _S[1] - _S[0], _S[3] - _S[2]
 def edge_cross(z, derivatives: int = 0):
     """``x = |e_a x e_b|^2`` of each edge pair (P, 4, 3), with its gradient and Hessian."""
     z = np.asarray(z, dtype=float).reshape(-1, 12)
-    ea, eb = z @ _DEA.T, z @ _DEB.T
-    c = np.cross(ea, eb)
-    x = np.einsum("pd,pd->p", c, c)
-    if derivatives == 0:
-        return (x,)
-    Jc = np.einsum("pab,bi->pai", -skew(eb), _DEA) + np.einsum("pab,bi->pai", skew(ea), _DEB)
-    gx = 2.0 * np.einsum("pa,pai->pi", c, Jc)
-    if derivatives == 1:
-        return x, gx
-    Hx = 2.0 * np.einsum("pai,paj->pij", Jc, Jc) + 2.0 * np.einsum("pc,cij->pij", c, _cross_hessian(_DEA, _DEB))
-    return x, gx, Hx
+    c, Jc = _cross_form(z @ _DEA.T, z @ _DEB.T, _DEA, _DEB, derivatives)
+    return tuple(_squared_norm(c, Jc, _DEA, _DEB, derivatives))
 
 
 def mollifier(x, eps_x, derivatives: int = 0):

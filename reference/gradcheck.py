@@ -196,7 +196,8 @@ def check_jacobian(f: Callable, jac, x: np.ndarray, tol: float = 1e-6,
             errors[h] = relative_error(J, approx)
         else:
             errors[h] = relative_error(expected, numerical_directional(f, x, D, h))
-    best = min(errors, key=errors.get)
+    best = min(errors, key=lambda h: errors[h] if np.isfinite(errors[h]) else np.inf)  # a step past a
+    # singularity (a barrier's pole) gives NaN: it is one of the sweep's steps, not the answer
     return GradCheckResult(errors[best] <= tol, errors[best], best, errors, tol)
 
 

@@ -725,6 +725,12 @@ class MuscleSimulation:
         if X0 is None:
             if warm == "last" and base is not None:
                 X0 = self._predict(base, b, j, X_C, a, M, starts)
+                col = self.problem.collisions
+                if col is not None and col.crossings(X0):
+                    # a carried start that crosses would be cut on its own path to a start that
+                    # depends on the last state; the rig's (cut on the path from the neutral) does not,
+                    # and pressed lips have more than one balance (two on the tiny face, 0.2 mm apart)
+                    X0 = self.warm_start(b, j)
             elif warm in ("rig", "last"):
                 X0 = self.warm_start(b, j)
             elif warm != "rest":
