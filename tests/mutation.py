@@ -143,6 +143,8 @@ def _scaled(value, key=None):
         return tuple(s(v) if i == int(key) else v for i, v in enumerate(value))
     if isinstance(value, dict):
         return {k: s(v) if k == key else v for k, v in value.items()}
+    if key.isdigit():  # a function that returns its value alone when no derivative is asked for
+        return s(value) if int(key) == 0 else value
     raise TypeError(f"cannot scale item {key!r} of a {type(value).__name__}")
 
 
