@@ -503,3 +503,220 @@ def adjoint(r, **i):
     X, a, grad, hess, grad_a, U = _solved(i)
     lam = spla.spsolve(hess(X, a)[U][:, U].tocsc(), np.asarray(r)[U])
     return -grad_a(X, a)[U].T @ lam
+
+
+# ----------------------------------------------------------------------------- the barrier contact
+# IPC's barrier between patches (reference/contact.py's contract), written again: every pair of
+# primitives of two patches found by brute force, its closest feature chosen as the smallest of
+# the candidate distances that are valid, the distance of that feature in jnp, and every
+# derivative by autodiff of the pair's energy in its 12 coordinates.
+def _pp2(z, a, b):
+    u = z[a] - z[b]
+    return u @ u
+
+
+def _pl2(z, p, e0, e1):
+    u, e = z[p] - z[e0], z[e1] - z[e0]
+    c = jnp.cross(u, e)
+    return (c @ c) / (e @ e)
+
+
+def _plane2(u, e1, e2):
+    n = jnp.cross(e1, e2)
+    t = u @ n
+    return t * t / (n @ n)
+
+
+# the features of a point-triangle pair (z = p, t0, t1, t2) and of an edge-edge pair (a0, a1, b0, b1)
+_PT = [lambda z: _pp2(z, 0, 1), lambda z: _pp2(z, 0, 2), lambda z: _pp2(z, 0, 3),
+       lambda z: _pl2(z, 0, 1, 2), lambda z: _pl2(z, 0, 2, 3), lambda z: _pl2(z, 0, 3, 1),
+       lambda z: _plane2(z[0] - z[1], z[2] - z[1], z[3] - z[1])]
+_EE = [lambda z: _pp2(z, 0, 2), lambda z: _pp2(z, 0, 3), lambda z: _pp2(z, 1, 2), lambda z: _pp2(z, 1, 3),
+       lambda z: _pl2(z, 2, 0, 1), lambda z: _pl2(z, 3, 0, 1), lambda z: _pl2(z, 0, 2, 3), lambda z: _pl2(z, 1, 2, 3),
+       lambda z: _plane2(z[0] - z[2], z[1] - z[0], z[3] - z[2])]
+
+
+def _segment_t(p, a, b):
+    e = b - a
+    return np.einsum("pd,pd->p", p - a, e) / np.einsum("pd,pd->p", e, e)
+
+
+def _pt_feature(z):
+    """Per pair (P, 4, 3): the index into _PT of the nearest feature, and its squared distance."""
+    p, t = z[:, 0], z[:, 1:]
+    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    cand = np.full((len(z), 7), np.inf)
+    for k in range(3):
+        cand[:, k] = np.sum((p - t[:, k]) ** 2, 1)
+        a, b = t[:, k], t[:, (k + 1) % 3]
+        s = _segment_t(p, a, b)
+        r = p - a - s[:, None] * (b - a)
+        cand[:, 3 + k] = np.where((s > 0) & (s < 1), np.sum(r * r, 1), np.inf)
+    # inside: the projection is on the inner side of all three edges
+    inside = np.ones(len(z), bool)
+    for k in range(3):
+        a, b = t[:, k], t[:, (k + 1) % 3]
+        inside &= np.einsum("pd,pd->p", np.cross(b - a, p - a), n) >= 0
+    cand[:, 6] = np.where(inside, np.einsum("pd,pd->p", p - t[:, 0], n) ** 2 / np.sum(n * n, 1), np.inf)
+    k = np.argmin(cand, 1)
+    return k, cand[np.arange(len(z)), k]
+
+
+def _ee_feature(z):
+    a0, a1, b0, b1 = z[:, 0], z[:, 1], z[:, 2], z[:, 3]
+    cand = np.full((len(z), 9), np.inf)
+    for k, (x, y) in enumerate(((a0, b0), (a0, b1), (a1, b0), (a1, b1))):
+        cand[:, k] = np.sum((x - y) ** 2, 1)
+    for k, (p, e0, e1) in enumerate(((b0, a0, a1), (b1, a0, a1), (a0, b0, b1), (a1, b0, b1))):
+        s = _segment_t(p, e0, e1)
+        r = p - e0 - s[:, None] * (e1 - e0)
+        cand[:, 4 + k] = np.where((s > 0) & (s < 1), np.sum(r * r, 1), np.inf)
+    ea, eb, w = a1 - a0, b1 - b0, a0 - b0
+    A, B, C = np.sum(ea * ea, 1), np.sum(ea * eb, 1), np.sum(eb * eb, 1)
+    D, E = np.sum(ea * w, 1), np.sum(eb * w, 1)
+    den = A * C - B * B
+    ok = den > 1e-20 * A * C
+    sa = np.where(ok, (B * E - C * D) / np.where(ok, den, 1), -1)
+    sb = np.where(ok, (A * E - B * D) / np.where(ok, den, 1), -1)
+    n = np.cross(ea, eb)
+    line = np.einsum("pd,pd->p", w, n) ** 2 / np.where(ok, np.sum(n * n, 1), 1)
+    cand[:, 8] = np.where(ok & (sa > 0) & (sa < 1) & (sb > 0) & (sb < 1), line, np.inf)
+    k = np.argmin(cand, 1)
+    return k, cand[np.arange(len(z)), k]
+
+
+def _barrier_fn(s, s_hat):
+    return jnp.where(s < s_hat, -(s - s_hat) ** 2 * jnp.log(s / s_hat), 0.0)
+
+
+def _kappa(dhat, force):
+    """The stiffness that makes one pair push with ``force`` at half its activation distance."""
+    d = dhat / 2.0
+    slope = jax.grad(lambda x: _barrier_fn(x * x, dhat * dhat))(d)
+    return force / abs(float(slope))
+
+
+def _mollifier(x, eps):
+    return jnp.where(x < eps, (2.0 - x / eps) * x / eps, 1.0)
+
+
+def _pair_energy(kind, feature):
+    forms = _PT if kind == "pt" else _EE
+
+    def energy(z, s_hat, kappa, eps):
+        s = forms[feature](z)
+        e = kappa * _barrier_fn(s, s_hat)
+        if kind == "ee":
+            c = jnp.cross(z[1] - z[0], z[3] - z[2])
+            e = e * _mollifier(c @ c, eps)
+        return e
+    return energy
+
+
+@functools.lru_cache(maxsize=None)
+def _pair_fns(kind, feature):
+    e = _pair_energy(kind, feature)
+    return (jax.jit(jax.vmap(e)), jax.jit(jax.vmap(jax.grad(e))), jax.jit(jax.vmap(jax.hessian(e))))
+
+
+def _surface(i):
+    """The collision surface: vertices at X (flesh, then obstacles at the jaw), triangles, each
+    vertex's patch and whether it is an obstacle, and the surface at rest."""
+    X, rest = np.asarray(i["X"], float), np.asarray(i["rest"], float)
+    tri = np.asarray(i["triangles"], np.int64)
+    flesh = np.unique(tri)
+    local = np.full(len(X), -1)
+    local[flesh] = np.arange(len(flesh))
+    P = np.asarray(i["obstacle_points"], float)
+    R = np.asarray(_rotation(jnp.asarray(i["j"][:3], dtype=float)))
+    pivot = np.asarray(i["pivot"], float)
+    moved = (P - pivot) @ R.T + pivot + np.asarray(i["j"][3:], float)
+    bone = np.asarray(i["obstacle_bone"])
+    Pj = np.where(bone[:, None] == 1, moved, P)
+    nf = len(flesh)
+    F = np.vstack([local[tri], np.asarray(i["obstacle_triangles"], np.int64) + nf])
+    vpatch = np.zeros(nf + len(P), np.int64)
+    vpatch[local[tri].reshape(-1)] = np.repeat(np.asarray(i["patch"]), 3)
+    offset = int(np.max(i["patch"])) + 1
+    vpatch[(np.asarray(i["obstacle_triangles"]) + nf).reshape(-1)] = np.repeat(np.asarray(i["obstacle_patch"]) + offset, 3)
+    obstacle = np.arange(nf + len(P)) >= nf
+    return flesh, np.vstack([X[flesh], Pj]), np.vstack([rest[flesh], P]), F, vpatch, obstacle
+
+
+def _edges(F):
+    e = np.sort(np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), 1)
+    return np.unique(e, axis=0)
+
+
+def _active_pairs(V, V0, F, vpatch, obstacle, dhat, rest_fraction):
+    """Every point-triangle and edge-edge pair of two patches (not both obstacles) within its
+    activation distance: ``[(kind, stencil (P, 4), feature (P,), s_hat (P,))]``."""
+    out = []
+    E = _edges(F)
+    v, f = np.meshgrid(np.arange(len(V)), np.arange(len(F)), indexing="ij")
+    v, f = v.ravel(), f.ravel()
+    keep = (vpatch[v] != vpatch[F[f, 0]]) & ~(obstacle[v] & obstacle[F[f, 0]])
+    pt = np.column_stack([v[keep], F[f[keep]]])
+    a, b = np.triu_indices(len(E), 1)
+    keep = (vpatch[E[a, 0]] != vpatch[E[b, 0]]) & ~(obstacle[E[a, 0]] & obstacle[E[b, 0]])
+    ee = np.column_stack([E[a[keep]], E[b[keep]]])
+    for kind, st, feature in (("pt", pt, _pt_feature), ("ee", ee, _ee_feature)):
+        k, s = feature(V[st])
+        _, s0 = feature(V0[st])
+        s_hat = np.minimum(dhat * dhat, rest_fraction ** 2 * s0)
+        on = s < s_hat
+        out.append((kind, st[on], k[on], s_hat[on]))
+    return out
+
+
+def _barrier_parts(i, V, derivatives=2):
+    """Energy, surface gradient (3V,) and surface Hessian (3V, 3V) dense of the barrier at V."""
+    flesh, _, V0, F, vpatch, obstacle = _surface(i)
+    dhat, force, rf = float(i["dhat"]), float(i["force"]), float(i["rest_fraction"])
+    e, g, H = 0.0, np.zeros(V.size), np.zeros((V.size, V.size)) if derivatives > 1 else None
+    for kind, st, feature, s_hat in _active_pairs(V, V0, F, vpatch, obstacle, dhat, rf):
+        for k in np.unique(feature):
+            rows = feature == k
+            z = jnp.asarray(V[st[rows]])
+            sh = jnp.asarray(s_hat[rows])
+            kap = jnp.asarray([_kappa(np.sqrt(x), force) for x in s_hat[rows]])
+            za = V0[st[rows]]
+            eps = 1e-3 * np.sum((za[:, 1] - za[:, 0]) ** 2, 1) * np.sum((za[:, 3] - za[:, 2]) ** 2, 1)
+            fe, fg, fh = _pair_fns(kind, int(k))
+            e += float(jnp.sum(fe(z, sh, kap, jnp.asarray(eps))))
+            dof = (3 * st[rows][:, :, None] + np.arange(3)).reshape(-1, 12)
+            np.add.at(g, dof, np.asarray(fg(z, sh, kap, jnp.asarray(eps))).reshape(-1, 12))
+            if derivatives > 1:
+                h = np.asarray(fh(z, sh, kap, jnp.asarray(eps))).reshape(-1, 12, 12)
+                np.add.at(H, (dof[:, :, None], dof[:, None, :]), h)
+    return flesh, e, g, H
+
+
+def _on_flesh(i, flesh, g, H=None):
+    N = len(i["X"]) if "X" in i else len(i["rest"])
+    n = 3 * len(flesh)
+    dof = (3 * flesh[:, None] + np.arange(3)).reshape(-1)
+    f = np.zeros(3 * N)
+    f[dof] = g[:n]
+    if H is None:
+        return f
+    out = np.zeros((3 * N, 3 * N))
+    out[np.ix_(dof, dof)] = H[:n, :n]
+    return f, out
+
+
+def barrier_energy(**i):
+    _, V, *_ = _surface(i)
+    return np.array([_barrier_parts(i, V, 1)[1]])
+
+
+def barrier_forces(**i):
+    _, V, *_ = _surface(i)
+    flesh, _, g, _ = _barrier_parts(i, V, 1)
+    return -_on_flesh(i, flesh, g).reshape(-1, 3)
+
+
+def barrier_hessian(**i):
+    _, V, *_ = _surface(i)
+    flesh, _, g, H = _barrier_parts(i, V, 2)
+    return _on_flesh(i, flesh, g, H)[1]

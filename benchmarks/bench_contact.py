@@ -16,6 +16,7 @@ direction, solved from that answer (``warm="last"`` with the tangent start, as
   intersection test of the triangles, not the penalty's own distances).
 
     python benchmarks/bench_contact.py [--model small] [--json out.json]
+    python benchmarks/bench_contact.py --ict ../shared/ict_face/ict_face.npz --json ict.json   # an hour
 """
 
 from __future__ import annotations
@@ -46,25 +47,52 @@ def _timed_solve(sim, b, j, **kw):
     return res, time.perf_counter() - t
 
 
-def measure(model_name: str, lips: str, poses, step: float, tol: float) -> list[dict]:
+ICT_POSES = {  # the ICT rig (with every expression): lips pressed, the mouth closed over an open jaw, a smile
+    "press": {"mouthPress_L": 1.0, "mouthPress_R": 1.0},
+    "close_open": {"mouthClose": 1.0, "jawOpen": 1.0},
+    "roll_lower": {"mouthRollLower": 1.0},
+    "smile": {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0},
+}
+
+
+def stylised(model_name: str, poses):
+    """The stylised face's model, anatomy, rig, simulation options and ``{pose: (b, j)}``."""
     model = io.load_default(model_name)
     a, r = anatomy.Anatomy.from_model(model), rig.Rig.from_model(model)
-    sim = qs.MuscleSimulation(a, r, collisions=qs.default_contacts(a, model, lips=lips))
+    controls = {}
+    for name in poses:
+        weights, j = POSES[name]
+        controls[name] = (r.weights(**weights), np.array(j, dtype=float))
+    return model, a, r, {}, controls
+
+
+def ict_face(path, poses):
+    """The ICT rig (every expression kept) in the real-rig path's anatomy (volumetric flesh, the
+    floor of the mouth's muscles, the skin's plate), as :func:`reference.heldout.make_heldout`."""
+    from reference import builder, heldout, ict, volumetric
+
+    model = ict.from_ict(path)
+    a = volumetric.build_volumetric(model, muscles=builder.WITH_FLOOR_OF_MOUTH)
+    r = rig.Rig.from_model(model)
+    return model, a, r, {"skin_bending": heldout.SKIN_BENDING}, {p: ict.controls(model, **ICT_POSES[p]) for p in poses}
+
+
+def measure(label: str, setup, lips: str, step: float, tol: float, max_iter: int = 50) -> list[dict]:
+    model, a, r, options, controls = setup
+    sim = qs.MuscleSimulation(a, r, collisions=qs.default_contacts(a, model, lips=lips), **options)
     probe = qs.default_contacts(a, model, lips="barrier").terms[0]  # the same yardstick for both models
     rng = np.random.default_rng(0)
     rows = []
-    for name in poses:
-        weights, j = POSES[name]
-        b, j = r.weights(**weights), np.array(j, dtype=float)
+    for name, (b, j) in controls.items():
         sim.last = None
-        res, seconds = _timed_solve(sim, b, j, tol=tol, keep_factorisation=True)
+        res, seconds = _timed_solve(sim, b, j, tol=tol, keep_factorisation=True, max_iter=max_iter)
         probe.set_jaw(j)
         H = sim.problem.hessian(res.X, sim.inputs(b, j)[1], psd=False)
         U = sim.problem.free_dofs
         t = time.perf_counter()
         SPDSolver(H[U][:, U]).close()
         factor = time.perf_counter() - t
-        row = {"model": model_name, "lips": lips, "pose": name, "converged": bool(res.converged),
+        row = {"model": label, "lips": lips, "pose": name, "converged": bool(res.converged),
                "newton": int(res.iterations), "seconds": seconds,
                "seconds_per_step": seconds / max(res.iterations, 1), "factorisation": factor,
                "min_distance_mm": 10.0 * probe.min_distance(res.X), "crossings": int(probe.crossings(res.X)),
@@ -73,11 +101,11 @@ def measure(model_name: str, lips: str, poses, step: float, tol: float) -> list[
             d = rng.uniform(-1.0, 1.0, r.n_shapes) * (b > 0)
             b2 = np.clip(b + step * d, 0.0, None)
             tangent = res.X + Sensitivity(sim, res, b, j).jvp(np.concatenate([b2 - b, np.zeros(6)])).reshape(-1, 3)
-            trial, trial_seconds = _timed_solve(sim, b2, j, tol=tol, warm="last", starts=[tangent])
+            trial, trial_seconds = _timed_solve(sim, b2, j, tol=tol, warm="last", starts=[tangent], max_iter=max_iter)
             row.update(trial_newton=int(trial.iterations), trial_seconds=trial_seconds, trial_converged=bool(trial.converged),
                        trial_crossings=int(probe.crossings(trial.X)))
         rows.append(row)
-        print(f"| {model_name} | {name} | {lips} | {row['newton']} | {seconds:.1f} | {row['seconds_per_step']:.2f} | "
+        print(f"| {label} | {name} | {lips} | {row['newton']} | {seconds:.1f} | {row['seconds_per_step']:.2f} | "
               f"{factor:.2f} | {row['min_distance_mm']:.3f} | {row['crossings']} | {row.get('trial_newton', '-')} |",
               flush=True)
     return rows
@@ -86,20 +114,27 @@ def measure(model_name: str, lips: str, poses, step: float, tol: float) -> list[
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", default="small", choices=("tiny", "small"))
-    p.add_argument("--poses", default=",".join(POSES), help="comma-separated, of: " + ", ".join(POSES))
+    p.add_argument("--ict", default=None, help="the ICT rig's ict_face.npz: measure it instead (minutes a solve)")
+    p.add_argument("--poses", default=None, help="comma-separated, of: " + ", ".join(POSES) + " (the stylised face) "
+                   "or " + ", ".join(ICT_POSES) + " (--ict); default all")
     p.add_argument("--step", type=float, default=0.02, help="the trial point's move of the controls")
     p.add_argument("--tol", type=float, default=1e-9)
     p.add_argument("--json", default=None, help="write the rows here")
     args = p.parse_args(argv)
-    poses = [s for s in args.poses.split(",") if s]
-    unknown = [s for s in poses if s not in POSES]
+    known = ICT_POSES if args.ict else POSES
+    poses = [s for s in (args.poses or ",".join(known)).split(",") if s]
+    unknown = [s for s in poses if s not in known]
     if unknown:
-        p.error(f"--poses: unknown {', '.join(unknown)} (known: {', '.join(POSES)})")
+        p.error(f"--poses: unknown {', '.join(unknown)} (known: {', '.join(known)})")
+    if args.ict and not __import__("os").path.isfile(args.ict):
+        p.error(f"--ict: no file {args.ict}")
     print("| model | pose | lips | Newton steps | seconds | s / step | factorisation (s) | min distance (mm) | "
           "crossing triangle pairs | trial point's Newton steps |\n|---|---|---|---|---|---|---|---|---|---|")
+    setup = ict_face(args.ict, poses) if args.ict else stylised(args.model, poses)
+    label = "ict" if args.ict else args.model
     rows = []
     for lips in ("pairs", "barrier"):
-        rows += measure(args.model, lips, poses, args.step, args.tol)
+        rows += measure(label, setup, lips, args.step, args.tol)
     if args.json:
         machine = {"cpus": __import__("os").cpu_count(), "python": platform.python_version(),
                    "numpy": np.__version__, "machine": platform.machine()}

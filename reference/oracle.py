@@ -42,6 +42,22 @@ function                   arguments                                            
                            j (6,)  (the skin's thin plate of ``bending``: ``D/2 sum
                            u^T L^T M^-1 L u``, ``u = x - x_ref(j)``)
 ``bending_hessian``        same                                                         (3N, 3N) dense
+``barrier_energy``         X (N,3), rest (N,3), triangles (F,3) flesh triangles,        (1,)
+                           patch (F,) their patch, obstacle_points (n,3) in the bones'
+                           rest frames, obstacle_triangles (m,3) into them,
+                           obstacle_patch (m,), obstacle_bone (n,) 0 or 1, pivot (3,),
+                           j (6,), dhat, force, rest_fraction  (IPC's barrier between
+                           patches, :mod:`contact`: every point-triangle and edge-edge
+                           pair of two patches, not both obstacles, within its
+                           activation distance; a backend finds its own candidates)
+``barrier_forces``         same                                                         f (N, 3)
+``barrier_hessian``        same                                                         (3N, 3N) dense
+``face_solve``             the ``quasistatic_solve`` inputs, the ``barrier_energy``     X (N, 3)
+                           inputs but ``X``, and X_start (N,3), a start free of
+                           crossings (Eq. 6 with the lips' and teeth's contact: the
+                           minimiser Newton reaches from X_start, every step cut to
+                           its collision-free length)
+``face_dX_da``             same (at the solved state, through the barrier's Hessian)    (3N, M)
 ``projected_stiffness``    as ``energy_density``: the isotropic part of ``dP/dF`` and   (T, 3, 3, 3, 3)
                            the fibre part, each with its negative eigenvalues (as a
                            symmetric 9 x 9 matrix) set to zero, then summed
@@ -109,12 +125,15 @@ CONDITION = {"rig_evaluate": 1e3, "rig_jacobian": 1e3, "energy_density": 1e4, "f
              "sh_basis": 1e3, "tracks_forces": 1e3, "lip_forces": 1e4, "lip_hessian": 1e5,
              "teeth_forces": 1e3, "teeth_hessian": 1e3, "bending_forces": 1e4, "bending_hessian": 1e4,
              "projected_stiffness": 1e5, "dirichlet_solve": 1e5,
+             "barrier_energy": 1e4, "barrier_forces": 1e5, "barrier_hessian": 1e6,
              "curve_lengths": 1e3, "activations": 1e3, "quasistatic_solve": 1e5, "dX_da": 1e5, "adjoint": 1e5,
+             "face_solve": 1e5, "face_dX_da": 1e5,
              "render_image": 1e3, "render_depth": 1e3, "render_dI_dx": 1e5, "render_dI_dalbedo": 1e3,
              "render_dI_dgamma": 1e3, "pyramid": 1e3}
 CONTRACT = tuple(CONDITION)
 SOLVE_TOL = 1e-10  # the reference's Newton stopping rule, max |f_free| (kPa cm^2)
-SOLVE_RTOL = {"quasistatic_solve": 1e-7, "dX_da": 1e-6, "adjoint": 1e-6}  # floors of the iterative ones
+SOLVE_RTOL = {"quasistatic_solve": 1e-7, "dX_da": 1e-6, "adjoint": 1e-6,  # floors of the iterative ones
+              "face_solve": 1e-7, "face_dX_da": 1e-6}
 
 
 @dataclass
@@ -219,6 +238,50 @@ def _projected_stiffness(F, d, a, material):
     return out
 
 
+def _barrier(i):
+    """The barrier contact of a case: its flesh patches and its obstacles, grouped by label."""
+    from .contact import BarrierContact, Obstacle
+
+    tri, patch = np.asarray(i["triangles"], np.int64), np.asarray(i["patch"])
+    points, otri = np.asarray(i["obstacle_points"], float), np.asarray(i["obstacle_triangles"], np.int64)
+    obstacles = []
+    for label in np.unique(i["obstacle_patch"]):
+        t = otri[np.asarray(i["obstacle_patch"]) == label]
+        used = np.unique(t)
+        local = np.full(len(points), -1)
+        local[used] = np.arange(len(used))
+        obstacles.append(Obstacle(points[used], local[t], int(np.asarray(i["obstacle_bone"])[used[0]])))
+    term = BarrierContact([tri[patch == k] for k in np.unique(patch)], len(i["rest"]), i["rest"], obstacles,
+                          i["pivot"], float(i["dhat"]), float(i["force"]), float(i["rest_fraction"]))
+    term.set_jaw(i["j"])
+    return term
+
+
+def _face_solved(i):
+    """The face case's problem with its contact, and its answer from ``X_start``."""
+    from .collisions import Contacts
+
+    problem = _problem(i)
+    problem.collisions = Contacts(_barrier(i))
+    key = _inputs_hash(i)
+    if key not in _SOLVED:
+        result = problem.solve(np.asarray(i["X_fixed"], float), np.asarray(i["a"], float), i["track_targets"],
+                               X0=i["X_start"], tol=SOLVE_TOL, max_iter=100)
+        _SOLVED.clear()
+        _SOLVED[key] = result.X
+    return problem, _SOLVED[key].copy()
+
+
+def _face_dX_da(i):
+    from .linalg import SPDSolver
+
+    problem, X = _face_solved(i)
+    U = problem.free_dofs
+    out = np.zeros((3 * problem.N, len(i["a"])))
+    out[U] = SPDSolver(problem.hessian(X, i["a"])[U][:, U]).solve(problem.fvm.active_forces(X)[U])
+    return out
+
+
 def _teeth(i):
     from .collisions import TeethProxy
 
@@ -274,6 +337,11 @@ def _reference_functions() -> dict[str, Callable]:
             poisson.laplacian(X, tets), fixed).solve(values),
         "curve_lengths": lambda C, offsets: muscles.curve_lengths(np.asarray(C, float), offsets),
         "activations": lambda L, L0, L1: activation.activation(L, L0, L1, "smooth"),
+        "barrier_energy": lambda **i: np.array([_barrier(i).energy(np.asarray(i["X"], dtype=float))]),
+        "barrier_forces": lambda **i: _barrier(i).forces(np.asarray(i["X"], dtype=float)),
+        "barrier_hessian": lambda **i: _barrier(i).hessian(np.asarray(i["X"], dtype=float)).toarray(),
+        "face_solve": lambda **i: _face_solved(i)[1],
+        "face_dX_da": lambda **i: _face_dX_da(i),
         "quasistatic_solve": lambda **i: _solved(i)[1],
         "dX_da": lambda **i: _dX_da(i),
         "adjoint": lambda **i: _dX_da(i).T @ np.asarray(i["r"], dtype=float),
@@ -439,6 +507,7 @@ def _more_cases(model, anat, rig, mesh, track_vertices, rng) -> list[Case]:
     out.append(Case("quasistatic_solve/tiny_jaw_open", "quasistatic_solve", solve))
     out.append(Case("dX_da/tiny_jaw_open", "dX_da", solve))
     out.append(Case("adjoint/tiny_jaw_open", "adjoint", {**solve, "r": rng.standard_normal(3 * len(anat.X))}))
+    out += _contact_cases(model, anat, rig, solve)
     cam = Camera.facing(model.neutral, width=32, height=24)
     render = {"camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "R": cam.R, "t": cam.t,
                          "width": np.int64(cam.width), "height": np.int64(cam.height)},
@@ -456,6 +525,73 @@ def _more_cases(model, anat, rig, mesh, track_vertices, rng) -> list[Case]:
     long_fibres["d"] = 2.0 * long_fibres["d"]
     out.append(Case("energy_density/refuse_fibre_not_unit", "energy_density", long_fibres, refuse=True))
     return out
+
+
+def _sheets() -> dict:
+    """Two sheets of flesh triangles pressed together over a third, carried by a jaw turned a
+    little: point-triangle and edge-edge pairs of every kind, some pairs close at rest."""
+    rng = np.random.default_rng(11)
+
+    def grid(n, z, offset=0):
+        g = np.linspace(0, 1, n)
+        P = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+        i = np.arange(n * n).reshape(n, n)
+        a, b, c, d = i[:-1, :-1].ravel(), i[1:, :-1].ravel(), i[1:, 1:].ravel(), i[:-1, 1:].ravel()
+        return np.column_stack([P, np.full(n * n, z)]), np.vstack([np.column_stack([a, b, c]),
+                                                                   np.column_stack([a, c, d])]) + offset
+
+    P1, T1 = grid(5, 0.0)
+    P2, T2 = grid(4, 0.15, 25)
+    rest = np.vstack([P1, P2])
+    X = rest.copy()
+    X[25:, 2] -= 0.08
+    X += rng.normal(scale=0.01, size=X.shape)
+    P3, T3 = grid(3, -0.06)
+    return {"X": X, "rest": rest, "triangles": np.vstack([T1, T2]), "patch": np.repeat([0, 1], [len(T1), len(T2)]),
+            "obstacle_points": P3, "obstacle_triangles": T3, "obstacle_patch": np.zeros(len(T3), np.int64),
+            "obstacle_bone": np.ones(len(P3), np.int64), "pivot": np.array([0.5, 0.5, -2.0]),
+            "j": np.array([0.01, 0.01, 0.0, 0.0, 0.0, 0.01]), "dhat": 0.1, "force": 1.0, "rest_fraction": 0.5}
+
+
+def _contact_cases(model, anat, rig, solve) -> list[Case]:
+    """The barrier on sheets and on the tiny face's pressed lips (with the teeth's surfaces), and
+    the whole face's solve with contact and its sensitivities."""
+    from .quasistatics import MuscleSimulation, default_contacts
+
+    out = [Case(f"{fn}/sheets", fn, _sheets()) for fn in ("barrier_energy", "barrier_forces", "barrier_hessian")]
+    contacts = default_contacts(anat, model, lips="barrier")
+    term = contacts.terms[0]
+    n = term.n_flesh
+    flesh_patch = term.patch[term.faces[:, 0]]
+    lips = term.bone[term.faces[:, 0]] < 0
+    surface = {"rest": anat.X, "triangles": term.flesh[term.faces[lips]], "patch": flesh_patch[lips],
+               "obstacle_points": term._obstacle_rest, "obstacle_triangles": term.faces[~lips] - n,
+               "obstacle_patch": flesh_patch[~lips], "obstacle_bone": term.bone[n:], "pivot": term.pivot,
+               "dhat": term.dhat, "force": term.force, "rest_fraction": term.rest_fraction}
+    sim = MuscleSimulation(anat, rig, collisions=contacts)
+    j = np.array([0.02, 0.0, 0.0, 0.0, 0.0, 0.0])
+    b = rig.weights(AU24=2.0, AU17=1.0)  # the lips pressed, the jaw open a little
+    pressed = sim.solve(b, j, tol=1e-10)
+    # the surface alone (its vertices renumbered), so that the dense Hessian is small
+    on = term.flesh
+    local = np.full(len(anat.X), -1)
+    local[on] = np.arange(len(on))
+    alone = {**surface, "rest": anat.X[on], "triangles": local[surface["triangles"]], "X": pressed.X[on], "j": j}
+    out += [Case(f"{fn}/tiny_pressed_lips", fn, alone) for fn in ("barrier_energy", "barrier_forces", "barrier_hessian")]
+    # the face: flesh, tracks and contact, the same pose; the start is the rig's warm start cut
+    # where it first crosses
+    X_C, a, M = sim.inputs(b, j)
+    start, _ = sim.problem._uncrossed(_with_bones(sim.warm_start(b, j), sim, X_C), sim._anchor(j))
+    face = {**solve, **surface, "j": j, "a": a, "X_fixed": X_C, "X_start": start,
+            "track_vertices": sim.tracks.vertices, "track_targets": M,
+            "track_k": sim.tracks.k_point}
+    return out + [Case(f"{fn}/tiny_lips_in_contact", fn, face) for fn in ("face_solve", "face_dX_da")]
+
+
+def _with_bones(X, sim, X_C):
+    X = np.array(X, dtype=float)
+    X[sim.problem.constrained] = X_C
+    return X
 
 
 def select(pattern: str | None) -> list[Case]:
