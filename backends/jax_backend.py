@@ -651,13 +651,22 @@ def _edges(F):
 def _active_pairs(V, V0, F, vpatch, obstacle, dhat, rest_fraction):
     """Every point-triangle and edge-edge pair of two patches (not both obstacles) within its
     activation distance: ``[(kind, stencil (P, 4), feature (P,), s_hat (P,))]``."""
+    from scipy.spatial import cKDTree
+
     out = []
     E = _edges(F)
-    v, f = np.meshgrid(np.arange(len(V)), np.arange(len(F)), indexing="ij")
-    v, f = v.ravel(), f.ravel()
+    # candidates: bounding spheres within dhat (a k-d tree; the pairs' features decide the rest)
+    c = V[F].mean(1)
+    r = np.linalg.norm(V[F] - c[:, None], axis=2).max()
+    pairs = cKDTree(V).query_ball_tree(cKDTree(c), r + dhat)
+    v = np.repeat(np.arange(len(V)), [len(p) for p in pairs])
+    f = np.concatenate([np.asarray(p, np.int64) for p in pairs]) if len(v) else np.zeros(0, np.int64)
     keep = (vpatch[v] != vpatch[F[f, 0]]) & ~(obstacle[v] & obstacle[F[f, 0]])
     pt = np.column_stack([v[keep], F[f[keep]]])
-    a, b = np.triu_indices(len(E), 1)
+    m = V[E].mean(1)
+    half = 0.5 * np.linalg.norm(V[E[:, 1]] - V[E[:, 0]], axis=1).max()
+    ab = cKDTree(m).query_pairs(2 * half + dhat, output_type="ndarray")
+    a, b = ab[:, 0], ab[:, 1]
     keep = (vpatch[E[a, 0]] != vpatch[E[b, 0]]) & ~(obstacle[E[a, 0]] & obstacle[E[b, 0]])
     ee = np.column_stack([E[a[keep]], E[b[keep]]])
     for kind, st, feature in (("pt", pt, _pt_feature), ("ee", ee, _ee_feature)):
@@ -673,7 +682,8 @@ def _barrier_parts(i, V, derivatives=2):
     """Energy, surface gradient (3V,) and surface Hessian (3V, 3V) dense of the barrier at V."""
     flesh, _, V0, F, vpatch, obstacle = _surface(i)
     dhat, force, rf = float(i["dhat"]), float(i["force"]), float(i["rest_fraction"])
-    e, g, H = 0.0, np.zeros(V.size), np.zeros((V.size, V.size)) if derivatives > 1 else None
+    e, g = 0.0, np.zeros(V.size)
+    rows_, cols_, vals_ = [], [], []
     for kind, st, feature, s_hat in _active_pairs(V, V0, F, vpatch, obstacle, dhat, rf):
         for k in np.unique(feature):
             rows = feature == k
@@ -684,11 +694,20 @@ def _barrier_parts(i, V, derivatives=2):
             eps = 1e-3 * np.sum((za[:, 1] - za[:, 0]) ** 2, 1) * np.sum((za[:, 3] - za[:, 2]) ** 2, 1)
             fe, fg, fh = _pair_fns(kind, int(k))
             e += float(jnp.sum(fe(z, sh, kap, jnp.asarray(eps))))
+            if derivatives == 0:
+                continue
             dof = (3 * st[rows][:, :, None] + np.arange(3)).reshape(-1, 12)
             np.add.at(g, dof, np.asarray(fg(z, sh, kap, jnp.asarray(eps))).reshape(-1, 12))
             if derivatives > 1:
                 h = np.asarray(fh(z, sh, kap, jnp.asarray(eps))).reshape(-1, 12, 12)
-                np.add.at(H, (dof[:, :, None], dof[:, None, :]), h)
+                rows_.append(np.broadcast_to(dof[:, :, None], h.shape).reshape(-1))
+                cols_.append(np.broadcast_to(dof[:, None, :], h.shape).reshape(-1))
+                vals_.append(h.reshape(-1))
+    H = None
+    if derivatives > 1:  # sparse: the surface's pairs touch few of its coordinates
+        cat = (lambda x: np.concatenate(x) if x else np.zeros(0))
+        H = sp.csr_matrix((cat(vals_), (cat(rows_).astype(np.int64), cat(cols_).astype(np.int64))),
+                          shape=(V.size, V.size))
     return flesh, e, g, H
 
 
@@ -700,9 +719,8 @@ def _on_flesh(i, flesh, g, H=None):
     f[dof] = g[:n]
     if H is None:
         return f
-    out = np.zeros((3 * N, 3 * N))
-    out[np.ix_(dof, dof)] = H[:n, :n]
-    return f, out
+    P = sp.csr_matrix((np.ones(n), (dof, np.arange(n))), shape=(3 * N, n))
+    return f, (P @ H[:n, :n] @ P.T).tocsr()
 
 
 def barrier_energy(**i):
@@ -719,4 +737,92 @@ def barrier_forces(**i):
 def barrier_hessian(**i):
     _, V, *_ = _surface(i)
     flesh, _, g, H = _barrier_parts(i, V, 2)
-    return _on_flesh(i, flesh, g, H)[1]
+    return _on_flesh(i, flesh, g, H)[1].toarray()
+
+
+# ----------------------------------------------------------------------------- the face's solve with contact
+def _ipc_step(i, V0, V1):
+    """The collision-free fraction of the straight step V0 -> V1 of the surface (IPC Toolkit's
+    continuous collision detection; patches never against themselves, obstacles never each other)."""
+    import ipctk
+
+    flesh, _, Vr, F, vpatch, obstacle = _surface({**i, "X": i["rest"]})
+    mesh = ipctk.CollisionMesh(np.asfortranarray(Vr), np.asfortranarray(_edges(F), dtype=np.int32),
+                               np.asfortranarray(F, dtype=np.int32))
+    mesh.can_collide = (ipctk.make_vertex_patches_filter(vpatch.astype(np.int32))
+                        & ipctk.make_static_obstacle_filter(len(flesh)))
+    return float(ipctk.compute_collision_free_stepsize(mesh, np.asfortranarray(V0), np.asfortranarray(V1)))
+
+
+def _face(i):
+    """Newton from X_start on flesh + tracks + barrier, each step first cut to its collision-free
+    fraction, then backtracked on the energy; the shifted Hessian as in _solve."""
+    E, grad, hess, grad_a, U = _problem(i)
+    a = np.asarray(i["a"], dtype=float)
+    X = np.array(i["X_start"], dtype=float)
+    X[np.asarray(i["fixed"])] = i["X_fixed"]
+    flesh = np.unique(np.asarray(i["triangles"]))
+
+    def parts(X, derivatives):
+        _, V, *_ = _surface({**i, "X": X})
+        _, e, g, H = _barrier_parts({**i, "X": X}, V, derivatives)
+        return (e, _on_flesh({**i, "X": X}, flesh, g, H) if derivatives > 1 else _on_flesh({**i, "X": X}, flesh, g))
+
+    def total_E(X):
+        _, V, *_ = _surface({**i, "X": X})
+        return E(X, a) + _barrier_parts({**i, "X": X}, V, 0)[1]
+
+    for it in range(100):
+        _, gb = parts(X, 1)
+        g = (grad(X, a) + gb)[U]
+        if _DEBUG:
+            print(f"newton {it}: max|g| {np.abs(g).max():.3e} E {total_E(X):.10e}")
+        if np.abs(g).max() <= 1e-11:
+            break
+        _, (_, Hb) = parts(X, 2)
+        H = (hess(X, a) + Hb).tocsc()[U][:, U]
+        shift = 0.0
+        while True:
+            p = -spla.spsolve((H + shift * sp.identity(len(U))).tocsc(), g)
+            if np.all(np.isfinite(p)) and g @ p < 0:
+                break
+            shift = max(4 * shift, 1e-6 * np.abs(H.diagonal()).max())
+        step_X = np.zeros_like(X)
+        step_X.reshape(-1)[U] = p
+        _, V0, *_ = _surface({**i, "X": X})
+        _, V1, *_ = _surface({**i, "X": X + step_X})
+        step = min(1.0, _ipc_step(i, V0, V1))
+        e0 = total_E(X)
+        while step > 1e-12:
+            Y = X + step * step_X
+            e1 = total_E(Y)
+            if np.isfinite(e1) and e1 <= e0 + 1e-4 * step * (g @ p):
+                break
+            step *= 0.5
+        X = Y
+    _, (_, Hb) = parts(X, 2)
+    return X, a, grad_a, U, (hess(X, a) + Hb).tocsc()
+
+
+_FACE = {}
+_DEBUG = False
+
+
+def _face_solved(i):
+    key = hashlib.sha256(b"".join(np.ascontiguousarray(v).tobytes() for k, v in sorted(i.items())
+                                  if k != "material") + repr(sorted(i["material"].items())).encode()).hexdigest()
+    if key not in _FACE:
+        _FACE.clear()
+        _FACE[key] = _face(i)
+    return _FACE[key]
+
+
+def face_solve(**i):
+    return _face_solved(i)[0].copy()
+
+
+def face_dX_da(**i):
+    X, a, grad_a, U, H = _face_solved(i)
+    out = np.zeros((X.size, len(a)))
+    out[U] = -spla.splu(H[U][:, U].tocsc()).solve(grad_a(X, a)[U])
+    return out

@@ -85,9 +85,10 @@ class Obstacle:
         self.bone, self.name = int(bone), name
 
 
-def ellipsoid_obstacle(centre, radii, bone: int, subdivisions: int = 3) -> Obstacle:
-    """An ellipsoid's surface as an obstacle: an icosphere (``subdivisions`` times refined, 1280
-    triangles at 3) scaled by ``radii`` about ``centre``, in the bone's rest frame."""
+def ellipsoid_obstacle(centre, radii, bone: int, subdivisions: int = 2) -> Obstacle:
+    """An ellipsoid's surface as an obstacle: an icosphere (``subdivisions`` times refined: 320
+    triangles at 2, facets of about a fifth of a radius) scaled by ``radii`` about ``centre``, in
+    the bone's rest frame."""
     import trimesh
 
     s = trimesh.creation.icosphere(subdivisions=subdivisions)

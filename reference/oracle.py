@@ -54,9 +54,10 @@ function                   arguments                                            
 ``barrier_hessian``        same                                                         (3N, 3N) dense
 ``face_solve``             the ``quasistatic_solve`` inputs, the ``barrier_energy``     X (N, 3)
                            inputs but ``X``, and X_start (N,3), a start free of
-                           crossings (Eq. 6 with the lips' and teeth's contact: the
-                           minimiser Newton reaches from X_start, every step cut to
-                           its collision-free length)
+                           crossings next to the answer (Eq. 6 with the lips' and
+                           teeth's contact: the minimiser in X_start's basin, every
+                           step cut to its collision-free length; pressed lips have
+                           more than one)
 ``face_dX_da``             same (at the solved state, through the barrier's Hessian)    (3N, M)
 ``projected_stiffness``    as ``energy_density``: the isotropic part of ``dP/dF`` and   (T, 3, 3, 3, 3)
                            the fibre part, each with its negative eigenvalues (as a
@@ -578,20 +579,18 @@ def _contact_cases(model, anat, rig, solve) -> list[Case]:
     local[on] = np.arange(len(on))
     alone = {**surface, "rest": anat.X[on], "triangles": local[surface["triangles"]], "X": pressed.X[on], "j": j}
     out += [Case(f"{fn}/tiny_pressed_lips", fn, alone) for fn in ("barrier_energy", "barrier_forces", "barrier_hessian")]
-    # the face: flesh, tracks and contact, the same pose; the start is the rig's warm start cut
-    # where it first crosses
+    # the face: flesh, tracks and contact, the same pose.  Pressed lips have more than one balance
+    # (a vertex of one lip can settle on either side of a ridge of the other's facets), so the
+    # case asks for the one next to its start: the simulation's answer moved by a smooth 0.1 mm
+    # field (cut where it would cross), from which Newton's basin leads back to it
     X_C, a, M = sim.inputs(b, j)
-    start, _ = sim.problem._uncrossed(_with_bones(sim.warm_start(b, j), sim, X_C), sim._anchor(j))
+    wave = 0.01 * np.sin(anat.X @ np.random.default_rng(4).standard_normal((3, 3)))
+    wave[sim.problem.constrained] = 0.0
+    start = pressed.X + term.max_step(pressed.X, wave) * wave
     face = {**solve, **surface, "j": j, "a": a, "X_fixed": X_C, "X_start": start,
             "track_vertices": sim.tracks.vertices, "track_targets": M,
             "track_k": sim.tracks.k_point}
     return out + [Case(f"{fn}/tiny_lips_in_contact", fn, face) for fn in ("face_solve", "face_dX_da")]
-
-
-def _with_bones(X, sim, X_C):
-    X = np.array(X, dtype=float)
-    X[sim.problem.constrained] = X_C
-    return X
 
 
 def select(pattern: str | None) -> list[Case]:
