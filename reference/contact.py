@@ -359,6 +359,21 @@ class BarrierContact(ContactTerm):
         p, ob = self.patch[self.faces[:, 0]], self.bone[self.faces[:, 0]] >= 0
         return int(((p[i] != p[j]) & ~(ob[i] & ob[j])).sum())
 
+    def surface_distances(self, X, reach: float = 0.5) -> np.ndarray:
+        """Per flesh vertex of the collision surface (``flesh``), its distance (cm) to the nearest
+        triangle of another patch (the other lip or the teeth), up to ``reach`` (``reach`` where
+        nothing is nearer): the map a picture of contact colours the lips by."""
+        V = self.positions(X)
+        F = self.faces
+        c = V[F].mean(axis=1)
+        r = np.linalg.norm(V[F] - c[:, None], axis=2).max(axis=1)
+        pt = _near(V[:self.n_flesh], c, reach + r.max(), np.arange(self.n_flesh), np.arange(len(F)))
+        pt = pt[self.patch[pt[:, 0]] != self.patch[F[pt[:, 1], 0]]]
+        out = np.full(self.n_flesh, reach ** 2)
+        if len(pt):
+            np.minimum.at(out, pt[:, 0], bar.point_triangle_distance(V[self._pt_stencil(pt)])[0])
+        return np.sqrt(out)
+
     def min_distance(self, X) -> float:
         """The smallest distance between two patches among the pairs within ``dhat`` (``inf``
         where none is), cm."""

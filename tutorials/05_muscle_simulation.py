@@ -126,6 +126,63 @@ checks["lips pressed, smooth contact: pushed"] = len(pushed)
 assert res_s.converged and len(pushed) > 0
 
 # %% [markdown]
+# ## Step 2c: contact that cannot cross
+#
+# Both models above measure a distance to a plane (a paired triangle's, or a mean of planes), and
+# a plane says nothing about where its triangle ends: a vertex can slide past the edge of the
+# triangle it pushes against and through the lip behind it.  Incremental Potential Contact (Li
+# et al. 2020) measures the true distance $d$ between primitives of the two surfaces (a point and
+# a triangle, two edges: inside, on an edge or at a corner, whichever is nearest) and puts a
+# barrier on it,
+#
+# $$E_c = \kappa \sum_{	ext{pairs}} b(d^2),\qquad b(s) = -(s - \hat d^2)^2 \lnrac{s}{\hat d^2}
+#   \quad (s < \hat d^2),$$
+#
+# zero beyond $\hat d$ (0.5 mm here) with its first two derivatives, and infinite at contact.
+# Nothing is paired: the sum runs over whatever is within $\hat d$.  Newton's line search starts
+# each step at the largest fraction that continuous collision detection finds free of crossings,
+# so no state the solve accepts has the lips through each other.  The rig's own pressed lips
+# cross, so the solve starts where the path from the neutral to them first touches.  An
+# intersection test of the two lips' triangles (not either model's own distances) judges both
+# answers:
+
+# %%
+barrier = qs.MuscleSimulation(anat, rig, collisions=qs.default_contacts(anat, model, lips="barrier"))
+res_b = barrier.solve(*poses["lips pressed"])
+term = barrier.problem.collisions.terms[0]
+term.set_jaw(poses["lips pressed"][1])
+crossed = {"paired planes": term.crossings(results["lips pressed"].X), "barrier": term.crossings(res_b.X)}
+print(f"lips pressed, barrier: {res_b.iterations} Newton steps, started {res_b.start_fraction:.0%} of the way to "
+      f"the rig's warm start; the lips {10 * term.min_distance(res_b.X):.3f} mm apart at the closest")
+print("crossing triangle pairs at the answer:", crossed)
+checks["lips pressed, barrier: Newton steps"], checks["lips pressed, barrier: residual"] = \
+    res_b.iterations, res_b.residual
+checks["lips pressed, barrier: crossings"] = crossed["barrier"]
+checks["lips pressed, paired planes: crossings"] = crossed["paired planes"]
+assert res_b.converged and crossed["barrier"] == 0
+
+# %% [markdown]
+# The lower lip seen from above with the upper lip taken away, coloured by each vertex's distance
+# to the upper lip (or the teeth), in millimetres, for the paired planes and for the barrier:
+# black is contact, and where the paired planes' lip reads 0 over a patch it has gone through.
+
+# %%
+def lip_distance_map(X):
+    d = np.full(anat.n_skin, 1.0)  # mm: the colour scale's top, for the skin away from the lips
+    d[term.flesh] = 10.0 * np.minimum(term.surface_distances(X), 0.1)
+    return d
+
+
+lower = model.triangles[np.isin(model.triangles, model.groups["lip_lower"]).all(axis=1)]
+path3 = viz.render_faces(OUT / "05_lip_contact.png", [results["lips pressed"].X[:anat.n_skin], res_b.X[:anat.n_skin]],
+                         lower, titles=[f"paired planes: {crossed['paired planes']} crossing",
+                                        f"barrier: {crossed['barrier']} crossing"],
+                         scalars=[lip_distance_map(results["lips pressed"].X), lip_distance_map(res_b.X)],
+                         cmap="magma", clim=(0.0, 1.0), scalar_title="distance to the upper lip (mm)", view="above",
+                         focus=res_b.X[model.groups["lip_lower"]].mean(axis=0), zoom=4.0)
+print("wrote", path3)
+
+# %% [markdown]
 # ## Step 3: a picture
 #
 # The simulated smile and pressed lips (with both contacts), and their muscles coloured by
