@@ -157,3 +157,25 @@ def test_reach_benchmark_builds_the_rig_without_the_set_it_is_given(ict_path, mo
     with pytest.raises(SystemExit) as stop:
         _load("bench_reach").main(["--ict", str(ict_path), "--held-out", "mouthFrown_L", "--targets", "mouthLeft"])
     assert stop.value.code == 2 and "mouthLeft" in capsys.readouterr().err
+
+
+def test_contact_benchmark_runs_on_the_tiny_face(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "contact.json"
+    rows = _load("bench_contact").main(["--model", "tiny", "--poses", "press", "--json", str(out)])
+    pairs, barrier = rows
+    assert (pairs["lips"], barrier["lips"]) == ("pairs", "barrier") and pairs["converged"] and barrier["converged"]
+    assert barrier["crossings"] == 0 and pairs["crossings"] > 0  # the intersection test tells them apart
+    assert barrier["trial_converged"] and barrier["trial_crossings"] == 0
+    assert 0 < barrier["min_distance_mm"] < 0.5 and barrier["factorisation"] > 0
+    assert json.loads(out.read_text())["rows"] == rows
+    assert "| tiny | press | barrier |" in capsys.readouterr().out
+
+
+def test_contact_benchmark_refuses_an_unknown_pose(capsys):
+    import pytest
+
+    with pytest.raises(SystemExit) as e:
+        _load("bench_contact").main(["--model", "tiny", "--poses", "press,grin"])
+    assert e.value.code == 2 and "unknown grin" in capsys.readouterr().err
