@@ -352,5 +352,37 @@ def from_ict(path, hold_out=(), jaw: str = "estimate", untangle: bool = True) ->
         **io.pack_ragged("curve", curves),
         **io.pack_ragged("group", {k: v.tolist() for k, v in groups.items()}),
     }
+    arrays.update(teeth_surfaces(src))
     io.validate(arrays, source=str(path))
     return io.FaceModel(io._normalise(arrays), source=str(path))
+
+
+def teeth_surfaces(src: dict) -> dict:
+    """The model fields of the teeth's surfaces (``teeth_vertices``, ``teeth_triangles``,
+    ``teeth_bone``) from the rig's teeth points: each set's convex hull, wound outward (the ICT
+    face ships the teeth's vertices, not their faces; the hull is the surface the lips and the
+    cheeks meet: 216 and 202 points of 2208 and 2204 on it).  Empty when the file has no teeth."""
+    from scipy.spatial import ConvexHull
+
+    points, triangles, bone = [], [], []
+    n = 0
+    for b, key in ((0, "upper_teeth"), (1, "lower_teeth")):
+        if key not in src:
+            continue
+        P = np.asarray(src[key], dtype=float)
+        hull = ConvexHull(P)
+        F = hull.simplices.copy()
+        normal = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
+        inward = np.einsum("fd,fd->f", normal, P[F].mean(axis=1) - P.mean(axis=0)) < 0
+        F[inward] = F[inward][:, [0, 2, 1]]
+        used = np.unique(F)
+        local = np.full(len(P), -1)
+        local[used] = np.arange(len(used))
+        points.append(P[used])
+        triangles.append(local[F] + n)
+        bone.append(np.full(len(used), b))
+        n += len(used)
+    if not points:
+        return {}
+    return {"teeth_vertices": np.concatenate(points), "teeth_triangles": np.concatenate(triangles).astype(np.int64),
+            "teeth_bone": np.concatenate(bone).astype(np.int64)}

@@ -98,6 +98,11 @@ SURFACE_SCHEMA = (
     Field("group_names", ("G",), "U", "-", "vertex group names (e.g. the two lips)", required=False),
     Field("group_offsets", ("G+1",), "i", "index", "group g is group_vertices[o[g]:o[g+1]]", required=False),
     Field("group_vertices", ("NG",), "i", "index", "vertex indices of all groups", required=False),
+    Field("teeth_vertices", ("NTV", 3), "f", "cm", "the teeth's surfaces at rest (for contact)", required=False),
+    Field("teeth_triangles", ("NTF", 3), "i", "index", "their triangles, into teeth_vertices, wound outward",
+          required=False),
+    Field("teeth_bone", ("NTV",), "i", "-", "the bone each teeth vertex moves with: 0 cranium, 1 jaw",
+          required=False),
 )
 
 # The volumetric part (reference.anatomy): all of it or none.  Flesh vertex v < V is skin vertex v.
@@ -329,6 +334,16 @@ def _check_contents(arrays: dict, sizes: dict, fail) -> None:
     tri = np.asarray(arrays["triangles"])
     if np.any((tri[:, 0] == tri[:, 1]) | (tri[:, 1] == tri[:, 2]) | (tri[:, 0] == tri[:, 2])):
         fail("field 'triangles' has a triangle that repeats a vertex")
+    teeth = [k for k in ("teeth_vertices", "teeth_triangles", "teeth_bone") if k in arrays]
+    if teeth and len(teeth) < 3:
+        fail(f"the teeth's surfaces need teeth_vertices, teeth_triangles and teeth_bone together; got {teeth}")
+    if teeth:
+        t, n = np.asarray(arrays["teeth_triangles"]), len(np.asarray(arrays["teeth_vertices"]))
+        if t.size and (t.min() < 0 or t.max() >= n):
+            fail(f"field 'teeth_triangles' has indices outside [0, {n}): min {t.min()}, max {t.max()}")
+        bone = np.asarray(arrays["teeth_bone"])
+        if not np.isin(bone, (0, 1)).all():
+            fail(f"field 'teeth_bone' must be 0 (cranium) or 1 (jaw), has {sorted(set(bone.tolist()) - {0, 1})}")
 
 
 def _validate_volume(a: dict, sizes: dict, fail) -> None:

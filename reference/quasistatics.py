@@ -777,8 +777,9 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
         The lips' model: the paired-plane penalty (:class:`reference.collisions.LipContact`), the
         moving-least-squares surface (:class:`~reference.collisions.SmoothLipContact`), or IPC's
         barrier on the true distances between the lips' and the teeth's surfaces
-        (:class:`reference.contact.BarrierContact`, the teeth as the proxies' triangulated
-        surfaces; ``barrier``: its keyword arguments, ``dhat`` and ``force``).
+        (:class:`reference.contact.BarrierContact`: the teeth as the model's own surfaces where
+        it has them, ``teeth_vertices`` (the ICT face's), else the proxies' ellipsoids
+        triangulated; ``barrier``: its keyword arguments, ``dhat`` and ``force``).
 
     The teeth are ellipsoids behind the lips (upper: cranium, lower: jaw), across the mouth's
     width, pushed back until no flesh vertex is inside them at rest, and (for a model with
@@ -834,9 +835,29 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
     if lips == "barrier":  # the lips and the proxies' surfaces under one barrier (reference.contact)
         from .contact import BarrierContact, ellipsoid_obstacle
 
-        obstacles = [ellipsoid_obstacle(p.c, 1.0 / np.diag(p.A), p.bone) for p in terms]
+        obstacles = _model_teeth(model) or [ellipsoid_obstacle(p.c, 1.0 / np.diag(p.A), p.bone) for p in terms]
         return Contacts(BarrierContact((tri_up, tri_lo), len(X), X, obstacles, anatomy.jaw_pivot, **(barrier or {})))
     return Contacts(*terms)
+
+
+def _model_teeth(model) -> list:
+    """The teeth's surfaces of a model that has them (``teeth_vertices``, ``teeth_triangles``,
+    ``teeth_bone``: the ICT face's), one obstacle per bone; an empty list otherwise."""
+    from .contact import Obstacle
+
+    arrays = getattr(model, "arrays", {}) or {}
+    if "teeth_vertices" not in arrays:
+        return []
+    P, F, bone = (np.asarray(arrays[k]) for k in ("teeth_vertices", "teeth_triangles", "teeth_bone"))
+    out = []
+    for b in (0, 1):
+        t = F[(bone[F] == b).all(axis=1)]
+        if len(t):
+            used = np.unique(t)
+            local = np.full(len(P), -1)
+            local[used] = np.arange(len(used))
+            out.append(Obstacle(P[used].astype(float), local[t], b, "upper teeth" if b == 0 else "lower teeth"))
+    return out
 
 
 def _rig_skins(model, anatomy, near):

@@ -328,3 +328,42 @@ def _zero(term):
     import scipy.sparse as sp
 
     return sp.csr_matrix((3 * term.N, 3 * term.N))
+
+
+# ----------------------------------------------------------------------------- the real rig's teeth
+def test_the_ict_teeth_are_closed_outward_surfaces_clear_of_the_lips(ict):
+    P, F, bone = (ict.arrays[k] for k in ("teeth_vertices", "teeth_triangles", "teeth_bone"))
+    for b in (0, 1):
+        t = F[(bone[F] == b).all(axis=1)]
+        assert len(t) > 100
+        # closed: every edge in exactly two triangles; outward: a positive enclosed volume
+        e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+        assert (np.unique(e, axis=0, return_counts=True)[1] == 2).all()
+        assert np.einsum("fd,fd->f", P[t[:, 0]], np.cross(P[t[:, 1]], P[t[:, 2]])).sum() / 6 > 1.0
+    assert ((bone[F] == 0).all(axis=1) | (bone[F] == 1).all(axis=1)).all()  # no triangle spans two bones
+    c = qs.default_contacts(_surface_anatomy(ict), ict, lips="barrier").terms[0]
+    assert [o.name for o in c.obstacles] == ["upper teeth", "lower teeth"]
+    # at rest: no crossing, and no pair within its activation distance (the lips' corners meet)
+    assert c.crossings(ict.neutral) == 0 and c.min_distance(ict.neutral) == np.inf
+
+
+def _surface_anatomy(model):
+    """Just what default_contacts reads of an anatomy, for a surface-only model."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(X=model.neutral, constrained=np.zeros(0, np.int64), jaw_pivot=model.jaw_pivot,
+                           n_skin=len(model.neutral))
+
+
+@pytest.mark.parametrize("change,message", [
+    (lambda a: a.pop("teeth_bone"), "together"),
+    (lambda a: a.__setitem__("teeth_triangles", a["teeth_triangles"] + 10_000), "outside"),
+    (lambda a: a.__setitem__("teeth_bone", a["teeth_bone"] + 2), "0 \\(cranium\\) or 1"),
+])
+def test_a_model_with_bad_teeth_is_refused(ict, change, message):
+    from reference import io
+
+    arrays = dict(ict.arrays)
+    change(arrays)
+    with pytest.raises(io.ModelFormatError, match=message):
+        io.validate(arrays, source="test")
