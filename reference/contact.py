@@ -186,38 +186,41 @@ class BarrierContact(ContactTerm):
         distance: point-triangle pairs ``(vertex, face)`` (A, 2), edge-edge pairs ``(edge, edge)``
         (B, 2), and each pair's squared activation distance (:meth:`activation`), ``(A,)``, ``(B,)``.
         Candidates: the flesh's points against every triangle and the obstacles' points against
-        the flesh's triangles, by a k-d tree of the triangles' centres; the flesh's edges against
-        every edge, by a k-d tree of the edges' midpoints."""
+        the flesh's triangles, the flesh's edges against every edge, each by k-d trees of the
+        primitives' centres in classes of their size (:func:`_near_balls`), so that a few large
+        triangles (a convex hull's) do not widen every query."""
         F, Ed, h, nf = self.faces, self.edges, self.dhat, self.n_flesh
         none = np.zeros((0, 2), np.int64)
         if not len(F):
             return none, none, np.zeros(0), np.zeros(0)
         c = V[F].mean(axis=1)
-        r = np.linalg.norm(V[F] - c[:, None], axis=2).max(axis=1) + h  # a point within dhat lies in this ball
-        fl_f = np.flatnonzero(self.bone[F[:, 0]] < 0)
-        pt = [_near(V[:nf], c, r.max(), np.arange(nf), np.arange(len(F))),
-              _near(V[nf:], c[fl_f], r.max(), np.arange(nf, len(V)), fl_f)]
-        pt = np.concatenate(pt)
+        r = np.linalg.norm(V[F] - c[:, None], axis=2).max(axis=1)  # a point within dhat lies in r + dhat
+        flesh_f = self.bone[F[:, 0]] < 0
+        pt = np.concatenate([_near_balls(V[:nf], np.zeros(nf), np.arange(nf), c, r, np.arange(len(F)), h),
+                             _near_balls(V[nf:], np.zeros(len(V) - nf), np.arange(nf, len(V)), c[flesh_f],
+                                         r[flesh_f], np.flatnonzero(flesh_f), h)])
         pt = pt[self.patch[pt[:, 0]] != self.patch[F[pt[:, 1], 0]]]
         mid = V[Ed].mean(axis=1)
         half = 0.5 * np.linalg.norm(V[Ed[:, 1]] - V[Ed[:, 0]], axis=1)
         fl_e = np.flatnonzero(self.bone[Ed[:, 0]] < 0)
-        ee = _near(mid[fl_e], mid, h + 2.0 * half.max(), fl_e, np.arange(len(Ed)))
+        ee = _near_balls(mid[fl_e], half[fl_e], fl_e, mid, half, np.arange(len(Ed)), h)
         pe = self.patch[Ed[:, 0]]
         ee = ee[(pe[ee[:, 0]] != pe[ee[:, 1]]) & ((self.bone[Ed[ee[:, 1], 0]] < 0) <= (ee[:, 0] < ee[:, 1]))]
         # (a pair of flesh edges is found from both sides: kept once, with the lower index first)
         keep_pt, s_pt = self._active(V, self._pt_stencil(pt), bar.point_triangle_distance)
         keep_ee, s_ee = self._active(V, self._ee_stencil(ee), bar.edge_edge_distance)
-        return pt[keep_pt], ee[keep_ee], s_pt[keep_pt], s_ee[keep_ee]
+        return pt[keep_pt], ee[keep_ee], s_pt, s_ee
 
     def _active(self, V, stencil, distance):
-        """Which pairs of ``stencil`` (P, 4) are within their activation distance at ``V``, and
-        their squared activation distances."""
+        """Which pairs of ``stencil`` (P, 4) are within their activation distance at ``V``, and the
+        squared activation distances of those."""
         if not len(stencil):
-            return np.zeros(0, bool), np.zeros(0)
-        s = distance(V[stencil])[0]
-        s_hat = self.activation(distance(self._eps_rest[stencil])[0])
-        return s < s_hat, s_hat
+            return np.zeros(0, np.int64), np.zeros(0)
+        near = np.flatnonzero(distance(V[stencil])[0] < self.dhat ** 2)  # no activation exceeds dhat
+        s = distance(V[stencil[near]])[0]
+        s_hat = self.activation(distance(self._eps_rest[stencil[near]])[0])
+        on = s < s_hat
+        return near[on], s_hat[on]
 
     def activation(self, s_rest) -> np.ndarray:
         """A pair's squared activation distance from its squared rest distance: ``dhat^2``, or
@@ -382,6 +385,36 @@ class BarrierContact(ContactTerm):
         s = [bar.point_triangle_distance(V[self._pt_stencil(pt)])[0], bar.edge_edge_distance(V[self._ee_stencil(ee)])[0]]
         s = np.concatenate(s)
         return float(np.sqrt(s.min())) if len(s) else np.inf
+
+
+def _near_balls(a, ra, a_ids, b, rb, b_ids, gap: float, classes: int = 6) -> np.ndarray:
+    """Rows ``(a id, b id)`` of every pair of balls (centres ``a``, ``b``; radii ``ra``, ``rb``)
+    closer than ``gap``: ``|a - b| < ra + rb + gap``.  The balls of each side are put in classes
+    of their radius (quantiles), and each pair of classes is one k-d tree query with the largest
+    radii of the two, so a few large balls widen only their own class's query."""
+    if not len(a) or not len(b):
+        return np.zeros((0, 2), np.int64)
+    out = []
+    ca = _radius_classes(ra, classes)
+    cb = _radius_classes(rb, classes)
+    for ia in ca:
+        for ib in cb:
+            rows = _near(a[ia], b[ib], float(ra[ia].max() + rb[ib].max() + gap), a_ids[ia], b_ids[ib])
+            if len(rows):
+                out.append(rows)
+    if not out:
+        return np.zeros((0, 2), np.int64)
+    rows = np.concatenate(out)
+    return rows
+
+
+def _radius_classes(r, classes: int) -> list:
+    """Index arrays of ``r`` split at its quantiles into at most ``classes`` groups."""
+    if np.ptp(r) <= 1e-12 * max(float(r.max()), 1.0):
+        return [np.arange(len(r))]
+    edges = np.unique(np.quantile(r, np.linspace(0, 1, classes + 1)[1:-1]))
+    label = np.searchsorted(edges, r)
+    return [np.flatnonzero(label == k) for k in np.unique(label)]
 
 
 def _near(points, centres, radius: float, point_ids, centre_ids) -> np.ndarray:

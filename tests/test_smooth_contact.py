@@ -121,7 +121,7 @@ def test_smooth_contact_answer_does_not_depend_on_the_previous_solve(smooth_sim)
 def test_default_contacts_names_the_lip_kinds(tiny):
     a = anatomy.Anatomy.from_model(tiny)
     assert isinstance(qs.default_contacts(a, tiny, lips="smooth").lips, col.SmoothLipContact)
-    with pytest.raises(ValueError, match="'pairs' or 'smooth'"):
+    with pytest.raises(ValueError, match="'pairs', 'smooth' or 'barrier'"):
         qs.default_contacts(a, tiny, lips="closest")
     with pytest.raises(ValueError, match="fade"):
         col.SmoothLipContact(np.zeros((0, 3), int), np.zeros((0, 3), int), a.X, radius=1.0, fade=(0.3, 0.1))
