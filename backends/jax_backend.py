@@ -589,11 +589,12 @@ def _barrier_fn(s, s_hat):
     return jnp.where(s < s_hat, -(s - s_hat) ** 2 * jnp.log(s / s_hat), 0.0)
 
 
+@jax.jit
 def _kappa(dhat, force):
-    """The stiffness that makes one pair push with ``force`` at half its activation distance."""
-    d = dhat / 2.0
-    slope = jax.grad(lambda x: _barrier_fn(x * x, dhat * dhat))(d)
-    return force / abs(float(slope))
+    """Per pair, the stiffness that makes it push with ``force`` at half its activation distance
+    ``dhat`` (P,): ``force / |d(b(d^2))/dd|`` there, the slope by autodiff."""
+    slope = jax.vmap(jax.grad(lambda d, h: _barrier_fn(d * d, h * h)))(dhat / 2.0, dhat)
+    return force / jnp.abs(slope)
 
 
 def _mollifier(x, eps):
@@ -689,7 +690,7 @@ def _barrier_parts(i, V, derivatives=2):
             rows = feature == k
             z = jnp.asarray(V[st[rows]])
             sh = jnp.asarray(s_hat[rows])
-            kap = jnp.asarray([_kappa(np.sqrt(x), force) for x in s_hat[rows]])
+            kap = _kappa(jnp.sqrt(sh), force)
             za = V0[st[rows]]
             eps = 1e-3 * np.sum((za[:, 1] - za[:, 0]) ** 2, 1) * np.sum((za[:, 3] - za[:, 2]) ** 2, 1)
             fe, fg, fh = _pair_fns(kind, int(k))
