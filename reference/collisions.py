@@ -223,10 +223,6 @@ class ContactTerm:
         does not look)."""
         return 0
 
-    def surface_vertices(self) -> np.ndarray:
-        """The flesh vertices whose crossing :meth:`crossings` and :meth:`max_step` judge (none here)."""
-        return np.zeros(0, np.int64)
-
 
 class LipContact(ContactTerm):
     """Penalty between the two lips' skins (vertex of one lip against the other's surface).
@@ -832,6 +828,3 @@ class Contacts(ContactTerm):
 
     def crossings(self, X) -> int:
         return sum(t.crossings(X) for t in self.terms)
-
-    def surface_vertices(self) -> np.ndarray:
-        return np.unique(np.concatenate([t.surface_vertices() for t in self.terms] + [np.zeros(0, np.int64)]))

@@ -354,9 +354,6 @@ class BarrierContact(ContactTerm):
         return float(ipctk.compute_collision_free_stepsize(self._ipc_mesh(), np.asfortranarray(V0),
                                                            np.asfortranarray(V1)))
 
-    def surface_vertices(self) -> np.ndarray:
-        return self.flesh
-
     def crossings(self, X) -> int:
         """How many pairs of triangles of different patches cut each other at ``X`` (0 for a state
         the solve may accept)."""

@@ -372,13 +372,9 @@ class QuasistaticProblem:
 
     def _uncrossed(self, X0, anchor):
         """A start that crosses no contact surfaces, and how much of ``X0`` it keeps: ``X0`` itself
-        (1.0) where it does not cross; otherwise ``X0`` with the contact surfaces' vertices
-        (``ContactTerm.surface_vertices``) held back on the straight path from a state that does not
-        cross (``anchor()``, or else the rest shape with the bones at ``X_C``) towards ``X0``, cut by
-        continuous collision detection where the surfaces first touch (``t`` of the way, ``t < 1``).
-        The rest of the flesh takes ``X0`` whole: only the surfaces' vertices can cross, and holding
-        the whole flesh back (to 5% of the way on the ICT face's pressed lips) left Newton the
-        whole way to walk."""
+        (1.0) where it does not cross; otherwise the straight path from a state that does not cross
+        (``anchor()``, or else the rest shape with the bones at ``X_C``) towards ``X0``, cut by
+        continuous collision detection where it first touches (``t`` of the way, ``t < 1``)."""
         col = self.collisions
         if col is None or not col.crossings(X0):
             return X0, 1.0
@@ -393,10 +389,7 @@ class QuasistaticProblem:
                 tried.append(f"{name} crosses at {n} triangle pair(s)")
                 continue
             t = col.max_step(A, X0 - A)
-            start = X0.copy()
-            S = col.surface_vertices()
-            start[S] = A[S] + t * (X0[S] - A[S])
-            return start, t
+            return A + t * (X0 - A), t
         raise InputError(f"the start crosses the contact surfaces at {col.crossings(X0)} triangle pair(s), and no "
                          f"state to start from instead is free of crossings ({'; '.join(tried)})")
 
