@@ -119,6 +119,7 @@ def main(argv=None):
                    "or " + ", ".join(ICT_POSES) + " (--ict); default all")
     p.add_argument("--step", type=float, default=0.02, help="the trial point's move of the controls")
     p.add_argument("--tol", type=float, default=1e-9)
+    p.add_argument("--lips", default="pairs,barrier", help="comma-separated lips models to measure")
     p.add_argument("--json", default=None, help="write the rows here")
     args = p.parse_args(argv)
     known = ICT_POSES if args.ict else POSES
@@ -130,10 +131,13 @@ def main(argv=None):
         p.error(f"--ict: no file {args.ict}")
     print("| model | pose | lips | Newton steps | seconds | s / step | factorisation (s) | min distance (mm) | "
           "crossing triangle pairs | trial point's Newton steps |\n|---|---|---|---|---|---|---|---|---|---|")
+    models = [s for s in args.lips.split(",") if s]
+    if not models or any(m not in ("pairs", "barrier") for m in models):
+        p.error(f"--lips: expected pairs and/or barrier, got {args.lips!r}")
     setup = ict_face(args.ict, poses) if args.ict else stylised(args.model, poses)
     label = "ict" if args.ict else args.model
     rows = []
-    for lips in ("pairs", "barrier"):
+    for lips in models:
         rows += measure(label, setup, lips, args.step, args.tol)
     if args.json:
         machine = {"cpus": __import__("os").cpu_count(), "python": platform.python_version(),
