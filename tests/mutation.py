@@ -121,7 +121,7 @@ MUTATIONS = {
 # rows whose perturbation no test can see, and why (none today)
 EQUIVALENT: dict[str, str] = {}
 
-QUICK = ("constitutive.isotropic_stiffness", "tracks.hessian", "collisions.lip_hessian")
+QUICK = ("constitutive.isotropic_stiffness", "tracks.hessian", "collisions.lip_hessian", "barrier.pt_hessian")
 
 
 def _scaled(value, key=None):
