@@ -201,11 +201,12 @@ def _solved(i):
     return problem, _SOLVED[key].copy()
 
 
-def _dX_da(i):
-    """Implicit differentiation of ``f(X, a) = 0`` on the free vertices: ``H_UU dX_U = df_U/da``."""
+def _dX_da(i, solved=None):
+    """Implicit differentiation of ``f(X, a) = 0`` on the free vertices: ``H_UU dX_U = df_U/da``
+    (at the state of ``solved``: the plain solve's, or the face's with contact)."""
     from .linalg import SPDSolver
 
-    problem, X = _solved(i)
+    problem, X = (solved or _solved)(i)
     U = problem.free_dofs
     H = problem.hessian(X, i["a"])[U][:, U]
     out = np.zeros((3 * problem.N, len(i["a"])))
@@ -273,16 +274,6 @@ def _face_solved(i):
     return problem, _SOLVED[key].copy()
 
 
-def _face_dX_da(i):
-    from .linalg import SPDSolver
-
-    problem, X = _face_solved(i)
-    U = problem.free_dofs
-    out = np.zeros((3 * problem.N, len(i["a"])))
-    out[U] = SPDSolver(problem.hessian(X, i["a"])[U][:, U]).solve(problem.fvm.active_forces(X)[U])
-    return out
-
-
 def _teeth(i):
     from .collisions import TeethProxy
 
@@ -342,7 +333,7 @@ def _reference_functions() -> dict[str, Callable]:
         "barrier_forces": lambda **i: _barrier(i).forces(np.asarray(i["X"], dtype=float)),
         "barrier_hessian": lambda **i: _barrier(i).hessian(np.asarray(i["X"], dtype=float)).toarray(),
         "face_solve": lambda **i: _face_solved(i)[1],
-        "face_dX_da": lambda **i: _face_dX_da(i),
+        "face_dX_da": lambda **i: _dX_da(i, _face_solved),
         "quasistatic_solve": lambda **i: _solved(i)[1],
         "dX_da": lambda **i: _dX_da(i),
         "adjoint": lambda **i: _dX_da(i).T @ np.asarray(i["r"], dtype=float),
