@@ -399,13 +399,11 @@ def _near_balls(a, ra, a_ids, b, rb, b_ids, gap: float, classes: int = 6) -> np.
     cb = _radius_classes(rb, classes)
     for ia in ca:
         for ib in cb:
-            rows = _near(a[ia], b[ib], float(ra[ia].max() + rb[ib].max() + gap), a_ids[ia], b_ids[ib])
-            if len(rows):
-                out.append(rows)
-    if not out:
-        return np.zeros((0, 2), np.int64)
-    rows = np.concatenate(out)
-    return rows
+            rows = _near(a[ia], b[ib], float(ra[ia].max() + rb[ib].max() + gap), ia, ib)
+            i, k = rows[:, 0], rows[:, 1]
+            close = np.linalg.norm(a[i] - b[k], axis=1) < ra[i] + rb[k] + gap  # each pair's own balls
+            out.append(np.column_stack([a_ids[i[close]], b_ids[k[close]]]))
+    return np.concatenate(out).astype(np.int64)
 
 
 def _radius_classes(r, classes: int) -> list:
