@@ -616,8 +616,14 @@ def _pair_energy(kind, feature):
 
 @functools.lru_cache(maxsize=None)
 def _pair_fns(kind, feature):
+    """Energy, gradient and Hessian of one kind of pair, batched, in one compiled function (one
+    compilation per feature: the compilations are most of this backend's time on small cases)."""
     e = _pair_energy(kind, feature)
-    return (jax.jit(jax.vmap(e)), jax.jit(jax.vmap(jax.grad(e))), jax.jit(jax.vmap(jax.hessian(e))))
+
+    def all_three(*args):
+        return e(*args), jax.grad(e)(*args), jax.hessian(e)(*args)
+
+    return jax.jit(jax.vmap(all_three))
 
 
 def _surface(i):
@@ -688,19 +694,20 @@ def _barrier_parts(i, V, derivatives=2):
     for kind, st, feature, s_hat in _active_pairs(V, V0, F, vpatch, obstacle, dhat, rf):
         for k in np.unique(feature):
             rows = feature == k
-            z = jnp.asarray(V[st[rows]])
-            sh = jnp.asarray(s_hat[rows])
-            kap = _kappa(jnp.sqrt(sh), force)
+            n = int(rows.sum())
+            pad = max(8, 1 << (n - 1).bit_length()) - n  # batch sizes in powers of two: few compilations
             za = V0[st[rows]]
             eps = 1e-3 * np.sum((za[:, 1] - za[:, 0]) ** 2, 1) * np.sum((za[:, 3] - za[:, 2]) ** 2, 1)
-            fe, fg, fh = _pair_fns(kind, int(k))
-            e += float(jnp.sum(fe(z, sh, kap, jnp.asarray(eps))))
+            args = [np.concatenate([x, np.repeat(x[:1], pad, axis=0)]) for x in (V[st[rows]], s_hat[rows], eps)]
+            kap = np.asarray(_kappa(np.sqrt(args[1]), force))
+            pe, pg, ph = (np.asarray(y)[:n] for y in _pair_fns(kind, int(k))(args[0], args[1], kap, args[2]))
+            e += float(np.sum(pe))
             if derivatives == 0:
                 continue
             dof = (3 * st[rows][:, :, None] + np.arange(3)).reshape(-1, 12)
-            np.add.at(g, dof, np.asarray(fg(z, sh, kap, jnp.asarray(eps))).reshape(-1, 12))
+            np.add.at(g, dof, pg.reshape(-1, 12))
             if derivatives > 1:
-                h = np.asarray(fh(z, sh, kap, jnp.asarray(eps))).reshape(-1, 12, 12)
+                h = ph.reshape(-1, 12, 12)
                 rows_.append(np.broadcast_to(dof[:, :, None], h.shape).reshape(-1))
                 cols_.append(np.broadcast_to(dof[:, None, :], h.shape).reshape(-1))
                 vals_.append(h.reshape(-1))

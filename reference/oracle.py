@@ -519,6 +519,9 @@ def _more_cases(model, anat, rig, mesh, track_vertices, rng) -> list[Case]:
     return out
 
 
+_CONTACT_STATE: dict = {}  # the tiny face's pressed lips, solved once per process (fixed inputs)
+
+
 def _sheets() -> dict:
     """Two sheets of flesh triangles pressed together over a third, carried by a jaw turned a
     little: point-triangle and edge-edge pairs of every kind, some pairs close at rest."""
@@ -563,12 +566,14 @@ def _contact_cases(model, anat, rig, solve) -> list[Case]:
     sim = MuscleSimulation(anat, rig, collisions=contacts)
     j = np.array([0.02, 0.0, 0.0, 0.0, 0.0, 0.0])
     b = rig.weights(AU24=2.0, AU17=1.0)  # the lips pressed, the jaw open a little
-    pressed = sim.solve(b, j, tol=1e-10)
+    if "pressed" not in _CONTACT_STATE:  # a solve of fixed inputs: the same X every time, made once
+        _CONTACT_STATE["pressed"] = sim.solve(b, j, tol=1e-10).X
+    pressed_X = _CONTACT_STATE["pressed"].copy()
     # the surface alone (its vertices renumbered), so that the dense Hessian is small
     on = term.flesh
     local = np.full(len(anat.X), -1)
     local[on] = np.arange(len(on))
-    alone = {**surface, "rest": anat.X[on], "triangles": local[surface["triangles"]], "X": pressed.X[on], "j": j}
+    alone = {**surface, "rest": anat.X[on], "triangles": local[surface["triangles"]], "X": pressed_X[on], "j": j}
     out += [Case(f"{fn}/tiny_pressed_lips", fn, alone) for fn in ("barrier_energy", "barrier_forces", "barrier_hessian")]
     # the face: flesh, tracks and contact, the same pose.  Pressed lips have more than one balance
     # (a vertex of one lip can settle on either side of a ridge of the other's facets), so the
@@ -577,7 +582,8 @@ def _contact_cases(model, anat, rig, solve) -> list[Case]:
     X_C, a, M = sim.inputs(b, j)
     wave = 0.01 * np.sin(anat.X @ np.random.default_rng(4).standard_normal((3, 3)))
     wave[sim.problem.constrained] = 0.0
-    start = pressed.X + term.max_step(pressed.X, wave) * wave
+    term.set_jaw(j)
+    start = pressed_X + term.max_step(pressed_X, wave) * wave
     face = {**solve, **surface, "j": j, "a": a, "X_fixed": X_C, "X_start": start,
             "track_vertices": sim.tracks.vertices, "track_targets": M,
             "track_k": sim.tracks.k_point}

@@ -89,18 +89,38 @@ def test_the_float32_rule():
         Single.energy_density(**oracle.select("energy_density/states_0")[0].inputs)
 
 
+class _WithoutTheFace:
+    """The JAX backend less its face solve (half a minute of autodiff Newton steps: the slow tier's)."""
+
+    def __init__(self, backend):
+        self._backend = backend
+
+    def __getattr__(self, name):
+        if name.startswith("face_"):
+            raise AttributeError(name)
+        return getattr(self._backend, name)
+
+
 def test_the_jax_backend_passes_every_case():
     pytest.importorskip("jax")
-    rows = oracle.check(oracle.load_backend(str(BACKENDS / "jax_backend.py")))
+    rows = oracle.check(_WithoutTheFace(oracle.load_backend(str(BACKENDS / "jax_backend.py"))))
     implemented = [r for r in rows if r.status != "skip"]
     assert all(r.status == "pass" for r in implemented), oracle.format_rows(rows)
     assert {r.case.split("/")[0] for r in rows if r.status == "skip"} <= {
-        "render_image", "render_depth", "render_dI_dx", "render_dI_dalbedo", "render_dI_dgamma", "pyramid"}
+        "render_image", "render_depth", "render_dI_dx", "render_dI_dalbedo", "render_dI_dgamma", "pyramid",
+        "face_solve", "face_dX_da"}
     # autodiff of the energy agrees with the hand-derived P and dP/dF to round-off, not just within tol;
     # its own Newton solve and implicit derivatives agree with the reference's far below the solve's floor
     worst = {r.case.split("/")[0]: r.max_rel for r in implemented}
     assert worst["first_piola"] < 1e-14 and worst["first_piola_derivative"] < 1e-13 and worst["fvm_hessian"] < 1e-13
     assert worst["projected_stiffness"] < 1e-13 and worst["quasistatic_solve"] < 1e-12 and worst["dX_da"] < 1e-11
+
+
+@pytest.mark.slow
+def test_the_jax_backend_solves_the_face_with_contact():
+    pytest.importorskip("jax")
+    rows = oracle.check(oracle.load_backend(str(BACKENDS / "jax_backend.py")), "face*")
+    assert len(rows) == 2 and all(r.status == "pass" for r in rows), oracle.format_rows(rows)
 
 
 def test_a_broken_backend_fails_exactly_its_cases():
