@@ -755,7 +755,7 @@ class MuscleSimulation:
 
 
 def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness: float = 200.0,
-                     clear_rig_shapes: bool = True, lips: str = "pairs", barrier=None):
+                     clear_rig_shapes: bool = True, lips: str = "pairs", barrier=None, teeth: str = "proxies"):
     """Lip-lip contact between the skin triangles of the two lips, and two teeth proxies.
 
     Parameters
@@ -777,9 +777,14 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
         The lips' model: the paired-plane penalty (:class:`reference.collisions.LipContact`), the
         moving-least-squares surface (:class:`~reference.collisions.SmoothLipContact`), or IPC's
         barrier on the true distances between the lips' and the teeth's surfaces
-        (:class:`reference.contact.BarrierContact`: the teeth as the model's own surfaces where
-        it has them, ``teeth_vertices`` (the ICT face's), else the proxies' ellipsoids
-        triangulated; ``barrier``: its keyword arguments, ``dhat`` and ``force``).
+        (:class:`reference.contact.BarrierContact`; ``barrier``: its keyword arguments, ``dhat``
+        and ``force``).
+    teeth : {"proxies", "model"}
+        The barrier's teeth: the proxies' ellipsoids (below) triangulated, or the model's own
+        surfaces where it has them (``teeth_vertices``: the ICT face's convex hulls).  The
+        proxies stay the default: placed clear of the rig's own shapes, they let the ICT face's
+        mouthRollLower converge in 11 Newton steps, where the hulls (which fill the dental arch
+        the rolled lip reaches into) left it unconverged after 50 (``benchmarks/bench_contact.py``).
 
     The teeth are ellipsoids behind the lips (upper: cranium, lower: jaw), across the mouth's
     width, pushed back until no flesh vertex is inside them at rest, and (for a model with
@@ -807,6 +812,8 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
     if lip_groups is None or triangles is None:
         raise InputError("default_contacts: the model names no 'lip_upper' / 'lip_lower' vertex groups (or has no "
                          "triangles); pass lip_groups and triangles")
+    if teeth not in ("proxies", "model"):
+        raise InputError(f"default_contacts: teeth must be 'proxies' or 'model', got {teeth!r}")
     if lips not in ("pairs", "smooth", "barrier"):
         raise InputError(f"default_contacts: lips must be 'pairs', 'smooth' or 'barrier', got {lips!r}")
     up, lo = (np.asarray(g, np.int64) for g in lip_groups)
@@ -835,7 +842,8 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
     if lips == "barrier":  # the lips and the proxies' surfaces under one barrier (reference.contact)
         from .contact import BarrierContact, ellipsoid_obstacle
 
-        obstacles = _model_teeth(model) or [ellipsoid_obstacle(p.c, 1.0 / np.diag(p.A), p.bone) for p in terms]
+        proxies = [ellipsoid_obstacle(p.c, 1.0 / np.diag(p.A), p.bone) for p in terms]
+        obstacles = (_model_teeth(model) or proxies) if teeth == "model" else proxies
         return Contacts(BarrierContact((tri_up, tri_lo), len(X), X, obstacles, anatomy.jaw_pivot, **(barrier or {})))
     return Contacts(*terms)
 

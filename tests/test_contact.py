@@ -341,8 +341,9 @@ def test_the_ict_teeth_are_closed_outward_surfaces_clear_of_the_lips(ict):
         assert (np.unique(e, axis=0, return_counts=True)[1] == 2).all()
         assert np.einsum("fd,fd->f", P[t[:, 0]], np.cross(P[t[:, 1]], P[t[:, 2]])).sum() / 6 > 1.0
     assert ((bone[F] == 0).all(axis=1) | (bone[F] == 1).all(axis=1)).all()  # no triangle spans two bones
-    c = qs.default_contacts(_surface_anatomy(ict), ict, lips="barrier").terms[0]
+    c = qs.default_contacts(_surface_anatomy(ict), ict, lips="barrier", teeth="model").terms[0]
     assert [o.name for o in c.obstacles] == ["upper teeth", "lower teeth"]
+    assert [len(o.points) for o in c.obstacles] == [(bone == 0).sum(), (bone == 1).sum()]  # the hulls, not proxies
     # at rest: no crossing, and no pair within its activation distance (the lips' corners meet)
     assert c.crossings(ict.neutral) == 0 and c.min_distance(ict.neutral) == np.inf
 
