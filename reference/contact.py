@@ -25,15 +25,19 @@ what one pair pushes with when its distance is ``dhat / 2``, so ``kappa = force 
 lips' old penalty pushed with at its contact depth; on a new rig, take it near the largest track
 force on a lip vertex (``K_m`` times the lips' motion), so that pressed lips stop within ``dhat``.
 
-Where the lips meet.  At the corners of the mouth the two lips' skins run into each other, and on
-a rig whose neutral has the lips nearly closed they lie closer than ``dhat`` at rest.  Pairs that
-are within ``dhat`` in the rest shape are left out of the energy for good (a fixed list, made once
-from the rest shape: the answer stays a function of the inputs), so the rest shape is free of
-contact forces; they are still held apart by the step cut (continuous collision detection sees
-every pair).  The rest shape itself must be free of crossings (:meth:`BarrierContact.crossings`).
+Where the lips meet.  At the corners of the mouth the two lips' skins run into each other, and
+every rig here nearly closes its lips at rest: the smallest gap between the two lips' surfaces in
+the rest shape is 0.25 mm on the tiny face, 0.058 mm on the small one and 0.034 mm on the ICT
+face, below any useful ``dhat``.  So each pair's activation distance is ``min(dhat,
+rest_fraction * d_rest)``, ``d_rest`` that pair's own distance in the rest shape
+(:meth:`BarrierContact.activation`, ``rest_fraction = 0.5``): a pair that is close at rest pushes
+once it has come half of the way closer.  The rest shape is free of contact forces, and the
+energy is still a function of the positions alone (``d_rest`` is a constant of each pair).  The
+rest shape itself must be free of crossings (:meth:`BarrierContact.crossings`; every rig here is).
 
 Candidates (the broad phase) come from k-d trees of the triangles' and edges' centres, vectorised
-over pairs; IPC Toolkit serves for continuous collision detection, for intersection tests and as
+over pairs (IPC Toolkit's Python broad phase hands back one object per candidate, a loop over
+pairs: 0.22 s for 146k of them); IPC Toolkit serves for continuous collision detection, for intersection tests and as
 the independent check of the energy, gradient and Hessian (``tests/test_contact.py``).
 
 Shapes: ``X (N, 3)`` flesh positions; forces ``(N, 3)``; Hessians ``(3N, 3N)`` CSR.
