@@ -201,8 +201,8 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
         floor of the mouth, which hangs from the mandible to the hyoid and moves partly with the
         jaw: there each bone vertex is carried by both bones, its share of the jaw's motion the
         skin's jaw weight above it (:attr:`reference.anatomy.Anatomy.bone`).  False leaves it
-        free like the rest of the band (as before 2026-12-20; the skin under the chin then hangs
-        between the two bones when the jaw opens).
+        free like the rest of the band (the skin under the chin then hangs between the two bones
+        when the jaw opens).
 
     Raises
     ------
