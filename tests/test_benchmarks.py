@@ -179,3 +179,11 @@ def test_contact_benchmark_refuses_an_unknown_pose(capsys):
     with pytest.raises(SystemExit) as e:
         _load("bench_contact").main(["--model", "tiny", "--poses", "press,grin"])
     assert e.value.code == 2 and "unknown grin" in capsys.readouterr().err
+
+
+def test_the_results_pages_are_what_the_report_makes_of_the_result_files():
+    report = _load("report")
+    made = report.pages()
+    assert "contact.md" in made and "| press | barrier |" in made["contact.md"]
+    for name, text in made.items():
+        assert (report.PAGES / name).read_text() == text, f"docs/results/{name} is stale: run benchmarks/report.py"
