@@ -43,7 +43,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import builder, face, fitting, ict, quasistatics, volumetric
-from .errors import FaceEvaluationError, InputError
+from .errors import FaceEvaluationError, InputError, UnknownNameError, as_positive
 from .geometry import vertex_adjacency
 from .rig import Rig
 
@@ -73,20 +73,41 @@ def target_expression(name: str) -> str:
 def target(ict_path, name: str, strength: float = 1.0) -> np.ndarray:
     """The held-out target of shape ``name`` at ``strength``: the ICT surface of
     :func:`target_expression` (every part at ``strength``), shape (V, 3)."""
+    strength = ict.finite_number(f"the strength of target {name!r}", strength)
     return ict.expression(ict_path, target_expression(name), strength)
 
 
 def target_jaw(model, name: str, strength: float = 1.0) -> np.ndarray:
     """The jaw pose (6,) of the held-out target of ``name`` at ``strength``: the rig's pose of each
-    of its parts that is a jaw shape of ``model`` (:func:`reference.ict.controls`), zero if none."""
-    names = {str(n) for n in model.blendshape_names}
-    parts = [p for p in target_expression(name).split("+") if p in names]
+    of its parts that is a jaw shape of ``model`` (:func:`reference.ict.controls`), zero if none.
+
+    Every part must be a blendshape of ``model`` or one of the expressions it was built without
+    (its ``held_out_names``): a name that is neither is refused, not given the rest pose."""
+    strength = ict.finite_number(f"the strength of target {name!r}", strength)
+    names = [str(n) for n in model.blendshape_names]
+    held = [str(n) for n in model.arrays.get("held_out_names", ())]
+    parts = target_expression(name).split("+")
+    unknown = [p for p in parts if p not in names and p not in held]
+    if unknown:
+        raise UnknownNameError(f"target_jaw: the rig has no expression {', '.join(map(repr, unknown))} (in "
+                               f"{name!r}) and holds out none by that name; it has "
+                               f"{ict.some_names(names + held, unknown[0])}")
+    parts = [p for p in parts if p in names]
     return ict.controls(model, **{p: strength for p in parts})[1]
 
 
 def mouth_region(model, radius: float = 2.0) -> np.ndarray:
-    """Skin vertices within ``radius`` cm of the lips (the ``lip_upper`` / ``lip_lower`` groups)."""
+    """Skin vertices within ``radius`` cm of the lips (the ``lip_upper`` / ``lip_lower`` groups).
+
+    ``radius`` must be a finite number > 0, and the region is never empty (an RMS over no
+    vertex is NaN)."""
+    radius = as_positive("mouth_region: radius", radius)
+    missing = [g for g in ("lip_upper", "lip_lower") if g not in model.groups]
+    if missing:
+        raise InputError(f"mouth_region: the model has no vertex group(s) {missing}")
     lips = np.concatenate([model.groups["lip_upper"], model.groups["lip_lower"]])
+    if lips.size == 0:
+        raise InputError("mouth_region: the model's lip_upper and lip_lower groups are empty: no mouth region")
     d, _ = cKDTree(model.neutral[lips]).query(model.neutral, k=1)
     return np.flatnonzero(d <= radius)
 
@@ -213,6 +234,10 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
         raise InputError(f"muscle_start: expected 'rig' or 'zero', got {muscle_start!r}")
     if lip_fill not in ("harmonic", "elastic"):
         raise InputError(f"lip_fill: expected 'harmonic' or 'elastic', got {lip_fill!r}")
+    if isinstance(names, (str, bytes)):
+        raise InputError(f"names: expected a sequence of expression names, got the string {names!r} "
+                         f"(one name is names=({names!r},))")
+    strengths = [ict.finite_number(f"strengths[{k}]", s) for k, s in enumerate(strengths)]
     h = setup or make_heldout(ict_path, names)
     K = h.rig.n_shapes
     if lip_fill == "harmonic":

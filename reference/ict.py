@@ -22,6 +22,8 @@ Units: centimetres, +y up, +z out of the face (as the source).
 
 from __future__ import annotations
 
+import difflib
+import numbers
 from pathlib import Path
 
 import numpy as np
@@ -65,7 +67,58 @@ def load_source(path) -> dict:
     missing = [k for k in _FIELDS if k not in src]
     if missing:
         raise io.ModelFormatError(f"{path}: ICT field(s) {missing} missing")
+    _check_source(src, path)
     return src
+
+
+def _check_source(src: dict, path) -> None:
+    """The ICT fields' dtypes and shapes (a neutral of V vertices, one ``(V, 3)`` delta per
+    expression name), indices in range and finite positions, so that a bad file is refused by
+    file and field here, before the conversion's first use of it (the lip-corner untangling of
+    a neutral with a NaN, the jaw estimate of an expression with one)."""
+    def fail(msg):
+        raise io.ModelFormatError(f"{path}: {msg}")
+
+    def field(key, kinds, shape, spec):
+        a = np.asarray(src[key])
+        if a.dtype.kind not in kinds:
+            want = {"U": "strings", "fiu": "numbers", "iu": "integer vertex indices"}[kinds]
+            fail(f"field {key!r} has dtype {a.dtype}, expected {want}")
+        if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)):
+            fail(f"field {key!r} has shape {a.shape}, expected {spec}")
+        return a
+
+    neutral = field("neutral", "fiu", (None, 3), "(V, 3)")
+    V = len(neutral)
+    if V < 3:
+        fail(f"field 'neutral' has {V} vertices; a face needs at least 3")
+    names = field("expression_names", "U", (None,), "(K,)").tolist()
+    K = len(names)
+    field("triangles", "iu", (None, 3), "(F, 3)")
+    field("uv", "fiu", (V, 2), f"(V, 2) with V = {V} from 'neutral'")
+    deltas = field("deltas", "fiu", (K, V, 3),
+                   f"(K, V, 3) with K = {K} from 'expression_names' and V = {V} from 'neutral'")
+    field("landmarks_multipie68", "iu", (68,), "(68,)")
+    for key in ("triangles", "landmarks_multipie68"):
+        a = np.asarray(src[key])
+        if a.size and (a.min() < 0 or a.max() >= V):
+            fail(f"field {key!r} has vertex indices outside [0, {V}): min {a.min()}, max {a.max()}")
+    unique, count = np.unique(np.asarray(names, dtype=str), return_counts=True)
+    repeated = unique[count > 1].tolist()
+    if repeated:
+        fail(f"field 'expression_names' repeats {repeated}")
+    for key in ("neutral", "uv", "upper_teeth", "lower_teeth"):
+        if key not in src:
+            continue
+        a = field(key, "fiu", (None, 3), "(n, 3)") if key.endswith("teeth") else np.asarray(src[key])
+        bad = np.argwhere(~np.isfinite(a))
+        if bad.size:
+            fail(f"field {key!r} has a non-finite value (NaN or inf) at vertex {int(bad[0, 0])}")
+    bad = np.argwhere(~np.isfinite(deltas))
+    if bad.size:
+        k, v = int(bad[0, 0]), int(bad[0, 1])
+        fail(f"field 'deltas' has a non-finite value (NaN or inf) in expression {names[k]!r} (index {k}), "
+             f"at vertex {v}")
 
 
 def read_obj(path) -> tuple[np.ndarray, list, np.ndarray, list]:
@@ -153,19 +206,43 @@ def convert_facekit(folder, out, landmarks=None, face_vertices: int = 9409) -> P
     return out
 
 
+def finite_number(what: str, value) -> float:
+    """``value`` as a float, or an :class:`InputError` naming ``what`` when it is not a finite
+    real number (a NaN weight would otherwise reach every vertex of the surface)."""
+    try:
+        ok = not isinstance(value, bool) and isinstance(value, numbers.Real) and np.isfinite(float(value))
+    except OverflowError:  # an int beyond the floats
+        ok = False
+    if not ok:
+        raise InputError(f"{what}: expected a finite number, got {value!r}")
+    return float(value)
+
+
+def some_names(known, name: str, count: int = 8) -> str:
+    """A few of the ``known`` names to show beside the unknown ``name``: the ones nearest in
+    spelling first (a typo's likely meaning), then others, and how many there are in all."""
+    known = [str(k) for k in known]
+    if not known:
+        return "none"
+    near = difflib.get_close_matches(str(name), known, n=3, cutoff=0.6)
+    shown = near + [k for k in known if k not in near][:max(0, count - len(near))]
+    return ", ".join(shown) + (f", ... ({len(known)} in all)" if len(known) > len(shown) else "")
+
+
 def expression(path, name: str, weight: float = 1.0) -> np.ndarray:
     """The original ICT surface of one expression at ``weight``, shape (V, 3): the neutral plus
     ``weight`` times its delta (a target, whether or not the converted rig holds the shape).
 
     ``name`` may join expressions with ``+`` (``"mouthClose+jawOpen"``): the neutral plus
     ``weight`` times the sum of their deltas, as the ICT model combines them."""
+    weight = finite_number(f"the weight of expression {name!r}", weight)
     src = load_source(path)
     names = [str(n) for n in src["expression_names"]]
     parts = str(name).split("+")
     unknown = [p for p in parts if p not in names]
     if unknown:
         raise UnknownNameError(f"ICT has no expression {', '.join(map(repr, unknown))} (in {name!r}); "
-                               f"it has {', '.join(names)}")
+                               f"it has {some_names(names, unknown[0])}")
     delta = sum(src["deltas"][names.index(p)].astype(float) for p in parts)
     return src["neutral"].astype(float) + weight * delta
 
@@ -180,8 +257,8 @@ def controls(model: io.FaceModel, **weights: float) -> tuple[np.ndarray, np.ndar
     b = np.zeros(len(names))
     for name, value in weights.items():
         if name not in names:
-            raise UnknownNameError(f"unknown blendshape {name!r}; the rig has {', '.join(names)}")
-        b[names.index(name)] = value
+            raise UnknownNameError(f"unknown blendshape {name!r}; the rig has {some_names(names, name)}")
+        b[names.index(name)] = finite_number(f"the weight of blendshape {name!r}", value)
     return b, b @ poses
 
 
@@ -286,7 +363,10 @@ def from_ict(path, hold_out=(), jaw: str = "estimate", untangle: bool = True) ->
     path : str or Path
         ``ict_face.npz``.
     hold_out : sequence of str
-        Expressions to leave out of the rig (to fit them as unseen targets).
+        Expressions to leave out of the rig (to fit them as unseen targets); not a string (one
+        name is ``("mouthClose",)``), and not all of them.  The model keeps their names
+        (``held_out_names``), so that a helper given a target's name can tell a held-out
+        expression from a typo (:func:`reference.heldout.target_jaw`).
     jaw : {"estimate", "rule"}
         ``"estimate"``: the joint, weights and residual jaw shapes of :func:`reference.jaw.estimate_jaw`.
         ``"rule"``: the older rule (the pivot from the ``jawOpen`` motion seen as a small rotation
@@ -299,17 +379,28 @@ def from_ict(path, hold_out=(), jaw: str = "estimate", untangle: bool = True) ->
         inside the corners, by at most 0.4 mm).  The deltas stay, so every shape moves the same.
     """
     path = Path(path)
+    if isinstance(hold_out, (str, bytes)):
+        raise InputError(f"hold_out: expected a sequence of expression names, got the string {hold_out!r} "
+                         f"(one name is hold_out=({hold_out!r},))")
+    try:
+        hold_out = tuple(str(h) for h in hold_out)
+    except TypeError:
+        raise InputError(f"hold_out: expected a sequence of expression names, got {hold_out!r}") from None
+    if jaw not in ("estimate", "rule"):
+        raise InputError(f"jaw must be 'estimate' or 'rule', got {jaw!r}")
     src = load_source(path)
     neutral = src["neutral"].astype(float)
     names = [str(n) for n in src["expression_names"]]
     deltas = src["deltas"].astype(float)
-    if untangle:
-        neutral = geometry.untangle(neutral, src["triangles"])
     unknown = [h for h in hold_out if h not in names]
     if unknown:
-        raise UnknownNameError(f"cannot hold out {unknown}: ICT has no such expression; it has {', '.join(names)}")
-    if jaw not in ("estimate", "rule"):
-        raise InputError(f"jaw must be 'estimate' or 'rule', got {jaw!r}")
+        raise UnknownNameError(f"cannot hold out {unknown}: ICT has no such expression; it has "
+                               f"{some_names(names, unknown[0])}")
+    if set(names) <= set(hold_out):
+        raise InputError(f"hold_out: holds out all {len(names)} expressions of {path.name}; the rig needs at "
+                         "least one")
+    if untangle:
+        neutral = geometry.untangle(neutral, src["triangles"])
     poses = np.zeros((len(names), 6))
     if jaw == "estimate":
         est = estimate_jaw(neutral, deltas, names)
@@ -345,7 +436,7 @@ def from_ict(path, hold_out=(), jaw: str = "estimate", untangle: bool = True) ->
         "uv": np.clip(src["uv"].astype(float), 0.0, 1.0),
         "albedo": np.tile(SKIN_ALBEDO, (len(neutral), 1)),
         "blendshape_names": np.array([names[k] for k in keep]), "blendshape_deltas": deltas[keep],
-        "blendshape_jaw": poses[keep],
+        "blendshape_jaw": poses[keep], "held_out_names": np.array(hold_out, dtype=str),
         "jaw_pivot": pivot, "jaw_weights": weights,
         "landmark_names": np.array(list(landmarks)),
         "landmark_vertices": np.array(list(landmarks.values()), dtype=np.int64),

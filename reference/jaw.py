@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .errors import InputError
+from .errors import InputError, as_array
 from .rig import jaw_transform
 
 __all__ = ["JAW_SHAPES", "JawEstimate", "rigid_fit", "estimate_jaw"]
@@ -123,11 +123,26 @@ def estimate_jaw(neutral: np.ndarray, deltas: np.ndarray, names, jaw_shapes=JAW_
 
     Raises
     ------
-    ValueError
-        When a jaw shape is missing or the opening does not move anything.
+    InputError
+        When ``neutral``, ``deltas`` and ``names`` disagree in shape (one ``(V, 3)`` delta per
+        name), a position is not finite (the message names the blendshape), a jaw shape is missing or
+        the opening does not move anything.
     """
-    n = np.asarray(neutral, float)
+    n = as_array("estimate_jaw: neutral", neutral, (None, 3))
+    if isinstance(names, (str, bytes)):
+        raise InputError(f"estimate_jaw: names: expected a sequence of shape names, got the string {names!r}")
     names = [str(s) for s in names]
+    deltas = as_array("estimate_jaw: deltas", deltas, finite=False)
+    if deltas.shape != (len(names), len(n), 3):
+        raise InputError(f"estimate_jaw: deltas has shape {deltas.shape}, expected (K, V, 3) = "
+                         f"({len(names)}, {len(n)}, 3): one (V, 3) delta per entry of names (K = {len(names)}) "
+                         f"over the vertices of neutral (V = {len(n)})")
+    bad = ~np.isfinite(deltas).all(axis=(1, 2))
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        count = int(np.sum(~np.isfinite(deltas[k])))
+        raise InputError(f"estimate_jaw: deltas: blendshape {names[k]!r} (index {k}) has {count} NaN or inf values"
+                         + (f"; {int(bad.sum()) - 1} other shape(s) too" if bad.sum() > 1 else ""))
     missing = [s for s in jaw_shapes if s not in names]
     if missing:
         raise InputError(f"estimate_jaw: the rig has no shape(s) {missing}; it has {', '.join(names)}")

@@ -58,7 +58,7 @@ from .builder import (
     _prism_tets,
     _settle_thickness,
 )
-from .errors import InputError, UnknownNameError
+from .errors import InputError, UnknownNameError, as_positive
 from .geometry import boundary_loops, self_intersections, vertex_adjacency
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
@@ -180,7 +180,8 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
         A surface rig with ``lip_upper`` / ``lip_lower`` vertex groups and the landmarks of
         :data:`SOFT_TISSUE_DEPTH`.
     max_volume : float
-        The resolution: TetGen's largest tet volume (cm^3) inside the flesh.
+        The resolution: TetGen's largest tet volume (cm^3) inside the flesh, a finite number
+        > 0 (TetGen reads another value as an unknown switch and meshes with no bound).
     radius_edge, min_dihedral : float
         TetGen's quality bounds for the tets it makes (the tets at the preserved skin may be
         worse: the result's ``quality`` reports what was reached).
@@ -190,7 +191,8 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
         and 180 degrees; at 160 the ICT flesh has 109 tets with an angle under 3 degrees instead
         of 1045, which are the tets that flatten first at the mouth corners.
     depth_scale : float
-        Multiplies the soft-tissue depths.
+        Multiplies the soft-tissue depths; a finite number > 0 (at 0 the bone surface would lie on
+        the skin, with no volume between to mesh).
     bone_margin : float
         The bone surface is constrained to the cranium where the skin's jaw weight above it is at
         most ``0.5 - bone_margin``, to the jaw where it is at least ``0.5 + bone_margin``, and
@@ -209,8 +211,12 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     ImportError
         Without the optional ``tetgen`` package (``pip install "reference[volumetric]"``).
     ValueError
-        A surface that TetGen cannot mesh (it names the reason, such as self-intersections).
+        A surface that TetGen cannot mesh (it names the reason, such as self-intersections), or
+        a ``max_volume`` or ``depth_scale`` that is not a finite number > 0 (refused before any
+        work).
     """
+    max_volume = as_positive("max_volume", max_volume)
+    depth_scale = as_positive("depth_scale", depth_scale)
     try:
         import tetgen
     except ImportError as err:  # pragma: no cover - depends on the installation

@@ -38,3 +38,17 @@ def regular_tet(a=1.0):
     """A regular tet of edge a, positively oriented."""
     X = np.array([[1, 1, 1], [-1, 1, -1], [1, -1, -1], [-1, -1, 1.0]]) * a / (2 * np.sqrt(2))
     return X, np.array([[0, 1, 2, 3]])
+
+
+def ict_like_npz(path, model, **changes):
+    """A small file in the layout of the ICT face's npz (the fields :func:`reference.ict.load_source`
+    reads), made from a model of this project: its neutral, triangles, UVs, blendshape names and
+    deltas (float32, as ICT's), and its first 68 vertices as the Multi-PIE landmarks; ``changes``
+    replace fields.  Returns the path."""
+    fields = {"neutral": model.neutral, "triangles": model.triangles.astype(np.int32), "uv": model.uv,
+              "expression_names": np.array([str(n) for n in model.blendshape_names]),
+              "deltas": model.blendshape_deltas.astype(np.float32),
+              "landmarks_multipie68": np.arange(68, dtype=np.int32)}
+    fields.update(changes)
+    np.savez(path, **fields)
+    return path

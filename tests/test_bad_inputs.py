@@ -13,7 +13,8 @@ from functools import cached_property
 import numpy as np
 import pytest
 
-from reference import anatomy, builder, fitting, io, render
+from helpers import ict_like_npz
+from reference import anatomy, builder, fitting, heldout, ict, io, jaw, render, volumetric
 from reference import constitutive as cm
 from reference.errors import (
     FaceKitError,
@@ -79,6 +80,20 @@ class Context:
         path.write_bytes(data)
         return path
 
+    @cached_property
+    def ict_file(self):
+        """A small file in the ICT face's layout, from the tiny model (no need of the real one)."""
+        return ict_like_npz(self._tmp.mktemp("ict") / "ict_face.npz", self.model)
+
+    def ict_changed(self, **changes):
+        """The small ICT-layout file with some fields changed."""
+        return ict_like_npz(self.tmp / "ict_face.npz", self.model, **changes)
+
+    @property
+    def name(self):
+        """A blendshape of the tiny model, which is an expression of the small ICT file."""
+        return str(self.model.blendshape_names[0])
+
 
 def _npz_without(ctx, key):
     arrays = dict(ctx.model.arrays)
@@ -128,6 +143,24 @@ def _other_controls_sensitivity(ctx):
 
 def _face_w(ctx, w):
     return BlendshapeFace(ctx.rig).evaluate(w)
+
+
+def _nan_in(ctx, key, index):
+    """The small ICT file with a NaN in field ``key`` at ``index``."""
+    a = np.array(ict.load_source(ctx.ict_file)[key], dtype=float)
+    a[index] = np.nan
+    return ctx.ict_changed(**{key: a})
+
+
+def _jaw_inputs(ctx, n_names=None, n_vertices=None, nan_in=None):
+    """``(neutral, deltas, names)`` for ``jaw.estimate_jaw`` from the tiny model, with the jaw
+    shapes' names given to its first four shapes; the deltas cut to other sizes, or a NaN in one."""
+    m = ctx.model
+    names = list(jaw.JAW_SHAPES) + [str(n) for n in m.blendshape_names[4:]]
+    deltas = m.blendshape_deltas.copy()
+    if nan_in is not None:
+        deltas[names.index(nan_in), 7, 1] = np.nan
+    return m.neutral, deltas[:n_names, :n_vertices], names
 
 
 CASES = [
@@ -257,6 +290,81 @@ CASES = [
                                                            render.default_light()), InputError, "no pixel"),
     ("no drawn curves", lambda c: fitting.fit_curves(BlendshapeFace(c.rig), c.renderer.camera, {}, {}), InputError,
      "curve"),
+    # ---------------------------------------------------------------- a real rig's file and helpers
+    ("ICT NaN weight", lambda c: ict.expression(c.ict_file, c.name, np.nan), InputError, "nan"),
+    ("ICT inf weight names the expression", lambda c: ict.expression(c.ict_file, c.name, np.inf), InputError,
+     "expression 'AU"),
+    ("ICT string weight", lambda c: ict.expression(c.ict_file, c.name, "1"), InputError, "finite number"),
+    ("ICT unknown expression", lambda c: ict.expression(c.ict_file, "AU12_l"), UnknownNameError, "'AU12_l'"),
+    ("ICT unknown expression's near names", lambda c: ict.expression(c.ict_file, "AU12_l"), UnknownNameError,
+     "AU12_L"),
+    ("ICT controls NaN", lambda c: ict.controls(c.model, **{c.name: np.nan}), InputError, "'AU"),
+    ("ICT controls inf", lambda c: ict.controls(c.model, **{c.name: -np.inf}), InputError, "-inf"),
+    ("ICT controls unknown", lambda c: ict.controls(c.model, AU99=1.0), UnknownNameError, "AU99"),
+    ("held-out target NaN strength", lambda c: heldout.target(c.ict_file, c.name, np.nan), InputError,
+     "strength of target"),
+    ("held-out target inf strength", lambda c: heldout.target(c.ict_file, c.name, np.inf), InputError, "inf"),
+    ("held-out target unknown", lambda c: heldout.target(c.ict_file, "mouthSmile_X"), UnknownNameError,
+     "mouthSmile_X"),
+    ("held-out fits of a string", lambda c: heldout.heldout_fits(c.ict_file, names="mouthClose"), InputError,
+     "the string 'mouthClose'"),
+    ("held-out fits at a NaN strength", lambda c: heldout.heldout_fits(c.ict_file, names=(c.name,),
+                                                                       strengths=(1.0, np.nan)), InputError,
+     "strengths[1]"),
+    ("held-out jaw of an unknown name", lambda c: heldout.target_jaw(c.model, "jawOpn"), UnknownNameError,
+     "'jawOpn'"),
+    ("held-out jaw NaN strength", lambda c: heldout.target_jaw(c.model, c.name, np.nan), InputError, "strength"),
+    ("mouth region of negative radius", lambda c: heldout.mouth_region(c.model, radius=-1.0), InputError, "radius"),
+    ("mouth region of zero radius", lambda c: heldout.mouth_region(c.model, radius=0.0), InputError, "> 0"),
+    ("mouth region of NaN radius", lambda c: heldout.mouth_region(c.model, radius=np.nan), InputError, "radius"),
+    ("mouth region without lips", lambda c: heldout.mouth_region(c.surface(group_names=np.array([], dtype="<U1"),
+                                                                           group_offsets=np.zeros(1, np.int64),
+                                                                           group_vertices=np.zeros(0, np.int64))),
+     InputError, "lip_upper"),
+    ("ICT deltas for fewer names", lambda c: ict.load_source(c.ict_changed(
+        deltas=ict.load_source(c.ict_file)["deltas"][:-1])), ModelFormatError, "'deltas' has shape"),
+    ("ICT deltas for other vertices", lambda c: ict.from_ict(c.ict_changed(
+        deltas=ict.load_source(c.ict_file)["deltas"][:, :-1])), ModelFormatError, "ict_face.npz: field 'deltas'"),
+    ("ICT uv for other vertices", lambda c: ict.from_ict(c.ict_changed(uv=np.zeros((3, 2)))), ModelFormatError,
+     "'uv'"),
+    ("ICT landmark out of range", lambda c: ict.from_ict(c.ict_changed(
+        landmarks_multipie68=np.arange(68, dtype=np.int32) + 10 ** 6)), ModelFormatError, "landmarks_multipie68"),
+    ("ICT repeated expression name", lambda c: ict.load_source(c.ict_changed(
+        expression_names=np.array([c.name] * len(c.model.blendshape_names)))), ModelFormatError, "repeats"),
+    ("ICT NaN in one expression", lambda c: ict.from_ict(_nan_in(c, "deltas", (3, 5, 0))), ModelFormatError,
+     "in expression 'AU"),
+    ("ICT NaN in the neutral", lambda c: ict.from_ict(_nan_in(c, "neutral", (5, 2))), ModelFormatError,
+     "field 'neutral'"),
+    ("ICT hold out a string", lambda c: ict.from_ict(c.ict_file, hold_out=c.name), InputError, "the string"),
+    ("ICT hold out a number", lambda c: ict.from_ict(c.ict_file, hold_out=3), InputError, "hold_out"),
+    ("ICT hold out everything", lambda c: ict.from_ict(c.ict_file, hold_out=list(c.model.blendshape_names)),
+     InputError, "all 20 expressions"),
+    ("ICT hold out unknown", lambda c: ict.from_ict(c.ict_file, hold_out=("mouthPucker",)), UnknownNameError,
+     "mouthPucker"),
+    ("jaw deltas for fewer names", lambda c: jaw.estimate_jaw(*_jaw_inputs(c, n_names=-1)), InputError,
+     "deltas has shape"),
+    ("jaw deltas for other vertices", lambda c: jaw.estimate_jaw(*_jaw_inputs(c, n_vertices=-1)), InputError,
+     "estimate_jaw: deltas"),
+    ("jaw neutral of the wrong shape", lambda c: jaw.estimate_jaw(c.model.neutral[:, :2], *_jaw_inputs(c)[1:]),
+     InputError, "neutral"),
+    ("jaw names as a string", lambda c: jaw.estimate_jaw(c.model.neutral, c.model.blendshape_deltas[:1], "j"),
+     InputError, "names"),
+    ("jaw NaN in one shape", lambda c: jaw.estimate_jaw(*_jaw_inputs(c, nan_in="jawOpen")), InputError,
+     "blendshape 'jawOpen'"),
+    ("jaw NaN in a shape it does not use", lambda c: jaw.estimate_jaw(*_jaw_inputs(c, nan_in="AU12_L")),
+     InputError, "'AU12_L'"),
+    # ---------------------------------------------------------------- TetGen's switches
+    ("mesher max_volume negative", lambda c: volumetric.build_volumetric(c.model, max_volume=-1.0), InputError,
+     "max_volume"),
+    ("mesher max_volume zero", lambda c: volumetric.build_volumetric(c.model, max_volume=0.0), InputError, "> 0"),
+    ("mesher max_volume NaN", lambda c: volumetric.build_volumetric(c.model, max_volume=np.nan), InputError,
+     "max_volume"),
+    ("mesher depth_scale zero", lambda c: volumetric.build_volumetric(c.model, depth_scale=0.0), InputError,
+     "depth_scale: expected a finite number > 0"),
+    ("mesher depth_scale negative", lambda c: volumetric.build_volumetric(c.model, depth_scale=-0.5), InputError,
+     "depth_scale"),
+    ("mesher depth_scale NaN", lambda c: volumetric.build_volumetric(c.model, depth_scale=np.nan), InputError,
+     "depth_scale"),
 ]
 
 

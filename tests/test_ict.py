@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from helpers import ict_like_npz
 from reference import ict as ict_rig
 from reference import io
 from reference.ict import controls, expression, from_ict, load_source
@@ -99,6 +100,36 @@ def test_rule_jaw_is_still_available(ict_path):
     assert "simple rule" in str(m.description)
     with pytest.raises(ValueError, match="jaw must be"):
         from_ict(ict_path, jaw="guess")
+
+
+def test_a_nan_in_the_neutral_is_named_by_file_and_field_before_untangling(tmp_path, tiny, monkeypatch):
+    # a small file in the ICT layout (no need of the real one): the loader names the file, the
+    # field and the vertex, and the lip-corner untangling never sees the NaN
+    good = ict_like_npz(tmp_path / "good.npz", tiny)
+    assert load_source(good)["neutral"].shape == tiny.neutral.shape  # the layout itself is accepted
+    neutral = tiny.neutral.copy()
+    neutral[7, 1] = np.nan
+    bad = ict_like_npz(tmp_path / "bad.npz", tiny, neutral=neutral)
+
+    def untangle(*args, **kwargs):
+        raise AssertionError("untangle reached with a NaN neutral")
+
+    monkeypatch.setattr(ict_rig.geometry, "untangle", untangle)
+    with pytest.raises(io.ModelFormatError) as info:
+        from_ict(bad)
+    assert str(info.value).startswith(f"{bad}: field 'neutral'") and "at vertex 7" in str(info.value)
+
+
+def test_the_rig_keeps_the_names_it_holds_out(ict_path):
+    from reference import heldout
+
+    model = from_ict(ict_path, hold_out=("mouthClose",))
+    assert [str(n) for n in model.arrays["held_out_names"]] == ["mouthClose"]
+    # the held-out target's jaw is its jawOpen part; a name neither held nor held out is refused
+    assert np.array_equal(heldout.target_jaw(model, "mouthClose"), controls(model, jawOpen=1.0)[1])
+    with pytest.raises(KeyError, match="'mouthClos'"):
+        heldout.target_jaw(model, "mouthClos")
+    assert [str(n) for n in from_ict(ict_path, untangle=False).arrays["held_out_names"]] == []
 
 
 def test_unreadable_source_is_reported(tmp_path):
