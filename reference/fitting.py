@@ -37,6 +37,7 @@ from .errors import InputError, UnknownNameError, as_array, as_positive
 from .face import euler_rotation, rigid_jacobian, rigid_transform
 from .geometry import closest_on_polyline, mesh_edges
 from .pyramid import GaussianPyramid
+from .rig import JAW_LIMITS, N_JAW
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
@@ -113,13 +114,33 @@ def _posed(face, p):
     return rigid_transform(x, pose.theta, pose.t), np.hstack([J_w, d_rigid])
 
 
-def _run(fun, jac, p0, method, bounds, fun_and_grad, options):
+def _domain(face, n_p: int) -> tuple[np.ndarray, np.ndarray]:
+    """The box of the first ``n_p`` entries of ``p = (w, theta, t)`` where the face is defined:
+    the jaw within the rig's :data:`reference.rig.JAW_LIMITS`, every other entry free.  The
+    optimisers keep their trial points in it (:func:`reference.optimize.dogleg`'s ``domain``):
+    the rig refuses a jaw beyond it as a bad input, which a trial point made far from the
+    caller's start is not."""
+    K = face.n_controls - N_JAW
+    limits = np.concatenate([np.full(K, np.inf), JAW_LIMITS, np.full(6, np.inf)])[:n_p]
+    return -limits, limits
+
+
+def _run(fun, jac, p0, method, bounds, fun_and_grad, options, face=None):
+    domain = None if face is None else _domain(face, len(p0))
     if method == "dogleg":
-        return optimize.dogleg(fun, jac, p0, bounds=bounds, **options)
+        return optimize.dogleg(fun, jac, p0, bounds=bounds, domain=domain, **options)
     if method == "nlopt":
         if bounds is None:
             raise InputError("method='nlopt' needs bounds (lower, upper) on p = (w, theta, t)")
-        return optimize.minimize_bounded(fun_and_grad, p0, *bounds, **options)
+        lower, upper = (np.broadcast_to(np.asarray(b, dtype=float), np.shape(p0)) for b in bounds)
+        if domain is not None:
+            start = np.clip(p0, lower, upper)
+            outside = np.flatnonzero((start < domain[0]) | (start > domain[1]))
+            if outside.size:
+                raise InputError(f"pose0: the start lies outside what the face accepts at entries {outside.tolist()} "
+                                 "(the jaw: rotations within +-pi rad, translations within +-100 cm)")
+            lower, upper = np.maximum(lower, domain[0]), np.minimum(upper, domain[1])
+        return optimize.minimize_bounded(fun_and_grad, p0, lower, upper, **options)
     raise InputError(f"unknown method {method!r}: use 'dogleg' or 'nlopt'")
 
 
@@ -199,7 +220,7 @@ def fit_geometry(face, target, pose0=None, lam: float = 1e-6, vertices=None, fit
     fixed = None if fit_rigid else pose.pack()[n_w:]
     fun, jac, fun_and_grad = geometry_objective(face, target, lam, vertices, fixed)
     p0 = pose.pack() if fixed is None else pose.w
-    res = _run(fun, jac, p0, method, bounds, fun_and_grad, options)
+    res = _run(fun, jac, p0, method, bounds, fun_and_grad, options, face)
     pose = Pose.unpack(res.x if fixed is None else np.concatenate([res.x, fixed]), n_w)
     x = rigid_transform(face.evaluate(pose.w), pose.theta, pose.t)
     err = np.linalg.norm((x - target)[vertices], axis=1)
@@ -374,7 +395,7 @@ def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=Non
         if len(q) == 0:
             raise InputError(f"drawn[{name!r}]: expected at least one point, got none")
     fun, jac, fun_and_grad = curves_objective(face, camera, curves, drawn, lam)
-    res = _run(fun, jac, pose.pack(), method, bounds, fun_and_grad, options)
+    res = _run(fun, jac, pose.pack(), method, bounds, fun_and_grad, options, face)
     pose = Pose.unpack(res.x, n_w)
     x = rigid_transform(face.evaluate(pose.w), pose.theta, pose.t)
     d = curve_residuals(camera, x, curves, drawn).reshape(-1, 2)
@@ -468,7 +489,7 @@ def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Po
                          "camera); start from a pose that shows it (the Eq. 15 fit)")
     fun, jac, fun_and_grad, shot = shading_objective(face, renderer, image, albedo, gamma, pose0.w, curves, drawn,
                                                      lam_curves, lam_prior, levels, edges)
-    res = optimize.dogleg(fun, jac, pose0.pack(), **options)
+    res = optimize.dogleg(fun, jac, pose0.pack(), domain=_domain(face, n_w + 6), **options)
     pose = Pose.unpack(res.x, n_w)
     x, r = shot(res.x)
     cov = r.covered

@@ -104,7 +104,8 @@ def projected_gradient(g: np.ndarray, x: np.ndarray, lower, upper) -> np.ndarray
 
 def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: float = 1e-10,
            xtol: float = 1e-12, ftol: float = 0.0, ftol_rel: float = 1e-14, max_iter: int = 100,
-           reject: tuple = (RuntimeError,), callback: Callable | None = None, bounds=None) -> OptimizeResult:
+           reject: tuple = (RuntimeError,), callback: Callable | None = None, bounds=None,
+           domain=None) -> OptimizeResult:
     """Minimise ``1/2 |fun(x)|^2`` by Powell's dogleg (module docstring), optionally within bounds.
 
     Parameters
@@ -126,6 +127,16 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
         Keep ``lower <= x <= upper`` (``x0`` is clipped into them): the trust region becomes the
         box ``|h|_inf <= radius`` and each step is :func:`box_step`; ``gtol`` then applies to
         :func:`projected_gradient`.
+    domain : ``(lower, upper)``, optional
+        Where ``fun`` is defined (a rig refuses a jaw rotation beyond +-pi), as distinct from
+        ``bounds``, a constraint the caller chose: ``x0`` is not moved into it (``fun`` judges a
+        start outside), and no trial point leaves it.  With ``bounds`` the two boxes are
+        intersected.  Without, a dogleg step that would leave the domain is replaced by
+        :func:`box_step` over the domain and the max-norm trust box: the exact minimiser of the
+        linear model there, so its predicted reduction is never negative, and positive unless
+        ``x`` is stationary within the domain (projecting the dogleg step onto the domain can
+        raise the model; shortening it stalls on the boundary).  Steps that stay inside are the
+        plain dogleg's, to the bit.
 
     Returns
     -------
@@ -146,6 +157,17 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
     r = np.asarray(fun(x), dtype=float)
     if not np.all(np.isfinite(r)):
         raise InputError("dogleg: the residual at the start is not finite")
+    dom_lo = dom_hi = None
+    if domain is not None:
+        dom_lo, dom_hi = (np.broadcast_to(np.asarray(b, dtype=float), x.shape).copy() for b in domain)
+        outside = np.flatnonzero((x < dom_lo) | (x > dom_hi))
+        if outside.size:
+            raise InputError(f"dogleg: the start lies outside the domain at entries {outside.tolist()}")
+        if bounds is not None:
+            lower, upper = np.maximum(lower, dom_lo), np.minimum(upper, dom_hi)
+            dom_lo = dom_hi = None  # the bounded step keeps to both
+    # the box the projected gradient is taken in: the bounds, else the domain, if any
+    g_lo, g_hi = (lower, upper) if bounds is not None else (dom_lo, dom_hi)
     J = np.asarray(jac(x), dtype=float)
     if J.shape != (r.size, x.size):
         raise InputError(f"dogleg: the Jacobian has shape {J.shape}, expected {(r.size, x.size)}")
@@ -161,7 +183,7 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
     k = 0
     try:
         for k in range(1, max_iter + 1):
-            if np.abs(projected_gradient(g, x, lower, upper)).max(initial=0.0) <= gtol:
+            if np.abs(projected_gradient(g, x, g_lo, g_hi)).max(initial=0.0) <= gtol:
                 status, message = 1, "gradient below gtol"
                 break
             if 2 * cost <= ftol:
@@ -170,6 +192,10 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
             if bounds is None:
                 h, kind = dogleg_step(J, r, g, radius)
                 h_norm = np.linalg.norm(h)
+                if dom_lo is not None and np.any((x + h < dom_lo) | (x + h > dom_hi)):
+                    h, kind = box_step(J, r, x, dom_lo, dom_hi, radius)
+                    kind = "domain " + kind
+                    h_norm = np.abs(h).max(initial=0.0)
             else:
                 h, kind = box_step(J, r, x, lower, upper, radius)
                 h_norm = np.abs(h).max(initial=0.0)
@@ -181,7 +207,12 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
             if predicted <= ftol_rel * cost:
                 status, message = 4, "predicted reduction below ftol_rel * cost"
                 break
-            x_new = x + h if bounds is None else np.clip(x + h, lower, upper)
+            if bounds is not None:
+                x_new = np.clip(x + h, lower, upper)
+            elif dom_lo is not None:
+                x_new = np.clip(x + h, dom_lo, dom_hi)
+            else:
+                x_new = x + h
             nfev += 1
             try:
                 r_new = np.asarray(fun(x_new), dtype=float)
@@ -206,7 +237,7 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
             elif rho < 0.25:
                 radius = 0.5 * min(radius, h_norm)
             history.append(cost)
-            pg = np.abs(projected_gradient(g, x, lower, upper)).max()
+            pg = np.abs(projected_gradient(g, x, g_lo, g_hi)).max()
             log.info(f"dogleg {k:3d}: cost {cost:.6e}  |g| {pg:.1e}  step {h_norm:.1e} ({kind})"
                      f"  radius {radius:.1e}  {'taken' if rho > 0 else 'rejected'}")
             if rho > 0 and reduction <= ftol_rel * cost:

@@ -89,6 +89,29 @@ def test_bounded_geometry_fit(bf):
         fitting.fit_geometry(bf, target, method="nlopt")
 
 
+@pytest.mark.parametrize("fit_rigid, max_iter", [(False, 5), (True, 40)])
+def test_geometry_fit_to_a_far_target_keeps_its_trial_jaw_in_the_rigs_range(bf, tiny, fit_rigid, max_iter):
+    # the neutral 10 m up: the dogleg's steps push the jaw rotation past what the rig accepts
+    # (+-pi rad, +-100 cm); the fit keeps its trial points inside that box instead of stopping
+    # with an error about a j the caller never passed
+    seen = []
+    evaluate = bf.evaluate
+
+    class Watched:
+        rig, n_controls, names = bf.rig, bf.n_controls, bf.names
+        jacobian, vjp = bf.jacobian, bf.vjp
+
+        def evaluate(self, w):
+            seen.append(np.array(w))
+            return evaluate(w)
+
+    fit = fitting.fit_geometry(Watched(), tiny.neutral + [0.0, 1000.0, 0.0], fit_rigid=fit_rigid, max_iter=max_iter)
+    j = np.array(seen)[:, -6:]
+    assert np.all(np.abs(j) <= rig.JAW_LIMITS)
+    assert np.abs(j[:, 0]).max() > 2.0  # the fit did go far: the rotation reached toward its limit
+    assert fit.result.history[-1] < fit.result.history[0]
+
+
 @pytest.mark.parametrize("which", ["bf", "mf"])
 def test_geometry_objective_gradient(which, request):
     """The nlopt path's gradient (by face.vjp: an adjoint solve for the muscle face) equals

@@ -105,6 +105,37 @@ def test_bounded_path_respects_bounds_and_matches_dogleg_when_inactive():
         opt.minimize_bounded(fg, np.zeros(5), upper, lower)
 
 
+def test_trial_points_stay_in_the_domain_where_the_function_is_defined():
+    # r(x) = x - (10, 0): the minimiser lies outside |x_0| <= 1, where fun refuses to go; the
+    # dogleg stops on the domain's edge, having evaluated nothing outside it
+    seen = []
+
+    def fun(x):
+        seen.append(np.array(x))
+        if abs(x[0]) > 1:
+            raise ValueError(f"x_0 = {x[0]} outside [-1, 1]")
+        return x - [10.0, 0.0]
+
+    lower, upper = np.array([-1.0, -np.inf]), np.array([1.0, np.inf])
+    res = opt.dogleg(fun, lambda x: np.eye(2), [0.0, 3.0], domain=(lower, upper))
+    assert res.success and np.all(np.abs(np.array(seen)[:, 0]) <= 1)
+    assert res.x == pytest.approx([1.0, 0.0])
+    with pytest.raises(ValueError, match="outside"):  # without it the first step leaves the domain
+        opt.dogleg(fun, lambda x: np.eye(2), [0.0, 3.0])
+    with pytest.raises(ValueError, match="start lies outside the domain"):
+        opt.dogleg(lambda x: x - [10.0, 0.0], lambda x: np.eye(2), [2.0, 0.0], domain=(lower, upper))
+    # with caller's bounds as well, the step keeps to both boxes
+    both = opt.dogleg(fun, lambda x: np.eye(2), [0.0, 3.0], domain=(lower, upper), bounds=([-5, 1], [5, 5]))
+    assert both.x == pytest.approx([1.0, 1.0])
+
+
+def test_a_domain_the_steps_stay_inside_changes_nothing():
+    plain = opt.dogleg(rosenbrock, rosenbrock_jac, [-1.2, 1.0], gtol=1e-14, xtol=1e-15)
+    wide = opt.dogleg(rosenbrock, rosenbrock_jac, [-1.2, 1.0], gtol=1e-14, xtol=1e-15,
+                      domain=([-10.0, -10.0], [10.0, 10.0]))
+    assert np.array_equal(plain.x, wide.x) and np.array_equal(plain.history, wide.history)
+
+
 def _tanh_problem():
     rng = np.random.default_rng(0)
     A, b = rng.standard_normal((60, 6)), rng.standard_normal(60)
