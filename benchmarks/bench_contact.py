@@ -21,14 +21,14 @@ direction, solved from that answer (``warm="last"`` with the tangent start, as
 
 from __future__ import annotations
 
-import argparse
 import json
+import os
 import platform
 import time
 
 import numpy as np
 
-from reference import anatomy, io, rig
+from reference import anatomy, cli, io, rig
 from reference import quasistatics as qs
 from reference.linalg import SPDSolver
 from reference.sensitivities import Sensitivity
@@ -112,40 +112,35 @@ def measure(label: str, setup, lips: str, step: float, tol: float, max_iter: int
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", default="small", choices=("tiny", "small"))
-    p.add_argument("--ict", default=None, help="the ICT rig's ict_face.npz: measure it instead (minutes a solve)")
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default="small", choices=io.DEFAULT_MODELS)
+    p.add_argument("--ict", default=None, type=cli.existing_file,
+                   help="the ICT rig's ict_face.npz: measure it instead (minutes a solve)")
     p.add_argument("--poses", default=None, help="comma-separated, of: " + ", ".join(POSES) + " (the stylised face) "
                    "or " + ", ".join(ICT_POSES) + " (--ict); default all")
-    p.add_argument("--step", type=float, default=0.02, help="the trial point's move of the controls")
-    p.add_argument("--tol", type=float, default=1e-9)
-    p.add_argument("--lips", default="pairs,barrier", help="comma-separated lips models to measure")
-    p.add_argument("--json", default=None, help="write the rows here")
+    p.add_argument("--step", type=cli.positive_float, default=0.02, help="the trial point's move of the controls")
+    p.add_argument("--tol", type=cli.positive_float, default=1e-9)
+    p.add_argument("--lips", default="pairs,barrier", type=cli.names(("pairs", "barrier")),
+                   help="comma-separated lips models to measure")
+    p.add_argument("--json", default=None, type=cli.writable_output, help="write the rows here")
     args = p.parse_args(argv)
     known = ICT_POSES if args.ict else POSES
-    poses = [s for s in (args.poses or ",".join(known)).split(",") if s]
-    unknown = [s for s in poses if s not in known]
-    if unknown:
-        p.error(f"--poses: unknown {', '.join(unknown)} (known: {', '.join(known)})")
-    if args.ict and not __import__("os").path.isfile(args.ict):
-        p.error(f"--ict: no file {args.ict}")
+    poses = p.check("--poses", args.poses or ",".join(known), cli.names(known))
+    models = args.lips
     print("| model | pose | lips | Newton steps | seconds | s / step | factorisation (s) | min distance (mm) | "
           "crossing triangle pairs | trial point's Newton steps |\n|---|---|---|---|---|---|---|---|---|---|")
-    models = [s for s in args.lips.split(",") if s]
-    if not models or any(m not in ("pairs", "barrier") for m in models):
-        p.error(f"--lips: expected pairs and/or barrier, got {args.lips!r}")
     setup = ict_face(args.ict, poses) if args.ict else stylised(args.model, poses)
     label = "ict" if args.ict else args.model
     rows = []
     for lips in models:
         rows += measure(label, setup, lips, args.step, args.tol)
     if args.json:
-        machine = {"cpus": __import__("os").cpu_count(), "python": platform.python_version(),
+        machine = {"cpus": os.cpu_count(), "python": platform.python_version(),
                    "numpy": np.__version__, "machine": platform.machine()}
-        with open(args.json, "w") as fh:
-            json.dump({"machine": machine, "date": time.strftime("%Y-%m-%d"), "rows": rows}, fh, indent=1)
+        io.write_atomic(args.json, json.dumps({"machine": machine, "date": time.strftime("%Y-%m-%d"), "rows": rows},
+                                              indent=1))
     return rows
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -14,36 +14,38 @@ is fitted on the jawOpen it is sculpted on (``heldout.POSED_ON``).
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from reference import heldout, log_progress
+from reference import cli, heldout, io, log_progress
 
 ICT = Path(__file__).resolve().parents[1].parent / "shared" / "ict_face" / "ict_face.npz"
+MODELS = ("free", "bounded", "muscle", "muscle_free")  # heldout.heldout_fits's models
 
 
 def main(argv=None) -> list:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--ict", default=str(ICT), help="the ICT rig (ict_face.npz)")
-    p.add_argument("--targets", default=",".join(heldout.MOUTH_HELD_OUT), help="held-out expressions, comma-separated")
-    p.add_argument("--strengths", default="1,0.5", help="strengths, comma-separated")
-    p.add_argument("--iterations", type=int, default=5, help="dogleg iterations of each muscle fit")
-    p.add_argument("--models", default="free,bounded,muscle",
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--ict", default=str(ICT), type=cli.existing_file, help="the ICT rig (ict_face.npz)")
+    p.add_argument("--targets", default=",".join(heldout.MOUTH_HELD_OUT), type=cli.names(heldout.MOUTH_HELD_OUT),
+                   help="held-out expressions, comma-separated (of the rig's held-out set: the default)")
+    p.add_argument("--strengths", default="1,0.5", type=cli.listed(cli.positive_float),
+                   help="strengths, comma-separated")
+    p.add_argument("--iterations", type=cli.positive_int, default=5, help="dogleg iterations of each muscle fit")
+    p.add_argument("--models", default="free,bounded,muscle", type=cli.names(MODELS),
                    help="models, comma-separated: free, bounded, muscle, muscle_free (each muscle fit from the rig "
                         "fit with its bounds)")
     p.add_argument("--lips", choices=("pairs", "smooth"), default="pairs",
                    help="the lip contact of the simulated face (reference.quasistatics.default_contacts)")
-    p.add_argument("--track-stiffness", type=float, default=20.0, help="K_m of every muscle's tracks (kPa cm)")
-    p.add_argument("--skin-stiffness", type=float, default=1.0,
+    p.add_argument("--track-stiffness", type=cli.positive_float, default=20.0,
+                   help="K_m of every muscle's tracks (kPa cm)")
+    p.add_argument("--skin-stiffness", type=cli.positive_float, default=1.0,
                    help="a skin layer this many times stiffer than the flesh (1: none; MuscleSimulation)")
-    p.add_argument("--skin-thickness", type=float, default=0.2, help="the skin layer's thickness (cm)")
-    p.add_argument("--skin-bending", type=float, default=heldout.SKIN_BENDING,
+    p.add_argument("--skin-thickness", type=cli.positive_float, default=0.2, help="the skin layer's thickness (cm)")
+    p.add_argument("--skin-bending", type=cli.nonnegative_float, default=heldout.SKIN_BENDING,
                    help="the skin's bending stiffness D as a thin plate (kPa cm^3; default %(default)s; "
                         "0: the paper's one flesh; reference.bending)")
     p.add_argument("--lip-fill", choices=("harmonic", "elastic"), default="harmonic",
@@ -54,14 +56,12 @@ def main(argv=None) -> list:
     p.add_argument("--no-floor-muscles", action="store_true",
                    help="the 17 muscles without the two of the floor of the mouth (reference.builder.FLOOR_OF_MOUTH; "
                         "the tables before 2026-12-20's last)")
-    p.add_argument("--json", default=None, help="write the rows here (and their surfaces to the same name .npz)")
+    p.add_argument("--json", default=None, type=cli.writable_output,
+                   help="write the rows here (and their surfaces to the same name .npz)")
     args = p.parse_args(argv)
-    if not Path(args.ict).is_file():
-        print(f"error: the ICT rig is not at {args.ict}; pass --ict PATH", file=sys.stderr)
-        raise SystemExit(2)
-    targets = [t for t in args.targets.split(",") if t]
-    strengths = [float(s) for s in args.strengths.split(",") if s]
-    models = [m for m in args.models.split(",") if m]
+    if args.json is not None and args.json.suffix == ".npz":
+        p.error(f"--json: {args.json} is the name of the surfaces' .npz beside the JSON; name the JSON .json")
+    targets, strengths, models = args.targets, args.strengths, args.models
     t0 = time.perf_counter()
     log_progress(logging.INFO)
     h = heldout.make_heldout(args.ict, names=tuple(heldout.MOUTH_HELD_OUT), lips=args.lips,
@@ -87,13 +87,14 @@ def main(argv=None) -> list:
             if isinstance(v, np.ndarray):
                 return v.tolist()
             return None if isinstance(v, float) and v != v else v
-        Path(args.json).write_text(json.dumps([{k: plain(getattr(r, k)) for k in keep} for r in rows], indent=1))
+        io.write_atomic(args.json, json.dumps([{k: plain(getattr(r, k)) for k in keep} for r in rows], indent=1))
         # beside it, each row's fitted surface and (muscle rows) flesh, by the row's place in the JSON
         arrays = {f"{i}_{k}": getattr(r, k) for i, r in enumerate(rows) for k in ("x", "flesh")
                   if getattr(r, k) is not None}
-        np.savez_compressed(Path(args.json).with_suffix(".npz"), **arrays)
+        with io.atomic_open(Path(args.json).with_suffix(".npz")) as fh:
+            np.savez_compressed(fh, **arrays)
     return rows
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -18,14 +18,13 @@ takes a few minutes here.
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 from pathlib import Path
 
 import numpy as np
 
-from reference import face, heldout, io, quasistatics
+from reference import cli, face, heldout, io, quasistatics
 
 ICT = Path(__file__).resolve().parents[1].parent / "shared" / "ict_face" / "ict_face.npz"
 
@@ -65,10 +64,13 @@ def _pardiso_ratio(repeats: int = 3):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--ict", default=str(ICT))
-    p.add_argument("--model", default=None, help="an embedded model instead of the ICT rig (tiny, small)")
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--ict", default=str(ICT), help="the ICT rig (ict_face.npz; default ../shared's)")
+    p.add_argument("--model", default=None, choices=io.DEFAULT_MODELS,
+                   help="an embedded model instead of the ICT rig")
     args = p.parse_args(argv)
+    if not args.model:  # the rig is read only without --model
+        args.ict = p.check("--ict", args.ict, cli.existing_file)
     model, anatomy, rig, shape = _setup(args)
     b = rig.weights(**{shape: 0.5})
     j = np.zeros(6)
@@ -101,4 +103,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -12,13 +12,12 @@ matrix.  Ratios are taken in the same run.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 
 from data_small import make_face
-from reference import anatomy, builder, io
+from reference import anatomy, builder, cli, io
 from reference import constitutive as cm
 from reference import quasistatics as qs
 from reference.fvm import FVMMesh
@@ -81,10 +80,10 @@ def run(name, model_or_anat, rig):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--columns", type=int, default=71,
-                   help="grid columns of the larger model (71, 3 layers: ~100k tets)")
-    p.add_argument("--layers", type=int, default=3)
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--columns", type=cli.grid_columns, default=71,
+                   help="grid columns of the larger model, odd, >= 15 (71, 3 layers: ~100k tets)")
+    p.add_argument("--layers", type=cli.positive_int, default=3, help="prism layers through the flesh")
     args = p.parse_args(argv)
     rows = []
     small = io.load_default("small")
@@ -105,4 +104,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

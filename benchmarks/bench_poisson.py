@@ -11,13 +11,12 @@ factorisation.  Ratios are taken in the same run.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 
 from data_small import make_face
-from reference import anatomy, builder, io, poisson
+from reference import anatomy, builder, cli, io, poisson
 
 
 def timed(f, *args, repeat=1):
@@ -44,9 +43,10 @@ def run(name, anat, deltas):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--columns", type=int, default=191, help="grid columns of the large model (191: ~1M tets)")
-    p.add_argument("--layers", type=int, default=3)
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--columns", type=cli.grid_columns, default=191,
+                   help="grid columns of the large model, odd, >= 15 (191: ~1M tets)")
+    p.add_argument("--layers", type=cli.positive_int, default=3, help="prism layers through the flesh")
     args = p.parse_args(argv)
     rows = []
     small = io.load_default("small")
@@ -67,4 +67,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -25,7 +25,6 @@ largest motion of a mouth vertex per unit activation of any one muscle (mm).
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -35,7 +34,7 @@ from scipy.optimize import lsq_linear
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from reference import experiments, fitting, heldout, io  # noqa: E402
+from reference import cli, experiments, fitting, heldout, ict, io  # noqa: E402
 
 ICT = Path(__file__).resolve().parents[2] / "shared" / "ict_face" / "ict_face.npz"
 
@@ -76,18 +75,29 @@ def reach(muscle, blendshape, target, bounds, region) -> dict:
 
 
 def main(argv=None) -> list:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", choices=("ict", "tiny"), default="ict")
     p.add_argument("--ict", default=str(ICT), help="the ICT rig (ict_face.npz)")
     p.add_argument("--held-out", default=",".join(heldout.MOUTH_HELD_OUT),
                    help="expressions the rig is built without (ICT; another set than the report's to choose a "
                         "parameter on)")
     p.add_argument("--targets", default=None, help="held-out expressions to fit (ICT; default all of --held-out)")
-    p.add_argument("--strengths", default="1", help="strengths, comma-separated (ICT)")
-    p.add_argument("--track-stiffness", type=float, default=20.0, help="K_m of every muscle's tracks (kPa cm; ICT)")
+    p.add_argument("--strengths", default="1", type=cli.listed(cli.positive_float),
+                   help="strengths, comma-separated (ICT)")
+    p.add_argument("--track-stiffness", type=cli.positive_float, default=20.0,
+                   help="K_m of every muscle's tracks (kPa cm; ICT)")
     p.add_argument("--controls", choices=("bounded", "free"), default="bounded",
                    help="the controls' bounds: weights in [0, 1] and the jaw in its shapes' range, or none (ICT)")
     args = p.parse_args(argv)
+    if args.model == "ict":  # the rig and its names, read (a second) before the flesh is built (minutes)
+        args.ict = p.check("--ict", args.ict, cli.existing_file)
+        expressions = p.check("--ict", args.ict, lambda path: ict.load_source(path)["expression_names"])
+        held_out = tuple(p.check("--held-out", args.held_out, cli.names(expressions)))
+        names = list(held_out) if args.targets is None else [t for t in args.targets.split(",") if t]
+        wrong = [n for n in names if n not in held_out]
+        if wrong or not names:
+            p.error(f"--targets {args.targets!r}: {', '.join(wrong) or 'none given'} not held out of the rig "
+                    f"(held out: {', '.join(held_out)})")
     rows = []
     if args.model == "tiny":
         setup = experiments.make_setup(io.load_default("tiny"))
@@ -100,19 +110,9 @@ def main(argv=None) -> list:
         rows.append({"target": "tiny pucker (extra activation)",
                      **reach(setup.muscle, setup.blendshape, target.x, bounds, region)})
     else:
-        if not Path(args.ict).is_file():
-            print(f"error: the ICT rig is not at {args.ict}; pass --ict PATH", file=sys.stderr)
-            raise SystemExit(2)
-        held_out = tuple(t for t in args.held_out.split(",") if t)
-        names = held_out if args.targets is None else [t for t in args.targets.split(",") if t]
-        wrong = [n for n in names if n not in held_out]
-        if wrong or not names:
-            print(f"error: --targets {args.targets!r}: {', '.join(wrong) or 'none given'} not held out of the rig "
-                  f"(held out: {', '.join(held_out) or 'none'})", file=sys.stderr)
-            raise SystemExit(2)
         h = heldout.make_heldout(args.ict, names=held_out, track_stiffness=args.track_stiffness)
         for name in names:
-            for s in [float(s) for s in args.strengths.split(",") if s]:
+            for s in args.strengths:
                 target = heldout.target(args.ict, name, s)
                 rows.append({"target": f"{heldout.target_expression(name)} {s:g}",
                              **reach(h.muscle, h.blendshape, target,
@@ -134,4 +134,4 @@ def _line(row) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

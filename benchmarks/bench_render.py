@@ -10,12 +10,11 @@ most 2 s on this 2-core machine.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 
-from reference import io, render
+from reference import cli, io, render
 from reference.face import BlendshapeFace
 from reference.pyramid import GaussianPyramid
 from reference.rig import Rig
@@ -33,19 +32,20 @@ def best_of(fn, repeat):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", default="small")
-    p.add_argument("--width", type=int, default=720)
-    p.add_argument("--height", type=int, default=540)
-    p.add_argument("--controls", type=int, default=60)
-    p.add_argument("--repeat", type=int, default=3)
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default="small", choices=io.DEFAULT_MODELS)
+    p.add_argument("--width", type=cli.positive_int, default=720, help="image width (pixels)")
+    p.add_argument("--height", type=cli.positive_int, default=540, help="image height (pixels)")
+    p.add_argument("--controls", type=cli.positive_int, default=60,
+                   help="columns of dx/dw: the rig's own (the first of them, if fewer), padded with random ones")
+    p.add_argument("--repeat", type=cli.positive_int, default=3, help="calls timed of each step (the best is kept)")
     args = p.parse_args(argv)
     model = io.load_default(args.model)
     bf = BlendshapeFace(Rig.from_model(model))
     w = np.zeros(bf.n_controls)
     x = bf.evaluate(w)
-    # the rig's own columns, padded with random ones up to the requested count
-    dx_dw = bf.jacobian(w)
+    # the rig's own columns (the first --controls of them), padded with random ones up to that count
+    dx_dw = bf.jacobian(w)[:, :args.controls]
     extra = args.controls - dx_dw.shape[1]
     if extra > 0:
         dx_dw = np.hstack([dx_dw, np.random.default_rng(0).standard_normal((dx_dw.shape[0], extra)) * 0.1])
@@ -74,4 +74,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

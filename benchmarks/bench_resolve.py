@@ -18,19 +18,18 @@ has the lower energy).  Prints Newton steps and seconds per case.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 
-from reference import io
+from reference import cli, io
 from reference import quasistatics as qs
 from reference.sensitivities import Sensitivity
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", default="small")
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default="small", choices=io.DEFAULT_MODELS)
     args = p.parse_args(argv)
     model = io.load_default(args.model)
     sim = qs.MuscleSimulation.from_model(model)
@@ -62,4 +61,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

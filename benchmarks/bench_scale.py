@@ -57,6 +57,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
 
+from reference import cli, io  # noqa: E402  (after the path above)
+
 # grid columns of make_face for each rung (odd, at least 15; 3 layers: tets ~ 27.8 columns^2)
 LADDER = {"30k": 33, "150k": 73, "500k": 135, "1.5M": 229}
 SMILE = {"AU12_L": 0.35, "AU12_R": 0.35}  # a moderate smile (--strength scales it)
@@ -378,28 +380,38 @@ def table(rows: list[dict]) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--sizes", default="30k,150k,500k", help=f"rungs of {list(LADDER)}, comma-separated")
-    p.add_argument("--columns", type=int, nargs="*", help="grid columns instead of --sizes")
-    p.add_argument("--shapes", default="20,146", help="blendshape counts, comma-separated")
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sizes", default="30k,150k,500k", type=cli.names(LADDER),
+                   help=f"rungs of {list(LADDER)}, comma-separated")
+    p.add_argument("--columns", type=cli.grid_columns, nargs="*", help="grid columns instead of --sizes (odd, >= 15)")
+    p.add_argument("--shapes", default="20,146", type=cli.listed(cli.positive_int),
+                   help="blendshape counts, comma-separated")
     p.add_argument("--no-compare", action="store_true", help="skip the side-by-side comparisons")
     p.add_argument("--no-fit", action="store_true", help="skip the geometry-fit iteration")
     p.add_argument("--tracks", choices=("volume", "vertex"), default="volume",
                    help="track springs weighted by volume (the default: the same physics at every size) or per vertex")
-    p.add_argument("--fd-max-tets", type=int, default=200_000, help="largest size whose Jacobian is differenced")
-    p.add_argument("--strength", type=float, default=1.0, help="scales the smile (1: AU12_L = AU12_R = 0.35)")
+    p.add_argument("--fd-max-tets", type=cli.nonnegative_int, default=200_000,
+                   help="largest size whose Jacobian is differenced")
+    p.add_argument("--strength", type=cli.positive_float, default=1.0,
+                   help="scales the smile (1: AU12_L = AU12_R = 0.35)")
     p.add_argument("--render-size", default="1920x1080", help="image size of the renders, WIDTHxHEIGHT")
-    p.add_argument("--render-vertices", type=int, default=0,
+    p.add_argument("--render-vertices", type=cli.nonnegative_int, default=0,
                    help="also render a surface of about this many vertices (e.g. 300000) at 1920 x 1080, with dI/dw")
-    p.add_argument("--fd-columns", type=int, default=2, help="Jacobian columns checked by finite differences")
-    p.add_argument("--superlu-max-dofs", type=int, default=200_000, help="largest system SuperLU factorises")
-    p.add_argument("--json", default="bench_scale.json")
+    p.add_argument("--fd-columns", type=cli.nonnegative_int, default=2,
+                   help="Jacobian columns checked by finite differences")
+    p.add_argument("--superlu-max-dofs", type=cli.nonnegative_int, default=200_000,
+                   help="largest system SuperLU factorises")
+    p.add_argument("--json", default=None, type=cli.writable_output,
+                   help="write the rows here (default bench_scale.json)")
     p.add_argument("--newton", action="store_true", help="print each Newton step (residual, energy, step length)")
     p.add_argument("--in-process", action="store_true", help="no subprocess per size (peak memory is cumulative)")
-    p.add_argument("--one", type=int, nargs=2, metavar=("COLUMNS", "SHAPES"), help=argparse.SUPPRESS)
-    p.add_argument("--render-one", type=int, nargs=2, metavar=("VERTICES", "SHAPES"), help=argparse.SUPPRESS)
+    p.add_argument("--one", type=cli.positive_int, nargs=2, metavar=("COLUMNS", "SHAPES"), help=argparse.SUPPRESS)
+    p.add_argument("--render-one", type=cli.positive_int, nargs=2, metavar=("VERTICES", "SHAPES"),
+                   help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    size = tuple(int(v) for v in args.render_size.lower().split("x"))
+    size = p.check("--render-size", args.render_size, cli.image_size)
+    if not (args.one or args.render_one):  # a size's own process writes nothing but its row on stdout
+        args.json = args.json or p.check("--json", "bench_scale.json", cli.writable_output)
     options = dict(compare=not args.no_compare, superlu_max_dofs=args.superlu_max_dofs, fd_columns=args.fd_columns,
                    fit=not args.no_fit, render_size=size, strength=args.strength, tracks=args.tracks,
                    fd_max_tets=args.fd_max_tets)
@@ -417,8 +429,8 @@ def main(argv=None):
         row = measure_render(*args.render_one, size)
         print("RESULT " + json.dumps(row), flush=True)
         return [row]
-    columns = args.columns or [LADDER[s] for s in args.sizes.split(",")]
-    shapes = [int(s) for s in args.shapes.split(",")]
+    columns = args.columns or [LADDER[s] for s in args.sizes]
+    shapes = args.shapes
     rows = []
     for c in columns:
         for k in shapes:
@@ -475,7 +487,7 @@ def main(argv=None):
                   (f"; dX/dp {r['jacobian']:.1f} s against finite differences {r['jacobian_fd']:.0f} s "
                    f"(scaled from {args.fd_columns} columns, largest relative difference "
                    f"{r['jacobian_fd_error']:.1e})" if "jacobian_fd" in r else ""))
-    Path(args.json).write_text(json.dumps({"machine": machine(), "rows": rows, "growth": growth, "renders": renders},
+    io.write_atomic(args.json, json.dumps({"machine": machine(), "rows": rows, "growth": growth, "renders": renders},
                                           indent=1))
     print(f"wrote {args.json}")
     return rows
@@ -514,4 +526,4 @@ def machine() -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -12,20 +12,19 @@ solves per control), side by side in one run.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 
-from reference import io
+from reference import cli, io
 from reference import quasistatics as qs
 from reference import sensitivities as sens
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--fd", type=int, default=0, help="columns to difference (0: all)")
-    p.add_argument("--model", default="small")
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--fd", type=cli.nonnegative_int, default=0, help="columns to difference (0: all)")
+    p.add_argument("--model", default="small", choices=io.DEFAULT_MODELS)
     args = p.parse_args(argv)
     model = io.load_default(args.model)
     sim = qs.MuscleSimulation.from_model(model)
@@ -91,4 +90,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -14,6 +14,10 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script from anywhere
+    sys.path.insert(0, str(ROOT))
+
+from reference import cli, io  # noqa: E402
 RESULTS, PAGES = ROOT / "benchmarks" / "results", ROOT / "docs" / "results"
 
 
@@ -46,14 +50,14 @@ def pages() -> dict[str, str]:
 
 
 def main(argv=None) -> int:
-    PAGES.mkdir(parents=True, exist_ok=True)
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.parse_args(argv)  # no flags: refuses any
+    p.check("docs/results", PAGES, cli.writable_folder)
     for name, text in pages().items():
-        tmp = PAGES / (name + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(PAGES / name)  # whole or not at all
+        io.write_atomic(PAGES / name, text)  # whole or not at all
         print("wrote", PAGES / name)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run(main)

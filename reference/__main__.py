@@ -14,17 +14,15 @@
 
 from __future__ import annotations
 
-import argparse
 import logging
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from . import io, log_progress
-from .errors import FaceKitError, InputError, as_positive
+from . import cli, io, log_progress
+from .errors import InputError, as_positive
 from .ict import from_ict
 from .io import DEFAULT_MODELS
 from .rig import Rig
@@ -466,33 +464,20 @@ def build(args) -> int:
     if not args.columns and not args.in_place:
         raise InputError(f"build: without --columns this rewrites the shipped models in {make_face.HERE}; "
                          "pass --in-place to do that, or --columns N --out FILE for a model of your own")
-    if args.columns is not None and (args.columns < 15 or args.columns % 2 == 0):
-        raise InputError(f"--columns: expected an odd number of grid columns >= 15, got {args.columns}")
+    if args.columns is not None:
+        cli.check("--columns", args.columns, cli.grid_columns)
     argv = ["--columns", str(args.columns)] if args.columns else []
     if args.columns:
         out = Path(args.out) if args.out else Path(f"face_{args.columns}.npz")
-        _writable(out.parent if str(out.parent) else Path("."), "--out")
+        cli.check("--out", out.parent if str(out.parent) else Path("."), cli.writable_folder)
         argv += ["--out", str(out)]
     make_face.main(argv)
     return 0
 
 
-def _writable(folder: Path, flag: str) -> None:
-    """Make ``folder`` (and its parents) and check that a file can be written there, before any work."""
-    if folder.exists() and not folder.is_dir():
-        raise InputError(f"{flag}: {folder} exists and is not a folder")
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        probe = folder / f".reference-write-test-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as err:
-        raise InputError(f"{flag}: cannot write into {folder} ({err.strerror or err})") from None
-
-
 def _check_demo(args) -> None:
     """Everything ``demo`` can check before it starts working."""
-    _writable(Path(args.out), "--out")
+    cli.check("--out", args.out, cli.writable_folder)  # made, and a file written there, before any work
     if args.experiments not in ("none", "tiny", "small") and not Path(args.experiments).is_file():
         raise InputError(f"--experiments: expected tiny, small, none or a model file, got {args.experiments!r}")
     if args.ict and not Path(args.ict).is_file():
@@ -521,7 +506,7 @@ def oracle_command(args) -> int:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m reference", description=__doc__.splitlines()[0])
+    parser = cli.ArgumentParser(prog="python -m reference", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("demo", help="load the default model, write pictures and meshes")
     p.add_argument("--model", default="small", help="tiny, small, ict[:path] or a model file (default small)")
@@ -564,20 +549,7 @@ def main(argv=None) -> int:
     p.set_defaults(func=oracle_command)
     args = parser.parse_args(argv)
     log_progress()  # the steps (numbered here) and the library's progress lines, on stdout
-    try:
-        return args.func(args)
-    except (FaceKitError, OSError, ImportError) as err:  # a refusal, a file system error, a missing extra
-        print(f"error: {_one_line(err)}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-
-
-def _one_line(err: BaseException) -> str:
-    if isinstance(err, OSError) and err.filename:
-        return f"{err.strerror or err} ({err.filename})"
-    return " ".join(str(err).split()) or type(err).__name__
+    return cli.call(args.func, args)  # a refusal, a file system error, a missing extra: one line, status 2
 
 
 if __name__ == "__main__":

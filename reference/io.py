@@ -13,8 +13,10 @@ sized ``V`` must agree.  Ragged lists (curves, vertex groups) are stored CSR sty
 Units: lengths in centimetres (``units = "cm"``), angles in radians, colours and weights in
 [0, 1].  Axes: +x the subject's left, +y up, +z out of the face.
 
-Files are written atomically (a temporary file, then a rename) and byte-identically for the same
-content (fixed zip timestamps), so a generator's output can be compared with the committed file.
+Files are written atomically (a temporary file in the same folder, then a rename:
+:func:`atomic_path`, which the pictures, meshes and JSON of the command line and the benchmark
+scripts go through too) and model files byte-identically for the same content (fixed zip timestamps), so a
+generator's output can be compared with the committed file.
 
 Export: surfaces to OBJ (with UVs) and PLY (with vertex colours) through trimesh, which Blender
 and MeshLab open; tetrahedral meshes to VTU through pyvista, which ParaView opens.
@@ -29,6 +31,8 @@ import os
 import tempfile
 import zipfile
 import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -51,6 +55,9 @@ __all__ = [
     "pack_ragged",
     "export_surface",
     "export_tets",
+    "atomic_path",
+    "atomic_open",
+    "write_atomic",
 ]
 
 FORMAT = "reference-face-model"
@@ -144,31 +151,89 @@ def save(path, arrays: dict) -> Path:
     path = Path(path)
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     validate(arrays, source=str(path))
+    with atomic_open(path) as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED) as zf:
+        for key in sorted(arrays):
+            buf = _io.BytesIO()
+            np.lib.format.write_array(buf, np.require(arrays[key], requirements='C'), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, buf.getvalue())
+    return path
+
+
+@contextmanager
+def atomic_path(path) -> Iterator[Path]:
+    """A temporary file name for a writer that wants a name (pyvista, trimesh, matplotlib), in
+    ``path``'s folder and with its suffix (the writers pick the format from it); when the block
+    ends the file is flushed to the disk (``fsync``) and renamed over ``path`` (``os.replace``).
+
+    A reader of ``path`` sees the file that was there or the whole new one, never a part (a
+    viewer, a notebook or a test polling the demo's folder): model files, the pictures of
+    :mod:`reference.viz`, the exported meshes and the benchmarks' JSON go through here.  On an
+    error in the block the temporary file is removed and ``path`` is left as it was.  The
+    folder is made if missing.  The file gets mode 0o644, as a fresh file under the usual umask
+    022 (and the same on every machine, for files compared byte for byte).
+    """
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     _remove_stale_temporaries(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp" + path.suffix, dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED) as zf:
-            for key in sorted(arrays):
-                buf = _io.BytesIO()
-                np.lib.format.write_array(buf, np.require(arrays[key], requirements='C'), allow_pickle=False)
-                info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-                info.compress_type = zipfile.ZIP_DEFLATED
-                info.external_attr = 0o644 << 16
-                zf.writestr(info, buf.getvalue())
+        yield Path(tmp)
+        fd = os.open(tmp, os.O_RDONLY)  # the writer closed its own handle: flush what it wrote
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
-    return path
+    _sync_folder(path.parent)
+
+
+@contextmanager
+def atomic_open(path, mode: str = "wb", **options) -> Iterator:
+    """``open(path, mode)`` through :func:`atomic_path`: the file appears under ``path`` whole
+    when the block ends, or not at all.  ``options`` go to :func:`open` (``encoding``, ...)."""
+    if not mode.startswith("w"):
+        raise InputError(f"atomic_open: mode must write a new file ('w', 'wb'), got {mode!r}")
+    with atomic_path(path) as tmp, open(tmp, mode, **options) as fh:
+        yield fh
+
+
+def write_atomic(path, data) -> Path:
+    """Write ``data`` (``str``, as UTF-8, or ``bytes``) to ``path`` through :func:`atomic_path`."""
+    if isinstance(data, str):
+        data = data.encode("utf-8")
+    with atomic_open(path, "wb") as fh:
+        fh.write(data)
+    return Path(path)
+
+
+def _sync_folder(folder: Path) -> None:
+    """Flush a folder's entries (the rename) to the disk where the platform allows it."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # a file system or platform that cannot sync a folder
+        pass
+    finally:
+        os.close(fd)
 
 
 def _remove_stale_temporaries(path: Path) -> None:
-    """Delete the temporary files of earlier saves to ``path`` whose process is gone (a save killed
-    by a signal cannot clean up after itself; its file is named ``.NAME.PID.XXXX.tmp``)."""
-    for tmp in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+    """Delete the temporary files of earlier writes to ``path`` whose process is gone (a write
+    killed by a signal cannot clean up after itself; its file is named ``.NAME.PID.XXXX.tmp``,
+    then ``path``'s suffix)."""
+    for tmp in path.parent.glob(f".{glob.escape(path.name)}.*.tmp*"):
         pid = tmp.name[len(path.name) + 2:].split(".", 1)[0]
         if pid.isdigit() and not _process_alive(int(pid)):
             try:
@@ -562,15 +627,15 @@ def export_surface(path, vertices: np.ndarray, triangles: np.ndarray, uv: np.nda
         rgba = np.concatenate([np.clip(np.asarray(colors, float), 0, 1), np.ones((len(vertices), 1))], axis=1)
         visual = trimesh.visual.ColorVisuals(vertex_colors=np.round(255 * rgba).astype(np.uint8))
     mesh = trimesh.Trimesh(vertices, triangles, visual=visual, process=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() == ".obj":
         # texture coordinates without a material: trimesh would also write material.mtl and a
         # placeholder 2 x 2 texture beside the file, which nothing here has
         text = trimesh.exchange.obj.export_obj(mesh, include_texture=uv is not None, write_texture=False)
-        path.write_text("".join(line for line in text.splitlines(keepends=True)
-                                if not line.startswith(("mtllib", "usemtl"))))
+        write_atomic(path, "".join(line for line in text.splitlines(keepends=True)
+                                   if not line.startswith(("mtllib", "usemtl"))))
     else:
-        mesh.export(path)
+        with atomic_path(path) as tmp:  # trimesh picks the format from the temporary name's suffix
+            mesh.export(tmp)
     return path
 
 
@@ -602,6 +667,6 @@ def export_tets(path, points: np.ndarray, tets: np.ndarray, point_data: dict | N
     for name, values in (cell_data or {}).items():
         grid.cell_data[name] = np.asarray(values)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    grid.save(path)
+    with atomic_path(path) as tmp:
+        grid.save(tmp)
     return path

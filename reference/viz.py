@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .io import atomic_path
 
 __all__ = ["render_faces", "render_anatomy", "muscle_colours", "image_grid", "bar_charts", "lip_profiles", "mouth_loop",
            "mouth_cavity", "VIEWS"]
@@ -66,14 +67,18 @@ def _frame_tile(plotter, title, view: str, centre, zoom: float) -> None:
 
 
 def _save(plotter, path) -> Path:
+    """Write the plotter's picture to ``path`` whole (:func:`reference.io.atomic_path`: a reader
+    never opens half a PNG) and close the plotter."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     for bar in plotter.scalar_bars.values():  # black text on a white box: readable over a dark face
         for text in (bar.GetTitleTextProperty(), bar.GetLabelTextProperty()):
             text.SetBackgroundColor(1.0, 1.0, 1.0)
             text.SetBackgroundOpacity(0.85)
-    plotter.screenshot(str(path))
-    plotter.close()
+    try:
+        with atomic_path(path) as tmp:  # pyvista picks the image format from the suffix, which it keeps
+            plotter.screenshot(str(tmp))
+    finally:
+        plotter.close()
     return path
 
 
@@ -260,11 +265,12 @@ def _figure(rows: int, columns: int, figsize, **kw):
 
 
 def _save_figure(fig, path) -> Path:
-    """Lay out and write (making the folder) a matplotlib figure."""
+    """Lay out and write (making the folder) a matplotlib figure, whole
+    (:func:`reference.io.atomic_path`)."""
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
+    with atomic_path(path) as tmp:  # the format from the suffix, which the temporary name keeps
+        fig.savefig(tmp, dpi=100)
     return path
 
 

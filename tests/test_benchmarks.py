@@ -79,9 +79,9 @@ def test_heldout_benchmark_runs_one_target_without_the_muscle_model(ict_path, tm
 def test_heldout_benchmark_names_a_missing_rig(tmp_path, capsys):
     import pytest
 
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as stop:
         _load("bench_heldout").main(["--ict", str(tmp_path / "nothing.npz")])
-    assert "ICT rig is not at" in capsys.readouterr().err
+    assert stop.value.code == 2 and "--ict: no file at" in capsys.readouterr().err
 
 
 def test_reach_benchmark_sees_what_direct_activations_add_on_the_tiny_face(capsys):

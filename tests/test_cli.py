@@ -14,10 +14,14 @@ from reference.__main__ import main
 
 def test_demo_writes_pictures_and_meshes(tmp_path, tiny):
     from conftest import ICT_PATH
+    from test_atomic_writes import Poller
 
-    proc = subprocess.run([sys.executable, "-m", "reference", "demo", "--model", "tiny", "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=600)
+    with Poller(tmp_path) as reader:  # reads every file as it appears: none is ever half written
+        proc = subprocess.run([sys.executable, "-m", "reference", "demo", "--model", "tiny", "--out", str(tmp_path)],
+                              capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert not reader.unreadable and reader.partial() == [], reader.unreadable
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left behind
     total = 15 if ICT_PATH.exists() else 12
     assert f"[{total}/{total}" in proc.stdout  # progress lines
     names = ["face_neutral", "face_blendshapes", "blendshape_regions", "face_jaw", "jaw_weights",
