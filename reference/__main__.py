@@ -9,7 +9,9 @@
 ``info``  validates a model file and prints what it holds.
 ``build`` regenerates the stylised face (``data_small/make_face.py``) at a chosen resolution.
 ``oracle`` writes the golden cases (``oracle dump DIR``) or checks a backend module against them
-          (``oracle check --backend MODULE_OR_FILE [--cases GLOB] [--dtype float32]``), :mod:`reference.oracle`.
+          (``oracle check --backend MODULE_OR_FILE [--cases GLOB] [--dtype float32] [--timeout S]``),
+          :mod:`reference.oracle`; the backend runs in a worker process, so that a hang, a crash or
+          an exit of it is one case's row.
 """
 
 from __future__ import annotations
@@ -500,9 +502,13 @@ def oracle_command(args) -> int:
         folder = oracle.dump(args.dir)
         print(f"wrote {len(oracle.cases())} cases and manifest.json to {folder}")
         return 0
-    rows = oracle.check(oracle.load_backend(args.backend), args.cases, dtype=args.dtype, golden=args.golden)
+    timeout = oracle.TIMEOUT if args.timeout is None else as_positive("--timeout", args.timeout)
+    rows = oracle.check(args.backend, args.cases, dtype=args.dtype, golden=args.golden, timeout=timeout)
     print(oracle.format_rows(rows))
-    return 1 if any(r.status in ("FAIL", "error") for r in rows) else 0
+    code, why = oracle.verdict(rows)
+    if code:
+        print(f"oracle check: {why}", file=sys.stderr)
+    return code
 
 
 def main(argv=None) -> int:
@@ -542,10 +548,13 @@ def main(argv=None) -> int:
     q.add_argument("dir", help="output folder")
     q = osub.add_parser("check", help="run a backend on every case it implements and compare")
     q.add_argument("--backend", required=True, help="module name or path to a .py file")
-    q.add_argument("--cases", help="glob over case or function names (default all)")
+    q.add_argument("--cases", help="glob over case or function names, several separated by commas (default all)")
     q.add_argument("--dtype", default="float64", choices=("float64", "float32"),
                    help="precision of the inputs handed to the backend and of the tolerance rule")
     q.add_argument("--golden", help="a folder written by 'oracle dump': take the cases and answers from its files")
+    q.add_argument("--timeout", type=float, default=None,
+                   help="seconds the backend has for each case, in its own process (default "
+                        "reference.oracle.TIMEOUT)")
     p.set_defaults(func=oracle_command)
     args = parser.parse_args(argv)
     log_progress()  # the steps (numbered here) and the library's progress lines, on stdout

@@ -9,6 +9,16 @@ for backends that cannot import Python; ``oracle check --golden DIR`` checks aga
 instead of this package's live answers, and ``--dtype float32`` hands the backend single-precision
 inputs and holds it to the float32 rule below.  Units: cm, kPa (forces kPa cm^2), radians.
 
+The command imports the backend once in a worker process and runs each case there, with a
+limit per case (``--timeout``, default :data:`TIMEOUT`): a case that hangs, crashes the process
+(a segfault) or ends it (``sys.exit``) is that case's row, ``timeout``, ``crashed`` or
+``exited``, and the next case gets a fresh worker.  The exit status is 0 only when at least one
+case passed and none failed, raised, timed out, crashed or exited; a backend that implements
+none of the chosen cases exits 1 with a line that says so.  A backend or a golden folder that
+does not load (an import that raises, a syntax error, a truncated ``.npz`` or ``manifest.json``,
+a missing file) is one line naming the file, status 2.  :func:`check` given a backend object
+instead of a name calls it in this process, with no limit (the library's own tests).
+
 The contract (shapes: ``V`` surface vertices, ``K`` blendshapes, ``T`` tets or elements, ``N``
 flesh vertices, ``M`` muscles; rows of flattened positions ``3 v + axis``):
 
@@ -84,8 +94,9 @@ function                   arguments                                            
                            image loss, all levels flattened and stacked)
 =========================  ===========================================================  ==============
 
-Some cases are *refusals*: the contract requires the function to raise (an inverted rest tet,
-fibre directions that are not unit vectors); a backend that returns a value there fails.
+Some cases are *refusals*: the contract requires the function to raise ``ValueError`` or a
+subclass of it (an inverted rest tet, fibre directions that are not unit vectors); a backend
+that returns a value there, or raises anything else, fails.
 
 Tolerances are derived per case, not guessed: the difference allowed is
 ``rtol * max|reference|`` with ``rtol = condition * eps`` for the dtype (``eps = 2.2e-16`` for
@@ -101,23 +112,29 @@ kPa cm^2; a backend that stops at ``1e-8`` or below passes).
 
 from __future__ import annotations
 
+import copy
 import fnmatch
 import hashlib
 import importlib
+import importlib.util
 import io as _io
 import json
+import multiprocessing
+import os
+import signal
 import time
 import zipfile
 from dataclasses import asdict, dataclass, field
+from multiprocessing import connection as mp_connection
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, as_positive
 
 __all__ = ["CONTRACT", "Case", "cases", "reference_output", "dump", "load_case", "check", "Row", "format_rows",
-           "pytest_check"]
+           "verdict", "load_backend", "pytest_check", "TIMEOUT"]
 
 VERSION = "1"
 EPS = {"float64": float(np.finfo(np.float64).eps), "float32": float(np.finfo(np.float32).eps)}
@@ -135,6 +152,11 @@ CONTRACT = tuple(CONDITION)
 SOLVE_TOL = 1e-10  # the reference's Newton stopping rule, max |f_free| (kPa cm^2)
 SOLVE_RTOL = {"quasistatic_solve": 1e-7, "dX_da": 1e-6, "adjoint": 1e-6,  # floors of the iterative ones
               "face_solve": 1e-7, "face_dX_da": 1e-6}
+# seconds a backend has for one case (and for its import): the slowest case measured, the JAX
+# backend's first barrier case, takes 16 s on two cores (mostly compiling); 300 s leaves room for
+# slower machines and backends
+TIMEOUT = 300.0
+REFUSAL = "ValueError"  # what a refusal raises: Python's own class for a bad argument value (InputError is one)
 
 
 @dataclass
@@ -143,6 +165,7 @@ class Case:
     function: str
     inputs: dict = field(repr=False)
     refuse: bool = False  # the contract requires an exception here
+    raises: str = REFUSAL  # with refuse: the exception class required (it or a subclass)
 
     def tolerance(self, dtype: str = "float64") -> float:
         return max(CONDITION[self.function] * EPS[dtype], SOLVE_RTOL.get(self.function, 0.0))
@@ -401,8 +424,18 @@ def _tiny():
     return model, anatomy.Anatomy.from_model(model)
 
 
+_CASES: list = []  # the cases, built once per process (fixed seeds and models); each call gets copies
+
+
 def cases() -> list[Case]:
-    """Every case, built from seeds and the tiny and small models (the same arrays every call)."""
+    """Every case, built from seeds and the tiny and small models (the same arrays every call,
+    each call its own copies: 3 s to build, so built once per process)."""
+    if not _CASES:
+        _CASES.extend(_build_cases())
+    return [Case(c.name, c.function, copy.deepcopy(c.inputs), c.refuse, c.raises) for c in _CASES]
+
+
+def _build_cases() -> list[Case]:
     from . import io
     from .geometry import vertex_normals
     from .rig import Rig
@@ -590,11 +623,16 @@ def _contact_cases(model, anat, rig, solve) -> list[Case]:
     return out + [Case(f"{fn}/tiny_lips_in_contact", fn, face) for fn in ("face_solve", "face_dX_da")]
 
 
+def _matches(pattern: str | None, name: str, function: str) -> bool:
+    """Whether a case is chosen by ``pattern``: globs over case or function names, separated by commas."""
+    if not pattern:
+        return True
+    return any(fnmatch.fnmatch(name, g) or fnmatch.fnmatch(function, g) for g in pattern.split(",") if g)
+
+
 def select(pattern: str | None) -> list[Case]:
     all_cases = cases()
-    if not pattern:
-        return all_cases
-    chosen = [c for c in all_cases if fnmatch.fnmatch(c.name, pattern) or fnmatch.fnmatch(c.function, pattern)]
+    chosen = [c for c in all_cases if _matches(pattern, c.name, c.function)]
     if not chosen:
         raise InputError(f"--cases: no case matches {pattern!r}; the cases are {', '.join(c.name for c in all_cases)}")
     return chosen
@@ -629,12 +667,14 @@ def _flatten(inputs: dict) -> dict:
     return out
 
 
-def dump(folder) -> Path:
-    """Write every case (inputs, the reference's output) and ``manifest.json`` into ``folder``."""
+def dump(folder, pattern: str | None = None) -> Path:
+    """Write every case (inputs, the reference's output), or those ``pattern`` chooses (as in
+    :func:`select`), and ``manifest.json`` into ``folder``."""
     folder = Path(folder)
+    chosen = select(pattern)
     folder.mkdir(parents=True, exist_ok=True)
     manifest = {"version": VERSION, "dtype": "float64", "cases": []}
-    for case in cases():
+    for case in chosen:
         arrays = {f"input.{k}": v for k, v in _flat_inputs(case).items()}
         if not case.refuse:
             arrays["output"] = reference_output(case)
@@ -643,6 +683,7 @@ def dump(folder) -> Path:
         (folder / name).write_bytes(data)
         manifest["cases"].append({
             "case": case.name, "function": case.function, "file": name, "refuse": case.refuse,
+            **({"raises": case.raises} if case.refuse else {}),
             "inputs_sha256": {k: hashlib.sha256(np.ascontiguousarray(v).tobytes()).hexdigest()
                               for k, v in sorted(_flat_inputs(case).items())},
             "rtol": {"float64": case.tolerance("float64"), "float32": case.tolerance("float32")}})
@@ -650,33 +691,68 @@ def dump(folder) -> Path:
     return folder
 
 
-def load_case(path) -> tuple[Case, np.ndarray | None]:
-    """A case and its golden output (None for a refusal) from a file of :func:`dump`."""
-    path = Path(path)
+def _read_manifest(folder: Path) -> list[dict]:
+    """The entries of ``folder/manifest.json``, each checked for the fields the check reads."""
+    path = folder / "manifest.json"
+    if not path.is_file():
+        raise InputError(f"--golden: {folder} holds no manifest.json "
+                         "(write one with: python -m reference oracle dump DIR)")
     try:
-        manifest = json.loads((path.parent / "manifest.json").read_text())
-        entry = next(e for e in manifest["cases"] if e["file"] == path.name)
-    except (OSError, ValueError, StopIteration) as err:
-        raise InputError(f"{path}: not a file of an oracle dump (no manifest.json entry for it: {err})") from None
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError) as err:  # unreadable, not UTF-8, truncated or not JSON
+        raise InputError(f"{path}: not a readable manifest of an oracle dump ({_one_line(err)})") from None
+    entries = manifest.get("cases") if isinstance(manifest, dict) else None
+    if not isinstance(entries, list):
+        raise InputError(f"{path}: expected an object with a list 'cases' (a manifest of an oracle dump)")
+    for k, e in enumerate(entries):
+        if not isinstance(e, dict) or not all(isinstance(e.get(f), str) for f in ("case", "function", "file")):
+            raise InputError(f"{path}: cases[{k}] needs the strings 'case', 'function' and 'file'")
+        if e["function"] not in CONDITION:
+            raise InputError(f"{path}: cases[{k}]: {e['function']!r} is not a function of the contract")
+    return entries
+
+
+def load_case(path) -> tuple[Case, np.ndarray | None]:
+    """A case and its golden output (None for a refusal) from a file of :func:`dump`.
+
+    A missing, truncated or foreign file, and a manifest that does not list it, raise
+    :class:`InputError` naming the file."""
+    path = Path(path)
+    entry = next((e for e in _read_manifest(path.parent) if e["file"] == path.name), None)
+    if entry is None:
+        raise InputError(f"{path}: not a file of an oracle dump (no manifest.json entry for it)")
+    if not path.is_file():
+        raise InputError(f"{path}: no such file (listed in {path.parent / 'manifest.json'})")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {key: z[key] for key in z.files}
+    except Exception as err:  # noqa: BLE001 - zipfile, zlib and NumPy's format each raise their own
+        raise InputError(f"{path}: not a readable npz archive of an oracle dump "
+                         f"({type(err).__name__}: {_one_line(err)})") from None
+    refuse = bool(entry.get("refuse", False))
+    output = arrays.get("output")
+    if output is None and not refuse:
+        raise InputError(f"{path}: no 'output' array (every case but a refusal stores its answer)")
     inputs: dict = {}
-    with np.load(path, allow_pickle=False) as z:
-        output = z["output"] if "output" in z.files else None
-        for key in z.files:
-            if not key.startswith("input."):
-                continue
-            name, _, member = key[len("input."):].partition(".")
-            if member:  # a dict (the material, the camera): its scalars as Python numbers again
-                inputs.setdefault(name, {})[member] = z[key].item() if z[key].ndim == 0 else z[key]
-            else:
-                inputs[name] = z[key]
-    return Case(entry["case"], entry["function"], inputs, bool(entry.get("refuse", False))), output
+    for key, value in arrays.items():
+        if not key.startswith("input."):
+            continue
+        name, _, member = key[len("input."):].partition(".")
+        if member:  # a dict (the material, the camera): its scalars as Python numbers again
+            inputs.setdefault(name, {})[member] = value.item() if value.ndim == 0 else value
+        else:
+            inputs[name] = value
+    return Case(entry["case"], entry["function"], inputs, refuse, str(entry.get("raises", REFUSAL))), output
 
 
 # ----------------------------------------------------------------------------- checking a backend
+STATUSES = ("pass", "FAIL", "error", "timeout", "crashed", "exited", "skip")
+
+
 @dataclass
 class Row:
     case: str
-    status: str  # "pass", "FAIL", "skip", "error"
+    status: str  # one of STATUSES
     max_abs: float = float("nan")
     max_rel: float = float("nan")
     tol: float = float("nan")
@@ -697,101 +773,363 @@ def _cast(value, dtype):
 
 def _golden_cases(folder, pattern):
     folder = Path(folder)
-    if not (folder / "manifest.json").is_file():
-        raise InputError(f"--golden: {folder} holds no manifest.json "
-                         "(write one with: python -m reference oracle dump DIR)")
-    manifest = json.loads((folder / "manifest.json").read_text())
-    chosen = [e for e in manifest["cases"] if not pattern or fnmatch.fnmatch(e["case"], pattern)
-              or fnmatch.fnmatch(e["function"], pattern)]
+    chosen = [e for e in _read_manifest(folder) if _matches(pattern, e["case"], e["function"])]
     if not chosen:
         raise InputError(f"--cases: no case of {folder} matches {pattern!r}")
     return [load_case(folder / e["file"]) for e in chosen]
 
 
-def check(backend, pattern: str | None = None, dtype: str = "float64", golden=None) -> list[Row]:
-    """Run every case ``backend`` (a module or an object with the contract's functions) implements.
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split()) or type(err).__name__
 
+
+def _call(fn, inputs: dict) -> tuple:
+    """What ``fn(**inputs)`` did: ``("value", array, seconds)``, ``("raised", class name, the
+    names of its classes, message, seconds)`` or ``("objects", note, seconds)`` for an answer
+    that is not an array of numbers."""
+    t0 = time.perf_counter()
+    try:
+        got = np.asarray(fn(**inputs))
+    except Exception as err:  # noqa: BLE001 - a backend's failure is a row, not a traceback
+        return ("raised", type(err).__name__, [c.__name__ for c in type(err).__mro__], _one_line(err),
+                time.perf_counter() - t0)
+    seconds = time.perf_counter() - t0
+    if got.dtype.hasobject:  # Python objects: not an answer, and maybe not picklable back
+        return ("objects", f"dtype {got.dtype}, shape {got.shape}: not an array of numbers", seconds)
+    return ("value", got, seconds)
+
+
+class _InProcess:
+    """A backend object called in this process (the library's own tests: no start-up cost, but
+    a hang or a crash of the backend is this process's)."""
+
+    def __init__(self, backend):
+        self.backend, self.pending = backend, None
+
+    def has(self, function: str) -> bool:
+        return getattr(self.backend, function, None) is not None
+
+    def submit(self, function: str, inputs: dict) -> None:
+        self.pending = (getattr(self.backend, function), inputs)
+
+    def result(self) -> tuple:
+        fn, inputs = self.pending
+        return _call(fn, inputs)
+
+    def close(self, kill: bool = False) -> None:
+        pass
+
+
+# The worker's BLAS threads: half the cores (the other half computes the reference's answer at the
+# same time); a variable the caller set is kept.
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
+                     "NUMEXPR_NUM_THREADS")
+
+
+def _packed(outcome: tuple) -> tuple:
+    """An answer for the pipe: a mostly-zero array (a dense Hessian: 150 MB, 3% non-zero on the
+    tiny face) as its non-zero entries, the rest as it is."""
+    if outcome[0] == "value" and outcome[1].size > 100_000:
+        got = outcome[1]
+        at = np.flatnonzero(got)  # NaN and inf are non-zero: they travel too
+        if len(at) < got.size // 4:
+            return ("sparse", got.shape, got.dtype.str, at, got.ravel()[at], outcome[2])
+    return outcome
+
+
+def _unpacked(outcome: tuple) -> tuple:
+    if outcome[0] != "sparse":
+        return outcome
+    _, shape, dtype, at, values, seconds = outcome
+    got = np.zeros(shape, dtype=np.dtype(dtype))
+    got.ravel()[at] = values
+    return ("value", got, seconds)
+
+
+def _serve(conn, spec: str) -> None:
+    """The worker's loop: import the backend once, report the contract's functions it has, then
+    answer each ``(function, inputs)`` with :func:`_call`'s outcome until ``None`` or the pipe
+    closes.  A backend that exits or crashes ends this process, which the parent sees."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it stops this worker
+    conn.send(("importing",))
+    try:
+        backend = load_backend(spec)
+        names = [n for n in CONTRACT if getattr(backend, n, None) is not None]
+    except Exception as err:  # noqa: BLE001 - any failure to import is one line in the parent
+        conn.send(("load_error", _one_line(err)))
+        return
+    conn.send(("ready", names))
+    while True:
+        try:
+            message = conn.recv()
+        except EOFError:
+            return
+        if message is None:
+            return
+        function, inputs = message
+        conn.send(_packed(_call(getattr(backend, function), inputs)))
+
+
+class _Harness:
+    """A backend imported once in a worker process, fed the cases one at a time over a pipe.
+
+    The worker is a fresh interpreter from multiprocessing's ``spawn`` context: it shares no
+    memory, threads or memo with this process (``fork`` would hand it the reference's memo of
+    solves, so a backend that is the reference would pass its solves by reading ours, and forking
+    a process that runs BLAS threads is unsafe), and spawn works on every platform.  Its start
+    (under a second: the interpreter, NumPy and the backend's import, made while this process
+    builds the cases) is paid once, and again only after a case timed out, crashed or exited,
+    when the worker is stopped and the next case gets a fresh one.  As with any use of spawn, a
+    script that calls :func:`check` with a backend's name needs an ``if __name__ == "__main__":``
+    guard (spawn imports the script again in the worker)."""
+
+    def __init__(self, spec: str, timeout: float):
+        self.spec, self.timeout = spec, timeout
+        if spec.endswith(".py") and not Path(spec).is_file():
+            raise InputError(f"--backend: no file {spec}")
+        self.process, self.names = None, None
+        self._start()
+
+    def _start(self) -> None:
+        """Launch a worker (it imports the backend while this process goes on)."""
+        ctx = multiprocessing.get_context("spawn")
+        self.conn, child = ctx.Pipe()
+        self.process = ctx.Process(target=_serve, args=(child, self.spec), name="oracle-backend")
+        threads = str(max(1, (os.cpu_count() or 2) // 2))
+        saved = {k: os.environ.get(k) for k in _THREAD_VARIABLES}
+        try:  # the worker reads its environment when it starts: the caps are set for its start only
+            for k in _THREAD_VARIABLES:
+                os.environ.setdefault(k, threads)
+            self.process.start()
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+        child.close()
+        self.started, self.ready = time.perf_counter(), False
+
+    def _wait_ready(self) -> None:
+        """Wait for the worker's import of the backend; its failure is an InputError naming it."""
+        deadline, imported = self.started + self.timeout, False
+        while not self.ready:
+            reply = self._wait(deadline)
+            if reply[0] == "importing":
+                imported = True
+            elif reply[0] == "ready":
+                self.ready = True
+                self.names = self.names or set(reply[1])
+            else:
+                self.close(kill=True)
+                if reply[0] == "load_error":
+                    raise InputError(reply[1])
+                where = ("while it was being imported" if imported else "before it could import the backend (a "
+                         "script that calls oracle.check with a backend's name needs an "
+                         "'if __name__ == \"__main__\":' guard: the worker imports the script again)")
+                raise InputError(f"--backend: {self.spec}: {self._describe(reply)[1]} {where}")
+
+    def _wait(self, deadline: float) -> tuple:
+        """The worker's next message; ``("timeout", s)`` past ``deadline``; ``("died", code)``."""
+        ready = mp_connection.wait([self.conn, self.process.sentinel], max(0.0, deadline - time.perf_counter()))
+        if self.conn in ready:
+            try:
+                return self.conn.recv()
+            except (EOFError, OSError):
+                pass  # the pipe closed: the worker is gone
+            except Exception as err:  # noqa: BLE001 - an answer that does not unpickle here
+                return ("unreadable", _one_line(err))
+        elif not ready:
+            return ("timeout", self.timeout)
+        self.process.join(5)
+        return ("died", self.process.exitcode)
+
+    @staticmethod
+    def _describe(outcome: tuple) -> tuple[str, str]:
+        """The status and note of a worker that timed out or died."""
+        if outcome[0] == "timeout":
+            return "timeout", f"no answer in {outcome[1]:g} s (the worker was stopped)"
+        code = outcome[1]
+        if code is None:
+            return "crashed", "the worker closed its pipe and did not end (stopped)"
+        if code < 0:
+            try:
+                name = signal.Signals(-code).name
+            except ValueError:
+                name = f"signal {-code}"
+            return "crashed", f"the worker died of {name}"
+        return "exited", f"the backend ended its process with status {code} (sys.exit or os._exit)"
+
+    def has(self, function: str) -> bool:
+        if self.names is None:
+            self._wait_ready()
+        return function in self.names
+
+    def submit(self, function: str, inputs: dict) -> None:
+        if self.process is None:
+            self._start()
+        self._wait_ready()
+        self.sent = time.perf_counter()
+        try:
+            self.conn.send((function, inputs))
+        except OSError:
+            pass  # a worker that is gone: the answer below says how
+
+    def result(self) -> tuple:
+        outcome = self._wait(self.sent + self.timeout)
+        if outcome[0] in ("timeout", "died"):
+            self.close(kill=True)
+            status, note = self._describe(outcome)
+            return ("lost", status, note)
+        return _unpacked(outcome)
+
+    def close(self, kill: bool = False) -> None:
+        """Stop the worker: asked to end (killed when it does not within 5 s), or killed."""
+        if self.process is None:
+            return
+        if self.process.is_alive() and not kill:
+            try:
+                self.conn.send(None)
+            except OSError:
+                pass
+            self.process.join(5)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join(5)
+        self.conn.close()
+        self.process = None
+
+
+def _grade(case: Case, outcome: tuple, expected, t_ref: float, dtype: str) -> Row:
+    """The row of a case from what the backend did and the expected answer."""
+    kind = outcome[0]
+    if kind == "lost":  # timed out, crashed or exited
+        return Row(case.name, outcome[1], reference_s=t_ref, note=outcome[2])
+    if kind == "unreadable":
+        return Row(case.name, "error", reference_s=t_ref, note=f"its answer could not be read back: {outcome[1]}")
+    t_back = outcome[-1]
+    if kind == "raised":
+        _, name, classes, message, _ = outcome
+        if not case.refuse:
+            return Row(case.name, "error", backend_s=t_back, reference_s=t_ref, note=f"raised {name}: {message}")
+        if case.raises in classes:
+            return Row(case.name, "pass", backend_s=t_back, note=f"refused: {name}: {message}")
+        return Row(case.name, "FAIL", backend_s=t_back,
+                   note=f"raised {name} where the contract requires {case.raises}: {message}")
+    if case.refuse:
+        return Row(case.name, "FAIL", backend_s=t_back,
+                   note=f"returned a value where the contract requires {case.raises}")
+    tol = case.tolerance(dtype)
+    if kind == "objects":
+        return Row(case.name, "FAIL", tol=tol, backend_s=t_back, reference_s=t_ref, note=outcome[1])
+    got = outcome[1]
+    if got.shape != expected.shape:
+        return Row(case.name, "FAIL", tol=tol, backend_s=t_back, reference_s=t_ref,
+                   note=f"shape {got.shape}, expected {expected.shape}")
+    if got.dtype.kind != "f":
+        return Row(case.name, "FAIL", tol=tol, backend_s=t_back, reference_s=t_ref,
+                   note=f"dtype {got.dtype}, expected float64 (or float32)")
+    if not np.all(np.isfinite(got)):
+        return Row(case.name, "FAIL", tol=tol, backend_s=t_back, reference_s=t_ref,
+                   note=f"{int(np.sum(~np.isfinite(got)))} NaN or inf")
+    err = float(np.max(np.abs(got - expected))) if got.size else 0.0
+    scale = float(np.max(np.abs(expected))) if expected.size else 0.0
+    rel = err / scale if scale > 0 else err
+    return Row(case.name, "pass" if rel <= tol else "FAIL", err, rel, tol, t_back, t_ref)
+
+
+def check(backend, pattern: str | None = None, dtype: str = "float64", golden=None,
+          timeout: float = TIMEOUT) -> list[Row]:
+    """Run every case ``backend`` implements and compare its answers with the reference's.
+
+    ``backend`` given by name (a module's import name or a path to a ``.py`` file, as the command
+    line gives it) is imported once in a worker process (:class:`_Harness`) and each case runs
+    there: a case that gets no answer in ``timeout`` seconds, or whose worker dies (a crash, a
+    signal, ``sys.exit``), is that case's row (``timeout``, ``crashed``, ``exited``) and the next
+    case gets a fresh worker.  The reference's answer is computed here while the worker computes
+    the backend's.  ``backend`` given as an object (a module, a class with the contract's
+    functions) is called in this process, with no timeout: quicker to start, for the library's
+    own tests, but a hang or a crash of the backend is the caller's.
+
+    ``pattern`` is a glob over case or function names (or several, separated by commas).
     ``dtype="float32"`` hands the backend every floating input in single precision and holds its
     answer to the float32 rule (the same condition factors times float32's epsilon).  ``golden``
     (a folder of :func:`dump`) takes the cases and the expected answers from those files instead
     of computing them (for a backend checked against a stated version of the reference)."""
     if dtype not in EPS:
         raise InputError(f"dtype must be one of {', '.join(EPS)}, got {dtype!r}")
+    timeout = as_positive("timeout", timeout)
+    todo = _golden_cases(golden, pattern) if golden is not None else None  # read before a worker starts
+    runner = _Harness(os.fspath(backend), timeout) if isinstance(backend, (str, os.PathLike)) else _InProcess(backend)
     rows = []
-    todo = _golden_cases(golden, pattern) if golden is not None else [(c, None) for c in select(pattern)]
-    for case, stored in todo:
-        fn = getattr(backend, case.function, None)
-        if fn is None:
-            rows.append(Row(case.name, "skip", note=f"{case.function} not implemented"))
-            continue
-        t0 = time.perf_counter()
-        try:
-            expected = stored if (golden is not None or case.refuse) else reference_output(case)
-        except Exception as err:  # noqa: BLE001 - the reference's own failure is reported, never hidden
-            rows.append(Row(case.name, "error", note=f"the reference raised {type(err).__name__}: {err}"))
-            continue
-        t_ref = time.perf_counter() - t0
-        try:
+    try:
+        if todo is None:  # the live cases: built here while the worker imports the backend
+            todo = [(c, None) for c in select(pattern)]
+        for case, stored in todo:
+            if not runner.has(case.function):
+                rows.append(Row(case.name, "skip", note=f"{case.function} not implemented"))
+                continue
+            runner.submit(case.function, {k: _cast(v, dtype) for k, v in case.inputs.items()})
             t0 = time.perf_counter()
-            got = fn(**{k: _cast(v, dtype) for k, v in case.inputs.items()})
-            t_back = time.perf_counter() - t0
-            got = np.asarray(got)
-        except Exception as err:  # noqa: BLE001 - a backend's failure is a row, not a traceback
-            t_back = time.perf_counter() - t0
-            if case.refuse:
-                rows.append(Row(case.name, "pass", backend_s=t_back, note=f"refused: {type(err).__name__}: {err}"))
-            else:
-                rows.append(Row(case.name, "error", reference_s=t_ref, note=f"raised {type(err).__name__}: {err}"))
-            continue
-        if case.refuse:
-            rows.append(Row(case.name, "FAIL", backend_s=t_back,
-                            note="returned a value where the contract requires an exception"))
-            continue
-        tol = case.tolerance(dtype)
-        if got.shape != expected.shape:
-            rows.append(Row(case.name, "FAIL", tol=tol, backend_s=t_back, reference_s=t_ref,
-                            note=f"shape {got.shape}, expected {expected.shape}"))
-            continue
-        if got.dtype.kind != "f":
-            rows.append(Row(case.name, "FAIL", tol=tol, backend_s=t_back, reference_s=t_ref,
-                            note=f"dtype {got.dtype}, expected float64 (or float32)"))
-            continue
-        if not np.all(np.isfinite(got)):
-            rows.append(Row(case.name, "FAIL", tol=tol, backend_s=t_back, reference_s=t_ref,
-                            note=f"{int(np.sum(~np.isfinite(got)))} NaN or inf"))
-            continue
-        err = float(np.max(np.abs(got - expected))) if got.size else 0.0
-        scale = float(np.max(np.abs(expected))) if expected.size else 0.0
-        rel = err / scale if scale > 0 else err
-        rows.append(Row(case.name, "pass" if rel <= tol else "FAIL", err, rel, tol, t_back, t_ref))
+            try:
+                expected, failure = stored if (golden is not None or case.refuse) else reference_output(case), None
+            except Exception as err:  # noqa: BLE001 - the reference's own failure is reported, never hidden
+                expected, failure = None, f"the reference raised {type(err).__name__}: {_one_line(err)}"
+            t_ref = time.perf_counter() - t0
+            outcome = runner.result()
+            rows.append(Row(case.name, "error", note=failure) if failure else
+                        _grade(case, outcome, expected, t_ref, dtype))
+    except BaseException:  # a refusal of the cases, Ctrl-C: the worker is killed, not waited for
+        runner.close(kill=True)
+        raise
+    runner.close()
     return rows
 
 
+def verdict(rows: list[Row]) -> tuple[int, str]:
+    """The exit status of ``oracle check`` (0 only when a case passed and none failed, raised,
+    timed out, crashed or exited) and, when it is not 0, one line that says why."""
+    counts = {s: sum(r.status == s for r in rows) for s in STATUSES}
+    bad = [f"{counts[s]} {s}" for s in STATUSES if s not in ("pass", "skip") and counts[s]]
+    if bad:
+        return 1, f"{', '.join(bad)} of {len(rows)} cases"
+    if not counts["pass"]:
+        return 1, (f"no case passed: the backend implements none of the functions of the {len(rows)} cases "
+                   "chosen (each is named as in reference.oracle.CONTRACT)")
+    return 0, ""
+
+
 def format_rows(rows: list[Row]) -> str:
-    lines = [f"{'case':42s} {'status':6s} {'max abs':>9s} {'max rel':>9s} {'tol':>9s} {'backend':>8s} "
+    lines = [f"{'case':42s} {'status':7s} {'max abs':>9s} {'max rel':>9s} {'tol':>9s} {'backend':>8s} "
              f"{'reference':>9s}  note"]
     for r in rows:
-        lines.append(f"{r.case:42s} {r.status:6s} {r.max_abs:9.2e} {r.max_rel:9.2e} {r.tol:9.2e} "
+        lines.append(f"{r.case:42s} {r.status:7s} {r.max_abs:9.2e} {r.max_rel:9.2e} {r.tol:9.2e} "
                      f"{r.backend_s:7.3f}s {r.reference_s:8.3f}s  {r.note}")
-    counts = {s: sum(r.status == s for r in rows) for s in ("pass", "FAIL", "error", "skip")}
-    lines.append(", ".join(f"{n} {s}" for s, n in counts.items()))
+    counts = {s: sum(r.status == s for r in rows) for s in STATUSES}
+    lines.append(", ".join(f"{n} {s}" for s, n in counts.items() if n or s in ("pass", "FAIL", "error", "skip")))
     return "\n".join(lines)
 
 
 def load_backend(spec: str):
-    """A backend module by import name or by path to a ``.py`` file."""
-    if spec.endswith(".py"):
-        path = Path(spec)
-        if not path.is_file():
-            raise InputError(f"--backend: no file {spec}")
-        module_spec = importlib.util.spec_from_file_location(path.stem, path)
-        module = importlib.util.module_from_spec(module_spec)
-        module_spec.loader.exec_module(module)
-        return module
+    """A backend module by import name or by path to a ``.py`` file.  Every way its import can
+    fail (no such file or module, a syntax error, an exception the module raises) is an
+    :class:`InputError` naming the file or module."""
     try:
+        if spec.endswith(".py"):
+            path = Path(spec)
+            if not path.is_file():
+                raise InputError(f"--backend: no file {spec}")
+            module_spec = importlib.util.spec_from_file_location(path.stem, path)
+            module = importlib.util.module_from_spec(module_spec)
+            module_spec.loader.exec_module(module)
+            return module
         return importlib.import_module(spec)
+    except InputError:
+        raise
+    except SyntaxError as err:
+        raise InputError(f"--backend: {err.filename or spec}, line {err.lineno}: {err.msg}") from None
     except ImportError as err:
-        raise InputError(f"--backend: cannot import {spec!r} ({err})") from None
+        raise InputError(f"--backend: cannot import {spec!r} ({_one_line(err)})") from None
+    except Exception as err:  # noqa: BLE001 - whatever the module's own code raises while it is imported
+        raise InputError(f"--backend: importing {spec} raised {type(err).__name__}: {_one_line(err)}") from None
 
 
 def pytest_check(backend, pattern: str | None = None):

@@ -1,6 +1,9 @@
 """The oracle (reference/oracle.py): reproducible golden files, the reference passing its own
 cases, the JAX backend (autodiff of the energies) passing every case it implements, a broken
-backend failing exactly its broken cases, malformed backends reported in rows."""
+backend failing exactly its broken cases, malformed backends reported in rows; the harness of
+``oracle check``: backends that exit, hang, crash, implement nothing or refuse with the wrong
+error each give their case's row and the check goes on, and backends and golden folders that do
+not load give one line naming the file."""
 
 import subprocess
 import sys
@@ -216,3 +219,130 @@ def test_a_backend_that_ignores_the_stiffness_per_tet_fails_those_cases():
     rows = {r.case: r for r in oracle.check(Ignores(), "fvm_forces/*")}
     assert rows["fvm_forces/tiny_deformed"].status == "pass"  # no factors there: the same answer
     assert rows["fvm_forces/tiny_stiffness_per_tet"].status == "FAIL"
+
+
+# ----------------------------------------------------------------------------- the harness
+# Backends written as files, each run by `oracle check` in its worker process on two cheap cases
+# (or a refusal and a later case), so that each row shows what became of the broken case and
+# that the check went on past it.
+_LATER = "from reference.oracle import _reference_functions as _ref\nactivations = _ref()['activations']\n"
+_REFUSAL_THEN_SH = "from reference.render import sh_basis\n"
+BROKEN_BACKENDS = [  # (name, source, --cases, --timeout, {case: status}, exit status, phrase in its row)
+    ("exits", _LATER + "def curve_lengths(C, offsets):\n    import sys\n    sys.exit(0)\n",
+     "curve_lengths*,activations*", None,
+     {"curve_lengths/three_curves": "exited", "activations/every_band": "pass"}, 1, "status 0"),
+    ("hangs", _LATER + "def curve_lengths(C, offsets):\n    import time\n    time.sleep(3600)\n",
+     "curve_lengths*,activations*", "2",
+     {"curve_lengths/three_curves": "timeout", "activations/every_band": "pass"}, 1, "no answer in 2 s"),
+    ("segfaults", _LATER + "def curve_lengths(C, offsets):\n    import os, signal\n"
+                           "    os.kill(os.getpid(), signal.SIGSEGV)\n",
+     "curve_lengths*,activations*", None,
+     {"curve_lengths/three_curves": "crashed", "activations/every_band": "pass"}, 1, "SIGSEGV"),
+    ("implements nothing", "def curve_length(C, offsets):  # not a name of the contract\n    return 0.0\n",
+     "curve_lengths*,activations*", None,
+     {"curve_lengths/three_curves": "skip", "activations/every_band": "skip"}, 1, "not implemented"),
+    ("raises the wrong error on a refusal",
+     _REFUSAL_THEN_SH + "def energy_density(F, d, a, material):\n    raise RuntimeError('no fibres today')\n",
+     "energy_density/refuse*,sh_basis/small*", None,
+     {"energy_density/refuse_fibre_not_unit": "FAIL", "sh_basis/small_normals": "pass"}, 1, "requires ValueError"),
+    ("raises the right error on a refusal",
+     _REFUSAL_THEN_SH + "def energy_density(F, d, a, material):\n    raise ValueError('not unit')\n",
+     "energy_density/refuse*,sh_basis/small*", None,
+     {"energy_density/refuse_fibre_not_unit": "pass", "sh_basis/small_normals": "pass"}, 0, "refused: ValueError"),
+]
+
+
+def _rows_of(out: str) -> dict:
+    return {line.split()[0]: line for line in out.splitlines() if "/" in line.split(" ", 1)[0]}
+
+
+@pytest.mark.parametrize("name, source, cases, timeout, statuses, code, phrase", BROKEN_BACKENDS,
+                         ids=[row[0] for row in BROKEN_BACKENDS])
+def test_a_broken_backend_is_its_cases_rows_and_the_check_goes_on(tmp_path, capfd, name, source, cases, timeout,
+                                                                 statuses, code, phrase):
+    path = tmp_path / "backend.py"
+    path.write_text(source)
+    argv = ["oracle", "check", "--backend", str(path), "--cases", cases] + (["--timeout", timeout] if timeout else [])
+    assert main(argv) == code
+    out = capfd.readouterr()
+    rows = _rows_of(out.out)
+    assert {case: row.split()[1] for case, row in rows.items()} == statuses, out.out
+    broken = next(iter(statuses))  # the first case is the broken one (or the refusal)
+    assert phrase in rows[broken], rows[broken]
+    if code:  # why the exit status is not 0, in one line
+        (why,) = out.err.strip().splitlines()
+        assert why.startswith("oracle check: ") and ("no case passed" in why or "1 " in why), why
+    assert "Traceback" not in out.out + out.err
+
+
+BAD_LOADS = [  # (name, what to write, argv after "oracle check", the file named in the line)
+    ("import raises RuntimeError", {"backend.py": "raise RuntimeError('no GPU here')\n"},
+     ["--backend", "{t}/backend.py"], "backend.py"),
+    ("syntax error", {"backend.py": "def sh_basis(n:\n    return n\n"}, ["--backend", "{t}/backend.py"],
+     "backend.py, line 1"),
+    ("missing file", {}, ["--backend", "{t}/none.py"], "none.py"),
+    ("exits while imported", {"backend.py": "import sys\nsys.exit(3)\n"}, ["--backend", "{t}/backend.py"],
+     "backend.py"),
+    ("a timeout that is not positive", {"backend.py": ""}, ["--backend", "{t}/backend.py", "--timeout", "0"],
+     "--timeout"),
+]
+
+
+@pytest.mark.parametrize("name, files, argv, named", BAD_LOADS, ids=[row[0] for row in BAD_LOADS])
+def test_a_backend_that_does_not_load_is_one_line(tmp_path, capfd, name, files, argv, named):
+    for file, text in files.items():
+        (tmp_path / file).write_text(text)
+    assert main(["oracle", "check", "--cases", "activations*"] + [a.format(t=tmp_path) for a in argv]) == 2
+    out = capfd.readouterr()
+    (line,) = out.err.strip().splitlines()
+    assert line.startswith("error: ") and named in line, line
+    assert "Traceback" not in out.out + out.err
+
+
+def _truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+BAD_GOLDEN = [  # (name, how the golden folder is spoilt, the file named in the line)
+    ("truncated npz", lambda g: _truncate(g / "activations__every_band.npz"), "activations__every_band.npz"),
+    ("missing npz", lambda g: (g / "activations__every_band.npz").unlink(), "activations__every_band.npz"),
+    ("truncated manifest", lambda g: _truncate(g / "manifest.json"), "manifest.json"),
+    ("malformed manifest", lambda g: (g / "manifest.json").write_text('{"cases": [{"case": 1}]}'), "manifest.json"),
+    ("manifest not an object", lambda g: (g / "manifest.json").write_text("[]"), "manifest.json"),
+]
+
+
+@pytest.fixture(scope="module")
+def golden_two_cases(tmp_path_factory):
+    """A golden folder of two cheap cases and a backend that passes them (checked once, whole)."""
+    folder = tmp_path_factory.mktemp("golden")
+    golden = oracle.dump(folder / "golden", "curve_lengths*,activations*")
+    (folder / "backend.py").write_text(_LATER + "from reference.muscles import curve_lengths\n")
+    rows = oracle.check(str(folder / "backend.py"), golden=golden)
+    assert [r.status for r in rows] == ["pass", "pass"], oracle.format_rows(rows)
+    return golden, folder / "backend.py"
+
+
+@pytest.mark.parametrize("name, spoil, named", BAD_GOLDEN, ids=[row[0] for row in BAD_GOLDEN])
+def test_a_golden_folder_that_does_not_load_is_one_line(golden_two_cases, tmp_path, capfd, name, spoil, named):
+    import shutil
+
+    golden = shutil.copytree(golden_two_cases[0], tmp_path / "golden")
+    argv = ["oracle", "check", "--backend", str(golden_two_cases[1]), "--golden", str(golden)]
+    spoil(golden)
+    assert main(argv) == 2
+    out = capfd.readouterr()
+    (line,) = out.err.strip().splitlines()
+    assert line.startswith("error: ") and named in line, line
+    assert "Traceback" not in out.out + out.err
+
+
+def test_the_harness_answers_as_the_check_in_process():
+    """The reference as a backend, in its worker and in this process: the same rows (a solve,
+    a dense Hessian sent back as its non-zeros, a refusal)."""
+    spec = str(BACKENDS / "reference_backend.py")
+    chosen = "laplacian*,activations*,energy_density/refuse*"
+    here, there = oracle.check(oracle.load_backend(spec), chosen), oracle.check(spec, chosen)
+    assert [r.status for r in here] == [r.status for r in there] == ["pass"] * 3
+    assert [r.max_abs for r in here[:2]] == [r.max_abs for r in there[:2]] == [0.0, 0.0]
+    assert there[2].note.startswith("refused: InputError")
