@@ -18,6 +18,11 @@ packed as ``p = (w, theta, t)``, ``n_w + 6`` entries (:class:`Pose`).
 * Eq. 16, :func:`fit_shading`: shape from shading, the three-level Gaussian pyramid of the image
   difference, plus the curve term and a prior towards the Eq. 15 result.
 
+A performance (:mod:`reference.capture`) fits frame after frame; the curve and shading fits then
+take an optional temporal term ``lambda_t |w - w_prev|^2`` towards the previous frame's controls,
+one more block of rows ``sqrt(lambda_t) (w - w_prev)`` (:func:`temporal_residual`), off unless
+``lam_temporal > 0`` and ``w_previous`` is given.
+
 Each fit runs Powell's dogleg (:func:`reference.optimize.dogleg`) or, given bounds, nlopt's
 bounded L-BFGS with the adjoint gradient, logs one line per iteration (``reference.log_progress()``
 shows them) and returns a :class:`Fit`.
@@ -42,7 +47,7 @@ from .rig import JAW_LIMITS, N_JAW
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
 __all__ = ["Pose", "Fit", "fit_geometry", "geometry_objective", "fit_light_albedo", "fit_curves", "curves_objective",
-           "fit_shading",
+           "fit_shading", "shading_objective", "temporal_residual",
            "project_curves", "curve_residuals", "smoothness_matrix"]
 
 
@@ -142,6 +147,35 @@ def _run(fun, jac, p0, method, bounds, fun_and_grad, options, face=None):
             lower, upper = np.maximum(lower, domain[0]), np.minimum(upper, domain[1])
         return optimize.minimize_bounded(fun_and_grad, p0, lower, upper, **options)
     raise InputError(f"unknown method {method!r}: use 'dogleg' or 'nlopt'")
+
+
+def temporal_residual(p, n_w: int, w_previous, lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """The temporal rows ``r_t = sqrt(lam) (w - w_prev)`` of a frame's fit and their Jacobian
+    ``(n_w, len(p))`` with respect to ``p = (w, theta, t)``: ``sqrt(lam)`` on the controls'
+    diagonal, zero on the rigid part (the head may move freely between frames; its smoothness is
+    the plates' to show).  ``1/2 |r_t|^2`` is half the term ``lam |w - w_prev|^2``."""
+    p = np.asarray(p, dtype=float)
+    root = np.sqrt(lam)
+    J = np.zeros((n_w, len(p)))
+    J[:, :n_w] = root * np.eye(n_w)
+    return root * (p[:n_w] - w_previous), J
+
+
+def _temporal(face, w_previous, lam_temporal):
+    """The checked ``(w_previous, lam)`` of a fit's temporal term, or ``None`` when it is off."""
+    lam_temporal = as_positive("lam_temporal", lam_temporal, allow_zero=True)
+    if w_previous is None or lam_temporal == 0.0:
+        return None
+    w_previous = as_array("w_previous", w_previous, (face.n_controls,))
+    return w_previous, lam_temporal
+
+
+def _temporal_report(temporal, w) -> dict:
+    """The temporal term's value ``lam |w - w_prev|^2`` at the answer, for the fit's report."""
+    if temporal is None:
+        return {}
+    w_previous, lam = temporal
+    return {"temporal": float(lam * np.sum((w - w_previous) ** 2)), "lam_temporal": lam}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -351,23 +385,32 @@ def curve_residuals(camera, x, curves: dict, drawn: dict, dx_dp=None):
     return (r, np.vstack(jac)) if dx_dp is not None else r
 
 
-def curves_objective(face, camera: render.Camera, curves: dict, drawn: dict, lam: float):
+def curves_objective(face, camera: render.Camera, curves: dict, drawn: dict, lam: float, w_previous=None,
+                     lam_temporal: float = 0.0):
     """Eq. 15's residual ``r(p) = [q - c(q) ; sqrt(lam) w]``, its Jacobian and ``(F, dF/dp)``
-    with ``F = 1/2 |r|^2``, as used by :func:`fit_curves`; ``p = (w, theta, t)``."""
+    with ``F = 1/2 |r|^2``, as used by :func:`fit_curves`; ``p = (w, theta, t)``.  With
+    ``w_previous`` and ``lam_temporal > 0`` the rows of :func:`temporal_residual` follow."""
     n_w = face.n_controls
     root = np.sqrt(lam)
+    temporal = _temporal(face, w_previous, lam_temporal)
 
     def fun(p):
         pose_ = Pose.unpack(p, n_w)
         x = rigid_transform(face.evaluate(pose_.w), pose_.theta, pose_.t)
-        return np.concatenate([curve_residuals(camera, x, curves, drawn), root * pose_.w])
+        parts = [curve_residuals(camera, x, curves, drawn), root * pose_.w]
+        if temporal is not None:
+            parts.append(temporal_residual(p, n_w, *temporal)[0])
+        return np.concatenate(parts)
 
     def jac(p):
         x, dx_dp = _posed(face, p)
         _, J = curve_residuals(camera, x, curves, drawn, dx_dp)
         reg = np.zeros((n_w, J.shape[1]))
         reg[:, :n_w] = root * np.eye(n_w)
-        return np.vstack([J, reg])
+        blocks = [J, reg]
+        if temporal is not None:
+            blocks.append(temporal_residual(p, n_w, *temporal)[1])
+        return np.vstack(blocks)
 
     def fun_and_grad(p):
         r = fun(p)
@@ -377,13 +420,17 @@ def curves_objective(face, camera: render.Camera, curves: dict, drawn: dict, lam
 
 
 def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=None, lam: float = 1.0,
-               method: str = "dogleg", bounds=None, **options) -> Fit:
+               method: str = "dogleg", bounds=None, w_previous=None, lam_temporal: float = 0.0, **options) -> Fit:
     """Fit controls and a rigid motion to curves drawn on an image (Eq. 15).
 
     ``r(p) = [ q - c(q) for every drawn point q ; sqrt(lam) w ]`` (pixels; see
     :func:`curve_residuals`).  Curves leave most controls undetermined, so ``lam`` matters:
     on the tiny face at 160 x 120 the shape error after this fit was 17, 3.3, 1.5 and 1.2 mm for
     ``lam`` = 0.01, 0.1, 1 and 10 (squared pixels per unit weight); the default is 1.
+
+    ``w_previous``, ``lam_temporal``: the temporal term ``lam_temporal |w - w_previous|^2`` of a
+    performance (:func:`temporal_residual`); off by default, its value at the answer is in the
+    report (``temporal``) when on.
     """
     pose = _start(face, pose0)
     n_w = face.n_controls
@@ -394,12 +441,14 @@ def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=Non
         q = as_array(f"drawn[{name!r}]", q, (None, 2))
         if len(q) == 0:
             raise InputError(f"drawn[{name!r}]: expected at least one point, got none")
-    fun, jac, fun_and_grad = curves_objective(face, camera, curves, drawn, lam)
+    temporal = _temporal(face, w_previous, lam_temporal)
+    fun, jac, fun_and_grad = curves_objective(face, camera, curves, drawn, lam, w_previous, lam_temporal)
     res = _run(fun, jac, pose.pack(), method, bounds, fun_and_grad, options, face)
     pose = Pose.unpack(res.x, n_w)
     x = rigid_transform(face.evaluate(pose.w), pose.theta, pose.t)
     d = curve_residuals(camera, x, curves, drawn).reshape(-1, 2)
-    return Fit(pose, x, res, {"curve_rms_px": float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))})
+    return Fit(pose, x, res, {"curve_rms_px": float(np.sqrt(np.mean(np.sum(d ** 2, axis=1)))),
+                              **_temporal_report(temporal, pose.w)})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -407,12 +456,15 @@ def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=Non
 
 
 def shading_objective(face, renderer: render.Renderer, image, albedo, gamma, w_prior, curves=None, drawn=None,
-                      lam_curves: float = 1e-4, lam_prior: float = 1e-2, levels: int = 3, edges=False):
+                      lam_curves: float = 1e-4, lam_prior: float = 1e-2, levels: int = 3, edges=False,
+                      w_previous=None, lam_temporal: float = 0.0):
     """Eq. 16's residual ``r(p) = [G(I(p) - I_target) ; sqrt(lam_curves) (q - c(q)) ; sqrt(lam_prior) (w - w_prior)]``,
     its Jacobian, ``(F, dF/dp)`` with ``F = 1/2 |r|^2``, and ``shot(p) -> (x, rendering)``, as used by
     :func:`fit_shading`; ``p = (w, theta, t)``.  The Jacobian is exact where visibility does not
-    change (``edges=False``)."""
+    change (``edges=False``).  With ``w_previous`` and ``lam_temporal > 0`` the rows of
+    :func:`temporal_residual` follow."""
     n_w = face.n_controls
+    temporal = _temporal(face, w_previous, lam_temporal)
     pyramid = GaussianPyramid(*renderer.shape, levels=levels)
     target = pyramid.stack(pyramid.apply(image))
     use_curves = bool(drawn)
@@ -433,6 +485,8 @@ def shading_objective(face, renderer: render.Renderer, image, albedo, gamma, w_p
         if use_curves:
             parts.append(np.sqrt(lam_curves) * curve_residuals(renderer.camera, x, curves, drawn))
         parts.append(np.sqrt(lam_prior) * (p[:n_w] - w_prior))
+        if temporal is not None:
+            parts.append(temporal_residual(p, n_w, *temporal)[0])
         return np.concatenate(parts)
 
     def jac(p):
@@ -445,6 +499,8 @@ def shading_objective(face, renderer: render.Renderer, image, albedo, gamma, w_p
         reg = np.zeros((n_w, len(p)))
         reg[:, :n_w] = np.sqrt(lam_prior) * np.eye(n_w)
         blocks.append(reg)
+        if temporal is not None:
+            blocks.append(temporal_residual(p, n_w, *temporal)[1])
         return np.vstack(blocks)
 
     def fun_and_grad(p):
@@ -456,7 +512,7 @@ def shading_objective(face, renderer: render.Renderer, image, albedo, gamma, w_p
 
 def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Pose, curves: dict | None = None,
                 drawn: dict | None = None, lam_curves: float = 1e-4, lam_prior: float = 1e-2,
-                levels: int = 3, edges=False, **options) -> Fit:
+                levels: int = 3, edges=False, w_previous=None, lam_temporal: float = 0.0, **options) -> Fit:
     """Shape from shading (Eq. 16): the Gaussian pyramid of ``I(p) - I_target``, plus the curve
     term of Eq. 15 and a prior ``|w - w_0|^2`` towards ``pose0`` (the Eq. 15 result).
 
@@ -477,6 +533,9 @@ def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Po
 
     so far from the answer the silhouettes' background side helps, and near it the exact
     fixed-visibility derivative converges quadratically.
+
+    ``w_previous``, ``lam_temporal``: the temporal term of a performance, as in :func:`fit_curves`.
+    ``options`` go to :func:`reference.optimize.dogleg` (``max_iter``, ``bounds`` on ``p``, ...).
     """
     pose0 = _start(face, pose0)
     n_w = face.n_controls
@@ -487,10 +546,12 @@ def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Po
     if not renderer.render(x0, albedo, gamma).covered.any():
         raise InputError("pose0: the face covers no pixel of the image at the start (off-screen or behind the "
                          "camera); start from a pose that shows it (the Eq. 15 fit)")
+    temporal = _temporal(face, w_previous, lam_temporal)
     fun, jac, fun_and_grad, shot = shading_objective(face, renderer, image, albedo, gamma, pose0.w, curves, drawn,
-                                                     lam_curves, lam_prior, levels, edges)
+                                                     lam_curves, lam_prior, levels, edges, w_previous, lam_temporal)
     res = optimize.dogleg(fun, jac, pose0.pack(), domain=_domain(face, n_w + 6), **options)
     pose = Pose.unpack(res.x, n_w)
     x, r = shot(res.x)
     cov = r.covered
-    return Fit(pose, x, res, {"image_rms": float(np.sqrt(np.mean((r.image - image)[cov] ** 2))), "rendering": r})
+    return Fit(pose, x, res, {"image_rms": float(np.sqrt(np.mean((r.image - image)[cov] ** 2))), "rendering": r,
+                              **_temporal_report(temporal, pose.w)})

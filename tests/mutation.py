@@ -116,6 +116,7 @@ MUTATIONS = {
     "fitting.geometry_jacobian": ("reference.fitting", "geometry_objective", "objective:1", ["test_fitting.py"]),
     "fitting.curves_jacobian": ("reference.fitting", "curves_objective", "objective:1", ["test_fitting.py"]),
     "fitting.shading_jacobian": ("reference.fitting", "shading_objective", "objective:1", ["test_fitting.py"]),
+    "fitting.temporal_jacobian": ("reference.fitting", "temporal_residual", "scale:1", ["test_fitting.py"]),
 }
 
 # rows whose perturbation no test can see, and why (none today)

@@ -285,3 +285,58 @@ def test_image_fits_bring_the_muscle_model_close(tiny, mf, scene):
     assert after < 0.5 * before
     assert np.abs(fit.pose.t - T).max() < 0.02
     assert fit.report["image_rms"] < 0.01
+
+
+@pytest.mark.parametrize("stage", ["curves", "shading"])
+def test_temporal_term_rows_and_jacobian(tiny, bf, scene, stage):
+    """The temporal term of a performance, ``lambda_t |w - w_prev|^2``, as the last block of rows
+    of the curve and the shading objectives: its rows equal ``sqrt(lambda_t) (w - w_prev)``, its
+    Jacobian matches central differences (the block alone, whose entries the other blocks' would
+    dwarf, and the whole residual), and it is absent when off."""
+    camera, renderer = scene
+    w_true = controls(bf, AU12_L=0.6, AU18=0.4, jaw_rx=0.05)
+    target = face.rigid_transform(bf.evaluate(w_true), THETA, T)
+    drawn = fitting.project_curves(camera, target, tiny.curves)
+    p = fitting.Pose(controls(bf, AU12_L=0.4, AU1=0.2, jaw_rx=0.03), THETA * 0.9, T * 0.9).pack()
+    w_prev = controls(bf, AU12_L=0.2, AU26=0.5, jaw_rx=0.01)
+    n_w, lam_t = bf.n_controls, 0.3
+
+    def objective(**temporal):
+        if stage == "curves":
+            return fitting.curves_objective(bf, camera, tiny.curves, drawn, lam=0.7, **temporal)
+        image = renderer.render(target, tiny.albedo, render.default_light()).image
+        return fitting.shading_objective(bf, renderer, image, tiny.albedo, render.default_light(),
+                                         np.zeros(n_w), tiny.curves, drawn, lam_curves=1e-3, lam_prior=0.5,
+                                         **temporal)
+
+    fun, jac, fun_and_grad = objective(w_previous=w_prev, lam_temporal=lam_t)[:3]
+    off = objective()[0]
+    r, J = fun(p), jac(p)
+    assert len(r) == len(off(p)) + n_w and np.array_equal(r[:-n_w], off(p))  # one more block, at the end
+    assert np.allclose(r[-n_w:], np.sqrt(lam_t) * (p[:n_w] - w_prev), rtol=0, atol=1e-15)
+    assert np.abs(r[-n_w:]).max() > 0.1  # the block acts
+    res = gc.check_jacobian(lambda q: fun(q)[-n_w:], J[-n_w:], p, tol=1e-9, steps=(1e-6,))
+    assert res.ok, str(res)
+    rng = np.random.default_rng(11)
+    dirs = rng.standard_normal((3, len(p))) * np.concatenate([np.full(n_w, 0.3), np.full(6, 0.05)])
+    res = gc.check_jacobian(fun, J, p, tol=1e-5, directions=dirs, steps=(1e-7, 1e-8))
+    assert res.ok, str(res)
+    F, g = fun_and_grad(p)
+    assert F == pytest.approx(0.5 * r @ r, rel=1e-12)
+    assert len(objective(w_previous=w_prev, lam_temporal=0.0)[0](p)) == len(off(p))  # lambda_t = 0: off
+
+
+def test_temporal_term_pulls_a_fit_towards_the_previous_frame(tiny, bf, scene):
+    """A strong temporal term keeps the curve fit's controls near the previous frame's and the
+    report gives its value; without it the fit goes to the drawn curves."""
+    camera, _ = scene
+    target = face.rigid_transform(bf.evaluate(controls(bf, AU12_L=0.7, AU18=0.3)), THETA, T)
+    drawn = fitting.project_curves(camera, target, tiny.curves)
+    w_prev = np.zeros(bf.n_controls)
+    free = fitting.fit_curves(bf, camera, tiny.curves, drawn, max_iter=20)
+    held = fitting.fit_curves(bf, camera, tiny.curves, drawn, max_iter=20, w_previous=w_prev, lam_temporal=1e4)
+    assert "temporal" not in free.report and held.report["lam_temporal"] == 1e4
+    assert np.abs(held.pose.w).max() < 0.2 * np.abs(free.pose.w).max()
+    assert held.report["temporal"] == pytest.approx(1e4 * np.sum(held.pose.w ** 2), rel=1e-12)
+    with pytest.raises(ValueError, match="w_previous"):
+        fitting.fit_curves(bf, camera, tiny.curves, drawn, w_previous=np.zeros(3), lam_temporal=1.0)
