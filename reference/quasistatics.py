@@ -176,6 +176,8 @@ class QuasistaticProblem:
             dX = np.zeros_like(X)
             dX.reshape(-1)[self.free_dofs] = p
             alpha = min(1.0, self.collisions.max_step(X, dX))
+            if alpha < 1.0:
+                log.debug(f"         collision-free fraction of the step {alpha:.3g}")
         for _ in range(40):
             Xt = X.copy()
             Xt.reshape(-1)[self.free_dofs] += alpha * p
@@ -269,9 +271,11 @@ class QuasistaticProblem:
             of solves: ``dX/dp`` is the derivative of the problem with the answer's pairs, and a
             vertex whose nearest triangle changes between two nearby solves is a jump that no
             derivative sees (the penalty uses the paired triangle's plane).
-        anchor : callable, optional
-            Returns a state ``(N, 3)`` whose contact surfaces do not cross, to start from when
-            ``X0`` crosses them (:meth:`_uncrossed`; the rest shape otherwise).
+        anchor : callable or sequence of callables, optional
+            Each returns a state ``(N, 3)``; the first whose contact surfaces do not cross is
+            started from when ``X0`` crosses them (:meth:`_uncrossed`).  Without ``anchor``, the
+            rest shape with the bones at ``X_C``.  Where every one crosses, the solve does not
+            start (a result with ``converged`` False that says so).
         """
         if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) or not tol >= 0:
             raise InputError(f"tol: expected a force tolerance >= 0, got {tol!r}")
@@ -279,8 +283,16 @@ class QuasistaticProblem:
             raise InputError(f"max_iter: expected a whole number >= 0, got {max_iter!r}")
         X = (self.fvm.X_rest if X0 is None else as_array("X0", X0, (self.N, 3))).copy()
         X[self.constrained] = as_array("X_C", X_C, (len(self.constrained), 3))
-        X, kept = self._uncrossed(X, anchor)
+        start, kept = self._uncrossed(X, anchor)
         self._last_solver, self._last_exact = None, False
+        if start is None:  # every state offered to start from crosses: nothing to solve from
+            # a crossing state's contact energy is infinite: no force or energy to report
+            result = self._receipt(X, a, M, 0, [np.inf], [np.inf], kept, tol, False)
+            result.start_fraction = 0.0
+            if raise_on_failure:
+                raise NotConvergedError(result)
+            return result
+        X = start
         self._force_floor = 0.0  # the force's round-off at the last Newton matrix (_newton_direction)
         E = self._safe_energy(X, a, M)
         if not np.isfinite(E):
@@ -371,17 +383,22 @@ class QuasistaticProblem:
         return result
 
     def _uncrossed(self, X0, anchor):
-        """A start that crosses no contact surfaces, and how much of ``X0`` it keeps: ``X0`` itself
-        (1.0) where it does not cross; otherwise the straight path from a state that does not cross
-        (``anchor()``, or else the rest shape with the bones at ``X_C``) towards ``X0``, cut by
-        continuous collision detection where it first touches (``t`` of the way, ``t < 1``)."""
+        """A start that crosses no contact surfaces and how much of ``X0`` it keeps: ``(X0, 1.0)``
+        where ``X0`` does not cross; otherwise the straight path towards ``X0`` from the first state
+        of ``anchor`` that does not cross (the rest shape where no ``anchor`` is given; each with
+        the bones at ``X_C``), cut by continuous collision detection where it first touches
+        (``t`` of the way, ``t < 1``).  ``(None, why)`` where every state offered crosses.  (The
+        rest shape with the bones moved is no fallback for a given anchor: with the ICT jaw open
+        by 0.33 rad its flesh is torn, its energy 1e8 times the answer's.)"""
         col = self.collisions
         if col is None or not col.crossings(X0):
             return X0, 1.0
+        if anchor is None:
+            anchors = [("the rest shape", lambda: self.fvm.X_rest)]
+        else:
+            anchors = [(f"start {k}", make) for k, make in enumerate((anchor,) if callable(anchor) else anchor)]
         tried = []
-        for name, make in (("the anchor", anchor), ("the rest shape", lambda: self.fvm.X_rest)):
-            if make is None:
-                continue
+        for name, make in anchors:
             A = np.array(make(), dtype=float)
             A[self.constrained] = X0[self.constrained]
             n = col.crossings(A)
@@ -390,8 +407,8 @@ class QuasistaticProblem:
                 continue
             t = col.max_step(A, X0 - A)
             return A + t * (X0 - A), t
-        raise InputError(f"the start crosses the contact surfaces at {col.crossings(X0)} triangle pair(s), and no "
-                         f"state to start from instead is free of crossings ({'; '.join(tried)})")
+        return None, (f"not started: the warm start crosses the contact surfaces at {col.crossings(X0)} triangle "
+                      f"pair(s), and no state to start from instead is free of crossings ({'; '.join(tried)})")
 
     @staticmethod
     def _project(psd, r, r0, exact_below, trust_exact, shortened=False) -> bool:
@@ -623,10 +640,18 @@ class MuscleSimulation:
             a = np.clip(a + as_array("extra_activation", extra_activation, a.shape), 0.0, 1.0)
         return self.anatomy.constrained_positions(j), a, self.muscles.targets(b, j)
 
-    def _anchor(self, j):
-        """A start for a solve whose warm start crosses the contact surfaces: the rig's neutral skin
-        with the jaw at ``j`` and the flesh filled in behind it (called only when needed)."""
-        return lambda: self.warm_start(np.zeros(self.rig.n_shapes), j)
+    def _anchor(self, j, last=None):
+        """States to start from when a warm start crosses the contact surfaces, in order (each made
+        only when needed): where ``last = (X, b, j_last)`` is given (a continuation step's last
+        answer), its skin carried by the rig's jaw from ``j_last`` to ``j`` and the flesh filled in
+        behind it; then the rig's neutral skin with the jaw at ``j``, filled in the same way."""
+        def carried():
+            X, b, j_last = last
+            skin = X[:self.anatomy.n_skin] + self.rig.evaluate(b, j) - self.rig.evaluate(b, j_last)
+            return self.harmonic_fill(skin, j)
+
+        neutral = lambda: self.warm_start(np.zeros(self.rig.n_shapes), j)  # noqa: E731
+        return (neutral,) if last is None else (carried, neutral)
 
     def _predict(self, base, b, j, X_C, a, M, starts=()) -> np.ndarray:
         """The previous converged state carried to the controls ``(b, j)``: moved by the change
@@ -671,7 +696,8 @@ class MuscleSimulation:
             X_C, a, M = self.inputs(bs, js, extra)
             W_next = self.warm_start(bs, js)
             X0 = self._lowest_energy([X + (W_next - W), X], X_C, a, M)
-            result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, anchor=self._anchor(js), **kw)
+            anchor = self._anchor(js, (X, b0 + s * (b - b0), j0 + s * (j - j0)))
+            result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, anchor=anchor, **kw)
             steps += result.iterations
             if result.converged:
                 if t >= 1.0:

@@ -264,6 +264,40 @@ def test_the_answer_is_a_function_of_the_inputs(barrier_sim, tiny):
     assert np.abs(from_near.X - first.X).max() <= 1e-8 * scale
 
 
+def test_a_start_with_no_uncrossed_state_to_begin_from_is_not_started(barrier_sim):
+    """Where the warm start crosses and so does every state offered instead, the solve does not
+    start: a result that says so, or NotConvergedError (and the rest shape, with the bones moved,
+    is no fallback for a given anchor)."""
+    sim = barrier_sim
+    b, j = sim.rig.weights(**PRESSED), np.zeros(6)
+    X_C, a, M = sim.inputs(b, j)
+    W = sim.warm_start(b, j)
+    res = sim.problem.solve(X_C, a, M, X0=W, anchor=[lambda: W], raise_on_failure=False)
+    assert not res.converged and res.iterations == 0 and res.start_fraction == 0.0
+    assert "not started" in res.message and "start 0 crosses" in res.message
+    with pytest.raises(qs.NotConvergedError, match="no state to start from"):
+        sim.problem.solve(X_C, a, M, X0=W, anchor=[lambda: W])
+    # with a state that does not cross among those offered, the first such one is the start
+    ok = sim.problem.solve(X_C, a, M, X0=W, anchor=[lambda: W, sim._anchor(j)[0]], tol=1e-9)
+    assert ok.converged and ok.crossings == 0 and 0 < ok.start_fraction < 1
+
+
+def test_the_walks_anchor_carries_the_last_answer_by_the_jaw(barrier_sim):
+    """A continuation step's anchor: the last answer's skin moved by the rig's jaw from its own
+    controls to the step's, the flesh filled behind it; the neutral at the step's jaw after it."""
+    sim = barrier_sim
+    b0, j0 = sim.rig.weights(AU26=0.3), np.array([0.02, 0, 0, 0, 0, 0])
+    j1 = np.array([0.05, 0, 0, 0, 0, 0])
+    last = sim.warm_start(b0, j0)
+    carried, neutral = sim._anchor(j1, (last, b0, j0))
+    n = sim.anatomy.n_skin
+    expected = last[:n] + sim.rig.evaluate(b0, j1) - sim.rig.evaluate(b0, j0)
+    np.testing.assert_allclose(carried()[:n], expected, atol=1e-12)
+    np.testing.assert_allclose(carried(), sim.harmonic_fill(expected, j1), atol=1e-12)
+    assert np.abs(carried()[:n] - last[:n]).max() > 1e-3  # the jaw moved the skin
+    np.testing.assert_allclose(neutral(), sim.warm_start(np.zeros(sim.rig.n_shapes), j1))
+
+
 @pytest.fixture(scope="module")
 def chain(barrier_sim):
     sim = barrier_sim
