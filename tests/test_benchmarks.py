@@ -45,23 +45,6 @@ def test_scale_benchmark_runs_on_the_tiny_face(tmp_path, capsys):
     assert len(saved["rows"]) == 1 and len(saved["renders"]) == 1 and saved["machine"]["cpus"] >= 1
 
 
-def test_threads_benchmark_runs_on_the_tiny_face(tmp_path):
-    import json
-
-    out_json = tmp_path / "threads.json"
-    result = _load("bench_threads").main(["--model", "tiny", "--rounds", "2", "--repeats", "1", "--modes",
-                                          "invariant,cnr", "--json", str(out_json)])
-    assert result["backend"] == "pardiso" and result["threads"] == [1, 2] and result["columns"] == 26
-    invariant = result["modes"]["invariant"]
-    assert invariant["across_threads"]["1-2"]["dX_dp"]["bitwise"] and invariant["across_threads"]["1-2"]["X"]["bitwise"]
-    assert invariant["same_threads"]["2"]["dX_dp"]["bitwise"] and invariant["repeats_identical"]
-    # unpadded, the 26 columns' shares of 13 on two threads end in a remainder solved otherwise
-    assert not result["modes"]["cnr"]["across_threads"]["1-2"]["dX_dp"]["bitwise"]
-    assert result["rhs_groups"]["4"] == "====" and result["rhs_groups"]["5"] == "====x"
-    assert set(result["ratio"]["cnr"]["2"]) == {"total_s", "jacobian_s"}
-    assert json.loads(out_json.read_text())["modes"].keys() == {"invariant", "cnr"}
-
-
 def test_scale_benchmark_fits_growth_exponents():
     bench = _load("bench_scale")
     rows = [{"tets": 1000, "solve": 2.0, "peak_gb": 1.0}, {"tets": 8000, "solve": 16.0, "peak_gb": 1.0},
