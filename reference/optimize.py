@@ -33,7 +33,12 @@ gradient test uses the projected gradient (zero at a bounded minimiser).  This i
 "rectangular trust region" of Voglis and Lagaris (2004, "A rectangular trust region dogleg
 approach for unconstrained and bound constrained nonlinear optimization"), with the exact
 box-constrained model minimiser in place of their dogleg path: the fits have tens of unknowns,
-so the exact subproblem costs nothing next to one model evaluation.
+so the exact subproblem costs little next to one model evaluation, once it is posed on ``n``
+rows: :func:`reduced_model` turns a tall ``(J, r)`` (an image fit's pyramid has ``m`` in the
+tens of thousands) into the ``(R, c)`` of the same linear model, one QR factorisation per
+accepted point, where BVLS would otherwise solve a tall least-squares problem for every change
+of its active set (on the tiny face's shading fit at 160 x 120, 76,800 rows and 32 unknowns:
+0.37 s a step, 0.13 s for the factorisation).
 
 Shapes: ``x (n,)``, residuals ``r (m,)``, ``J (m, n)`` dense (the fits have tens of unknowns).
 
@@ -53,7 +58,7 @@ from .errors import InputError
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
-__all__ = ["dogleg_step", "box_step", "projected_gradient", "dogleg", "minimize_bounded"]
+__all__ = ["dogleg_step", "box_step", "reduced_model", "projected_gradient", "dogleg", "minimize_bounded"]
 
 
 def dogleg_step(J: np.ndarray, r: np.ndarray, g: np.ndarray, radius: float) -> tuple[np.ndarray, str]:
@@ -89,6 +94,21 @@ def box_step(J: np.ndarray, r: np.ndarray, x: np.ndarray, lower: np.ndarray, upp
     tight = 1e-12 * max(1.0, radius)
     at_limit = (h <= lo + tight) | (h >= hi - tight)
     return h, ("box" if at_limit.any() else "gauss-newton")
+
+
+def reduced_model(J: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(R (n, n), c (n,))`` with ``|r + J h|^2 = |c + R h|^2 + const`` for every ``h``: the same
+    linear model on ``n`` rows, for :func:`box_step` on a tall ``J (m, n)``.  The rows where ``J``
+    is zero only add to the constant and are left out; then ``[J r] = Q [[R, c], [0, rho]]`` (QR
+    of the augmented matrix, ``R`` only).  ``(J, r)`` itself when ``m <= 2 n``."""
+    m, n = J.shape
+    if m <= 2 * n:
+        return J, r
+    rows = np.flatnonzero(np.any(J != 0, axis=1))
+    if len(rows) <= 2 * n:
+        return J[rows], r[rows]
+    Rc = np.linalg.qr(np.column_stack([J[rows], r[rows]]), mode="r")  # (n + 1, n + 1)
+    return Rc[:n, :n], Rc[:n, n]
 
 
 def projected_gradient(g: np.ndarray, x: np.ndarray, lower, upper) -> np.ndarray:
@@ -181,6 +201,7 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
     if callback is not None:
         callback(x.copy(), cost)
     k = 0
+    model = None  # the box steps' reduced linear model at x (reduced_model), made when first needed
     try:
         for k in range(1, max_iter + 1):
             if np.abs(projected_gradient(g, x, g_lo, g_hi)).max(initial=0.0) <= gtol:
@@ -193,11 +214,13 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
                 h, kind = dogleg_step(J, r, g, radius)
                 h_norm = np.linalg.norm(h)
                 if dom_lo is not None and np.any((x + h < dom_lo) | (x + h > dom_hi)):
-                    h, kind = box_step(J, r, x, dom_lo, dom_hi, radius)
+                    model = model or reduced_model(J, r)
+                    h, kind = box_step(*model, x, dom_lo, dom_hi, radius)
                     kind = "domain " + kind
                     h_norm = np.abs(h).max(initial=0.0)
             else:
-                h, kind = box_step(J, r, x, lower, upper, radius)
+                model = model or reduced_model(J, r)
+                h, kind = box_step(*model, x, lower, upper, radius)
                 h_norm = np.abs(h).max(initial=0.0)
             if h_norm <= xtol * (np.linalg.norm(x) + xtol):
                 status, message = 2, "step below xtol"
@@ -226,6 +249,7 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
             if rho > 0:
                 x, r, cost = x_new, r_new, cost_new
                 J = np.asarray(jac(x), dtype=float)
+                model = None
                 njev += 1
                 g = J.T @ r
                 if callback is not None:

@@ -226,3 +226,24 @@ def test_bounded_dogleg_on_a_nonlinear_problem_matches_scipy_trf():
 def test_bounded_dogleg_refuses_crossed_bounds():
     with pytest.raises(opt.InputError, match="lower bound above upper"):
         opt.dogleg(rosenbrock, rosenbrock_jac, [0.0, 0.0], bounds=([1.0, 0.0], [0.0, 1.0]))
+
+
+def test_reduced_model_is_the_same_linear_model_on_n_rows():
+    """A tall (J, r) with zero rows (an image fit's uncovered pixels) and its reduced (R, c): the
+    model |r + J h|^2 differs by one constant for every h, and the box step is the same."""
+    rng = np.random.default_rng(4)
+    J = rng.standard_normal((400, 6))
+    J[rng.random(400) < 0.4] = 0.0  # rows that do not depend on x
+    r = rng.standard_normal(400)
+    R, c = opt.reduced_model(J, r)
+    assert R.shape == (6, 6) and c.shape == (6,)
+    H = rng.standard_normal((5, 6))
+    full = np.array([np.sum((r + J @ h) ** 2) for h in H])
+    small = np.array([np.sum((c + R @ h) ** 2) for h in H])
+    assert np.ptp(full - small) < 1e-9 * full.max() and np.ptp(full) > 1.0  # one constant, and h matters
+    x, lo, hi = np.zeros(6), np.full(6, -0.05), np.full(6, 0.08)
+    h_full, kind_full = opt.box_step(J, r, x, lo, hi, 1.0)
+    h_small, kind_small = opt.box_step(R, c, x, lo, hi, 1.0)
+    assert kind_full == kind_small == "box" and np.abs(h_full - h_small).max() < 1e-12
+    short = opt.reduced_model(J[:10], r[:10])  # not tall: returned as it is
+    assert short[0] is not None and short[0].shape == (10, 6)
