@@ -1,4 +1,7 @@
-"""Command line: ``python -m reference demo | info | build | oracle``.
+"""Command line: ``python -m reference demo | info | build | oracle | performance | capture``.
+
+``performance`` and ``capture`` make a sequence folder from a rig and capture one, frame by frame
+(:mod:`reference.performance`, :mod:`reference.capture`; their flags and bodies live there).
 
 ``demo``  loads the embedded default model (or any model file, or the ICT rig), evaluates the
           hybrid rig, builds or loads its anatomy, precomputes the muscle blendshapes and writes
@@ -556,6 +559,14 @@ def main(argv=None) -> int:
                    help="seconds the backend has for each case, in its own process (default "
                         "reference.oracle.TIMEOUT)")
     p.set_defaults(func=oracle_command)
+    from . import capture, performance
+
+    p = sub.add_parser("performance", help="make a sequence to capture from a rig: plates, curves, truth")
+    performance.add_arguments(p)
+    p.set_defaults(func=performance.command)
+    p = sub.add_parser("capture", help="capture a sequence frame by frame (Eq. 14, then Eq. 15-16 per frame)")
+    capture.add_arguments(p)
+    p.set_defaults(func=capture.command)
     args = parser.parse_args(argv)
     log_progress()  # the steps (numbered here) and the library's progress lines, on stdout
     return cli.call(args.func, args)  # a refusal, a file system error, a missing extra: one line, status 2
