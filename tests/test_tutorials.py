@@ -42,7 +42,8 @@ EXPECTED = {
     "11": {"simulated: residual": (0, 1e-7), "simulated: Newton steps": (0, 60),
            "simulated vs rig, largest \\(mm\\)": (0, 20), "skin layer: residual": (0, 1e-7),
            "skin plate: residual": (0, 1e-7), "crease.*\\(mm\\)": (0, 2), "dX/da vs a solve": (0, 1e-3),
-           "one muscle's reach at the mouth: largest \\(mm per unit\\)": (0.01, 20)},
+           "one muscle's reach at the mouth: largest \\(mm per unit\\)": (0.01, 20),
+           "lips pressed, barrier: crossings": (0, 0), "lips pressed, barrier: residual": (0, 1e-7)},
     "12": {"broken SH: relative error": (0.1, 10.0)},
     "13": {"OBJ round trip \\(cm\\)": (0, 1e-5), "bad landmark refused": (1, 1),
            "stored anatomy round trip \\(cm\\)": (0, 1e-12), "smile: residual": (0, 1e-7),
@@ -95,6 +96,15 @@ def _check_outputs(script, out):
         assert hits, f"lesson {nn} printed no check matching {pattern!r}; it has {sorted(checks)}"
         for k, v in hits.items():
             assert lo <= v <= hi, f"lesson {nn}: {k} = {v:.3g}, expected in [{lo:g}, {hi:g}]"
+
+
+def test_the_lessons_and_docs_hold_no_control_characters():
+    """A backslash escape lost in writing (``\\t`` of ``\\text`` read as a tab, ``\\f`` of ``\\frac``
+    as a form feed) breaks a formula silently: no character below U+0020 but the newline."""
+    root = Path(__file__).resolve().parents[1]
+    files = [*TUTORIALS, root / "README.md", *(root / "docs").rglob("*.md"), *(root / "reference").glob("*.py")]
+    bad = {f.name: sorted({hex(ord(c)) for c in f.read_text() if ord(c) < 32 and c != "\n"}) for f in files}
+    assert not {k: v for k, v in bad.items() if v}
 
 
 @pytest.mark.parametrize("script", TUTORIALS, ids=[t.stem for t in TUTORIALS])

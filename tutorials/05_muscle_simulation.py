@@ -135,7 +135,7 @@ assert res_s.converged and len(pushed) > 0
 # a triangle, two edges: inside, on an edge or at a corner, whichever is nearest) and puts a
 # barrier on it,
 #
-# $$E_c = \kappa \sum_{	ext{pairs}} b(d^2),\qquad b(s) = -(s - \hat d^2)^2 \lnrac{s}{\hat d^2}
+# $$E_c = \kappa \sum_{\text{pairs}} b(d^2),\qquad b(s) = -(s - \hat d^2)^2 \ln\frac{s}{\hat d^2}
 #   \quad (s < \hat d^2),$$
 #
 # zero beyond $\hat d$ (0.5 mm here) with its first two derivatives, and infinite at contact.

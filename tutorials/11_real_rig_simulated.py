@@ -219,6 +219,66 @@ path4 = viz.render_faces(OUT / "11_ict_one_muscle.png", [res_p.X[:anat.n_skin]] 
                          mouth=viz.mouth_loop(model), scalar_title="skin motion per unit activation (mm)")
 print(f"wrote {path4}")
 
+# %% [markdown]
+# ## Step 6: pressed lips that cannot cross
+#
+# Lesson 5 (step 2c) put the lips under IPC's barrier (Li et al. 2020) on the stylised face: a
+# log barrier on the true distance between the two lips' triangles, active below $\hat d$ =
+# 0.5 mm, each Newton step cut to the fraction that continuous collision detection finds free of
+# crossings.  Here the same barrier holds the ICT face's lips and its own teeth (the rig ships
+# `upper_teeth` and `lower_teeth`; the lower ones move with the jaw).  The rig's `mouthPress`
+# pushes each lip through the other; the paired-plane penalty (the default, used above) keeps
+# what it can, the barrier keeps the lips apart.  The ICT lips meet at the mouth corners at rest
+# (0.034 mm apart at the closest), so a pair that is close at rest activates only once it has
+# come half of the way closer (`BarrierContact.activation`).  Each answer is judged by an
+# intersection test of the triangles, not by either model's own distances.  (The barrier's
+# answer takes more Newton steps here than the pairs': the rig's pressed lips cross from the
+# first millimetre, so the solve starts near the neutral, and Newton walks the rest.)
+
+# %%
+label6, weights6 = ("rest", {}) if SMOKE else ("lips pressed", {"mouthPress_L": 1.0, "mouthPress_R": 1.0})
+b6, j6 = ict.controls(model, **weights6)
+barrier = quasistatics.MuscleSimulation(anat, rig, skin_bending=heldout.SKIN_BENDING,
+                                        collisions=quasistatics.default_contacts(anat, model, lips="barrier",
+                                                                                 teeth="model"))
+term = barrier.problem.collisions.terms[0]
+answers = {}
+for name, simulation in (("paired planes", plated), ("barrier", barrier)):
+    t = time.perf_counter()
+    answers[name] = simulation.solve(b6, j6, max_iter=60)
+    term.set_jaw(j6)
+    print(f"{label6}, {name}: {answers[name].message} in {answers[name].iterations} Newton steps, "
+          f"{time.perf_counter() - t:.0f} s; {term.crossings(answers[name].X)} crossing triangle pairs; a lip vertex "
+          f"{10 * term.surface_distances(answers[name].X).min():.3f} mm from the other lip or the teeth at the "
+          f"closest")
+crossed = {name: term.crossings(r.X) for name, r in answers.items()}
+checks["lips pressed, barrier: crossings"] = crossed["barrier"]
+checks["lips pressed, paired planes: crossings"] = crossed["paired planes"]
+checks["lips pressed, barrier: residual"] = answers["barrier"].residual
+assert answers["barrier"].converged and crossed["barrier"] == 0
+assert SMOKE or crossed["paired planes"] > 0  # the rig's pressed lips cross, and the planes let them
+
+# %% [markdown]
+# The lower lip seen from above with the upper lip taken away, coloured by each vertex's distance
+# to the upper lip or the teeth (mm): black is contact.  Where the paired planes' lip has gone
+# through the upper lip it is black along the line where the two cut each other.
+
+# %%
+def lip_distance_map(X):
+    d = np.full(anat.n_skin, 1.0)  # mm: the colour scale's top, for the skin away from the lips
+    d[term.flesh] = 10.0 * np.minimum(term.surface_distances(X), 0.1)
+    return d
+
+
+lower = model.triangles[np.isin(model.triangles, model.groups["lip_lower"]).all(axis=1)]
+path5 = viz.render_faces(OUT / "11_ict_lip_contact.png", [r.X[:anat.n_skin] for r in answers.values()], lower,
+                         titles=[f"{name}: {crossed[name]} crossing triangle pairs, {r.iterations} Newton steps"
+                                 for name, r in answers.items()],
+                         scalars=[lip_distance_map(r.X) for r in answers.values()], cmap="magma", clim=(0.0, 1.0),
+                         scalar_title="distance to the upper lip or the teeth (mm)", view="above",
+                         focus=answers["barrier"].X[model.groups["lip_lower"]].mean(axis=0), zoom=4.0)
+print(f"wrote {path5}")
+
 # %%
 checks.save(OUT / "11_checks.json")
 print("checks:", {k: round(float(v), 12) for k, v in checks.items()})
