@@ -4,7 +4,7 @@ Bao, Cong, Grabli, Fedkiw, CVPR 2019.  One module per equation group; see README
 Units: centimetres for lengths (as the ICT face model), radians for angles.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"  # the package's one statement of its version (pyproject reads it)
 
 
 def log_progress(level: int = 20, stream=None):
