@@ -201,7 +201,8 @@ class QuasistaticProblem:
               raise_on_failure: bool = True, contact_updates: int = 10,
               keep_factorisation: bool = False, exact_below: float = 0.1, contact_pairs=None,
               anchor=None) -> QuasistaticResult:
-        """Newton-Raphson with backtracking on the total energy.
+        """Minimise the total energy over the free positions ``X_U`` (Eq. 6): Newton-Raphson with an
+        Armijo line search on ``E``, from ``X0``.
 
         Parameters
         ----------
@@ -212,65 +213,45 @@ class QuasistaticProblem:
         M : ndarray, shape (n, 3)
             Track targets of all muscles, stacked.
         X0 : ndarray, shape (N, 3), optional
-            Warm start (its constrained rows are replaced by ``X_C``); default the rest shape.
+            Warm start (its constrained rows are replaced by ``X_C``); default the rest shape.  A
+            start whose contact surfaces cross is replaced by a crossing-free one
+            (:meth:`_uncrossed`, from ``anchor``); ``result.start_fraction`` says how much of it
+            was kept.
         tol : float
-            Converged when ``max |f_U| <= tol`` (kPa cm^2), or, where ``tol`` is below what the
-            arithmetic can settle, when ``max |f_U|`` is below the force's round-off ``eps max_i
-            sum_j |H_ij| |X_j|`` at the last Newton matrix (the message says "at round-off").
+            Converged when ``max |f_U| <= tol`` (kPa cm^2), or when ``max |f_U|`` is below the
+            force's round-off ``eps max_i sum_j |H_ij| |X_j|`` at the last Newton matrix, where
+            ``tol`` asks for more than the arithmetic can settle (the message says "at round-off").
         max_iter : int
-            Newton steps to reach the answer; the problem re-paired at the answer
-            (``contact_updates``) has as many again of its own.
+            Newton steps to reach the answer; a problem re-paired at the answer (below) has as
+            many again.
         psd : bool, "auto" (default) or "adaptive"
-            Project each tet's ``dP/dF`` for the Newton matrix (the line search keeps the exact
-            energy, so the answer does not depend on it).  ``"adaptive"`` projects until a
-            projected step is taken whole (Newton's basin), then uses the exact Hessian
-            (quadratic convergence), and projects again after an exact step that had to be
-            shortened to less than half.  ``"auto"`` projects while the force is above
-            ``exact_below`` (0.1) times its first value, for the step after an exact one that had
-            to be shortened below half (at 1.5M tets the first exact step of a smile was cut to
-            1/16), and again after the contacts are paired
-            anew at the answer (then measured against the force right after that re-pairing: a
-            new problem, whose first exact step at the old reference landed the tiny face's
-            pressed lips in another equilibrium).  The exact Hessian from a tenth of the first
-            force on: 5 Newton steps instead of 7 for a smile on the stylised face at 150k tets
-            (with ``exact_below=1e-3``, the default before, a solve that starts next to its
-            answer projects almost to the end and converges linearly).  Both
-            fall back to the projection for a step whose exact matrix cannot be factorised or
-            does not point downhill.  ("auto" stays the default: with "adaptive" the final
-            re-pairing of the contacts below more often fails to converge again.)
+            Which Newton matrix: each tet's ``dP/dF`` (and each contact pair's block) projected
+            to positive semi-definite (True), exact (False), or switched.  ``"auto"`` projects
+            while the force is above ``exact_below`` of its first value and for the step after
+            an exact step cut below half, and uses the exact Hessian otherwise: projection is
+            safe far from the answer, the exact matrix converges quadratically near it (a smile
+            on the stylised face at 150k tets: 5 steps instead of 7 with ``exact_below=1e-3``).
+            ``"adaptive"`` projects until a projected step is taken whole.  Either falls back
+            to the projection for a step whose exact matrix is singular or not downhill.  The
+            line search always uses the exact energy, so the answer does not depend on ``psd``.
         keep_factorisation : bool
-            At convergence, keep the exact Hessian at the answer and a solver of its ``H_UU`` in
-            the result, for derivatives (:mod:`reference.sensitivities`): the last Newton
-            factorisation refined to round-off (:class:`reference.linalg.RefinedSolver`), so
-            keeping it costs one Hessian assembly, not a factorisation.
+            At convergence, keep the exact Hessian and a solver of its ``H_UU`` in the result,
+            for derivatives (:mod:`reference.sensitivities`): the last Newton factorisation
+            refined to round-off (:class:`reference.linalg.RefinedSolver`), so it costs one
+            Hessian assembly, not a factorisation.
         contact_updates : int
-            The contact planes (see :mod:`reference.collisions`) are refreshed at the first
-            this many Newton iterations and then frozen, so that a vertex cannot cycle between
-            planes and Newton ends quadratically on one smooth problem; they are frozen at once
-            when an update returns to a pairing already tried in this solve (on the small
-            face's pressed lips two pairings alternated at every update, the force jumping
-            between 1.4 and 6.5, until the tenth froze them); once frozen, a pair that has gone
-            stale (``ContactTerm.refresh``: its vertex far off its triangle, or the triangle
-            crushed flat) is dropped, which can only lower the energy.  At convergence the pairs
-            are chosen again by the nearest-triangle rule alone (no hysteresis), so that they are
-            a function of the answer, not of the path to it: where that changes only pairs out
-            of contact the answer stands; where it changes the forces Newton goes on with the
-            new pairs for at most ``max_iter`` more steps, and if that does not converge, or
-            stalls first (:func:`_stalled`: ten steps with no progress), the answer with the
-            path's pairs is kept (the message says so).  The re-paired problem
-            is a new problem, so it gets a budget of its own, as large as the path's: a path
-            that converged at its last step used to leave the new pairs no step at all (a
-            held-out fit's solve converged at step 59 of 60 and kept its path's pairs; given
-            steps, the re-paired problem converged in three), and a fixed budget of 12, then
-            24, was too small for re-paired problems of mouthClose+jawOpen on the ICT face that
-            needed 21 and 36 steps.  (On the stylised faces the re-paired problem converges in
-            a few steps; on the ICT face's mouth corners it can take tens.)
+            For a contact term with pairs (:class:`reference.collisions.LipContact`): the pairs
+            are chosen again at the first this many steps, then held (at once where a pairing
+            repeats, a cycle), stale pairs dropped; at the answer they are chosen again by the
+            nearest-triangle rule alone and Newton goes on with them for at most ``max_iter``
+            steps, stopping if it stalls (:func:`_stalled`); where that does not converge, the
+            answer with the path's pairs is kept and the message says so.  A term without pairs
+            (the barrier of :mod:`reference.contact`) has none of this.
+            (``docs/design-notes.md``: why the pairs need each rule.)
         contact_pairs : optional
-            A pairing to hold for the whole solve (``result.pairing`` of an earlier solve): no
-            updates and no re-pairing at the answer.  For derivatives checked by differences
-            of solves: ``dX/dp`` is the derivative of the problem with the answer's pairs, and a
-            vertex whose nearest triangle changes between two nearby solves is a jump that no
-            derivative sees (the penalty uses the paired triangle's plane).
+            A pairing to hold for the whole solve (``result.pairing`` of an earlier solve), for
+            derivatives checked by differences of solves: ``dX/dp`` is the derivative of the
+            problem with the answer's pairs.
         anchor : callable or sequence of callables, optional
             Each returns a state ``(N, 3)``; the first whose contact surfaces do not cross is
             started from when ``X0`` crosses them (:meth:`_uncrossed`).  Without ``anchor``, the
