@@ -92,6 +92,7 @@ MOUTH_RADIUS = 2.0  # cm around the lips: the mouth region of reference.heldout.
 # face at 160 x 120 the shading fit's mouth RMS stopped changing (below 0.01 mm) after 10-12 dogleg
 # iterations; curves converge in fewer.  A cold chunk start uses the same budget.
 ITERATIONS = {"curves": 15, "shading": 15, "geometry": 30}
+LAM_ALBEDO = 1.0  # Eq. 14's smoothness (reference.fitting.ALBEDO_SMOOTHNESS)
 
 
 @dataclass(frozen=True)
@@ -583,7 +584,7 @@ def _prepare(out: Path, settings: dict, digest: str, restart: bool) -> None:
     (out / "frames").mkdir(parents=True, exist_ok=True)
 
 
-def _light(seq, model, out: Path) -> dict:
+def _light(seq, model, out: Path, lam_albedo: float) -> dict:
     """Eq. 14 on the neutral plate (the model's neutral shape), from a grey albedo and a flat light;
     the background is the plate's border (the median of its outermost pixels).  Kept in
     ``light.npz`` so that a rerun fits its frames under the very same light."""
@@ -598,7 +599,7 @@ def _light(seq, model, out: Path) -> dict:
     flat = np.zeros((9, 3))
     flat[0] = 0.8 / render.SH_CONSTANTS[0]
     grey = np.full((len(model.neutral), 3), 0.6)
-    fit = fitting.fit_light_albedo(renderer, model.neutral, plate, grey, flat)
+    fit = fitting.fit_light_albedo(renderer, model.neutral, plate, grey, flat, lam=lam_albedo)
     light = {"albedo": fit["albedo"], "gamma": fit["gamma"], "background": background, "rms": np.array(fit["rms"])}
     with io.atomic_open(path) as fh:
         np.savez(fh, **light)
@@ -610,7 +611,8 @@ def capture(sequence, face: str = "blendshape", out="capture", rig: str | None =
             jobs: int = 1, scheduler: str | None = None, temporal: float = 0.0, frames=None,
             restart: bool = False, geometry: bool = False, targets=None, hold_out=None,
             iterations: dict | None = None, bounded: bool = True, lam_curves: float = 1.0,
-            lam_shading_curves: float = 1e-4, lam_prior: float = 1e-2, threads: int | None = None) -> CaptureResult:
+            lam_shading_curves: float = 1e-4, lam_prior: float = 1e-2, lam_albedo: float = LAM_ALBEDO,
+            threads: int | None = None) -> CaptureResult:
     """Capture a sequence folder with one face model (module docstring).
 
     Parameters
@@ -667,6 +669,7 @@ def capture(sequence, face: str = "blendshape", out="capture", rig: str | None =
     chunks = min(chunks, len(chosen))
     settings = _settings(seq, spec, chosen, chunks, temporal, geometry, targets, iters, bounded, lam_curves,
                          lam_shading_curves, lam_prior)
+    settings["lam_albedo"] = lam_albedo
     digest = _hash(settings)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -677,7 +680,7 @@ def capture(sequence, face: str = "blendshape", out="capture", rig: str | None =
             if v.shape != model.neutral.shape:
                 raise InputError(f"{targets}: the mesh of frame {seq.frames[i]!r} has {len(v)} vertices, the "
                                  f"model {len(model.neutral)}")
-    light = None if geometry else _light(seq, model, out)
+    light = None if geometry else _light(seq, model, out, lam_albedo)
     names = [seq.frames[i] for i in chosen]
     pieces = [list(p) for p in np.array_split(np.array(names), chunks) if len(p)]
     jobs_list = [{"face": spec, "sequence": seq, "out": str(out), "names": [str(n) for n in piece], "chunk": c,

@@ -1,0 +1,250 @@
+"""A performance made from the tiny face, and its capture: the folder format and its refusals, the
+capture's answer against the truth, workers, resume, a killed run, a failing frame, Dask."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from reference import capture, fitting, performance
+from reference.errors import InputError
+
+REPO = Path(__file__).resolve().parents[1]
+FRAMES, SIZE = 4, (160, 120)
+ITER = {k: 5 for k in capture.ITERATIONS}  # what --iterations 5 gives, so the CLI's runs compare
+OPTIONS = {"chunks": 2, "iterations": ITER}
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    return performance.make_performance("tiny", tmp_path_factory.mktemp("seq") / "tiny", frames=FRAMES, size=SIZE,
+                                        seed=3)
+
+
+@pytest.fixture(scope="module")
+def serial(seq, tmp_path_factory):
+    """The reference run: this process, two chunks, one BLAS thread (as each of two workers)."""
+    return capture.capture(seq.path, "blendshape", tmp_path_factory.mktemp("cap") / "serial", threads=1, **OPTIONS)
+
+
+def controls(out) -> np.ndarray:
+    return capture.read_frames(out)["w"]
+
+
+def test_the_performance_folder_reads_back(seq, tiny):
+    again = performance.load_sequence(seq.path, tiny.curves, len(tiny.neutral))
+    assert again.frames == [f"{k:04d}" for k in range(FRAMES)] and (again.width, again.height) == SIZE
+    truth = again.truth()
+    assert truth["x"].shape == (FRAMES, len(tiny.neutral), 3)
+    assert truth["w"].shape == (FRAMES, tiny.blendshape_deltas.shape[0] + 6)
+    assert truth["blurred"].sum() == 1 and not truth["blurred"][0]  # the fastest-moving frame, never the first
+    assert np.abs(truth["rigid"][:, :3]).max() < np.radians(5)  # a few degrees
+    assert truth["w"][:, :-6].max() > 0.4 and truth["w"][:, -6].max() > 0.05  # expressions, and the jaw opens
+    plates = [again.plate(n) for n in again.frames]
+    assert plates[0].shape == (SIZE[1], SIZE[0], 3) and 0 <= plates[0].min() and plates[0].max() <= 1
+    assert np.abs(plates[1] - plates[2]).mean() > 1e-3  # the face moves
+    raw = [json.loads((seq.path / "curves" / f"{n}.json").read_text()) for n in again.frames]
+    assert set(raw[0]) == set(tiny.curves)
+    assert sum(p is None for r in raw for c in r.values() for p in c) > 0  # some points dropped
+    # the drawn points lie on the truth's projected curves, to the artist's noise (0.5 px)
+    d = [fitting.curve_residuals(again.camera, truth["x"][k], tiny.curves, again.curves(n))
+         for k, n in enumerate(again.frames) if not truth["blurred"][k]]
+    rms = np.sqrt(np.mean(np.concatenate(d) ** 2) * 2)
+    assert 0.2 < rms < 1.0
+
+
+def _edit_json(path, change):
+    data = json.loads(path.read_text())
+    change(data)
+    path.write_text(json.dumps(data))
+
+
+def _resize_plate(path):
+    from PIL import Image
+
+    Image.new("RGB", (100, 80)).save(path)
+
+
+BAD_SEQUENCES = [  # (case, how to spoil a copy of the folder, the file named, a phrase of the refusal)
+    ("missing plate", lambda s: (s / "plates" / "0002.png").unlink(), "plates/0002.png", "missing"),
+    ("missing neutral plate", lambda s: (s / "plates" / "neutral.png").unlink(), "plates/neutral.png", "neutral"),
+    ("plate of another size", lambda s: _resize_plate(s / "plates" / "0001.png"), "plates/0001.png", "100x80"),
+    ("camera size mismatch", lambda s: _edit_json(s / "sequence.json", lambda d: d["camera"].update(width=320)),
+     "sequence.json", "camera"),
+    ("curve off the image", lambda s: _edit_json(s / "curves" / "0001.json",
+                                                 lambda d: d["eye_upper_L"].__setitem__(0, [500.0, 10.0])),
+     "curves/0001.json", "off the 160x120 image"),
+    ("unknown curve name", lambda s: _edit_json(s / "curves" / "0000.json", lambda d: d.update(nose=[[1.0, 2.0]])),
+     "curves/0000.json", "'nose' is not one of the model's"),
+    ("curve point not a pair", lambda s: _edit_json(s / "curves" / "0000.json",
+                                                    lambda d: d.update(eye_upper_L=[[1.0]])),
+     "curves/0000.json", "expected points [u, v]"),
+    ("missing curves file", lambda s: (s / "curves" / "0003.json").unlink(), "curves/0003.json", "missing"),
+    ("wrong version", lambda s: _edit_json(s / "sequence.json", lambda d: d.update(version=2)),
+     "sequence.json", "version"),
+    ("wrong format", lambda s: _edit_json(s / "sequence.json", lambda d: d.update(format="video")),
+     "sequence.json", "format"),
+    ("frames repeated", lambda s: _edit_json(s / "sequence.json", lambda d: d.update(frames=["0000", "0000"])),
+     "sequence.json", "more than once"),
+    ("not JSON", lambda s: (s / "sequence.json").write_text("{oops"), "sequence.json", "not valid JSON"),
+    ("truth of other frames", lambda s: np.savez(s / "truth.npz", x=np.zeros((2, 481, 3))), "truth.npz", "x: expected"),
+]
+
+
+@pytest.mark.parametrize("case, spoil, named, phrase", BAD_SEQUENCES, ids=[r[0] for r in BAD_SEQUENCES])
+def test_a_bad_sequence_is_refused_in_one_line(seq, tiny, tmp_path, case, spoil, named, phrase):
+    bad = tmp_path / "seq"
+    shutil.copytree(seq.path, bad)
+    performance.load_sequence(bad, tiny.curves, len(tiny.neutral))  # the copy itself is fine
+    spoil(bad)
+    with pytest.raises(InputError) as err:
+        performance.load_sequence(bad, tiny.curves, len(tiny.neutral))
+    message = str(err.value)
+    assert "\n" not in message and str(bad / named) in message and phrase in message, message
+
+
+def test_capture_beats_the_neutral_and_records_every_frame(serial, seq):
+    """The blendshape face captured from the plates: each frame done, its files there, and on the
+    sharp frames where the neutral misses the mouth by more than 2 mm, the fit well inside that.
+    (The blurred frame averages a quarter of this short sequence's motion: its plate shows no one
+    pose, and its fit is left out of the margin.)"""
+    assert [r["status"] for r in serial.records] == ["done"] * FRAMES
+    assert [r["start"] for r in serial.records] == ["cold", "warm from 0000", "cold", "warm from 0002"]  # 2 chunks
+    for name in seq.frames:
+        assert (serial.out / "frames" / f"{name}.json").is_file() and (serial.out / "frames" / f"{name}.npz").is_file()
+    m = [r["metrics"] for r in serial.records]
+    fit, neutral = np.array([x["mouth_rms"] for x in m]), np.array([x["neutral_mouth_rms"] for x in m])
+    far = (neutral > 0.2) & ~seq.truth()["blurred"]
+    assert far.any() and np.all(fit[far] < 0.6 * neutral[far]), (fit, neutral)
+    sharp = ~seq.truth()["blurred"]
+    assert np.all(fit[sharp] < 0.15)  # cm: no sharp frame far off
+    assert all(x["curve_px"] < 3.0 and x["image_rms"] < 0.06 for x in m)
+    s = json.loads((serial.out / "summary.json").read_text())["summary"]
+    assert s["done"] == FRAMES and not s["failed"] and np.isfinite(s["jitter"]) and s["truth_jitter"] > 0
+    assert "mouth RMS: median" in (serial.out / "summary.txt").read_text()
+
+
+def test_two_joblib_workers_give_the_serial_answer(serial, seq, tmp_path):
+    par = capture.capture(seq.path, "blendshape", tmp_path / "par", jobs=2, **OPTIONS)
+    assert np.abs(controls(par.out) - controls(serial.out)).max() < 1e-10
+    assert [r["start"] for r in par.records] == [r["start"] for r in serial.records]
+
+
+def test_a_rerun_fits_only_the_missing_frame(serial, seq, tmp_path, monkeypatch):
+    out = tmp_path / "resume"
+    shutil.copytree(serial.out, out)
+    for suffix in (".json", ".npz"):
+        (out / "frames" / f"0003{suffix}").unlink()
+    calls = []
+    fit_shading = fitting.fit_shading
+    monkeypatch.setattr(fitting, "fit_shading", lambda *a, **k: calls.append(1) or fit_shading(*a, **k))
+    again = capture.capture(seq.path, "blendshape", out, threads=1, **OPTIONS)
+    assert len(calls) == 1  # one frame fitted; the other three read back
+    assert again.records[3]["start"] == "warm from 0002"  # from the recorded frame before it
+    assert np.abs(controls(out) - controls(serial.out)).max() < 1e-12
+
+
+def test_other_settings_are_refused_and_restart_replaces(serial, seq, tmp_path):
+    out = tmp_path / "other"
+    shutil.copytree(serial.out, out)
+    with pytest.raises(InputError, match=r"capture.json: this folder holds a capture with other settings "
+                                         r"\(differing in temporal\)"):
+        capture.capture(seq.path, "blendshape", out, temporal=0.5, **OPTIONS)
+    one = capture.capture(seq.path, "blendshape", out, frames="0", restart=True, iterations=ITER, threads=1)
+    assert len(one.records) == 1 and sorted(p.name for p in (out / "frames").iterdir()) == ["0000.json", "0000.npz"]
+
+
+def test_a_failing_frame_is_recorded_and_the_others_go_on(seq, tmp_path, monkeypatch):
+    calls = []
+    fit_shading = fitting.fit_shading
+
+    def flaky(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise FloatingPointError("the renderer met a NaN")
+        return fit_shading(*a, **k)
+
+    monkeypatch.setattr(fitting, "fit_shading", flaky)
+    res = capture.capture(seq.path, "blendshape", tmp_path / "flaky", frames="0-2", iterations=ITER, threads=1)
+    status = [r["status"] for r in res.records]
+    assert status == ["done", "failed", "done"]
+    assert res.records[1]["message"] == "FloatingPointError: the renderer met a NaN"
+    assert res.records[2]["start"] == "warm from 0000"  # from the last good frame
+    assert res.summary["failed"] == ["0001"] and "failed" in (tmp_path / "flaky" / "summary.txt").read_text()
+    assert not (tmp_path / "flaky" / "frames" / "0001.npz").exists()
+
+
+def test_the_temporal_term_is_reported_when_on(seq, tmp_path):
+    res = capture.capture(seq.path, "blendshape", tmp_path / "temporal", frames="0-1", temporal=2.0, iterations=ITER,
+                          threads=1)
+    first, second = res.records
+    assert "temporal" not in first  # a cold frame has no frame before it
+    w0, w1 = np.array(first["w"]), np.array(second["w"])
+    assert second["temporal"]["lambda"] == 2.0
+    assert second["temporal"]["value"] == pytest.approx(2.0 * np.sum((w1 - w0) ** 2), rel=1e-12)
+    assert second["temporal"]["value"] > 0 and "temporal" in second["stages"]["shading"]
+
+
+def test_the_3d_variant_finds_the_rigs_own_frames(seq, tmp_path):
+    """Eq. 12-13 per frame against truth.npz: the truth is the rig's, so the fit reaches it."""
+    res = capture.capture(seq.path, "blendshape", tmp_path / "geometry", geometry=True, frames="0-2")
+    assert [r["status"] for r in res.records] == ["done"] * 3
+    assert max(r["metrics"]["mouth_rms"] for r in res.records) < 1e-3  # cm
+    assert max(r["metrics"]["neutral_mouth_rms"] for r in res.records) > 0.1
+    with pytest.raises(InputError, match="temporal term is a term of the image fits"):
+        capture.capture(seq.path, "blendshape", tmp_path / "geometry2", geometry=True, temporal=1.0)
+
+
+def _wait_for(path: Path, proc, seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while not path.exists():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise AssertionError(f"no {path} (the capture exited with {proc.returncode})")
+        time.sleep(0.1)
+
+
+def test_a_killed_run_is_finished_by_a_rerun(serial, seq, tmp_path):
+    """kill -9 of the capture's process group (the command and its workers) once a frame is
+    written; a rerun into the same folder completes it, and equals the clean run."""
+    out = tmp_path / "killed"
+    argv = [sys.executable, "-m", "reference", "capture", str(seq.path), "--model", "blendshape", "--out", str(out),
+            "--chunks", "2", "--jobs", "2", "--iterations", "5"]
+    proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        _wait_for(out / "frames" / "0000.json", proc, 120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        proc.stderr.close()
+    done = sorted(p.name for p in (out / "frames").glob("*.json"))
+    assert "0000.json" in done
+    again = capture.capture(seq.path, "blendshape", out, threads=1, **OPTIONS)
+    assert [r["status"] for r in again.records] == ["done"] * FRAMES
+    assert np.abs(controls(out) - controls(serial.out)).max() < 1e-10
+
+
+@pytest.mark.slow
+def test_a_dask_local_cluster_gives_the_serial_answer(serial, seq, tmp_path):
+    """Two Dask worker processes of one thread each (a real LocalCluster) give the serial run."""
+    pytest.importorskip("dask.distributed")
+    res = capture.capture(seq.path, "blendshape", tmp_path / "dask", jobs=2, scheduler="local", **OPTIONS)
+    assert [r["status"] for r in res.records] == ["done"] * FRAMES
+    assert np.abs(controls(res.out) - controls(serial.out)).max() < 1e-10
+
+
+@pytest.mark.slow
+def test_the_muscle_face_captures_two_frames(seq, tmp_path):
+    """The simulated face through the same pipeline: its flesh and activations recorded."""
+    res = capture.capture(seq.path, "muscle", tmp_path / "muscle", frames="0-1", iterations={"curves": 3, "shading": 3})
+    assert [r["status"] for r in res.records] == ["done", "done"]
+    arrays = capture.read_frames(res.out)
+    assert arrays["a"].shape[0] == 2 and arrays["X"].shape[2] == 3 and arrays["a"].max() > 0
+    assert res.records[1]["metrics"]["mouth_rms"] < res.records[1]["metrics"]["neutral_mouth_rms"]
