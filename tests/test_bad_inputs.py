@@ -407,6 +407,11 @@ CLI_CASES = [
     ("build --columns even", lambda t: ["build", "--columns", "20", "--out", str(t / "m.npz")], "--columns"),
     ("build --columns too few", lambda t: ["build", "--columns", "3", "--out", str(t / "m.npz")], "--columns"),
     ("build --out unwritable", lambda t: ["build", "--columns", "17", "--out", "/proc/x/m.npz"], "cannot write"),
+    ("performance of an unknown rig", lambda t: ["performance", "--model", "bogus", "--out", str(t)], "rig: expected"),
+    ("capture of a missing folder", lambda t: ["capture", str(t / "none"), "--model", "blendshape", "--out",
+                                               str(t / "c")], "no sequence folder"),
+    ("capture with an unknown rig", lambda t: ["capture", str(t / "none"), "--model", "blendshape", "--out",
+                                               str(t / "c"), "--rig", "bogus"], "rig: expected"),
 ]
 
 
