@@ -3,15 +3,19 @@
 ``performance`` and ``capture`` make a sequence folder from a rig and capture one, frame by frame
 (:mod:`reference.performance`, :mod:`reference.capture`; their flags and bodies live there).
 
-``demo``  loads the embedded default model (or any model file, or the ICT rig), evaluates the
+``demo``
+          loads the embedded default model (or any model file, or the ICT rig), evaluates the
           hybrid rig, builds or loads its anatomy, precomputes the muscle blendshapes and writes
           pictures and meshes to ``--out`` (default ``out/``); also for the ICT rig when
           ``../shared`` has it; then runs the paper's two fitting experiments (a pucker in 3D,
           an expression from one image) with both face models (``--experiments``, on the tiny
           face by default) and prints a summary table.
-``info``  validates a model file and prints what it holds.
-``build`` regenerates the stylised face (``data_small/make_face.py``) at a chosen resolution.
-``oracle`` writes the golden cases (``oracle dump DIR``) or checks a backend module against them
+``info``
+          validates a model file and prints what it holds.
+``build``
+          regenerates the stylised face (``data_small/make_face.py``) at a chosen resolution.
+``oracle``
+          writes the golden cases (``oracle dump DIR``) or checks a backend module against them
           (``oracle check --backend MODULE_OR_FILE [--cases GLOB] [--dtype float32] [--timeout S]``),
           :mod:`reference.oracle`; the backend runs in a worker process, so that a hang, a crash or
           an exit of it is one case's row.

@@ -60,7 +60,7 @@ to round-off.  Shapes: ``F (T, 3, 3)``, ``d (T, 3)``, ``a (T,)``; ``P (T, 3, 3)`
 ``dP[t, i, j, k, l] = dP_ij / dF_kl``.
 
 Inverted elements: an energy defined for every ``F``
---------------------------------------------------
+----------------------------------------------------
 Of the four terms only the deviatoric invariants break down when a tet inverts: ``J^(-2/3)``
 is undefined for ``J <= 0``.  The volume term, the fibre terms and the invariants themselves
 are polynomials in ``F`` (or ``|F d|``).  Following the idea of Irving, Teran and Fedkiw 2004

@@ -22,77 +22,77 @@ instead of a name calls it in this process, with no limit (the library's own tes
 The contract (shapes: ``V`` surface vertices, ``K`` blendshapes, ``T`` tets or elements, ``N``
 flesh vertices, ``M`` muscles; rows of flattened positions ``3 v + axis``):
 
-=========================  ===========================================================  ==============
-function                   arguments                                                    returns
-=========================  ===========================================================  ==============
-``rig_evaluate``           neutral (V,3), deltas (K,V,3), jaw_weights (V,), pivot (3,),  x (V, 3)
-                           b (K,), j (6,)  (Eq. 1-2; ``j`` = axis-angle, translation)
-``rig_jacobian``           same                                                         (3V, K + 6)
-``energy_density``         F (T,3,3), d (T,3) unit or zero rows, a (T,) in [0, 1],      (T,)
-                           material: the 9 constants of :class:`Material` as floats
-``first_piola``            same                                                         P (T, 3, 3)
-``first_piola_derivative`` same; ``[t, i, j, k, l] = dP_ij / dF_kl``                    (T, 3, 3, 3, 3)
-``fvm_forces``             X_rest (N,3), tets (T,4), X (N,3), fibre_tets (P,),           f (N, 3)
-                           fibre_dirs (P,3), fibre_muscle (P,), a (M,), material (Eq. 3-4);
-                           in the ``*stiffness_per_tet`` cases also stiffness (T,), a
-                           factor on each tet's isotropic term (``FVMMesh(stiffness=)``)
-``fvm_hessian``            same                                                         (3N, 3N) dense
-``laplacian``              X (N,3), tets (T,4)  (Eq. 10, the P1 stiffness)               (N, N) dense
-``sh_basis``               n (V,3) unit normals                                         (V, 9)
-``tracks_forces``          X (N,3), vertices (n,), M (n,3), k (n,)  (Eq. 5)              f (N, 3)
-``lip_forces``             X (N,3), pairs (P,4) rows (p, x0, x1, x2), onset (P,),       f (N, 3)
-                           stiffness, delta  (the lip penalty of ``collisions``)
-``lip_hessian``            same                                                         (3N, 3N) dense
-``teeth_forces``           X (N,3), centre (3,), radii (3,), vertices (n,), bone 0 or 1, f (N, 3)
-                           pivot (3,), stiffness, j (6,)  (the ellipsoid proxy, moved by
-                           ``T(j)`` when ``bone`` is 1)
-``teeth_hessian``          same                                                         (3N, 3N) dense
-``bending_forces``         X (N,3), rest (V,3) the first V flesh vertices at rest,      f (N, 3)
-                           triangles (F,3), stiffness D, jaw_weights (V,), pivot (3,),
-                           j (6,)  (the skin's thin plate of ``bending``: ``D/2 sum
-                           u^T L^T M^-1 L u``, ``u = x - x_ref(j)``)
-``bending_hessian``        same                                                         (3N, 3N) dense
-``barrier_energy``         X (N,3), rest (N,3), triangles (F,3) flesh triangles,        (1,)
-                           patch (F,) their patch, obstacle_points (n,3) in the bones'
-                           rest frames, obstacle_triangles (m,3) into them,
-                           obstacle_patch (m,), obstacle_bone (n,) 0 or 1, pivot (3,),
-                           j (6,), dhat, force, rest_fraction  (IPC's barrier between
-                           patches, :mod:`contact`: every point-triangle and edge-edge
-                           pair of two patches, not both obstacles, within its
-                           activation distance; a backend finds its own candidates)
-``barrier_forces``         same                                                         f (N, 3)
-``barrier_hessian``        same                                                         (3N, 3N) dense
-``face_solve``             the ``quasistatic_solve`` inputs, the ``barrier_energy``     X (N, 3)
-                           inputs but ``X``, and X_start (N,3), a start free of
-                           crossings next to the answer (Eq. 6 with the lips' and
-                           teeth's contact: the minimiser in X_start's basin, every
-                           step cut to its collision-free length; pressed lips have
-                           more than one)
-``face_dX_da``             same (at the solved state, through the barrier's Hessian)    (3N, M)
-``projected_stiffness``    as ``energy_density``: the isotropic part of ``dP/dF`` and   (T, 3, 3, 3, 3)
-                           the fibre part, each with its negative eigenvalues (as a
-                           symmetric 9 x 9 matrix) set to zero, then summed
-``dirichlet_solve``        X (N,3), tets (T,4), fixed (B,), values (B, r)  (Eq. 11:     (N, r)
-                           ``L u = 0`` off ``fixed``, ``u = values`` on it)
-``curve_lengths``          C (p,3), offsets (M+1,)  (Eq. 8, polyline lengths)            (M,)
-``activations``            L (M,), L0 (M,), L1 (M,)  (Eq. 9, ``s^2 (3 - 2 s)`` of       (M,)
-                           ``s = clip((L0 - L) / (L0 - L1), 0, 1)``)
-``quasistatic_solve``      the ``fvm_forces`` mesh (without ``X``), fixed (B,),         X (N, 3)
-                           X_fixed (B,3), track_vertices (n,), track_targets (n,3),
-                           track_k (n,)  (Eq. 6: the energy's minimiser with
-                           ``X[fixed] = X_fixed``, from the rest shape)
-``dX_da``                  same (at the solved state)  (Sec. 7)                         (3N, M)
-``adjoint``                same, and r (3N,): ``(dX/da)^T r``                           (M,)
-``render_image``           camera {fx, fy, cx, cy, R (3,3), t (3,), width, height},     (H, W, 3)
-                           x (V,3), triangles (F,3), albedo (V,3), gamma (9,3)
-                           (Eq. 14-15: pinhole, Lambertian, 9 SH coefficients)
-``render_depth``           same; camera ``Z`` of the visible surface, 0 off the face     (H, W)
-``render_dI_dx``           same; rows ``3 (W row + col) + channel``                     (3HW, 3V) dense
-``render_dI_dalbedo``      same                                                         (3HW, 3V) dense
-``render_dI_dgamma``       same; columns ``3 k + channel``                              (3HW, 27) dense
-``pyramid``                image (H,W,3), levels, sigma  (the Gaussian pyramid of the    (n,)
-                           image loss, all levels flattened and stacked)
-=========================  ===========================================================  ==============
+==========================  ======================================================================  ===============
+function                    arguments                                                               returns
+==========================  ======================================================================  ===============
+``rig_evaluate``            neutral (V,3), deltas (K,V,3), jaw_weights (V,), pivot (3,),            x (V, 3)
+                            b (K,), j (6,)  (Eq. 1-2; ``j`` = axis-angle, translation)
+``rig_jacobian``            same                                                                    (3V, K + 6)
+``energy_density``          F (T,3,3), d (T,3) unit or zero rows, a (T,) in [0, 1],                 (T,)
+                            material: the 9 constants of :class:`Material` as floats
+``first_piola``             same                                                                    P (T, 3, 3)
+``first_piola_derivative``  same; ``[t, i, j, k, l] = dP_ij / dF_kl``                               (T, 3, 3, 3, 3)
+``fvm_forces``              X_rest (N,3), tets (T,4), X (N,3), fibre_tets (P,),                     f (N, 3)
+                            fibre_dirs (P,3), fibre_muscle (P,), a (M,), material (Eq. 3-4);
+                            in the ``*stiffness_per_tet`` cases also stiffness (T,), a
+                            factor on each tet's isotropic term (``FVMMesh(stiffness=)``)
+``fvm_hessian``             same                                                                    (3N, 3N) dense
+``laplacian``               X (N,3), tets (T,4)  (Eq. 10, the P1 stiffness)                         (N, N) dense
+``sh_basis``                n (V,3) unit normals                                                    (V, 9)
+``tracks_forces``           X (N,3), vertices (n,), M (n,3), k (n,)  (Eq. 5)                        f (N, 3)
+``lip_forces``              X (N,3), pairs (P,4) rows (p, x0, x1, x2), onset (P,),                  f (N, 3)
+                            stiffness, delta  (the lip penalty of ``collisions``)
+``lip_hessian``             same                                                                    (3N, 3N) dense
+``teeth_forces``            X (N,3), centre (3,), radii (3,), vertices (n,), bone 0 or 1,           f (N, 3)
+                            pivot (3,), stiffness, j (6,)  (the ellipsoid proxy, moved by
+                            ``T(j)`` when ``bone`` is 1)
+``teeth_hessian``           same                                                                    (3N, 3N) dense
+``bending_forces``          X (N,3), rest (V,3) the first V flesh vertices at rest,                 f (N, 3)
+                            triangles (F,3), stiffness D, jaw_weights (V,), pivot (3,),
+                            j (6,)  (the skin's thin plate of ``bending``: ``D/2 sum
+                            u^T L^T M^-1 L u``, ``u = x - x_ref(j)``)
+``bending_hessian``         same                                                                    (3N, 3N) dense
+``barrier_energy``          X (N,3), rest (N,3), triangles (F,3) flesh triangles,                   (1,)
+                            patch (F,) their patch, obstacle_points (n,3) in the bones'
+                            rest frames, obstacle_triangles (m,3) into them,
+                            obstacle_patch (m,), obstacle_bone (n,) 0 or 1, pivot (3,),
+                            j (6,), dhat, force, rest_fraction  (IPC's barrier between
+                            patches, :mod:`contact`: every point-triangle and edge-edge
+                            pair of two patches, not both obstacles, within its
+                            activation distance; a backend finds its own candidates)
+``barrier_forces``          same                                                                    f (N, 3)
+``barrier_hessian``         same                                                                    (3N, 3N) dense
+``face_solve``              the ``quasistatic_solve`` inputs, the ``barrier_energy``                X (N, 3)
+                            inputs but ``X``, and X_start (N,3), a start free of
+                            crossings next to the answer (Eq. 6 with the lips' and
+                            teeth's contact: the minimiser in X_start's basin, every
+                            step cut to its collision-free length; pressed lips have
+                            more than one)
+``face_dX_da``              same (at the solved state, through the barrier's Hessian)               (3N, M)
+``projected_stiffness``     as ``energy_density``: the isotropic part of ``dP/dF`` and              (T, 3, 3, 3, 3)
+                            the fibre part, each with its negative eigenvalues (as a
+                            symmetric 9 x 9 matrix) set to zero, then summed
+``dirichlet_solve``         X (N,3), tets (T,4), fixed (B,), values (B, r)  (Eq. 11:                (N, r)
+                            ``L u = 0`` off ``fixed``, ``u = values`` on it)
+``curve_lengths``           C (p,3), offsets (M+1,)  (Eq. 8, polyline lengths)                      (M,)
+``activations``             L (M,), L0 (M,), L1 (M,)  (Eq. 9, ``s^2 (3 - 2 s)`` of                  (M,)
+                            ``s = clip((L0 - L) / (L0 - L1), 0, 1)``)
+``quasistatic_solve``       the ``fvm_forces`` mesh (without ``X``), fixed (B,),                    X (N, 3)
+                            X_fixed (B,3), track_vertices (n,), track_targets (n,3),
+                            track_k (n,)  (Eq. 6: the energy's minimiser with
+                            ``X[fixed] = X_fixed``, from the rest shape)
+``dX_da``                   same (at the solved state)  (Sec. 7)                                    (3N, M)
+``adjoint``                 same, and r (3N,): ``(dX/da)^T r``                                      (M,)
+``render_image``            camera {fx, fy, cx, cy, R (3,3), t (3,), width, height},                (H, W, 3)
+                            x (V,3), triangles (F,3), albedo (V,3), gamma (9,3)
+                            (Eq. 14-15: pinhole, Lambertian, 9 SH coefficients)
+``render_depth``            same; camera ``Z`` of the visible surface, 0 off the face               (H, W)
+``render_dI_dx``            same; rows ``3 (W row + col) + channel``                                (3HW, 3V) dense
+``render_dI_dalbedo``       same                                                                    (3HW, 3V) dense
+``render_dI_dgamma``        same; columns ``3 k + channel``                                         (3HW, 27) dense
+``pyramid``                 image (H,W,3), levels, sigma  (the Gaussian pyramid of the              (n,)
+                            image loss, all levels flattened and stacked)
+==========================  ======================================================================  ===============
 
 Some cases are *refusals*: the contract requires the function to raise ``ValueError`` or a
 subclass of it (an inverted rest tet, fibre directions that are not unit vectors); a backend

@@ -591,7 +591,10 @@ def make_performance(rig, out, frames: int = 66, fps: float = 24.0, size=(720, 5
         ones), each the mean of ``blur_samples`` renders between the frame before and this one
     light : the SH light ``(9, 3)`` (default :func:`reference.render.default_light`)
 
-    Returns the :class:`Sequence` as :func:`load_sequence` reads it back.
+    Returns
+    -------
+    Sequence
+        as :func:`load_sequence` reads it back.
     """
     n_frames = int(as_positive("frames", frames))
     fps = as_positive("fps", fps)

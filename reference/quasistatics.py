@@ -505,6 +505,8 @@ class MuscleSimulation:
         the contact terms (one plate: a plate among the given ``collisions`` is left out).  The
         default 0 is the paper's model (no such term).
 
+    Notes
+    -----
     A solve's answer is a function of its arguments: :meth:`solve` may start from the last
     converged state (``warm="last"``), but it converges to the tolerance and the contact pairs are
     chosen by a rule of the final state (:meth:`QuasistaticProblem.solve`), so the state it
