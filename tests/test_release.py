@@ -111,7 +111,8 @@ def _run(args, **kwargs):
 def _fresh_venv(root, env):
     """A new virtual environment that sees this one's packages (the wheel's dependencies) through a path
     file, with no download: a folder of links to this environment's site-packages entries, less this
-    project's own and the tools the new environment has itself."""
+    project's own and the tools the new environment has itself (installing the dependencies from the index
+    instead took about 100 s and 2 GB of disk here, for the same pip check)."""
     venv = root / "venv"
     _run([sys.executable, "-m", "venv", venv], env=env)
     python = venv / "bin" / "python"
@@ -134,8 +135,8 @@ def _fresh_venv(root, env):
 def test_the_wheel_installs_in_a_fresh_environment_and_runs_the_demo_outside_the_tree(tmp_path):
     # build from a copy: what a fresh clone holds, without this checkout's environment and outputs
     src = tmp_path / "src"
-    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(
-        ".git", ".venv", "venv", "build", "dist", "*.egg-info", "__pycache__", ".pytest_cache", "out", "*.png"))
+    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(".git", ".venv", "venv", "build", "dist", "_build",
+                                                             "*.egg-info", "__pycache__", ".pytest_cache", "out", "*.png"))
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
     _run([sys.executable, "-m", "build", "--no-isolation", "--outdir", tmp_path / "dist", src], env=env)
     wheels = list((tmp_path / "dist").glob("*.whl"))
