@@ -106,9 +106,16 @@ class FaceSpec:
 
 
 _FACES: dict = {}  # FaceSpec -> (model, face): one per process, built on first use
+_MODELS: dict = {}  # FaceSpec -> the rig's model, read once per process (the ICT rig's conversion takes seconds)
 
 
 def _load_model(spec: FaceSpec) -> io.FaceModel:
+    if spec not in _MODELS:
+        _MODELS[spec] = _read_model(spec)
+    return _MODELS[spec]
+
+
+def _read_model(spec: FaceSpec) -> io.FaceModel:
     kind, path = performance.resolve_rig(spec.rig)
     if kind == "ict":
         from . import ict
@@ -749,10 +756,12 @@ def summarise(out, records: list, seq=None) -> dict:
     if done:
         arrays = read_frames(out, records)
         index = np.array([r["index"] for r in done])
-        summary["jitter"] = _jitter(arrays["x"], index)
+        jitter = _jitter(arrays["x"], index)
         truth = seq.truth() if seq is not None else None
-        if truth is not None:
-            summary["truth_jitter"] = _jitter(truth["x"][index], index)
+        if np.isfinite(jitter):  # three consecutive frames at least
+            summary["jitter"] = jitter
+            if truth is not None:
+                summary["truth_jitter"] = _jitter(truth["x"][index], index)
     return summary
 
 
