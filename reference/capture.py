@@ -74,7 +74,7 @@ import numpy as np
 
 from . import fitting, io, performance, render
 from .errors import InputError, as_positive
-from .face import BlendshapeFace, euler_rotation, rigid_transform
+from .face import BlendshapeFace, euler_rotation
 from .rig import Rig
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
@@ -240,7 +240,8 @@ def _fit_frame(ctx, k: int, face, start, w_previous) -> tuple[dict, dict]:
                                     bounds=ctx["box"], max_iter=s["iterations"]["curves"], **temporal)
         t1 = time.perf_counter()
         stages["curves"] = {"iterations": int(curves.result.nit), "curve_rms_px": curves.report["curve_rms_px"],
-                            "seconds": t1 - t0, **{k_: curves.report[k_] for k_ in ("temporal",) if k_ in curves.report}}
+                            "seconds": t1 - t0,
+                            **{k_: curves.report[k_] for k_ in ("temporal",) if k_ in curves.report}}
         light = ctx["light"]
         fit = fitting.fit_shading(face, ctx["renderer"], plate, light["albedo"], light["gamma"], curves.pose,
                                   model.curves, drawn, lam_curves=s["lam_shading_curves"], lam_prior=s["lam_prior"],
@@ -264,7 +265,8 @@ def _fit_frame(ctx, k: int, face, start, w_previous) -> tuple[dict, dict]:
               "controls": {n: float(v) for n, v in zip(names, pose.w) if abs(v) > USED},
               "metrics": metrics, "stages": stages}
     if temporal:
-        record["temporal"] = {"lambda": s["temporal"], "value": float(s["temporal"] * np.sum((pose.w - w_previous) ** 2))}
+        value = float(s["temporal"] * np.sum((pose.w - w_previous) ** 2))
+        record["temporal"] = {"lambda": s["temporal"], "value": value}
     return record, arrays
 
 
@@ -785,7 +787,8 @@ def format_summary(records: list, summary: dict) -> str:
     s = summary
     lines.append(f"{s['done']} of {s['frames']} frames fitted" + (f"; failed: {', '.join(s['failed'])}"
                                                                  if s["failed"] else ""))
-    for k, label in (("mouth_rms", "mouth RMS"), ("face_rms", "face RMS"), ("neutral_mouth_rms", "neutral's mouth RMS")):
+    labels = (("mouth_rms", "mouth RMS"), ("face_rms", "face RMS"), ("neutral_mouth_rms", "neutral's mouth RMS"))
+    for k, label in labels:
         if k in s:
             lines.append(f"{label}: median {10 * s[k]['median']:.2f} mm, 90th percentile {10 * s[k]['p90']:.2f} mm")
     if "jitter" in s:
