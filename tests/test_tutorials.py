@@ -56,6 +56,13 @@ def test_tutorials_exist():
     assert {t.name[:2] for t in TUTORIALS} == set(EXPECTED)
 
 
+def test_the_readme_lists_every_lesson_and_no_other():
+    """The README's list of lessons names each script in tutorials/, and no script that is not there."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    listed = set(re.findall(r"`(\d\d_[a-z_]+\.py)`", readme))
+    assert listed == {t.name for t in TUTORIALS}
+
+
 def non_background_fraction(png):
     from skimage import io as skio
 
@@ -118,6 +125,51 @@ def test_lesson_runs_as_a_notebook(script, tmp_path, tmp_path_factory, monkeypat
     nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
                             resources={"metadata": {"path": str(tmp_path)}}).execute()
     _check_outputs(script, out)
+    assert _inline_pictures(nb) >= 1, "the notebook shows no picture under its cells (viz.show)"
+
+
+def _inline_pictures(nb) -> int:
+    """How many pictures an executed notebook shows in its cells' outputs."""
+    return sum("image/png" in o.get("data", {}) for c in nb.cells for o in c.get("outputs", []))
+
+
+def test_a_notebook_writes_beside_where_it_runs_and_shows_its_picture(tmp_path, monkeypatch):
+    """Without REFERENCE_OUT a lesson opened as a notebook writes to ``out/`` in the notebook's
+    folder (the kernel's working folder), and shows the picture it wrote under its cell."""
+    jupytext = pytest.importorskip("jupytext")
+    nbclient = pytest.importorskip("nbclient")
+    script = next(t for t in TUTORIALS if t.name.startswith("04_"))  # a second or two: no mesh
+    monkeypatch.delenv("REFERENCE_OUT", raising=False)
+    nb = jupytext.read(script)
+    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
+                            resources={"metadata": {"path": str(tmp_path)}}).execute()
+    assert (tmp_path / "out" / "04_material.png").is_file() and (tmp_path / "out" / "04_checks.json").is_file()
+    assert _inline_pictures(nb) == 1
+
+
+def test_the_volumetric_extra_is_refused_in_one_line_naming_its_install(monkeypatch):
+    from reference import volumetric
+
+    monkeypatch.setitem(sys.modules, "tetgen", None)  # `import tetgen` raises ImportError
+    with pytest.raises(ImportError) as err:
+        volumetric.require_tetgen()
+    assert 'pip install -e ".[volumetric]"' in str(err.value) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("nn", ["10", "11"])
+def test_a_lesson_that_needs_tetgen_says_so_in_one_line(nn, tmp_path):
+    """Lessons 10-11 mesh the flesh with TetGen (lesson 11 when lesson 10's file is not there):
+    without the extra, run as the README says, they stop with one line naming the install
+    command, not a traceback."""
+    script = next(t for t in TUTORIALS if t.name.startswith(f"{nn}_"))
+    env = dict(os.environ, **_environment(script, tmp_path / "out", smoke=True))
+    run = f"import runpy, sys; sys.modules['tetgen'] = None; runpy.run_path({str(script)!r}, run_name='__main__')"
+    proc = subprocess.run([sys.executable, "-c", run], env=env, capture_output=True, text=True, timeout=300,
+                          cwd=tmp_path)
+    assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and 'pip install -e ".[volumetric]"' in lines[0] and lines[0].startswith(f"lesson {nn}")
 
 
 @pytest.mark.slow
