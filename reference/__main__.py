@@ -81,6 +81,15 @@ EXPRESSIONS = (  # the paper's Fig. 4 poses, by the names each rig uses
 ICT_DEFAULT = Path(__file__).resolve().parents[1].parent / "shared" / "ict_face" / "ict_face.npz"
 
 
+def _pose_title(name: str, weights: dict, model) -> str:
+    """A pose's tile title: its name, then its controls and weights, each code with its name
+    (:func:`reference.viz.control_labels`), one a line."""
+    from . import viz
+
+    return "\n".join([name] + [f"{label} {w:g}" for label, w in zip(viz.control_labels(weights, model),
+                                                                       weights.values())])
+
+
 def _expressions(rig: Rig) -> dict:
     for table in EXPRESSIONS:
         if all(name in rig.names for pose in table.values() for name in pose):
@@ -104,11 +113,12 @@ def surface_pictures(model, out: Path, progress) -> list:
               if s in rig.names][:8] or list(rig.names[:8])
     zero_j = np.zeros(6)
     shapes = [rig.evaluate(rig.weights(**{s: 1.0}), zero_j) for s in wanted]
+    named = viz.control_labels(wanted, model, sep="\n")  # the FACS code and its name
     paths.append(viz.render_faces(out / "face_blendshapes.png", shapes, model.triangles, colors,
-                                  titles=wanted, columns=4, tile=(300, 340), zoom=1.5, mouth=viz.mouth_loop(model)))
+                                  titles=named, columns=4, tile=(300, 340), mouth=viz.mouth_loop(model)))
     magnitudes = [np.linalg.norm(model.blendshape_deltas[rig.names.index(s)], axis=1) for s in wanted]
     paths.append(viz.render_faces(out / "blendshape_regions.png", [n] * len(wanted), model.triangles,
-                                  scalars=magnitudes, titles=wanted, scalar_title="displacement (cm)",
+                                  scalars=magnitudes, titles=named, scalar_title="displacement at weight 1 (cm)",
                                   columns=4, tile=(300, 340), cmap="magma"))
     progress("opening the jaw (axis-angle about x at the pivot, linear blend skinning)")
     angles = (0.0, 0.15, 0.3)
@@ -170,10 +180,9 @@ def anatomy_pictures(model, out: Path, prefix: str, progress, real_rig: bool = F
                   ["muscles, neutral", "jaw open 0.3 rad"], ["front", "three_quarter"])]
     table = _expressions(rig)
     poses = [(rig.weights(**w), zero_j) for w in table.values()]
-    mouth = np.mean([model.neutral[model.landmarks[k]] for k in ("mouth_corner_L", "mouth_corner_R")], axis=0)
     # coloured by activation: the shapes differ by millimetres, the activations by a lot
     paths.append(draw(out / f"{prefix}_muscles_expressions.png", [(zero_b, zero_j)] + poses,
-                      ["neutral"] + list(table), "front", zoom=1.3, focus=mouth,
+                      ["neutral"] + [_pose_title(k, w, model) for k, w in table.items()], "front",
                       activations=[muscles.activations(b, j) for b, j in [(zero_b, zero_j)] + poses]))
     print("    activations a_m(L(C_m(b, j))) (Eq. 9), the three largest per expression:")
     for name, (b, j) in zip(table, poses):
@@ -253,13 +262,13 @@ def simulation_pictures(model, out: Path, progress) -> list:
         skins.append(res.X[:anat.n_skin])
         fleshes.append(res.X)
         acts.append(a)
-        titles.append(name)
+        titles.append((name, gap))
     paths = [viz.render_faces(out / "face_simulated.png", skins, model.triangles, model.albedo,
-                              titles=[f"simulated: {t}" for t in titles], columns=4, view="front", zoom=1.3,
-                              mouth=viz.mouth_loop(model))]
+                              titles=[f"simulated: {t}\nup to {10 * g:.1f} mm from the rig" for t, g in titles],
+                              columns=4, view="front", mouth=viz.mouth_loop(model))]
     paths.append(viz.render_anatomy(out / "face_simulated_activations.png", skins, model.triangles, fleshes,
                                     anat.tets, anat.muscle_tet_lists(), anat.muscle_names,
-                                    titles=[f"{t}: activation" for t in titles],
+                                    titles=[f"{t}: activation" for t, _ in titles],
                                     view="front", activations=acts, columns=4))
     return paths
 
@@ -277,46 +286,60 @@ def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
     tri = model.triangles
     fits = pucker.fits
     target = pucker.target.x
-    paths = [viz.render_faces(out / "fit_pucker.png", [target, fits["blendshape"].x, fits["muscle"].x], tri,
-                              model.albedo, titles=["pucker target", "blendshape fit", "muscle fit"], zoom=1.0,
-                              mouth=viz.mouth_loop(model))]
+    named = experiments.pucker_titles(pucker)
     errors = [np.linalg.norm(fits[k].x - target, axis=1) * 10 for k in ("blendshape", "muscle")]
+    top = max(e.max() for e in errors)
+    # the fits above, each one's distance to the target below it, on one scale
+    paths = [viz.render_faces(out / "fit_pucker.png", [target, fits["blendshape"].x, fits["muscle"].x,
+                                                       None, fits["blendshape"].x, fits["muscle"].x], tri,
+                              model.albedo, scalars=[None, None, None, None] + errors, cmap="magma", clim=(0, top),
+                              scalar_title="distance to the target (mm)", columns=3,
+                              titles=[named["target"], named["blendshape"], named["muscle"], None,
+                                      named["blendshape error"], named["muscle error"]],
+                              mouth=viz.mouth_loop(model))]
     paths.append(viz.render_faces(out / "fit_pucker_error.png", [fits["blendshape"].x, fits["muscle"].x], tri,
-                                  scalars=errors, cmap="magma", clim=(0, max(e.max() for e in errors)),
-                                  titles=["blendshape fit: error", "muscle fit: error"],
-                                  scalar_title="distance to the target (mm)", zoom=0.95, mouth=viz.mouth_loop(model)))
+                                  scalars=errors, cmap="magma", clim=(0, top),
+                                  titles=[named["blendshape error"], named["muscle error"]],
+                                  scalar_title="distance to the target (mm)", mouth=viz.mouth_loop(model)))
     K = setup.rig.n_shapes
     paths.append(viz.bar_charts(out / "fit_pucker_controls.png",
-                                [dict(zip(setup.rig.names, fits["blendshape"].pose.w[:K])),
+                                [dict(zip(viz.control_labels(setup.rig.names, model), fits["blendshape"].pose.w[:K])),
                                  dict(zip(setup.simulation.muscles.names, pucker.activations))],
-                                ["blendshape fit: weights b", "muscle fit: activations a(L(C(b, j)))"],
+                                [named["blendshape"].replace("fit", "fit: weights b"),
+                                 named["muscle"].replace("fit", "fit: activations a(L(C(b, j)))")],
                                 threshold=experiments.ACTIVE, ylabel=["blendshape weight", "muscle activation"]))
     anat = setup.anatomy
     paths.append(viz.render_anatomy(out / "fit_pucker_muscles.png", [pucker.muscle_flesh[:anat.n_skin]], tri,
                                     [pucker.muscle_flesh], anat.tets, anat.muscle_tet_lists(), anat.muscle_names,
-                                    titles=["muscle fit: activations"], view="front", activations=[pucker.activations]))
+                                    titles=[named["muscle"]], view="front", activations=[pucker.activations]))
     shots = {k: image.fits[k, "shading"].report["rendering"].image for k in ("blendshape", "muscle")}
     curves = {k: image.fits[k, "curves"] for k in ("blendshape", "muscle")}
     light, albedo = image.light["gamma"], image.light["albedo"]
     curve_shots = {k: image.renderer.render(curves[k].x, albedo, light).image for k in curves}
+    # each shading fit's difference to the target image, the two on one scale
+    differences = {k: np.abs(shots[k] - image.target_image).mean(axis=2) for k in shots}
+    scale = (0.0, max(float(np.percentile(d, 99.5)) for d in differences.values()))
+    it = experiments.image_titles(image)
     paths.append(viz.image_grid(out / "fit_image.png",
                                 [image.target_image, curve_shots["blendshape"], shots["blendshape"],
-                                 image.light["rendering"].image, curve_shots["muscle"], shots["muscle"]],
-                                ["target image", "blendshape: curves (Eq. 15)", "blendshape: shading (Eq. 16)",
-                                 "neutral, fitted light/albedo (Eq. 14)", "muscle: curves (Eq. 15)",
-                                 "muscle: shading (Eq. 16)"], columns=3))
+                                 differences["blendshape"], image.light["rendering"].image, curve_shots["muscle"],
+                                 shots["muscle"], differences["muscle"]],
+                                ["target image", it["blendshape", "curves"], it["blendshape", "shading"],
+                                 "blendshape shading: image difference", "neutral, fitted light/albedo (Eq. 14)",
+                                 it["muscle", "curves"], it["muscle", "shading"], "muscle shading: image difference"],
+                                columns=4, limits=[None, None, None, scale] * 2, sequential="magma",
+                                bar_titles=[None, None, None, "|fit - target|, mean over RGB (0..1)"] * 2))
     # the renders look alike at this size: the 3D error of each shape from one image says more
     # (the expression without the head pose, which one image cannot pin down in depth)
     truth = image.target.X[:setup.anatomy.n_skin]
     faces = {"blendshape": setup.blendshape, "muscle": setup.muscle}
     shapes = [faces[k].evaluate(image.fits[k, "shading"].pose.w) for k in faces]
     errors = [10 * np.linalg.norm(x - truth, axis=1) for x in shapes]
-    lips = np.concatenate([model.groups["lip_upper"], model.groups["lip_lower"]])
     paths.append(viz.render_faces(out / "fit_image_error.png", shapes, tri, scalars=errors, cmap="magma",
                                   clim=(0, max(float(np.percentile(e, 99.5)) for e in errors)),
-                                  titles=["blendshape fit: error", "muscle fit: error"],
-                                  scalar_title="fit from one image: distance to the truth (mm)", zoom=1.6,
-                                  focus=model.neutral[lips].mean(axis=0), mouth=viz.mouth_loop(model)))
+                                  titles=[it[k, "shading"] for k in faces],
+                                  scalar_title="fit from one image: distance to the truth (mm)",
+                                  mouth=viz.mouth_loop(model)))
     return paths, pucker.lines[-4:] + image.lines[-5:]
 
 
@@ -325,7 +348,7 @@ def ict_run(args) -> int:
     flesh, simulated expressions and the held-out fit with both models (Sec. 8.2 on a real rig)."""
     import time as _time
 
-    from . import heldout, jaw, viz
+    from . import experiments, heldout, jaw, viz
     from . import ict as ict_module
 
     path = Path(args.ict) if args.ict else ICT_DEFAULT
@@ -383,17 +406,21 @@ def ict_run(args) -> int:
     target = heldout.target(path, args.target, args.strength)
     label = {"free": "blendshapes, free", "bounded": "blendshapes, 0..1", "muscle": "muscle model, 0..1",
              "muscle_free": "muscle model, free"}
-    fits = {label[r.model]: r.x for r in rows}
+    named = experiments.heldout_titles(rows, label)
+    fitted = [r for r in rows if not r.message]
     tri = h.model.triangles
-    lips = np.concatenate([h.model.groups["lip_upper"], h.model.groups["lip_lower"]])
-    focus = h.model.neutral[lips].mean(axis=0)
-    paths.append(viz.render_faces(out / "ict_fit.png", [target] + list(fits.values()), tri,
-                                  titles=["target (held out)"] + list(fits),
-                                  zoom=2.2, focus=focus, mouth=viz.mouth_loop(h.model)))
-    errors = [10 * np.linalg.norm(x - target, axis=1) for x in fits.values()]
-    top = max(np.percentile(e, 99.5) for e in errors)
-    paths.append(viz.render_faces(out / "ict_fit_error.png", list(fits.values()), tri, scalars=errors, cmap="magma",
-                                  clim=(0, top), titles=[f"{k}: error" for k in fits], zoom=2.2, focus=focus,
+    # a close-up of the mouth region the fits are judged on: the fits above, their errors below
+    errors = [10 * np.linalg.norm(r.x - target, axis=1) for r in fitted]
+    top = max(np.percentile(e, 99.5) for e in errors)  # the few worst vertices past it: the bar's triangle
+    paths.append(viz.render_faces(out / "ict_fit.png", [target] + [r.x for r in fitted] + [None] + [r.x for r in fitted],
+                                  tri, scalars=[None] * (len(fitted) + 2) + errors, cmap="magma", clim=(0, top),
+                                  scalar_title="distance to the target (mm)", columns=len(fitted) + 1,
+                                  titles=[f"target: {args.target} {args.strength:g}\n(held out of the rig)"]
+                                  + [named[r.model] for r in fitted] + [None]
+                                  + [f"{label[r.model]}: error" for r in fitted],
+                                  frame=h.mouth, margin=0.1, mouth=viz.mouth_loop(h.model)))
+    paths.append(viz.render_faces(out / "ict_fit_error.png", [r.x for r in fitted], tri, scalars=errors, cmap="magma",
+                                  clim=(0, top), titles=[named[r.model] for r in fitted], frame=h.mouth, margin=0.1,
                                   scalar_title="distance to the target (mm)", mouth=viz.mouth_loop(h.model)))
     muscle = next(r for r in rows if r.model == "muscle")
     paths.append(viz.render_anatomy(out / "ict_fit_activations.png", [muscle.x], tri, [muscle.flesh], anat.tets,

@@ -34,7 +34,7 @@ from .rig import Rig
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
 __all__ = ["Setup", "make_setup", "make_target", "lip_volume", "pucker_experiment", "image_experiment",
-           "ACTIVE"]
+           "pucker_titles", "image_titles", "heldout_titles", "ACTIVE"]
 
 ACTIVE = 0.02
 """A weight or an activation counts as non-zero above this."""
@@ -228,7 +228,9 @@ def image_experiment(setup: Setup, size=(160, 120),
             # the expression without the head pose: one image cannot pin the depth down, so the
             # posed 3D error mostly measures a depth slide
             shape = f.evaluate(fit.pose.w)
+            used = np.abs(fit.pose.w[:setup.rig.n_shapes]) if name == "blendshape" else f.activations(fit.pose.w)
             table[name, stage] = {
+                "nonzero": int(np.sum(used > ACTIVE)), "of": len(used),
                 "image_rms": float(np.sqrt(np.mean((shot.image - target_image)[both] ** 2))),
                 "shape_rms": float(np.sqrt(np.mean(np.sum((shape - target_shape) ** 2, axis=1)))),
                 "posed_rms": float(np.sqrt(np.mean(np.sum((fit.x - target.x) ** 2, axis=1)))),
@@ -240,3 +242,54 @@ def image_experiment(setup: Setup, size=(160, 120),
         _say(f"{name + ', ' + stage:22s} {row['image_rms']:10.4f} {row['shape_rms'] * 10:8.3f}mm "
                        f"{row['posed_rms'] * 10:8.3f}mm {row['curve_rms_px']:6.2f}px", lines)
     return ImageResult(target, target_image, drawn, light, fits, table, renderer, lines)
+
+
+def _what(name: str) -> str:
+    """What a model's controls are called in a title."""
+    return "activations" if name.startswith("muscle") else "weights"
+
+
+def pucker_titles(result: PuckerResult) -> dict:
+    """The pucker comparison's tile titles with their numbers (:func:`reference.viz.fit_title`):
+    ``"target"``, ``"blendshape"``, ``"muscle"`` (the fit, its RMS error to the target and the
+    controls it uses) and ``"blendshape error"``, ``"muscle error"`` (RMS and largest distance)."""
+    from .viz import fit_title
+
+    t = result.table
+    titles = {"target": fit_title("pucker target", used=t["target"]["nonzero"], of=t["target"]["of"],
+                                  what="weights", more="and extra lip activation")}
+    for name in ("blendshape", "muscle"):
+        row = t[name]
+        titles[name] = fit_title(f"{name} fit", 10 * row["rms_error"], row["nonzero"], row["of"], _what(name))
+        fit = result.fits[name]
+        titles[f"{name} error"] = f"{name} fit: distance to the target\nRMS {10 * row['rms_error']:.2f} mm, " \
+                                  f"max {10 * fit.report['max_error']:.2f} mm"
+    return titles
+
+
+def image_titles(result: ImageResult) -> dict:
+    """The image comparison's tile titles with their numbers, by ``(model, stage)`` (stage
+    ``"curves"`` or ``"shading"``): the image RMS against the target (pixel values in [0, 1]),
+    the shape's RMS distance to the truth (mm, the head pose left out) and the controls used."""
+    from .viz import fit_title
+
+    equation = {"curves": "curves (Eq. 15)", "shading": "shading (Eq. 16)"}
+    return {(name, stage): fit_title(f"{name}: {equation[stage]}", 10 * row["shape_rms"], row["nonzero"], row["of"],
+                                     _what(name), more=f"image RMS {row['image_rms']:.3f}")
+            for (name, stage), row in result.table.items()}
+
+
+def heldout_titles(rows, labels: dict) -> dict:
+    """Tile titles with their numbers for held-out fits (:func:`reference.heldout.heldout_fits`'s
+    rows), by model: ``labels[row.model]``, the RMS error over the face and the mouth's (mm), and
+    the controls used; a fit that could not start says so."""
+    from .viz import fit_title
+
+    titles = {}
+    for r in rows:
+        if r.message:
+            titles[r.model] = f"{labels.get(r.model, r.model)}\ncould not start"
+            continue
+        titles[r.model] = fit_title(labels.get(r.model, r.model), 10 * r.rms, r.used, r.of, _what(r.model),
+                                    more=f"mouth RMS {10 * r.mouth_rms:.2f} mm, max {10 * r.mouth_max:.2f} mm")
+    return titles

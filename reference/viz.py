@@ -7,6 +7,7 @@ for people to look at.  pyvista renders off-screen (EGL or OSMesa), so no displa
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ from .errors import InputError
 from .io import atomic_path
 
 __all__ = ["render_faces", "render_anatomy", "muscle_colours", "image_grid", "bar_charts", "lip_profiles", "mouth_loop",
-           "mouth_cavity", "VIEWS"]
+           "mouth_cavity", "frame_camera", "control_labels", "fit_title", "show", "VIEWS", "MARGIN"]
 
 # camera (position, focal point, up) relative to the face centre, in model units (cm)
 VIEWS = {
@@ -52,33 +53,171 @@ def _plotter(pv, n: int, columns: int, tile):
     return plotter, columns
 
 
-def _frame_tile(plotter, title, view: str, centre, zoom: float) -> None:
-    """Title and camera of the current tile (a view of :data:`VIEWS` about ``centre``)."""
-    if title:
-        if "|" in title:
-            raise InputError(f"picture title {title!r}: VTK's font has no '|' (it would vanish); say it in words")
-        text = plotter.add_text(title, position="upper_edge", font_size=10, color="black")
-        # on a white box: a close-up fills the tile, and black text on a dark colour map vanishes
-        text.prop.background_color, text.prop.background_opacity = "white", 0.85
-    pos, focal, up = VIEWS[view]
-    plotter.camera_position = [tuple(centre + pos), tuple(centre + focal), up]
-    plotter.camera.view_angle = 22.0
-    plotter.camera.zoom(zoom)
+VIEW_ANGLE = 22.0
+"""The cameras' vertical field of view (degrees): a portrait lens's, with little perspective."""
+
+MARGIN = 0.06
+"""Blank space around what a tile frames, as a fraction of its half-extent on the screen, so that
+no silhouette touches the tile's edge (a face pixel on the edge reads as a clipped head)."""
 
 
-def _save(plotter, path) -> Path:
-    """Write the plotter's picture to ``path`` whole (:func:`reference.io.atomic_path`: a reader
-    never opens half a PNG) and close the plotter."""
-    path = Path(path)
-    for bar in plotter.scalar_bars.values():  # black text on a white box: readable over a dark face
-        for text in (bar.GetTitleTextProperty(), bar.GetLabelTextProperty()):
-            text.SetBackgroundColor(1.0, 1.0, 1.0)
-            text.SetBackgroundOpacity(0.85)
+def _view_axes(view: str):
+    """The unit vectors (towards the camera, up, right) of a view of :data:`VIEWS`."""
+    if view not in VIEWS:
+        raise InputError(f"view {view!r}: expected one of {', '.join(VIEWS)}")
+    pos, focal, up = (np.asarray(v, dtype=float) for v in VIEWS[view])
+    back = (pos - focal) / np.linalg.norm(pos - focal)
+    up = up - (up @ back) * back
+    up /= np.linalg.norm(up)
+    return back, up, np.cross(up, back)
+
+
+def frame_camera(points, view: str = "front", aspect: float = 1.0, focus=None, margin: float = MARGIN,
+                 view_angle: float = VIEW_ANGLE):
+    """The nearest camera of ``view`` (a direction of :data:`VIEWS`) that shows every point.
+
+    A point at screen offsets ``(a, b)`` from the focal point and depth ``z`` towards the camera
+    is inside a frustum of vertical half-angle ``t_v = tan(view_angle / 2)`` (horizontal
+    ``t_h = aspect t_v``, ``aspect`` the tile's width over its height) with ``margin`` to spare
+    when the camera stands at a distance ``D >= z + (1 + margin) max(|a| / t_h, |b| / t_v)``;
+    the largest of these over the points is the camera.  The focal point is the middle of the
+    points' extent on the screen (or ``focus``), so the framing follows the mesh's bounding box
+    whatever the rig's size or where its origin is.
+
+    Returns
+    -------
+    (position, focal point, up) : three ndarray (3,)
+    """
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    back, up, right = _view_axes(view)
+    if focus is None:
+        a, b = P @ right, P @ up
+        centre = P.mean(axis=0)
+        centre = centre + right * ((a.max() + a.min()) / 2 - centre @ right) + up * ((b.max() + b.min()) / 2 - centre @ up)
+    else:
+        centre = np.asarray(focus, dtype=float)
+    q = P - centre
+    depth = q @ back
+    tan_v = np.tan(np.radians(view_angle) / 2)
+    need = depth + (1 + margin) * np.maximum(np.abs(q @ right) / (aspect * tan_v), np.abs(q @ up) / tan_v)
+    distance = max(float(need.max()), float(depth.max()) + 1e-6)
+    return centre + distance * back, centre, up
+
+
+def _cameras(surfaces, views, tile, frame=None, focus=None, margin: float = MARGIN) -> dict:
+    """One camera per view of the tiles (:func:`frame_camera` over the framed vertices of every
+    tile in that view), so that tiles in one view share one scale."""
+    cameras = {}
+    for view in dict.fromkeys(views):
+        pts = [np.asarray(x, dtype=float) for x, v in zip(surfaces, views) if v == view and x is not None]
+        if frame is not None:
+            pts = [x[np.asarray(frame)] for x in pts]
+        cameras[view] = frame_camera(np.concatenate(pts), view, tile[0] / tile[1], focus, margin)
+    return cameras
+
+
+def _set_camera(plotter, camera, zoom: float = 1.0) -> None:
+    """Point the current tile's camera (:func:`frame_camera`; ``zoom`` > 1 narrows it further)."""
+    position, focal, up = camera
+    plotter.camera_position = [tuple(position), tuple(focal), tuple(up)]
+    plotter.camera.view_angle = VIEW_ANGLE
+    if zoom != 1.0:
+        plotter.camera.zoom(zoom)
+    plotter.renderer.ResetCameraClippingRange()
+
+
+def _screenshot(plotter) -> np.ndarray:
+    """The plotter's picture as an (H, W, 3) uint8 array; the plotter is closed."""
     try:
-        with atomic_path(path) as tmp:  # pyvista picks the image format from the suffix, which it keeps
-            plotter.screenshot(str(tmp))
+        return np.asarray(plotter.screenshot(None, return_img=True))[..., :3]
     finally:
         plotter.close()
+
+
+@dataclass
+class _Bar:
+    """A colour bar: the colour map, its limits, its title (quantity and unit) and which ends
+    mark values beyond the limits (matplotlib's ``extend``: neither, min, max, both)."""
+
+    cmap: object
+    clim: tuple
+    title: str
+    extend: str = "neither"
+
+
+def _extend(values, clim) -> str:
+    """Which ends of ``clim`` the ``values`` (a list of arrays) pass: the colour bar's extend mark."""
+    lo, hi = float(clim[0]), float(clim[1])
+    tol = 1e-9 * max(abs(hi - lo), abs(hi), 1e-300)
+    values = [v for v in values if np.size(v) and np.isfinite(v).any()]
+    below = any(float(np.nanmin(v)) < lo - tol for v in values)
+    above = any(float(np.nanmax(v)) > hi + tol for v in values)
+    return {(False, False): "neither", (True, False): "min", (False, True): "max", (True, True): "both"}[below, above]
+
+
+TITLE_POINTS = 10
+"""The tiles' titles' font size (points; 100 dpi, so about 17 pixels a line)."""
+
+
+def _colour_bar(fig, bar: _Bar, width_px: float, height_px: float) -> None:
+    """The colour bar in the strip at the bottom of a composed picture, below every tile: its
+    title names the quantity and unit, and a triangle with a >= (or <=) label marks an end the
+    values pass."""
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+    from matplotlib.ticker import FixedLocator, FuncFormatter, MaxNLocator
+
+    lo, hi = (float(c) for c in bar.clim)
+    if not hi > lo:
+        hi = lo + 1.0  # a constant field: any scale shows it as one colour
+    length = min(0.8 * width_px, 460.0)
+    cax = fig.add_axes(((width_px - length) / 2 / width_px, 42 / height_px, length / width_px, 12 / height_px))
+    cb = fig.colorbar(ScalarMappable(norm=Normalize(lo, hi), cmap=bar.cmap), cax=cax, orientation="horizontal",
+                      extend=bar.extend)
+    ticks = [t for t in MaxNLocator(5).tick_values(lo, hi) if lo + 0.12 * (hi - lo) < t < hi - 0.12 * (hi - lo)]
+    ticks = [lo, *ticks, hi]
+
+    def label(t, _pos=None):
+        text = f"{t:.3g}"
+        if t == hi and bar.extend in ("max", "both"):
+            return "\u2265" + text
+        if t == lo and bar.extend in ("min", "both"):
+            return "\u2264" + text
+        return text
+    cb.ax.xaxis.set_major_locator(FixedLocator(ticks))
+    cb.ax.xaxis.set_major_formatter(FuncFormatter(label))
+    cb.ax.tick_params(labelsize=8)
+    cb.set_label(bar.title, fontsize=9, labelpad=2)
+
+
+def _compose(path, image, tile, columns: int, drawn, titles=None, bar: _Bar | None = None) -> Path:
+    """Lay out a grid of rendered tiles (``image``, one ``tile`` of pixels per cell) with each
+    title in a band above its tile and the colour bar in a strip of its own below them all, so
+    that neither covers a face; cells not ``drawn`` stay blank.  Written whole
+    (:func:`reference.io.atomic_path`) at one screen pixel per rendered pixel."""
+    from matplotlib.figure import Figure
+
+    tw, th = tile
+    rows = -(-len(drawn) // columns)
+    lines = max([str(t).count("\n") + 1 for t in (titles or []) if t] or [0])
+    title_px = 10 + 17 * lines if lines else 0
+    bar_px = 76 if bar is not None else 0
+    W, H = tw * columns, rows * (th + title_px) + bar_px
+    fig = Figure(figsize=(W / 100, H / 100), dpi=100)
+    for i, shown in enumerate(drawn):
+        if not shown:
+            continue
+        r, c = divmod(i, columns)
+        ax = fig.add_axes((c * tw / W, (H - (r + 1) * (th + title_px)) / H, tw / W, th / H))
+        ax.imshow(image[r * th:(r + 1) * th, c * tw:(c + 1) * tw], interpolation="nearest")
+        ax.set_axis_off()
+        if titles and titles[i]:
+            ax.set_title(str(titles[i]), fontsize=TITLE_POINTS, pad=4)
+    if bar is not None:
+        _colour_bar(fig, bar, W, H)
+    path = Path(path)
+    with atomic_path(path) as tmp:  # the format from the suffix, which the temporary name keeps
+        fig.savefig(tmp, dpi=100)
     return path
 
 
@@ -106,29 +245,45 @@ def mouth_cavity(x, loop, depth: float = 1.5):
 def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
                  columns: int | None = None, tile=(360, 420), zoom: float = 1.0,
                  scalars=None, cmap="viridis", clim=None, focus=None, scalar_title: str = "value",
-                 mouth=None) -> Path:
+                 mouth=None, frame=None, margin: float = MARGIN, extend: str | None = None) -> Path:
     """Render one or more surfaces side by side into a PNG.
+
+    Each view's camera frames every tile in that view (:func:`frame_camera`, with ``margin``),
+    so no head is cut by a tile's edge and tiles in one view share one scale; titles sit in a
+    band above the tiles and the colour bar in a strip below them (:func:`_compose`).
 
     Parameters
     ----------
     path : str or Path
         Output PNG.
-    faces : list of ndarray, each shape (V, 3)
-        Vertex positions, one surface per tile.
+    faces : list of ndarray, each shape (V, 3), or None
+        Vertex positions, one surface per tile (None: a blank tile, to line up a grid).
     triangles : ndarray, shape (F, 3)
     colors : ndarray, shape (V, 3), optional
         Per-vertex RGB in [0, 1] (the albedo); grey when absent.
     titles : list of str, optional
+        One per tile; a line break starts a second line (for a tile's numbers).
     view : str or list of str
         A key of :data:`VIEWS` for all tiles, or one per tile.
     columns : int, optional
         Tiles per row (default: all in one row up to 5).
-    scalars : list of ndarray (V,), optional
-        Colour each tile by a scalar field (e.g. jaw weights) instead of ``colors``.
+    scalars : list of ndarray (V,) or None, optional
+        Colour a tile by a scalar field (e.g. a distance to a target) instead of ``colors``;
+        a None entry draws that tile with ``colors``.  One scale (``clim``, default the fields'
+        range) and one colour bar for all.
     scalar_title : str
         The colour bar's title (name and unit of the scalar field).
+    extend : str, optional
+        The colour bar's marks for values beyond ``clim`` (``"neither"``, ``"min"``, ``"max"``,
+        ``"both"``); default: the ends the fields pass.  Say ``"max"`` for a field capped at
+        ``clim``'s top before it was passed in.
     focus : ndarray (3,), optional
-        Point the cameras look at (default: the centre of the first surface).
+        Point the cameras look at (default: the middle of what they frame).
+    frame : ndarray of int, optional
+        The vertices to frame (a close-up of the mouth: its vertices; default those of
+        ``triangles``, so a picture of the lower lip's triangles frames the lower lip).
+    zoom : float
+        Narrow every camera by this factor beyond its framing (1: what ``frame`` holds, whole).
     mouth : ndarray of int, optional
         The inner lip contour as a loop (:func:`mouth_loop`): a dark mouth interior is drawn
         behind it (:func:`mouth_cavity`).
@@ -142,22 +297,22 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
     plotter, columns = _plotter(pv, n, columns or min(n, 5), tile)
     views = [view] * n if isinstance(view, str) else list(view)
     cells = _cells(triangles)
-    if scalars is not None and clim is None:
-        clim = (min(float(np.min(v)) for v in scalars), max(float(np.max(v)) for v in scalars))
-    centre = np.asarray(faces[0]).mean(axis=0) if focus is None else np.asarray(focus, dtype=float)
+    fields = [None] * n if scalars is None else list(scalars)
+    shown = [np.asarray(f, dtype=float) for f, x in zip(fields, faces) if f is not None and x is not None]
+    if shown and clim is None:
+        clim = (min(float(np.min(v)) for v in shown), max(float(np.max(v)) for v in shown))
+    drawn = np.unique(np.asarray(triangles)) if frame is None else frame  # what the triangles show
+    cameras = _cameras(faces, views, tile, drawn, focus, margin)
     for i, X in enumerate(faces):
+        if X is None:
+            continue
         plotter.subplot(i // columns, i % columns)
         plotter.set_background("white")
         mesh = pv.PolyData(np.asarray(X, dtype=float), cells)
-        if scalars is not None:  # one scale for all tiles, its bar (name and unit) on the first
-            # (labelled at its two ends: VTK centres the title over the labels, where a middle
-            # label would sit under the title's text)
-            mesh.point_data[scalar_title] = np.asarray(scalars[i], dtype=float)
+        if fields[i] is not None:  # one scale for all tiles; its bar goes below them (_compose)
+            mesh.point_data[scalar_title] = np.asarray(fields[i], dtype=float)
             plotter.add_mesh(mesh, scalars=scalar_title, cmap=cmap, clim=clim, smooth_shading=True,
-                             show_scalar_bar=(i == 0),
-                             scalar_bar_args=dict(title=scalar_title, color="black", n_labels=2, fmt="%.2g",
-                                                  vertical=False, position_x=0.15, position_y=0.02, width=0.7,
-                                                  height=0.06, title_font_size=13, label_font_size=11))
+                             show_scalar_bar=False)
         elif colors is not None:
             mesh.point_data["rgb"] = np.round(255 * np.clip(colors, 0, 1)).astype(np.uint8)
             plotter.add_mesh(mesh, scalars="rgb", rgb=True, smooth_shading=True)
@@ -166,8 +321,15 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
         if mouth is not None:
             points, tris = mouth_cavity(X, mouth)
             plotter.add_mesh(pv.PolyData(points, _cells(tris)), color=(0.22, 0.06, 0.07), smooth_shading=False)
-        _frame_tile(plotter, titles[i] if titles else None, views[i], centre, zoom)
-    return _save(plotter, path)
+        _set_camera(plotter, cameras[views[i]], zoom)
+    image = _screenshot(plotter)
+    bar = None
+    if shown:
+        import matplotlib
+
+        bar = _Bar(matplotlib.colormaps[cmap] if isinstance(cmap, str) else cmap, clim, scalar_title,
+                   extend or _extend(shown, clim))
+    return _compose(path, image, tile, columns, [x is not None for x in faces], titles, bar)
 
 
 def _pair_name(name: str) -> str:
@@ -189,8 +351,10 @@ def muscle_colours(names) -> list[tuple]:
 def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_names, curves=None,
                    curve_offsets=None, titles=None, view="three_quarter", columns: int | None = None,
                    tile=(420, 460), skin_opacity: float = 0.22, zoom: float = 1.0, focus=None,
-                   activations=None) -> Path:
+                   activations=None, frame=None, margin: float = MARGIN) -> Path:
     """Muscles inside a translucent skin, one tile per pose.
+
+    Framed, titled and laid out as :func:`render_faces` (the cameras frame the skins).
 
     Parameters
     ----------
@@ -209,6 +373,8 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
     activations : list of ndarray (M,), optional
         Colour the muscles of each tile by activation (0 white, 1 dark red, with a colour bar)
         instead of by name (then a legend names the muscles by colour).
+    frame : ndarray of int, optional
+        The skin vertices to frame (default all).
     """
     pv = _pyvista()
     n = len(skins)
@@ -220,7 +386,7 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
 
     colours = muscle_colours(muscle_names)
     heat = matplotlib.colors.ListedColormap(matplotlib.colormaps["Reds"](np.linspace(0.15, 1.0, 256)))
-    centre = np.asarray(skins[0]).mean(axis=0) if focus is None else np.asarray(focus, dtype=float)
+    cameras = _cameras(skins, views, tile, frame, focus, margin)
     for i in range(n):
         plotter.subplot(i // columns, i % columns)
         plotter.set_background("white")
@@ -230,19 +396,18 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
             surface = grid.extract_surface(algorithm="dataset_surface").clean().smooth_taubin(n_iter=20)
             if activations is None:
                 plotter.add_mesh(surface, color=colours[m], smooth_shading=True)
-            else:  # one scalar per muscle on a shared 0..1 scale, its bar on the first tile only
+            else:  # one scalar per muscle on a shared 0..1 scale, its bar below the tiles (_compose)
                 surface.point_data["muscle activation"] = np.full(surface.n_points, float(activations[i][m]))
                 plotter.add_mesh(surface, scalars="muscle activation", cmap=heat, clim=(0.0, 1.0), smooth_shading=True,
-                                 show_scalar_bar=(i == 0 and m == 0),
-                                 scalar_bar_args=dict(title="muscle activation", color="black", n_labels=2,
-                                                      fmt="%.1f", vertical=False, position_x=0.25, width=0.5))
+                                 show_scalar_bar=False)
         if curves is not None:
             for m in range(len(curve_offsets) - 1):
                 pts = np.asarray(curves[i])[curve_offsets[m]:curve_offsets[m + 1]]
                 plotter.add_mesh(pv.lines_from_points(pts), color="black", line_width=3)
         skin = pv.PolyData(np.asarray(skins[i], dtype=float), tri_cells)
         plotter.add_mesh(skin, color=(0.85, 0.7, 0.6), opacity=skin_opacity, smooth_shading=True)
-        _frame_tile(plotter, titles[i] if titles else None, views[i], centre, zoom)
+        _set_camera(plotter, cameras[views[i]], zoom)
+    titles = list(titles) if titles else [None] * n
     if legend:  # a left/right pair shares a colour: one entry per pair
         plotter.subplot(n // columns, n % columns)
         plotter.set_background("white")
@@ -251,8 +416,13 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
             pairs.setdefault(_pair_name(nm).replace("_", " "), colours[k])
         plotter.add_legend([[nm, c] for nm, c in pairs.items()], bcolor="white", face="rectangle",
                            size=(0.9, min(0.9, 0.05 * len(pairs))), loc="center")
-        plotter.add_text("muscles", position="upper_edge", font_size=10, color="black")
-    return _save(plotter, path)
+        titles.append("muscles")
+    image = _screenshot(plotter)
+    bar = None
+    if activations is not None:
+        bar = _Bar(heat, (0.0, 1.0), "muscle activation (0 rest, 1 full)",
+                   _extend([np.asarray(a, dtype=float) for a in activations], (0.0, 1.0)))
+    return _compose(path, image, tile, columns, [True] * (n + legend), titles, bar)
 
 
 def _figure(rows: int, columns: int, figsize, **kw):
@@ -314,48 +484,62 @@ def lip_profiles(path, faces, triangles, model, titles=None, band: float = 0.2, 
 
 
 def image_grid(path, images, titles=None, columns: int | None = None, cmap: str = "RdBu_r",
-               symmetric=None, tile_inches: float = 3.2, bar_titles=None) -> Path:
+               symmetric=None, tile_inches: float = 3.2, bar_titles=None, limits=None,
+               sequential: str = "viridis") -> Path:
     """Save images side by side with matplotlib (off-screen), for renders and their derivatives.
 
     Parameters
     ----------
-    images : list of (H, W, 3) colour images in [0, 1] (clipped) or (H, W) scalar maps
+    images : list of (H, W, 3) colour images in [0, 1] (clipped), (H, W) scalar maps, or None
+        (a blank cell, to line up a grid)
     titles : list of str, optional
-    cmap : colormap of the scalar maps
+    cmap : colormap of the scalar maps centred on 0
+    sequential : colormap of the other scalar maps
     symmetric : list of bool, optional
         Per image: scalar maps centred on 0 (default for scalar maps with both signs).
     bar_titles : list of str or None, optional
         Per image: the name and unit of a scalar map's colour bar (each scalar map gets one; NaN
         pixels, such as the background of a depth map, are left white).
+    limits : list of (low, high) or None, optional
+        Per image: a scalar map's colour scale (give two maps one pair to put them on one scale).
+        Default: centred maps to +-the 99.5th percentile of ``|value|`` (a few spikes would wash
+        out the rest), others their range.  A map that passes its scale's end gets a triangle
+        there on its colour bar.
     """
     from matplotlib.ticker import MaxNLocator
 
     n = len(images)
     columns = columns or min(n, 4)
     rows = -(-n // columns)
-    first = np.asarray(images[0])
+    first = np.asarray(next(im for im in images if im is not None))
     aspect = first.shape[0] / first.shape[1]
     fig, axes = _figure(rows, columns, figsize=(tile_inches * columns, tile_inches * aspect * rows + 1.0 * rows),
                         squeeze=False)
     for k, ax in enumerate(axes.ravel()):
         ax.axis("off")
-        if k >= n:
+        if k >= n or images[k] is None:
             continue
         img = np.asarray(images[k], dtype=float)
         if img.ndim == 3:
             ax.imshow(np.clip(img, 0, 1), interpolation="nearest")
         else:
             centred = symmetric[k] if symmetric is not None else (np.nanmin(img) < 0 < np.nanmax(img))
-            limit = np.nanpercentile(np.abs(img), 99.5) or 1.0  # a few spikes would wash out the rest
-            kw = dict(vmin=-limit, vmax=limit) if centred else {}
-            shown = ax.imshow(img, cmap=cmap if centred else "viridis", interpolation="nearest", **kw)
-            bar = fig.colorbar(shown, ax=ax, orientation="horizontal", fraction=0.05, pad=0.03)
+            if limits is not None and limits[k] is not None:
+                lo, hi = (float(v) for v in limits[k])
+            elif centred:
+                hi = float(np.nanpercentile(np.abs(img), 99.5)) or 1.0
+                lo = -hi
+            else:
+                lo, hi = float(np.nanmin(img)), float(np.nanmax(img))
+            shown = ax.imshow(img, cmap=cmap if centred else sequential, interpolation="nearest", vmin=lo, vmax=hi)
+            bar = fig.colorbar(shown, ax=ax, orientation="horizontal", fraction=0.05, pad=0.03,
+                               extend=_extend([img[np.isfinite(img)]], (lo, hi)))
             bar.ax.tick_params(labelsize=7)
             bar.locator = MaxNLocator(4)
             bar.update_ticks()
             if bar_titles is not None and bar_titles[k]:
                 bar.set_label(bar_titles[k], fontsize=8)
-        if titles:
+        if titles and titles[k]:
             ax.set_title(titles[k], fontsize=9)
     return _save_figure(fig, path)
 
@@ -385,3 +569,53 @@ def bar_charts(path, groups, titles, ylabel="value", threshold: float | None = N
         key.append(Line2D([], [], color="grey", lw=0.5, ls="--", label=f"|value| = {threshold:g}: counted as used"))
     axes[0][0].legend(handles=key, fontsize=7, loc="best")  # where the bars leave room
     return _save_figure(fig, path)
+
+
+def control_labels(names, model=None, sep: str = " ") -> list[str]:
+    """Each control's code with its name beside it, ``"AU12_L lip corner puller, left"``, from
+    the model file's ``blendshape_descriptions`` (the stylised face stores the FACS names of its
+    action units there, ``data_small/make_face.py``); a description's remark in brackets is
+    left out, and a code the model does not describe (a jaw control, another rig's name such as
+    ``mouthSmile_L``, which says what it is) stays as it is.  ``sep`` goes between the code and
+    its name (a line break for a tile's title)."""
+    names = [str(n) for n in names]
+    described = {}
+    if model is not None and "blendshape_descriptions" in getattr(model, "arrays", {}):
+        described = dict(zip((str(n) for n in model.blendshape_names), (str(d) for d in model.blendshape_descriptions)))
+    labels = []
+    for name in names:
+        text = described.get(name, "").split(" (")[0].strip()
+        labels.append(f"{name}{sep}{text}" if text else name)
+    return labels
+
+
+def fit_title(label: str, rms_mm: float | None = None, used: int | None = None, of: int | None = None,
+              what: str = "controls", more: str | None = None) -> str:
+    """A comparison tile's title with its numbers: the model on the first line, then its RMS
+    error (mm) and how many of its controls it uses (``used`` of ``of`` above
+    :data:`reference.experiments.ACTIVE`), e.g. ``"muscle fit\nRMS 0.21 mm, 3/17 activations"``;
+    ``more`` adds a third line."""
+    numbers = []
+    if rms_mm is not None:
+        numbers.append(f"RMS {rms_mm:.2f} mm")
+    if used is not None:
+        numbers.append(f"{used}/{of} {what}" if of is not None else f"{used} {what}")
+    lines = [label] + ([", ".join(numbers)] if numbers else []) + ([more] if more else [])
+    return "\n".join(lines)
+
+
+def show(*paths) -> None:
+    """Show pictures inline when this runs in a Jupyter kernel (a lesson opened as a notebook:
+    the picture it wrote appears under the cell); in a plain script or a terminal, nothing (the
+    lesson prints where it wrote them)."""
+    try:
+        from IPython import get_ipython
+    except ImportError:  # no IPython: not a notebook
+        return
+    shell = get_ipython()
+    if shell is None or getattr(shell, "kernel", None) is None:
+        return
+    from IPython.display import Image, display
+
+    for p in paths:
+        display(Image(filename=str(p)))

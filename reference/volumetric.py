@@ -63,7 +63,26 @@ from .geometry import boundary_loops, self_intersections, vertex_adjacency
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
-__all__ = ["SOFT_TISSUE_DEPTH", "soft_tissue_depth", "build_volumetric"]
+__all__ = ["SOFT_TISSUE_DEPTH", "soft_tissue_depth", "build_volumetric", "require_tetgen", "INSTALL"]
+
+INSTALL = 'pip install -e ".[volumetric]"'
+"""The command that installs the optional extra this module needs (TetGen's Python wrapper)."""
+
+
+def require_tetgen():
+    """TetGen's Python wrapper (the ``tetgen`` package, the ``volumetric`` extra), imported.
+
+    Raises
+    ------
+    ImportError
+        Without it: one line that names the install command (a lesson or the command line
+        shows that line, not a traceback)."""
+    try:
+        import tetgen
+    except ImportError as err:
+        raise ImportError(f"the volumetric flesh needs TetGen's Python wrapper, an optional extra: {INSTALL} "
+                          "(or pip install tetgen)") from err
+    return tetgen
 
 # Soft-tissue depth (cm) at points given as affine combinations of the project's named
 # landmarks, after the adult means of De Greef et al. 2006 (rounded; the paper reports 52
@@ -209,7 +228,7 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     Raises
     ------
     ImportError
-        Without the optional ``tetgen`` package (``pip install "reference[volumetric]"``).
+        Without the optional ``tetgen`` package (:func:`require_tetgen`).
     ValueError
         A surface that TetGen cannot mesh (it names the reason, such as self-intersections), or
         a ``max_volume`` or ``depth_scale`` that is not a finite number > 0 (refused before any
@@ -217,11 +236,7 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     """
     max_volume = as_positive("max_volume", max_volume)
     depth_scale = as_positive("depth_scale", depth_scale)
-    try:
-        import tetgen
-    except ImportError as err:  # pragma: no cover - depends on the installation
-        raise ImportError("the volumetric flesh needs TetGen's Python wrapper: pip install tetgen "
-                          "(or the project's extra: pip install -e \".[volumetric]\")") from err
+    tetgen = require_tetgen()
     _check_surface(model)
     specs = _muscle_specs(muscles, model)
     if not {"lip_upper", "lip_lower"} <= set(model.groups):

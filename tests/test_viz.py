@@ -26,17 +26,146 @@ def test_scalar_tiles_share_one_scale(tmp_path, tiny):
     a, b = np.zeros(len(n)), np.full(len(n), 2.0)
     path = viz.render_faces(tmp_path / "f.png", [n, n], tiny.triangles, scalars=[a, b], cmap="magma",
                             scalar_title="displacement (cm)")
-    rgb = _pixels(path)
+    rgb = _pixels(path)[:420]  # the tiles (the colour bar is in a strip below them)
     left, right = rgb[:, : rgb.shape[1] // 2], rgb[:, rgb.shape[1] // 2:]
     # one scale: the tile of zeros is drawn dark (magma's low end), the tile of twos bright
     face = lambda t: t[(np.abs(t - 255).sum(axis=2) > 30)]  # noqa: E731
     assert face(left).mean() < face(right).mean() - 40
 
 
-def test_a_title_with_a_bar_character_is_refused(tmp_path, tiny):
-    with pytest.raises(InputError, match="no '\\|'"):
-        viz.render_faces(tmp_path / "g.png", [tiny.neutral], tiny.triangles, titles=["|x - target|"])
-    assert not (tmp_path / "g.png").exists()
+def _bands(rgb):
+    """The runs of image rows that hold any ink, as (first, last) pairs, top to bottom."""
+    inked = (np.abs(rgb - 255).sum(axis=2) > 30).any(axis=1)
+    edges = np.flatnonzero(np.diff(np.r_[0, inked.astype(int), 0]))
+    return list(zip(edges[::2], edges[1::2] - 1))
+
+
+def _face_band(rgb):
+    """The tallest band: the face (titles, the colour bar and its labels are a line or two)."""
+    return max(_bands(rgb), key=lambda b: b[1] - b[0])
+
+
+def _bar_rows(rgb, cmap):
+    """Rows of which half the pixels or more are colours of ``cmap``'s table, as rendered
+    unshaded: the colour bar's (a lit face's pixels are not the table's colours)."""
+    import matplotlib
+    from scipy.spatial import cKDTree
+
+    table = 255 * matplotlib.colormaps[cmap](np.linspace(0, 1, 256))[:, :3]
+    d, _ = cKDTree(table).query(rgb.reshape(-1, 3))
+    return np.flatnonzero((d.reshape(rgb.shape[:2]) < 4).mean(axis=1) > 0.5)
+
+
+def test_the_colour_bar_and_the_titles_sit_outside_the_face(tmp_path, tiny):
+    n = 3.0 * tiny.neutral  # a face that fills its tile, as a whole head does
+    d = np.linalg.norm(n - n.mean(axis=0), axis=1)
+    rgb = _pixels(viz.render_faces(tmp_path / "f.png", [n], tiny.triangles, scalars=[d], cmap="viridis",
+                                   titles=["distance to the target\nRMS 0.42 mm, 3/17 activations"],
+                                   scalar_title="distance (cm)"))
+    top, bottom = _face_band(rgb)
+    bar = _bar_rows(rgb, "viridis")
+    assert len(bar) >= 6  # the bar is there, a strip of the colour map's own colours
+    assert bar.min() > bottom + 1  # below the face, with background rows between
+    assert any(b[1] < top for b in _bands(rgb))  # the title: above the face, not over it
+
+
+def test_no_head_is_clipped_whatever_its_size_or_place(tmp_path, tiny):
+    # the face three times larger and 50 cm off the origin: each view frames its bounding box
+    big = 3.0 * tiny.neutral + [50.0, 20.0, -10.0]
+    views = ["front", "three_quarter", "side"]
+    tile = (300, 340)
+    for x in (tiny.neutral, big):
+        rgb = _pixels(viz.render_faces(tmp_path / "v.png", [x] * 3, tiny.triangles, view=views, tile=tile))
+        assert rgb.shape[:2] == (tile[1], 3 * tile[0])
+        for k in range(3):
+            face = np.abs(rgb[:, k * tile[0]:(k + 1) * tile[0]] - 255).sum(axis=2) > 30
+            assert face.mean() > 0.15  # framed, not a speck
+            edge = np.r_[face[0], face[-1], face[:, 0], face[:, -1]]
+            assert not edge.any(), f"{views[k]}: the face touches the tile's edge"
+
+
+def test_a_field_past_its_scale_gets_an_extend_mark(tmp_path, tiny):
+    n = tiny.neutral
+    d = np.linalg.norm(n - n.mean(axis=0), axis=1)
+    assert viz._extend([d], (0.0, d.max())) == "neither"
+    assert viz._extend([d], (0.0, 0.8 * d.max())) == "max"
+    assert viz._extend([np.array([-0.5, 1.0]), np.array([0.2, 3.0])], (0.0, 1.0)) == "both"
+    assert viz._extend([np.array([-0.5, 1.0])], (0.0, 1.0)) == "min"
+
+    def top_colour(clim):  # pixels of viridis's top colour in the strip below the face
+        rgb = _pixels(viz.render_faces(tmp_path / "e.png", [n], tiny.triangles, scalars=[d], cmap="viridis",
+                                       clim=clim, scalar_title="distance (cm)"))
+        strip = rgb[_face_band(rgb)[1] + 1:]
+        return int(np.sum(np.abs(strip - [253, 231, 37]).sum(axis=-1) < 12))
+    assert top_colour((0.0, 0.8 * d.max())) > top_colour((0.0, d.max())) + 30  # the triangle past the bar's end
+
+
+def test_a_blank_cell_and_a_plain_tile_beside_a_coloured_one(tmp_path, tiny):
+    n = tiny.neutral
+    d = np.linalg.norm(n - n.mean(axis=0), axis=1)
+    rgb = _pixels(viz.render_faces(tmp_path / "m.png", [n, None, n], tiny.triangles, tiny.albedo,
+                                   scalars=[None, None, d], cmap="viridis", scalar_title="distance (cm)",
+                                   columns=3, tile=(200, 240)))
+    tiles = [rgb[:240, k * 200:(k + 1) * 200] for k in range(3)]
+    ink = [np.abs(t - 255).sum(axis=2) > 30 for t in tiles]
+    assert ink[0].mean() > 0.15 and ink[1].sum() == 0 and ink[2].mean() > 0.15
+    skin = tiles[0][ink[0]].mean(axis=0)
+    assert skin[0] > skin[2] + 30  # the albedo's skin tone, not the map's
+
+
+def test_control_labels_put_the_facs_name_beside_the_code(tiny):
+    labels = viz.control_labels(["AU12_L", "AU26", "mouthSmile_L"], tiny)
+    assert labels[0] == "AU12_L lip corner puller, left"
+    assert labels[1] == "AU26 jaw drop corrective"  # the remark in brackets left out
+    assert labels[2] == "mouthSmile_L"  # a name the model does not describe, as it is
+    assert viz.control_labels(["AU18"], tiny, sep="\n") == ["AU18\nlip pucker"]
+    assert viz.control_labels(["AU18"]) == ["AU18"]  # no model, no names
+
+
+def test_fit_titles_carry_their_numbers():
+    from types import SimpleNamespace
+
+    from reference import experiments, heldout
+
+    assert viz.fit_title("muscle fit", 0.2134, 3, 17, "activations") == "muscle fit\nRMS 0.21 mm, 3/17 activations"
+    table = {"target": {"rms_error": 0.0, "nonzero": 2, "of": 20},
+             "blendshape": {"rms_error": 0.0421, "nonzero": 14, "of": 20},
+             "muscle": {"rms_error": 0.0213, "nonzero": 3, "of": 17}}
+    fits = {"blendshape": SimpleNamespace(report={"max_error": 0.15}), "muscle": SimpleNamespace(report={"max_error": 0.09})}
+    titles = experiments.pucker_titles(SimpleNamespace(table=table, fits=fits))
+    assert "RMS 0.42 mm, 14/20 weights" in titles["blendshape"]
+    assert "RMS 0.21 mm, 3/17 activations" in titles["muscle"]
+    assert "max 1.50 mm" in titles["blendshape error"]
+    image = {("muscle", "shading"): {"image_rms": 0.0123, "shape_rms": 0.061, "nonzero": 4, "of": 17}}
+    assert experiments.image_titles(SimpleNamespace(table=image))["muscle", "shading"] == \
+        "muscle: shading (Eq. 16)\nRMS 0.61 mm, 4/17 activations\nimage RMS 0.012"
+    row = heldout.Row("mouthStretch_R", 0.5, "bounded", rms=0.05, max=0.2, mouth_rms=0.11, mouth_max=0.165, used=9,
+                      of=53, outside=0, lip_volume_change=0.0, target_lip_volume_change=0.0, failed=0, iterations=3,
+                      seconds=1.0)
+    stuck = heldout.Row("mouthStretch_R", 0.5, "muscle", *[float("nan")] * 4, 0, 17, 0, 0.0, 0.0, 0, 0, 0.0,
+                        message="the start crosses")
+    titles = experiments.heldout_titles([row, stuck], {"bounded": "blendshapes, 0..1"})
+    assert titles["bounded"] == "blendshapes, 0..1\nRMS 0.50 mm, 9/53 weights\nmouth RMS 1.10 mm, max 1.65 mm"
+    assert "could not start" in titles["muscle"]
+
+
+def test_show_displays_in_a_kernel_and_not_in_a_script(tmp_path, monkeypatch):
+    IPython = pytest.importorskip("IPython")
+    import IPython.display
+
+    png = viz.bar_charts(tmp_path / "c.png", [{"a": 0.5}], ["weights"])
+    shown = []
+    monkeypatch.setattr(IPython.display, "display", lambda *objs: shown.extend(objs))
+    monkeypatch.setattr(IPython, "get_ipython", lambda: None)  # a plain script
+    viz.show(png)
+    assert shown == []
+    monkeypatch.setattr(IPython, "get_ipython", lambda: type("Terminal", (), {"kernel": None})())
+    viz.show(png)
+    assert shown == []  # IPython in a terminal: it could not show a picture
+    monkeypatch.setattr(IPython, "get_ipython", lambda: type("Kernel", (), {"kernel": object()})())
+    viz.show(png, png)
+    assert len(shown) == 2 and isinstance(shown[0], IPython.display.Image)
+    assert shown[0].data == png.read_bytes()
 
 
 def test_the_control_charts_explain_their_colours(tmp_path):

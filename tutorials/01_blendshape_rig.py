@@ -20,7 +20,8 @@
 #
 # Run it as a script (`python tutorials/01_blendshape_rig.py`) or open it as a notebook with
 # jupytext.  `REFERENCE_SMOKE=1` uses the tiny face (what the test suite does);
-# `REFERENCE_OUT` chooses where the pictures go (default `tutorials/out/`).
+# `REFERENCE_OUT` chooses where the pictures go (default `out/` in the folder you run it from;
+# opened as a notebook, the notebook's folder), and a notebook shows each picture under its cell.
 
 # %%
 import os
@@ -132,10 +133,12 @@ assert abs(taylor.order - 2) < 0.1 and wrong.order < 1.6
 # The neutral face, the smile of Step 2, and the smile with the jaw open.
 
 # %%
+smile = "\n".join(viz.control_labels(["AU12_L", "AU12_R"], model))  # the FACS codes with their names
 path = viz.render_faces(OUT / "01_blendshape_rig.png", [n, y, x], model.triangles, model.albedo,
-                        titles=["neutral", "AU12 L+R", "AU12 + jaw 0.3 rad"], view="three_quarter",
+                        titles=["neutral", smile, f"{smile}\n+ jaw 0.3 rad"], view="three_quarter",
                         mouth=viz.mouth_loop(model))  # a dark mouth interior behind the inner lip contour
 print("wrote", path)
+viz.show(path)  # inline when this runs as a notebook
 
 # %%
 checks.save(OUT / "01_checks.json")

@@ -100,6 +100,7 @@ path = viz.render_anatomy(OUT / "02_anatomy.png", [anat.X[:V]] * 2, model.triang
                           anat.muscle_tet_lists(), anat.muscle_names, titles=["front", "three-quarter"],
                           view=["front", "three_quarter"])
 print("wrote", path)
+viz.show(path)  # inline when this runs as a notebook
 
 # %%
 checks.save(OUT / "02_checks.json")

@@ -27,7 +27,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from reference import constitutive as cm
-from reference import gradcheck
+from reference import gradcheck, viz
 
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
 checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests assert them)
@@ -132,6 +132,7 @@ OUT.mkdir(parents=True, exist_ok=True)
 path = OUT / "04_material.png"
 fig.savefig(path, dpi=100)
 print("wrote", path)
+viz.show(path)  # inline when this runs as a notebook
 at_rest = cm.first_piola(np.eye(3)[None], along_x[:1], np.ones(1))[0, 0, 0]
 checks["active stress at rest (kPa)"] = at_rest
 assert abs(at_rest - mat.sigma_max) < 1e-9  # f_a(1) = 1: the fibre pulls with sigma_max

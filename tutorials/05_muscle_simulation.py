@@ -175,27 +175,34 @@ def lip_distance_map(X):
 
 lower = model.triangles[np.isin(model.triangles, model.groups["lip_lower"]).all(axis=1)]
 path3 = viz.render_faces(OUT / "05_lip_contact.png", [results["lips pressed"].X[:anat.n_skin], res_b.X[:anat.n_skin]],
-                         lower, titles=[f"paired planes: {crossed['paired planes']} crossing",
-                                        f"barrier: {crossed['barrier']} crossing"],
+                         lower, titles=[f"paired planes\n{crossed['paired planes']} crossing triangle pairs",
+                                        f"barrier\n{crossed['barrier']} crossing triangle pairs"],
                          scalars=[lip_distance_map(results["lips pressed"].X), lip_distance_map(res_b.X)],
-                         cmap="magma", clim=(0.0, 1.0), scalar_title="distance to the upper lip (mm)", view="above",
-                         focus=res_b.X[model.groups["lip_lower"]].mean(axis=0), zoom=4.0)
+                         cmap="magma", clim=(0.0, 1.0), extend="max",  # capped at 1 mm: the triangle, 1 mm or more
+                         scalar_title="distance to the upper lip (mm)", view="above")
 print("wrote", path3)
+viz.show(path3)  # inline when this runs as a notebook
 
 # %% [markdown]
 # ## Step 3: a picture
 #
-# The simulated smile and pressed lips (with both contacts), and their muscles coloured by
-# activation.
+# The simulated smile and pressed lips (with pairs), and beside them the pressed lips without
+# pairs coloured by their distance to the paired answer: the two contact models look alike, the
+# map says where and by how much they differ.  Then their muscles coloured by activation.
 
 # %%
 skins = [results[n].X[:anat.n_skin] for n in poses]
+apart = 10 * np.linalg.norm(res_s.X[:anat.n_skin] - skins[1], axis=1)  # mm, without pairs vs with
 path = viz.render_faces(OUT / "05_simulated.png", skins + [res_s.X[:anat.n_skin]], model.triangles, model.albedo,
-                        titles=list(poses) + ["lips pressed, no pairs"], mouth=viz.mouth_loop(model))
+                        scalars=[None, None, apart], cmap="magma", scalar_title="distance to the paired answer (mm)",
+                        titles=[f"{n}\n{results[n].iterations} Newton steps" for n in poses]
+                        + [f"lips pressed, no pairs: distance to pairs\nRMS {np.sqrt(np.mean(apart ** 2)):.3f} mm, "
+                           f"max {apart.max():.2f} mm"], mouth=viz.mouth_loop(model))
 path2 = viz.render_anatomy(OUT / "05_activations.png", skins, model.triangles, [results[n].X for n in poses],
                            anat.tets, anat.muscle_tet_lists(), anat.muscle_names, titles=list(poses), view="front",
                            activations=[sim.muscles.activations(*p) for p in poses.values()])
 print("wrote", path, path2)
+viz.show(path, path2)
 
 # %%
 checks.save(OUT / "05_checks.json")

@@ -151,6 +151,7 @@ path = viz.image_grid(OUT / "07_rendering.png",
                        "pyramid level 2"], columns=4,
                       bar_titles=[None, "camera depth Z (cm)", "change of intensity per unit weight", None])
 print("wrote", path)
+viz.show(path)  # inline when this runs as a notebook
 
 # %%
 checks.save(OUT / "07_checks.json")

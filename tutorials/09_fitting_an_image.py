@@ -52,15 +52,26 @@ for name in ("blendshape", "muscle"):
 # %% [markdown]
 # ## Step 2: pictures
 #
-# The renders of the two shading fits look alike at this size; the 3D error of each fit against
-# the true expression (the head pose left out: one image cannot pin the depth down) shows where
-# they differ.
+# The renders of the two shading fits look alike at this size: below each, its difference to the
+# target image (the two on one scale), and each title's numbers (`experiments.image_titles`).
+# The 3D error of each fit against the true expression (the head pose left out: one image cannot
+# pin the depth down) shows where they differ in shape.
 
 # %%
-shots = [image.target_image] + [image.fits[k, "shading"].report["rendering"].image for k in ("blendshape", "muscle")]
-path = viz.image_grid(OUT / "09_image_fits.png", shots, ["target", "blendshape fit (Eq. 16)", "muscle fit (Eq. 16)"],
-                      columns=3)
+models = ("blendshape", "muscle")
+shots = {k: image.fits[k, "shading"].report["rendering"].image for k in models}
+differences = {k: np.abs(shots[k] - image.target_image).mean(axis=2) for k in models}  # mean over RGB
+scale = (0.0, max(float(np.percentile(d, 99.5)) for d in differences.values()))  # the rest: the bar's triangle
+named = experiments.image_titles(image)
+path = viz.image_grid(OUT / "09_image_fits.png",
+                      [image.target_image, shots["blendshape"], shots["muscle"], None,
+                       differences["blendshape"], differences["muscle"]],
+                      ["target", named["blendshape", "shading"], named["muscle", "shading"], None,
+                       "blendshape: image difference", "muscle: image difference"],
+                      columns=3, limits=[None, None, None, None, scale, scale], sequential="magma",
+                      bar_titles=[None] * 4 + ["|fit - target|, mean over RGB (0..1)"] * 2)
 print("wrote", path)
+viz.show(path)  # inline when this runs as a notebook
 truth = image.target.X[:setup.anatomy.n_skin]
 faces = {"blendshape": setup.blendshape, "muscle": setup.muscle}
 shapes = {k: f.evaluate(image.fits[k, "shading"].pose.w) for k, f in faces.items()}  # one solve each
@@ -68,14 +79,14 @@ errors = {k: 10 * np.linalg.norm(x - truth, axis=1) for k, x in shapes.items()}
 for k, e in errors.items():
     print(f"{k:10s} from the image: 3D error RMS {np.sqrt(np.mean(e ** 2)):.2f} mm")
     checks[f"{k}: 3D error RMS (mm)"] = float(np.sqrt(np.mean(e ** 2)))
-lips = np.concatenate([tiny.groups["lip_upper"], tiny.groups["lip_lower"]])
 path = viz.render_faces(OUT / "09_image_fit_errors.png", list(shapes.values()), tiny.triangles,
-                       scalars=list(errors.values()), cmap="magma",
-                       clim=(0, max(float(np.percentile(e, 99.5)) for e in errors.values())),
-                       titles=["blendshape fit: error", "muscle fit: error"], zoom=1.6,
-                       scalar_title="fit from one image: distance to the truth (mm)",
-                       focus=tiny.neutral[lips].mean(axis=0), mouth=viz.mouth_loop(tiny))
+                        scalars=list(errors.values()), cmap="magma",
+                        clim=(0, max(float(np.percentile(e, 99.5)) for e in errors.values())),
+                        titles=[f"{k} fit: distance to the truth\nRMS {np.sqrt(np.mean(e ** 2)):.2f} mm, "
+                                f"max {e.max():.2f} mm" for k, e in errors.items()],
+                        scalar_title="fit from one image: distance to the truth (mm)", mouth=viz.mouth_loop(tiny))
 print("wrote", path)
+viz.show(path)
 
 # %%
 checks.save(OUT / "09_checks.json")

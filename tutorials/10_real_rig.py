@@ -54,6 +54,10 @@ ICT = Path(os.environ.get("REFERENCE_ICT", Path("..") / "shared" / "ict_face" / 
 if not ICT.is_file():
     print(f"the ICT rig is not at {ICT.resolve()}; set REFERENCE_ICT to your ict_face.npz")
     sys.exit(0)
+try:  # Step 4 meshes the flesh with TetGen, an optional extra: without it, one line says how to install it
+    volumetric.require_tetgen()
+except ImportError as missing:
+    sys.exit(f"lesson 10: {missing}")
 OUT.mkdir(parents=True, exist_ok=True)
 
 # %% [markdown]
@@ -129,6 +133,7 @@ path = viz.lip_profiles(
     OUT / "10_ict_mouth_close.png", list(shapes.values()), model.triangles, model,
     titles=[f"{n}\nlower lip: {10 * r:+.0f} mm up, {10 * a:+.0f} ahead" for n, (r, a) in where.items()])
 print(f"wrote {path}")
+viz.show(path)
 
 # %% [markdown]
 # ## Step 4: the volumetric flesh
@@ -185,16 +190,18 @@ assert np.array_equal(again.tets, anat.tets) and checks["stored flesh round trip
 # %%
 colours = np.tile([0.85, 0.8, 0.75], (len(model.neutral), 1))
 colours[up], colours[lo] = [0.85, 0.2, 0.2], [0.2, 0.3, 0.85]
-viz.render_faces(OUT / "10_ict_lips.png", [model.neutral], model.triangles, colors=colours,
-                 titles=["lips: upper red, lower blue"], zoom=2.0, tile=(520, 440),
-                 focus=model.neutral[np.concatenate([up, lo])].mean(axis=0))
-viz.render_faces(OUT / "10_ict_jaw_weights.png", [model.neutral, model.neutral], model.triangles,
-                 scalars=[model.jaw_weights, model.jaw_weights], clim=(0, 1), view=["front", "side"],
-                 titles=["jaw weights", "jaw weights, side"], scalar_title="jaw weight (0 cranium, 1 jaw)")
-path = viz.render_anatomy(OUT / "10_ict_anatomy.png", [model.neutral] * 2, model.triangles, [anat.X] * 2, anat.tets,
-                          anat.muscle_tet_lists(), anat.muscle_names, titles=["muscles in the flesh", "side"],
-                          view=["front", "side"])
-print(f"wrote {OUT / '10_ict_lips.png'}, {OUT / '10_ict_jaw_weights.png'}, {path}")
+pictures = [
+    viz.render_faces(OUT / "10_ict_lips.png", [model.neutral], model.triangles, colors=colours,
+                     titles=[f"lips: upper red ({len(up)} vertices), lower blue ({len(lo)})"], tile=(520, 440),
+                     frame=np.concatenate([up, lo]), margin=0.3),  # a close-up: the lips framed, with room
+    viz.render_faces(OUT / "10_ict_jaw_weights.png", [model.neutral, model.neutral], model.triangles,
+                     scalars=[model.jaw_weights, model.jaw_weights], clim=(0, 1), view=["front", "side"],
+                     titles=["jaw weights", "jaw weights, side"], scalar_title="jaw weight (0 cranium, 1 jaw)"),
+    viz.render_anatomy(OUT / "10_ict_anatomy.png", [model.neutral] * 2, model.triangles, [anat.X] * 2, anat.tets,
+                       anat.muscle_tet_lists(), anat.muscle_names,
+                       titles=[f"{len(anat.muscle_names)} muscles in the flesh", "side"], view=["front", "side"])]
+print("wrote", *pictures)
+viz.show(*pictures)  # inline when this runs as a notebook
 
 # %%
 checks.save(OUT / "10_checks.json")

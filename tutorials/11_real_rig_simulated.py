@@ -54,6 +54,10 @@ if STORED.is_file():
     print(f"read the rig and its flesh from {STORED}")
 elif ICT.is_file():
     print(f"{STORED} is not there (lesson 10 writes it): building the flesh now")
+    try:  # with TetGen, an optional extra: without it, one line says how to install it
+        volumetric.require_tetgen()
+    except ImportError as missing:
+        sys.exit(f"lesson 11: {missing} (or run lesson 10 first where TetGen is installed)")
     model = ict.from_ict(ICT)
     flesh = volumetric.build_volumetric(model, muscles=builder.WITH_FLOOR_OF_MOUTH)  # lesson 10's muscles
     model = io.load(io.save(STORED, {**model.arrays, **flesh.to_arrays()}))
@@ -92,8 +96,8 @@ assert res.converged
 # %% [markdown]
 # ## Step 2: the rig against the simulation
 #
-# The rig's skin $x(b, j)$ and the simulated skin, both coloured by how far apart they are.  The activations come
-# from the rig's controls (Eq. 7-9); the brightest muscle is the one the smile contracts.
+# The rig's skin $x(b, j)$ as it is, and the simulated skin coloured by its distance to the rig's.  The activations
+# come from the rig's controls (Eq. 7-9); the brightest muscle is the one the smile contracts.
 
 # %%
 acts = sim.muscles.activations(b, j)
@@ -104,13 +108,16 @@ print(f"the simulated skin is up to {gap.max():.1f} mm from the rig's (mean {gap
 checks["simulated vs rig, largest (mm)"] = gap.max()
 assert SMOKE or gap.max() > 0.5  # the simulation is not the rig
 path = viz.render_faces(OUT / "11_ict_rig_vs_simulated.png", [skin_rig, skin_sim], model.triangles,
-                        scalars=[gap, gap], clim=(0, max(gap.max(), 1e-3)), cmap="YlOrRd",
-                        titles=["the rig, x(b, j)", "simulated (Eq. 6)"], mouth=viz.mouth_loop(model),
-                        scalar_title="distance, simulated to rig (mm)")
+                        scalars=[None, gap], clim=(0, max(gap.max(), 1e-3)), cmap="YlOrRd",
+                        titles=[f"the rig, x(b, j)\n{label}",
+                                f"simulated (Eq. 6): distance to the rig\nRMS {np.sqrt(np.mean(gap ** 2)):.2f} mm, "
+                                f"max {gap.max():.2f} mm"],
+                        mouth=viz.mouth_loop(model), scalar_title="distance, simulated to rig (mm)")
 path2 = viz.render_anatomy(OUT / "11_ict_simulated.png", [skin_sim], model.triangles, [res.X], anat.tets,
-                           anat.muscle_tet_lists(), anat.muscle_names, titles=[label], view="front",
-                           activations=[acts])
+                           anat.muscle_tet_lists(), anat.muscle_names, view="front", activations=[acts],
+                           titles=[f"{label}\nmost active: {anat.muscle_names[int(np.argmax(acts))]} {acts.max():.2f}"])
 print(f"wrote {path}, {path2}")
+viz.show(path, path2)  # inline when this runs as a notebook
 
 # %% [markdown]
 # ## Step 3: how creased is the simulated skin, and a skin layer
@@ -173,9 +180,12 @@ assert res_p.converged and (SMOKE or crease_p < crease)  # the plate smooths the
 skins = [skin_sim, res_l.X[:anat.n_skin], res_p.X[:anat.n_skin]]
 path3 = viz.render_faces(OUT / "11_ict_skin_layer.png", skins, model.triangles, scalars=[gap, gap_l, gap_p],
                          clim=(0, max(gap.max(), gap_l.max(), gap_p.max(), 1e-3)), cmap="YlOrRd",
-                         titles=["one flesh", "a skin layer 30x stiffer", "the skin as a plate"],
+                         titles=[f"{name}\ncrease {10 * c:.3f} mm, max {g.max():.2f} mm" for name, c, g in
+                                 (("one flesh", crease, gap), ("a skin layer 30x stiffer", crease_l, gap_l),
+                                  ("the skin as a plate", crease_p, gap_p))],
                          mouth=viz.mouth_loop(model), scalar_title="distance, simulated to rig (mm)")
 print(f"wrote {path3}")
+viz.show(path3)
 
 # %% [markdown]
 # ## Step 5: what one muscle alone can move
@@ -215,9 +225,11 @@ assert moved.converged and err < 1e-3
 path4 = viz.render_faces(OUT / "11_ict_one_muscle.png", [res_p.X[:anat.n_skin]] * 2, model.triangles,
                          scalars=[motion[:, m], motion.max(axis=1)], clim=(0, max(motion.max(), 1e-6)),
                          cmap="viridis",
-                         titles=[f"{anat.muscle_names[m]} alone", f"largest of the {len(anat.muscle_names)}"],
+                         titles=[f"{anat.muscle_names[m]} alone\nup to {motion[:, m].max():.2f} mm",
+                                 f"largest of the {len(anat.muscle_names)}\nup to {motion.max():.2f} mm"],
                          mouth=viz.mouth_loop(model), scalar_title="skin motion per unit activation (mm)")
 print(f"wrote {path4}")
+viz.show(path4)
 
 # %% [markdown]
 # ## Step 6: pressed lips that cannot cross
@@ -272,12 +284,13 @@ def lip_distance_map(X):
 
 lower = model.triangles[np.isin(model.triangles, model.groups["lip_lower"]).all(axis=1)]
 path5 = viz.render_faces(OUT / "11_ict_lip_contact.png", [r.X[:anat.n_skin] for r in answers.values()], lower,
-                         titles=[f"{name}: {crossed[name]} crossing triangle pairs, {r.iterations} Newton steps"
+                         titles=[f"{name}\n{crossed[name]} crossing triangle pairs, {r.iterations} Newton steps"
                                  for name, r in answers.items()],
                          scalars=[lip_distance_map(r.X) for r in answers.values()], cmap="magma", clim=(0.0, 1.0),
-                         scalar_title="distance to the upper lip or the teeth (mm)", view="above",
-                         focus=answers["barrier"].X[model.groups["lip_lower"]].mean(axis=0), zoom=4.0)
+                         extend="max",  # capped at 1 mm: the triangle stands for 1 mm or more
+                         scalar_title="distance to the upper lip or the teeth (mm)", view="above")
 print(f"wrote {path5}")
+viz.show(path5)
 
 # %%
 checks.save(OUT / "11_checks.json")

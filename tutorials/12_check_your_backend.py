@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import gradcheck, oracle, render
+from reference import gradcheck, oracle, render, viz
 
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
 checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests assert them)
@@ -127,6 +127,7 @@ fig.tight_layout()
 OUT.mkdir(parents=True, exist_ok=True)
 fig.savefig(OUT / "12_oracle_check.png", dpi=100)
 print("wrote", OUT / "12_oracle_check.png")
+viz.show(OUT / "12_oracle_check.png")  # inline when this runs as a notebook
 
 # %%
 checks.save(OUT / "12_checks.json")

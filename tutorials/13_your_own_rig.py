@@ -175,16 +175,21 @@ assert all(f.report["rms_error"] * 10 < 0.5 * neutral_rms for f in fits.values()
 
 # %%
 errors = [10 * np.linalg.norm(f.x - target, axis=1) for f in fits.values()]
-top = max(float(np.percentile(e, 99.5)) for e in errors)
-lips = np.concatenate([model.groups["lip_upper"], model.groups["lip_lower"]])
-focus = model.neutral[lips].mean(axis=0)
-viz.render_faces(OUT / "13_your_rig_fits.png", [target] + [f.x for f in fits.values()], model.triangles,
-                 titles=[f"target: {HELD_OUT} (not in the rig)"] + [f"{k} fit" for k in fits], zoom=1.8, focus=focus,
-                 mouth=viz.mouth_loop(model))
-viz.render_faces(OUT / "13_your_rig_errors.png", [f.x for f in fits.values()], model.triangles, scalars=errors,
-                 cmap="magma", clim=(0, top), titles=[f"{k}: error" for k in fits], zoom=1.8, focus=focus,
-                 scalar_title="distance to the target (mm)", mouth=viz.mouth_loop(model))
-print("wrote", OUT / "13_your_rig_fits.png", "and", OUT / "13_your_rig_errors.png")
+top = max(float(np.percentile(e, 99.5)) for e in errors)  # the few worst vertices past it: the bar's triangle
+used = {"blendshapes": (int(np.sum(np.abs(fits["blendshapes"].pose.w[:K]) > experiments.ACTIVE)), K, "weights"),
+        "muscle model": (int(np.sum(setup.muscle.activations(fits["muscle model"].pose.w) > experiments.ACTIVE)),
+                         len(setup.anatomy.muscle_names), "activations")}
+named = {k: viz.fit_title(f"{k} fit", 10 * f.report["rms_error"], *used[k]) for k, f in fits.items()}
+pictures = [
+    viz.render_faces(OUT / "13_your_rig_fits.png", [target] + [f.x for f in fits.values()], model.triangles,
+                     titles=[f"target: {HELD_OUT}\n(not in the rig)"] + list(named.values()),
+                     mouth=viz.mouth_loop(model)),
+    viz.render_faces(OUT / "13_your_rig_errors.png", [f.x for f in fits.values()], model.triangles, scalars=errors,
+                     cmap="magma", clim=(0, top),
+                     titles=[f"{k}: distance to the target\nmax {e.max():.2f} mm" for k, e in zip(fits, errors)],
+                     scalar_title="distance to the target (mm)", mouth=viz.mouth_loop(model))]
+print("wrote", *pictures)
+viz.show(*pictures)  # inline when this runs as a notebook
 
 # %%
 checks.save(OUT / "13_checks.json")
