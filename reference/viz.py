@@ -593,7 +593,7 @@ def fit_title(label: str, rms_mm: float | None = None, used: int | None = None, 
               what: str = "controls", more: str | None = None) -> str:
     """A comparison tile's title with its numbers: the model on the first line, then its RMS
     error (mm) and how many of its controls it uses (``used`` of ``of`` above
-    :data:`reference.experiments.ACTIVE`), e.g. ``"muscle fit\nRMS 0.21 mm, 3/17 activations"``;
+    :data:`reference.experiments.ACTIVE`), e.g. ``"muscle fit\\nRMS 0.21 mm, 3/17 activations"``;
     ``more`` adds a third line."""
     numbers = []
     if rms_mm is not None:
