@@ -13,6 +13,24 @@ flesh it took 20 s instead of 0.14 s here (2.0 and 1.9 million factor entries).
 Right-hand sides are solved as one block.  SuiteSparse's CHOLMOD (supernodal Cholesky, through
 ``scikit-sparse``, which needs SuiteSparse installed on the system) is a third backend when it
 imports, chosen by name only: ``benchmarks/`` compares the three on the same matrices.
+
+The solver's answers do not depend on the number of threads.  PARDISO runs in MKL's conditional
+numerical reproducibility mode (``MKL_CBWR``, below), in which its factorisation and its solve of
+one right-hand side come out the same to the bit on any number of threads.  A block of
+right-hand sides needs one step more: PARDISO shares its columns out among the threads, and each
+thread solves its share in groups of :data:`RHS_GROUP` columns, the last one to three columns of
+a share with another kernel whose round-off differs.  Which columns fall in such a remainder
+then depends on the thread count (the 26 columns of the small face's ``dX/dp``: 8 + 8 + 8 + 2
+on one thread, two shares of 13 on two), and ``dX/dp`` differed at round-off between one thread
+and two.  With :data:`THREAD_INVARIANT` (the default) :meth:`SPDSolver.solve` pads a block with
+zero columns to a multiple of ``RHS_GROUP`` columns per thread, so that every column is solved
+in a whole group: the same bits on any number of threads.  The padding is at most
+``RHS_GROUP`` x threads - 1 columns of zeros per block (26 columns become 32 on two threads).
+``python benchmarks/bench_threads.py --json benchmarks/results/threads_small.json`` decided it:
+X and ``dX/dp`` of the small face in one process per thread count (``modes``: bitwise or by how
+much they differ, with the padding, without it, and without MKL's mode), the groups PARDISO
+solves in (``rhs_groups``), and the padding's cost (``padding``: dX/dp's block solve padded
+against unpadded, and the extra seconds as a share of a solve and its dX/dp).
 """
 
 from __future__ import annotations
@@ -29,9 +47,10 @@ from .errors import InputError
 # MKL's conditional numerical reproducibility: without it PARDISO's threads may add the same
 # numbers in a different order from one run to the next, and a solve on two cores gave answers
 # that differ at round-off between two processes (and, now and then, between two factorisations
-# of one matrix in one process).  "AUTO" fixes the code path for this CPU; measured here at the same
-# speed.  It has to be set before MKL starts, so before pypardiso is imported (a user who wants
-# another mode sets it first).
+# of one matrix in one process), and between one thread and two.  "AUTO" fixes the code path for
+# this CPU (bench_threads.py times it against MKL without it: mode "off").  It has to be set
+# before MKL starts, so before pypardiso is imported (a user who wants another mode sets it
+# first; an empty value turns it off).
 os.environ.setdefault("MKL_CBWR", "AUTO")
 
 try:  # the fast path, when it is installed
@@ -39,12 +58,13 @@ try:  # the fast path, when it is installed
 except ImportError:  # pragma: no cover - depends on the platform
     pypardiso = None
 
-if pypardiso is not None and "PYPARDISO_MKL_RT" not in os.environ:
+# MKL's library as pypardiso found it when it was imported (its default solver's)
+_mkl = getattr(getattr(pypardiso, "ps", None), "libmkl", None) if pypardiso is not None else None
+if _mkl is not None and "PYPARDISO_MKL_RT" not in os.environ:
     # Every new pypardiso solver looks for MKL's library again, by walking the directory tree
     # under sys.prefix: 0.5-1 s per factorisation here (a third of a Newton step on the 76k-tet
     # ICT flesh).  pypardiso reads the path from this variable first; give it the library it
     # found when it was imported.
-    _mkl = getattr(getattr(pypardiso, "ps", None), "libmkl", None)
     if getattr(_mkl, "_name", None):
         os.environ["PYPARDISO_MKL_RT"] = _mkl._name
 
@@ -64,6 +84,14 @@ BACKENDS = (("pardiso",) if pypardiso is not None else ()) + ("splu",) + (("chol
 # the small face's Newton matrix (17460 unknowns): 0.5-0.7 s and 0.14-0.19 s (0.10 s reusing the
 # analysis).  (40000 before MKL's library was found once per process, see PYPARDISO_MKL_RT above.)
 PARDISO_MIN_SIZE = 3_000
+
+# Pad PARDISO's blocks of right-hand sides to full groups per thread (the module's notes): the
+# answers are then the same on any number of threads.  False gives MKL's block unpadded (what
+# bench_threads.py compares with).
+THREAD_INVARIANT = True
+# PARDISO's solve treats a thread's columns in groups of this many; a remainder of one to three
+# columns is solved with other round-off (bench_threads.py records the groups: ``rhs_groups``).
+RHS_GROUP = 4
 
 
 class SPDSolver:
@@ -244,7 +272,7 @@ class SPDSolver:
         if self.closed:
             raise RuntimeError("SPDSolver.solve: the solver was closed (its factorisation freed)")
         if self.backend == "pardiso":
-            X = self._pardiso.solve(self._A, B)
+            X = self._pardiso_solve(B)
         elif self.backend == "cholmod":
             X = self._factor(B)  # the permuted L L^T (or L D L^T) solve, all columns as one block
         else:
@@ -252,6 +280,33 @@ class SPDSolver:
         if not np.all(np.isfinite(X)):
             raise np.linalg.LinAlgError("SPDSolver: solution is not finite (singular matrix?)")
         return X
+
+    def _pardiso_solve(self, B: np.ndarray) -> np.ndarray:
+        """PARDISO's solve of ``B``; a block of two or more columns is padded with zero columns
+        to a multiple of :data:`RHS_GROUP` per MKL thread (:data:`THREAD_INVARIANT`), so that each
+        thread's share is whole groups and no column's bits depend on the thread count.  One
+        column is never padded: PARDISO's solve of one right-hand side is the same on any number
+        of threads as it is (and padding it would multiply its cost)."""
+        columns = 1 if B.ndim == 1 else B.shape[1]
+        if columns <= 1 or not THREAD_INVARIANT:
+            return self._pardiso.solve(self._A, B)
+        group = RHS_GROUP * _mkl_threads()
+        width = -(-columns // group) * group
+        if width == columns:
+            return self._pardiso.solve(self._A, B)
+        padded = np.zeros((self.n, width), order="F")  # PARDISO's column-major layout: not copied again
+        padded[:, :columns] = B
+        return self._pardiso.solve(self._A, padded)[:, :columns]
+
+
+def _mkl_threads() -> int:
+    """The number of threads MKL gives its next call: ``MKL_NUM_THREADS`` or ``OMP_NUM_THREADS``,
+    a limit set at run time (``mkl_set_num_threads``, threadpoolctl), at most the cores unless
+    ``MKL_DYNAMIC=FALSE``; the number of cores when the MKL library does not say."""
+    get = getattr(_mkl, "MKL_Get_Max_Threads", None)
+    if get is None:  # pragma: no cover - every MKL since 10 has it
+        return os.cpu_count() or 1
+    return max(int(get()), 1)
 
 
 def _free_pardiso(solver) -> None:

@@ -5,6 +5,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
@@ -43,6 +44,25 @@ def test_scale_benchmark_runs_on_the_tiny_face(tmp_path, capsys):
     assert "render of a" in out and "-vertex" in out
     saved = json.loads(out_json.read_text())
     assert len(saved["rows"]) == 1 and len(saved["renders"]) == 1 and saved["machine"]["cpus"] >= 1
+
+
+@pytest.mark.slow  # two processes, about 15 s here; tests/test_linalg.py checks the bits on its own
+def test_threads_benchmark_runs_on_the_tiny_face(tmp_path):
+    import json
+
+    out_json = tmp_path / "threads.json"
+    result = _load("bench_threads").main(["--model", "tiny", "--rounds", "1", "--repeats", "1", "--modes",
+                                          "invariant,cnr", "--json", str(out_json)])
+    assert result["backend"] == "pardiso" and result["threads"] == [1, 2] and result["columns"] == 26
+    across = result["modes"]["invariant"]["across_threads"]["1-2"]
+    assert across["dX_dp"]["bitwise"] and across["X"]["bitwise"] and across["dX_dp"]["max_abs"] == 0.0
+    # unpadded, the 26 columns' shares of 13 on two threads end in a remainder solved otherwise
+    unpadded = result["modes"]["cnr"]["across_threads"]["1-2"]["dX_dp"]
+    assert not unpadded["bitwise"] and 0 < unpadded["max_rel"] < 1e-12
+    assert result["rhs_groups"]["4"] == "====" and result["rhs_groups"]["5"] == "====x"
+    assert result["ratio"]["cnr"]["2"]["paired"] and result["ratio"]["cnr"]["2"]["jacobian_s"] > 0
+    saved = json.loads(out_json.read_text())
+    assert saved["modes"].keys() == {"invariant", "cnr"} and "same_threads" not in saved["modes"]["cnr"]
 
 
 def test_scale_benchmark_fits_growth_exponents():

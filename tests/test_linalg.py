@@ -2,12 +2,18 @@
 choice, and its lifetime (PARDISO's factors are freed when a solver is dropped)."""
 
 import gc
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from reference.linalg import BACKENDS, SPDSolver
+from reference.linalg import BACKENDS, RHS_GROUP, SPDSolver
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _laplacian_3d(n: int) -> sp.csr_matrix:
@@ -207,3 +213,40 @@ def test_a_definite_solver_refuses_an_indefinite_matrix():
         SPDSolver(A, "pardiso", definite=True)
     assert SPDSolver(A, "pardiso").mtype == -2  # without it: the indefinite factorisation
     assert SPDSolver(_laplacian_3d(8), "pardiso", definite=True).mtype == 2
+
+
+_THREADS_SCRIPT = """
+import hashlib
+import numpy as np
+from reference import io, linalg, quasistatics as qs, sensitivities as sens
+sim = qs.MuscleSimulation.from_model(io.load_default("tiny"))
+b, j = sim.rig.weights(AU12_L=0.8, AU12_R=0.8, AU24=1.0, AU18=0.2), np.array([0.03, 0, 0, 0, 0, 0])
+res = sim.solve(b, j, tol=1e-9)
+S = sens.Sensitivity(sim, res, b, j)
+D = S.dX_dp()
+digest = lambda a: hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+print(S.solver.backend, linalg._mkl_threads(), D.shape[1], digest(res.X), digest(D))
+"""
+
+
+@pytest.mark.skipif("pardiso" not in BACKENDS, reason="pypardiso is not installed")
+def test_one_thread_and_two_give_the_same_bits():
+    """The tiny face's quasistatic answer and its dX/dp, in two processes on one and on two
+    threads (MKL_DYNAMIC=FALSE: two even on one core), are the same bytes.  Its 26 columns are
+    two shares of 13 on two threads, not whole groups of RHS_GROUP: unpadded, dX/dp differed."""
+    procs = {}
+    for threads in (1, 2):
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads),
+                   OPENBLAS_NUM_THREADS=str(threads), MKL_DYNAMIC="FALSE")
+        procs[threads] = subprocess.Popen([sys.executable, "-c", _THREADS_SCRIPT], env=env, cwd=REPO,
+                                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    runs = {}
+    for threads, proc in procs.items():
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err
+        runs[threads] = out.split()
+    (backend1, threads1, columns, X1, D1), (backend2, threads2, _, X2, D2) = runs[1], runs[2]
+    assert backend1 == backend2 == "pardiso" and (threads1, threads2) == ("1", "2")  # what was asked for
+    assert (int(columns) // 2) % RHS_GROUP != 0  # a share that is not whole groups: the case padded
+    assert X1 == X2, "the quasistatic answer differs between one thread and two"
+    assert D1 == D2, "dX/dp differs between one thread and two"
