@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from reference import cli, io, oracle
+from reference.errors import InputError
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_BACKEND = HERE.parent / "backends" / "reference_backend.py"
@@ -64,8 +65,11 @@ def main(argv=None):
     p.add_argument("--json", default=None, type=cli.writable_output,
                    help="write the times, the ratio and the slowest cases here")
     args = p.parse_args(argv)
-    module = oracle.load_backend(args.backend)  # both refused in one line (their InputError's) before the work
-    oracle.select(args.cases)
+    try:  # a backend that does not load is a bad flag, refused before the work
+        module = oracle.load_backend(args.backend)
+    except InputError as err:
+        p.error(str(err))
+    oracle.select(args.cases)  # an unknown case is refused in one line (by cli.run) once the cases are built
     runs = {"in_process": [], "harnessed": []}
     cpu = {"in_process": [], "harnessed": []}
     rows = {}

@@ -12,7 +12,7 @@ import tempfile
 import pytest
 from test_benchmarks import _load
 
-from reference import builder, cli, experiments, heldout, ict, io, volumetric
+from reference import builder, cli, experiments, heldout, ict, io, oracle, volumetric
 from reference.errors import InputError
 
 
@@ -34,7 +34,7 @@ def no_work(monkeypatch):
 
     for module, names in ((io, ("load", "load_default")), (heldout, ("make_heldout",)), (ict, ("from_ict",)),
                           (builder, ("build",)), (volumetric, ("build_volumetric",)),
-                          (experiments, ("make_setup",)), (make_face, ("make_face",))):
+                          (experiments, ("make_setup",)), (make_face, ("make_face",)), (oracle, ("check",))):
         for name in names:
             monkeypatch.setattr(module, name, _work(f"{module.__name__}.{name}"))
 
@@ -152,6 +152,9 @@ CASES = [  # (script, argv, phrase)
     ("bench_scale", lambda p: ["--tracks", "edge"], "--tracks: invalid choice"),
     ("bench_scale", lambda p: ["--json", j(p.unwritable, "scale.json")], "--json: cannot write into"),
     ("report", lambda p: ["--out", "x"], "unrecognized arguments: --out x"),
+    ("bench_oracle", lambda p: ["--repeat", "0"], "--repeat: expected an integer > 0"),
+    ("bench_oracle", lambda p: ["--backend", j(p.tmp, "missing.py")], "--backend: no file"),
+    ("bench_oracle", lambda p: ["--json", j(p.unwritable, "o.json")], "--json: cannot write into"),
 ]
 
 
@@ -183,6 +186,7 @@ GOOD = [  # flags that pass: the script goes on to its work (the rows above are 
     ("bench_scale", lambda p: ["--columns", "15", "--shapes", "20", "--in-process", "--json", j(p.tmp, "s.json")]),
     ("bench_scale", lambda p: ["--sizes", "30k", "--shapes", "20", "--json", j(p.tmp, "s.json")]),
     ("report", lambda p: []),
+    ("bench_oracle", lambda p: ["--cases", "rig_*", "--repeat", "1", "--json", j(p.tmp, "o.json")]),
 ]
 
 
