@@ -1,7 +1,8 @@
-"""Command line: ``python -m reference demo | info | build | oracle | performance | capture``.
+"""Command line: ``python -m reference demo | info | build | oracle | performance | capture | capture-report``.
 
-``performance`` and ``capture`` make a sequence folder from a rig and capture one, frame by frame
-(:mod:`reference.performance`, :mod:`reference.capture`; their flags and bodies live there).
+``performance`` and ``capture`` make a sequence folder from a rig and capture one, frame by frame;
+``capture-report`` draws a capture (:mod:`reference.performance`, :mod:`reference.capture`,
+:mod:`reference.capture_viz`; their flags and bodies live there).
 
 ``demo``
           loads the embedded default model (or any model file, or the ICT rig), evaluates the
@@ -412,8 +413,9 @@ def ict_run(args) -> int:
     # a close-up of the mouth region the fits are judged on: the fits above, their errors below
     errors = [10 * np.linalg.norm(r.x - target, axis=1) for r in fitted]
     top = max(np.percentile(e, 99.5) for e in errors)  # the few worst vertices past it: the bar's triangle
-    paths.append(viz.render_faces(out / "ict_fit.png", [target] + [r.x for r in fitted] + [None] + [r.x for r in fitted],
-                                  tri, scalars=[None] * (len(fitted) + 2) + errors, cmap="magma", clim=(0, top),
+    shown = [r.x for r in fitted]
+    paths.append(viz.render_faces(out / "ict_fit.png", [target] + shown + [None] + shown, tri,
+                                  scalars=[None] * (len(fitted) + 2) + errors, cmap="magma", clim=(0, top),
                                   scalar_title="distance to the target (mm)", columns=len(fitted) + 1,
                                   titles=[f"target: {args.target} {args.strength:g}\n(held out of the rig)"]
                                   + [named[r.model] for r in fitted] + [None]
@@ -590,7 +592,7 @@ def main(argv=None) -> int:
                    help="seconds the backend has for each case, in its own process (default "
                         "reference.oracle.TIMEOUT)")
     p.set_defaults(func=oracle_command)
-    from . import capture, performance
+    from . import capture, capture_viz, performance
 
     p = sub.add_parser("performance", help="make a sequence to capture from a rig: plates, curves, truth")
     performance.add_arguments(p)
@@ -598,6 +600,10 @@ def main(argv=None) -> int:
     p = sub.add_parser("capture", help="capture a sequence frame by frame (Eq. 14, then Eq. 15-16 per frame)")
     capture.add_arguments(p)
     p.set_defaults(func=capture.command)
+    p = sub.add_parser("capture-report", help="a capture's pictures, video, meshes per frame and tables (one "
+                       "or two face models)")
+    capture_viz.add_arguments(p)
+    p.set_defaults(func=capture_viz.command)
     args = parser.parse_args(argv)
     log_progress()  # the steps (numbered here) and the library's progress lines, on stdout
     return cli.call(args.func, args)  # a refusal, a file system error, a missing extra: one line, status 2

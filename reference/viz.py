@@ -93,7 +93,8 @@ def frame_camera(points, view: str = "front", aspect: float = 1.0, focus=None, m
     if focus is None:
         a, b = P @ right, P @ up
         centre = P.mean(axis=0)
-        centre = centre + right * ((a.max() + a.min()) / 2 - centre @ right) + up * ((b.max() + b.min()) / 2 - centre @ up)
+        centre = (centre + right * ((a.max() + a.min()) / 2 - centre @ right)
+                  + up * ((b.max() + b.min()) / 2 - centre @ up))
     else:
         centre = np.asarray(focus, dtype=float)
     q = P - centre

@@ -42,6 +42,10 @@ def test_image_experiment(setup):
     # on this target (made by the muscle model) the muscle fit ends closer in the image and in 3D
     assert out.table["muscle", "shading"]["image_rms"] < out.table["blendshape", "shading"]["image_rms"]
     assert out.table["muscle", "shading"]["posed_rms"] < out.table["blendshape", "shading"]["posed_rms"]
+    # the pictures' titles carry each fit's numbers: its shape error and the controls it uses
+    row, titles = out.table["muscle", "shading"], ex.image_titles(out)
+    assert 0 < row["nonzero"] <= row["of"] == setup.simulation.muscles.n_muscles
+    assert f"RMS {10 * row['shape_rms']:.2f} mm, {row['nonzero']}/{row['of']} activations" in titles["muscle", "shading"]
 
 
 def test_setup_of_a_surface_only_model_builds_its_anatomy(tiny):

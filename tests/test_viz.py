@@ -131,7 +131,8 @@ def test_fit_titles_carry_their_numbers():
     table = {"target": {"rms_error": 0.0, "nonzero": 2, "of": 20},
              "blendshape": {"rms_error": 0.0421, "nonzero": 14, "of": 20},
              "muscle": {"rms_error": 0.0213, "nonzero": 3, "of": 17}}
-    fits = {"blendshape": SimpleNamespace(report={"max_error": 0.15}), "muscle": SimpleNamespace(report={"max_error": 0.09})}
+    fits = {"blendshape": SimpleNamespace(report={"max_error": 0.15}),
+            "muscle": SimpleNamespace(report={"max_error": 0.09})}
     titles = experiments.pucker_titles(SimpleNamespace(table=table, fits=fits))
     assert "RMS 0.42 mm, 14/20 weights" in titles["blendshape"]
     assert "RMS 0.21 mm, 3/17 activations" in titles["muscle"]

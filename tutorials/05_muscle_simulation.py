@@ -179,7 +179,7 @@ path3 = viz.render_faces(OUT / "05_lip_contact.png", [results["lips pressed"].X[
                                         f"barrier\n{crossed['barrier']} crossing triangle pairs"],
                          scalars=[lip_distance_map(results["lips pressed"].X), lip_distance_map(res_b.X)],
                          cmap="magma", clim=(0.0, 1.0), extend="max",  # capped at 1 mm: the triangle, 1 mm or more
-                         scalar_title="distance to the upper lip (mm)", view="above")
+                         scalar_title="distance to the upper lip (mm)", view="above", tile=(480, 320))
 print("wrote", path3)
 viz.show(path3)  # inline when this runs as a notebook
 
@@ -194,7 +194,8 @@ viz.show(path3)  # inline when this runs as a notebook
 skins = [results[n].X[:anat.n_skin] for n in poses]
 apart = 10 * np.linalg.norm(res_s.X[:anat.n_skin] - skins[1], axis=1)  # mm, without pairs vs with
 path = viz.render_faces(OUT / "05_simulated.png", skins + [res_s.X[:anat.n_skin]], model.triangles, model.albedo,
-                        scalars=[None, None, apart], cmap="magma", scalar_title="distance to the paired answer (mm)",
+                        scalars=[None, None, apart], clim=(0, apart.max()), cmap="magma",
+                        scalar_title="distance to the paired answer (mm)",
                         titles=[f"{n}\n{results[n].iterations} Newton steps" for n in poses]
                         + [f"lips pressed, no pairs: distance to pairs\nRMS {np.sqrt(np.mean(apart ** 2)):.3f} mm, "
                            f"max {apart.max():.2f} mm"], mouth=viz.mouth_loop(model))

@@ -90,9 +90,11 @@ assert table["muscle"]["nonzero"] < table["blendshape"]["nonzero"]
 K = setup.rig.n_shapes
 named = experiments.pucker_titles(pucker)  # each fit's RMS error and how many controls it uses
 path = viz.bar_charts(OUT / "08_pucker_controls.png",
-                      [dict(zip(viz.control_labels(setup.rig.names, setup.model), pucker.fits["blendshape"].pose.w[:K])),
+                      [dict(zip(viz.control_labels(setup.rig.names, setup.model),
+                                pucker.fits["blendshape"].pose.w[:K])),
                        dict(zip(setup.simulation.muscles.names, pucker.activations))],
-                      [named["blendshape"].replace("fit", "fit: weights"), named["muscle"].replace("fit", "fit: activations")],
+                      [named["blendshape"].replace("fit", "fit: weights"),
+                       named["muscle"].replace("fit", "fit: activations")],
                       threshold=experiments.ACTIVE, ylabel=["blendshape weight", "muscle activation"])
 print("wrote", path)
 viz.show(path)  # inline when this runs as a notebook

@@ -193,7 +193,7 @@ colours[up], colours[lo] = [0.85, 0.2, 0.2], [0.2, 0.3, 0.85]
 pictures = [
     viz.render_faces(OUT / "10_ict_lips.png", [model.neutral], model.triangles, colors=colours,
                      titles=[f"lips: upper red ({len(up)} vertices), lower blue ({len(lo)})"], tile=(520, 440),
-                     frame=np.concatenate([up, lo]), margin=0.3),  # a close-up: the lips framed, with room
+                     frame=np.concatenate([up, lo]), margin=1.0),  # a close-up: the lips, as wide again around
     viz.render_faces(OUT / "10_ict_jaw_weights.png", [model.neutral, model.neutral], model.triangles,
                      scalars=[model.jaw_weights, model.jaw_weights], clim=(0, 1), view=["front", "side"],
                      titles=["jaw weights", "jaw weights, side"], scalar_title="jaw weight (0 cranium, 1 jaw)"),

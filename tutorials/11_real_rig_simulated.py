@@ -288,7 +288,7 @@ path5 = viz.render_faces(OUT / "11_ict_lip_contact.png", [r.X[:anat.n_skin] for 
                                  for name, r in answers.items()],
                          scalars=[lip_distance_map(r.X) for r in answers.values()], cmap="magma", clim=(0.0, 1.0),
                          extend="max",  # capped at 1 mm: the triangle stands for 1 mm or more
-                         scalar_title="distance to the upper lip or the teeth (mm)", view="above")
+                         scalar_title="distance to the upper lip or the teeth (mm)", view="above", tile=(480, 320))
 print(f"wrote {path5}")
 viz.show(path5)
 

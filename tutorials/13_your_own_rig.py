@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from reference import builder, experiments, fitting, gradcheck, io, viz
+from reference import builder, experiments, fitting, gradcheck, heldout, io, viz
 from reference.anatomy import Anatomy
 
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
@@ -179,14 +179,16 @@ top = max(float(np.percentile(e, 99.5)) for e in errors)  # the few worst vertic
 used = {"blendshapes": (int(np.sum(np.abs(fits["blendshapes"].pose.w[:K]) > experiments.ACTIVE)), K, "weights"),
         "muscle model": (int(np.sum(setup.muscle.activations(fits["muscle model"].pose.w) > experiments.ACTIVE)),
                          len(setup.anatomy.muscle_names), "activations")}
+mouth = heldout.mouth_region(model)  # the skin within 2 cm of the lips
 named = {k: viz.fit_title(f"{k} fit", 10 * f.report["rms_error"], *used[k]) for k, f in fits.items()}
 pictures = [
     viz.render_faces(OUT / "13_your_rig_fits.png", [target] + [f.x for f in fits.values()], model.triangles,
                      titles=[f"target: {HELD_OUT}\n(not in the rig)"] + list(named.values()),
-                     mouth=viz.mouth_loop(model)),
+                     frame=mouth, mouth=viz.mouth_loop(model)),  # a close-up of the mouth, where they differ
     viz.render_faces(OUT / "13_your_rig_errors.png", [f.x for f in fits.values()], model.triangles, scalars=errors,
                      cmap="magma", clim=(0, top),
-                     titles=[f"{k}: distance to the target\nmax {e.max():.2f} mm" for k, e in zip(fits, errors)],
+                     titles=[f"{k}: distance to the target\nRMS {np.sqrt(np.mean(e ** 2)):.2f} mm, max {e.max():.2f} mm"
+                             for k, e in zip(fits, errors)],
                      scalar_title="distance to the target (mm)", mouth=viz.mouth_loop(model))]
 print("wrote", *pictures)
 viz.show(*pictures)  # inline when this runs as a notebook
