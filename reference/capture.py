@@ -80,7 +80,7 @@ from .rig import Rig
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
 __all__ = ["FORMAT", "VERSION", "FaceSpec", "CaptureResult", "capture", "worker_face", "read_frames",
-           "summarise", "format_summary", "parse_frames", "USED"]
+           "summarise", "format_summary", "parse_frames", "rig_model", "sequence_digest", "USED"]
 
 FORMAT = "reference-capture"
 VERSION = 1
@@ -270,6 +270,17 @@ def _fit_frame(ctx, k: int, face, start, w_previous) -> tuple[dict, dict]:
     return record, arrays
 
 
+def _process() -> dict:
+    """The process that fitted a frame: its id and its peak resident memory so far (MB; the
+    kernel's high-water mark, ``getrusage``), what a worker of a cluster needs."""
+    try:
+        import resource
+    except ImportError:  # a platform without it
+        return {"pid": os.getpid()}
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+    return {"pid": os.getpid(), "peak_rss_mb": peak / (2 ** 20 if sys.platform == "darwin" else 2 ** 10)}
+
+
 def _frame_paths(out: Path, name: str) -> tuple[Path, Path]:
     return out / "frames" / f"{name}.json", out / "frames" / f"{name}.npz"
 
@@ -383,7 +394,8 @@ def _chunk(job: dict, on_frame) -> list[dict]:
             log.warning(f"capture: frame {name} failed: {record['message']}")
             carried = False  # the face's state is wherever the failure left it
         else:
-            record.update(status="done", message="", seconds=time.perf_counter() - t0, **fields)
+            record.update(status="done", message="", seconds=time.perf_counter() - t0, **fields,
+                          process=_process())
             _save_frame(out, name, record, arrays)
             previous = fitting.Pose(arrays["w"].copy(), arrays["theta"].copy(), arrays["t"].copy())
             previous_name, carried = name, True
@@ -557,21 +569,33 @@ def _dask(jobs: list, n_workers: int, scheduler: str) -> None:
 def _settings(seq, spec: FaceSpec, frames: list, chunks: int, temporal: float, geometry: bool, targets,
               iterations: dict, bounded: bool, lam_curves: float, lam_shading_curves: float,
               lam_prior: float) -> dict:
-    digest = hashlib.sha256((seq.path / "sequence.json").read_bytes()).hexdigest()[:16]
-    return {"sequence": digest, "face": spec.kind, "rig": spec.rig, "hold_out": list(spec.hold_out),
+    return {"sequence": sequence_digest(seq), "face": spec.kind, "rig": spec.rig, "hold_out": list(spec.hold_out),
             "frames": [seq.frames[i] for i in frames], "chunks": chunks, "temporal": temporal,
             "geometry": geometry, "targets": None if targets is None else str(Path(targets).resolve()),
             "iterations": iterations, "bounded": bounded, "lam_curves": lam_curves,
             "lam_shading_curves": lam_shading_curves, "lam_prior": lam_prior}
 
 
+def sequence_digest(seq) -> str:
+    """The hash of a sequence's ``sequence.json`` (its frames, camera, rig): a capture's settings
+    name the sequence they fitted by it."""
+    return hashlib.sha256((Path(seq.path) / "sequence.json").read_bytes()).hexdigest()[:16]
+
+
+def rig_model(settings: dict) -> io.FaceModel:
+    """The rig's model a capture of these settings (``capture.json``'s) fitted with: read once per
+    process (the ICT rig built without the held-out expressions)."""
+    return _load_model(FaceSpec(settings["face"], settings["rig"], tuple(settings.get("hold_out", ()))))
+
+
 def _hash(settings: dict) -> str:
     return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _prepare(out: Path, settings: dict, digest: str, restart: bool) -> None:
+def _prepare(out: Path, settings: dict, digest: str, restart: bool, sequence: Path) -> None:
     """Refuse a folder that holds another run's capture (unless ``restart``, which clears it);
-    write this run's ``capture.json``."""
+    write this run's ``capture.json`` (the settings, their hash, and where the sequence was read:
+    :mod:`reference.capture_viz` finds the plates there)."""
     meta_path = out / "capture.json"
     if meta_path.is_file():
         try:
@@ -589,14 +613,19 @@ def _prepare(out: Path, settings: dict, digest: str, restart: bool) -> None:
             for name in ("light.npz", "summary.json", "summary.txt"):
                 (out / name).unlink(missing_ok=True)
     io.write_atomic(meta_path, json.dumps({"format": FORMAT, "version": VERSION, "hash": digest,
+                                           "sequence_path": str(Path(sequence).resolve()),
                                            "settings": settings}, indent=1))
     (out / "frames").mkdir(parents=True, exist_ok=True)
 
 
-def _light(seq, model, out: Path, lam_albedo: float) -> dict:
+def _light(seq, model, out: Path, lam_albedo: float, threads: int | None = None) -> dict:
     """Eq. 14 on the neutral plate (the model's neutral shape), from a grey albedo and a flat light;
     the background is the plate's border (the median of its outermost pixels).  Kept in
-    ``light.npz`` so that a rerun fits its frames under the very same light."""
+    ``light.npz`` so that a rerun fits its frames under the very same light.  ``threads`` caps the
+    BLAS threads of its dense least squares (27 columns, a row per covered pixel and colour): on
+    two busy cores the tiny face's 40 alternations took 13 s uncapped and 4 s with one thread."""
+    from contextlib import nullcontext
+
     path = out / "light.npz"
     if path.is_file():
         with np.load(path) as z:
@@ -608,7 +637,13 @@ def _light(seq, model, out: Path, lam_albedo: float) -> dict:
     flat = np.zeros((9, 3))
     flat[0] = 0.8 / render.SH_CONSTANTS[0]
     grey = np.full((len(model.neutral), 3), 0.6)
-    fit = fitting.fit_light_albedo(renderer, model.neutral, plate, grey, flat, lam=lam_albedo)
+    limit = nullcontext()
+    if threads:
+        from threadpoolctl import threadpool_limits
+
+        limit = threadpool_limits(limits=threads)
+    with limit:
+        fit = fitting.fit_light_albedo(renderer, model.neutral, plate, grey, flat, lam=lam_albedo)
     light = {"albedo": fit["albedo"], "gamma": fit["gamma"], "background": background, "rms": np.array(fit["rms"])}
     with io.atomic_open(path) as fh:
         np.savez(fh, **light)
@@ -644,10 +679,10 @@ def capture(sequence, face: str = "blendshape", out="capture", rig: str | None =
     bounded : weights in [0, 1] and the jaw in the rig's range
     lam_curves, lam_shading_curves, lam_prior : the weights of Eq. 15 (``lam``) and Eq. 16
         (:func:`reference.fitting.fit_shading`'s ``lam_curves``, ``lam_prior``)
-    threads : BLAS / MKL threads per worker (default: the cores over the workers; in this process,
-        no cap).  On a machine that other work shares, fewer threads than cores avoid the threads'
-        contention: the tiny face's shading fit took 12 s with two OpenBLAS threads on two busy
-        cores and 2.7 s with one.
+    threads : BLAS / MKL threads per worker and of Eq. 14's solve (default: the cores over the
+        workers; in this process, no cap).  On a machine that other work shares, fewer threads
+        than cores avoid the threads' contention: the tiny face's shading fit took 12 s with two
+        OpenBLAS threads on two busy cores and 2.7 s with one.
     """
     if face not in KINDS:
         raise InputError(f"face: expected one of {', '.join(KINDS)}, got {face!r}")
@@ -682,14 +717,14 @@ def capture(sequence, face: str = "blendshape", out="capture", rig: str | None =
     digest = _hash(settings)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _prepare(out, settings, digest, restart)
+    _prepare(out, settings, digest, restart, seq.path)
     if targets is not None:  # every target there and of the model's size, before any fit
         for i in chosen:
             v = _read_mesh(Path(targets), seq.frames[i])
             if v.shape != model.neutral.shape:
                 raise InputError(f"{targets}: the mesh of frame {seq.frames[i]!r} has {len(v)} vertices, the "
                                  f"model {len(model.neutral)}")
-    light = None if geometry else _light(seq, model, out, lam_albedo)
+    light = None if geometry else _light(seq, model, out, lam_albedo, threads)
     names = [seq.frames[i] for i in chosen]
     pieces = [list(p) for p in np.array_split(np.array(names), chunks) if len(p)]
     jobs_list = [{"face": spec, "sequence": seq, "out": str(out), "names": [str(n) for n in piece], "chunk": c,

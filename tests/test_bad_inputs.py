@@ -412,6 +412,8 @@ CLI_CASES = [
                                                str(t / "c")], "no sequence folder"),
     ("capture with an unknown rig", lambda t: ["capture", str(t / "none"), "--model", "blendshape", "--out",
                                                str(t / "c"), "--rig", "bogus"], "rig: expected"),
+    ("capture-report of a folder without a capture", lambda t: ["capture-report", str(t), "--out", str(t / "r")],
+     "capture.json: missing"),
 ]
 
 

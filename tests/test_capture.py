@@ -1,5 +1,10 @@
 """A performance made from the tiny face, and its capture: the folder format and its refusals, the
-capture's answer against the truth, workers, resume, a killed run, a failing frame, Dask."""
+capture's answer against the truth, workers, resume, a killed run, a failing frame, Dask; what
+the artist looks at (reference.capture_viz: pictures, video, meshes, tables).
+
+One serial run (the module's fixture) is the reference of the others; each other run starts from
+its light and albedo (Eq. 14, the same for every run of this sequence: ``light.npz`` is read
+back when present), so that a test pays only for the frames it fits."""
 
 import json
 import os
@@ -13,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from reference import capture, fitting, performance
+from reference import capture, capture_viz, fitting, performance
 from reference.errors import InputError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -32,6 +37,21 @@ def seq(tmp_path_factory):
 def serial(seq, tmp_path_factory):
     """The reference run: this process, two chunks, one BLAS thread (as each of two workers)."""
     return capture.capture(seq.path, "blendshape", tmp_path_factory.mktemp("cap") / "serial", threads=1, **OPTIONS)
+
+
+@pytest.fixture(scope="module")
+def parallel(serial, seq, tmp_path_factory):
+    """The same capture on two joblib workers (loky processes)."""
+    out = seeded(serial, tmp_path_factory.mktemp("cap") / "parallel")
+    return capture.capture(seq.path, "blendshape", out, jobs=2, **OPTIONS)
+
+
+def seeded(serial, out: Path) -> Path:
+    """A fresh capture folder holding the serial run's Eq. 14 (light, albedo), which a capture
+    reads back instead of solving it again."""
+    out.mkdir(parents=True)
+    shutil.copy(serial.out / "light.npz", out / "light.npz")
+    return out
 
 
 def controls(out) -> np.ndarray:
@@ -131,10 +151,13 @@ def test_capture_beats_the_neutral_and_records_every_frame(serial, seq):
     assert "mouth RMS: median" in (serial.out / "summary.txt").read_text()
 
 
-def test_two_joblib_workers_give_the_serial_answer(serial, seq, tmp_path):
-    par = capture.capture(seq.path, "blendshape", tmp_path / "par", jobs=2, **OPTIONS)
-    assert np.abs(controls(par.out) - controls(serial.out)).max() < 1e-10
-    assert [r["start"] for r in par.records] == [r["start"] for r in serial.records]
+def test_two_joblib_workers_give_the_serial_answer(serial, parallel):
+    assert np.abs(controls(parallel.out) - controls(serial.out)).max() < 1e-10
+    assert [r["start"] for r in parallel.records] == [r["start"] for r in serial.records]
+    # two worker processes fitted them, each recording its peak memory
+    pids = {r["chunk"]: r["process"]["pid"] for r in parallel.records}
+    assert len(set(pids.values())) == 2 and os.getpid() not in pids.values()
+    assert all(r["process"]["peak_rss_mb"] > 10 for r in parallel.records)
 
 
 def test_a_rerun_fits_only_the_missing_frame(serial, seq, tmp_path, monkeypatch):
@@ -157,11 +180,12 @@ def test_other_settings_are_refused_and_restart_replaces(serial, seq, tmp_path):
     with pytest.raises(InputError, match=r"capture.json: this folder holds a capture with other settings "
                                          r"\(differing in temporal\)"):
         capture.capture(seq.path, "blendshape", out, temporal=0.5, **OPTIONS)
-    one = capture.capture(seq.path, "blendshape", out, frames="0", restart=True, iterations=ITER, threads=1)
+    one = capture.capture(seq.path, "blendshape", out, frames="0", restart=True, geometry=True)
     assert len(one.records) == 1 and sorted(p.name for p in (out / "frames").iterdir()) == ["0000.json", "0000.npz"]
+    assert not (out / "light.npz").exists()  # the image capture's light went with it
 
 
-def test_a_failing_frame_is_recorded_and_the_others_go_on(seq, tmp_path, monkeypatch):
+def test_a_failing_frame_is_recorded_and_the_others_go_on(serial, seq, tmp_path, monkeypatch):
     calls = []
     fit_shading = fitting.fit_shading
 
@@ -172,18 +196,26 @@ def test_a_failing_frame_is_recorded_and_the_others_go_on(seq, tmp_path, monkeyp
         return fit_shading(*a, **k)
 
     monkeypatch.setattr(fitting, "fit_shading", flaky)
-    res = capture.capture(seq.path, "blendshape", tmp_path / "flaky", frames="0-2", iterations=ITER, threads=1)
+    res = capture.capture(seq.path, "blendshape", seeded(serial, tmp_path / "flaky"), frames="0-2", iterations=ITER,
+                          threads=1)
     status = [r["status"] for r in res.records]
     assert status == ["done", "failed", "done"]
     assert res.records[1]["message"] == "FloatingPointError: the renderer met a NaN"
     assert res.records[2]["start"] == "warm from 0000"  # from the last good frame
     assert res.summary["failed"] == ["0001"] and "failed" in (tmp_path / "flaky" / "summary.txt").read_text()
     assert not (tmp_path / "flaky" / "frames" / "0001.npz").exists()
+    # drawn and tabled all the same: the failed frame's tiles blank, its row says why
+    run = capture_viz.load_run(res.out)
+    sheet = capture_viz.contact_sheet(tmp_path / "sheet.png", run, frames=["0000", "0001"])
+    assert drawn_fraction(sheet) > 0.2
+    rows = capture_viz.frame_table(run)
+    assert [r["status"] for r in rows] == status and rows[1]["message"] == res.records[1]["message"]
+    assert rows[1]["mouth_rms_mm"] is None and rows[2]["mouth_rms_mm"] > 0
 
 
-def test_the_temporal_term_is_reported_when_on(seq, tmp_path):
-    res = capture.capture(seq.path, "blendshape", tmp_path / "temporal", frames="0-1", temporal=2.0, iterations=ITER,
-                          threads=1)
+def test_the_temporal_term_is_reported_when_on(serial, seq, tmp_path):
+    res = capture.capture(seq.path, "blendshape", seeded(serial, tmp_path / "temporal"), frames="0-1", temporal=2.0,
+                          iterations=ITER, threads=1)
     first, second = res.records
     assert "temporal" not in first  # a cold frame has no frame before it
     w0, w1 = np.array(first["w"]), np.array(second["w"])
@@ -210,10 +242,11 @@ def _wait_for(path: Path, proc, seconds: float) -> None:
         time.sleep(0.1)
 
 
-def test_a_killed_run_is_finished_by_a_rerun(serial, seq, tmp_path):
+def test_a_killed_run_is_finished_by_a_rerun(serial, parallel, seq, tmp_path):
     """kill -9 of the capture's process group (the command and its workers) once a frame is
-    written; a rerun into the same folder completes it, and equals the clean run."""
-    out = tmp_path / "killed"
+    written; a rerun into the same folder completes it, and equals the clean run.  (The rerun's
+    two workers are the pool the parallel run left, its faces built.)"""
+    out = seeded(serial, tmp_path / "killed")
     argv = [sys.executable, "-m", "reference", "capture", str(seq.path), "--model", "blendshape", "--out", str(out),
             "--chunks", "2", "--jobs", "2", "--iterations", "5"]
     proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
@@ -226,9 +259,91 @@ def test_a_killed_run_is_finished_by_a_rerun(serial, seq, tmp_path):
         proc.stderr.close()
     done = sorted(p.name for p in (out / "frames").glob("*.json"))
     assert "0000.json" in done
-    again = capture.capture(seq.path, "blendshape", out, threads=1, **OPTIONS)
+    again = capture.capture(seq.path, "blendshape", out, jobs=2, **OPTIONS)
     assert [r["status"] for r in again.records] == ["done"] * FRAMES
     assert np.abs(controls(out) - controls(serial.out)).max() < 1e-10
+
+
+def drawn_fraction(png) -> float:
+    """The share of a picture's pixels that are not white (a blank picture: 0)."""
+    from PIL import Image
+
+    with Image.open(png) as im:
+        rgb = np.asarray(im.convert("RGB"), dtype=float)
+    return float(np.mean(np.abs(rgb - 255).sum(axis=2) > 30))
+
+
+def _number(text):
+    return None if text == "" else float(text)
+
+
+def test_the_report_draws_both_captures_and_tables_their_records(serial, parallel, seq, tmp_path):
+    """capture-report on two captures of the sequence: every picture drawn, the tables the
+    frames' records, the video a picture per frame, a mesh per frame and model for Blender."""
+    import csv
+
+    from reference.__main__ import main
+
+    out = tmp_path / "report"
+    assert main(["capture-report", str(serial.out), "--compare", str(parallel.out), "--out", str(out),
+                 "--meshes", "obj"]) == 0
+    for png in ("contact_sheet.png", "heat_maps.png"):
+        assert drawn_fraction(out / png) > 0.1, png
+    runs = capture_viz._runs([capture_viz.load_run(serial.out), capture_viz.load_run(parallel.out)])
+    chosen = capture_viz.choose_frames(runs)
+    worst = max(serial.records, key=lambda r: r["metrics"]["mouth_rms"])["frame"]
+    assert worst in chosen and seq.frames[int(np.flatnonzero(seq.truth()["blurred"])[0])] in chosen
+    # the per-frame table: each capture's records, in mm
+    with open(out / "frames.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 2 * FRAMES and [r["frame"] for r in rows[:FRAMES]] == seq.frames
+    assert {r["model"] for r in rows} == {r.label for r in runs} and len({r.label for r in runs}) == 2
+    for row, rec in zip(rows[:FRAMES], serial.records):
+        assert _number(row["mouth_rms_mm"]) == pytest.approx(10 * rec["metrics"]["mouth_rms"], rel=1e-12)
+        assert int(row["controls_used"]) == rec["metrics"]["controls_used"] and row["status"] == "done"
+        assert _number(row["seconds"]) == pytest.approx(rec["seconds"], rel=1e-12)
+    with open(out / "summary.csv", newline="") as fh:
+        summary = list(csv.DictReader(fh))
+    assert _number(summary[0]["mouth_rms_p90_mm"]) == pytest.approx(10 * serial.summary["mouth_rms"]["p90"])
+    assert _number(summary[0]["jitter_mm"]) == pytest.approx(10 * serial.summary["jitter"])
+    md = (out / "frames.md").read_text()
+    assert md.count("\n| 0002 |") == 2 and "| frame | model | status |" in md
+    assert "![contact sheet](contact_sheet.png)" in (out / "report.md").read_text()
+    # the video: one picture per frame
+    import imageio.v2 as imageio
+
+    (video,) = [p for p in out.iterdir() if p.name.startswith("capture.")]
+    with imageio.get_reader(video) as reader:
+        pictures = [im for im in reader]
+    assert len(pictures) == FRAMES and pictures[0].shape[0] > 200 and pictures[0].std() > 10
+    # the meshes: a folder per model and the truth, one OBJ per frame, the fitted surface as stored
+    import trimesh
+
+    folders = sorted(p.name for p in (out / "meshes").iterdir())
+    assert len(folders) == 3 and "truth" in folders
+    assert all(len(list((out / "meshes" / f).glob("*.obj"))) == FRAMES for f in folders)
+    mesh = trimesh.load(out / "meshes" / folders[0] / "0002.obj", process=False)
+    fitted = capture.read_frames(serial.out if "serial" in folders[0] else parallel.out)["x"][2]
+    assert np.abs(np.asarray(mesh.vertices) - fitted).max() < 1e-5
+
+
+def test_the_gif_has_a_picture_per_frame(serial, tmp_path):
+    from PIL import Image
+
+    path = capture_viz.video(tmp_path / "v", capture_viz.load_run(serial.out), kind="gif")
+    assert path.suffix == ".gif"
+    with Image.open(path) as im:
+        assert im.n_frames == FRAMES
+
+
+def test_a_report_of_another_sequence_is_refused(serial, tmp_path):
+    other = performance.make_performance("tiny", tmp_path / "other", frames=2, size=(80, 60), seed=4)
+    with pytest.raises(InputError, match="not the sequence the capture in .* fitted"):
+        capture_viz.load_run(serial.out, sequence=other.path)
+    with pytest.raises(InputError, match="capture.json: missing"):
+        capture_viz.load_run(tmp_path)
+    with pytest.raises(InputError, match="video: expected auto, mp4 or gif"):
+        capture_viz.report(serial.out, tmp_path / "r", video_kind="avi")
 
 
 @pytest.mark.slow
@@ -248,3 +363,7 @@ def test_the_muscle_face_captures_two_frames(seq, tmp_path):
     arrays = capture.read_frames(res.out)
     assert arrays["a"].shape[0] == 2 and arrays["X"].shape[2] == 3 and arrays["a"].max() > 0
     assert res.records[1]["metrics"]["mouth_rms"] < res.records[1]["metrics"]["neutral_mouth_rms"]
+    run = capture_viz.load_run(res.out)
+    for path in (capture_viz.muscle_pictures(tmp_path / "muscles.png", run),
+                 capture_viz.heat_maps(tmp_path / "h.png", run)):
+        assert drawn_fraction(path) > 0.1
