@@ -91,6 +91,13 @@ CASES = [  # (script, argv, phrase)
     ("bench_render", lambda p: ["--repeat", "0"], "--repeat"),
     ("bench_render", lambda p: ["--model", "huge"], "--model: invalid choice: 'huge'"),
     ("bench_render", lambda p: ["--colour"], "unrecognized arguments: --colour"),
+    ("bench_capture", lambda p: ["--frames", "0"], "--frames: expected an integer > 0, got '0'"),
+    ("bench_capture", lambda p: ["--models", "blendshape,clay"], "--models: unknown clay (known: blendshape, muscle)"),
+    ("bench_capture", lambda p: ["--workers", "1,0"], "--workers: expected an integer > 0, got '0'"),
+    ("bench_capture", lambda p: ["--size", "320"], "--size: expected WIDTHxHEIGHT"),
+    ("bench_capture", lambda p: ["--ict", j(p.tmp, "none.npz")], "--ict: no file at"),
+    ("bench_capture", lambda p: ["--sequence", str(p.tmp)], "--sequence: no sequence folder at"),
+    ("bench_capture", lambda p: ["--json", j(p.unwritable, "c.json")], "--json: cannot write into"),
     ("bench_contact", lambda p: ["--model", "tiny", "--poses", "press,grin"], "--poses: unknown grin (known: press"),
     ("bench_contact", lambda p: ["--ict", p.rig, "--poses", "press_jaw"], "--poses: unknown press_jaw (known: press, "
                                                                          "close_open"),
@@ -186,6 +193,7 @@ GOOD = [  # flags that pass: the script goes on to its work (the rows above are 
     ("bench_scale", lambda p: ["--columns", "15", "--shapes", "20", "--in-process", "--json", j(p.tmp, "s.json")]),
     ("bench_scale", lambda p: ["--sizes", "30k", "--shapes", "20", "--json", j(p.tmp, "s.json")]),
     ("report", lambda p: []),
+    ("bench_capture", lambda p: ["--model", "tiny", "--frames", "2", "--json", j(p.tmp, "c.json")]),
     ("bench_oracle", lambda p: ["--cases", "rig_*", "--repeat", "1", "--json", j(p.tmp, "o.json")]),
 ]
 

@@ -201,6 +201,28 @@ def test_contact_benchmark_refuses_an_unknown_pose(capsys):
     assert e.value.code == 2 and "unknown grin" in capsys.readouterr().err
 
 
+def test_capture_benchmark_runs_on_the_tiny_face(tmp_path, capsys):
+    """Two frames, the blendshape rig, one worker: its JSON holds what it printed, and the
+    results page reads it."""
+    import json
+
+    out = tmp_path / "capture_tiny.json"
+    result = _load("bench_capture").main(["--model", "tiny", "--frames", "2", "--size", "80x60", "--models",
+                                          "blendshape", "--workers", "1", "--iterations", "2", "--seed", "5",
+                                          "--json", str(out)])
+    saved = json.loads(out.read_text())
+    assert saved == json.loads(json.dumps(result)) and saved["sequence"]["seed"] == 5
+    (row,) = saved["models"]
+    assert row["model"] == "blendshape" and row["frames"] == row["done"] == 2 and not row["failed"]
+    assert row["mouth_rms_p90_mm"] >= row["mouth_rms_median_mm"] > 0 and row["controls_used_median"] >= 1
+    run = row["runs"]["1"]
+    assert run["speedup"] == 1.0 and run["peak_rss_mb_max"] > 10 and run["seconds_per_frame"] > 0
+    assert saved["settings"]["iterations"]["shading"] == 2 and "smile" in saved["sequence"]["expressions"]
+    assert "| blendshape | 1 |" in capsys.readouterr().out
+    page = _load("report").capture_page([out])
+    assert "## tiny face" in page and "| blendshape | 2 of 2 |" in page and "seed 5" in page
+
+
 def test_the_results_pages_are_what_the_report_makes_of_the_result_files():
     report = _load("report")
     made = report.pages()
