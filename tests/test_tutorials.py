@@ -48,6 +48,9 @@ EXPECTED = {
     "13": {"OBJ round trip \\(cm\\)": (0, 1e-5), "bad landmark refused": (1, 1),
            "stored anatomy round trip \\(cm\\)": (0, 1e-12), "smile: residual": (0, 1e-7),
            ".*: fit RMS \\(mm\\)": (0.05, 1.2), "neutral RMS \\(mm\\)": (1.5, 3.0)},
+    "14": {"frames made": (8, 8), "light: image RMS": (0, 0.05), "frames captured": (2, 8),
+           "mouth RMS over the neutral's": (0, 0.9), "controls used \\(median\\)": (1, 20),
+           "serial vs 2 workers: largest control difference": (0, 1e-10)},
 }
 
 
