@@ -32,12 +32,14 @@ worker, and ``OMP/MKL/OPENBLAS_NUM_THREADS`` set before the pool starts).
 
 Files (``OUT``)::
 
-    capture.json        the settings and their hash (a rerun with other settings is refused)
+    capture.json        the settings and their hash (a rerun with other settings is refused),
+                        the sequence folder's path
     light.npz           Eq. 14's albedo (V, 3), gamma (9, 3), the plates' background
     frames/0000.npz     the fitted surface x (V, 3) posed, shape (V, 3) unposed, w, theta, t;
                         for the simulated face the flesh X (N, 3) and the activations a (M,)
     frames/0000.json    status ("done" or "failed" with its message), controls, rigid motion,
-                        metrics, each stage's iterations and seconds, the settings' hash
+                        metrics, each stage's iterations and seconds, the settings' hash, the
+                        process that fitted it (pid, peak resident memory)
     summary.json, summary.txt   the table per frame and the summary
 
 Each frame's files are written atomically when it finishes (the ``.npz`` first, the ``.json``
