@@ -254,9 +254,9 @@ class QuasistaticProblem:
             problem with the answer's pairs.
         anchor : callable or sequence of callables, optional
             Each returns a state ``(N, 3)``; the first whose contact surfaces do not cross is
-            started from when ``X0`` crosses them (:meth:`_uncrossed`).  Without ``anchor``, the
-            rest shape with the bones at ``X_C``.  Where every one crosses, the solve does not
-            start (a result with ``converged`` False that says so).
+            started from when ``X0`` crosses them (:meth:`_uncrossed`), and after them the rest
+            shape with the bones at ``X_C``.  Where none will do, the solve does not start (a
+            result with ``converged`` False that says so).
         """
         if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) or not tol >= 0:
             raise InputError(f"tol: expected a force tolerance >= 0, got {tol!r}")
@@ -365,31 +365,35 @@ class QuasistaticProblem:
 
     def _uncrossed(self, X0, anchor):
         """A start that crosses no contact surfaces and how much of ``X0`` it keeps: ``(X0, 1.0)``
-        where ``X0`` does not cross; otherwise the straight path towards ``X0`` from the first state
-        of ``anchor`` that does not cross (the rest shape where no ``anchor`` is given; each with
-        the bones at ``X_C``), cut by continuous collision detection where it first touches
-        (``t`` of the way, ``t < 1``).  ``(None, why)`` where every state offered crosses.  (The
-        rest shape with the bones moved is no fallback for a given anchor: with the ICT jaw open
-        by 0.33 rad its flesh is torn, its energy 1e8 times the answer's.)"""
+        where ``X0`` does not cross; otherwise the straight path towards ``X0`` from the first of
+        ``anchor`` (where given), then the rest shape, that does not cross (each with the bones
+        at ``X_C``), cut by continuous collision detection where it first touches (``t`` of the
+        way, ``t < 1``).  ``(None, why)`` where none will do.  The rest shape is passed over where
+        moving its bones to ``X_C`` inverts a tet: with the ICT jaw open by 0.33 rad its flesh is
+        torn, its energy 1e8 times the answer's, and collision detection over its first step
+        stalls (``docs/design-notes.md``)."""
         col = self.collisions
         if col is None or not col.crossings(X0):
             return X0, 1.0
-        if anchor is None:
-            anchors = [("the rest shape", lambda: self.fvm.X_rest)]
-        else:
-            anchors = [(f"start {k}", make) for k, make in enumerate((anchor,) if callable(anchor) else anchor)]
+        anchors = [] if anchor is None else list((anchor,) if callable(anchor) else anchor)
+        named = [(f"start {k}", make) for k, make in enumerate(anchors)] + [("the rest shape", lambda: self.fvm.X_rest)]
         tried = []
-        for name, make in anchors:
+        for name, make in named:
             A = np.array(make(), dtype=float)
             A[self.constrained] = X0[self.constrained]
             n = col.crossings(A)
             if n:
                 tried.append(f"{name} crosses at {n} triangle pair(s)")
                 continue
+            if name == "the rest shape":
+                inverted = int((np.linalg.det(self.fvm.deformation_gradients(A)) <= 0).sum())
+                if inverted:
+                    tried.append(f"the rest shape with the bones at X_C inverts {inverted} tet(s)")
+                    continue
             t = col.max_step(A, X0 - A)
             return A + t * (X0 - A), t
         return None, (f"not started: the warm start crosses the contact surfaces at {col.crossings(X0)} triangle "
-                      f"pair(s), and no state to start from instead is free of crossings ({'; '.join(tried)})")
+                      f"pair(s), and no state to start from instead will do ({'; '.join(tried)})")
 
     @staticmethod
     def _project(psd, r, r0, exact_below, trust_exact, shortened=False) -> bool:

@@ -265,21 +265,23 @@ def test_the_answer_is_a_function_of_the_inputs(barrier_sim, tiny):
 
 
 def test_a_start_with_no_uncrossed_state_to_begin_from_is_not_started(barrier_sim):
-    """Where the warm start crosses and so does every state offered instead, the solve does not
-    start: a result that says so, or NotConvergedError (and the rest shape, with the bones moved,
-    is no fallback for a given anchor)."""
+    """Where the warm start crosses, the first state offered that does not cross is the start, and
+    after them the rest shape with the bones moved, unless that inverts a tet; where none will do,
+    the solve does not start (a result that says so, or NotConvergedError)."""
     sim = barrier_sim
-    b, j = sim.rig.weights(**PRESSED), np.zeros(6)
-    X_C, a, M = sim.inputs(b, j)
-    W = sim.warm_start(b, j)
+    b = sim.rig.weights(**PRESSED)
+    W = sim.warm_start(b, np.zeros(6))  # crosses
+    X_C, a, M = sim.inputs(b, np.zeros(6))
+    from_rest = sim.problem.solve(X_C, a, M, X0=W, anchor=[lambda: W], tol=1e-9)
+    assert from_rest.converged and from_rest.crossings == 0 and 0 < from_rest.start_fraction < 1
+    # the jaw opened by 0.2 rad: the rest shape with its bones moved inverts tets, so it will not do
+    X_C, a, M = sim.inputs(b, np.array([0.2, 0, 0, 0, 0, 0]))
     res = sim.problem.solve(X_C, a, M, X0=W, anchor=[lambda: W], raise_on_failure=False)
     assert not res.converged and res.iterations == 0 and res.start_fraction == 0.0
-    assert "not started" in res.message and "start 0 crosses" in res.message
+    assert "not started" in res.message and "start 0 crosses" in res.message and "inverts" in res.message
     with pytest.raises(qs.NotConvergedError, match="no state to start from"):
         sim.problem.solve(X_C, a, M, X0=W, anchor=[lambda: W])
-    # with a state that does not cross among those offered, the first such one is the start
-    ok = sim.problem.solve(X_C, a, M, X0=W, anchor=[lambda: W, sim._anchor(j)[0]], tol=1e-9)
-    assert ok.converged and ok.crossings == 0 and 0 < ok.start_fraction < 1
+    sim.inputs(b, np.zeros(6))
 
 
 def test_the_walks_anchor_carries_the_last_answer_by_the_jaw(barrier_sim):
