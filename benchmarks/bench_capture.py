@@ -71,7 +71,8 @@ def _stat(summary: dict, key: str, which: str = "median", scale: float = 1.0):
     return scale * summary[key][which] if key in summary else None
 
 
-def measure(seq, model: str, workers: list, chunks: int, light: Path, work: Path, iterations: dict | None) -> dict:
+def measure(seq, model: str, workers: list, chunks: int, light: Path, work: Path, iterations: dict | None,
+            temporal: float = 0.0) -> dict:
     """Capture ``seq`` with ``model`` once per worker count (each from the shared Eq. 14 in
     ``light``); the accuracy from the first count's run, the time and memory of each."""
     runs, first = {}, None
@@ -83,7 +84,7 @@ def measure(seq, model: str, workers: list, chunks: int, light: Path, work: Path
         load = _load()
         t0 = time.perf_counter()
         res = capture.capture(seq.path, model, out, chunks=chunks, jobs=n, iterations=iterations,
-                              threads=1 if n == 1 else None)
+                              temporal=temporal, threads=1 if n == 1 else None)
         wall = time.perf_counter() - t0
         done = [r for r in res.records if r["status"] == "done"]
         peaks = _memory(res.records)
@@ -133,6 +134,8 @@ def main(argv=None):
     p.add_argument("--chunks", type=cli.positive_int, default=2, help="contiguous chunks of frames (default 2)")
     p.add_argument("--iterations", type=cli.positive_int, help="dogleg iterations per stage (default "
                    "reference.capture.ITERATIONS)")
+    p.add_argument("--temporal", type=cli.nonnegative_float, default=0.0,
+                   help="lambda_t of the temporal term (default 0: off)")
     p.add_argument("--work", type=cli.writable_folder, help="keep the sequence and the captures here "
                    "(default: a temporary folder, removed)")
     p.add_argument("--json", type=cli.writable_output, help="write the results here")
@@ -162,7 +165,8 @@ def main(argv=None):
               f"Eq. 14 in {light_s:.1f} s\n| model | workers | s / frame | peak MB | failed |\n|---|---|---|---|---|",
               flush=True)
         meta = json.loads((seq.path / "sequence.json").read_text())
-        rows = [measure(seq, m, args.workers, args.chunks, work / "light.npz", work, iterations) for m in args.models]
+        rows = [measure(seq, m, args.workers, args.chunks, work / "light.npz", work, iterations, args.temporal)
+                for m in args.models]
     finally:
         if not args.work:
             shutil.rmtree(work, ignore_errors=True)
@@ -172,7 +176,7 @@ def main(argv=None):
                   "frames": len(seq.frames), "width": seq.width, "height": seq.height, "fps": seq.fps,
                   "seed": meta.get("seed", args.seed), "expressions": meta.get("expressions"),
                   "held_out": seq.held_out, "made_s": made, "path": None if not args.work else str(seq.path)},
-              "settings": {"chunks": args.chunks, "workers": args.workers,
+              "settings": {"chunks": args.chunks, "workers": args.workers, "temporal": args.temporal,
                            "iterations": iterations or dict(capture.ITERATIONS), "light_s": light_s},
               "command": "python benchmarks/bench_capture.py " + " ".join(sys.argv[1:] if argv is None else argv),
               "models": rows}

@@ -100,7 +100,8 @@ def capture_page(files) -> str:
                 + (f"; held out of the capture's rig: {', '.join(seq['held_out'])}" if seq["held_out"] else "")
                 + ".  Dogleg iterations per stage: "
                 + ", ".join(f"{k} {v}" for k, v in data["settings"]["iterations"].items())
-                + f"; {data['settings']['chunks']} chunks.", "",
+                + f"; {data['settings']['chunks']} chunks; the temporal term's lambda_t "
+                f"{data['settings'].get('temporal', 0.0):g}.", "",
                 "| model | frames fitted | mouth RMS median | 90th percentile | the neutral's median | "
                 "face RMS median | "
                 "controls used | activations used | jitter | the truth's jitter |",

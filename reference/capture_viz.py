@@ -78,6 +78,9 @@ class Run:
         return [r["frame"] for r in self.records]
 
     def record(self, name: str) -> dict:
+        """Frame ``name``'s record (a capture of other frames: ``status`` "not captured")."""
+        if name not in self.names:
+            return {"frame": name, "status": "not captured", "metrics": {}}
         return self.records[self.names.index(name)]
 
     def row(self, name: str) -> int | None:
@@ -280,7 +283,7 @@ def _error_cmap():
 def _fit_title(run: Run, name: str) -> str:
     rec = run.record(name)
     if rec["status"] != "done":
-        return f"{run.label}\nfailed"
+        return f"{run.label}\n{rec['status']}"
     m = rec["metrics"]
     numbers = [f"{m['controls_used']}/{run.n_controls()} weights"]
     if "activations_used" in m:
@@ -333,7 +336,7 @@ def contact_sheet(path, runs, frames=None, scale_mm=None, tile_inches: float = 2
             for r in runs:
                 e = _errors_mm(r, name)
                 img = _error_image(r, name)
-                title = f"{r.label}: error\nmax {e.max():.2f} mm" if e is not None else f"{r.label}: error\nfailed"
+                title = f"{r.label}: error\n" + (f"max {e.max():.2f} mm" if e is not None else r.record(name)["status"])
                 tiles.append((img, title, "error"))
         y = H - 0.5 - (i + 1) * (th + title_in) + 0.02
         for c, (img, title, kind) in enumerate(tiles):
@@ -365,10 +368,11 @@ def _save(fig, path) -> Path:
 
 
 # ----------------------------------------------------------------------------- over the frames
-def _over_frames(run: Run, key: str, width: int) -> np.ndarray:
-    """``(F, width)`` of the array ``key`` per frame of the capture, NaN rows for failed frames."""
-    out = np.full((len(run.names), width), np.nan)
-    for i, name in enumerate(run.names):
+def _over_frames(run: Run, key: str, width: int, names) -> np.ndarray:
+    """``(F, width)`` of the array ``key`` for the frames ``names``, NaN rows for frames the
+    capture failed or did not fit."""
+    out = np.full((len(names), width), np.nan)
+    for i, name in enumerate(names):
         row = run.row(name)
         if row is not None:
             out[i] = run.arrays[key][row][:width]
@@ -394,7 +398,8 @@ def heat_maps(path, runs) -> Path:
     """A PNG of heat maps, frames (down) by controls (across), as the paper's Figs. 11 and 15:
     each capture's blendshape weights, the simulated face's muscle activations, and the truth's
     weights when the sequence has them (an expression the capture's rig does not hold is marked
-    "held out").  Weights and activations on one 0-1 scale; a failed frame's row is grey."""
+    "held out"), over the first capture's frames.  Weights and activations on one 0-1 scale; a
+    frame that failed (or that a compared capture did not fit) is a grey row."""
     import matplotlib
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
@@ -412,10 +417,11 @@ def heat_maps(path, runs) -> Path:
         labels = [f"{lab} (held out)" if n in extra else lab for lab, n in zip(labels, names)]
         panels.append(("the truth's weights", w, labels))
     for r in runs:
-        panels.append((f"{r.label}: weights b", _over_frames(r, "w", K), viz.control_labels(rig_names, r.model)))
+        panels.append((f"{r.label}: weights b", _over_frames(r, "w", K, first.names),
+                       viz.control_labels(rig_names, r.model)))
         if "a" in r.arrays:
             muscles = _muscle_names(r)
-            panels.append((f"{r.label}: muscle activations a", _over_frames(r, "a", len(muscles)),
+            panels.append((f"{r.label}: muscle activations a", _over_frames(r, "a", len(muscles), first.names),
                            [m.replace("_", " ") for m in muscles]))
     truth_all = first.truth()
     frame_labels = []
@@ -570,7 +576,8 @@ def video_frames(runs, scale_mm=None, min_height: int = 240):
                     v = _error_image(r, name)
                     rgba = cmap(matplotlib.colors.Normalize(0, top)(v[r0:r1, c0:c1]))
                     tiles.append(rgba[..., :3])
-                texts.append(f"{r.label}: error" + (f"\nmax {e.max():.2f} mm" if e is not None else "\nfailed"))
+                texts.append(f"{r.label}: error\n" + (f"max {e.max():.2f} mm" if e is not None else
+                                                       r.record(name)["status"]))
         big = [np.repeat(np.repeat(_u8(t), zoom, axis=0), zoom, axis=1) for t in tiles]
         row = np.concatenate(big, axis=1)
         parts = [_label_strip(texts, [b.shape[1] for b in big]), row]
