@@ -426,7 +426,8 @@ def ict_run(args) -> int:
                                   scalar_title="distance to the target (mm)", mouth=viz.mouth_loop(h.model)))
     muscle = next(r for r in rows if r.model == "muscle")
     paths.append(viz.render_anatomy(out / "ict_fit_activations.png", [muscle.x], tri, [muscle.flesh], anat.tets,
-                                    anat.muscle_tet_lists(), anat.muscle_names, titles=["muscle fit: activations"],
+                                    anat.muscle_tet_lists(), anat.muscle_names,
+                                    titles=[named["muscle"].replace("\n", ": activations\n", 1)],
                                     view="front", activations=[muscle.activations]))
     print("held-out fits (errors in mm; lip volume against the target's):")
     print(heldout.format_table(rows))

@@ -295,7 +295,6 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
     """
     pv = _pyvista()
     n = len(faces)
-    plotter, columns = _plotter(pv, n, columns or min(n, 5), tile)
     views = [view] * n if isinstance(view, str) else list(view)
     cells = _cells(triangles)
     fields = [None] * n if scalars is None else list(scalars)
@@ -303,7 +302,8 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
     if shown and clim is None:
         clim = (min(float(np.min(v)) for v in shown), max(float(np.max(v)) for v in shown))
     drawn = np.unique(np.asarray(triangles)) if frame is None else frame  # what the triangles show
-    cameras = _cameras(faces, views, tile, drawn, focus, margin)
+    cameras = _cameras(faces, views, tile, drawn, focus, margin)  # (refuses an unknown view before a window opens)
+    plotter, columns = _plotter(pv, n, columns or min(n, 5), tile)
     for i, X in enumerate(faces):
         if X is None:
             continue
@@ -380,14 +380,14 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
     pv = _pyvista()
     n = len(skins)
     legend = activations is None  # then one more tile: which colour is which muscle
-    plotter, columns = _plotter(pv, n + legend, columns or min(n + legend, 5), tile)
     views = [view] * n if isinstance(view, str) else list(view)
+    cameras = _cameras(skins, views, tile, frame, focus, margin)
+    plotter, columns = _plotter(pv, n + legend, columns or min(n + legend, 5), tile)
     tri_cells = _cells(triangles)
     import matplotlib
 
     colours = muscle_colours(muscle_names)
     heat = matplotlib.colors.ListedColormap(matplotlib.colormaps["Reds"](np.linspace(0.15, 1.0, 256)))
-    cameras = _cameras(skins, views, tile, frame, focus, margin)
     for i in range(n):
         plotter.subplot(i // columns, i % columns)
         plotter.set_background("white")

@@ -84,6 +84,12 @@ def test_no_head_is_clipped_whatever_its_size_or_place(tmp_path, tiny):
             assert not edge.any(), f"{views[k]}: the face touches the tile's edge"
 
 
+def test_an_unknown_view_is_refused_by_name(tmp_path, tiny):
+    with pytest.raises(InputError, match="view 'top': expected one of front, three_quarter"):
+        viz.render_faces(tmp_path / "t.png", [tiny.neutral], tiny.triangles, view="top")
+    assert not (tmp_path / "t.png").exists()
+
+
 def test_a_field_past_its_scale_gets_an_extend_mark(tmp_path, tiny):
     n = tiny.neutral
     d = np.linalg.norm(n - n.mean(axis=0), axis=1)
