@@ -138,6 +138,17 @@ def surface_pictures(model, out: Path, progress) -> list:
     return paths
 
 
+def _has_tetgen() -> bool:
+    """Whether TetGen's wrapper (the ``volumetric`` extra) imports."""
+    from . import volumetric
+
+    try:
+        volumetric.require_tetgen()
+    except ImportError:
+        return False
+    return True
+
+
 def anatomy_pictures(model, out: Path, prefix: str, progress, real_rig: bool = False) -> list:
     """The muscles at rest and with the jaw open (Fig. 2) and under expressions (Fig. 4).  A model
     without a stored anatomy gets the prism builder's, or with ``real_rig`` the real-rig path's:
@@ -148,15 +159,14 @@ def anatomy_pictures(model, out: Path, prefix: str, progress, real_rig: bool = F
     if model.has_volume:
         progress(f"{prefix}: loading the anatomy stored in the model file")
         anat = anatomy.Anatomy.from_model(model)
-    elif real_rig:
+    elif real_rig and _has_tetgen():
         progress(f"{prefix}: building the volumetric flesh (TetGen), the bones and "
                  f"{len(builder.WITH_FLOOR_OF_MOUTH)} muscles")
-        try:
-            anat = volumetric.build_volumetric(model, muscles=builder.WITH_FLOOR_OF_MOUTH)
-        except ImportError as err:  # the optional TetGen wrapper (its message says how to install it)
-            print(f"    ({prefix}: TetGen's wrapper is not installed, {err}; the prism builder's flesh "
-                  "and its 17 muscles instead)")
-            anat = builder.build(model)
+        anat = volumetric.build_volumetric(model, muscles=builder.WITH_FLOOR_OF_MOUTH)
+    elif real_rig:
+        progress(f"{prefix}: building the prism builder's flesh, the bones and its 17 muscles (the volumetric "
+                 f"flesh needs TetGen: {volumetric.INSTALL})")
+        anat = builder.build(model)
     else:
         progress(f"{prefix}: building the anatomy from the surface (flesh tets, bones, muscles)")
         anat = builder.build(model)

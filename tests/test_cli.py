@@ -51,9 +51,9 @@ def test_demo_writes_pictures_and_meshes(tmp_path, tiny):
 
 
 def test_the_real_rigs_drawing_says_when_tetgen_is_missing(tiny, tmp_path, monkeypatch, capsys):
-    # without the optional TetGen wrapper the demo's drawing of a real rig falls back to the prism
-    # builder and says so (build_volumetric's own ImportError); the build is stopped at its call
-    # (what it would draw is another test's)
+    # without the optional TetGen wrapper the demo's drawing of a real rig announces the prism
+    # builder's flesh with the install command, not a TetGen step it then skips; the build is
+    # stopped at its call (what it would draw is another test's)
     from reference import builder
     from reference.__main__ import anatomy_pictures
 
@@ -67,9 +67,11 @@ def test_the_real_rigs_drawing_says_when_tetgen_is_missing(tiny, tmp_path, monke
     assert not surface.has_volume
     monkeypatch.setitem(sys.modules, "tetgen", None)  # `import tetgen` raises ImportError
     monkeypatch.setattr(builder, "build", stop)
+    said = []
     with pytest.raises(Built):
-        anatomy_pictures(surface, tmp_path, "ict", lambda message: None, real_rig=True)
-    assert "TetGen's wrapper is not installed" in capsys.readouterr().out
+        anatomy_pictures(surface, tmp_path, "ict", said.append, real_rig=True)
+    assert len(said) == 1 and "prism builder" in said[0] and 'pip install -e ".[volumetric]"' in said[0]
+    assert "TetGen)" not in said[0]  # the step announced is the one taken
 
 
 def test_info_and_bad_file(tmp_path, capsys):
