@@ -72,7 +72,7 @@ def _stat(summary: dict, key: str, which: str = "median", scale: float = 1.0):
 
 
 def measure(seq, model: str, workers: list, chunks: int, light: Path, work: Path, iterations: dict | None,
-            temporal: float = 0.0) -> dict:
+            temporal: float = 0.0, fit=None) -> dict:
     """Capture ``seq`` with ``model`` once per worker count (each from the shared Eq. 14 in
     ``light``); the accuracy from the first count's run, the time and memory of each."""
     runs, first = {}, None
@@ -84,7 +84,7 @@ def measure(seq, model: str, workers: list, chunks: int, light: Path, work: Path
         load = _load()
         t0 = time.perf_counter()
         res = capture.capture(seq.path, model, out, chunks=chunks, jobs=n, iterations=iterations,
-                              temporal=temporal, threads=1 if n == 1 else None)
+                              temporal=temporal, frames=fit, threads=1 if n == 1 else None)
         wall = time.perf_counter() - t0
         done = [r for r in res.records if r["status"] == "done"]
         peaks = _memory(res.records)
@@ -124,6 +124,8 @@ def main(argv=None):
                    "instead (minutes a frame for the simulated face)")
     p.add_argument("--sequence", help="capture this sequence folder instead of making one")
     p.add_argument("--frames", type=cli.positive_int, default=12, help="frames of the performance made (default 12)")
+    p.add_argument("--fit", help="the frames to capture, as 0-9 or 3,5,7-9 (default all): a part of a long "
+                   "performance, at its own pace")
     p.add_argument("--size", type=cli.image_size, default=(320, 240), help="plate size WxH (default 320x240)")
     p.add_argument("--seed", type=cli.nonnegative_int, default=0, help="the performance's seed (default 0)")
     p.add_argument("--expressions", type=cli.listed(str), help="comma-separated expressions the performance "
@@ -142,6 +144,8 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.sequence is not None:
         p.check("--sequence", args.sequence, _folder)
+    if args.fit is not None:  # its form now; its range once the sequence is known
+        p.check("--fit", args.fit, lambda v: capture.parse_frames(v, 10 ** 9 if args.sequence else args.frames))
     rig = f"ict:{args.ict}" if args.ict else args.model
     label = "ict" if args.ict else args.model
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="bench_capture_"))
@@ -165,7 +169,8 @@ def main(argv=None):
               f"Eq. 14 in {light_s:.1f} s\n| model | workers | s / frame | peak MB | failed |\n|---|---|---|---|---|",
               flush=True)
         meta = json.loads((seq.path / "sequence.json").read_text())
-        rows = [measure(seq, m, args.workers, args.chunks, work / "light.npz", work, iterations, args.temporal)
+        fit = None if args.fit is None else capture.parse_frames(args.fit, len(seq.frames))
+        rows = [measure(seq, m, args.workers, args.chunks, work / "light.npz", work, iterations, args.temporal, fit)
                 for m in args.models]
     finally:
         if not args.work:
@@ -177,6 +182,7 @@ def main(argv=None):
                   "seed": meta.get("seed", args.seed), "expressions": meta.get("expressions"),
                   "held_out": seq.held_out, "made_s": made, "path": None if not args.work else str(seq.path)},
               "settings": {"chunks": args.chunks, "workers": args.workers, "temporal": args.temporal,
+                           "fitted_frames": None if fit is None else [seq.frames[i] for i in fit],
                            "iterations": iterations or dict(capture.ITERATIONS), "light_s": light_s},
               "command": "python benchmarks/bench_capture.py " + " ".join(sys.argv[1:] if argv is None else argv),
               "models": rows}

@@ -97,6 +97,7 @@ CASES = [  # (script, argv, phrase)
     ("bench_capture", lambda p: ["--size", "320"], "--size: expected WIDTHxHEIGHT"),
     ("bench_capture", lambda p: ["--ict", j(p.tmp, "none.npz")], "--ict: no file at"),
     ("bench_capture", lambda p: ["--sequence", str(p.tmp)], "--sequence: no sequence folder at"),
+    ("bench_capture", lambda p: ["--frames", "12", "--fit", "10-14"], "'10-14' is outside the sequence's frames 0-11"),
     ("bench_capture", lambda p: ["--json", j(p.unwritable, "c.json")], "--json: cannot write into"),
     ("bench_contact", lambda p: ["--model", "tiny", "--poses", "press,grin"], "--poses: unknown grin (known: press"),
     ("bench_contact", lambda p: ["--ict", p.rig, "--poses", "press_jaw"], "--poses: unknown press_jaw (known: press, "

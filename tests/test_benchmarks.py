@@ -220,7 +220,7 @@ def test_capture_benchmark_runs_on_the_tiny_face(tmp_path, capsys):
     assert saved["settings"]["iterations"]["shading"] == 2 and "smile" in saved["sequence"]["expressions"]
     assert "| blendshape | 1 |" in capsys.readouterr().out
     page = _load("report").capture_page([out])
-    assert "## tiny face" in page and "| blendshape | 2 of 2 |" in page and "seed 5" in page
+    assert "## tiny (tiny face, reported)" in page and "| blendshape | 2 of 2 |" in page and "seed 5" in page
 
 
 def test_the_results_pages_are_what_the_report_makes_of_the_result_files():
