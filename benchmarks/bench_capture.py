@@ -16,8 +16,9 @@ JSON checks).  Reported per model:
   (mm), the truth's beside it;
 * per worker count: the wall-clock seconds of the capture per frame (worker start and face
   building included; Eq. 14 is solved once beforehand and shared), the speed-up over the first
-  count, and each worker's peak resident memory (MB, the kernel's high-water mark of the process
-  that fitted the frames, recorded with each frame);
+  count, a frame's fit in wall-clock and in CPU seconds (CPU well below wall: the worker waited
+  for a core, other work sharing them), and each worker's peak resident memory (MB, the kernel's
+  high-water mark of the process that fitted the frames, recorded with each frame);
 * the machine and its load average (other work sharing the cores slows every count).
 
 Choose parameters on one sequence and report on another: ``--seed`` (and ``--expressions``, the
@@ -90,6 +91,7 @@ def measure(seq, model: str, workers: list, chunks: int, light: Path, work: Path
         peaks = _memory(res.records)
         runs[str(n)] = {"workers": n, "wall_s": wall, "seconds_per_frame": wall / len(res.records),
                         "fit_seconds_per_frame": float(np.mean([r["seconds"] for r in done])) if done else None,
+                        "fit_cpu_seconds_per_frame": float(np.mean([r["cpu_seconds"] for r in done])) if done else None,
                         "peak_rss_mb": sorted(peaks.values()), "peak_rss_mb_max": max(peaks.values(), default=None),
                         "load_average_before": load, "load_average_after": _load(), "failed": res.summary["failed"]}
         w = capture.read_frames(out, res.records)["w"] if done else None

@@ -119,13 +119,15 @@ def capture_page(files) -> str:
                        f"{_num(r['face_rms_median_mm'])} | {_num(r['controls_used_median'], 'g')} | "
                        f"{_num(r['activations_used_median'], 'g')} | {_num(r['jitter_mm'])} | "
                        f"{_num(r['truth_jitter_mm'])} |")
-        out += ["", "| model | workers | s / frame | fitting s / frame | speed-up | peak memory per worker (MB) | "
-                "load average before, after | largest difference of the controls from one worker's |",
+        out += ["", "| model | workers | s / frame | a frame's fit: s (CPU s) | speed-up | "
+                "peak memory per worker (MB) | load average before, after | "
+                "largest difference of the controls from one worker's |",
                 "|---|---|---|---|---|---|---|---|"]
         for r in data["models"]:
             for x in r["runs"].values():
                 out.append(f"| {r['model']} | {x['workers']} | {x['seconds_per_frame']:.1f} | "
-                           f"{_num(x['fit_seconds_per_frame'], '.1f')} | {x['speedup']:.2f} | "
+                           f"{_num(x['fit_seconds_per_frame'], '.1f')} "
+                           f"({_num(x.get('fit_cpu_seconds_per_frame'), '.1f')}) | {x['speedup']:.2f} | "
                            f"{', '.join(f'{v:.0f}' for v in x['peak_rss_mb']) or '-'} | "
                            f"{_num(x['load_average_before'], '.1f')}, {_num(x['load_average_after'], '.1f')} | "
                            f"{_num(x.get('max_control_difference'), '.1e')} |")

@@ -38,8 +38,9 @@ Files (``OUT``)::
     frames/0000.npz     the fitted surface x (V, 3) posed, shape (V, 3) unposed, w, theta, t;
                         for the simulated face the flesh X (N, 3) and the activations a (M,)
     frames/0000.json    status ("done" or "failed" with its message), controls, rigid motion,
-                        metrics, each stage's iterations and seconds, the settings' hash, the
-                        process that fitted it (pid, peak resident memory)
+                        metrics, each stage's iterations and seconds, the frame's wall-clock and
+                        CPU seconds (CPU below wall: the process waited for a core), the
+                        settings' hash, the process that fitted it (pid, peak resident memory)
     summary.json, summary.txt   the table per frame and the summary
 
 Each frame's files are written atomically when it finishes (the ``.npz`` first, the ``.json``
@@ -384,7 +385,7 @@ def _chunk(job: dict, on_frame) -> list[dict]:
         w_prev = previous.w if (previous is not None and s["temporal"] > 0) else None
         record = {"frame": name, "index": job["sequence"].frames.index(name), "chunk": job["chunk"],
                   "settings": digest, "start": f"warm from {previous_name}" if previous is not None else "cold"}
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             fields, arrays = _fit_frame(ctx, k, face, start, w_prev)
         except Exception as err:  # noqa: BLE001 - any failure of one frame is that frame's record
@@ -396,8 +397,8 @@ def _chunk(job: dict, on_frame) -> list[dict]:
             log.warning(f"capture: frame {name} failed: {record['message']}")
             carried = False  # the face's state is wherever the failure left it
         else:
-            record.update(status="done", message="", seconds=time.perf_counter() - t0, **fields,
-                          process=_process())
+            record.update(status="done", message="", seconds=time.perf_counter() - t0,
+                          cpu_seconds=time.process_time() - c0, **fields, process=_process())
             _save_frame(out, name, record, arrays)
             previous = fitting.Pose(arrays["w"].copy(), arrays["theta"].copy(), arrays["t"].copy())
             previous_name, carried = name, True

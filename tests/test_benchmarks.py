@@ -217,6 +217,7 @@ def test_capture_benchmark_runs_on_the_tiny_face(tmp_path, capsys):
     assert row["mouth_rms_p90_mm"] >= row["mouth_rms_median_mm"] > 0 and row["controls_used_median"] >= 1
     run = row["runs"]["1"]
     assert run["speedup"] == 1.0 and run["peak_rss_mb_max"] > 10 and run["seconds_per_frame"] > 0
+    assert 0 < run["fit_cpu_seconds_per_frame"] < 2 * run["fit_seconds_per_frame"]  # one thread: CPU <= wall
     assert saved["settings"]["iterations"]["shading"] == 2 and "smile" in saved["sequence"]["expressions"]
     assert "| blendshape | 1 |" in capsys.readouterr().out
     page = _load("report").capture_page([out])

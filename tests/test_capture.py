@@ -157,7 +157,7 @@ def test_two_joblib_workers_give_the_serial_answer(serial, parallel):
     # two worker processes fitted them, each recording its peak memory
     pids = {r["chunk"]: r["process"]["pid"] for r in parallel.records}
     assert len(set(pids.values())) == 2 and os.getpid() not in pids.values()
-    assert all(r["process"]["peak_rss_mb"] > 10 for r in parallel.records)
+    assert all(r["process"]["peak_rss_mb"] > 10 and r["cpu_seconds"] > 0 for r in parallel.records)
 
 
 def test_a_rerun_fits_only_the_missing_frame(serial, seq, tmp_path, monkeypatch):
