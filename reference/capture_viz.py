@@ -290,7 +290,7 @@ def _fit_title(run: Run, name: str) -> str:
         numbers.append(f"{m['activations_used']}/{rec['n_muscles']} muscles")
     first = f"mouth {10 * m['mouth_rms']:.2f} mm" if "mouth_rms" in m else \
         f"image RMS {m.get('image_rms', float('nan')):.3f}"
-    return f"{run.label} fit\n{first}, {', '.join(numbers)}"
+    return f"{run.label} fit\n{first}\n{', '.join(numbers)}"  # a line each: a tile is narrow
 
 
 def _plate_title(run: Run, name: str) -> str:
@@ -325,7 +325,7 @@ def contact_sheet(path, runs, frames=None, scale_mm=None, tile_inches: float = 2
     columns = 1 + len(runs) + (len(runs) if has_truth else 0)
     aspect = (c1 - c0) / (r1 - r0)
     tw, th = tile_inches * aspect, tile_inches
-    title_in, bar_in = 0.45, 0.95 if has_truth else 0.1
+    title_in, bar_in = 0.55, 0.95 if has_truth else 0.1
     W, H = columns * tw + 0.1 * (columns + 1), len(names) * (th + title_in) + bar_in + 0.5
     fig = Figure(figsize=(W, H), dpi=100)
     fig.suptitle(f"{first.sequence.path.name}: plates, fits and their errors", fontsize=11, y=1 - 0.12 / H)
