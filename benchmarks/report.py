@@ -70,7 +70,8 @@ def _targets(rows: dict, runs_of) -> list[str]:
     if m:
         fit = [r["fit_seconds_per_frame"] for r in runs_of(m) if r["workers"] == 1 and r["fit_seconds_per_frame"]]
         if fit:
-            lines.append(f"| at most 60 s a frame for the simulated face, warm-started (one worker) | "
+            lines.append(f"| at most 60 s a frame for the simulated face, warm-started (one worker; the mean over "
+                         f"every frame, the chunks' cold starts included) | "
                          f"{fit[0]:.1f} s | {verdict(fit[0] <= 60, f'{fit[0] - 60:.1f} s')} |")
     for r in (b, m):
         two = [x["speedup"] for x in runs_of(r) if x["workers"] == 2] if r else []
