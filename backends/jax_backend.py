@@ -304,39 +304,6 @@ def sh_basis(n):
                      c3 * (3 * z * z - 1), c2 * x * z, c4 * (x * x - y * y)], axis=1)
 
 
-# ----------------------------------------------------------------------------- the lips' penalty
-def _lip_energy(z, onset, k, delta):
-    """One pair's penalty: ``s`` the signed distance of ``p`` to the triangle's plane, ``g = onset - s``,
-    ``k g^3 / (6 delta)`` on the onset band ``0 < g < delta``, ``k (g^2/2 - delta g/2 + delta^2/6)`` past it."""
-    p, x0, x1, x2 = z[0], z[1], z[2], z[3]
-    n = jnp.cross(x1 - x0, x2 - x0)
-    s = (p - x0) @ n / jnp.sqrt(n @ n)
-    g = jnp.maximum(onset - s, 0.0)
-    return k * jnp.where(g < delta, g ** 3 / (6 * delta), g * g / 2 - delta * g / 2 + delta * delta / 6)
-
-
-_lip_grad = jax.jit(jax.vmap(jax.grad(_lip_energy), in_axes=(0, 0, None, None)))
-_lip_hessian = jax.jit(jax.vmap(jax.hessian(_lip_energy), in_axes=(0, 0, None, None)))
-
-
-def lip_forces(X, pairs, onset, stiffness, delta):
-    grads = _lip_grad(
-        jnp.asarray(X)[pairs], jnp.asarray(onset), float(stiffness), float(delta))
-    f = np.zeros_like(np.asarray(X, dtype=float))
-    np.add.at(f, pairs, -np.asarray(grads))
-    return f
-
-
-def lip_hessian(X, pairs, onset, stiffness, delta):
-    H = np.asarray(_lip_hessian(
-        jnp.asarray(X)[pairs], jnp.asarray(onset), float(stiffness), float(delta)))  # (P, 4, 3, 4, 3)
-    n = 3 * len(X)
-    dof = (3 * np.asarray(pairs)[:, :, None] + np.arange(3)).reshape(len(pairs), 12)
-    out = np.zeros((n, n))
-    np.add.at(out, (dof[:, :, None], dof[:, None, :]), H.reshape(len(pairs), 12, 12))
-    return out
-
-
 # ----------------------------------------------------------------------------- projected stiffness
 def _clamp(H):
     """Each symmetric 9 x 9 matrix with its negative eigenvalues set to zero (a plain eigh)."""

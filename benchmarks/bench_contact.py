@@ -1,19 +1,19 @@
-"""Benchmark of the lips' contact: IPC's barrier against the paired-plane penalty, pose by pose.
+"""Benchmark of the lips' contact (IPC's barrier on the lips' and the teeth's surfaces), pose by pose.
 
-For each pose with the lips in contact and each lips model (``pairs``: the paired-plane penalty
-of :class:`reference.collisions.LipContact` with the ellipsoid teeth; ``barrier``: the barrier of
-:class:`reference.contact.BarrierContact` on the lips' and the teeth's surfaces), one solve from
-the rig's warm start, then a fit's trial point: the controls moved by ``--step`` in a seeded
+For each pose with the lips in contact, one solve of the default contact
+(:func:`reference.quasistatics.default_contacts`) from the rig's warm start, then a fit's trial point: the controls moved by ``--step`` in a seeded
 direction, solved from that answer (``warm="last"`` with the tangent start, as
 :class:`reference.face.MuscleFace` does).  Reported per solve:
 
 * Newton steps and seconds; seconds per Newton step against one factorisation of ``H_UU`` at the
   answer (what a step costs beyond its factorisation: the contact's assembly and the line search);
 * the smallest distance between the two lips (and the lips and the teeth) at the answer, over the
-  pairs within the barrier's ``dhat`` (the true distance between the surfaces, the same measure
-  for both models);
+  pairs within the barrier's ``dhat`` (the true distance between the surfaces);
 * the pairs of triangles of different surfaces that cut each other at the answer (an
-  intersection test of the triangles, not the penalty's own distances).
+  intersection test of the triangles, not the barrier's own distances).
+
+The paired-plane penalty these rows are set beside was removed from the library after version
+0.2.0; its rows, measured by that version on the same poses, are in ``results/v0.2.0/``.
 
     python benchmarks/bench_contact.py [--model small] [--json out.json]
     python benchmarks/bench_contact.py --ict ../shared/ict_face/ict_face.npz --json ict.json   # an hour
@@ -77,10 +77,10 @@ def ict_face(path, poses):
     return model, a, r, {"skin_bending": heldout.SKIN_BENDING}, {p: ict.controls(model, **ICT_POSES[p]) for p in poses}
 
 
-def measure(label: str, setup, lips: str, step: float, tol: float, max_iter: int = 50) -> list[dict]:
+def measure(label: str, setup, step: float, tol: float, max_iter: int = 50) -> list[dict]:
     model, a, r, options, controls = setup
-    sim = qs.MuscleSimulation(a, r, collisions=qs.default_contacts(a, model, lips=lips), **options)
-    probe = qs.default_contacts(a, model, lips="barrier").terms[0]  # the same yardstick for both models
+    sim = qs.MuscleSimulation(a, r, collisions=qs.default_contacts(a, model), **options)
+    probe = sim.problem.collisions.barrier
     rng = np.random.default_rng(0)
     rows = []
     for name, (b, j) in controls.items():
@@ -92,7 +92,7 @@ def measure(label: str, setup, lips: str, step: float, tol: float, max_iter: int
         t = time.perf_counter()
         SPDSolver(H[U][:, U]).close()
         factor = time.perf_counter() - t
-        row = {"model": label, "lips": lips, "pose": name, "converged": bool(res.converged),
+        row = {"model": label, "lips": "barrier", "pose": name, "converged": bool(res.converged),
                "newton": int(res.iterations), "seconds": seconds,
                "seconds_per_step": seconds / max(res.iterations, 1), "factorisation": factor,
                "min_distance_mm": 10.0 * probe.min_distance(res.X), "crossings": int(probe.crossings(res.X)),
@@ -105,7 +105,7 @@ def measure(label: str, setup, lips: str, step: float, tol: float, max_iter: int
             row.update(trial_newton=int(trial.iterations), trial_seconds=trial_seconds, trial_converged=bool(trial.converged),
                        trial_crossings=int(probe.crossings(trial.X)))
         rows.append(row)
-        print(f"| {label} | {name} | {lips} | {row['newton']} | {seconds:.1f} | {row['seconds_per_step']:.2f} | "
+        print(f"| {label} | {name} | {row['newton']} | {seconds:.1f} | {row['seconds_per_step']:.2f} | "
               f"{factor:.2f} | {row['min_distance_mm']:.3f} | {row['crossings']} | {row.get('trial_newton', '-')} |",
               flush=True)
     return rows
@@ -120,20 +120,15 @@ def main(argv=None):
                    "or " + ", ".join(ICT_POSES) + " (--ict); default all")
     p.add_argument("--step", type=cli.positive_float, default=0.02, help="the trial point's move of the controls")
     p.add_argument("--tol", type=cli.positive_float, default=1e-9)
-    p.add_argument("--lips", default="pairs,barrier", type=cli.names(("pairs", "barrier")),
-                   help="comma-separated lips models to measure")
     p.add_argument("--json", default=None, type=cli.writable_output, help="write the rows here")
     args = p.parse_args(argv)
     known = ICT_POSES if args.ict else POSES
     poses = p.check("--poses", args.poses or ",".join(known), cli.names(known))
-    models = args.lips
-    print("| model | pose | lips | Newton steps | seconds | s / step | factorisation (s) | min distance (mm) | "
-          "crossing triangle pairs | trial point's Newton steps |\n|---|---|---|---|---|---|---|---|---|---|")
+    print("| model | pose | Newton steps | seconds | s / step | factorisation (s) | min distance (mm) | "
+          "crossing triangle pairs | trial point's Newton steps |\n|---|---|---|---|---|---|---|---|---|")
     setup = ict_face(args.ict, poses) if args.ict else stylised(args.model, poses)
     label = "ict" if args.ict else args.model
-    rows = []
-    for lips in models:
-        rows += measure(label, setup, lips, args.step, args.tol)
+    rows = measure(label, setup, args.step, args.tol)
     if args.json:
         machine = {"cpus": os.cpu_count(), "python": platform.python_version(),
                    "numpy": np.__version__, "machine": platform.machine()}

@@ -4,12 +4,11 @@ at full and half strength by the free rig, the rig in [0, 1] and the simulated f
 evaluations, iterations and time, printed as a Markdown table and written as JSON.
 
     python benchmarks/bench_heldout.py [--ict PATH] [--targets mouthLeft,mouthClose] [--strengths 1,0.5]
-                                       [--iterations 5] [--models free,bounded,muscle] [--lips pairs]
+                                       [--iterations 5] [--models free,bounded,muscle]
                                        [--json out.json]  (and out.npz: each row's surfaces)
 
-The whole table (12 targets, three models) took 19 and 13 minutes here as two runs of three
-targets side by side (2026-12-20); one target without the muscle model a minute.  mouthClose
-is fitted on the jawOpen it is sculpted on (``heldout.POSED_ON``).
+Each row's time is in its JSON; one target without the muscle model takes about a minute here.
+mouthClose is fitted on the jawOpen it is sculpted on (``heldout.POSED_ON``).
 """
 
 from __future__ import annotations
@@ -38,8 +37,6 @@ def main(argv=None) -> list:
     p.add_argument("--models", default="free,bounded,muscle", type=cli.names(MODELS),
                    help="models, comma-separated: free, bounded, muscle, muscle_free (each muscle fit from the rig "
                         "fit with its bounds)")
-    p.add_argument("--lips", choices=("pairs", "smooth"), default="pairs",
-                   help="the lip contact of the simulated face (reference.quasistatics.default_contacts)")
     p.add_argument("--track-stiffness", type=cli.positive_float, default=20.0,
                    help="K_m of every muscle's tracks (kPa cm)")
     p.add_argument("--skin-stiffness", type=cli.positive_float, default=1.0,
@@ -64,7 +61,7 @@ def main(argv=None) -> list:
     targets, strengths, models = args.targets, args.strengths, args.models
     t0 = time.perf_counter()
     log_progress(logging.INFO)
-    h = heldout.make_heldout(args.ict, names=tuple(heldout.MOUTH_HELD_OUT), lips=args.lips,
+    h = heldout.make_heldout(args.ict, names=tuple(heldout.MOUTH_HELD_OUT),
                              hung_floor=not args.free_floor, floor_muscles=not args.no_floor_muscles,
                              track_stiffness=args.track_stiffness, skin_stiffness=args.skin_stiffness,
                              skin_thickness=args.skin_thickness, skin_bending=args.skin_bending)

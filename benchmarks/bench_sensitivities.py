@@ -73,7 +73,7 @@ def main(argv=None):
         err = max(err, np.abs(fd - D[:, k]).max() / max(np.abs(D[:, k]).max(), 1e-12))
     t_fd = (time.perf_counter() - t) * (K + 6) / len(cols)
     print(f"small face: {len(a.tets)} tets, {len(sim.problem.free_dofs)} free dofs, {K + 6} controls, "
-          f"{len(contacts.lips.active_pairs(res.X)[0])} lip contacts, {res.iterations} Newton steps")
+          f"the lips {10 * contacts.barrier.min_distance(res.X):.3f} mm apart, {res.iterations} Newton steps")
     print(f"{'one quasistatic solve':38s} {t_solve:8.2f} s   1.00")
     print(f"{'full Jacobian dX/dp (K + 6 columns)':38s} {t_jac:8.2f} s   {t_jac / t_solve:.3f} x solve")
     print(f"{'adjoint gradient (own factorisation)':38s} {t_adj:8.2f} s   {t_adj / t_solve:.3f} x solve")

@@ -255,21 +255,21 @@ def simulation_pictures(model, out: Path, progress) -> list:
         contacts = quasistatics.default_contacts(anat, model)
     sim = quasistatics.MuscleSimulation(anat, rig, collisions=contacts)
     print(f"    {'pose':13s} {'Newton':>6s} {'max |f_U|':>10s} {'time':>7s} {'|x - x_rig|':>11s} "
-          f"{'contacts':>8s}  most active")
+          f"{'lip gap':>8s}  most active")
     skins, fleshes, acts, titles = [], [], [], []
     for name, (w, jaw) in _bar(table.items(), "simulating", "pose"):
         b, j = rig.weights(**w), np.array([jaw, 0, 0, 0, 0, 0])
         t = _time.perf_counter()
         res = sim.solve(b, j, max_iter=100)
         a = sim.muscles.activations(b, j)
-        n_contacts = 0
-        if contacts is not None:
-            contacts.lips.update(res.X)
-            n_contacts = len(contacts.lips.active_pairs(res.X)[0])
+        gap_mm = "-"
+        if contacts is not None:  # the closest the lips (or the lips and the teeth) come, by the true distance
+            d = contacts.barrier.min_distance(res.X)
+            gap_mm = f"{10 * d:.2f}mm" if np.isfinite(d) else f">{10 * contacts.barrier.dhat:.1f}mm"
         gap = np.abs(res.X[:anat.n_skin] - rig.evaluate(b, j)).max()
         top = np.argsort(-a)[:2]
         _write(f"    {name:13s} {res.iterations:6d} {res.residual:10.1e} {_time.perf_counter() - t:6.1f}s {gap:9.3f}cm "
-               f"{n_contacts:8d}  " + ", ".join(f"{sim.muscles.names[k]} {a[k]:.2f}" for k in top))
+               f"{gap_mm:>8s}  " + ", ".join(f"{sim.muscles.names[k]} {a[k]:.2f}" for k in top))
         skins.append(res.X[:anat.n_skin])
         fleshes.append(res.X)
         acts.append(a)

@@ -40,9 +40,6 @@ function                    arguments                                           
 ``laplacian``               X (N,3), tets (T,4)  (Eq. 10, the P1 stiffness)                         (N, N) dense
 ``sh_basis``                n (V,3) unit normals                                                    (V, 9)
 ``tracks_forces``           X (N,3), vertices (n,), M (n,3), k (n,)  (Eq. 5)                        f (N, 3)
-``lip_forces``              X (N,3), pairs (P,4) rows (p, x0, x1, x2), onset (P,),                  f (N, 3)
-                            stiffness, delta  (the lip penalty of ``collisions``)
-``lip_hessian``             same                                                                    (3N, 3N) dense
 ``teeth_forces``            X (N,3), centre (3,), radii (3,), vertices (n,), bone 0 or 1,           f (N, 3)
                             pivot (3,), stiffness, j (6,)  (the ellipsoid proxy, moved by
                             ``T(j)`` when ``bone`` is 1)
@@ -136,11 +133,11 @@ from .errors import InputError, as_positive
 __all__ = ["CONTRACT", "Case", "cases", "reference_output", "dump", "load_case", "check", "Row", "format_rows",
            "verdict", "load_backend", "pytest_check", "TIMEOUT"]
 
-VERSION = "1"
+VERSION = "2"  # 2: the lips' paired-plane penalty (lip_forces, lip_hessian) left the contract
 EPS = {"float64": float(np.finfo(np.float64).eps), "float32": float(np.finfo(np.float32).eps)}
 CONDITION = {"rig_evaluate": 1e3, "rig_jacobian": 1e3, "energy_density": 1e4, "first_piola": 1e4,
              "first_piola_derivative": 1e5, "fvm_forces": 1e4, "fvm_hessian": 1e5, "laplacian": 1e3,
-             "sh_basis": 1e3, "tracks_forces": 1e3, "lip_forces": 1e4, "lip_hessian": 1e5,
+             "sh_basis": 1e3, "tracks_forces": 1e3,
              "teeth_forces": 1e3, "teeth_hessian": 1e3, "bending_forces": 1e4, "bending_hessian": 1e4,
              "projected_stiffness": 1e5, "dirichlet_solve": 1e5,
              "barrier_energy": 1e4, "barrier_forces": 1e5, "barrier_hessian": 1e6,
@@ -315,14 +312,6 @@ def _reference_functions() -> dict[str, Callable]:
         offsets = np.arange(len(vertices) + 1)  # one "muscle" per tracked vertex: any stiffness per vertex
         return Tracks(offsets, vertices, k, len(X)).forces(X, M)
 
-    def lips(X, pairs, onset, stiffness, delta):
-        from .collisions import LipContact
-
-        term = LipContact(np.zeros((0, 3), np.int64), np.zeros((0, 3), np.int64), float(stiffness), float(delta))
-        term.restore(pairs)
-        term._onset = (term.pairs, np.asarray(onset, dtype=float))  # the case's onsets, not a rest shape's
-        return term
-
     def plate(X, rest, triangles, stiffness, jaw_weights, pivot, j):
         from .bending import SkinBending
 
@@ -333,8 +322,6 @@ def _reference_functions() -> dict[str, Callable]:
     return {
         "bending_forces": lambda **i: plate(**i).forces(np.asarray(i["X"], dtype=float)),
         "bending_hessian": lambda **i: plate(**i).hessian().toarray(),
-        "lip_forces": lambda **i: lips(**i).forces(np.asarray(i["X"], dtype=float)),
-        "lip_hessian": lambda **i: lips(**i).hessian(np.asarray(i["X"], dtype=float)).toarray(),
         "rig_evaluate": lambda **i: _rig(i).evaluate(i["b"], i["j"]),
         "rig_jacobian": lambda **i: _rig(i).jacobian(i["b"], i["j"]),
         "energy_density": lambda F, d, a, material: cm.energy_density(F, d, a, _material(material)),
@@ -400,23 +387,6 @@ def _constitutive_inputs(seed: int, T: int = 48) -> dict:
             "material": {k: float(v) for k, v in asdict(Material()).items()}}
 
 
-def _lip_inputs(seed: int, n_pairs: int = 24) -> dict:
-    """Vertex-triangle pairs at heights through every band of the penalty: apart, the cubic onset
-    band, past it; some pairs with a smaller onset (closer at rest)."""
-    rng = np.random.default_rng(seed)
-    tri = rng.standard_normal((n_pairs, 3, 3)) * [0.4, 0.4, 0.05] + rng.standard_normal((n_pairs, 1, 3))
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    bary = rng.dirichlet(np.ones(3), n_pairs)
-    delta = 0.03
-    height = np.tile([0.05, 0.02, 0.01, -0.01, -0.04, 0.025], n_pairs // 6 + 1)[:n_pairs]
-    p = np.einsum("pk,pkd->pd", bary, tri) + height[:, None] * n
-    X = np.concatenate([p[:, None], tri], axis=1).reshape(-1, 3)  # pair k uses vertices 4k .. 4k + 3
-    pairs = np.arange(4 * n_pairs).reshape(n_pairs, 4)
-    onset = np.where(np.arange(n_pairs) % 4 == 3, 0.015, delta)
-    return {"X": X, "pairs": pairs, "onset": onset, "stiffness": 200.0, "delta": delta}
-
-
 def _tiny():
     from . import anatomy, io
 
@@ -465,7 +435,6 @@ def _build_cases() -> list[Case]:
         out.append(Case(f"{fn}/tiny_stiffness_per_tet", fn, layered))
     out.append(Case("laplacian/tiny", "laplacian", {"X": anat.X, "tets": anat.tets}))
     out.append(Case("sh_basis/tiny_normals", "sh_basis", {"n": vertex_normals(model.neutral, model.triangles)}))
-    out += [Case(f"{fn}/bands", fn, _lip_inputs(3)) for fn in ("lip_forces", "lip_hessian")]
     v = np.unique(d["muscle_vertices"])
     out.append(Case("tracks_forces/tiny", "tracks_forces",
                     {"X": X, "vertices": v, "M": X[v] + 0.05 * rng.standard_normal((len(v), 3)),
@@ -587,7 +556,7 @@ def _contact_cases(model, anat, rig, solve) -> list[Case]:
     from .quasistatics import MuscleSimulation, default_contacts
 
     out = [Case(f"{fn}/sheets", fn, _sheets()) for fn in ("barrier_energy", "barrier_forces", "barrier_hessian")]
-    contacts = default_contacts(anat, model, lips="barrier")
+    contacts = default_contacts(anat, model)
     term = contacts.terms[0]
     n = term.n_flesh
     flesh_patch = term.patch[term.faces[:, 0]]

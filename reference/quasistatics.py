@@ -25,7 +25,6 @@ differentiated: :meth:`QuasistaticResult.require_converged`).
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from dataclasses import dataclass, field
 
@@ -42,7 +41,7 @@ from .tracks import Tracks
 log = logging.getLogger(__name__)  # Newton's residuals at DEBUG (reference.log_progress(logging.DEBUG))
 
 __all__ = ["QuasistaticResult", "NotConvergedError", "QuasistaticProblem", "MuscleSimulation", "TRACK_REFERENCE_VOLUME",
-           "default_contacts"]
+           "default_contacts", "teeth_proxies"]
 
 
 @dataclass
@@ -77,7 +76,6 @@ class QuasistaticResult:
     inverted: int = 0  # tets at X with det F <= 0
     controls: tuple = field(default=None, repr=False)  # (b, j) of a MuscleSimulation solve
     extra_activation: np.ndarray = field(default=None, repr=False)  # of that solve, if any
-    pairing: object = field(default=None, repr=False)  # the contact pairs the answer was solved with
     crossings: int = 0  # pairs of contact triangles that cut each other at X (ContactTerm.crossings)
     start_fraction: float = 1.0  # how much of the warm start a crossing-free start kept (1: all of it)
 
@@ -198,11 +196,12 @@ class QuasistaticProblem:
         return e if np.isfinite(e) else np.inf
 
     def solve(self, X_C, a, M, X0=None, tol: float = 1e-7, max_iter: int = 50, psd="auto",
-              raise_on_failure: bool = True, contact_updates: int = 10,
-              keep_factorisation: bool = False, exact_below: float = 0.1, contact_pairs=None,
+              raise_on_failure: bool = True, keep_factorisation: bool = False, exact_below: float = 0.1,
               anchor=None) -> QuasistaticResult:
         """Minimise the total energy over the free positions ``X_U`` (Eq. 6): Newton-Raphson with an
-        Armijo line search on ``E``, from ``X0``.
+        Armijo line search on ``E``, from ``X0``.  Every term is a function of the positions alone
+        (nothing is paired or switched during the solve), so the answer is a function of the inputs
+        and of the basin ``X0`` lies in.
 
         Parameters
         ----------
@@ -222,8 +221,7 @@ class QuasistaticProblem:
             force's round-off ``eps max_i sum_j |H_ij| |X_j|`` at the last Newton matrix, where
             ``tol`` asks for more than the arithmetic can settle (the message says "at round-off").
         max_iter : int
-            Newton steps to reach the answer; a problem re-paired at the answer (below) has as
-            many again.
+            Newton steps.
         psd : bool, "auto" (default) or "adaptive"
             Which Newton matrix: each tet's ``dP/dF`` (and each contact pair's block) projected
             to positive semi-definite (True), exact (False), or switched.  ``"auto"`` projects
@@ -239,19 +237,6 @@ class QuasistaticProblem:
             for derivatives (:mod:`reference.sensitivities`): the last Newton factorisation
             refined to round-off (:class:`reference.linalg.RefinedSolver`), so it costs one
             Hessian assembly, not a factorisation.
-        contact_updates : int
-            For a contact term with pairs (:class:`reference.collisions.LipContact`): the pairs
-            are chosen again at the first this many steps, then held (at once where a pairing
-            repeats, a cycle), stale pairs dropped; at the answer they are chosen again by the
-            nearest-triangle rule alone and Newton goes on with them for at most ``max_iter``
-            steps, stopping if it stalls (:func:`_stalled`); where that does not converge, the
-            answer with the path's pairs is kept and the message says so.  A term without pairs
-            (the barrier of :mod:`reference.contact`) has none of this.
-            (``docs/design-notes.md``: why the pairs need each rule.)
-        contact_pairs : optional
-            A pairing to hold for the whole solve (``result.pairing`` of an earlier solve), for
-            derivatives checked by differences of solves: ``dX/dp`` is the derivative of the
-            problem with the answer's pairs.
         anchor : callable or sequence of callables, optional
             Each returns a state ``(N, 3)``; the first whose contact surfaces do not cross is
             started from when ``X0`` crosses them (:meth:`_uncrossed`), and after them the rest
@@ -264,117 +249,73 @@ class QuasistaticProblem:
             raise InputError(f"max_iter: expected a whole number >= 0, got {max_iter!r}")
         X = (self.fvm.X_rest if X0 is None else as_array("X0", X0, (self.N, 3))).copy()
         X[self.constrained] = as_array("X_C", X_C, (len(self.constrained), 3))
-        start, kept = self._uncrossed(X, anchor)
-        self._last_solver, self._last_exact = None, False
+        start, kept, why = self._uncrossed(X, anchor)
+        self._last_solver, self._last_exact, self._force_floor = None, False, 0.0
         if start is None:  # every state offered to start from crosses: nothing to solve from
             # a crossing state's contact energy is infinite: no force or energy to report
-            result = self._receipt(X, a, M, 0, [np.inf], [np.inf], kept, tol, False)
-            result.start_fraction = 0.0
-            if raise_on_failure:
-                raise NotConvergedError(result)
-            return result
+            return self._finish(self._receipt(X, a, M, 0, [np.inf], [np.inf], why, tol, False), 0.0,
+                                raise_on_failure)
         X = start
-        self._force_floor = 0.0  # the force's round-off at the last Newton matrix (_newton_direction)
         E = self._safe_energy(X, a, M)
         if not np.isfinite(E):
             raise InputError("the energy at the starting positions (X0 with the constrained rows set to "
                              "X_C) is not finite; X0 or X_C holds NaN, inf or huge values")
-        if contact_pairs is not None and self.collisions is not None:
-            self.collisions.restore(contact_pairs)
-            contact_updates = 0
-            E = self._safe_energy(X, a, M)
-        residuals, energies, trust_exact, settled = [], [E], False, None
-        repaired = []  # (E, max |f_U|) at each step of the re-paired problem, to tell a stall
-        shortened = False  # the last step was exact and had to be cut below half (psd="auto" projects the next)
-        r_ref = None  # the force the projection rule of psd="auto" measures against
-        message, it = "max_iter reached", 0
-        seen = set()  # the pairings of this solve, to catch a cycle
-        for it in range(2 * max_iter + 1):
-            if self.collisions is not None and it < contact_updates:
-                if self.collisions.update(X):  # contact planes, fixed during the line search
-                    E = self._safe_energy(X, a, M)
-                    key = _pairing_key(self.collisions.pairing())
-                    if key in seen:  # back to pairs already tried: cycling, so keep these
-                        contact_updates = it
-                    seen.add(key)
-            elif self.collisions is not None and contact_pairs is None and self.collisions.refresh(X):
-                E = self._safe_energy(X, a, M)  # frozen pairs, but some had gone stale: dropped
+        residuals, energies, message = [], [E], "max_iter reached"
+        r_ref, trust_exact, shortened = None, False, False  # what psd="auto" / "adaptive" go by
+        for it in range(max_iter + 1):
             g, r = self._gradient(X, a, M)
-            floor = self._force_floor  # 0 until a Newton matrix has been assembled
-            if r <= max(tol, floor) and self.collisions is not None and settled is None and contact_pairs is None:
-                settled = (X, E, self.collisions.pairing(), it)  # the answer, before its own pairing
-                if self.collisions.update(X, hysteresis=False):  # pairs of the answer, not the path
-                    E = self._safe_energy(X, a, M)
-                    g, r = self._gradient(X, a, M)
-                    r_ref = r  # a new problem: projected again until its force has fallen as far
             residuals.append(r)
             r_ref = r if r_ref is None else r_ref
             log.debug(f"newton {it:2d}: max|f_U| {r:.3e}  E {E:.6e}")
             if r <= tol:
                 message = "converged"
                 break
-            if r <= floor:  # as close as the arithmetic can tell: tol is below the force's round-off
+            if r <= self._force_floor:  # as close as the arithmetic can tell: tol is below the force's round-off
                 message = (f"converged at round-off (max |f_U| {r:.2e} above tol {tol:.0e} but below the force's "
-                           f"round-off eps max(|H_UU| |X_U|) = {floor:.2e})")
+                           f"round-off eps max(|H_UU| |X_U|) = {self._force_floor:.2e})")
                 break
-            if it - (0 if settled is None else settled[3]) >= max_iter:
-                break  # max_iter bounds the path, and the re-paired problem has as many of its own
-            if settled is not None:
-                repaired.append((E, r))
-                if _stalled(repaired):
-                    message = f"stalled at max |f_U| {r:.1e} over its last {STALL_WINDOW} steps"
-                    break
+            if it == max_iter:
+                break
             project = self._project(psd, r, r_ref, exact_below, trust_exact, shortened)
             p = self._newton_direction(X, a, g, project)
             if p is None and not project:  # the exact matrix failed: project this step
                 project, p = True, self._newton_direction(X, a, g, True)
-            if p is None:
-                message = "Newton matrix is singular"
-                break
-            step = self._line_search(X, E, g, r, p, a, M)
+            step = None if p is None else self._line_search(X, E, g, r, p, a, M)
             if step is None:
-                message = "line search failed"
+                message = "Newton matrix is singular" if p is None else "line search failed"
                 break
             X, E, alpha = step
             energies.append(E)
             log.debug(f"         step {alpha:.3g} of the {'projected' if project else 'exact'} Newton direction")
             trust_exact = alpha == 1.0 if project else alpha >= 0.5  # for psd="adaptive"
             shortened = not project and alpha < 0.5
-        if settled is not None and not message.startswith("converged"):
-            X, E, pairs, _ = settled  # the re-paired problem did not converge: keep the path's pairs
-            self.collisions.restore(pairs)
-            residuals.append(self._gradient(X, a, M)[1])
-            why = f"; it {message}" if message.startswith("stalled") else ""
-            message = f"converged (with the path's contact pairs: the re-paired problem did not converge{why})"
-            # the last Newton matrix is the re-paired problem's, at another X and with other pairs:
-            # no preconditioner for the exact Hessian at the path's answer (its refinement would
-            # sweep and then factorise anyway), so its factors are freed now
-            if self._last_solver is not None:
-                self._last_solver.close()
-            self._last_solver, self._last_exact = None, False
-        elif settled is not None and settled[3] < it:
-            message = "converged (the contact pairs chosen again at the answer, and converged again)"
         if kept < 1.0:
             message += (f" (the warm start crossed the contact surfaces: it started {kept:.1%} of the way to it from "
                         f"a state that does not)")
         result = self._receipt(X, a, M, it, residuals, energies, message, tol, keep_factorisation)
+        return self._finish(result, kept, raise_on_failure)
+
+    @staticmethod
+    def _finish(result, kept: float, raise_on_failure: bool) -> QuasistaticResult:
+        """The result with how much of the warm start it kept, raised as :class:`NotConvergedError`
+        where it did not converge and ``raise_on_failure``."""
         result.start_fraction = kept
         if not result.converged and raise_on_failure:
             raise NotConvergedError(result)
         return result
 
     def _uncrossed(self, X0, anchor):
-        """A start that crosses no contact surfaces and how much of ``X0`` it keeps: ``(X0, 1.0)``
-        where ``X0`` does not cross; otherwise the straight path towards ``X0`` from the first of
-        ``anchor`` (where given), then the rest shape, that does not cross (each with the bones
-        at ``X_C``), cut by continuous collision detection where it first touches (``t`` of the
-        way, ``t < 1``).  ``(None, why)`` where none will do.  The rest shape is passed over where
-        moving its bones to ``X_C`` inverts a tet: with the ICT jaw open by 0.33 rad its flesh is
+        """A start that crosses no contact surfaces, how much of ``X0`` it keeps, and why there is
+        none: ``(X0, 1.0, "")`` where ``X0`` does not cross; otherwise the straight path towards
+        ``X0`` from the first of ``anchor`` (where given), then the rest shape, that does not cross
+        (each with the bones at ``X_C``), cut by continuous collision detection where it first
+        touches (``t`` of the way, ``t < 1``).  ``(None, 0.0, why)`` where none will do.  The rest
+        shape is passed over where moving its bones to ``X_C`` inverts a tet: with the ICT jaw open by 0.33 rad its flesh is
         torn, its energy 1e8 times the answer's, and collision detection over its first step
         stalls (``docs/design-notes.md``)."""
         col = self.collisions
         if col is None or not col.crossings(X0):
-            return X0, 1.0
+            return X0, 1.0, ""
         anchors = [] if anchor is None else list((anchor,) if callable(anchor) else anchor)
         named = [(f"start {k}", make) for k, make in enumerate(anchors)] + [("the rest shape", lambda: self.fvm.X_rest)]
         tried = []
@@ -391,9 +332,9 @@ class QuasistaticProblem:
                     tried.append(f"the rest shape with the bones at X_C inverts {inverted} tet(s)")
                     continue
             t = col.max_step(A, X0 - A)
-            return A + t * (X0 - A), t
-        return None, (f"not started: the warm start crosses the contact surfaces at {col.crossings(X0)} triangle "
-                      f"pair(s), and no state to start from instead will do ({'; '.join(tried)})")
+            return A + t * (X0 - A), t, ""
+        return None, 0.0, (f"not started: the warm start crosses the contact surfaces at {col.crossings(X0)} "
+                           f"triangle pair(s), and no state to start from instead will do ({'; '.join(tried)})")
 
     @staticmethod
     def _project(psd, r, r0, exact_below, trust_exact, shortened=False) -> bool:
@@ -415,7 +356,6 @@ class QuasistaticProblem:
         result = QuasistaticResult(X, converged, it, residuals, energies, message, tol,
                                    min_J=float(J.min()), flattened=int((J < self.fvm.material.j_min).sum()),
                                    inverted=int((J <= 0).sum()))
-        result.pairing = None if self.collisions is None else self.collisions.pairing()
         result.crossings = 0 if self.collisions is None else int(self.collisions.crossings(X))
         if converged and keep_factorisation:
             # the exact H_UU at the answer; its solves reuse the last Newton factorisation (the
@@ -431,40 +371,6 @@ class QuasistaticProblem:
 
 
 EPS = float(np.finfo(float).eps)
-
-# A re-paired problem has stalled when over this many Newton steps its energy fell by less than
-# STALL_ENERGY of itself and its force reached no low below half its lowest before them
-STALL_WINDOW, STALL_ENERGY = 10, 1e-6
-
-
-def _stalled(history, window: int = STALL_WINDOW, rel: float = STALL_ENERGY) -> bool:
-    """Whether Newton has stopped making progress on a problem: ``history`` holds ``(E, max
-    |f_U|)`` at each of its steps; stalled when over the last ``window`` steps the energy fell by
-    less than ``rel |E|`` and the force's lowest value in them is above half its lowest before.
-
-    For the problem re-paired at the answer (:meth:`QuasistaticProblem.solve`), which has the path's
-    answer to fall back on.  On the ICT face's free-controls mouthClose+jawOpen fit a re-paired
-    problem whose stale pairs were dropped (:meth:`reference.collisions.LipContact.refresh`) crept
-    back towards the path's answer: 46 Newton steps at a force of 0.41-0.48 with the energy falling
-    by 4e-8 of itself per step, until its budget of 60 was spent and the path's answer kept anyway.
-    A Newton phase that converges lowers its energy by far more (1e-4 of itself over ten steps at
-    the slowest seen there) or its force by far more."""
-    if len(history) <= window:
-        return False
-    E = [e for e, _ in history]
-    r = [f for _, f in history]
-    return E[-1 - window] - E[-1] <= rel * abs(E[-1]) and min(r[-window:]) > 0.5 * min(r[:-window])
-
-
-def _pairing_key(pairing) -> bytes:
-    """A hashable digest of a contact pairing (``ContactTerm.pairing()``: arrays, lists, None)."""
-    h = hashlib.sha1()
-    for p in (pairing if isinstance(pairing, list) else [pairing]):
-        if p is not None:
-            h.update(np.ascontiguousarray(p).tobytes())
-        h.update(b"|")
-    return h.digest()
-
 
 # cm^3: the mean flesh volume per muscle vertex of the shipped small face (30720 tets), so that
 # track_weighting="volume" keeps the meaning of K_m at that density (a unit, not a fitted value)
@@ -511,10 +417,11 @@ class MuscleSimulation:
 
     Notes
     -----
-    A solve's answer is a function of its arguments: :meth:`solve` may start from the last
-    converged state (``warm="last"``), but it converges to the tolerance and the contact pairs are
-    chosen by a rule of the final state (:meth:`QuasistaticProblem.solve`), so the state it
-    keeps only changes where Newton starts.
+    A solve's answer is a function of its arguments and of the basin its start lies in: every
+    term of the energy is a function of the positions alone, and :meth:`solve` converges to the
+    tolerance.  ``warm="last"`` only changes where Newton starts; where several balances exist
+    (pressed lips: a lip vertex can settle on either side of a ridge of the other lip's facets),
+    a start from another answer may find another one.
     """
 
     def __init__(self, anatomy, rig, material: Material = Material(), track_stiffness=20.0,
@@ -767,9 +674,10 @@ class MuscleSimulation:
         return result
 
 
-def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness: float = 200.0,
-                     clear_rig_shapes: bool = True, lips: str = "pairs", barrier=None, teeth: str = "proxies"):
-    """Lip-lip contact between the skin triangles of the two lips, and two teeth proxies.
+def default_contacts(anatomy, model, lip_groups=None, triangles=None, clear_rig_shapes: bool = True,
+                     barrier=None, teeth: str = "proxies"):
+    """The lips' and the teeth's contact: IPC's barrier on the true distances between the upper
+    lip's skin, the lower lip's skin and the two sets of teeth (:class:`reference.contact.BarrierContact`).
 
     Parameters
     ----------
@@ -785,37 +693,26 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
     clear_rig_shapes : bool
         Move the teeth back until the rig's own shapes are clear of them (below); False places
         them from the rest shape alone (``benchmarks/bench_ict_evaluation.py`` compares the two).
-
-    lips : {"pairs", "smooth", "barrier"}
-        The lips' model: the paired-plane penalty (:class:`reference.collisions.LipContact`), the
-        moving-least-squares surface (:class:`~reference.collisions.SmoothLipContact`), or IPC's
-        barrier on the true distances between the lips' and the teeth's surfaces
-        (:class:`reference.contact.BarrierContact`; ``barrier``: its keyword arguments, ``dhat``
-        and ``force``).
+    barrier : dict, optional
+        Keyword arguments of :class:`~reference.contact.BarrierContact` (``dhat``, ``force``).
     teeth : {"proxies", "model"}
-        The barrier's teeth: the proxies' ellipsoids (below) triangulated, or the model's own
-        surfaces where it has them (``teeth_vertices``: the ICT face's convex hulls).  The
-        proxies stay the default: placed clear of the rig's own shapes, they let the ICT face's
-        mouthRollLower converge in 11 Newton steps, where the hulls (which fill the dental arch
-        the rolled lip reaches into) left it unconverged after 50 (``benchmarks/bench_contact.py``).
+        The teeth: the proxies' ellipsoids (below) triangulated, or the model's own surfaces where
+        it has them (``teeth_vertices``: the ICT face's convex hulls).  The proxies stay the
+        default: placed clear of the rig's own shapes, they let the ICT face's mouthRollLower
+        converge in 11 Newton steps, where the hulls (which fill the dental arch the rolled lip
+        reaches into) left it unconverged after 50 (``benchmarks/bench_contact.py``).
 
-    The teeth are ellipsoids behind the lips (upper: cranium, lower: jaw), across the mouth's
-    width, pushed back until no flesh vertex is inside them at rest, and (for a model with
+    The teeth proxies are ellipsoids behind the lips (upper: cranium, lower: jaw), across the
+    mouth's width, pushed back until no flesh vertex is inside them at rest, and (for a model with
     blendshapes) until no skin vertex is inside them in any of the rig's shapes at weight 1 (with
     its jaw pose, ``blendshape_jaw``, where the model has one): the rig's skin is where the lips
     really go, so a proxy that the rig's own expressions enter is in the wrong place, and it would
     fight the muscle tracks (on the ICT face, whose lips roll back over the teeth in a smile, the
     proxies placed from the rest shape alone had 163 skin and flesh vertices inside at half a
-    smile, crushed 23 tets inside out at the answer and held Newton to linear convergence).  The
-    free flesh vertices within 2.5 cm of the mouth are tested against them.
+    smile).  The flesh vertices within 2.5 cm of the mouth are tested while placing them.
     """
-    from .collisions import (
-        Contacts,
-        LipContact,
-        SmoothLipContact,
-        TeethProxy,
-        lip_triangles,
-    )
+    from .collisions import lip_triangles
+    from .contact import BarrierContact, ellipsoid_obstacle
 
     groups = getattr(model, "groups", None) or {}
     if lip_groups is None and "lip_upper" in groups and "lip_lower" in groups:
@@ -827,38 +724,40 @@ def default_contacts(anatomy, model, lip_groups=None, triangles=None, stiffness:
                          "triangles); pass lip_groups and triangles")
     if teeth not in ("proxies", "model"):
         raise InputError(f"default_contacts: teeth must be 'proxies' or 'model', got {teeth!r}")
-    if lips not in ("pairs", "smooth", "barrier"):
-        raise InputError(f"default_contacts: lips must be 'pairs', 'smooth' or 'barrier', got {lips!r}")
     up, lo = (np.asarray(g, np.int64) for g in lip_groups)
-    tri_up, tri_lo = lip_triangles(triangles, up), lip_triangles(triangles, lo)
-    lip_term = (LipContact(tri_up, tri_lo, stiffness, rest=anatomy.X) if lips == "pairs"
-                else SmoothLipContact(tri_up, tri_lo, anatomy.X, stiffness) if lips == "smooth" else None)
+    proxies = [ellipsoid_obstacle(p.c, 1.0 / np.diag(p.A), p.bone)
+               for p in teeth_proxies(anatomy, model, (up, lo), clear_rig_shapes)]
+    obstacles = (_model_teeth(model) or proxies) if teeth == "model" else proxies
+    lips = (lip_triangles(triangles, up), lip_triangles(triangles, lo))
+    return Contacts(BarrierContact(lips, len(anatomy.X), anatomy.X, obstacles, anatomy.jaw_pivot, **(barrier or {})))
+
+
+def teeth_proxies(anatomy, model, lip_groups, clear_rig_shapes: bool = True) -> list:
+    """The two teeth proxies of :func:`default_contacts` (upper on the cranium, lower on the jaw),
+    placed behind the lips ``lip_groups = (upper, lower)`` (skin vertex indices) and backed off
+    until the rest shape (and, with ``clear_rig_shapes``, the rig's own shapes) is clear of them:
+    :class:`reference.collisions.TeethProxy` each, at the jaw's rest pose."""
+    from .collisions import TeethProxy
+
     X = anatomy.X
-    mouth = np.concatenate([up, lo])
+    mouth = np.concatenate([np.asarray(g, np.int64) for g in lip_groups])
     centre = X[mouth].mean(axis=0)
     width = np.ptp(X[mouth, 0])
     is_free = np.ones(len(X), bool)
     is_free[anatomy.constrained] = False
     near = np.flatnonzero(is_free & (np.linalg.norm(X - centre, axis=1) < 2.5))
-    terms = [] if lip_term is None else [lip_term]
     shapes = _rig_skins(model, anatomy, near) if clear_rig_shapes else None
+    proxies = []
     for bone, dy in ((0, 0.45), (1, -0.45)):
-        radii = np.array([0.55 * width, 0.45, 1.2])
-        c = centre + [0.0, dy, -1.2]
-        proxy = TeethProxy(c, radii, near, bone, anatomy.jaw_pivot, stiffness)
+        proxy = TeethProxy(centre + [0.0, dy, -1.2], np.array([0.55 * width, 0.45, 1.2]), near, bone,
+                           anatomy.jaw_pivot)
         for _ in range(100):  # back it off until nothing is inside at rest, nor in the rig's shapes
             if proxy.level(X)[0].max() < -0.02 and _deepest(proxy, X, shapes) < -0.02:
                 break
             proxy.c = proxy.c - [0.0, 0.0, 0.1]
         proxy.set_jaw(np.zeros(6))
-        terms.append(proxy)
-    if lips == "barrier":  # the lips and the proxies' surfaces under one barrier (reference.contact)
-        from .contact import BarrierContact, ellipsoid_obstacle
-
-        proxies = [ellipsoid_obstacle(p.c, 1.0 / np.diag(p.A), p.bone) for p in terms]
-        obstacles = (_model_teeth(model) or proxies) if teeth == "model" else proxies
-        return Contacts(BarrierContact((tri_up, tri_lo), len(X), X, obstacles, anatomy.jaw_pivot, **(barrier or {})))
-    return Contacts(*terms)
+        proxies.append(proxy)
+    return proxies
 
 
 def _model_teeth(model) -> list:

@@ -15,9 +15,9 @@ freedom, tracks and contact included: Sec. 7's quasistatic Jacobian), so
 one factorisation of ``H_UU`` and all ``K + 6`` right-hand sides in one block (:meth:`Sensitivity.dX_dp`).
 For a scalar ``phi(X)`` the adjoint needs one solve instead, ``H_UU lambda = dphi/dX_U``, and
 ``dphi/dp = lambda^T g_p + dphi/dX_C dX_C/dp`` (:meth:`Sensitivity.adjoint`) (``H_UU`` is
-symmetric).  The lip contact planes are those frozen at the end of the solve (see
-:mod:`reference.collisions`): the derivative is that of the frozen-plane model, which is the
-exact one while the same pairs stay in contact.
+symmetric).  The contact's barrier (:mod:`reference.contact`) is a function of the positions
+alone, so its Hessian enters ``H_UU`` as the flesh's does, and its obstacles on the jaw add their
+``df/dj``: nothing is held from the solve but the answer ``X``.
 
 Shapes: ``dX/dp (3N, K + 6)``, rows ``3 v + axis``; controls ``p = (b, j)``.
 """
@@ -66,8 +66,6 @@ class Sensitivity:
         if result.factorisation is not None:  # kept by the solve: no new factorisation
             H, self.solver = result.hessian, result.factorisation
         else:
-            if prob.collisions is not None and result.pairing is not None:
-                prob.collisions.restore(result.pairing)  # the answer's pairs, whatever was solved since
             H = prob.hessian(X, self.a, psd=False)  # exact: derivatives need the true Jacobian
             self.solver = SPDSolver(H[U][:, U])
         self.H_UC = H[U][:, C]

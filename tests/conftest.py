@@ -3,10 +3,16 @@
 import os
 from pathlib import Path
 
-import pytest
+# Under pytest-xdist (the default run: one worker per core) each worker's BLAS and PARDISO get one
+# thread, so that workers times threads equals the cores; set before NumPy loads its BLAS.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for _name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(_name, "1")
 
-from reference import io
-from reference.ict import from_ict
+import pytest  # noqa: E402
+
+from reference import io  # noqa: E402
+from reference.ict import from_ict  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("REFERENCE_SHARED", REPO.parent / "shared"))

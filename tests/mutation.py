@@ -52,13 +52,10 @@ MUTATIONS = {
     "tracks.hessian": ("reference.tracks", "Tracks.hessian", "scale", ["test_tracks.py"]),
     "tracks.force_target_jacobian": ("reference.tracks", "Tracks.force_target_jacobian", "scale",
                                      ["test_tracks.py"]),
-    "collisions.signed_distance": ("reference.collisions", "signed_distance", "scale:2", ["test_collisions.py"]),
-    "collisions.lip_forces": ("reference.collisions", "LipContact.forces", "scale", ["test_collisions.py"]),
-    "collisions.lip_hessian": ("reference.collisions", "LipContact.hessian", "scale", ["test_collisions.py"]),
     "collisions.teeth_forces": ("reference.collisions", "TeethProxy.forces", "scale", ["test_collisions.py"]),
     "collisions.teeth_hessian": ("reference.collisions", "TeethProxy.hessian", "scale", ["test_collisions.py"]),
     "collisions.teeth_jaw_derivative": ("reference.collisions", "TeethProxy.jaw_force_derivative", "scale",
-                                        ["test_collisions.py", "test_sensitivities.py"]),
+                                        ["test_collisions.py"]),
     "barrier.pt_gradient": ("reference.barrier", "point_triangle_distance", "scale:1", ["test_barrier.py"]),
     "barrier.pt_hessian": ("reference.barrier", "point_triangle_distance", "scale:2", ["test_barrier.py"]),
     "barrier.ee_gradient": ("reference.barrier", "edge_edge_distance", "scale:1", ["test_barrier.py"]),
@@ -68,6 +65,9 @@ MUTATIONS = {
     "barrier.mollifier_slope": ("reference.barrier", "mollifier", "scale:1", ["test_barrier.py"]),
     "barrier.edge_cross_hessian": ("reference.barrier", "edge_cross", "scale:2", ["test_barrier.py"]),
     "contact.forces": ("reference.contact", "BarrierContact.forces", "scale", ["test_contact.py"]),
+    "contact.hessian": ("reference.contact", "BarrierContact.hessian", "scale", ["test_contact.py"]),
+    "contact.jaw_force_derivative": ("reference.contact", "BarrierContact.jaw_force_derivative", "scale",
+                                     ["test_contact.py", "test_sensitivities.py"]),
     "contact.hessian": ("reference.contact", "BarrierContact.hessian", "scale", ["test_contact.py"]),
     "contact.surface_hessian": ("reference.contact", "BarrierContact.surface_hessian", "scale", ["test_contact.py"]),
     "contact.jaw_force_derivative": ("reference.contact", "BarrierContact.jaw_force_derivative", "scale",
@@ -122,7 +122,7 @@ MUTATIONS = {
 # rows whose perturbation no test can see, and why (none today)
 EQUIVALENT: dict[str, str] = {}
 
-QUICK = ("constitutive.isotropic_stiffness", "tracks.hessian", "collisions.lip_hessian", "barrier.pt_hessian")
+QUICK = ("constitutive.isotropic_stiffness", "tracks.hessian", "collisions.teeth_hessian", "barrier.pt_hessian")
 
 
 def _scaled(value, key=None):
@@ -195,12 +195,13 @@ def _import_all():
 
 def run(name: str | None, files=None, timeout: float = 900) -> tuple[bool, float, str]:
     """Run row ``name``'s tests with its mutation (``name=None``: the ``files`` without one);
-    ``(caught, seconds, last line of pytest)``."""
+    ``(caught, seconds, last line of pytest)``.  In this process (``-n 0``): the mutation is
+    applied here, and pytest-xdist's workers would not see it."""
     files = [str(HERE / f) for f in (files or MUTATIONS[name][3])]
     mutate = f"mutation._import_all(); mutation.apply({name!r}); " if name else ""
     code = ("import sys; sys.path.insert(0, %r); import mutation; %s"
             "import pytest; sys.exit(pytest.main(%r))") % (str(HERE), mutate, ["-x", "-q", "-p", "no:cacheprovider",
-                                                                            "-m", "not slow"] + files)
+                                                                            "-m", "not slow", "-n", "0"] + files)
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout,
                           cwd=HERE.parent)

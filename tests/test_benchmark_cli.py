@@ -102,7 +102,7 @@ CASES = [  # (script, argv, phrase)
     ("bench_contact", lambda p: ["--model", "tiny", "--poses", "press,grin"], "--poses: unknown grin (known: press"),
     ("bench_contact", lambda p: ["--ict", p.rig, "--poses", "press_jaw"], "--poses: unknown press_jaw (known: press, "
                                                                          "close_open"),
-    ("bench_contact", lambda p: ["--lips", "pairs,glue"], "--lips: unknown glue"),
+    ("bench_contact", lambda p: ["--lips", "pairs"], "unrecognized arguments: --lips"),
     ("bench_contact", lambda p: ["--step", "nan"], "--step: expected a finite number > 0, got 'nan'"),
     ("bench_contact", lambda p: ["--tol=-1e-9"], "--tol: expected a finite number > 0"),
     ("bench_contact", lambda p: ["--ict", j(p.tmp, "none.npz")], "--ict: no file at"),
@@ -122,7 +122,7 @@ CASES = [  # (script, argv, phrase)
                                                                                  "number >= 0"),
     ("bench_heldout", lambda p: ["--ict", str(p.file), "--skin-stiffness", "0"], "--skin-stiffness"),
     ("bench_heldout", lambda p: ["--ict", str(p.file), "--track-stiffness", "x"], "--track-stiffness"),
-    ("bench_heldout", lambda p: ["--ict", str(p.file), "--lips", "glue"], "--lips: invalid choice"),
+    ("bench_heldout", lambda p: ["--ict", str(p.file), "--lip-fill", "glue"], "--lip-fill: invalid choice"),
     ("bench_heldout", lambda p: ["--ict", str(p.file), "--json", j(p.unwritable, "rows.json")], "--json: cannot "
                                                                                                   "write into"),
     ("bench_heldout", lambda p: ["--ict", str(p.file), "--json", j(p.tmp, "rows.npz")], "the surfaces' .npz"),

@@ -184,13 +184,13 @@ def test_contact_benchmark_runs_on_the_tiny_face(tmp_path, capsys):
 
     out = tmp_path / "contact.json"
     rows = _load("bench_contact").main(["--model", "tiny", "--poses", "press", "--json", str(out)])
-    pairs, barrier = rows
-    assert (pairs["lips"], barrier["lips"]) == ("pairs", "barrier") and pairs["converged"] and barrier["converged"]
-    assert barrier["crossings"] == 0 and pairs["crossings"] > 0  # the intersection test tells them apart
+    (barrier,) = rows
+    assert barrier["lips"] == "barrier" and barrier["converged"]
+    assert barrier["crossings"] == 0  # by the intersection test, not the barrier's own distances
     assert barrier["trial_converged"] and barrier["trial_crossings"] == 0
     assert 0 < barrier["min_distance_mm"] < 0.5 and barrier["factorisation"] > 0
     assert json.loads(out.read_text())["rows"] == rows
-    assert "| tiny | press | barrier |" in capsys.readouterr().out
+    assert "| tiny | press |" in capsys.readouterr().out
 
 
 def test_contact_benchmark_refuses_an_unknown_pose(capsys):

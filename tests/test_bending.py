@@ -150,7 +150,7 @@ def test_a_simulation_has_one_plate_whatever_contacts_it_is_given(smile, tiny):
     plated = qs.MuscleSimulation(a, r, collisions=contacts, skin_bending=0.3)
     again = qs.MuscleSimulation(a, r, collisions=plated.problem.collisions, skin_bending=1.0)
     plates = [t for t in again.problem.collisions.terms if isinstance(t, SkinBending)]
-    assert len(plates) == 1 and plates[0].D == 1.0 and again.problem.collisions.lips is contacts.lips
+    assert len(plates) == 1 and plates[0].D == 1.0 and again.problem.collisions.barrier is contacts.barrier
     bare = qs.MuscleSimulation(a, r, collisions=plated.problem.collisions, skin_bending=0.0)
     assert not any(isinstance(t, SkinBending) for t in bare.problem.collisions.terms)
     assert len(bare.problem.collisions.terms) == len(contacts.terms)

@@ -39,7 +39,8 @@ def test_demo_writes_pictures_and_meshes(tmp_path, tiny):
     summary = proc.stdout.split("summary of the experiments")[1]
     assert "muscle, shading" in summary and "activations" in summary
     pressed = next(line for line in proc.stdout.splitlines() if line.strip().startswith("lips pressed"))
-    assert int(pressed.split()[6]) > 0  # the simulated lips are in contact
+    gap = pressed.split()[6]  # the lips' closest distance, "0.04mm" (">0.5mm" where none is within dhat)
+    assert gap.endswith("mm") and not gap.startswith(">") and float(gap[:-2]) < 0.5  # the lips are in contact
     import pyvista as pv
 
     flesh = pv.read(tmp_path / "face_flesh.vtu")

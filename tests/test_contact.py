@@ -172,7 +172,7 @@ def test_bad_arguments_are_refused():
 @pytest.fixture(scope="module")
 def barrier_sim(tiny):
     r, a = rig.Rig.from_model(tiny), anatomy.Anatomy.from_model(tiny)
-    return qs.MuscleSimulation(a, r, collisions=qs.default_contacts(a, tiny, lips="barrier"))
+    return qs.MuscleSimulation(a, r, collisions=qs.default_contacts(a, tiny))
 
 
 PRESSED = {"AU24": 1.0}
@@ -182,7 +182,7 @@ PRESSED = {"AU24": 1.0}
 def test_the_rest_shape_is_free_of_contact(name, request):
     model = request.getfixturevalue(name)
     a = anatomy.Anatomy.from_model(model)
-    c = qs.default_contacts(a, model, lips="barrier").terms[0]
+    c = qs.default_contacts(a, model).terms[0]
     assert c.crossings(a.X) == 0
     assert c.energy(a.X) == 0 and not c.forces(a.X).any()
     # the lips nearly close at rest: pairs close at rest start pushing closer than dhat
@@ -219,9 +219,6 @@ def test_pressed_lips_do_not_cross(barrier_sim, tiny):
     assert res.converged and res.crossings == 0 and c.crossings(res.X) == 0
     assert 0 < res.start_fraction < 1 and "warm start crossed" in res.message
     assert c.energy(res.X) > 0 and 0 < c.min_distance(res.X) < c.dhat  # in contact, apart
-    # the paired-plane penalty's answer to the same question crosses
-    pairs = qs.MuscleSimulation(sim.anatomy, r, collisions=qs.default_contacts(sim.anatomy, tiny))
-    assert c.crossings(pairs.solve(b, j, tol=1e-9).X) > 0
 
 
 def test_every_accepted_state_is_free_of_crossings(barrier_sim, monkeypatch):
@@ -257,7 +254,7 @@ def test_the_answer_is_a_function_of_the_inputs(barrier_sim, tiny):
     again = sim.solve(*A, tol=1e-10, warm="last")
     assert np.abs(again.X - first.X).max() <= 1e-8 * scale
     a2, r2 = anatomy.Anatomy.from_model(tiny), rig.Rig.from_model(tiny)
-    fresh = qs.MuscleSimulation(a2, r2, collisions=qs.default_contacts(a2, tiny, lips="barrier")).solve(*A, tol=1e-10)
+    fresh = qs.MuscleSimulation(a2, r2, collisions=qs.default_contacts(a2, tiny)).solve(*A, tol=1e-10)
     assert np.abs(fresh.X - first.X).max() <= 1e-8 * scale
     sim.solve(*near, tol=1e-10)
     from_near = sim.solve(*A, tol=1e-10, warm="last")
@@ -377,7 +374,7 @@ def test_the_ict_teeth_are_closed_outward_surfaces_clear_of_the_lips(ict):
         assert (np.unique(e, axis=0, return_counts=True)[1] == 2).all()
         assert np.einsum("fd,fd->f", P[t[:, 0]], np.cross(P[t[:, 1]], P[t[:, 2]])).sum() / 6 > 1.0
     assert ((bone[F] == 0).all(axis=1) | (bone[F] == 1).all(axis=1)).all()  # no triangle spans two bones
-    c = qs.default_contacts(_surface_anatomy(ict), ict, lips="barrier", teeth="model").terms[0]
+    c = qs.default_contacts(_surface_anatomy(ict), ict, teeth="model").terms[0]
     assert [o.name for o in c.obstacles] == ["upper teeth", "lower teeth"]
     assert [len(o.points) for o in c.obstacles] == [(bone == 0).sum(), (bone == 1).sum()]  # the hulls, not proxies
     # at rest: no crossing, and no pair within its activation distance (the lips' corners meet)

@@ -197,17 +197,6 @@ def test_the_pytest_entry_from_outside_the_package(tmp_path):
     assert proc.returncode == 0 and "2 passed" in proc.stdout, proc.stdout + proc.stderr  # the two SH cases
 
 
-def test_the_lip_case_crosses_every_band_of_the_penalty():
-    from reference.collisions import signed_distance
-
-    case = oracle.select("lip_forces*")[0]
-    X, pairs, onset, delta = (case.inputs[k] for k in ("X", "pairs", "onset", "delta"))
-    s, _ = signed_distance(*(X[pairs[:, i]] for i in range(4)))
-    g = onset - s
-    assert (g < 0).sum() >= 3 and ((g > 0) & (g < delta)).sum() >= 3 and (g > delta).sum() >= 3
-    assert (onset < delta).sum() >= 3  # and pairs with a rest onset below delta
-
-
 def test_a_backend_that_ignores_the_stiffness_per_tet_fails_those_cases():
     ref = oracle._reference_functions()
 

@@ -23,51 +23,6 @@ def free_residual(sim, res, b, j):
     return np.abs(f).max()
 
 
-class RepairedSpring(ContactTerm):
-    """A contact term with no force along the path: chosen again at the answer
-    (``update(X, hysteresis=False)``), it holds one vertex by a spring of stiffness ``k`` to
-    ``target`` (default: where the vertex is then, plus ``creep``); with ``creep``, each refresh
-    of the frozen pairs moves the anchor by ``creep`` more, so that Newton chases it."""
-
-    def __init__(self, vertex, target=None, creep=None, k=50.0):
-        self.v, self.target, self.creep, self.k = vertex, target, creep, k
-        self.on, self.anchor, self.refreshes = False, None, 0
-
-    def energy(self, X):
-        return 0.5 * self.k * float(np.sum((X[self.v] - self.anchor) ** 2)) if self.on else 0.0
-
-    def forces(self, X):
-        f = np.zeros_like(X)
-        if self.on:
-            f[self.v] = -self.k * (X[self.v] - self.anchor)
-        return f
-
-    def hessian(self, X, psd=False):
-        d = np.zeros(3 * len(X))
-        if self.on:
-            d[3 * self.v:3 * self.v + 3] = self.k
-        return sp.diags(d).tocsr()
-
-    def update(self, X, hysteresis=True):
-        if hysteresis or self.on:
-            return False
-        self.on = True
-        self.anchor = self.target if self.target is not None else X[self.v] + self.creep
-        return True
-
-    def refresh(self, X):
-        if not self.on or self.creep is None:
-            return False
-        self.anchor, self.refreshes = self.anchor + self.creep, self.refreshes + 1
-        return True
-
-    def pairing(self):
-        return np.array([self.on], np.int64)
-
-    def restore(self, pairing):
-        self.on = bool(np.asarray(pairing)[0])
-
-
 def smile_problem(sim):
     """``(X_C, a, M, X0)`` of a smile on the small face, its rig warm start."""
     b, j = sim.rig.weights(AU12_L=0.8), np.zeros(6)
@@ -207,81 +162,6 @@ def test_a_walk_from_the_last_state_that_stops_short_is_tried_again_from_rest(si
     sim.last = None
 
 
-def test_contact_pairs_that_cycle_are_frozen(sim):
-    """A contact term whose pairs alternate between two sets at every update (what the small
-    face's pressed lips did): the solve keeps the pairing once it comes back, instead of
-    flipping for all of its first ``contact_updates`` iterations."""
-
-    class Flipping(ContactTerm):
-        def __init__(self):
-            self.calls, self.pairs = 0, np.zeros((1, 4), np.int64)
-
-        def energy(self, X):
-            return 0.0
-
-        def forces(self, X):
-            return np.zeros_like(X)
-
-        def hessian(self, X, psd=False):
-            import scipy.sparse as sp
-            return sp.csr_matrix((3 * len(X), 3 * len(X)))
-
-        def update(self, X, hysteresis=True):
-            self.calls += 1
-            self.pairs = np.full((1, 4), self.calls % 2, np.int64)
-            return True
-
-        def pairing(self):
-            return self.pairs.copy()
-
-    flip = Flipping()
-    problem = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained, flip)
-    b, j = sim.rig.weights(AU12_L=0.8), np.zeros(6)
-    res = problem.solve(*sim.inputs(b, j), X0=sim.warm_start(b, j), contact_updates=10)
-    assert res.converged and res.iterations >= 4
-    assert flip.calls <= 3 + 1  # A, B, A (frozen), and the re-pairing at the answer
-
-
-def test_a_re_paired_problem_that_stalls_keeps_the_paths_answer_early(sim):
-    """A re-paired problem that makes no progress is given up after ``STALL_WINDOW`` steps, not
-    after its whole budget, and the path's answer is kept (what the ICT face's free-controls
-    mouthClose+jawOpen did: 46 steps at a force of 0.4 after stale pairs were dropped).  Once
-    re-paired, a spring whose anchor creeps at every refresh: Newton follows it, and the force
-    never falls."""
-    X_C, a, M, X0 = smile_problem(sim)
-    path = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained).solve(X_C, a, M, X0=X0, tol=1e-9)
-    term = RepairedSpring(int(sim.anatomy.free[0]), creep=np.array([0.0, 1e-6, 0.0]))
-    res = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained, term).solve(
-        X_C, a, M, X0=X0, tol=1e-9, max_iter=40, contact_updates=0, raise_on_failure=False,
-        keep_factorisation=True, psd=False)  # exact steps: the receipt would refine with the last one
-    assert term.refreshes > 0  # the re-paired problem ran, and its anchor crept
-    assert res.converged and "path's contact pairs" in res.message and "stalled" in res.message, res.message
-    # given up after the window, not after the re-paired problem's 40 steps
-    assert res.iterations <= path.iterations + qs.STALL_WINDOW + 2, (res.iterations, path.iterations)
-    assert not term.on  # the path's pairing put back
-    np.testing.assert_allclose(res.X, path.X, atol=1e-8)  # the path's answer
-    # the kept solver is of the exact Hessian at that answer, with the path's pairs (the spring off)
-    free = sim.problem.free_dofs
-    H = res.hessian[free][:, free]
-    rhs = np.random.default_rng(0).standard_normal(len(free))
-    np.testing.assert_allclose(H @ res.factorisation.solve(rhs), rhs, atol=1e-8 * np.abs(rhs).max())
-
-
-def test_stalled_tells_a_stall_from_slow_progress():
-    """``_stalled`` on Newton histories ``(E, max |f_U|)``: the ICT face's creeping re-paired
-    problem, against a Newton phase converging quadratically, one whose force zigzags while its
-    energy falls, and one too short to judge."""
-    creeping = [(2549.7420 - 1e-4 * i, 0.41 + 0.002 * i) for i in range(14)]
-    creeping = [(2722.4, 92.3), (2595.1, 153.8), (2549.9, 12.4), (2549.75, 1.41)] + creeping
-    assert qs._stalled(creeping)
-    # its energy settles at once (by the force squared), so only its force tells it is converging
-    quadratic = [(2590.2 + 1e-4 * 0.25 ** i, 0.1 * 0.5 ** i) for i in range(14)]
-    assert not qs._stalled(quadratic)
-    zigzag = [(2600.0 - 0.5 * i, 50.0 if i % 2 else 200.0) for i in range(20)]  # the energy falls 4e-4 of itself
-    assert not qs._stalled(zigzag)
-    assert not qs._stalled(creeping[:qs.STALL_WINDOW])
-
-
 def test_spring_closed_form_with_a_massless_material():
     """No elastic stiffness: the free vertex goes exactly to its track target."""
     X0, tets = regular_tet(1.0)
@@ -342,27 +222,6 @@ def _contact_sim(tiny):
     return qs.MuscleSimulation(a, r, collisions=c)
 
 
-def test_an_answer_does_not_depend_on_what_was_solved_before(tiny):
-    """A, then B, then A again (from B's state, warm="last", as a fit does): the same A to 1e-9
-    relative, with the lips in contact; and the same as a fresh simulation's A."""
-    sim = _contact_sim(tiny)
-    r = sim.rig
-    A = (r.weights(AU24=1.0, AU12_L=0.3), np.zeros(6))
-    B = (r.weights(AU12_L=1.0, AU12_R=0.6, AU26=0.5), np.array([0.05, 0, 0, 0, 0, 0]))
-    first = sim.solve(*A, tol=1e-9, keep_factorisation=True)
-    lips = sim.problem.collisions.lips
-    assert len(lips.active_pairs(first.X)[0]) >= 3  # the lips are in contact at A
-    pairs_A = lips.pairs.copy()
-    sim.solve(*B, tol=1e-9, warm="last", keep_factorisation=True)
-    assert not np.array_equal(lips.pairs, pairs_A)  # B paired the lips differently
-    again = sim.solve(*A, tol=1e-9, warm="last")
-    scale = np.abs(first.X).max()
-    assert np.abs(again.X - first.X).max() <= 1e-9 * scale
-    np.testing.assert_array_equal(lips.pairs, pairs_A)  # the pairs are those of the answer
-    fresh = _contact_sim(tiny).solve(*A, tol=1e-9)
-    assert np.abs(fresh.X - first.X).max() <= 1e-9 * scale
-
-
 def test_two_processes_give_the_same_bytes(tiny):
     import subprocess
     import sys
@@ -389,22 +248,3 @@ def test_a_tolerance_below_the_forces_round_off_is_met_at_round_off(sim, tiny):
     # without the stiff term the floor is far below a tight tol: the rule never applies
     plain = sim.solve(b, j, tol=1e-11)
     assert plain.message == "converged" and sim.problem._force_floor < 1e-11
-
-
-def test_the_pairs_chosen_again_at_the_answer_get_steps_of_their_own(sim):
-    """``max_iter`` bounds the path; the problem re-paired at the answer has as many steps again
-    of its own.  A contact term that pushes only once its pairs are chosen again at the answer: a
-    path that converges at exactly ``max_iter`` must still converge with the answer's pairs (it
-    kept the path's pairs when the two shared one budget)."""
-    X_C, a, M, X0 = smile_problem(sim)
-    v = int(sim.anatomy.free[0])
-    quiet = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained)
-    n = quiet.solve(X_C, a, M, X0=X0, tol=1e-9).iterations  # the path's own steps
-    assert n >= 2
-    target = sim.anatomy.X[v] + np.array([0.0, 0.05, 0.02])
-    term = RepairedSpring(v, target=target)
-    res = qs.QuasistaticProblem(sim.fvm, sim.tracks, sim.anatomy.constrained, term).solve(
-        X_C, a, M, X0=X0, tol=1e-9, max_iter=n, raise_on_failure=False)
-    assert term.on and res.converged and "chosen again" in res.message, res.message
-    assert n < res.iterations <= 2 * n
-    assert np.linalg.norm(res.X[v] - target) < np.linalg.norm(X0[v] - target)  # the new pair's push is in the answer

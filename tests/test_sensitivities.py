@@ -18,7 +18,7 @@ def state(tiny):
     contacts = qs.default_contacts(a, tiny)
     sim = qs.MuscleSimulation(a, r, collisions=contacts)
     # a non-trivial state: smiling, puckering, lips pressed (in contact), jaw a little off rest
-    # and pushed forward, so that the lower lip's flesh is inside the lower teeth
+    # and pushed forward
     b = r.weights(AU12_L=0.6, AU24=2.0, AU17=1.0, AU18=0.3)
     j = np.array([0.02, 0.01, -0.01, 0.02, -0.01, 0.25])
     res = sim.solve(b, j, tol=1e-11)
@@ -31,15 +31,14 @@ def solve_X(sim, b, j, X0):
 
 def test_the_state_is_not_trivial(state):
     sim, b, j, res, S = state
-    lips = sim.problem.collisions.lips
-    assert len(lips.active_pairs(res.X)[0]) >= 3  # lips in contact
+    barrier = sim.problem.collisions.barrier
+    assert barrier.energy(res.X) > 0 and barrier.min_distance(res.X) < 0.5 * barrier.dhat  # lips in contact
     a = sim.muscles.activations(b, j)
     assert np.sum(a > 0.05) >= 4  # muscles active
     _, _, M = sim.inputs(b, j)
     assert np.abs(sim.tracks.forces(res.X, M)).max() > 0.1  # tracks pulling
-    teeth = sim.problem.collisions.teeth[1]  # the lower teeth, on the jaw
-    assert teeth.energy(res.X) > 0  # flesh inside them: the df_teeth/dj term acts
-    assert np.abs(sim.problem.collisions.jaw_force_derivative(res.X)[sim.problem.free_dofs]).max() > 1.0
+    # (the teeth, which move with the jaw, stay clear of the tiny face's lips here: their df/dj is
+    # exercised by test_the_jaw_columns_through_teeth_that_move_with_the_jaw)
 
 
 def test_dX_dp_against_full_solves(state):
@@ -47,7 +46,7 @@ def test_dX_dp_against_full_solves(state):
     K = sim.rig.n_shapes
     D = S.dX_dp()
     assert D.shape == (3 * len(res.X), K + 6)
-    h = 5e-6  # the penalty's cubic onset is curved on a 0.3 mm scale: keep differences well inside it
+    h = 5e-6  # the barrier is curved on the scale of the lips' gap (hundredths of a mm): keep well inside it
     names = sim.rig.names
     for k in [names.index("AU12_L"), names.index("AU24"), names.index("AU18")] + list(range(K, K + 6)):
         dp = np.zeros(K + 6)
@@ -153,29 +152,13 @@ def test_taylor_order_two_in_the_jaw_alone(state):
 
 
 def test_derivatives_do_not_depend_on_what_was_solved_since(state):
-    """The lips' contact pairs live in the simulation; a result records its own, and its
-    derivatives use them whatever the simulation solved in between."""
+    """The derivatives at a result are a function of that result: solving another pose in between
+    (the lips apart, the jaw open) changes nothing."""
     sim, b, j, res, S = state
     before = sens.Sensitivity(sim, dataclasses.replace(res, factorisation=None, hessian=None), b, j).dX_dp()
-    other = sim.solve(sim.rig.weights(AU12_L=1.0, AU12_R=1.0), np.array([0.2, 0, 0, 0, 0, 0]), tol=1e-9)
-    lips = sim.problem.collisions.lips
-    assert not np.array_equal(other.pairing[0], res.pairing[0])  # the other pose has other pairs
+    sim.solve(sim.rig.weights(AU12_L=1.0, AU12_R=1.0), np.array([0.2, 0, 0, 0, 0, 0]), tol=1e-9)
     after = sens.Sensitivity(sim, dataclasses.replace(res, factorisation=None, hessian=None), b, j).dX_dp()
     assert np.abs(after - before).max() <= 1e-9 * np.abs(before).max()
-    assert lips is sim.problem.collisions.lips
-
-
-def test_held_pairs_make_the_solution_smooth_in_the_controls(state):
-    """With contact_pairs held, differences of solves match dX/dp even where a free re-pairing
-    could switch a pair (the derivative's problem is the one with the answer's pairs)."""
-    sim, b, j, res, S = state
-    D = S.dX_dp()
-    k, h = sim.rig.names.index("AU24"), 5e-6
-    dp = np.zeros(len(b))
-    dp[k] = h
-    Xp = sim.solve(b + dp, j, X0=res.X, tol=1e-11, contact_pairs=res.pairing).X.reshape(-1)
-    Xm = sim.solve(b - dp, j, X0=res.X, tol=1e-11, contact_pairs=res.pairing).X.reshape(-1)
-    assert np.abs((Xp - Xm) / (2 * h) - D[:, k]).max() <= 1e-6 * np.abs(D[:, k]).max()
 
 
 def test_dX_dp_in_blocks_is_the_same(state):
@@ -230,3 +213,51 @@ def test_jaw_columns_with_bone_vertices_carried_by_both_bones(tiny):
         assert np.abs(D[:, k]).max() > 1e-2
         err = np.abs(fd - D[:, k]).max() / np.abs(D[:, k]).max()
         assert err < 1e-6, f"jaw dof {k}: relative error {err:.2e}"
+
+
+@pytest.fixture(scope="module")
+def on_the_teeth(tiny):
+    """The lower lip pressed on a rigid plate carried by the jaw (a stand-in for the lower teeth,
+    just behind the lip's front facets): the barrier's obstacle moves with ``j``, so the jaw's
+    columns of dX/dp carry its ``df/dj``."""
+    from reference import collisions as col
+    from reference.contact import BarrierContact, Obstacle
+
+    r, a = rig.Rig.from_model(tiny), anatomy.Anatomy.from_model(tiny)
+    up, lo = (col.lip_triangles(tiny.triangles, tiny.groups[g]) for g in ("lip_upper", "lip_lower"))
+    X = a.X
+    n = np.cross(X[lo[:, 1]] - X[lo[:, 0]], X[lo[:, 2]] - X[lo[:, 0]])
+    front = lo[n[:, 2] > 0.7 * np.linalg.norm(n, axis=1)]
+    used = np.unique(front)
+    local = np.full(len(X), -1)
+    local[used] = np.arange(len(used))
+    plate = Obstacle(X[used] - [0.0, 0.0, 0.06], local[front], 1, "a plate behind the lower lip")
+    barrier = BarrierContact((up, lo), len(X), X, [plate], a.jaw_pivot)
+    assert barrier.crossings(X) == 0 and barrier.energy(X) == 0  # at rest: clear of it
+    sim = qs.MuscleSimulation(a, r, collisions=col.Contacts(barrier))
+    b, j = r.weights(AU24=1.0, AU17=0.5), np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.05])
+    res = sim.solve(b, j, tol=1e-11)
+    return sim, b, j, res, barrier
+
+
+def test_the_jaw_columns_through_teeth_that_move_with_the_jaw(on_the_teeth, monkeypatch):
+    from reference.contact import BarrierContact
+
+    sim, b, j, res, barrier = on_the_teeth
+    U = sim.problem.free_dofs
+    assert np.abs(barrier.jaw_force_derivative(res.X)[U]).max() > 100.0  # the plate pushes, and moves with j
+    K = sim.rig.n_shapes
+    D = sens.Sensitivity(sim, res, b, j).dX_dp()
+    h = 1e-6
+    fd = {}
+    for k in (K, K + 5):  # the jaw's opening and its slide forward
+        dp = np.zeros(K + 6)
+        dp[k] = h
+        fd[k] = (solve_X(sim, b, j + dp[K:], res.X) - solve_X(sim, b, j - dp[K:], res.X)) / (2 * h)
+        err = np.abs(fd[k] - D[:, k]).max() / np.abs(D[:, k]).max()
+        assert err < 1e-5, f"jaw parameter {k - K}: relative error {err:.2e}"
+    # the mutation that shows the term matters: without the obstacle's df/dj the forward slide is wrong
+    monkeypatch.setattr(BarrierContact, "jaw_force_derivative", lambda self, X: np.zeros((3 * len(X), 6)))
+    bare = dataclasses.replace(res, factorisation=None, hessian=None)
+    wrong = sens.Sensitivity(sim, bare, b, j).dX_dp()[:, K + 5]
+    assert np.abs(wrong - fd[K + 5]).max() > 1e-2 * np.abs(fd[K + 5]).max()

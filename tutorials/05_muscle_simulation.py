@@ -68,12 +68,28 @@ assert r3.ok and r4.ok
 # Newton-Raphson on the total energy with a backtracking line search.  Far from the answer each
 # tet's stiffness is projected to positive semi-definite, term by term as in lesson 4's closed-form
 # eigen-system (every step goes downhill), near it the exact Hessian takes over and the force falls
-# quadratically.  Lip-lip and lip-teeth contact are penalties; the lips' groups in the model file
-# say which skin is which lip.
+# quadratically.
+#
+# The lips and the teeth must not pass through each other.  Incremental Potential Contact (Li
+# et al. 2020) measures the true distance $d$ between primitives of two surfaces (a point and a
+# triangle, two edges: inside, on an edge or at a corner, whichever is nearest) and puts a
+# barrier on it,
+#
+# $$E_c = \kappa \sum_{\text{pairs}} b(d^2),\qquad b(s) = -(s - \hat d^2)^2 \ln\frac{s}{\hat d^2}
+#   \quad (s < \hat d^2),$$
+#
+# zero beyond $\hat d$ (0.5 mm here) with its first two derivatives, and infinite at contact.
+# Nothing is paired: the sum runs over whatever is within $\hat d$, so $E_c$ is one function of the
+# positions.  Newton's line search starts each step at the largest fraction that continuous
+# collision detection finds free of crossings, so no state the solve accepts has the lips through
+# each other.  The lips' groups in the model file say which skin is which lip; the teeth are two
+# ellipsoids, one on the cranium and one on the jaw.  The rig's own pressed lips cross, so that
+# solve starts where the path from the neutral to them first touches.
 
 # %%
 contacts = qs.default_contacts(anat, model)
 sim = qs.MuscleSimulation(anat, rig, collisions=contacts)
+barrier = contacts.barrier
 poses = {"smile": (rig.weights(AU12_L=1.0, AU12_R=1.0), np.zeros(6)),
          "lips pressed": (rig.weights(AU24=1.0), np.array([-0.03, 0, 0, 0, 0, 0]))}
 results = {}
@@ -89,95 +105,87 @@ for name, (b, j) in poses.items():
     checks[f"{name}: Newton steps"], checks[f"{name}: residual"] = res.iterations, res.residual
     assert res.converged
 log_progress()  # back to the long steps only
-lips = contacts.lips
-lips.update(results["lips pressed"].X)
-pairs, s = lips.active_pairs(results["lips pressed"].X)
-print(f"lips pressed: {len(pairs)} contacts, deepest {-s.min() * 10:.2f} mm (the penalty's give)")
-checks["lips pressed: contacts"] = len(pairs)
-assert len(pairs) > 0
+pressed, (b_p, j_p) = results["lips pressed"], poses["lips pressed"]
+barrier.set_jaw(j_p)
+crossed = {"the rig": barrier.crossings(sim.warm_start(b_p, j_p)), "simulated": barrier.crossings(pressed.X)}
+print(f"lips pressed: started {pressed.start_fraction:.0%} of the way to the rig's warm start; the lips "
+      f"{10 * barrier.min_distance(pressed.X):.3f} mm apart at the closest")
+print("crossing triangle pairs (an intersection test of the triangles, not the barrier's distances):", crossed)
+checks["lips pressed: closest (mm)"] = 10 * barrier.min_distance(pressed.X)
+checks["lips pressed, barrier: crossings"] = crossed["simulated"]
+checks["lips pressed, the rig: crossings"] = crossed["the rig"]
+assert crossed["simulated"] == 0 and barrier.min_distance(pressed.X) < barrier.dhat
 
 # %% [markdown]
-# ## Step 2b: contact without pairs
+# ## Step 2b: why not a penalty on the nearest plane
 #
-# The lip contact above pairs each lip vertex with one triangle of the other lip and freezes the
-# pairs during Newton's line search, so which pairs a solve ends with can depend on where it came
-# from.  `default_contacts(..., lips="smooth")` replaces the paired triangle's plane by a smooth
-# implicit surface of the other lip, the weighted mean of its triangles' planes within a radius
-# $h$ (three lip edges):
-#
-# $$d(p) = \frac{\sum_t \psi_t\,(p - c_t)\cdot m_t / 2}{\sum_t \psi_t A_t},\qquad
-#   \psi_t = \left(1 - |p - c_t|^2/h^2\right)^3_+,$$
-#
-# ($c_t$ the centroid, $m_t$ twice the area times the normal, $A_t$ the rest area), and fades the
-# penalty out where the other lip's coverage $\sum_t \psi_t A_t$ runs out.  The energy is one C2
-# function of $X$: nothing to pair or freeze.  The same pressed lips:
+# A simpler contact pushes each vertex of one lip out of the plane of the other lip's nearest
+# triangle, $E = \tfrac{k}{2}\max(\delta - s, 0)^2$ with $s$ the signed distance to that plane.
+# Which triangle is nearest is piecewise constant in the state: where it changes, the plane
+# changes, and the energy jumps.  Here one lower-lip vertex of the pressed answer slides towards
+# the next upper-lip triangle; at the point where its nearest triangle changes, the plane penalty
+# jumps over a step of $10^{-10}$ cm, and the barrier changes by the force times the step.
 
 # %%
-smooth = qs.MuscleSimulation(anat, rig, collisions=qs.default_contacts(anat, model, lips="smooth"))
-res_s = smooth.solve(*poses["lips pressed"])
-pushed, d = smooth.problem.collisions.lips.active(res_s.X)
-gap = np.abs(res_s.X - results["lips pressed"].X).max()
-print(f"lips pressed, contact without pairs: {res_s.iterations} Newton steps (with pairs "
-      f"{results['lips pressed'].iterations}), {len(pushed)} lip vertices pushed; the two answers differ by "
-      f"{10 * gap:.2f} mm at most (two models of contact, not round-off)")
-checks["lips pressed, smooth contact: Newton steps"], checks["lips pressed, smooth contact: residual"] = \
-    res_s.iterations, res_s.residual
-checks["lips pressed, smooth contact: pushed"] = len(pushed)
-assert res_s.converged and len(pushed) > 0
+from reference.collisions import lip_triangles  # noqa: E402
 
-# %% [markdown]
-# ## Step 2c: contact that cannot cross
-#
-# Both models above measure a distance to a plane (a paired triangle's, or a mean of planes), and
-# a plane says nothing about where its triangle ends: a vertex can slide past the edge of the
-# triangle it pushes against and through the lip behind it.  Incremental Potential Contact (Li
-# et al. 2020) measures the true distance $d$ between primitives of the two surfaces (a point and
-# a triangle, two edges: inside, on an edge or at a corner, whichever is nearest) and puts a
-# barrier on it,
-#
-# $$E_c = \kappa \sum_{\text{pairs}} b(d^2),\qquad b(s) = -(s - \hat d^2)^2 \ln\frac{s}{\hat d^2}
-#   \quad (s < \hat d^2),$$
-#
-# zero beyond $\hat d$ (0.5 mm here) with its first two derivatives, and infinite at contact.
-# Nothing is paired: the sum runs over whatever is within $\hat d$.  Newton's line search starts
-# each step at the largest fraction that continuous collision detection finds free of crossings,
-# so no state the solve accepts has the lips through each other.  The rig's own pressed lips
-# cross, so the solve starts where the path from the neutral to them first touches.  An
-# intersection test of the two lips' triangles (not either model's own distances) judges both
-# answers:
+upper = lip_triangles(model.triangles, model.groups["lip_upper"])
 
-# %%
-barrier = qs.MuscleSimulation(anat, rig, collisions=qs.default_contacts(anat, model, lips="barrier"))
-res_b = barrier.solve(*poses["lips pressed"])
-term = barrier.problem.collisions.terms[0]
-term.set_jaw(poses["lips pressed"][1])
-crossed = {"paired planes": term.crossings(results["lips pressed"].X), "barrier": term.crossings(res_b.X)}
-print(f"lips pressed, barrier: {res_b.iterations} Newton steps, started {res_b.start_fraction:.0%} of the way to "
-      f"the rig's warm start; the lips {10 * term.min_distance(res_b.X):.3f} mm apart at the closest")
-print("crossing triangle pairs at the answer:", crossed)
-checks["lips pressed, barrier: Newton steps"], checks["lips pressed, barrier: residual"] = \
-    res_b.iterations, res_b.residual
-checks["lips pressed, barrier: crossings"] = crossed["barrier"]
-checks["lips pressed, paired planes: crossings"] = crossed["paired planes"]
-assert res_b.converged and crossed["barrier"] == 0
+
+def nearest_plane(X, v, k=200.0, delta=0.03):
+    """The plane penalty of vertex v against its nearest upper-lip triangle (by centroid), and that triangle."""
+    t = int(np.argmin(np.linalg.norm(X[upper].mean(axis=1) - X[v], axis=1)))
+    x0, x1, x2 = X[upper[t]]
+    n = np.cross(x1 - x0, x2 - x0)
+    s = (X[v] - x0) @ n / np.linalg.norm(n)
+    return 0.5 * k * max(delta - s, 0.0) ** 2, t
+
+
+Xp = pressed.X
+v = max(model.groups["lip_lower"], key=lambda u: nearest_plane(Xp, u)[0])  # the vertex pushed hardest
+t0 = nearest_plane(Xp, v)[1]
+centroids = Xp[upper].mean(axis=1)
+toward = centroids[np.argsort(np.linalg.norm(centroids - Xp[v], axis=1))[1]] - Xp[v]  # the next triangle
+
+
+def moved(e):
+    X = Xp.copy()
+    X[v] += e * toward
+    return X
+
+
+lo_e, hi_e = 0.0, 1.0
+for _ in range(60):  # bisect for where the nearest triangle changes
+    mid = 0.5 * (lo_e + hi_e)
+    lo_e, hi_e = (mid, hi_e) if nearest_plane(moved(mid), v)[1] == t0 else (lo_e, mid)
+step = 1e-10 / np.linalg.norm(toward)
+before, after = moved(lo_e - step), moved(hi_e + step)
+plane_jump = abs(nearest_plane(after, v)[0] - nearest_plane(before, v)[0])
+barrier_jump = abs(barrier.energy(after) - barrier.energy(before))
+print(f"across the switch ({1e10 * np.linalg.norm((hi_e - lo_e + 2 * step) * toward):.1f}e-10 cm): the plane penalty "
+      f"jumps by {plane_jump:.2e}, the barrier changes by {barrier_jump:.2e} (kPa cm^3)")
+checks["plane penalty's jump"], checks["barrier's change"] = plane_jump, barrier_jump
+assert plane_jump > 1e4 * barrier_jump
 
 # %% [markdown]
 # The lower lip seen from above with the upper lip taken away, coloured by each vertex's distance
-# to the upper lip (or the teeth), in millimetres, for the paired planes and for the barrier:
-# black is contact, and where the paired planes' lip reads 0 over a patch it has gone through.
+# to the upper lip (or the teeth), in millimetres, for the rig's own pressed lips and for the
+# simulated ones: black is contact.  A distance has no sign, so a lip that has gone through the
+# other reads the distance on the far side; the crossing count in each title tells them apart.
 
 # %%
 def lip_distance_map(X):
     d = np.full(anat.n_skin, 1.0)  # mm: the colour scale's top, for the skin away from the lips
-    d[term.flesh] = 10.0 * np.minimum(term.surface_distances(X), 0.1)
+    d[barrier.flesh] = 10.0 * np.minimum(barrier.surface_distances(X), 0.1)
     return d
 
 
+rig_X = sim.warm_start(b_p, j_p)
 lower = model.triangles[np.isin(model.triangles, model.groups["lip_lower"]).all(axis=1)]
-path3 = viz.render_faces(OUT / "05_lip_contact.png", [results["lips pressed"].X[:anat.n_skin], res_b.X[:anat.n_skin]],
-                         lower, titles=[f"paired planes\n{crossed['paired planes']} crossing triangle pairs",
-                                        f"barrier\n{crossed['barrier']} crossing triangle pairs"],
-                         scalars=[lip_distance_map(results["lips pressed"].X), lip_distance_map(res_b.X)],
+path3 = viz.render_faces(OUT / "05_lip_contact.png", [rig_X[:anat.n_skin], pressed.X[:anat.n_skin]],
+                         lower, titles=[f"the rig's own pressed lips\n{crossed['the rig']} crossing triangle pairs",
+                                        f"simulated (barrier)\n{crossed['simulated']} crossing triangle pairs"],
+                         scalars=[lip_distance_map(rig_X), lip_distance_map(pressed.X)],
                          cmap="magma", clim=(0.0, 1.0), extend="max",  # capped at 1 mm: the triangle, 1 mm or more
                          scalar_title="distance to the upper lip (mm)", view="above", tile=(480, 320))
 print("wrote", path3)
@@ -186,19 +194,19 @@ viz.show(path3)  # inline when this runs as a notebook
 # %% [markdown]
 # ## Step 3: a picture
 #
-# The simulated smile and pressed lips (with pairs), and beside them the pressed lips without
-# pairs coloured by their distance to the paired answer: the two contact models look alike, the
-# map says where and by how much they differ.  Then their muscles coloured by activation.
+# The simulated smile and pressed lips, coloured by how far the simulated skin lies from the rig's
+# (the muscles, the flesh and the contact decide where it differs), then their muscles coloured by
+# activation.
 
 # %%
 skins = [results[n].X[:anat.n_skin] for n in poses]
-apart = 10 * np.linalg.norm(res_s.X[:anat.n_skin] - skins[1], axis=1)  # mm, without pairs vs with
-path = viz.render_faces(OUT / "05_simulated.png", skins + [res_s.X[:anat.n_skin]], model.triangles, model.albedo,
-                        scalars=[None, None, apart], clim=(0, apart.max()), cmap="magma",
-                        scalar_title="distance to the paired answer (mm)",
-                        titles=[f"{n}\n{results[n].iterations} Newton steps" for n in poses]
-                        + [f"lips pressed, no pairs: distance to pairs\nRMS {np.sqrt(np.mean(apart ** 2)):.3f} mm, "
-                           f"max {apart.max():.2f} mm"], mouth=viz.mouth_loop(model))
+apart = [10 * np.linalg.norm(sk - rig.evaluate(*poses[n]), axis=1) for sk, n in zip(skins, poses)]  # mm
+top = max(float(d.max()) for d in apart)
+path = viz.render_faces(OUT / "05_simulated.png", skins, model.triangles, model.albedo,
+                        scalars=apart, clim=(0, top), cmap="magma", scalar_title="distance to the rig (mm)",
+                        titles=[f"{n}: {results[n].iterations} Newton steps\nRMS {np.sqrt(np.mean(d ** 2)):.2f} mm "
+                                f"from the rig, max {d.max():.2f}" for n, d in zip(poses, apart)],
+                        mouth=viz.mouth_loop(model))
 path2 = viz.render_anatomy(OUT / "05_activations.png", skins, model.triangles, [results[n].X for n in poses],
                            anat.tets, anat.muscle_tet_lists(), anat.muscle_names, titles=list(poses), view="front",
                            activations=[sim.muscles.activations(*p) for p in poses.values()])

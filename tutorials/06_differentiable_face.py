@@ -52,7 +52,7 @@ j = np.array([0.02, 0.0, 0.0, 0.0, 0.0, 0.0])
 log_progress(logging.DEBUG)  # each Newton step as it is taken
 res = sim.solve(b, j, tol=1e-10)
 log_progress()  # the many solves below print one line per check instead
-print(f"converged in {res.iterations} Newton steps; {len(contacts.lips.active_pairs(res.X)[0])} lip contacts; "
+print(f"converged in {res.iterations} Newton steps; the lips {10 * contacts.barrier.min_distance(res.X):.3f} mm apart; "
       f"activations up to {sim.muscles.activations(b, j).max():.2f}")
 
 # %% [markdown]
@@ -61,17 +61,14 @@ print(f"converged in {res.iterations} Newton steps; {len(contacts.lips.active_pa
 # %%
 S = sensitivities.Sensitivity(sim, res, b, j)
 D = S.dX_dp()  # (3N, K + 6)
-h = 5e-6  # small: the contact penalty's onset is curved on a 0.3 mm scale
-# The differences hold the answer's contact pairs (contact_pairs=res.pairing): dX/dp is the
-# derivative of the problem with those pairs.  Left free, a lip vertex whose nearest triangle on
-# the other lip changes between the two solves jumps to the new triangle's plane (on the small
-# face a 1e-3 cm jump at h = 5e-6: a "difference" 200 times the derivative), which no derivative
-# can see: the pairing is piecewise constant in the state.
+h = 1e-6  # small: the barrier is curved on the scale of the lips' gap, hundredths of a millimetre
+# The contact is a function of the positions alone (lesson 5), so the differences of two full
+# solves, each from the answer, see the same smooth problem the derivative does: nothing is held.
 for k in (rig.names.index("AU12_L"), K + 0, K + 4):  # a blendshape, the jaw opening, a jaw slide
     dp = np.zeros(K + 6)
     dp[k] = h
-    Xp = sim.solve(b + dp[:K], j + dp[K:], X0=res.X, tol=1e-11, contact_pairs=res.pairing).X.reshape(-1)
-    Xm = sim.solve(b - dp[:K], j - dp[K:], X0=res.X, tol=1e-11, contact_pairs=res.pairing).X.reshape(-1)
+    Xp = sim.solve(b + dp[:K], j + dp[K:], X0=res.X, tol=1e-11).X.reshape(-1)
+    Xm = sim.solve(b - dp[:K], j - dp[K:], X0=res.X, tol=1e-11).X.reshape(-1)
     err = np.abs((Xp - Xm) / (2 * h) - D[:, k]).max() / np.abs(D[:, k]).max()
     name = rig.names[k] if k < K else f"jaw parameter {k - K}"
     print(f"{name:16s}: relative difference {err:.1e}")
@@ -102,14 +99,18 @@ assert np.allclose(grad, D.T @ c)
 
 # %%
 w = np.concatenate([b, j])
-# (the differences of the muscle face hold the contact pairs of step 1's answer, as in step 2:
-# MuscleFace passes its keyword arguments to every solve).  One step, two directions: four solves
-# (a sweep of steps 5e-6, 2e-6, 1e-6 gave 1.2e-7, 2.1e-7, 1.0e-7 here, at three times the cost).
-bf, mf = face.BlendshapeFace(rig), face.MuscleFace(sim, contact_pairs=res.pairing)
+# One step of length 1e-7 in two random directions of all the controls: four solves, each to a
+# force of 1e-11.  Pressed lips have hundreds of pairs within the barrier's reach, and where a pair's
+# closest features change (a point's nearest part of a triangle moving from its face to an edge)
+# its distance is only C1, so the solution curves on a small scale: the differences' error falls as
+# h^2, from 6e-6 at a step of 1e-6 to 6e-8 at 1e-7 on the tiny face, and each solve's own
+# round-off adds about 1e-6: held to 1e-5 (a Jacobian 0.1% off misses by 1e-3).
+bf, mf = face.BlendshapeFace(rig), face.MuscleFace(sim, tol=1e-11)
+directions = np.random.default_rng(0).standard_normal((2, len(w)))
+directions /= np.linalg.norm(directions, axis=1, keepdims=True)
 for f in (bf, mf):
     J = f.jacobian(w)
-    res_ = gradcheck.check_jacobian(f.evaluate, J, w, directions=np.random.default_rng(0).standard_normal((2, len(w))),
-                                    steps=(5e-6,), tol=1e-6)
+    res_ = gradcheck.check_jacobian(f.evaluate, J, w, directions=directions, steps=(1e-7,), tol=1e-5)
     print(f"{type(f).__name__:15s}: jacobian {J.shape}, directional check {res_.error:.1e}")
     checks[f"{type(f).__name__} Jacobian vs differences"] = res_.error
     assert res_.ok

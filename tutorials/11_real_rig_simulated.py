@@ -71,7 +71,7 @@ print(f"{len(anat.tets)} tets, {len(anat.X)} flesh vertices, {len(anat.muscle_na
 # ## Step 1: the simulation of the real rig
 #
 # `MuscleSimulation` precomputes the Poisson solves of every blendshape (Eq. 10-11, one
-# factorisation), places the muscle tracks, and pairs the lips for contact.  A pose of the jaw
+# factorisation), places the muscle tracks, and puts the lips and the teeth under the contact's barrier.  A pose of the jaw
 # and a smile on one side, together: the joint opens the jaw by a fifth of `jawOpen`, and the
 # right side's smile muscles (risorius, zygomaticus) shorten with the rig's smile shape.  The
 # rig's warm start pushes skin through thin flesh at the mouth corners; the energy is defined for
@@ -234,46 +234,44 @@ viz.show(path4)
 # %% [markdown]
 # ## Step 6: pressed lips that cannot cross
 #
-# Lesson 5 (step 2c) put the lips under IPC's barrier (Li et al. 2020) on the stylised face: a
+# Lesson 5 (step 2) put the lips under IPC's barrier (Li et al. 2020) on the stylised face: a
 # log barrier on the true distance between the two lips' triangles, active below $\hat d$ =
 # 0.5 mm, each Newton step cut to the fraction that continuous collision detection finds free of
 # crossings.  Here the same barrier holds the ICT face's lips and its own teeth (the rig ships
-# `upper_teeth` and `lower_teeth`; the lower ones move with the jaw).  The rig's `mouthPress`
-# pushes each lip through the other; the paired-plane penalty (the default, used above) keeps
-# what it can, the barrier keeps the lips apart.  The ICT lips meet at the mouth corners at rest
-# (0.034 mm apart at the closest), so a pair that is close at rest activates only once it has
-# come half of the way closer (`BarrierContact.activation`).  Each answer is judged by an
-# intersection test of the triangles, not by either model's own distances.  (The barrier's
-# answer takes more Newton steps here than the pairs': the rig's pressed lips cross from the
-# first millimetre, so the solve starts near the neutral, and Newton walks the rest.)
+# `upper_teeth` and `lower_teeth`; the lower ones move with the jaw) instead of the ellipsoids
+# used above.  The rig's `mouthPress` pushes each lip through the other; the simulation keeps them
+# apart.  The ICT lips meet at the mouth corners at rest (0.034 mm apart at the closest), so a
+# pair that is close at rest activates only once it has come half of the way closer
+# (`BarrierContact.activation`).  Each state is judged by an intersection test of the triangles,
+# not by the barrier's own distances.  The rig's pressed lips cross from the first millimetre, so
+# the solve starts near the neutral, and Newton walks the rest.
 
 # %%
 label6, weights6 = ("rest", {}) if SMOKE else ("lips pressed", {"mouthPress_L": 1.0, "mouthPress_R": 1.0})
 b6, j6 = ict.controls(model, **weights6)
 barrier = quasistatics.MuscleSimulation(anat, rig, skin_bending=heldout.SKIN_BENDING,
-                                        collisions=quasistatics.default_contacts(anat, model, lips="barrier",
-                                                                                 teeth="model"))
-term = barrier.problem.collisions.terms[0]
-answers = {}
-for name, simulation in (("paired planes", plated), ("barrier", barrier)):
-    t = time.perf_counter()
-    answers[name] = simulation.solve(b6, j6, max_iter=60)
-    term.set_jaw(j6)
-    print(f"{label6}, {name}: {answers[name].message} in {answers[name].iterations} Newton steps, "
-          f"{time.perf_counter() - t:.0f} s; {term.crossings(answers[name].X)} crossing triangle pairs; a lip vertex "
-          f"{10 * term.surface_distances(answers[name].X).min():.3f} mm from the other lip or the teeth at the "
-          f"closest")
-crossed = {name: term.crossings(r.X) for name, r in answers.items()}
-checks["lips pressed, barrier: crossings"] = crossed["barrier"]
-checks["lips pressed, paired planes: crossings"] = crossed["paired planes"]
-checks["lips pressed, barrier: residual"] = answers["barrier"].residual
-assert answers["barrier"].converged and crossed["barrier"] == 0
-assert SMOKE or crossed["paired planes"] > 0  # the rig's pressed lips cross, and the planes let them
+                                        collisions=quasistatics.default_contacts(anat, model, teeth="model"))
+term = barrier.problem.collisions.barrier
+term.set_jaw(j6)
+t = time.perf_counter()
+pressed = barrier.solve(b6, j6, max_iter=60)
+states = {"the rig": barrier.warm_start(b6, j6), "simulated": pressed.X}
+crossed = {name: term.crossings(X) for name, X in states.items()}
+print(f"{label6}, simulated: {pressed.message} in {pressed.iterations} Newton steps, {time.perf_counter() - t:.0f} s; "
+      f"a lip vertex {10 * term.surface_distances(pressed.X).min():.3f} mm from the other lip or the teeth at the "
+      f"closest")
+print("crossing triangle pairs:", crossed)
+checks["lips pressed, barrier: crossings"] = crossed["simulated"]
+checks["lips pressed, the rig: crossings"] = crossed["the rig"]
+checks["lips pressed, barrier: residual"] = pressed.residual
+assert pressed.converged and crossed["simulated"] == 0
+assert SMOKE or crossed["the rig"] > 0  # the rig's own pressed lips cross
 
 # %% [markdown]
 # The lower lip seen from above with the upper lip taken away, coloured by each vertex's distance
-# to the upper lip or the teeth (mm): black is contact.  Where the paired planes' lip has gone
-# through the upper lip it is black along the line where the two cut each other.
+# to the upper lip or the teeth (mm): black is contact.  A distance has no sign: where the rig's
+# lip has gone through the upper lip it is black along the line where the two cut each other, and
+# reads the distance on the far side beyond it; the crossing count in each title tells.
 
 # %%
 def lip_distance_map(X):
@@ -283,10 +281,11 @@ def lip_distance_map(X):
 
 
 lower = model.triangles[np.isin(model.triangles, model.groups["lip_lower"]).all(axis=1)]
-path5 = viz.render_faces(OUT / "11_ict_lip_contact.png", [r.X[:anat.n_skin] for r in answers.values()], lower,
-                         titles=[f"{name}\n{crossed[name]} crossing triangle pairs, {r.iterations} Newton steps"
-                                 for name, r in answers.items()],
-                         scalars=[lip_distance_map(r.X) for r in answers.values()], cmap="magma", clim=(0.0, 1.0),
+path5 = viz.render_faces(OUT / "11_ict_lip_contact.png", [X[:anat.n_skin] for X in states.values()], lower,
+                         titles=[f"the rig's own pressed lips\n{crossed['the rig']} crossing triangle pairs",
+                                 f"simulated\n{crossed['simulated']} crossing triangle pairs, "
+                                 f"{pressed.iterations} Newton steps"],
+                         scalars=[lip_distance_map(X) for X in states.values()], cmap="magma", clim=(0.0, 1.0),
                          extend="max",  # capped at 1 mm: the triangle stands for 1 mm or more
                          scalar_title="distance to the upper lip or the teeth (mm)", view="above", tile=(480, 320))
 print(f"wrote {path5}")
