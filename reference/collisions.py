@@ -46,9 +46,12 @@ class ContactTerm:
       ``crossings(X) -> int``: the pairs of triangles that cut each other.
 
     The defaults here are those of a term that does not move with the jaw and does not look for
-    crossings.  The skin's thin plate (:class:`reference.bending.SkinBending`) is not a contact
+    crossings; ``stops_crossings`` is True for a term whose ``max_step`` keeps surfaces from
+    crossing (:class:`reference.contact.BarrierContact`).  The skin's thin plate (:class:`reference.bending.SkinBending`) is not a contact
     but has this interface too, so that the solve and the derivatives take it as one more term.
     """
+
+    stops_crossings = False
 
     def energy(self, X) -> float:
         raise NotImplementedError
@@ -172,8 +175,8 @@ class TeethProxy(ContactTerm):
 
 
 class Contacts(ContactTerm):
-    """Several terms summed, with one ``set_jaw`` for all.  ``barrier`` is the lips' and teeth's
-    barrier (:class:`reference.contact.BarrierContact`, or None) and ``teeth`` the teeth proxies
+    """Several terms summed, with one ``set_jaw`` for all.  ``barrier`` is the term that keeps the
+    surfaces from crossing (the lips' and teeth's :class:`reference.contact.BarrierContact`), or None, and ``teeth`` the teeth proxies
     among the terms, so that callers name the term they mean instead of indexing ``terms``."""
 
     def __init__(self, *terms):
@@ -185,9 +188,7 @@ class Contacts(ContactTerm):
 
     @property
     def barrier(self):
-        from .contact import BarrierContact
-
-        return next((t for t in self.terms if isinstance(t, BarrierContact)), None)
+        return next((t for t in self.terms if t.stops_crossings), None)
 
     @property
     def teeth(self) -> list:

@@ -121,6 +121,8 @@ class BarrierContact(ContactTerm):
         The force of one pair at ``dhat / 2`` (kPa cm^2); ``kappa = stiffness_for(dhat, force)``.
     """
 
+    stops_crossings = True
+
     def __init__(self, patches, n_vertices: int, rest, obstacles=(), pivot=None, dhat: float = DHAT,
                  force: float = FORCE, rest_fraction: float = REST_FRACTION):
         if not (np.isfinite(dhat) and dhat > 0):

@@ -1,0 +1,63 @@
+"""The package's map (docs/MAP.md) against the code: every module has a row, and a module imports
+only modules in rows above its own, the lazy imports inside functions included."""
+
+import ast
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "reference"
+
+
+def rows(text: str) -> dict[str, int]:
+    """``{module: its row in the map's table}``, from rows ``| layer | `a`, `b` | ... |``."""
+    out = {}
+    for row, m in enumerate(re.finditer(r"^\| (\d+) \| (.+?) \|", text, re.M)):
+        for name in re.findall(r"`(\w+)`", m.group(2)):
+            out[name] = row
+    return out
+
+
+def imports(source: str) -> set[str]:
+    """The package's modules that ``source`` imports, at the top or inside a function."""
+    out = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ImportFrom) and node.level == 1:
+            out.update([node.module.split(".")[0]] if node.module else [a.name for a in node.names])
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith("reference."):
+            out.add(node.module.split(".")[1])
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module == "reference":
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.Import):
+            out.update(a.name.split(".")[1] for a in node.names if a.name.startswith("reference."))
+    return out
+
+
+def violations(text: str, sources: dict[str, str]) -> list[str]:
+    where = rows(text)
+    out = [f"{m}: no row in the map" for m in sorted(sources) if m not in where]
+    for m, src in sorted(sources.items()):
+        for d in sorted(imports(src) & set(sources)):
+            if d != m and m in where and d in where and where[d] >= where[m]:
+                out.append(f"{m} (row {where[m]}) imports {d} (row {where[d]}), which is not above it")
+    return out
+
+
+def test_every_module_is_on_the_map_and_imports_only_rows_above_it():
+    sources = {p.stem: p.read_text() for p in PACKAGE.glob("*.py") if p.stem != "__init__"}
+    assert len(sources) > 30
+    assert violations((ROOT / "docs" / "MAP.md").read_text(), sources) == []
+
+
+@pytest.mark.parametrize("source, expected", [
+    ("def f():\n    from .top import x\n", "bottom (row 0) imports top (row 1), which is not above it"),
+    ("from reference import top\n", "bottom (row 0) imports top (row 1), which is not above it"),
+    ("import reference.top\n", "bottom (row 0) imports top (row 1), which is not above it"),
+])
+def test_an_import_up_the_map_is_found(source, expected):
+    """The check can fail: a lazy import, a package import and a plain import of a room below."""
+    text = "| 0 | `bottom` | x | |\n| 1 | `top` | y | |\n"
+    assert violations(text, {"bottom": source, "top": "from . import bottom\n"}) == [expected]
+    assert violations(text, {"bottom": "", "top": "", "lost": ""}) == ["lost: no row in the map"]
