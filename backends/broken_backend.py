@@ -9,7 +9,7 @@ with one mistake a port could make.  The oracle must fail exactly these cases.
 
 import numpy as np
 
-from reference import constitutive as cm
+from reference import constitutive
 from reference import render
 from reference.constitutive import Material
 from reference.rig import Rig
@@ -19,11 +19,11 @@ BROKEN = ("first_piola_derivative", "sh_basis", "rig_jacobian")
 
 
 def energy_density(F, d, a, material):
-    return cm.energy_density(F, d, a, Material(**material))
+    return constitutive.energy_density(F, d, a, Material(**material))
 
 
 def first_piola_derivative(F, d, a, material):
-    return cm.term_first_piola_derivative(cm.ISOTROPIC, F, material=Material(**material))
+    return constitutive.term_first_piola_derivative(constitutive.ISOTROPIC, F, material=Material(**material))
 
 
 def sh_basis(n):

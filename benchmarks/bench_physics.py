@@ -18,7 +18,7 @@ import numpy as np
 
 from data_small import make_face
 from reference import anatomy, builder, cli, io
-from reference import constitutive as cm
+from reference import constitutive
 from reference import quasistatics as qs
 from reference.fvm import FVMMesh
 from reference.linalg import BACKENDS, SPDSolver
@@ -39,12 +39,12 @@ def loop_assembly_time(mesh: FVMMesh, X, a, sample=300):
     t = time.perf_counter()
     for e in range(sample):
         F = (X[mesh.tets[e]].T @ mesh.G[e])[None]
-        P = cm.first_piola(F)[0]
-        dP = cm.first_piola_derivative(F)[0]
+        P = constitutive.first_piola(F)[0]
+        dP = constitutive.first_piola_derivative(F)[0]
         for p in np.flatnonzero(mesh.fibre_tets == e):
             d, ap = mesh.fibre_dirs[p][None], np.array([a[mesh.fibre_muscle[p]]])
-            P = P + cm.term_first_piola(cm.FIBRE, F, d, ap)[0]
-            dP = dP + cm.term_first_piola_derivative(cm.FIBRE, F, d, ap)[0]
+            P = P + constitutive.term_first_piola(constitutive.FIBRE, F, d, ap)[0]
+            dP = dP + constitutive.term_first_piola_derivative(constitutive.FIBRE, F, d, ap)[0]
         f = [P @ mesh.b[e, k] for k in range(4)]
         K = mesh.vol[e] * np.einsum("ijkl,aj,bl->aibk", dP, mesh.G[e], mesh.G[e])
     return (time.perf_counter() - t) / sample

@@ -152,12 +152,12 @@ def with_shapes(arrays: dict, n: int, seed: int = 0) -> dict:
 def loop_stiffness_seconds_per_tet(fvm, X, sample: int = 200) -> float:
     """Seconds per tet of the element stiffness written one tet at a time (the plain formulas
     of ``reference.constitutive``, then the 12 x 12 block)."""
-    from reference import constitutive as cm
+    from reference import constitutive
 
     F = fvm.deformation_gradients(X)
     t = time.perf_counter()
     for e in range(min(sample, len(F))):
-        dP = cm.first_piola_derivative(F[e:e + 1], material=fvm.material)[0]
+        dP = constitutive.first_piola_derivative(F[e:e + 1], material=fvm.material)[0]
         np.einsum("ijkl,aj,bl->aibk", dP, fvm.G[e], fvm.G[e]) * fvm.vol[e]
     return (time.perf_counter() - t) / min(sample, len(F))
 
@@ -168,7 +168,7 @@ def jax_stiffness_seconds(F, material) -> tuple[float | None, float | None]:
     without JAX."""
     from dataclasses import asdict
 
-    from reference import constitutive as cm
+    from reference import constitutive
 
     try:
         sys.path.insert(0, str(ROOT / "backends"))
@@ -180,7 +180,7 @@ def jax_stiffness_seconds(F, material) -> tuple[float | None, float | None]:
     pieces = [F[s:s + chunk] for s in range(0, len(F), chunk)]
     pieces[-1] = np.concatenate([pieces[-1], np.broadcast_to(np.eye(3), (chunk - len(pieces[-1]), 3, 3))])
     first = np.asarray(fn(pieces[0]))  # compiles
-    diff = float(np.abs(first[:1000] - cm.isotropic_stiffness(F[:1000], material)).max()
+    diff = float(np.abs(first[:1000] - constitutive.isotropic_stiffness(F[:1000], material)).max()
                  / np.abs(first[:1000]).max())
     t = time.perf_counter()
     for piece in pieces:
@@ -194,7 +194,7 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
             fd_max_tets: int = 200_000) -> dict:
     from data_small import make_face
     from reference import builder, io, render
-    from reference import constitutive as cm
+    from reference import constitutive
     from reference import quasistatics as qs
     from reference import sensitivities as sens
     from reference.linalg import BACKENDS, SPDSolver
@@ -255,7 +255,7 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
         X = res.X
         F = sim.fvm.deformation_gradients(X)
         t = time.perf_counter()
-        cm.isotropic_stiffness(F, sim.fvm.material)
+        constitutive.isotropic_stiffness(F, sim.fvm.material)
         row["stiffness_elements"] = time.perf_counter() - t  # the same isotropic dP/dF as JAX's
         row["stiffness_loop"] = loop_stiffness_seconds_per_tet(sim.fvm, X) * len(F)
         row["stiffness_jax"], row["stiffness_jax_difference"] = jax_stiffness_seconds(F, sim.fvm.material)

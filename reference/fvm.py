@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from . import constitutive as cm
+from . import constitutive
 from .errors import InputError
 from .geometry import ElementBlockPattern, tet_gradients
 
@@ -56,7 +56,7 @@ class FVMMesh:
     """
 
     def __init__(self, X_rest, tets, fibre_tets=None, fibre_dirs=None, fibre_muscle=None,
-                 n_muscles: int = 0, material: cm.Material = cm.Material(), stiffness=None):
+                 n_muscles: int = 0, material: constitutive.Material = constitutive.Material(), stiffness=None):
         self.X_rest = np.asarray(X_rest, dtype=float)
         self.tets = np.asarray(tets, dtype=np.int64)
         self.material = material
@@ -86,7 +86,7 @@ class FVMMesh:
             raise InputError("fibre_tets, fibre_dirs and fibre_muscle must have P, (P, 3) and P rows")
         self.N = len(self.X_rest)
         if P:
-            cm.check_inputs(np.broadcast_to(np.eye(3), (P, 3, 3)), self.fibre_dirs)  # unit fibres
+            constitutive.check_inputs(np.broadcast_to(np.eye(3), (P, 3, 3)), self.fibre_dirs)  # unit fibres
             if self.fibre_muscle.min() < 0 or self.fibre_muscle.max() >= self.n_muscles:
                 raise InputError(f"fibre_muscle: expected muscle indices in [0, {self.n_muscles})")
         # sums the (muscle, tet) pairs' fibre terms into their tets: (T, P), once
@@ -95,7 +95,8 @@ class FVMMesh:
         self._build_pattern()
 
     @classmethod
-    def from_anatomy(cls, anatomy, material: cm.Material = cm.Material(), stiffness=None) -> "FVMMesh":
+    def from_anatomy(cls, anatomy, material: constitutive.Material = constitutive.Material(),
+                     stiffness=None) -> "FVMMesh":
         d = anatomy.muscles
         counts = np.diff(d["muscle_tet_offsets"])
         return cls(anatomy.X, anatomy.tets, d["muscle_tets"], d["muscle_fibres"],
@@ -145,22 +146,24 @@ class FVMMesh:
     def energy(self, X, a=None) -> float:
         """``E = sum_t vol_t Psi(F_t)`` with every (muscle, tet) fibre term (kPa cm^3)."""
         F = self.deformation_gradients(X)
-        total = (self._iso_vol * cm.term_energy(cm.ISOTROPIC, F, material=self.material, check=False)).sum()
+        iso = constitutive.term_energy(constitutive.ISOTROPIC, F, material=self.material, check=False)
+        total = (self._iso_vol * iso).sum()
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
-            total += (self.vol[self.fibre_tets]
-                      * cm.term_energy(cm.FIBRE, Ff, d, af, material=self.material, check=False)).sum()
+            fibre = constitutive.term_energy(constitutive.FIBRE, Ff, d, af, material=self.material, check=False)
+            total += (self.vol[self.fibre_tets] * fibre).sum()
         return float(total)
 
     def element_stress(self, X, a=None) -> np.ndarray:
         """Per-tet first Piola-Kirchhoff stress ``P_t`` (all terms), shape (T, 3, 3)."""
         F = self.deformation_gradients(X)
-        P = cm.term_first_piola(cm.ISOTROPIC, F, material=self.material, check=False)
+        P = constitutive.term_first_piola(constitutive.ISOTROPIC, F, material=self.material, check=False)
         if self.stiffness is not None:
             P *= self.stiffness[:, None, None]
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
-            Pf = cm.term_first_piola(cm.FIBRE, Ff, d, af, material=self.material, check=False)  # (P, 3, 3)
+            Pf = constitutive.term_first_piola(constitutive.FIBRE, Ff, d, af, material=self.material,
+                                               check=False)  # (P, 3, 3)
             P = P + (self._pairs_to_tets @ Pf.reshape(-1, 9)).reshape(-1, 3, 3)
         return P
 
@@ -178,7 +181,7 @@ class FVMMesh:
         out = np.zeros((3 * self.N, self.n_muscles))
         if not len(self.fibre_tets):
             return out
-        Pf = cm.term_first_piola("fibre_active", F[self.fibre_tets], self.fibre_dirs,
+        Pf = constitutive.term_first_piola("fibre_active", F[self.fibre_tets], self.fibre_dirs,
                                  np.ones(len(self.fibre_tets)), material=self.material, check=False)
         f_pair = np.einsum("pij,paj->pai", Pf, self.b[self.fibre_tets])  # (P, 4, 3)
         dof = (3 * self.tets[self.fibre_tets][:, :, None] + np.arange(3)).reshape(len(Pf), 12)
@@ -197,12 +200,13 @@ class FVMMesh:
         """
         F = self.deformation_gradients(X)
         # the regrouped closed forms; tests hold them to term_first_piola_derivative (the oracle)
-        dP = cm.isotropic_stiffness_psd(F, self.material) if psd else cm.isotropic_stiffness(F, self.material)
+        stiffness = constitutive.isotropic_stiffness_psd if psd else constitutive.isotropic_stiffness
+        dP = stiffness(F, self.material)
         if self.stiffness is not None:  # a positive factor keeps the projected part PSD
             dP *= self.stiffness[:, None, None, None, None]
         if len(self.fibre_tets):
             Ff, d, af = F[self.fibre_tets], self.fibre_dirs, self._fibre_activation(a)
-            stiffness = cm.fibre_stiffness_psd if psd else cm.fibre_stiffness
+            stiffness = constitutive.fibre_stiffness_psd if psd else constitutive.fibre_stiffness
             fibre = stiffness(Ff, d, af, material=self.material)  # (P, 3, 3, 3, 3)
             dP += (self._pairs_to_tets @ fibre.reshape(-1, 81)).reshape(dP.shape)
         return dP

@@ -250,13 +250,13 @@ def _render_jacobian(i, wrt):
 
 
 def _projected_stiffness(F, d, a, material):
-    from . import constitutive as cm
+    from . import constitutive
 
     m = _material(material)
     F, d, a = (np.asarray(v, dtype=float) for v in (F, d, a))
-    out = cm.isotropic_stiffness_psd(F, m)
+    out = constitutive.isotropic_stiffness_psd(F, m)
     has = np.linalg.norm(d, axis=1) > 0
-    out[has] += cm.fibre_stiffness_psd(F[has], d[has], a[has], m)
+    out[has] += constitutive.fibre_stiffness_psd(F[has], d[has], a[has], m)
     return out
 
 
@@ -304,7 +304,7 @@ def _teeth(i):
 
 def _reference_functions() -> dict[str, Callable]:
     from . import activation, muscles, poisson, render
-    from . import constitutive as cm
+    from . import constitutive
     from .pyramid import GaussianPyramid
     from .tracks import Tracks
 
@@ -324,9 +324,10 @@ def _reference_functions() -> dict[str, Callable]:
         "bending_hessian": lambda **i: plate(**i).hessian().toarray(),
         "rig_evaluate": lambda **i: _rig(i).evaluate(i["b"], i["j"]),
         "rig_jacobian": lambda **i: _rig(i).jacobian(i["b"], i["j"]),
-        "energy_density": lambda F, d, a, material: cm.energy_density(F, d, a, _material(material)),
-        "first_piola": lambda F, d, a, material: cm.first_piola(F, d, a, _material(material)),
-        "first_piola_derivative": lambda F, d, a, material: cm.first_piola_derivative(F, d, a, _material(material)),
+        "energy_density": lambda F, d, a, material: constitutive.energy_density(F, d, a, _material(material)),
+        "first_piola": lambda F, d, a, material: constitutive.first_piola(F, d, a, _material(material)),
+        "first_piola_derivative": lambda F, d, a, material: constitutive.first_piola_derivative(F, d, a,
+                                                                                                 _material(material)),
         "fvm_forces": lambda **i: _fvm(i).forces(i["X"], i["a"]),
         "fvm_hessian": lambda **i: _fvm(i).hessian(i["X"], i["a"]).toarray(),
         "laplacian": lambda X, tets: poisson.laplacian(X, tets).toarray(),
@@ -576,7 +577,8 @@ def _contact_cases(model, anat, rig, solve) -> list[Case]:
     local = np.full(len(anat.X), -1)
     local[on] = np.arange(len(on))
     alone = {**surface, "rest": anat.X[on], "triangles": local[surface["triangles"]], "X": pressed_X[on], "j": j}
-    out += [Case(f"{fn}/tiny_pressed_lips", fn, alone) for fn in ("barrier_energy", "barrier_forces", "barrier_hessian")]
+    out += [Case(f"{fn}/tiny_pressed_lips", fn, alone)
+            for fn in ("barrier_energy", "barrier_forces", "barrier_hessian")]
     # the face: flesh, tracks and contact, the same pose.  Pressed lips have more than one balance
     # (a vertex of one lip can settle on either side of a ridge of the other's facets), so the
     # case asks for the one next to its start: the simulation's answer moved by a smooth 0.1 mm

@@ -653,8 +653,6 @@ class MuscleSimulation:
                     X0 = self.warm_start(b, j)
             elif warm in ("rig", "last"):
                 X0 = self.warm_start(b, j)
-            elif warm != "rest":
-                raise InputError(f"warm must be 'rig', 'last' or 'rest', got {warm!r}")
         result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, anchor=self._anchor(j), **kw)
         if not result.converged and continuation > 0:
             result = self._walk(b, j, base, continuation, extra, kw)

@@ -15,7 +15,7 @@ import pytest
 
 from helpers import ict_like_npz
 from reference import anatomy, builder, fitting, heldout, ict, io, jaw, render, volumetric
-from reference import constitutive as cm
+from reference import constitutive
 from reference.errors import (
     FaceKitError,
     InputError,
@@ -211,18 +211,18 @@ CASES = [
      InputError, "lip"),
     ("unknown muscle", lambda c: builder.build(c.surface(), muscles=["biceps"]), UnknownNameError, "biceps"),
     # ---------------------------------------------------------------- the constitutive model
-    ("a single F", lambda c: cm.energy_density(np.eye(3)), InputError, "shape"),
-    ("NaN F", lambda c: cm.first_piola(_nan_F()), InputError, "finite"),
-    ("inf F", lambda c: cm.energy_density(np.full((1, 3, 3), np.inf)), InputError, "finite"),
-    ("fibres not unit", lambda c: cm.energy_density(_F(1), np.array([[2.0, 0, 0]])), InputError, "unit"),
-    ("activation above 1", lambda c: cm.first_piola(_F(1), np.array([[1.0, 0, 0]]), np.array([1.5])),
+    ("a single F", lambda c: constitutive.energy_density(np.eye(3)), InputError, "shape"),
+    ("NaN F", lambda c: constitutive.first_piola(_nan_F()), InputError, "finite"),
+    ("inf F", lambda c: constitutive.energy_density(np.full((1, 3, 3), np.inf)), InputError, "finite"),
+    ("fibres not unit", lambda c: constitutive.energy_density(_F(1), np.array([[2.0, 0, 0]])), InputError, "unit"),
+    ("activation above 1", lambda c: constitutive.first_piola(_F(1), np.array([[1.0, 0, 0]]), np.array([1.5])),
      InputError, "[0, 1]"),
-    ("activations of the wrong length", lambda c: cm.energy_density(_F(2), np.eye(3)[:2], np.ones(3)),
+    ("activations of the wrong length", lambda c: constitutive.energy_density(_F(2), np.eye(3)[:2], np.ones(3)),
      InputError, "shape"),
-    ("unknown term", lambda c: cm.term_energy("neo_hookean", _F(1)), UnknownNameError, "neo_hookean"),
-    ("negative modulus", lambda c: cm.Material(mu10=-1.0), InputError, "mu10"),
-    ("NaN modulus", lambda c: cm.Material(kappa=np.nan), InputError, "kappa"),
-    ("j_min outside (0, 1)", lambda c: cm.Material(j_min=1.5), InputError, "j_min"),
+    ("unknown term", lambda c: constitutive.term_energy("neo_hookean", _F(1)), UnknownNameError, "neo_hookean"),
+    ("negative modulus", lambda c: constitutive.Material(mu10=-1.0), InputError, "mu10"),
+    ("NaN modulus", lambda c: constitutive.Material(kappa=np.nan), InputError, "kappa"),
+    ("j_min outside (0, 1)", lambda c: constitutive.Material(j_min=1.5), InputError, "j_min"),
     # ---------------------------------------------------------------- FVM and the simulation
     ("FVM activations of the wrong length", lambda c: _fvm(c).forces(c.anatomy.X, np.zeros(1)), InputError,
      "shape"),

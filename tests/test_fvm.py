@@ -5,7 +5,7 @@ import pytest
 from helpers import box_tets, regular_tet
 
 from reference import anatomy, fvm
-from reference import constitutive as cm
+from reference import constitutive
 from reference import gradcheck as gc
 from reference.rig import rotation_from_axis_angle
 
@@ -112,11 +112,11 @@ def test_fvm_equals_fem_and_a_plain_loop(mesh):
     loop = np.zeros_like(X)
     for t in range(40):
         F = (X[mesh.tets[t]].T @ mesh.G[t])[None]  # F = sum_a x_a G_a^T
-        Pt = cm.first_piola(F)[0]
+        Pt = constitutive.first_piola(F)[0]
         for p in np.flatnonzero(mesh.fibre_tets == t):
             d = mesh.fibre_dirs[p][None]
-            Pt = Pt + (cm.term_first_piola("fibre_passive", F, d)
-                       + cm.term_first_piola("fibre_active", F, d, ACT[mesh.fibre_muscle[p]][None]))[0]
+            Pt = Pt + (constitutive.term_first_piola("fibre_passive", F, d)
+                       + constitutive.term_first_piola("fibre_active", F, d, ACT[mesh.fibre_muscle[p]][None]))[0]
         for k in range(4):
             loop[mesh.tets[t, k]] += Pt @ mesh.b[t, k]
     part = np.zeros_like(X)
@@ -157,7 +157,7 @@ def test_box_stretch_energy_closed_form():
     m = fvm.FVMMesh(X0, tets)
     F = np.array([[1.1, 0.05, 0], [0, 0.95, 0], [0.02, 0, 1.02]])
     X = X0 @ F.T
-    assert m.energy(X) == pytest.approx(cm.energy_density(F[None])[0], rel=1e-12)
+    assert m.energy(X) == pytest.approx(constitutive.energy_density(F[None])[0], rel=1e-12)
     np.testing.assert_allclose(m.forces(X).sum(axis=0), 0.0, atol=1e-12)
     np.testing.assert_allclose(m.deformation_gradients(X), np.tile(F, (len(tets), 1, 1)), atol=1e-13)
 
@@ -205,7 +205,7 @@ def test_per_tet_stiffness_scales_the_isotropic_term_only(mesh):
     assert abs(fibre_active) > 1e-3  # the fibres' active part is there, and unchanged by the factor
     assert twice.energy(X, ACT) - twice.energy(X, 0 * ACT) == pytest.approx(fibre_active, rel=1e-12)
     F = mesh.deformation_gradients(X)
-    passive_iso = float((mesh.vol * cm.term_energy(cm.ISOTROPIC, F)).sum())
+    passive_iso = float((mesh.vol * constitutive.term_energy(constitutive.ISOTROPIC, F)).sum())
     assert twice.energy(X, ACT) - mesh.energy(X, ACT) == pytest.approx(passive_iso, rel=1e-10)
     np.testing.assert_allclose(twice.active_forces(X), mesh.active_forces(X), atol=1e-12)
 

@@ -6,7 +6,7 @@ import scipy.sparse as sp
 from helpers import regular_tet
 
 from reference import anatomy, fvm, rig
-from reference import constitutive as cm
+from reference import constitutive
 from reference import quasistatics as qs
 from reference.collisions import ContactTerm
 from reference.tracks import Tracks
@@ -165,7 +165,7 @@ def test_a_walk_from_the_last_state_that_stops_short_is_tried_again_from_rest(si
 def test_spring_closed_form_with_a_massless_material():
     """No elastic stiffness: the free vertex goes exactly to its track target."""
     X0, tets = regular_tet(1.0)
-    soft = cm.Material(mu10=0.0, mu01=0.0, kappa=0.0, sigma_max=0.0)
+    soft = constitutive.Material(mu10=0.0, mu01=0.0, kappa=0.0, sigma_max=0.0)
     problem = qs.QuasistaticProblem(fvm.FVMMesh(X0, tets, material=soft), Tracks([0, 1], [3], 5.0, 4), [0, 1, 2])
     M = X0[3:] + [[0.1, -0.05, 0.2]]
     res = problem.solve(X0[:3], np.zeros(0), M)

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from reference import constitutive as cm
+from reference import constitutive
 from reference import gradcheck, viz
 
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
@@ -42,12 +42,13 @@ checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests a
 # $\sigma_{max}$ along itself.
 
 # %%
-mat = cm.Material()
-dP = cm.first_piola_derivative(np.eye(3)[None])[0]
+mat = constitutive.Material()
+dP = constitutive.first_piola_derivative(np.eye(3)[None])[0]
 print(f"shear modulus {mat.shear_modulus} kPa: dP_0101 + dP_0110 = {dP[0, 1, 0, 1] + dP[0, 1, 1, 0]:.3f} "
       f"(2 mu = {2 * mat.shear_modulus})")
 d = np.array([[0.0, 0.6, 0.8]])
-print("active stress at rest along d = (0, .6, .8):\n", np.round(cm.first_piola(np.eye(3)[None], d, np.ones(1))[0], 3))
+print("active stress at rest along d = (0, .6, .8):\n",
+      np.round(constitutive.first_piola(np.eye(3)[None], d, np.ones(1))[0], 3))
 
 # %% [markdown]
 # ## Step 2: the derivative ladder on one element
@@ -58,10 +59,10 @@ print("active stress at rest along d = (0, .6, .8):\n", np.round(cm.first_piola(
 # %%
 F = np.array([[1.1, 0.05, -0.02], [0.03, 0.92, 0.04], [-0.01, 0.06, 1.04]])
 a = np.array([0.6])
-r1 = gradcheck.check_jacobian(lambda f: cm.energy_density(f.reshape(1, 3, 3), d, a),
-                              cm.first_piola(F[None], d, a).reshape(1, 9), F.reshape(-1), tol=1e-7)
-r2 = gradcheck.check_jacobian(lambda f: cm.first_piola(f.reshape(1, 3, 3), d, a),
-                              cm.first_piola_derivative(F[None], d, a).reshape(9, 9), F.reshape(-1), tol=1e-6)
+r1 = gradcheck.check_jacobian(lambda f: constitutive.energy_density(f.reshape(1, 3, 3), d, a),
+                              constitutive.first_piola(F[None], d, a).reshape(1, 9), F.reshape(-1), tol=1e-7)
+r2 = gradcheck.check_jacobian(lambda f: constitutive.first_piola(f.reshape(1, 3, 3), d, a),
+                              constitutive.first_piola_derivative(F[None], d, a).reshape(9, 9), F.reshape(-1), tol=1e-6)
 print(f"P: {r1.error:.1e}   dP/dF: {r2.error:.1e}")
 checks["P vs differences"], checks["dP/dF vs differences"] = r1.error, r2.error
 assert r1.ok and r2.ok
@@ -78,10 +79,11 @@ assert r1.ok and r2.ok
 
 # %%
 F_squeezed = F @ np.diag([0.7, 1.0, 1.25])
-lam, Q = cm.isotropic_eigensystem(F_squeezed[None])
-exact = cm.isotropic_stiffness(F_squeezed[None]).reshape(9, 9)
+lam, Q = constitutive.isotropic_eigensystem(F_squeezed[None])
+exact = constitutive.isotropic_stiffness(F_squeezed[None]).reshape(9, 9)
 print("isotropic eigenvalues:", np.round(np.sort(lam[0]), 2))
-projection_gap = np.abs(cm.isotropic_stiffness_psd(F_squeezed[None]) - cm.project_psd(exact.reshape(1, 3, 3, 3, 3)))
+projection_gap = np.abs(constitutive.isotropic_stiffness_psd(F_squeezed[None])
+                        - constitutive.project_psd(exact.reshape(1, 3, 3, 3, 3)))
 print(f"Q diag(lam) Q^T vs dP/dF: {np.abs(Q[0] @ np.diag(lam[0]) @ Q[0].T - exact).max():.1e};  "
       f"closed-form projection vs eigendecomposition: {projection_gap.max():.1e}")
 checks["eigen-system vs dP/dF"] = np.abs(Q[0] @ np.diag(lam[0]) @ Q[0].T - exact).max()
@@ -100,10 +102,10 @@ assert np.allclose(Q[0] @ np.diag(lam[0]) @ Q[0].T, exact, atol=1e-10)
 
 # %%
 lam_axis = np.linspace(0.3, 1.8, 400)
-_, f_p, _ = cm.fibre_passive_curve(lam_axis, mat)
-_, f_a, _ = cm.fibre_active_curve(lam_axis)
+_, f_p, _ = constitutive.fibre_passive_curve(lam_axis, mat)
+_, f_a, _ = constitutive.fibre_active_curve(lam_axis)
 J_axis = np.linspace(-0.5, 1.5, 400)
-phi, _, _ = cm.volume_factor(J_axis, mat.j_min)
+phi, _, _ = constitutive.volume_factor(J_axis, mat.j_min)
 stretch = np.linspace(0.6, 1.5, 60)
 F_pull = np.zeros((len(stretch), 3, 3))
 F_pull[:, 0, 0], F_pull[:, 1, 1], F_pull[:, 2, 2] = stretch, stretch ** -0.5, stretch ** -0.5
@@ -122,7 +124,7 @@ ax[1].axvline(mat.j_min, color="tab:red", lw=0.6, ls=":", label=f"$j_{{min}}$ = 
 ax[1].set(xlabel="volume ratio $J = \\det F$", ylabel="stand-in for $J$", title="the inversion-safe extension")
 ax[1].legend(fontsize=8)
 for a_level in (0.0, 0.5, 1.0):
-    P11 = cm.first_piola(F_pull, along_x, np.full(len(stretch), a_level))[:, 0, 0]
+    P11 = constitutive.first_piola(F_pull, along_x, np.full(len(stretch), a_level))[:, 0, 0]
     ax[2].plot(stretch, P11, label=f"$a$ = {a_level:g}")
 ax[2].axhline(0, color="black", lw=0.5)
 ax[2].set(xlabel="stretch along the fibre", ylabel="$P_{11}$ (kPa)", title="uniaxial pull along a fibre")
@@ -133,7 +135,7 @@ path = OUT / "04_material.png"
 fig.savefig(path, dpi=100)
 print("wrote", path)
 viz.show(path)  # inline when this runs as a notebook
-at_rest = cm.first_piola(np.eye(3)[None], along_x[:1], np.ones(1))[0, 0, 0]
+at_rest = constitutive.first_piola(np.eye(3)[None], along_x[:1], np.ones(1))[0, 0, 0]
 checks["active stress at rest (kPa)"] = at_rest
 assert abs(at_rest - mat.sigma_max) < 1e-9  # f_a(1) = 1: the fibre pulls with sigma_max
 
