@@ -23,6 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import InputError
+from .geometry import vertex_dofs
 from .rig import jaw_transform, jaw_transform_derivative
 
 __all__ = ["ContactTerm", "TeethProxy", "Contacts", "lip_triangles"]
@@ -154,7 +155,7 @@ class TeethProxy(ContactTerm):
                         + np.einsum("ab,bc,nkc->nka", R, AtA, dy))  # (n, 6, 3)
         df = -self.k * (dphi[:, :, None] * grad[:, None, :] + phi[:, None, None] * dgrad)  # (n, 6, 3)
         df[~inside] = 0.0
-        rows = 3 * self.vertices[:, None] + np.arange(3)  # (n, 3)
+        rows = vertex_dofs(self.vertices).reshape(-1, 3)  # (n, 3)
         out[rows.reshape(-1)] = np.transpose(df, (0, 2, 1)).reshape(-1, 6)
         return out
 
@@ -168,7 +169,7 @@ class TeethProxy(ContactTerm):
         n = 3 * len(X)
         v, g, ph = self.vertices[inside], grad[inside], phi[inside]
         blocks = self.k * (np.einsum("ni,nj->nij", g, g) + ph[:, None, None] * H[None])  # (n, 3, 3)
-        dof = 3 * v[:, None] + np.arange(3)
+        dof = vertex_dofs(v).reshape(-1, 3)
         rows = np.repeat(dof, 3, axis=1).reshape(-1)
         cols = np.tile(dof, (1, 3)).reshape(-1)
         return sp.csr_matrix((blocks.reshape(-1), (rows, cols)), shape=(n, n))

@@ -52,7 +52,7 @@ from scipy.spatial import cKDTree
 from . import barrier as bar
 from .collisions import ContactTerm
 from .errors import InputError
-from .geometry import mesh_edges, self_intersections
+from .geometry import mesh_edges, self_intersections, vertex_dofs
 from .rig import jaw_transform, jaw_transform_derivative
 
 __all__ = ["Obstacle", "ellipsoid_obstacle", "BarrierContact", "DHAT", "FORCE", "stiffness_for"]
@@ -304,7 +304,7 @@ class BarrierContact(ContactTerm):
             H = e[2]
             if psd:
                 H = bar.project_psd(H)
-            dof = (3 * st[:, :, None] + np.arange(3)).reshape(-1, 12)
+            dof = vertex_dofs(st).reshape(-1, 12)
             rows.append(np.repeat(dof, 12, axis=1).reshape(-1))
             cols.append(np.tile(dof, (1, 12)).reshape(-1))
             vals.append(H.reshape(-1))
@@ -313,7 +313,7 @@ class BarrierContact(ContactTerm):
         return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
 
     def _flesh_dofs(self) -> np.ndarray:
-        return (3 * self.flesh[:, None] + np.arange(3)).reshape(-1)
+        return vertex_dofs(self.flesh)
 
     def hessian(self, X, psd: bool = False) -> sp.csr_matrix:
         Hs = self.surface_hessian(X, psd)
@@ -332,7 +332,7 @@ class BarrierContact(ContactTerm):
         Y = self._obstacle_rest[jaw - self.n_flesh]
         dV = np.einsum("kab,nb->nak", dR, Y) + dt.T[None]  # (n, 3, 6)
         Hs = self.surface_hessian(X)
-        jdofs = (3 * jaw[:, None] + np.arange(3)).reshape(-1)
+        jdofs = vertex_dofs(jaw)
         out[self._flesh_dofs()] = -(Hs[:3 * self.n_flesh][:, jdofs] @ dV.reshape(-1, 6))
         return out
 

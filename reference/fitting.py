@@ -40,7 +40,7 @@ import scipy.sparse.linalg as spla
 from . import optimize, render
 from .errors import InputError, UnknownNameError, as_array, as_positive
 from .face import euler_rotation, rigid_jacobian, rigid_transform
-from .geometry import closest_on_polyline, mesh_edges
+from .geometry import closest_on_polyline, mesh_edges, vertex_dofs
 from .pyramid import GaussianPyramid
 from .rig import JAW_LIMITS, N_JAW
 
@@ -188,7 +188,7 @@ def geometry_objective(face, target, lam: float, vertices, fixed=None):
     :func:`fit_geometry`.  ``p = (w, theta, t)``, or ``w`` alone with the rigid part ``fixed``."""
     n_w = face.n_controls
     vertices = np.asarray(vertices)
-    rows = (3 * vertices[:, None] + np.arange(3)).reshape(-1)
+    rows = vertex_dofs(vertices)
     root = np.sqrt(lam)
 
     def full(p):

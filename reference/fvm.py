@@ -35,7 +35,7 @@ import scipy.sparse as sp
 
 from . import constitutive
 from .errors import InputError
-from .geometry import ElementBlockPattern, tet_gradients
+from .geometry import ElementBlockPattern, tet_gradients, vertex_dofs
 
 __all__ = ["FVMMesh"]
 
@@ -91,7 +91,7 @@ class FVMMesh:
                 raise InputError(f"fibre_muscle: expected muscle indices in [0, {self.n_muscles})")
         # sums the (muscle, tet) pairs' fibre terms into their tets: (T, P), once
         self._pairs_to_tets = sp.csr_matrix((np.ones(P), (self.fibre_tets, np.arange(P))), shape=(len(self.tets), P))
-        self._corner_dofs = (3 * self.tets[:, :, None] + np.arange(3)).reshape(-1)  # (T 4 3,)
+        self._corner_dofs = vertex_dofs(self.tets)  # (T 4 3,)
         self._build_pattern()
 
     @classmethod
@@ -184,7 +184,7 @@ class FVMMesh:
         Pf = constitutive.term_first_piola("fibre_active", F[self.fibre_tets], self.fibre_dirs,
                                  np.ones(len(self.fibre_tets)), material=self.material, check=False)
         f_pair = np.einsum("pij,paj->pai", Pf, self.b[self.fibre_tets])  # (P, 4, 3)
-        dof = (3 * self.tets[self.fibre_tets][:, :, None] + np.arange(3)).reshape(len(Pf), 12)
+        dof = vertex_dofs(self.tets[self.fibre_tets]).reshape(len(Pf), 12)
         np.add.at(out, (dof, np.repeat(self.fibre_muscle[:, None], 12, axis=1)), f_pair.reshape(-1, 12))
         return out
 

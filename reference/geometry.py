@@ -30,7 +30,8 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError
 
-__all__ = ["skew", "tet_gradients", "mesh_edges", "vertex_adjacency", "vertex_normals", "closest_on_polyline",
+__all__ = ["skew", "vertex_dofs", "tet_gradients", "mesh_edges", "vertex_adjacency", "summed_face_normals",
+           "vertex_normals", "closest_on_polyline",
            "CSRPattern", "ElementBlockPattern", "segments_cross_triangles", "self_intersections", "untangle",
            "boundary_edges", "boundary_loops"]
 
@@ -43,6 +44,13 @@ def skew(v) -> np.ndarray:
     S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
     S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
     return S
+
+
+def vertex_dofs(vertices) -> np.ndarray:
+    """The degrees of freedom of ``vertices`` in a flattened ``(N, 3)`` array: ``3 v + axis``, in
+    vertex order, shape ``(3 len(vertices),)`` (the row index convention of every Hessian here)."""
+    v = np.asarray(vertices, dtype=np.int64).reshape(-1)
+    return (3 * v[:, None] + np.arange(3)).reshape(-1)
 
 
 def tet_gradients(X: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -100,14 +108,19 @@ def vertex_adjacency(triangles, n_vertices: int) -> sp.csr_matrix:
     return A
 
 
-def vertex_normals(x, triangles) -> np.ndarray:
-    """Unit vertex normals: the normalised sums of the adjacent faces' area-weighted normals
-    ``(x_1 - x_0) x (x_2 - x_0)``, shape (V, 3) (zero rows for vertices in no triangle)."""
+def summed_face_normals(x, triangles) -> np.ndarray:
+    """Per vertex the sum of its faces' twice-area normals ``c_f = (x_1 - x_0) x (x_2 - x_0)``,
+    ``(V, 3)`` (unnormalised; the renderer differentiates it, :mod:`reference.render`)."""
     x, tri = np.asarray(x, dtype=float), np.asarray(triangles, dtype=np.int64)
     c = np.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]])
-    dof = (3 * tri[:, :, None] + np.arange(3)).reshape(-1)  # (F 3 corners 3 axes,)
-    n = np.bincount(dof, weights=np.broadcast_to(c[:, None, :], tri.shape + (3,)).reshape(-1),
-                    minlength=x.size).reshape(-1, 3)
+    weights = np.broadcast_to(c[:, None, :], tri.shape + (3,)).reshape(-1)  # c_f at each corner
+    return np.bincount(vertex_dofs(tri), weights=weights, minlength=x.size).reshape(-1, 3)
+
+
+def vertex_normals(x, triangles) -> np.ndarray:
+    """Unit vertex normals: the normalised sums of the adjacent faces' area-weighted normals
+    (:func:`summed_face_normals`), shape (V, 3) (zero rows for vertices in no triangle)."""
+    n = summed_face_normals(x, triangles)
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     return n / np.where(norm > 0, norm, 1.0)
 

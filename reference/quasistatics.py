@@ -35,6 +35,7 @@ from .collisions import Contacts, ContactTerm
 from .constitutive import Material
 from .errors import InputError, NotConvergedError, as_array, as_positive
 from .fvm import FVMMesh
+from .geometry import vertex_dofs
 from .linalg import RefinedSolver, SPDSolver
 from .tracks import Tracks
 
@@ -112,7 +113,7 @@ class QuasistaticProblem:
         is_free = np.ones(self.N, bool)
         is_free[self.constrained] = False
         self.free = np.flatnonzero(is_free)
-        self.free_dofs = (3 * self.free[:, None] + np.arange(3)).reshape(-1)
+        self.free_dofs = vertex_dofs(self.free)
 
     def energy(self, X, a, M) -> float:
         e = self.fvm.energy(X, a) + self.tracks.energy(X, M)

@@ -81,7 +81,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import InputError, as_array
-from .geometry import CSRPattern, skew, vertex_normals
+from .geometry import CSRPattern, skew, summed_face_normals, vertex_normals
 
 __all__ = ["SH_CONSTANTS", "LAMBERT_BANDS", "sh_basis", "sh_basis_derivative",
            "irradiance_basis", "irradiance_basis_derivative", "irradiance", "project_light",
@@ -320,15 +320,6 @@ def face_normals(x, triangles) -> tuple[np.ndarray, np.ndarray]:
     c = np.cross(e1, e2)
     dc = np.stack([skew(x2 - x1), -skew(e2), skew(e1)], axis=1)
     return c, dc
-
-
-def summed_face_normals(x, triangles) -> np.ndarray:
-    """Per vertex the sum of its faces' twice-area normals ``c_f``, ``(V, 3)`` (unnormalised)."""
-    x, triangles = np.asarray(x, dtype=float), np.asarray(triangles)
-    c, _ = face_normals(x, triangles)
-    dof = (3 * triangles[:, :, None] + np.arange(3)).reshape(-1)  # (F 3 corners 3 axes,)
-    weights = np.broadcast_to(c[:, None, :], triangles.shape + (3,)).reshape(-1)  # c_f at each corner
-    return np.bincount(dof, weights=weights, minlength=x.size).reshape(-1, 3)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -27,6 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError, as_array
+from .geometry import vertex_dofs
 from .linalg import SPDSolver
 from .quasistatics import MuscleSimulation, QuasistaticResult
 
@@ -62,7 +63,7 @@ class Sensitivity:
         X_C, self.a, self.M = sim.inputs(self.b, self.j)
         X = result.X
         U = prob.free_dofs
-        C = (3 * prob.constrained[:, None] + np.arange(3)).reshape(-1)
+        C = vertex_dofs(prob.constrained)
         if result.factorisation is not None:  # kept by the solve: no new factorisation
             H, self.solver = result.hessian, result.factorisation
         else:

@@ -28,6 +28,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import InputError
+from .geometry import vertex_dofs
 
 __all__ = ["Tracks"]
 
@@ -85,6 +86,6 @@ class Tracks:
     def force_target_jacobian(self) -> sp.csr_matrix:
         """``df/dM``, shape (3N, 3n): ``K_m`` from target row ``3 q + d`` to vertex row ``3 v + d``."""
         n = len(self.vertices)
-        rows = (3 * self.vertices[:, None] + np.arange(3)).reshape(-1)
+        rows = vertex_dofs(self.vertices)
         cols = np.arange(3 * n)
         return sp.csr_matrix((np.repeat(self.k_point, 3), (rows, cols)), shape=(3 * self.N, 3 * n))
