@@ -40,7 +40,7 @@ import scipy.sparse.linalg as spla
 from . import optimize, render
 from .errors import InputError, UnknownNameError, as_array, as_positive
 from .face import euler_rotation, rigid_jacobian, rigid_transform
-from .geometry import closest_on_polyline, mesh_edges, vertex_dofs
+from .geometry import closest_on_polyline, graph_laplacian, vertex_dofs
 from .pyramid import GaussianPyramid
 from .rig import JAW_LIMITS, N_JAW
 
@@ -268,11 +268,7 @@ def fit_geometry(face, target, pose0=None, lam: float = 1e-6, vertices=None, fit
 def smoothness_matrix(triangles, n_vertices: int) -> sp.csr_matrix:
     """``L (3V, 3V)`` with ``c^T L c = S(c) = sum_edges |c_i - c_k|^2`` for ``c`` flattened
     row-major (entry ``3 v + channel``): the graph Laplacian, once per channel."""
-    e = mesh_edges(triangles)
-    D = sp.csr_matrix((np.r_[np.ones(len(e)), -np.ones(len(e))],
-                       (np.r_[np.arange(len(e)), np.arange(len(e))], np.r_[e[:, 0], e[:, 1]])),
-                      shape=(len(e), n_vertices))
-    return sp.kron(D.T @ D, sp.identity(3), format="csr")
+    return sp.kron(graph_laplacian(triangles, n_vertices), sp.identity(3), format="csr")
 
 
 # The paper's lambda = 2500 balances its images and meshes; the balance depends on the pixel

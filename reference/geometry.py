@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError
 
-__all__ = ["skew", "vertex_dofs", "tet_gradients", "mesh_edges", "vertex_adjacency", "summed_face_normals",
+__all__ = ["skew", "vertex_dofs", "tet_gradients", "mesh_edges", "vertex_adjacency", "graph_laplacian", "summed_face_normals",
            "vertex_normals", "closest_on_polyline",
            "CSRPattern", "ElementBlockPattern", "segments_cross_triangles", "self_intersections", "untangle",
            "boundary_edges", "boundary_loops"]
@@ -106,6 +106,14 @@ def vertex_adjacency(triangles, n_vertices: int) -> sp.csr_matrix:
     A = sp.csr_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
                       shape=(n_vertices, n_vertices))
     return A
+
+
+def graph_laplacian(triangles, n_vertices: int) -> sp.csr_matrix:
+    """The graph Laplacian ``L = D - A`` (V, V) of a triangle mesh's edges: ``A`` the vertex
+    adjacency (:func:`vertex_adjacency`), ``D`` its degrees, so ``u^T L u = sum_edges (u_i - u_k)^2``
+    and ``(L u)_i / D_ii`` is ``u_i`` minus the mean of its neighbours."""
+    A = vertex_adjacency(triangles, n_vertices)
+    return (sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A).tocsr()
 
 
 def summed_face_normals(x, triangles) -> np.ndarray:

@@ -44,7 +44,7 @@ from scipy.spatial import cKDTree
 
 from . import builder, face, fitting, ict, quasistatics, volumetric
 from .errors import FaceEvaluationError, InputError, UnknownNameError, as_positive
-from .geometry import vertex_adjacency
+from .geometry import graph_laplacian
 from .rig import Rig
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
@@ -129,10 +129,9 @@ def crease(x, target, triangles, vertices=None) -> float:
     x, target = np.asarray(x, dtype=float), np.asarray(target, dtype=float)
     if x.shape != target.shape:
         raise InputError(f"crease: x {x.shape} and target {target.shape} differ in shape")
-    A = vertex_adjacency(triangles, len(x))
-    degree = np.asarray(A.sum(axis=1)).ravel()
-    e = x - target
-    d = e - (A @ e) / np.maximum(degree, 1)[:, None]
+    L = graph_laplacian(triangles, len(x))
+    degree = L.diagonal()
+    d = (L @ (x - target)) / np.maximum(degree, 1)[:, None]  # each vertex's error less its neighbours' mean
     d[degree == 0] = 0.0  # a vertex in no triangle has no neighbours to differ from
     d = np.linalg.norm(d, axis=1)
     if vertices is not None:

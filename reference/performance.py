@@ -55,7 +55,7 @@ import numpy as np
 from . import ict, io, render
 from .errors import InputError, UnknownNameError, as_positive
 from .face import rigid_transform
-from .geometry import closest_on_polyline, vertex_adjacency
+from .geometry import closest_on_polyline, graph_laplacian
 from .rig import Rig
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
@@ -502,12 +502,12 @@ def plausible_albedo(model: io.FaceModel, seed: int = 0) -> np.ndarray:
         return albedo.copy()
     x = model.neutral
     V = len(x)
-    A = vertex_adjacency(model.triangles, V)
-    degree = np.maximum(np.asarray(A.sum(axis=1)).ravel(), 1)
+    L = graph_laplacian(model.triangles, V)
+    degree = np.maximum(L.diagonal(), 1)
 
     def smooth(f, steps):
-        for _ in range(steps):  # over smoothing steps, each one sparse product over all vertices
-            f = 0.5 * f + 0.5 * (A @ f) / degree[:, None]
+        for _ in range(steps):  # halfway to the neighbours' mean, each step one sparse product over all vertices
+            f = f - 0.5 * (L @ f) / degree[:, None]
         return f
 
     rng = np.random.default_rng(seed)
