@@ -153,6 +153,10 @@ SOLVE_RTOL = {"quasistatic_solve": 1e-7, "dX_da": 1e-6, "adjoint": 1e-6,  # floo
 # backend's first barrier case, takes 16 s on two cores (mostly compiling); 300 s leaves room for
 # slower machines and backends
 TIMEOUT = 300.0
+# seconds a worker has to start and import its backend, at least (``--timeout`` when longer): the
+# interpreter, NumPy and the backend take under a second alone, and 2-5 s on a loaded two-core
+# machine, so a short ``--timeout`` for the cases does not also cut the start short
+START_TIMEOUT = 60.0
 REFUSAL = "ValueError"  # what a refusal raises: Python's own class for a bad argument value (InputError is one)
 
 
@@ -881,9 +885,10 @@ class _Harness:
 
     def _wait_ready(self) -> None:
         """Wait for the worker's import of the backend; its failure is an InputError naming it."""
-        deadline, imported = self.started + self.timeout, False
+        limit = max(self.timeout, START_TIMEOUT)
+        deadline, imported = self.started + limit, False
         while not self.ready:
-            reply = self._wait(deadline)
+            reply = self._wait(deadline, limit)
             if reply[0] == "importing":
                 imported = True
             elif reply[0] == "ready":
@@ -898,8 +903,9 @@ class _Harness:
                          "'if __name__ == \"__main__\":' guard: the worker imports the script again)")
                 raise InputError(f"--backend: {self.spec}: {self._describe(reply)[1]} {where}")
 
-    def _wait(self, deadline: float) -> tuple:
-        """The worker's next message; ``("timeout", s)`` past ``deadline``; ``("died", code)``."""
+    def _wait(self, deadline: float, limit: float | None = None) -> tuple:
+        """The worker's next message; ``("timeout", limit)`` past ``deadline`` (``limit``: the seconds
+        it had, by default ``timeout``); ``("died", code)``."""
         ready = mp_connection.wait([self.conn, self.process.sentinel], max(0.0, deadline - time.perf_counter()))
         if self.conn in ready:
             try:
@@ -909,7 +915,7 @@ class _Harness:
             except Exception as err:  # noqa: BLE001 - an answer that does not unpickle here
                 return ("unreadable", _one_line(err))
         elif not ready:
-            return ("timeout", self.timeout)
+            return ("timeout", self.timeout if limit is None else limit)
         self.process.join(5)
         return ("died", self.process.exitcode)
 
