@@ -48,11 +48,11 @@ def main(argv=None) -> list:
     p.add_argument("--lip-fill", choices=("harmonic", "elastic"), default="harmonic",
                    help="the flesh behind each surface for the lips' volume (heldout.heldout_fits)")
     p.add_argument("--free-floor", action="store_true",
-                   help="leave the floor of the mouth free, as the rest of the cheek band (the tables before "
-                        "2026-12-20; volumetric.build_volumetric's hung_floor)")
+                   help="leave the floor of the mouth free, as the rest of the cheek band "
+                        "(volumetric.build_volumetric's hung_floor)")
     p.add_argument("--no-floor-muscles", action="store_true",
-                   help="the 17 muscles without the two of the floor of the mouth (reference.builder.FLOOR_OF_MOUTH; "
-                        "the tables before 2026-12-20's last)")
+                   help="the 17 muscles without the two of the floor of the mouth "
+                        "(reference.builder.FLOOR_OF_MOUTH)")
     p.add_argument("--json", default=None, type=cli.writable_output,
                    help="write the rows here (and their surfaces to the same name .npz)")
     args = p.parse_args(argv)

@@ -33,8 +33,8 @@ rest, ``1 < l < 1 + h`` (``h = Material.passive_blend = 0.05``), the curve is a 
 starts flat (zero force and slope at ``l = 1``) and meets theirs at ``1 + h`` with the same
 value, slope and curvature (C2); from ``1 + h`` on it *is* theirs.  The largest departure is
 inside the blend, ``0.0017 sigma_max`` at ``l = 1.0125`` (theirs is 0.0043 there), and none beyond
-(a test holds both).  (An earlier version subtracted ``P1 P2 (l - 1)`` everywhere: 32% below
-theirs at ``l = 1.3``, and the gap grew without bound.)
+(a test holds both).  (Subtracting the slope ``P1 P2 (l - 1)`` everywhere instead would leave
+the curve 32% below theirs at ``l = 1.3``, the gap growing without bound.)
 
 Units: lengths in cm, stresses in kPa (so energies in kPa cm^3 = mJ).  The defaults give a soft
 tissue with shear modulus ``mu = 2 (mu10 + mu01) = 5 kPa`` and bulk modulus 50 kPa (Poisson
