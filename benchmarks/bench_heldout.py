@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import platform
 import time
 from pathlib import Path
 
@@ -84,7 +86,19 @@ def main(argv=None) -> list:
             if isinstance(v, np.ndarray):
                 return v.tolist()
             return None if isinstance(v, float) and v != v else v
-        io.write_atomic(args.json, json.dumps([{k: plain(getattr(r, k)) for k in keep} for r in rows], indent=1))
+        records = [{k: plain(getattr(r, k)) for k in keep} for r in rows]
+        barrier = h.simulation.problem.collisions.barrier
+        for rec, r in zip(records, rows):  # the simulated lips at each muscle fit's answer, by the intersection test
+            if r.flesh is not None and barrier is not None:
+                barrier.set_jaw(np.asarray(r.w)[-6:])
+                rec["crossings"] = int(barrier.crossings(r.flesh))
+                rec["min_lip_distance_mm"] = float(10 * barrier.min_distance(r.flesh))
+        machine = {"cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
+                   "machine": platform.machine()}
+        options = {k: getattr(args, k) for k in ("iterations", "track_stiffness", "skin_stiffness", "skin_thickness",
+                                                  "skin_bending", "lip_fill", "free_floor", "no_floor_muscles")}
+        io.write_atomic(args.json, json.dumps({"machine": machine, "date": time.strftime("%Y-%m-%d"),
+                                               "options": options, "rows": records}, indent=1))
         # beside it, each row's fitted surface and (muscle rows) flesh, by the row's place in the JSON
         arrays = {f"{i}_{k}": getattr(r, k) for i, r in enumerate(rows) for k in ("x", "flesh")
                   if getattr(r, k) is not None}

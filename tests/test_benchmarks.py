@@ -84,7 +84,9 @@ def test_heldout_benchmark_runs_one_target_without_the_muscle_model(ict_path, tm
                                         "--models", "free,bounded", "--json", str(out), "--skin-stiffness", "10",
                                         "--skin-bending", "0.3"])
     assert [r.model for r in rows] == ["free", "bounded"]
-    written = json.loads(out.read_text())
+    record = json.loads(out.read_text())
+    assert record["options"]["skin_bending"] == 0.3 and record["machine"]["cpus"] >= 1 and record["date"]
+    written = record["rows"]
     assert [r["model"] for r in written] == ["free", "bounded"]
     assert [r["mouth_rms"] for r in written] == [r.mouth_rms for r in rows]  # the rows, as fitted
     assert written[1]["outside"] == 0 and written[0]["outside"] > 0  # the bounded fit kept to [0, 1]
@@ -222,6 +224,26 @@ def test_capture_benchmark_runs_on_the_tiny_face(tmp_path, capsys):
     assert "| blendshape | 1 |" in capsys.readouterr().out
     page = _load("report").capture_page([out])
     assert "## tiny (tiny face, reported)" in page and "| blendshape | 2 of 2 |" in page and "seed 5" in page
+
+
+def test_the_heldout_page_tells_each_row_and_the_comparison(tmp_path):
+    import json
+
+    def row(target, model, rms, crossings=None):
+        r = {"target": target, "strength": 1.0, "model": model, "mouth_rms": rms, "mouth_max": 2 * rms,
+             "mouth_crease": 0.01, "used": 3, "of": 19 if model == "muscle" else 53, "outside": 0, "failed": 0,
+             "iterations": 5, "seconds": 60.0}
+        return r if crossings is None else {**r, "crossings": crossings}
+
+    rows = [row("mouthLeft", "bounded", 0.10), row("mouthLeft", "muscle", 0.08, 0),
+            row("mouthClose", "bounded", 0.10), row("mouthClose", "muscle", 0.12, 1)]
+    path = tmp_path / "heldout.json"
+    path.write_text(json.dumps({"machine": {"cpus": 2, "machine": "x86_64", "python": "3", "numpy": "2"},
+                                "date": "today", "options": {"iterations": 5}, "rows": rows}))
+    page = _load("report").heldout_page([path])
+    assert "| mouthLeft | 1 | muscle | 0.80 | 1.60 | 0.10 | 3 of 19 | 0 | 0 | 5 | 60 | 0 |" in page
+    assert "better on 1 of 2 targets; mouthLeft 1: 0.80, mouthClose 1: 1.20." in page
+    assert "1 over 2 fits" in page and "Measured today on 2 cores" in page
 
 
 def test_the_results_pages_are_what_the_report_makes_of_the_result_files():
