@@ -139,7 +139,7 @@ def crease(x, target, triangles, vertices=None) -> float:
     return float(np.sqrt(np.mean(d ** 2)))
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Row:
     target: str
     strength: float
@@ -294,12 +294,15 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
                     used, of = int(np.sum(np.abs(w[:K]) > ACTIVE)), K
                     change = lip_volume(h.simulation, fill(fit.x, w[K:])) / v0 - 1
                 res = fit.result
-                rows.append(Row(target_expression(name), s, model, float(np.sqrt(np.mean(err ** 2))), float(err.max()),
-                                float(np.sqrt(np.mean(err[h.mouth] ** 2))), float(err[h.mouth].max()), used, of,
-                                int(np.sum((w[:K] < -1e-6) | (w[:K] > 1 + 1e-6))), change, t_change,
-                                int(getattr(res, "failed", 0)), int(getattr(res, "nit", getattr(res, "nfev", 0))),
-                                seconds, crease(fit.x, surface, h.model.triangles, h.mouth), fit.x, w, act,
-                                flesh))
+                rows.append(Row(
+                    target=target_expression(name), strength=s, model=model,
+                    rms=float(np.sqrt(np.mean(err ** 2))), max=float(err.max()),
+                    mouth_rms=float(np.sqrt(np.mean(err[h.mouth] ** 2))), mouth_max=float(err[h.mouth].max()),
+                    used=used, of=of, outside=int(np.sum((w[:K] < -1e-6) | (w[:K] > 1 + 1e-6))),
+                    lip_volume_change=change, target_lip_volume_change=t_change,
+                    failed=int(getattr(res, "failed", 0)), iterations=int(getattr(res, "nit", getattr(res, "nfev", 0))),
+                    seconds=seconds, mouth_crease=crease(fit.x, surface, h.model.triangles, h.mouth),
+                    x=fit.x, w=w, activations=act, flesh=flesh))
                 log.info("    " + format_table([rows[-1]]).splitlines()[-1])
     return rows, h
 
@@ -307,8 +310,9 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
 def _failed_row(name, strength, model, n_controls, t_change, seconds, message) -> Row:
     """The row of a fit whose first evaluation failed: no errors, one failed evaluation."""
     nan = float("nan")
-    return Row(name, strength, model, nan, nan, nan, nan, 0, n_controls, 0, nan, t_change, 1, 0, seconds,
-               message=message)
+    return Row(target=name, strength=strength, model=model, rms=nan, max=nan, mouth_rms=nan, mouth_max=nan,
+               used=0, of=n_controls, outside=0, lip_volume_change=nan, target_lip_volume_change=t_change,
+               failed=1, iterations=0, seconds=seconds, message=message)
 
 
 def format_table(rows: list[Row]) -> str:

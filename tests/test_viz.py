@@ -146,11 +146,13 @@ def test_fit_titles_carry_their_numbers():
     image = {("muscle", "shading"): {"image_rms": 0.0123, "shape_rms": 0.061, "nonzero": 4, "of": 17}}
     assert experiments.image_titles(SimpleNamespace(table=image))["muscle", "shading"] == \
         "muscle: shading (Eq. 16)\nRMS 0.61 mm, 4/17 activations\nimage RMS 0.012"
-    row = heldout.Row("mouthStretch_R", 0.5, "bounded", rms=0.05, max=0.2, mouth_rms=0.11, mouth_max=0.165, used=9,
+    row = heldout.Row(target="mouthStretch_R", strength=0.5, model="bounded", rms=0.05, max=0.2, mouth_rms=0.11, mouth_max=0.165, used=9,
                       of=53, outside=0, lip_volume_change=0.0, target_lip_volume_change=0.0, failed=0, iterations=3,
                       seconds=1.0)
-    stuck = heldout.Row("mouthStretch_R", 0.5, "muscle", *[float("nan")] * 4, 0, 17, 0, 0.0, 0.0, 0, 0, 0.0,
-                        message="the start crosses")
+    nan = float("nan")
+    stuck = heldout.Row(target="mouthStretch_R", strength=0.5, model="muscle", rms=nan, max=nan, mouth_rms=nan,
+                        mouth_max=nan, used=0, of=17, outside=0, lip_volume_change=0.0, target_lip_volume_change=0.0,
+                        failed=0, iterations=0, seconds=0.0, message="the start crosses")
     titles = experiments.heldout_titles([row, stuck], {"bounded": "blendshapes, 0..1"})
     assert titles["bounded"] == "blendshapes, 0..1\nRMS 0.50 mm, 9/53 weights\nmouth RMS 1.10 mm, max 1.65 mm"
     assert "could not start" in titles["muscle"]
