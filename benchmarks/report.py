@@ -46,8 +46,34 @@ def contact_page(files) -> str:
             out.append(f"| {r['pose']} | {r['lips']} | {r['converged']} | {r['newton']} | {r['seconds_per_step']:.2f} | "
                        f"{r['factorisation']:.2f} | {r['min_distance_mm']:.3f} | {r['crossings']} | "
                        f"{r.get('trial_newton', '-')} |")
-        out.append("")
+        out += ["", *_contact_targets(runs[0]["rows"] if len(runs) > 1 else [], data["rows"]), ""]
     return "\n".join(out)
+
+
+def _contact_targets(pairs: list, barrier: list) -> list[str]:
+    """The contact issue's targets, pose by pose, each met or missed and by how much: no crossing,
+    no more Newton steps than the pairs, a trial point in at most 5, a step at most 1.3 times the
+    pairs' (seconds per step, the same machine but not the same run)."""
+    if not barrier:
+        return []
+    old = {r["pose"]: r for r in pairs}
+    lines = ["The targets, pose by pose:", "",
+             "| pose | crossings 0 | Newton steps <= the pairs' | trial point <= 5 steps | s / step <= 1.3 x the pairs' |",
+             "|---|---|---|---|---|"]
+
+    def verdict(ok, text):
+        return ("met" if ok else "missed") + f" ({text})"
+
+    for r in barrier:
+        p = old.get(r["pose"])
+        cells = [verdict(r["crossings"] == 0, str(r["crossings"]))]
+        cells.append("-" if p is None else verdict(r["newton"] <= p["newton"], f"{r['newton']} against {p['newton']}"))
+        t = r.get("trial_newton")
+        cells.append("-" if t is None else verdict(t <= 5, str(t)))
+        q = None if p is None else r["seconds_per_step"] / p["seconds_per_step"]
+        cells.append("-" if q is None else verdict(q <= 1.3, f"{q:.2f}"))
+        lines.append(f"| {r['pose']} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _num(v, fmt: str = ".2f") -> str:
