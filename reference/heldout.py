@@ -273,7 +273,7 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
                     except FaceEvaluationError as err:
                         # the simulation failed at the fit's start: a row that says so, and the
                         # table goes on (the other targets do not depend on this one)
-                        rows.append(_failed_row(target_expression(name), s, model, len(h.simulation.anatomy.muscles),
+                        rows.append(_failed_row(target_expression(name), s, model, len(h.simulation.anatomy.muscle_names),
                                                 t_change, time.perf_counter() - t0, str(err)))
                         log.warning(f"{name} at {s:g}: the {model} fit could not start: {err}")
                         continue

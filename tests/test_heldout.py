@@ -142,7 +142,7 @@ def test_a_muscle_fit_that_cannot_start_is_a_failed_row(ict_path, held, monkeypa
     muscle, bounded = rows  # the failed fit first: the bounded one after it still ran
     assert bounded.message == "" and np.isfinite(bounded.mouth_rms) and bounded.model == "bounded"
     assert muscle.failed == 1 and muscle.iterations == 0 and np.isnan(muscle.mouth_rms)
-    assert "forced" in muscle.message and muscle.of == len(held.simulation.anatomy.muscles)
+    assert "forced" in muscle.message and muscle.of == len(held.simulation.anatomy.muscle_names) == 19  # activations
     assert muscle.target_lip_volume_change == bounded.target_lip_volume_change
     table = heldout.format_table(rows)
     assert table.count("could not start") == 1 and "nan" not in table
