@@ -233,6 +233,8 @@ class QuasistaticProblem:
             ``"adaptive"`` projects until a projected step is taken whole.  Either falls back
             to the projection for a step whose exact matrix is singular or not downhill.  The
             line search always uses the exact energy, so the answer does not depend on ``psd``.
+            Where the exact matrix is singular or its step uphill at the force ``r``, it is not
+            tried again until the force is below ``EXACT_HOLD r`` (:data:`EXACT_HOLD`).
         keep_factorisation : bool
             At convergence, keep the exact Hessian and a solver of its ``H_UU`` in the result,
             for derivatives (:mod:`reference.sensitivities`): the last Newton factorisation
@@ -263,6 +265,7 @@ class QuasistaticProblem:
                              "X_C) is not finite; X0 or X_C holds NaN, inf or huge values")
         residuals, energies, message = [], [E], "max_iter reached"
         r_ref, trust_exact, shortened = None, False, False  # what psd="auto" / "adaptive" go by
+        hold = np.inf  # the force above which the exact matrix is not tried again (EXACT_HOLD)
         for it in range(max_iter + 1):
             g, r = self._gradient(X, a, M)
             residuals.append(r)
@@ -277,10 +280,10 @@ class QuasistaticProblem:
                 break
             if it == max_iter:
                 break
-            project = self._project(psd, r, r_ref, exact_below, trust_exact, shortened)
+            project = self._project(psd, r, r_ref, exact_below, trust_exact, shortened) or r > hold
             p = self._newton_direction(X, a, g, project)
-            if p is None and not project:  # the exact matrix failed: project this step
-                project, p = True, self._newton_direction(X, a, g, True)
+            if p is None and not project:  # the exact matrix failed: projected until the force falls tenfold
+                hold, project, p = EXACT_HOLD * r, True, self._newton_direction(X, a, g, True)
             step = None if p is None else self._line_search(X, E, g, r, p, a, M)
             if step is None:
                 message = "Newton matrix is singular" if p is None else "line search failed"
@@ -372,6 +375,14 @@ class QuasistaticProblem:
 
 
 EPS = float(np.finfo(float).eps)
+
+# An exact Newton matrix refused (singular, or its step uphill) at the force r is not tried again
+# until the force is below EXACT_HOLD r.  Near a saddle of the energy the exact matrix is refused
+# again and again, each refusal a factorisation and a projected step besides: the ICT face's
+# pressed lips under the barrier (lip vertices balanced on the other lip's edges) took 36 Newton
+# steps without the rule and 26 with it, to the same answer; the ICT smile and mouthRollLower and
+# the stylised faces' pressed lips took as many steps as without it or fewer (bench_contact.py)
+EXACT_HOLD = 0.1
 
 # cm^3: the mean flesh volume per muscle vertex of the shipped small face (30720 tets), so that
 # track_weighting="volume" keeps the meaning of K_m at that density (a unit, not a fitted value)
