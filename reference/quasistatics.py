@@ -550,14 +550,19 @@ class MuscleSimulation:
         """States to start from when a warm start crosses the contact surfaces, in order (each made
         only when needed): where ``last = (X, b, j_last)`` is given (a continuation step's last
         answer), its skin carried by the rig's jaw from ``j_last`` to ``j`` and the flesh filled in
-        behind it; then the rig's neutral skin with the jaw at ``j``, filled in the same way."""
+        behind it; then the rig's neutral skin with the jaw at ``j``, filled in the same way; then
+        the rest skin itself with the bones at ``X_C(j)``, filled in (where the jaw closes, the
+        rig's neutral carries one lip into the other: the small face's at 0.03 rad crosses at 64
+        triangle pairs, and its rest shape with the bones moved inverts tets, so that no start
+        was left without this one)."""
         def carried():
             X, b, j_last = last
             skin = X[:self.anatomy.n_skin] + self.rig.evaluate(b, j) - self.rig.evaluate(b, j_last)
             return self.harmonic_fill(skin, j)
 
         neutral = lambda: self.warm_start(np.zeros(self.rig.n_shapes), j)  # noqa: E731
-        return (neutral,) if last is None else (carried, neutral)
+        rest_skin = lambda: self.harmonic_fill(self.anatomy.X[:self.anatomy.n_skin], j)  # noqa: E731
+        return (neutral, rest_skin) if last is None else (carried, neutral, rest_skin)
 
     def _predict(self, base, b, j, X_C, a, M, starts=()) -> np.ndarray:
         """The previous converged state carried to the controls ``(b, j)``: moved by the change

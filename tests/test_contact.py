@@ -288,13 +288,17 @@ def test_the_walks_anchor_carries_the_last_answer_by_the_jaw(barrier_sim):
     b0, j0 = sim.rig.weights(AU26=0.3), np.array([0.02, 0, 0, 0, 0, 0])
     j1 = np.array([0.05, 0, 0, 0, 0, 0])
     last = sim.warm_start(b0, j0)
-    carried, neutral = sim._anchor(j1, (last, b0, j0))
+    carried, neutral, rest_skin = sim._anchor(j1, (last, b0, j0))
     n = sim.anatomy.n_skin
     expected = last[:n] + sim.rig.evaluate(b0, j1) - sim.rig.evaluate(b0, j0)
     np.testing.assert_allclose(carried()[:n], expected, atol=1e-12)
     np.testing.assert_allclose(carried(), sim.harmonic_fill(expected, j1), atol=1e-12)
     assert np.abs(carried()[:n] - last[:n]).max() > 1e-3  # the jaw moved the skin
     np.testing.assert_allclose(neutral(), sim.warm_start(np.zeros(sim.rig.n_shapes), j1))
+    # last, the rest skin itself with the bones moved to the jaw, filled in: it never crosses
+    np.testing.assert_allclose(rest_skin()[:n], sim.anatomy.X[:n], atol=1e-12)
+    np.testing.assert_allclose(rest_skin()[sim.anatomy.constrained], sim.anatomy.constrained_positions(j1), atol=1e-12)
+    assert len(sim._anchor(j1)) == 2  # without a last answer: the neutral, then the rest skin
 
 
 @pytest.fixture(scope="module")
@@ -401,3 +405,17 @@ def test_a_model_with_bad_teeth_is_refused(ict, change, message):
     change(arrays)
     with pytest.raises(io.ModelFormatError, match=message):
         io.validate(arrays, source="test")
+
+
+def test_pressed_lips_over_a_clenched_jaw_start_from_the_rest_skin(small):
+    """On the small face the jaw closed by 0.03 rad carries the rig's neutral lips through each
+    other (and its rest shape with the bones moved inverts tets): the rest skin with the bones
+    moved is the start that is left, and the pressed lips converge without crossing."""
+    r, a = rig.Rig.from_model(small), anatomy.Anatomy.from_model(small)
+    sim = qs.MuscleSimulation(a, r, collisions=qs.default_contacts(a, small))
+    b, j = r.weights(AU24=1.0), np.array([-0.03, 0, 0, 0, 0, 0])
+    c = sim.problem.collisions.barrier
+    c.set_jaw(j)
+    assert c.crossings(sim.warm_start(np.zeros(r.n_shapes), j)) > 0  # the neutral at this jaw crosses
+    res = sim.solve(b, j, continuation=0, raise_on_failure=False)
+    assert res.converged and c.crossings(res.X) == 0 and 0 < res.start_fraction < 1, res.message
