@@ -182,7 +182,8 @@ def heldout_page(files) -> str:
     for path in files:
         data = json.loads(Path(path).read_text())
         m, rows = data["machine"], data["rows"]
-        out += [f"## {Path(path).stem}", "",
+        targets = list(dict.fromkeys(r["target"] for r in rows))
+        out += [f"## {', '.join(targets)} (`{Path(path).name}`)", "",
                 f"Measured {data['date']} on {m['cpus']} cores ({m['machine']}, Python {m['python']}, "
                 f"NumPy {m['numpy']}); options: " + ", ".join(f"{k} {v}" for k, v in data["options"].items()) + ".",
                 "", "| target | strength | model | mouth RMS | mouth max | crease | used | outside [0, 1] | failed | "
