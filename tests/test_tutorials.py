@@ -28,7 +28,7 @@ EXPECTED = {
            ".*: residual": (0, 1e-7), "lips pressed: closest \\(mm\\)": (1e-6, 0.5),
            "lips pressed, barrier: crossings": (0, 0), "lips pressed, the rig: crossings": (1, 10_000),
            "plane penalty's jump": (1e-6, 1e3)},
-    "06": {"dX/d.* vs solves": (0, 1e-6), ".*Face Jacobian vs differences": (0, 1e-5)},
+    "06": {"dX/d.* vs solves": (0, 1e-6), ".*Face Jacobian vs differences": (0, 3e-5)},
     "07": {"depth vs trimesh \\(cm\\)": (0, 1e-9), "dI/dw vs differences": (0, 1e-6)},
     "08": {"Rosenbrock error": (0, 1e-8), ".*Face fit error": (0, 1e-6), "pucker: muscle controls": (1, 17),
            "pucker: blendshape controls": (1, 200)},

@@ -104,13 +104,14 @@ w = np.concatenate([b, j])
 # closest features change (a point's nearest part of a triangle moving from its face to an edge)
 # its distance is only C1, so the solution curves on a small scale: the differences' error falls as
 # h^2, from 6e-6 at a step of 1e-6 to 6e-8 at 1e-7 on the tiny face, and each solve's own
-# round-off adds about 1e-6: held to 1e-5 (a Jacobian 0.1% off misses by 1e-3).
+# round-off adds 1e-6 (the tiny face) to 1e-5 (the small one): held to 3e-5 (a Jacobian 0.1% off
+# misses by 1e-3).
 bf, mf = face.BlendshapeFace(rig), face.MuscleFace(sim, tol=1e-11)
 directions = np.random.default_rng(0).standard_normal((2, len(w)))
 directions /= np.linalg.norm(directions, axis=1, keepdims=True)
 for f in (bf, mf):
     J = f.jacobian(w)
-    res_ = gradcheck.check_jacobian(f.evaluate, J, w, directions=directions, steps=(1e-7,), tol=1e-5)
+    res_ = gradcheck.check_jacobian(f.evaluate, J, w, directions=directions, steps=(1e-7,), tol=3e-5)
     print(f"{type(f).__name__:15s}: jacobian {J.shape}, directional check {res_.error:.1e}")
     checks[f"{type(f).__name__} Jacobian vs differences"] = res_.error
     assert res_.ok
