@@ -246,12 +246,7 @@ class QuasistaticProblem:
             shape with the bones at ``X_C``.  Where none will do, the solve does not start (a
             result with ``converged`` False that says so).
         """
-        if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) or not tol >= 0:
-            raise InputError(f"tol: expected a force tolerance >= 0, got {tol!r}")
-        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 0:
-            raise InputError(f"max_iter: expected a whole number >= 0, got {max_iter!r}")
-        X = (self.fvm.X_rest if X0 is None else as_array("X0", X0, (self.N, 3))).copy()
-        X[self.constrained] = as_array("X_C", X_C, (len(self.constrained), 3))
+        X = self._given_start(X0, X_C, tol, max_iter)
         start, kept, why = self._uncrossed(X, anchor)
         self._last_solver, self._last_exact, self._force_floor = None, False, 0.0
         if start is None:  # every state offered to start from crosses: nothing to solve from
@@ -298,6 +293,17 @@ class QuasistaticProblem:
                         f"a state that does not)")
         result = self._receipt(X, a, M, it, residuals, energies, message, tol, keep_factorisation)
         return self._finish(result, kept, raise_on_failure)
+
+    def _given_start(self, X0, X_C, tol, max_iter) -> np.ndarray:
+        """The start as given, ``X0`` (or the rest shape) with its constrained rows set to ``X_C``,
+        after checking the arguments."""
+        if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) or not tol >= 0:
+            raise InputError(f"tol: expected a force tolerance >= 0, got {tol!r}")
+        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 0:
+            raise InputError(f"max_iter: expected a whole number >= 0, got {max_iter!r}")
+        X = (self.fvm.X_rest if X0 is None else as_array("X0", X0, (self.N, 3))).copy()
+        X[self.constrained] = as_array("X_C", X_C, (len(self.constrained), 3))
+        return X
 
     @staticmethod
     def _finish(result, kept: float, raise_on_failure: bool) -> QuasistaticResult:

@@ -248,3 +248,18 @@ def test_a_tolerance_below_the_forces_round_off_is_met_at_round_off(sim, tiny):
     # without the stiff term the floor is far below a tight tol: the rule never applies
     plain = sim.solve(b, j, tol=1e-11)
     assert plain.message == "converged" and sim.problem._force_floor < 1e-11
+
+
+def test_the_newton_solve_reads_in_one_screen():
+    """QuasistaticProblem.solve's body (its docstring aside) stays within 50 lines, and it holds no
+    contact policy: no name of pairs, updates, refreshes or stalls."""
+    import ast
+    import inspect
+    import textwrap
+
+    node = ast.parse(textwrap.dedent(inspect.getsource(qs.QuasistaticProblem.solve))).body[0]
+    body = node.body[1:] if isinstance(node.body[0], ast.Expr) else node.body
+    assert body[-1].end_lineno - body[0].lineno + 1 <= 50
+    names = {n.attr if isinstance(n, ast.Attribute) else n.id for n in ast.walk(node)
+             if isinstance(n, (ast.Attribute, ast.Name))}
+    assert not names & {"update", "refresh", "pairing", "restore", "contact_pairs", "contact_updates", "_stalled"}
