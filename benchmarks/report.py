@@ -21,6 +21,13 @@ from reference import cli, io  # noqa: E402
 RESULTS, PAGES = ROOT / "benchmarks" / "results", ROOT / "docs" / "results"
 
 
+def _measured(data: dict, word: str = "Measured") -> str:
+    """``Measured DATE on N cores (machine, Python, NumPy)``: a result file's header line."""
+    m = data["machine"]
+    return (f"{word} {data['date']} on {m['cpus']} cores ({m['machine']}, Python {m['python']}, "
+            f"NumPy {m['numpy']})")
+
+
 def contact_page(files) -> str:
     """The lips' contact, the barrier beside the paired-plane penalty it replaced (``bench_contact.py``;
     the penalty's rows from ``results/v0.2.0/``, measured by the last version that had it)."""
@@ -36,9 +43,7 @@ def contact_page(files) -> str:
         runs = ([json.loads(old.read_text())] if old.is_file() else []) + [data]
         out += [f"## {path.stem.replace('contact_', '')} face", ""]
         for run in runs:
-            m = run["machine"]
-            out += [f"Rows of `{run['rows'][0]['lips'] if run['rows'] else '-'}` measured {run['date']} on "
-                    f"{m['cpus']} cores ({m['machine']}, Python {m['python']}, NumPy {m['numpy']}).", ""]
+            out += [f"Rows of `{run['rows'][0]['lips'] if run['rows'] else '-'}` {_measured(run, 'measured')}.", ""]
         out += ["| pose | lips | converged | Newton steps | s / step | factorisation (s) | min distance (mm) | "
                 "crossing triangle pairs | trial point's Newton steps |",
                 "|---|---|---|---|---|---|---|---|---|"]
@@ -58,7 +63,8 @@ def _contact_targets(pairs: list, barrier: list) -> list[str]:
         return []
     old = {r["pose"]: r for r in pairs}
     lines = ["The targets, pose by pose:", "",
-             "| pose | crossings 0 | Newton steps <= the pairs' | trial point <= 5 steps | s / step <= 1.3 x the pairs' |",
+             "| pose | crossings 0 | Newton steps <= the pairs' | trial point <= 5 steps "
+             "| s / step <= 1.3 x the pairs' |",
              "|---|---|---|---|---|"]
 
     def verdict(ok, text):
@@ -131,8 +137,7 @@ def capture_page(files) -> str:
         name = Path(path).stem.removeprefix("capture_")
         role = "development" if "_dev" in name else "reported"
         out += [f"## {name} ({data['rig']} face, {role})", "",
-                f"Measured {data['date']} on {m['cpus']} cores ({m['machine']}, Python {m['python']}, NumPy "
-                f"{m['numpy']}), load average {_num(m.get('load_average'))} at the end.  `{data['command']}`", "",
+                f"{_measured(data)}, load average {_num(m.get('load_average'))} at the end.  `{data['command']}`", "",
                 f"The sequence: {seq['frames']} frames of {seq['width']}x{seq['height']} at {seq['fps']:g} fps, "
                 f"seed {seq['seed']}, animating {', '.join(seq['expressions'] or [])}"
                 + (f"; held out of the capture's rig: {', '.join(seq['held_out'])}" if seq["held_out"] else "")
@@ -184,8 +189,7 @@ def heldout_page(files) -> str:
         m, rows = data["machine"], data["rows"]
         targets = list(dict.fromkeys(r["target"] for r in rows))
         out += [f"## {', '.join(targets)} (`{Path(path).name}`)", "",
-                f"Measured {data['date']} on {m['cpus']} cores ({m['machine']}, Python {m['python']}, "
-                f"NumPy {m['numpy']}); options: " + ", ".join(f"{k} {v}" for k, v in data["options"].items()) + ".",
+                f"{_measured(data)}; options: " + ", ".join(f"{k} {v}" for k, v in data["options"].items()) + ".",
                 "", "| target | strength | model | mouth RMS | mouth max | crease | used | outside [0, 1] | failed | "
                 "iterations | seconds | crossings |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
@@ -204,7 +208,8 @@ def heldout_page(files) -> str:
                     f"{len(ratio)} targets; " + ", ".join(f"{t} {s:g}: {q:.2f}" for (t, s), q in ratio) + "."]
         crossings = [r["crossings"] for r in rows if "crossings" in r]
         if crossings:
-            out += ["", f"Crossing triangle pairs at the simulated answers: {sum(crossings)} over {len(crossings)} fits."]
+            out += ["", f"Crossing triangle pairs at the simulated answers: {sum(crossings)} over "
+                    f"{len(crossings)} fits."]
         out.append("")
     return "\n".join(out)
 
