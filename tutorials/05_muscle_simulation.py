@@ -29,6 +29,7 @@ import numpy as np
 
 from reference import anatomy, fvm, gradcheck, io, log_progress, viz
 from reference import quasistatics as qs
+from reference.collisions import lip_triangles
 from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
@@ -127,8 +128,6 @@ assert crossed["simulated"] == 0 and barrier.min_distance(pressed.X) < barrier.d
 # jumps over a step of $10^{-10}$ cm, and the barrier changes by the force times the step.
 
 # %%
-from reference.collisions import lip_triangles  # noqa: E402
-
 upper = lip_triangles(model.triangles, model.groups["lip_upper"])
 
 
