@@ -263,3 +263,28 @@ def test_the_newton_solve_reads_in_one_screen():
     names = {n.attr if isinstance(n, ast.Attribute) else n.id for n in ast.walk(node)
              if isinstance(n, (ast.Attribute, ast.Name))}
     assert not names & {"update", "refresh", "pairing", "restore", "contact_pairs", "contact_updates", "_stalled"}
+
+
+def test_a_refused_exact_matrix_is_held_off_until_the_force_falls_tenfold(sim, monkeypatch):
+    """With psd=False every step asks for the exact matrix; once one is refused (here the first,
+    forced) at the force r, the steps are projected until the force is below EXACT_HOLD r, and
+    exact again after, to the same answer."""
+    X_C, a, M, X0 = smile_problem(sim)
+    plain = sim.problem.solve(X_C, a, M, X0=X0, tol=1e-9, psd=False)
+    original, calls = qs.QuasistaticProblem._newton_direction, []
+
+    def refusing_once(self, X, a_, g, project):
+        r = float(np.abs(g).max())
+        calls.append((r, project))
+        if not project and len(calls) == 1:
+            return None  # the first exact matrix refused, as a singular one would be
+        return original(self, X, a_, g, project)
+
+    monkeypatch.setattr(qs.QuasistaticProblem, "_newton_direction", refusing_once)
+    res = sim.problem.solve(X_C, a, M, X0=X0, tol=1e-9, psd=False)
+    r0 = calls[0][0]
+    held = [project for r, project in calls[1:] if r > qs.EXACT_HOLD * r0]
+    after = [project for r, project in calls[1:] if r <= qs.EXACT_HOLD * r0]
+    assert len(held) >= 2 and all(held)  # the refused step's retry and the steps after it: projected
+    assert after and not any(after)  # below a tenth of the refused force: exact again
+    assert res.converged and np.abs(res.X - plain.X).max() < 1e-7
