@@ -80,14 +80,14 @@ def ict_face(path, poses):
 def measure(label: str, setup, step: float, tol: float, max_iter: int = 50) -> list[dict]:
     model, a, r, options, controls = setup
     sim = qs.MuscleSimulation(a, r, collisions=qs.default_contacts(a, model), **options)
-    probe = sim.problem.collisions.barrier
+    probe = sim.contacts.barrier
     rng = np.random.default_rng(0)
     rows = []
     for name, (b, j) in controls.items():
         sim.last = None
         res, seconds = _timed_solve(sim, b, j, tol=tol, keep_factorisation=True, max_iter=max_iter)
-        probe.set_jaw(j)
-        H = sim.problem.hessian(res.X, sim.inputs(b, j)[1], psd=False)
+        q = sim.inputs(b, j)
+        H = sim.problem.hessian(res.X, q, psd=False)
         U = sim.problem.free_dofs
         t = time.perf_counter()
         SPDSolver(H[U][:, U]).close()
@@ -95,7 +95,7 @@ def measure(label: str, setup, step: float, tol: float, max_iter: int = 50) -> l
         row = {"model": label, "lips": "barrier", "pose": name, "converged": bool(res.converged),
                "newton": int(res.iterations), "seconds": seconds,
                "seconds_per_step": seconds / max(res.iterations, 1), "factorisation": factor,
-               "min_distance_mm": 10.0 * probe.min_distance(res.X), "crossings": int(probe.crossings(res.X)),
+               "min_distance_mm": 10.0 * probe.min_distance(res.X, j), "crossings": int(probe.crossings(res.X, q)),
                "start_fraction": float(res.start_fraction), "message": res.message}
         if res.converged:  # a fit's trial point next to this answer
             d = rng.uniform(-1.0, 1.0, r.n_shapes) * (b > 0)
@@ -103,7 +103,7 @@ def measure(label: str, setup, step: float, tol: float, max_iter: int = 50) -> l
             tangent = res.X + Sensitivity(sim, res, b, j).jvp(np.concatenate([b2 - b, np.zeros(6)])).reshape(-1, 3)
             trial, trial_seconds = _timed_solve(sim, b2, j, tol=tol, warm="last", starts=[tangent], max_iter=max_iter)
             row.update(trial_newton=int(trial.iterations), trial_seconds=trial_seconds, trial_converged=bool(trial.converged),
-                       trial_crossings=int(probe.crossings(trial.X)))
+                       trial_crossings=int(probe.crossings(trial.X, q)))
         rows.append(row)
         print(f"| {label} | {name} | {row['newton']} | {seconds:.1f} | {row['seconds_per_step']:.2f} | "
               f"{factor:.2f} | {row['min_distance_mm']:.3f} | {row['crossings']} | {row.get('trial_newton', '-')} |",

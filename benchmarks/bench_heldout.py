@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from reference import cli, heldout, io, log_progress
+from reference.energy import Inputs
 
 ICT = Path(__file__).resolve().parents[1].parent / "shared" / "ict_face" / "ict_face.npz"
 MODELS = ("free", "bounded", "muscle", "muscle_free")  # heldout.heldout_fits's models
@@ -87,12 +88,12 @@ def main(argv=None) -> list:
                 return v.tolist()
             return None if isinstance(v, float) and v != v else v
         records = [{k: plain(getattr(r, k)) for k in keep} for r in rows]
-        barrier = h.simulation.problem.collisions.barrier
+        barrier = h.simulation.contacts.barrier
         for rec, r in zip(records, rows):  # the simulated lips at each muscle fit's answer, by the intersection test
             if r.flesh is not None and barrier is not None:
-                barrier.set_jaw(np.asarray(r.w)[-6:])
-                rec["crossings"] = int(barrier.crossings(r.flesh))
-                rec["min_lip_distance_mm"] = float(10 * barrier.min_distance(r.flesh))
+                j = np.asarray(r.w)[-6:]
+                rec["crossings"] = int(barrier.crossings(r.flesh, Inputs(j=j)))
+                rec["min_lip_distance_mm"] = float(10 * barrier.min_distance(r.flesh, j))
         machine = {"cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
                    "machine": platform.machine()}
         options = {k: getattr(args, k) for k in ("iterations", "track_stiffness", "skin_stiffness", "skin_thickness",

@@ -54,22 +54,23 @@ def run(name, model_or_anat, rig):
     anat = model_or_anat
     sim = qs.MuscleSimulation(anat, rig)
     b = rig.weights(**{rig.names[7]: 1.0})
-    X_C, a, M = sim.inputs(b, np.zeros(6))
+    q = sim.inputs(b, np.zeros(6))
     rng = np.random.default_rng(0)  # a smooth deformation with activations: assembly does the full work
     X = anat.X + 0.01 * np.sin(anat.X @ rng.standard_normal((3, 3)))
     mesh, prob = sim.fvm, sim.problem
     T = len(mesh.tets)
+    a = q.a
     (_, t_forces) = best_of(lambda: mesh.forces(X, a))
     (_, t_hess) = best_of(lambda: mesh.hessian(X, a))
     (_, t_hess_psd) = best_of(lambda: mesh.hessian(X, a, psd=True))
     per_tet_loop = loop_assembly_time(mesh, X, a)
-    H = prob.hessian(X, a, True)[prob.free_dofs][:, prob.free_dofs]
+    H = prob.hessian(X, q, True)[prob.free_dofs][:, prob.free_dofs]
     (_, t_factor) = best_of(lambda: SPDSolver(H), repeat=2)
     factor_by = {be: best_of(lambda: SPDSolver(H, be), repeat=2)[1] for be in BACKENDS}
-    g = -prob.forces(X, a, M).reshape(-1)[prob.free_dofs]
+    g = -prob.forces(X, q).reshape(-1)[prob.free_dofs]
 
     def newton_step():
-        Hs = prob.hessian(X, a, True)[prob.free_dofs][:, prob.free_dofs]
+        Hs = prob.hessian(X, q, True)[prob.free_dofs][:, prob.free_dofs]
         return SPDSolver(Hs).solve(g)
 
     (_, t_step) = best_of(newton_step, repeat=2)

@@ -259,8 +259,7 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
         row["stiffness_elements"] = time.perf_counter() - t  # the same isotropic dP/dF as JAX's
         row["stiffness_loop"] = loop_stiffness_seconds_per_tet(sim.fvm, X) * len(F)
         row["stiffness_jax"], row["stiffness_jax_difference"] = jax_stiffness_seconds(F, sim.fvm.material)
-        X_C, a, M = sim.inputs(b, j)
-        Hm = prob.hessian(X, a, True)[prob.free_dofs][:, prob.free_dofs]
+        Hm = prob.hessian(X, sim.inputs(b, j), True)[prob.free_dofs][:, prob.free_dofs]
         row["factor_by"], row["block_solve_by"] = {}, {}
         rhs = np.random.default_rng(0).standard_normal((Hm.shape[0], rig.n_controls))  # dX/dp's width
         reference_answer = None

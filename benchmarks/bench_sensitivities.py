@@ -28,7 +28,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     model = io.load_default(args.model)
     sim = qs.MuscleSimulation.from_model(model)
-    r, a, contacts = sim.rig, sim.anatomy, sim.problem.collisions
+    r, a, contacts = sim.rig, sim.anatomy, sim.contacts
     b = r.weights(AU12_L=0.8, AU12_R=0.8, AU24=1.0, AU18=0.2)
     j = np.array([0.03, 0.0, 0.0, 0.0, 0.0, 0.0])
     K = r.n_shapes
@@ -46,7 +46,7 @@ def main(argv=None):
     t_solve = min(t_plain)
     t_keep = max(min(t_kept) - t_solve, 0.0)
     t = time.perf_counter()
-    sim.problem.hessian(res.X, sim.inputs(b, j)[1], psd=False)
+    sim.problem.hessian(res.X, sim.inputs(b, j), psd=False)
     t_assembly = time.perf_counter() - t
     t = time.perf_counter()
     S = sens.Sensitivity(sim, res, b, j)
@@ -73,7 +73,7 @@ def main(argv=None):
         err = max(err, np.abs(fd - D[:, k]).max() / max(np.abs(D[:, k]).max(), 1e-12))
     t_fd = (time.perf_counter() - t) * (K + 6) / len(cols)
     print(f"small face: {len(a.tets)} tets, {len(sim.problem.free_dofs)} free dofs, {K + 6} controls, "
-          f"the lips {10 * contacts.barrier.min_distance(res.X):.3f} mm apart, {res.iterations} Newton steps")
+          f"the lips {10 * contacts.barrier.min_distance(res.X, j):.3f} mm apart, {res.iterations} Newton steps")
     print(f"{'one quasistatic solve':38s} {t_solve:8.2f} s   1.00")
     print(f"{'full Jacobian dX/dp (K + 6 columns)':38s} {t_jac:8.2f} s   {t_jac / t_solve:.3f} x solve")
     print(f"{'adjoint gradient (own factorisation)':38s} {t_adj:8.2f} s   {t_adj / t_solve:.3f} x solve")

@@ -264,7 +264,7 @@ def simulation_pictures(model, out: Path, progress) -> list:
         a = sim.muscles.activations(b, j)
         gap_mm = "-"
         if contacts is not None:  # the closest the lips (or the lips and the teeth) come, by the true distance
-            d = contacts.barrier.min_distance(res.X)
+            d = contacts.barrier.min_distance(res.X, j)
             gap_mm = f"{10 * d:.2f}mm" if np.isfinite(d) else f">{10 * contacts.barrier.dhat:.1f}mm"
         gap = np.abs(res.X[:anat.n_skin] - rig.evaluate(b, j)).max()
         top = np.argsort(-a)[:2]

@@ -28,10 +28,9 @@ With ``K = L^T M^-1 L`` (symmetric, positive semi-definite, ``K 1 = 0``):
     f_v = -D (K u)_v,   d^2 E / dX^2 = D K (x) I_3  (constant),
     df/dj_k = D K dx_ref/dj_k,   dx_ref,v/dj_k = w_v (dR/dj_k s_v + dt/dj_k).
 
-It has the interface of the project's contact terms (:class:`reference.collisions.ContactTerm`:
-energy, forces, Hessian, a jaw it follows and the force's jaw derivative), so the quasistatic
-solve and the sensitivities of :mod:`reference.sensitivities` take it as one more term of the
-energy; it has no pairs.
+It is a term of the energy (:class:`reference.energy.EnergyTerm`: energy, forces, Hessian, and
+the force's derivative with respect to the jaw ``q.j`` it follows), so the quasistatic solve and
+the sensitivities of :mod:`reference.sensitivities` take it as one more term; it has no pairs.
 
 References
 ----------
@@ -46,7 +45,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .collisions import ContactTerm
+from .energy import EnergyTerm, Inputs
 from .errors import InputError, as_array, as_positive
 from .rig import Rig
 
@@ -82,7 +81,7 @@ def cotangent_laplacian(x, triangles) -> tuple[sp.csr_matrix, np.ndarray]:
     return L, area
 
 
-class SkinBending(ContactTerm):
+class SkinBending(EnergyTerm):
     """The thin-plate bending energy of the skin (module docstring).
 
     Parameters
@@ -117,39 +116,39 @@ class SkinBending(ContactTerm):
         self.K = (L.T @ sp.diags(np.where(used, 1.0 / np.where(used, area, 1.0), 0.0)) @ L).tocsr()
         K_all = sp.block_diag([self.K, sp.csr_matrix((self.N - V, self.N - V))], format="csr")
         self._H = (self.D * sp.kron(K_all, sp.eye(3), format="csr")).tocsr()
-        self.j = np.zeros(6)
 
-    def set_jaw(self, j) -> None:
-        self.j = as_array("j", j, (6,)).copy()
+    def reference(self, j) -> np.ndarray:
+        """``x_ref(j)``, shape (V, 3): the rest skin carried by the bones at the jaw ``j``."""
+        return self.bones.evaluate(np.zeros(0), as_array("j", j, (6,)))
 
-    def reference(self) -> np.ndarray:
-        """``x_ref(j)``, shape (V, 3): the rest skin carried by the bones at the current jaw."""
-        return self.bones.evaluate(np.zeros(0), self.j)
-
-    def _displacement(self, X) -> np.ndarray:
+    def _displacement(self, X, j) -> np.ndarray:
         X = np.asarray(X, dtype=float)
         if X.shape != (self.N, 3):
             raise InputError(f"X: expected shape ({self.N}, 3), got {X.shape}")
-        return X[:len(self.rest)] - self.reference()
+        return X[:len(self.rest)] - self.reference(j)
 
-    def energy(self, X) -> float:
-        u = self._displacement(X)
+    def energy(self, X, q: Inputs) -> float:
+        u = self._displacement(X, q.j)
         return float(0.5 * self.D * np.sum(u * (self.K @ u)))
 
-    def forces(self, X) -> np.ndarray:
+    def forces(self, X, q: Inputs) -> np.ndarray:
         f = np.zeros((self.N, 3))
-        f[:len(self.rest)] = -self.D * (self.K @ self._displacement(X))
+        f[:len(self.rest)] = -self.D * (self.K @ self._displacement(X, q.j))
         return f
 
-    def hessian(self, X=None, psd: bool = False) -> sp.csr_matrix:
-        """``D K (x) I_3``, shape (3N, 3N): constant and positive semi-definite (``X`` and ``psd``
-        are taken for the interface).  A copy: the caller may change it without changing this term."""
+    def hessian(self, X=None, q: Inputs = None, psd: bool = False) -> sp.csr_matrix:
+        """``D K (x) I_3``, shape (3N, 3N): constant and positive semi-definite (``X``, ``q`` and
+        ``psd`` are taken for the protocol).  A copy: the caller may change it without changing
+        this term."""
         return self._H.copy()
 
-    def jaw_force_derivative(self, X) -> np.ndarray:
+    def force_derivatives(self, X, q: Inputs) -> dict:
+        return {"j": self.jaw_force_derivative(X, q.j)}
+
+    def jaw_force_derivative(self, X, j) -> np.ndarray:
         """``df/dj`` at fixed ``X``, shape (3N, 6): ``D K dx_ref/dj`` on the skin rows."""
         V = len(self.rest)
-        dref = self.bones.jacobian(np.zeros(0), self.j).reshape(V, 3 * 6)  # rows v, columns (axis, j_k)
+        dref = self.bones.jacobian(np.zeros(0), as_array("j", j, (6,))).reshape(V, 3 * 6)  # rows v, (axis, j_k)
         out = np.zeros((3 * self.N, 6))
         out[:3 * V] = (self.D * (self.K @ dref)).reshape(3 * V, 6)
         return out

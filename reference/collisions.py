@@ -1,17 +1,19 @@
-"""The contact terms' interface, and the teeth as ellipsoids (Eq. 3's collision penalties).
+"""The teeth as ellipsoids, and the sum of the contact terms (Eq. 3's collision penalties).
 
-Every term of the energy beside the flesh and the tracks (the lips' and teeth's barrier of
-:mod:`reference.contact`, the skin's thin plate of :mod:`reference.bending`, the teeth proxies
-below) has the interface of :class:`ContactTerm`, and :class:`Contacts` sums several.  A term is a
-function of the positions alone: nothing is paired, chosen or frozen during a solve, so the
-quasistatic solve's answer is a function of its inputs and its derivatives are the energy's own.
+Every term of the energy implements :class:`reference.energy.EnergyTerm`; the contact terms (the
+lips' and teeth's barrier of :mod:`reference.contact`, the teeth proxies below) and the skin's
+thin plate (:mod:`reference.bending`) are summed in :class:`Contacts`, which names the one that
+keeps surfaces from crossing (``barrier``).  A term is a function of the positions and of the
+inputs ``q`` alone (the jaw ``q.j`` for the teeth): nothing is paired, chosen or frozen during a
+solve, so the quasistatic solve's answer is a function of its inputs and its derivatives are the
+energy's own.
 
 Teeth.  Each set of teeth can be a smooth proxy, an ellipsoid carried by its bone (upper teeth:
 cranium, lower teeth: jaw).  In the bone's rest frame ``y = R^T (x - t)`` (``(R, t)`` the bone's
-transform), ``phi(x) = 1 - |A (y - c)|^2`` is positive inside; a flesh vertex inside pays
-``k / 2 phi^2``.  :func:`reference.quasistatics.default_contacts` places the proxies (backed off
-until the rig's own shapes are clear of them) and hands their ellipsoids, triangulated, to the
-barrier.
+transform at ``q.j``), ``phi(x) = 1 - |A (y - c)|^2`` is positive inside; a flesh vertex inside
+pays ``k / 2 phi^2``.  :func:`reference.quasistatics.default_contacts` places the proxies (backed
+off until the rig's own shapes are clear of them) and hands their ellipsoids, triangulated, to
+the barrier.
 
 Shapes: ``X (N, 3)`` flesh positions (skin vertices first); forces ``(N, 3)``; Hessians
 ``(3N, 3N)`` sparse.
@@ -22,11 +24,13 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import InputError
+from .energy import EnergyTerm, Inputs, TermSum
+from .errors import InputError, as_array
 from .geometry import vertex_dofs
 from .rig import jaw_transform, jaw_transform_derivative
 
-__all__ = ["ContactTerm", "TeethProxy", "Contacts", "lip_triangles"]
+__all__ = ["TeethProxy", "Contacts", "lip_triangles"]
+
 
 def lip_triangles(triangles: np.ndarray, group: np.ndarray) -> np.ndarray:
     """The triangles whose three vertices all belong to ``group`` (indices of a lip's vertices)."""
@@ -35,53 +39,7 @@ def lip_triangles(triangles: np.ndarray, group: np.ndarray) -> np.ndarray:
     return triangles[inside[triangles].all(axis=1)]
 
 
-class ContactTerm:
-    """The interface of a term of the energy beside the flesh and the tracks, written once: every
-    term (and their sum, :class:`Contacts`) has all of these, so the solver and the derivatives
-    call them without asking which term it is.
-
-    * ``energy(X) -> float``, ``forces(X) -> (N, 3)`` (``-dE/dX``), ``hessian(X, psd=False) ->
-      (3N, 3N)`` sparse (``psd``: a positive semi-definite part for Newton steps);
-    * ``set_jaw(j)``: move with the jaw; ``jaw_force_derivative(X) -> (3N, 6)``: ``df/dj`` at fixed ``X``;
-    * ``max_step(X, dX) -> float``: the fraction of a step that crosses no surfaces;
-      ``crossings(X) -> int``: the pairs of triangles that cut each other.
-
-    The defaults here are those of a term that does not move with the jaw and does not look for
-    crossings; ``stops_crossings`` is True for a term whose ``max_step`` keeps surfaces from
-    crossing (:class:`reference.contact.BarrierContact`).  The skin's thin plate (:class:`reference.bending.SkinBending`) is not a contact
-    but has this interface too, so that the solve and the derivatives take it as one more term.
-    """
-
-    stops_crossings = False
-
-    def energy(self, X) -> float:
-        raise NotImplementedError
-
-    def forces(self, X) -> np.ndarray:
-        raise NotImplementedError
-
-    def hessian(self, X, psd: bool = False) -> sp.csr_matrix:
-        raise NotImplementedError
-
-    def set_jaw(self, j) -> None:
-        pass
-
-    def jaw_force_derivative(self, X) -> np.ndarray:
-        return np.zeros((3 * len(X), 6))
-
-    def max_step(self, X, dX) -> float:
-        """The largest fraction of the step ``dX`` that crosses no surfaces (1: a term that does not
-        prevent crossing; :class:`reference.contact.BarrierContact` answers by continuous collision
-        detection)."""
-        return 1.0
-
-    def crossings(self, X) -> int:
-        """How many pairs of this term's triangles cut each other at ``X`` (0: none, or a term that
-        does not look)."""
-        return 0
-
-
-class TeethProxy(ContactTerm):
+class TeethProxy(EnergyTerm):
     """An ellipsoid carried by a bone that flesh vertices may not enter.
 
     Parameters
@@ -101,20 +59,17 @@ class TeethProxy(ContactTerm):
         self.A = np.diag(1.0 / np.asarray(radii, dtype=float))
         self.vertices = np.asarray(vertices, dtype=np.int64)
         self.bone, self.pivot, self.k = int(bone), np.asarray(pivot, float), float(stiffness)
-        self.j = np.zeros(6)
 
-    def set_jaw(self, j) -> None:
-        """Move the proxy with its bone (the cranium's never moves)."""
-        self.j = np.asarray(j, dtype=float)
-
-    def _frame(self):
+    def _frame(self, j):
+        """The bone's transform ``(R, t)`` at the jaw ``j`` (the cranium's never moves)."""
         if self.bone == 0:
             return np.eye(3), np.zeros(3)
-        return jaw_transform(self.j, self.pivot)
+        return jaw_transform(as_array("j", j, (6,)), self.pivot)
 
-    def level(self, X):
-        """``phi`` (positive inside), its gradient ``(n, 3)`` and Hessian ``(3, 3)`` at the vertices."""
-        R, t = self._frame()
+    def level(self, X, j):
+        """``phi`` (positive inside), its gradient ``(n, 3)`` and Hessian ``(3, 3)`` at the
+        vertices, with the bone at the jaw ``j``."""
+        R, t = self._frame(j)
         y = (X[self.vertices] - t) @ R  # R^T (x - t), row-wise
         Ay = (y - self.c) @ self.A.T
         phi = 1.0 - np.einsum("nd,nd->n", Ay, Ay)
@@ -122,17 +77,21 @@ class TeethProxy(ContactTerm):
         grad = -2.0 * (y - self.c) @ self.A.T @ self.A @ R.T
         return phi, grad, -2.0 * M
 
-    def energy(self, X) -> float:
-        phi, _, _ = self.level(X)
+    def energy(self, X, q: Inputs) -> float:
+        phi, _, _ = self.level(X, q.j)
         return float(0.5 * self.k * np.sum(np.maximum(phi, 0.0) ** 2))
 
-    def forces(self, X) -> np.ndarray:
-        phi, grad, _ = self.level(X)
+    def forces(self, X, q: Inputs) -> np.ndarray:
+        phi, grad, _ = self.level(X, q.j)
         f = np.zeros_like(X)
         f[self.vertices] = -self.k * np.maximum(phi, 0.0)[:, None] * grad
         return f
 
-    def jaw_force_derivative(self, X) -> np.ndarray:
+    def force_derivatives(self, X, q: Inputs) -> dict:
+        """``{"j": df/dj}`` at fixed ``X`` (3N, 6) for the teeth on the jaw; nothing on the cranium."""
+        return {} if self.bone == 0 else {"j": self.jaw_force_derivative(X, q.j)}
+
+    def jaw_force_derivative(self, X, j) -> np.ndarray:
         """``df/dj`` at fixed ``X``, shape (3N, 6): the teeth move with the jaw (zero on the cranium).
 
         With ``y = R^T (x - t)``, ``dy/dj_k = dR_k^T (x - t) - R^T dt_k``; ``phi = 1 - |A (y - c)|^2``
@@ -142,11 +101,11 @@ class TeethProxy(ContactTerm):
         out = np.zeros((3 * len(X), 6))
         if self.bone == 0:
             return out
-        R, t = self._frame()
-        dR, dt = jaw_transform_derivative(self.j, self.pivot)
+        R, t = self._frame(j)
+        dR, dt = jaw_transform_derivative(np.asarray(j, dtype=float), self.pivot)
         x = X[self.vertices]
         y = (x - t) @ R
-        phi, grad, _ = self.level(X)
+        phi, grad, _ = self.level(X, j)
         inside = phi > 0
         AtA = self.A.T @ self.A
         dy = np.einsum("kba,nb->nka", dR, x - t) - np.einsum("ba,kb->ka", R, dt)[None]  # (n, 6, 3)
@@ -159,10 +118,10 @@ class TeethProxy(ContactTerm):
         out[rows.reshape(-1)] = np.transpose(df, (0, 2, 1)).reshape(-1, 6)
         return out
 
-    def hessian(self, X, psd: bool = False) -> sp.csr_matrix:
+    def hessian(self, X, q: Inputs, psd: bool = False) -> sp.csr_matrix:
         """``d^2 E/dX^2 = k (grad phi grad phi^T + phi d^2 phi)`` inside; the second part is
         negative (the ellipsoid is convex), so ``psd`` drops it (Gauss-Newton) for Newton steps."""
-        phi, grad, H = self.level(X)
+        phi, grad, H = self.level(X, q.j)
         if psd:
             H = np.zeros_like(H)
         inside = phi > 0
@@ -175,17 +134,11 @@ class TeethProxy(ContactTerm):
         return sp.csr_matrix((blocks.reshape(-1), (rows, cols)), shape=(n, n))
 
 
-class Contacts(ContactTerm):
-    """Several terms summed, with one ``set_jaw`` for all.  ``barrier`` is the term that keeps the
-    surfaces from crossing (the lips' and teeth's :class:`reference.contact.BarrierContact`), or None, and ``teeth`` the teeth proxies
-    among the terms, so that callers name the term they mean instead of indexing ``terms``."""
-
-    def __init__(self, *terms):
-        for t in terms:
-            if not isinstance(t, ContactTerm):
-                raise InputError(f"Contacts: expected contact terms (reference.collisions.ContactTerm), got "
-                                 f"{type(t).__name__}")
-        self.terms = list(terms)
+class Contacts(TermSum):
+    """The contact terms (and the skin plate) summed (:class:`reference.energy.TermSum`).
+    ``barrier`` is the term that keeps the surfaces from crossing (the lips' and teeth's
+    :class:`reference.contact.BarrierContact`), or None, and ``teeth`` the teeth proxies among
+    the terms, so that callers name the term they mean instead of indexing ``terms``."""
 
     @property
     def barrier(self):
@@ -194,29 +147,3 @@ class Contacts(ContactTerm):
     @property
     def teeth(self) -> list:
         return [t for t in self.terms if isinstance(t, TeethProxy)]
-
-    def set_jaw(self, j) -> None:
-        for t in self.terms:
-            t.set_jaw(j)
-
-    def energy(self, X) -> float:
-        return sum(t.energy(X) for t in self.terms)
-
-    def forces(self, X) -> np.ndarray:
-        return sum(t.forces(X) for t in self.terms)
-
-    def hessian(self, X, psd: bool = False):
-        return sum(t.hessian(X, psd) for t in self.terms)
-
-    def jaw_force_derivative(self, X) -> np.ndarray:
-        """``df/dj`` at fixed ``X`` of the terms that move with the jaw, shape (3N, 6)."""
-        out = np.zeros((3 * len(X), 6))
-        for t in self.terms:
-            out += t.jaw_force_derivative(X)
-        return out
-
-    def max_step(self, X, dX) -> float:
-        return min((t.max_step(X, dX) for t in self.terms), default=1.0)
-
-    def crossings(self, X) -> int:
-        return sum(t.crossings(X) for t in self.terms)

@@ -50,8 +50,8 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from . import barrier as bar
-from .collisions import ContactTerm
-from .errors import InputError
+from .energy import EnergyTerm, Inputs
+from .errors import InputError, as_array
 from .geometry import mesh_edges, self_intersections, vertex_dofs
 from .rig import jaw_transform, jaw_transform_derivative
 
@@ -100,7 +100,7 @@ def ellipsoid_obstacle(centre, radii, bone: int, subdivisions: int = 2) -> Obsta
                     "upper teeth" if bone == 0 else "lower teeth")
 
 
-class BarrierContact(ContactTerm):
+class BarrierContact(EnergyTerm):
     """IPC's barrier between patches of skin triangles and rigid obstacles (module docstring).
 
     Parameters
@@ -164,24 +164,20 @@ class BarrierContact(ContactTerm):
         self.bone = np.concatenate(bone)  # -1 flesh, 0 cranium, 1 jaw
         self.n_flesh = len(self.flesh)
         self.edges = mesh_edges(self.faces) if len(self.faces) else np.zeros((0, 2), np.int64)
-        self.j = np.zeros(6)
         self._obstacle_rest = (np.concatenate([ob.points for ob in self.obstacles])
                                if self.obstacles else np.zeros((0, 3)))
         self._mesh = None  # IPC Toolkit's collision mesh, built at the first CCD or intersection test
-        self._eps_rest = self.positions(rest)  # the surface at rest: activation distances, mollifier thresholds
+        self._eps_rest = self.positions(rest, np.zeros(6))  # the surface at rest: activation distances, mollifier thresholds
 
     # ------------------------------------------------------------------ the collision surface
-    def set_jaw(self, j) -> None:
-        """Carry the obstacles on the jaw to ``T(j)``."""
-        self.j = np.array(j, dtype=float).reshape(6)
-
-    def positions(self, X) -> np.ndarray:
-        """The collision surface's vertices at ``X`` (flesh first, then the obstacles at the jaw), (V, 3)."""
+    def positions(self, X, j) -> np.ndarray:
+        """The collision surface's vertices at ``X`` (flesh first, then the obstacles, those on the
+        jaw carried to ``T(j)``), (V, 3)."""
         X = np.asarray(X, dtype=float)
         V = np.empty((len(self.patch), 3))
         V[:self.n_flesh] = X[self.flesh]
         if len(self._obstacle_rest):
-            R, t = jaw_transform(self.j, self.pivot)
+            R, t = jaw_transform(as_array("j", j, (6,)), self.pivot)
             Y = self._obstacle_rest
             jaw = self.bone[self.n_flesh:] == 1
             V[self.n_flesh:] = np.where(jaw[:, None], Y @ R.T + t, Y)
@@ -277,27 +273,27 @@ class BarrierContact(ContactTerm):
             res.append(f[2][:, None, None] * np.einsum("pi,pj->pij", d[1], d[1]) + f[1][:, None, None] * d[2])
         return res
 
-    def energy(self, X) -> float:
-        V = self.positions(X)
+    def energy(self, X, q: Inputs) -> float:
+        V = self.positions(X, q.j)
         return float(sum(e[0].sum() for _, e in self._local(V, 0)))
 
-    def surface_gradient(self, X) -> np.ndarray:
-        """``dE_c/dV`` on the collision surface's vertices (obstacles included), (V, 3)."""
-        V = self.positions(X)
+    def surface_gradient(self, X, j) -> np.ndarray:
+        """``dE_c/dV`` on the collision surface's vertices (obstacles included, at the jaw ``j``), (V, 3)."""
+        V = self.positions(X, j)
         g = np.zeros_like(V)
         for st, e in self._local(V, 1):
             np.add.at(g, st, e[1].reshape(-1, 4, 3))
         return g
 
-    def forces(self, X) -> np.ndarray:
+    def forces(self, X, q: Inputs) -> np.ndarray:
         f = np.zeros((self.N, 3))
-        f[self.flesh] = -self.surface_gradient(X)[:self.n_flesh]
+        f[self.flesh] = -self.surface_gradient(X, q.j)[:self.n_flesh]
         return f
 
-    def surface_hessian(self, X, psd: bool = False) -> sp.csr_matrix:
-        """``d^2 E_c/dV^2`` on the collision surface (3V, 3V); ``psd``: each pair's 12 x 12 block
-        projected to positive semi-definite (:func:`reference.barrier.project_psd`)."""
-        V = self.positions(X)
+    def surface_hessian(self, X, j, psd: bool = False) -> sp.csr_matrix:
+        """``d^2 E_c/dV^2`` on the collision surface (3V, 3V) at the jaw ``j``; ``psd``: each
+        pair's 12 x 12 block projected to positive semi-definite (:func:`reference.barrier.project_psd`)."""
+        V = self.positions(X, j)
         n = 3 * len(V)
         rows, cols, vals = [], [], []
         for st, e in self._local(V, 2):
@@ -315,23 +311,28 @@ class BarrierContact(ContactTerm):
     def _flesh_dofs(self) -> np.ndarray:
         return vertex_dofs(self.flesh)
 
-    def hessian(self, X, psd: bool = False) -> sp.csr_matrix:
-        Hs = self.surface_hessian(X, psd)
+    def hessian(self, X, q: Inputs, psd: bool = False) -> sp.csr_matrix:
+        Hs = self.surface_hessian(X, q.j, psd)
         k = 3 * self.n_flesh
         P = sp.csr_matrix((np.ones(k), (self._flesh_dofs(), np.arange(k))), shape=(3 * self.N, k))
         return (P @ Hs[:k][:, :k] @ P.T).tocsr()
 
-    def jaw_force_derivative(self, X) -> np.ndarray:
+    def force_derivatives(self, X, q: Inputs) -> dict:
+        """``{"j": df/dj}`` where an obstacle rides on the jaw (the lower teeth); nothing otherwise."""
+        return {"j": self.jaw_force_derivative(X, q.j)} if (self.bone == 1).any() else {}
+
+    def jaw_force_derivative(self, X, j) -> np.ndarray:
         """``df/dj`` at fixed ``X`` (3N, 6): the lower teeth move with the jaw, so
         ``df_flesh/dj = -H[flesh, teeth] dV_teeth/dj`` with ``dV/dj_k = dR_k y + dt_k``."""
         out = np.zeros((3 * self.N, 6))
         jaw = np.flatnonzero(self.bone == 1)
         if not len(jaw):
             return out
-        dR, dt = jaw_transform_derivative(self.j, self.pivot)
+        j = as_array("j", j, (6,))
+        dR, dt = jaw_transform_derivative(j, self.pivot)
         Y = self._obstacle_rest[jaw - self.n_flesh]
         dV = np.einsum("kab,nb->nak", dR, Y) + dt.T[None]  # (n, 3, 6)
-        Hs = self.surface_hessian(X)
+        Hs = self.surface_hessian(X, j)
         jdofs = vertex_dofs(jaw)
         out[self._flesh_dofs()] = -(Hs[:3 * self.n_flesh][:, jdofs] @ dV.reshape(-1, 6))
         return out
@@ -350,29 +351,29 @@ class BarrierContact(ContactTerm):
                                       & ipctk.make_static_obstacle_filter(self.n_flesh))
         return self._mesh
 
-    def max_step(self, X, dX) -> float:
+    def max_step(self, X, dX, q: Inputs) -> float:
         """The largest ``alpha`` in [0, 1] such that the straight path from ``X`` to ``X + alpha dX``
-        crosses no two patches (continuous collision detection; the obstacles stand still)."""
+        crosses no two patches (continuous collision detection; the obstacles stand still at ``q.j``)."""
         import ipctk
 
-        V0 = self.positions(X)
-        V1 = self.positions(np.asarray(X) + np.asarray(dX))
+        V0 = self.positions(X, q.j)
+        V1 = self.positions(np.asarray(X) + np.asarray(dX), q.j)
         return float(ipctk.compute_collision_free_stepsize(self._ipc_mesh(), np.asfortranarray(V0),
                                                            np.asfortranarray(V1)))
 
-    def crossings(self, X) -> int:
+    def crossings(self, X, q: Inputs) -> int:
         """How many pairs of triangles of different patches cut each other at ``X`` (0 for a state
         the solve may accept)."""
-        V = self.positions(X)
+        V = self.positions(X, q.j)
         i, j = self_intersections(V, self.faces)
         p, ob = self.patch[self.faces[:, 0]], self.bone[self.faces[:, 0]] >= 0
         return int(((p[i] != p[j]) & ~(ob[i] & ob[j])).sum())
 
-    def surface_distances(self, X, reach: float = 0.5) -> np.ndarray:
+    def surface_distances(self, X, j, reach: float = 0.5) -> np.ndarray:
         """Per flesh vertex of the collision surface (``flesh``), its distance (cm) to the nearest
-        triangle of another patch (the other lip or the teeth), up to ``reach`` (``reach`` where
-        nothing is nearer): the map a picture of contact colours the lips by."""
-        V = self.positions(X)
+        triangle of another patch (the other lip or the teeth at the jaw ``j``), up to ``reach``
+        (``reach`` where nothing is nearer): the map a picture of contact colours the lips by."""
+        V = self.positions(X, j)
         F = self.faces
         c = V[F].mean(axis=1)
         r = np.linalg.norm(V[F] - c[:, None], axis=2).max(axis=1)
@@ -383,10 +384,10 @@ class BarrierContact(ContactTerm):
             np.minimum.at(out, pt[:, 0], bar.point_triangle_distance(V[self._pt_stencil(pt)])[0])
         return np.sqrt(out)
 
-    def min_distance(self, X) -> float:
-        """The smallest distance between two patches among the pairs within ``dhat`` (``inf``
-        where none is), cm."""
-        V = self.positions(X)
+    def min_distance(self, X, j) -> float:
+        """The smallest distance between two patches (the teeth at the jaw ``j``) among the pairs
+        within ``dhat`` (``inf`` where none is), cm."""
+        V = self.positions(X, j)
         pt, ee, _, _ = self._pairs(V)
         s = [bar.point_triangle_distance(V[self._pt_stencil(pt)])[0], bar.edge_edge_distance(V[self._ee_stencil(ee)])[0]]
         s = np.concatenate(s)

@@ -34,10 +34,11 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import constitutive
+from .energy import EnergyTerm, Inputs
 from .errors import InputError
 from .geometry import ElementBlockPattern, tet_gradients, vertex_dofs
 
-__all__ = ["FVMMesh"]
+__all__ = ["FVMMesh", "FleshTerm"]
 
 
 class FVMMesh:
@@ -92,7 +93,7 @@ class FVMMesh:
         # sums the (muscle, tet) pairs' fibre terms into their tets: (T, P), once
         self._pairs_to_tets = sp.csr_matrix((np.ones(P), (self.fibre_tets, np.arange(P))), shape=(len(self.tets), P))
         self._corner_dofs = vertex_dofs(self.tets)  # (T 4 3,)
-        self._build_pattern()
+        self._pattern = None  # the stiffness's CSR pattern, built at the first hessian()
 
     @classmethod
     def from_anatomy(cls, anatomy, material: constitutive.Material = constitutive.Material(),
@@ -116,12 +117,19 @@ class FVMMesh:
             b[:, a] = 0.5 * np.cross(P[:, j] - P[:, i], P[:, k] - P[:, i]) / 3.0
         return b
 
-    def _build_pattern(self) -> None:
+    @property
+    def pattern(self) -> ElementBlockPattern:
         """CSR structure of the stiffness and, per element entry in the order ``(t, i, k, a, b)``
-        that :meth:`hessian` computes them in, its slot in ``data`` (from the tets' vertex pairs:
-        :class:`reference.geometry.ElementBlockPattern`)."""
-        self._pattern = ElementBlockPattern(self.tets, self.N, 3)
-        self.nnz = self._pattern.nnz
+        that :meth:`element_hessians` computes them in, its slot in ``data`` (from the tets'
+        vertex pairs: :class:`reference.geometry.ElementBlockPattern`), built once at first use
+        (a simulation sums its terms in a pattern of its own and never builds this one)."""
+        if self._pattern is None:
+            self._pattern = ElementBlockPattern(self.tets, self.N, 3)
+        return self._pattern
+
+    @property
+    def nnz(self) -> int:
+        return self.pattern.nnz
 
     # ------------------------------------------------------------ kinematics
     def deformation_gradients(self, X: np.ndarray) -> np.ndarray:
@@ -211,26 +219,57 @@ class FVMMesh:
             dP += (self._pairs_to_tets @ fibre.reshape(-1, 81)).reshape(dP.shape)
         return dP
 
+    def element_hessians(self, X, a=None, psd: bool = False) -> np.ndarray:
+        """Each tet's block of ``d^2 E / dX^2``, shape (T, 3, 3, 4, 4): entry ``[t, i, k, a, b] =
+        vol sum_jl dP_ijkl G_aj G_bl``, the derivative of corner ``a``'s force component ``i``
+        with respect to corner ``b``'s position component ``k`` (negated).  ``psd`` projects each
+        tet's ``dP/dF`` first (:meth:`element_stress_derivative`)."""
+        dP = self.element_stress_derivative(X, a, psd)
+        T = len(dP)
+        # computed as two batched products in the order (t, i, k, a, b)
+        A = np.transpose(dP, (0, 1, 3, 2, 4)).reshape(T, 9, 3, 3)  # (T, ik, j, l)
+        K = self.G[:, None] @ (A @ np.transpose(self.G, (0, 2, 1))[:, None])  # (T, ik, a, b)
+        K *= self.vol[:, None, None, None]
+        return K.reshape(T, 3, 3, 4, 4)
+
     def hessian(self, X, a=None, psd: bool = False) -> sp.csr_matrix:
         """``H = d^2 E / dX^2 = -df/dX``, shape (3N, 3N), on the fixed pattern.
 
         ``psd=True`` projects each tet's ``dP/dF`` to positive semi-definite first (for Newton
         steps); the default is the exact Hessian, the one derivatives need.
         """
-        dP = self.element_stress_derivative(X, a, psd)
-        T = len(dP)
-        # Ke[t, a, i, b, k] = vol sum_jl dP_ijkl G_aj G_bl, computed as two batched products in the
-        # order (t, i, k, a, b), the order of the pattern's slots
-        A = np.transpose(dP, (0, 1, 3, 2, 4)).reshape(T, 9, 3, 3)  # (T, ik, j, l)
-        K = self.G[:, None] @ (A @ np.transpose(self.G, (0, 2, 1))[:, None])  # (T, ik, a, b)
-        K *= self.vol[:, None, None, None]
-        return self._pattern.matrix(K)
-
-    def add_to_hessian(self, H: sp.csr_matrix, other) -> sp.csr_matrix:
-        """``H + other`` for ``H`` from :meth:`hessian` and a sparse ``other`` with few entries
-        (tracks, contacts), added into ``H``'s pattern (``H`` is changed)."""
-        return self._pattern.add(H, other)
+        return self.pattern.matrix(self.element_hessians(X, a, psd))
 
     def force_jacobian(self, X, a=None) -> sp.csr_matrix:
         """``df/dX = -H`` (exact)."""
         return -self.hessian(X, a)
+
+
+class FleshTerm(EnergyTerm):
+    """The flesh's elastic and active energy (Eq. 3-4) as a term of Eq. 6
+    (:class:`reference.energy.EnergyTerm`): it reads the activations ``q.a``, its stencil is the
+    tets, and it reports the tets' smallest ``det F`` and how many are flattened (below the
+    material's ``j_min``, in the energy's extension) or inverted."""
+
+    def __init__(self, mesh: FVMMesh):
+        if not isinstance(mesh, FVMMesh):
+            raise InputError(f"FleshTerm: expected an FVMMesh, got {type(mesh).__name__}")
+        self.mesh = mesh
+        self.stencil = mesh.tets
+
+    def energy(self, X, q: Inputs) -> float:
+        return self.mesh.energy(X, q.a)
+
+    def forces(self, X, q: Inputs) -> np.ndarray:
+        return self.mesh.forces(X, q.a)
+
+    def hessian(self, X, q: Inputs, psd: bool = False) -> np.ndarray:
+        return self.mesh.element_hessians(X, q.a, psd)
+
+    def force_derivatives(self, X, q: Inputs) -> dict:
+        return {"a": self.mesh.active_forces(X)}  # f is linear in a (Eq. 4)
+
+    def report(self, X, q: Inputs) -> dict:
+        J = np.linalg.det(self.mesh.deformation_gradients(X))
+        return {"min_J": float(J.min()) if J.size else 1.0,
+                "flattened": int((J < self.mesh.material.j_min).sum()), "inverted": int((J <= 0).sum())}

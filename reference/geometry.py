@@ -191,15 +191,19 @@ class ElementBlockPattern:
     row ``v`` and ``r_vw`` the rank of ``w`` among them.
 
     ``slot`` sends each element entry, in the order ``(e, i, k, a, b)``, to its place;
-    :meth:`matrix` sums values given in that order.
+    :meth:`matrix` sums values given in that order.  ``elements`` may also be a list of element
+    arrays of their own widths (the union pattern of a problem's terms: the flesh's tets and the
+    tracks' vertices), ``slots`` one per array and :meth:`matrix` a list of their values.
     """
 
     def __init__(self, elements, n_vertices: int, dim: int = 3):
-        el = np.asarray(elements, dtype=np.int64)
-        E, m = el.shape
+        # one element array, or several of their own widths (a problem's terms: tets, track vertices)
+        groups = [np.asarray(e, dtype=np.int64) for e in (elements if isinstance(elements, (list, tuple))
+                                                          else [elements])]
         N, d = int(n_vertices), int(dim)
-        key = np.repeat(el, m, axis=1).reshape(-1) * N + np.tile(el, (1, m)).reshape(-1)  # (E m m,) in (e, a, b)
-        unique, block = np.unique(key, return_inverse=True)  # blocks sorted by (row vertex, column vertex)
+        keys = [np.repeat(el, el.shape[1], axis=1).reshape(-1) * N + np.tile(el, (1, el.shape[1])).reshape(-1)
+                for el in groups]  # (E m m,) each, in (e, a, b)
+        unique, block = np.unique(np.concatenate(keys), return_inverse=True)  # blocks sorted by (row, column)
         row_v, col_v = np.divmod(unique, N)
         start = np.searchsorted(row_v, np.arange(N + 1))  # first block of each block row
         count = np.diff(start)
@@ -213,20 +217,32 @@ class ElementBlockPattern:
         self.indices = np.empty(nnz, index)
         self.indices[(base[:, None, None] + step[:, None, None] * ik[:, None] + ik).reshape(-1)] = \
             np.broadcast_to(d * col_v[:, None, None] + ik, (len(unique), d, d)).reshape(-1)
-        B = block.reshape(E, m, m)
-        base_e, step_e = base[B], step[B]  # (E, m, m)
-        slot = np.empty((E, d, d, m, m), np.int64)
-        for i in range(d):  # d^2 fills (not a loop over elements): one (E, m, m) array at a time
-            for k in range(d):
-                np.multiply(step_e, i, out=slot[:, i, k])
-                slot[:, i, k] += base_e + k
-        self.slot = slot.reshape(-1)
+        self.slots, first = [], 0
+        for el in groups:
+            E, m = el.shape
+            B = block[first:first + E * m * m].reshape(E, m, m)
+            first += E * m * m
+            base_e, step_e = base[B], step[B]  # (E, m, m)
+            slot = np.empty((E, d, d, m, m), np.int64)
+            for i in range(d):  # d^2 fills (not a loop over elements): one (E, m, m) array at a time
+                for k in range(d):
+                    np.multiply(step_e, i, out=slot[:, i, k])
+                    slot[:, i, k] += base_e + k
+            self.slots.append(slot.reshape(-1))
+        self.slot = self.slots[0]
         self.shape, self.nnz = (d * N, d * N), nnz
         self._keys = None  # the sorted (row, column) keys of the pattern, made by the first add()
 
     def matrix(self, values) -> sp.csr_matrix:
-        """The matrix with the element entries ``values`` (order ``(e, i, k, a, b)``) summed in."""
-        data = np.bincount(self.slot, weights=np.asarray(values).reshape(-1), minlength=self.nnz)
+        """The matrix with the element entries ``values`` (order ``(e, i, k, a, b)``) summed in;
+        for a pattern of several element arrays, a list of their values in the same order."""
+        parts = values if isinstance(values, (list, tuple)) else [values]
+        if len(parts) != len(self.slots):
+            raise InputError(f"ElementBlockPattern.matrix: expected values of {len(self.slots)} element array(s), "
+                             f"got {len(parts)}")
+        data = np.bincount(self.slots[0], weights=np.asarray(parts[0]).reshape(-1), minlength=self.nnz)
+        for slot, v in zip(self.slots[1:], parts[1:]):
+            data += np.bincount(slot, weights=np.asarray(v).reshape(-1), minlength=self.nnz)
         return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
 
     def add(self, A: sp.csr_matrix, B) -> sp.csr_matrix:

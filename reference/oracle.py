@@ -192,15 +192,20 @@ def _fvm(inputs):
                    inputs["fibre_muscle"], len(inputs["a"]), _material(inputs["material"]), inputs.get("stiffness"))
 
 
-def _problem(i):
-    """The quasistatic problem of a case: its mesh, tracks and fixed vertices (no contact)."""
+def _problem(i, contact: bool = False):
+    """The quasistatic problem of a case: its mesh, tracks and fixed vertices, and (``contact``)
+    its barrier; with its inputs."""
+    from .energy import Inputs
+    from .fvm import FleshTerm
     from .quasistatics import QuasistaticProblem
-    from .tracks import Tracks
+    from .tracks import Tracks, TrackTerm
 
     fvm = _fvm(i)
     offsets = np.arange(len(i["track_vertices"]) + 1)  # one "muscle" per tracked vertex
     tracks = Tracks(offsets, i["track_vertices"], i["track_k"], fvm.N)
-    return QuasistaticProblem(fvm, tracks, i["fixed"])
+    terms = [FleshTerm(fvm), TrackTerm(tracks)] + ([_barrier(i)] if contact else [])
+    q = Inputs(i["X_fixed"], i["a"], i["track_targets"], i.get("j", np.zeros(6)))
+    return QuasistaticProblem(terms, i["fixed"], fvm.X_rest), q
 
 
 _SOLVED: dict = {}  # answers by the hash of their inputs (a pure function's memo: same inputs, same X)
@@ -215,14 +220,13 @@ def _inputs_hash(i: dict) -> str:
 
 
 def _solved(i):
-    problem = _problem(i)
+    problem, q = _problem(i)
     key = _inputs_hash({k: v for k, v in i.items() if k != "r"})
     if key not in _SOLVED:
-        result = problem.solve(np.asarray(i["X_fixed"], float), np.asarray(i["a"], float), i["track_targets"],
-                               tol=SOLVE_TOL, max_iter=100, psd="adaptive")
+        result = problem.solve(q, tol=SOLVE_TOL, max_iter=100, psd="adaptive")
         _SOLVED.clear()
         _SOLVED[key] = result.X
-    return problem, _SOLVED[key].copy()
+    return problem, q, _SOLVED[key].copy()
 
 
 def _dX_da(i, solved=None):
@@ -230,12 +234,23 @@ def _dX_da(i, solved=None):
     (at the state of ``solved``: the plain solve's, or the face's with contact)."""
     from .linalg import SPDSolver
 
-    problem, X = (solved or _solved)(i)
+    problem, q, X = (solved or _solved)(i)
     U = problem.free_dofs
-    H = problem.hessian(X, i["a"])[U][:, U]
+    H = problem.hessian(X, q)[U][:, U]
     out = np.zeros((3 * problem.N, len(i["a"])))
-    out[U] = SPDSolver(H).solve(problem.fvm.active_forces(X)[U])
+    out[U] = SPDSolver(H).solve(problem.force_derivatives(X, q)["a"][U])
     return out
+
+
+def _X(i) -> np.ndarray:
+    return np.asarray(i["X"], dtype=float)
+
+
+def _jaw(i):
+    """The inputs of a case that reads only the jaw (its ``"j"``, zero where it has none)."""
+    from .energy import Inputs
+
+    return Inputs(j=i.get("j", np.zeros(6)))
 
 
 def _renderer(i):
@@ -279,31 +294,24 @@ def _barrier(i):
         obstacles.append(Obstacle(points[used], local[t], int(np.asarray(i["obstacle_bone"])[used[0]])))
     term = BarrierContact([tri[patch == k] for k in np.unique(patch)], len(i["rest"]), i["rest"], obstacles,
                           i["pivot"], float(i["dhat"]), float(i["force"]), float(i["rest_fraction"]))
-    term.set_jaw(i["j"])
     return term
 
 
 def _face_solved(i):
-    """The face case's problem with its contact, and its answer from ``X_start``."""
-    from .collisions import Contacts
-
-    problem = _problem(i)
-    problem.collisions = Contacts(_barrier(i))
+    """The face case's problem with its contact, its inputs, and its answer from ``X_start``."""
+    problem, q = _problem(i, contact=True)
     key = _inputs_hash(i)
     if key not in _SOLVED:
-        result = problem.solve(np.asarray(i["X_fixed"], float), np.asarray(i["a"], float), i["track_targets"],
-                               X0=i["X_start"], tol=SOLVE_TOL, max_iter=100)
+        result = problem.solve(q, X0=i["X_start"], tol=SOLVE_TOL, max_iter=100)
         _SOLVED.clear()
         _SOLVED[key] = result.X
-    return problem, _SOLVED[key].copy()
+    return problem, q, _SOLVED[key].copy()
 
 
 def _teeth(i):
     from .collisions import TeethProxy
 
-    term = TeethProxy(i["centre"], i["radii"], i["vertices"], int(i["bone"]), i["pivot"], float(i["stiffness"]))
-    term.set_jaw(i["j"])
-    return term
+    return TeethProxy(i["centre"], i["radii"], i["vertices"], int(i["bone"]), i["pivot"], float(i["stiffness"]))
 
 
 def _reference_functions() -> dict[str, Callable]:
@@ -319,13 +327,11 @@ def _reference_functions() -> dict[str, Callable]:
     def plate(X, rest, triangles, stiffness, jaw_weights, pivot, j):
         from .bending import SkinBending
 
-        term = SkinBending(rest, triangles, float(stiffness), len(X), jaw_weights, pivot)
-        term.set_jaw(j)
-        return term
+        return SkinBending(rest, triangles, float(stiffness), len(X), jaw_weights, pivot)
 
     return {
-        "bending_forces": lambda **i: plate(**i).forces(np.asarray(i["X"], dtype=float)),
-        "bending_hessian": lambda **i: plate(**i).hessian().toarray(),
+        "bending_forces": lambda **i: plate(**i).forces(_X(i), _jaw(i)),
+        "bending_hessian": lambda **i: plate(**i).hessian(_X(i), _jaw(i)).toarray(),
         "rig_evaluate": lambda **i: _rig(i).evaluate(i["b"], i["j"]),
         "rig_jacobian": lambda **i: _rig(i).jacobian(i["b"], i["j"]),
         "energy_density": lambda F, d, a, material: constitutive.energy_density(F, d, a, _material(material)),
@@ -337,19 +343,19 @@ def _reference_functions() -> dict[str, Callable]:
         "laplacian": lambda X, tets: poisson.laplacian(X, tets).toarray(),
         "sh_basis": lambda n: render.sh_basis(n),
         "tracks_forces": tracks_forces,
-        "teeth_forces": lambda **i: _teeth(i).forces(np.asarray(i["X"], dtype=float)),
-        "teeth_hessian": lambda **i: _teeth(i).hessian(np.asarray(i["X"], dtype=float)).toarray(),
+        "teeth_forces": lambda **i: _teeth(i).forces(_X(i), _jaw(i)),
+        "teeth_hessian": lambda **i: _teeth(i).hessian(_X(i), _jaw(i)).toarray(),
         "projected_stiffness": _projected_stiffness,
         "dirichlet_solve": lambda X, tets, fixed, values: poisson.DirichletSolver(
             poisson.laplacian(X, tets), fixed).solve(values),
         "curve_lengths": lambda C, offsets: muscles.curve_lengths(np.asarray(C, float), offsets),
         "activations": lambda L, L0, L1: activation.activation(L, L0, L1, "smooth"),
-        "barrier_energy": lambda **i: np.array([_barrier(i).energy(np.asarray(i["X"], dtype=float))]),
-        "barrier_forces": lambda **i: _barrier(i).forces(np.asarray(i["X"], dtype=float)),
-        "barrier_hessian": lambda **i: _barrier(i).hessian(np.asarray(i["X"], dtype=float)).toarray(),
-        "face_solve": lambda **i: _face_solved(i)[1],
+        "barrier_energy": lambda **i: np.array([_barrier(i).energy(_X(i), _jaw(i))]),
+        "barrier_forces": lambda **i: _barrier(i).forces(_X(i), _jaw(i)),
+        "barrier_hessian": lambda **i: _barrier(i).hessian(_X(i), _jaw(i)).toarray(),
+        "face_solve": lambda **i: _face_solved(i)[2],
         "face_dX_da": lambda **i: _dX_da(i, _face_solved),
-        "quasistatic_solve": lambda **i: _solved(i)[1],
+        "quasistatic_solve": lambda **i: _solved(i)[2],
         "dX_da": lambda **i: _dX_da(i),
         "adjoint": lambda **i: _dX_da(i).T @ np.asarray(i["r"], dtype=float),
         "render_image": lambda **i: _renderer(i)[1].image,
@@ -587,13 +593,12 @@ def _contact_cases(model, anat, rig, solve) -> list[Case]:
     # (a vertex of one lip can settle on either side of a ridge of the other's facets), so the
     # case asks for the one next to its start: the simulation's answer moved by a smooth 0.1 mm
     # field (cut where it would cross), from which Newton's basin leads back to it
-    X_C, a, M = sim.inputs(b, j)
+    q = sim.inputs(b, j)
     wave = 0.01 * np.sin(anat.X @ np.random.default_rng(4).standard_normal((3, 3)))
     wave[sim.problem.constrained] = 0.0
-    term.set_jaw(j)
-    start = pressed_X + term.max_step(pressed_X, wave) * wave
-    face = {**solve, **surface, "j": j, "a": a, "X_fixed": X_C, "X_start": start,
-            "track_vertices": sim.tracks.vertices, "track_targets": M,
+    start = pressed_X + term.max_step(pressed_X, wave, q) * wave
+    face = {**solve, **surface, "j": j, "a": q.a, "X_fixed": q.X_C, "X_start": start,
+            "track_vertices": sim.tracks.vertices, "track_targets": q.M,
             "track_k": sim.tracks.k_point}
     return out + [Case(f"{fn}/tiny_lips_in_contact", fn, face) for fn in ("face_solve", "face_dX_da")]
 

@@ -13,9 +13,11 @@ semi-definite by default, so that every step is a descent direction.  The energy
 inverted tets too (the C2 extension of :mod:`reference.constitutive` below ``J_min``), so any
 start is a valid start (a warm start that inverts tets included) and the line search never has
 to refuse a step; the result reports the tets still below ``J_min`` or inverted at the answer.
-The activations ``a`` and targets ``M`` are inputs:
-in the paper they are functions of the rig controls only, ``a = a(L(C(b, j)))``, ``M = M(b, j)``,
-independent of ``X`` (see :class:`MuscleSimulation`).
+The activations ``a``, targets ``M``, bones ``X_C`` and jaw ``j`` are the solve's inputs ``q``
+(:class:`reference.energy.Inputs`): in the paper they are functions of the rig controls only,
+``a = a(L(C(b, j)))``, ``M = M(b, j)``, independent of ``X`` (see :class:`MuscleSimulation`).
+Each force is a term of :mod:`reference.energy`'s protocol; :class:`QuasistaticProblem` sums
+them without knowing which is which.
 
 Convergence: the largest free nodal force ``max |f_U|`` (kPa cm^2; 1 kPa cm^2 = 0.1 N) falls
 below ``tol``.  A solve that does not get there raises :class:`NotConvergedError` (or, with
@@ -29,15 +31,17 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
 from .bending import SkinBending
-from .collisions import Contacts, ContactTerm
+from .collisions import Contacts
 from .constitutive import Material
+from .energy import EnergyTerm, Inputs, sum_derivatives
 from .errors import InputError, NotConvergedError, as_array, as_positive
-from .fvm import FVMMesh
-from .geometry import vertex_dofs
+from .fvm import FleshTerm, FVMMesh
+from .geometry import ElementBlockPattern, vertex_dofs
 from .linalg import RefinedSolver, SPDSolver
-from .tracks import Tracks
+from .tracks import Tracks, TrackTerm
 
 log = logging.getLogger(__name__)  # Newton's residuals at DEBUG (reference.log_progress(logging.DEBUG))
 
@@ -77,7 +81,7 @@ class QuasistaticResult:
     inverted: int = 0  # tets at X with det F <= 0
     controls: tuple = field(default=None, repr=False)  # (b, j) of a MuscleSimulation solve
     extra_activation: np.ndarray = field(default=None, repr=False)  # of that solve, if any
-    crossings: int = 0  # pairs of contact triangles that cut each other at X (ContactTerm.crossings)
+    crossings: int = 0  # pairs of contact triangles that cut each other at X (EnergyTerm.crossings)
     start_fraction: float = 1.0  # how much of the warm start a crossing-free start kept (1: all of it)
 
     @property
@@ -92,53 +96,83 @@ class QuasistaticResult:
 
 
 class QuasistaticProblem:
-    """Eq. 6 on a flesh mesh: elastic forces, tracks, optional contact, constrained vertices.
+    """Eq. 6 on a flesh mesh: the sum of energy terms, with constrained vertices.
 
     Parameters
     ----------
-    fvm : reference.fvm.FVMMesh
-    tracks : reference.tracks.Tracks
+    terms : sequence of reference.energy.EnergyTerm
+        The terms of the energy (the flesh, the tracks, the contacts, ...), summed without being
+        told which is which: each implements the protocol of :mod:`reference.energy`.
     constrained : ndarray of int, shape (NX,)
-    collisions : reference.collisions.ContactTerm, optional
-        The contact model (its interface is written once there)
+        The vertices set by the bones (``X_C``).
+    rest : ndarray, shape (N, 3)
+        The rest positions: the default start, and the last state to start from where a warm
+        start crosses the contact surfaces.
+
+    The Hessian's CSR pattern is built once, from the fixed stencils of the terms that have one
+    (the flesh's tets, the tracks' vertices: :class:`reference.geometry.ElementBlockPattern`);
+    each Newton step refills its values, and a term without a fixed stencil (the contacts, whose
+    pairs come and go) adds its few entries into it.
     """
 
-    def __init__(self, fvm: FVMMesh, tracks: Tracks, constrained, collisions=None):
-        if collisions is not None and not isinstance(collisions, ContactTerm):
-            raise InputError(f"collisions: expected a contact term (reference.collisions.ContactTerm, e.g. "
-                             f"default_contacts(anatomy, model)), got {type(collisions).__name__}")
-        self.fvm, self.tracks, self.collisions = fvm, tracks, collisions
-        self.N = fvm.N
+    def __init__(self, terms, constrained, rest):
+        self.terms = list(terms)
+        for t in self.terms:
+            if not isinstance(t, EnergyTerm):
+                raise InputError(f"terms: expected energy terms (reference.energy.EnergyTerm, e.g. "
+                                 f"default_contacts(anatomy, model)), got {type(t).__name__}")
+        self.rest = as_array("rest", rest, (None, 3))
+        self.N = len(self.rest)
         self.constrained = np.asarray(constrained, dtype=np.int64)
         is_free = np.ones(self.N, bool)
         is_free[self.constrained] = False
         self.free = np.flatnonzero(is_free)
         self.free_dofs = vertex_dofs(self.free)
+        self._fixed = [t for t in self.terms if t.stencil is not None]
+        self._varying = [t for t in self.terms if t.stencil is None]
+        self._pattern = ElementBlockPattern([t.stencil for t in self._fixed], self.N) if self._fixed else None
+        self._stops_crossings = any(t.stops_crossings for t in self.terms)
 
-    def energy(self, X, a, M) -> float:
-        e = self.fvm.energy(X, a) + self.tracks.energy(X, M)
-        if self.collisions is not None:
-            e += self.collisions.energy(X)
-        return e
+    def energy(self, X, q: Inputs) -> float:
+        return sum(t.energy(X, q) for t in self.terms)
 
-    def forces(self, X, a, M) -> np.ndarray:
+    def forces(self, X, q: Inputs) -> np.ndarray:
         """Total force ``f = -dE/dX``, shape (N, 3) (nonzero at constrained vertices too)."""
-        f = self.fvm.forces(X, a) + self.tracks.forces(X, M)
-        if self.collisions is not None:
-            f = f + self.collisions.forces(X)
-        return f
+        return sum(t.forces(X, q) for t in self.terms)
 
-    def hessian(self, X, a, psd: bool = False):
-        """``d^2 E/dX^2 = -df/dX``, shape (3N, 3N); exact unless ``psd``."""
-        small = self.tracks.hessian(X, psd=psd)
-        if self.collisions is not None:
-            small = small + self.collisions.hessian(X, psd)
-        return self.fvm.add_to_hessian(self.fvm.hessian(X, a, psd), small)
+    def hessian(self, X, q: Inputs, psd: bool = False) -> sp.csr_matrix:
+        """``d^2 E/dX^2 = -df/dX``, shape (3N, 3N), on the pattern built once; exact unless ``psd``."""
+        n = 3 * self.N
+        H = (self._pattern.matrix([t.hessian(X, q, psd) for t in self._fixed]) if self._pattern is not None
+             else sp.csr_matrix((n, n)))
+        for t in self._varying:
+            other = t.hessian(X, q, psd)
+            H = self._pattern.add(H, other) if self._pattern is not None else (H + other).tocsr()
+        return H
 
-    def _newton_direction(self, X, a, g, project: bool):
+    def force_derivatives(self, X, q: Inputs) -> dict:
+        """``{name: df/dq_name}`` at fixed ``X``, summed over the terms (:mod:`reference.energy`)."""
+        return sum_derivatives(t.force_derivatives(X, q) for t in self.terms)
+
+    def max_step(self, X, dX, q: Inputs) -> float:
+        """The largest fraction of the step ``dX`` that carries no surfaces through each other."""
+        return min((t.max_step(X, dX, q) for t in self.terms), default=1.0)
+
+    def crossings(self, X, q: Inputs) -> int:
+        """The pairs of contact triangles that cut each other at ``X``."""
+        return sum(t.crossings(X, q) for t in self.terms)
+
+    def report(self, X, q: Inputs) -> dict:
+        """What the terms say about ``X`` (the flesh: ``min_J``, ``flattened``, ``inverted``)."""
+        out = {}
+        for t in self.terms:
+            out.update(t.report(X, q))
+        return out
+
+    def _newton_direction(self, X, q, g, project: bool):
         """``p = -H_UU^-1 g``, or None when the matrix cannot be factorised or ``p`` is uphill.
         The factorisation is kept in ``_last_solver`` (with ``_last_exact``) for derivatives."""
-        H = self.hessian(X, a, project)[self.free_dofs][:, self.free_dofs]
+        H = self.hessian(X, q, project)[self.free_dofs][:, self.free_dofs]
         # the force's round-off here: positions are known to eps |X|, so a force can be settled
         # no closer than about eps max_i sum_j |H_ij| |X_j| (a stiff term, such as the skin's
         # plate on tiny triangles, puts that above a tight tol; solve stops there, and says so)
@@ -156,47 +190,47 @@ class QuasistaticProblem:
         self._last_solver, self._last_exact = solver, not project
         return p if float(g @ p) < 0 else None
 
-    def _gradient(self, X, a, M) -> tuple[np.ndarray, float]:
+    def _gradient(self, X, q) -> tuple[np.ndarray, float]:
         """``dE/dX_U`` (flattened) and its largest entry, the residual ``max |f_U|``."""
-        g = -self.forces(X, a, M).reshape(-1)[self.free_dofs]
+        g = -self.forces(X, q).reshape(-1)[self.free_dofs]
         return g, float(np.abs(g).max()) if g.size else 0.0
 
-    def _line_search(self, X, E, g, r, p, a, M):
+    def _line_search(self, X, E, g, r, p, q):
         """Backtracking along ``p`` (``-g`` if ``p`` is not downhill) until the energy decreases
         enough (Armijo, ``c = 1e-4``), or, where the change is at round-off, the force does;
         ``(X, E, alpha)`` of the accepted step, or None after 40 halvings.  With a contact term that
         prevents crossing, the first trial is the collision-free fraction of the step
-        (``ContactTerm.max_step``), so no accepted state has two surfaces through each other."""
+        (:meth:`max_step`), so no accepted state has two surfaces through each other."""
         slope = float(g @ p)
         if slope >= 0:  # not a descent direction: go downhill
             p, slope = -g, -float(g @ g)
         alpha = 1.0
-        if self.collisions is not None:  # no step may carry two surfaces through each other
+        if self._stops_crossings:  # no step may carry two surfaces through each other
             dX = np.zeros_like(X)
             dX.reshape(-1)[self.free_dofs] = p
-            alpha = min(1.0, self.collisions.max_step(X, dX))
+            alpha = min(1.0, self.max_step(X, dX, q))
             if alpha < 1.0:
                 log.debug(f"         collision-free fraction of the step {alpha:.3g}")
         for _ in range(40):
             Xt = X.copy()
             Xt.reshape(-1)[self.free_dofs] += alpha * p
-            Et = self._safe_energy(Xt, a, M)
+            Et = self._safe_energy(Xt, q)
             if Et <= E + 1e-4 * alpha * slope:
                 return Xt, Et, alpha
             if np.isfinite(Et) and abs(Et - E) <= 1e-12 * max(abs(E), 1.0):
                 # the energy change is at round-off: judge the step by the force instead
-                if self._gradient(Xt, a, M)[1] < r:
+                if self._gradient(Xt, q)[1] < r:
                     return Xt, Et, alpha
             alpha *= 0.5
         return None
 
-    def _safe_energy(self, X, a, M) -> float:
+    def _safe_energy(self, X, q) -> float:
         """The energy, or ``inf`` where it overflows (a trial step far out of the flesh's range)."""
         with np.errstate(over="ignore", invalid="ignore"):
-            e = self.energy(X, a, M)
+            e = self.energy(X, q)
         return e if np.isfinite(e) else np.inf
 
-    def solve(self, X_C, a, M, X0=None, tol: float = 1e-7, max_iter: int = 50, psd="auto",
+    def solve(self, q: Inputs, X0=None, tol: float = 1e-7, max_iter: int = 50, psd="auto",
               raise_on_failure: bool = True, keep_factorisation: bool = False, exact_below: float = 0.1,
               anchor=None) -> QuasistaticResult:
         """Minimise the total energy over the free positions ``X_U`` (Eq. 6): Newton-Raphson with an
@@ -206,12 +240,9 @@ class QuasistaticProblem:
 
         Parameters
         ----------
-        X_C : ndarray, shape (NX, 3)
-            Positions of the constrained vertices.
-        a : ndarray, shape (M,)
-            Muscle activations.
-        M : ndarray, shape (n, 3)
-            Track targets of all muscles, stacked.
+        q : reference.energy.Inputs
+            What the controls hand to the terms: the constrained vertices' positions ``q.X_C``
+            (NX, 3), the activations ``q.a``, the track targets ``q.M``, the jaw ``q.j``.
         X0 : ndarray, shape (N, 3), optional
             Warm start (its constrained rows are replaced by ``X_C``); default the rest shape.  A
             start whose contact surfaces cross is replaced by a crossing-free one
@@ -246,15 +277,14 @@ class QuasistaticProblem:
             shape with the bones at ``X_C``.  Where none will do, the solve does not start (a
             result with ``converged`` False that says so).
         """
-        X = self._given_start(X0, X_C, tol, max_iter)
-        start, kept, why = self._uncrossed(X, anchor)
+        X = self._given_start(X0, q, tol, max_iter)
+        start, kept, why = self._uncrossed(X, q, anchor)
         self._last_solver, self._last_exact, self._force_floor = None, False, 0.0
         if start is None:  # every state offered to start from crosses: nothing to solve from
             # a crossing state's contact energy is infinite: no force or energy to report
-            return self._finish(self._receipt(X, a, M, 0, [np.inf], [np.inf], why, tol, False), 0.0,
-                                raise_on_failure)
+            return self._finish(self._receipt(X, q, 0, [np.inf], [np.inf], why, tol, False), 0.0, raise_on_failure)
         X = start
-        E = self._safe_energy(X, a, M)
+        E = self._safe_energy(X, q)
         if not np.isfinite(E):
             raise InputError("the energy at the starting positions (X0 with the constrained rows set to "
                              "X_C) is not finite; X0 or X_C holds NaN, inf or huge values")
@@ -262,7 +292,7 @@ class QuasistaticProblem:
         r_ref, trust_exact, shortened = None, False, False  # what psd="auto" / "adaptive" go by
         hold = np.inf  # the force above which the exact matrix is not tried again (EXACT_HOLD)
         for it in range(max_iter + 1):
-            g, r = self._gradient(X, a, M)
+            g, r = self._gradient(X, q)
             residuals.append(r)
             r_ref = r if r_ref is None else r_ref
             log.debug(f"newton {it:2d}: max|f_U| {r:.3e}  E {E:.6e}")
@@ -276,10 +306,10 @@ class QuasistaticProblem:
             if it == max_iter:
                 break
             project = self._project(psd, r, r_ref, exact_below, trust_exact, shortened) or r > hold
-            p = self._newton_direction(X, a, g, project)
+            p = self._newton_direction(X, q, g, project)
             if p is None and not project:  # the exact matrix failed: projected until the force falls tenfold
-                hold, project, p = EXACT_HOLD * r, True, self._newton_direction(X, a, g, True)
-            step = None if p is None else self._line_search(X, E, g, r, p, a, M)
+                hold, project, p = EXACT_HOLD * r, True, self._newton_direction(X, q, g, True)
+            step = None if p is None else self._line_search(X, E, g, r, p, q)
             if step is None:
                 message = "Newton matrix is singular" if p is None else "line search failed"
                 break
@@ -291,18 +321,20 @@ class QuasistaticProblem:
         if kept < 1.0:
             message += (f" (the warm start crossed the contact surfaces: it started {kept:.1%} of the way to it from "
                         f"a state that does not)")
-        result = self._receipt(X, a, M, it, residuals, energies, message, tol, keep_factorisation)
+        result = self._receipt(X, q, it, residuals, energies, message, tol, keep_factorisation)
         return self._finish(result, kept, raise_on_failure)
 
-    def _given_start(self, X0, X_C, tol, max_iter) -> np.ndarray:
-        """The start as given, ``X0`` (or the rest shape) with its constrained rows set to ``X_C``,
+    def _given_start(self, X0, q, tol, max_iter) -> np.ndarray:
+        """The start as given, ``X0`` (or the rest shape) with its constrained rows set to ``q.X_C``,
         after checking the arguments."""
+        if not isinstance(q, Inputs):
+            raise InputError(f"q: expected the solve's inputs (reference.energy.Inputs), got {type(q).__name__}")
         if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) or not tol >= 0:
             raise InputError(f"tol: expected a force tolerance >= 0, got {tol!r}")
         if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 0:
             raise InputError(f"max_iter: expected a whole number >= 0, got {max_iter!r}")
-        X = (self.fvm.X_rest if X0 is None else as_array("X0", X0, (self.N, 3))).copy()
-        X[self.constrained] = as_array("X_C", X_C, (len(self.constrained), 3))
+        X = (self.rest if X0 is None else as_array("X0", X0, (self.N, 3))).copy()
+        X[self.constrained] = as_array("X_C", np.zeros((0, 3)) if q.X_C is None else q.X_C, (len(self.constrained), 3))
         return X
 
     @staticmethod
@@ -314,7 +346,7 @@ class QuasistaticProblem:
             raise NotConvergedError(result)
         return result
 
-    def _uncrossed(self, X0, anchor):
+    def _uncrossed(self, X0, q, anchor):
         """A start that crosses no contact surfaces, how much of ``X0`` it keeps, and why there is
         none: ``(X0, 1.0, "")`` where ``X0`` does not cross; otherwise the straight path towards
         ``X0`` from the first of ``anchor`` (where given), then the rest shape, that does not cross
@@ -323,27 +355,26 @@ class QuasistaticProblem:
         shape is passed over where moving its bones to ``X_C`` inverts a tet: with the ICT jaw open by 0.33 rad its flesh is
         torn, its energy 1e8 times the answer's, and collision detection over its first step
         stalls (``docs/design-notes.md``)."""
-        col = self.collisions
-        if col is None or not col.crossings(X0):
+        if not self._stops_crossings or not self.crossings(X0, q):
             return X0, 1.0, ""
         anchors = [] if anchor is None else list((anchor,) if callable(anchor) else anchor)
-        named = [(f"start {k}", make) for k, make in enumerate(anchors)] + [("the rest shape", lambda: self.fvm.X_rest)]
+        named = [(f"start {k}", make) for k, make in enumerate(anchors)] + [("the rest shape", lambda: self.rest)]
         tried = []
         for name, make in named:
             A = np.array(make(), dtype=float)
             A[self.constrained] = X0[self.constrained]
-            n = col.crossings(A)
+            n = self.crossings(A, q)
             if n:
                 tried.append(f"{name} crosses at {n} triangle pair(s)")
                 continue
             if name == "the rest shape":
-                inverted = int((np.linalg.det(self.fvm.deformation_gradients(A)) <= 0).sum())
+                inverted = self.report(A, q).get("inverted", 0)
                 if inverted:
                     tried.append(f"the rest shape with the bones at X_C inverts {inverted} tet(s)")
                     continue
-            t = col.max_step(A, X0 - A)
+            t = self.max_step(A, X0 - A, q)
             return A + t * (X0 - A), t, ""
-        return None, 0.0, (f"not started: the warm start crosses the contact surfaces at {col.crossings(X0)} "
+        return None, 0.0, (f"not started: the warm start crosses the contact surfaces at {self.crossings(X0, q)} "
                            f"triangle pair(s), and no state to start from instead will do ({'; '.join(tried)})")
 
     @staticmethod
@@ -358,20 +389,20 @@ class QuasistaticProblem:
             return not trust_exact
         return bool(psd)
 
-    def _receipt(self, X, a, M, it, residuals, energies, message, tol, keep_factorisation) -> QuasistaticResult:
-        """The result of a solve: where it stopped, its history, the tets it left flattened or
-        inverted, and on request the exact Hessian and a solver of ``H_UU`` at the answer."""
+    def _receipt(self, X, q, it, residuals, energies, message, tol, keep_factorisation) -> QuasistaticResult:
+        """The result of a solve: where it stopped, its history, what the terms report (the tets
+        it left flattened or inverted, the crossings), and on request the exact Hessian and a
+        solver of ``H_UU`` at the answer."""
         converged = message.startswith("converged")
-        J = np.linalg.det(self.fvm.deformation_gradients(X))
+        said = self.report(X, q)
         result = QuasistaticResult(X, converged, it, residuals, energies, message, tol,
-                                   min_J=float(J.min()), flattened=int((J < self.fvm.material.j_min).sum()),
-                                   inverted=int((J <= 0).sum()))
-        result.crossings = 0 if self.collisions is None else int(self.collisions.crossings(X))
+                                   **{k: said[k] for k in ("min_J", "flattened", "inverted") if k in said})
+        result.crossings = int(self.crossings(X, q))
         if converged and keep_factorisation:
             # the exact H_UU at the answer; its solves reuse the last Newton factorisation (the
             # exact matrix one step earlier) by iterative refinement, to round-off, instead of
             # factorising again (a fresh factorisation if the last step was projected or none)
-            result.hessian = self.hessian(X, a, psd=False)
+            result.hessian = self.hessian(X, q, psd=False)
             H_UU = result.hessian[self.free_dofs][:, self.free_dofs]
             if self._last_exact and self._last_solver is not None:
                 result.factorisation = RefinedSolver(H_UU, self._last_solver)
@@ -467,7 +498,12 @@ class MuscleSimulation:
             weights = self.fvm.vertex_volumes()[d["muscle_vertices"]] / TRACK_REFERENCE_VOLUME
         self.tracks = Tracks(d["muscle_vertex_offsets"], d["muscle_vertices"], track_stiffness, len(anatomy.X),
                              weights)
-        self.problem = QuasistaticProblem(self.fvm, self.tracks, anatomy.constrained, collisions)
+        if collisions is not None and not isinstance(collisions, EnergyTerm):
+            raise InputError(f"collisions: expected a contact term (reference.energy.EnergyTerm, e.g. "
+                             f"default_contacts(anatomy, model)), got {type(collisions).__name__}")
+        self.contacts = collisions  # the contact terms (and the skin plate), or None
+        terms = [FleshTerm(self.fvm), TrackTerm(self.tracks)] + ([collisions] if collisions is not None else [])
+        self.problem = QuasistaticProblem(terms, anatomy.constrained, anatomy.X)
         self.activation_kind = activation_kind
         self.last = None  # the last converged result and its controls, for warm="last"
         self._last_controls = None
@@ -478,7 +514,7 @@ class MuscleSimulation:
     def _with_plate(collisions, anatomy, rig, skin_bending):
         """The contact terms with this simulation's skin plate (:mod:`reference.bending`) among
         them when ``skin_bending > 0``.  A plate already among the given terms (another
-        simulation's ``problem.collisions``) is left out: the plate is ``skin_bending``'s alone."""
+        simulation's ``contacts``) is left out: the plate is ``skin_bending``'s alone."""
         terms = [] if collisions is None else list(getattr(collisions, "terms", [collisions]))
         others = [t for t in terms if not isinstance(t, SkinBending)]
         if skin_bending == 0 and len(others) == len(terms):
@@ -532,25 +568,37 @@ class MuscleSimulation:
         a = self.anatomy
         if self._filler is None:  # the skin and the bones held: one more problem on the same mesh
             passive = Tracks(self.tracks.offsets, self.tracks.vertices, 0.0, len(a.X))
-            self._filler = QuasistaticProblem(self.fvm, passive, np.concatenate([np.arange(a.n_skin), a.constrained]))
+            self._filler = QuasistaticProblem([FleshTerm(self.fvm), TrackTerm(passive)],
+                                              np.concatenate([np.arange(a.n_skin), a.constrained]), a.X)
         X0 = self.harmonic_fill(skin, j)
         X_held = np.concatenate([np.asarray(skin, dtype=float), a.constrained_positions(j)])  # exactly as given
-        return self._filler.solve(X_held, np.zeros(len(self.muscles.names)), a.X[self.tracks.vertices], X0=X0,
-                                  tol=tol, max_iter=max_iter, raise_on_failure=False)
+        q = Inputs(X_held, np.zeros(len(self.muscles.names)), a.X[self.tracks.vertices], j)
+        return self._filler.solve(q, X0=X0, tol=tol, max_iter=max_iter, raise_on_failure=False)
 
-    def inputs(self, b, j, extra_activation=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(X_C(j), a(b, j), M(b, j))``: everything Eq. 6 needs from the rig (and the teeth
-        proxies of the contacts follow the jaw).
+    def inputs(self, b, j, extra_activation=None) -> Inputs:
+        """``q = (X_C(j), a(b, j), M(b, j), j)``: everything Eq. 6 needs from the rig controls
+        (:class:`reference.energy.Inputs`; the teeth on the jaw and the skin plate read ``j``).
 
         ``extra_activation`` (M,), optional, is added to ``a(L(C(b, j)))`` and the sum clipped to
         [0, 1]: a departure from the paper's model, used to make targets that the rig-driven
         simulation cannot reproduce exactly (``reference.experiments``)."""
-        if self.problem.collisions is not None:
-            self.problem.collisions.set_jaw(j)
         a = self.muscles.activations(b, j, self.activation_kind)
         if extra_activation is not None:
             a = np.clip(a + as_array("extra_activation", extra_activation, a.shape), 0.0, 1.0)
-        return self.anatomy.constrained_positions(j), a, self.muscles.targets(b, j)
+        return Inputs(self.anatomy.constrained_positions(j), a, self.muscles.targets(b, j), j)
+
+    def input_jacobians(self, b, j) -> dict:
+        """``{name: dq_name/dw}`` of :meth:`inputs` (no extra activation), each with ``K + 6``
+        columns for the controls ``w = (b, j)``: ``"X_C"`` (3 NX, K + 6), zero for the
+        blendshapes and the bones' motion for ``j``; ``"a"`` (M, K + 6) through the curves'
+        lengths (Eq. 8-9); ``"M"`` (3n, K + 6) (Eq. 7); ``"j"`` (6, K + 6), ``[0 | I]``."""
+        K = self.rig.n_shapes
+        dXC = np.zeros((3 * len(self.anatomy.constrained), K + 6))
+        dXC[:, K:] = self.anatomy.constrained_jacobian(j)
+        dj = np.zeros((6, K + 6))
+        dj[:, K:] = np.eye(6)
+        return {"X_C": dXC, "a": self.muscles.activations_jacobian(b, j, self.activation_kind),
+                "M": self.muscles.targets_jacobian(b, j), "j": dj}
 
     def _anchor(self, j, last=None):
         """States to start from when a warm start crosses the contact surfaces, in order (each made
@@ -570,23 +618,23 @@ class MuscleSimulation:
         rest_skin = lambda: self.harmonic_fill(self.anatomy.X[:self.anatomy.n_skin], j)  # noqa: E731
         return (neutral, rest_skin) if last is None else (carried, neutral, rest_skin)
 
-    def _predict(self, base, b, j, X_C, a, M, starts=()) -> np.ndarray:
+    def _predict(self, base, b, j, q, starts=()) -> np.ndarray:
         """The previous converged state carried to the controls ``(b, j)``: moved by the change
         of the rig warm start, or any of ``starts`` (for example the tangent predictor
         ``X + (dX/dp) dp`` of :class:`reference.face.MuscleFace`); whichever start has the lower
         energy at the new controls."""
         b0, j0 = self._last_controls
         candidates = [base.X + (self.warm_start(b, j) - self.warm_start(b0, j0))] + list(starts)
-        return self._lowest_energy(candidates, X_C, a, M)
+        return self._lowest_energy(candidates, q)
 
-    def _lowest_energy(self, candidates, X_C, a, M) -> np.ndarray:
-        """Of several starts, the one with the lowest energy at ``(X_C, a, M)`` (the first of
-        equals), its constrained rows set to ``X_C``."""
+    def _lowest_energy(self, candidates, q) -> np.ndarray:
+        """Of several starts, the one with the lowest energy at the inputs ``q`` (the first of
+        equals), its constrained rows set to ``q.X_C``."""
         best, best_E = None, np.inf
         for X in candidates:
             X = np.array(X, dtype=float)
-            X[self.problem.constrained] = X_C
-            E = self.problem._safe_energy(X, a, M)
+            X[self.problem.constrained] = q.X_C
+            E = self.problem._safe_energy(X, q)
             if best is None or E < best_E:
                 best, best_E = X, E
         return best
@@ -610,11 +658,11 @@ class MuscleSimulation:
         while True:
             t = min(1.0, s + ds)
             bs, js = b0 + t * (b - b0), j0 + t * (j - j0)
-            X_C, a, M = self.inputs(bs, js, extra)
+            q = self.inputs(bs, js, extra)
             W_next = self.warm_start(bs, js)
-            X0 = self._lowest_energy([X + (W_next - W), X], X_C, a, M)
+            X0 = self._lowest_energy([X + (W_next - W), X], q)
             anchor = self._anchor(js, (X, b0 + s * (b - b0), j0 + s * (j - j0)))
-            result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, anchor=anchor, **kw)
+            result = self.problem.solve(q, X0=X0, raise_on_failure=False, anchor=anchor, **kw)
             steps += result.iterations
             if result.converged:
                 if t >= 1.0:
@@ -663,20 +711,19 @@ class MuscleSimulation:
             raise InputError(f"warm: expected 'rig', 'last' or 'rest', got {warm!r}")
         raise_on_failure = kw.pop("raise_on_failure", True)
         extra = extra_activation
-        X_C, a, M = self.inputs(b, j, extra)
+        q = self.inputs(b, j, extra)
         base = self.last if (self.last is not None and self.last.converged) else None
         if X0 is None:
             if warm == "last" and base is not None:
-                X0 = self._predict(base, b, j, X_C, a, M, starts)
-                col = self.problem.collisions
-                if col is not None and col.crossings(X0):
+                X0 = self._predict(base, b, j, q, starts)
+                if self.problem.crossings(X0, q):
                     # a carried start that crosses would be cut on its own path to a start that
                     # depends on the last state; the rig's (cut on the path from the neutral) does not,
                     # and pressed lips have more than one balance (two on the tiny face, 0.2 mm apart)
                     X0 = self.warm_start(b, j)
             elif warm in ("rig", "last"):
                 X0 = self.warm_start(b, j)
-        result = self.problem.solve(X_C, a, M, X0=X0, raise_on_failure=False, anchor=self._anchor(j), **kw)
+        result = self.problem.solve(q, X0=X0, raise_on_failure=False, anchor=self._anchor(j), **kw)
         if not result.converged and continuation > 0:
             result = self._walk(b, j, base, continuation, extra, kw)
             if not result.converged and base is not None:
@@ -773,10 +820,9 @@ def teeth_proxies(anatomy, model, lip_groups, clear_rig_shapes: bool = True) -> 
         proxy = TeethProxy(centre + [0.0, dy, -1.2], np.array([0.55 * width, 0.45, 1.2]), near, bone,
                            anatomy.jaw_pivot)
         for _ in range(100):  # back it off until nothing is inside at rest, nor in the rig's shapes
-            if proxy.level(X)[0].max() < -0.02 and _deepest(proxy, X, shapes) < -0.02:
+            if proxy.level(X, np.zeros(6))[0].max() < -0.02 and _deepest(proxy, X, shapes) < -0.02:
                 break
             proxy.c = proxy.c - [0.0, 0.0, 0.1]
-        proxy.set_jaw(np.zeros(6))
         proxies.append(proxy)
     return proxies
 
@@ -827,6 +873,5 @@ def _deepest(proxy, X, shapes) -> float:
     Y = X.copy()
     for k in range(len(positions)):  # one level evaluation per shape (tens of shapes)
         Y[skin] = positions[k]
-        proxy.set_jaw(poses[k])
-        deepest = max(deepest, float(proxy.level(Y)[0][rows].max(initial=-np.inf)))
+        deepest = max(deepest, float(proxy.level(Y, poses[k])[0][rows].max(initial=-np.inf)))
     return deepest

@@ -12,7 +12,10 @@ freedom, tracks and contact included: Sec. 7's quasistatic Jacobian), so
 
     dX_U/dp = H_UU^-1 g_p,    g_p = (df/da)(da/dp) + (df/dM)(dM/dp) - H_UC (dX_C/dp) + (df_teeth/dj)(dj/dp),
 
-one factorisation of ``H_UU`` and all ``K + 6`` right-hand sides in one block (:meth:`Sensitivity.dX_dp`).
+each term's ``df/dq`` of an input ``q = (a, M, j)`` coming from the term itself
+(:meth:`reference.energy.EnergyTerm.force_derivatives`) and ``dq/dp`` from the simulation
+(:meth:`reference.quasistatics.MuscleSimulation.input_jacobians`), so that a new term needs no
+change here; one factorisation of ``H_UU`` and all ``K + 6`` right-hand sides in one block (:meth:`Sensitivity.dX_dp`).
 For a scalar ``phi(X)`` the adjoint needs one solve instead, ``H_UU lambda = dphi/dX_U``, and
 ``dphi/dp = lambda^T g_p + dphi/dX_C dX_C/dp`` (:meth:`Sensitivity.adjoint`) (``H_UU`` is
 symmetric).  The contact's barrier (:mod:`reference.contact`) is a function of the positions
@@ -60,50 +63,47 @@ class Sensitivity:
         if result.X.shape != (sim.problem.N, 3):
             raise InputError(f"result: its X has shape {result.X.shape}, the simulation has ({sim.problem.N}, 3)")
         prob = sim.problem
-        X_C, self.a, self.M = sim.inputs(self.b, self.j)
+        self.inputs = sim.inputs(self.b, self.j)  # a value: the simulation is not changed
         X = result.X
         U = prob.free_dofs
         C = vertex_dofs(prob.constrained)
         if result.factorisation is not None:  # kept by the solve: no new factorisation
             H, self.solver = result.hessian, result.factorisation
         else:
-            H = prob.hessian(X, self.a, psd=False)  # exact: derivatives need the true Jacobian
+            H = prob.hessian(X, self.inputs, psd=False)  # exact: derivatives need the true Jacobian
             self.solver = SPDSolver(H[U][:, U])
         self.H_UC = H[U][:, C]
         self.U, self.C = U, C
         self._g = None
+        self._dq = None
 
     @property
     def n_controls(self) -> int:
         return self.sim.rig.n_controls
 
+    def input_jacobians(self) -> dict:
+        """``dq/dp`` of the solve's inputs (:meth:`reference.quasistatics.MuscleSimulation.input_jacobians`)."""
+        if self._dq is None:
+            self._dq = self.sim.input_jacobians(self.b, self.j)
+        return self._dq
+
     def force_derivative(self) -> np.ndarray:
-        """``g_p = df_U/dp`` at fixed ``X_U``, shape (3 n_U, K + 6) (see the module docstring)."""
+        """``g_p = df_U/dp`` at fixed ``X_U``, shape (3 n_U, K + 6) (see the module docstring):
+        each term's ``df/dq`` (:meth:`reference.energy.EnergyTerm.force_derivatives`) chained
+        with ``dq/dp``, and the bones' motion through ``-H_UC dX_C/dp``."""
         if self._g is not None:
             return self._g
-        sim, U = self.sim, self.U
-        X = self.result.X
-        dfda = sim.fvm.active_forces(X)[U]  # (3nU, M)
-        dadp = sim.muscles.activations_jacobian(self.b, self.j, sim.activation_kind)  # (M, K+6)
-        dfdM = sim.tracks.force_target_jacobian()[U]  # (3nU, 3n)
-        dMdp = sim.muscles.targets_jacobian(self.b, self.j)  # (3n, K+6)
+        dq = self.input_jacobians()
         # summed in place: each term is a (3 n_U, K + 6) block, 0.96 GB at the paper's scale
-        g = np.asarray(dfda @ dadp, dtype=float)
-        g += np.asarray(dfdM @ dMdp)
-        g -= np.asarray(self.H_UC @ self.dXC_dp())  # dX_C/dp: (3NX, K+6)
-        col = sim.problem.collisions
-        if col is not None:
-            col.set_jaw(self.j)  # at this state's jaw, whatever was solved since
-            g[:, -6:] += col.jaw_force_derivative(X)[U]
+        g = -np.asarray(self.H_UC @ dq["X_C"], dtype=float)
+        for name, dfdq in self.sim.problem.force_derivatives(self.result.X, self.inputs).items():
+            g += np.asarray(dfdq[self.U] @ dq[name])
         self._g = g
         return self._g
 
     def dXC_dp(self) -> np.ndarray:
         """``dX_C/dp``, shape (3 NX, K + 6): zero for the blendshapes, the bones' motion for j."""
-        K = self.sim.rig.n_shapes
-        J = np.zeros((len(self.C), K + 6))
-        J[:, K:] = self.sim.anatomy.constrained_jacobian(self.j)
-        return J
+        return self.input_jacobians()["X_C"]
 
     def dX_dp(self, block: int = 80) -> np.ndarray:
         """``dX/dp`` for all controls, shape (3N, K + 6): one factorisation, the right-hand sides

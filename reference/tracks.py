@@ -27,10 +27,11 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from .energy import EnergyTerm, Inputs
 from .errors import InputError
 from .geometry import vertex_dofs
 
-__all__ = ["Tracks"]
+__all__ = ["Tracks", "TrackTerm"]
 
 
 class Tracks:
@@ -89,3 +90,34 @@ class Tracks:
         rows = vertex_dofs(self.vertices)
         cols = np.arange(3 * n)
         return sp.csr_matrix((np.repeat(self.k_point, 3), (rows, cols)), shape=(3 * self.N, 3 * n))
+
+
+class TrackTerm(EnergyTerm):
+    """The tracks as a term of Eq. 6 (:class:`reference.energy.EnergyTerm`): they read the targets
+    ``q.M``; their stencil is the tracked vertices, one 3 x 3 block ``K_m I`` per spring."""
+
+    def __init__(self, tracks: Tracks):
+        if not isinstance(tracks, Tracks):
+            raise InputError(f"TrackTerm: expected Tracks, got {type(tracks).__name__}")
+        self.tracks = tracks
+        self.stencil = tracks.vertices[:, None]
+        self._blocks = tracks.k_point[:, None, None, None, None] * np.eye(3)[None, :, :, None, None]  # (n, 3, 3, 1, 1)
+        self._blocks.setflags(write=False)
+
+    def _targets(self, q: Inputs) -> np.ndarray:
+        if q.M is None or q.M.shape != (len(self.tracks.vertices), 3):
+            raise InputError(f"Inputs.M: the tracks need {len(self.tracks.vertices)} targets (n, 3), got "
+                             f"{None if q.M is None else q.M.shape}")
+        return q.M
+
+    def energy(self, X, q: Inputs) -> float:
+        return self.tracks.energy(X, self._targets(q))
+
+    def forces(self, X, q: Inputs) -> np.ndarray:
+        return self.tracks.forces(X, self._targets(q))
+
+    def hessian(self, X, q: Inputs, psd: bool = False) -> np.ndarray:
+        return self._blocks  # constant (Eq. 5 is quadratic in X)
+
+    def force_derivatives(self, X, q: Inputs) -> dict:
+        return {"M": self.tracks.force_target_jacobian()}

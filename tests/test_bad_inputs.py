@@ -244,7 +244,7 @@ CASES = [
     ("contacts by a string", lambda c: MuscleSimulation(c.anatomy, c.rig, collisions="default"), InputError,
      "default_contacts"),
     ("contacts of the wrong type", lambda c: MuscleSimulation(c.anatomy, c.rig, collisions=object()), InputError,
-     "ContactTerm"),
+     "EnergyTerm"),
     ("contacts without lip groups", lambda c: default_contacts(c.anatomy, c.rig), InputError, "lip_upper"),
     ("zero thickness", lambda c: builder.build(c.surface(), thickness=0.0), InputError, "thickness"),
     ("a zero-area triangle", lambda c: builder.build(_collapsed(c)), InputError, "zero area"),

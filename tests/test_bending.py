@@ -8,6 +8,7 @@ from reference import anatomy, rig
 from reference import gradcheck as gc
 from reference import quasistatics as qs
 from reference.bending import SkinBending, cotangent_laplacian
+from reference.energy import Inputs
 from reference.errors import InputError
 
 
@@ -57,43 +58,43 @@ def test_the_laplacian_of_a_linear_function_vanishes_inside_a_flat_mesh():
 def test_the_bones_motion_costs_nothing_and_bending_does(setup):
     r, a, term = setup
     for j in (np.zeros(6), np.array([0.2, 0.05, -0.03, 0.01, -0.02, 0.04])):
-        term.set_jaw(j)
+        q = Inputs(j=j)
         X = a.X.copy()
-        X[:a.n_skin] = term.reference()
-        assert abs(term.energy(X)) < 1e-12
-        assert np.abs(term.forces(X)).max() < 1e-9
-        np.testing.assert_allclose(term.reference(), r.evaluate(np.zeros(r.n_shapes), j), atol=1e-12)
+        X[:a.n_skin] = term.reference(j)
+        assert abs(term.energy(X, q)) < 1e-12
+        assert np.abs(term.forces(X, q)).max() < 1e-9
+        np.testing.assert_allclose(term.reference(j), r.evaluate(np.zeros(r.n_shapes), j), atol=1e-12)
+    assert term.energy(X, Inputs()) > 1e-3  # the jaw in q moved the plate's reference: at j = 0 this skin bends
     X[: a.n_skin] += 0.3  # a translation of the whole skin: still no bending
-    assert abs(term.energy(X)) < 1e-10
-    assert term.energy(bent(a)) > 1e-3
-    term.set_jaw(np.zeros(6))
+    assert abs(term.energy(X, q)) < 1e-10
+    assert term.energy(bent(a), q) > 1e-3
 
 
 def test_forces_hessian_and_jaw_derivative_against_finite_differences(setup):
     r, a, term = setup
     j0 = np.array([0.1, 0.02, -0.03, 0.01, 0.02, -0.01])
-    term.set_jaw(j0)
+    q0 = Inputs(j=j0)
     X = bent(a, 2)
-    f = term.forces(X)
+    f = term.forces(X, q0)
     assert np.abs(f[: a.n_skin]).max() > 1.0 and np.all(f[a.n_skin:] == 0)  # the term acts, on the skin only
-    res = gc.check_jacobian(lambda x: term.energy(x.reshape(-1, 3)), -f.reshape(1, -1), X.reshape(-1), tol=1e-7)
+    res = gc.check_jacobian(lambda x: term.energy(x.reshape(-1, 3), q0), -f.reshape(1, -1), X.reshape(-1), tol=1e-7)
     assert res.ok, str(res)
-    H = term.hessian(X)
-    res = gc.check_jacobian(lambda x: term.forces(x.reshape(-1, 3)).reshape(-1), -H, X.reshape(-1), tol=1e-7,
+    H = term.hessian(X, q0)
+    res = gc.check_jacobian(lambda x: term.forces(x.reshape(-1, 3), q0).reshape(-1), -H, X.reshape(-1), tol=1e-7,
                             directions=np.random.default_rng(3).standard_normal((4, X.size)))
     assert res.ok, str(res)
     eig = np.linalg.eigvalsh(term.K.toarray())
     assert eig.min() > -1e-9 * eig.max()  # positive semi-definite: Newton's matrix stays so
 
     def fj(j):
-        term.set_jaw(j)
-        return term.forces(X).reshape(-1)
+        return term.forces(X, Inputs(j=j)).reshape(-1)
 
-    J = term.jaw_force_derivative(X)
+    assert term.energy(X, q0) != term.energy(X, Inputs())  # the jaw in q moves the plate's reference
+    J = term.jaw_force_derivative(X, j0)
     assert np.abs(J).max() > 1.0
     res = gc.check_jacobian(fj, J, j0, tol=1e-7)
-    term.set_jaw(np.zeros(6))
     assert res.ok, str(res)
+    np.testing.assert_array_equal(term.force_derivatives(X, q0)["j"], J)
 
 
 def test_bad_inputs_are_refused(setup):
@@ -116,7 +117,7 @@ def test_bad_inputs_are_refused(setup):
         qs.MuscleSimulation(a, r, skin_bending=-0.1)
     term = SkinBending(a.X[:V], tri, 1.0, len(a.X), r.jaw_weights, r.jaw_pivot)
     with pytest.raises(InputError, match="X: expected shape"):
-        term.energy(a.X[:V])
+        term.energy(a.X[:V], Inputs())
 
 
 @pytest.fixture(scope="module")
@@ -134,12 +135,12 @@ def test_a_plate_smooths_the_simulated_skin(smile):
     r, a, b, j = smile
     plain = qs.MuscleSimulation(a, r)
     plate = qs.MuscleSimulation(a, r, skin_bending=0.3)
-    term = plate.problem.collisions.terms[-1]
-    assert isinstance(term, SkinBending) and plain.problem.collisions is None
+    term = plate.contacts.terms[-1]
+    assert isinstance(term, SkinBending) and plain.contacts is None
     X0 = plain.solve(b, j).X
     X1 = plate.solve(b, j).X
-    term.set_jaw(j)
-    assert term.energy(X1) < 0.8 * term.energy(X0)
+    q = Inputs(j=j)
+    assert term.energy(X1, q) < 0.8 * term.energy(X0, q)
     still = plate.solve(np.zeros(r.n_shapes), np.zeros(6))
     assert np.abs(still.X - a.X).max() < 1e-6 and still.iterations == 0
 
@@ -148,15 +149,15 @@ def test_a_simulation_has_one_plate_whatever_contacts_it_is_given(smile, tiny):
     r, a, _, _ = smile
     contacts = qs.default_contacts(a, tiny)
     plated = qs.MuscleSimulation(a, r, collisions=contacts, skin_bending=0.3)
-    again = qs.MuscleSimulation(a, r, collisions=plated.problem.collisions, skin_bending=1.0)
-    plates = [t for t in again.problem.collisions.terms if isinstance(t, SkinBending)]
-    assert len(plates) == 1 and plates[0].D == 1.0 and again.problem.collisions.barrier is contacts.barrier
-    bare = qs.MuscleSimulation(a, r, collisions=plated.problem.collisions, skin_bending=0.0)
-    assert not any(isinstance(t, SkinBending) for t in bare.problem.collisions.terms)
-    assert len(bare.problem.collisions.terms) == len(contacts.terms)
-    assert qs.MuscleSimulation(a, r, collisions=contacts).problem.collisions is contacts  # untouched
+    again = qs.MuscleSimulation(a, r, collisions=plated.contacts, skin_bending=1.0)
+    plates = [t for t in again.contacts.terms if isinstance(t, SkinBending)]
+    assert len(plates) == 1 and plates[0].D == 1.0 and again.contacts.barrier is contacts.barrier
+    bare = qs.MuscleSimulation(a, r, collisions=plated.contacts, skin_bending=0.0)
+    assert not any(isinstance(t, SkinBending) for t in bare.contacts.terms)
+    assert len(bare.contacts.terms) == len(contacts.terms)
+    assert qs.MuscleSimulation(a, r, collisions=contacts).contacts is contacts  # untouched
     only = qs.MuscleSimulation(a, r, skin_bending=0.3)
-    assert qs.MuscleSimulation(a, r, collisions=only.problem.collisions).problem.collisions is None
+    assert qs.MuscleSimulation(a, r, collisions=only.contacts).contacts is None
 
 
 def test_taylor_order_two_with_the_plate(smile, tiny):
@@ -167,9 +168,8 @@ def test_taylor_order_two_with_the_plate(smile, tiny):
     r, a, b, j = smile
     sim = qs.MuscleSimulation(a, r, collisions=qs.default_contacts(a, tiny), skin_bending=0.3)
     res = sim.solve(b, j, tol=1e-11)
-    plate = sim.problem.collisions.terms[-1]
-    plate.set_jaw(j)
-    assert np.abs(plate.jaw_force_derivative(res.X)[sim.problem.free_dofs]).max() > 0.1
+    plate = sim.contacts.terms[-1]
+    assert np.abs(plate.jaw_force_derivative(res.X, j)[sim.problem.free_dofs]).max() > 0.1
     S = sens.Sensitivity(sim, res, b, j)
     K = r.n_shapes
     dp = np.random.default_rng(5).uniform(-1, 1, K + 6) * np.concatenate([np.full(K, 0.5), [0.05] * 6])

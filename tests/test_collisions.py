@@ -8,6 +8,7 @@ from reference import anatomy, rig
 from reference import collisions as col
 from reference import gradcheck as gc
 from reference import quasistatics as qs
+from reference.energy import Inputs
 
 
 def _proxies(tiny, model=None):
@@ -26,26 +27,27 @@ def test_teeth_proxy_derivatives_and_motion(setup):
     r, a, contacts = setup
     teeth = contacts.teeth[1]  # lower teeth, on the jaw
     X = a.X.copy()
-    assert teeth.energy(X) == 0.0  # nothing inside at rest
+    q0 = Inputs()  # the jaw at rest
+    assert teeth.energy(X, q0) == 0.0  # nothing inside at rest
     inside = teeth.vertices[:5]
     X[inside] = teeth.c + 0.1 * np.random.default_rng(3).standard_normal((5, 3))  # five vertices in the teeth
-    phi, _, _ = teeth.level(X)
+    phi, _, _ = teeth.level(X, q0.j)
     assert np.sum(phi > 0) == 5
     x = X.reshape(-1)
-    res = gc.check_jacobian(lambda y: teeth.energy(y.reshape(-1, 3)), -teeth.forces(X).reshape(1, -1), x, tol=1e-6,
-                            directions=np.random.default_rng(1).standard_normal((3, x.size)))
+    res = gc.check_jacobian(lambda y: teeth.energy(y.reshape(-1, 3), q0), -teeth.forces(X, q0).reshape(1, -1), x,
+                            tol=1e-6, directions=np.random.default_rng(1).standard_normal((3, x.size)))
     assert res.ok, str(res)
-    res = gc.check_jacobian(lambda y: teeth.forces(y.reshape(-1, 3)), -teeth.hessian(X), x, tol=1e-6,
+    res = gc.check_jacobian(lambda y: teeth.forces(y.reshape(-1, 3), q0), -teeth.hessian(X, q0), x, tol=1e-6,
                             directions=np.random.default_rng(2).standard_normal((3, x.size)))
     assert res.ok, str(res)
-    # the jaw's teeth follow the jaw: a point fixed to the jaw keeps its level value
+    # the jaw's teeth follow the jaw q.j: a point fixed to the jaw keeps its level value (and the energy)
     j = np.array([0.2, 0, 0, 0, 0.1, 0])
     Rj, tj = rig.jaw_transform(j, teeth.pivot)
-    teeth.set_jaw(j)
     moved = X.copy()
     moved[teeth.vertices] = X[teeth.vertices] @ Rj.T + tj
-    np.testing.assert_allclose(teeth.level(moved)[0], phi, atol=1e-12)
-    teeth.set_jaw(np.zeros(6))
+    np.testing.assert_allclose(teeth.level(moved, j)[0], phi, atol=1e-12)
+    assert teeth.energy(moved, Inputs(j=j)) == pytest.approx(teeth.energy(X, q0), rel=1e-10)
+    assert teeth.energy(moved, Inputs(j=j)) != teeth.energy(moved, q0)  # the jaw in q moved the teeth
 
 
 def test_teeth_jaw_force_derivative(setup):
@@ -56,19 +58,16 @@ def test_teeth_jaw_force_derivative(setup):
     R, t = rig.jaw_transform(j0, teeth.pivot)
     X = a.X.copy()
     X[teeth.vertices[:6]] = (teeth.c + 0.1 * np.random.default_rng(0).standard_normal((6, 3))) @ R.T + t
-    teeth.set_jaw(j0)
-    assert np.sum(teeth.level(X)[0] > 0) == 6
-    J = contacts.jaw_force_derivative(X)
+    assert np.sum(teeth.level(X, j0)[0] > 0) == 6
+    J = contacts.force_derivatives(X, Inputs(j=j0))["j"]
 
     def f(j):
-        teeth.set_jaw(j)
-        return teeth.forces(X).reshape(-1)
+        return teeth.forces(X, Inputs(j=j)).reshape(-1)
 
     res = gc.check_jacobian(f, J, j0, tol=1e-7)
-    teeth.set_jaw(np.zeros(6))
     assert res.ok, str(res)
     assert np.abs(J).max() > 1.0
-    np.testing.assert_array_equal(contacts.teeth[0].jaw_force_derivative(X), 0.0)  # cranium: fixed
+    np.testing.assert_array_equal(contacts.teeth[0].jaw_force_derivative(X, j0), 0.0)  # cranium: fixed
 
 
 def test_teeth_stay_out_of_the_rigs_own_shapes(tiny):
@@ -89,9 +88,11 @@ def test_teeth_stay_out_of_the_rigs_own_shapes(tiny):
     X = a.X.copy()
     X[:a.n_skin] = tiny.neutral + delta
     for before, after in zip(plain, moved):
-        assert before.level(X)[0].max() > 0  # the proxy placed from the rest shape: the shape enters it
-        assert after.level(X)[0].max() < 0 and after.c[2] < before.c[2]  # moved back, out of the shape
-        assert after.level(a.X)[0].max() < 0 and np.array_equal(after.j, np.zeros(6))
+        rest = np.zeros(6)  # the jaw at rest
+        assert before.level(X, rest)[0].max() > 0  # the proxy placed from the rest shape: the shape enters it
+        assert after.level(X, rest)[0].max() < 0 and after.c[2] < before.c[2]  # moved back, out of the shape
+        # clear at rest, and no jaw pose of its own left behind (the jaw comes from q.j)
+        assert after.level(a.X, rest)[0].max() < 0 and not hasattr(after, "j")
 
 
 @pytest.fixture(scope="module")
@@ -110,13 +111,13 @@ def test_solve_keeps_the_lips_apart(sim, pose):
             "clench": (r.weights(), np.array([-0.04, 0, 0, 0, 0, 0])),
             # the jaw opened a little while the lips press and the chin pushes the lower lip up
             "jaw_open_pressed": (r.weights(AU24=2.0, AU17=1.0), np.array([0.02, 0, 0, 0, 0, 0]))}[pose]
-    barrier = sim.problem.collisions.barrier
-    barrier.set_jaw(j)
+    barrier = sim.contacts.barrier
+    q = Inputs(j=j)
     rig_X = sim.warm_start(b, j)
-    assert barrier.crossings(rig_X) > 0  # the rig's own lips go through each other ...
+    assert barrier.crossings(rig_X, q) > 0  # the rig's own lips go through each other ...
     res = sim.solve(b, j, tol=1e-8)
-    assert res.converged and res.crossings == 0 and barrier.crossings(res.X) == 0  # ... the simulated ones do not
-    assert barrier.min_distance(res.X) < barrier.dhat  # and they are in contact
+    assert res.converged and res.crossings == 0 and barrier.crossings(res.X, q) == 0  # ... the simulated ones do not
+    assert barrier.min_distance(res.X, j) < barrier.dhat  # and they are in contact
 
 
 def test_jaw_open_with_contacts_converges(sim, tiny):

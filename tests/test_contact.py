@@ -10,6 +10,7 @@ from reference import gradcheck as gc
 from reference import quasistatics as qs
 from reference import sensitivities as sens
 from reference.contact import BarrierContact, Obstacle, stiffness_for
+from reference.energy import Inputs
 
 ipctk = pytest.importorskip("ipctk")
 
@@ -26,7 +27,7 @@ def grid(n, z, offset=0, size=1.0):
 @pytest.fixture(scope="module")
 def sheets():
     """Two sheets of flesh triangles pressed towards each other, and a third on the jaw under them:
-    point-triangle and edge-edge pairs between all three, with the jaw turned a little."""
+    point-triangle and edge-edge pairs between all three, with the jaw ``j`` turned a little."""
     rng = np.random.default_rng(1)
     P1, T1 = grid(6, 0.0)
     P2, T2 = grid(5, 0.5, offset=36)
@@ -37,8 +38,7 @@ def sheets():
     X[36:, 2] -= 0.45
     X[:36, 2] -= 0.38
     X += rng.normal(scale=0.02, size=X.shape)
-    c.set_jaw(np.array([0.02, 0.01, 0.0, 0.0, 0.0, 0.05]))
-    return c, X
+    return c, X, np.array([0.02, 0.01, 0.0, 0.0, 0.0, 0.05])
 
 
 def ipc_mesh(c):
@@ -49,58 +49,59 @@ def ipc_mesh(c):
     return mesh
 
 
-def against_ipc_toolkit(c, X):
-    """(ours, IPC Toolkit's) energy, gradient, Hessian and projected Hessian on the surface."""
-    V = c.positions(X)
+def against_ipc_toolkit(c, X, j):
+    """(ours, IPC Toolkit's) energy, gradient, Hessian and projected Hessian on the surface, the
+    jaw at ``j``."""
+    V = c.positions(X, j)
     mesh = ipc_mesh(c)
     collisions = ipctk.NormalCollisions()
     collisions.build(mesh, V, c.dhat)
     B = ipctk.BarrierPotential(c.dhat, c.kappa)
     theirs = (B(collisions, mesh, V), B.gradient(collisions, mesh, V), B.hessian(collisions, mesh, V),
               B.hessian(collisions, mesh, V, ipctk.PSDProjectionMethod.CLAMP))
-    ours = (c.energy(X), c.surface_gradient(X).reshape(-1), c.surface_hessian(X), c.surface_hessian(X, psd=True))
+    ours = (c.energy(X, Inputs(j=j)), c.surface_gradient(X, j).reshape(-1), c.surface_hessian(X, j),
+            c.surface_hessian(X, j, psd=True))
     return ours, theirs, len(collisions)
 
 
 def test_the_sheets_exercise_every_kind_of_pair(sheets):
-    c, X = sheets
-    pt, ee, _, _ = c._pairs(c.positions(X))
+    c, X, j = sheets
+    pt, ee, _, _ = c._pairs(c.positions(X, j))
     assert len(pt) > 20 and len(ee) > 50
     surface_bone = c.bone[c.faces[pt[:, 1], 0]]
     assert (surface_bone == 1).any() and (surface_bone < 0).any()  # against the jaw's sheet and the flesh's
-    assert np.abs(c.jaw_force_derivative(X)).max() > 0.1
+    assert np.abs(c.jaw_force_derivative(X, j)).max() > 0.1
 
 
 def test_forces_and_hessian_by_differences(sheets):
-    c, X = sheets
+    c, X, j = sheets
+    q = Inputs(j=j)
     x = X.reshape(-1)
-    f = c.forces(X)
+    f = c.forces(X, q)
     assert np.abs(f).max() > 1.0
     D = np.random.default_rng(0).normal(size=(12, x.size))  # random directions through every coordinate
-    assert gc.check_jacobian(lambda v: c.energy(v.reshape(-1, 3)), -f.reshape(1, -1), x, tol=1e-7, directions=D)
-    H = c.hessian(X)
-    assert gc.check_jacobian(lambda v: -c.forces(v.reshape(-1, 3)).reshape(-1), H, x, tol=1e-6, directions=D)
+    assert gc.check_jacobian(lambda v: c.energy(v.reshape(-1, 3), q), -f.reshape(1, -1), x, tol=1e-7, directions=D)
+    H = c.hessian(X, q)
+    assert gc.check_jacobian(lambda v: -c.forces(v.reshape(-1, 3), q).reshape(-1), H, x, tol=1e-6, directions=D)
     assert abs(H - H.T).max() <= 1e-10 * abs(H).max()
 
 
 def test_the_jaw_derivative_by_differences(sheets):
-    c, X = sheets
-    j0 = c.j.copy()
+    c, X, j0 = sheets
 
     def f(j):
-        c.set_jaw(j)
-        return c.forces(X).reshape(-1)
+        return c.forces(X, Inputs(j=j)).reshape(-1)
 
-    D = c.jaw_force_derivative(X)
-    try:
-        assert gc.check_jacobian(f, D, j0, tol=1e-6)
-    finally:
-        c.set_jaw(j0)
+    # the jaw is read from q.j: it moves the lower sheet, and the forces with it
+    assert c.energy(X, Inputs(j=j0)) != c.energy(X, Inputs(j=np.zeros(6)))
+    D = c.jaw_force_derivative(X, j0)
+    assert gc.check_jacobian(f, D, j0, tol=1e-6)
+    np.testing.assert_array_equal(c.force_derivatives(X, Inputs(j=j0))["j"], D)
 
 
 def test_against_ipc_toolkit(sheets):
-    c, X = sheets
-    ours, theirs, n = against_ipc_toolkit(c, X)
+    c, X, j = sheets
+    ours, theirs, n = against_ipc_toolkit(c, X, j)
     assert n > 50 and ours[0] > 0
     assert ours[0] == pytest.approx(theirs[0], rel=1e-12)
     for a, b in zip(ours[1:], theirs[1:]):
@@ -115,18 +116,19 @@ def test_nearly_parallel_edges_are_mollified():
     X = rest.copy()
     X[3:, 2] -= 0.295
     X[4] += [0.0, 0.001, 0.0005]
-    V = c.positions(X)
+    q = Inputs()
+    V = c.positions(X, q.j)
     _, ee, _, _ = c._pairs(V)
     from reference import barrier as bar
 
     st = c._ee_stencil(ee)
     x = bar.edge_cross(V[st])[0]
     assert (x < bar.mollifier_threshold(c._eps_rest[st])).any()  # a pair in the mollifier's range
-    assert gc.check_jacobian(lambda v: c.energy(v.reshape(-1, 3)), -c.forces(X).reshape(1, -1), X.reshape(-1),
-                             tol=1e-7)
-    assert gc.check_jacobian(lambda v: -c.forces(v.reshape(-1, 3)).reshape(-1), c.hessian(X), X.reshape(-1),
+    assert gc.check_jacobian(lambda v: c.energy(v.reshape(-1, 3), q), -c.forces(X, q).reshape(1, -1),
+                             X.reshape(-1), tol=1e-7)
+    assert gc.check_jacobian(lambda v: -c.forces(v.reshape(-1, 3), q).reshape(-1), c.hessian(X, q), X.reshape(-1),
                              tol=1e-6)
-    ours, theirs, _ = against_ipc_toolkit(c, X)
+    ours, theirs, _ = against_ipc_toolkit(c, X, q.j)
     assert ours[0] == pytest.approx(theirs[0], rel=1e-12)
     assert abs(ours[2] - theirs[2]).max() <= 1e-12 * abs(theirs[2]).max()
 
@@ -141,13 +143,14 @@ def test_the_force_at_half_dhat():
 
 
 def test_a_step_through_the_other_sheet_is_cut(sheets):
-    c, X = sheets
+    c, X, j = sheets
+    q = Inputs(j=j)
     dX = np.zeros_like(X)
     dX[36:, 2] = -0.5  # the upper sheet down through the lower one
-    assert c.crossings(X) == 0 and c.crossings(X + dX) > 0
-    alpha = c.max_step(X, dX)
+    assert c.crossings(X, q) == 0 and c.crossings(X + dX, q) > 0
+    alpha = c.max_step(X, dX, q)
     assert 0 < alpha < 1
-    assert c.crossings(X + alpha * dX) == 0 and np.isfinite(c.energy(X + alpha * dX))
+    assert c.crossings(X + alpha * dX, q) == 0 and np.isfinite(c.energy(X + alpha * dX, q))
 
 
 def test_bad_arguments_are_refused():
@@ -183,14 +186,15 @@ def test_the_rest_shape_is_free_of_contact(name, request):
     model = request.getfixturevalue(name)
     a = anatomy.Anatomy.from_model(model)
     c = qs.default_contacts(a, model).terms[0]
-    assert c.crossings(a.X) == 0
-    assert c.energy(a.X) == 0 and not c.forces(a.X).any()
+    q = Inputs()
+    assert c.crossings(a.X, q) == 0
+    assert c.energy(a.X, q) == 0 and not c.forces(a.X, q).any()
     # the lips nearly close at rest: pairs close at rest start pushing closer than dhat
     V = c._eps_rest
     free = BarrierContact.__new__(BarrierContact)
     free.__dict__.update(c.__dict__, rest_fraction=np.inf)
     assert len(free._pairs(V)[0]) > 0  # within dhat at rest ...
-    assert free.energy(a.X) > 0  # ... which would push the rest shape apart without the rule
+    assert free.energy(a.X, q) > 0  # ... which would push the rest shape apart without the rule
 
 
 def test_the_face_against_ipc_toolkit(barrier_sim):
@@ -199,10 +203,10 @@ def test_the_face_against_ipc_toolkit(barrier_sim):
     sim = barrier_sim
     r = sim.rig
     res = sim.solve(r.weights(**PRESSED), np.zeros(6), tol=1e-9)
-    c = sim.problem.collisions.terms[0]
+    c = sim.contacts.terms[0]
     free = BarrierContact.__new__(BarrierContact)
     free.__dict__.update(c.__dict__, rest_fraction=np.inf, _mesh=None)
-    ours, theirs, n = against_ipc_toolkit(free, res.X)
+    ours, theirs, n = against_ipc_toolkit(free, res.X, np.zeros(6))
     assert n > 10 and ours[0] > 0
     assert ours[0] == pytest.approx(theirs[0], rel=1e-11)
     for a, b in zip(ours[1:], theirs[1:]):
@@ -213,24 +217,25 @@ def test_pressed_lips_do_not_cross(barrier_sim, tiny):
     sim = barrier_sim
     r = sim.rig
     b, j = r.weights(**PRESSED), np.zeros(6)
-    c = sim.problem.collisions.terms[0]
-    assert c.crossings(sim.warm_start(b, j)) > 0  # the rig's own pressed lips cross
+    c = sim.contacts.terms[0]
+    q = Inputs(j=j)
+    assert c.crossings(sim.warm_start(b, j), q) > 0  # the rig's own pressed lips cross
     res = sim.solve(b, j, tol=1e-9)
-    assert res.converged and res.crossings == 0 and c.crossings(res.X) == 0
+    assert res.converged and res.crossings == 0 and c.crossings(res.X, q) == 0
     assert 0 < res.start_fraction < 1 and "warm start crossed" in res.message
-    assert c.energy(res.X) > 0 and 0 < c.min_distance(res.X) < c.dhat  # in contact, apart
+    assert c.energy(res.X, q) > 0 and 0 < c.min_distance(res.X, j) < c.dhat  # in contact, apart
 
 
 def test_every_accepted_state_is_free_of_crossings(barrier_sim, monkeypatch):
     sim = barrier_sim
-    c = sim.problem.collisions.terms[0]
+    c = sim.contacts.terms[0]
     seen = []
     original = qs.QuasistaticProblem._line_search
 
-    def watched(self, *args):
-        step = original(self, *args)
+    def watched(self, X, E, g, r, p, q):
+        step = original(self, X, E, g, r, p, q)
         if step is not None:
-            seen.append(c.crossings(step[0]))
+            seen.append(c.crossings(step[0], q))
         return step
 
     monkeypatch.setattr(qs.QuasistaticProblem, "_line_search", watched)
@@ -248,7 +253,7 @@ def test_the_answer_is_a_function_of_the_inputs(barrier_sim, tiny):
     B = (r.weights(AU12_L=1.0, AU12_R=0.6, AU26=0.5), np.array([0.05, 0, 0, 0, 0, 0]))
     near = (r.weights(AU24=0.9, AU12_L=0.35), np.zeros(6))
     first = sim.solve(*A, tol=1e-10)
-    assert sim.problem.collisions.energy(first.X) > 0  # the lips are in contact at A
+    assert sim.contacts.energy(first.X, Inputs(j=A[1])) > 0  # the lips are in contact at A
     scale = np.abs(first.X).max()
     sim.solve(*B, tol=1e-10, warm="last")
     again = sim.solve(*A, tol=1e-10, warm="last")
@@ -268,17 +273,16 @@ def test_a_start_with_no_uncrossed_state_to_begin_from_is_not_started(barrier_si
     sim = barrier_sim
     b = sim.rig.weights(**PRESSED)
     W = sim.warm_start(b, np.zeros(6))  # crosses
-    X_C, a, M = sim.inputs(b, np.zeros(6))
-    from_rest = sim.problem.solve(X_C, a, M, X0=W, anchor=[lambda: W], tol=1e-9)
+    q = sim.inputs(b, np.zeros(6))
+    from_rest = sim.problem.solve(q, X0=W, anchor=[lambda: W], tol=1e-9)
     assert from_rest.converged and from_rest.crossings == 0 and 0 < from_rest.start_fraction < 1
     # the jaw opened by 0.2 rad: the rest shape with its bones moved inverts tets, so it will not do
-    X_C, a, M = sim.inputs(b, np.array([0.2, 0, 0, 0, 0, 0]))
-    res = sim.problem.solve(X_C, a, M, X0=W, anchor=[lambda: W], raise_on_failure=False)
+    q = sim.inputs(b, np.array([0.2, 0, 0, 0, 0, 0]))
+    res = sim.problem.solve(q, X0=W, anchor=[lambda: W], raise_on_failure=False)
     assert not res.converged and res.iterations == 0 and res.start_fraction == 0.0
     assert "not started" in res.message and "start 0 crosses" in res.message and "inverts" in res.message
     with pytest.raises(qs.NotConvergedError, match="no state to start from"):
-        sim.problem.solve(X_C, a, M, X0=W, anchor=[lambda: W])
-    sim.inputs(b, np.zeros(6))
+        sim.problem.solve(q, X0=W, anchor=[lambda: W])
 
 
 def test_the_walks_anchor_carries_the_last_answer_by_the_jaw(barrier_sim):
@@ -313,8 +317,8 @@ def chain(barrier_sim):
 
 def test_dX_dp_through_contact_against_full_solves(chain):
     sim, b, j, res, S = chain
-    c = sim.problem.collisions.terms[0]
-    H = c.hessian(res.X)
+    c = sim.contacts.terms[0]
+    H = c.hessian(res.X, sim.inputs(b, j))
     assert abs(H).max() > 100.0  # the barrier acts at the answer
     K = sim.rig.n_shapes
     D = S.dX_dp()
@@ -353,7 +357,7 @@ def test_without_the_barriers_hessian_dX_dp_is_wrong(chain, monkeypatch):
     K = sim.rig.n_shapes
     k = sim.rig.names.index("AU24")
     good = S.dX_dp()[:, k]
-    monkeypatch.setattr(BarrierContact, "hessian", lambda self, X, psd=False: _zero(self))
+    monkeypatch.setattr(BarrierContact, "hessian", lambda self, X, q, psd=False: _zero(self))
     import dataclasses
 
     bare = dataclasses.replace(res, factorisation=None, hessian=None)
@@ -382,7 +386,7 @@ def test_the_ict_teeth_are_closed_outward_surfaces_clear_of_the_lips(ict):
     assert [o.name for o in c.obstacles] == ["upper teeth", "lower teeth"]
     assert [len(o.points) for o in c.obstacles] == [(bone == 0).sum(), (bone == 1).sum()]  # the hulls, not proxies
     # at rest: no crossing, and no pair within its activation distance (the lips' corners meet)
-    assert c.crossings(ict.neutral) == 0 and c.min_distance(ict.neutral) == np.inf
+    assert c.crossings(ict.neutral, Inputs()) == 0 and c.min_distance(ict.neutral, np.zeros(6)) == np.inf
 
 
 def _surface_anatomy(model):
@@ -414,8 +418,8 @@ def test_pressed_lips_over_a_clenched_jaw_start_from_the_rest_skin(small):
     r, a = rig.Rig.from_model(small), anatomy.Anatomy.from_model(small)
     sim = qs.MuscleSimulation(a, r, collisions=qs.default_contacts(a, small))
     b, j = r.weights(AU24=1.0), np.array([-0.03, 0, 0, 0, 0, 0])
-    c = sim.problem.collisions.barrier
-    c.set_jaw(j)
-    assert c.crossings(sim.warm_start(np.zeros(r.n_shapes), j)) > 0  # the neutral at this jaw crosses
+    c = sim.contacts.barrier
+    q = Inputs(j=j)
+    assert c.crossings(sim.warm_start(np.zeros(r.n_shapes), j), q) > 0  # the neutral at this jaw crosses
     res = sim.solve(b, j, continuation=0, raise_on_failure=False)
-    assert res.converged and c.crossings(res.X) == 0 and 0 < res.start_fraction < 1, res.message
+    assert res.converged and c.crossings(res.X, q) == 0 and 0 < res.start_fraction < 1, res.message

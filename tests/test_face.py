@@ -88,7 +88,7 @@ def test_extra_activation_moves_the_simulated_face(faces):
     base = sim.solve(b, j, tol=1e-9).X
     extra = np.zeros(sim.muscles.n_muscles)
     extra[sim.muscles.index("orbicularis_oris_upper")] = 0.5
-    assert sim.inputs(b, j, extra)[1][sim.muscles.index("orbicularis_oris_upper")] >= 0.5
+    assert sim.inputs(b, j, extra).a[sim.muscles.index("orbicularis_oris_upper")] >= 0.5
     moved = sim.solve(b, j, tol=1e-9, extra_activation=extra)
     assert np.abs(moved.X - base).max() > 1e-2
     with pytest.raises(InputError, match="extra_activation"):

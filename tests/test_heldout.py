@@ -179,7 +179,7 @@ def test_full_smile_solves_from_the_rig_warm_start(ict_path, held):
     rows, _ = heldout.heldout_fits(ict_path, names=("mouthSmile_L",), strengths=(1.0,), setup=held,
                                    models=("bounded",))
     b, j = held.muscle.split(rows[0].w)
-    fvm = held.simulation.problem.fvm
+    fvm = held.simulation.fvm
     assert (np.linalg.det(fvm.deformation_gradients(held.simulation.warm_start(b, j))) <= 0).sum() > 100
     res = held.simulation.solve(b, j, warm="rig", raise_on_failure=False, max_iter=60, tol=1e-9)
     assert res.converged, res.message
@@ -225,7 +225,7 @@ def test_the_skin_plate_keeps_the_simulated_skin_as_smooth_as_the_rigs(ict_path,
     sim = held.simulation
     assert sim.skin_bending == heldout.SKIN_BENDING > 0  # the real-rig path's default
     plate = sim.solve(b, j, max_iter=80)
-    one = quasistatics.MuscleSimulation(sim.anatomy, sim.rig, collisions=sim.problem.collisions, skin_bending=0.0)
+    one = quasistatics.MuscleSimulation(sim.anatomy, sim.rig, collisions=sim.contacts, skin_bending=0.0)
     flesh = one.solve(b, j, max_iter=80)
     c_rig = heldout.crease(rows[0].x, target, tri, mouth)
     c_plate = heldout.crease(plate.X[:len(target)], target, tri, mouth)

@@ -28,3 +28,15 @@ def test_every_row_names_a_real_derivative():
         assert how.split(":")[0] in ("scale", "objective"), name
         for f in files:
             assert (mutation.HERE / f).is_file(), f"{name}: no test file {f}"
+
+
+def test_no_row_is_written_twice():
+    """A dict literal keeps the last of two equal keys without a word: a row written twice would
+    silently drop the first one's test files."""
+    import ast
+
+    tree = ast.parse((mutation.HERE / "mutation.py").read_text())
+    table = next(n.value for n in ast.walk(tree) if isinstance(n, ast.Assign)
+                 and any(getattr(t, "id", None) == "MUTATIONS" for t in n.targets))
+    keys = [k.value for k in table.keys]
+    assert len(keys) > 20 and len(keys) == len(set(keys)), sorted({k for k in keys if keys.count(k) > 1})

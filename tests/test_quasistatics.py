@@ -2,14 +2,14 @@
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
 from helpers import regular_tet
 
 from reference import anatomy, fvm, rig
 from reference import constitutive
 from reference import quasistatics as qs
-from reference.collisions import ContactTerm
-from reference.tracks import Tracks
+from reference.energy import Inputs
+from reference.fvm import FleshTerm
+from reference.tracks import Tracks, TrackTerm
 
 
 @pytest.fixture(scope="module")
@@ -18,15 +18,15 @@ def sim(tiny):
 
 
 def free_residual(sim, res, b, j):
-    X_C, a, M = sim.inputs(b, j)
-    f = sim.problem.forces(res.X, a, M).reshape(-1)[sim.problem.free_dofs]
+    q = sim.inputs(b, j)
+    f = sim.problem.forces(res.X, q).reshape(-1)[sim.problem.free_dofs]
     return np.abs(f).max()
 
 
 def smile_problem(sim):
-    """``(X_C, a, M, X0)`` of a smile on the small face, its rig warm start."""
+    """``(q, X0)`` of a smile on the small face: its inputs and its rig warm start."""
     b, j = sim.rig.weights(AU12_L=0.8), np.zeros(6)
-    return (*sim.inputs(b, j), sim.warm_start(b, j))
+    return sim.inputs(b, j), sim.warm_start(b, j)
 
 
 def test_rest_state_is_returned_at_once(sim):
@@ -83,7 +83,7 @@ def test_activation_alone_shortens_the_muscle(sim):
     X_C = sim.anatomy.constrained_positions(np.zeros(6))
     act = np.zeros(a_m.n_muscles)
     act[m] = 1.0
-    res = sim.problem.solve(X_C, act, a_m.targets(sim.rig.weights(), np.zeros(6)))
+    res = sim.problem.solve(Inputs(X_C, act, a_m.targets(sim.rig.weights(), np.zeros(6))))
     C = sim.anatomy.curve_points(res.X)
     o = a_m.curve_offsets
     length = np.linalg.norm(np.diff(C[o[m]:o[m + 1]], axis=0), axis=1).sum()
@@ -166,9 +166,10 @@ def test_spring_closed_form_with_a_massless_material():
     """No elastic stiffness: the free vertex goes exactly to its track target."""
     X0, tets = regular_tet(1.0)
     soft = constitutive.Material(mu10=0.0, mu01=0.0, kappa=0.0, sigma_max=0.0)
-    problem = qs.QuasistaticProblem(fvm.FVMMesh(X0, tets, material=soft), Tracks([0, 1], [3], 5.0, 4), [0, 1, 2])
+    problem = qs.QuasistaticProblem([FleshTerm(fvm.FVMMesh(X0, tets, material=soft)),
+                                     TrackTerm(Tracks([0, 1], [3], 5.0, 4))], [0, 1, 2], X0)
     M = X0[3:] + [[0.1, -0.05, 0.2]]
-    res = problem.solve(X0[:3], np.zeros(0), M)
+    res = problem.solve(Inputs(X0[:3], np.zeros(0), M))
     np.testing.assert_allclose(res.X[3], M[0], atol=1e-12)
     assert res.iterations == 1  # a quadratic energy: one Newton step
 
@@ -176,7 +177,7 @@ def test_spring_closed_form_with_a_massless_material():
 def test_a_start_with_inverted_tets_converges_to_the_same_answer(sim):
     # the energy is defined through inversion, so a start that turns tets inside out is valid
     b, j = sim.rig.weights(AU12_L=0.6), np.zeros(6)
-    X_C, a, M = sim.inputs(b, j)
+    q = sim.inputs(b, j)
     X = sim.warm_start(b, j)
     # push 30 free vertices through their neighbourhoods (each moved past the centroid of its
     # neighbours, as a skin pushed into thin flesh does): their stars turn inside out
@@ -188,18 +189,18 @@ def test_a_start_with_inverted_tets_converges_to_the_same_answer(sim):
         X[u] = centroid + 1.5 * (centroid - X[u])
     J = np.linalg.det(sim.fvm.deformation_gradients(X))
     assert (J <= 0).sum() > 30
-    res = sim.problem.solve(X_C, a, M, X0=X, max_iter=200)
+    res = sim.problem.solve(q, X0=X, max_iter=200)
     assert res.converged and res.inverted == 0 and res.flattened == 0
-    ref = sim.problem.solve(X_C, a, M, X0=sim.warm_start(b, j))
+    ref = sim.problem.solve(q, X0=sim.warm_start(b, j))
     assert np.abs(res.X - ref.X).max() < 1e-6 and res.min_J == pytest.approx(ref.min_J, rel=1e-6)
 
 
 def test_non_finite_start_is_reported(sim):
     X = sim.anatomy.X.copy()
     X[sim.problem.free[3]] = np.nan
-    X_C, a, M = sim.inputs(sim.rig.weights(), np.zeros(6))
+    q = sim.inputs(sim.rig.weights(), np.zeros(6))
     with pytest.raises(ValueError, match="X0: expected finite values"):
-        sim.problem.solve(X_C, a, M, X0=X)
+        sim.problem.solve(q, X0=X)
 
 
 # ----------------------------------------------------------------------------- the same question, the same answer
@@ -269,19 +270,19 @@ def test_a_refused_exact_matrix_is_held_off_until_the_force_falls_tenfold(sim, m
     """With psd=False every step asks for the exact matrix; once one is refused (here the first,
     forced) at the force r, the steps are projected until the force is below EXACT_HOLD r, and
     exact again after, to the same answer."""
-    X_C, a, M, X0 = smile_problem(sim)
-    plain = sim.problem.solve(X_C, a, M, X0=X0, tol=1e-9, psd=False)
+    q, X0 = smile_problem(sim)
+    plain = sim.problem.solve(q, X0=X0, tol=1e-9, psd=False)
     original, calls = qs.QuasistaticProblem._newton_direction, []
 
-    def refusing_once(self, X, a_, g, project):
+    def refusing_once(self, X, q_, g, project):
         r = float(np.abs(g).max())
         calls.append((r, project))
         if not project and len(calls) == 1:
             return None  # the first exact matrix refused, as a singular one would be
-        return original(self, X, a_, g, project)
+        return original(self, X, q_, g, project)
 
     monkeypatch.setattr(qs.QuasistaticProblem, "_newton_direction", refusing_once)
-    res = sim.problem.solve(X_C, a, M, X0=X0, tol=1e-9, psd=False)
+    res = sim.problem.solve(q, X0=X0, tol=1e-9, psd=False)
     r0 = calls[0][0]
     held = [project for r, project in calls[1:] if r > qs.EXACT_HOLD * r0]
     after = [project for r, project in calls[1:] if r <= qs.EXACT_HOLD * r0]

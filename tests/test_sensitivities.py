@@ -9,6 +9,7 @@ from reference import anatomy, rig
 from reference import gradcheck as gc
 from reference import quasistatics as qs
 from reference import sensitivities as sens
+from reference.energy import Inputs
 
 
 @pytest.fixture(scope="module")
@@ -31,12 +32,12 @@ def solve_X(sim, b, j, X0):
 
 def test_the_state_is_not_trivial(state):
     sim, b, j, res, S = state
-    barrier = sim.problem.collisions.barrier
-    assert barrier.energy(res.X) > 0 and barrier.min_distance(res.X) < 0.5 * barrier.dhat  # lips in contact
+    barrier = sim.contacts.barrier
+    q = sim.inputs(b, j)
+    assert barrier.energy(res.X, q) > 0 and barrier.min_distance(res.X, j) < 0.5 * barrier.dhat  # lips in contact
     a = sim.muscles.activations(b, j)
     assert np.sum(a > 0.05) >= 4  # muscles active
-    _, _, M = sim.inputs(b, j)
-    assert np.abs(sim.tracks.forces(res.X, M)).max() > 0.1  # tracks pulling
+    assert np.abs(sim.tracks.forces(res.X, q.M)).max() > 0.1  # tracks pulling
     # (the teeth, which move with the jaw, stay clear of the tiny face's lips here: their df/dj is
     # exercised by test_the_jaw_columns_through_teeth_that_move_with_the_jaw)
 
@@ -175,7 +176,7 @@ def test_dX_dp_in_blocks_is_the_same(state):
 def test_taylor_order_two_with_a_skin_layer(state):
     # the whole chain with a skin layer 10 times stiffer (a factor per tet in the flesh's energy)
     sim, b, j, res, _ = state
-    layered = qs.MuscleSimulation(sim.anatomy, sim.rig, collisions=sim.problem.collisions, skin_stiffness=10.0,
+    layered = qs.MuscleSimulation(sim.anatomy, sim.rig, collisions=sim.contacts, skin_stiffness=10.0,
                                   skin_thickness=0.3)
     s = layered.fvm.stiffness
     assert 0.1 * len(s) < (s == 10.0).sum() < 0.9 * len(s)  # a layer, not all or nothing
@@ -233,7 +234,7 @@ def on_the_teeth(tiny):
     local[used] = np.arange(len(used))
     plate = Obstacle(X[used] - [0.0, 0.0, 0.06], local[front], 1, "a plate behind the lower lip")
     barrier = BarrierContact((up, lo), len(X), X, [plate], a.jaw_pivot)
-    assert barrier.crossings(X) == 0 and barrier.energy(X) == 0  # at rest: clear of it
+    assert barrier.crossings(X, Inputs()) == 0 and barrier.energy(X, Inputs()) == 0  # at rest: clear of it
     sim = qs.MuscleSimulation(a, r, collisions=col.Contacts(barrier))
     b, j = r.weights(AU24=1.0, AU17=0.5), np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.05])
     res = sim.solve(b, j, tol=1e-11)
@@ -245,7 +246,7 @@ def test_the_jaw_columns_through_teeth_that_move_with_the_jaw(on_the_teeth, monk
 
     sim, b, j, res, barrier = on_the_teeth
     U = sim.problem.free_dofs
-    assert np.abs(barrier.jaw_force_derivative(res.X)[U]).max() > 100.0  # the plate pushes, and moves with j
+    assert np.abs(barrier.jaw_force_derivative(res.X, j)[U]).max() > 100.0  # the plate pushes, and moves with j
     K = sim.rig.n_shapes
     D = sens.Sensitivity(sim, res, b, j).dX_dp()
     h = 1e-6
@@ -257,7 +258,7 @@ def test_the_jaw_columns_through_teeth_that_move_with_the_jaw(on_the_teeth, monk
         err = np.abs(fd[k] - D[:, k]).max() / np.abs(D[:, k]).max()
         assert err < 1e-5, f"jaw parameter {k - K}: relative error {err:.2e}"
     # the mutation that shows the term matters: without the obstacle's df/dj the forward slide is wrong
-    monkeypatch.setattr(BarrierContact, "jaw_force_derivative", lambda self, X: np.zeros((3 * len(X), 6)))
+    monkeypatch.setattr(BarrierContact, "jaw_force_derivative", lambda self, X, j: np.zeros((3 * len(X), 6)))
     bare = dataclasses.replace(res, factorisation=None, hessian=None)
     wrong = sens.Sensitivity(sim, bare, b, j).dX_dp()[:, K + 5]
     assert np.abs(wrong - fd[K + 5]).max() > 1e-2 * np.abs(fd[K + 5]).max()

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from reference import gradcheck as gc
-from reference.tracks import Tracks
+from reference.energy import Inputs
+from reference.tracks import Tracks, TrackTerm
 
 
 @pytest.fixture(params=[None, [0.5, 2.0, 1.0, 3.0, 0.25]], ids=["per vertex", "weighted"])
@@ -26,6 +27,26 @@ def test_energy_forces_hessian_fd(tracks):
     assert res.ok, str(res)
     w = np.ones(5) if np.allclose(tracks.k_point, [3, 3, 3, 7, 7]) else np.array([0.5, 2.0, 1.0, 3.0, 0.25])
     assert tracks.hessian().diagonal()[6] == pytest.approx(3.0 * w[1] + 7.0 * w[3])  # vertex 2 feels both springs
+
+
+def test_the_track_term_is_the_tracks_in_the_energy_protocol(tracks):
+    """TrackTerm (what the solve sums): the tracks' energy and forces at the targets ``q.M``, its
+    element blocks on the tracked vertices the Hessian of its forces, its ``df/dM`` that of them."""
+    rng = np.random.default_rng(1)
+    X, M = rng.standard_normal((6, 3)), rng.standard_normal((5, 3))
+    term, q = TrackTerm(tracks), Inputs(M=M)
+    assert term.energy(X, q) == tracks.energy(X, M)
+    np.testing.assert_array_equal(term.forces(X, q), tracks.forces(X, M))
+    assert term.hessian(X, q).shape == (5, 3, 3, 1, 1) and np.array_equal(term.stencil[:, 0], tracks.vertices)
+    H = term.hessian_matrix(X, q)
+    res = gc.check_jacobian(lambda x: term.forces(x.reshape(6, 3), q), -H, X.reshape(-1), tol=1e-8)
+    assert res.ok, str(res)
+    assert abs(H - tracks.hessian()).max() < 1e-14
+    res = gc.check_jacobian(lambda m: term.forces(X, Inputs(M=m.reshape(5, 3))), term.force_derivatives(X, q)["M"],
+                            M.reshape(-1), tol=1e-8)
+    assert res.ok, str(res)
+    with pytest.raises(ValueError, match="Inputs.M"):
+        term.forces(X, Inputs())
 
 
 def test_single_spring_closed_form():

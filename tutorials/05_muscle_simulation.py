@@ -86,11 +86,22 @@ assert r3.ok and r4.ok
 # each other.  The lips' groups in the model file say which skin is which lip; the teeth are two
 # ellipsoids, one on the cranium and one on the jaw.  The rig's own pressed lips cross, so that
 # solve starts where the path from the neutral to them first touches.
+#
+# Every force of Eq. 6 is a *term* with the same few methods (`reference.energy.EnergyTerm`):
+# `energy(X, q)`, `forces(X, q)`, `hessian(X, q, psd)` and `force_derivatives(X, q)`, where
+# $q = (X_C, a, M, j)$ is what the controls hand the simulation (`sim.inputs(b, j)`, a frozen
+# record).  The solve sums the terms without knowing which is which, so a new force is one new
+# class.
 
 # %%
 contacts = qs.default_contacts(anat, model)
 sim = qs.MuscleSimulation(anat, rig, collisions=contacts)
 barrier = contacts.barrier
+q0 = sim.inputs(rig.weights(AU12_L=0.5, AU12_R=0.5), np.zeros(6))
+by_term = {type(t).__name__: t.energy(anat.X, q0) for t in sim.problem.terms}
+print("the terms and their energies at rest under half a smile's inputs (kPa cm^3):",
+      {k: f"{e:.3g}" for k, e in by_term.items()})
+assert abs(sum(by_term.values()) - sim.problem.energy(anat.X, q0)) <= 1e-12 * abs(sim.problem.energy(anat.X, q0))
 poses = {"smile": (rig.weights(AU12_L=1.0, AU12_R=1.0), np.zeros(6)),
          "lips pressed": (rig.weights(AU24=1.0), np.array([-0.03, 0, 0, 0, 0, 0]))}
 results = {}
@@ -107,15 +118,15 @@ for name, (b, j) in poses.items():
     assert res.converged
 log_progress()  # back to the long steps only
 pressed, (b_p, j_p) = results["lips pressed"], poses["lips pressed"]
-barrier.set_jaw(j_p)
-crossed = {"the rig": barrier.crossings(sim.warm_start(b_p, j_p)), "simulated": barrier.crossings(pressed.X)}
+q_p = sim.inputs(b_p, j_p)  # what the controls hand the terms: bones, activations, targets, the jaw
+crossed = {"the rig": barrier.crossings(sim.warm_start(b_p, j_p), q_p), "simulated": barrier.crossings(pressed.X, q_p)}
 print(f"lips pressed: started {pressed.start_fraction:.0%} of the way to the rig's warm start; the lips "
-      f"{10 * barrier.min_distance(pressed.X):.3f} mm apart at the closest")
+      f"{10 * barrier.min_distance(pressed.X, j_p):.3f} mm apart at the closest")
 print("crossing triangle pairs (an intersection test of the triangles, not the barrier's distances):", crossed)
-checks["lips pressed: closest (mm)"] = 10 * barrier.min_distance(pressed.X)
+checks["lips pressed: closest (mm)"] = 10 * barrier.min_distance(pressed.X, j_p)
 checks["lips pressed, barrier: crossings"] = crossed["simulated"]
 checks["lips pressed, the rig: crossings"] = crossed["the rig"]
-assert crossed["simulated"] == 0 and barrier.min_distance(pressed.X) < barrier.dhat
+assert crossed["simulated"] == 0 and barrier.min_distance(pressed.X, j_p) < barrier.dhat
 
 # %% [markdown]
 # ## Step 2b: why not a penalty on the nearest plane
@@ -160,7 +171,7 @@ for _ in range(60):  # bisect for where the nearest triangle changes
 step = 1e-10 / np.linalg.norm(toward)
 before, after = moved(lo_e - step), moved(hi_e + step)
 plane_jump = abs(nearest_plane(after, v)[0] - nearest_plane(before, v)[0])
-barrier_jump = abs(barrier.energy(after) - barrier.energy(before))
+barrier_jump = abs(barrier.energy(after, q_p) - barrier.energy(before, q_p))
 print(f"across the switch ({1e10 * np.linalg.norm((hi_e - lo_e + 2 * step) * toward):.1f}e-10 cm): the plane penalty "
       f"jumps by {plane_jump:.2e}, the barrier changes by {barrier_jump:.2e} (kPa cm^3)")
 checks["plane penalty's jump"], checks["barrier's change"] = plane_jump, barrier_jump
@@ -175,7 +186,7 @@ assert plane_jump > 1e4 * barrier_jump
 # %%
 def lip_distance_map(X):
     d = np.full(anat.n_skin, 1.0)  # mm: the colour scale's top, for the skin away from the lips
-    d[barrier.flesh] = 10.0 * np.minimum(barrier.surface_distances(X), 0.1)
+    d[barrier.flesh] = 10.0 * np.minimum(barrier.surface_distances(X, j_p), 0.1)
     return d
 
 

@@ -52,7 +52,7 @@ j = np.array([0.02, 0.0, 0.0, 0.0, 0.0, 0.0])
 log_progress(logging.DEBUG)  # each Newton step as it is taken
 res = sim.solve(b, j, tol=1e-10)
 log_progress()  # the many solves below print one line per check instead
-print(f"converged in {res.iterations} Newton steps; the lips {10 * contacts.barrier.min_distance(res.X):.3f} mm apart; "
+print(f"converged in {res.iterations} Newton steps; the lips {10 * contacts.barrier.min_distance(res.X, j):.3f} mm apart; "
       f"activations up to {sim.muscles.activations(b, j).max():.2f}")
 
 # %% [markdown]

@@ -251,14 +251,14 @@ label6, weights6 = ("rest", {}) if SMOKE else ("lips pressed", {"mouthPress_L": 
 b6, j6 = ict.controls(model, **weights6)
 barrier = quasistatics.MuscleSimulation(anat, rig, skin_bending=heldout.SKIN_BENDING,
                                         collisions=quasistatics.default_contacts(anat, model, teeth="model"))
-term = barrier.problem.collisions.barrier
-term.set_jaw(j6)
+term = barrier.contacts.barrier
 t = time.perf_counter()
 pressed = barrier.solve(b6, j6, max_iter=60)
 states = {"the rig": barrier.warm_start(b6, j6), "simulated": pressed.X}
-crossed = {name: term.crossings(X) for name, X in states.items()}
+q6 = barrier.inputs(b6, j6)
+crossed = {name: term.crossings(X, q6) for name, X in states.items()}
 print(f"{label6}, simulated: {pressed.message} in {pressed.iterations} Newton steps, {time.perf_counter() - t:.0f} s; "
-      f"a lip vertex {10 * term.surface_distances(pressed.X).min():.3f} mm from the other lip or the teeth at the "
+      f"a lip vertex {10 * term.surface_distances(pressed.X, j6).min():.3f} mm from the other lip or the teeth at the "
       f"closest")
 print("crossing triangle pairs:", crossed)
 checks["lips pressed, barrier: crossings"] = crossed["simulated"]
@@ -276,7 +276,7 @@ assert SMOKE or crossed["the rig"] > 0  # the rig's own pressed lips cross
 # %%
 def lip_distance_map(X):
     d = np.full(anat.n_skin, 1.0)  # mm: the colour scale's top, for the skin away from the lips
-    d[term.flesh] = 10.0 * np.minimum(term.surface_distances(X), 0.1)
+    d[term.flesh] = 10.0 * np.minimum(term.surface_distances(X, j6), 0.1)
     return d
 
 
