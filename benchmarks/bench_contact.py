@@ -79,7 +79,7 @@ def ict_face(path, poses):
 
 def measure(label: str, setup, step: float, tol: float, max_iter: int = 50) -> list[dict]:
     model, a, r, options, controls = setup
-    sim = qs.MuscleSimulation(a, r, collisions=qs.default_contacts(a, model), **options)
+    sim = qs.MuscleSimulation.from_model(model, a, qs.SimulationOptions(**options))
     probe = sim.contacts.barrier
     rng = np.random.default_rng(0)
     rows = []

@@ -24,6 +24,7 @@ import numpy as np
 
 from reference import cli, heldout, io, log_progress
 from reference.energy import Inputs
+from reference.quasistatics import SimulationOptions
 
 ICT = Path(__file__).resolve().parents[1].parent / "shared" / "ict_face" / "ict_face.npz"
 MODELS = ("free", "bounded", "muscle", "muscle_free")  # heldout.heldout_fits's models
@@ -66,8 +67,9 @@ def main(argv=None) -> list:
     log_progress(logging.INFO)
     h = heldout.make_heldout(args.ict, names=tuple(heldout.MOUTH_HELD_OUT),
                              hung_floor=not args.free_floor, floor_muscles=not args.no_floor_muscles,
-                             track_stiffness=args.track_stiffness, skin_stiffness=args.skin_stiffness,
-                             skin_thickness=args.skin_thickness, skin_bending=args.skin_bending)
+                             options=SimulationOptions(track_stiffness=args.track_stiffness,
+                                                       skin_stiffness=args.skin_stiffness,
+                                                       skin_thickness=args.skin_thickness, skin_bending=args.skin_bending))
     print(f"the rig without {', '.join(heldout.MOUTH_HELD_OUT)}: {h.simulation.anatomy.quality()}; "
           f"{time.perf_counter() - t0:.0f} s", flush=True)
     rows = []

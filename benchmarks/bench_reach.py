@@ -35,6 +35,7 @@ from scipy.optimize import lsq_linear
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from reference import cli, experiments, fitting, heldout, ict, io  # noqa: E402
+from reference.quasistatics import SimulationOptions  # noqa: E402
 
 ICT = Path(__file__).resolve().parents[2] / "shared" / "ict_face" / "ict_face.npz"
 
@@ -110,7 +111,8 @@ def main(argv=None) -> list:
         rows.append({"target": "tiny pucker (extra activation)",
                      **reach(setup.muscle, setup.blendshape, target.x, bounds, region)})
     else:
-        h = heldout.make_heldout(args.ict, names=held_out, track_stiffness=args.track_stiffness)
+        options = SimulationOptions(skin_bending=heldout.SKIN_BENDING, track_stiffness=args.track_stiffness)
+        h = heldout.make_heldout(args.ict, names=held_out, options=options)
         for name in names:
             for s in args.strengths:
                 target = heldout.target(args.ict, name, s)

@@ -35,8 +35,8 @@ mouth corners and took 16 Newton steps instead of 6).
     python benchmarks/bench_scale.py --sizes 1.5M --shapes 146 --fd-columns 0   # about 25 minutes, 16.4 GB
     python benchmarks/bench_scale.py --columns 15 --shapes 20   # a quick run on a tiny face
 
-Results go to ``--json`` (default ``bench_scale.json``); ``benchmarks/README.md`` holds the
-latest table.  Peak memory is the process's resident set, sampled every 20 ms.
+Results go to ``--json`` (default ``bench_scale.json``); ``benchmarks/results/scale_*.json`` are
+the committed ones, and ``python benchmarks/report.py`` makes ``docs/results/scale.md`` of them.  Peak memory is the process's resident set, sampled every 20 ms.
 """
 
 from __future__ import annotations
@@ -208,7 +208,7 @@ def measure(columns: int, shapes: int, compare: bool, superlu_max_dofs: int, fd_
     row.update(tets=len(anat.tets), vertices=len(anat.X), skin_vertices=anat.n_skin)
     print(f"  {row['tets']} tets, {row['vertices']} vertices, {shapes} shapes", flush=True)
     with stage(row, "precompute"):
-        sim = qs.MuscleSimulation(anat, rig, collisions=qs.default_contacts(anat, surface), track_weighting=tracks)
+        sim = qs.MuscleSimulation.from_model(surface, anat, qs.SimulationOptions(track_weighting=tracks))
         sim.warm_start(np.zeros(rig.n_shapes), np.zeros(6))  # the harmonic fill's factorisation
     prob = sim.problem
     hessian, energy = Tally(prob.hessian), Tally(prob._safe_energy)
@@ -486,8 +486,8 @@ def main(argv=None):
                   (f"; dX/dp {r['jacobian']:.1f} s against finite differences {r['jacobian_fd']:.0f} s "
                    f"(scaled from {args.fd_columns} columns, largest relative difference "
                    f"{r['jacobian_fd_error']:.1e})" if "jacobian_fd" in r else ""))
-    io.write_atomic(args.json, json.dumps({"machine": machine(), "rows": rows, "growth": growth, "renders": renders},
-                                          indent=1))
+    io.write_atomic(args.json, json.dumps({"machine": machine(), "date": time.strftime("%Y-%m-%d"), "rows": rows,
+                                           "growth": growth, "renders": renders}, indent=1))
     print(f"wrote {args.json}")
     return rows
 
@@ -521,7 +521,7 @@ def machine() -> dict:
     memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 1e9
     return {"cpus": os.cpu_count(), "memory_gb": round(memory, 1),
             "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
-            "processor": platform.processor() or platform.machine()}
+            "machine": platform.machine(), "processor": platform.processor() or platform.machine()}
 
 
 if __name__ == "__main__":

@@ -13,6 +13,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
@@ -24,8 +26,9 @@ RESULTS, PAGES = ROOT / "benchmarks" / "results", ROOT / "docs" / "results"
 def _measured(data: dict, word: str = "Measured") -> str:
     """``Measured DATE on N cores (machine, Python, NumPy)``: a result file's header line."""
     m = data["machine"]
-    return (f"{word} {data['date']} on {m['cpus']} cores ({m['machine']}, Python {m['python']}, "
-            f"NumPy {m['numpy']})")
+    memory = f", {m['memory_gb']:g} GB" if "memory_gb" in m else ""
+    return (f"{word} {data['date']} on {m['cpus']} cores{memory} ({m.get('machine', m.get('processor'))}, "
+            f"Python {m['python']}, NumPy {m['numpy']})")
 
 
 def _header(title: str, pattern: str, command: str, notes: str, also: str = "") -> list[str]:
@@ -219,6 +222,67 @@ def heldout_page(files) -> str:
     return "\n".join(out)
 
 
+def scale_page(files) -> str:
+    """The size ladder to the paper's scale (``bench_scale.py``): every stage's time and the peak
+    memory per size, the growth exponents, and the solvers side by side on each size's Newton
+    matrix."""
+    out = _header("The size ladder to the paper's scale", "scale_*.json",
+                  "python benchmarks/bench_scale.py --sizes ... --json ...",
+                  "The stylised face at each size (`make_face(columns)`, 3 prism layers), a moderate smile "
+                  "(`AU12_L = AU12_R = 0.35`); seconds, and per Newton step for the assembly of the projected "
+                  "stiffness and the factorisation; each size in its own process, so that its peak resident "
+                  "memory is its own.")
+    runs = [json.loads(Path(f).read_text()) for f in files]
+    for f, run in zip(files, runs):
+        out.append(f"`{Path(f).name}`: {_measured(run, 'measured')}.")
+    rows = sorted((r for run in runs for r in run["rows"]), key=lambda r: (r["tets"], r["shapes"]))
+    g = lambda r, key, fmt: format(r[key], fmt) if r.get(key) is not None else "-"  # noqa: E731
+    out += ["", "## Every stage", "",
+            "| tets | K | build | precompute | Newton steps | assembly / step | factorisation / step | solve | "
+            "dX/dp (K + 6 columns) | adjoint | render 1920 x 1080 | dI/dw | a fit iteration | peak memory (GB) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['tets']:,} | {r['shapes']} | {g(r, 'build', '.1f')} | {g(r, 'precompute', '.1f')} | "
+                   f"{g(r, 'newton', 'd')} | {g(r, 'assembly_per_step', '.2f')} | {g(r, 'factor_per_step', '.2f')} | "
+                   f"{g(r, 'solve', '.1f')} | {g(r, 'jacobian', '.1f')} | {g(r, 'adjoint', '.2f')} | "
+                   f"{g(r, 'render', '.2f')} | {g(r, 'render_jacobian', '.2f')} | {g(r, 'fit_iteration', '.1f')} | "
+                   f"{g(r, 'peak_gb', '.1f')} |" + (f" ({r['failed']})" if "failed" in r else ""))
+    exps = {}
+    for shapes in sorted({r["shapes"] for r in rows}):
+        ladder = [r for r in rows if r["shapes"] == shapes]
+        sizes = np.log([r["tets"] for r in ladder])
+        for key in ("solve", "jacobian", "assembly_per_step", "factor_per_step", "peak_gb"):
+            have = [(t, np.log(r[key])) for t, r in zip(sizes, ladder) if r.get(key)]
+            if len({t for t, _ in have}) >= 2:
+                exps.setdefault(shapes, {})[key] = float(np.polyfit(*np.array(have).T, 1)[0])
+    for shapes, e in exps.items():
+        out += ["", f"Growth exponents with {shapes} shapes (time ~ tets^e, a least-squares fit over the sizes): "
+                + ", ".join(f"{k} {v:.2f}" for k, v in e.items()) + "."]
+    backends = sorted({b for r in rows for b in r.get("factor_by", {})})
+    if backends:
+        out += ["", "## The Newton matrix's solvers", "",
+                "The isotropic term's element stiffness (`dP/dF`) by this package's closed form, by JAX's autodiff "
+                "(`jit(vmap(hessian))`, where JAX is installed) and by a per-element Python loop (sampled and scaled); "
+                "a Newton step against its bare factorisation; and the factorisation and a block solve of "
+                "`dX/dp`'s width by each backend of `SPDSolver`.", "",
+                "| tets | dP/dF, ours | by JAX | Python loop | Newton step / its factorisation | "
+                + " | ".join(f"factorisation, {b}" for b in backends) + " | "
+                + " | ".join(f"block solve, {b}" for b in backends) + " |",
+                "|" + "---|" * (5 + 2 * len(backends))]
+        for r in rows:
+            if "factor_by" not in r:
+                continue
+            jax = "-" if r.get("stiffness_jax") is None else f"{r['stiffness_jax']:.2f}"
+            step = (f"{r['assembly_per_step'] + r['factor_per_step']:.2f} / {r['factor_per_step']:.2f}"
+                    if r.get("assembly_per_step") is not None else "-")
+            cells = [_num(r["factor_by"].get(b)) for b in backends] + [_num(r.get("block_solve_by", {}).get(b))
+                                                                       for b in backends]
+            out.append(f"| {r['tets']:,} | {g(r, 'stiffness_elements', '.2f')} | {jax} | {g(r, 'stiffness_loop', '.0f')} | "
+                       f"{step} | " + " | ".join(cells) + " |")
+    out.append("")
+    return "\n".join(out)
+
+
 def pages() -> dict[str, str]:
     """Every page, by file name, from the result files there are."""
     made = {}
@@ -228,6 +292,9 @@ def pages() -> dict[str, str]:
     held = sorted(RESULTS.glob("heldout*.json"))
     if held:
         made["heldout.md"] = heldout_page(held)
+    ladder = sorted(RESULTS.glob("scale_*.json"))
+    if ladder:
+        made["scale.md"] = scale_page(ladder)
     captured = sorted(RESULTS.glob("capture_*.json"))
     if captured:
         made["capture.md"] = capture_page(captured)

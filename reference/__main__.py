@@ -250,10 +250,8 @@ def simulation_pictures(model, out: Path, progress) -> list:
         print("    (no simulated poses for this rig's blendshape names)")
         return []
     progress("simulating expressions: muscle tracks, activations, lip and teeth contact (Eq. 3-6)")
-    contacts = None
-    if {"lip_upper", "lip_lower"} <= set(model.groups):
-        contacts = quasistatics.default_contacts(anat, model)
-    sim = quasistatics.MuscleSimulation(anat, rig, collisions=contacts)
+    sim = quasistatics.MuscleSimulation.from_model(model, anat)  # with the lips' barrier where it names its lips
+    contacts = sim.contacts
     print(f"    {'pose':13s} {'Newton':>6s} {'max |f_U|':>10s} {'time':>7s} {'|x - x_rig|':>11s} "
           f"{'lip gap':>8s}  most active")
     skins, fleshes, acts, titles = [], [], [], []
@@ -359,7 +357,7 @@ def ict_run(args) -> int:
     flesh, simulated expressions and the held-out fit with both models (Sec. 8.2 on a real rig)."""
     import time as _time
 
-    from . import experiments, heldout, jaw, viz
+    from . import experiments, heldout, jaw, quasistatics, viz
     from . import ict as ict_module
 
     path = Path(args.ict) if args.ict else ICT_DEFAULT
@@ -387,8 +385,9 @@ def ict_run(args) -> int:
     print("    " + str(jaw.estimate_jaw(src["neutral"], src["deltas"].astype(float), names)).replace("\n", "\n    "))
     progress("the volumetric flesh (forensic soft-tissue depths, solid lips, TetGen) and the muscles")
     t = _time.perf_counter()
-    h = heldout.make_heldout(path, names=(args.target,), skin_stiffness=args.skin_stiffness,
-                             skin_thickness=args.skin_thickness, skin_bending=args.skin_bending)
+    options = quasistatics.SimulationOptions(skin_stiffness=args.skin_stiffness, skin_thickness=args.skin_thickness,
+                                             skin_bending=args.skin_bending)
+    h = heldout.make_heldout(path, names=(args.target,), options=options)
     anat = h.simulation.anatomy
     print(f"    {anat.quality()}; {len(anat.constrained)} on the bones; {_time.perf_counter() - t:.0f} s")
     skin = f"a thin plate, D = {args.skin_bending:g} kPa cm^3 (reference.bending)" if args.skin_bending > 0 else \

@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .energy import EnergyTerm, Inputs, TermSum
-from .errors import InputError, as_array
+from .errors import as_array
 from .geometry import vertex_dofs
 from .rig import jaw_transform, jaw_transform_derivative
 

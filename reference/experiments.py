@@ -27,7 +27,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import anatomy as anatomy_mod
 from . import builder, face, fitting, quasistatics, render
 from .rig import Rig
 
@@ -61,18 +60,10 @@ class Setup:
 def make_setup(model, anatomy=None) -> Setup:
     """Both faces of a model: its stored anatomy, the one given, or (for a surface-only model)
     one built by :func:`reference.builder.build`."""
-    r = Rig.from_model(model)
-    if anatomy is not None:
-        a = anatomy
-    elif model.has_volume:
-        a = anatomy_mod.Anatomy.from_model(model)
-    else:
-        a = builder.build(model)
-    contacts = None
-    if {"lip_upper", "lip_lower"} <= set(model.groups):
-        contacts = quasistatics.default_contacts(a, model)
-    sim = quasistatics.MuscleSimulation(a, r, collisions=contacts)
-    return Setup(model, sim, face.BlendshapeFace(r), face.MuscleFace(sim, max_iter=100))
+    if anatomy is None and not model.has_volume:
+        anatomy = builder.build(model)
+    sim = quasistatics.MuscleSimulation.from_model(model, anatomy)
+    return Setup(model, sim, face.BlendshapeFace(sim.rig), face.MuscleFace(sim, max_iter=100))
 
 
 @dataclass

@@ -177,16 +177,16 @@ class HeldOut:
 
 
 def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric",
-                 hung_floor: bool = True, floor_muscles: bool = True, **simulation_options) -> HeldOut:
+                 hung_floor: bool = True, floor_muscles: bool = True, options=None) -> HeldOut:
     """The ICT rig built without ``names``, with its anatomy (``"volumetric"`` or ``"prisms"``; the
     volumetric flesh's floor of the mouth carried by both bones unless ``hung_floor`` is False:
     :func:`reference.volumetric.build_volumetric`; with ``floor_muscles`` the two muscles of the
     floor of the mouth, :data:`reference.builder.FLOOR_OF_MOUTH`, join the default 17: README,
     "The jaw line with the jaw open"), the lips' and teeth's barrier
-    (:func:`reference.quasistatics.default_contacts`); ``simulation_options`` go to :class:`reference.quasistatics.MuscleSimulation` (for example
-    ``track_stiffness``, ``skin_stiffness``); ``skin_bending`` is :data:`SKIN_BENDING` unless
-    given (0: the paper's one flesh)."""
-    simulation_options.setdefault("skin_bending", SKIN_BENDING)
+    (:func:`reference.quasistatics.default_contacts`); ``options`` are the simulation's
+    (:class:`reference.quasistatics.SimulationOptions`), by default those with the skin's plate
+    of bending stiffness :data:`SKIN_BENDING` (``skin_bending=0``: the paper's one flesh)."""
+    options = quasistatics.SimulationOptions(skin_bending=SKIN_BENDING) if options is None else options
     model = ict.from_ict(ict_path, hold_out=names)
     muscles = builder.WITH_FLOOR_OF_MOUTH if floor_muscles else None
     if flesh == "volumetric":
@@ -195,9 +195,8 @@ def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric",
         a = builder.build(model, muscles=muscles)
     else:
         raise InputError(f"flesh must be 'volumetric' or 'prisms', got {flesh!r}")
-    rig = Rig.from_model(model)
-    contacts = quasistatics.default_contacts(a, model)
-    sim = quasistatics.MuscleSimulation(a, rig, collisions=contacts, **simulation_options)
+    sim = quasistatics.MuscleSimulation.from_model(model, a, options)
+    rig = sim.rig
     return HeldOut(model, rig, sim, face.BlendshapeFace(rig), face.MuscleFace(sim, max_iter=60), mouth_region(model))
 
 

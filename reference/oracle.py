@@ -564,11 +564,11 @@ def _sheets() -> dict:
 def _contact_cases(model, anat, rig, solve) -> list[Case]:
     """The barrier on sheets and on the tiny face's pressed lips (with the teeth's surfaces), and
     the whole face's solve with contact and its sensitivities."""
-    from .quasistatics import MuscleSimulation, default_contacts
+    from .quasistatics import MuscleSimulation
 
     out = [Case(f"{fn}/sheets", fn, _sheets()) for fn in ("barrier_energy", "barrier_forces", "barrier_hessian")]
-    contacts = default_contacts(anat, model)
-    term = contacts.terms[0]
+    sim = MuscleSimulation.from_model(model, anat)
+    term = sim.contacts.barrier
     n = term.n_flesh
     flesh_patch = term.patch[term.faces[:, 0]]
     lips = term.bone[term.faces[:, 0]] < 0
@@ -576,7 +576,6 @@ def _contact_cases(model, anat, rig, solve) -> list[Case]:
                "obstacle_points": term._obstacle_rest, "obstacle_triangles": term.faces[~lips] - n,
                "obstacle_patch": flesh_patch[~lips], "obstacle_bone": term.bone[n:], "pivot": term.pivot,
                "dhat": term.dhat, "force": term.force, "rest_fraction": term.rest_fraction}
-    sim = MuscleSimulation(anat, rig, collisions=contacts)
     j = np.array([0.02, 0.0, 0.0, 0.0, 0.0, 0.0])
     b = rig.weights(AU24=2.0, AU17=1.0)  # the lips pressed, the jaw open a little
     if "pressed" not in _CONTACT_STATE:  # a solve of fixed inputs: the same X every time, made once

@@ -36,6 +36,7 @@ import scipy.sparse as sp
 from .bending import SkinBending
 from .collisions import Contacts
 from .constitutive import Material
+from .contact import DHAT, FORCE
 from .energy import EnergyTerm, Inputs, sum_derivatives
 from .errors import InputError, NotConvergedError, as_array, as_positive
 from .fvm import FleshTerm, FVMMesh
@@ -45,7 +46,8 @@ from .tracks import Tracks, TrackTerm
 
 log = logging.getLogger(__name__)  # Newton's residuals at DEBUG (reference.log_progress(logging.DEBUG))
 
-__all__ = ["QuasistaticResult", "NotConvergedError", "QuasistaticProblem", "MuscleSimulation", "TRACK_REFERENCE_VOLUME",
+__all__ = ["QuasistaticResult", "NotConvergedError", "QuasistaticProblem", "SimulationOptions", "MuscleSimulation",
+           "TRACK_REFERENCE_VOLUME",
            "default_contacts", "teeth_proxies"]
 
 
@@ -426,43 +428,101 @@ EXACT_HOLD = 0.1
 TRACK_REFERENCE_VOLUME = 0.019
 
 
+@dataclass(frozen=True, kw_only=True)
+class SimulationOptions:
+    """How a simulation is built from an anatomy and a rig: every choice of
+    :class:`MuscleSimulation` in one record, checked once when it is made.
+
+    Attributes
+    ----------
+    material : Material
+        The flesh (Sec. 4).
+    track_stiffness : float or tuple of float (M,)
+        ``K_m`` (kPa cm), one for all muscles or one each.  20 is the value chosen on the ICT
+        rig's development expressions (``benchmarks/bench_reach.py --held-out``).
+    track_weighting : {"vertex", "volume"}
+        ``"vertex"``: every muscle vertex's spring has stiffness ``K_m`` (Eq. 5 as written, for
+        one mesh); ``"volume"``: ``K_m V_i / V_ref``, ``V_i`` the vertex's share of the flesh
+        volume and ``V_ref = TRACK_REFERENCE_VOLUME``, so that the tracks, like the flesh, do not
+        stiffen as the mesh is refined (:mod:`reference.tracks`; the size ladder of
+        ``benchmarks/bench_scale.py`` uses it: with per-vertex springs a smile at 500k tets
+        inverted 80 tets and took 16 Newton steps instead of 6).
+    skin_stiffness, skin_thickness : float
+        A skin layer: the isotropic term of every tet whose centroid lies within ``skin_thickness``
+        cm of the skin (:meth:`reference.anatomy.Anatomy.skin_depth`) is ``skin_stiffness`` times
+        stiffer (:class:`reference.fvm.FVMMesh` ``stiffness``).  The default 1 is the paper's one
+        flesh.  It stays as the measured alternative to the plate below (lesson 11, ``demo
+        --skin-stiffness``): the dermis is much stiffer than the fat under it, and a stiff film
+        on a soft base wrinkles at a wavelength of its own, ``2 pi h (E_f / 3 E_s)^(1/3)`` (Cerda
+        and Mahadevan 2003, Phys. Rev. Lett. 90, 074302), while a uniform compressed solid has no
+        length scale to pick (Biot 1963, Appl. Sci. Res. A 12) and a mesh gives it its own; on
+        the ICT face a layer of 2 mm, 30 times stiffer, lowers the held-out fits' crease
+        (:func:`reference.heldout.crease`) by 2-20% and does not remove it.
+    skin_bending : float
+        ``D`` (kPa cm^3): the skin resists bending as a thin plate (:mod:`reference.bending`, an
+        energy on the skin vertices relative to the rest skin carried by the bones).  The default
+        0 is the paper's model; the held-out fits on the ICT rig use
+        :data:`reference.heldout.SKIN_BENDING`.
+    contacts : bool
+        The lips' and teeth's barrier (:func:`default_contacts`) where the model names its two
+        lips (``groups["lip_upper"]``, ``groups["lip_lower"]``); used by :meth:`MuscleSimulation.from_model`.
+    teeth : {"proxies", "model"}
+        The teeth of the contact (:func:`default_contacts`).
+    dhat, force : float
+        The barrier's activation distance (cm) and the force of one pair at ``dhat / 2``
+        (kPa cm^2) (:class:`reference.contact.BarrierContact`).
+    """
+
+    material: Material = Material()
+    track_stiffness: object = 20.0
+    track_weighting: str = "vertex"
+    skin_stiffness: float = 1.0
+    skin_thickness: float = 0.2
+    skin_bending: float = 0.0
+    contacts: bool = True
+    teeth: str = "proxies"
+    dhat: float = DHAT
+    force: float = FORCE
+
+    def __post_init__(self):
+        if not isinstance(self.material, Material):
+            raise InputError(f"SimulationOptions.material: expected a Material, got {type(self.material).__name__}")
+        k = as_array("SimulationOptions.track_stiffness", self.track_stiffness)
+        if k.ndim > 1 or np.any(k < 0):
+            raise InputError(f"SimulationOptions.track_stiffness: expected K_m >= 0 (one, or one per muscle), got "
+                             f"{self.track_stiffness!r}")
+        if self.track_weighting not in ("vertex", "volume"):
+            raise InputError(f"SimulationOptions.track_weighting: expected 'vertex' or 'volume', got "
+                             f"{self.track_weighting!r}")
+        as_positive("SimulationOptions.skin_stiffness", self.skin_stiffness)
+        as_positive("SimulationOptions.skin_thickness", self.skin_thickness)
+        as_positive("SimulationOptions.skin_bending", self.skin_bending, allow_zero=True)
+        if not isinstance(self.contacts, bool):
+            raise InputError(f"SimulationOptions.contacts: expected True or False, got {self.contacts!r}")
+        if self.teeth not in ("proxies", "model"):
+            raise InputError(f"SimulationOptions.teeth: expected 'proxies' or 'model', got {self.teeth!r}")
+        as_positive("SimulationOptions.dhat", self.dhat)
+        as_positive("SimulationOptions.force", self.force)
+
+
 class MuscleSimulation:
     """The simulated face of the paper: rig controls ``(b, j)`` to flesh positions ``X``.
 
-    ``M = M(b, j)`` and ``a = a(L(C(b, j)))`` come from the muscle blendshapes (Eq. 7-9),
-    ``X_C = X_C(j)`` from the bones, and :meth:`solve` balances Eq. 6.
+    ``M = M(b, j)`` and ``a = a(L(C(b, j)))`` come from the muscle blendshapes (Eq. 7-9, with
+    the smooth activation curve of :mod:`reference.activation`, whose slope the derivatives need
+    to be continuous), ``X_C = X_C(j)`` from the bones, and :meth:`solve` balances Eq. 6.  Build
+    one from a model with :meth:`from_model`.
 
     Parameters
     ----------
     anatomy : reference.anatomy.Anatomy
     rig : reference.rig.Rig
-    material : Material
-    track_stiffness : float or ndarray (M,)
-        ``K_m`` (kPa cm).
-    track_weighting : {"vertex", "volume"}
-        ``"vertex"``: every muscle vertex's spring has stiffness ``K_m`` (Eq. 5 as written, for
-        one mesh); ``"volume"``: ``K_m V_i / V_ref``, ``V_i`` the vertex's share of the flesh
-        volume and ``V_ref = TRACK_REFERENCE_VOLUME`` (so the tracks, like the flesh, do not
-        stiffen as the mesh is refined: :mod:`reference.tracks`).
-    activation_kind : {"smooth", "linear"}
-    collisions : optional contact model (see :class:`QuasistaticProblem`), for example
-        :func:`default_contacts` ``(anatomy, model)`` (lips and teeth)
-    skin_stiffness, skin_thickness : float
-        A skin layer: the isotropic term of every tet whose centroid lies within ``skin_thickness``
-        cm of the skin (:meth:`reference.anatomy.Anatomy.skin_depth`) is ``skin_stiffness`` times
-        stiffer (:class:`reference.fvm.FVMMesh` ``stiffness``).  The default 1 is the paper's one
-        flesh.  Why one might want it: the dermis is much stiffer than the fat under it, and a
-        stiff film on a soft base wrinkles at a wavelength of its own, ``2 pi h (E_f / 3 E_s)^(1/3)``
-        (Cerda and Mahadevan 2003, Phys. Rev. Lett. 90, 074302), while a uniform compressed solid
-        has no length scale to pick (Biot 1963, Appl. Sci. Res. A 12) and a mesh gives it its own.
-        Measured on the ICT face (README, "The real rig"), a layer of 2 mm, 30 times stiffer,
-        lowered the held-out fits' crease (:func:`reference.heldout.crease`) by 2-20% with an
-        error as low or lower; it does not remove it.
-    skin_bending : float
-        ``D`` (kPa cm^3): the skin resists bending as a thin plate (:mod:`reference.bending`,
-        an energy on the skin vertices relative to the rest skin carried by the bones), added to
-        the contact terms (one plate: a plate among the given ``collisions`` is left out).  The
-        default 0 is the paper's model (no such term).
+    options : SimulationOptions, optional
+        The material, the tracks, the skin (its ``contacts``, ``teeth``, ``dhat`` and ``force``
+        are :meth:`from_model`'s: here the contact terms are given as ``collisions``).
+    collisions : reference.energy.EnergyTerm, optional
+        The contact terms, for example :func:`default_contacts` ``(anatomy, model)`` (lips and
+        teeth).  A skin plate among them is replaced by ``options.skin_bending``'s.
 
     Notes
     -----
@@ -473,38 +533,37 @@ class MuscleSimulation:
     a start from another answer may find another one.
     """
 
-    def __init__(self, anatomy, rig, material: Material = Material(), track_stiffness=20.0,
-                 activation_kind: str = "smooth", collisions=None, track_weighting: str = "vertex",
-                 skin_stiffness: float = 1.0, skin_thickness: float = 0.2, skin_bending: float = 0.0):
-        if track_weighting not in ("vertex", "volume"):
-            raise InputError(f"track_weighting: expected 'vertex' or 'volume', got {track_weighting!r}")
-        skin_stiffness = as_positive("skin_stiffness", skin_stiffness)
-        skin_thickness = as_positive("skin_thickness", skin_thickness)
-        skin_bending = as_positive("skin_bending", skin_bending, allow_zero=True)
+    activation_kind = "smooth"
+
+    def __init__(self, anatomy, rig, options: SimulationOptions | None = None, collisions=None):
+        options = SimulationOptions() if options is None else options
+        if not isinstance(options, SimulationOptions):
+            raise InputError(f"options: expected SimulationOptions, got {type(options).__name__} (keywords go "
+                             f"into the record: SimulationOptions(skin_bending=...))")
+        self.options = options
         self.anatomy, self.rig = anatomy, rig
         self.muscles = anatomy.muscle_model(rig)
         stiffness = None
-        if skin_stiffness != 1.0:  # the skin layer's tets (a factor on their isotropic term)
-            stiffness = np.where(anatomy.skin_depth() < skin_thickness, skin_stiffness, 1.0)
-        self.fvm = FVMMesh.from_anatomy(anatomy, material, stiffness)
+        if options.skin_stiffness != 1.0:  # the skin layer's tets (a factor on their isotropic term)
+            stiffness = np.where(anatomy.skin_depth() < options.skin_thickness, options.skin_stiffness, 1.0)
+        self.fvm = FVMMesh.from_anatomy(anatomy, options.material, stiffness)
         if isinstance(collisions, str):
             raise InputError("collisions: expected a contact model, got a string; build the default one with "
                              "default_contacts(anatomy, model)")
-        collisions = self._with_plate(collisions, anatomy, rig, skin_bending)
-        self.skin_bending = skin_bending
-        d = anatomy.muscles
-        weights = None
-        if track_weighting == "volume":  # each spring by its vertex's share of the flesh (reference.tracks)
-            weights = self.fvm.vertex_volumes()[d["muscle_vertices"]] / TRACK_REFERENCE_VOLUME
-        self.tracks = Tracks(d["muscle_vertex_offsets"], d["muscle_vertices"], track_stiffness, len(anatomy.X),
-                             weights)
         if collisions is not None and not isinstance(collisions, EnergyTerm):
             raise InputError(f"collisions: expected a contact term (reference.energy.EnergyTerm, e.g. "
                              f"default_contacts(anatomy, model)), got {type(collisions).__name__}")
+        collisions = self._with_plate(collisions, anatomy, rig, options.skin_bending)
+        self.skin_bending = options.skin_bending
+        d = anatomy.muscles
+        weights = None
+        if options.track_weighting == "volume":  # each spring by its vertex's share of the flesh (reference.tracks)
+            weights = self.fvm.vertex_volumes()[d["muscle_vertices"]] / TRACK_REFERENCE_VOLUME
+        self.tracks = Tracks(d["muscle_vertex_offsets"], d["muscle_vertices"], options.track_stiffness,
+                             len(anatomy.X), weights)
         self.contacts = collisions  # the contact terms (and the skin plate), or None
         terms = [FleshTerm(self.fvm), TrackTerm(self.tracks)] + ([collisions] if collisions is not None else [])
         self.problem = QuasistaticProblem(terms, anatomy.constrained, anatomy.X)
-        self.activation_kind = activation_kind
         self.last = None  # the last converged result and its controls, for warm="last"
         self._last_controls = None
         self._interpolator = None
@@ -525,15 +584,27 @@ class MuscleSimulation:
         return Contacts(*others) if others else None
 
     @classmethod
-    def from_model(cls, model, contacts: bool = True, **kw) -> "MuscleSimulation":
-        """The simulation of a model file with its volumetric part (``reference.io.FaceModel``):
-        its anatomy, its rig and (``contacts``) the default lip and teeth contacts."""
+    def from_model(cls, model, anatomy=None, options: SimulationOptions | None = None) -> "MuscleSimulation":
+        """The simulation of a model (``reference.io.FaceModel``): its rig, the ``anatomy`` built
+        for it (:func:`reference.builder.build`, :func:`reference.volumetric.build_volumetric`)
+        or, by default, the volumetric part stored in the model file, and (``options.contacts``,
+        where the model names both lips) the lips' and teeth's barrier of :func:`default_contacts`.
+        The one way the library, its lessons and its scripts build a simulation."""
         from .anatomy import Anatomy
         from .rig import Rig
 
-        anatomy = Anatomy.from_model(model)
-        return cls(anatomy, Rig.from_model(model), collisions=default_contacts(anatomy, model) if contacts else None,
-                   **kw)
+        options = SimulationOptions() if options is None else options
+        if anatomy is None:
+            if not getattr(model, "has_volume", False):
+                raise InputError("from_model: the model file has no volumetric part; build its anatomy "
+                                 "(reference.builder.build or reference.volumetric.build_volumetric) and pass it")
+            anatomy = Anatomy.from_model(model)
+        groups = getattr(model, "groups", None) or {}
+        contacts = None
+        if options.contacts and {"lip_upper", "lip_lower"} <= set(groups):
+            contacts = default_contacts(anatomy, model, teeth=options.teeth,
+                                        barrier={"dhat": options.dhat, "force": options.force})
+        return cls(anatomy, Rig.from_model(model), options, contacts)
 
     def warm_start(self, b, j) -> np.ndarray:
         """A starting guess that honours both the rig's skin and the bones: the displacement of

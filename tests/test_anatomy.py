@@ -281,4 +281,4 @@ def test_bad_skin_layer_is_named(tiny, kw):
     from reference import quasistatics as qs
     from reference.rig import Rig
     with pytest.raises(ValueError, match=f"{next(iter(kw))}: expected a (finite|real) number"):
-        qs.MuscleSimulation(anatomy.Anatomy.from_model(tiny), Rig.from_model(tiny), **kw)
+        qs.MuscleSimulation(anatomy.Anatomy.from_model(tiny), Rig.from_model(tiny), qs.SimulationOptions(**kw))

@@ -174,8 +174,8 @@ def test_reach_benchmark_builds_the_rig_without_the_set_it_is_given(ict_path, mo
                                    "--track-stiffness", "2"])
     with pytest.raises(Stop):
         _load("bench_reach").main(["--ict", str(ict_path)])
-    assert seen == [(("mouthFrown_L", "mouthPress_R"), {"track_stiffness": 2.0}),
-                    (heldout.MOUTH_HELD_OUT, {"track_stiffness": 20.0})]
+    assert [(names, o["options"].track_stiffness, o["options"].skin_bending) for names, o in seen] == [
+        (("mouthFrown_L", "mouthPress_R"), 2.0, heldout.SKIN_BENDING), (heldout.MOUTH_HELD_OUT, 20.0, heldout.SKIN_BENDING)]
     with pytest.raises(SystemExit) as stop:
         _load("bench_reach").main(["--ict", str(ict_path), "--held-out", "mouthFrown_L", "--targets", "mouthLeft"])
     assert stop.value.code == 2 and "mouthLeft" in capsys.readouterr().err

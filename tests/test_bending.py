@@ -114,7 +114,7 @@ def test_bad_inputs_are_refused(setup):
     with pytest.raises(InputError, match="triangles"):
         cotangent_laplacian(a.X[:V], tri + V)
     with pytest.raises(InputError, match="skin_bending"):
-        qs.MuscleSimulation(a, r, skin_bending=-0.1)
+        qs.MuscleSimulation(a, r, qs.SimulationOptions(skin_bending=-0.1))
     term = SkinBending(a.X[:V], tri, 1.0, len(a.X), r.jaw_weights, r.jaw_pivot)
     with pytest.raises(InputError, match="X: expected shape"):
         term.energy(a.X[:V], Inputs())
@@ -134,7 +134,7 @@ def test_a_plate_smooths_the_simulated_skin(smile):
     bones' motion alone nothing changes (the rest is an equilibrium)."""
     r, a, b, j = smile
     plain = qs.MuscleSimulation(a, r)
-    plate = qs.MuscleSimulation(a, r, skin_bending=0.3)
+    plate = qs.MuscleSimulation(a, r, qs.SimulationOptions(skin_bending=0.3))
     term = plate.contacts.terms[-1]
     assert isinstance(term, SkinBending) and plain.contacts is None
     X0 = plain.solve(b, j).X
@@ -148,15 +148,15 @@ def test_a_plate_smooths_the_simulated_skin(smile):
 def test_a_simulation_has_one_plate_whatever_contacts_it_is_given(smile, tiny):
     r, a, _, _ = smile
     contacts = qs.default_contacts(a, tiny)
-    plated = qs.MuscleSimulation(a, r, collisions=contacts, skin_bending=0.3)
-    again = qs.MuscleSimulation(a, r, collisions=plated.contacts, skin_bending=1.0)
+    plated = qs.MuscleSimulation(a, r, qs.SimulationOptions(skin_bending=0.3), collisions=contacts)
+    again = qs.MuscleSimulation(a, r, qs.SimulationOptions(skin_bending=1.0), collisions=plated.contacts)
     plates = [t for t in again.contacts.terms if isinstance(t, SkinBending)]
     assert len(plates) == 1 and plates[0].D == 1.0 and again.contacts.barrier is contacts.barrier
-    bare = qs.MuscleSimulation(a, r, collisions=plated.contacts, skin_bending=0.0)
+    bare = qs.MuscleSimulation(a, r, qs.SimulationOptions(skin_bending=0.0), collisions=plated.contacts)
     assert not any(isinstance(t, SkinBending) for t in bare.contacts.terms)
     assert len(bare.contacts.terms) == len(contacts.terms)
     assert qs.MuscleSimulation(a, r, collisions=contacts).contacts is contacts  # untouched
-    only = qs.MuscleSimulation(a, r, skin_bending=0.3)
+    only = qs.MuscleSimulation(a, r, qs.SimulationOptions(skin_bending=0.3))
     assert qs.MuscleSimulation(a, r, collisions=only.contacts).contacts is None
 
 
@@ -166,7 +166,7 @@ def test_taylor_order_two_with_the_plate(smile, tiny):
     from reference import sensitivities as sens
 
     r, a, b, j = smile
-    sim = qs.MuscleSimulation(a, r, collisions=qs.default_contacts(a, tiny), skin_bending=0.3)
+    sim = qs.MuscleSimulation(a, r, qs.SimulationOptions(skin_bending=0.3), collisions=qs.default_contacts(a, tiny))
     res = sim.solve(b, j, tol=1e-11)
     plate = sim.contacts.terms[-1]
     assert np.abs(plate.jaw_force_derivative(res.X, j)[sim.problem.free_dofs]).max() > 0.1

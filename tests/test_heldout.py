@@ -225,7 +225,8 @@ def test_the_skin_plate_keeps_the_simulated_skin_as_smooth_as_the_rigs(ict_path,
     sim = held.simulation
     assert sim.skin_bending == heldout.SKIN_BENDING > 0  # the real-rig path's default
     plate = sim.solve(b, j, max_iter=80)
-    one = quasistatics.MuscleSimulation(sim.anatomy, sim.rig, collisions=sim.contacts, skin_bending=0.0)
+    one = quasistatics.MuscleSimulation(sim.anatomy, sim.rig, quasistatics.SimulationOptions(skin_bending=0.0),
+                                        collisions=sim.contacts)
     flesh = one.solve(b, j, max_iter=80)
     c_rig = heldout.crease(rows[0].x, target, tri, mouth)
     c_plate = heldout.crease(plate.X[:len(target)], target, tri, mouth)

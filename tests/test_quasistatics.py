@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 from helpers import regular_tet
 
-from reference import anatomy, fvm, rig
+from reference import anatomy, fvm, io, rig
 from reference import constitutive
+from reference.errors import InputError
 from reference import quasistatics as qs
 from reference.energy import Inputs
 from reference.fvm import FleshTerm
@@ -238,7 +239,7 @@ def test_a_tolerance_below_the_forces_round_off_is_met_at_round_off(sim, tiny):
     # says so instead of failing at a state as converged as the arithmetic allows
     a, r = sim.anatomy, sim.rig
     b, j = r.weights(AU12_L=0.8, AU12_R=0.8, AU26=0.4), np.array([0.08, 0.01, 0.0, 0.0, 0.0, 0.05])
-    stiff = qs.MuscleSimulation(a, r, skin_bending=1e3)
+    stiff = qs.MuscleSimulation(a, r, qs.SimulationOptions(skin_bending=1e3))
     res = stiff.solve(b, j, tol=1e-13, max_iter=40)
     floor = stiff.problem._force_floor
     assert res.converged and "round-off" in res.message and 1e-13 < res.residual <= floor
@@ -289,3 +290,26 @@ def test_a_refused_exact_matrix_is_held_off_until_the_force_falls_tenfold(sim, m
     assert len(held) >= 2 and all(held)  # the refused step's retry and the steps after it: projected
     assert after and not any(after)  # below a tenth of the refused force: exact again
     assert res.converged and np.abs(res.X - plain.X).max() < 1e-7
+
+
+def test_a_simulation_is_built_from_a_model_one_way(tiny):
+    """``from_model`` reads the model's stored anatomy and rig and adds the lips' barrier where
+    the model names its lips; the options record is checked when it is made."""
+    sim = qs.MuscleSimulation.from_model(tiny)
+    assert sim.contacts is not None and sim.contacts.barrier is not None
+    assert sim.options == qs.SimulationOptions() and sim.tracks.stiffness.max() == 20.0
+    bare = qs.MuscleSimulation.from_model(tiny, options=qs.SimulationOptions(contacts=False, track_stiffness=5.0))
+    assert bare.contacts is None and bare.tracks.stiffness.max() == 5.0
+    near = qs.MuscleSimulation.from_model(tiny, options=qs.SimulationOptions(dhat=0.03, force=2.0))
+    assert (near.contacts.barrier.dhat, near.contacts.barrier.force) == (0.03, 2.0)
+    volume = {f.name for f in io.VOLUME_SCHEMA}
+    surface = io.FaceModel({k: v for k, v in tiny.arrays.items() if k not in volume}, source="surface only")
+    assert not surface.has_volume
+    with pytest.raises(InputError, match="no volumetric part"):
+        qs.MuscleSimulation.from_model(surface)
+    with pytest.raises(InputError, match="SimulationOptions"):
+        qs.MuscleSimulation(sim.anatomy, sim.rig, {"skin_bending": 0.3})
+    for bad, field in (({"teeth": "gums"}, "teeth"), ({"dhat": 0.0}, "dhat"), ({"contacts": "yes"}, "contacts"),
+                       ({"track_stiffness": -1.0}, "track_stiffness"), ({"material": 3}, "material")):
+        with pytest.raises(InputError, match=f"SimulationOptions.{field}"):
+            qs.SimulationOptions(**bad)

@@ -176,8 +176,8 @@ def test_dX_dp_in_blocks_is_the_same(state):
 def test_taylor_order_two_with_a_skin_layer(state):
     # the whole chain with a skin layer 10 times stiffer (a factor per tet in the flesh's energy)
     sim, b, j, res, _ = state
-    layered = qs.MuscleSimulation(sim.anatomy, sim.rig, collisions=sim.contacts, skin_stiffness=10.0,
-                                  skin_thickness=0.3)
+    layered = qs.MuscleSimulation(sim.anatomy, sim.rig, qs.SimulationOptions(skin_stiffness=10.0, skin_thickness=0.3),
+                                  collisions=sim.contacts)
     s = layered.fvm.stiffness
     assert 0.1 * len(s) < (s == 10.0).sum() < 0.9 * len(s)  # a layer, not all or nothing
     depth = sim.anatomy.skin_depth()

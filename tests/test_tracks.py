@@ -88,10 +88,10 @@ def test_volume_weighted_tracks_do_not_stiffen_as_the_mesh_is_refined():
         anat = builder.build(surface, layers=2)
         vertices[columns] = len(anat.X)
         for kind in ("vertex", "volume"):
-            sim = qs.MuscleSimulation(anat, Rig.from_model(surface), track_weighting=kind)
+            sim = qs.MuscleSimulation(anat, Rig.from_model(surface), qs.SimulationOptions(track_weighting=kind))
             totals[kind, columns] = sim.tracks.k_point.sum()
     assert vertices[25] > 2 * vertices[15]
     assert totals["vertex", 25] / totals["vertex", 15] > 2.0  # per-vertex springs: the total follows the count
     assert abs(totals["volume", 25] / totals["volume", 15] - 1.0) < 0.15  # by volume: the flesh's own
     with pytest.raises(Exception, match="track_weighting"):
-        qs.MuscleSimulation(anat, Rig.from_model(surface), track_weighting="area")
+        qs.SimulationOptions(track_weighting="area")

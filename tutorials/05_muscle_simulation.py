@@ -94,8 +94,8 @@ assert r3.ok and r4.ok
 # class.
 
 # %%
-contacts = qs.default_contacts(anat, model)
-sim = qs.MuscleSimulation(anat, rig, collisions=contacts)
+sim = qs.MuscleSimulation.from_model(model)  # its anatomy and rig, and the lips' and teeth's barrier
+contacts = sim.contacts
 barrier = contacts.barrier
 q0 = sim.inputs(rig.weights(AU12_L=0.5, AU12_R=0.5), np.zeros(6))
 by_term = {type(t).__name__: t.energy(anat.X, q0) for t in sim.problem.terms}

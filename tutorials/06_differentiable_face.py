@@ -28,17 +28,15 @@ from pathlib import Path
 
 import numpy as np
 
-from reference import anatomy, face, gradcheck, io, log_progress, sensitivities, viz
+from reference import face, gradcheck, io, log_progress, sensitivities, viz
 from reference import quasistatics as qs
-from reference.rig import Rig
 
 SMOKE = os.environ.get("REFERENCE_SMOKE", "0") == "1"
 OUT = Path(os.environ.get("REFERENCE_OUT", "out"))  # (no __file__: this runs as a notebook too)
 checks = gradcheck.LessonChecks()  # the numbers this lesson checks (the tests assert them)
 model = io.load_default("tiny" if SMOKE else "small")
-rig, anat = Rig.from_model(model), anatomy.Anatomy.from_model(model)
-contacts = qs.default_contacts(anat, model)
-sim = qs.MuscleSimulation(anat, rig, collisions=contacts)
+sim = qs.MuscleSimulation.from_model(model)  # its anatomy, its rig, the lips' and teeth's barrier
+rig, anat, contacts = sim.rig, sim.anatomy, sim.contacts
 K = rig.n_shapes
 
 # %% [markdown]

@@ -79,8 +79,8 @@ print(f"{len(anat.tets)} tets, {len(anat.X)} flesh vertices, {len(anat.muscle_na
 
 # %%
 t = time.perf_counter()
-contacts = quasistatics.default_contacts(anat, model)  # the lips' groups and the skin triangles
-sim = quasistatics.MuscleSimulation(anat, rig, collisions=contacts)
+sim = quasistatics.MuscleSimulation.from_model(model, anat)  # with the lips' and teeth's barrier
+contacts = sim.contacts
 print(f"precomputed {rig.n_shapes} blendshapes' Poisson solves in {time.perf_counter() - t:.1f} s")
 label, weights = ("rest", {}) if SMOKE else ("jaw open 0.2, smile (right) 0.5", {"jawOpen": 0.2, "mouthSmile_R": 0.5})
 b, j = ict.controls(model, **weights)
@@ -146,7 +146,8 @@ def solve_against_the_rig(simulation, label):
 
 
 crease = heldout.crease(skin_sim, skin_rig, model.triangles)
-layered = quasistatics.MuscleSimulation(anat, rig, collisions=contacts, skin_stiffness=30.0, skin_thickness=0.2)
+layered = quasistatics.MuscleSimulation.from_model(model, anat, quasistatics.SimulationOptions(skin_stiffness=30.0,
+                                                                                             skin_thickness=0.2))
 print(f"skin layer: {int((layered.fvm.stiffness > 1).sum())} of {len(anat.tets)} tets within 2 mm of the skin, "
       f"30 times stiffer")
 res_l, crease_l, gap_l = solve_against_the_rig(layered, "with the layer")
@@ -172,7 +173,7 @@ assert res_l.converged and (SMOKE or crease_l < crease)  # the layer smooths the
 # $E$ about 1.2 MPa.  Its Hessian is constant, so a Newton step costs what it did.
 
 # %%
-plated = quasistatics.MuscleSimulation(anat, rig, collisions=contacts, skin_bending=heldout.SKIN_BENDING)
+plated = quasistatics.MuscleSimulation.from_model(model, anat, quasistatics.SimulationOptions(skin_bending=heldout.SKIN_BENDING))
 res_p, crease_p, gap_p = solve_against_the_rig(plated, "with the plate")
 checks["skin plate: residual"] = res_p.residual
 checks["crease with the skin plate (mm)"] = 10 * crease_p
@@ -249,8 +250,8 @@ viz.show(path4)
 # %%
 label6, weights6 = ("rest", {}) if SMOKE else ("lips pressed", {"mouthPress_L": 1.0, "mouthPress_R": 1.0})
 b6, j6 = ict.controls(model, **weights6)
-barrier = quasistatics.MuscleSimulation(anat, rig, skin_bending=heldout.SKIN_BENDING,
-                                        collisions=quasistatics.default_contacts(anat, model, teeth="model"))
+barrier = quasistatics.MuscleSimulation.from_model(model, anat, quasistatics.SimulationOptions(
+    skin_bending=heldout.SKIN_BENDING, teeth="model"))
 term = barrier.contacts.barrier
 t = time.perf_counter()
 pressed = barrier.solve(b6, j6, max_iter=60)
