@@ -49,6 +49,7 @@ Shapes: ``x (n,)``, residuals ``r (m,)``, ``J (m, n)`` dense (the fits have tens
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -167,61 +168,31 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
         per iteration), ``rejected`` (trial points whose cost did not decrease or whose model
         evaluation failed), ``failed`` (those whose model evaluation failed).
     """
-    x = np.array(x0, dtype=float)
-    lower = upper = None
-    if bounds is not None:
-        lower, upper = (np.broadcast_to(np.asarray(b, dtype=float), x.shape).copy() for b in bounds)
-        if np.any(lower > upper):
-            raise InputError(f"dogleg: lower bound above upper bound at entries {np.flatnonzero(lower > upper)}")
-        x = np.clip(x, lower, upper)
+    x, box = _bounded_start(np.array(x0, dtype=float), bounds)
     r = np.asarray(fun(x), dtype=float)
     if not np.all(np.isfinite(r)):
         raise InputError("dogleg: the residual at the start is not finite")
-    dom_lo = dom_hi = None
-    if domain is not None:
-        dom_lo, dom_hi = (np.broadcast_to(np.asarray(b, dtype=float), x.shape).copy() for b in domain)
-        outside = np.flatnonzero((x < dom_lo) | (x > dom_hi))
-        if outside.size:
-            raise InputError(f"dogleg: the start lies outside the domain at entries {outside.tolist()}")
-        if bounds is not None:
-            lower, upper = np.maximum(lower, dom_lo), np.minimum(upper, dom_hi)
-            dom_lo = dom_hi = None  # the bounded step keeps to both
-    # the box the projected gradient is taken in: the bounds, else the domain, if any
-    g_lo, g_hi = (lower, upper) if bounds is not None else (dom_lo, dom_hi)
+    _add_domain(box, x, domain)
     J = np.asarray(jac(x), dtype=float)
     if J.shape != (r.size, x.size):
         raise InputError(f"dogleg: the Jacobian has shape {J.shape}, expected {(r.size, x.size)}")
     nfev = njev = 1
-    cost = 0.5 * r @ r
-    g = J.T @ r
+    cost, g = 0.5 * r @ r, J.T @ r
     radius = float(radius) if radius is not None else max(1.0, np.linalg.norm(x))
-    history = [cost]
+    history, rejected, failed = [cost], 0, 0
     status, message = 0, "maximum number of iterations reached"
-    rejected = failed = 0
     if callback is not None:
         callback(x.copy(), cost)
-    k = 0
-    model = None  # the box steps' reduced linear model at x (reduced_model), made when first needed
+    k, model = 0, None  # model: the box steps' reduced linear model at x (reduced_model), made when first needed
     try:
         for k in range(1, max_iter + 1):
-            if np.abs(projected_gradient(g, x, g_lo, g_hi)).max(initial=0.0) <= gtol:
+            if np.abs(projected_gradient(g, x, box.g_lo, box.g_hi)).max(initial=0.0) <= gtol:
                 status, message = 1, "gradient below gtol"
                 break
             if 2 * cost <= ftol:
                 status, message = 3, "residual below ftol"
                 break
-            if bounds is None:
-                h, kind = dogleg_step(J, r, g, radius)
-                h_norm = np.linalg.norm(h)
-                if dom_lo is not None and np.any((x + h < dom_lo) | (x + h > dom_hi)):
-                    model = model or reduced_model(J, r)
-                    h, kind = box_step(*model, x, dom_lo, dom_hi, radius)
-                    kind = "domain " + kind
-                    h_norm = np.abs(h).max(initial=0.0)
-            else:
-                model = model or reduced_model(J, r)
-                h, kind = box_step(*model, x, lower, upper, radius)
-                h_norm = np.abs(h).max(initial=0.0)
+            h, kind, h_norm, model = _trial_step(J, r, g, x, radius, box, model)
             if h_norm <= xtol * (np.linalg.norm(x) + xtol):
                 status, message = 2, "step below xtol"
                 break
@@ -230,38 +201,23 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
             if predicted <= ftol_rel * cost:
                 status, message = 4, "predicted reduction below ftol_rel * cost"
                 break
-            if bounds is not None:
-                x_new = np.clip(x + h, lower, upper)
-            elif dom_lo is not None:
-                x_new = np.clip(x + h, dom_lo, dom_hi)
-            else:
-                x_new = x + h
+            x_new = box.clip(x + h)
             nfev += 1
-            try:
-                r_new = np.asarray(fun(x_new), dtype=float)
-                cost_new = 0.5 * r_new @ r_new if np.all(np.isfinite(r_new)) else np.inf
-            except reject as err:
-                r_new, cost_new = None, np.inf
-                failed += 1
-                log.info(f"dogleg {k:3d}: the model failed at the trial point: {err}; step rejected")
-            rho = (cost - cost_new) / predicted
-            reduction = cost - cost_new
+            r_new, cost_new, broke = _evaluate(fun, x_new, reject, k)
+            failed += broke
+            rho, reduction = (cost - cost_new) / predicted, cost - cost_new
             if rho > 0:
                 x, r, cost = x_new, r_new, cost_new
-                J = np.asarray(jac(x), dtype=float)
-                model = None
+                J, model = np.asarray(jac(x), dtype=float), None
                 njev += 1
                 g = J.T @ r
                 if callback is not None:
                     callback(x.copy(), cost)
             else:
                 rejected += 1
-            if rho > 0.75:
-                radius = max(radius, 3 * h_norm)
-            elif rho < 0.25:
-                radius = 0.5 * min(radius, h_norm)
+            radius = _new_radius(radius, rho, h_norm)
             history.append(cost)
-            pg = np.abs(projected_gradient(g, x, g_lo, g_hi)).max()
+            pg = np.abs(projected_gradient(g, x, box.g_lo, box.g_hi)).max()
             log.info(f"dogleg {k:3d}: cost {cost:.6e}  |g| {pg:.1e}  step {h_norm:.1e} ({kind})"
                      f"  radius {radius:.1e}  {'taken' if rho > 0 else 'rejected'}")
             if rho > 0 and reduction <= ftol_rel * cost:
@@ -275,6 +231,102 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
     return OptimizeResult(x=x, fun=r, cost=cost, jac=J, grad=g, nit=k, nfev=nfev, njev=njev,
                           status=status, message=message, success=status > 0, history=np.array(history),
                           rejected=rejected, failed=failed)
+
+
+@dataclass
+class _Box:
+    """The boxes of a :func:`dogleg` run: ``lower``/``upper`` the bounds (intersected with the
+    domain), ``dom_lo``/``dom_hi`` the domain where there are no bounds, and ``g_lo``/``g_hi`` the
+    box the projected gradient is taken in (the bounds, else the domain); None where absent."""
+
+    lower: np.ndarray = None
+    upper: np.ndarray = None
+    dom_lo: np.ndarray = None
+    dom_hi: np.ndarray = None
+
+    @property
+    def g_lo(self):
+        return self.lower if self.lower is not None else self.dom_lo
+
+    @property
+    def g_hi(self):
+        return self.upper if self.upper is not None else self.dom_hi
+
+    def clip(self, x):
+        """A trial point kept in the bounds, else in the domain."""
+        if self.lower is not None:
+            return np.clip(x, self.lower, self.upper)
+        if self.dom_lo is not None:
+            return np.clip(x, self.dom_lo, self.dom_hi)
+        return x
+
+
+def _shaped(pair, x) -> list:
+    return [np.broadcast_to(np.asarray(b, dtype=float), x.shape).copy() for b in pair]
+
+
+def _bounded_start(x, bounds) -> tuple[np.ndarray, _Box]:
+    """The start clipped into the bounds (checked to be in order), and the run's boxes so far."""
+    box = _Box()
+    if bounds is not None:
+        box.lower, box.upper = _shaped(bounds, x)
+        if np.any(box.lower > box.upper):
+            raise InputError(f"dogleg: lower bound above upper bound at entries {np.flatnonzero(box.lower > box.upper)}")
+        x = np.clip(x, box.lower, box.upper)
+    return x, box
+
+
+def _add_domain(box: _Box, x, domain) -> None:
+    """The domain into the run's boxes: intersected with the bounds where there are some, kept
+    apart otherwise; a start outside it is refused (after ``fun`` has judged it first)."""
+    if domain is None:
+        return
+    lo, hi = _shaped(domain, x)
+    outside = np.flatnonzero((x < lo) | (x > hi))
+    if outside.size:
+        raise InputError(f"dogleg: the start lies outside the domain at entries {outside.tolist()}")
+    if box.lower is not None:  # the bounded step keeps to both
+        box.lower, box.upper = np.maximum(box.lower, lo), np.minimum(box.upper, hi)
+    else:
+        box.dom_lo, box.dom_hi = lo, hi
+
+
+def _trial_step(J, r, g, x, radius, box: _Box, model):
+    """The step of one iteration, its kind, its length in the trust region's norm, and the reduced
+    model (made here when a box step first needs it): :func:`box_step` within bounds; otherwise
+    :func:`dogleg_step`, replaced by a box step over the domain where it would leave it."""
+    if box.lower is not None:
+        model = model or reduced_model(J, r)
+        h, kind = box_step(*model, x, box.lower, box.upper, radius)
+        return h, kind, np.abs(h).max(initial=0.0), model
+    h, kind = dogleg_step(J, r, g, radius)
+    if box.dom_lo is not None and np.any((x + h < box.dom_lo) | (x + h > box.dom_hi)):
+        model = model or reduced_model(J, r)
+        h, kind = box_step(*model, x, box.dom_lo, box.dom_hi, radius)
+        return h, "domain " + kind, np.abs(h).max(initial=0.0), model
+    return h, kind, np.linalg.norm(h), model
+
+
+def _evaluate(fun, x, reject, k) -> tuple:
+    """``(r, cost, failed)`` at a trial point: the cost is ``inf`` where the residual is not finite,
+    and where ``fun`` raises one of ``reject`` (``r`` None, ``failed`` 1)."""
+    try:
+        r = np.asarray(fun(x), dtype=float)
+    except reject as err:
+        log.info(f"dogleg {k:3d}: the model failed at the trial point: {err}; step rejected")
+        return None, np.inf, 1
+    return r, (0.5 * r @ r if np.all(np.isfinite(r)) else np.inf), 0
+
+
+def _new_radius(radius: float, rho: float, h_norm: float) -> float:
+    """The trust radius after a step of length ``h_norm`` whose actual reduction was ``rho`` times
+    the predicted one: tripled past the step on a good fit (``rho > 0.75``), halved below it on a
+    poor one (``rho < 0.25``)."""
+    if rho > 0.75:
+        return max(radius, 3 * h_norm)
+    if rho < 0.25:
+        return 0.5 * min(radius, h_norm)
+    return radius
 
 
 def minimize_bounded(fun_and_grad: Callable, x0, lower, upper, algorithm: str = "LD_LBFGS",
