@@ -1,6 +1,6 @@
 """What more controls could add to a fit of the simulated face: the linearised bounded least squares.
 
-The held-out muscle fits (README, "The real rig") end close to the bounded rig's error on the
+The held-out muscle fits (docs/real_rig.md and docs/results/heldout.md) end close to the bounded rig's error on the
 targets that the bounded rig cannot reach.  Is that the optimiser, or the model?  At the bounded
 rig fit's controls ``w`` this script solves the simulated face once and takes, at that state, the
 skin's error ``r = E X(w) - target`` and its Jacobians with respect to the controls,

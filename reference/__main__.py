@@ -239,7 +239,6 @@ SIMULATED = (  # poses the demo simulates, by the names each rig uses
 
 def simulation_pictures(model, out: Path, progress) -> list:
     """Simulate expressions (Eq. 6) and show the faces and the muscles coloured by activation."""
-    import time as _time
 
     from . import anatomy, quasistatics, viz
 
@@ -257,7 +256,7 @@ def simulation_pictures(model, out: Path, progress) -> list:
     skins, fleshes, acts, titles = [], [], [], []
     for name, (w, jaw) in _bar(table.items(), "simulating", "pose"):
         b, j = rig.weights(**w), np.array([jaw, 0, 0, 0, 0, 0])
-        t = _time.perf_counter()
+        t = time.perf_counter()
         res = sim.solve(b, j, max_iter=100)
         a = sim.muscles.activations(b, j)
         gap_mm = "-"
@@ -266,7 +265,7 @@ def simulation_pictures(model, out: Path, progress) -> list:
             gap_mm = f"{10 * d:.2f}mm" if np.isfinite(d) else f">{10 * contacts.barrier.dhat:.1f}mm"
         gap = np.abs(res.X[:anat.n_skin] - rig.evaluate(b, j)).max()
         top = np.argsort(-a)[:2]
-        _write(f"    {name:13s} {res.iterations:6d} {res.residual:10.1e} {_time.perf_counter() - t:6.1f}s {gap:9.3f}cm "
+        _write(f"    {name:13s} {res.iterations:6d} {res.residual:10.1e} {time.perf_counter() - t:6.1f}s {gap:9.3f}cm "
                f"{gap_mm:>8s}  " + ", ".join(f"{sim.muscles.names[k]} {a[k]:.2f}" for k in top))
         skins.append(res.X[:anat.n_skin])
         fleshes.append(res.X)
@@ -284,7 +283,7 @@ def simulation_pictures(model, out: Path, progress) -> list:
 
 def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
     """The paper's two comparisons (Sec. 8) on the model ``name``: fits, pictures, summary lines."""
-    from . import experiments, viz
+    from . import experiments
 
     model = _load(name)
     setup = experiments.make_setup(model)
@@ -292,13 +291,19 @@ def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
     pucker = experiments.pucker_experiment(setup)
     progress(f"image experiment on the {name} face: light/albedo, curves, shading (Eq. 14-16, Fig. 9)")
     image = experiments.image_experiment(setup)
-    tri = model.triangles
-    fits = pucker.fits
-    target = pucker.target.x
+    paths = _pucker_pictures(setup, pucker, out) + _image_pictures(setup, image, out)
+    return paths, pucker.lines[-4:] + image.lines[-5:]
+
+
+def _pucker_pictures(setup, pucker, out: Path) -> list:
+    """The pucker fits beside the target with each one's distance to it below, on one scale; the
+    distances alone; the controls each model used; the muscle fit's activations."""
+    from . import experiments, viz
+
+    model, tri, fits, target = setup.model, setup.model.triangles, pucker.fits, pucker.target.x
     named = experiments.pucker_titles(pucker)
     errors = [np.linalg.norm(fits[k].x - target, axis=1) * 10 for k in ("blendshape", "muscle")]
     top = max(e.max() for e in errors)
-    # the fits above, each one's distance to the target below it, on one scale
     paths = [viz.render_faces(out / "fit_pucker.png", [target, fits["blendshape"].x, fits["muscle"].x,
                                                        None, fits["blendshape"].x, fits["muscle"].x], tri,
                               model.albedo, scalars=[None, None, None, None] + errors, cmap="magma", clim=(0, top),
@@ -321,6 +326,15 @@ def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
     paths.append(viz.render_anatomy(out / "fit_pucker_muscles.png", [pucker.muscle_flesh[:anat.n_skin]], tri,
                                     [pucker.muscle_flesh], anat.tets, anat.muscle_tet_lists(), anat.muscle_names,
                                     titles=[named["muscle"]], view="front", activations=[pucker.activations]))
+    return paths
+
+
+def _image_pictures(setup, image, out: Path) -> list:
+    """The image fits: the target, each model's curve and shading fits and their differences to
+    the target image (one scale); then each shading fit's 3D distance to the truth."""
+    from . import experiments, viz
+
+    model, tri = setup.model, setup.model.triangles
     shots = {k: image.fits[k, "shading"].report["rendering"].image for k in ("blendshape", "muscle")}
     curves = {k: image.fits[k, "curves"] for k in ("blendshape", "muscle")}
     light, albedo = image.light["gamma"], image.light["albedo"]
@@ -329,15 +343,15 @@ def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
     differences = {k: np.abs(shots[k] - image.target_image).mean(axis=2) for k in shots}
     scale = (0.0, max(float(np.percentile(d, 99.5)) for d in differences.values()))
     it = experiments.image_titles(image)
-    paths.append(viz.image_grid(out / "fit_image.png",
-                                [image.target_image, curve_shots["blendshape"], shots["blendshape"],
-                                 differences["blendshape"], image.light["rendering"].image, curve_shots["muscle"],
-                                 shots["muscle"], differences["muscle"]],
-                                ["target image", it["blendshape", "curves"], it["blendshape", "shading"],
-                                 "blendshape shading: image difference", "neutral, fitted light/albedo (Eq. 14)",
-                                 it["muscle", "curves"], it["muscle", "shading"], "muscle shading: image difference"],
-                                columns=4, limits=[None, None, None, scale] * 2, sequential="magma",
-                                bar_titles=[None, None, None, "|fit - target|, mean over RGB (0..1)"] * 2))
+    paths = [viz.image_grid(out / "fit_image.png",
+                            [image.target_image, curve_shots["blendshape"], shots["blendshape"],
+                             differences["blendshape"], image.light["rendering"].image, curve_shots["muscle"],
+                             shots["muscle"], differences["muscle"]],
+                            ["target image", it["blendshape", "curves"], it["blendshape", "shading"],
+                             "blendshape shading: image difference", "neutral, fitted light/albedo (Eq. 14)",
+                             it["muscle", "curves"], it["muscle", "shading"], "muscle shading: image difference"],
+                            columns=4, limits=[None, None, None, scale] * 2, sequential="magma",
+                            bar_titles=[None, None, None, "|fit - target|, mean over RGB (0..1)"] * 2)]
     # the renders look alike at this size: the 3D error of each shape from one image says more
     # (the expression without the head pose, which one image cannot pin down in depth)
     truth = image.target.X[:setup.anatomy.n_skin]
@@ -349,88 +363,117 @@ def experiment_pictures(name: str, out: Path, progress) -> tuple[list, list]:
                                   titles=[it[k, "shading"] for k in faces],
                                   scalar_title="fit from one image: distance to the truth (mm)",
                                   mouth=viz.mouth_loop(model)))
-    return paths, pucker.lines[-4:] + image.lines[-5:]
+    return paths
 
 
 def ict_run(args) -> int:
     """The real rig: the ICT face with a held-out expression, its estimated jaw, the volumetric
     flesh, simulated expressions and the held-out fit with both models (Sec. 8.2 on a real rig)."""
-    import time as _time
+    from . import heldout, jaw, quasistatics
 
-    from . import experiments, heldout, jaw, quasistatics, viz
-    from . import ict as ict_module
-
-    path = Path(args.ict) if args.ict else ICT_DEFAULT
-    if not path.is_file():
-        print(f"error: the ICT face rig is not at {path}; pass --ict PATH (ict_face.npz, or make one from "
-              "ICT-FaceKit's OBJ folder with reference.ict.convert_facekit)", file=sys.stderr)
+    path, src, refusal = _ict_arguments(args)
+    if refusal:
+        print(f"error: {refusal}", file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    src = ict_module.load_source(path)
     names = [str(n) for n in src["expression_names"]]
-    if args.target not in names:
-        print(f"error: --target {args.target!r} is not an ICT expression; choose one of {', '.join(names)}",
-              file=sys.stderr)
-        return 2
-    try:  # checked before the flesh is built (20 s), by the rule the simulation applies
-        for flag, v in (("--skin-stiffness", args.skin_stiffness), ("--skin-thickness", args.skin_thickness)):
-            as_positive(flag, v)
-        as_positive("--skin-bending", args.skin_bending, allow_zero=True)
-    except InputError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
     progress = _Progress(5)
     progress(f"the ICT rig without {args.target}: the jaw joint estimated from its jaw shapes")
     print("    " + str(jaw.estimate_jaw(src["neutral"], src["deltas"].astype(float), names)).replace("\n", "\n    "))
     progress("the volumetric flesh (forensic soft-tissue depths, solid lips, TetGen) and the muscles")
-    t = _time.perf_counter()
+    t = time.perf_counter()
     options = quasistatics.SimulationOptions(skin_stiffness=args.skin_stiffness, skin_thickness=args.skin_thickness,
                                              skin_bending=args.skin_bending)
     h = heldout.make_heldout(path, names=(args.target,), options=options)
     anat = h.simulation.anatomy
-    print(f"    {anat.quality()}; {len(anat.constrained)} on the bones; {_time.perf_counter() - t:.0f} s")
+    print(f"    {anat.quality()}; {len(anat.constrained)} on the bones; {time.perf_counter() - t:.0f} s")
     skin = f"a thin plate, D = {args.skin_bending:g} kPa cm^3 (reference.bending)" if args.skin_bending > 0 else \
         "one flesh (the paper)"
     print(f"    the skin: {skin}")
     progress("simulating two expressions of the rig (Eq. 6)")
-    skins, fleshes, acts, titles = [], [], [], []
-    for label, weights in _bar((("smile (right) 0.5", {"mouthSmile_R": 0.5}), ("jaw open 0.3", {"jawOpen": 0.3})),
-                               "simulating", "expression"):
-        b, j = ict_module.controls(h.model, **weights)
-        t = _time.perf_counter()
-        res = h.simulation.solve(b, j, raise_on_failure=False, max_iter=60)
-        _write(f"    {label:18s} converged {res.converged} in {res.iterations} Newton steps, "
-               f"{_time.perf_counter() - t:.0f} s, {res.inverted} tets inverted at the answer")
-        skins.append(res.X[:anat.n_skin])
-        fleshes.append(res.X)
-        acts.append(h.simulation.muscles.activations(b, j))
-        titles.append(label)
-    paths = [viz.render_anatomy(out / "ict_simulated.png", skins, h.model.triangles, fleshes, anat.tets,
-                                anat.muscle_tet_lists(), anat.muscle_names, titles=titles, view="front",
-                                activations=acts)]
+    paths = [_ict_simulated(h, out)]
     progress(f"fitting the held-out {args.target} at {args.strength:g} with both models (Eq. 12-13)")
     rows, _ = heldout.heldout_fits(path, names=(args.target,), strengths=(args.strength,), setup=h,
                                    muscle_max_iter=args.iterations)
     progress("pictures of the fits")
-    target = heldout.target(path, args.target, args.strength)
+    paths += _ict_fit_pictures(h, rows, heldout.target(path, args.target, args.strength), args, out)
+    print("held-out fits (errors in mm; lip volume against the target's):")
+    print(heldout.format_table(rows))
+    print("wrote:")
+    for p in paths:
+        print(f"    {p}")
+    return 0
+
+
+def _ict_arguments(args):
+    """``(path, source arrays, refusal)`` of the ICT run: the rig's file, its expressions, and a
+    one-line refusal (or None) for a missing file, an unknown target or a bad skin flag, checked
+    before the flesh is built (20 s), by the rules the simulation applies."""
+    from . import ict as ict_module
+
+    path = Path(args.ict) if args.ict else ICT_DEFAULT
+    if not path.is_file():
+        return path, None, (f"the ICT face rig is not at {path}; pass --ict PATH (ict_face.npz, or make one from "
+                            "ICT-FaceKit's OBJ folder with reference.ict.convert_facekit)")
+    src = ict_module.load_source(path)
+    names = [str(n) for n in src["expression_names"]]
+    if args.target not in names:
+        return path, src, f"--target {args.target!r} is not an ICT expression; choose one of {', '.join(names)}"
+    try:
+        for flag, v in (("--skin-stiffness", args.skin_stiffness), ("--skin-thickness", args.skin_thickness)):
+            as_positive(flag, v)
+        as_positive("--skin-bending", args.skin_bending, allow_zero=True)
+    except InputError as err:
+        return path, src, str(err)
+    return path, src, None
+
+
+def _ict_simulated(h, out: Path) -> Path:
+    """Two of the rig's expressions simulated (a half smile, the jaw open), drawn with their
+    muscles' activations: ``ict_simulated.png``."""
+    from . import ict as ict_module
+    from . import viz
+
+    anat = h.simulation.anatomy
+    skins, fleshes, acts, titles = [], [], [], []
+    for label, weights in _bar((("smile (right) 0.5", {"mouthSmile_R": 0.5}), ("jaw open 0.3", {"jawOpen": 0.3})),
+                               "simulating", "expression"):
+        b, j = ict_module.controls(h.model, **weights)
+        t = time.perf_counter()
+        res = h.simulation.solve(b, j, raise_on_failure=False, max_iter=60)
+        _write(f"    {label:18s} converged {res.converged} in {res.iterations} Newton steps, "
+               f"{time.perf_counter() - t:.0f} s, {res.inverted} tets inverted at the answer")
+        skins.append(res.X[:anat.n_skin])
+        fleshes.append(res.X)
+        acts.append(h.simulation.muscles.activations(b, j))
+        titles.append(label)
+    return viz.render_anatomy(out / "ict_simulated.png", skins, h.model.triangles, fleshes, anat.tets,
+                              anat.muscle_tet_lists(), anat.muscle_names, titles=titles, view="front",
+                              activations=acts)
+
+
+def _ict_fit_pictures(h, rows, target, args, out: Path) -> list:
+    """The held-out fits beside the target with their errors (a close-up of the mouth region they
+    are judged on, one scale), the errors alone, and the muscle fit's activations."""
+    from . import experiments, viz
+
+    anat, tri = h.simulation.anatomy, h.model.triangles
     label = {"free": "blendshapes, free", "bounded": "blendshapes, 0..1", "muscle": "muscle model, 0..1",
              "muscle_free": "muscle model, free"}
     named = experiments.heldout_titles(rows, label)
     fitted = [r for r in rows if not r.message]
-    tri = h.model.triangles
-    # a close-up of the mouth region the fits are judged on: the fits above, their errors below
     errors = [10 * np.linalg.norm(r.x - target, axis=1) for r in fitted]
     top = max(np.percentile(e, 99.5) for e in errors)  # the few worst vertices past it: the bar's triangle
     shown = [r.x for r in fitted]
-    paths.append(viz.render_faces(out / "ict_fit.png", [target] + shown + [None] + shown, tri,
-                                  scalars=[None] * (len(fitted) + 2) + errors, cmap="magma", clim=(0, top),
-                                  scalar_title="distance to the target (mm)", columns=len(fitted) + 1,
-                                  titles=[f"target: {args.target} {args.strength:g}\n(held out of the rig)"]
-                                  + [named[r.model] for r in fitted] + [None]
-                                  + [f"{label[r.model]}: error" for r in fitted],
-                                  frame=h.mouth, margin=0.1, mouth=viz.mouth_loop(h.model)))
-    paths.append(viz.render_faces(out / "ict_fit_error.png", [r.x for r in fitted], tri, scalars=errors, cmap="magma",
+    paths = [viz.render_faces(out / "ict_fit.png", [target] + shown + [None] + shown, tri,
+                              scalars=[None] * (len(fitted) + 2) + errors, cmap="magma", clim=(0, top),
+                              scalar_title="distance to the target (mm)", columns=len(fitted) + 1,
+                              titles=[f"target: {args.target} {args.strength:g}\n(held out of the rig)"]
+                              + [named[r.model] for r in fitted] + [None]
+                              + [f"{label[r.model]}: error" for r in fitted],
+                              frame=h.mouth, margin=0.1, mouth=viz.mouth_loop(h.model))]
+    paths.append(viz.render_faces(out / "ict_fit_error.png", shown, tri, scalars=errors, cmap="magma",
                                   clim=(0, top), titles=[named[r.model] for r in fitted], frame=h.mouth, margin=0.1,
                                   scalar_title="distance to the target (mm)", mouth=viz.mouth_loop(h.model)))
     muscle = next(r for r in rows if r.model == "muscle")
@@ -438,12 +481,7 @@ def ict_run(args) -> int:
                                     anat.muscle_tet_lists(), anat.muscle_names,
                                     titles=[named["muscle"].replace("\n", ": activations\n", 1)],
                                     view="front", activations=[muscle.activations]))
-    print("held-out fits (errors in mm; lip volume against the target's):")
-    print(heldout.format_table(rows))
-    print("wrote:")
-    for p in paths:
-        print(f"    {p}")
-    return 0
+    return paths
 
 
 def demo(args) -> int:

@@ -149,6 +149,25 @@ def _run(fun, jac, p0, method, bounds, fun_and_grad, options, face=None):
     raise InputError(f"unknown method {method!r}: use 'dogleg' or 'nlopt'")
 
 
+def prior_block(n_w: int, n_columns: int, root: float) -> np.ndarray:
+    """The Jacobian rows ``root * [I 0]`` (n_w, n_columns) of a prior ``root * (w - w_0)`` on the
+    first ``n_w`` parameters (the weights), zero on the rest (the rigid motion): the regulariser
+    of Eq. 12, 15 and 16 alike."""
+    block = np.zeros((n_w, n_columns))
+    block[:, :n_w] = root * np.eye(n_w)
+    return block
+
+
+def least_squares_gradient(fun, jac):
+    """``p -> (1/2 |r|^2, J^T r)`` of a residual ``fun`` and its Jacobian ``jac``: what the bounded
+    gradient method (:func:`reference.optimize.minimize_bounded`) asks of a least-squares fit."""
+    def fun_and_grad(p):
+        r = fun(p)
+        return 0.5 * r @ r, jac(p).T @ r
+
+    return fun_and_grad
+
+
 def temporal_residual(p, n_w: int, w_previous, lam: float) -> tuple[np.ndarray, np.ndarray]:
     """The temporal rows ``r_t = sqrt(lam) (w - w_prev)`` of a frame's fit and their Jacobian
     ``(n_w, len(p))`` with respect to ``p = (w, theta, t)``: ``sqrt(lam)`` on the controls'
@@ -203,9 +222,7 @@ def geometry_objective(face, target, lam: float, vertices, fixed=None):
     def jac(p):
         _, J = _posed(face, full(p))
         J = J[rows] if fixed is None else J[rows, :n_w]
-        reg = np.zeros((n_w, J.shape[1]))
-        reg[:, :n_w] = root * np.eye(n_w)
-        return np.vstack([J, reg])
+        return np.vstack([J, prior_block(n_w, J.shape[1], root)])
 
     def fun_and_grad(p):
         q = full(p)
@@ -401,18 +418,12 @@ def curves_objective(face, camera: render.Camera, curves: dict, drawn: dict, lam
     def jac(p):
         x, dx_dp = _posed(face, p)
         _, J = curve_residuals(camera, x, curves, drawn, dx_dp)
-        reg = np.zeros((n_w, J.shape[1]))
-        reg[:, :n_w] = root * np.eye(n_w)
-        blocks = [J, reg]
+        blocks = [J, prior_block(n_w, J.shape[1], root)]
         if temporal is not None:
             blocks.append(temporal_residual(p, n_w, *temporal)[1])
         return np.vstack(blocks)
 
-    def fun_and_grad(p):
-        r = fun(p)
-        return 0.5 * r @ r, jac(p).T @ r
-
-    return fun, jac, fun_and_grad
+    return fun, jac, least_squares_gradient(fun, jac)
 
 
 def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=None, lam: float = 1.0,
@@ -492,18 +503,12 @@ def shading_objective(face, renderer: render.Renderer, image, albedo, gamma, w_p
         blocks = [pyramid.stack_columns(pyramid.apply_columns(dI))]
         if use_curves:
             blocks.append(np.sqrt(lam_curves) * curve_residuals(renderer.camera, x, curves, drawn, dx_dp)[1])
-        reg = np.zeros((n_w, len(p)))
-        reg[:, :n_w] = np.sqrt(lam_prior) * np.eye(n_w)
-        blocks.append(reg)
+        blocks.append(prior_block(n_w, len(p), np.sqrt(lam_prior)))
         if temporal is not None:
             blocks.append(temporal_residual(p, n_w, *temporal)[1])
         return np.vstack(blocks)
 
-    def fun_and_grad(p):
-        r = fun(p)
-        return 0.5 * r @ r, jac(p).T @ r
-
-    return fun, jac, fun_and_grad, shot
+    return fun, jac, least_squares_gradient(fun, jac), shot
 
 
 def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Pose, curves: dict | None = None,

@@ -8,9 +8,9 @@ Three tools:
 * :func:`check_jacobian`: compares an analytic Jacobian (or its products with a few directions)
   with central differences over a sweep of steps and keeps the best, so that neither an unlucky
   step nor round-off decides the verdict.  The arrays are compared by the rule
-  ``max |a - b| <= tol * max(max |a|, max |b|)``: relative to their scale, whatever it is (an
-  earlier rule, ``|a - b| <= tol max(|a|, |b|, 1)`` entrywise, was absolute below 1 and so
-  looser than it read on small quantities).
+  ``max |a - b| <= tol * max(max |a|, max |b|)``: relative to their scale, whatever it is (a
+  floor of 1 in the denominator would make the test absolute below 1, and looser than it reads
+  on small quantities).
 * :func:`taylor_test`: the remainder ``r(eps) = |f(x + eps dx) - f(x) - eps J dx|`` shrinks as
   ``eps^2`` exactly when ``J`` is the derivative; the observed order is the fitted slope of
   ``log r`` against ``log eps`` (after pyadjoint's ``taylor_to_dict``).  A wrong ``J`` leaves a

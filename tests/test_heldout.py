@@ -187,8 +187,8 @@ def test_full_smile_solves_from_the_rig_warm_start(ict_path, held):
 
 @pytest.mark.slow
 def test_the_floor_of_the_mouth_carries_the_skin_under_the_chin_with_the_jaw(ict_path, held):
-    # at the rig's own jawOpen 0.5 (README, "The volumetric flesh" and "The jaw line with the jaw
-    # open"; the band of jaw weight 0.1-0.9 3.20 mm from the rig with the floor free, 2.16 with it
+    # at the rig's own jawOpen 0.5 (docs/real_rig.md, "The volumetric flesh" and "The choices on this
+    # path"; the band of jaw weight 0.1-0.9 3.20 mm from the rig with the floor free, 2.16 with it
     # hung, 1.49 with its muscles too; under the chin 4.85 mm hung, 2.25 with the muscles; the
     # mouth 0.34, 0.34, 0.33 mm)
     names = ("mouthSmile_L", "mouthStretch_R")
@@ -237,7 +237,7 @@ def test_the_skin_plate_keeps_the_simulated_skin_as_smooth_as_the_rigs(ict_path,
 
 @pytest.mark.slow
 def test_with_free_controls_the_muscle_fit_is_at_or_below_the_free_rigs(ict_path, held):
-    # like for like (README, "Why the bounded muscle fit stays near the bounded rig"): both with
+    # like for like (docs/real_rig.md, "What more controls could add"): both with
     # unbounded controls, the muscle model from the free rig's answer
     rows, _ = heldout.heldout_fits(ict_path, names=("mouthStretch_R",), strengths=(0.5,), setup=held,
                                    models=("free", "muscle_free"), muscle_max_iter=3)

@@ -202,8 +202,8 @@ viz.show(path3)
 # against a solve with a little extra activation; the picture shows where the muscle that moves
 # the mouth most moves the skin, and beside it the most that any one muscle moves each vertex.
 # A unit of activation moves this face by millimetres at most: the tracks hold each muscle's
-# shape to the rig's, so this model's expressions come from the rig's shapes (README, "Why the
-# bounded muscle fit stays near the bounded rig").
+# shape to the rig's, so this model's expressions come from the rig's shapes
+# (`benchmarks/bench_reach.py` measures what more controls could add).
 
 # %%
 t = time.perf_counter()
