@@ -84,8 +84,8 @@ def measure(seq, model: str, workers: list, chunks: int, light: Path, work: Path
         shutil.copy(light, out / "light.npz")
         load = _load()
         t0 = time.perf_counter()
-        res = capture.capture(seq.path, model, out, chunks=chunks, jobs=n, iterations=iterations,
-                              temporal=temporal, frames=fit, threads=1 if n == 1 else None)
+        options = capture.CaptureOptions(face=model, chunks=chunks, iterations=iterations, temporal=temporal, frames=fit)
+        res = capture.capture(seq.path, out, options, jobs=n, threads=1 if n == 1 else None)
         wall = time.perf_counter() - t0
         done = [r for r in res.records if r["status"] == "done"]
         peaks = _memory(res.records)

@@ -82,7 +82,7 @@ from .rig import Rig
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
-__all__ = ["FORMAT", "VERSION", "FaceSpec", "CaptureResult", "capture", "worker_face", "read_frames",
+__all__ = ["FORMAT", "VERSION", "FaceSpec", "CaptureOptions", "CaptureResult", "capture", "worker_face", "read_frames",
            "summarise", "format_summary", "parse_frames", "rig_model", "sequence_digest", "USED"]
 
 FORMAT = "reference-capture"
@@ -569,14 +569,12 @@ def _dask(jobs: list, n_workers: int, scheduler: str) -> None:
             cluster.close()
 
 
-def _settings(seq, spec: FaceSpec, frames: list, chunks: int, temporal: float, geometry: bool, targets,
-              iterations: dict, bounded: bool, lam_curves: float, lam_shading_curves: float,
-              lam_prior: float) -> dict:
+def _settings(seq, spec: FaceSpec, frames: list, chunks: int, o: CaptureOptions) -> dict:
     return {"sequence": sequence_digest(seq), "face": spec.kind, "rig": spec.rig, "hold_out": list(spec.hold_out),
-            "frames": [seq.frames[i] for i in frames], "chunks": chunks, "temporal": temporal,
-            "geometry": geometry, "targets": None if targets is None else str(Path(targets).resolve()),
-            "iterations": iterations, "bounded": bounded, "lam_curves": lam_curves,
-            "lam_shading_curves": lam_shading_curves, "lam_prior": lam_prior}
+            "frames": [seq.frames[i] for i in frames], "chunks": chunks, "temporal": float(o.temporal),
+            "geometry": o.geometry, "targets": None if o.targets is None else str(Path(o.targets).resolve()),
+            "iterations": {**ITERATIONS, **(o.iterations or {})}, "bounded": o.bounded, "lam_curves": o.lam_curves,
+            "lam_shading_curves": o.lam_shading_curves, "lam_prior": o.lam_prior, "lam_albedo": o.lam_albedo}
 
 
 def sequence_digest(seq) -> str:
@@ -654,80 +652,96 @@ def _light(seq, model, out: Path, lam_albedo: float, threads: int | None = None)
     return light
 
 
-def capture(sequence, face: str = "blendshape", out="capture", rig: str | None = None, chunks: int = 1,
-            jobs: int = 1, scheduler: str | None = None, temporal: float = 0.0, frames=None,
-            restart: bool = False, geometry: bool = False, targets=None, hold_out=None,
-            iterations: dict | None = None, bounded: bool = True, lam_curves: float = 1.0,
-            lam_shading_curves: float = 1e-4, lam_prior: float = 1e-2, lam_albedo: float = LAM_ALBEDO,
-            threads: int | None = None) -> CaptureResult:
+@dataclass(frozen=True, kw_only=True)
+class CaptureOptions:
+    """What a capture fits and how: the settings a capture's folder is known by (``capture.json``;
+    a rerun with the same ones resumes, other ones are refused unless ``restart``).
+
+    Attributes
+    ----------
+    face : ``"blendshape"`` or ``"muscle"``
+    rig : the rig to capture with (default: the one ``sequence.json`` names)
+    hold_out : expressions to build the rig without (default: ``sequence.json``'s ``held_out``,
+        for the ICT rig; a sequence made from the full rig is captured by the rig without them)
+    chunks : contiguous runs of frames, each started cold (default 1: every frame warm but the first)
+    frames : indices, or a string such as ``"0-9,12"`` (:func:`parse_frames`); default all
+    temporal : ``lambda_t`` of the temporal term (0: off)
+    geometry, targets : the 3D variant (Eq. 12-13) against ``truth.npz``'s surfaces or a folder of
+        ``FRAME.obj`` / ``FRAME.ply`` meshes
+    iterations : dogleg iterations per stage (``curves``, ``shading``, ``geometry``; :data:`ITERATIONS`)
+    bounded : weights in [0, 1] and the jaw in the rig's range
+    lam_curves, lam_shading_curves, lam_prior : the weights of Eq. 15 (``lam``) and Eq. 16
+        (:func:`reference.fitting.fit_shading`'s ``lam_curves``, ``lam_prior``)
+    lam_albedo : Eq. 14's smoothness of the albedo
+    """
+
+    face: str = "blendshape"
+    rig: str | None = None
+    hold_out: tuple | None = None
+    chunks: int = 1
+    frames: object = None
+    temporal: float = 0.0
+    geometry: bool = False
+    targets: object = None
+    iterations: dict | None = None
+    bounded: bool = True
+    lam_curves: float = 1.0
+    lam_shading_curves: float = 1e-4
+    lam_prior: float = 1e-2
+    lam_albedo: float = LAM_ALBEDO
+
+    def __post_init__(self):
+        if self.face not in KINDS:
+            raise InputError(f"face: expected one of {', '.join(KINDS)}, got {self.face!r}")
+        as_positive("chunks", self.chunks)
+        temporal = as_positive("temporal", self.temporal, allow_zero=True)
+        if self.geometry and temporal > 0:
+            raise InputError("temporal: the temporal term is a term of the image fits (Eq. 15-16); the 3D variant "
+                             "fits each frame's target alone")
+        if self.targets is not None and not Path(self.targets).is_dir():
+            raise InputError(f"targets: no folder {self.targets}")
+        unknown = set(self.iterations or {}) - set(ITERATIONS)
+        if unknown:
+            raise InputError(f"iterations: unknown stage(s) {sorted(unknown)}; expected {', '.join(ITERATIONS)}")
+
+
+def capture(sequence, out="capture", options: CaptureOptions | None = None, jobs: int = 1,
+            scheduler: str | None = None, threads: int | None = None, restart: bool = False) -> CaptureResult:
     """Capture a sequence folder with one face model (module docstring).
 
     Parameters
     ----------
     sequence : a sequence folder (:mod:`reference.performance`) or a loaded :class:`~reference.performance.Sequence`
-    face : ``"blendshape"`` or ``"muscle"``
-    out : the capture's folder (made if missing); a rerun with the same settings resumes there
-    rig : the rig to capture with (default: the one ``sequence.json`` names)
-    chunks : contiguous runs of frames, each started cold (default 1: every frame warm but the first)
+    out : the capture's folder (made if missing); a rerun with the same options resumes there
+    options : :class:`CaptureOptions`: the face, the rig, the frames, the fit's weights
     jobs : processes (1: this one); ``scheduler``: ``None`` (joblib's loky pool when ``jobs > 1``),
         ``"local"`` (a Dask LocalCluster of ``jobs`` processes) or a Dask scheduler's address
-    temporal : ``lambda_t`` of the temporal term (0: off)
-    frames : indices, or a string such as ``"0-9,12"`` (:func:`parse_frames`); default all
-    restart : replace a capture with other settings in ``out`` (else refused)
-    geometry, targets : the 3D variant (Eq. 12-13) against ``truth.npz``'s surfaces or a folder of
-        ``FRAME.obj`` / ``FRAME.ply`` meshes
-    hold_out : expressions to build the rig without (default: ``sequence.json``'s ``held_out``,
-        for the ICT rig; a sequence made from the full rig is captured by the rig without them)
-    iterations : dogleg iterations per stage (``curves``, ``shading``, ``geometry``; :data:`ITERATIONS`)
-    bounded : weights in [0, 1] and the jaw in the rig's range
-    lam_curves, lam_shading_curves, lam_prior : the weights of Eq. 15 (``lam``) and Eq. 16
-        (:func:`reference.fitting.fit_shading`'s ``lam_curves``, ``lam_prior``)
     threads : BLAS / MKL threads per worker and of Eq. 14's solve (default: the cores over the
         workers; in this process, no cap).  On a machine that other work shares, fewer threads
         than cores avoid the threads' contention: the tiny face's shading fit took 12 s with two
         OpenBLAS threads on two busy cores and 2.7 s with one.
+    restart : replace a capture with other options in ``out`` (else refused)
     """
-    if face not in KINDS:
-        raise InputError(f"face: expected one of {', '.join(KINDS)}, got {face!r}")
-    # the folder's structure checked before the rig is read; its curves and truth against the rig after
-    first = sequence if isinstance(sequence, performance.Sequence) else performance.load_sequence(sequence)
-    rig = str(rig or first.rig)
-    if hold_out is None:  # the sequence's held-out expressions apply to the rig they were held out of
-        hold_out = first.held_out if performance.resolve_rig(rig)[0] == "ict" else ()
-    spec = FaceSpec(face, rig, tuple(hold_out))
-    model = _load_model(spec)
-    seq = performance.load_sequence(first.path, model.curves, len(model.neutral))
-    chunks = int(as_positive("chunks", chunks))
+    o = CaptureOptions() if options is None else options
+    if not isinstance(o, CaptureOptions):
+        raise InputError(f"options: expected CaptureOptions, got {type(o).__name__}")
     jobs = int(as_positive("jobs", jobs))
     threads = None if threads is None else int(as_positive("threads", threads))
-    temporal = as_positive("temporal", temporal, allow_zero=True)
-    if geometry and temporal > 0:
-        raise InputError("temporal: the temporal term is a term of the image fits (Eq. 15-16); the 3D variant "
-                         "fits each frame's target alone")
-    if geometry and targets is None and not (seq.path / "truth.npz").is_file():
-        raise InputError(f"{seq.path}: geometry=True needs target meshes (targets=FOLDER) or the folder's truth.npz")
-    if targets is not None and not Path(targets).is_dir():
-        raise InputError(f"targets: no folder {targets}")
-    chosen = list(range(len(seq.frames))) if frames is None else \
-        parse_frames(frames, len(seq.frames)) if isinstance(frames, str) else sorted(set(int(f) for f in frames))
-    if not chosen or chosen[0] < 0 or chosen[-1] >= len(seq.frames):
-        raise InputError(f"frames: expected indices in [0, {len(seq.frames)}), got {frames!r}")
-    iters = {**ITERATIONS, **(iterations or {})}
-    chunks = min(chunks, len(chosen))
-    settings = _settings(seq, spec, chosen, chunks, temporal, geometry, targets, iters, bounded, lam_curves,
-                         lam_shading_curves, lam_prior)
-    settings["lam_albedo"] = lam_albedo
+    spec, model, seq = _capture_model(sequence, o)
+    chosen = _chosen_frames(o.frames, len(seq.frames))
+    chunks = min(int(o.chunks), len(chosen))
+    settings = _settings(seq, spec, chosen, chunks, o)
     digest = _hash(settings)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _prepare(out, settings, digest, restart, seq.path)
-    if targets is not None:  # every target there and of the model's size, before any fit
+    if o.targets is not None:  # every target there and of the model's size, before any fit
         for i in chosen:
-            v = _read_mesh(Path(targets), seq.frames[i])
+            v = _read_mesh(Path(o.targets), seq.frames[i])
             if v.shape != model.neutral.shape:
-                raise InputError(f"{targets}: the mesh of frame {seq.frames[i]!r} has {len(v)} vertices, the "
+                raise InputError(f"{o.targets}: the mesh of frame {seq.frames[i]!r} has {len(v)} vertices, the "
                                  f"model {len(model.neutral)}")
-    light = None if geometry else _light(seq, model, out, lam_albedo, threads)
+    light = None if o.geometry else _light(seq, model, out, o.lam_albedo, threads)
     names = [seq.frames[i] for i in chosen]
     pieces = [list(p) for p in np.array_split(np.array(names), chunks) if len(p)]
     jobs_list = [{"face": spec, "sequence": seq, "out": str(out), "names": [str(n) for n in piece], "chunk": c,
@@ -748,6 +762,32 @@ def capture(sequence, face: str = "blendshape", out="capture", rig: str | None =
     io.write_atomic(out / "summary.json", json.dumps({"summary": summary, "frames": records}, indent=1))
     io.write_atomic(out / "summary.txt", format_summary(records, summary) + "\n")
     return CaptureResult(out, records, summary, settings)
+
+
+def _capture_model(sequence, o: CaptureOptions):
+    """``(spec, model, sequence)``: the face to capture with, its rig's model, and the sequence read
+    against it.  The folder's structure is checked before the rig is read; its curves and truth
+    against the rig after; the 3D variant needs target meshes or the folder's truth."""
+    first = sequence if isinstance(sequence, performance.Sequence) else performance.load_sequence(sequence)
+    rig = str(o.rig or first.rig)
+    hold_out = o.hold_out
+    if hold_out is None:  # the sequence's held-out expressions apply to the rig they were held out of
+        hold_out = first.held_out if performance.resolve_rig(rig)[0] == "ict" else ()
+    spec = FaceSpec(o.face, rig, tuple(hold_out))
+    model = _load_model(spec)
+    seq = performance.load_sequence(first.path, model.curves, len(model.neutral))
+    if o.geometry and o.targets is None and not (seq.path / "truth.npz").is_file():
+        raise InputError(f"{seq.path}: geometry=True needs target meshes (targets=FOLDER) or the folder's truth.npz")
+    return spec, model, seq
+
+
+def _chosen_frames(frames, n: int) -> list:
+    """The frame indices to capture: all, those of a string such as ``"0-9,12"``, or those given."""
+    chosen = list(range(n)) if frames is None else \
+        parse_frames(frames, n) if isinstance(frames, str) else sorted(set(int(f) for f in frames))
+    if not chosen or chosen[0] < 0 or chosen[-1] >= n:
+        raise InputError(f"frames: expected indices in [0, {n}), got {frames!r}")
+    return chosen
 
 
 # ----------------------------------------------------------------------------- reading back, summary
@@ -867,9 +907,9 @@ def command(args) -> int:
     if args.rig is not None:
         performance.resolve_rig(args.rig)
     iterations = None if args.iterations is None else {k: args.iterations for k in ITERATIONS}
-    result = capture(args.sequence, args.model, args.out, rig=args.rig, chunks=args.chunks, jobs=args.jobs,
-                     scheduler=args.scheduler, temporal=args.temporal, frames=args.frames, restart=args.restart,
-                     geometry=args.geometry, targets=args.targets, iterations=iterations)
+    options = CaptureOptions(face=args.model, rig=args.rig, chunks=args.chunks, temporal=args.temporal,
+                             frames=args.frames, geometry=args.geometry, targets=args.targets, iterations=iterations)
+    result = capture(args.sequence, args.out, options, jobs=args.jobs, scheduler=args.scheduler, restart=args.restart)
     print(format_summary(result.records, result.summary))
     print(f"wrote {result.out}/frames/, summary.json and summary.txt")
     return 1 if result.summary["failed"] else 0

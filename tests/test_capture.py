@@ -36,14 +36,15 @@ def seq(tmp_path_factory):
 @pytest.fixture(scope="module")
 def serial(seq, tmp_path_factory):
     """The reference run: this process, two chunks, one BLAS thread (as each of two workers)."""
-    return capture.capture(seq.path, "blendshape", tmp_path_factory.mktemp("cap") / "serial", threads=1, **OPTIONS)
+    return capture.capture(seq.path, tmp_path_factory.mktemp("cap") / "serial",
+                           capture.CaptureOptions(face="blendshape", **OPTIONS), threads=1)
 
 
 @pytest.fixture(scope="module")
 def parallel(serial, seq, tmp_path_factory):
     """The same capture on two joblib workers (loky processes)."""
     out = seeded(serial, tmp_path_factory.mktemp("cap") / "parallel")
-    return capture.capture(seq.path, "blendshape", out, jobs=2, **OPTIONS)
+    return capture.capture(seq.path, out, capture.CaptureOptions(face="blendshape", **OPTIONS), jobs=2)
 
 
 def seeded(serial, out: Path) -> Path:
@@ -168,7 +169,7 @@ def test_a_rerun_fits_only_the_missing_frame(serial, seq, tmp_path, monkeypatch)
     calls = []
     fit_shading = fitting.fit_shading
     monkeypatch.setattr(fitting, "fit_shading", lambda *a, **k: calls.append(1) or fit_shading(*a, **k))
-    again = capture.capture(seq.path, "blendshape", out, threads=1, **OPTIONS)
+    again = capture.capture(seq.path, out, capture.CaptureOptions(face="blendshape", **OPTIONS), threads=1)
     assert len(calls) == 1  # one frame fitted; the other three read back
     assert again.records[3]["start"] == "warm from 0002"  # from the recorded frame before it
     assert np.abs(controls(out) - controls(serial.out)).max() < 1e-12
@@ -179,8 +180,9 @@ def test_other_settings_are_refused_and_restart_replaces(serial, seq, tmp_path):
     shutil.copytree(serial.out, out)
     with pytest.raises(InputError, match=r"capture.json: this folder holds a capture with other settings "
                                          r"\(differing in temporal\)"):
-        capture.capture(seq.path, "blendshape", out, temporal=0.5, **OPTIONS)
-    one = capture.capture(seq.path, "blendshape", out, frames="0", restart=True, geometry=True)
+        capture.capture(seq.path, out, capture.CaptureOptions(face="blendshape", temporal=0.5, **OPTIONS))
+    one = capture.capture(seq.path, out, capture.CaptureOptions(face="blendshape", frames="0", geometry=True),
+                          restart=True)
     assert len(one.records) == 1 and sorted(p.name for p in (out / "frames").iterdir()) == ["0000.json", "0000.npz"]
     assert not (out / "light.npz").exists()  # the image capture's light went with it
 
@@ -196,8 +198,8 @@ def test_a_failing_frame_is_recorded_and_the_others_go_on(serial, seq, tmp_path,
         return fit_shading(*a, **k)
 
     monkeypatch.setattr(fitting, "fit_shading", flaky)
-    res = capture.capture(seq.path, "blendshape", seeded(serial, tmp_path / "flaky"), frames="0-2", iterations=ITER,
-                          threads=1)
+    res = capture.capture(seq.path, seeded(serial, tmp_path / "flaky"),
+                          capture.CaptureOptions(face="blendshape", frames="0-2", iterations=ITER), threads=1)
     status = [r["status"] for r in res.records]
     assert status == ["done", "failed", "done"]
     assert res.records[1]["message"] == "FloatingPointError: the renderer met a NaN"
@@ -214,8 +216,9 @@ def test_a_failing_frame_is_recorded_and_the_others_go_on(serial, seq, tmp_path,
 
 
 def test_the_temporal_term_is_reported_when_on(serial, seq, tmp_path):
-    res = capture.capture(seq.path, "blendshape", seeded(serial, tmp_path / "temporal"), frames="0-1", temporal=2.0,
-                          iterations=ITER, threads=1)
+    res = capture.capture(seq.path, seeded(serial, tmp_path / "temporal"),
+                          capture.CaptureOptions(face="blendshape", frames="0-1", temporal=2.0, iterations=ITER),
+                          threads=1)
     first, second = res.records
     assert "temporal" not in first  # a cold frame has no frame before it
     w0, w1 = np.array(first["w"]), np.array(second["w"])
@@ -226,12 +229,14 @@ def test_the_temporal_term_is_reported_when_on(serial, seq, tmp_path):
 
 def test_the_3d_variant_finds_the_rigs_own_frames(seq, tmp_path):
     """Eq. 12-13 per frame against truth.npz: the truth is the rig's, so the fit reaches it."""
-    res = capture.capture(seq.path, "blendshape", tmp_path / "geometry", geometry=True, frames="0-2")
+    res = capture.capture(seq.path, tmp_path / "geometry",
+                          capture.CaptureOptions(face="blendshape", geometry=True, frames="0-2"))
     assert [r["status"] for r in res.records] == ["done"] * 3
     assert max(r["metrics"]["mouth_rms"] for r in res.records) < 1e-3  # cm
     assert max(r["metrics"]["neutral_mouth_rms"] for r in res.records) > 0.1
     with pytest.raises(InputError, match="temporal term is a term of the image fits"):
-        capture.capture(seq.path, "blendshape", tmp_path / "geometry2", geometry=True, temporal=1.0)
+        capture.capture(seq.path, tmp_path / "geometry2",
+                        capture.CaptureOptions(face="blendshape", geometry=True, temporal=1.0))
 
 
 def _wait_for(path: Path, proc, seconds: float) -> None:
@@ -259,7 +264,7 @@ def test_a_killed_run_is_finished_by_a_rerun(serial, parallel, seq, tmp_path):
         proc.stderr.close()
     done = sorted(p.name for p in (out / "frames").glob("*.json"))
     assert "0000.json" in done
-    again = capture.capture(seq.path, "blendshape", out, jobs=2, **OPTIONS)
+    again = capture.capture(seq.path, out, capture.CaptureOptions(face="blendshape", **OPTIONS), jobs=2)
     assert [r["status"] for r in again.records] == ["done"] * FRAMES
     assert np.abs(controls(out) - controls(serial.out)).max() < 1e-10
 
@@ -350,7 +355,8 @@ def test_a_report_of_another_sequence_is_refused(serial, tmp_path):
 def test_a_dask_local_cluster_gives_the_serial_answer(serial, seq, tmp_path):
     """Two Dask worker processes of one thread each (a real LocalCluster) give the serial run."""
     pytest.importorskip("dask.distributed")
-    res = capture.capture(seq.path, "blendshape", tmp_path / "dask", jobs=2, scheduler="local", **OPTIONS)
+    res = capture.capture(seq.path, tmp_path / "dask", capture.CaptureOptions(face="blendshape", **OPTIONS), jobs=2,
+                          scheduler="local")
     assert [r["status"] for r in res.records] == ["done"] * FRAMES
     assert np.abs(controls(res.out) - controls(serial.out)).max() < 1e-10
 
@@ -358,7 +364,8 @@ def test_a_dask_local_cluster_gives_the_serial_answer(serial, seq, tmp_path):
 @pytest.mark.slow
 def test_the_muscle_face_captures_two_frames(seq, tmp_path):
     """The simulated face through the same pipeline: its flesh and activations recorded."""
-    res = capture.capture(seq.path, "muscle", tmp_path / "muscle", frames="0-1", iterations={"curves": 3, "shading": 3})
+    res = capture.capture(seq.path, tmp_path / "muscle",
+                          capture.CaptureOptions(face="muscle", frames="0-1", iterations={"curves": 3, "shading": 3}))
     assert [r["status"] for r in res.records] == ["done", "done"]
     arrays = capture.read_frames(res.out)
     assert arrays["a"].shape[0] == 2 and arrays["X"].shape[2] == 3 and arrays["a"].max() > 0

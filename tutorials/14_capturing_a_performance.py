@@ -107,7 +107,8 @@ checks["frames made"] = len(seq.frames)
 out = OUT / "14_capture"
 shutil.rmtree(out, ignore_errors=True)  # a fresh capture (a rerun would resume and fit nothing)
 t0 = time.perf_counter()
-serial = capture.capture(seq.path, "blendshape", out, chunks=2, frames=CAPTURED, iterations=ITERATIONS, threads=1)
+options = capture.CaptureOptions(face="blendshape", chunks=2, frames=CAPTURED, iterations=ITERATIONS)
+serial = capture.capture(seq.path, out, options, threads=1)
 seconds = time.perf_counter() - t0
 print(capture.format_summary(serial.records, serial.summary))
 light = np.load(out / "light.npz")
@@ -150,7 +151,7 @@ shutil.rmtree(out2, ignore_errors=True)
 out2.mkdir(parents=True)
 shutil.copy(out / "light.npz", out2 / "light.npz")
 t0 = time.perf_counter()
-parallel = capture.capture(seq.path, "blendshape", out2, chunks=2, jobs=2, frames=CAPTURED, iterations=ITERATIONS)
+parallel = capture.capture(seq.path, out2, options, jobs=2)
 difference = float(np.abs(capture.read_frames(out2)["w"] - capture.read_frames(out)["w"]).max())
 print(f"two workers: {time.perf_counter() - t0:.0f} s (their start included); "
       f"largest difference of the controls from the serial run's {difference:.1e}")
