@@ -116,7 +116,7 @@ class MuscleFace(BlendshapeFace):
             # the solve's plus these).  Derivatives asked for there again are built afresh.
             del sens
             self._sens = None
-            _release_factors(last)
+            last.release()
         t0 = time.perf_counter()
         result = self.sim.solve(b, j, warm="last", raise_on_failure=False, starts=starts, **self.options)
         log.info(f"    simulated face: {result.message} in {result.iterations} Newton steps, "
@@ -208,12 +208,3 @@ def rigid_jacobian(x, theta) -> tuple[np.ndarray, np.ndarray]:
     d_theta = np.einsum("kab,vb->vak", dR, x)  # (V, 3, 3)
     d_t = np.broadcast_to(np.eye(3), (len(x), 3, 3))
     return np.concatenate([d_theta, d_t], axis=2).reshape(-1, 6), euler_rotation(theta)
-
-
-def _release_factors(result) -> None:
-    """Free a solve's kept factorisation and exact Hessian (a :class:`Sensitivity` made from it
-    afterwards builds them again: the same derivatives, one factorisation later)."""
-    solver = result.factorisation
-    result.factorisation = result.hessian = None
-    if solver is not None:
-        solver.close()

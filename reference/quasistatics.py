@@ -90,6 +90,14 @@ class QuasistaticResult:
     def residual(self) -> float:
         return self.residuals[-1] if self.residuals else np.inf
 
+    def release(self) -> None:
+        """Free the kept factorisation and exact Hessian (the result is their one owner; a
+        :class:`reference.sensitivities.Sensitivity` made from it afterwards builds them again:
+        the same derivatives, one factorisation later)."""
+        solver, self.factorisation, self.hessian = self.factorisation, None, None
+        if solver is not None:
+            solver.close()
+
     def require_converged(self) -> "QuasistaticResult":
         """Return self, or raise :class:`NotConvergedError` (before taking derivatives)."""
         if not self.converged:
@@ -407,9 +415,13 @@ class QuasistaticProblem:
             result.hessian = self.hessian(X, q, psd=False)
             H_UU = result.hessian[self.free_dofs][:, self.free_dofs]
             if self._last_exact and self._last_solver is not None:
-                result.factorisation = RefinedSolver(H_UU, self._last_solver)
+                result.factorisation = RefinedSolver(H_UU, self._last_solver)  # the result owns it now
+                self._last_solver = None
             else:
                 result.factorisation = SPDSolver(H_UU)
+        if self._last_solver is not None:  # a factorisation no result keeps: freed now, not at the next solve
+            self._last_solver.close()
+            self._last_solver = None
         return result
 
 

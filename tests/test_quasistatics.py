@@ -313,3 +313,18 @@ def test_a_simulation_is_built_from_a_model_one_way(tiny):
                        ({"track_stiffness": -1.0}, "track_stiffness"), ({"material": 3}, "material")):
         with pytest.raises(InputError, match=f"SimulationOptions.{field}"):
             qs.SimulationOptions(**bad)
+
+
+def test_a_factorisation_has_one_owner(tiny):
+    """A solve keeps no factorisation of its own past its end: the one it hands to the result
+    (``keep_factorisation``) belongs to the result, which frees it on ``release``."""
+    sim = qs.MuscleSimulation.from_model(tiny, options=qs.SimulationOptions(contacts=False))
+    b, j = sim.rig.weights(AU12_L=0.5), np.zeros(6)
+    plain = sim.solve(b, j)
+    assert plain.factorisation is None and sim.problem._last_solver is None
+    kept = sim.solve(b, j, keep_factorisation=True)
+    assert kept.factorisation is not None and sim.problem._last_solver is None
+    x = kept.factorisation.solve(np.ones(len(sim.problem.free_dofs)))
+    assert np.all(np.isfinite(x))
+    kept.release()
+    assert kept.factorisation is None and kept.hessian is None
