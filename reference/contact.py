@@ -167,7 +167,8 @@ class BarrierContact(EnergyTerm):
         self._obstacle_rest = (np.concatenate([ob.points for ob in self.obstacles])
                                if self.obstacles else np.zeros((0, 3)))
         self._mesh = None  # IPC Toolkit's collision mesh, built at the first CCD or intersection test
-        self._eps_rest = self.positions(rest, np.zeros(6))  # the surface at rest: activation distances, mollifier thresholds
+        # the surface at rest: the pairs' activation distances and the edges' mollifier thresholds
+        self._eps_rest = self.positions(rest, np.zeros(6))
 
     # ------------------------------------------------------------------ the collision surface
     def positions(self, X, j) -> np.ndarray:

@@ -271,7 +271,8 @@ def _bounded_start(x, bounds) -> tuple[np.ndarray, _Box]:
     if bounds is not None:
         box.lower, box.upper = _shaped(bounds, x)
         if np.any(box.lower > box.upper):
-            raise InputError(f"dogleg: lower bound above upper bound at entries {np.flatnonzero(box.lower > box.upper)}")
+            raise InputError(f"dogleg: lower bound above upper bound at entries "
+                             f"{np.flatnonzero(box.lower > box.upper)}")
         x = np.clip(x, box.lower, box.upper)
     return x, box
 

@@ -362,9 +362,9 @@ class QuasistaticProblem:
         ``X0`` from the first of ``anchor`` (where given), then the rest shape, that does not cross
         (each with the bones at ``X_C``), cut by continuous collision detection where it first
         touches (``t`` of the way, ``t < 1``).  ``(None, 0.0, why)`` where none will do.  The rest
-        shape is passed over where moving its bones to ``X_C`` inverts a tet: with the ICT jaw open by 0.33 rad its flesh is
-        torn, its energy 1e8 times the answer's, and collision detection over its first step
-        stalls (``docs/design-notes.md``)."""
+        shape is passed over where moving its bones to ``X_C`` inverts a tet (a flesh term reports
+        ``inverted``): with the ICT jaw open by 0.33 rad its flesh is torn, its energy 1e8 times
+        the answer's, and collision detection over its first step stalls (``docs/design-notes.md``)."""
         if not self._stops_crossings or not self.crossings(X0, q):
             return X0, 1.0, ""
         anchors = [] if anchor is None else list((anchor,) if callable(anchor) else anchor)

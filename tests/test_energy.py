@@ -88,7 +88,8 @@ def test_a_pattern_of_several_stencils_sums_their_blocks():
     got = pattern.matrix([vt, vs]).toarray()
     ref = (element_matrix(tets, vt, 9) + element_matrix(singles, vs, 9)).toarray()
     assert np.abs(ref).max() > 0.1 and np.abs(got - ref).max() < 1e-13
-    assert np.abs(ElementBlockPattern(tets, 9).matrix(vt).toarray() - element_matrix(tets, vt, 9).toarray()).max() < 1e-13
+    one = ElementBlockPattern(tets, 9).matrix(vt).toarray()
+    assert np.abs(one - element_matrix(tets, vt, 9).toarray()).max() < 1e-13
     with pytest.raises(InputError, match="2 element array"):
         pattern.matrix([vt])
 

@@ -173,7 +173,8 @@ assert res_l.converged and (SMOKE or crease_l < crease)  # the layer smooths the
 # $E$ about 1.2 MPa.  Its Hessian is constant, so a Newton step costs what it did.
 
 # %%
-plated = quasistatics.MuscleSimulation.from_model(model, anat, quasistatics.SimulationOptions(skin_bending=heldout.SKIN_BENDING))
+plated = quasistatics.MuscleSimulation.from_model(model, anat,
+                                                  quasistatics.SimulationOptions(skin_bending=heldout.SKIN_BENDING))
 res_p, crease_p, gap_p = solve_against_the_rig(plated, "with the plate")
 checks["skin plate: residual"] = res_p.residual
 checks["crease with the skin plate (mm)"] = 10 * crease_p
