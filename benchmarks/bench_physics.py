@@ -1,17 +1,24 @@
 """Benchmark of the physics core (Eq. 3-6): force and stiffness assembly, and a Newton step.
 
-Reports, on the shipped small model and on a larger one built on the fly (about 100k tets):
+Reports, on a shipped model (``--model``, the small face) and on a larger one built on the fly
+(about 140k tets):
 forces + stiffness assembly rate (tets/s) of the vectorised code against a per-element Python
 loop over the same formulas (the plain oracle, timed on a sample of tets and scaled), and one
 Newton step (assembly, projection, factorisation, solve) beside the bare factorisation of its
-matrix.  Ratios are taken in the same run.
+matrix.  Ratios are taken in the same run.  ``--json`` writes the rows (``python
+benchmarks/report.py`` makes ``docs/results/physics.md`` of it).
 
     python benchmarks/bench_physics.py
     python benchmarks/bench_physics.py --columns 61 --layers 3
+    python benchmarks/bench_physics.py --json benchmarks/results/physics_small.json
 """
 
 from __future__ import annotations
 
+import json
+import os
+import platform
+import sys
 import time
 
 import numpy as np
@@ -65,7 +72,7 @@ def run(name, model_or_anat, rig):
     (_, t_hess_psd) = best_of(lambda: mesh.hessian(X, a, psd=True))
     per_tet_loop = loop_assembly_time(mesh, X, a)
     H = prob.hessian(X, q, True)[prob.free_dofs][:, prob.free_dofs]
-    (_, t_factor) = best_of(lambda: SPDSolver(H), repeat=2)
+    (solver, t_factor) = best_of(lambda: SPDSolver(H), repeat=2)
     factor_by = {be: best_of(lambda: SPDSolver(H, be), repeat=2)[1] for be in BACKENDS}
     g = -prob.forces(X, q).reshape(-1)[prob.free_dofs]
 
@@ -77,18 +84,20 @@ def run(name, model_or_anat, rig):
     assembly = t_forces + t_hess_psd
     return dict(name=name, tets=T, dofs=len(prob.free_dofs), forces=t_forces, hessian=t_hess, hessian_psd=t_hess_psd,
                 rate=T / (t_forces + t_hess), loop_rate=1.0 / per_tet_loop, factor=t_factor, step=t_step,
-                overhead=assembly / t_factor, factor_by=factor_by)
+                overhead=assembly / t_factor, backend=solver.backend, factor_by=factor_by)
 
 
 def main(argv=None):
     p = cli.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--columns", type=cli.grid_columns, default=71,
-                   help="grid columns of the larger model, odd, >= 15 (71, 3 layers: ~100k tets)")
+                   help="grid columns of the larger model, odd, >= 15 (71, 3 layers: ~140k tets)")
     p.add_argument("--layers", type=cli.positive_int, default=3, help="prism layers through the flesh")
+    p.add_argument("--model", default="small", choices=io.DEFAULT_MODELS, help="the shipped model of the first row")
+    p.add_argument("--json", default=None, type=cli.writable_output, help="write the rows here")
     args = p.parse_args(argv)
     rows = []
-    small = io.load_default("small")
-    rows.append(run("small", anatomy.Anatomy.from_model(small), Rig.from_model(small)))
+    shipped = io.load_default(args.model)
+    rows.append(run(args.model, anatomy.Anatomy.from_model(shipped), Rig.from_model(shipped)))
     surface = io.FaceModel(make_face.make_face(args.columns), source=f"make_face({args.columns})")
     big = builder.build(surface, layers=args.layers)
     rows.append(run(f"columns={args.columns}, layers={args.layers}", big, Rig.from_model(surface)))
@@ -102,6 +111,14 @@ def main(argv=None):
     for r in rows:
         print(f"factorisation of the Newton matrix of {r['name']}: " +
               ", ".join(f"{be} {t:.2f}s" for be, t in r["factor_by"].items()))
+    if args.json:
+        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 1e9
+        machine = {"cpus": os.cpu_count(), "memory_gb": round(memory, 1), "python": platform.python_version(),
+                   "numpy": np.__version__, "machine": platform.machine()}
+        command = " ".join(["python benchmarks/bench_physics.py", *(sys.argv[1:] if argv is None else argv)])
+        io.write_atomic(args.json, json.dumps({"machine": machine, "date": time.strftime("%Y-%m-%d"),
+                                               "command": command, "rows": rows}, indent=1) + "\n")
+    return rows
 
 
 if __name__ == "__main__":

@@ -3,13 +3,19 @@
 One render (z-buffer, normals, SH shading, boundary detection) and the image Jacobian
 dI/dw = (dI/dx)(dx/dw) for ~60 controls given dx/dw, side by side; then, for scale, the
 Gaussian pyramid of those Jacobian columns (Eq. 16).  Target (issue 6): render + Jacobian at
-most 2 s on this 2-core machine.
+most 2 s on this 2-core machine.  ``--json`` writes the rows (``python benchmarks/report.py``
+makes ``docs/results/render.md`` of it).
 
     python benchmarks/bench_render.py [--width 720 --height 540 --controls 60 --repeat 3]
+    python benchmarks/bench_render.py --json benchmarks/results/render_small.json
 """
 
 from __future__ import annotations
 
+import json
+import os
+import platform
+import sys
 import time
 
 import numpy as np
@@ -39,6 +45,7 @@ def main(argv=None):
     p.add_argument("--controls", type=cli.positive_int, default=60,
                    help="columns of dx/dw: the rig's own (the first of them, if fewer), padded with random ones")
     p.add_argument("--repeat", type=cli.positive_int, default=3, help="calls timed of each step (the best is kept)")
+    p.add_argument("--json", default=None, type=cli.writable_output, help="write the rows here")
     args = p.parse_args(argv)
     model = io.load_default(args.model)
     bf = BlendshapeFace(Rig.from_model(model))
@@ -71,6 +78,21 @@ def main(argv=None):
             (f"pyramid of the {dx_dw.shape[1]} Jacobian columns", t_pyr)]
     for name, (first, best) in rows:
         print(f"{name:<44}{first:>8.3f}{best:>8.3f}")
+    steps = ("render", "jacobian", "render_and_jacobian", "linear", "pyramid")
+    command = " ".join(["python benchmarks/bench_render.py", *(sys.argv[1:] if argv is None else argv)])
+    result = {"command": command, "model": args.model, "vertices": len(x), "triangles": len(model.triangles),
+              "width": args.width, "height": args.height, "covered_pixels": covered,
+              "boundary_pixels": int(r.boundary.sum()), "controls": int(dx_dw.shape[1]),
+              "jacobian_rows": int(J.values.shape[0]), "repeat": args.repeat,
+              "rows": [{"step": step, "first": first, "best": best, "calls": 1 if step == "pyramid" else args.repeat}
+                       for step, (_, (first, best)) in zip(steps, rows)]}
+    if args.json:
+        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 1e9
+        machine = {"cpus": os.cpu_count(), "memory_gb": round(memory, 1), "python": platform.python_version(),
+                   "numpy": np.__version__, "machine": platform.machine()}
+        io.write_atomic(args.json, json.dumps({"machine": machine, "date": time.strftime("%Y-%m-%d"), **result},
+                                              indent=1) + "\n")
+    return result
 
 
 if __name__ == "__main__":

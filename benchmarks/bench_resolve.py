@@ -1,8 +1,9 @@
 """Benchmark of the re-solves a fit makes: how many Newton steps a solve needs when it starts
 next to its answer.
 
-A fit evaluates the simulated face at controls close to the last ones.  On the small face (lips
-in contact): one solve from the rig's warm start, then from that answer (``warm="last"``)
+A fit evaluates the simulated face at controls close to the last ones.  On the small face (a
+smile with the lip pressor; the lips' closest distance at its answer is printed and kept): one
+solve from the rig's warm start, then from that answer (``warm="last"``)
 
 * the same controls again (the answer is already there: 0 steps expected),
 * controls moved by 0.02 and by 0.1 (a dogleg step's size),
@@ -11,13 +12,19 @@ each with the Newton matrix policies ``psd="auto"`` (project while the force is 
 this solve's first force) and ``psd="adaptive"`` (exact once a projected step is taken whole),
 and with the start carried by the rig warm start's change alone (the earlier behaviour) or,
 as :class:`reference.face.MuscleFace` does, also by the tangent ``X + (dX/dp) dp`` (whichever
-has the lower energy).  Prints Newton steps and seconds per case.
+has the lower energy).  Prints Newton steps and seconds per case; ``--json`` writes them
+(``python benchmarks/report.py`` makes ``docs/results/resolve.md`` of it).
 
     python benchmarks/bench_resolve.py [--model small]
+    python benchmarks/bench_resolve.py --json benchmarks/results/resolve_small.json
 """
 
 from __future__ import annotations
 
+import json
+import os
+import platform
+import sys
 import time
 
 import numpy as np
@@ -30,6 +37,7 @@ from reference.sensitivities import Sensitivity
 def main(argv=None):
     p = cli.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", default="small", choices=io.DEFAULT_MODELS)
+    p.add_argument("--json", default=None, type=cli.writable_output, help="write the measured rows here")
     args = p.parse_args(argv)
     model = io.load_default(args.model)
     sim = qs.MuscleSimulation.from_model(model)
@@ -41,7 +49,10 @@ def main(argv=None):
     print(f"{args.model}: {len(a.tets)} tets; the first solve from the rig's warm start ...", flush=True)
     t = time.perf_counter()
     base = sim.solve(b0, j0, tol=1e-9, keep_factorisation=True)
-    print(f"  {base.iterations} Newton steps, {time.perf_counter() - t:.1f} s")
+    base_seconds = time.perf_counter() - t
+    lips = 10 * sim.contacts.barrier.min_distance(base.X, j0)  # inf: no pair of the lips within dhat
+    print(f"  {base.iterations} Newton steps, {base_seconds:.1f} s; the lips {lips:.3f} mm apart")
+    rows = []
     print("| start | step | psd | Newton steps | time (s) |\n|---|---|---|---|---|")
     for size in (0.0, 0.02, 0.1):
         dp = size * direction
@@ -58,6 +69,19 @@ def main(argv=None):
                 seconds = time.perf_counter() - t
                 start = "tangent" if tangent else "rig change"
                 print(f"| {start} | {size:g} | {psd} | {res.iterations} | {seconds:.1f} |", flush=True)
+                rows.append({"start": start, "step": size, "psd": psd, "newton": int(res.iterations),
+                             "seconds": seconds, "converged": bool(res.converged)})
+    command = " ".join(["python benchmarks/bench_resolve.py", *(sys.argv[1:] if argv is None else argv)])
+    result = {"command": command, "model": args.model, "tets": len(a.tets),
+              "first": {"newton": int(base.iterations), "seconds": base_seconds,
+                        "lips_mm": float(lips) if np.isfinite(lips) else None}, "rows": rows}
+    if args.json:
+        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 1e9
+        machine = {"cpus": os.cpu_count(), "memory_gb": round(memory, 1), "python": platform.python_version(),
+                   "numpy": np.__version__, "machine": platform.machine()}
+        io.write_atomic(args.json, json.dumps({"machine": machine, "date": time.strftime("%Y-%m-%d"), **result},
+                                              indent=1) + "\n")
+    return result
 
 
 if __name__ == "__main__":

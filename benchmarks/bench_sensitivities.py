@@ -8,10 +8,18 @@ solves per control), side by side in one run.
 
     python benchmarks/bench_sensitivities.py            # all K + 6 columns by finite differences
     python benchmarks/bench_sensitivities.py --fd 6     # only 6 columns, the time scaled up
+    python benchmarks/bench_sensitivities.py --fd 6 --json benchmarks/results/sensitivities_small.json
+
+``--json`` writes what it prints (``python benchmarks/report.py`` makes
+``docs/results/sensitivities.md`` of it).
 """
 
 from __future__ import annotations
 
+import json
+import os
+import platform
+import sys
 import time
 
 import numpy as np
@@ -25,6 +33,7 @@ def main(argv=None):
     p = cli.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--fd", type=cli.nonnegative_int, default=0, help="columns to difference (0: all)")
     p.add_argument("--model", default="small", choices=io.DEFAULT_MODELS)
+    p.add_argument("--json", default=None, type=cli.writable_output, help="write the measured rows here")
     args = p.parse_args(argv)
     model = io.load_default(args.model)
     sim = qs.MuscleSimulation.from_model(model)
@@ -72,21 +81,44 @@ def main(argv=None):
         fd = (Xp - Xm) / (2 * h)
         err = max(err, np.abs(fd - D[:, k]).max() / max(np.abs(D[:, k]).max(), 1e-12))
     t_fd = (time.perf_counter() - t) * (K + 6) / len(cols)
-    print(f"small face: {len(a.tets)} tets, {len(sim.problem.free_dofs)} free dofs, {K + 6} controls, "
-          f"the lips {10 * contacts.barrier.min_distance(res.X, j):.3f} mm apart, {res.iterations} Newton steps")
+    lips = 10 * contacts.barrier.min_distance(res.X, j)
+    sweeps = getattr(kept.factorisation, 'sweeps', 0)
+    forward, own = float(np.abs(g - D.T @ c).max()), float(np.abs(g2 - g).max())
+    print(f"{args.model} face: {len(a.tets)} tets, {len(sim.problem.free_dofs)} free dofs, {K + 6} controls, "
+          f"the lips {lips:.3f} mm apart, {res.iterations} Newton steps")
     print(f"{'one quasistatic solve':38s} {t_solve:8.2f} s   1.00")
     print(f"{'full Jacobian dX/dp (K + 6 columns)':38s} {t_jac:8.2f} s   {t_jac / t_solve:.3f} x solve")
     print(f"{'adjoint gradient (own factorisation)':38s} {t_adj:8.2f} s   {t_adj / t_solve:.3f} x solve")
     print(f"{'adjoint gradient (the solve kept its':38s} {t_adj_reuse:8.3f} s   {t_adj_reuse / t_solve:.4f} x solve")
     print(f"{'  factorisation, which cost it':38s} {t_keep:8.2f} s   {t_keep / t_solve:.3f} x solve;")
     print(f"{'  one exact Hessian assembly is':38s} {t_assembly:8.2f} s   {t_assembly / t_solve:.3f} x solve)")
-    sweeps = getattr(kept.factorisation, 'sweeps', 0)
     print(f"{'kept solver':38s} {kept.factorisation.backend}, {sweeps} refinement sweep(s)")
     print(f"{'finite differences of dX/dp':38s} {t_fd:8.2f} s   {t_fd / t_solve:.2f} x solve "
           f"({'all' if args.fd <= 0 else len(cols)} columns{'' if args.fd <= 0 else ', scaled'})")
     print(f"Jacobian speed-up over finite differences: {t_fd / t_jac:.0f}x; "
-          f"largest relative difference {err:.1e}; adjoint = forward: {np.abs(g - D.T @ c).max():.1e}, "
-          f"{np.abs(g2 - g).max():.1e}")
+          f"largest relative difference {err:.1e}; adjoint = forward: {forward:.1e}, {own:.1e}")
+    # seconds of each step (finite differences scaled to all K + 6 columns); the page takes the
+    # ratios to the solve
+    rows = [{"step": "solve", "seconds": t_solve},
+            {"step": "jacobian", "seconds": t_jac},
+            {"step": "adjoint", "seconds": t_adj},
+            {"step": "adjoint_kept", "seconds": t_adj_reuse},
+            {"step": "keep", "seconds": t_keep},
+            {"step": "hessian_assembly", "seconds": t_assembly},
+            {"step": "finite_differences", "seconds": t_fd}]
+    command = " ".join(["python benchmarks/bench_sensitivities.py", *(sys.argv[1:] if argv is None else argv)])
+    result = {"command": command, "model": args.model, "tets": len(a.tets), "free_dofs": len(sim.problem.free_dofs),
+              "controls": K + 6, "newton": int(res.iterations), "fd_columns": len(cols),
+              "lips_mm": float(lips) if np.isfinite(lips) else None,  # None: no pair of the lips within dhat
+              "fd_error": float(err), "adjoint_vs_forward": forward, "adjoint_kept_vs_own": own,
+              "kept_solver": kept.factorisation.backend, "sweeps": int(sweeps), "rows": rows}
+    if args.json:
+        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 1e9
+        machine = {"cpus": os.cpu_count(), "memory_gb": round(memory, 1), "python": platform.python_version(),
+                   "numpy": np.__version__, "machine": platform.machine()}
+        io.write_atomic(args.json, json.dumps({"machine": machine, "date": time.strftime("%Y-%m-%d"), **result},
+                                              indent=1) + "\n")
+    return result
 
 
 if __name__ == "__main__":

@@ -247,6 +247,14 @@ def scale_page(files) -> str:
                    f"{g(r, 'solve', '.1f')} | {g(r, 'jacobian', '.1f')} | {g(r, 'adjoint', '.2f')} | "
                    f"{g(r, 'render', '.2f')} | {g(r, 'render_jacobian', '.2f')} | {g(r, 'fit_iteration', '.1f')} | "
                    f"{g(r, 'peak_gb', '.1f')} |" + (f" ({r['failed']})" if "failed" in r else ""))
+    for r in rows:
+        if r["tets"] > 1_000_000 and all(r.get(k) is not None for k in ("precompute", "solve", "jacobian")):
+            total = r["precompute"] + r["solve"] + r["jacobian"]
+            peak = max(r[f"{k}_peak_gb"] for k in ("precompute", "solve", "jacobian"))
+            out += ["", f"The paper-scale budget at {r['tets']:,} tets and {r['shapes']} shapes: precompute + one solve + "
+                    f"the full Jacobian {total:.0f} s against 900 s ({'met' if total <= 900 else 'missed'}), a peak of "
+                    f"{peak:.1f} GB over those stages against 16 GB ({'met' if peak <= 16 else 'missed'}); "
+                    f"{r['newton']} Newton steps, {r['inverted']} tets inverted at the answer."]
     exps = {}
     for shapes in sorted({r["shapes"] for r in rows}):
         ladder = [r for r in rows if r["shapes"] == shapes]
@@ -255,9 +263,16 @@ def scale_page(files) -> str:
             have = [(t, np.log(r[key])) for t, r in zip(sizes, ladder) if r.get(key)]
             if len({t for t, _ in have}) >= 2:
                 exps.setdefault(shapes, {})[key] = float(np.polyfit(*np.array(have).T, 1)[0])
+    label = {"solve": "solve", "jacobian": "dX/dp", "assembly_per_step": "assembly per step",
+             "factor_per_step": "factorisation per step", "peak_gb": "peak memory"}
     for shapes, e in exps.items():
-        out += ["", f"Growth exponents with {shapes} shapes (time ~ tets^e, a least-squares fit over the sizes): "
-                + ", ".join(f"{k} {v:.2f}" for k, v in e.items()) + "."]
+        out += ["", f"Growth exponents with {shapes} shapes (time or memory ~ tets^e, a least-squares fit over the "
+                f"sizes): " + ", ".join(f"{label[k]} {v:.2f}" for k, v in e.items()) + "."]
+    for run in runs:
+        for r in run.get("renders", []):
+            out += ["", f"A skin of {r['vertices']:,} vertices and {r['triangles']:,} triangles at {r['width']} x "
+                    f"{r['height']} ({r['covered_pixels']:,} covered pixels): render {r['render']:.1f} s, dI/dw for "
+                    f"{r['shapes'] + 6} controls {r['render_jacobian']:.1f} s."]
     backends = sorted({b for r in rows for b in r.get("factor_by", {})})
     if backends:
         out += ["", "## The Newton matrix's solvers", "",
@@ -279,7 +294,163 @@ def scale_page(files) -> str:
                                                                        for b in backends]
             out.append(f"| {r['tets']:,} | {g(r, 'stiffness_elements', '.2f')} | {jax} | {g(r, 'stiffness_loop', '.0f')} | "
                        f"{step} | " + " | ".join(cells) + " |")
+        agree = [max(r["backend_difference"].values()) for r in rows if r.get("backend_difference")]
+        jax = [r["stiffness_jax_difference"] for r in rows if r.get("stiffness_jax_difference") is not None]
+        if agree:
+            out += ["", f"The backends' answers to the block solve differ by at most {max(agree):.0e} (relative)"
+                    + (f"; JAX's element stiffness differs from ours by at most {max(jax):.0e}." if jax else ".")]
     out.append("")
+    return "\n".join(out)
+
+
+def _seconds(v) -> str:
+    """Seconds to three significant figures or so: 0.071, 0.85, 23.7, 237."""
+    if v is None:
+        return "-"
+    return format(v, ".3f" if v < 0.1 else ".2f" if v < 10 else ".1f" if v < 100 else ".0f")
+
+
+def _lips(mm) -> str:
+    """The lips' closest distance as a page says it (None: no pair within the barrier's reach)."""
+    return "no pair of the lips within the barrier's reach" if mm is None else f"the lips {mm:.3f} mm apart"
+
+
+def _sections(files, title):
+    """Each result file with its header lines: ``(data, lines)``, one section a file."""
+    for path in files:
+        data = json.loads(Path(path).read_text())
+        yield data, [f"## {title(data)} (`{Path(path).name}`)", "", f"{_measured(data)}.  `{data['command']}`", ""]
+
+
+def sensitivities_page(files) -> str:
+    """The differentiable simulation's costs against one solve (``bench_sensitivities.py``): the
+    full Jacobian, the adjoint gradient with and without the solver a solve kept, and finite
+    differences of the same Jacobian."""
+    out = _header("Sensitivities: dX/dp and the adjoint against finite differences", "sensitivities_*.json",
+                  "python benchmarks/bench_sensitivities.py --fd N --json ...",
+                  "One quasistatic solve of a smile with the lip pressor (`AU12_L = AU12_R = 0.8, AU24 = 1, "
+                  "AU18 = 0.2`, the jaw opened by 0.03) from the rig's warm start, best of two; the full Jacobian "
+                  "`dX/dp` for all K + 6 controls from one factorisation of the exact quasistatic Jacobian and one "
+                  "block of right-hand sides; the adjoint gradient of the skin's summed heights, factorising on its "
+                  "own and with the solver the solve kept (a solve asked to keep one refines its last Newton "
+                  "factorisation against the exact Hessian at the answer, `linalg.RefinedSolver`); central finite "
+                  "differences of `dX/dp` (two warm-started full solves a column), scaled to all the columns where "
+                  "fewer were differenced.  The machine is shared and noisy: read the ratios to the solve, taken "
+                  "in the same run.")
+    for data, lines in _sections(files, lambda d: f"{d['model']} face"):
+        steps = {r["step"]: r["seconds"] for r in data["rows"]}
+        solve, n = steps["solve"], data["controls"]
+        fd = (f"all {n} columns" if data["fd_columns"] >= n else f"{data['fd_columns']} columns, scaled to {n}")
+        label = {"solve": f"one quasistatic solve ({data['newton']} Newton steps)",
+                 "jacobian": f"full Jacobian dX/dp, {n} columns",
+                 "adjoint": "adjoint gradient, factorising on its own",
+                 "adjoint_kept": "adjoint gradient, with the solver the solve kept",
+                 "keep": "(keeping that solver, once per solve)",
+                 "hessian_assembly": "(one exact Hessian assembly, for scale)",
+                 "finite_differences": f"finite differences of dX/dp ({fd})"}
+        out += lines + [f"{data['tets']:,} tets, {data['free_dofs']:,} free dofs, {n} controls; "
+                        f"{_lips(data['lips_mm'])} at the answer.", "",
+                        "| step | seconds | per solve |", "|---|---|---|"]
+        for r in data["rows"]:
+            out.append(f"| {label[r['step']]} | {_seconds(r['seconds'])} | {r['seconds'] / solve:.3g} |")
+        both = (steps["adjoint_kept"] + steps["keep"]) / solve
+        out += ["", f"The solver the solve kept: `{data['kept_solver']}`, {data['sweeps']} refinement sweep(s); "
+                f"the adjoint gradient with it and keeping it cost {both:.3f} of a solve together.  That gradient "
+                f"differs from the one with its own factorisation by {data['adjoint_kept_vs_own']:.0e} and from "
+                f"`(dX/dp)^T c` by {data['adjoint_vs_forward']:.0e} (largest absolute differences).  The Jacobian "
+                f"is {steps['finite_differences'] / steps['jacobian']:.0f} times faster than finite differences "
+                f"and agrees with them to {data['fd_error']:.1e} (the largest relative difference of a "
+                f"differenced column).", ""]
+    return "\n".join(out)
+
+
+def resolve_page(files) -> str:
+    """The Newton steps of a re-solve next to the last answer, what a fit makes (``bench_resolve.py``)."""
+    out = _header("Re-solves next to the last answer", "resolve_*.json",
+                  "python benchmarks/bench_resolve.py --json ...",
+                  "A fit evaluates the simulated face at controls close to the last ones.  One solve of a smile "
+                  "with the lip pressor (`AU12_L = AU12_R = 0.6, AU24 = 1, AU18 = 0.2`, the jaw opened by 0.03) "
+                  "from the rig's warm start; then, from that answer (`warm=\"last\"`), the "
+                  "same controls again and controls moved by 0.02 and by 0.1 along one seeded random direction (a "
+                  "dogleg step's size), the start moved by the rig's change alone or, as `MuscleFace` does, also "
+                  "by the tangent `X + (dX/dp) dp` (whichever has the lower energy), each with the Newton matrix "
+                  "policies `psd=\"auto\"` (projected while the force is above 1e-3 of the solve's first) and "
+                  "`psd=\"adaptive\"` (exact once a projected step is taken whole).")
+    for data, lines in _sections(files, lambda d: f"{d['model']} face"):
+        first = data["first"]
+        out += lines + [f"{data['tets']:,} tets; the first solve: {first['newton']} Newton steps, "
+                        f"{first['seconds']:.1f} s, {_lips(first['lips_mm'])} at its answer.", "",
+                        "| controls moved by | start | psd | Newton steps | seconds | converged |",
+                        "|---|---|---|---|---|---|"]
+        for r in data["rows"]:
+            out.append(f"| {r['step']:g} | {r['start']} | {r['psd']} | {r['newton']} | {r['seconds']:.1f} | "
+                       f"{r['converged']} |")
+        cases = {(r["step"], r["start"], r["psd"]): r for r in data["rows"]}
+        pairs = [(s, cases.get((s, "rig change", "auto")), cases.get((s, "tangent", "adaptive")))
+                 for s in dict.fromkeys(r["step"] for r in data["rows"])]
+        said = [f"{s:g}: {a['newton']} steps in {a['seconds']:.1f} s against {b['newton']} in {b['seconds']:.1f} s"
+                for s, a, b in pairs if a and b]
+        if said:
+            out += ["", "The start from the rig's change with `psd=\"auto\"` against `MuscleFace`'s, the tangent "
+                    "start with `psd=\"adaptive\"`, by the controls' move: " + "; ".join(said) + "."]
+        out.append("")
+    return "\n".join(out)
+
+
+def physics_page(files) -> str:
+    """The physics core (``bench_physics.py``): force and stiffness assembly against a per-element
+    Python loop, and a Newton step against its factorisation."""
+    out = _header("The physics core: assembly, factorisation and a Newton step", "physics_*.json",
+                  "python benchmarks/bench_physics.py --json ...",
+                  "A shipped model and a larger stylised face built on the fly, each at a smooth deformation with "
+                  "one shape's activations.  Seconds, best of three (the factorisations and the step of two): the "
+                  "forces, the exact and the projected stiffness; the assembly rate of forces + exact stiffness "
+                  "against the same formulas one tet at a time in Python (the plain oracle, timed on a sample of "
+                  "tets and scaled); the factorisation of the projected Newton matrix by `SPDSolver`'s choice and "
+                  "by each backend; a Newton step (assembly, projection, factorisation, solve).  Ratios are taken "
+                  "in the same run.")
+    for data, lines in _sections(files, lambda d: " and ".join(r["name"] for r in d["rows"])):
+        out += lines + ["| model | tets | free dofs | forces | exact stiffness | projected stiffness | "
+                        "vectorised / Python loop | factorisation | by each backend | Newton step | "
+                        "(forces + projected) / factorisation |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in data["rows"]:
+            each = ", ".join(f"{b} {t:.2f}" for b, t in r["factor_by"].items())
+            out.append(f"| {r['name']} | {r['tets']:,} | {r['dofs']:,} | {r['forces']:.3f} | {r['hessian']:.3f} | "
+                       f"{r['hessian_psd']:.3f} | {r['rate'] / r['loop_rate']:.0f}x | {r['factor']:.2f} "
+                       f"({r['backend']}) | {each} | {r['step']:.2f} | {r['overhead']:.2f} |")
+        out += ["", "Against the target of an assembly (forces + projected stiffness) in at most half of one "
+                "factorisation: " + "; ".join(f"{r['name']} {r['overhead']:.2f} "
+                                              f"({'met' if r['overhead'] <= 0.5 else 'missed'})"
+                                              for r in data["rows"]) + ".", ""]
+    return "\n".join(out)
+
+
+def render_page(files) -> str:
+    """The renderer and its image Jacobian (``bench_render.py``), against the target of 2 s."""
+    out = _header("The renderer and its image Jacobian", "render_*.json",
+                  "python benchmarks/bench_render.py --json ...",
+                  "The face at rest before a camera facing it: one render (z-buffer, normals, SH shading, "
+                  "boundary detection), the image Jacobian `dI/dw = (dI/dx)(dx/dw)` given `dx/dw` (the rig's own "
+                  "columns, padded with random ones to the count), the image's sparse Jacobians in the albedo and "
+                  "the light, and the Gaussian pyramid of the Jacobian's columns (Eq. 16, called once).  Seconds, "
+                  "the first call (which also pays for fresh memory pages) and the best of the calls.")
+    for data, lines in _sections(files, lambda d: f"{d['model']} face at {d['width']} x {d['height']}"):
+        n = data["controls"]
+        label = {"render": "render",
+                 "jacobian": f"dI/dw for {n} controls, given dx/dw ({data['jacobian_rows']:,} rows)",
+                 "render_and_jacobian": "render + dI/dw", "linear": "dI/dalbedo and dI/dgamma (sparse)",
+                 "pyramid": f"the Gaussian pyramid of the {n} Jacobian columns"}
+        pixels = data["width"] * data["height"]
+        out += lines + [f"{data['vertices']:,} vertices, {data['triangles']:,} triangles; "
+                        f"{data['covered_pixels']:,} covered pixels ({data['covered_pixels'] / pixels:.0%}), "
+                        f"{data['boundary_pixels']:,} on a boundary.", "",
+                        f"| step | first call | best of {data['repeat']} |", "|---|---|---|"]
+        for r in data["rows"]:
+            best = _seconds(r["best"]) if r["calls"] > 1 else "(called once)"
+            out.append(f"| {label[r['step']]} | {_seconds(r['first'])} | {best} |")
+        both = next(r for r in data["rows"] if r["step"] == "render_and_jacobian")
+        out += ["", f"Render + dI/dw against the target of at most 2 s: {both['first']:.2f} s the first call "
+                f"({'met' if both['first'] <= 2 else 'missed'}), {both['best']:.2f} s at best.", ""]
     return "\n".join(out)
 
 
@@ -298,6 +469,11 @@ def pages() -> dict[str, str]:
     captured = sorted(RESULTS.glob("capture_*.json"))
     if captured:
         made["capture.md"] = capture_page(captured)
+    for name, page in (("sensitivities", sensitivities_page), ("resolve", resolve_page), ("physics", physics_page),
+                       ("render", render_page)):
+        found = sorted(RESULTS.glob(f"{name}_*.json"))
+        if found:
+            made[f"{name}.md"] = page(found)
     return made
 
 

@@ -226,6 +226,61 @@ def test_capture_benchmark_runs_on_the_tiny_face(tmp_path, capsys):
     assert "## tiny (tiny face, reported)" in page and "| blendshape | 2 of 2 |" in page and "seed 5" in page
 
 
+def test_sensitivities_benchmark_runs_on_the_tiny_face(tmp_path, capsys):
+    """Its JSON holds what it printed, and the results page reads it."""
+    import json
+
+    out = tmp_path / "sensitivities_tiny.json"
+    result = _load("bench_sensitivities").main(["--model", "tiny", "--fd", "2", "--json", str(out)])
+    saved = json.loads(out.read_text())
+    assert saved["rows"] == result["rows"] and saved["machine"]["cpus"] >= 1 and saved["date"]
+    assert [r["step"] for r in saved["rows"]] == ["solve", "jacobian", "adjoint", "adjoint_kept", "keep",
+                                                  "hessian_assembly", "finite_differences"]
+    assert saved["fd_columns"] == 2 and saved["controls"] == 26 and saved["fd_error"] < 1e-3
+    assert saved["adjoint_vs_forward"] < 1e-8 and saved["newton"] >= 1
+    assert "tiny face:" in capsys.readouterr().out
+    page = _load("report").sensitivities_page([out])
+    assert "## tiny face (`sensitivities_tiny.json`)" in page and "2 columns, scaled to 26" in page
+
+
+def test_resolve_benchmark_runs_on_the_tiny_face(tmp_path):
+    import json
+
+    out = tmp_path / "resolve_tiny.json"
+    result = _load("bench_resolve").main(["--model", "tiny", "--json", str(out)])
+    saved = json.loads(out.read_text())
+    assert saved["rows"] == result["rows"] and len(saved["rows"]) == 12 and saved["first"]["newton"] >= 1
+    assert all(r["converged"] for r in saved["rows"])
+    page = _load("report").resolve_page([out])
+    assert "| 0.1 | tangent | adaptive |" in page and "against" in page
+
+
+def test_physics_benchmark_runs_on_the_tiny_face(tmp_path):
+    import json
+
+    out = tmp_path / "physics_tiny.json"
+    rows = _load("bench_physics").main(["--model", "tiny", "--columns", "15", "--layers", "1", "--json", str(out)])
+    saved = json.loads(out.read_text())
+    assert saved["rows"] == rows and [r["name"] for r in rows] == ["tiny", "columns=15, layers=1"]
+    assert all(r["rate"] > r["loop_rate"] > 0 and r["backend"] in r["factor_by"] for r in rows)
+    page = _load("report").physics_page([out])
+    assert "| tiny | 5,184 |" in page and "half of one factorisation" in page
+
+
+def test_render_benchmark_runs_on_the_tiny_face(tmp_path):
+    import json
+
+    out = tmp_path / "render_tiny.json"
+    result = _load("bench_render").main(["--model", "tiny", "--width", "80", "--height", "60", "--controls", "3",
+                                         "--repeat", "1", "--json", str(out)])
+    saved = json.loads(out.read_text())
+    assert saved["rows"] == result["rows"] and saved["covered_pixels"] > 0 and saved["controls"] == 3
+    assert [r["step"] for r in saved["rows"]] == ["render", "jacobian", "render_and_jacobian", "linear", "pyramid"]
+    both = saved["rows"][2]
+    assert both["best"] == saved["rows"][0]["best"] + saved["rows"][1]["best"]
+    page = _load("report").render_page([out])
+    assert "## tiny face at 80 x 60 (`render_tiny.json`)" in page and "dI/dw for 3 controls" in page
+
 def test_the_heldout_page_tells_each_row_and_the_comparison(tmp_path):
     import json
 
@@ -250,6 +305,8 @@ def test_the_results_pages_are_what_the_report_makes_of_the_result_files():
     report = _load("report")
     made = report.pages()
     assert "contact.md" in made and "| press | barrier |" in made["contact.md"]
+    # the four pages docs/library.md links to, in place of the tables it once had typed in
+    assert {"sensitivities.md", "resolve.md", "physics.md", "render.md"} <= made.keys()
     for name, text in made.items():
         assert (report.PAGES / name).read_text() == text, f"docs/results/{name} is stale: run benchmarks/report.py"
 
