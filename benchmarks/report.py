@@ -454,6 +454,36 @@ def render_page(files) -> str:
     return "\n".join(out)
 
 
+README_START, README_END = "<!-- headline: made by benchmarks/report.py -->", "<!-- /headline -->"
+
+
+def readme_headline(files) -> str:
+    """The README's headline of the held-out table: at full strength, per target, the mouth RMS
+    of the rig held to [0, 1] and of the simulated face with the controls each used (the later
+    file's row where two files hold the same fit)."""
+    rows = {}
+    for path in files:
+        for r in json.loads(Path(path).read_text())["rows"]:
+            if r["strength"] == 1.0:
+                rows[r["target"], r["model"]] = r
+    targets = list(dict.fromkeys(t for t, _ in rows))
+    mm = lambda r: "-" if r is None or r["mouth_rms"] is None else f"{10 * r['mouth_rms']:.2f}"  # noqa: E731
+    used = lambda r: "-" if r is None else f"{r['used']} of {r['of']}"  # noqa: E731
+    out = [README_START, "",
+           "| held out of the rig (full strength) | rig in [0, 1]: mouth RMS (mm) | weights used | "
+           "simulated face: mouth RMS (mm) | activations used |", "|---|---|---|---|---|"]
+    for t in targets:
+        b, m = rows.get((t, "bounded")), rows.get((t, "muscle"))
+        out.append(f"| {t} | {mm(b)} | {used(b)} | {mm(m)} | {used(m)} |")
+    return "\n".join(out + ["", README_END])
+
+
+def with_headline(readme: str, block: str) -> str:
+    """The README with its headline block replaced by ``block``."""
+    start, end = readme.index(README_START), readme.index(README_END) + len(README_END)
+    return readme[:start] + block + readme[end:]
+
+
 def pages() -> dict[str, str]:
     """Every page, by file name, from the result files there are."""
     made = {}
@@ -484,6 +514,11 @@ def main(argv=None) -> int:
     for name, text in pages().items():
         io.write_atomic(PAGES / name, text)  # whole or not at all
         print("wrote", PAGES / name)
+    held = sorted(RESULTS.glob("heldout*.json"))
+    readme = ROOT / "README.md"
+    if held and README_START in readme.read_text():
+        io.write_atomic(readme, with_headline(readme.read_text(), readme_headline(held)))
+        print("wrote", readme, "(its headline of the held-out table)")
     return 0
 
 

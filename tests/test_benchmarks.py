@@ -309,6 +309,10 @@ def test_the_results_pages_are_what_the_report_makes_of_the_result_files():
     assert {"sensitivities.md", "resolve.md", "physics.md", "render.md"} <= made.keys()
     for name, text in made.items():
         assert (report.PAGES / name).read_text() == text, f"docs/results/{name} is stale: run benchmarks/report.py"
+    readme = (report.ROOT / "README.md").read_text()
+    block = report.readme_headline(sorted(report.RESULTS.glob("heldout*.json")))
+    assert "| mouthSmile_L |" in block and readme == report.with_headline(readme, block), \
+        "README.md's headline of the held-out table is stale: run benchmarks/report.py"
 
 
 def test_oracle_benchmark_times_both_checks_of_the_same_cases(tmp_path, capsys, monkeypatch):
