@@ -129,8 +129,8 @@ def _floor_of_mouth(side: str) -> MuscleSpec:
 
 
 # Muscles a rig with a neck can add: the tissue under the chin, which the rig's open jaw sculpts
-# into a bulge that passive flesh does not make; their tracks carry it (README, "The jaw line
-# with the jaw open").  Not in :data:`MUSCLES`: the stylised faces have no neck.
+# into a bulge that passive flesh does not make; their tracks carry it (docs/real_rig.md, "The
+# volumetric flesh").  Not in :data:`MUSCLES`: the stylised faces have no neck.
 FLOOR_OF_MOUTH: dict[str, MuscleSpec] = {m.name: m for m in (_floor_of_mouth("L"), _floor_of_mouth("R"))}
 # The real rig's muscle names (``build(..., muscles=WITH_FLOOR_OF_MOUTH)``; ``heldout.make_heldout``'s
 # ``floor_muscles``): the 17 and the floor's two.
@@ -396,81 +396,157 @@ def _muscle_specs(muscles, model) -> list[MuscleSpec]:
     return specs
 
 
+@dataclass(frozen=True)
+class _MuscleBed:
+    """What placing a muscle reads: the skin (positions ``x (V, 3)``, triangles, the trimesh of
+    them, landmarks), the flesh (rest vertices ``X (N, 3)``, tets, their centroids, which vertices
+    are free, prism layers), the full-depth extrusion ``h d (V, 3)`` of each skin vertex, and each
+    prism's three tets (``None`` for a general tet mesh)."""
+
+    x: np.ndarray
+    tri: np.ndarray
+    surface: object
+    landmarks: dict
+    X: np.ndarray
+    tets: np.ndarray
+    centroids: np.ndarray
+    free: np.ndarray
+    layers: int
+    extrusion: np.ndarray
+    prism_tets: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class _PlacedMuscle:
+    """One muscle in the flesh: its tets and their fibre directions, its free vertices ``I_m``, its
+    curve points' tets and barycentric coordinates (``C_m^0``), and the curve's rest length."""
+
+    tets: np.ndarray
+    fibres: np.ndarray
+    vertices: np.ndarray
+    curve_tets: np.ndarray
+    curve_bary: np.ndarray
+    length: float
+
+
 def _place_muscles(specs, model, anatomy: Anatomy, h, d, prism_tets) -> dict:
+    """The muscle fields of ``anatomy`` (:func:`_muscle_table`) for the muscles ``specs`` placed
+    from the landmarks of the surface rig ``model``, with the extrusion thickness ``h (V,)`` and
+    direction ``d (V, 3)`` and each prism's tets ``prism_tets`` (``None``: a general tet mesh)."""
+    bed = _muscle_bed(model, anatomy, h, d, prism_tets)
+    placed = [_place_muscle(s, bed) for s in specs]
+    return _muscle_table(specs, placed)
+
+
+def _muscle_bed(model, anatomy: Anatomy, h, d, prism_tets) -> _MuscleBed:
+    """The skin and flesh that the muscles are placed in, with the extrusion ``h d``."""
     import trimesh
 
     x, tri = model.neutral, model.triangles
-    surface = trimesh.Trimesh(x, tri, process=False)
-    X, tets = anatomy.X, anatomy.tets
-    lm = model.landmarks
-    free = np.ones(len(X), bool)
+    free = np.ones(len(anatomy.X), bool)
     free[anatomy.constrained] = False
-    centroids = X[tets].mean(axis=1)
-    out = {k: [] for k in ("tets", "fibres", "vertices", "curve_tets", "curve_bary")}
-    names, L0, L1 = [], [], []
-    for s in specs:
-        anchors = np.array([sum(w * x[lm[k]] for k, w in a.items()) for a in s.anchors])  # (A, 3)
-        # sample the polyline through the anchors evenly by arc length
-        seg = np.linalg.norm(np.diff(anchors, axis=0), axis=1)
-        arc = np.concatenate([[0.0], np.cumsum(seg)])
-        u = np.linspace(0.0, arc[-1], s.samples)
-        pts = np.stack([np.interp(u, arc, anchors[:, k]) for k in range(3)], axis=1)
-        # onto the skin, then into the flesh along the extrusion direction
-        closest, _, tid = trimesh.proximity.closest_point(surface, pts)
-        beta = trimesh.triangles.points_to_barycentric(surface.triangles[tid], closest)  # (S, 3)
-        depth = np.interp(u, [0.0, arc[-1]], s.depth)
-        ext = (h[:, None] * d)[tri[tid]]  # (S, 3, 3) full-depth extrusion at the triangle corners
-        inside = closest - depth[:, None] * np.einsum("sa,sad->sd", beta, ext)
-        if prism_tets is not None:
-            # the point lies in the prism column of its triangle: look in that prism's tets (row
-            # layer F + triangle of prism_tets); a point a little outside them, where the prism's
-            # side quads are warped, moves onto the nearest of them
-            layer = np.minimum((depth * anatomy.layers).astype(int), anatomy.layers - 1)
-            cand = prism_tets[layer * len(tri) + tid]  # (S, 3), -1 where a tet collapsed
-            if np.any(cand.max(axis=1) < 0):
-                raise InputError(f"muscle {s.name!r} runs under a part of the skin with no flesh")
-            cand = np.where(cand < 0, cand.max(axis=1, keepdims=True), cand)
-        else:  # a general tet mesh: the tets with the nearest centroids
-            cand = None
-        ct, cb = locate_points(X, tets, inside, candidates=cand, tol=np.inf)
-        C = np.einsum("pa,pad->pd", cb, X[tets[ct]])  # the embedded curve C_m^0
-        nearest, _, dist = closest_on_polyline(centroids, C)
-        mt = np.union1d(np.flatnonzero(dist <= s.radius), ct)
-        nearest_seg, _, _ = closest_on_polyline(centroids[mt], C)
-        tangent = C[1:] - C[:-1]
-        tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-        _, _, vd = closest_on_polyline(X, C)
-        mv = np.flatnonzero(free & (vd <= s.radius))
-        if mv.size == 0:  # a coarse mesh: take the free vertices of the muscle's tets
-            mv = np.intersect1d(np.unique(tets[mt]), np.flatnonzero(free))
-        if mv.size == 0:
-            raise InputError(f"muscle {s.name!r} has no free flesh vertex; increase its radius")
-        length = float(np.linalg.norm(np.diff(C, axis=0), axis=1).sum())
-        out["tets"].append(mt)
-        out["fibres"].append(tangent[nearest_seg])
-        out["vertices"].append(mv)
-        out["curve_tets"].append(ct)
-        out["curve_bary"].append(cb)
-        names.append(s.name)
-        L0.append(length)
-        L1.append((1.0 - s.contraction) * length)
+    return _MuscleBed(x=x, tri=tri, surface=trimesh.Trimesh(x, tri, process=False), landmarks=model.landmarks,
+                      X=anatomy.X, tets=anatomy.tets, centroids=anatomy.X[anatomy.tets].mean(axis=1), free=free,
+                      layers=anatomy.layers, extrusion=h[:, None] * d, prism_tets=prism_tets)
 
+
+def _place_muscle(s: MuscleSpec, bed: _MuscleBed) -> _PlacedMuscle:
+    """Muscle ``s`` in the flesh: its curve embedded in the tets, the tets within its radius of
+    the curve (and the curve's own) with the direction of the nearest curve segment, and its
+    free vertices within the radius."""
+    ct, cb = _embedded_curve(s, bed)
+    C = np.einsum("pa,pad->pd", cb, bed.X[bed.tets[ct]])  # the embedded curve C_m^0
+    mt, fibres = _muscle_tets(s, bed, C, ct)
+    mv = _muscle_vertices(s, bed, C, mt)
+    length = float(np.linalg.norm(np.diff(C, axis=0), axis=1).sum())
+    return _PlacedMuscle(tets=mt, fibres=fibres, vertices=mv, curve_tets=ct, curve_bary=cb, length=length)
+
+
+def _embedded_curve(s: MuscleSpec, bed: _MuscleBed):
+    """The tets ``(S,)`` and barycentric coordinates ``(S, 4)`` of muscle ``s``'s curve points:
+    the polyline through its anchors sampled evenly by arc length, projected onto the skin and
+    pushed into the flesh along the extrusion to the spec's depth fraction."""
+    x, lm = bed.x, bed.landmarks
+    anchors = np.array([sum(w * x[lm[k]] for k, w in a.items()) for a in s.anchors])  # (A, 3)
+    seg = np.linalg.norm(np.diff(anchors, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    u = np.linspace(0.0, arc[-1], s.samples)
+    pts = np.stack([np.interp(u, arc, anchors[:, k]) for k in range(3)], axis=1)
+    depth = np.interp(u, [0.0, arc[-1]], s.depth)
+    inside, tid = _into_the_flesh(bed, pts, depth)
+    cand = _candidate_tets(s, bed, depth, tid)
+    return locate_points(bed.X, bed.tets, inside, candidates=cand, tol=np.inf)
+
+
+def _into_the_flesh(bed: _MuscleBed, pts, depth):
+    """The points ``pts (S, 3)`` moved onto the skin, then into the flesh by the fraction
+    ``depth (S,)`` of the extrusion interpolated over their skin triangle; with those triangles."""
+    import trimesh
+
+    closest, _, tid = trimesh.proximity.closest_point(bed.surface, pts)
+    beta = trimesh.triangles.points_to_barycentric(bed.surface.triangles[tid], closest)  # (S, 3)
+    ext = bed.extrusion[bed.tri[tid]]  # (S, 3, 3) full-depth extrusion at the triangle corners
+    return closest - depth[:, None] * np.einsum("sa,sad->sd", beta, ext), tid
+
+
+def _candidate_tets(s: MuscleSpec, bed: _MuscleBed, depth, tid):
+    """The tets to look for each curve point in, ``(S, 3)``: the three tets of the prism at its
+    depth in the column of its skin triangle ``tid`` (a collapsed one replaced by another of the
+    three; a point a little outside them, where the prism's side quads are warped, moves onto the
+    nearest of them); ``None`` for a general tet mesh (the tets with the nearest centroids)."""
+    if bed.prism_tets is None:
+        return None
+    layer = np.minimum((depth * bed.layers).astype(int), bed.layers - 1)
+    cand = bed.prism_tets[layer * len(bed.tri) + tid]  # (S, 3), -1 where a tet collapsed
+    if np.any(cand.max(axis=1) < 0):
+        raise InputError(f"muscle {s.name!r} runs under a part of the skin with no flesh")
+    return np.where(cand < 0, cand.max(axis=1, keepdims=True), cand)
+
+
+def _muscle_tets(s: MuscleSpec, bed: _MuscleBed, C, ct):
+    """The muscle's tets, those whose centroid is within its radius of the curve ``C`` and the
+    curve points' tets ``ct``, and their fibre directions (the unit tangent of the nearest curve
+    segment), ``(T_m,)`` and ``(T_m, 3)``."""
+    _, _, dist = closest_on_polyline(bed.centroids, C)
+    mt = np.union1d(np.flatnonzero(dist <= s.radius), ct)
+    nearest_seg, _, _ = closest_on_polyline(bed.centroids[mt], C)
+    tangent = C[1:] - C[:-1]
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    return mt, tangent[nearest_seg]
+
+
+def _muscle_vertices(s: MuscleSpec, bed: _MuscleBed, C, mt):
+    """The muscle's vertices ``I_m``: the free flesh vertices within its radius of the curve ``C``,
+    or on a coarse mesh where there are none, the free vertices of its tets ``mt``."""
+    _, _, vd = closest_on_polyline(bed.X, C)
+    mv = np.flatnonzero(bed.free & (vd <= s.radius))
+    if mv.size == 0:  # a coarse mesh: take the free vertices of the muscle's tets
+        mv = np.intersect1d(np.unique(bed.tets[mt]), np.flatnonzero(bed.free))
+    if mv.size == 0:
+        raise InputError(f"muscle {s.name!r} has no free flesh vertex; increase its radius")
+    return mv
+
+
+def _muscle_table(specs, placed: list[_PlacedMuscle]) -> dict:
+    """The muscle fields of an anatomy, ragged lists CSR style: names, tets and fibres, vertices,
+    curve tets and barycentric coordinates, the rest length and the length at full contraction."""
     def offsets(parts):
         return np.concatenate([[0], np.cumsum([len(p) for p in parts])]).astype(np.int64)
 
     def stack(parts, shape, dtype=float):
         return np.concatenate(parts).astype(dtype) if parts else np.zeros((0,) + shape, dtype)
 
+    part = {k: [getattr(p, k) for p in placed] for k in ("tets", "fibres", "vertices", "curve_tets", "curve_bary")}
     return {
-        "muscle_names": np.array(names, dtype=str),
-        "muscle_tet_offsets": offsets(out["tets"]),
-        "muscle_tets": stack(out["tets"], (), np.int64),
-        "muscle_fibres": stack(out["fibres"], (3,)),
-        "muscle_vertex_offsets": offsets(out["vertices"]),
-        "muscle_vertices": stack(out["vertices"], (), np.int64),
-        "muscle_curve_offsets": offsets(out["curve_tets"]),
-        "muscle_curve_tets": stack(out["curve_tets"], (), np.int64),
-        "muscle_curve_bary": stack(out["curve_bary"], (4,)),
-        "muscle_rest_length": np.array(L0, dtype=float),
-        "muscle_full_length": np.array(L1, dtype=float),
+        "muscle_names": np.array([s.name for s in specs], dtype=str),
+        "muscle_tet_offsets": offsets(part["tets"]),
+        "muscle_tets": stack(part["tets"], (), np.int64),
+        "muscle_fibres": stack(part["fibres"], (3,)),
+        "muscle_vertex_offsets": offsets(part["vertices"]),
+        "muscle_vertices": stack(part["vertices"], (), np.int64),
+        "muscle_curve_offsets": offsets(part["curve_tets"]),
+        "muscle_curve_tets": stack(part["curve_tets"], (), np.int64),
+        "muscle_curve_bary": stack(part["curve_bary"], (4,)),
+        "muscle_rest_length": np.array([p.length for p in placed], dtype=float),
+        "muscle_full_length": np.array([(1.0 - s.contraction) * p.length for s, p in zip(specs, placed)], dtype=float),
     }

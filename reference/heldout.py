@@ -29,8 +29,8 @@ The simulated face of this real-rig path has its skin as a thin plate
 (:mod:`reference.bending`, ``skin_bending = SKIN_BENDING``), a departure from the paper's one
 flesh: without it the fitted skin creases at the scale of the tets (twice the bounded rig's
 crease on the full smile); with it the crease is the rig's and the error lower or the same on every
-target measured (README, "The real rig").  ``make_heldout(..., skin_bending=0)`` is the
-paper's model.
+target measured (``docs/real_rig.md``).  ``make_heldout(..., options=SimulationOptions(skin_bending=0))``
+is the paper's model.
 """
 
 from __future__ import annotations
@@ -52,7 +52,11 @@ log = logging.getLogger(__name__)  # progress lines (reference.log_progress() sh
 __all__ = ["MOUTH_HELD_OUT", "POSED_ON", "SKIN_BENDING", "Row", "target_expression", "target", "target_jaw",
            "mouth_region", "lip_volume", "crease", "HeldOut", "make_heldout", "bounds", "heldout_fits", "format_table"]
 
-SKIN_BENDING = 1.0  # kPa cm^3, the skin plate's D (README, "The skin as a plate": why 1 and not 10)
+# kPa cm^3, the skin plate's D: a sheet 2 mm thick of Young's modulus about 1.2 MPa.  On the full
+# smile (the training target) the crease falls fastest up to D = 1 and the error keeps falling
+# slowly to D = 10; on the twelve held-out targets D = 10 fitted 0.01-0.09 mm better on ten but
+# failed one evaluation and squeezed the lips of one target, and D = 1 failed none
+SKIN_BENDING = 1.0
 MOUTH_HELD_OUT = ("mouthRollLower", "mouthShrugUpper", "mouthSmile_L", "mouthStretch_R", "mouthClose", "mouthLeft")
 ACTIVE = 0.02
 # ARKit-style shapes sculpted on another shape's pose: the held-out target is the two together.
@@ -60,7 +64,7 @@ ACTIVE = 0.02
 # relation to the position of the jaw ... some values of the mouthClose coefficient can produce
 # unrealistic facial expressions unless other coefficients are also set", Apple's ARKit
 # documentation, ARFaceAnchor.BlendShapeLocation.mouthClose); alone, its lower lip passes up
-# through the upper one (README, "The lone mouthClose").
+# through the upper one (docs/real_rig.md, "The choices on this path").
 POSED_ON = {"mouthClose": "jawOpen"}
 
 
@@ -178,11 +182,13 @@ class HeldOut:
 
 def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric",
                  hung_floor: bool = True, floor_muscles: bool = True, options=None) -> HeldOut:
-    """The ICT rig built without ``names``, with its anatomy (``"volumetric"`` or ``"prisms"``; the
-    volumetric flesh's floor of the mouth carried by both bones unless ``hung_floor`` is False:
-    :func:`reference.volumetric.build_volumetric`; with ``floor_muscles`` the two muscles of the
-    floor of the mouth, :data:`reference.builder.FLOOR_OF_MOUTH`, join the default 17: README,
-    "The jaw line with the jaw open"), the lips' and teeth's barrier
+    """The ICT rig built without ``names``, with its anatomy (``"volumetric"``, or ``"prisms"``, the
+    stylised faces' builder, which needs no TetGen; the volumetric flesh's floor of the mouth
+    carried by both bones unless ``hung_floor`` is False: :func:`reference.volumetric.build_volumetric`;
+    with ``floor_muscles`` the two muscles of the floor of the mouth,
+    :data:`reference.builder.FLOOR_OF_MOUTH`, join the default 17: ``docs/real_rig.md``, "The
+    volumetric flesh"; the two switches stay as the comparisons that chose them on the rig's own
+    shapes, ``bench_heldout.py --free-floor --no-floor-muscles``), the lips' and teeth's barrier
     (:func:`reference.quasistatics.default_contacts`); ``options`` are the simulation's
     (:class:`reference.quasistatics.SimulationOptions`), by default those with the skin's plate
     of bending stiffness :data:`SKIN_BENDING` (``skin_bending=0``: the paper's one flesh)."""
@@ -220,13 +226,60 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
     model is fitted first; the two faces share the controls) or from zero (``"zero"``), with
     the trust radius ``muscle_radius`` (from zero the dogleg's first box step put most mouth
     weights near 1 at once, a whole expression for the simulation's first trial point; from the
-    rig's answer each trial point is a small change of the controls).
+    rig's answer each trial point is a small change of the controls).  ``"zero"`` stays as the
+    start of a muscle fit with no rig fit before it, and as the comparison behind the default.
 
     ``lip_fill``: how each surface gets the flesh whose lips' volume is reported, the same for
     the target and every fit: ``"harmonic"`` (the displacement extended harmonically,
     :meth:`~reference.quasistatics.MuscleSimulation.harmonic_fill`) or ``"elastic"`` (the passive
     flesh's equilibrium behind the surface, :meth:`~reference.quasistatics.MuscleSimulation.elastic_fill`;
-    a solve per surface)."""
+    a solve per surface).  ``"elastic"`` stays as the check of the harmonic one
+    (``bench_heldout.py --lip-fill elastic``): on the held-out targets the two fills' lip volumes
+    differ by at most ten points, the skin and the bones decide them."""
+    _check_fit_options(names, muscle_start, lip_fill)
+    strengths = [ict.finite_number(f"strengths[{k}]", s) for k, s in enumerate(strengths)]
+    h = setup or make_heldout(ict_path, names)
+    fill = _lip_fill(h, lip_fill)
+    settings = _FitSettings(max_iter=max_iter, muscle_max_iter=muscle_max_iter, muscle_radius=muscle_radius,
+                            muscle_start=muscle_start, fill=fill,
+                            v0=lip_volume(h.simulation, h.simulation.anatomy.X))
+    rows = []
+    for name in names:
+        for s in strengths:
+            rows += _fit_target(h, _held_out_target(h, ict_path, name, s, settings), models, settings)
+    return rows, h
+
+
+_MUSCLE_MODELS = ("muscle", "muscle_free")
+
+
+@dataclass(frozen=True)
+class _FitSettings:
+    """How :func:`heldout_fits` fits and measures: the iteration limits of the rig fits and of the
+    muscle fits, the muscle fits' trust radius and start (``"rig"`` or ``"zero"``), the fill of a
+    surface's flesh (skin (V, 3), jaw (6,)) -> flesh (N, 3), and the rest flesh's lips' volume."""
+
+    max_iter: int
+    muscle_max_iter: int
+    muscle_radius: float
+    muscle_start: str
+    fill: object
+    v0: float
+
+
+@dataclass(frozen=True)
+class _Target:
+    """One held-out target: its shape's name (as given), its strength, its surface (V, 3), and the
+    lips' volume change of its flesh (the fits' fill, the jaw where its jaw shapes put it)."""
+
+    name: str
+    strength: float
+    surface: np.ndarray
+    lip_change: float
+
+
+def _check_fit_options(names, muscle_start: str, lip_fill: str) -> None:
+    """That ``muscle_start`` and ``lip_fill`` are known and ``names`` is a sequence, not a string."""
     if muscle_start not in ("rig", "zero"):
         raise InputError(f"muscle_start: expected 'rig' or 'zero', got {muscle_start!r}")
     if lip_fill not in ("harmonic", "elastic"):
@@ -234,76 +287,112 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
     if isinstance(names, (str, bytes)):
         raise InputError(f"names: expected a sequence of expression names, got the string {names!r} "
                          f"(one name is names=({names!r},))")
-    strengths = [ict.finite_number(f"strengths[{k}]", s) for k, s in enumerate(strengths)]
-    h = setup or make_heldout(ict_path, names)
-    K = h.rig.n_shapes
+
+
+def _lip_fill(h: HeldOut, lip_fill: str):
+    """The flesh behind a surface, ``fill(skin (V, 3), jaw (6,)) -> (N, 3)``: the harmonic
+    extension of its displacement, or the passive flesh's equilibrium (``"elastic"``; the last
+    Newton step's flesh, with a warning, where that solve does not converge)."""
     if lip_fill == "harmonic":
-        fill = h.simulation.harmonic_fill
-    else:
-        def fill(skin, j):
-            res = h.simulation.elastic_fill(skin, j)
-            if not res.converged:  # still a flesh behind the surface, at a lower energy than its start
-                log.warning(f"the elastic fill did not converge ({res.message}, max |f| {res.residual:.1e}); "
-                            f"its lips' volume is that of its last Newton step")
-            return res.X
-    v0 = lip_volume(h.simulation, h.simulation.anatomy.X)
+        return h.simulation.harmonic_fill
+
+    def fill(skin, j):
+        res = h.simulation.elastic_fill(skin, j)
+        if not res.converged:  # still a flesh behind the surface, at a lower energy than its start
+            log.warning(f"the elastic fill did not converge ({res.message}, max |f| {res.residual:.1e}); "
+                        f"its lips' volume is that of its last Newton step")
+        return res.X
+    return fill
+
+
+def _held_out_target(h: HeldOut, ict_path, name: str, s: float, settings: _FitSettings) -> _Target:
+    """The target of shape ``name`` at strength ``s`` (:func:`target`) and its lips' volume change."""
+    surface = target(ict_path, name, s)
+    change = lip_volume(h.simulation, settings.fill(surface, target_jaw(h.model, name, s))) / settings.v0 - 1
+    return _Target(name, s, surface, change)
+
+
+def _fit_target(h: HeldOut, t: _Target, models, settings: _FitSettings) -> list[Row]:
+    """The rows of the fits of target ``t`` with each of ``models`` in turn (a muscle fit from the
+    controls of the rig fit with its bounds, when that was fitted first and ``muscle_start`` is
+    ``"rig"``); a muscle fit whose simulation fails at its start gives a row that says so."""
     rows = []
-    for name in names:
-        for s in strengths:
-            surface = target(ict_path, name, s)
-            # the target's flesh, by the fits' fill; the jaw where its jaw shapes put it
-            t_change = lip_volume(h.simulation, fill(surface, target_jaw(h.model, name, s))) / v0 - 1
-            starts = {}  # each muscle fit's start: the controls of the rig fit with its bounds, once fitted
-            for model in models:
-                log.info(f"{name} at {s:g}: fitting the {model} model")
-                t0 = time.perf_counter()
-                if model == "free":
-                    fit = fitting.fit_geometry(h.blendshape, surface, fit_rigid=False, max_iter=max_iter,
-                                               ftol_rel=1e-10)
-                elif model == "bounded":
-                    fit = fitting.fit_geometry(h.blendshape, surface, fit_rigid=False, bounds=bounds(h),
-                                               max_iter=max_iter, ftol_rel=1e-10)
-                elif model in ("muscle", "muscle_free"):
-                    try:
-                        fit = fitting.fit_geometry(h.muscle, surface, pose0=starts.get(model), fit_rigid=False,
-                                                   max_iter=muscle_max_iter, ftol_rel=1e-8,
-                                                   bounds=bounds(h) if model == "muscle" else None,
-                                                   radius=muscle_radius)
-                    except FaceEvaluationError as err:
-                        # the simulation failed at the fit's start: a row that says so, and the
-                        # table goes on (the other targets do not depend on this one)
-                        rows.append(_failed_row(target_expression(name), s, model, len(h.simulation.anatomy.muscle_names),
-                                                t_change, time.perf_counter() - t0, str(err)))
-                        log.warning(f"{name} at {s:g}: the {model} fit could not start: {err}")
-                        continue
-                else:
-                    raise InputError(f"unknown model {model!r}")
-                seconds = time.perf_counter() - t0
-                w = fit.pose.w
-                if model in ("free", "bounded") and muscle_start == "rig":
-                    starts["muscle" if model == "bounded" else "muscle_free"] = w.copy()
-                err = np.linalg.norm(fit.x - surface, axis=1)
-                act = flesh = None
-                if model.startswith("muscle"):
-                    act = h.muscle.activations(w)
-                    used, of = int(np.sum(act > ACTIVE)), len(act)
-                    flesh = h.muscle.state(w)
-                    change = lip_volume(h.simulation, fill(flesh[:h.rig.n_vertices], w[K:])) / v0 - 1
-                else:
-                    used, of = int(np.sum(np.abs(w[:K]) > ACTIVE)), K
-                    change = lip_volume(h.simulation, fill(fit.x, w[K:])) / v0 - 1
-                res = fit.result
-                rows.append(Row(
-                    target=target_expression(name), strength=s, model=model,
-                    rms=float(np.sqrt(np.mean(err ** 2))), max=float(err.max()),
-                    mouth_rms=float(np.sqrt(np.mean(err[h.mouth] ** 2))), mouth_max=float(err[h.mouth].max()),
-                    used=used, of=of, outside=int(np.sum((w[:K] < -1e-6) | (w[:K] > 1 + 1e-6))),
-                    lip_volume_change=change, target_lip_volume_change=t_change,
-                    failed=int(getattr(res, "failed", 0)), iterations=int(getattr(res, "nit", getattr(res, "nfev", 0))),
-                    seconds=seconds, mouth_crease=crease(fit.x, surface, h.model.triangles, h.mouth),
-                    x=fit.x, w=w, activations=act, flesh=flesh))
-                log.info("    " + format_table([rows[-1]]).splitlines()[-1])
-    return rows, h
+    starts = {}  # each muscle fit's start: the controls of the rig fit with its bounds, once fitted
+    for model in models:
+        log.info(f"{t.name} at {t.strength:g}: fitting the {model} model")
+        t0 = time.perf_counter()
+        try:
+            fit = _fit_model(h, model, t.surface, starts.get(model), settings)
+        except FaceEvaluationError as err:
+            if model not in _MUSCLE_MODELS:
+                raise
+            # the simulation failed at the fit's start: a row that says so, and the table goes on
+            # (the other targets do not depend on this one)
+            rows.append(_failed_row(target_expression(t.name), t.strength, model,
+                                    len(h.simulation.anatomy.muscle_names), t.lip_change,
+                                    time.perf_counter() - t0, str(err)))
+            log.warning(f"{t.name} at {t.strength:g}: the {model} fit could not start: {err}")
+            continue
+        seconds = time.perf_counter() - t0
+        if model in ("free", "bounded") and settings.muscle_start == "rig":
+            starts["muscle" if model == "bounded" else "muscle_free"] = fit.pose.w.copy()
+        rows.append(_fit_row(h, t, model, fit, seconds, settings))
+        log.info("    " + format_table([rows[-1]]).splitlines()[-1])
+    return rows
+
+
+def _fit_model(h: HeldOut, model: str, surface, start, settings: _FitSettings):
+    """The fit of ``model`` to ``surface`` (no rigid motion): the blendshape rig unbounded
+    (``"free"``) or in :func:`bounds` (``"bounded"``), or the simulated face from the controls
+    ``start`` (``None``: zero) in those bounds (``"muscle"``) or unbounded (``"muscle_free"``)."""
+    if model == "free":
+        return fitting.fit_geometry(h.blendshape, surface, fit_rigid=False, max_iter=settings.max_iter,
+                                    ftol_rel=1e-10)
+    if model == "bounded":
+        return fitting.fit_geometry(h.blendshape, surface, fit_rigid=False, bounds=bounds(h),
+                                    max_iter=settings.max_iter, ftol_rel=1e-10)
+    if model in _MUSCLE_MODELS:
+        return fitting.fit_geometry(h.muscle, surface, pose0=start, fit_rigid=False,
+                                    max_iter=settings.muscle_max_iter, ftol_rel=1e-8,
+                                    bounds=bounds(h) if model == "muscle" else None,
+                                    radius=settings.muscle_radius)
+    raise InputError(f"unknown model {model!r}")
+
+
+def _fit_row(h: HeldOut, t: _Target, model: str, fit, seconds: float, settings: _FitSettings) -> Row:
+    """The row of a fit of ``model`` to target ``t``: its errors over the face and the mouth, its
+    controls used and outside [0, 1], its lips' volume change, mouth crease, evaluations failed,
+    iterations and time, and the fitted surface, controls, activations and flesh."""
+    K = h.rig.n_shapes
+    w = fit.pose.w
+    err = np.linalg.norm(fit.x - t.surface, axis=1)
+    used, of, change, act, flesh = _controls_and_lips(h, model, fit, settings)
+    res = fit.result
+    return Row(
+        target=target_expression(t.name), strength=t.strength, model=model,
+        rms=float(np.sqrt(np.mean(err ** 2))), max=float(err.max()),
+        mouth_rms=float(np.sqrt(np.mean(err[h.mouth] ** 2))), mouth_max=float(err[h.mouth].max()),
+        used=used, of=of, outside=int(np.sum((w[:K] < -1e-6) | (w[:K] > 1 + 1e-6))),
+        lip_volume_change=change, target_lip_volume_change=t.lip_change,
+        failed=int(getattr(res, "failed", 0)), iterations=int(getattr(res, "nit", getattr(res, "nfev", 0))),
+        seconds=seconds, mouth_crease=crease(fit.x, t.surface, h.model.triangles, h.mouth),
+        x=fit.x, w=w, activations=act, flesh=flesh)
+
+
+def _controls_and_lips(h: HeldOut, model: str, fit, settings: _FitSettings):
+    """Of a fit of ``model``: its controls used (``|w| > ACTIVE``: a muscle fit's activations, a rig
+    fit's weights) and how many it has, its lips' volume change (the fill of the muscle fit's own
+    flesh's skin, of the rig fit's surface), and the muscle fit's activations and flesh (``None``
+    for a rig fit)."""
+    K = h.rig.n_shapes
+    w = fit.pose.w
+    if model.startswith("muscle"):
+        act = h.muscle.activations(w)
+        flesh = h.muscle.state(w)
+        change = lip_volume(h.simulation, settings.fill(flesh[:h.rig.n_vertices], w[K:])) / settings.v0 - 1
+        return int(np.sum(act > ACTIVE)), len(act), change, act, flesh
+    change = lip_volume(h.simulation, settings.fill(fit.x, w[K:])) / settings.v0 - 1
+    return int(np.sum(np.abs(w[:K]) > ACTIVE)), K, change, None, None
 
 
 def _failed_row(name, strength, model, n_controls, t_change, seconds, message) -> Row:

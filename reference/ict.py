@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import difflib
 import numbers
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -379,19 +380,60 @@ def from_ict(path, hold_out=(), jaw: str = "estimate", untangle: bool = True) ->
         inside the corners, by at most 0.4 mm).  The deltas stay, so every shape moves the same.
     """
     path = Path(path)
+    hold_out = _hold_out_names(hold_out)
+    if jaw not in ("estimate", "rule"):
+        raise InputError(f"jaw must be 'estimate' or 'rule', got {jaw!r}")
+    src = load_source(path)
+    names = [str(n) for n in src["expression_names"]]
+    _check_hold_out(hold_out, names, path)
+    neutral = src["neutral"].astype(float)
+    if untangle:
+        neutral = geometry.untangle(neutral, src["triangles"])
+    deltas = src["deltas"].astype(float)
+    joint = _rig_jaw(jaw, neutral, deltas, names, path)
+    for s, residual in joint.residuals.items():  # a jaw shape's delta: what its pose leaves
+        deltas[names.index(s)] = residual
+    arrays = _rig_arrays(_Conversion(path, hold_out, untangle), src, neutral, names, deltas, joint)
+    io.validate(arrays, source=str(path))
+    return io.FaceModel(io._normalise(arrays), source=str(path))
+
+
+@dataclass(frozen=True)
+class _Conversion:
+    """What :func:`from_ict` was asked: the source file, the expressions held out, and whether the
+    lip corners were untangled."""
+
+    path: Path
+    hold_out: tuple
+    untangle: bool
+
+
+@dataclass(frozen=True)
+class _RigJaw:
+    """The jaw of the converted rig: the joint's pivot (3,), the skinning weights (V,), each
+    expression's jaw pose (K, 6) (zero but for the jaw shapes), the residual delta (V, 3) of each
+    jaw shape by name (none for the rule), and how the jaw was made, for the description."""
+
+    pivot: np.ndarray
+    weights: np.ndarray
+    poses: np.ndarray
+    residuals: dict
+    how: str
+
+
+def _hold_out_names(hold_out) -> tuple:
+    """``hold_out`` as a tuple of names; a string (one name, not a sequence of them) is refused."""
     if isinstance(hold_out, (str, bytes)):
         raise InputError(f"hold_out: expected a sequence of expression names, got the string {hold_out!r} "
                          f"(one name is hold_out=({hold_out!r},))")
     try:
-        hold_out = tuple(str(h) for h in hold_out)
+        return tuple(str(h) for h in hold_out)
     except TypeError:
         raise InputError(f"hold_out: expected a sequence of expression names, got {hold_out!r}") from None
-    if jaw not in ("estimate", "rule"):
-        raise InputError(f"jaw must be 'estimate' or 'rule', got {jaw!r}")
-    src = load_source(path)
-    neutral = src["neutral"].astype(float)
-    names = [str(n) for n in src["expression_names"]]
-    deltas = src["deltas"].astype(float)
+
+
+def _check_hold_out(hold_out: tuple, names: list, path: Path) -> None:
+    """That every held-out name is an expression of the source and that at least one is kept."""
     unknown = [h for h in hold_out if h not in names]
     if unknown:
         raise UnknownNameError(f"cannot hold out {unknown}: ICT has no such expression; it has "
@@ -399,53 +441,63 @@ def from_ict(path, hold_out=(), jaw: str = "estimate", untangle: bool = True) ->
     if set(names) <= set(hold_out):
         raise InputError(f"hold_out: holds out all {len(names)} expressions of {path.name}; the rig needs at "
                          "least one")
-    if untangle:
-        neutral = geometry.untangle(neutral, src["triangles"])
+
+
+def _rig_jaw(jaw: str, neutral, deltas, names: list, path: Path) -> _RigJaw:
+    """The jaw of the rig of ``neutral`` and ``deltas`` by the method ``jaw`` (:func:`from_ict`):
+    estimated from its jaw shapes (:func:`reference.jaw.estimate_jaw`), or by the rule (the pivot
+    from the ``jawOpen`` motion seen as a small rotation about an x-parallel axis, the weights its
+    displacement over its 98th percentile, no jaw poses or residuals)."""
     poses = np.zeros((len(names), 6))
     if jaw == "estimate":
         est = estimate_jaw(neutral, deltas, names)
-        pivot, weights = est.pivot, est.weights
         for s in JAW_SHAPES:
-            deltas[names.index(s)] = est.residuals[s]
             poses[names.index(s)] = est.poses[s]
-        how = "jaw joint estimated from its jaw shapes"
-    else:
-        if "jawOpen" not in names:
-            raise io.ModelFormatError(f"{path}: ICT rig has no 'jawOpen' shape to estimate the jaw from")
-        d = deltas[names.index("jawOpen")]
-        mag = np.linalg.norm(d, axis=1)
-        moving = mag > 0.2 * mag.max()
-        rhs = np.einsum("nd,nd->n", d[moving][:, 1:], neutral[moving][:, 1:])
-        p_yz = np.linalg.lstsq(d[moving][:, 1:], rhs, rcond=None)[0]
-        pivot, weights = np.array([0.0, p_yz[0], p_yz[1]]), np.clip(mag / np.percentile(mag, 98), 0.0, 1.0)
-        how = "jaw by the simple rule"
-    keep = [k for k, n in enumerate(names) if n not in hold_out]
+        return _RigJaw(est.pivot, est.weights, poses, {s: est.residuals[s] for s in JAW_SHAPES},
+                       "jaw joint estimated from its jaw shapes")
+    if "jawOpen" not in names:
+        raise io.ModelFormatError(f"{path}: ICT rig has no 'jawOpen' shape to estimate the jaw from")
+    d = deltas[names.index("jawOpen")]
+    mag = np.linalg.norm(d, axis=1)
+    moving = mag > 0.2 * mag.max()
+    rhs = np.einsum("nd,nd->n", d[moving][:, 1:], neutral[moving][:, 1:])
+    p_yz = np.linalg.lstsq(d[moving][:, 1:], rhs, rcond=None)[0]
+    return _RigJaw(np.array([0.0, p_yz[0], p_yz[1]]), np.clip(mag / np.percentile(mag, 98), 0.0, 1.0), poses, {},
+                   "jaw by the simple rule")
+
+
+def _rig_arrays(conv: _Conversion, src: dict, neutral, names: list, deltas, joint: _RigJaw) -> dict:
+    """The model fields of the converted rig: the header and description, the skin (neutral,
+    triangles, texture coordinates, albedo), the kept blendshapes with their jaw poses, the
+    held-out names, the jaw, the landmarks and contours of the Multi-PIE 68, the lip groups and
+    the teeth."""
+    keep = [k for k, n in enumerate(names) if n not in conv.hold_out]
     lm68 = src["landmarks_multipie68"].astype(np.int64)
     landmarks = {f"mp68_{i:02d}": int(v) for i, v in enumerate(lm68)}
     landmarks.update({name: int(lm68[i]) for i, name in MP68_NAMES.items()})
     curves = {k: [int(lm68[i]) for i in idx] for k, idx in MP68_CURVES.items()}
     triangles = src["triangles"].astype(np.int64)
     groups = lip_groups(neutral, triangles, curves)
-    held = f", holding out {', '.join(hold_out)}" if hold_out else ""
-    held += ", lip corners untangled" if untangle else ""
+    held = f", holding out {', '.join(conv.hold_out)}" if conv.hold_out else ""
+    held += ", lip corners untangled" if conv.untangle else ""
     arrays = {
         "format": np.array(io.FORMAT), "format_version": np.array(io.FORMAT_VERSION),
         "units": np.array("cm"),
-        "description": np.array(f"ICT Face Model Light (face area), converted from {path.name} ({how}{held})"),
+        "description": np.array(f"ICT Face Model Light (face area), converted from {conv.path.name} "
+                                f"({joint.how}{held})"),
         "neutral": neutral, "triangles": triangles,
         "uv": np.clip(src["uv"].astype(float), 0.0, 1.0),
         "albedo": np.tile(SKIN_ALBEDO, (len(neutral), 1)),
         "blendshape_names": np.array([names[k] for k in keep]), "blendshape_deltas": deltas[keep],
-        "blendshape_jaw": poses[keep], "held_out_names": np.array(hold_out, dtype=str),
-        "jaw_pivot": pivot, "jaw_weights": weights,
+        "blendshape_jaw": joint.poses[keep], "held_out_names": np.array(conv.hold_out, dtype=str),
+        "jaw_pivot": joint.pivot, "jaw_weights": joint.weights,
         "landmark_names": np.array(list(landmarks)),
         "landmark_vertices": np.array(list(landmarks.values()), dtype=np.int64),
         **io.pack_ragged("curve", curves),
         **io.pack_ragged("group", {k: v.tolist() for k, v in groups.items()}),
     }
     arrays.update(teeth_surfaces(src))
-    io.validate(arrays, source=str(path))
-    return io.FaceModel(io._normalise(arrays), source=str(path))
+    return arrays
 
 
 def teeth_surfaces(src: dict) -> dict:

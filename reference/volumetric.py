@@ -42,10 +42,9 @@ Si. TetGen, a Delaunay-based quality tetrahedral mesh generator. ACM TOMS 41(2),
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.linalg import spsolve
 
 from . import io
 from .anatomy import Anatomy
@@ -59,7 +58,8 @@ from .builder import (
     _settle_thickness,
 )
 from .errors import InputError, UnknownNameError, as_positive
-from .geometry import boundary_loops, self_intersections, vertex_adjacency
+from .geometry import boundary_loops, graph_laplacian, self_intersections, vertex_adjacency
+from .poisson import DirichletSolver
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
@@ -126,13 +126,7 @@ def soft_tissue_depth(model: io.FaceModel, table: dict = SOFT_TISSUE_DEPTH) -> n
         values.append(depth)
     fixed, first = np.unique(fixed, return_index=True)
     values = np.asarray(values)[first]
-    A = vertex_adjacency(tri, V)
-    L = (sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A).tocsr()
-    free = np.setdiff1d(np.arange(V), fixed)
-    h = np.zeros(V)
-    h[fixed] = values
-    h[free] = spsolve(L[free][:, free].tocsc(), -L[free][:, fixed] @ values)
-    return h
+    return DirichletSolver(graph_laplacian(tri, V), fixed).solve(values)  # harmonic between the points
 
 
 def _zip_loops(a: np.ndarray, b: np.ndarray, xa: np.ndarray, xb: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -239,67 +233,134 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     tetgen = require_tetgen()
     _check_surface(model)
     specs = _muscle_specs(muscles, model)
+    _check_skin(model)
+    log.info("soft-tissue depths from the forensic table, and the bone surface")
+    bone = _bone_surface(model, depth_scale, normal_smoothing)
+    points, faces = _closed_surface(model, bone)
+    switches = f"pq{radius_edge}/{min_dihedral}a{max_volume}o/{max_dihedral}YQ"
+    X, tets = _tetrahedralise(tetgen, model, points, faces, switches)
+    log.info("constraining the bone surface to cranium and jaw")
+    constrained, carried = _constrain_bone(model, bone, bone_margin, hung_floor)
+    anatomy = Anatomy(X, tets, len(model.neutral), constrained, carried, np.zeros(len(X)),
+                      np.asarray(model.jaw_pivot, float), {}, 0)
+    log.info("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")
+    anatomy.jaw_weights = np.clip(anatomy.poisson_solver.solve(model.jaw_weights), 0.0, 1.0)
+    log.info(f"placing {len(specs)} muscles from landmarks")
+    h_lips = np.where(bone.lips, bone.wanted, bone.h)  # the lips have no bone: their muscles sit at the wanted depth
+    anatomy.muscles = _place_muscles(specs, model, anatomy, h_lips, bone.d, None)
+    return anatomy
+
+
+@dataclass(frozen=True)
+class _BoneSurface:
+    """The bone surface under the skin: the extrusion direction ``d (V, 3)`` of each skin vertex,
+    the wanted depth (the clamped table's) and the depth reached ``h`` (settled, clear of the
+    skin), both ``(V,)``, the lip vertices (no bone behind them), the skin vertices with a bone
+    vertex below, the bone triangles (in skin vertex ids), each skin vertex's bone vertex id
+    (``V + k``, -1 for none) and the bone vertices ``x - h d`` of those that have one."""
+
+    d: np.ndarray
+    wanted: np.ndarray
+    h: np.ndarray
+    lips: np.ndarray
+    on_bone: np.ndarray
+    tri: np.ndarray
+    id: np.ndarray
+    Y: np.ndarray
+
+
+def _check_skin(model: io.FaceModel) -> None:
+    """That the skin has the lip groups and does not cut itself (a volume cannot be meshed inside)."""
     if not {"lip_upper", "lip_lower"} <= set(model.groups):
         raise InputError(f"{model.source}: the volumetric flesh needs the 'lip_upper' and 'lip_lower' vertex groups")
-    x, tri, V = model.neutral, model.triangles, len(model.neutral)
-    A = vertex_adjacency(tri, V)
+    x, tri = model.neutral, model.triangles
     i, _ = self_intersections(x, tri)
     if i.size:
         where = np.round(x[tri[i[0]]].mean(axis=0), 2).tolist()
         raise InputError(f"{model.source}: the skin cuts itself at {i.size} pairs of triangles, first near {where} "
                          "cm (lips pressed into each other?); a volume cannot be meshed inside it: repair it "
                          "first, for example with reference.geometry.untangle")
-    log.info("soft-tissue depths from the forensic table, and the bone surface")
+
+
+def _bone_surface(model: io.FaceModel, depth_scale: float, normal_smoothing: int) -> _BoneSurface:
+    """The bone surface: every skin triangle with no lip vertex, moved inward along the extrusion
+    directions by the soft-tissue depth (times ``depth_scale``), clamped, settled so that no prism
+    between skin and bone inverts, and shrunk until it cuts neither the skin nor itself."""
+    x, tri, V = model.neutral, model.triangles, len(model.neutral)
+    A = vertex_adjacency(tri, V)
     d = _extrusion_directions(x, tri, A, normal_smoothing)
     wanted = _clamped_thickness(x, A, d, depth_scale * soft_tissue_depth(model))
     h, _, _, _ = _settle_thickness(x, tri, A, d, wanted, _prism_tets(tri, V, 1), 1)
     lips = np.zeros(V, bool)
     lips[np.concatenate([model.groups["lip_upper"], model.groups["lip_lower"]])] = True
-    # the bone surface: every skin triangle with no lip vertex, moved inward; ids V + k
     on_bone = np.zeros(V, bool)
     bone_tri = tri[~lips[tri].any(axis=1)]
     on_bone[bone_tri.reshape(-1)] = True
     bone_id = np.full(V, -1)
     bone_id[on_bone] = V + np.arange(on_bone.sum())
     h = _clear_of_the_skin(x, tri, bone_tri, A, d, h)
-    Y = (x - h[:, None] * d)[on_bone]
-    points = np.concatenate([x, Y])
+    return _BoneSurface(d=d, wanted=wanted, h=h, lips=lips, on_bone=on_bone, tri=bone_tri, id=bone_id,
+                        Y=(x - h[:, None] * d)[on_bone])
 
-    # the closed surface: skin, bone (reversed), walls
+
+def _closed_surface(model: io.FaceModel, bone: _BoneSurface):
+    """The boundary of the flesh, ``(points, faces)``: the skin and the bone vertices, and the
+    skin's triangles, the bone's (reversed), a wall down to the bone along every boundary loop of
+    the skin but the mouth's, and the mouth's wall behind the lips; checked not to cut itself."""
+    x, tri = model.neutral, model.triangles
     skin_loops = boundary_loops(tri)
-    bone_loops = boundary_loops(bone_tri)
-    mouth_centre = x[lips].mean(axis=0)
+    mouth_centre = x[bone.lips].mean(axis=0)
     mouth = min(range(len(skin_loops)), key=lambda k: np.linalg.norm(x[skin_loops[k]] - mouth_centre, axis=1).min())
-    faces = [tri, bone_id[bone_tri[:, ::-1]]]
-    for k, loop in enumerate(skin_loops):
-        if k == mouth:
-            continue
-        if not on_bone[loop].all():
+    walls = [loop for k, loop in enumerate(skin_loops) if k != mouth]
+    faces = np.concatenate([tri, bone.id[bone.tri[:, ::-1]], *_loop_walls(model, bone, walls),
+                            _mouth_wall(model, bone, walls, skin_loops[mouth], mouth_centre)])
+    points = np.concatenate([x, bone.Y])
+    _check_closed_surface(model, bone, points, faces)
+    return points, faces
+
+
+def _loop_walls(model: io.FaceModel, bone: _BoneSurface, walls: list) -> list:
+    """The triangles of the wall from each skin boundary loop in ``walls`` down to the bone
+    surface, two per loop edge, directed as in the skin triangles."""
+    faces = []
+    for loop in walls:
+        if not bone.on_bone[loop].all():
             raise InputError(f"{model.source}: a boundary loop of the skin touches the lips; the volumetric "
                              "flesh needs the lips to end at the mouth opening")
         a, b = loop, np.roll(loop, -1)  # directed as in the skin triangles
-        faces += [np.stack([b, a, bone_id[a]], 1), np.stack([b, bone_id[a], bone_id[b]], 1)]
-    # the bone's hole behind the lips: its loop nearest the mouth, not one of the skin's walls
-    skin_walls = {frozenset(bone_id[l].tolist()) for i, l in enumerate(skin_loops) if i != mouth}
-    holes = [l for l in bone_loops if frozenset(bone_id[l].tolist()) not in skin_walls]
+        faces += [np.stack([b, a, bone.id[a]], 1), np.stack([b, bone.id[a], bone.id[b]], 1)]
+    return faces
+
+
+def _mouth_wall(model: io.FaceModel, bone: _BoneSurface, walls: list, m_loop, mouth_centre) -> np.ndarray:
+    """The triangles of the wall from the skin's mouth opening ``m_loop`` to the rim of the bone
+    surface's hole behind the lips (its boundary loop that is none of the skin ``walls``' bottoms)."""
+    x = model.neutral
+    skin_walls = {frozenset(bone.id[l].tolist()) for l in walls}
+    holes = [l for l in boundary_loops(bone.tri) if frozenset(bone.id[l].tolist()) not in skin_walls]
     if len(holes) != 1:
         raise InputError(f"{model.source}: expected one hole in the bone surface behind the lips, found {len(holes)}")
     rim = holes[0]
-    m_loop = skin_loops[mouth]
-    wall = _zip_loops(m_loop, bone_id[rim], x[m_loop], x[rim], mouth_centre)
-    faces.append(wall)
-    faces = np.concatenate(faces)
+    return _zip_loops(m_loop, bone.id[rim], x[m_loop], x[rim], mouth_centre)
+
+
+def _check_closed_surface(model: io.FaceModel, bone: _BoneSurface, points, faces) -> None:
+    """That the flesh's boundary (``points``, ``faces``: skin, bone, walls) does not cut itself."""
     i, j = self_intersections(points, faces)
     if i.size:
-        part = np.where(i < len(tri), "skin", np.where(i < len(tri) + len(bone_tri), "bone surface", "walls"))
+        n_skin, n_bone = len(model.triangles), len(bone.tri)
+        part = np.where(i < n_skin, "skin", np.where(i < n_skin + n_bone, "bone surface", "walls"))
         kinds, counts = np.unique(part, return_counts=True)
         where = np.round(points[faces[i[0]]].mean(axis=0), 2).tolist()
         raise InputError(f"{model.source}: the flesh's boundary cuts itself at {i.size} pairs of triangles "
                          f"({', '.join(f'{n} on the {k}' for k, n in zip(kinds, counts))}), first near {where} cm; "
                          "try a smaller depth_scale")
 
+
+def _tetrahedralise(tetgen, model: io.FaceModel, points, faces, switches: str):
+    """TetGen's tets of the volume inside ``faces``, ``(X, tets)``: its nodes (the surface
+    ``points`` first, unmoved) and its tets, each wound to a positive volume."""
     log.info(f"TetGen: {len(points)} surface points, {len(faces)} triangles")
-    switches = f"pq{radius_edge}/{min_dihedral}a{max_volume}o/{max_dihedral}YQ"
     try:
         nodes, elems = tetgen.TetGen(points, faces).tetrahedralize(switches=switches)[:2]
     except RuntimeError as err:
@@ -310,24 +371,20 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     D = nodes[tets[:, 1:]] - nodes[tets[:, :1]]
     neg = np.linalg.det(D) < 0
     tets[neg] = tets[neg][:, [0, 2, 1, 3]]
-    X = np.asarray(nodes, dtype=float)
+    return np.asarray(nodes, dtype=float), tets
 
-    log.info("constraining the bone surface to cranium and jaw")
-    w = model.jaw_weights
-    column = np.flatnonzero(on_bone)  # skin vertex above each bone vertex
+
+def _constrain_bone(model: io.FaceModel, bone: _BoneSurface, bone_margin: float, hung_floor: bool):
+    """The constrained flesh vertices (bone vertices where the skin's jaw weight above is at most
+    ``0.5 - bone_margin`` or at least ``0.5 + bone_margin``, and with ``hung_floor`` those of the
+    band below the chin) and their bone (0 cranium, 1 jaw; the floor's: the skin's jaw weight)."""
+    x, w = model.neutral, model.jaw_weights
+    column = np.flatnonzero(bone.on_bone)  # skin vertex above each bone vertex
     bone_ok = (w[column] <= 0.5 - bone_margin) | (w[column] >= 0.5 + bone_margin)
-    bone = (w[column] >= 0.5).astype(float)
+    carried = (w[column] >= 0.5).astype(float)
     if hung_floor:
         floor = ~bone_ok & (x[column, 1] < x[model.landmarks["chin"], 1])
-        bone[floor] = w[column[floor]]
+        carried[floor] = w[column[floor]]
         bone_ok |= floor
         log.info(f"  the floor of the mouth: {floor.sum()} bone vertices below the chin carried by both bones")
-    constrained = bone_id[column[bone_ok]]
-    bone = bone[bone_ok]
-    anatomy = Anatomy(X, tets, V, constrained, bone, np.zeros(len(X)), np.asarray(model.jaw_pivot, float), {}, 0)
-    log.info("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")
-    anatomy.jaw_weights = np.clip(anatomy.poisson_solver.solve(w), 0.0, 1.0)
-    log.info(f"placing {len(specs)} muscles from landmarks")
-    h_lips = np.where(lips, wanted, h)  # the lips have no bone: their muscles sit at the wanted depth
-    anatomy.muscles = _place_muscles(specs, model, anatomy, h_lips, d, None)
-    return anatomy
+    return bone.id[column[bone_ok]], carried[bone_ok]
