@@ -61,3 +61,23 @@ def test_an_import_up_the_map_is_found(source, expected):
     text = "| 0 | `bottom` | x | |\n| 1 | `top` | y | |\n"
     assert violations(text, {"bottom": source, "top": "from . import bottom\n"}) == [expected]
     assert violations(text, {"bottom": "", "top": "", "lost": ""}) == ["lost: no row in the map"]
+
+
+def test_every_library_function_reads_in_about_one_screen():
+    """No function of the package runs past about 60 lines after its docstring (issue 36: a
+    function reads as its steps); the check can fail (a long function is caught)."""
+    def too_long(source: str, limit: int = 65) -> list[str]:
+        out = []
+        for node in ast.walk(ast.parse(source)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                body = node.body
+                has_doc = isinstance(body[0], ast.Expr) and isinstance(getattr(body[0], "value", None), ast.Constant) \
+                    and isinstance(body[0].value.value, str) and len(body) > 1
+                first = body[1].lineno if has_doc else body[0].lineno
+                if node.end_lineno - first + 1 > limit:
+                    out.append(f"{node.name}: {node.end_lineno - first + 1} lines")
+        return out
+
+    long = {p.stem: too_long(p.read_text()) for p in PACKAGE.glob("*.py")}
+    assert {k: v for k, v in long.items() if v} == {}
+    assert too_long("def f():\n    '''doc'''\n" + "    x = 1\n" * 70) == ["f: 70 lines"]
