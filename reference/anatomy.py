@@ -18,7 +18,7 @@ style (``*_offsets (M + 1,)``), as in :mod:`reference.io`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from functools import cached_property
 
 import numpy as np
@@ -33,7 +33,7 @@ from .muscles import MuscleModel
 from .poisson import DirichletSolver, blendshape_volume_basis, laplacian
 from .rig import Rig, jaw_transform, jaw_transform_derivative
 
-__all__ = ["Anatomy", "TetQuality", "tet_quality", "locate_points"]
+__all__ = ["Anatomy", "MuscleData", "TetQuality", "tet_quality", "locate_points"]
 
 
 # ----------------------------------------------------------------------------- quality
@@ -123,6 +123,56 @@ def locate_points(X: np.ndarray, tets: np.ndarray, points: np.ndarray, candidate
 
 
 # ----------------------------------------------------------------------------- the anatomy
+@dataclass(frozen=True, kw_only=True)
+class MuscleData:
+    """The muscles of an anatomy, each a run of the stacked arrays given by its offsets (muscle
+    ``m`` is ``tets[tet_offsets[m]:tet_offsets[m + 1]]``, and so on), as the model file stores
+    them under the same names with ``muscle_`` before each (``reference.io.VOLUME_SCHEMA``).
+
+    Attributes
+    ----------
+    names : (M,) str
+    tet_offsets, tets, fibres : (M + 1,), (NMT,), (NMT, 3)
+        Each muscle's tets and the unit fibre direction in each (muscles may overlap).
+    vertex_offsets, vertices : (M + 1,), (NMV,)
+        The free flesh vertices ``I_m`` each muscle's tracks pull (Eq. 5).
+    curve_offsets, curve_tets, curve_bary : (M + 1,), (NCP,), (NCP, 4)
+        The centre line's points, each by its tet and barycentric coordinates (Eq. 8).
+    rest_length, full_length : (M,)
+        ``L0`` and ``L1 < L0``, the centre line's length at rest and at full activation (cm).
+    """
+
+    names: np.ndarray
+    tet_offsets: np.ndarray
+    tets: np.ndarray
+    fibres: np.ndarray
+    vertex_offsets: np.ndarray
+    vertices: np.ndarray
+    curve_offsets: np.ndarray
+    curve_tets: np.ndarray
+    curve_bary: np.ndarray
+    rest_length: np.ndarray
+    full_length: np.ndarray
+
+    @classmethod
+    def from_arrays(cls, arrays) -> "MuscleData":
+        """The muscles of a model file's arrays (``muscle_names``, ``muscle_tet_offsets``, ...)."""
+        missing = [f"muscle_{f.name}" for f in fields(cls) if f"muscle_{f.name}" not in arrays]
+        if missing:
+            raise io.ModelFormatError(f"the muscle fields {missing} are missing")
+        return cls(**{f.name: arrays[f"muscle_{f.name}"] for f in fields(cls)})
+
+    def to_arrays(self) -> dict:
+        """The model file's fields, in the schema's order."""
+        return {f"muscle_{f.name}": getattr(self, f.name) for f in fields(self)}
+
+    @property
+    def tet_muscle(self) -> np.ndarray:
+        """The muscle of each (muscle, tet) pair, (NMT,)."""
+        counts = np.diff(self.tet_offsets)
+        return np.repeat(np.arange(len(counts)), counts)
+
+
 @dataclass
 class Anatomy:
     """The volumetric model: flesh tets, constraints, volume skinning weights, muscles.
@@ -145,9 +195,8 @@ class Anatomy:
     jaw_weights : ndarray, shape (N,)
         Volume skinning weights of the jaw (Sec. 8.1).
     jaw_pivot : ndarray, shape (3,)
-    muscles : dict of str -> ndarray
-        The ragged muscle fields, keys as in the model file (``muscle_names``,
-        ``muscle_tet_offsets``, ``muscle_tets``, ``muscle_fibres``, ...).
+    muscles : MuscleData
+        The muscles: tets, fibres, tracked vertices, centre lines, lengths.
     layers : int
     """
 
@@ -158,7 +207,7 @@ class Anatomy:
     bone: np.ndarray
     jaw_weights: np.ndarray
     jaw_pivot: np.ndarray
-    muscles: dict = field(repr=False)
+    muscles: MuscleData = field(repr=False)
     layers: int = 2
     dropped_tets: int = 0  # tets left out at creases of the skin when it was built
 
@@ -175,7 +224,7 @@ class Anatomy:
             "flesh_vertices": self.X, "flesh_tets": self.tets,
             "flesh_layers": np.array(self.layers, dtype=np.int64),
             "flesh_constrained": self.constrained, "flesh_constrained_bone": self.bone,
-            "flesh_jaw_weights": self.jaw_weights, **self.muscles,
+            "flesh_jaw_weights": self.jaw_weights, **self.muscles.to_arrays(),
         }
 
     @classmethod
@@ -187,7 +236,7 @@ class Anatomy:
                                       "make one with reference.builder.build(model)")
         return cls(a["flesh_vertices"], a["flesh_tets"], len(a["neutral"]), a["flesh_constrained"],
                    a["flesh_constrained_bone"], a["flesh_jaw_weights"], a["jaw_pivot"],
-                   {k: a[k] for k in cls.FIELDS if k.startswith("muscle_")}, int(a["flesh_layers"]))
+                   MuscleData.from_arrays(a), int(a["flesh_layers"]))
 
     # ------------------------------------------------------------ derived quantities
     @property
@@ -203,7 +252,7 @@ class Anatomy:
 
     @property
     def muscle_names(self) -> list[str]:
-        return [str(n) for n in self.muscles["muscle_names"]]
+        return [str(n) for n in self.muscles.names]
 
     def muscle(self, name: str) -> dict:
         """One muscle's tets, fibres, vertices ``I_m``, curve tets and barycentric coordinates."""
@@ -211,13 +260,12 @@ class Anatomy:
         if name not in names:
             raise UnknownNameError(f"unknown muscle {name!r}; the model has {', '.join(names)}")
         m, d = names.index(name), self.muscles
-        t0, t1 = d["muscle_tet_offsets"][m:m + 2]
-        v0, v1 = d["muscle_vertex_offsets"][m:m + 2]
-        c0, c1 = d["muscle_curve_offsets"][m:m + 2]
-        return {"tets": d["muscle_tets"][t0:t1], "fibres": d["muscle_fibres"][t0:t1],
-                "vertices": d["muscle_vertices"][v0:v1], "curve_tets": d["muscle_curve_tets"][c0:c1],
-                "curve_bary": d["muscle_curve_bary"][c0:c1],
-                "rest_length": float(d["muscle_rest_length"][m]), "full_length": float(d["muscle_full_length"][m])}
+        t0, t1 = d.tet_offsets[m:m + 2]
+        v0, v1 = d.vertex_offsets[m:m + 2]
+        c0, c1 = d.curve_offsets[m:m + 2]
+        return {"tets": d.tets[t0:t1], "fibres": d.fibres[t0:t1], "vertices": d.vertices[v0:v1],
+                "curve_tets": d.curve_tets[c0:c1], "curve_bary": d.curve_bary[c0:c1],
+                "rest_length": float(d.rest_length[m]), "full_length": float(d.full_length[m])}
 
     def muscle_volume(self, X: np.ndarray, prefix: str = "orbicularis_oris") -> float:
         """Volume (cm^3) of the tets of the muscles whose names start with ``prefix`` (each tet
@@ -228,22 +276,22 @@ class Anatomy:
 
     def muscle_tet_lists(self) -> list[np.ndarray]:
         """The tets of every muscle, one array per muscle (in ``muscle_names`` order)."""
-        o = self.muscles["muscle_tet_offsets"]
-        return [self.muscles["muscle_tets"][o[m]:o[m + 1]] for m in range(len(o) - 1)]
+        o = self.muscles.tet_offsets
+        return [self.muscles.tets[o[m]:o[m + 1]] for m in range(len(o) - 1)]
 
     def curve_points(self, X: np.ndarray | None = None) -> np.ndarray:
         """All muscles' curve points ``C = sum_a bary_a X[tet_a]``, shape (P, 3), for flesh ``X``."""
         X = self.X if X is None else X
         d = self.muscles
-        return np.einsum("pa,pad->pd", d["muscle_curve_bary"], X[self.tets[d["muscle_curve_tets"]]])
+        return np.einsum("pa,pad->pd", d.curve_bary, X[self.tets[d.curve_tets]])
 
     def curve_embedding(self) -> sp.csr_matrix:
         """The sparse map ``C = W X`` of :meth:`curve_points`, shape (P, N)."""
         d = self.muscles
-        P = len(d["muscle_curve_tets"])
+        P = len(d.curve_tets)
         rows = np.repeat(np.arange(P), 4)
-        cols = self.tets[d["muscle_curve_tets"]].reshape(-1)
-        return sp.csr_matrix((d["muscle_curve_bary"].reshape(-1), (rows, cols)), shape=(P, len(self.X)))
+        cols = self.tets[d.curve_tets].reshape(-1)
+        return sp.csr_matrix((d.curve_bary.reshape(-1), (rows, cols)), shape=(P, len(self.X)))
 
     def surface_embedding(self) -> sp.csr_matrix:
         """``E = [I_V 0]``, shape (V, N): the skin is the first ``V`` flesh vertices."""
@@ -313,11 +361,11 @@ class Anatomy:
         d = self.muscles
         W = self.curve_embedding()  # (P, N)
         curve_basis = np.stack([W @ dX_k for dX_k in dX]) if len(dX) else np.zeros((0, W.shape[0], 3))
-        verts = d["muscle_vertices"]
+        verts = d.vertices
         return MuscleModel(
             names=self.muscle_names, pivot=self.jaw_pivot,
-            vertex_offsets=d["muscle_vertex_offsets"], vertex_rest=self.X[verts],
+            vertex_offsets=d.vertex_offsets, vertex_rest=self.X[verts],
             vertex_basis=dX[:, verts], vertex_weights=self.jaw_weights[verts],
-            curve_offsets=d["muscle_curve_offsets"], curve_rest=W @ self.X,
+            curve_offsets=d.curve_offsets, curve_rest=W @ self.X,
             curve_basis=curve_basis, curve_weights=W @ self.jaw_weights,
-            rest_length=d["muscle_rest_length"], full_length=d["muscle_full_length"])
+            rest_length=d.rest_length, full_length=d.full_length)

@@ -43,7 +43,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from . import io
-from .anatomy import Anatomy, locate_points
+from .anatomy import Anatomy, MuscleData, locate_points
 from .errors import InputError, UnknownNameError, as_positive
 from .geometry import closest_on_polyline, vertex_adjacency, vertex_normals
 
@@ -298,7 +298,7 @@ def build(model: io.FaceModel, layers: int = 2, thickness: float = 1.0, muscles=
     log.info("constraining the inner layer to cranium and jaw")
     constrained, bone = _constrain(model, used, layers, lip_free_radius, bone_margin)
     anatomy = Anatomy(X, tets, len(model.neutral), constrained, bone, np.zeros(len(X)),
-                      np.asarray(model.jaw_pivot, float), {}, layers)
+                      np.asarray(model.jaw_pivot, float), None, layers)
     log.info("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")
     anatomy.jaw_weights = np.clip(anatomy.poisson_solver.solve(model.jaw_weights), 0.0, 1.0)
     log.info(f"placing {len(specs)} muscles from landmarks")
@@ -537,16 +537,16 @@ def _muscle_table(specs, placed: list[_PlacedMuscle]) -> dict:
         return np.concatenate(parts).astype(dtype) if parts else np.zeros((0,) + shape, dtype)
 
     part = {k: [getattr(p, k) for p in placed] for k in ("tets", "fibres", "vertices", "curve_tets", "curve_bary")}
-    return {
-        "muscle_names": np.array([s.name for s in specs], dtype=str),
-        "muscle_tet_offsets": offsets(part["tets"]),
-        "muscle_tets": stack(part["tets"], (), np.int64),
-        "muscle_fibres": stack(part["fibres"], (3,)),
-        "muscle_vertex_offsets": offsets(part["vertices"]),
-        "muscle_vertices": stack(part["vertices"], (), np.int64),
-        "muscle_curve_offsets": offsets(part["curve_tets"]),
-        "muscle_curve_tets": stack(part["curve_tets"], (), np.int64),
-        "muscle_curve_bary": stack(part["curve_bary"], (4,)),
-        "muscle_rest_length": np.array([p.length for p in placed], dtype=float),
-        "muscle_full_length": np.array([(1.0 - s.contraction) * p.length for s, p in zip(specs, placed)], dtype=float),
-    }
+    return MuscleData(
+        names=np.array([s.name for s in specs], dtype=str),
+        tet_offsets=offsets(part["tets"]),
+        tets=stack(part["tets"], (), np.int64),
+        fibres=stack(part["fibres"], (3,)),
+        vertex_offsets=offsets(part["vertices"]),
+        vertices=stack(part["vertices"], (), np.int64),
+        curve_offsets=offsets(part["curve_tets"]),
+        curve_tets=stack(part["curve_tets"], (), np.int64),
+        curve_bary=stack(part["curve_bary"], (4,)),
+        rest_length=np.array([p.length for p in placed], dtype=float),
+        full_length=np.array([(1.0 - s.contraction) * p.length for s, p in zip(specs, placed)], dtype=float),
+    )

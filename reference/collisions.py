@@ -42,6 +42,11 @@ def lip_triangles(triangles: np.ndarray, group: np.ndarray) -> np.ndarray:
 class TeethProxy(EnergyTerm):
     """An ellipsoid carried by a bone that flesh vertices may not enter.
 
+    :func:`reference.quasistatics.default_contacts` places two of them and hands their surfaces
+    to the barrier; the penalty energy here is in no default.  It stays as the simplest contact
+    term to read (a level set, its force and Hessian in a few lines) and as the oracle's smooth
+    penalty cases (``teeth_forces``, ``teeth_hessian``), which a backend implements first.
+
     Parameters
     ----------
     centre : ndarray (3,), radii : ndarray (3,)

@@ -99,9 +99,7 @@ class FVMMesh:
     def from_anatomy(cls, anatomy, material: constitutive.Material = constitutive.Material(),
                      stiffness=None) -> "FVMMesh":
         d = anatomy.muscles
-        counts = np.diff(d["muscle_tet_offsets"])
-        return cls(anatomy.X, anatomy.tets, d["muscle_tets"], d["muscle_fibres"],
-                   np.repeat(np.arange(len(counts)), counts), len(counts), material, stiffness)
+        return cls(anatomy.X, anatomy.tets, d.tets, d.fibres, d.tet_muscle, len(d.names), material, stiffness)
 
     # ------------------------------------------------------------ set-up
     def vertex_volumes(self) -> np.ndarray:

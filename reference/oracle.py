@@ -434,11 +434,10 @@ def _build_cases() -> list[Case]:
         for fn in ("energy_density", "first_piola", "first_piola_derivative"):
             out.append(Case(f"{fn}/states_{seed}", fn, _constitutive_inputs(seed)))
     d = anat.muscles
-    counts = np.diff(d["muscle_tet_offsets"])
     X = anat.X + 0.03 * np.sin(anat.X @ rng.standard_normal((3, 3)))
-    mesh = {"X_rest": anat.X, "tets": anat.tets, "X": X, "fibre_tets": d["muscle_tets"],
-            "fibre_dirs": d["muscle_fibres"], "fibre_muscle": np.repeat(np.arange(len(counts)), counts),
-            "a": rng.uniform(0, 1, len(counts)), "material": _constitutive_inputs(0)["material"]}
+    mesh = {"X_rest": anat.X, "tets": anat.tets, "X": X, "fibre_tets": d.tets,
+            "fibre_dirs": d.fibres, "fibre_muscle": d.tet_muscle,
+            "a": rng.uniform(0, 1, len(d.names)), "material": _constitutive_inputs(0)["material"]}
     for fn in ("fvm_forces", "fvm_hessian"):
         out.append(Case(f"{fn}/tiny_deformed", fn, mesh))
     layered = dict(mesh, stiffness=np.random.default_rng(7).uniform(1.0, 30.0, len(anat.tets)))  # a skin layer's
@@ -446,7 +445,7 @@ def _build_cases() -> list[Case]:
         out.append(Case(f"{fn}/tiny_stiffness_per_tet", fn, layered))
     out.append(Case("laplacian/tiny", "laplacian", {"X": anat.X, "tets": anat.tets}))
     out.append(Case("sh_basis/tiny_normals", "sh_basis", {"n": vertex_normals(model.neutral, model.triangles)}))
-    v = np.unique(d["muscle_vertices"])
+    v = np.unique(d.vertices)
     out.append(Case("tracks_forces/tiny", "tracks_forces",
                     {"X": X, "vertices": v, "M": X[v] + 0.05 * rng.standard_normal((len(v), 3)),
                      "k": rng.uniform(5, 30, len(v))}))

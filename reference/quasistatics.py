@@ -570,8 +570,8 @@ class MuscleSimulation:
         d = anatomy.muscles
         weights = None
         if options.track_weighting == "volume":  # each spring by its vertex's share of the flesh (reference.tracks)
-            weights = self.fvm.vertex_volumes()[d["muscle_vertices"]] / TRACK_REFERENCE_VOLUME
-        self.tracks = Tracks(d["muscle_vertex_offsets"], d["muscle_vertices"], options.track_stiffness,
+            weights = self.fvm.vertex_volumes()[d.vertices] / TRACK_REFERENCE_VOLUME
+        self.tracks = Tracks(d.vertex_offsets, d.vertices, options.track_stiffness,
                              len(anatomy.X), weights)
         self.contacts = collisions  # the contact terms (and the skin plate), or None
         terms = [FleshTerm(self.fvm), TrackTerm(self.tracks)] + ([collisions] if collisions is not None else [])

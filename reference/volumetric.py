@@ -242,7 +242,7 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
     log.info("constraining the bone surface to cranium and jaw")
     constrained, carried = _constrain_bone(model, bone, bone_margin, hung_floor)
     anatomy = Anatomy(X, tets, len(model.neutral), constrained, carried, np.zeros(len(X)),
-                      np.asarray(model.jaw_pivot, float), {}, 0)
+                      np.asarray(model.jaw_pivot, float), None, 0)
     log.info("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")
     anatomy.jaw_weights = np.clip(anatomy.poisson_solver.solve(model.jaw_weights), 0.0, 1.0)
     log.info(f"placing {len(specs)} muscles from landmarks")

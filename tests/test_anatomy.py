@@ -61,7 +61,7 @@ def test_muscles_have_tets_vertices_and_curves(built):
     free = np.ones(len(a.X), bool)
     free[a.constrained] = False
     C = a.curve_points()
-    o = a.muscles["muscle_curve_offsets"]
+    o = a.muscles.curve_offsets
     for m, name in enumerate(names):
         mm = a.muscle(name)
         assert len(mm["tets"]) > 0 and len(mm["vertices"]) > 0, name
@@ -83,7 +83,7 @@ def test_muscles_have_tets_vertices_and_curves(built):
 def test_fibres_follow_the_curve(small):
     a = anatomy.Anatomy.from_model(small)
     mm = a.muscle("zygomaticus_major_L")
-    C = a.curve_points()[a.muscles["muscle_curve_offsets"][2]:a.muscles["muscle_curve_offsets"][3]]
+    C = a.curve_points()[a.muscles.curve_offsets[2]:a.muscles.curve_offsets[3]]
     axis = (C[-1] - C[0]) / np.linalg.norm(C[-1] - C[0])
     assert np.abs(mm["fibres"] @ axis).mean() > 0.9  # a nearly straight muscle
 

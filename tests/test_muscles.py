@@ -64,7 +64,7 @@ def test_taylor_of_lengths(tiny_muscles):
 def test_rest_state(tiny_muscles):
     r, a, mus = tiny_muscles
     zero_b, zero_j = np.zeros(r.n_shapes), np.zeros(6)
-    np.testing.assert_array_equal(mus.targets(zero_b, zero_j), a.X[a.muscles["muscle_vertices"]])
+    np.testing.assert_array_equal(mus.targets(zero_b, zero_j), a.X[a.muscles.vertices])
     np.testing.assert_allclose(mus.lengths(zero_b, zero_j), mus.rest_length, rtol=1e-12)
     np.testing.assert_allclose(mus.activations(zero_b, zero_j), 0.0, atol=1e-20)
 
@@ -73,7 +73,7 @@ def test_eq7_is_the_volume_basis_at_the_muscle_vertices(tiny_muscles):
     r, a, mus = tiny_muscles
     b = np.random.default_rng(0).uniform(0, 1, r.n_shapes)
     dX = a.volume_basis(r.deltas)
-    I = a.muscles["muscle_vertices"]
+    I = a.muscles.vertices
     np.testing.assert_allclose(mus.targets(b, np.zeros(6)), a.X[I] + np.einsum("k,knd->nd", b, dX[:, I]), atol=1e-12)
     # linearity of the precompute on the real model
     combined = a.volume_basis(np.einsum("k,kvd->vd", b, r.deltas)[None])[0]
@@ -84,7 +84,7 @@ def test_skin_vertices_follow_the_surface_rig(tiny_muscles):
     """At the skin, dX_k = B_k and the volume weights are the surface weights, so a muscle
     vertex on the skin moves exactly like the blendshape rig's surface."""
     r, a, mus = tiny_muscles
-    I = a.muscles["muscle_vertices"]
+    I = a.muscles.vertices
     on_skin = I < a.n_skin
     assert on_skin.sum() > 10
     b, j = states(r.n_shapes)["random"]
