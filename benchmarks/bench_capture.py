@@ -157,8 +157,8 @@ def main(argv=None):
         if args.sequence:
             seq = performance.load_sequence(args.sequence)
         else:
-            seq = performance.make_performance(rig, work / "sequence", frames=args.frames, size=args.size,
-                                               seed=args.seed, expressions=args.expressions)
+            options = performance.PerformanceOptions(frames=args.frames, size=args.size, seed=args.seed)
+            seq = performance.make_performance(rig, work / "sequence", options, expressions=args.expressions)
         made = time.perf_counter() - t0
         # Eq. 14 once, shared by every run (the same plate and rig give the same light)
         held = list(seq.held_out) if performance.resolve_rig(seq.rig)[0] == "ict" else []

@@ -75,8 +75,9 @@ def main(argv=None) -> list:
     rows = []
     for name in targets:
         for s in strengths:
+            fits = heldout.HeldoutOptions(muscle_max_iter=args.iterations, lip_fill=args.lip_fill)
             out, _ = heldout.heldout_fits(args.ict, names=(name,), strengths=(s,), models=models, setup=h,
-                                          muscle_max_iter=args.iterations, lip_fill=args.lip_fill)
+                                          options=fits)
             rows += out
             print(heldout.format_table(out).split("\n", 2)[2], flush=True)
     print(heldout.format_table(rows))

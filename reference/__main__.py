@@ -395,7 +395,7 @@ def ict_run(args) -> int:
     paths = [_ict_simulated(h, out)]
     progress(f"fitting the held-out {args.target} at {args.strength:g} with both models (Eq. 12-13)")
     rows, _ = heldout.heldout_fits(path, names=(args.target,), strengths=(args.strength,), setup=h,
-                                   muscle_max_iter=args.iterations)
+                                   options=heldout.HeldoutOptions(muscle_max_iter=args.iterations))
     progress("pictures of the fits")
     paths += _ict_fit_pictures(h, rows, heldout.target(path, args.target, args.strength), args, out)
     print("held-out fits (errors in mm; lip volume against the target's):")

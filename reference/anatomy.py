@@ -29,7 +29,7 @@ from . import io
 from .constitutive import InvertedElementError
 from .errors import InputError, UnknownNameError
 from .geometry import tet_gradients
-from .muscles import MuscleModel
+from .muscles import MuscleModel, MusclePoints
 from .poisson import DirichletSolver, blendshape_volume_basis, laplacian
 from .rig import Rig, jaw_transform, jaw_transform_derivative
 
@@ -364,8 +364,8 @@ class Anatomy:
         verts = d.vertices
         return MuscleModel(
             names=self.muscle_names, pivot=self.jaw_pivot,
-            vertex_offsets=d.vertex_offsets, vertex_rest=self.X[verts],
-            vertex_basis=dX[:, verts], vertex_weights=self.jaw_weights[verts],
-            curve_offsets=d.curve_offsets, curve_rest=W @ self.X,
-            curve_basis=curve_basis, curve_weights=W @ self.jaw_weights,
+            vertices=MusclePoints(offsets=d.vertex_offsets, rest=self.X[verts], basis=dX[:, verts],
+                                  weights=self.jaw_weights[verts]),
+            curves=MusclePoints(offsets=d.curve_offsets, rest=W @ self.X, basis=curve_basis,
+                                weights=W @ self.jaw_weights),
             rest_length=d.rest_length, full_length=d.full_length)

@@ -36,6 +36,7 @@ is the paper's model.
 from __future__ import annotations
 
 import logging
+import numbers
 import time
 from dataclasses import dataclass, field
 
@@ -50,7 +51,8 @@ from .rig import Rig
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
 __all__ = ["MOUTH_HELD_OUT", "POSED_ON", "SKIN_BENDING", "Row", "target_expression", "target", "target_jaw",
-           "mouth_region", "lip_volume", "crease", "HeldOut", "make_heldout", "bounds", "heldout_fits", "format_table"]
+           "mouth_region", "lip_volume", "crease", "HeldOut", "make_heldout", "bounds", "HeldoutOptions",
+           "heldout_fits", "format_table"]
 
 # kPa cm^3, the skin plate's D: a sheet 2 mm thick of Young's modulus about 1.2 MPa.  On the full
 # smile (the training target) the crease falls fastest up to D = 1 and the error keeps falling
@@ -196,7 +198,8 @@ def make_heldout(ict_path, names=MOUTH_HELD_OUT, flesh: str = "volumetric",
     model = ict.from_ict(ict_path, hold_out=names)
     muscles = builder.WITH_FLOOR_OF_MOUTH if floor_muscles else None
     if flesh == "volumetric":
-        a = volumetric.build_volumetric(model, hung_floor=hung_floor, muscles=muscles)
+        a = volumetric.build_volumetric(model, options=volumetric.VolumetricOptions(hung_floor=hung_floor),
+                                        muscles=muscles)
     elif flesh == "prisms":
         a = builder.build(model, muscles=muscles)
     else:
@@ -215,33 +218,85 @@ def bounds(h: HeldOut) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate([np.zeros(K), lo]), np.concatenate([np.ones(K), hi])
 
 
+@dataclass(frozen=True, kw_only=True)
+class HeldoutOptions:
+    """How :func:`heldout_fits` fits: the iteration limits, the muscle fits' start and trust
+    radius, and the fill of the flesh whose lips' volume is reported, checked once when made.
+
+    Attributes
+    ----------
+    max_iter : int
+        Dogleg iterations of each rig fit (``free``, ``bounded``), ``>= 1``.
+    muscle_max_iter : int
+        Dogleg iterations of each muscle fit (``muscle``, ``muscle_free``), ``>= 1``.
+    muscle_start : {"rig", "zero"}
+        Each muscle fit starts from the controls of the rig fit held to the same bounds
+        (``"rig"``: ``muscle`` from ``bounded``, ``muscle_free`` from ``free``, when that rig
+        model is fitted first; the two faces share the controls) or from zero (``"zero"``), with
+        the trust radius ``muscle_radius`` (from zero the dogleg's first box step put most mouth
+        weights near 1 at once, a whole expression for the simulation's first trial point; from
+        the rig's answer each trial point is a small change of the controls).  ``"zero"`` stays as
+        the start of a muscle fit with no rig fit before it, and as the comparison behind the default.
+    muscle_radius : float
+        The muscle fits' initial trust radius (in the controls), a finite number > 0.
+    lip_fill : {"harmonic", "elastic"}
+        How each surface gets the flesh whose lips' volume is reported, the same for the target
+        and every fit: ``"harmonic"`` (the displacement extended harmonically,
+        :meth:`~reference.quasistatics.MuscleSimulation.harmonic_fill`) or ``"elastic"`` (the
+        passive flesh's equilibrium behind the surface,
+        :meth:`~reference.quasistatics.MuscleSimulation.elastic_fill`; a solve per surface).
+        ``"elastic"`` stays as the check of the harmonic one (``bench_heldout.py --lip-fill
+        elastic``): on the held-out targets the two fills' lip volumes differ by at most ten
+        points, the skin and the bones decide them.
+    """
+
+    max_iter: int = 30
+    muscle_max_iter: int = 15
+    muscle_start: str = "rig"
+    muscle_radius: float = 0.1
+    lip_fill: str = "harmonic"
+
+    def __post_init__(self):
+        for name in ("max_iter", "muscle_max_iter"):
+            n = getattr(self, name)
+            if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
+                raise InputError(f"HeldoutOptions.{name}: expected an integer >= 1, got {n!r}")
+        if self.muscle_start not in ("rig", "zero"):
+            raise InputError(f"HeldoutOptions.muscle_start: expected 'rig' or 'zero', got {self.muscle_start!r}")
+        as_positive("HeldoutOptions.muscle_radius", self.muscle_radius)
+        if self.lip_fill not in ("harmonic", "elastic"):
+            raise InputError(f"HeldoutOptions.lip_fill: expected 'harmonic' or 'elastic', got {self.lip_fill!r}")
+
+
 def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("free", "bounded", "muscle"),
-                 setup: HeldOut | None = None, max_iter: int = 30, muscle_max_iter: int = 15,
-                 muscle_start: str = "rig", muscle_radius: float = 0.1,
-                 lip_fill: str = "harmonic") -> tuple[list[Row], HeldOut]:
+                 setup: HeldOut | None = None, options: HeldoutOptions | None = None) -> tuple[list[Row], HeldOut]:
     """Fit every held-out shape at every strength with every model (module docstring).
 
-    ``muscle_start``: each muscle fit starts from the controls of the rig fit held to the same
-    bounds (``"rig"``: ``muscle`` from ``bounded``, ``muscle_free`` from ``free``, when that rig
-    model is fitted first; the two faces share the controls) or from zero (``"zero"``), with
-    the trust radius ``muscle_radius`` (from zero the dogleg's first box step put most mouth
-    weights near 1 at once, a whole expression for the simulation's first trial point; from the
-    rig's answer each trial point is a small change of the controls).  ``"zero"`` stays as the
-    start of a muscle fit with no rig fit before it, and as the comparison behind the default.
+    Parameters
+    ----------
+    ict_path : the ICT rig's file
+    names : the held-out expressions to fit, a sequence of names (not one string)
+    strengths : the strengths of each target, finite numbers
+    models : of ``"free"``, ``"bounded"``, ``"muscle"`` and ``"muscle_free"``, fitted in this order
+    setup : the rig without ``names`` and its faces (default :func:`make_heldout` of ``names``)
+    options : :class:`HeldoutOptions`: the iteration limits, the muscle fits' start and trust
+        radius, the lips' fill (default ``HeldoutOptions()``)
 
-    ``lip_fill``: how each surface gets the flesh whose lips' volume is reported, the same for
-    the target and every fit: ``"harmonic"`` (the displacement extended harmonically,
-    :meth:`~reference.quasistatics.MuscleSimulation.harmonic_fill`) or ``"elastic"`` (the passive
-    flesh's equilibrium behind the surface, :meth:`~reference.quasistatics.MuscleSimulation.elastic_fill`;
-    a solve per surface).  ``"elastic"`` stays as the check of the harmonic one
-    (``bench_heldout.py --lip-fill elastic``): on the held-out targets the two fills' lip volumes
-    differ by at most ten points, the skin and the bones decide them."""
-    _check_fit_options(names, muscle_start, lip_fill)
+    Returns
+    -------
+    rows, setup : list of Row, HeldOut
+    """
+    o = HeldoutOptions() if options is None else options
+    if not isinstance(o, HeldoutOptions):
+        raise InputError(f"options: expected a HeldoutOptions, got {type(o).__name__}")
+    if isinstance(names, (str, bytes)):
+        raise InputError(f"names: expected a sequence of expression names, got the string {names!r} "
+                         f"(one name is names=({names!r},))")
     strengths = [ict.finite_number(f"strengths[{k}]", s) for k, s in enumerate(strengths)]
     h = setup or make_heldout(ict_path, names)
-    fill = _lip_fill(h, lip_fill)
-    settings = _FitSettings(max_iter=max_iter, muscle_max_iter=muscle_max_iter, muscle_radius=muscle_radius,
-                            muscle_start=muscle_start, fill=fill,
+    fill = _lip_fill(h, o.lip_fill)
+    settings = _FitSettings(max_iter=o.max_iter, muscle_max_iter=o.muscle_max_iter, muscle_radius=o.muscle_radius,
+                            muscle_start=o.muscle_start, fill=fill,
                             v0=lip_volume(h.simulation, h.simulation.anatomy.X))
     rows = []
     for name in names:
@@ -276,17 +331,6 @@ class _Target:
     strength: float
     surface: np.ndarray
     lip_change: float
-
-
-def _check_fit_options(names, muscle_start: str, lip_fill: str) -> None:
-    """That ``muscle_start`` and ``lip_fill`` are known and ``names`` is a sequence, not a string."""
-    if muscle_start not in ("rig", "zero"):
-        raise InputError(f"muscle_start: expected 'rig' or 'zero', got {muscle_start!r}")
-    if lip_fill not in ("harmonic", "elastic"):
-        raise InputError(f"lip_fill: expected 'harmonic' or 'elastic', got {lip_fill!r}")
-    if isinstance(names, (str, bytes)):
-        raise InputError(f"names: expected a sequence of expression names, got the string {names!r} "
-                         f"(one name is names=({names!r},))")
 
 
 def _lip_fill(h: HeldOut, lip_fill: str):

@@ -16,19 +16,22 @@ stacked points of all muscles, and share its Jacobian code.
 
 Shapes: all muscles' vertices are stacked, ``(n, 3)``, muscle ``m`` being rows
 ``vertex_offsets[m]:vertex_offsets[m+1]``; likewise the curve points ``(p, 3)`` by
-``curve_offsets``.  Jacobians are ``(3n, K + 6)``, ``(3p, K + 6)`` and ``(M, K + 6)``, with the
-columns of :class:`reference.rig.Rig` (K blendshape weights, then 6 jaw parameters).
+``curve_offsets`` (each set a :class:`MusclePoints`).  Jacobians are ``(3n, K + 6)``,
+``(3p, K + 6)`` and ``(M, K + 6)``, with the columns of :class:`reference.rig.Rig` (K blendshape
+weights, then 6 jaw parameters).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .activation import activation, activation_slope
-from .errors import UnknownNameError
+from .errors import InputError, UnknownNameError, as_array
 from .rig import Rig
 
-__all__ = ["curve_lengths", "curve_lengths_jacobian", "MuscleModel"]
+__all__ = ["curve_lengths", "curve_lengths_jacobian", "MusclePoints", "MuscleModel"]
 
 
 def _segments(offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -72,6 +75,39 @@ def curve_lengths_jacobian(C: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     return J.reshape(len(offsets) - 1, -1)
 
 
+@dataclass(frozen=True, kw_only=True)
+class MusclePoints:
+    """The stacked points of all muscles that one skinned map moves: the muscle vertices of Eq. 7
+    or the curve points of Eq. 8, checked once when made.
+
+    Attributes
+    ----------
+    offsets : ndarray of int, shape (M + 1,)
+        Muscle ``m`` is rows ``offsets[m]:offsets[m+1]``; from 0, never decreasing, to ``n``.
+    rest : ndarray, shape (n, 3)
+        ``M^0`` (or ``C^0``): the rest positions.
+    basis : ndarray, shape (K, n, 3)
+        ``M^k`` (or ``C^k``): each blendshape's volume displacement at the points.
+    weights : ndarray, shape (n,)
+        The jaw's volume skinning weights at the points (clipped to [0, 1] by :class:`MuscleModel`).
+    """
+
+    offsets: np.ndarray
+    rest: np.ndarray
+    basis: np.ndarray
+    weights: np.ndarray
+
+    def __post_init__(self):
+        o = as_array("MusclePoints.offsets", self.offsets, shape=(None,), dtype=np.int64)
+        rest = as_array("MusclePoints.rest", self.rest, shape=(None, 3))
+        n = len(rest)
+        if len(o) < 1 or o[0] != 0 or o[-1] != n or np.any(np.diff(o) < 0):
+            raise InputError(f"MusclePoints.offsets: expected offsets from 0, never decreasing, to the {n} points, "
+                             f"got {o.tolist()[:5]}{' ...' if len(o) > 5 else ''}")
+        as_array("MusclePoints.basis", self.basis, shape=(None, n, 3))
+        as_array("MusclePoints.weights", self.weights, shape=(n,))
+
+
 class MuscleModel:
     """Eq. 7-9 for all muscles at once.
 
@@ -79,23 +115,23 @@ class MuscleModel:
     ----------
     names : list of str, length M
     pivot : ndarray, shape (3,)
-    vertex_offsets : ndarray, shape (M + 1,)
-    vertex_rest, vertex_basis, vertex_weights : ndarrays, shapes (n, 3), (K, n, 3), (n,)
-        ``M^0``, ``M^k`` and the volume jaw weights of the stacked muscle vertices.
-    curve_offsets : ndarray, shape (M + 1,)
-    curve_rest, curve_basis, curve_weights : ndarrays, shapes (p, 3), (K, p, 3), (p,)
-        ``C^0``, ``C^k`` and the interpolated jaw weights of the stacked curve points.
+    vertices : MusclePoints
+        ``M^0``, ``M^k`` and the volume jaw weights of the stacked muscle vertices ``(n,)``.
+    curves : MusclePoints
+        ``C^0``, ``C^k`` and the interpolated jaw weights of the stacked curve points ``(p,)``.
     rest_length, full_length : ndarrays, shape (M,)
         Activation-curve parameters ``L0``, ``L1`` (:mod:`reference.activation`).
     """
 
-    def __init__(self, names, pivot, vertex_offsets, vertex_rest, vertex_basis, vertex_weights,
-                 curve_offsets, curve_rest, curve_basis, curve_weights, rest_length, full_length):
+    def __init__(self, names, pivot, vertices: MusclePoints, curves: MusclePoints, rest_length, full_length):
+        for name, points in (("vertices", vertices), ("curves", curves)):
+            if not isinstance(points, MusclePoints):
+                raise InputError(f"MuscleModel: {name}: expected a MusclePoints, got {type(points).__name__}")
         self.names = list(names)
-        self.vertex_offsets = np.asarray(vertex_offsets, dtype=np.int64)
-        self.curve_offsets = np.asarray(curve_offsets, dtype=np.int64)
-        self.targets_rig = Rig(vertex_rest, vertex_basis, pivot, np.clip(vertex_weights, 0, 1))
-        self.curves_rig = Rig(curve_rest, curve_basis, pivot, np.clip(curve_weights, 0, 1))
+        self.vertex_offsets = np.asarray(vertices.offsets, dtype=np.int64)
+        self.curve_offsets = np.asarray(curves.offsets, dtype=np.int64)
+        self.targets_rig = Rig(vertices.rest, vertices.basis, pivot, np.clip(vertices.weights, 0, 1))
+        self.curves_rig = Rig(curves.rest, curves.basis, pivot, np.clip(curves.weights, 0, 1))
         self.rest_length = np.asarray(rest_length, dtype=float)
         self.full_length = np.asarray(full_length, dtype=float)
 

@@ -47,21 +47,22 @@ from __future__ import annotations
 import json
 import logging
 import math
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from . import ict, io, render
-from .errors import InputError, UnknownNameError, as_positive
+from .errors import InputError, UnknownNameError, as_array, as_positive
 from .face import rigid_transform
 from .geometry import closest_on_polyline, graph_laplacian
 from .rig import Rig
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
-__all__ = ["FORMAT", "VERSION", "Sequence", "make_performance", "load_sequence", "plausible_albedo",
-           "resolve_rig", "STYLISED_EXPRESSIONS", "ICT_EXPRESSIONS"]
+__all__ = ["FORMAT", "VERSION", "Sequence", "PerformanceOptions", "CurveNoise", "make_performance", "load_sequence",
+           "plausible_albedo", "resolve_rig", "STYLISED_EXPRESSIONS", "ICT_EXPRESSIONS"]
 
 FORMAT = "reference-sequence"
 VERSION = 1
@@ -542,11 +543,43 @@ def plausible_albedo(model: io.FaceModel, seed: int = 0) -> np.ndarray:
     return (1 - brow) * out + brow * np.array([0.30, 0.21, 0.16])
 
 
-def _draw(camera, x, curves: dict, noise_px: float, drop: float, rng, W: int, H: int, density: int = 3) -> dict:
-    """Rotoscoped curves: each projected model curve resampled ``density`` times more finely,
-    Gaussian noise of ``noise_px`` pixels, a fraction ``drop`` of the points (and any off the
-    image) given as ``None``."""
+def _check_count(name: str, value, least: int) -> None:
+    """That ``value`` is an integer ``>= least``, else :class:`InputError` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < least:
+        raise InputError(f"{name}: expected an integer >= {least}, got {value!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CurveNoise:
+    """How the artist's curves depart from the truth's projected contours, checked once when made.
+
+    Attributes
+    ----------
+    noise_px : float
+        The standard deviation of the Gaussian noise on each drawn point (pixels), ``>= 0``.
+    drop : float
+        The fraction of the points given as ``None`` (dropped), in [0, 1).
+    density : int
+        Each projected model curve is resampled ``density`` times more finely, ``>= 1``.
+    """
+
+    noise_px: float = 0.5
+    drop: float = 0.05
+    density: int = 3
+
+    def __post_init__(self):
+        as_positive("CurveNoise.noise_px", self.noise_px, allow_zero=True)
+        if isinstance(self.drop, bool) or not isinstance(self.drop, numbers.Real) or not 0.0 <= self.drop < 1.0:
+            raise InputError(f"CurveNoise.drop: expected a fraction in [0, 1), got {self.drop!r}")
+        _check_count("CurveNoise.density", self.density, 1)
+
+
+def _draw(camera, x, curves: dict, noise: CurveNoise, rng, W: int, H: int) -> dict:
+    """Rotoscoped curves: each projected model curve resampled ``noise.density`` times more
+    finely, Gaussian noise of ``noise.noise_px`` pixels, a fraction ``noise.drop`` of the points
+    (and any off the ``W x H`` image) given as ``None``."""
     uv_all, _ = camera.project(x)
+    density, noise_px, drop = noise.density, float(noise.noise_px), noise.drop
     drawn = {}
     for name, idx in curves.items():  # the model's eight or so curves
         uv = uv_all[np.asarray(idx)]
@@ -570,41 +603,87 @@ def _write_png(path: Path, image) -> Path:
 
 
 # ----------------------------------------------------------------------------- the generator
-def make_performance(rig, out, frames: int = 66, fps: float = 24.0, size=(720, 540), seed: int = 0,
-                     expressions=None, noise: float = 0.01, curve_noise_px: float = 0.5, drop: float = 0.05,
-                     blur: int | None = None, blur_samples: int = 7, light=None) -> Sequence:
+@dataclass(frozen=True, kw_only=True)
+class PerformanceOptions:
+    """How :func:`make_performance` makes a sequence: every setting but the rig and its
+    expressions in one record, checked once when it is made.
+
+    Attributes
+    ----------
+    frames : int
+        The number of frames, ``>= 1`` (the paper: 66).
+    fps : float
+        Frames per second, ``> 0`` (the paper: 24).
+    size : (int, int)
+        ``(width, height)`` of the plates in pixels, each ``>= 1`` (the paper: 720 x 540).
+    seed : int
+        The one seed of every random choice (timing, peaks, head motion, noise, drops), ``>= 0``.
+    noise : float
+        The sensor noise's standard deviation (linear colour in [0, 1]), ``>= 0``; 0.01 is about
+        2.5 levels of 255.
+    curves : CurveNoise
+        The artist's pixel noise and the fraction of points dropped.
+    blur : int or None
+        How many frames are motion-blurred (default one in 20, at least one; the fastest-moving
+        ones), ``>= 0``.
+    blur_samples : int
+        The renders, between the frame before and this one, whose mean is a blurred frame, ``>= 1``.
+    light : ndarray, shape (9, 3), or None
+        The SH light (default :func:`reference.render.default_light`).
+    """
+
+    frames: int = 66
+    fps: float = 24.0
+    size: tuple = (720, 540)
+    seed: int = 0
+    noise: float = 0.01
+    curves: CurveNoise = CurveNoise()
+    blur: int | None = None
+    blur_samples: int = 7
+    light: object = None
+
+    def __post_init__(self):
+        for name in ("frames", "blur_samples"):
+            _check_count(f"PerformanceOptions.{name}", getattr(self, name), 1)
+        _check_count("PerformanceOptions.seed", self.seed, 0)
+        if self.blur is not None:
+            _check_count("PerformanceOptions.blur", self.blur, 0)
+        as_positive("PerformanceOptions.fps", self.fps)
+        try:
+            W, H = (int(v) for v in self.size)
+        except (TypeError, ValueError):
+            W = H = 0
+        if W < 1 or H < 1:
+            raise InputError(f"PerformanceOptions.size: expected (width, height) in pixels > 0, got {self.size!r}")
+        as_positive("PerformanceOptions.noise", self.noise, allow_zero=True)
+        if not isinstance(self.curves, CurveNoise):
+            raise InputError(f"PerformanceOptions.curves: expected a CurveNoise, got {type(self.curves).__name__}")
+        if self.light is not None:
+            as_array("PerformanceOptions.light", self.light, shape=(9, 3))
+
+
+def make_performance(rig, out, options: PerformanceOptions | None = None, expressions=None) -> Sequence:
     """Make a performance from ``rig`` and write its folder to ``out`` (module docstring).
 
     Parameters
     ----------
     rig : ``"tiny"``, ``"small"``, ``"ict[:PATH]"``, a model file, or a FaceModel
     out : the sequence folder (made if missing; its files are replaced)
-    frames, fps : length (the paper: 66 frames at 24 fps)
-    size : ``(width, height)`` of the plates (the paper: 720 x 540)
-    seed : the one seed of every random choice (timing, peaks, head motion, noise, drops)
+    options : :class:`PerformanceOptions`: the length, plate size, seed, noise, blur and light
+        (default ``PerformanceOptions()``: the paper's 66 frames of 720 x 540 at 24 fps)
     expressions : names, or ``label -> {name: scale}``, to animate (default: the rig's table,
         :data:`STYLISED_EXPRESSIONS` or :data:`ICT_EXPRESSIONS`); the jaw and a blink are added
-    noise : the sensor noise's standard deviation (linear colour in [0, 1]); 0.01 is about 2.5
-        levels of 255
-    curve_noise_px, drop : the artist's pixel noise and the fraction of points dropped
-    blur : how many frames are motion-blurred (default one in 20, at least one; the fastest-moving
-        ones), each the mean of ``blur_samples`` renders between the frame before and this one
-    light : the SH light ``(9, 3)`` (default :func:`reference.render.default_light`)
 
     Returns
     -------
     Sequence
         as :func:`load_sequence` reads it back.
     """
-    n_frames = int(as_positive("frames", frames))
-    fps = as_positive("fps", fps)
-    W, H = (int(v) for v in size)
-    if W < 1 or H < 1:
-        raise InputError(f"size: expected (width, height) in pixels > 0, got {size!r}")
-    noise, curve_noise_px = as_positive("noise", noise, allow_zero=True), as_positive("curve_noise_px",
-                                                                                     curve_noise_px, allow_zero=True)
-    if not 0.0 <= drop < 1.0:
-        raise InputError(f"drop: expected a fraction in [0, 1), got {drop!r}")
+    o = PerformanceOptions() if options is None else options
+    if not isinstance(o, PerformanceOptions):
+        raise InputError(f"options: expected a PerformanceOptions, got {type(o).__name__}")
+    n_frames, fps, seed, noise = int(o.frames), float(o.fps), o.seed, float(o.noise)
+    W, H = (int(v) for v in o.size)
     source = _source(rig)
     table = _expressions(source, expressions)
     rng = np.random.default_rng(seed)
@@ -614,7 +693,7 @@ def make_performance(rig, out, frames: int = 66, fps: float = 24.0, size=(720, 5
     camera = render.Camera.facing(model.neutral, W, H, fill=0.8)
     renderer = render.Renderer(camera, model.triangles, V, background=BACKGROUND)
     albedo = plausible_albedo(model, seed)
-    gamma = render.default_light() if light is None else np.asarray(light, dtype=float)
+    gamma = render.default_light() if o.light is None else np.asarray(o.light, dtype=float)
     out = Path(out)
     times = np.arange(n_frames, dtype=float)
 
@@ -627,7 +706,7 @@ def make_performance(rig, out, frames: int = 66, fps: float = 24.0, size=(720, 5
     rigid = motion.rigid(times)
     x = posed(times)  # (F, V, 3)
     speed = np.r_[0.0, np.sqrt(np.mean(np.sum(np.diff(x, axis=0) ** 2, axis=2), axis=1))]  # (F,) cm per frame
-    n_blur = min(n_frames - 1, max(1, n_frames // 20) if blur is None else int(blur))
+    n_blur = min(n_frames - 1, max(1, n_frames // 20) if o.blur is None else int(o.blur))
     blurred = np.zeros(n_frames, dtype=bool)
     if n_blur > 0:
         blurred[np.argsort(-speed[1:], kind="stable")[:n_blur] + 1] = True
@@ -639,11 +718,11 @@ def make_performance(rig, out, frames: int = 66, fps: float = 24.0, size=(720, 5
     for k, name in enumerate(names):  # one render per frame (several on a blurred one)
         if blurred[k]:
             image = np.mean([renderer.render(s, albedo, gamma).image
-                             for s in posed(np.linspace(k - 1, k, blur_samples))], axis=0)
+                             for s in posed(np.linspace(k - 1, k, o.blur_samples))], axis=0)
         else:
             image = renderer.render(x[k], albedo, gamma).image
         _write_png(out / "plates" / f"{name}.png", image + noise * rng.standard_normal(image.shape))
-        drawn = _draw(camera, x[k], model.curves, curve_noise_px, drop, rng, W, H)
+        drawn = _draw(camera, x[k], model.curves, o.curves, rng, W, H)
         io.write_atomic(out / "curves" / f"{name}.json", json.dumps(drawn))
         log.info(f"    frame {name}: {'blurred, ' if blurred[k] else ''}speed {10 * speed[k]:.2f} mm/frame")
     with io.atomic_open(out / "truth.npz") as fh:
@@ -674,7 +753,8 @@ def add_arguments(p) -> None:
 def command(args) -> int:
     """``python -m reference performance``: write a sequence folder and say what is in it."""
     resolve_rig(args.model)  # a bad rig refused before any work
-    seq = make_performance(args.model, args.out, frames=args.frames, fps=args.fps, size=args.size, seed=args.seed)
+    options = PerformanceOptions(frames=args.frames, fps=args.fps, size=args.size, seed=args.seed)
+    seq = make_performance(args.model, args.out, options)
     truth = seq.truth()
     print(f"wrote {len(seq.frames)} frames of {seq.width}x{seq.height} at {seq.fps:g} fps to {seq.path} "
           f"(rig {seq.rig}; blurred frames {np.flatnonzero(truth['blurred']).tolist()}"

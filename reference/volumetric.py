@@ -42,6 +42,7 @@ Si. TetGen, a Delaunay-based quality tetrahedral mesh generator. ACM TOMS 41(2),
 from __future__ import annotations
 
 import logging
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,7 +64,8 @@ from .poisson import DirichletSolver
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
-__all__ = ["SOFT_TISSUE_DEPTH", "soft_tissue_depth", "build_volumetric", "require_tetgen", "INSTALL"]
+__all__ = ["SOFT_TISSUE_DEPTH", "soft_tissue_depth", "VolumetricOptions", "build_volumetric", "require_tetgen",
+           "INSTALL"]
 
 INSTALL = 'pip install -e ".[volumetric]"'
 """The command that installs the optional extra this module needs (TetGen's Python wrapper)."""
@@ -182,27 +184,24 @@ def _clear_of_the_skin(x, tri, bone_tri, A, d, h, rounds: int = 30) -> np.ndarra
     raise InputError(f"the bone surface still cuts the skin or itself after {rounds} rounds of shrinking the depth")
 
 
-def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge: float = 1.6,
-                     min_dihedral: float = 10.0, max_dihedral: float = 160.0, depth_scale: float = 1.0, muscles=None,
-                     bone_margin: float = 0.3, normal_smoothing: int = 10, hung_floor: bool = True) -> Anatomy:
-    """Build the volumetric anatomy of a surface rig (see the module docstring).
+@dataclass(frozen=True, kw_only=True)
+class VolumetricOptions:
+    """How :func:`build_volumetric` meshes the flesh and holds its bone surface: TetGen's
+    switches, the depths, the bone's margins and the floor of the mouth, checked once when made.
 
-    Parameters
+    Attributes
     ----------
-    model : reference.io.FaceModel
-        A surface rig with ``lip_upper`` / ``lip_lower`` vertex groups and the landmarks of
-        :data:`SOFT_TISSUE_DEPTH`.
     max_volume : float
         The resolution: TetGen's largest tet volume (cm^3) inside the flesh, a finite number
         > 0 (TetGen reads another value as an unknown switch and meshes with no bound).
     radius_edge, min_dihedral : float
         TetGen's quality bounds for the tets it makes (the tets at the preserved skin may be
-        worse: the result's ``quality`` reports what was reached).
+        worse: the result's ``quality`` reports what was reached); finite numbers > 0.
     max_dihedral : float
         The largest dihedral angle (degrees) TetGen's mesh optimisation aims below (its ``-o/``
-        switch; TetGen's own default is 177).  Flat tets ("slivers") have dihedral angles near 0
-        and 180 degrees; at 160 the ICT flesh has 109 tets with an angle under 3 degrees instead
-        of 1045, which are the tets that flatten first at the mouth corners.
+        switch; TetGen's own default is 177), a finite number > 0.  Flat tets ("slivers") have
+        dihedral angles near 0 and 180 degrees; at 160 the ICT flesh has 109 tets with an angle
+        under 3 degrees instead of 1045, which are the tets that flatten first at the mouth corners.
     depth_scale : float
         Multiplies the soft-tissue depths; a finite number > 0 (at 0 the bone surface would lie on
         the skin, with no volume between to mesh).
@@ -210,7 +209,10 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
         The bone surface is constrained to the cranium where the skin's jaw weight above it is at
         most ``0.5 - bone_margin``, to the jaw where it is at least ``0.5 + bone_margin``, and
         left free in the band between (the cheeks beside the mouth, whose inside slides over the
-        teeth), except for the floor (``hung_floor``).
+        teeth), except for the floor (``hung_floor``); a finite number >= 0.
+    normal_smoothing : int
+        The smoothing iterations of the skin's vertex normals, along which the bone surface lies
+        under the skin; an integer >= 0.
     hung_floor : bool
         Below the chin (lower than the ``chin`` landmark, +y up), the band's bone surface is the
         floor of the mouth, which hangs from the mandible to the hyoid and moves partly with the
@@ -218,6 +220,42 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
         skin's jaw weight above it (:attr:`reference.anatomy.Anatomy.bone`).  False leaves it
         free like the rest of the band (the skin under the chin then hangs between the two bones
         when the jaw opens).
+    """
+
+    max_volume: float = 0.05
+    radius_edge: float = 1.6
+    min_dihedral: float = 10.0
+    max_dihedral: float = 160.0
+    depth_scale: float = 1.0
+    bone_margin: float = 0.3
+    normal_smoothing: int = 10
+    hung_floor: bool = True
+
+    def __post_init__(self):
+        for name in ("max_volume", "radius_edge", "min_dihedral", "max_dihedral", "depth_scale"):
+            as_positive(f"VolumetricOptions.{name}", getattr(self, name))
+        as_positive("VolumetricOptions.bone_margin", self.bone_margin, allow_zero=True)
+        n = self.normal_smoothing
+        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:
+            raise InputError(f"VolumetricOptions.normal_smoothing: expected an integer >= 0, got {n!r}")
+        if not isinstance(self.hung_floor, (bool, np.bool_)):
+            raise InputError(f"VolumetricOptions.hung_floor: expected True or False, got {self.hung_floor!r}")
+
+
+def build_volumetric(model: io.FaceModel, options: VolumetricOptions | None = None, muscles=None) -> Anatomy:
+    """Build the volumetric anatomy of a surface rig (see the module docstring).
+
+    Parameters
+    ----------
+    model : reference.io.FaceModel
+        A surface rig with ``lip_upper`` / ``lip_lower`` vertex groups and the landmarks of
+        :data:`SOFT_TISSUE_DEPTH`.
+    options : VolumetricOptions, optional
+        TetGen's resolution and quality bounds, the depths, the bone's margins and the floor of
+        the mouth (default ``VolumetricOptions()``).
+    muscles : sequence of str or MuscleSpec, optional
+        The muscles to place (:func:`reference.builder.build`'s; default: all of
+        :data:`reference.builder.MUSCLES`).
 
     Raises
     ------
@@ -225,22 +263,24 @@ def build_volumetric(model: io.FaceModel, max_volume: float = 0.05, radius_edge:
         Without the optional ``tetgen`` package (:func:`require_tetgen`).
     ValueError
         A surface that TetGen cannot mesh (it names the reason, such as self-intersections), or
-        a ``max_volume`` or ``depth_scale`` that is not a finite number > 0 (refused before any
-        work).
+        ``options`` that are not a :class:`VolumetricOptions` (refused before any work; a bad
+        field is refused when the record is made).
     """
-    max_volume = as_positive("max_volume", max_volume)
-    depth_scale = as_positive("depth_scale", depth_scale)
+    o = VolumetricOptions() if options is None else options
+    if not isinstance(o, VolumetricOptions):
+        raise InputError(f"options: expected a VolumetricOptions, got {type(o).__name__}")
+    max_volume, depth_scale = float(o.max_volume), float(o.depth_scale)
     tetgen = require_tetgen()
     _check_surface(model)
     specs = _muscle_specs(muscles, model)
     _check_skin(model)
     log.info("soft-tissue depths from the forensic table, and the bone surface")
-    bone = _bone_surface(model, depth_scale, normal_smoothing)
+    bone = _bone_surface(model, depth_scale, o.normal_smoothing)
     points, faces = _closed_surface(model, bone)
-    switches = f"pq{radius_edge}/{min_dihedral}a{max_volume}o/{max_dihedral}YQ"
+    switches = f"pq{o.radius_edge}/{o.min_dihedral}a{max_volume}o/{o.max_dihedral}YQ"
     X, tets = _tetrahedralise(tetgen, model, points, faces, switches)
     log.info("constraining the bone surface to cranium and jaw")
-    constrained, carried = _constrain_bone(model, bone, bone_margin, hung_floor)
+    constrained, carried = _constrain_bone(model, bone, o.bone_margin, o.hung_floor)
     anatomy = Anatomy(X, tets, len(model.neutral), constrained, carried, np.zeros(len(X)),
                       np.asarray(model.jaw_pivot, float), None, 0)
     log.info("volume skinning weights (Laplace solve from the skin, Sec. 8.1)")

@@ -145,7 +145,7 @@ def test_heldout_benchmark_passes_the_floor_rule_to_the_anatomy(ict_path, monkey
     for extra in ([], ["--free-floor"], ["--no-floor-muscles"]):
         with pytest.raises(Stop):
             _load("bench_heldout").main(["--ict", str(ict_path), "--targets", "mouthStretch_R", *extra])
-    assert [o["hung_floor"] for o in seen] == [True, False, True]
+    assert [o["options"].hung_floor for o in seen] == [True, False, True]
     from reference import builder
     for o in seen[:2]:  # the 17 and the two of the floor of the mouth
         assert list(o["muscles"]) == [*builder.MUSCLES, *builder.FLOOR_OF_MOUTH]

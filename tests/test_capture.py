@@ -29,8 +29,8 @@ OPTIONS = {"chunks": 2, "iterations": ITER}
 
 @pytest.fixture(scope="module")
 def seq(tmp_path_factory):
-    return performance.make_performance("tiny", tmp_path_factory.mktemp("seq") / "tiny", frames=FRAMES, size=SIZE,
-                                        seed=3)
+    return performance.make_performance("tiny", tmp_path_factory.mktemp("seq") / "tiny",
+                                        performance.PerformanceOptions(frames=FRAMES, size=SIZE, seed=3))
 
 
 @pytest.fixture(scope="module")
@@ -129,6 +129,41 @@ def test_a_bad_sequence_is_refused_in_one_line(seq, tiny, tmp_path, case, spoil,
         performance.load_sequence(bad, tiny.curves, len(tiny.neutral))
     message = str(err.value)
     assert "\n" not in message and str(bad / named) in message and phrase in message, message
+
+
+P, C = performance.PerformanceOptions, performance.CurveNoise
+BAD_PERFORMANCE_OPTIONS = [  # (the record, its fields, the field the refusal names)
+    (P, dict(frames=0), "PerformanceOptions.frames"),
+    (P, dict(frames=2.5), "PerformanceOptions.frames"),
+    (P, dict(fps=-24.0), "PerformanceOptions.fps"),
+    (P, dict(size=(160, 0)), "PerformanceOptions.size"),
+    (P, dict(size="big"), "PerformanceOptions.size"),
+    (P, dict(seed=-1), "PerformanceOptions.seed"),
+    (P, dict(noise=np.nan), "PerformanceOptions.noise"),
+    (P, dict(blur=-1), "PerformanceOptions.blur"),
+    (P, dict(blur_samples=0), "PerformanceOptions.blur_samples"),
+    (P, dict(light=np.zeros((4, 3))), "PerformanceOptions.light"),
+    (P, dict(curves={"drop": 0.1}), "PerformanceOptions.curves"),
+    (C, dict(noise_px=-0.5), "CurveNoise.noise_px"),
+    (C, dict(drop=1.0), "CurveNoise.drop"),
+    (C, dict(drop=np.nan), "CurveNoise.drop"),
+    (C, dict(density=0), "CurveNoise.density"),
+]
+
+
+@pytest.mark.parametrize("record, fields, named", BAD_PERFORMANCE_OPTIONS,
+                         ids=[f"{r[2]} {k}" for k, r in enumerate(BAD_PERFORMANCE_OPTIONS)])
+def test_a_bad_performance_option_is_refused_by_name(record, fields, named):
+    record()  # the defaults are fine
+    with pytest.raises(InputError, match=named.replace(".", r"\.") + ": expected"):
+        record(**fields)
+
+
+def test_make_performance_takes_its_settings_as_one_record(tmp_path):
+    with pytest.raises(InputError, match="options: expected a PerformanceOptions"):
+        performance.make_performance("tiny", tmp_path / "s", {"frames": 2})
+    with pytest.raises(TypeError):  # the settings are no longer loose keywords
+        performance.make_performance("tiny", tmp_path / "s", frames=2)
 
 
 def test_capture_beats_the_neutral_and_records_every_frame(serial, seq):
@@ -342,7 +377,8 @@ def test_the_gif_has_a_picture_per_frame(serial, tmp_path):
 
 
 def test_a_report_of_another_sequence_is_refused(serial, tmp_path):
-    other = performance.make_performance("tiny", tmp_path / "other", frames=2, size=(80, 60), seed=4)
+    other = performance.make_performance("tiny", tmp_path / "other",
+                                         performance.PerformanceOptions(frames=2, size=(80, 60), seed=4))
     with pytest.raises(InputError, match="not the sequence the capture in .* fitted"):
         capture_viz.load_run(serial.out, sequence=other.path)
     with pytest.raises(InputError, match="capture.json: missing"):

@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from reference import fitting, heldout, ict
-from reference.errors import FaceEvaluationError
+from reference.errors import FaceEvaluationError, InputError
 
 pytest.importorskip("tetgen")
 
@@ -17,6 +17,16 @@ def held(ict_path):
 
 def _neutral_mouth_rms(h, target):
     return np.sqrt(np.mean(np.sum((h.model.neutral - target) ** 2, axis=1)[h.mouth]))
+
+
+@pytest.mark.parametrize("field, value", [("max_iter", 0), ("muscle_max_iter", 2.0), ("muscle_start", "bounded"),
+                                          ("muscle_radius", -0.1), ("muscle_radius", np.nan), ("lip_fill", "tetgen")])
+def test_a_bad_heldout_option_is_refused_by_name(ict_path, field, value):
+    heldout.HeldoutOptions()  # the defaults are fine
+    with pytest.raises(InputError, match=rf"HeldoutOptions\.{field}"):
+        heldout.HeldoutOptions(**{field: value})
+    with pytest.raises(InputError, match="options: expected a HeldoutOptions"):  # before any work
+        heldout.heldout_fits(ict_path, names=("mouthSmile_L",), options={field: value})
 
 
 def test_the_floor_of_the_mouth_has_its_muscles_under_the_chin(held):
@@ -85,9 +95,9 @@ def test_bounded_fits_keep_the_jaw_in_the_range_of_its_shapes(ict_path, held):
     assert np.all(j >= lo - 1e-12) and np.all(j <= hi + 1e-12)
     assert np.any(np.isclose(j, lo) | np.isclose(j, hi))  # the range binds: the smile pulls the jaw aside
     with pytest.raises(ValueError, match="muscle_start"):
-        heldout.heldout_fits(ict_path, names=("mouthSmile_L",), setup=held, muscle_start="bounded")
+        heldout.HeldoutOptions(muscle_start="bounded")
     with pytest.raises(ValueError, match="lip_fill: expected 'harmonic' or 'elastic'"):
-        heldout.heldout_fits(ict_path, names=("mouthSmile_L",), setup=held, lip_fill="tetgen")
+        heldout.HeldoutOptions(lip_fill="tetgen")
 
 
 def test_the_lips_volume_of_every_surface_by_one_fill(ict_path, held, monkeypatch):
@@ -106,7 +116,7 @@ def test_the_lips_volume_of_every_surface_by_one_fill(ict_path, held, monkeypatc
         return Filled(1.01 * harmonic_fill(skin, j))
     monkeypatch.setattr(held.simulation, "elastic_fill", spy)
     (row,), _ = heldout.heldout_fits(ict_path, names=("mouthStretch_R",), strengths=(0.5,), setup=held,
-                                     models=("bounded",), lip_fill="elastic")
+                                     models=("bounded",), options=heldout.HeldoutOptions(lip_fill="elastic"))
     target = ict.expression(ict_path, "mouthStretch_R", 0.5)
     assert len(filled) == 2 and np.array_equal(filled[0], target) and np.array_equal(filled[1], row.x)
     v0 = heldout.lip_volume(held.simulation, held.simulation.anatomy.X)
@@ -138,7 +148,7 @@ def test_a_muscle_fit_that_cannot_start_is_a_failed_row(ict_path, held, monkeypa
         raise FaceEvaluationError("the simulation did not converge at the start (forced)")
     monkeypatch.setattr(held.muscle, "evaluate", fail)
     rows, _ = heldout.heldout_fits(ict_path, names=("mouthSmile_L",), strengths=(0.5,), setup=held,
-                                   models=("muscle", "bounded"), muscle_start="zero")
+                                   models=("muscle", "bounded"), options=heldout.HeldoutOptions(muscle_start="zero"))
     muscle, bounded = rows  # the failed fit first: the bounded one after it still ran
     assert bounded.message == "" and np.isfinite(bounded.mouth_rms) and bounded.model == "bounded"
     assert muscle.failed == 1 and muscle.iterations == 0 and np.isnan(muscle.mouth_rms)
@@ -161,7 +171,7 @@ def test_muscle_fit_of_a_held_out_shape(ict_path, held):
     # failed evaluation (measured with 5 iterations: mouth RMS 0.44 mm against 0.47 bounded, 0.44
     # free and 1.98 for the neutral; 3 of 17 activations; about 2 minutes)
     rows, _ = heldout.heldout_fits(ict_path, names=("mouthStretch_R",), strengths=(0.5,), setup=held,
-                                   muscle_max_iter=3)
+                                   options=heldout.HeldoutOptions(muscle_max_iter=3))
     free, bounded, muscle = rows
     target = ict.expression(ict_path, "mouthStretch_R", 0.5)
     assert muscle.failed == 0
@@ -240,7 +250,7 @@ def test_with_free_controls_the_muscle_fit_is_at_or_below_the_free_rigs(ict_path
     # like for like (docs/real_rig.md, "What more controls could add"): both with
     # unbounded controls, the muscle model from the free rig's answer
     rows, _ = heldout.heldout_fits(ict_path, names=("mouthStretch_R",), strengths=(0.5,), setup=held,
-                                   models=("free", "muscle_free"), muscle_max_iter=3)
+                                   models=("free", "muscle_free"), options=heldout.HeldoutOptions(muscle_max_iter=3))
     free, muscle = rows
     assert muscle.model == "muscle_free" and muscle.failed == 0 and muscle.outside > 0  # free controls, used
     assert muscle.mouth_rms < 0.95 * free.mouth_rms  # measured 0.37 against 0.44 mm

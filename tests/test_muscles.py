@@ -5,6 +5,7 @@ import pytest
 
 from reference import anatomy, muscles, rig
 from reference import gradcheck as gc
+from reference.errors import InputError
 
 
 @pytest.fixture(scope="module")
@@ -113,3 +114,33 @@ def test_expressions_activate_the_right_muscles(small):
 def test_unknown_muscle(tiny_muscles):
     with pytest.raises(KeyError, match="unknown muscle 'nasalis'"):
         tiny_muscles[2].index("nasalis")
+
+
+def _points(mus, **change):
+    """The muscle model's curve points as a :class:`~reference.muscles.MusclePoints`, with ``change``."""
+    r = mus.curves_rig
+    fields = dict(offsets=mus.curve_offsets, rest=r.neutral, basis=r.deltas, weights=r.jaw_weights)
+    return muscles.MusclePoints(**{**fields, **change})
+
+
+@pytest.mark.parametrize("field, value, phrase", [
+    ("offsets", lambda m: m.curve_offsets[::-1], "offsets from 0"),
+    ("offsets", lambda m: m.curve_offsets[:-1], "offsets from 0"),
+    ("offsets", lambda m: m.curve_offsets.astype(float), "integers"),
+    ("rest", lambda m: m.curves_rig.neutral[:, :2], "shape"),
+    ("basis", lambda m: m.curves_rig.deltas[:, 1:], "shape"),
+    ("weights", lambda m: np.full(len(m.curves_rig.jaw_weights), np.nan), "finite"),
+])
+def test_bad_muscle_points_are_refused_by_name(tiny_muscles, field, value, phrase):
+    mus = tiny_muscles[2]
+    points = _points(mus)  # the model's own are fine, and give the same model
+    again = muscles.MuscleModel(mus.names, mus.curves_rig.jaw_pivot, _points(mus, offsets=mus.vertex_offsets,
+                                rest=mus.targets_rig.neutral, basis=mus.targets_rig.deltas,
+                                weights=mus.targets_rig.jaw_weights), points, mus.rest_length, mus.full_length)
+    b, j = states(mus.targets_rig.n_shapes)["random"]
+    assert np.array_equal(again.activations(b, j), mus.activations(b, j))
+    with pytest.raises(InputError, match=rf"MusclePoints\.{field}: .*{phrase}"):
+        _points(mus, **{field: value(mus)})
+    with pytest.raises(InputError, match="curves: expected a MusclePoints"):
+        muscles.MuscleModel(mus.names, mus.curves_rig.jaw_pivot, points, {field: value(mus)}, mus.rest_length,
+                            mus.full_length)

@@ -6,6 +6,7 @@ from scipy.spatial import cKDTree
 
 from reference import anatomy, builder, io, volumetric
 from reference import quasistatics as qs
+from reference.errors import InputError
 from reference.rig import Rig
 
 pytest.importorskip("tetgen")
@@ -13,7 +14,18 @@ pytest.importorskip("tetgen")
 
 @pytest.fixture(scope="module")
 def vol_tiny(tiny):
-    return volumetric.build_volumetric(tiny, max_volume=0.05)
+    return volumetric.build_volumetric(tiny, volumetric.VolumetricOptions(max_volume=0.05))
+
+
+@pytest.mark.parametrize("field, value", [("max_volume", 0.0), ("radius_edge", -1.6), ("min_dihedral", np.nan),
+                                          ("max_dihedral", np.inf), ("depth_scale", -1.0), ("bone_margin", -0.1),
+                                          ("normal_smoothing", 2.5), ("hung_floor", "yes")])
+def test_a_bad_volumetric_option_is_refused_by_name(tiny, field, value):
+    volumetric.VolumetricOptions()  # the defaults are fine
+    with pytest.raises(InputError, match=rf"VolumetricOptions\.{field}"):
+        volumetric.VolumetricOptions(**{field: value})
+    with pytest.raises(InputError, match="options: expected a VolumetricOptions"):
+        volumetric.build_volumetric(tiny, {field: value})
 
 
 def test_depth_field_takes_the_table_at_its_points(tiny):
@@ -95,7 +107,7 @@ def test_ict_volumetric_flesh(ict):
     # the rest of the band, beside the mouth, stays free
     free = np.setdiff1d(np.arange(V, len(a.X)), a.constrained)
     assert np.sum(np.abs(w[skin.query(a.X[free])[1]] - 0.5) < 0.3) > 100
-    plain = volumetric.build_volumetric(ict, hung_floor=False)
+    plain = volumetric.build_volumetric(ict, volumetric.VolumetricOptions(hung_floor=False))
     assert set(np.unique(plain.bone)) == {0, 1} and len(plain.constrained) == len(a.constrained) - hung.sum()
 
 

@@ -58,7 +58,8 @@ t_start = time.perf_counter()
 # them.  The truth (`truth.npz`) is kept beside the plates, so the capture can be scored.
 
 # %%
-seq = performance.make_performance("tiny", OUT / "14_sequence", frames=FRAMES, size=SIZE, seed=7)
+seq = performance.make_performance("tiny", OUT / "14_sequence",
+                                   performance.PerformanceOptions(frames=FRAMES, size=SIZE, seed=7))
 truth = seq.truth()
 print(f"{len(seq.frames)} frames of {seq.width}x{seq.height} at {seq.fps:g} fps in {seq.path}; "
       f"motion-blurred: {[f for f, b in zip(seq.frames, truth['blurred']) if b]}")
