@@ -73,7 +73,7 @@ def _stat(summary: dict, key: str, which: str = "median", scale: float = 1.0):
 
 
 def measure(seq, model: str, workers: list, chunks: int, light: Path, work: Path, iterations: dict | None,
-            temporal: float = 0.0, fit=None) -> dict:
+            temporal: float = 0.0, fit=None, muscle_start: str = "rig") -> dict:
     """Capture ``seq`` with ``model`` once per worker count (each from the shared Eq. 14 in
     ``light``); the accuracy from the first count's run, the time and memory of each."""
     runs, first = {}, None
@@ -84,7 +84,8 @@ def measure(seq, model: str, workers: list, chunks: int, light: Path, work: Path
         shutil.copy(light, out / "light.npz")
         load = _load()
         t0 = time.perf_counter()
-        options = capture.CaptureOptions(face=model, chunks=chunks, iterations=iterations, temporal=temporal, frames=fit)
+        options = capture.CaptureOptions(face=model, chunks=chunks, iterations=iterations, temporal=temporal, frames=fit,
+                                         muscle_start=muscle_start)
         res = capture.capture(seq.path, out, options, jobs=n, threads=1 if n == 1 else None)
         wall = time.perf_counter() - t0
         done = [r for r in res.records if r["status"] == "done"]
@@ -142,6 +143,8 @@ def main(argv=None):
                    help="lambda_t of the temporal term (default 0: off)")
     p.add_argument("--work", type=cli.writable_folder, help="keep the sequence and the captures here "
                    "(default: a temporary folder, removed)")
+    p.add_argument("--muscle-start", choices=capture.MUSCLE_STARTS, default="rig",
+                   help="where the simulated face's fit of a frame starts (reference.capture.CaptureOptions)")
     p.add_argument("--json", type=cli.writable_output, help="write the results here")
     args = p.parse_args(argv)
     if args.sequence is not None:
@@ -172,8 +175,8 @@ def main(argv=None):
               flush=True)
         meta = json.loads((seq.path / "sequence.json").read_text())
         fit = None if args.fit is None else capture.parse_frames(args.fit, len(seq.frames))
-        rows = [measure(seq, m, args.workers, args.chunks, work / "light.npz", work, iterations, args.temporal, fit)
-                for m in args.models]
+        rows = [measure(seq, m, args.workers, args.chunks, work / "light.npz", work, iterations, args.temporal, fit,
+                        args.muscle_start) for m in args.models]
     finally:
         if not args.work:
             shutil.rmtree(work, ignore_errors=True)
@@ -184,6 +187,7 @@ def main(argv=None):
                   "seed": meta.get("seed", args.seed), "expressions": meta.get("expressions"),
                   "held_out": seq.held_out, "made_s": made, "path": None if not args.work else str(seq.path)},
               "settings": {"chunks": args.chunks, "workers": args.workers, "temporal": args.temporal,
+                           "muscle_start": args.muscle_start if "muscle" in args.models else None,
                            "fitted_frames": None if fit is None else [seq.frames[i] for i in fit],
                            "iterations": iterations or dict(capture.ITERATIONS), "light_s": light_s},
               "command": "python benchmarks/bench_capture.py " + " ".join(sys.argv[1:] if argv is None else argv),

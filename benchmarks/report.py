@@ -129,6 +129,10 @@ def _targets(rows: dict, runs_of) -> list[str]:
     return lines
 
 
+_STARTS = {"rig": "that frame's rig fit (`muscle_start=\"rig\"`)",
+           "previous": "the frame before's simulated answer (`muscle_start=\"previous\"`)"}
+
+
 def capture_page(files) -> str:
     """A performance's capture with both face models, on one and two workers (``bench_capture.py``)."""
     out = _header("Capturing a performance: the blendshape rig and the simulated face", "capture_*.json",
@@ -155,7 +159,9 @@ def capture_page(files) -> str:
                    f"{data['settings']['fitted_frames'][-1]} ({len(data['settings']['fitted_frames'])})"
                    if data["settings"].get("fitted_frames") else "")
                 + f"; {data['settings']['chunks']} chunks; the temporal term's lambda_t "
-                f"{data['settings'].get('temporal', 0.0):g}.", "",
+                f"{data['settings'].get('temporal', 0.0):g}"
+                + (f"; the simulated face starts each frame from {_STARTS[data['settings']['muscle_start']]}"
+                   if data["settings"].get("muscle_start") else "") + ".", "",
                 "| model | frames fitted | mouth RMS median | 90th percentile | the neutral's median | "
                 "face RMS median | "
                 "controls used | activations used | jitter | the truth's jitter |",
@@ -457,6 +463,28 @@ def render_page(files) -> str:
 README_START, README_END = "<!-- headline: made by benchmarks/report.py -->", "<!-- /headline -->"
 
 
+def memory_page(files) -> str:
+    """The factorisations' lifetime through a fit's stages (``bench_memory.py``): resident memory,
+    the factorisations alive and the memory PARDISO's factors hold, after each stage."""
+    out = _header("Memory: who holds a factorisation, and when it is freed", "memory_*.json",
+                  "python benchmarks/bench_memory.py --json ...",
+                  "After each stage: the process's resident memory, the factorisations alive (solvers made and "
+                  "neither closed nor collected, by backend) and the memory PARDISO's factors hold by MKL's own "
+                  "count (its analysis and numerical factors; SuperLU's live in Python objects).  The owner column "
+                  "says who holds the factorisation a stage adds.  The resident memory also holds what the "
+                  "allocator and MKL keep for reuse after a free; the factors' column is the factorisations' own.")
+    for data, lines in _sections(files, lambda d: f"{d['tets']:,} tets"):
+        out += lines + [f"{data['free_dofs']:,} free dofs.", "",
+                        "| stage | resident GB | factorisations alive | PARDISO factors MB | held by |",
+                        "|---|---|---|---|---|"]
+        for r in data["rows"]:
+            kinds = ", ".join(f"{r['backends'].count(b)} {b}" for b in sorted(set(r["backends"]))) or "none"
+            out.append(f"| {r['stage']} | {r['rss_gb']:.2f} | {r['alive']} ({kinds}) | {r['factor_mb']:.1f} "
+                       f"| {r['owner']} |")
+        out.append("")
+    return "\n".join(out)
+
+
 def readme_headline(files) -> str:
     """The README's headline of the held-out table: at full strength, per target, the mouth RMS
     of the rig held to [0, 1] and of the simulated face with the controls each used (the later
@@ -500,7 +528,7 @@ def pages() -> dict[str, str]:
     if captured:
         made["capture.md"] = capture_page(captured)
     for name, page in (("sensitivities", sensitivities_page), ("resolve", resolve_page), ("physics", physics_page),
-                       ("render", render_page)):
+                       ("render", render_page), ("memory", memory_page)):
         found = sorted(RESULTS.glob(f"{name}_*.json"))
         if found:
             made[f"{name}.md"] = page(found)

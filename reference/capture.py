@@ -88,6 +88,7 @@ __all__ = ["FORMAT", "VERSION", "FaceSpec", "CaptureOptions", "CaptureResult", "
 FORMAT = "reference-capture"
 VERSION = 1
 KINDS = ("blendshape", "muscle")
+MUSCLE_STARTS = ("rig", "previous")  # CaptureOptions.muscle_start
 USED = 1e-3
 """A weight or an activation counts as used above this."""
 MOUTH_RADIUS = 2.0  # cm around the lips: the mouth region of reference.heldout.mouth_region
@@ -222,38 +223,56 @@ def _metrics(ctx, k: int, face, pose, x, shape) -> dict:
     return m
 
 
-def _fit_frame(ctx, k: int, face, start, w_previous) -> tuple[dict, dict]:
-    """Fit frame ``k`` of the chunk from ``start`` (a Pose); ``(record fields, arrays)``."""
-    s = ctx["settings"]
-    name = ctx["names"][k]
-    seq = ctx["sequence"]
-    model = ctx["model"]
-    stages = {}
-    temporal = {"w_previous": w_previous, "lam_temporal": s["temporal"]} if w_previous is not None else {}
+def _stages(ctx, k: int, face, start, temporal, stages: dict, prefix: str = "", last_only: bool = False):
+    """The fit of frame ``k`` with ``face`` from ``start``: Eq. 12-13 against the frame's target in
+    3D, else Eq. 15 then Eq. 16 on its plate (Eq. 16 alone with ``last_only``).  Each stage's
+    iterations, error and seconds go into ``stages`` under ``prefix + stage``; returns the last
+    stage's fit and the frame's image numbers."""
+    s, seq, name = ctx["settings"], ctx["sequence"], ctx["names"][k]
     t0 = time.perf_counter()
     if s["geometry"]:
         fit = fitting.fit_geometry(face, ctx["target"](name), pose0=start, lam=1e-6, bounds=ctx["box"],
                                    max_iter=s["iterations"]["geometry"])
-        stages["geometry"] = {"iterations": int(fit.result.nit), "rms": fit.report["rms_error"],
-                              "seconds": time.perf_counter() - t0}
-        extra = {}
+        stages[prefix + "geometry"] = {"iterations": int(fit.result.nit), "rms": fit.report["rms_error"],
+                                       "seconds": time.perf_counter() - t0}
+        return fit, {}
+    plate = seq.plate(name)
+    drawn_curves = fitting.DrawnCurves(ctx["model"].curves, seq.curves(name))
+    pose = start
+    if not last_only:
+        curves = fitting.fit_curves(face, seq.camera, drawn_curves, pose0=start, lam=s["lam_curves"],
+                                    bounds=ctx["box"], temporal=temporal, max_iter=s["iterations"]["curves"])
+        stages[prefix + "curves"] = {"iterations": int(curves.result.nit),
+                                     "curve_rms_px": curves.report["curve_rms_px"],
+                                     "seconds": time.perf_counter() - t0,
+                                     **{k_: curves.report[k_] for k_ in ("temporal",) if k_ in curves.report}}
+        pose, t0 = curves.pose, time.perf_counter()
+    light = ctx["light"]
+    fit = fitting.fit_shading(face, ctx["renderer"], plate, light["albedo"], light["gamma"], pose,
+                              drawn_curves, temporal,
+                              fitting.ShadingOptions(lam_curves=s["lam_shading_curves"], lam_prior=s["lam_prior"]),
+                              bounds=ctx["box"], max_iter=s["iterations"]["shading"])
+    stages[prefix + "shading"] = {"iterations": int(fit.result.nit), "image_rms": fit.report["image_rms"],
+                                  "seconds": time.perf_counter() - t0,
+                                  **{k_: fit.report[k_] for k_ in ("temporal",) if k_ in fit.report}}
+    d = drawn_curves.residuals(seq.camera, fit.x).reshape(-1, 2)
+    return fit, {"image_rms": fit.report["image_rms"], "curve_px": _rms(d)}
+
+
+def _fit_frame(ctx, k: int, face, start, w_previous) -> tuple[dict, dict]:
+    """Fit frame ``k`` of the chunk from ``start`` (a Pose); ``(record fields, arrays)``.  With a
+    guide (the simulated face with ``muscle_start="rig"``) the rig is fitted first, from
+    ``start``, and the simulated face from the rig's answer: only its last stage (Eq. 16, or
+    Eq. 12-13 in 3D), the other stages' work done by the rig at a fraction of the cost."""
+    s = ctx["settings"]
+    temporal = fitting.Temporal(w_previous, s["temporal"]) if w_previous is not None else None
+    stages = {}
+    guide = ctx.get("guide")
+    if guide is not None:
+        guided, _ = _stages(ctx, k, guide, start, temporal, stages, prefix="rig ")
+        fit, extra = _stages(ctx, k, face, guided.pose, temporal, stages, last_only=True)
     else:
-        plate, drawn = seq.plate(name), seq.curves(name)
-        curves = fitting.fit_curves(face, seq.camera, model.curves, drawn, pose0=start, lam=s["lam_curves"],
-                                    bounds=ctx["box"], max_iter=s["iterations"]["curves"], **temporal)
-        t1 = time.perf_counter()
-        stages["curves"] = {"iterations": int(curves.result.nit), "curve_rms_px": curves.report["curve_rms_px"],
-                            "seconds": t1 - t0,
-                            **{k_: curves.report[k_] for k_ in ("temporal",) if k_ in curves.report}}
-        light = ctx["light"]
-        fit = fitting.fit_shading(face, ctx["renderer"], plate, light["albedo"], light["gamma"], curves.pose,
-                                  model.curves, drawn, lam_curves=s["lam_shading_curves"], lam_prior=s["lam_prior"],
-                                  bounds=ctx["box"], max_iter=s["iterations"]["shading"], **temporal)
-        stages["shading"] = {"iterations": int(fit.result.nit), "image_rms": fit.report["image_rms"],
-                             "seconds": time.perf_counter() - t1,
-                             **{k_: fit.report[k_] for k_ in ("temporal",) if k_ in fit.report}}
-        d = fitting.curve_residuals(seq.camera, fit.x, model.curves, drawn).reshape(-1, 2)
-        extra = {"image_rms": fit.report["image_rms"], "curve_px": _rms(d)}
+        fit, extra = _stages(ctx, k, face, start, temporal, stages)
     pose = fit.pose
     shape = face.evaluate(pose.w)
     metrics = {**_metrics(ctx, k, face, pose, fit.x, shape), **extra}
@@ -316,6 +335,8 @@ def _context(job: dict, model, face) -> dict:
     s = job["settings"]
     ctx = {"settings": s, "sequence": seq, "model": model, "names": job["names"], "truth": seq.truth(),
            "box": _box(model, face.n_controls) if s["bounded"] else None}
+    # the simulated face's guide: the rig it is built on, with the same controls (muscle_start="rig")
+    ctx["guide"] = BlendshapeFace(face.sim.rig) if hasattr(face, "sim") and s.get("muscle_start") == "rig" else None
     ctx["mouth"] = mouth_region(model, MOUTH_RADIUS) if {"lip_upper", "lip_lower"} <= set(model.groups) \
         else np.arange(len(model.neutral))
     if s["geometry"]:
@@ -574,7 +595,8 @@ def _settings(seq, spec: FaceSpec, frames: list, chunks: int, o: CaptureOptions)
             "frames": [seq.frames[i] for i in frames], "chunks": chunks, "temporal": float(o.temporal),
             "geometry": o.geometry, "targets": None if o.targets is None else str(Path(o.targets).resolve()),
             "iterations": {**ITERATIONS, **(o.iterations or {})}, "bounded": o.bounded, "lam_curves": o.lam_curves,
-            "lam_shading_curves": o.lam_shading_curves, "lam_prior": o.lam_prior, "lam_albedo": o.lam_albedo}
+            "lam_shading_curves": o.lam_shading_curves, "lam_prior": o.lam_prior, "lam_albedo": o.lam_albedo,
+            **({"muscle_start": o.muscle_start} if spec.kind == "muscle" else {})}
 
 
 def sequence_digest(seq) -> str:
@@ -673,6 +695,11 @@ class CaptureOptions:
     lam_curves, lam_shading_curves, lam_prior : the weights of Eq. 15 (``lam``) and Eq. 16
         (:func:`reference.fitting.fit_shading`'s ``lam_curves``, ``lam_prior``)
     lam_albedo : Eq. 14's smoothness of the albedo
+    muscle_start : where the simulated face's fit of a frame starts: ``"rig"`` (default), from that
+        frame's fit of the rig it is built on (the rig's curves and shading fits from the frame
+        before, then the simulated face's Eq. 16 alone, as the held-out fits start from the rig's;
+        ``docs/results/capture.md``), or ``"previous"``, from the frame before's simulated answer
+        (both of Eq. 15 and 16 with the simulated face)
     """
 
     face: str = "blendshape"
@@ -689,8 +716,11 @@ class CaptureOptions:
     lam_shading_curves: float = 1e-4
     lam_prior: float = 1e-2
     lam_albedo: float = LAM_ALBEDO
+    muscle_start: str = "rig"
 
     def __post_init__(self):
+        if self.muscle_start not in MUSCLE_STARTS:
+            raise InputError(f"muscle_start: expected one of {', '.join(MUSCLE_STARTS)}, got {self.muscle_start!r}")
         if self.face not in KINDS:
             raise InputError(f"face: expected one of {', '.join(KINDS)}, got {self.face!r}")
         as_positive("chunks", self.chunks)
@@ -900,6 +930,9 @@ def add_arguments(p) -> None:
     p.add_argument("--geometry", action="store_true", help="the 3D variant: fit each frame's target surface "
                    "(Eq. 12-13)")
     p.add_argument("--targets", help="with --geometry: a folder of FRAME.obj / FRAME.ply (default truth.npz)")
+    p.add_argument("--muscle-start", choices=MUSCLE_STARTS, default="rig",
+                   help="with --model muscle: start each frame from that frame's rig fit (rig, the default) or "
+                        "from the frame before's simulated answer (previous)")
 
 
 def command(args) -> int:
@@ -908,7 +941,8 @@ def command(args) -> int:
         performance.resolve_rig(args.rig)
     iterations = None if args.iterations is None else {k: args.iterations for k in ITERATIONS}
     options = CaptureOptions(face=args.model, rig=args.rig, chunks=args.chunks, temporal=args.temporal,
-                             frames=args.frames, geometry=args.geometry, targets=args.targets, iterations=iterations)
+                             frames=args.frames, geometry=args.geometry, targets=args.targets, iterations=iterations,
+                             muscle_start=args.muscle_start)
     result = capture(args.sequence, args.out, options, jobs=args.jobs, scheduler=args.scheduler, restart=args.restart)
     print(format_summary(result.records, result.summary))
     print(f"wrote {result.out}/frames/, summary.json and summary.txt")

@@ -208,10 +208,10 @@ def image_experiment(setup: Setup, size=(160, 120),
     target_shape = target.X[:setup.anatomy.n_skin]
     for name, f in (("blendshape", setup.blendshape), ("muscle", setup.muscle)):
         _say(f"{name} model: rotoscoped curves (Eq. 15)", lines)
-        curves = fitting.fit_curves(f, camera, model.curves, drawn, max_iter=max_iter)
+        curves = fitting.fit_curves(f, camera, fitting.DrawnCurves(model.curves, drawn), max_iter=max_iter)
         _say(f"{name} model: shape from shading (Eq. 16)", lines)
         shading = fitting.fit_shading(f, renderer, target_image, light["albedo"], light["gamma"], curves.pose,
-                                      model.curves, drawn, max_iter=max_iter)
+                                      fitting.DrawnCurves(model.curves, drawn), max_iter=max_iter)
         fits[name, "curves"], fits[name, "shading"] = curves, shading
         for stage, fit in (("curves", curves), ("shading", shading)):
             shot = renderer.render(fit.x, light["albedo"], light["gamma"])

@@ -129,6 +129,14 @@ class MuscleFace(BlendshapeFace):
         self._w, self._sens = w.copy(), None
         return self._result
 
+    def release(self) -> None:
+        """Free what the face keeps for its last controls: the solve's factorisation and the
+        derivatives made with it (the face is their one owner while it holds them).  The next
+        evaluation solves again, from the last state (no Newton step at the same controls)."""
+        if self._result is not None:
+            self._result.release()
+        self._w = self._result = self._sens = None
+
     def state(self, w) -> np.ndarray:
         """Flesh positions ``X(w)``, shape (N, 3)."""
         return self._solve(w).X

@@ -20,8 +20,9 @@ packed as ``p = (w, theta, t)``, ``n_w + 6`` entries (:class:`Pose`).
 
 A performance (:mod:`reference.capture`) fits frame after frame; the curve and shading fits then
 take an optional temporal term ``lambda_t |w - w_prev|^2`` towards the previous frame's controls,
-one more block of rows ``sqrt(lambda_t) (w - w_prev)`` (:func:`temporal_residual`), off unless
-``lam_temporal > 0`` and ``w_previous`` is given.
+one more block of rows ``sqrt(lambda_t) (w - w_prev)`` (:func:`temporal_residual`), off unless a
+:class:`Temporal` with ``lam > 0`` is given.  The image fits' data and settings are records:
+:class:`DrawnCurves` (the contours and the points drawn for them), :class:`ShadingOptions`.
 
 Each fit runs Powell's dogleg (:func:`reference.optimize.dogleg`) or, given bounds, nlopt's
 bounded L-BFGS with the adjoint gradient, logs one line per iteration (``reference.log_progress()``
@@ -46,7 +47,7 @@ from .rig import JAW_LIMITS, N_JAW
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
-__all__ = ["Pose", "Fit", "fit_geometry", "geometry_objective", "fit_light_albedo", "fit_curves", "curves_objective",
+__all__ = ["Pose", "Fit", "DrawnCurves", "Temporal", "ShadingOptions", "fit_geometry", "geometry_objective", "fit_light_albedo", "fit_curves", "curves_objective",
            "fit_shading", "shading_objective", "temporal_residual",
            "project_curves", "curve_residuals", "smoothness_matrix"]
 
@@ -77,6 +78,76 @@ class Fit:
     x: np.ndarray
     result: object
     report: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class DrawnCurves:
+    """Eq. 15's data on one image: the model's contours and the points drawn for them.
+
+    curves : dict ``name -> (K,) int``
+        The skin vertices along each contour, in order (a model's ``curves``: lips, eyes).
+    drawn : dict ``name -> (P, 2)``
+        The points an artist drew for some of those contours, in pixels (``x`` right, ``y``
+        down).  At least one curve with at least one point; every name is one of ``curves``.
+    """
+
+    curves: dict
+    drawn: dict
+
+    def __post_init__(self):
+        if not self.drawn:
+            raise InputError("drawn: the curve fit needs at least one drawn curve, got none")
+        checked = {}
+        for name, q in self.drawn.items():
+            if name not in self.curves:
+                raise UnknownNameError(f"drawn curve {name!r} has no model curve; the model has {sorted(self.curves)}")
+            q = as_array(f"drawn[{name!r}]", q, (None, 2))
+            if len(q) == 0:
+                raise InputError(f"drawn[{name!r}]: expected at least one point, got none")
+            checked[name] = q
+        object.__setattr__(self, "drawn", checked)
+
+    def residuals(self, camera, x, dx_dp=None):
+        """:func:`curve_residuals` of these curves at the surface ``x``."""
+        return curve_residuals(camera, x, self.curves, self.drawn, dx_dp)
+
+
+@dataclass(frozen=True)
+class Temporal:
+    """A performance's temporal term ``lam |w - w_previous|^2`` towards the previous frame's
+    controls ``w_previous`` (:func:`temporal_residual`); ``lam = 0`` turns it off."""
+
+    w_previous: np.ndarray
+    lam: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "lam", as_positive("lam_temporal", self.lam, allow_zero=True))
+        object.__setattr__(self, "w_previous", as_array("w_previous", self.w_previous, (None,)))
+
+
+@dataclass(frozen=True)
+class ShadingOptions:
+    """The weights and the image pyramid of the shape-from-shading fit (Eq. 16).
+
+    lam_curves : weight of the curve rows (squared image units per squared pixel)
+    lam_prior : weight of the prior ``|w - w_0|^2`` towards the Eq. 15 answer
+    levels : Gaussian pyramid levels (the paper's three)
+    edges : the silhouette derivative (:meth:`reference.render.Renderer.jacobians`): ``False``
+        (the default, see :func:`fit_shading`), ``True`` (OpenDR's) or ``"background"``
+    """
+
+    lam_curves: float = 1e-4
+    lam_prior: float = 1e-2
+    levels: int = 3
+    edges: bool | str = False
+
+    def __post_init__(self):
+        object.__setattr__(self, "lam_curves", as_positive("lam_curves", self.lam_curves, allow_zero=True))
+        object.__setattr__(self, "lam_prior", as_positive("lam_prior", self.lam_prior, allow_zero=True))
+        if isinstance(self.levels, bool) or not isinstance(self.levels, (int, np.integer)) or self.levels < 1:
+            raise InputError(f"levels: expected a whole number of pyramid levels >= 1, got {self.levels!r}")
+        if self.edges not in (False, True, "background"):
+            raise InputError(f"edges: expected False, True or 'background', got {self.edges!r}")
 
 
 def _vertex_indices(vertices, V: int) -> np.ndarray:
@@ -180,13 +251,13 @@ def temporal_residual(p, n_w: int, w_previous, lam: float) -> tuple[np.ndarray, 
     return root * (p[:n_w] - w_previous), J
 
 
-def _temporal(face, w_previous, lam_temporal):
+def _temporal(face, temporal: Temporal | None):
     """The checked ``(w_previous, lam)`` of a fit's temporal term, or ``None`` when it is off."""
-    lam_temporal = as_positive("lam_temporal", lam_temporal, allow_zero=True)
-    if w_previous is None or lam_temporal == 0.0:
+    if temporal is None or temporal.lam == 0.0:
         return None
-    w_previous = as_array("w_previous", w_previous, (face.n_controls,))
-    return w_previous, lam_temporal
+    if not isinstance(temporal, Temporal):
+        raise InputError(f"temporal: expected a fitting.Temporal, got {type(temporal).__name__}")
+    return as_array("w_previous", temporal.w_previous, (face.n_controls,)), temporal.lam
 
 
 def _temporal_report(temporal, w) -> dict:
@@ -398,26 +469,25 @@ def curve_residuals(camera, x, curves: dict, drawn: dict, dx_dp=None):
     return (r, np.vstack(jac)) if dx_dp is not None else r
 
 
-def curves_objective(face, camera: render.Camera, curves: dict, drawn: dict, lam: float, w_previous=None,
-                     lam_temporal: float = 0.0):
+def curves_objective(face, camera: render.Camera, curves: DrawnCurves, lam: float, temporal: Temporal | None = None):
     """Eq. 15's residual ``r(p) = [q - c(q) ; sqrt(lam) w]``, its Jacobian and ``(F, dF/dp)``
-    with ``F = 1/2 |r|^2``, as used by :func:`fit_curves`; ``p = (w, theta, t)``.  With
-    ``w_previous`` and ``lam_temporal > 0`` the rows of :func:`temporal_residual` follow."""
+    with ``F = 1/2 |r|^2``, as used by :func:`fit_curves`; ``p = (w, theta, t)``.  With a
+    ``temporal`` term the rows of :func:`temporal_residual` follow."""
     n_w = face.n_controls
     root = np.sqrt(lam)
-    temporal = _temporal(face, w_previous, lam_temporal)
+    temporal = _temporal(face, temporal)
 
     def fun(p):
         pose_ = Pose.unpack(p, n_w)
         x = rigid_transform(face.evaluate(pose_.w), pose_.theta, pose_.t)
-        parts = [curve_residuals(camera, x, curves, drawn), root * pose_.w]
+        parts = [curves.residuals(camera, x), root * pose_.w]
         if temporal is not None:
             parts.append(temporal_residual(p, n_w, *temporal)[0])
         return np.concatenate(parts)
 
     def jac(p):
         x, dx_dp = _posed(face, p)
-        _, J = curve_residuals(camera, x, curves, drawn, dx_dp)
+        _, J = curves.residuals(camera, x, dx_dp)
         blocks = [J, prior_block(n_w, J.shape[1], root)]
         if temporal is not None:
             blocks.append(temporal_residual(p, n_w, *temporal)[1])
@@ -426,8 +496,8 @@ def curves_objective(face, camera: render.Camera, curves: dict, drawn: dict, lam
     return fun, jac, least_squares_gradient(fun, jac)
 
 
-def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=None, lam: float = 1.0,
-               method: str = "dogleg", bounds=None, w_previous=None, lam_temporal: float = 0.0, **options) -> Fit:
+def fit_curves(face, camera: render.Camera, curves: DrawnCurves, pose0=None, lam: float = 1.0,
+               method: str = "dogleg", bounds=None, temporal: Temporal | None = None, **options) -> Fit:
     """Fit controls and a rigid motion to curves drawn on an image (Eq. 15).
 
     ``r(p) = [ q - c(q) for every drawn point q ; sqrt(lam) w ]`` (pixels; see
@@ -435,46 +505,43 @@ def fit_curves(face, camera: render.Camera, curves: dict, drawn: dict, pose0=Non
     on the tiny face at 160 x 120 the shape error after this fit was 17, 3.3, 1.5 and 1.2 mm for
     ``lam`` = 0.01, 0.1, 1 and 10 (squared pixels per unit weight); the default is 1.
 
-    ``w_previous``, ``lam_temporal``: the temporal term ``lam_temporal |w - w_previous|^2`` of a
-    performance (:func:`temporal_residual`); off by default, its value at the answer is in the
-    report (``temporal``) when on.
+    ``temporal``: the temporal term ``lam |w - w_previous|^2`` of a performance
+    (:class:`Temporal`); off by default, its value at the answer is in the report
+    (``temporal``) when on.
     """
     pose = _start(face, pose0)
     n_w = face.n_controls
-    if not drawn:
-        raise InputError("drawn: fit_curves needs at least one drawn curve, got none")
+    if not isinstance(curves, DrawnCurves):
+        raise InputError(f"curves: expected a fitting.DrawnCurves (the model's curves and the drawn points), "
+                         f"got {type(curves).__name__}")
     lam = as_positive("lam", lam, allow_zero=True)
-    for name, q in drawn.items():
-        q = as_array(f"drawn[{name!r}]", q, (None, 2))
-        if len(q) == 0:
-            raise InputError(f"drawn[{name!r}]: expected at least one point, got none")
-    temporal = _temporal(face, w_previous, lam_temporal)
-    fun, jac, fun_and_grad = curves_objective(face, camera, curves, drawn, lam, w_previous, lam_temporal)
+    fun, jac, fun_and_grad = curves_objective(face, camera, curves, lam, temporal)
     res = _run(fun, jac, pose.pack(), method, bounds, fun_and_grad, options, face)
     pose = Pose.unpack(res.x, n_w)
     x = rigid_transform(face.evaluate(pose.w), pose.theta, pose.t)
-    d = curve_residuals(camera, x, curves, drawn).reshape(-1, 2)
+    d = curves.residuals(camera, x).reshape(-1, 2)
     return Fit(pose, x, res, {"curve_rms_px": float(np.sqrt(np.mean(np.sum(d ** 2, axis=1)))),
-                              **_temporal_report(temporal, pose.w)})
+                              **_temporal_report(_temporal(face, temporal), pose.w)})
 
 
 # ---------------------------------------------------------------------------------------------
 # Eq. 16: shape from shading
 
 
-def shading_objective(face, renderer: render.Renderer, image, albedo, gamma, w_prior, curves=None, drawn=None,
-                      lam_curves: float = 1e-4, lam_prior: float = 1e-2, levels: int = 3, edges=False,
-                      w_previous=None, lam_temporal: float = 0.0):
+def shading_objective(face, renderer: render.Renderer, image, albedo, gamma, w_prior,
+                      curves: DrawnCurves | None = None, temporal: Temporal | None = None,
+                      shading: ShadingOptions = ShadingOptions()):
     """Eq. 16's residual ``r(p) = [G(I(p) - I_target) ; sqrt(lam_curves) (q - c(q)) ; sqrt(lam_prior) (w - w_prior)]``,
     its Jacobian, ``(F, dF/dp)`` with ``F = 1/2 |r|^2``, and ``shot(p) -> (x, rendering)``, as used by
     :func:`fit_shading`; ``p = (w, theta, t)``.  The Jacobian is exact where visibility does not
-    change (``edges=False``).  With ``w_previous`` and ``lam_temporal > 0`` the rows of
+    change (``shading.edges=False``).  With a ``temporal`` term the rows of
     :func:`temporal_residual` follow."""
     n_w = face.n_controls
-    temporal = _temporal(face, w_previous, lam_temporal)
-    pyramid = GaussianPyramid(*renderer.shape, levels=levels)
+    temporal = _temporal(face, temporal)
+    pyramid = GaussianPyramid(*renderer.shape, levels=shading.levels)
     target = pyramid.stack(pyramid.apply(image))
-    use_curves = bool(drawn)
+    use_curves = curves is not None
+    lam_curves, lam_prior, edges = shading.lam_curves, shading.lam_prior, shading.edges
     w_prior = np.array(w_prior, dtype=float)
     cache = {}
 
@@ -490,7 +557,7 @@ def shading_objective(face, renderer: render.Renderer, image, albedo, gamma, w_p
         x, r = shot(p)
         parts = [pyramid.stack(pyramid.apply(r.image)) - target]
         if use_curves:
-            parts.append(np.sqrt(lam_curves) * curve_residuals(renderer.camera, x, curves, drawn))
+            parts.append(np.sqrt(lam_curves) * curves.residuals(renderer.camera, x))
         parts.append(np.sqrt(lam_prior) * (p[:n_w] - w_prior))
         if temporal is not None:
             parts.append(temporal_residual(p, n_w, *temporal)[0])
@@ -502,7 +569,7 @@ def shading_objective(face, renderer: render.Renderer, image, albedo, gamma, w_p
         dI = renderer.apply_jacobian(r, dx_dp, edges=edges)
         blocks = [pyramid.stack_columns(pyramid.apply_columns(dI))]
         if use_curves:
-            blocks.append(np.sqrt(lam_curves) * curve_residuals(renderer.camera, x, curves, drawn, dx_dp)[1])
+            blocks.append(np.sqrt(lam_curves) * curves.residuals(renderer.camera, x, dx_dp)[1])
         blocks.append(prior_block(n_w, len(p), np.sqrt(lam_prior)))
         if temporal is not None:
             blocks.append(temporal_residual(p, n_w, *temporal)[1])
@@ -511,9 +578,9 @@ def shading_objective(face, renderer: render.Renderer, image, albedo, gamma, w_p
     return fun, jac, least_squares_gradient(fun, jac), shot
 
 
-def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Pose, curves: dict | None = None,
-                drawn: dict | None = None, lam_curves: float = 1e-4, lam_prior: float = 1e-2,
-                levels: int = 3, edges=False, w_previous=None, lam_temporal: float = 0.0, **options) -> Fit:
+def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Pose,
+                curves: DrawnCurves | None = None, temporal: Temporal | None = None,
+                shading: ShadingOptions = ShadingOptions(), **options) -> Fit:
     """Shape from shading (Eq. 16): the Gaussian pyramid of ``I(p) - I_target``, plus the curve
     term of Eq. 15 and a prior ``|w - w_0|^2`` towards ``pose0`` (the Eq. 15 result).
 
@@ -522,7 +589,7 @@ def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Po
     is ``G`` applied to the columns of ``dI/dp = (dI/dx)(dx/dp)`` (exact inside, OpenDR-style on
     silhouettes with ``edges=True``).  Light and albedo stay fixed (from Eq. 14).
 
-    ``edges`` (see :meth:`reference.render.Renderer.jacobians`) defaults to False, a departure from
+    ``shading.edges`` (see :meth:`reference.render.Renderer.jacobians`) defaults to False, a departure from
     OpenDR: the dogleg trusts its linear model, and the image-gradient approximation predicts
     changes at boundary pixels that small steps do not make, so the trust region shrinks and the
     fit stalls.  Measured on the tiny face at 160 x 120 (an image the blendshape model made, 60
@@ -535,24 +602,25 @@ def fit_shading(face, renderer: render.Renderer, image, albedo, gamma, pose0: Po
     so far from the answer the silhouettes' background side helps, and near it the exact
     fixed-visibility derivative converges quadratically.
 
-    ``w_previous``, ``lam_temporal``: the temporal term of a performance, as in :func:`fit_curves`.
+    ``curves`` (:class:`DrawnCurves`, optional) adds the curve rows; ``temporal`` is the
+    temporal term of a performance, as in :func:`fit_curves`; ``shading`` holds the weights and
+    the pyramid (:class:`ShadingOptions`).
     ``options`` go to :func:`reference.optimize.dogleg` (``max_iter``, ``bounds`` on ``p``, ...).
     """
     pose0 = _start(face, pose0)
     n_w = face.n_controls
     image = _image(renderer, image)
-    lam_curves = as_positive("lam_curves", lam_curves, allow_zero=True)
-    lam_prior = as_positive("lam_prior", lam_prior, allow_zero=True)
+    if not isinstance(shading, ShadingOptions):
+        raise InputError(f"shading: expected a fitting.ShadingOptions, got {type(shading).__name__}")
     x0 = rigid_transform(face.evaluate(pose0.w), pose0.theta, pose0.t)
     if not renderer.render(x0, albedo, gamma).covered.any():
         raise InputError("pose0: the face covers no pixel of the image at the start (off-screen or behind the "
                          "camera); start from a pose that shows it (the Eq. 15 fit)")
-    temporal = _temporal(face, w_previous, lam_temporal)
-    fun, jac, fun_and_grad, shot = shading_objective(face, renderer, image, albedo, gamma, pose0.w, curves, drawn,
-                                                     lam_curves, lam_prior, levels, edges, w_previous, lam_temporal)
+    fun, jac, fun_and_grad, shot = shading_objective(face, renderer, image, albedo, gamma, pose0.w, curves, temporal,
+                                                     shading)
     res = optimize.dogleg(fun, jac, pose0.pack(), domain=_domain(face, n_w + 6), **options)
     pose = Pose.unpack(res.x, n_w)
     x, r = shot(res.x)
     cov = r.covered
     return Fit(pose, x, res, {"image_rms": float(np.sqrt(np.mean((r.image - image)[cov] ** 2))), "rendering": r,
-                              **_temporal_report(temporal, pose.w)})
+                              **_temporal_report(_temporal(face, temporal), pose.w)})

@@ -374,6 +374,11 @@ class RefinedSolver:
         self._factorise()
         return self._direct.solve(B)
 
+    @property
+    def closed(self) -> bool:
+        """Whether no factorisation is held any more (neither the nearby one nor the fallback's)."""
+        return self.P.closed and (self._direct is None or self._direct.closed)
+
     def close(self) -> None:
         """Free both factorisations (the nearby one and the fallback's, if made)."""
         self.P.close()

@@ -49,17 +49,17 @@ Shapes: ``x (n,)``, residuals ``r (m,)``, ``J (m, n)`` dense (the fits have tens
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from typing import Callable
 
 import numpy as np
 from scipy.optimize import OptimizeResult, lsq_linear
 
-from .errors import InputError
+from .errors import InputError, as_positive
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
-__all__ = ["dogleg_step", "box_step", "reduced_model", "projected_gradient", "dogleg", "minimize_bounded"]
+__all__ = ["dogleg_step", "box_step", "reduced_model", "projected_gradient", "dogleg", "DoglegOptions", "minimize_bounded"]
 
 
 def dogleg_step(J: np.ndarray, r: np.ndarray, g: np.ndarray, radius: float) -> tuple[np.ndarray, str]:
@@ -123,10 +123,43 @@ def projected_gradient(g: np.ndarray, x: np.ndarray, lower, upper) -> np.ndarray
     return g
 
 
-def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: float = 1e-10,
-           xtol: float = 1e-12, ftol: float = 0.0, ftol_rel: float = 1e-14, max_iter: int = 100,
-           reject: tuple = (RuntimeError,), callback: Callable | None = None, bounds=None,
-           domain=None) -> OptimizeResult:
+@dataclass(frozen=True)
+class DoglegOptions:
+    """The settings of one :func:`dogleg` run, checked when made.
+
+    radius : initial trust radius (default ``max(1, |x0|)``)
+    gtol, xtol, ftol : stopping thresholds on ``|g|_inf``, the relative step and ``|r|^2``
+    ftol_rel : the relative rule: stop when a step is predicted to reduce, or the last taken
+        step did reduce, the cost by less than ``ftol_rel`` times the cost (1e-14: about fifty units
+        in the last place of the cost, below which a change is round-off)
+    max_iter : iterations at most
+    reject : exception types that ``fun`` may raise at a trial point (a simulation that does not
+        converge there): the step is rejected and the radius halved, as for a cost increase
+    """
+
+    radius: float | None = None
+    gtol: float = 1e-10
+    xtol: float = 1e-12
+    ftol: float = 0.0
+    ftol_rel: float = 1e-14
+    max_iter: int = 100
+    reject: tuple = (RuntimeError,)
+
+    def __post_init__(self):
+        if self.radius is not None:
+            object.__setattr__(self, "radius", as_positive("radius", self.radius))
+        for name in ("gtol", "xtol", "ftol", "ftol_rel"):
+            object.__setattr__(self, name, as_positive(name, getattr(self, name), allow_zero=True))
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, (int, np.integer)) or self.max_iter < 0:
+            raise InputError(f"max_iter: expected a whole number of iterations >= 0, got {self.max_iter!r}")
+        reject = self.reject if isinstance(self.reject, tuple) else (self.reject,)
+        if not all(isinstance(e, type) and issubclass(e, BaseException) for e in reject):
+            raise InputError(f"reject: expected exception types, got {self.reject!r}")
+        object.__setattr__(self, "reject", reject)
+
+
+def dogleg(fun: Callable, jac: Callable, x0, bounds=None, domain=None, callback: Callable | None = None,
+           options: DoglegOptions | None = None, **settings) -> OptimizeResult:
     """Minimise ``1/2 |fun(x)|^2`` by Powell's dogleg (module docstring), optionally within bounds.
 
     Parameters
@@ -135,13 +168,11 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
     jac : callable ``x (n,) -> J (m, n)`` (called after ``fun`` at the same ``x``, so a model
         may reuse work)
     x0 : (n,) start
-    radius : initial trust radius (default ``max(1, |x0|)``)
-    gtol, xtol, ftol : stopping thresholds on ``|g|_inf``, the relative step and ``|r|^2``
-    ftol_rel : the relative rule: stop when a step is predicted to reduce, or the last taken
-        step did reduce, the cost by less than ``ftol_rel`` times the cost
-    max_iter : int
-    reject : exception types that ``fun`` may raise at a trial point (a simulation that does not
-        converge there): the step is rejected and the radius halved, as for a cost increase
+    options : DoglegOptions, optional
+        The tolerances, the iteration limit, the initial radius and the rejected exceptions.
+    settings :
+        Fields of :class:`DoglegOptions` by name (``max_iter=30``), over ``options``; an unknown
+        name is refused.
     callback : callable ``(x, cost)``, optional
         Called at the start and after every accepted step (to save the best point of a long fit).
     bounds : ``(lower, upper)``, optional
@@ -168,6 +199,8 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
         per iteration), ``rejected`` (trial points whose cost did not decrease or whose model
         evaluation failed), ``failed`` (those whose model evaluation failed).
     """
+    opt = _options(options, settings)
+    gtol, xtol, ftol, ftol_rel, reject = opt.gtol, opt.xtol, opt.ftol, opt.ftol_rel, opt.reject
     x, box = _bounded_start(np.array(x0, dtype=float), bounds)
     r = np.asarray(fun(x), dtype=float)
     if not np.all(np.isfinite(r)):
@@ -178,14 +211,14 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
         raise InputError(f"dogleg: the Jacobian has shape {J.shape}, expected {(r.size, x.size)}")
     nfev = njev = 1
     cost, g = 0.5 * r @ r, J.T @ r
-    radius = float(radius) if radius is not None else max(1.0, np.linalg.norm(x))
+    radius = opt.radius if opt.radius is not None else max(1.0, np.linalg.norm(x))
     history, rejected, failed = [cost], 0, 0
     status, message = 0, "maximum number of iterations reached"
     if callback is not None:
         callback(x.copy(), cost)
     k, model = 0, None  # model: the box steps' reduced linear model at x (reduced_model), made when first needed
     try:
-        for k in range(1, max_iter + 1):
+        for k in range(1, opt.max_iter + 1):
             if np.abs(projected_gradient(g, x, box.g_lo, box.g_hi)).max(initial=0.0) <= gtol:
                 status, message = 1, "gradient below gtol"
                 break
@@ -231,6 +264,18 @@ def dogleg(fun: Callable, jac: Callable, x0, radius: float | None = None, gtol: 
     return OptimizeResult(x=x, fun=r, cost=cost, jac=J, grad=g, nit=k, nfev=nfev, njev=njev,
                           status=status, message=message, success=status > 0, history=np.array(history),
                           rejected=rejected, failed=failed)
+
+
+def _options(options: DoglegOptions | None, settings: dict) -> DoglegOptions:
+    """``options`` (default :class:`DoglegOptions`) with the named ``settings`` over it."""
+    options = DoglegOptions() if options is None else options
+    if not isinstance(options, DoglegOptions):
+        raise InputError(f"options: expected an optimize.DoglegOptions, got {type(options).__name__}")
+    unknown = sorted(set(settings) - {f.name for f in fields(DoglegOptions)})
+    if unknown:
+        raise InputError(f"dogleg: unknown setting(s) {unknown}; DoglegOptions has "
+                         f"{[f.name for f in fields(DoglegOptions)]}")
+    return replace(options, **settings) if settings else options
 
 
 @dataclass

@@ -28,7 +28,7 @@ differentiated: :meth:`QuasistaticResult.require_converged`).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -46,7 +46,7 @@ from .tracks import Tracks, TrackTerm
 
 log = logging.getLogger(__name__)  # Newton's residuals at DEBUG (reference.log_progress(logging.DEBUG))
 
-__all__ = ["QuasistaticResult", "NotConvergedError", "QuasistaticProblem", "SimulationOptions", "MuscleSimulation",
+__all__ = ["QuasistaticResult", "NotConvergedError", "NewtonOptions", "QuasistaticProblem", "SimulationOptions", "MuscleSimulation",
            "TRACK_REFERENCE_VOLUME",
            "default_contacts", "teeth_proxies"]
 
@@ -103,6 +103,66 @@ class QuasistaticResult:
         if not self.converged:
             raise NotConvergedError(self)
         return self
+
+
+@dataclass(frozen=True)
+class NewtonOptions:
+    """How :meth:`QuasistaticProblem.solve` runs Newton's method, checked when made.
+
+    tol : float
+        Converged when ``max |f_U| <= tol`` (kPa cm^2), or when ``max |f_U|`` is below the
+        force's round-off ``eps max_i sum_j |H_ij| |X_j|`` at the last Newton matrix, where
+        ``tol`` asks for more than the arithmetic can settle (the message says "at round-off").
+    max_iter : int
+        Newton steps.
+    psd : bool, "auto" (default) or "adaptive"
+        Which Newton matrix: each tet's ``dP/dF`` (and each contact pair's block) projected
+        to positive semi-definite (True), exact (False), or switched.  ``"auto"`` projects
+        while the force is above ``exact_below`` of its first value and for the step after
+        an exact step cut below half, and uses the exact Hessian otherwise: projection is
+        safe far from the answer, the exact matrix converges quadratically near it (a smile
+        on the stylised face at 150k tets: 5 steps instead of 7 with ``exact_below=1e-3``).
+        ``"adaptive"`` projects until a projected step is taken whole.  Either falls back
+        to the projection for a step whose exact matrix is singular or not downhill.  The
+        line search always uses the exact energy, so the answer does not depend on ``psd``.
+        Where the exact matrix is singular or its step uphill at the force ``r``, it is not
+        tried again until the force is below ``EXACT_HOLD r`` (:data:`EXACT_HOLD`).
+    exact_below : float in (0, 1]
+        The fraction of the first force below which ``psd="auto"`` uses the exact matrix.
+    """
+
+    tol: float = 1e-7
+    max_iter: int = 50
+    psd: bool | str = "auto"
+    exact_below: float = 0.1
+
+    def __post_init__(self):
+        tol = self.tol
+        if isinstance(tol, bool) or not isinstance(tol, (int, float, np.integer, np.floating)) or not tol >= 0 \
+                or not np.isfinite(tol):
+            raise InputError(f"tol: expected a force tolerance >= 0, got {tol!r}")
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, (int, np.integer)) or self.max_iter < 0:
+            raise InputError(f"max_iter: expected a whole number >= 0, got {self.max_iter!r}")
+        if not (isinstance(self.psd, (bool, np.bool_)) or self.psd in ("auto", "adaptive")):
+            raise InputError(f"psd: expected True, False, 'auto' or 'adaptive', got {self.psd!r}")
+        below = as_positive("exact_below", self.exact_below)
+        if below > 1:
+            raise InputError(f"exact_below: expected a fraction of the first force in (0, 1], got {below!r}")
+        object.__setattr__(self, "tol", float(tol))
+        object.__setattr__(self, "exact_below", below)
+
+    @classmethod
+    def merged(cls, options: "NewtonOptions | None", settings: dict) -> "NewtonOptions":
+        """``options`` (default :class:`NewtonOptions`) with the named ``settings`` over it; an
+        unknown name is refused."""
+        options = cls() if options is None else options
+        if not isinstance(options, cls):
+            raise InputError(f"newton: expected a quasistatics.NewtonOptions, got {type(options).__name__}")
+        names = [f.name for f in fields(cls)]
+        unknown = sorted(set(settings) - set(names))
+        if unknown:
+            raise InputError(f"solve: unknown setting(s) {unknown}; NewtonOptions has {names}")
+        return replace(options, **settings) if settings else options
 
 
 class QuasistaticProblem:
@@ -240,9 +300,8 @@ class QuasistaticProblem:
             e = self.energy(X, q)
         return e if np.isfinite(e) else np.inf
 
-    def solve(self, q: Inputs, X0=None, tol: float = 1e-7, max_iter: int = 50, psd="auto",
-              raise_on_failure: bool = True, keep_factorisation: bool = False, exact_below: float = 0.1,
-              anchor=None) -> QuasistaticResult:
+    def solve(self, q: Inputs, X0=None, anchor=None, newton: NewtonOptions | None = None,
+              raise_on_failure: bool = True, keep_factorisation: bool = False, **settings) -> QuasistaticResult:
         """Minimise the total energy over the free positions ``X_U`` (Eq. 6): Newton-Raphson with an
         Armijo line search on ``E``, from ``X0``.  Every term is a function of the positions alone
         (nothing is paired or switched during the solve), so the answer is a function of the inputs
@@ -258,24 +317,9 @@ class QuasistaticProblem:
             start whose contact surfaces cross is replaced by a crossing-free one
             (:meth:`_uncrossed`, from ``anchor``); ``result.start_fraction`` says how much of it
             was kept.
-        tol : float
-            Converged when ``max |f_U| <= tol`` (kPa cm^2), or when ``max |f_U|`` is below the
-            force's round-off ``eps max_i sum_j |H_ij| |X_j|`` at the last Newton matrix, where
-            ``tol`` asks for more than the arithmetic can settle (the message says "at round-off").
-        max_iter : int
-            Newton steps.
-        psd : bool, "auto" (default) or "adaptive"
-            Which Newton matrix: each tet's ``dP/dF`` (and each contact pair's block) projected
-            to positive semi-definite (True), exact (False), or switched.  ``"auto"`` projects
-            while the force is above ``exact_below`` of its first value and for the step after
-            an exact step cut below half, and uses the exact Hessian otherwise: projection is
-            safe far from the answer, the exact matrix converges quadratically near it (a smile
-            on the stylised face at 150k tets: 5 steps instead of 7 with ``exact_below=1e-3``).
-            ``"adaptive"`` projects until a projected step is taken whole.  Either falls back
-            to the projection for a step whose exact matrix is singular or not downhill.  The
-            line search always uses the exact energy, so the answer does not depend on ``psd``.
-            Where the exact matrix is singular or its step uphill at the force ``r``, it is not
-            tried again until the force is below ``EXACT_HOLD r`` (:data:`EXACT_HOLD`).
+        newton : NewtonOptions, optional
+            The force tolerance, the step limit and which Newton matrix (:class:`NewtonOptions`);
+            ``settings`` name its fields directly (``tol=1e-9``, ``max_iter=100``), over it.
         keep_factorisation : bool
             At convergence, keep the exact Hessian and a solver of its ``H_UU`` in the result,
             for derivatives (:mod:`reference.sensitivities`): the last Newton factorisation
@@ -287,7 +331,9 @@ class QuasistaticProblem:
             shape with the bones at ``X_C``.  Where none will do, the solve does not start (a
             result with ``converged`` False that says so).
         """
-        X = self._given_start(X0, q, tol, max_iter)
+        opt = NewtonOptions.merged(newton, settings)
+        tol, max_iter, psd, exact_below = opt.tol, opt.max_iter, opt.psd, opt.exact_below
+        X = self._given_start(X0, q)
         start, kept, why = self._uncrossed(X, q, anchor)
         self._last_solver, self._last_exact, self._force_floor = None, False, 0.0
         if start is None:  # every state offered to start from crosses: nothing to solve from
@@ -334,15 +380,11 @@ class QuasistaticProblem:
         result = self._receipt(X, q, it, residuals, energies, message, tol, keep_factorisation)
         return self._finish(result, kept, raise_on_failure)
 
-    def _given_start(self, X0, q, tol, max_iter) -> np.ndarray:
+    def _given_start(self, X0, q) -> np.ndarray:
         """The start as given, ``X0`` (or the rest shape) with its constrained rows set to ``q.X_C``,
         after checking the arguments."""
         if not isinstance(q, Inputs):
             raise InputError(f"q: expected the solve's inputs (reference.energy.Inputs), got {type(q).__name__}")
-        if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) or not tol >= 0:
-            raise InputError(f"tol: expected a force tolerance >= 0, got {tol!r}")
-        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 0:
-            raise InputError(f"max_iter: expected a whole number >= 0, got {max_iter!r}")
         X = (self.rest if X0 is None else as_array("X0", X0, (self.N, 3))).copy()
         X[self.constrained] = as_array("X_C", np.zeros((0, 3)) if q.X_C is None else q.X_C, (len(self.constrained), 3))
         return X
@@ -737,7 +779,7 @@ class MuscleSimulation:
         X, W = (base.X if base is not None else self.fvm.X_rest), self.warm_start(b0, j0)
         s, ds, top = 0.0, 1.0 / continuation, 1.0 / continuation
         halvings, steps = 0, 0
-        budget = max(2 * kw.get("max_iter", 50), 50)  # Newton steps for the whole walk
+        budget = max(2 * kw["newton"].max_iter, 50)  # Newton steps for the whole walk
         while True:
             t = min(1.0, s + ds)
             bs, js = b0 + t * (b - b0), j0 + t * (j - j0)
@@ -785,6 +827,9 @@ class MuscleSimulation:
 
         ``extra_activation``: see :meth:`inputs` (the derivatives of
         :mod:`reference.sensitivities` do not include it, so they refuse such a result).
+
+        ``kw``: ``newton`` (:class:`NewtonOptions`) or its fields by name, ``raise_on_failure``
+        and ``keep_factorisation``, as for :meth:`QuasistaticProblem.solve`.
         """
         b = as_array("b", b, (self.rig.n_shapes,))
         j = as_array("j", j, (6,))
@@ -793,6 +838,8 @@ class MuscleSimulation:
         if warm not in ("rig", "last", "rest"):
             raise InputError(f"warm: expected 'rig', 'last' or 'rest', got {warm!r}")
         raise_on_failure = kw.pop("raise_on_failure", True)
+        newton = {k: kw.pop(k) for k in [f.name for f in fields(NewtonOptions)] if k in kw}
+        kw["newton"] = NewtonOptions.merged(kw.pop("newton", None), newton)  # checked once, before any solve
         extra = extra_activation
         q = self.inputs(b, j, extra)
         base = self.last if (self.last is not None and self.last.converged) else None

@@ -92,6 +92,8 @@ CASES = [  # (script, argv, phrase)
     ("bench_render", lambda p: ["--model", "huge"], "--model: invalid choice: 'huge'"),
     ("bench_render", lambda p: ["--colour"], "unrecognized arguments: --colour"),
     ("bench_render", lambda p: ["--json", j(p.unwritable, "r.json")], "--json: cannot write into"),
+    ("bench_memory", lambda p: ["--columns", "0"], "--columns: expected an integer > 0, got '0'"),
+    ("bench_memory", lambda p: ["--json", j(p.unwritable, "m.json")], "--json: cannot write into"),
     ("bench_capture", lambda p: ["--frames", "0"], "--frames: expected an integer > 0, got '0'"),
     ("bench_capture", lambda p: ["--models", "blendshape,clay"], "--models: unknown clay (known: blendshape, muscle)"),
     ("bench_capture", lambda p: ["--workers", "1,0"], "--workers: expected an integer > 0, got '0'"),

@@ -398,11 +398,17 @@ def test_a_dask_local_cluster_gives_the_serial_answer(serial, seq, tmp_path):
 
 
 @pytest.mark.slow
-def test_the_muscle_face_captures_two_frames(seq, tmp_path):
-    """The simulated face through the same pipeline: its flesh and activations recorded."""
+@pytest.mark.parametrize("start", ["rig", "previous"])
+def test_the_muscle_face_captures_two_frames(seq, tmp_path, start):
+    """The simulated face through the same pipeline: its flesh and activations recorded; from the
+    frame's rig fit (the rig's curves and shading, then its own shading) or from the frame
+    before's answer (its own curves and shading)."""
     res = capture.capture(seq.path, tmp_path / "muscle",
-                          capture.CaptureOptions(face="muscle", frames="0-1", iterations={"curves": 3, "shading": 3}))
+                          capture.CaptureOptions(face="muscle", frames="0-1", iterations={"curves": 3, "shading": 3},
+                                                 muscle_start=start))
     assert [r["status"] for r in res.records] == ["done", "done"]
+    stages = {"rig": ["rig curves", "rig shading", "shading"], "previous": ["curves", "shading"]}[start]
+    assert [list(r["stages"]) for r in res.records] == [stages, stages]
     arrays = capture.read_frames(res.out)
     assert arrays["a"].shape[0] == 2 and arrays["X"].shape[2] == 3 and arrays["a"].max() > 0
     assert res.records[1]["metrics"]["mouth_rms"] < res.records[1]["metrics"]["neutral_mouth_rms"]
@@ -410,3 +416,18 @@ def test_the_muscle_face_captures_two_frames(seq, tmp_path):
     for path in (capture_viz.muscle_pictures(tmp_path / "muscles.png", run),
                  capture_viz.heat_maps(tmp_path / "h.png", run)):
         assert drawn_fraction(path) > 0.1
+
+
+def test_the_muscle_start_is_checked_and_part_of_the_settings(seq):
+    """A simulated capture's start is one of its settings: a bad one is refused by name, and a
+    folder captured from one start does not resume with the other (their digests differ); the
+    rig's capture has no such setting (its folders resume as before)."""
+    with pytest.raises(ValueError, match="muscle_start"):
+        capture.CaptureOptions(face="muscle", muscle_start="rest")
+    spec = capture.FaceSpec("muscle", seq.rig)
+    rig_start, previous = (capture._settings(seq, spec, [0], 1, capture.CaptureOptions(face="muscle", muscle_start=m))
+                           for m in ("rig", "previous"))
+    assert rig_start["muscle_start"] == "rig" and previous["muscle_start"] == "previous"
+    assert capture._hash(rig_start) != capture._hash(previous)
+    plain = capture._settings(seq, capture.FaceSpec("blendshape", seq.rig), [0], 1, capture.CaptureOptions())
+    assert "muscle_start" not in plain

@@ -134,3 +134,26 @@ def test_a_failed_evaluation_carries_its_cause(faces):
         stuck.evaluate(w)
     assert err.value.cause is not None and not err.value.cause.converged
     assert err.value.cause.controls is not None and np.array_equal(err.value.cause.controls[0], mf.split(w)[0])
+
+
+def test_the_muscle_face_owns_one_factorisation_and_frees_it(tiny):
+    """The simulated face keeps one factorisation for its last controls (for the Jacobian and the
+    next start's tangent), hands the old one back before the next solve, and frees it on
+    ``release``; after that the same controls give the same surface."""
+    r = rig.Rig.from_model(tiny)
+    mf = face.MuscleFace(qs.MuscleSimulation(anatomy.Anatomy.from_model(tiny), r))
+    w = np.zeros(mf.n_controls)
+    w[:r.n_shapes] = r.weights(AU12_L=0.5, AU24=0.5)
+    x = mf.evaluate(w)
+    mf.jacobian(w)
+    first = mf._result.factorisation  # a RefinedSolver: the last Newton factorisation, or its own
+    assert first is not None and not first.closed
+    w2 = w.copy()
+    w2[0] += 0.05
+    mf.evaluate(w2)
+    assert mf._result.factorisation is not None and mf._result.factorisation is not first
+    assert first.closed  # handed back before the next solve
+    kept, factors = mf._result, mf._result.factorisation
+    mf.release()
+    assert kept.factorisation is None and factors.closed and mf._result is None
+    assert np.allclose(mf.evaluate(w), x, atol=1e-8)

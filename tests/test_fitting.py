@@ -189,7 +189,7 @@ def test_curves_objective_full_jacobian(tiny, scene, which, request):
     target = face.rigid_transform(f.evaluate(controls(f, AU12_L=0.8, AU18=0.2)), THETA, T)
     drawn = fitting.project_curves(camera, target, tiny.curves)
     p = fitting.Pose(controls(f, AU12_L=0.5, AU1=0.3, jaw_rx=0.02), THETA * 0.5, T * 0.5).pack()
-    fun, jac, fun_and_grad = fitting.curves_objective(f, camera, tiny.curves, drawn, lam=0.7)
+    fun, jac, fun_and_grad = fitting.curves_objective(f, camera, fitting.DrawnCurves(tiny.curves, drawn), lam=0.7)
     r, J = fun(p), jac(p)
     n_w = f.n_controls
     assert np.abs(r[-n_w:]).max() > 0.1 and np.abs(r[:-n_w]).max() > 0.5  # both blocks act
@@ -208,8 +208,8 @@ def test_curve_fit_reaches_the_drawn_curves(tiny, bf, scene):
     w_true = controls(bf, AU12_L=0.7, AU18=0.3)
     target = face.rigid_transform(bf.evaluate(w_true), THETA, T)
     drawn = fitting.project_curves(camera, target, tiny.curves)
-    start = fitting.fit_curves(bf, camera, tiny.curves, drawn, pose0=fitting.Pose(np.zeros(bf.n_controls)), max_iter=1)
-    fit = fitting.fit_curves(bf, camera, tiny.curves, drawn, max_iter=30)
+    start = fitting.fit_curves(bf, camera, fitting.DrawnCurves(tiny.curves, drawn), pose0=fitting.Pose(np.zeros(bf.n_controls)), max_iter=1)
+    fit = fitting.fit_curves(bf, camera, fitting.DrawnCurves(tiny.curves, drawn), max_iter=30)
     assert fit.report["curve_rms_px"] < 0.25 * start.report["curve_rms_px"]
     assert fit.report["curve_rms_px"] < 0.5
 
@@ -228,8 +228,9 @@ def test_shading_objective_full_jacobian(tiny, bf, scene):
     drawn = fitting.project_curves(camera, target, tiny.curves)
     start = fitting.Pose(controls(bf, AU12_L=0.4, AU1=0.2, jaw_rx=0.03), THETA * 0.9, T * 0.9)
     fun, jac, fun_and_grad, _ = fitting.shading_objective(bf, renderer, image, tiny.albedo, render.default_light(),
-                                                          np.zeros(bf.n_controls), tiny.curves, drawn,
-                                                          lam_curves=1e-3, lam_prior=0.5, levels=3)
+                                                          np.zeros(bf.n_controls), fitting.DrawnCurves(tiny.curves, drawn),
+                                                          shading=fitting.ShadingOptions(lam_curves=1e-3, lam_prior=0.5,
+                                                                                         levels=3))
     p = start.pack()
     r, J = fun(p), jac(p)
     n_w = bf.n_controls
@@ -255,10 +256,10 @@ def test_image_fits_recover_controls_from_an_image(tiny, bf, scene):
     target = face.rigid_transform(bf.evaluate(w_true), THETA, T)
     image = renderer.render(target, tiny.albedo, light).image
     drawn = fitting.project_curves(camera, target, tiny.curves)
-    curves = fitting.fit_curves(bf, camera, tiny.curves, drawn, max_iter=30)
+    curves = fitting.fit_curves(bf, camera, fitting.DrawnCurves(tiny.curves, drawn), max_iter=30)
     assert np.abs(curves.pose.w - w_true).max() > 1e-2  # curves alone do not pin the controls down
-    fit = fitting.fit_shading(bf, renderer, image, tiny.albedo, light, curves.pose, tiny.curves, drawn,
-                              lam_prior=1e-8, max_iter=60)
+    fit = fitting.fit_shading(bf, renderer, image, tiny.albedo, light, curves.pose, fitting.DrawnCurves(tiny.curves, drawn),
+                              shading=fitting.ShadingOptions(lam_prior=1e-8), max_iter=60)
     assert fit.result.success
     assert np.abs(fit.pose.w - w_true).max() < 1e-4
     assert np.abs(fit.pose.t - T).max() < 1e-4 and np.abs(fit.pose.theta - THETA).max() < 1e-4
@@ -278,9 +279,9 @@ def test_image_fits_bring_the_muscle_model_close(tiny, mf, scene):
     target = face.rigid_transform(mf.evaluate(w_true), THETA, T)
     image = renderer.render(target, tiny.albedo, light).image
     drawn = fitting.project_curves(camera, target, tiny.curves)
-    curves = fitting.fit_curves(mf, camera, tiny.curves, drawn, max_iter=20)
-    fit = fitting.fit_shading(mf, renderer, image, tiny.albedo, light, curves.pose, tiny.curves, drawn,
-                              lam_prior=1e-8, max_iter=25)
+    curves = fitting.fit_curves(mf, camera, fitting.DrawnCurves(tiny.curves, drawn), max_iter=20)
+    fit = fitting.fit_shading(mf, renderer, image, tiny.albedo, light, curves.pose, fitting.DrawnCurves(tiny.curves, drawn),
+                              shading=fitting.ShadingOptions(lam_prior=1e-8), max_iter=25)
     before, after = np.abs(curves.pose.w - w_true).max(), np.abs(fit.pose.w - w_true).max()
     assert after < 0.5 * before
     assert np.abs(fit.pose.t - T).max() < 0.02
@@ -301,15 +302,16 @@ def test_temporal_term_rows_and_jacobian(tiny, bf, scene, stage):
     w_prev = controls(bf, AU12_L=0.2, AU26=0.5, jaw_rx=0.01)
     n_w, lam_t = bf.n_controls, 0.3
 
-    def objective(**temporal):
+    def objective(temporal=None):
+        drawn_curves = fitting.DrawnCurves(tiny.curves, drawn)
         if stage == "curves":
-            return fitting.curves_objective(bf, camera, tiny.curves, drawn, lam=0.7, **temporal)
+            return fitting.curves_objective(bf, camera, drawn_curves, lam=0.7, temporal=temporal)
         image = renderer.render(target, tiny.albedo, render.default_light()).image
         return fitting.shading_objective(bf, renderer, image, tiny.albedo, render.default_light(),
-                                         np.zeros(n_w), tiny.curves, drawn, lam_curves=1e-3, lam_prior=0.5,
-                                         **temporal)
+                                         np.zeros(n_w), drawn_curves, temporal,
+                                         fitting.ShadingOptions(lam_curves=1e-3, lam_prior=0.5))
 
-    fun, jac, fun_and_grad = objective(w_previous=w_prev, lam_temporal=lam_t)[:3]
+    fun, jac, fun_and_grad = objective(fitting.Temporal(w_prev, lam_t))[:3]
     off = objective()[0]
     r, J = fun(p), jac(p)
     assert len(r) == len(off(p)) + n_w and np.array_equal(r[:-n_w], off(p))  # one more block, at the end
@@ -323,7 +325,7 @@ def test_temporal_term_rows_and_jacobian(tiny, bf, scene, stage):
     assert res.ok, str(res)
     F, g = fun_and_grad(p)
     assert F == pytest.approx(0.5 * r @ r, rel=1e-12)
-    assert len(objective(w_previous=w_prev, lam_temporal=0.0)[0](p)) == len(off(p))  # lambda_t = 0: off
+    assert len(objective(fitting.Temporal(w_prev, 0.0))[0](p)) == len(off(p))  # lambda_t = 0: off
 
 
 def test_temporal_term_pulls_a_fit_towards_the_previous_frame(tiny, bf, scene):
@@ -333,10 +335,11 @@ def test_temporal_term_pulls_a_fit_towards_the_previous_frame(tiny, bf, scene):
     target = face.rigid_transform(bf.evaluate(controls(bf, AU12_L=0.7, AU18=0.3)), THETA, T)
     drawn = fitting.project_curves(camera, target, tiny.curves)
     w_prev = np.zeros(bf.n_controls)
-    free = fitting.fit_curves(bf, camera, tiny.curves, drawn, max_iter=20)
-    held = fitting.fit_curves(bf, camera, tiny.curves, drawn, max_iter=20, w_previous=w_prev, lam_temporal=1e4)
+    free = fitting.fit_curves(bf, camera, fitting.DrawnCurves(tiny.curves, drawn), max_iter=20)
+    held = fitting.fit_curves(bf, camera, fitting.DrawnCurves(tiny.curves, drawn), max_iter=20,
+                              temporal=fitting.Temporal(w_prev, 1e4))
     assert "temporal" not in free.report and held.report["lam_temporal"] == 1e4
     assert np.abs(held.pose.w).max() < 0.2 * np.abs(free.pose.w).max()
     assert held.report["temporal"] == pytest.approx(1e4 * np.sum(held.pose.w ** 2), rel=1e-12)
     with pytest.raises(ValueError, match="w_previous"):
-        fitting.fit_curves(bf, camera, tiny.curves, drawn, w_previous=np.zeros(3), lam_temporal=1.0)
+        fitting.fit_curves(bf, camera, fitting.DrawnCurves(tiny.curves, drawn), temporal=fitting.Temporal(np.zeros(3), 1.0))

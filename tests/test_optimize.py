@@ -247,3 +247,21 @@ def test_reduced_model_is_the_same_linear_model_on_n_rows():
     assert kind_full == kind_small == "box" and np.abs(h_full - h_small).max() < 1e-12
     short = opt.reduced_model(J[:10], r[:10])  # not tall: returned as it is
     assert short[0] is not None and short[0].shape == (10, 6)
+
+
+@pytest.mark.parametrize("settings, named", [
+    ({"max_iter": -1}, "max_iter"), ({"max_iter": 2.5}, "max_iter"), ({"gtol": -1e-3}, "gtol"),
+    ({"radius": 0.0}, "radius"), ({"ftol_rel": np.nan}, "ftol_rel"), ({"reject": "RuntimeError"}, "reject"),
+    ({"maxiter": 3}, "maxiter"),
+])
+def test_dogleg_refuses_bad_settings_by_name(settings, named):
+    """The settings are checked in one place (DoglegOptions), by keyword or as a record, and an
+    unknown name (scipy's spelling) is refused rather than ignored."""
+    with pytest.raises(ValueError, match=named):
+        opt.dogleg(rosenbrock, rosenbrock_jac, [-1.2, 1.0], **settings)
+    if named != "maxiter":
+        with pytest.raises(ValueError, match=named):
+            opt.DoglegOptions(**settings)
+    kept = opt.dogleg(rosenbrock, rosenbrock_jac, [-1.2, 1.0], options=opt.DoglegOptions(max_iter=3))
+    assert kept.nit == 3 and opt.dogleg(rosenbrock, rosenbrock_jac, [-1.2, 1.0],
+                                        options=opt.DoglegOptions(max_iter=3), max_iter=5).nit == 5

@@ -328,3 +328,21 @@ def test_a_factorisation_has_one_owner(tiny):
     assert np.all(np.isfinite(x))
     kept.release()
     assert kept.factorisation is None and kept.hessian is None
+
+
+@pytest.mark.parametrize("settings, named", [
+    ({"max_iter": -1}, "max_iter"), ({"tol": np.inf}, "tol"), ({"psd": "sometimes"}, "psd"),
+    ({"exact_below": 2.0}, "exact_below"), ({"exact_below": 0.0}, "exact_below"), ({"maxiter": 3}, "maxiter"),
+])
+def test_newton_settings_are_checked_in_one_place(sim, settings, named):
+    """A solve's Newton settings are a record (NewtonOptions), checked when made, whether given as
+    the record or by name; an unknown name (scipy's spelling) is refused, not ignored."""
+    with pytest.raises(ValueError, match=named):
+        sim.solve(np.zeros(sim.rig.n_shapes), np.zeros(6), **settings)
+    if named != "maxiter":
+        with pytest.raises(ValueError, match=named):
+            qs.NewtonOptions(**settings)
+    q = sim.inputs(sim.rig.weights(AU12_L=1.0), np.zeros(6))
+    once = sim.problem.solve(q, newton=qs.NewtonOptions(max_iter=1), raise_on_failure=False)
+    assert once.iterations == 1 and not once.converged  # the record's limit is the one used
+    assert sim.problem.solve(q, newton=qs.NewtonOptions(max_iter=1), max_iter=3, raise_on_failure=False).iterations == 3
