@@ -107,7 +107,7 @@ def surface_pictures(model, out: Path, progress) -> list:
     progress("rendering the neutral face (front, three-quarter, side)")
     paths = [viz.render_faces(out / "face_neutral.png", [n, n, n], model.triangles, colors,
                               titles=["front", "three-quarter", "side"],
-                              view=["front", "three_quarter", "side"])]
+                              layout=viz.Layout(view=["front", "three_quarter", "side"]))]
     progress("rendering blendshapes")
     wanted = [s for s in ("AU1", "AU4", "AU12_L", "AU12_R", "AU18", "AU22", "AU24", "AU10",
                           "mouthSmile_L", "browInnerUp_L", "mouthFrown_L", "mouthPress_L")
@@ -116,21 +116,23 @@ def surface_pictures(model, out: Path, progress) -> list:
     shapes = [rig.evaluate(rig.weights(**{s: 1.0}), zero_j) for s in wanted]
     named = viz.control_labels(wanted, model, sep="\n")  # the FACS code and its name
     paths.append(viz.render_faces(out / "face_blendshapes.png", shapes, model.triangles, colors,
-                                  titles=named, columns=4, tile=(300, 340), mouth=viz.mouth_loop(model)))
+                                  titles=named, mouth=viz.mouth_loop(model),
+                                  layout=viz.Layout(columns=4, tile=(300, 340))))
     magnitudes = [np.linalg.norm(model.blendshape_deltas[rig.names.index(s)], axis=1) for s in wanted]
     paths.append(viz.render_faces(out / "blendshape_regions.png", [n] * len(wanted), model.triangles,
-                                  scalars=magnitudes, titles=named, scalar_title="displacement at weight 1 (cm)",
-                                  columns=4, tile=(300, 340), cmap="magma"))
+                                  scalars=magnitudes, titles=named,
+                                  scale=viz.ScalarScale(cmap="magma", title="displacement at weight 1 (cm)"),
+                                  layout=viz.Layout(columns=4, tile=(300, 340))))
     progress("opening the jaw (axis-angle about x at the pivot, linear blend skinning)")
     angles = (0.0, 0.15, 0.3)
     correct = {"AU26": 1.0} if "AU26" in rig.names else {}
     jaw = [rig.evaluate(rig.weights(**(correct if a else {})), np.array([a, 0, 0, 0, 0, 0])) for a in angles]
     paths.append(viz.render_faces(out / "face_jaw.png", jaw, model.triangles, colors,
-                                  titles=[f"jaw {a:.2f} rad" for a in angles], view="three_quarter",
-                                  mouth=viz.mouth_loop(model)))
+                                  titles=[f"jaw {a:.2f} rad" for a in angles], mouth=viz.mouth_loop(model),
+                                  layout=viz.Layout(view="three_quarter")))
     paths.append(viz.render_faces(out / "jaw_weights.png", [n], model.triangles,
                                   scalars=[model.jaw_weights], titles=["jaw skinning weights"],
-                                  scalar_title="weight (0 cranium, 1 jaw)"))
+                                  scale=viz.ScalarScale(title="weight (0 cranium, 1 jaw)")))
     progress("exporting meshes (OBJ with UVs for Blender, PLY with colours)")
     paths.append(io.export_surface(out / "face_neutral.obj", n, model.triangles, uv=model.uv))
     paths.append(io.export_surface(out / "face_neutral.ply", n, model.triangles, colors=colors))
@@ -180,9 +182,11 @@ def anatomy_pictures(model, out: Path, prefix: str, progress, real_rig: bool = F
 
     def draw(path, poses, titles, view, **kw):
         X = [flesh.evaluate(b, j) for b, j in poses]
-        return viz.render_anatomy(path, [x[:anat.n_skin] for x in X], model.triangles, X, anat.tets, mtets,
-                                  anat.muscle_names, curves=[muscles.curves(b, j) for b, j in poses],
-                                  curve_offsets=muscles.curve_offsets, titles=titles, view=view, **kw)
+        drawing = viz.MuscleDrawing(fleshes=X, tets=anat.tets, muscle_tets=mtets, names=anat.muscle_names,
+                                    curves=[muscles.curves(b, j) for b, j in poses],
+                                    curve_offsets=muscles.curve_offsets)
+        return viz.render_anatomy(path, [x[:anat.n_skin] for x in X], model.triangles, drawing, titles=titles,
+                                  layout=viz.Layout(view=view), **kw)
 
     progress(f"{prefix}: muscles at rest and with the jaw open (Fig. 2), and under expressions (Fig. 4)")
     zero_b, zero_j, open_j = rig.weights(), np.zeros(6), np.array([0.3, 0, 0, 0, 0, 0])
@@ -228,7 +232,7 @@ def render_pictures(model, out: Path, progress) -> list:
     print(f"    720x540: {shots[0].covered.sum()} covered pixels, {shots[0].boundary.sum()} on silhouettes")
     return [viz.image_grid(out / "face_render.png", [s.image for s in shots] + [depth],
                            ["SH key light", "SH side light", "smile (rig), key light", "depth buffer"],
-                           columns=4, bar_titles=[None, None, None, "camera depth Z (cm)"])]
+                           columns=4, scales=[None, None, None, viz.MapScale(title="camera depth Z (cm)")])]
 
 
 SIMULATED = (  # poses the demo simulates, by the names each rig uses
@@ -273,11 +277,11 @@ def simulation_pictures(model, out: Path, progress) -> list:
         titles.append((name, gap))
     paths = [viz.render_faces(out / "face_simulated.png", skins, model.triangles, model.albedo,
                               titles=[f"simulated: {t}\nup to {10 * g:.1f} mm from the rig" for t, g in titles],
-                              columns=4, view="front", mouth=viz.mouth_loop(model))]
-    paths.append(viz.render_anatomy(out / "face_simulated_activations.png", skins, model.triangles, fleshes,
-                                    anat.tets, anat.muscle_tet_lists(), anat.muscle_names,
+                              mouth=viz.mouth_loop(model), layout=viz.Layout(columns=4, view="front"))]
+    paths.append(viz.render_anatomy(out / "face_simulated_activations.png", skins, model.triangles,
+                                    viz.MuscleDrawing.of(anat, fleshes),
                                     titles=[f"{t}: activation" for t, _ in titles],
-                                    view="front", activations=acts, columns=4))
+                                    activations=acts, layout=viz.Layout(view="front", columns=4)))
     return paths
 
 
@@ -306,15 +310,17 @@ def _pucker_pictures(setup, pucker, out: Path) -> list:
     top = max(e.max() for e in errors)
     paths = [viz.render_faces(out / "fit_pucker.png", [target, fits["blendshape"].x, fits["muscle"].x,
                                                        None, fits["blendshape"].x, fits["muscle"].x], tri,
-                              model.albedo, scalars=[None, None, None, None] + errors, cmap="magma", clim=(0, top),
-                              scalar_title="distance to the target (mm)", columns=3,
+                              model.albedo, scalars=[None, None, None, None] + errors,
+                              scale=viz.ScalarScale(cmap="magma", clim=(0, top), title="distance to the target (mm)"),
                               titles=[named["target"], named["blendshape"], named["muscle"], None,
                                       named["blendshape error"], named["muscle error"]],
-                              mouth=viz.mouth_loop(model))]
+                              mouth=viz.mouth_loop(model), layout=viz.Layout(columns=3))]
     paths.append(viz.render_faces(out / "fit_pucker_error.png", [fits["blendshape"].x, fits["muscle"].x], tri,
-                                  scalars=errors, cmap="magma", clim=(0, top),
+                                  scalars=errors,
+                                  scale=viz.ScalarScale(cmap="magma", clim=(0, top),
+                                                        title="distance to the target (mm)"),
                                   titles=[named["blendshape error"], named["muscle error"]],
-                                  scalar_title="distance to the target (mm)", mouth=viz.mouth_loop(model)))
+                                  mouth=viz.mouth_loop(model)))
     K = setup.rig.n_shapes
     paths.append(viz.bar_charts(out / "fit_pucker_controls.png",
                                 [dict(zip(viz.control_labels(setup.rig.names, model), fits["blendshape"].pose.w[:K])),
@@ -324,8 +330,9 @@ def _pucker_pictures(setup, pucker, out: Path) -> list:
                                 threshold=experiments.ACTIVE, ylabel=["blendshape weight", "muscle activation"]))
     anat = setup.anatomy
     paths.append(viz.render_anatomy(out / "fit_pucker_muscles.png", [pucker.muscle_flesh[:anat.n_skin]], tri,
-                                    [pucker.muscle_flesh], anat.tets, anat.muscle_tet_lists(), anat.muscle_names,
-                                    titles=[named["muscle"]], view="front", activations=[pucker.activations]))
+                                    viz.MuscleDrawing.of(anat, [pucker.muscle_flesh]),
+                                    titles=[named["muscle"]], activations=[pucker.activations],
+                                    layout=viz.Layout(view="front")))
     return paths
 
 
@@ -350,18 +357,20 @@ def _image_pictures(setup, image, out: Path) -> list:
                             ["target image", it["blendshape", "curves"], it["blendshape", "shading"],
                              "blendshape shading: image difference", "neutral, fitted light/albedo (Eq. 14)",
                              it["muscle", "curves"], it["muscle", "shading"], "muscle shading: image difference"],
-                            columns=4, limits=[None, None, None, scale] * 2, sequential="magma",
-                            bar_titles=[None, None, None, "|fit - target|, mean over RGB (0..1)"] * 2)]
+                            columns=4, style=viz.GridStyle(sequential="magma"),
+                            scales=[None, None, None, viz.MapScale(limits=scale,
+                                                                   title="|fit - target|, mean over RGB (0..1)")] * 2)]
     # the renders look alike at this size: the 3D error of each shape from one image says more
     # (the expression without the head pose, which one image cannot pin down in depth)
     truth = image.target.X[:setup.anatomy.n_skin]
     faces = {"blendshape": setup.blendshape, "muscle": setup.muscle}
     shapes = [faces[k].evaluate(image.fits[k, "shading"].pose.w) for k in faces]
     errors = [10 * np.linalg.norm(x - truth, axis=1) for x in shapes]
-    paths.append(viz.render_faces(out / "fit_image_error.png", shapes, tri, scalars=errors, cmap="magma",
-                                  clim=(0, max(float(np.percentile(e, 99.5)) for e in errors)),
+    paths.append(viz.render_faces(out / "fit_image_error.png", shapes, tri, scalars=errors,
+                                  scale=viz.ScalarScale(cmap="magma",
+                                                        clim=(0, max(float(np.percentile(e, 99.5)) for e in errors)),
+                                                        title="fit from one image: distance to the truth (mm)"),
                                   titles=[it[k, "shading"] for k in faces],
-                                  scalar_title="fit from one image: distance to the truth (mm)",
                                   mouth=viz.mouth_loop(model)))
     return paths
 
@@ -448,9 +457,8 @@ def _ict_simulated(h, out: Path) -> Path:
         fleshes.append(res.X)
         acts.append(h.simulation.muscles.activations(b, j))
         titles.append(label)
-    return viz.render_anatomy(out / "ict_simulated.png", skins, h.model.triangles, fleshes, anat.tets,
-                              anat.muscle_tet_lists(), anat.muscle_names, titles=titles, view="front",
-                              activations=acts)
+    return viz.render_anatomy(out / "ict_simulated.png", skins, h.model.triangles, viz.MuscleDrawing.of(anat, fleshes),
+                              titles=titles, activations=acts, layout=viz.Layout(view="front"))
 
 
 def _ict_fit_pictures(h, rows, target, args, out: Path) -> list:
@@ -466,21 +474,22 @@ def _ict_fit_pictures(h, rows, target, args, out: Path) -> list:
     errors = [10 * np.linalg.norm(r.x - target, axis=1) for r in fitted]
     top = max(np.percentile(e, 99.5) for e in errors)  # the few worst vertices past it: the bar's triangle
     shown = [r.x for r in fitted]
+    scale = viz.ScalarScale(cmap="magma", clim=(0, top), title="distance to the target (mm)")
     paths = [viz.render_faces(out / "ict_fit.png", [target] + shown + [None] + shown, tri,
-                              scalars=[None] * (len(fitted) + 2) + errors, cmap="magma", clim=(0, top),
-                              scalar_title="distance to the target (mm)", columns=len(fitted) + 1,
+                              scalars=[None] * (len(fitted) + 2) + errors, scale=scale,
                               titles=[f"target: {args.target} {args.strength:g}\n(held out of the rig)"]
                               + [named[r.model] for r in fitted] + [None]
                               + [f"{label[r.model]}: error" for r in fitted],
-                              frame=h.mouth, margin=0.1, mouth=viz.mouth_loop(h.model))]
-    paths.append(viz.render_faces(out / "ict_fit_error.png", shown, tri, scalars=errors, cmap="magma",
-                                  clim=(0, top), titles=[named[r.model] for r in fitted], frame=h.mouth, margin=0.1,
-                                  scalar_title="distance to the target (mm)", mouth=viz.mouth_loop(h.model)))
+                              mouth=viz.mouth_loop(h.model),
+                              layout=viz.Layout(columns=len(fitted) + 1, frame=h.mouth, margin=0.1))]
+    paths.append(viz.render_faces(out / "ict_fit_error.png", shown, tri, scalars=errors, scale=scale,
+                                  titles=[named[r.model] for r in fitted], mouth=viz.mouth_loop(h.model),
+                                  layout=viz.Layout(frame=h.mouth, margin=0.1)))
     muscle = next(r for r in rows if r.model == "muscle")
-    paths.append(viz.render_anatomy(out / "ict_fit_activations.png", [muscle.x], tri, [muscle.flesh], anat.tets,
-                                    anat.muscle_tet_lists(), anat.muscle_names,
+    paths.append(viz.render_anatomy(out / "ict_fit_activations.png", [muscle.x], tri,
+                                    viz.MuscleDrawing.of(anat, [muscle.flesh]),
                                     titles=[named["muscle"].replace("\n", ": activations\n", 1)],
-                                    view="front", activations=[muscle.activations]))
+                                    activations=[muscle.activations], layout=viz.Layout(view="front")))
     return paths
 
 

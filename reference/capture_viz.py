@@ -487,9 +487,8 @@ def muscle_pictures(path, run: Run, frames=None, columns: int | None = None) -> 
     M = len(anatomy.muscle_names)
     titles = [f"frame {n}\n{int(np.sum(a > capture_mod.USED))}/{M} muscles active, largest {a.max():.2f}"
               for n, a in zip(names, acts)]
-    return viz.render_anatomy(path, skins, run.model.triangles, fleshes, anatomy.tets, anatomy.muscle_tet_lists(),
-                              anatomy.muscle_names, titles=titles, view="front", activations=acts,
-                              columns=columns or min(len(names), 4))
+    return viz.render_anatomy(path, skins, run.model.triangles, viz.MuscleDrawing.of(anatomy, fleshes), titles=titles,
+                              activations=acts, layout=viz.Layout(view="front", columns=columns or min(len(names), 4)))
 
 
 # ----------------------------------------------------------------------------- video

@@ -6,8 +6,9 @@ for people to look at.  pyvista renders off-screen (EGL or OSMesa), so no displa
 
 from __future__ import annotations
 
+import numbers
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,8 @@ from .errors import InputError
 from .io import atomic_path
 
 __all__ = ["render_faces", "render_anatomy", "muscle_colours", "image_grid", "bar_charts", "lip_profiles", "mouth_loop",
-           "mouth_cavity", "frame_camera", "control_labels", "fit_title", "show", "VIEWS", "MARGIN"]
+           "mouth_cavity", "frame_camera", "control_labels", "fit_title", "show", "Layout", "ScalarScale",
+           "MuscleDrawing", "MapScale", "GridStyle", "VIEWS", "MARGIN", "FACE_TILE", "ANATOMY_TILE", "EXTENDS"]
 
 # camera (position, focal point, up) relative to the face centre, in model units (cm)
 VIEWS = {
@@ -70,6 +72,283 @@ def _view_axes(view: str):
     up = up - (up @ back) * back
     up /= np.linalg.norm(up)
     return back, up, np.cross(up, back)
+
+
+FACE_TILE = (360, 420)
+"""A tile of :func:`render_faces` where its layout leaves it open: (width, height) in pixels."""
+
+ANATOMY_TILE = (420, 460)
+"""A tile of :func:`render_anatomy` where its layout leaves it open: (width, height) in pixels."""
+
+
+def _is_whole(value) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and bool(np.isfinite(value))
+
+
+def _limits(record: str, name: str, value):
+    """``value`` as a ``(low, high)`` pair of floats with ``low <= high``, or None; otherwise the
+    refusal names the record's field."""
+    if value is None:
+        return None
+    pair = tuple(value) if isinstance(value, (tuple, list, np.ndarray)) else (value,)
+    if len(pair) != 2 or not all(_is_number(v) for v in pair) or float(pair[0]) > float(pair[1]):
+        raise InputError(f"{record}.{name}: expected (low, high), two finite numbers with low <= high, got {value!r}")
+    return float(pair[0]), float(pair[1])
+
+
+def _colour_map(record: str, name: str, value):
+    """Refuse a colour map that is neither a matplotlib name nor a matplotlib ``Colormap``."""
+    import matplotlib
+    from matplotlib.colors import Colormap
+
+    if isinstance(value, Colormap) or (isinstance(value, str) and value in matplotlib.colormaps):
+        return
+    raise InputError(f"{record}.{name}: expected a matplotlib colour map (a name such as 'viridis', or a "
+                     f"Colormap), got {value!r}")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Layout:
+    """How the tiles of :func:`render_faces` and :func:`render_anatomy` are framed and laid out.
+
+    Each view's camera frames every tile in that view (:func:`frame_camera`), so no head is cut
+    by a tile's edge and tiles in one view share one scale.  A field left None takes the
+    drawing's own default, so one layout serves both drawings.
+
+    Attributes
+    ----------
+    view : str or tuple of str, optional
+        A key of :data:`VIEWS` for every tile, or one per tile (a list is kept as a tuple).
+        Default: the drawing's own (``"front"`` for faces, ``"three_quarter"`` for anatomy).
+    columns : int, optional
+        Tiles per row, at least 1 (default: all in one row, up to 5).
+    tile : (int, int), optional
+        A tile's (width, height) in pixels, both positive (default: :data:`FACE_TILE` for
+        faces, :data:`ANATOMY_TILE` for anatomy).
+    zoom : float
+        Narrow every camera by this factor beyond its framing, > 0 (1: what ``frame`` holds,
+        whole; 2: half of it, twice as large).
+    focus : (3,) float, optional
+        The point the cameras look at, in model units (cm); default the middle of what they
+        frame.
+    frame : (K,) int, optional
+        The vertices to frame (a close-up of the mouth: its vertices).  Default: the vertices
+        of the faces' ``triangles`` (a picture of the lower lip's triangles frames the lower
+        lip), the whole skin for anatomy.
+    margin : float
+        Blank space around what a tile frames, >= 0, as a fraction of its half-extent on the
+        screen (:data:`MARGIN`).
+    """
+
+    view: str | tuple[str, ...] | None = None
+    columns: int | None = None
+    tile: tuple[int, int] | None = None
+    zoom: float = 1.0
+    focus: tuple[float, float, float] | None = None
+    frame: np.ndarray | None = None
+    margin: float = MARGIN
+
+    def __post_init__(self):
+        fix = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (a frozen record)
+        if self.view is not None:
+            views = list(self.view) if isinstance(self.view, (list, tuple)) else [self.view]
+            for v in views:
+                if v not in VIEWS:
+                    raise InputError(f"Layout.view {v!r}: expected one of {', '.join(VIEWS)}")
+            if not views:
+                raise InputError("Layout.view: expected a view or one per tile, got none")
+            fix("view", self.view if isinstance(self.view, str) else tuple(views))
+        if self.columns is not None and not (_is_whole(self.columns) and self.columns >= 1):
+            raise InputError(f"Layout.columns: expected a whole number >= 1, got {self.columns!r}")
+        if self.tile is not None:
+            tile = tuple(self.tile) if isinstance(self.tile, (tuple, list, np.ndarray)) else (self.tile,)
+            if len(tile) != 2 or not all(_is_whole(t) and t > 0 for t in tile):
+                raise InputError(f"Layout.tile: expected (width, height), two positive whole numbers of "
+                                 f"pixels, got {self.tile!r}")
+            fix("tile", (int(tile[0]), int(tile[1])))
+        if not (_is_number(self.zoom) and self.zoom > 0):
+            raise InputError(f"Layout.zoom: expected a finite number > 0, got {self.zoom!r}")
+        if not (_is_number(self.margin) and self.margin >= 0):
+            raise InputError(f"Layout.margin: expected a finite number >= 0, got {self.margin!r}")
+        if self.focus is not None:
+            focus = np.asarray(self.focus, dtype=float) if np.size(self.focus) == 3 else None
+            if focus is None or focus.shape != (3,) or not np.isfinite(focus).all():
+                raise InputError(f"Layout.focus: expected a point (x, y, z) in cm, got {self.focus!r}")
+            fix("focus", tuple(float(v) for v in focus))
+        if self.frame is not None:
+            frame = np.asarray(self.frame)
+            if frame.ndim != 1 or not len(frame) or not np.issubdtype(frame.dtype, np.integer):
+                raise InputError(f"Layout.frame: expected a list of vertex indices, got shape {frame.shape} "
+                                 f"of {frame.dtype}")
+            fix("frame", frame)
+
+    def filled(self, view: str, tile) -> Layout:
+        """This layout with a drawing's own ``view`` and ``tile`` where it leaves them None."""
+        return replace(self, view=view if self.view is None else self.view,
+                       tile=tile if self.tile is None else self.tile)
+
+    def views(self, n: int) -> list[str]:
+        """The view of each of ``n`` tiles (of a :meth:`filled` layout)."""
+        if self.view is None:
+            raise InputError("Layout.view: None until a drawing fills in its own (Layout.filled)")
+        views = [self.view] * n if isinstance(self.view, str) else list(self.view)
+        if len(views) != n:
+            raise InputError(f"Layout.view: {len(views)} views for {n} tiles")
+        return views
+
+
+EXTENDS = ("neither", "min", "max", "both")
+"""A colour bar's marks for values beyond its scale (matplotlib's ``extend``)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScalarScale:
+    """The colour scale of :func:`render_faces`' scalar fields: one for every tile, with one
+    colour bar below them all.
+
+    Attributes
+    ----------
+    cmap : str or matplotlib Colormap
+        The colour map (a name matplotlib knows, such as ``"viridis"`` or ``"magma"``).
+    clim : (low, high), optional
+        The scale's ends, in the fields' units, ``low <= high`` (default: the fields' range).
+    title : str
+        The colour bar's title: the field's name and unit (``"distance to the target (mm)"``).
+    extend : str, optional
+        The colour bar's marks for values beyond ``clim``, one of :data:`EXTENDS`; default the
+        ends the fields pass.  Say ``"max"`` for a field capped at ``clim``'s top before it was
+        passed in.
+    """
+
+    cmap: object = "viridis"
+    clim: tuple[float, float] | None = None
+    title: str = "value"
+    extend: str | None = None
+
+    def __post_init__(self):
+        _colour_map("ScalarScale", "cmap", self.cmap)
+        object.__setattr__(self, "clim", _limits("ScalarScale", "clim", self.clim))
+        if not isinstance(self.title, str):
+            raise InputError(f"ScalarScale.title: expected a str (the field's name and unit), got {self.title!r}")
+        if self.extend is not None and self.extend not in EXTENDS:
+            raise InputError(f"ScalarScale.extend {self.extend!r}: expected one of {', '.join(EXTENDS)}")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class MuscleDrawing:
+    """The muscles :func:`render_anatomy` draws: their tets, names and (optionally) centre lines,
+    in the flesh of each tile.  :meth:`of` takes the arrays from an anatomy.
+
+    Attributes
+    ----------
+    fleshes : tuple of (N, 3) float
+        The flesh vertex positions of each tile (cm); the muscles' tets are drawn from these.
+    tets : (T, 4) int
+        The flesh's tets.
+    muscle_tets : tuple of (T_m,) int
+        The tets of each muscle.
+    names : tuple of str
+        The muscles' names, one per ``muscle_tets`` entry (a left/right pair, ``_L`` / ``_R``,
+        shares a colour: :func:`muscle_colours`).
+    curves : tuple of (P, 3) float, optional
+        The muscles' centre-line points in each tile (cm), all muscles' stacked, drawn as black
+        lines; with ``curve_offsets``.
+    curve_offsets : (M + 1,) int, optional
+        Where each muscle's run of ``curves`` points starts (and the last ends).
+    """
+
+    fleshes: tuple
+    tets: np.ndarray
+    muscle_tets: tuple
+    names: tuple
+    curves: tuple | None = None
+    curve_offsets: np.ndarray | None = None
+
+    def __post_init__(self):
+        fix = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (a frozen record)
+        fix("fleshes", tuple(self.fleshes))
+        fix("muscle_tets", tuple(self.muscle_tets))
+        fix("names", tuple(str(n) for n in self.names))
+        tets = np.asarray(self.tets)
+        if tets.ndim != 2 or tets.shape[1] != 4 or not np.issubdtype(tets.dtype, np.integer):
+            raise InputError(f"MuscleDrawing.tets: expected (T, 4) vertex indices, got shape {tets.shape} "
+                             f"of {tets.dtype}")
+        if len(self.muscle_tets) != len(self.names):
+            raise InputError(f"MuscleDrawing.muscle_tets: {len(self.muscle_tets)} muscles for {len(self.names)} names")
+        if (self.curves is None) != (self.curve_offsets is None):
+            raise InputError("MuscleDrawing.curve_offsets: curves and curve_offsets go together, got one of them")
+        if self.curves is not None:
+            fix("curves", tuple(self.curves))
+            if len(self.curves) != len(self.fleshes):
+                raise InputError(f"MuscleDrawing.curves: {len(self.curves)} for {len(self.fleshes)} fleshes")
+            if np.ndim(self.curve_offsets) != 1 or len(self.curve_offsets) < 1:
+                raise InputError(f"MuscleDrawing.curve_offsets: expected (M + 1,) offsets, got {self.curve_offsets!r}")
+
+    @classmethod
+    def of(cls, anatomy, fleshes, curves=None, curve_offsets=None) -> MuscleDrawing:
+        """The muscles of ``anatomy`` (a :class:`reference.anatomy.Anatomy`: its ``tets``,
+        ``muscle_tet_lists()`` and ``muscle_names``) in the ``fleshes`` of each tile."""
+        return cls(fleshes=fleshes, tets=anatomy.tets, muscle_tets=anatomy.muscle_tet_lists(),
+                   names=anatomy.muscle_names, curves=curves, curve_offsets=curve_offsets)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MapScale:
+    """The colour scale of one scalar map of :func:`image_grid`.
+
+    Attributes
+    ----------
+    limits : (low, high), optional
+        The scale's ends, in the map's units, ``low <= high`` (give two maps one pair to put
+        them on one scale).  Default: a centred map to +-the 99.5th percentile of ``|value|``
+        (a few spikes would wash out the rest), another its range.  A map that passes its
+        scale's end gets a triangle there on its colour bar.
+    symmetric : bool, optional
+        Centre the map on 0 with the diverging colour map (default: when it has both signs).
+    title : str, optional
+        The colour bar's title: the map's name and unit (``"camera depth Z (cm)"``).
+    """
+
+    limits: tuple[float, float] | None = None
+    symmetric: bool | None = None
+    title: str | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "limits", _limits("MapScale", "limits", self.limits))
+        if self.symmetric is not None and not isinstance(self.symmetric, (bool, np.bool_)):
+            raise InputError(f"MapScale.symmetric: expected True, False or None, got {self.symmetric!r}")
+        if self.title is not None and not isinstance(self.title, str):
+            raise InputError(f"MapScale.title: expected a str (the map's name and unit), got {self.title!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class GridStyle:
+    """The look of an :func:`image_grid`.
+
+    Attributes
+    ----------
+    diverging : str or matplotlib Colormap
+        The colour map of the scalar maps centred on 0 (:attr:`MapScale.symmetric`).
+    sequential : str or matplotlib Colormap
+        The colour map of the other scalar maps.
+    tile_inches : float
+        A cell's width in inches (at 100 dpi, 100 pixels an inch), > 0; its height follows the
+        images' aspect.
+    """
+
+    diverging: object = "RdBu_r"
+    sequential: object = "viridis"
+    tile_inches: float = 3.2
+
+    def __post_init__(self):
+        _colour_map("GridStyle", "diverging", self.diverging)
+        _colour_map("GridStyle", "sequential", self.sequential)
+        if not (_is_number(self.tile_inches) and self.tile_inches > 0):
+            raise InputError(f"GridStyle.tile_inches: expected a finite number > 0, got {self.tile_inches!r}")
 
 
 def frame_camera(points, view: str = "front", aspect: float = 1.0, focus=None, margin: float = MARGIN,
@@ -243,67 +522,57 @@ def mouth_cavity(x, loop, depth: float = 1.5):
     return np.vstack([ring, apex]), tris
 
 
-def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
-                 columns: int | None = None, tile=(360, 420), zoom: float = 1.0,
-                 scalars=None, cmap="viridis", clim=None, focus=None, scalar_title: str = "value",
-                 mouth=None, frame=None, margin: float = MARGIN, extend: str | None = None) -> Path:
+def render_faces(path, faces, triangles, colors=None, titles=None, scalars=None, scale: ScalarScale | None = None,
+                 mouth=None, layout: Layout = Layout()) -> Path:
     """Render one or more surfaces side by side into a PNG.
 
-    Each view's camera frames every tile in that view (:func:`frame_camera`, with ``margin``),
-    so no head is cut by a tile's edge and tiles in one view share one scale; titles sit in a
-    band above the tiles and the colour bar in a strip below them (:func:`_compose`).
+    Each view's camera frames every tile in that view (:func:`frame_camera`, with the layout's
+    margin), so no head is cut by a tile's edge and tiles in one view share one scale; titles
+    sit in a band above the tiles and the colour bar in a strip below them (:func:`_compose`).
 
     Parameters
     ----------
     path : str or Path
         Output PNG.
     faces : list of ndarray, each shape (V, 3), or None
-        Vertex positions, one surface per tile (None: a blank tile, to line up a grid).
+        Vertex positions (cm), one surface per tile (None: a blank tile, to line up a grid).
     triangles : ndarray, shape (F, 3)
     colors : ndarray, shape (V, 3), optional
         Per-vertex RGB in [0, 1] (the albedo); grey when absent.
     titles : list of str, optional
         One per tile; a line break starts a second line (for a tile's numbers).
-    view : str or list of str
-        A key of :data:`VIEWS` for all tiles, or one per tile.
-    columns : int, optional
-        Tiles per row (default: all in one row up to 5).
     scalars : list of ndarray (V,) or None, optional
         Colour a tile by a scalar field (e.g. a distance to a target) instead of ``colors``;
-        a None entry draws that tile with ``colors``.  One scale (``clim``, default the fields'
-        range) and one colour bar for all.
-    scalar_title : str
-        The colour bar's title (name and unit of the scalar field).
-    extend : str, optional
-        The colour bar's marks for values beyond ``clim`` (``"neither"``, ``"min"``, ``"max"``,
-        ``"both"``); default: the ends the fields pass.  Say ``"max"`` for a field capped at
-        ``clim``'s top before it was passed in.
-    focus : ndarray (3,), optional
-        Point the cameras look at (default: the middle of what they frame).
-    frame : ndarray of int, optional
-        The vertices to frame (a close-up of the mouth: its vertices; default those of
-        ``triangles``, so a picture of the lower lip's triangles frames the lower lip).
-    zoom : float
-        Narrow every camera by this factor beyond its framing (1: what ``frame`` holds, whole).
+        a None entry draws that tile with ``colors``.  One scale and one colour bar for all.
+    scale : ScalarScale, optional
+        The scalar fields' colour map, limits (default the fields' range), colour bar title and
+        end marks (default ``ScalarScale()``).
     mouth : ndarray of int, optional
         The inner lip contour as a loop (:func:`mouth_loop`): a dark mouth interior is drawn
         behind it (:func:`mouth_cavity`).
+    layout : Layout
+        The views, columns, tile size, zoom, focus, framed vertices and margin; where it leaves
+        them open, the front view, up to 5 tiles a row, :data:`FACE_TILE` and the vertices of
+        ``triangles``.
 
     Returns
     -------
     Path of the PNG.
     """
+    scale = ScalarScale() if scale is None else scale
+    layout = layout.filled("front", FACE_TILE)
     pv = _pyvista()
     n = len(faces)
-    views = [view] * n if isinstance(view, str) else list(view)
+    views = layout.views(n)
     cells = _cells(triangles)
     fields = [None] * n if scalars is None else list(scalars)
     shown = [np.asarray(f, dtype=float) for f, x in zip(fields, faces) if f is not None and x is not None]
+    clim = scale.clim
     if shown and clim is None:
         clim = (min(float(np.min(v)) for v in shown), max(float(np.max(v)) for v in shown))
-    drawn = np.unique(np.asarray(triangles)) if frame is None else frame  # what the triangles show
-    cameras = _cameras(faces, views, tile, drawn, focus, margin)  # (refuses an unknown view before a window opens)
-    plotter, columns = _plotter(pv, n, columns or min(n, 5), tile)
+    drawn = np.unique(np.asarray(triangles)) if layout.frame is None else layout.frame  # what the triangles show
+    cameras = _cameras(faces, views, layout.tile, drawn, layout.focus, layout.margin)
+    plotter, columns = _plotter(pv, n, layout.columns or min(n, 5), layout.tile)
     for i, X in enumerate(faces):
         if X is None:
             continue
@@ -311,8 +580,8 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
         plotter.set_background("white")
         mesh = pv.PolyData(np.asarray(X, dtype=float), cells)
         if fields[i] is not None:  # one scale for all tiles; its bar goes below them (_compose)
-            mesh.point_data[scalar_title] = np.asarray(fields[i], dtype=float)
-            plotter.add_mesh(mesh, scalars=scalar_title, cmap=cmap, clim=clim, smooth_shading=True,
+            mesh.point_data[scale.title] = np.asarray(fields[i], dtype=float)
+            plotter.add_mesh(mesh, scalars=scale.title, cmap=scale.cmap, clim=clim, smooth_shading=True,
                              show_scalar_bar=False)
         elif colors is not None:
             mesh.point_data["rgb"] = np.round(255 * np.clip(colors, 0, 1)).astype(np.uint8)
@@ -322,15 +591,15 @@ def render_faces(path, faces, triangles, colors=None, titles=None, view="front",
         if mouth is not None:
             points, tris = mouth_cavity(X, mouth)
             plotter.add_mesh(pv.PolyData(points, _cells(tris)), color=(0.22, 0.06, 0.07), smooth_shading=False)
-        _set_camera(plotter, cameras[views[i]], zoom)
+        _set_camera(plotter, cameras[views[i]], layout.zoom)
     image = _screenshot(plotter)
     bar = None
     if shown:
         import matplotlib
 
-        bar = _Bar(matplotlib.colormaps[cmap] if isinstance(cmap, str) else cmap, clim, scalar_title,
-                   extend or _extend(shown, clim))
-    return _compose(path, image, tile, columns, [x is not None for x in faces], titles, bar)
+        cmap = matplotlib.colormaps[scale.cmap] if isinstance(scale.cmap, str) else scale.cmap
+        bar = _Bar(cmap, clim, scale.title, scale.extend or _extend(shown, clim))
+    return _compose(path, image, layout.tile, columns, [x is not None for x in faces], titles, bar)
 
 
 def _pair_name(name: str) -> str:
@@ -349,51 +618,60 @@ def muscle_colours(names) -> list[tuple]:
     return [cmap(bases.index(_pair_name(n)) % size)[:3] for n in names]
 
 
-def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_names, curves=None,
-                   curve_offsets=None, titles=None, view="three_quarter", columns: int | None = None,
-                   tile=(420, 460), skin_opacity: float = 0.22, zoom: float = 1.0, focus=None,
-                   activations=None, frame=None, margin: float = MARGIN) -> Path:
+def render_anatomy(path, skins, triangles, muscles: MuscleDrawing, titles=None, activations=None,
+                   skin_opacity: float = 0.22, layout: Layout = Layout()) -> Path:
     """Muscles inside a translucent skin, one tile per pose.
 
     Framed, titled and laid out as :func:`render_faces` (the cameras frame the skins).
 
     Parameters
     ----------
+    path : str or Path
+        Output PNG.
     skins : list of ndarray (V, 3)
-        Skin positions per tile.
+        Skin positions per tile (cm).
     triangles : ndarray (F, 3)
-    fleshes : list of ndarray (N, 3)
-        Flesh vertex positions per tile (the muscles' tets are drawn from these).
-    tets : ndarray (T, 4)
-    muscle_tets : list of ndarray of int
-        The tets of each muscle.
-    muscle_names : list of str
-        Their names (a left/right pair shares a colour, see :func:`muscle_colours`).
-    curves : list of ndarray (P, 3), optional
-        Muscle centre-line points per tile, split by ``curve_offsets`` (M + 1,).
+    muscles : MuscleDrawing
+        The muscles' tets and names, the flesh of each tile (one per skin) and, optionally,
+        the muscles' centre lines (:meth:`MuscleDrawing.of` takes them from an anatomy).
+    titles : list of str, optional
+        One per tile.
     activations : list of ndarray (M,), optional
         Colour the muscles of each tile by activation (0 white, 1 dark red, with a colour bar)
         instead of by name (then a legend names the muscles by colour).
-    frame : ndarray of int, optional
-        The skin vertices to frame (default all).
+    skin_opacity : float
+        The skin's opacity, in [0, 1] (0: not drawn, 1: opaque).
+    layout : Layout
+        As :func:`render_faces`'; where it leaves them open, the three-quarter view, up to 5
+        tiles a row (the legend one of them), :data:`ANATOMY_TILE` and the whole skin framed.
+
+    Returns
+    -------
+    Path of the PNG.
     """
-    pv = _pyvista()
+    layout = layout.filled("three_quarter", ANATOMY_TILE)
     n = len(skins)
+    if len(muscles.fleshes) != n:
+        raise InputError(f"muscles: {len(muscles.fleshes)} fleshes for {n} skins")
+    if not (_is_number(skin_opacity) and 0 <= skin_opacity <= 1):
+        raise InputError(f"skin_opacity: expected a number in [0, 1], got {skin_opacity!r}")
+    pv = _pyvista()
     legend = activations is None  # then one more tile: which colour is which muscle
-    views = [view] * n if isinstance(view, str) else list(view)
-    cameras = _cameras(skins, views, tile, frame, focus, margin)
-    plotter, columns = _plotter(pv, n + legend, columns or min(n + legend, 5), tile)
+    views = layout.views(n)
+    cameras = _cameras(skins, views, layout.tile, layout.frame, layout.focus, layout.margin)
+    plotter, columns = _plotter(pv, n + legend, layout.columns or min(n + legend, 5), layout.tile)
     tri_cells = _cells(triangles)
     import matplotlib
 
-    colours = muscle_colours(muscle_names)
+    colours = muscle_colours(muscles.names)
     heat = matplotlib.colors.ListedColormap(matplotlib.colormaps["Reds"](np.linspace(0.15, 1.0, 256)))
+    tets, offsets = np.asarray(muscles.tets), muscles.curve_offsets
     for i in range(n):
         plotter.subplot(i // columns, i % columns)
         plotter.set_background("white")
-        for m, mt in enumerate(muscle_tets):
+        for m, mt in enumerate(muscles.muscle_tets):
             kinds = np.full(len(mt), pv.CellType.TETRA, dtype=np.uint8)
-            grid = pv.UnstructuredGrid(_cells(np.asarray(tets)[mt]), kinds, np.asarray(fleshes[i], dtype=float))
+            grid = pv.UnstructuredGrid(_cells(tets[mt]), kinds, np.asarray(muscles.fleshes[i], dtype=float))
             surface = grid.extract_surface(algorithm="dataset_surface").clean().smooth_taubin(n_iter=20)
             if activations is None:
                 plotter.add_mesh(surface, color=colours[m], smooth_shading=True)
@@ -401,19 +679,19 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
                 surface.point_data["muscle activation"] = np.full(surface.n_points, float(activations[i][m]))
                 plotter.add_mesh(surface, scalars="muscle activation", cmap=heat, clim=(0.0, 1.0), smooth_shading=True,
                                  show_scalar_bar=False)
-        if curves is not None:
-            for m in range(len(curve_offsets) - 1):
-                pts = np.asarray(curves[i])[curve_offsets[m]:curve_offsets[m + 1]]
+        if muscles.curves is not None:
+            for m in range(len(offsets) - 1):
+                pts = np.asarray(muscles.curves[i])[offsets[m]:offsets[m + 1]]
                 plotter.add_mesh(pv.lines_from_points(pts), color="black", line_width=3)
         skin = pv.PolyData(np.asarray(skins[i], dtype=float), tri_cells)
         plotter.add_mesh(skin, color=(0.85, 0.7, 0.6), opacity=skin_opacity, smooth_shading=True)
-        _set_camera(plotter, cameras[views[i]], zoom)
+        _set_camera(plotter, cameras[views[i]], layout.zoom)
     titles = list(titles) if titles else [None] * n
     if legend:  # a left/right pair shares a colour: one entry per pair
         plotter.subplot(n // columns, n % columns)
         plotter.set_background("white")
         pairs = {}
-        for k, nm in enumerate(muscle_names):
+        for k, nm in enumerate(muscles.names):
             pairs.setdefault(_pair_name(nm).replace("_", " "), colours[k])
         plotter.add_legend([[nm, c] for nm, c in pairs.items()], bcolor="white", face="rectangle",
                            size=(0.9, min(0.9, 0.05 * len(pairs))), loc="center")
@@ -423,7 +701,7 @@ def render_anatomy(path, skins, triangles, fleshes, tets, muscle_tets, muscle_na
     if activations is not None:
         bar = _Bar(heat, (0.0, 1.0), "muscle activation (0 rest, 1 full)",
                    _extend([np.asarray(a, dtype=float) for a in activations], (0.0, 1.0)))
-    return _compose(path, image, tile, columns, [True] * (n + legend), titles, bar)
+    return _compose(path, image, layout.tile, columns, [True] * (n + legend), titles, bar)
 
 
 def _figure(rows: int, columns: int, figsize, **kw):
@@ -484,38 +762,41 @@ def lip_profiles(path, faces, triangles, model, titles=None, band: float = 0.2, 
     return _save_figure(fig, path)
 
 
-def image_grid(path, images, titles=None, columns: int | None = None, cmap: str = "RdBu_r",
-               symmetric=None, tile_inches: float = 3.2, bar_titles=None, limits=None,
-               sequential: str = "viridis") -> Path:
+def image_grid(path, images, titles=None, columns: int | None = None, scales=None,
+               style: GridStyle | None = None) -> Path:
     """Save images side by side with matplotlib (off-screen), for renders and their derivatives.
 
     Parameters
     ----------
+    path : str or Path
+        Output picture (its format from the suffix).
     images : list of (H, W, 3) colour images in [0, 1] (clipped), (H, W) scalar maps, or None
         (a blank cell, to line up a grid)
     titles : list of str, optional
-    cmap : colormap of the scalar maps centred on 0
-    sequential : colormap of the other scalar maps
-    symmetric : list of bool, optional
-        Per image: scalar maps centred on 0 (default for scalar maps with both signs).
-    bar_titles : list of str or None, optional
-        Per image: the name and unit of a scalar map's colour bar (each scalar map gets one; NaN
-        pixels, such as the background of a depth map, are left white).
-    limits : list of (low, high) or None, optional
-        Per image: a scalar map's colour scale (give two maps one pair to put them on one scale).
-        Default: centred maps to +-the 99.5th percentile of ``|value|`` (a few spikes would wash
-        out the rest), others their range.  A map that passes its scale's end gets a triangle
-        there on its colour bar.
+    columns : int, optional
+        Cells per row, at least 1 (default: all in one row, up to 4).
+    scales : list of MapScale or None, optional
+        Per image: a scalar map's colour scale, whether it is centred on 0 and its colour bar's
+        title (each scalar map gets a bar; NaN pixels, such as the background of a depth map,
+        are left white); None, or a None entry, is ``MapScale()``.  Colour images ignore theirs.
+    style : GridStyle, optional
+        The colour maps and the cells' size (default ``GridStyle()``).
     """
     from matplotlib.ticker import MaxNLocator
 
+    style = GridStyle() if style is None else style
     n = len(images)
+    scales = [MapScale() if s is None else s for s in ([None] * n if scales is None else scales)]
+    if len(scales) != n or not all(isinstance(s, MapScale) for s in scales):
+        raise InputError(f"scales: expected one MapScale (or None) per image, {n}, got {len(scales)}")
+    if columns is not None and not (_is_whole(columns) and columns >= 1):
+        raise InputError(f"columns: expected a whole number >= 1, got {columns!r}")
     columns = columns or min(n, 4)
     rows = -(-n // columns)
     first = np.asarray(next(im for im in images if im is not None))
     aspect = first.shape[0] / first.shape[1]
-    fig, axes = _figure(rows, columns, figsize=(tile_inches * columns, tile_inches * aspect * rows + 1.0 * rows),
-                        squeeze=False)
+    inches = style.tile_inches
+    fig, axes = _figure(rows, columns, figsize=(inches * columns, inches * aspect * rows + 1.0 * rows), squeeze=False)
     for k, ax in enumerate(axes.ravel()):
         ax.axis("off")
         if k >= n or images[k] is None:
@@ -524,22 +805,24 @@ def image_grid(path, images, titles=None, columns: int | None = None, cmap: str 
         if img.ndim == 3:
             ax.imshow(np.clip(img, 0, 1), interpolation="nearest")
         else:
-            centred = symmetric[k] if symmetric is not None else (np.nanmin(img) < 0 < np.nanmax(img))
-            if limits is not None and limits[k] is not None:
-                lo, hi = (float(v) for v in limits[k])
+            scale = scales[k]
+            centred = scale.symmetric if scale.symmetric is not None else (np.nanmin(img) < 0 < np.nanmax(img))
+            if scale.limits is not None:
+                lo, hi = scale.limits
             elif centred:
                 hi = float(np.nanpercentile(np.abs(img), 99.5)) or 1.0
                 lo = -hi
             else:
                 lo, hi = float(np.nanmin(img)), float(np.nanmax(img))
-            shown = ax.imshow(img, cmap=cmap if centred else sequential, interpolation="nearest", vmin=lo, vmax=hi)
+            shown = ax.imshow(img, cmap=style.diverging if centred else style.sequential, interpolation="nearest",
+                              vmin=lo, vmax=hi)
             bar = fig.colorbar(shown, ax=ax, orientation="horizontal", fraction=0.05, pad=0.03,
                                extend=_extend([img[np.isfinite(img)]], (lo, hi)))
             bar.ax.tick_params(labelsize=7)
             bar.locator = MaxNLocator(4)
             bar.update_ticks()
-            if bar_titles is not None and bar_titles[k]:
-                bar.set_label(bar_titles[k], fontsize=8)
+            if scale.title:
+                bar.set_label(scale.title, fontsize=8)
         if titles and titles[k]:
             ax.set_title(titles[k], fontsize=9)
     return _save_figure(fig, path)

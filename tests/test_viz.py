@@ -14,7 +14,8 @@ def _pixels(path):
 
 def test_a_scalar_map_gets_a_colour_bar_a_colour_image_does_not(tmp_path):
     img = np.linspace(0, 1, 40 * 30).reshape(30, 40)
-    scalar = _pixels(viz.image_grid(tmp_path / "a.png", [img], ["depth"], bar_titles=["camera depth Z (cm)"]))
+    scalar = _pixels(viz.image_grid(tmp_path / "a.png", [img], ["depth"],
+                                    scales=[viz.MapScale(title="camera depth Z (cm)")]))
     colour = _pixels(viz.image_grid(tmp_path / "b.png", [np.stack([img] * 3, axis=2)], ["depth"]))
     inked = lambda rgb: int(np.sum((np.abs(rgb - 255).sum(axis=2) > 30).any(axis=1)))  # noqa: E731
     assert scalar.shape == colour.shape
@@ -24,8 +25,8 @@ def test_a_scalar_map_gets_a_colour_bar_a_colour_image_does_not(tmp_path):
 def test_scalar_tiles_share_one_scale(tmp_path, tiny):
     n = tiny.neutral
     a, b = np.zeros(len(n)), np.full(len(n), 2.0)
-    path = viz.render_faces(tmp_path / "f.png", [n, n], tiny.triangles, scalars=[a, b], cmap="magma",
-                            scalar_title="displacement (cm)")
+    path = viz.render_faces(tmp_path / "f.png", [n, n], tiny.triangles, scalars=[a, b],
+                            scale=viz.ScalarScale(cmap="magma", title="displacement (cm)"))
     rgb = _pixels(path)[:420]  # the tiles (the colour bar is in a strip below them)
     left, right = rgb[:, : rgb.shape[1] // 2], rgb[:, rgb.shape[1] // 2:]
     # one scale: the tile of zeros is drawn dark (magma's low end), the tile of twos bright
@@ -59,9 +60,9 @@ def _bar_rows(rgb, cmap):
 def test_the_colour_bar_and_the_titles_sit_outside_the_face(tmp_path, tiny):
     n = 3.0 * tiny.neutral  # a face that fills its tile, as a whole head does
     d = np.linalg.norm(n - n.mean(axis=0), axis=1)
-    rgb = _pixels(viz.render_faces(tmp_path / "f.png", [n], tiny.triangles, scalars=[d], cmap="viridis",
+    rgb = _pixels(viz.render_faces(tmp_path / "f.png", [n], tiny.triangles, scalars=[d],
                                    titles=["distance to the target\nRMS 0.42 mm, 3/17 activations"],
-                                   scalar_title="distance (cm)"))
+                                   scale=viz.ScalarScale(cmap="viridis", title="distance (cm)")))
     top, bottom = _face_band(rgb)
     bar = _bar_rows(rgb, "viridis")
     assert len(bar) >= 6  # the bar is there, a strip of the colour map's own colours
@@ -75,7 +76,8 @@ def test_no_head_is_clipped_whatever_its_size_or_place(tmp_path, tiny):
     views = ["front", "three_quarter", "side"]
     tile = (300, 340)
     for x in (tiny.neutral, big):
-        rgb = _pixels(viz.render_faces(tmp_path / "v.png", [x] * 3, tiny.triangles, view=views, tile=tile))
+        rgb = _pixels(viz.render_faces(tmp_path / "v.png", [x] * 3, tiny.triangles,
+                                       layout=viz.Layout(view=views, tile=tile)))
         assert rgb.shape[:2] == (tile[1], 3 * tile[0])
         for k in range(3):
             face = np.abs(rgb[:, k * tile[0]:(k + 1) * tile[0]] - 255).sum(axis=2) > 30
@@ -85,9 +87,106 @@ def test_no_head_is_clipped_whatever_its_size_or_place(tmp_path, tiny):
 
 
 def test_an_unknown_view_is_refused_by_name(tmp_path, tiny):
-    with pytest.raises(InputError, match="view 'top': expected one of front, three_quarter"):
-        viz.render_faces(tmp_path / "t.png", [tiny.neutral], tiny.triangles, view="top")
+    with pytest.raises(InputError, match="Layout.view 'top': expected one of front, three_quarter"):
+        viz.render_faces(tmp_path / "t.png", [tiny.neutral], tiny.triangles, layout=viz.Layout(view="top"))
     assert not (tmp_path / "t.png").exists()
+    with pytest.raises(InputError, match="Layout.view: 2 views for 1 tiles"):
+        viz.render_faces(tmp_path / "t.png", [tiny.neutral], tiny.triangles, layout=viz.Layout(view=["front"] * 2))
+    assert not (tmp_path / "t.png").exists()
+
+
+@pytest.mark.parametrize("record, fields, message", [
+    (viz.Layout, {"view": "top"}, "Layout.view 'top': expected one of front"),
+    (viz.Layout, {"view": ["front", "bottom"]}, "Layout.view 'bottom'"),
+    (viz.Layout, {"view": []}, "Layout.view: expected a view"),
+    (viz.Layout, {"columns": 0}, "Layout.columns: expected a whole number >= 1, got 0"),
+    (viz.Layout, {"columns": 2.5}, "Layout.columns"),
+    (viz.Layout, {"tile": (0, 420)}, "Layout.tile: expected \\(width, height\\)"),
+    (viz.Layout, {"tile": (360,)}, "Layout.tile"),
+    (viz.Layout, {"tile": (360.5, 420)}, "Layout.tile"),
+    (viz.Layout, {"zoom": 0.0}, "Layout.zoom: expected a finite number > 0, got 0.0"),
+    (viz.Layout, {"zoom": -1}, "Layout.zoom"),
+    (viz.Layout, {"zoom": float("nan")}, "Layout.zoom"),
+    (viz.Layout, {"margin": -0.1}, "Layout.margin"),
+    (viz.Layout, {"focus": (0.0, 1.0)}, "Layout.focus"),
+    (viz.Layout, {"frame": [[1, 2]]}, "Layout.frame"),
+    (viz.Layout, {"frame": [0.5, 1.5]}, "Layout.frame"),
+    (viz.ScalarScale, {"extend": "top"}, "ScalarScale.extend 'top': expected one of neither, min, max, both"),
+    (viz.ScalarScale, {"cmap": "no_such_map"}, "ScalarScale.cmap"),
+    (viz.ScalarScale, {"clim": (1.0, 0.0)}, "ScalarScale.clim: expected \\(low, high\\)"),
+    (viz.ScalarScale, {"clim": (0.0, float("inf"))}, "ScalarScale.clim"),
+    (viz.ScalarScale, {"clim": 1.0}, "ScalarScale.clim"),
+    (viz.ScalarScale, {"title": None}, "ScalarScale.title"),
+    (viz.MapScale, {"limits": (2, 1)}, "MapScale.limits"),
+    (viz.MapScale, {"symmetric": "yes"}, "MapScale.symmetric"),
+    (viz.MapScale, {"title": 3}, "MapScale.title"),
+    (viz.GridStyle, {"tile_inches": 0}, "GridStyle.tile_inches: expected a finite number > 0"),
+    (viz.GridStyle, {"diverging": "no_such_map"}, "GridStyle.diverging"),
+    (viz.GridStyle, {"sequential": 7}, "GridStyle.sequential"),
+])
+def test_the_options_records_refuse_a_bad_field_by_name(record, fields, message):
+    with pytest.raises(InputError, match=message):
+        record(**fields)
+
+
+def test_the_options_records_keep_good_fields_and_their_defaults():
+    assert viz.Layout(view=["front", "side"]).view == ("front", "side")  # a list kept as a tuple
+    assert viz.Layout(tile=[300, 340]).tile == (300, 340)
+    assert viz.Layout().filled("front", viz.FACE_TILE).tile == viz.FACE_TILE
+    assert viz.Layout(view="side").filled("three_quarter", viz.ANATOMY_TILE).view == "side"
+    assert viz.Layout(view="side").filled("front", viz.FACE_TILE).views(2) == ["side", "side"]
+    assert viz.ScalarScale(clim=(0, 1)).clim == (0.0, 1.0)
+    assert viz.ScalarScale(extend="max") == viz.ScalarScale(extend="max")
+    assert viz.MapScale(limits=np.array([0, 2])).limits == (0.0, 2.0)
+    with pytest.raises(AttributeError):  # frozen: a record is changed with dataclasses.replace
+        viz.Layout().zoom = 2.0
+
+
+def test_a_muscle_drawing_refuses_mismatched_arrays(tiny):
+    from reference import anatomy
+
+    anat = anatomy.Anatomy.from_model(tiny)
+    drawing = viz.MuscleDrawing.of(anat, [anat.X] * 2)
+    assert drawing.names == tuple(anat.muscle_names) and len(drawing.fleshes) == 2
+    with pytest.raises(InputError, match="MuscleDrawing.muscle_tets: 1 muscles for"):
+        viz.MuscleDrawing(fleshes=[anat.X], tets=anat.tets, muscle_tets=anat.muscle_tet_lists()[:1],
+                          names=anat.muscle_names)
+    with pytest.raises(InputError, match="MuscleDrawing.tets"):
+        viz.MuscleDrawing(fleshes=[anat.X], tets=anat.tets[:, :3], muscle_tets=[], names=[])
+    with pytest.raises(InputError, match="MuscleDrawing.curve_offsets: curves and curve_offsets go together"):
+        viz.MuscleDrawing.of(anat, [anat.X], curves=[anat.X[:3]])
+    with pytest.raises(InputError, match="MuscleDrawing.curves: 2 for 1 fleshes"):
+        viz.MuscleDrawing.of(anat, [anat.X], curves=[anat.X[:3]] * 2, curve_offsets=[0, 3])
+    with pytest.raises(InputError, match="muscles: 2 fleshes for 1 skins"):
+        viz.render_anatomy("never.png", [anat.X[:anat.n_skin]], tiny.triangles, drawing)
+    with pytest.raises(InputError, match="skin_opacity"):
+        viz.render_anatomy("never.png", [anat.X[:anat.n_skin]] * 2, tiny.triangles, drawing, skin_opacity=1.5)
+
+
+def test_no_drawing_takes_more_than_eight_plain_parameters():
+    """The project's rule: past about eight parameters, the options go in a record."""
+    import inspect
+
+    records = ("Layout", "ScalarScale", "MuscleDrawing", "MapScale", "GridStyle")
+
+    def plain(f) -> int:
+        return sum(not any(r in str(p.annotation) for r in records) for p in inspect.signature(f).parameters.values())
+
+    wide = {name: plain(getattr(viz, name)) for name in viz.__all__
+            if inspect.isfunction(getattr(viz, name)) and plain(getattr(viz, name)) > 8}
+    assert wide == {}
+    assert plain(lambda a, b, c, d, e, f, g, h, i: None) == 9  # the count can fail
+
+
+def test_an_image_grid_refuses_bad_scales_and_columns(tmp_path):
+    img = np.zeros((4, 5))
+    with pytest.raises(InputError, match="scales: expected one MapScale \\(or None\\) per image, 2, got 1"):
+        viz.image_grid(tmp_path / "g.png", [img, img], scales=[None])
+    with pytest.raises(InputError, match="scales"):
+        viz.image_grid(tmp_path / "g.png", [img], scales=["depth (cm)"])
+    with pytest.raises(InputError, match="columns: expected a whole number >= 1, got 0"):
+        viz.image_grid(tmp_path / "g.png", [img], columns=0)
+    assert not (tmp_path / "g.png").exists()
 
 
 def test_a_field_past_its_scale_gets_an_extend_mark(tmp_path, tiny):
@@ -99,8 +198,8 @@ def test_a_field_past_its_scale_gets_an_extend_mark(tmp_path, tiny):
     assert viz._extend([np.array([-0.5, 1.0])], (0.0, 1.0)) == "min"
 
     def top_colour(clim):  # pixels of viridis's top colour in the strip below the face
-        rgb = _pixels(viz.render_faces(tmp_path / "e.png", [n], tiny.triangles, scalars=[d], cmap="viridis",
-                                       clim=clim, scalar_title="distance (cm)"))
+        rgb = _pixels(viz.render_faces(tmp_path / "e.png", [n], tiny.triangles, scalars=[d],
+                                       scale=viz.ScalarScale(cmap="viridis", clim=clim, title="distance (cm)")))
         strip = rgb[_face_band(rgb)[1] + 1:]
         return int(np.sum(np.abs(strip - [253, 231, 37]).sum(axis=-1) < 12))
     assert top_colour((0.0, 0.8 * d.max())) > top_colour((0.0, d.max())) + 30  # the triangle past the bar's end
@@ -110,8 +209,9 @@ def test_a_blank_cell_and_a_plain_tile_beside_a_coloured_one(tmp_path, tiny):
     n = tiny.neutral
     d = np.linalg.norm(n - n.mean(axis=0), axis=1)
     rgb = _pixels(viz.render_faces(tmp_path / "m.png", [n, None, n], tiny.triangles, tiny.albedo,
-                                   scalars=[None, None, d], cmap="viridis", scalar_title="distance (cm)",
-                                   columns=3, tile=(200, 240)))
+                                   scalars=[None, None, d],
+                                   scale=viz.ScalarScale(cmap="viridis", title="distance (cm)"),
+                                   layout=viz.Layout(columns=3, tile=(200, 240))))
     tiles = [rgb[:240, k * 200:(k + 1) * 200] for k in range(3)]
     ink = [np.abs(t - 255).sum(axis=2) > 30 for t in tiles]
     assert ink[0].mean() > 0.15 and ink[1].sum() == 0 and ink[2].mean() > 0.15
@@ -191,8 +291,9 @@ def test_an_open_mouth_shows_a_mouth_interior_not_the_background(tmp_path, tiny)
     x = r.evaluate(r.weights(), np.array([0.3, 0, 0, 0, 0, 0]))  # the jaw open
     loop = viz.mouth_loop(tiny)
     assert loop[0] == tiny.curves["lip_upper_inner"][0] and len(np.unique(loop)) == len(loop)
-    plain = _pixels(viz.render_faces(tmp_path / "a.png", [x], tiny.triangles, zoom=1.5))
-    inside = _pixels(viz.render_faces(tmp_path / "b.png", [x], tiny.triangles, zoom=1.5, mouth=loop))
+    plain = _pixels(viz.render_faces(tmp_path / "a.png", [x], tiny.triangles, layout=viz.Layout(zoom=1.5)))
+    inside = _pixels(viz.render_faces(tmp_path / "b.png", [x], tiny.triangles, mouth=loop,
+                                      layout=viz.Layout(zoom=1.5)))
     white = lambda rgb: int(np.sum(rgb.min(axis=2) > 250))  # noqa: E731
     dark_red = lambda rgb: int(np.sum((rgb[..., 0] < 90) & (rgb[..., 0] > rgb[..., 2] + 5)))  # noqa: E731
     assert white(plain) - white(inside) > 200  # the hole in the face is filled

@@ -135,8 +135,9 @@ assert abs(taylor.order - 2) < 0.1 and wrong.order < 1.6
 # %%
 smile = "\n".join(viz.control_labels(["AU12_L", "AU12_R"], model))  # the FACS codes with their names
 path = viz.render_faces(OUT / "01_blendshape_rig.png", [n, y, x], model.triangles, model.albedo,
-                        titles=["neutral", smile, f"{smile}\n+ jaw 0.3 rad"], view="three_quarter",
-                        mouth=viz.mouth_loop(model))  # a dark mouth interior behind the inner lip contour
+                        titles=["neutral", smile, f"{smile}\n+ jaw 0.3 rad"],
+                        mouth=viz.mouth_loop(model),  # a dark mouth interior behind the inner lip contour
+                        layout=viz.Layout(view="three_quarter"))
 print("wrote", path)
 viz.show(path)  # inline when this runs as a notebook
 

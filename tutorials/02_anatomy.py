@@ -96,9 +96,9 @@ assert error < 1e-10
 # front and three-quarter views.
 
 # %%
-path = viz.render_anatomy(OUT / "02_anatomy.png", [anat.X[:V]] * 2, model.triangles, [anat.X] * 2, anat.tets,
-                          anat.muscle_tet_lists(), anat.muscle_names, titles=["front", "three-quarter"],
-                          view=["front", "three_quarter"])
+path = viz.render_anatomy(OUT / "02_anatomy.png", [anat.X[:V]] * 2, model.triangles,
+                          viz.MuscleDrawing.of(anat, [anat.X] * 2), titles=["front", "three-quarter"],
+                          layout=viz.Layout(view=["front", "three_quarter"]))
 print("wrote", path)
 viz.show(path)  # inline when this runs as a notebook
 

@@ -97,13 +97,13 @@ muscle_tets = anat.muscle_tet_lists()
 poses = {"neutral": (rig.weights(), zero_j), "jaw open": (rig.weights(AU26=1.0), j_open),
          "smile": (rig.weights(AU12_L=1.0, AU12_R=1.0), zero_j), "pucker": (rig.weights(AU18=1.0), zero_j)}
 X = [flesh.evaluate(*p) for p in poses.values()]
-path = viz.render_anatomy(OUT / "03_muscle_blendshapes.png", [x[:V] for x in X], model.triangles, X, anat.tets,
-                          muscle_tets, anat.muscle_names, curves=[muscles.curves(*p) for p in poses.values()],
-                          curve_offsets=muscles.curve_offsets,
+drawing = viz.MuscleDrawing(fleshes=X, tets=anat.tets, muscle_tets=muscle_tets, names=anat.muscle_names,
+                            curves=[muscles.curves(*p) for p in poses.values()], curve_offsets=muscles.curve_offsets)
+path = viz.render_anatomy(OUT / "03_muscle_blendshapes.png", [x[:V] for x in X], model.triangles, drawing,
                           titles=["neutral", "jaw open 0.3 rad\n+ " + viz.control_labels(["AU26"], model)[0],
                                   "smile\n" + "\n".join(viz.control_labels(["AU12_L", "AU12_R"], model)),
                                   "pucker\n" + viz.control_labels(["AU18"], model)[0]],
-                          view=["front", "three_quarter", "front", "front"])
+                          layout=viz.Layout(view=["front", "three_quarter", "front", "front"]))
 print("wrote", path)
 viz.show(path)  # inline when this runs as a notebook
 

@@ -196,8 +196,9 @@ path3 = viz.render_faces(OUT / "05_lip_contact.png", [rig_X[:anat.n_skin], press
                          lower, titles=[f"the rig's own pressed lips\n{crossed['the rig']} crossing triangle pairs",
                                         f"simulated (barrier)\n{crossed['simulated']} crossing triangle pairs"],
                          scalars=[lip_distance_map(rig_X), lip_distance_map(pressed.X)],
-                         cmap="magma", clim=(0.0, 1.0), extend="max",  # capped at 1 mm: the triangle, 1 mm or more
-                         scalar_title="distance to the upper lip (mm)", view="above", tile=(480, 320))
+                         scale=viz.ScalarScale(cmap="magma", clim=(0.0, 1.0), title="distance to the upper lip (mm)",
+                                               extend="max"),  # capped at 1 mm: the triangle, 1 mm or more
+                         layout=viz.Layout(view="above", tile=(480, 320)))
 print("wrote", path3)
 viz.show(path3)  # inline when this runs as a notebook
 
@@ -213,13 +214,15 @@ skins = [results[n].X[:anat.n_skin] for n in poses]
 apart = [10 * np.linalg.norm(sk - rig.evaluate(*poses[n]), axis=1) for sk, n in zip(skins, poses)]  # mm
 top = max(float(d.max()) for d in apart)
 path = viz.render_faces(OUT / "05_simulated.png", skins, model.triangles, model.albedo,
-                        scalars=apart, clim=(0, top), cmap="magma", scalar_title="distance to the rig (mm)",
+                        scalars=apart,
+                        scale=viz.ScalarScale(cmap="magma", clim=(0, top), title="distance to the rig (mm)"),
                         titles=[f"{n}: {results[n].iterations} Newton steps\nRMS {np.sqrt(np.mean(d ** 2)):.2f} mm "
                                 f"from the rig, max {d.max():.2f}" for n, d in zip(poses, apart)],
                         mouth=viz.mouth_loop(model))
-path2 = viz.render_anatomy(OUT / "05_activations.png", skins, model.triangles, [results[n].X for n in poses],
-                           anat.tets, anat.muscle_tet_lists(), anat.muscle_names, titles=list(poses), view="front",
-                           activations=[sim.muscles.activations(*p) for p in poses.values()])
+path2 = viz.render_anatomy(OUT / "05_activations.png", skins, model.triangles,
+                           viz.MuscleDrawing.of(anat, [results[n].X for n in poses]), titles=list(poses),
+                           activations=[sim.muscles.activations(*p) for p in poses.values()],
+                           layout=viz.Layout(view="front"))
 print("wrote", path, path2)
 viz.show(path, path2)
 

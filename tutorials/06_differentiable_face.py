@@ -124,10 +124,12 @@ print(f"the simulated skin differs from the rig's by up to {np.abs(mf.evaluate(w
 V = anat.n_skin
 move = np.linalg.norm(D[: 3 * V, rig.names.index("AU12_L")].reshape(V, 3), axis=1)
 path = viz.render_faces(OUT / "06_sensitivity.png", [mf.evaluate(w)], model.triangles,
-                        scalars=[move], cmap="magma", clim=(0, move.max()),
+                        scalars=[move],
+                        scale=viz.ScalarScale(cmap="magma", clim=(0, move.max()),
+                                              title="length of dx/db (cm per unit weight)"),
                         titles=[f"sensitivity to {viz.control_labels(['AU12_L'], model)[0]}\n"
                                 f"up to {move.max():.2f} cm"],
-                        scalar_title="length of dx/db (cm per unit weight)", mouth=viz.mouth_loop(model))
+                        mouth=viz.mouth_loop(model))
 print("wrote", path)
 viz.show(path)  # inline when this runs as a notebook
 

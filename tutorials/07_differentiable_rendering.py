@@ -149,7 +149,8 @@ path = viz.image_grid(OUT / "07_rendering.png",
                       [shot.image, depth, column.reshape(H, W, 3).sum(2), levels[2]],
                       ["render (SH light, albedo)", "depth", "dI/dw for AU12_L (sum of RGB)",
                        "pyramid level 2"], columns=4,
-                      bar_titles=[None, "camera depth Z (cm)", "change of intensity per unit weight", None])
+                      scales=[None, viz.MapScale(title="camera depth Z (cm)"),
+                              viz.MapScale(title="change of intensity per unit weight"), None])
 print("wrote", path)
 viz.show(path)  # inline when this runs as a notebook
 

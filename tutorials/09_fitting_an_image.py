@@ -68,8 +68,10 @@ path = viz.image_grid(OUT / "09_image_fits.png",
                        differences["blendshape"], differences["muscle"]],
                       ["target", named["blendshape", "shading"], named["muscle", "shading"], None,
                        "blendshape: image difference", "muscle: image difference"],
-                      columns=3, limits=[None, None, None, None, scale, scale], sequential="magma",
-                      bar_titles=[None] * 4 + ["|fit - target|, mean over RGB (0..1)"] * 2)
+                      columns=3,
+                      scales=[None] * 4
+                      + [viz.MapScale(limits=scale, title="|fit - target|, mean over RGB (0..1)")] * 2,
+                      style=viz.GridStyle(sequential="magma"))
 print("wrote", path)
 viz.show(path)  # inline when this runs as a notebook
 truth = image.target.X[:setup.anatomy.n_skin]
@@ -80,11 +82,13 @@ for k, e in errors.items():
     print(f"{k:10s} from the image: 3D error RMS {np.sqrt(np.mean(e ** 2)):.2f} mm")
     checks[f"{k}: 3D error RMS (mm)"] = float(np.sqrt(np.mean(e ** 2)))
 path = viz.render_faces(OUT / "09_image_fit_errors.png", list(shapes.values()), tiny.triangles,
-                        scalars=list(errors.values()), cmap="magma",
-                        clim=(0, max(float(np.percentile(e, 99.5)) for e in errors.values())),
+                        scalars=list(errors.values()),
+                        scale=viz.ScalarScale(cmap="magma",
+                                              clim=(0, max(float(np.percentile(e, 99.5)) for e in errors.values())),
+                                              title="fit from one image: distance to the truth (mm)"),
                         titles=[f"{k} fit: distance to the truth\nRMS {np.sqrt(np.mean(e ** 2)):.2f} mm, "
                                 f"max {e.max():.2f} mm" for k, e in errors.items()],
-                        scalar_title="fit from one image: distance to the truth (mm)", mouth=viz.mouth_loop(tiny))
+                        mouth=viz.mouth_loop(tiny))
 print("wrote", path)
 viz.show(path)
 

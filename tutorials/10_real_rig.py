@@ -192,14 +192,17 @@ colours = np.tile([0.85, 0.8, 0.75], (len(model.neutral), 1))
 colours[up], colours[lo] = [0.85, 0.2, 0.2], [0.2, 0.3, 0.85]
 pictures = [
     viz.render_faces(OUT / "10_ict_lips.png", [model.neutral], model.triangles, colors=colours,
-                     titles=[f"lips: upper red ({len(up)} vertices), lower blue ({len(lo)})"], tile=(520, 440),
-                     frame=np.concatenate([up, lo]), margin=1.0),  # a close-up: the lips, as wide again around
+                     titles=[f"lips: upper red ({len(up)} vertices), lower blue ({len(lo)})"],
+                     layout=viz.Layout(tile=(520, 440), frame=np.concatenate([up, lo]),
+                                       margin=1.0)),  # a close-up: the lips, as wide again around
     viz.render_faces(OUT / "10_ict_jaw_weights.png", [model.neutral, model.neutral], model.triangles,
-                     scalars=[model.jaw_weights, model.jaw_weights], clim=(0, 1), view=["front", "side"],
-                     titles=["jaw weights", "jaw weights, side"], scalar_title="jaw weight (0 cranium, 1 jaw)"),
-    viz.render_anatomy(OUT / "10_ict_anatomy.png", [model.neutral] * 2, model.triangles, [anat.X] * 2, anat.tets,
-                       anat.muscle_tet_lists(), anat.muscle_names,
-                       titles=[f"{len(anat.muscle_names)} muscles in the flesh", "side"], view=["front", "side"])]
+                     scalars=[model.jaw_weights, model.jaw_weights],
+                     scale=viz.ScalarScale(clim=(0, 1), title="jaw weight (0 cranium, 1 jaw)"),
+                     titles=["jaw weights", "jaw weights, side"], layout=viz.Layout(view=["front", "side"])),
+    viz.render_anatomy(OUT / "10_ict_anatomy.png", [model.neutral] * 2, model.triangles,
+                       viz.MuscleDrawing.of(anat, [anat.X] * 2),
+                       titles=[f"{len(anat.muscle_names)} muscles in the flesh", "side"],
+                       layout=viz.Layout(view=["front", "side"]))]
 print("wrote", *pictures)
 viz.show(*pictures)  # inline when this runs as a notebook
 

@@ -108,14 +108,17 @@ print(f"the simulated skin is up to {gap.max():.1f} mm from the rig's (mean {gap
 checks["simulated vs rig, largest (mm)"] = gap.max()
 assert SMOKE or gap.max() > 0.5  # the simulation is not the rig
 path = viz.render_faces(OUT / "11_ict_rig_vs_simulated.png", [skin_rig, skin_sim], model.triangles,
-                        scalars=[None, gap], clim=(0, max(gap.max(), 1e-3)), cmap="YlOrRd",
+                        scalars=[None, gap],
+                        scale=viz.ScalarScale(cmap="YlOrRd", clim=(0, max(gap.max(), 1e-3)),
+                                              title="distance, simulated to rig (mm)"),
                         titles=[f"the rig, x(b, j)\n{label}",
                                 f"simulated (Eq. 6): distance to the rig\nRMS {np.sqrt(np.mean(gap ** 2)):.2f} mm, "
                                 f"max {gap.max():.2f} mm"],
-                        mouth=viz.mouth_loop(model), scalar_title="distance, simulated to rig (mm)")
-path2 = viz.render_anatomy(OUT / "11_ict_simulated.png", [skin_sim], model.triangles, [res.X], anat.tets,
-                           anat.muscle_tet_lists(), anat.muscle_names, view="front", activations=[acts],
-                           titles=[f"{label}\nmost active: {anat.muscle_names[int(np.argmax(acts))]} {acts.max():.2f}"])
+                        mouth=viz.mouth_loop(model))
+path2 = viz.render_anatomy(OUT / "11_ict_simulated.png", [skin_sim], model.triangles,
+                           viz.MuscleDrawing.of(anat, [res.X]), activations=[acts],
+                           titles=[f"{label}\nmost active: {anat.muscle_names[int(np.argmax(acts))]} {acts.max():.2f}"],
+                           layout=viz.Layout(view="front"))
 print(f"wrote {path}, {path2}")
 viz.show(path, path2)  # inline when this runs as a notebook
 
@@ -181,11 +184,12 @@ checks["crease with the skin plate (mm)"] = 10 * crease_p
 assert res_p.converged and (SMOKE or crease_p < crease)  # the plate smooths the simulated skin
 skins = [skin_sim, res_l.X[:anat.n_skin], res_p.X[:anat.n_skin]]
 path3 = viz.render_faces(OUT / "11_ict_skin_layer.png", skins, model.triangles, scalars=[gap, gap_l, gap_p],
-                         clim=(0, max(gap.max(), gap_l.max(), gap_p.max(), 1e-3)), cmap="YlOrRd",
+                         scale=viz.ScalarScale(cmap="YlOrRd", clim=(0, max(gap.max(), gap_l.max(), gap_p.max(), 1e-3)),
+                                               title="distance, simulated to rig (mm)"),
                          titles=[f"{name}\ncrease {10 * c:.3f} mm, max {g.max():.2f} mm" for name, c, g in
                                  (("one flesh", crease, gap), ("a skin layer 30x stiffer", crease_l, gap_l),
                                   ("the skin as a plate", crease_p, gap_p))],
-                         mouth=viz.mouth_loop(model), scalar_title="distance, simulated to rig (mm)")
+                         mouth=viz.mouth_loop(model))
 print(f"wrote {path3}")
 viz.show(path3)
 
@@ -225,11 +229,12 @@ checks["dX/da vs a solve"] = err
 checks["one muscle's reach at the mouth: largest (mm per unit)"] = motion[mouth, m].max()
 assert moved.converged and err < 1e-3
 path4 = viz.render_faces(OUT / "11_ict_one_muscle.png", [res_p.X[:anat.n_skin]] * 2, model.triangles,
-                         scalars=[motion[:, m], motion.max(axis=1)], clim=(0, max(motion.max(), 1e-6)),
-                         cmap="viridis",
+                         scalars=[motion[:, m], motion.max(axis=1)],
+                         scale=viz.ScalarScale(cmap="viridis", clim=(0, max(motion.max(), 1e-6)),
+                                               title="skin motion per unit activation (mm)"),
                          titles=[f"{anat.muscle_names[m]} alone\nup to {motion[:, m].max():.2f} mm",
                                  f"largest of the {len(anat.muscle_names)}\nup to {motion.max():.2f} mm"],
-                         mouth=viz.mouth_loop(model), scalar_title="skin motion per unit activation (mm)")
+                         mouth=viz.mouth_loop(model))
 print(f"wrote {path4}")
 viz.show(path4)
 
@@ -287,9 +292,11 @@ path5 = viz.render_faces(OUT / "11_ict_lip_contact.png", [X[:anat.n_skin] for X 
                          titles=[f"the rig's own pressed lips\n{crossed['the rig']} crossing triangle pairs",
                                  f"simulated\n{crossed['simulated']} crossing triangle pairs, "
                                  f"{pressed.iterations} Newton steps"],
-                         scalars=[lip_distance_map(X) for X in states.values()], cmap="magma", clim=(0.0, 1.0),
-                         extend="max",  # capped at 1 mm: the triangle stands for 1 mm or more
-                         scalar_title="distance to the upper lip or the teeth (mm)", view="above", tile=(480, 320))
+                         scalars=[lip_distance_map(X) for X in states.values()],
+                         scale=viz.ScalarScale(cmap="magma", clim=(0.0, 1.0),
+                                               title="distance to the upper lip or the teeth (mm)",
+                                               extend="max"),  # capped at 1 mm: the triangle stands for 1 mm or more
+                         layout=viz.Layout(view="above", tile=(480, 320)))
 print(f"wrote {path5}")
 viz.show(path5)
 

@@ -184,12 +184,13 @@ named = {k: viz.fit_title(f"{k} fit", 10 * f.report["rms_error"], *used[k]) for 
 pictures = [
     viz.render_faces(OUT / "13_your_rig_fits.png", [target] + [f.x for f in fits.values()], model.triangles,
                      titles=[f"target: {HELD_OUT}\n(not in the rig)"] + list(named.values()),
-                     frame=mouth, mouth=viz.mouth_loop(model)),  # a close-up of the mouth, where they differ
+                     mouth=viz.mouth_loop(model),
+                     layout=viz.Layout(frame=mouth)),  # a close-up of the mouth, where they differ
     viz.render_faces(OUT / "13_your_rig_errors.png", [f.x for f in fits.values()], model.triangles, scalars=errors,
-                     cmap="magma", clim=(0, top),
+                     scale=viz.ScalarScale(cmap="magma", clim=(0, top), title="distance to the target (mm)"),
                      titles=[f"{k}: distance to the target\nRMS {np.sqrt(np.mean(e ** 2)):.2f} mm, max {e.max():.2f} mm"
                              for k, e in zip(fits, errors)],
-                     scalar_title="distance to the target (mm)", mouth=viz.mouth_loop(model))]
+                     mouth=viz.mouth_loop(model))]
 print("wrote", *pictures)
 viz.show(*pictures)  # inline when this runs as a notebook
 
