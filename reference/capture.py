@@ -11,7 +11,10 @@ The paper's order, for a sequence folder of :mod:`reference.performance`:
    jaw in the rig's range (``bounded``: what an animator accepts, and the comparison the issue asks
    for), warm-started from the previous frame's answer: its pose, and for the simulated face its
    flesh state (the simulation's last converged state is carried to the next solve when one face
-   fits the frames in order, :class:`reference.face.MuscleFace`);
+   fits the frames in order, :class:`reference.face.MuscleFace`).  The simulated face's frame
+   starts, by default, from that frame's fit of the rig it is built on (``muscle_start="rig"``:
+   the rig's Eq. 15 and 16 from the frame before, then the simulated face's Eq. 16 alone), as the
+   held-out fits of :mod:`reference.heldout` start from the rig's;
 3. optionally a **temporal term** ``lambda_t |w_t - w_(t-1)|^2`` in both fits (``temporal``, off
    by default; its value is in each frame's record when on).
 
@@ -162,8 +165,8 @@ def _cold(face) -> None:
     derivatives), so that a chunk's first frame starts cold wherever it runs."""
     sim = getattr(face, "sim", None)
     if sim is not None:
+        face.release()  # its last result's factorisation freed, its derivatives dropped
         sim.last = None
-        face._w = face._result = face._sens = None
 
 
 def _box(model, n_w: int) -> tuple[np.ndarray, np.ndarray]:

@@ -81,3 +81,44 @@ def test_every_library_function_reads_in_about_one_screen():
     long = {p.stem: too_long(p.read_text()) for p in PACKAGE.glob("*.py")}
     assert {k: v for k, v in long.items() if v} == {}
     assert too_long("def f():\n    '''doc'''\n" + "    x = 1\n" * 70) == ["f: 70 lines"]
+
+
+def _long_signatures(sources: dict, limit: int = 8) -> list[str]:
+    """Functions with more than ``limit`` named parameters (not ``self``/``cls``, ``*args`` or
+    ``**kwargs``, nor one annotated with a record: a frozen dataclass of the package, such as
+    an options record)."""
+    records = set()
+    for source in sources.values():
+        for node in ast.walk(ast.parse(source)):
+            if isinstance(node, ast.ClassDef) and any(
+                    isinstance(d, ast.Call) and getattr(d.func, "id", "") == "dataclass"
+                    and any(k.arg == "frozen" and getattr(k.value, "value", False) for k in d.keywords)
+                    for d in node.decorator_list):
+                records.add(node.name)
+
+    def is_record(arg) -> bool:
+        text = ast.unparse(arg.annotation) if arg.annotation is not None else ""
+        return any(part.strip().strip("'\"") in records for part in text.split("|"))
+
+    out = []
+    for module, source in sources.items():
+        for node in ast.walk(ast.parse(source)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                a = node.args
+                named = [x for x in a.posonlyargs + a.args + a.kwonlyargs
+                         if x.arg not in ("self", "cls") and not is_record(x)]
+                if len(named) > limit:
+                    out.append(f"{module}.{node.name}: {len(named)} parameters")
+    return out
+
+
+def test_no_library_function_takes_more_than_about_eight_parameters():
+    """Long signatures become records (issue 36): a function takes at most 8 named parameters
+    besides its options records; the check can fail (a long one is caught, a record is not
+    counted)."""
+    sources = {p.stem: p.read_text() for p in PACKAGE.glob("*.py")}
+    assert _long_signatures(sources) == []
+    nine = "def f(a, b, c, d, e, f, g, h, i):\n    pass\n"
+    assert _long_signatures({"m": nine}) == ["m.f: 9 parameters"]
+    record = "@dataclass(frozen=True)\nclass FOptions:\n    x: int = 1\n"
+    assert _long_signatures({"m": record + nine.replace("i)", "i: FOptions | None = None)")}) == []

@@ -163,21 +163,6 @@ def test_a_muscle_drawing_refuses_mismatched_arrays(tiny):
         viz.render_anatomy("never.png", [anat.X[:anat.n_skin]] * 2, tiny.triangles, drawing, skin_opacity=1.5)
 
 
-def test_no_drawing_takes_more_than_eight_plain_parameters():
-    """The project's rule: past about eight parameters, the options go in a record."""
-    import inspect
-
-    records = ("Layout", "ScalarScale", "MuscleDrawing", "MapScale", "GridStyle")
-
-    def plain(f) -> int:
-        return sum(not any(r in str(p.annotation) for r in records) for p in inspect.signature(f).parameters.values())
-
-    wide = {name: plain(getattr(viz, name)) for name in viz.__all__
-            if inspect.isfunction(getattr(viz, name)) and plain(getattr(viz, name)) > 8}
-    assert wide == {}
-    assert plain(lambda a, b, c, d, e, f, g, h, i: None) == 9  # the count can fail
-
-
 def test_an_image_grid_refuses_bad_scales_and_columns(tmp_path):
     img = np.zeros((4, 5))
     with pytest.raises(InputError, match="scales: expected one MapScale \\(or None\\) per image, 2, got 1"):
