@@ -107,9 +107,12 @@ def _targets(rows: dict, runs_of) -> list[str]:
         lines.append(f"| simulated face's median mouth RMS at or below the bounded rig's | "
                      f"{m['mouth_rms_median_mm']:.2f} vs {b['mouth_rms_median_mm']:.2f} mm | "
                      f"{verdict(d <= 0, f'{d:.2f} mm')} |")
-        u = m["controls_used_median"] - b["controls_used_median"]
-        lines.append(f"| with fewer controls used | {m['controls_used_median']:g} vs {b['controls_used_median']:g} | "
-                     f"{verdict(u < 0, f'{u + 1:g} controls')} |")
+        # the simulated face's controls are its muscles' activations, as in the held-out table
+        mine = m["activations_used_median"] if m.get("activations_used_median") is not None \
+            else m["controls_used_median"]
+        u = mine - b["controls_used_median"]
+        lines.append(f"| with fewer controls used (the simulated face's activations, the rig's weights) | "
+                     f"{mine:g} vs {b['controls_used_median']:g} | {verdict(u < 0, f'{u + 1:g} controls')} |")
     if b and m and b["jitter_mm"] is not None and m["jitter_mm"] is not None:
         d = m["jitter_mm"] - b["jitter_mm"]
         lines.append(f"| simulated face's jitter no worse than the bounded rig's | {m['jitter_mm']:.2f} vs "
