@@ -167,6 +167,7 @@ class BarrierContact(EnergyTerm):
         self._obstacle_rest = (np.concatenate([ob.points for ob in self.obstacles])
                                if self.obstacles else np.zeros((0, 3)))
         self._mesh = None  # IPC Toolkit's collision mesh, built at the first CCD or intersection test
+        self._last = None  # (V, pairs) of the last broad phase: a memo of a function of V alone
         # the surface at rest: the pairs' activation distances and the edges' mollifier thresholds
         self._eps_rest = self.positions(rest, np.zeros(6))
 
@@ -185,6 +186,20 @@ class BarrierContact(EnergyTerm):
         return V
 
     def _pairs(self, V):
+        """:meth:`_find_pairs` at ``V``, remembered for the last ``V``: a Newton step asks for the
+        pairs at one state three times (its force, its Hessian, and the line search's energy that
+        the next step's force repeats); the same ``V`` gives the same pairs, so the memo changes no
+        result (on the small face's pressed lips it halves the broad phase's share of a solve)."""
+        key = (self.dhat, self.rest_fraction)  # what the pairs depend on besides V (fixed when made)
+        if self._last is not None and self._last[1] == key and np.array_equal(self._last[0], V):
+            return self._last[2]
+        found = self._find_pairs(V)
+        for a in found:
+            a.setflags(write=False)  # shared by the calls at this V: none may change them
+        self._last = (np.array(V, copy=True), key, found)
+        return found
+
+    def _find_pairs(self, V):
         """The pairs of different patches (not both on obstacles) closer than their activation
         distance: point-triangle pairs ``(vertex, face)`` (A, 2), edge-edge pairs ``(edge, edge)``
         (B, 2), and each pair's squared activation distance (:meth:`activation`), ``(A,)``, ``(B,)``.

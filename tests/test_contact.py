@@ -86,6 +86,24 @@ def test_forces_and_hessian_by_differences(sheets):
     assert abs(H - H.T).max() <= 1e-10 * abs(H).max()
 
 
+def test_the_broad_phase_memo_changes_no_result(sheets):
+    """The pairs are remembered for the last state only as a function of it: a value asked for
+    after another state's is the same as a fresh term's, to the bit, and a moved state finds its
+    own pairs (the memo is keyed by the positions themselves, not by the call)."""
+    c, X, j = sheets
+    q = Inputs(j=j)
+    fresh = BarrierContact([c.faces[c.patch[c.faces[:, 0]] == 0], c.faces[c.patch[c.faces[:, 0]] == 1]],
+                           c.n_flesh, c._eps_rest[:c.n_flesh], [Obstacle(*grid(4, -0.5), bone=1)],
+                           pivot=np.array([0.5, 0.5, -2.0]), dhat=0.1)
+    moved = X.copy()
+    moved[:36, 2] += 0.3  # the lower sheet lifted off the jaw's: fewer pairs
+    for state in (X, moved, X):
+        assert c.energy(state, q) == fresh.energy(state, q) and fresh._last is not None
+        fresh._last = None  # the fresh one finds its pairs anew every time
+    assert np.array_equal(c.forces(X, q), fresh.forces(X, q))
+    assert len(c._pairs(c.positions(moved, j))[0]) < len(c._pairs(c.positions(X, j))[0])
+
+
 def test_the_jaw_derivative_by_differences(sheets):
     c, X, j0 = sheets
 
