@@ -132,7 +132,10 @@ def _targets(rows: dict, runs_of) -> list[str]:
     return lines
 
 
-_STARTS = {"rig": "that frame's rig fit (`muscle_start=\"rig\"`)",
+_STARTS = {"rig": "that frame's rig fit, refining the expression with the jaw and the head held at the rig's "
+                  "(`muscle_start=\"rig\"`)",
+           "rig_free": "that frame's rig fit, refining the expression, the jaw and the head (the first form of "
+                       "`muscle_start=\"rig\"`, before it held the jaw and the head)",
            "previous": "the frame before's simulated answer (`muscle_start=\"previous\"`)"}
 
 

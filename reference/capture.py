@@ -13,7 +13,8 @@ The paper's order, for a sequence folder of :mod:`reference.performance`:
    flesh state (the simulation's last converged state is carried to the next solve when one face
    fits the frames in order, :class:`reference.face.MuscleFace`).  The simulated face's frame
    starts, by default, from that frame's fit of the rig it is built on (``muscle_start="rig"``:
-   the rig's Eq. 15 and 16 from the frame before, then the simulated face's Eq. 16 alone), as the
+   the rig's Eq. 15 and 16 from the frame before, then the simulated face's Eq. 16 alone over the
+   expression weights, the jaw and the head held at the rig's), as the
    held-out fits of :mod:`reference.heldout` start from the rig's;
 3. optionally a **temporal term** ``lambda_t |w_t - w_(t-1)|^2`` in both fits (``temporal``, off
    by default; its value is in each frame's record when on).
@@ -81,7 +82,7 @@ import numpy as np
 from . import fitting, io, performance, render
 from .errors import InputError, as_positive
 from .face import BlendshapeFace, euler_rotation
-from .rig import Rig
+from .rig import N_JAW, Rig
 
 log = logging.getLogger(__name__)  # progress lines (reference.log_progress() shows them)
 
@@ -226,15 +227,33 @@ def _metrics(ctx, k: int, face, pose, x, shape) -> dict:
     return m
 
 
-def _stages(ctx, k: int, face, start, temporal, stages: dict, prefix: str = "", last_only: bool = False):
+def _held(ctx, pose) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds of the simulated face's fit from the rig's answer ``pose``: its expression
+    weights in the capture's box, the jaw and the head held at the rig's.  One image hardly tells
+    a jaw's slide along the camera's axis from the head's; free, the simulated face's shading fit
+    of the ICT performance's frame 20 moved the jaw 5 mm in depth and tripled the mouth's error,
+    where the simulated face at the rig's answer was as close as the rig."""
+    p = pose.pack()
+    K = len(pose.w) - N_JAW
+    lo, hi = (np.array(b, dtype=float) for b in ctx["box"]) if ctx["box"] is not None else \
+        (np.full(len(p), -np.inf), np.full(len(p), np.inf))
+    lo[K:], hi[K:] = p[K:], p[K:]
+    return lo, hi
+
+
+def _stages(ctx, k: int, face, start, temporal, stages: dict, role: str = "own"):
     """The fit of frame ``k`` with ``face`` from ``start``: Eq. 12-13 against the frame's target in
-    3D, else Eq. 15 then Eq. 16 on its plate (Eq. 16 alone with ``last_only``).  Each stage's
-    iterations, error and seconds go into ``stages`` under ``prefix + stage``; returns the last
-    stage's fit and the frame's image numbers."""
+    3D, else Eq. 15 then Eq. 16 on its plate.  ``role``: ``"own"`` (the face's own fit, in the
+    capture's box), ``"rig"`` (the same, its stages named ``"rig ..."``: the guide of a simulated
+    fit) or ``"refine"`` (the last stage alone, from the rig's answer ``start``; on a plate the jaw
+    and the head held there, :func:`_held`).  Each stage's iterations, error and seconds go into
+    ``stages``; returns the last stage's fit and the frame's image numbers."""
     s, seq, name = ctx["settings"], ctx["sequence"], ctx["names"][k]
+    prefix, last_only = ("rig " if role == "rig" else ""), role == "refine"
+    box = _held(ctx, start) if last_only and not s["geometry"] else ctx["box"]  # in 3D the depth is seen
     t0 = time.perf_counter()
     if s["geometry"]:
-        fit = fitting.fit_geometry(face, ctx["target"](name), pose0=start, lam=1e-6, bounds=ctx["box"],
+        fit = fitting.fit_geometry(face, ctx["target"](name), pose0=start, lam=1e-6, bounds=box,
                                    max_iter=s["iterations"]["geometry"])
         stages[prefix + "geometry"] = {"iterations": int(fit.result.nit), "rms": fit.report["rms_error"],
                                        "seconds": time.perf_counter() - t0}
@@ -244,7 +263,7 @@ def _stages(ctx, k: int, face, start, temporal, stages: dict, prefix: str = "", 
     pose = start
     if not last_only:
         curves = fitting.fit_curves(face, seq.camera, drawn_curves, pose0=start, lam=s["lam_curves"],
-                                    bounds=ctx["box"], temporal=temporal, max_iter=s["iterations"]["curves"])
+                                    bounds=box, temporal=temporal, max_iter=s["iterations"]["curves"])
         stages[prefix + "curves"] = {"iterations": int(curves.result.nit),
                                      "curve_rms_px": curves.report["curve_rms_px"],
                                      "seconds": time.perf_counter() - t0,
@@ -254,7 +273,7 @@ def _stages(ctx, k: int, face, start, temporal, stages: dict, prefix: str = "", 
     fit = fitting.fit_shading(face, ctx["renderer"], plate, light["albedo"], light["gamma"], pose,
                               drawn_curves, temporal,
                               fitting.ShadingOptions(lam_curves=s["lam_shading_curves"], lam_prior=s["lam_prior"]),
-                              bounds=ctx["box"], max_iter=s["iterations"]["shading"])
+                              bounds=box, max_iter=s["iterations"]["shading"])
     stages[prefix + "shading"] = {"iterations": int(fit.result.nit), "image_rms": fit.report["image_rms"],
                                   "seconds": time.perf_counter() - t0,
                                   **{k_: fit.report[k_] for k_ in ("temporal",) if k_ in fit.report}}
@@ -266,14 +285,15 @@ def _fit_frame(ctx, k: int, face, start, w_previous) -> tuple[dict, dict]:
     """Fit frame ``k`` of the chunk from ``start`` (a Pose); ``(record fields, arrays)``.  With a
     guide (the simulated face with ``muscle_start="rig"``) the rig is fitted first, from
     ``start``, and the simulated face from the rig's answer: only its last stage (Eq. 16, or
-    Eq. 12-13 in 3D), the other stages' work done by the rig at a fraction of the cost."""
+    Eq. 12-13 in 3D) and only its expression weights (:func:`_held`), the other stages' work done
+    by the rig at a fraction of the cost."""
     s = ctx["settings"]
     temporal = fitting.Temporal(w_previous, s["temporal"]) if w_previous is not None else None
     stages = {}
     guide = ctx.get("guide")
     if guide is not None:
-        guided, _ = _stages(ctx, k, guide, start, temporal, stages, prefix="rig ")
-        fit, extra = _stages(ctx, k, face, guided.pose, temporal, stages, last_only=True)
+        guided, _ = _stages(ctx, k, guide, start, temporal, stages, role="rig")
+        fit, extra = _stages(ctx, k, face, guided.pose, temporal, stages, role="refine")
     else:
         fit, extra = _stages(ctx, k, face, start, temporal, stages)
     pose = fit.pose
@@ -700,7 +720,8 @@ class CaptureOptions:
     lam_albedo : Eq. 14's smoothness of the albedo
     muscle_start : where the simulated face's fit of a frame starts: ``"rig"`` (default), from that
         frame's fit of the rig it is built on (the rig's curves and shading fits from the frame
-        before, then the simulated face's Eq. 16 alone, as the held-out fits start from the rig's;
+        before, then the simulated face's Eq. 16 alone over the expression, the jaw and the head
+        held at the rig's: :func:`_held`; as the held-out fits start from the rig's;
         ``docs/results/capture.md``), or ``"previous"``, from the frame before's simulated answer
         (both of Eq. 15 and 16 with the simulated face)
     """

@@ -431,3 +431,20 @@ def test_the_muscle_start_is_checked_and_part_of_the_settings(seq):
     assert capture._hash(rig_start) != capture._hash(previous)
     plain = capture._settings(seq, capture.FaceSpec("blendshape", seq.rig), [0], 1, capture.CaptureOptions())
     assert "muscle_start" not in plain
+
+
+def test_the_simulated_refinement_holds_the_rigs_jaw_and_head():
+    """From the rig's answer, the simulated face refines the expression weights only: the jaw and
+    the head are held at the rig's (one image hardly tells their depths apart), the weights keep
+    the capture's box, or stay free where it has none."""
+    K = 4
+    pose = fitting.Pose(np.concatenate([np.full(K, 0.3), np.arange(6) * 0.01]), np.array([0.1, 0, 0]),
+                        np.array([0, 0, 50.0]))
+    box = (np.zeros(K + 12), np.ones(K + 12))
+    lo, hi = capture._held({"box": box}, pose)
+    p = pose.pack()
+    assert np.array_equal(lo[:K], box[0][:K]) and np.array_equal(hi[:K], box[1][:K])
+    assert np.array_equal(lo[K:], p[K:]) and np.array_equal(hi[K:], p[K:])
+    assert box[0][K] == 0.0 and box[1][K] == 1.0  # the capture's own box is left as it was
+    lo, hi = capture._held({"box": None}, pose)
+    assert np.all(np.isinf(lo[:K])) and np.array_equal(hi[K:], p[K:])
