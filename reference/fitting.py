@@ -129,11 +129,17 @@ class Temporal:
 class ShadingOptions:
     """The weights and the image pyramid of the shape-from-shading fit (Eq. 16).
 
-    lam_curves : weight of the curve rows (squared image units per squared pixel)
-    lam_prior : weight of the prior ``|w - w_0|^2`` towards the Eq. 15 answer
-    levels : Gaussian pyramid levels (the paper's three)
-    edges : the silhouette derivative (:meth:`reference.render.Renderer.jacobians`): ``False``
-        (the default, see :func:`fit_shading`), ``True`` (OpenDR's) or ``"background"``
+    Attributes
+    ----------
+    lam_curves : float
+        Weight of the curve rows (squared image units per squared pixel).
+    lam_prior : float
+        Weight of the prior ``|w - w_0|^2`` towards the Eq. 15 answer.
+    levels : int
+        Gaussian pyramid levels (the paper's three).
+    edges : bool or "background"
+        The silhouette derivative (:meth:`reference.render.Renderer.jacobians`): ``False`` (the
+        default, see :func:`fit_shading`), ``True`` (OpenDR's) or ``"background"``.
     """
 
     lam_curves: float = 1e-4

@@ -275,7 +275,8 @@ def heldout_fits(ict_path, names=MOUTH_HELD_OUT, strengths=(1.0, 0.5), models=("
     Parameters
     ----------
     ict_path : the ICT rig's file
-    names : the held-out expressions to fit, a sequence of names (not one string)
+    names : sequence of str
+        The held-out expressions to fit (not one string).
     strengths : the strengths of each target, finite numbers
     models : of ``"free"``, ``"bounded"``, ``"muscle"`` and ``"muscle_free"``, fitted in this order
     setup : the rig without ``names`` and its faces (default :func:`make_heldout` of ``names``)

@@ -127,14 +127,21 @@ def projected_gradient(g: np.ndarray, x: np.ndarray, lower, upper) -> np.ndarray
 class DoglegOptions:
     """The settings of one :func:`dogleg` run, checked when made.
 
-    radius : initial trust radius (default ``max(1, |x0|)``)
-    gtol, xtol, ftol : stopping thresholds on ``|g|_inf``, the relative step and ``|r|^2``
-    ftol_rel : the relative rule: stop when a step is predicted to reduce, or the last taken
-        step did reduce, the cost by less than ``ftol_rel`` times the cost (1e-14: about fifty units
-        in the last place of the cost, below which a change is round-off)
-    max_iter : iterations at most
-    reject : exception types that ``fun`` may raise at a trial point (a simulation that does not
-        converge there): the step is rejected and the radius halved, as for a cost increase
+    Attributes
+    ----------
+    radius : float, optional
+        Initial trust radius (default ``max(1, |x0|)``).
+    gtol, xtol, ftol : float
+        Stopping thresholds on ``|g|_inf``, the relative step and ``|r|^2``.
+    ftol_rel : float
+        The relative rule: stop when a step is predicted to reduce, or the last taken step did
+        reduce, the cost by less than ``ftol_rel`` times the cost (1e-14: about fifty units in the
+        last place of the cost, below which a change is round-off).
+    max_iter : int
+        Iterations at most.
+    reject : tuple of exception types
+        What ``fun`` may raise at a trial point (a simulation that does not converge there): the
+        step is rejected and the radius halved, as for a cost increase.
     """
 
     radius: float | None = None
