@@ -37,7 +37,7 @@ from .bending import SkinBending
 from .collisions import Contacts
 from .constitutive import Material
 from .contact import DHAT, FORCE
-from .energy import EnergyTerm, Inputs, sum_derivatives
+from .energy import EnergyTerm, Inputs, TermSum
 from .errors import InputError, NotConvergedError, as_array, as_positive
 from .fvm import FleshTerm, FVMMesh
 from .geometry import ElementBlockPattern, vertex_dofs
@@ -165,7 +165,7 @@ class NewtonOptions:
         return replace(options, **settings) if settings else options
 
 
-class QuasistaticProblem:
+class QuasistaticProblem(TermSum):
     """Eq. 6 on a flesh mesh: the sum of energy terms, with constrained vertices.
 
     Parameters
@@ -182,15 +182,18 @@ class QuasistaticProblem:
     The Hessian's CSR pattern is built once, from the fixed stencils of the terms that have one
     (the flesh's tets, the tracks' vertices: :class:`reference.geometry.ElementBlockPattern`);
     each Newton step refills its values, and a term without a fixed stencil (the contacts, whose
-    pairs come and go) adds its few entries into it.
+    pairs come and go) adds its few entries into it.  The energy, the forces, the input
+    derivatives, the collision-free step and the crossings are the terms' sum
+    (:class:`reference.energy.TermSum`).
     """
 
     def __init__(self, terms, constrained, rest):
-        self.terms = list(terms)
-        for t in self.terms:
+        terms = list(terms)
+        for t in terms:
             if not isinstance(t, EnergyTerm):
                 raise InputError(f"terms: expected energy terms (reference.energy.EnergyTerm, e.g. "
                                  f"default_contacts(anatomy, model)), got {type(t).__name__}")
+        super().__init__(*terms)
         self.rest = as_array("rest", rest, (None, 3))
         self.N = len(self.rest)
         self.constrained = np.asarray(constrained, dtype=np.int64)
@@ -201,14 +204,6 @@ class QuasistaticProblem:
         self._fixed = [t for t in self.terms if t.stencil is not None]
         self._varying = [t for t in self.terms if t.stencil is None]
         self._pattern = ElementBlockPattern([t.stencil for t in self._fixed], self.N) if self._fixed else None
-        self._stops_crossings = any(t.stops_crossings for t in self.terms)
-
-    def energy(self, X, q: Inputs) -> float:
-        return sum(t.energy(X, q) for t in self.terms)
-
-    def forces(self, X, q: Inputs) -> np.ndarray:
-        """Total force ``f = -dE/dX``, shape (N, 3) (nonzero at constrained vertices too)."""
-        return sum(t.forces(X, q) for t in self.terms)
 
     def hessian(self, X, q: Inputs, psd: bool = False) -> sp.csr_matrix:
         """``d^2 E/dX^2 = -df/dX``, shape (3N, 3N), on the pattern built once; exact unless ``psd``."""
@@ -219,25 +214,6 @@ class QuasistaticProblem:
             other = t.hessian(X, q, psd)
             H = self._pattern.add(H, other) if self._pattern is not None else (H + other).tocsr()
         return H
-
-    def force_derivatives(self, X, q: Inputs) -> dict:
-        """``{name: df/dq_name}`` at fixed ``X``, summed over the terms (:mod:`reference.energy`)."""
-        return sum_derivatives(t.force_derivatives(X, q) for t in self.terms)
-
-    def max_step(self, X, dX, q: Inputs) -> float:
-        """The largest fraction of the step ``dX`` that carries no surfaces through each other."""
-        return min((t.max_step(X, dX, q) for t in self.terms), default=1.0)
-
-    def crossings(self, X, q: Inputs) -> int:
-        """The pairs of contact triangles that cut each other at ``X``."""
-        return sum(t.crossings(X, q) for t in self.terms)
-
-    def report(self, X, q: Inputs) -> dict:
-        """What the terms say about ``X`` (the flesh: ``min_J``, ``flattened``, ``inverted``)."""
-        out = {}
-        for t in self.terms:
-            out.update(t.report(X, q))
-        return out
 
     def _newton_direction(self, X, q, g, project: bool):
         """``p = -H_UU^-1 g``, or None when the matrix cannot be factorised or ``p`` is uphill.
@@ -275,7 +251,7 @@ class QuasistaticProblem:
         if slope >= 0:  # not a descent direction: go downhill
             p, slope = -g, -float(g @ g)
         alpha = 1.0
-        if self._stops_crossings:  # no step may carry two surfaces through each other
+        if self.stops_crossings:  # no step may carry two surfaces through each other
             dX = np.zeros_like(X)
             dX.reshape(-1)[self.free_dofs] = p
             alpha = min(1.0, self.max_step(X, dX, q))
@@ -407,7 +383,7 @@ class QuasistaticProblem:
         shape is passed over where moving its bones to ``X_C`` inverts a tet (a flesh term reports
         ``inverted``): with the ICT jaw open by 0.33 rad its flesh is torn, its energy 1e8 times
         the answer's, and collision detection over its first step stalls (``docs/design-notes.md``)."""
-        if not self._stops_crossings or not self.crossings(X0, q):
+        if not self.stops_crossings or not self.crossings(X0, q):
             return X0, 1.0, ""
         anchors = [] if anchor is None else list((anchor,) if callable(anchor) else anchor)
         named = [(f"start {k}", make) for k, make in enumerate(anchors)] + [("the rest shape", lambda: self.rest)]
