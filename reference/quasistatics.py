@@ -168,6 +168,9 @@ class NewtonOptions:
 class QuasistaticProblem(TermSum):
     """Eq. 6 on a flesh mesh: the sum of energy terms, with constrained vertices.
 
+    Its energy, forces, input derivatives, collision-free step and crossings are those of
+    :class:`reference.energy.TermSum`; it adds the Hessian's pattern and the Newton solve.
+
     Parameters
     ----------
     terms : sequence of reference.energy.EnergyTerm
@@ -182,9 +185,7 @@ class QuasistaticProblem(TermSum):
     The Hessian's CSR pattern is built once, from the fixed stencils of the terms that have one
     (the flesh's tets, the tracks' vertices: :class:`reference.geometry.ElementBlockPattern`);
     each Newton step refills its values, and a term without a fixed stencil (the contacts, whose
-    pairs come and go) adds its few entries into it.  The energy, the forces, the input
-    derivatives, the collision-free step and the crossings are the terms' sum
-    (:class:`reference.energy.TermSum`).
+    pairs come and go) adds its few entries into it.
     """
 
     def __init__(self, terms, constrained, rest):
